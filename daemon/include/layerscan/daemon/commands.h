@@ -1,0 +1,13 @@
+// The `layerscan` sub-commands. Each add_*_command registers its options on the app and the action that runs
+// it; main.cc only calls these. Actions throw layerscan::Error for bad input; main prints it and exits 1.
+#pragma once
+
+#include <CLI/CLI.hpp>
+
+namespace layerscan::daemon {
+
+void add_extract_command(CLI::App& app);    // extract_command.cc
+void add_calibrate_command(CLI::App& app);  // calibrate_command.cc: `calibrate camera`, `calibrate phantom`
+void add_replay_command(CLI::App& app);     // replay_command.cc
+
+}  // namespace layerscan::daemon

@@ -1,0 +1,15 @@
+find_package(Catch2 2 REQUIRED)
+include(Catch)
+
+# One test program per library: tests/<lib>/*_test.cc.
+foreach(lib common gcode printer inspect daemon)
+  file(GLOB ${lib}_tests CONFIGURE_DEPENDS ${lib}/*_test.cc)
+  if(${lib}_tests)
+    add_executable(${lib}_tests main_test.cc ${${lib}_tests})
+    target_link_libraries(${lib}_tests PRIVATE layerscan::${lib} layerscan_test_support Catch2::Catch2)
+    if(lib STREQUAL "daemon")
+      add_dependencies(${lib}_tests layerscan)
+    endif()
+    catch_discover_tests(${lib}_tests TEST_PREFIX "${lib}: " PROPERTIES TIMEOUT 300)
+  endif()
+endforeach()
