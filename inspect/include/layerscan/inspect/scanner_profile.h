@@ -8,13 +8,14 @@
 
 #include "layerscan/common/config.h"
 #include "layerscan/inspect/laser_line.h"
+#include "layerscan/inspect/line_filter.h"
 #include "layerscan/inspect/triangulation.h"
 
 namespace layerscan::inspect {
 
 struct DriftOptions {
   bool enabled = true;    // re-register each frame's reference line on the rows that see the bare bed
-  bool fit_tilt = false;  // also fit a slope along the rows (the line rotated slightly)
+  bool fit_tilt = true;   // also fit a slope along the rows (the line rotated slightly; seen in the real data)
   // Rows whose displacement from the bed cluster is within this band are treated as bed (px).
   double bed_band_px = 1.5;
   // A frame needs at least this fraction of its valid rows on the bed to estimate its own offset; otherwise
@@ -39,11 +40,12 @@ struct ScannerProfile {
   double step_mm = 1.0;           // head step between snapshots
   char scan_axis = 'x';           // bed axis the head steps along
   LineExtractionOptions extraction;
+  LineFilterOptions filter;
   DriftOptions drift;
   HeightMapOptions heightmap;
 };
 
-// Reads the "camera", "scanner", "extraction", "drift" and "heightmap" sections of a profile (all optional).
+// Reads the "camera", "scanner", "extraction", "filter", "drift" and "heightmap" sections of a profile (all optional).
 ScannerProfile scanner_profile_from_config(const ConfigNode& root);
 // load_config(path) + scanner_profile_from_config.
 ScannerProfile load_scanner_profile(const std::filesystem::path& path);

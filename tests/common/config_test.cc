@@ -1,0 +1,48 @@
+#include <catch2/catch.hpp>
+
+#include "layerscan/common/config.h"
+#include "layerscan/common/error.h"
+#include "temp_folder.h"
+
+#include <fstream>
+
+using layerscan::ConfigError;
+using layerscan::parse_config;
+
+TEST_CASE("config reads typed fields and defaults", "[config]") {
+  const auto root = parse_config(R"({"scanner": {"baseline_mm": 37.3, "steps": 65, "axis": "x", "on": true,
+                                     "pair": [1, 2]}})", "profile.json");
+  CHECK(root["scanner"].number("baseline_mm") == Approx(37.3));
+  CHECK(root["scanner"].integer("steps") == 65);
+  CHECK(root["scanner"].string("axis") == "x");
+  CHECK(root["scanner"].boolean_or("on", false));
+  CHECK(root["scanner"].numbers("pair") == std::vector<double>{1, 2});
+  CHECK(root["scanner"].number_or("missing_mm", 4.5) == 4.5);
+  CHECK(root["absent"].number_or("x", 2.0) == 2.0);
+}
+
+TEST_CASE("config errors name the file and the field", "[config]") {
+  const auto root = parse_config(R"({"scanner": {"baseline_mm": "wide", "angle": 120, "axis": "q"}})", "p.json");
+  CHECK_THROWS_WITH(root["scanner"].number("baseline_mm"),
+                    Catch::Contains("p.json: scanner.baseline_mm: expected a number"));
+  CHECK_THROWS_WITH(root["scanner"].number("camera_to_bed_mm"),
+                    Catch::Contains("p.json: scanner.camera_to_bed_mm: missing"));
+  CHECK_THROWS_WITH(root["scanner"].number_in("angle", 1, 89), Catch::Contains("scanner.angle: value 120"));
+  CHECK_THROWS_WITH(root["scanner"].choice_or("axis", {"x", "y"}, "x"), Catch::Contains("not one of: x, y"));
+  CHECK_THROWS_AS(root["scanner"]["baseline_mm"], ConfigError);  // not an object
+}
+
+TEST_CASE("config rejects files that are not JSON objects", "[config]") {
+  CHECK_THROWS_WITH(parse_config("{\"a\": ", "broken.json"), Catch::Contains("broken.json: not valid JSON"));
+  CHECK_THROWS_WITH(parse_config("[1, 2]", "list.json"), Catch::Contains("list.json: expected a JSON object"));
+  CHECK_THROWS_WITH(layerscan::load_config("/nonexistent/profile.json"),
+                    Catch::Contains("/nonexistent/profile.json"));
+}
+
+TEST_CASE("every shipped profile parses", "[config]") {
+  for (const auto& entry : std::filesystem::directory_iterator(std::filesystem::path(LAYERSCAN_SOURCE_DIR) / "configs")) {
+    if (entry.path().extension() != ".json") continue;
+    INFO(entry.path());
+    CHECK_NOTHROW(layerscan::load_config(entry.path()));
+  }
+}

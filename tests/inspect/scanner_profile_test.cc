@@ -1,0 +1,42 @@
+#include <catch2/catch.hpp>
+
+#include "layerscan/common/config.h"
+#include "layerscan/common/error.h"
+#include "layerscan/inspect/scanner_profile.h"
+
+using layerscan::parse_config;
+using layerscan::inspect::load_scanner_profile;
+using layerscan::inspect::scanner_profile_from_config;
+
+TEST_CASE("the seed-report profile holds the study's geometry", "[profile]") {
+  const auto profile = load_scanner_profile(std::filesystem::path(LAYERSCAN_SOURCE_DIR) / "configs/seed-report.json");
+  CHECK(profile.name == "seed-report");
+  CHECK(profile.camera.width_px == 640);
+  CHECK(profile.camera.height_px == 480);
+  CHECK(profile.geometry.camera_to_bed_mm == 80.0);
+  CHECK(profile.geometry.baseline_mm == 37.3);
+  CHECK(profile.geometry.pixels_per_mm == 10.6277);
+  CHECK(profile.laser_angle_deg == 65.0);
+  CHECK(profile.step_mm == 1.0);
+  CHECK(profile.extraction.method == layerscan::inspect::LineMethod::Seed);
+  CHECK(profile.extraction.min_gradient == 30.0);
+  CHECK(profile.extraction.max_edge_separation_px == 30.0);
+}
+
+TEST_CASE("the baseline follows from the laser angle when not given", "[profile]") {
+  const auto profile =
+      scanner_profile_from_config(parse_config(R"({"scanner": {"camera_to_bed_mm": 80, "laser_angle_deg": 65}})", "p"));
+  CHECK(profile.geometry.baseline_mm == Approx(37.30).margin(0.01));
+}
+
+TEST_CASE("profile errors name the file and the field", "[profile]") {
+  CHECK_THROWS_WITH(scanner_profile_from_config(parse_config(R"({"extraction": {"method": "magic"}})", "p.json")),
+                    Catch::Contains("p.json: extraction.method: unknown method \"magic\""));
+  CHECK_THROWS_WITH(scanner_profile_from_config(parse_config(R"({"scanner": {"camera_to_bed_mm": -3}})", "p.json")),
+                    Catch::Contains("p.json: scanner.camera_to_bed_mm"));
+  CHECK_THROWS_WITH(scanner_profile_from_config(parse_config(R"({"camera": {"distortion": [1, 2]}})", "p.json")),
+                    Catch::Contains("p.json: camera.distortion: expected 5 numbers"));
+  CHECK_THROWS_WITH(scanner_profile_from_config(parse_config(R"({"heightmap": {"cell_mm": 0}})", "p.json")),
+                    Catch::Contains("p.json: heightmap.cell_mm"));
+  CHECK_THROWS_AS(load_scanner_profile("/nonexistent.json"), layerscan::ConfigError);
+}
