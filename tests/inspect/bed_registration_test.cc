@@ -50,7 +50,10 @@ TEST_CASE("a tilted bed line is fitted when asked", "[drift]") {
 TEST_CASE("a frame with too little bed is not guessed", "[drift]") {
   DriftOptions options;
   options.min_bed_fraction = 0.1;
-  auto displacement = frame(0.0, 0.0, 455, 1);  // object everywhere but 5 rows
+  // Only 10 measured rows: not enough to call anything the bed. (A frame filled by an object top cannot be told
+  // from the bed on its own; register_scan_on_bed catches that from the neighbours, tested below.)
+  std::vector<std::optional<double>> displacement(480);
+  for (int row = 0; row < 10; ++row) displacement[static_cast<std::size_t>(row)] = 0.0;
   CHECK(register_frame_on_bed(displacement, options).source == BedRegistration::Source::Unavailable);
   CHECK(register_frame_on_bed({}, options).source == BedRegistration::Source::Unavailable);
   options.enabled = false;
