@@ -23,6 +23,7 @@ int main(int argc, char** argv) {
   layerscan::daemon::add_extract_command(app);
   layerscan::daemon::add_calibrate_command(app);
   layerscan::daemon::add_replay_command(app);
+  layerscan::daemon::add_sample_command(app);
 
   try {
     app.parse(argc, argv);

@@ -9,5 +9,6 @@ namespace layerscan::daemon {
 void add_extract_command(CLI::App& app);    // extract_command.cc
 void add_calibrate_command(CLI::App& app);  // calibrate_command.cc: `calibrate camera`, `calibrate phantom`
 void add_replay_command(CLI::App& app);     // replay_command.cc
+void add_sample_command(CLI::App& app);     // sample_command.cc
 
 }  // namespace layerscan::daemon

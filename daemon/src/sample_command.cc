@@ -1,0 +1,124 @@
+// `layerscan sample`: renders a bundled-free sample scan (a reference of the bare bed and a scan of a
+// three-level staircase with the study's heights) with the virtual scanner's renderer, so the replay can be
+// tried on a fresh clone without any captured data. The truth is written next to the frames.
+#include <spdlog/spdlog.h>
+
+#include <cmath>
+#include <nlohmann/json.hpp>
+#include <opencv2/imgcodecs.hpp>
+
+#include "layerscan/common/atomic_file.h"
+#include "layerscan/common/error.h"
+#include "layerscan/daemon/commands.h"
+#include "layerscan/daemon/progress_bar.h"
+#include "layerscan/inspect/scanner_profile.h"
+#include "layerscan/printer/laser_scene.h"
+
+namespace layerscan::daemon {
+namespace {
+
+struct SampleArguments {
+  std::string out;
+  std::string config;
+  unsigned seed = 1;
+  double drift_mm = 0.8;
+  double drift_per_step_mm = 0.01;
+  double noise = 1.5;
+  int jpeg_quality = 90;
+};
+
+// The staircase: three 12 mm treads of the study's levels, 24 mm wide, starting 16 mm into the scan.
+constexpr double kLevels[3] = {4.69, 9.63, 14.55};
+constexpr double kStairStart_mm = 16.0;
+constexpr double kTread_mm = 12.0;
+constexpr double kHalfWidth_mm = 12.0;
+
+double staircase_height(double x_mm, double y_mm) {
+  if (std::abs(y_mm) > kHalfWidth_mm) return 0.0;
+  const double along = x_mm - kStairStart_mm;
+  if (along < 0.0 || along >= 3 * kTread_mm) return 0.0;
+  return kLevels[static_cast<int>(along / kTread_mm)];
+}
+
+void write_frame(const std::filesystem::path& path, const cv::Mat& frame, int quality) {
+  write_file_atomically_via(path, [&](const std::filesystem::path& temp) {
+    return cv::imwrite(temp.string(), frame, {cv::IMWRITE_JPEG_QUALITY, quality});
+  });
+}
+
+void run(const SampleArguments& arguments) {
+  inspect::ScannerProfile profile;
+  if (!arguments.config.empty()) profile = inspect::load_scanner_profile(arguments.config);
+  printer::LaserCamera camera;
+  camera.width_px = profile.camera.width_px;
+  camera.height_px = profile.camera.height_px;
+  camera.focal_length_px = profile.geometry.pixels_per_mm * profile.geometry.camera_to_bed_mm;
+  camera.cx_px = profile.camera.cx_px;
+  camera.cy_px = profile.camera.cy_px;
+  camera.sheet_angle_deg = std::atan(profile.geometry.camera_to_bed_mm / profile.geometry.baseline_mm) * 180.0 / M_PI;
+  printer::LaserAppearance appearance;
+  appearance.noise_sigma = arguments.noise;
+  appearance.jpeg_quality = 0;  // the frames are written as JPEG once, below
+
+  const std::filesystem::path out = arguments.out;
+  std::error_code error;
+  for (const char* folder : {"reference", "scan"}) {
+    std::filesystem::create_directories(out / folder, error);
+    if (error) throw FileError((out / folder).string() + ": cannot create folder: " + error.message());
+  }
+  const printer::HeightField bare_bed{[](double, double) { return 0.0; }, 0.0};
+  const printer::HeightField staircase{staircase_height, kLevels[2]};
+  constexpr int kSteps = 65;
+  ProgressBar progress("sample");
+  for (int step = 0; step < kSteps; ++step) {
+    printer::CameraPose pose;
+    pose.x_mm = step * profile.step_mm;
+    pose.height_mm = profile.geometry.camera_to_bed_mm;
+    char name[64];
+    std::snprintf(name, sizeof(name), "frame%04d.jpg", step);
+    camera.sheet_offset_mm = 0.0;
+    write_frame(out / "reference" / name,
+                printer::render_laser_frame(bare_bed, pose, camera, appearance, arguments.seed * 1000 + step),
+                arguments.jpeg_quality);
+    // The scan drifts against the reference (the head/bed relation changed), as in the study's captures.
+    camera.sheet_offset_mm = arguments.drift_mm + arguments.drift_per_step_mm * step;
+    write_frame(out / "scan" / name,
+                printer::render_laser_frame(staircase, pose, camera, appearance, arguments.seed * 1000 + 500 + step),
+                arguments.jpeg_quality);
+    progress.update(static_cast<std::size_t>(step + 1), kSteps);
+  }
+  progress.finish();
+  const nlohmann::json truth = {
+      {"object", "three-level staircase"},
+      {"levels_mm", {kLevels[0], kLevels[1], kLevels[2]}},
+      {"tread_mm", kTread_mm},
+      {"width_mm", 2 * kHalfWidth_mm},
+      {"start_mm", kStairStart_mm},
+      {"steps", kSteps},
+      {"step_mm", profile.step_mm},
+      {"drift_mm", arguments.drift_mm},
+      {"drift_per_step_mm", arguments.drift_per_step_mm},
+      {"noise", arguments.noise},
+      {"jpeg_quality", arguments.jpeg_quality},
+      {"seed", arguments.seed}};
+  write_file_atomically(out / "truth.json", truth.dump(2) + "\n");
+  std::printf("sample scan written to %s (reference/, scan/, truth.json): staircase of %.2f / %.2f / %.2f mm\n",
+              out.c_str(), kLevels[0], kLevels[1], kLevels[2]);
+}
+
+}  // namespace
+
+void add_sample_command(CLI::App& app) {
+  auto arguments = std::make_shared<SampleArguments>();
+  CLI::App* command =
+      app.add_subcommand("sample", "Render a sample stepped scan (bare-bed reference + staircase) to try replay on");
+  command->add_option("--out,-o", arguments->out, "Output folder")->required();
+  command->add_option("--config", arguments->config, "Scanner profile whose geometry the frames follow");
+  command->add_option("--seed", arguments->seed, "Noise seed");
+  command->add_option("--drift-mm", arguments->drift_mm, "Offset of the scan's laser line against the reference (mm)");
+  command->add_option("--noise", arguments->noise, "Sensor noise (grey levels)")->check(CLI::Range(0.0, 50.0));
+  command->add_option("--jpeg-quality", arguments->jpeg_quality, "JPEG quality")->check(CLI::Range(10, 100));
+  command->callback([arguments] { run(*arguments); });
+}
+
+}  // namespace layerscan::daemon

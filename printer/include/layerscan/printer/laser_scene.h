@@ -1,0 +1,66 @@
+// Renders what the scanner head's camera sees: a red laser sheet falling on a height field, imaged by a
+// pinhole camera looking straight down. This is the core of the virtual scanner; it also makes the bundled
+// sample scans (`layerscan sample`) and test scenes with known geometry.
+//
+// Frames: bed coordinates X, Y (mm), Z up from the bed. The camera sits at (camera_x, camera_y, camera_height)
+// looking down; image columns run along +X, image rows along +Y. The laser sheet contains the Y direction and
+// meets the bed at X = camera_x + sheet_offset_mm; its emitter is on the -X side at the sheet angle, so a
+// surface at height h is lit at X = camera_x + sheet_offset_mm - h / tan(angle), which the camera sees at
+// smaller columns: the study's reverse geometry.
+#pragma once
+
+#include <functional>
+#include <opencv2/core.hpp>
+#include <string>
+
+namespace layerscan::printer {
+
+// The surface under the scanner: height above the bed at (x, y) in mm (0 for the bare bed), and an upper bound
+// of that height (the renderer searches the sheet below it).
+struct HeightField {
+  std::function<double(double x_mm, double y_mm)> height_mm;
+  double max_height_mm = 0.0;
+};
+
+struct LaserCamera {
+  int width_px = 640;
+  int height_px = 480;
+  double focal_length_px = 850.2;  // 10.6277 px/mm at 80 mm, the study's scale
+  double cx_px = 319.5;
+  double cy_px = 239.5;
+  double sheet_angle_deg = 65.0;  // to the bed
+  double sheet_offset_mm = 0.0;   // where the sheet meets the bed, from the point under the camera, along X
+  // Red, green and blue response of the sensor to the laser (a bright red line clips to a white core).
+  double red_response = 1.0;
+  double green_response = 0.8;
+  double blue_response = 0.8;
+
+  std::string check() const;
+};
+
+struct LaserAppearance {
+  double stripe_sigma_px = 1.6;      // Gaussian width of the imaged stripe
+  double peak_intensity = 240.0;     // on the bare bed; values above 255 saturate
+  double part_albedo = 0.9;          // relative brightness of the stripe on the part (z > 0.05 mm)
+  double background = 6.0;           // ambient level of the red channel
+  double ambient_other_channels = 4.0;
+  double noise_sigma = 1.5;          // additive sensor noise (grey levels)
+  int jpeg_quality = 0;              // > 0: round-trip through JPEG at this quality
+};
+
+struct CameraPose {
+  double x_mm = 0.0;
+  double y_mm = 0.0;
+  double height_mm = 80.0;  // above the bed
+};
+
+// One BGR frame. `seed` makes the noise reproducible.
+cv::Mat render_laser_frame(const HeightField& surface, const CameraPose& pose, const LaserCamera& camera,
+                           const LaserAppearance& appearance, unsigned seed);
+
+// Where the sheet lights the surface for image row `row_px` (the first surface point along the sheet, shadowing
+// included), as X, Y, Z in bed mm; returns false when the row sees no lit point (occluded or off the bed).
+bool lit_point_for_row(const HeightField& surface, const CameraPose& pose, const LaserCamera& camera, double row_px,
+                       double& x_mm, double& y_mm, double& z_mm, double& column_px);
+
+}  // namespace layerscan::printer

@@ -1,0 +1,126 @@
+#include "layerscan/printer/laser_scene.h"
+
+#include <algorithm>
+#include <cmath>
+#include <opencv2/imgcodecs.hpp>
+#include <random>
+#include <vector>
+
+#include "layerscan/common/error.h"
+
+namespace layerscan::printer {
+
+std::string LaserCamera::check() const {
+  if (width_px < 8 || height_px < 8) return "camera: width_px and height_px must be >= 8";
+  if (!(focal_length_px > 0)) return "camera: focal_length_px must be > 0";
+  if (!(sheet_angle_deg > 1 && sheet_angle_deg < 89)) return "camera: sheet_angle_deg must be in (1, 89)";
+  return {};
+}
+
+namespace {
+
+constexpr double kPi = 3.14159265358979323846;
+
+struct Ray {
+  double x_mm, y_mm, z_mm;
+};
+
+}  // namespace
+
+bool lit_point_for_row(const HeightField& surface, const CameraPose& pose, const LaserCamera& camera, double row_px,
+                       double& x_mm, double& y_mm, double& z_mm, double& column_px) {
+  const double cot = 1.0 / std::tan(camera.sheet_angle_deg * kPi / 180.0);
+  const double f = camera.focal_length_px;
+  // Points of the sheet that image onto this row, parameterised by their height z.
+  const auto point_at = [&](double z) {
+    return Ray{pose.x_mm + camera.sheet_offset_mm - z * cot, pose.y_mm + (row_px - camera.cy_px) * (pose.height_mm - z) / f, z};
+  };
+  const auto under_surface = [&](double z) {
+    const Ray p = point_at(z);
+    return surface.height_mm(p.x_mm, p.y_mm) >= z;
+  };
+  // Light travels down the sheet from the emitter's side: the lit point is the highest z at which the sheet is
+  // at or below the surface. Coarse search from the top, then bisection.
+  const double top = std::min(surface.max_height_mm + 0.01, pose.height_mm * 0.95);
+  constexpr double kStep = 0.05;
+  double z_hit = -1.0;
+  for (double z = top; z >= 0.0; z -= kStep) {
+    if (under_surface(z)) {
+      double above = z + kStep;
+      double below = z;
+      for (int i = 0; i < 20; ++i) {
+        const double middle = 0.5 * (above + below);
+        (under_surface(middle) ? below : above) = middle;
+      }
+      z_hit = below;
+      break;
+    }
+  }
+  if (z_hit < 0.0) z_hit = 0.0;  // the bare bed
+  const Ray hit = point_at(z_hit);
+  // Use the surface's own height there (flat tops render exactly at their height).
+  const double surface_height = std::max(0.0, surface.height_mm(hit.x_mm, hit.y_mm));
+  const double z = std::abs(surface_height - z_hit) < 0.02 ? surface_height : z_hit;
+  const Ray lit = point_at(z);
+
+  // Camera occlusion: the view ray from the camera to the lit point must stay above the surface.
+  constexpr int kSamples = 64;
+  for (int i = 1; i < kSamples; ++i) {
+    const double t = static_cast<double>(i) / kSamples;
+    const double sx = pose.x_mm + t * (lit.x_mm - pose.x_mm);
+    const double sy = pose.y_mm + t * (lit.y_mm - pose.y_mm);
+    const double sz = pose.height_mm + t * (lit.z_mm - pose.height_mm);
+    if (surface.height_mm(sx, sy) > sz + 0.05) return false;
+  }
+  x_mm = lit.x_mm;
+  y_mm = lit.y_mm;
+  z_mm = lit.z_mm;
+  column_px = camera.cx_px + f * (lit.x_mm - pose.x_mm) / (pose.height_mm - lit.z_mm);
+  return column_px >= 0 && column_px < camera.width_px;
+}
+
+cv::Mat render_laser_frame(const HeightField& surface, const CameraPose& pose, const LaserCamera& camera,
+                           const LaserAppearance& appearance, unsigned seed) {
+  if (const auto problem = camera.check(); !problem.empty()) throw ConfigError(problem);
+  if (!surface.height_mm) throw ConfigError("render_laser_frame: the height field has no function");
+  std::mt19937 random(seed);
+  std::normal_distribution<double> noise(0.0, std::max(appearance.noise_sigma, 0.0));
+  const double responses[3] = {camera.blue_response, camera.green_response, camera.red_response};  // BGR
+  const double ambient[3] = {appearance.ambient_other_channels, appearance.ambient_other_channels,
+                             appearance.background};
+
+  cv::Mat frame(camera.height_px, camera.width_px, CV_8UC3);
+  std::vector<double> profile(static_cast<std::size_t>(camera.width_px));
+  const double sigma = std::max(appearance.stripe_sigma_px, 0.05);
+  const double area_to_peak = sigma * std::sqrt(2.0 * kPi);
+  for (int row = 0; row < camera.height_px; ++row) {
+    std::fill(profile.begin(), profile.end(), 0.0);
+    double x, y, z, column;
+    if (lit_point_for_row(surface, pose, camera, row, x, y, z, column)) {
+      const double amplitude = appearance.peak_intensity * (z > 0.05 ? appearance.part_albedo : 1.0);
+      const int first = std::max(0, static_cast<int>(std::floor(column - 6 * sigma)));
+      const int last = std::min(camera.width_px - 1, static_cast<int>(std::ceil(column + 6 * sigma)));
+      for (int c = first; c <= last; ++c) {
+        // Pixel c covers [c - 0.5, c + 0.5): integrate the Gaussian over it.
+        const double lower = std::erf((c - 0.5 - column) / (sigma * std::sqrt(2.0)));
+        const double upper = std::erf((c + 0.5 - column) / (sigma * std::sqrt(2.0)));
+        profile[static_cast<std::size_t>(c)] = amplitude * 0.5 * (upper - lower) * area_to_peak;
+      }
+    }
+    auto* pixels = frame.ptr<cv::Vec3b>(row);
+    for (int c = 0; c < camera.width_px; ++c) {
+      for (int channel = 0; channel < 3; ++channel) {
+        const double value = ambient[channel] + responses[channel] * profile[static_cast<std::size_t>(c)] + noise(random);
+        pixels[c][channel] = static_cast<std::uint8_t>(std::clamp(std::lround(value), 0l, 255l));
+      }
+    }
+  }
+  if (appearance.jpeg_quality > 0) {
+    std::vector<std::uint8_t> encoded;
+    cv::imencode(".jpg", frame, encoded, {cv::IMWRITE_JPEG_QUALITY, appearance.jpeg_quality});
+    frame = cv::imdecode(encoded, cv::IMREAD_COLOR);
+  }
+  return frame;
+}
+
+}  // namespace layerscan::printer

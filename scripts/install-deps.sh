@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Installs layerscan's build and test dependencies from Debian 12's packages (only what is missing).
+set -euo pipefail
+
+packages=(
+  build-essential cmake ninja-build pkg-config git
+  libopencv-dev libeigen3-dev libcgal-dev libserialport-dev nlohmann-json3-dev
+  catch2 libcli11-dev libspdlog-dev libcpp-httplib-dev
+  # test peers: a real printer host (Printrun) and pty tools
+  python3 printrun socat
+)
+
+missing=()
+for package in "${packages[@]}"; do
+  if ! dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q "install ok installed"; then
+    missing+=("$package")
+  fi
+done
+if [ ${#missing[@]} -eq 0 ]; then
+  exit 0
+fi
+
+sudo=""
+if [ "$(id -u)" -ne 0 ]; then
+  sudo="sudo"
+fi
+echo "installing: ${missing[*]}" >&2
+$sudo apt-get update -qq
+DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
