@@ -21,8 +21,8 @@ struct SampleArguments {
   std::string out;
   std::string config;
   unsigned seed = 1;
-  double drift_mm = 0.8;
-  double drift_per_step_mm = 0.01;
+  double drift_px = 10.0;
+  double drift_per_step_px = 0.1;
   double noise = 1.5;
   int jpeg_quality = 90;
 };
@@ -76,14 +76,16 @@ void run(const SampleArguments& arguments) {
     pose.height_mm = profile.geometry.camera_to_bed_mm;
     char name[64];
     std::snprintf(name, sizeof(name), "frame%04d.jpg", step);
-    camera.sheet_offset_mm = 0.0;
+    printer::LaserCamera reference_camera = camera;
     write_frame(out / "reference" / name,
-                printer::render_laser_frame(bare_bed, pose, camera, appearance, arguments.seed * 1000 + step),
+                printer::render_laser_frame(bare_bed, pose, reference_camera, appearance, arguments.seed * 1000 + step),
                 arguments.jpeg_quality);
-    // The scan drifts against the reference (the head/bed relation changed), as in the study's captures.
-    camera.sheet_offset_mm = arguments.drift_mm + arguments.drift_per_step_mm * step;
+    // The scan's image drifts against the reference's (the camera turned slightly on its mount), growing along
+    // the scan as in the study's captures: the bare bed then reads below zero until re-registered.
+    printer::LaserCamera scan_camera = camera;
+    scan_camera.cx_px += arguments.drift_px + arguments.drift_per_step_px * step;
     write_frame(out / "scan" / name,
-                printer::render_laser_frame(staircase, pose, camera, appearance, arguments.seed * 1000 + 500 + step),
+                printer::render_laser_frame(staircase, pose, scan_camera, appearance, arguments.seed * 1000 + 500 + step),
                 arguments.jpeg_quality);
     progress.update(static_cast<std::size_t>(step + 1), kSteps);
   }
@@ -96,8 +98,8 @@ void run(const SampleArguments& arguments) {
       {"start_mm", kStairStart_mm},
       {"steps", kSteps},
       {"step_mm", profile.step_mm},
-      {"drift_mm", arguments.drift_mm},
-      {"drift_per_step_mm", arguments.drift_per_step_mm},
+      {"drift_px", arguments.drift_px},
+      {"drift_per_step_px", arguments.drift_per_step_px},
       {"noise", arguments.noise},
       {"jpeg_quality", arguments.jpeg_quality},
       {"seed", arguments.seed}};
@@ -115,7 +117,8 @@ void add_sample_command(CLI::App& app) {
   command->add_option("--out,-o", arguments->out, "Output folder")->required();
   command->add_option("--config", arguments->config, "Scanner profile whose geometry the frames follow");
   command->add_option("--seed", arguments->seed, "Noise seed");
-  command->add_option("--drift-mm", arguments->drift_mm, "Offset of the scan's laser line against the reference (mm)");
+  command->add_option("--drift-px", arguments->drift_px, "Image shift of the scan against the reference at the first step (px)");
+  command->add_option("--drift-per-step-px", arguments->drift_per_step_px, "Growth of that shift per step (px)");
   command->add_option("--noise", arguments->noise, "Sensor noise (grey levels)")->check(CLI::Range(0.0, 50.0));
   command->add_option("--jpeg-quality", arguments->jpeg_quality, "JPEG quality")->check(CLI::Range(10, 100));
   command->callback([arguments] { run(*arguments); });

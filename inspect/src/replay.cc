@@ -400,7 +400,7 @@ void write_replay_outputs(const ReplayResult& result, const ReplayOptions& optio
   // Steps across, image rows down, each cell stretched to its physical size (step_mm by 1/k mm).
   const cv::Mat1f steps_across = result.heights.height_mm.t();
   const double row_mm = 1.0 / options.geometry.pixels_per_mm;
-  const double pixels_per_mm = 4.0;
+  const double pixels_per_mm = 8.0;
   const cv::Mat picture = render_height_image(
       steps_across, options.profile.step_mm * pixels_per_mm, row_mm * pixels_per_mm,
       robust_colour_scale(steps_across),
