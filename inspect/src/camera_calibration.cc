@@ -228,17 +228,24 @@ CameraCalibrationResult calibrate_camera(const std::vector<CalibrationImage>& im
       // Look for a board of another size in the first image, so a wrong --board gets a concrete suggestion.
       const cv::Mat grey = to_grey(images.front().image);
       std::vector<cv::Point2f> corners;
-      // Neighbouring sizes only: each failed search costs about half a second.
-      for (int delta_columns = -1; delta_columns <= 1 && hint.empty(); ++delta_columns) {
-        for (int delta_rows = -1; delta_rows <= 1 && hint.empty(); ++delta_rows) {
-          const int columns = pattern.width + delta_columns, rows = pattern.height + delta_rows;
-          if ((delta_columns == 0 && delta_rows == 0) || columns < 2 || rows < 2) continue;
-          if (cv::findChessboardCorners(
-                  grey, cv::Size(columns, rows), corners,
-                  cv::CALIB_CB_ADAPTIVE_THRESH | cv::CALIB_CB_NORMALIZE_IMAGE | cv::CALIB_CB_FAST_CHECK)) {
-            hint = "; " + images.front().name + " shows a " + std::to_string(columns) + "x" + std::to_string(rows) +
-                   " board";
-          }
+      // Neighbouring sizes only (each failed search costs about half a second), largest first: OpenCV also finds
+      // a smaller grid inside a larger board.
+      std::vector<cv::Size> candidates;
+      for (int delta_columns = -1; delta_columns <= 1; ++delta_columns) {
+        for (int delta_rows = -1; delta_rows <= 1; ++delta_rows) {
+          const cv::Size size(pattern.width + delta_columns, pattern.height + delta_rows);
+          if (size != pattern && size.width >= 2 && size.height >= 2) candidates.push_back(size);
+        }
+      }
+      std::stable_sort(candidates.begin(), candidates.end(),
+                       [](const cv::Size& a, const cv::Size& b) { return a.area() > b.area(); });
+      for (const cv::Size& size : candidates) {
+        if (cv::findChessboardCorners(
+                grey, size, corners,
+                cv::CALIB_CB_ADAPTIVE_THRESH | cv::CALIB_CB_NORMALIZE_IMAGE | cv::CALIB_CB_FAST_CHECK)) {
+          hint = "; " + images.front().name + " shows a " + std::to_string(size.width) + "x" +
+                 std::to_string(size.height) + " board";
+          break;
         }
       }
     }
