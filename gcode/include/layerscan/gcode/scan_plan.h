@@ -1,0 +1,89 @@
+// Planning the scan block injected at a layer boundary: retract what is not retracted yet, lift to the top of
+// the print + clearance (never lower, never above max Z), step the laser line across the printed region along
+// the scan axis (nozzle = laser position - laser offset, clamped to the bed), `M400` and an `@layerscan snapshot`
+// marker at each step, then return, lower, unretract and restore G90/G91, M82/M83, G20/G21, feedrate and E.
+//
+// Block layout (absolute coordinates inside; every number that restores state is written exactly):
+//   @layerscan begin layer=12 z=2.6 steps=41 scan_z=7.6
+//   G90 / M83 / G1 E-r F2700 (or G10) / G1 Z7.6 / G1 X.. Y.. / { G1 X.. ; M400 ; @layerscan snapshot ... }
+//   G1 X<saved> Y<saved> / G1 Z<saved> / G1 E<r> (or G11) / G92 E<saved> if inexact / G91? / M82? / G20? /
+//   G1 F<saved> / @layerscan end
+#pragma once
+
+#include <array>
+#include <string>
+#include <vector>
+
+#include "layerscan/gcode/machine_state.h"
+#include "layerscan/gcode/toolpath.h"
+
+namespace layerscan {
+class ConfigNode;
+}
+
+namespace layerscan::gcode {
+
+// Which layers are scanned: a layer is scanned when any rule selects it, unless it is skipped as unchanged.
+struct ScanSchedule {
+  int every_n_layers = 1;      // layers 0, N, 2N, ... (0 = rule off)
+  double every_mm = 0.0;       // the first layer at or above each multiple of H mm (0 = off)
+  int first_layers = 0;        // always the first K layers
+  std::vector<int> layers;     // explicit 0-based layer indices
+  bool include_last = true;    // the finished part
+  bool skip_unchanged = true;  // a layer that deposited nothing (empty layer) leaves the region unchanged
+  bool selects(int layer_index, int layer_count, double z_mm, double last_scanned_z_mm) const;
+};
+
+struct ScanPlanOptions {
+  double clearance_mm = 5.0;      // scan height above the highest material
+  double min_clearance_mm = 1.0;  // below this (max Z reached) the layer is not scanned
+  double step_mm = 1.0;
+  int scan_axis = kX;                                 // kX or kY: the laser line lies across it
+  std::array<double, 2> laser_offset_mm{40.0, 0.0};   // laser line on the bed relative to the nozzle
+  std::array<double, 2> camera_offset_mm{40.0, 0.0};  // camera axis relative to the nozzle (for the markers)
+  double margin_mm = 5.0;                             // beyond the printed region along the scan axis
+  double travel_feedrate_mm_s = 150.0;
+  double step_feedrate_mm_s = 50.0;
+  double z_feedrate_mm_s = 5.0;
+  double settle_ms = 0.0;        // G4 dwell before each snapshot (0 = none)
+  double snapshot_time_s = 0.3;  // what the host needs per snapshot (time estimate only)
+  bool reference_scan = true;    // a bed scan before the first layer
+  ScanSchedule schedule;
+
+  std::string check() const;
+  // Reads the profile's "scan_plan" section (absent: defaults); errors name file and field.
+  static ScanPlanOptions from_config(const ConfigNode& scan_plan);
+};
+
+struct ScanRequest {
+  int layer_index = 0;  // -1: the reference bed scan
+  double layer_z_mm = 0.0;
+  BedBox region;          // what the laser must cover (machine XY)
+  double top_z_mm = 0.0;  // highest material on the bed
+};
+
+struct ScanStep {
+  int index = 0;
+  std::array<double, 2> nozzle_mm{};  // machine XY
+  std::array<double, 2> laser_mm{};   // where the laser line falls on the bed
+};
+
+struct ScanBlock {
+  bool valid = false;
+  std::string problem;             // why not valid
+  std::vector<std::string> lines;  // G-code to insert, without line endings
+  std::vector<ScanStep> steps;
+  double scan_z_mm = 0.0;
+  bool clipped = false;  // part of the region is out of reach of the laser (bed edges)
+};
+
+// `uses_firmware_retraction`: the file retracts with G10/G11, so the block does too.
+ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request, const MachineProfile& profile,
+                          const ScanPlanOptions& options, bool uses_firmware_retraction);
+
+// "@layerscan" marker helpers.
+constexpr std::string_view kMarkerCommand = "layerscan";
+// The value of `key=value` in an `@layerscan` line's arguments, if present.
+std::optional<std::string_view> marker_field(const Line& line, std::string_view key);
+
+}  // namespace layerscan::gcode

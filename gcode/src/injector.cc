@@ -1,0 +1,318 @@
+#include "layerscan/gcode/injector.h"
+
+#include <algorithm>
+#include <cmath>
+#include <map>
+#include <set>
+#include <sstream>
+
+#include "layerscan/common/error.h"
+
+namespace layerscan::gcode {
+namespace {
+
+std::string at_line(std::size_t line) { return "line " + std::to_string(line) + ": "; }
+
+std::string layer_label(int layer_index) {
+  return layer_index < 0 ? std::string("reference scan") : "layer " + std::to_string(layer_index);
+}
+
+}  // namespace
+
+std::string InjectionResult::summary() const {
+  std::ostringstream out;
+  std::size_t references = 0;
+  for (const PlannedScan& scan : scans) references += scan.layer_index < 0 ? 1 : 0;
+  out << analysis.layers.size() << " layers ("
+      << (analysis.source == LayerSource::kMarkers ? std::string(to_string(analysis.dialect)) + " markers"
+                                                   : std::string("geometry"))
+      << "), " << scans.size() << " scans" << (references > 0 ? " incl. reference" : "") << ", " << step_count
+      << " steps";
+  if (!skipped.empty()) out << ", " << skipped.size() << " layers skipped";
+  return out.str();
+}
+
+InjectionResult inject_scans(std::string_view text, const MachineProfile& profile, const InjectionOptions& options) {
+  if (const std::string problems = options.plan.check(); !problems.empty()) {
+    throw ConfigError("scan_plan: " + problems);
+  }
+  InjectionResult result;
+  AnalysisOptions analysis_options = options.analysis;
+  analysis_options.keep_segments = false;
+  result.analysis = analyze_print(text, profile, analysis_options);
+  const PrintAnalysis& print = result.analysis;
+  if (print.first_layerscan_line > 0) {
+    throw GcodeError(at_line(print.first_layerscan_line) +
+                     "the file already contains @layerscan blocks; refusing to inject twice");
+  }
+  if (print.layers.empty()) throw GcodeError("no layers found (no slicer markers and no extrusion)");
+  if (print.out_of_bounds_count > 0) {
+    std::string message = "moves outside the machine";
+    for (const Warning& warning : print.warnings) {
+      if (warning.kind == Warning::Kind::kOutOfBounds) {
+        message = warning.message;
+        break;
+      }
+    }
+    throw GcodeError(at_line(print.first_out_of_bounds_line) + message + " (" +
+                     std::to_string(print.out_of_bounds_count) + " such moves); refusing to inject");
+  }
+
+  // Which layers, and where their blocks go: a layer's scan precedes the next layer's first line.
+  struct Request {
+    ScanRequest scan;
+    std::size_t before_line;
+  };
+  std::map<std::size_t, Request> requests;
+  const int layer_count = static_cast<int>(print.layers.size());
+  if (options.plan.reference_scan) {
+    ScanRequest reference;
+    reference.layer_index = -1;
+    reference.layer_z_mm = 0.0;
+    reference.region = print.print_bbox;
+    reference.top_z_mm = print.prime_top_z_mm;
+    requests[print.layers[0].start_line] = {reference, print.layers[0].start_line};
+  }
+  double last_scanned_z = 0.0;
+  for (const Layer& layer : print.layers) {
+    if (!options.plan.schedule.selects(layer.index, layer_count, layer.z_mm, last_scanned_z)) continue;
+    if (options.plan.schedule.skip_unchanged && layer.segment_count == 0) {
+      result.skipped.push_back(layer_label(layer.index) + ": deposited nothing (region unchanged), not scanned");
+      continue;
+    }
+    std::size_t before = layer.index + 1 < layer_count ? print.layers[layer.index + 1].start_line : print.end_line;
+    before = std::max(before, layer.last_extrusion_line + 1);
+    if (requests.count(before) > 0) {
+      result.skipped.push_back(layer_label(layer.index) + ": shares its boundary with another scan, not scanned");
+      continue;
+    }
+    ScanRequest request;
+    request.layer_index = layer.index;
+    request.layer_z_mm = layer.z_mm;
+    request.region = layer.bbox_so_far;
+    request.top_z_mm = layer.top_z_so_far_mm;
+    requests[before] = {request, before};
+    if (std::isfinite(layer.z_mm)) last_scanned_z = layer.z_mm;
+  }
+
+  const bool crlf = [&] {
+    const std::size_t newline = text.find('\n');
+    return newline != std::string_view::npos && newline > 0 && text[newline - 1] == '\r';
+  }();
+  const char* eol = crlf ? "\r\n" : "\n";
+  const bool final_newline = !text.empty() && text.back() == '\n';
+  std::string& out = result.output;
+  out.reserve(text.size() + requests.size() * 4096);
+
+  Machine machine(profile);
+  Line line;
+  LineSplitter splitter(text);
+  std::string_view view;
+  std::size_t number = 0;
+  auto emit_block_if_due = [&](std::size_t line_number) {
+    const auto it = requests.find(line_number);
+    if (it == requests.end()) return;
+    const ScanRequest& request = it->second.scan;
+    const MachineState& state = machine.state();
+    if (!state.all_homed()) {
+      throw GcodeError(at_line(line_number) + layer_label(request.layer_index) +
+                       ": the axes are not homed here (no G28 before it); refusing to move the head");
+    }
+    if (!state.xyz_known() || !state.position_known[kE]) {
+      const std::size_t lost = machine.position_lost_line();
+      throw GcodeError(at_line(line_number) + layer_label(request.layer_index) + ": the head position is unknown" +
+                       (lost > 0 ? " (since line " + std::to_string(lost) + ")" : std::string()) +
+                       "; refusing to move the head");
+    }
+    const ScanBlock block = plan_scan_block(state, request, profile, options.plan, print.uses_firmware_retraction);
+    if (!block.valid) {
+      result.skipped.push_back(layer_label(request.layer_index) + ": " + block.problem + ", not scanned");
+      return;
+    }
+    for (const std::string& block_line : block.lines) {
+      out += block_line;
+      out += eol;
+    }
+    PlannedScan planned;
+    planned.layer_index = request.layer_index;
+    planned.before_line = line_number;
+    planned.layer_z_mm = request.layer_z_mm;
+    planned.scan_z_mm = block.scan_z_mm;
+    planned.step_count = block.steps.size();
+    planned.clipped = block.clipped;
+    result.step_count += block.steps.size();
+    result.scans.push_back(planned);
+  };
+  while (splitter.next(view, number)) {
+    emit_block_if_due(number);
+    parse_line(view, line, options.analysis.parse);
+    machine.execute(line, number);
+    out.append(view);
+    if (number < print.line_count || final_newline) out += eol;
+  }
+  if (requests.count(number + 1) > 0) {
+    if (!final_newline && !text.empty()) out += eol;
+    emit_block_if_due(number + 1);
+  }
+  return result;
+}
+
+NeutralityReport verify_injection(std::string_view original, std::string_view injected, const MachineProfile& profile,
+                                  const ScanPlanOptions& plan) {
+  NeutralityReport report;
+  auto problem = [&](std::string text) {
+    if (report.problems.size() < 50) report.problems.push_back(std::move(text));
+  };
+  std::vector<std::string_view> injected_lines;
+  {
+    LineSplitter splitter(injected);
+    std::string_view view;
+    std::size_t number = 0;
+    while (splitter.next(view, number)) injected_lines.push_back(view);
+  }
+  Machine reference(profile);  // runs the original
+  Machine candidate(profile);  // runs the injected file
+  Line line;
+  Line other;
+  std::size_t j = 0;   // index into injected_lines
+  double top_z = 0.0;  // highest extrusion so far (priming included)
+  bool have_top = false;
+  report.lowest_clearance_mm = std::numeric_limits<double>::infinity();
+  std::set<std::string> scanned_layers;
+  constexpr double kTolerance = 1e-6;
+
+  auto run_blocks = [&](std::size_t before_line) {
+    while (j < injected_lines.size()) {
+      parse_line(injected_lines[j], other);
+      const auto begin = marker_field(other, "layer");
+      if (!(other.kind == LineKind::kHostCommand && other.name == kMarkerCommand &&
+            other.arguments.rfind("begin", 0) == 0 && begin)) {
+        return;
+      }
+      ++report.block_count;
+      const std::string layer(*begin);
+      const std::size_t declared_steps =
+          static_cast<std::size_t>(std::atoll(std::string(marker_field(other, "steps").value_or("0")).c_str()));
+      std::size_t snapshots = 0;
+      const std::size_t block_start = j + 1;
+      ++j;
+      bool closed = false;
+      const MachineState& resume = reference.state();
+      while (j < injected_lines.size()) {
+        parse_line(injected_lines[j], other);
+        const std::size_t injected_number = j + 1;
+        ++j;
+        if (other.kind == LineKind::kHostCommand && other.name == kMarkerCommand) {
+          if (other.arguments.rfind("end", 0) == 0) {
+            closed = true;
+            break;
+          }
+          if (other.arguments.rfind("snapshot", 0) == 0) {
+            ++snapshots;
+            if (marker_field(other, "layer") != std::string_view(layer)) {
+              problem("injected line " + std::to_string(injected_number) + ": snapshot marker of another layer");
+            }
+            if (!marker_field(other, "step") || !marker_field(other, "x") || !marker_field(other, "z")) {
+              problem("injected line " + std::to_string(injected_number) + ": snapshot marker without step/position");
+            }
+          }
+          continue;
+        }
+        if (other.kind == LineKind::kInvalid) {
+          problem("injected line " + std::to_string(injected_number) + ": block line is not valid G-code");
+        }
+        const Move& move = candidate.execute(other, injected_number);
+        if (move.kind == Move::Kind::kNone) continue;
+        const bool xy = move.from[kX] != move.to[kX] || move.from[kY] != move.to[kY];
+        for (int axis = 0; axis < 2; ++axis) {
+          const double where = move.to[axis];
+          if (where < profile.bed_min_mm[axis] - kTolerance || where > profile.bed_max_mm[axis] + kTolerance) {
+            problem("injected line " + std::to_string(injected_number) + ": scan move leaves the bed");
+          }
+        }
+        if (move.to[kZ] > profile.max_z_mm + kTolerance) {
+          problem("injected line " + std::to_string(injected_number) + ": scan move above max Z");
+        }
+        if (move.e_filament_mm > 0 && xy) {
+          problem("injected line " + std::to_string(injected_number) + ": the block extrudes while moving");
+        }
+        if (xy) {
+          const double lowest = std::min(move.from[kZ], move.to[kZ]);
+          const double clearance = have_top ? lowest - top_z : lowest;
+          report.lowest_clearance_mm = std::min(report.lowest_clearance_mm, clearance);
+          if (have_top && clearance < plan.min_clearance_mm - 1e-3) {
+            problem("injected line " + std::to_string(injected_number) + ": XY move only " +
+                    format_fixed(clearance, 3) + " mm above the print");
+          }
+        } else if (move.to[kZ] < move.from[kZ]) {
+          // The only way down is straight down onto where the print left the head.
+          const double resume_x = resume.machine(kX);
+          const double resume_y = resume.machine(kY);
+          if (std::abs(move.to[kX] - resume_x) > kTolerance || std::abs(move.to[kY] - resume_y) > kTolerance ||
+              move.to[kZ] < resume.machine(kZ) - kTolerance) {
+            problem("injected line " + std::to_string(injected_number) + ": lowers Z away from the resume point");
+          }
+        }
+      }
+      if (!closed) problem("injected line " + std::to_string(block_start) + ": block without @layerscan end");
+      if (snapshots == 0 || snapshots != declared_steps) {
+        problem("injected line " + std::to_string(block_start) + ": " + std::to_string(snapshots) +
+                " snapshot markers for " + std::to_string(declared_steps) + " steps");
+      }
+      report.snapshot_count += snapshots;
+      if (layer != "reference" && snapshots > 0) scanned_layers.insert(layer);
+      const std::string differences = describe_differences(reference.state(), candidate.state());
+      if (!differences.empty()) {
+        problem("original line " + std::to_string(before_line) + ": state differs after the block: " + differences);
+      }
+    }
+  };
+
+  LineSplitter splitter(original);
+  std::string_view view;
+  std::size_t number = 0;
+  while (splitter.next(view, number)) {
+    run_blocks(number);
+    if (j >= injected_lines.size() || injected_lines[j] != view) {
+      problem("original line " + std::to_string(number) + " is missing or changed in the injected file");
+      break;
+    }
+    ++j;
+    parse_line(view, line);
+    const Move& move = reference.execute(line, number);
+    if ((move.kind == Move::Kind::kLinear || move.kind == Move::Kind::kArc) && move.e_filament_mm > 0 &&
+        (move.from[kX] != move.to[kX] || move.from[kY] != move.to[kY] || move.kind == Move::Kind::kArc)) {
+      top_z = have_top ? std::max({top_z, move.from[kZ], move.to[kZ]}) : std::max(move.from[kZ], move.to[kZ]);
+      have_top = true;
+    }
+    candidate.execute(line, number);
+  }
+  run_blocks(number + 1);
+  if (j < injected_lines.size()) problem("injected file has extra lines after the original's end");
+  const std::string final_differences = describe_differences(reference.state(), candidate.state());
+  if (!final_differences.empty()) problem("end of file: state differs: " + final_differences);
+
+  // The layers themselves: same count, Z, segments and E.
+  const PrintAnalysis a = analyze_print(original, profile, AnalysisOptions{{}, {}, false});
+  const PrintAnalysis b = analyze_print(injected, profile, AnalysisOptions{{}, {}, false});
+  report.layer_count = a.layers.size();
+  if (a.layers.size() != b.layers.size()) {
+    problem("layer count differs: " + std::to_string(a.layers.size()) + " vs " + std::to_string(b.layers.size()));
+  } else {
+    for (std::size_t i = 0; i < a.layers.size(); ++i) {
+      const Layer& x = a.layers[i];
+      const Layer& y = b.layers[i];
+      if (x.segment_count != y.segment_count || x.fingerprint != y.fingerprint || x.extruded_mm != y.extruded_mm ||
+          !(x.z_mm == y.z_mm || (std::isnan(x.z_mm) && std::isnan(y.z_mm)))) {
+        problem("layer " + std::to_string(i) + ": extrusion differs after injection");
+      }
+    }
+  }
+  if (a.prime_segment_count != b.prime_segment_count) problem("priming differs after injection");
+  report.scanned_layer_count = scanned_layers.size();
+  if (!std::isfinite(report.lowest_clearance_mm)) report.lowest_clearance_mm = 0.0;
+  report.neutral = report.problems.empty();
+  return report;
+}
+
+}  // namespace layerscan::gcode

@@ -1,0 +1,226 @@
+#include "layerscan/gcode/scan_plan.h"
+
+#include <algorithm>
+#include <cmath>
+#include <sstream>
+
+#include "layerscan/common/config.h"
+
+namespace layerscan::gcode {
+namespace {
+
+std::string feed(double mm_s) { return "F" + format_fixed(mm_s * 60.0, 1); }
+std::string mm(double value) { return format_fixed(value, 3); }
+
+}  // namespace
+
+bool ScanSchedule::selects(int layer_index, int layer_count, double z_mm, double last_scanned_z_mm) const {
+  if (every_n_layers > 0 && layer_index % every_n_layers == 0) return true;
+  if (every_mm > 0 && std::isfinite(z_mm) &&
+      std::floor((z_mm + 1e-9) / every_mm) > std::floor((last_scanned_z_mm + 1e-9) / every_mm)) {
+    return true;
+  }
+  if (layer_index < first_layers) return true;
+  if (std::find(layers.begin(), layers.end(), layer_index) != layers.end()) return true;
+  return include_last && layer_index == layer_count - 1;
+}
+
+std::string ScanPlanOptions::check() const {
+  std::ostringstream problems;
+  if (!(clearance_mm > 0)) problems << "clearance_mm must be positive; ";
+  if (!(min_clearance_mm > 0 && min_clearance_mm <= clearance_mm)) problems << "min_clearance_mm in (0, clearance]; ";
+  if (!(step_mm >= 0.01)) problems << "step_mm must be at least 0.01; ";
+  if (scan_axis != kX && scan_axis != kY) problems << "scan_axis must be x or y; ";
+  if (!(margin_mm >= 0)) problems << "margin_mm must not be negative; ";
+  if (!(travel_feedrate_mm_s > 0 && step_feedrate_mm_s > 0 && z_feedrate_mm_s > 0)) {
+    problems << "feedrates must be positive; ";
+  }
+  if (settle_ms < 0 || snapshot_time_s < 0) problems << "settle_ms and snapshot_time_s must not be negative; ";
+  if (schedule.every_n_layers < 0 || schedule.every_mm < 0 || schedule.first_layers < 0) {
+    problems << "schedule values must not be negative; ";
+  }
+  return problems.str();
+}
+
+ScanPlanOptions ScanPlanOptions::from_config(const ConfigNode& node) {
+  ScanPlanOptions options;
+  options.clearance_mm = node.number_in_or("clearance_mm", 0.1, 200, options.clearance_mm);
+  options.min_clearance_mm = node.number_in_or("min_clearance_mm", 0.1, 200, std::min(1.0, options.clearance_mm));
+  options.step_mm = node.number_in_or("step_mm", 0.01, 50, options.step_mm);
+  options.scan_axis = node.choice_or("scan_axis", {"x", "y"}, "x") == "x" ? kX : kY;
+  auto pair = [&](const std::string& key, std::array<double, 2> fallback) {
+    if (auto values = node.numbers_if(key)) {
+      if (values->size() != 2) node.fail(key, "expected [x, y]");
+      return std::array<double, 2>{(*values)[0], (*values)[1]};
+    }
+    return fallback;
+  };
+  options.laser_offset_mm = pair("laser_offset_mm", options.laser_offset_mm);
+  options.camera_offset_mm = pair("camera_offset_mm", options.camera_offset_mm);
+  options.margin_mm = node.number_in_or("margin_mm", 0, 100, options.margin_mm);
+  options.travel_feedrate_mm_s = node.number_in_or("travel_feedrate_mm_s", 1, 1000, options.travel_feedrate_mm_s);
+  options.step_feedrate_mm_s = node.number_in_or("step_feedrate_mm_s", 1, 1000, options.step_feedrate_mm_s);
+  options.z_feedrate_mm_s = node.number_in_or("z_feedrate_mm_s", 0.1, 100, options.z_feedrate_mm_s);
+  options.settle_ms = node.number_in_or("settle_ms", 0, 10000, options.settle_ms);
+  options.snapshot_time_s = node.number_in_or("snapshot_time_s", 0, 60, options.snapshot_time_s);
+  options.reference_scan = node.boolean_or("reference_scan", options.reference_scan);
+  const ConfigNode schedule = node["schedule"];
+  options.schedule.every_n_layers = static_cast<int>(schedule.integer_or("every_n_layers", 1));
+  options.schedule.every_mm = schedule.number_in_or("every_mm", 0, 1000, 0.0);
+  options.schedule.first_layers = static_cast<int>(schedule.integer_or("first_layers", 0));
+  if (auto layers = schedule.numbers_if("layers")) {
+    for (double layer : *layers) {
+      if (layer < 0 || layer != std::floor(layer)) schedule.fail("layers", "expected 0-based layer indices");
+      options.schedule.layers.push_back(static_cast<int>(layer));
+    }
+  }
+  options.schedule.include_last = schedule.boolean_or("include_last", true);
+  options.schedule.skip_unchanged = schedule.boolean_or("skip_unchanged", true);
+  const std::string problems = options.check();
+  if (!problems.empty()) node.fail("", problems);
+  return options;
+}
+
+std::optional<std::string_view> marker_field(const Line& line, std::string_view key) {
+  if (line.kind != LineKind::kHostCommand || line.name != kMarkerCommand) return std::nullopt;
+  return line.argument(key);
+}
+
+ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request, const MachineProfile& profile,
+                          const ScanPlanOptions& options, bool uses_firmware_retraction) {
+  ScanBlock block;
+  const std::string layer_name = request.layer_index < 0 ? "reference" : std::to_string(request.layer_index);
+  if (!state.all_homed()) {
+    block.problem = "axes not homed";
+    return block;
+  }
+  if (!state.xyz_known() || !state.position_known[kE] || !state.offset_known[kX] || !state.offset_known[kY] ||
+      !state.offset_known[kZ]) {
+    block.problem = "head position unknown";
+    return block;
+  }
+  if (request.region.empty()) {
+    block.problem = "nothing printed to scan";
+    return block;
+  }
+
+  // Scan height: above everything printed, never below where the head already is, never above max Z.
+  const double current_z = state.machine(kZ);
+  const double max_z = std::min(profile.max_z_mm, profile.travel_max_mm[kZ]);
+  double scan_z = std::max(request.top_z_mm + options.clearance_mm, current_z);
+  if (scan_z > max_z) {
+    if (max_z >= request.top_z_mm + options.min_clearance_mm && max_z >= current_z) {
+      scan_z = max_z;
+    } else {
+      block.problem = "not enough room below max Z to scan above the print";
+      return block;
+    }
+  }
+  block.scan_z_mm = std::round(scan_z * 1000.0) / 1000.0;
+  if (block.scan_z_mm < scan_z) block.scan_z_mm += 0.001;  // rounding must not go lower
+
+  // Steps on a global grid (multiples of step_mm) so every scan of the print pairs with the reference scan.
+  const int a = options.scan_axis;
+  const int c = a == kX ? kY : kX;
+  const double region_min[2] = {request.region.min_x, request.region.min_y};
+  const double region_max[2] = {request.region.max_x, request.region.max_y};
+  const double low = region_min[a] - options.margin_mm;
+  const double high = region_max[a] + options.margin_mm;
+  const long long first = static_cast<long long>(std::floor(low / options.step_mm + 1e-9));
+  const long long last = static_cast<long long>(std::ceil(high / options.step_mm - 1e-9));
+  const double cross_centre = (region_min[c] + region_max[c]) / 2.0;
+  double nozzle_cross = cross_centre - options.laser_offset_mm[c];
+  const double bed_min[2] = {profile.bed_min_mm[0], profile.bed_min_mm[1]};
+  const double bed_max[2] = {profile.bed_max_mm[0], profile.bed_max_mm[1]};
+  if (nozzle_cross < bed_min[c] || nozzle_cross > bed_max[c]) {
+    nozzle_cross = std::clamp(nozzle_cross, bed_min[c], bed_max[c]);
+    block.clipped = true;
+  }
+  for (long long k = first; k <= last && k - first < 100000; ++k) {
+    const double laser = static_cast<double>(k) * options.step_mm;
+    const double nozzle = laser - options.laser_offset_mm[a];
+    if (nozzle < bed_min[a] - 1e-9 || nozzle > bed_max[a] + 1e-9) {
+      block.clipped = true;
+      continue;
+    }
+    ScanStep step;
+    step.index = static_cast<int>(block.steps.size());
+    step.nozzle_mm[a] = nozzle;
+    step.nozzle_mm[c] = nozzle_cross;
+    step.laser_mm[a] = laser;
+    step.laser_mm[c] = nozzle_cross + options.laser_offset_mm[c];
+    block.steps.push_back(step);
+  }
+  if (block.steps.empty()) {
+    block.problem = "the laser cannot reach the printed region from inside the bed";
+    return block;
+  }
+
+  const double travel = std::min(options.travel_feedrate_mm_s,
+                                 std::min(profile.limits.max_feedrate_mm_s[kX], profile.limits.max_feedrate_mm_s[kY]));
+  const double step_feed = std::min(options.step_feedrate_mm_s, travel);
+  const double z_feed = std::min(options.z_feedrate_mm_s, profile.limits.max_feedrate_mm_s[kZ]);
+  auto logical = [&](int axis, double machine) { return machine - state.offset[axis]; };
+  std::vector<std::string>& out = block.lines;
+  const std::string scan_z_text = mm(block.scan_z_mm);
+
+  out.push_back("@layerscan begin layer=" + layer_name + " z=" + mm(request.layer_z_mm) +
+                " steps=" + std::to_string(block.steps.size()) + " scan_z=" + scan_z_text);
+  if (state.inches) out.push_back("G21");
+  out.push_back("G90");
+  out.push_back("M83");  // relative E: the retraction is exact whatever the firmware's float E position is
+  // Retract only what is not retracted already.
+  bool firmware_retract = false;
+  double retract_mm = 0.0;
+  if (uses_firmware_retraction) {
+    if (!state.firmware_retracted) {
+      out.push_back("G10");
+      firmware_retract = true;
+    }
+  } else {
+    retract_mm = std::max(0.0, profile.retract_length_mm - state.retracted_mm);
+    const std::string retract_text = format_fixed(retract_mm, 5);
+    if (retract_text != "0") {
+      retract_mm = std::stod(retract_text);  // exactly what the firmware (and the model) will read
+      out.push_back("G1 E-" + retract_text + " " + feed(profile.retract_feedrate_mm_s));
+    } else {
+      retract_mm = 0.0;
+    }
+  }
+  if (block.scan_z_mm > current_z) {
+    out.push_back("G1 Z" + mm(logical(kZ, block.scan_z_mm)) + " " + feed(z_feed));
+  }
+  for (const ScanStep& step : block.steps) {
+    out.push_back("G1 X" + mm(logical(kX, step.nozzle_mm[0])) + " Y" + mm(logical(kY, step.nozzle_mm[1])) + " " +
+                  feed(step.index == 0 ? travel : step_feed));
+    if (options.settle_ms > 0) out.push_back("G4 P" + format_fixed(options.settle_ms, 0));
+    out.push_back("M400");
+    out.push_back("@layerscan snapshot layer=" + layer_name + " step=" + std::to_string(step.index) +
+                  " x=" + mm(step.nozzle_mm[0]) + " y=" + mm(step.nozzle_mm[1]) + " z=" + scan_z_text + " laser_x=" +
+                  mm(step.laser_mm[0]) + " laser_y=" + mm(step.laser_mm[1]) + " layer_z=" + mm(request.layer_z_mm));
+  }
+  // Return at the scan height, then straight down to where the print left off.
+  out.push_back("G1 X" + format_exact(state.position[kX]) + " Y" + format_exact(state.position[kY]) + " " +
+                feed(travel));
+  if (block.scan_z_mm > current_z) out.push_back("G1 Z" + format_exact(state.position[kZ]) + " " + feed(z_feed));
+  if (firmware_retract) out.push_back("G11");
+  if (retract_mm > 0) {
+    out.push_back("G1 E" + format_fixed(retract_mm, 5) + " " + feed(profile.unretract_feedrate_mm_s));
+    // (e - r) + r can differ from e in the last bit: set E back exactly where the file expects it.
+    if ((state.position[kE] - retract_mm) + retract_mm != state.position[kE]) {
+      out.push_back("G92 E" + format_exact(state.position[kE]));
+    }
+  }
+  // Restore the modes exactly (under Marlin's rule G90/G91 also clears our M83 unless the file had its own).
+  out.push_back(state.absolute_xyz ? "G90" : "G91");
+  const bool restore_e_flag = profile.e_mode_rule != ExtruderModeRule::kMarlin || state.e_override;
+  if (restore_e_flag) out.push_back(state.e_relative_flag ? "M83" : "M82");
+  if (state.inches) out.push_back("G20");
+  const double feedrate_in_units = state.inches ? state.feedrate_mm_min / 25.4 : state.feedrate_mm_min;
+  out.push_back("G1 F" + format_exact(feedrate_in_units));
+  out.push_back("@layerscan end layer=" + layer_name);
+  block.valid = true;
+  return block;
+}
+
+}  // namespace layerscan::gcode

@@ -1,0 +1,143 @@
+#include "layerscan/gcode/injector.h"
+
+#include <catch2/catch.hpp>
+#include <string>
+
+#include "layerscan/common/atomic_file.h"
+#include "layerscan/common/error.h"
+#include "layerscan/gcode/time_estimate.h"
+#include "shared_corpus.h"
+
+using namespace layerscan::gcode;
+
+namespace {
+
+std::size_t count_lines_starting(const std::string& text, const std::string& prefix) {
+  std::size_t count = 0;
+  std::size_t position = 0;
+  while ((position = text.find(prefix, position)) != std::string::npos) {
+    if (position == 0 || text[position - 1] == '\n') ++count;
+    position += prefix.size();
+  }
+  return count;
+}
+
+std::string layer_z(int layer) { return layer == 0 ? "0.2" : layer == 1 ? "0.4" : "0.6"; }
+
+// A small print of our own: homing, prime, three 0.2 mm square layers with retraction and relative E.
+std::string small_print(const std::string& e_mode, const std::string& extra_start = "") {
+  std::string text = "G28\nG90\n" + e_mode + "\n" + extra_start + "G1 Z0.3 F600\nG92 E0\n";
+  for (int layer = 0; layer < 3; ++layer) {
+    const std::string z = layer_z(layer);
+    text += ";LAYER_CHANGE\n;Z:" + z + "\n;HEIGHT:0.2\nG1 Z" + z + " F600\nG1 X100 Y100 F6000\n";
+    const bool relative = e_mode == "M83";
+    double e = 0;
+    auto extrude = [&](const char* xy) {
+      e += 1.0;
+      text +=
+          std::string("G1 ") + xy + " E" + (relative ? std::string("1") : std::to_string(layer * 4 + e)) + " F1200\n";
+    };
+    extrude("X120 Y100");
+    extrude("X120 Y120");
+    extrude("X100 Y120");
+    extrude("X100 Y100");
+    text += relative ? "G1 E-2 F2400\n" : "G1 E" + std::to_string(layer * 4 + e - 2) + " F2400\n";
+    text += relative ? "G1 E2\n" : "G1 E" + std::to_string(layer * 4 + e) + "\n";
+  }
+  text += "M104 S0\n";
+  return text;
+}
+
+}  // namespace
+
+TEST_CASE("injector: a small print gets neutral blocks with markers", "[gcode][injector]") {
+  for (const std::string e_mode : {"M82", "M83"}) {
+    INFO(e_mode);
+    const std::string text = small_print(e_mode);
+    const MachineProfile profile;
+    InjectionOptions options;
+    const InjectionResult result = inject_scans(text, profile, options);
+    REQUIRE(result.scans.size() == 4);  // reference + 3 layers
+    CHECK(result.scans[0].layer_index == -1);
+    const NeutralityReport report = verify_injection(text, result.output, profile, options.plan);
+    for (const std::string& problem : report.problems) UNSCOPED_INFO(problem);
+    CHECK(report.neutral);
+    CHECK(report.scanned_layer_count == 3);
+    CHECK(report.lowest_clearance_mm >= options.plan.min_clearance_mm);
+    CHECK(count_lines_starting(result.output, "@layerscan snapshot layer=2 ") == result.scans[3].step_count);
+    // Region 100..120 + 5 mm margins on a 1 mm grid: 31 laser positions, nozzle 40 mm behind.
+    CHECK(result.scans[1].step_count == 31);
+    CHECK(result.output.find("@layerscan snapshot layer=0 step=0 x=55 y=110 z=5.2 laser_x=95 laser_y=110") !=
+          std::string::npos);
+  }
+}
+
+TEST_CASE("injector: a tampered block is caught by the neutrality check", "[gcode][injector]") {
+  const std::string text = small_print("M83");
+  const MachineProfile profile;
+  const InjectionOptions options;
+  const InjectionResult result = inject_scans(text, profile, options);
+  std::string broken = result.output;
+  // Drop the feedrate restore of the first block: the state at resume differs.
+  const std::size_t restore = broken.find("G1 F");
+  REQUIRE(restore != std::string::npos);
+  broken.erase(restore, broken.find('\n', restore) - restore + 1);
+  CHECK_FALSE(verify_injection(text, broken, profile, options.plan).neutral);
+  // A block that moves low over the part.
+  std::string low = result.output;
+  const std::size_t lift = low.find("G1 Z5.2");
+  REQUIRE(lift != std::string::npos);
+  low.replace(lift, 7, "G1 Z0.5");
+  CHECK_FALSE(verify_injection(text, low, profile, options.plan).neutral);
+}
+
+TEST_CASE("injector: refuses files it cannot reason about", "[gcode][injector]") {
+  const MachineProfile profile;
+  const InjectionOptions options;
+  std::string no_home = small_print("M83");
+  no_home.erase(0, 4);  // drop "G28\n"
+  CHECK_THROWS_WITH(inject_scans(no_home, profile, options), Catch::Contains("not homed"));
+  std::string outside = small_print("M83");
+  outside.insert(outside.find(";LAYER_CHANGE"), "G1 X300 Y10\n");
+  CHECK_THROWS_WITH(inject_scans(outside, profile, options), Catch::Contains("outside the machine"));
+  std::string unknown = small_print("M83");
+  unknown.insert(unknown.find(";LAYER_CHANGE"), "G1 X{machine_depth}\n");
+  CHECK_THROWS_WITH(inject_scans(unknown, profile, options), Catch::Contains("position is unknown"));
+  const InjectionResult once = inject_scans(small_print("M83"), profile, options);
+  CHECK_THROWS_WITH(inject_scans(once.output, profile, options), Catch::Contains("already contains"));
+}
+
+TEST_CASE("injector: every shared file injects neutrally inside the bed", "[gcode][injector][corpus]") {
+  const auto files = testing::corpus_files();
+  if (files.empty()) {
+    WARN("shared G-code corpus not found at " << testing::corpus_directory() << ": skipped");
+    return;
+  }
+  const MachineProfile profile;
+  const InjectionOptions options;
+  for (const auto& path : files) {
+    INFO(path.filename().string());
+    const std::string text = layerscan::read_file(path);
+    const InjectionResult result = inject_scans(text, profile, options);
+    const NeutralityReport report = verify_injection(text, result.output, profile, options.plan);
+    for (const std::string& problem : report.problems) UNSCOPED_INFO(problem);
+    CHECK(report.neutral);
+    CHECK(report.layer_count == result.analysis.layers.size());
+    // Every layer that printed something is scanned (the schedule is every layer) and has its markers.
+    std::size_t printed_layers = 0;
+    for (const Layer& layer : result.analysis.layers) printed_layers += layer.segment_count > 0 ? 1 : 0;
+    CHECK(report.scanned_layer_count == printed_layers);
+    CHECK(report.block_count == printed_layers + 1);
+    CHECK(report.lowest_clearance_mm >= options.plan.min_clearance_mm);
+    for (const Layer& layer : result.analysis.layers) {
+      if (layer.segment_count == 0) continue;
+      const std::string marker = "@layerscan snapshot layer=" + std::to_string(layer.index) + " step=0 ";
+      CHECK(result.output.find(marker) != std::string::npos);
+    }
+    const TimeEstimate original = estimate_print_time(text, profile, options.plan.snapshot_time_s);
+    const TimeEstimate injected = estimate_print_time(result.output, profile, options.plan.snapshot_time_s);
+    CHECK(original.scan_s == 0.0);
+    CHECK(injected.print_s == Approx(original.total_s).epsilon(0.01));
+    CHECK(injected.scan_s > 0.0);
+  }
+}
