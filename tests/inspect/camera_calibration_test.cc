@@ -5,10 +5,10 @@
 #include <fstream>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
-#include <random>
 
 #include "chessboard_renderer.h"
 #include "layerscan/common/error.h"
+#include "temp_folder.h"
 
 namespace layerscan::inspect {
 namespace {
@@ -26,24 +26,6 @@ std::string message_of(Action action) {
   }
   return "(no exception)";
 }
-
-// A fresh directory under the system temp dir, removed at the end of the test.
-class TempDir {
- public:
-  TempDir() {
-    std::random_device device;
-    path_ = fs::temp_directory_path() / ("layerscan-calib-" + std::to_string(device()) + std::to_string(device()));
-    fs::create_directories(path_);
-  }
-  ~TempDir() {
-    std::error_code ignored;
-    fs::remove_all(path_, ignored);
-  }
-  const fs::path& path() const { return path_; }
-
- private:
-  fs::path path_;
-};
 
 CameraIntrinsics synthetic_camera() {
   CameraIntrinsics camera;
@@ -186,7 +168,7 @@ TEST_CASE("The study's chessboards: px/mm is determined, the focal length is not
 }
 
 TEST_CASE("Camera calibration rejects bad input with messages naming the folder or file", "[camera_calibration]") {
-  const TempDir temp;
+  const testing::TempFolder temp("layerscan-calib");
   SECTION("missing folder") {
     CHECK_THAT(message_of<FileError>([&] { calibrate_camera_from_folder(temp.path() / "nope", {}); }),
                Contains("nope"));
