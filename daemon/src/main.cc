@@ -8,6 +8,8 @@
 
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/commands.h"
+#include "layerscan/daemon/inject_command.h"
+#include "layerscan/daemon/printer_commands.h"
 
 int main(int argc, char** argv) {
   spdlog::set_default_logger(spdlog::stderr_color_mt("layerscan"));
@@ -24,6 +26,8 @@ int main(int argc, char** argv) {
   layerscan::daemon::add_calibrate_command(app);
   layerscan::daemon::add_replay_command(app);
   layerscan::daemon::add_sample_command(app);
+  layerscan::daemon::add_inject_command(app);
+  layerscan::daemon::add_printer_commands(app);
 
   try {
     app.parse(argc, argv);

@@ -1,0 +1,78 @@
+// `layerscan calibrate phantom` and `replay --calibration` end to end on the study's real staircase.
+#include <catch2/catch.hpp>
+
+#include <nlohmann/json.hpp>
+
+#include "layerscan/common/atomic_file.h"
+#include "temp_folder.h"
+
+using layerscan::testing::run_command;
+using layerscan::testing::TempFolder;
+
+namespace {
+
+const std::string kLayerscan = LAYERSCAN_BINARY_PATH;
+std::string quoted(const std::filesystem::path& path) { return "'" + path.string() + "'"; }
+
+}  // namespace
+
+TEST_CASE("phantom calibration on the real staircase brings the levels within 0.03 mm", "[cli][phantom][real]") {
+  const auto shared = layerscan::testing::shared_data_dir();
+  if (shared.empty()) {
+    WARN("skipped: ../shared/data is absent, the real phantom calibration was not run");
+    return;
+  }
+  const auto scans = shared / "scans" / "seed-report-0508";
+  const std::string folders = " --reference " + quoted(scans / "05.08.24.Reference_Scan") + " --scan " +
+                              quoted(scans / "1mmscan_stairs") + " --config " + LAYERSCAN_SOURCE_DIR +
+                              "/configs/seed-report.json";
+  TempFolder work;
+  std::string output;
+  REQUIRE(run_command(kLayerscan + " calibrate phantom" + folders + " --levels 4.69,9.63,14.55 -o " +
+                          quoted(work / "calibration.json"),
+                      output) == 0);
+  INFO(output);
+  const auto calibration = nlohmann::json::parse(layerscan::read_file(work / "calibration.json"));
+  CHECK(calibration["format"] == "layerscan-calibration");
+  const double camera_to_bed = calibration["reverse_geometry"]["camera_to_bed_mm"].get<double>();
+  CHECK(camera_to_bed > 60.0);  // a plausible geometry near the nominal 80 mm, not a degenerate fit
+  CHECK(camera_to_bed < 100.0);
+  CHECK(calibration["provenance"]["levels"].size() == 3);
+
+  REQUIRE(run_command(kLayerscan + " replay" + folders + " --calibration " + quoted(work / "calibration.json") +
+                          " --out " + quoted(work / "replay"),
+                      output) == 0);
+  const auto summary = nlohmann::json::parse(layerscan::read_file(work / "replay" / "summary.json"));
+  CHECK_THAT(summary["calibration"]["source"].get<std::string>(), Catch::Contains("calibration.json"));
+  REQUIRE(summary["levels"].size() == 3);
+  const double truth[] = {4.69, 9.63, 14.55};
+  for (int i = 0; i < 3; ++i) {
+    INFO("level " << i);
+    CHECK(summary["levels"][i]["height_mm"].get<double>() == Approx(truth[i]).margin(0.03));
+  }
+  CHECK(std::abs(summary["bed"]["median_mm"].get<double>()) <= 0.05);
+  CHECK(summary["bed"]["robust_spread_mm"].get<double>() <= 0.05);
+}
+
+TEST_CASE("phantom calibration refuses level lists the scan cannot support", "[cli][phantom][badarg]") {
+  TempFolder work;
+  std::string output;
+  REQUIRE(run_command(kLayerscan + " sample --out " + quoted(work / "sample"), output) == 0);
+  const std::string folders =
+      " --reference " + quoted(work / "sample" / "reference") + " --scan " + quoted(work / "sample" / "scan");
+  CHECK(run_command(kLayerscan + " calibrate phantom" + folders + " --levels 1,2,3,4 -o " + quoted(work / "c.json"),
+                    output) == 1);
+  CHECK_THAT(output, Catch::Contains("shows 3 flat level(s)") && Catch::Contains("--levels names 4"));
+  CHECK(run_command(kLayerscan + " calibrate phantom" + folders + " --levels 4.69,abc -o " + quoted(work / "c.json"),
+                    output) == 1);
+  CHECK_THAT(output, Catch::Contains("--levels: \"abc\""));
+  CHECK_FALSE(std::filesystem::exists(work / "c.json"));
+
+  // On the rendered sample (exact nominal geometry) the fit returns the nominal geometry.
+  REQUIRE(run_command(kLayerscan + " calibrate phantom" + folders + " --levels 4.69,9.63,14.55 -o " +
+                          quoted(work / "c.json"),
+                      output) == 0);
+  const auto calibration = nlohmann::json::parse(layerscan::read_file(work / "c.json"));
+  CHECK(calibration["reverse_geometry"]["camera_to_bed_mm"].get<double>() == Approx(80.0).margin(0.3));
+  CHECK(calibration["reverse_geometry"]["baseline_mm"].get<double>() == Approx(37.3).margin(0.2));
+}
