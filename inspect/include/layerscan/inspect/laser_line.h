@@ -48,6 +48,11 @@ struct LineExtractionOptions {
   // Restrict the search to columns [column_min_px, column_max_px) (a region of interest); -1 means the image edge.
   int column_min_px = -1;
   int column_max_px = -1;
+  // All methods: a second peak, outside the chosen stripe, at least this fraction of the chosen one's height
+  // above background makes the row `ambiguous` (it stays valid; the strongest consistent peak is measured).
+  double ambiguity_ratio = 0.5;
+  // Intensity at or above which a sample counts as clipped by the sensor (8-bit: 255).
+  int saturation_level = 255;
 
   // Empty when valid, otherwise a message naming the offending field.
   std::string check() const;
@@ -56,7 +61,7 @@ struct LineExtractionOptions {
 // The measurement of one image row.
 struct RowMeasurement {
   bool valid = false;
-  double column_px = 0.0;           // sub-pixel centre of the stripe; meaningful only when valid
+  double column_px = 0.0;           // sub-pixel centre (pixel i spans [i-0.5, i+0.5]); meaningful only when valid
   double amplitude = 0.0;           // peak gradient (seed) or peak intensity above background (centroid, gauss)
   double width_px = 0.0;            // stripe width estimate (gauss sigma; centroid support; seed edge separation)
   double edge_separation_px = 0.0;  // seed: inner minus outer edge; others: 0
