@@ -268,10 +268,16 @@ CameraCalibrationResult calibrate_camera(const std::vector<CalibrationImage>& im
   if (options.zero_tangential) flags |= cv::CALIB_ZERO_TANGENT_DIST;
   cv::Mat camera_matrix, distortion, deviations_intrinsics, deviations_extrinsics, per_view_errors;
   std::vector<cv::Mat> rotations, translations;
-  result.rms_reprojection_error_px =
-      cv::calibrateCamera(object_points, image_points, result.image_size, camera_matrix, distortion, rotations,
-                          translations, deviations_intrinsics, deviations_extrinsics, per_view_errors, flags,
-                          cv::TermCriteria(cv::TermCriteria::COUNT + cv::TermCriteria::EPS, 200, 1e-12));
+  try {
+    result.rms_reprojection_error_px =
+        cv::calibrateCamera(object_points, image_points, result.image_size, camera_matrix, distortion, rotations,
+                            translations, deviations_intrinsics, deviations_extrinsics, per_view_errors, flags,
+                            cv::TermCriteria(cv::TermCriteria::COUNT + cv::TermCriteria::EPS, 200, 1e-12));
+  } catch (const cv::Exception& error) {
+    // Degenerate corner sets (e.g. every view identical) make OpenCV's solver give up.
+    throw DataError("camera calibration: OpenCV could not calibrate from the " + std::to_string(result.views_used) +
+                    " boards found: " + error.msg);
+  }
 
   CameraIntrinsics& camera = result.intrinsics;
   camera.width_px = result.image_size.width;

@@ -18,7 +18,12 @@ namespace {
 
 const std::string kLayerscan = LAYERSCAN_BINARY_PATH;
 
-std::string quoted(const std::filesystem::path& path) { return "'" + path.string() + "'"; }
+std::string quoted(const std::filesystem::path& path) {
+  std::string text(1, '\'');  // appended piecewise: GCC 12 misreports "'" + string as -Wrestrict
+  text += path.string();
+  text += '\'';
+  return text;
+}
 
 nlohmann::json read_json(const std::filesystem::path& path) {
   return nlohmann::json::parse(layerscan::read_file(path));

@@ -28,8 +28,9 @@ struct ReverseGeometry {
   std::string check() const;  // empty when valid, else names the field
   // Height above the bed for a displacement from the reference line towards smaller columns
   // (displacement_px = reference_column_px - measured_column_px). Negative displacements give negative heights.
+  // NaN when displacement_px / k <= -d (no physical surface).
   double height_mm(double displacement_px) const;
-  // Inverse of height_mm.
+  // Inverse of height_mm; NaN for heights at or above the camera (height_mm >= D).
   double displacement_px(double height_mm) const;
 };
 
