@@ -149,25 +149,71 @@ void judge(CameraCalibrationResult& result, const CameraCalibrationOptions& opti
                               format_number(options.max_principal_point_std_px, 0) + " px");
   }
 
-  // Principal point box: three standard deviations of the fit, clipped to the image. When the focal length is
-  // not determined those deviations are conditional on a meaningless focal length, so the box is only indicative
-  // and the image frame is the only hard bound.
+  // Principal point box: when the focal length is determined, three standard deviations of the calibration.
   PrincipalPointRegion& region = result.principal_point;
   const double width = result.image_size.width, height = result.image_size.height;
   region.min_column_px = std::clamp(camera.cx_px - 3.0 * deviations.cx_px, 0.0, width);
   region.max_column_px = std::clamp(camera.cx_px + 3.0 * deviations.cx_px, 0.0, width);
   region.min_row_px = std::clamp(camera.cy_px - 3.0 * deviations.cy_px, 0.0, height);
   region.max_row_px = std::clamp(camera.cy_px + 3.0 * deviations.cy_px, 0.0, height);
-  if (!std::isfinite(camera.cx_px) || !std::isfinite(camera.cy_px) || !std::isfinite(deviations.cx_px) ||
-      !std::isfinite(deviations.cy_px)) {
-    region = {0.0, width, 0.0, height, "the image frame only (the fit gave no usable principal point)"};
-  } else if (verdict.principal_point_determined) {
-    region.bounded_by = "3 standard deviations of the calibration, clipped to the image";
-  } else {
-    region.bounded_by =
-        "3 standard deviations of an ill-conditioned fit (conditional on its undetermined focal length, so "
-        "indicative only), clipped to the image; the image frame is the only hard bound";
+  region.bounded_by = "3 standard deviations of the calibration, clipped to the image";
+}
+
+// Without a determined focal length the free fit's principal point deviations are conditional on a meaningless
+// focal length. Refit with the focal length held across the plausible range instead and take the union of the
+// +-3 sigma boxes: that bound holds whatever the focal length is.
+void sweep_principal_point(CameraCalibrationResult& result, const CameraCalibrationOptions& options,
+                           const std::vector<std::vector<cv::Point3f>>& object_points,
+                           const std::vector<std::vector<cv::Point2f>>& image_points) {
+  PrincipalPointRegion& region = result.principal_point;
+  const double width = result.image_size.width, height = result.image_size.height;
+  region.fixed_focal_fits.clear();
+  double min_column = width, max_column = 0.0, min_row = height, max_row = 0.0;
+  for (int step = 0; step < options.sweep_steps; ++step) {
+    const double fraction = options.sweep_steps > 1 ? static_cast<double>(step) / (options.sweep_steps - 1) : 0.0;
+    const double focal = width * options.sweep_min_focal_per_width *
+                         std::pow(options.sweep_max_focal_per_width / options.sweep_min_focal_per_width, fraction);
+    cv::Mat camera_matrix =
+        (cv::Mat_<double>(3, 3) << focal, 0, 0.5 * width - 0.5, 0, focal, 0.5 * height - 0.5, 0, 0, 1);
+    cv::Mat distortion = cv::Mat::zeros(5, 1, CV_64F), deviations, extrinsic_deviations, per_view;
+    std::vector<cv::Mat> rotations, translations;
+    FixedFocalFit fit;
+    fit.focal_px = focal;
+    try {
+      fit.rms_reprojection_error_px = cv::calibrateCamera(
+          object_points, image_points, result.image_size, camera_matrix, distortion, rotations, translations,
+          deviations, extrinsic_deviations, per_view,
+          cv::CALIB_USE_INTRINSIC_GUESS | cv::CALIB_FIX_FOCAL_LENGTH | cv::CALIB_FIX_K3 | cv::CALIB_ZERO_TANGENT_DIST);
+    } catch (const cv::Exception&) {
+      continue;  // this focal length admits no fit; the others still bound the point
+    }
+    fit.cx_px = camera_matrix.at<double>(0, 2);
+    fit.cy_px = camera_matrix.at<double>(1, 2);
+    fit.cx_std_px = deviations.at<double>(2);
+    fit.cy_std_px = deviations.at<double>(3);
+    if (!std::isfinite(fit.cx_px) || !std::isfinite(fit.cy_px) || !std::isfinite(fit.cx_std_px) ||
+        !std::isfinite(fit.cy_std_px)) {
+      continue;
+    }
+    min_column = std::min(min_column, fit.cx_px - 3.0 * fit.cx_std_px);
+    max_column = std::max(max_column, fit.cx_px + 3.0 * fit.cx_std_px);
+    min_row = std::min(min_row, fit.cy_px - 3.0 * fit.cy_std_px);
+    max_row = std::max(max_row, fit.cy_px + 3.0 * fit.cy_std_px);
+    region.fixed_focal_fits.push_back(fit);
   }
+  if (region.fixed_focal_fits.empty()) {
+    region = {0.0, width, 0.0, height, "the image frame only (no fit with a fixed focal length succeeded)", {}};
+    return;
+  }
+  region.min_column_px = std::clamp(min_column, 0.0, width);
+  region.max_column_px = std::clamp(max_column, 0.0, width);
+  region.min_row_px = std::clamp(min_row, 0.0, height);
+  region.max_row_px = std::clamp(max_row, 0.0, height);
+  region.bounded_by = "the union of +-3 sigma boxes of " + std::to_string(region.fixed_focal_fits.size()) +
+                      " refits with the focal length held at " +
+                      format_number(region.fixed_focal_fits.front().focal_px, 0) + " to " +
+                      format_number(region.fixed_focal_fits.back().focal_px, 0) +
+                      " px (k1, k2 free: the radial distortion pattern locates its centre), clipped to the image";
 }
 
 }  // namespace
@@ -183,6 +229,11 @@ std::string CameraCalibrationOptions::check() const {
   if (!(max_relative_focal_std > 0.0)) return "max_relative_focal_std must be > 0";
   if (!(max_abs_radial_coefficient > 0.0)) return "max_abs_radial_coefficient must be > 0";
   if (!(max_principal_point_std_px > 0.0)) return "max_principal_point_std_px must be > 0";
+  if (!(sweep_min_focal_per_width > 0.0)) return "sweep_min_focal_per_width must be > 0";
+  if (!(sweep_max_focal_per_width >= sweep_min_focal_per_width)) {
+    return "sweep_max_focal_per_width must be >= sweep_min_focal_per_width";
+  }
+  if (sweep_steps < 1) return "sweep_steps must be >= 1";
   return {};
 }
 
@@ -317,6 +368,7 @@ CameraCalibrationResult calibrate_camera(const std::vector<CalibrationImage>& im
     }
   }
   judge(result, options);
+  if (!result.verdict.focal_length_determined) sweep_principal_point(result, options, object_points, image_points);
   return result;
 }
 
@@ -386,6 +438,12 @@ std::string CameraCalibrationResult::full_report() const {
        << format_number(principal_point.max_column_px, 1) << "], rows [" << format_number(principal_point.min_row_px, 1)
        << ", " << format_number(principal_point.max_row_px, 1) << "], bounded by " << principal_point.bounded_by
        << "\n";
+  for (const FixedFocalFit& fit : principal_point.fixed_focal_fits) {
+    text << "  focal held at " << format_number(fit.focal_px, 0) << " px: principal point ("
+         << format_number(fit.cx_px, 1) << " +- " << format_number(fit.cx_std_px, 1) << ", "
+         << format_number(fit.cy_px, 1) << " +- " << format_number(fit.cy_std_px, 1) << "), RMS "
+         << format_number(fit.rms_reprojection_error_px, 3) << " px\n";
+  }
   text << "focal length: " << (verdict.focal_length_determined ? "determined" : "NOT DETERMINED by this view set")
        << "\n";
   text << "distortion: " << (verdict.distortion_determined ? "determined" : "NOT DETERMINED") << "\n";
@@ -408,6 +466,15 @@ nlohmann::json CameraCalibrationResult::to_json() const {
       entry["pixels_per_mm"] = view.pixels_per_mm;
     }
     views_json.push_back(entry);
+  }
+  nlohmann::json fixed_focal_fits_json = nlohmann::json::array();
+  for (const FixedFocalFit& fit : principal_point.fixed_focal_fits) {
+    fixed_focal_fits_json.push_back({{"focal_px", fit.focal_px},
+                                     {"rms_reprojection_error_px", fit.rms_reprojection_error_px},
+                                     {"cx_px", fit.cx_px},
+                                     {"cy_px", fit.cy_px},
+                                     {"cx_std_px", fit.cx_std_px},
+                                     {"cy_std_px", fit.cy_std_px}});
   }
   return {
       {"views", views_json},
@@ -434,7 +501,8 @@ nlohmann::json CameraCalibrationResult::to_json() const {
       {"principal_point_region",
        {{"columns_px", {principal_point.min_column_px, principal_point.max_column_px}},
         {"rows_px", {principal_point.min_row_px, principal_point.max_row_px}},
-        {"bounded_by", principal_point.bounded_by}}},
+        {"bounded_by", principal_point.bounded_by},
+        {"fixed_focal_fits", fixed_focal_fits_json}}},
       {"verdict",
        {{"focal_length_determined", verdict.focal_length_determined},
         {"distortion_determined", verdict.distortion_determined},

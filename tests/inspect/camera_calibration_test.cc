@@ -129,6 +129,11 @@ TEST_CASE("Synthetic fronto-parallel boards: the focal length is declared not de
   // All boards at 100 mm: the scale at the board plane is f / Z = 8.5 px/mm (within 0.3%: the 3 degree tilts).
   CHECK(result.pixels_per_mm == Approx(8.5).epsilon(0.003));
   CHECK(result.max_perspective < 0.01);
+  // The principal point region from the fixed-focal sweep contains the truth.
+  CHECK(result.principal_point.min_column_px <= truth.cx_px);
+  CHECK(result.principal_point.max_column_px >= truth.cx_px);
+  CHECK(result.principal_point.min_row_px <= truth.cy_px);
+  CHECK(result.principal_point.max_row_px >= truth.cy_px);
 }
 
 TEST_CASE("The study's chessboards: px/mm is determined, the focal length is not", "[camera_calibration][shared]") {
@@ -164,7 +169,12 @@ TEST_CASE("The study's chessboards: px/mm is determined, the focal length is not
   CHECK(result.principal_point.max_column_px <= 640.0);
   CHECK(result.principal_point.min_row_px >= 0.0);
   CHECK(result.principal_point.max_row_px <= 480.0);
-  CHECK_THAT(result.principal_point.bounded_by, Contains("ill-conditioned"));
+  CHECK_THAT(result.principal_point.bounded_by, Contains("focal length held at 320 to 1920 px"));
+  CHECK(result.principal_point.fixed_focal_fits.size() == 6);
+  // Whatever the focal length, the radial pattern puts the principal point right of and below the image centre,
+  // within a box a few tens of pixels wide.
+  CHECK(result.principal_point.max_column_px - result.principal_point.min_column_px < 60.0);
+  CHECK(result.principal_point.max_row_px - result.principal_point.min_row_px < 80.0);
 }
 
 TEST_CASE("Camera calibration rejects bad input with messages naming the folder or file", "[camera_calibration]") {

@@ -36,6 +36,11 @@ struct CameraCalibrationOptions {
   double max_relative_focal_std = 0.02;      // standard deviation of fx, fy over their value
   double max_abs_radial_coefficient = 10.0;  // |k1|, |k2|, |k3| beyond this is not a real lens
   double max_principal_point_std_px = 10.0;  // principal point counts as determined below this
+  // When the focal length is not determined, the principal point is bounded by refitting with the focal length
+  // held at values across [min, max] x image width (k1, k2 free): the radial pattern locates its centre.
+  double sweep_min_focal_per_width = 0.5;  // ~90 deg horizontal field of view
+  double sweep_max_focal_per_width = 3.0;  // ~19 deg
+  int sweep_steps = 6;
 
   std::string check() const;  // empty when valid, else names the field
 };
@@ -56,10 +61,18 @@ struct IntrinsicsDeviations {
   std::array<double, 5> distortion{0, 0, 0, 0, 0};
 };
 
+// One refit with the focal length held fixed.
+struct FixedFocalFit {
+  double focal_px = 0.0;
+  double rms_reprojection_error_px = 0.0;
+  double cx_px = 0.0, cy_px = 0.0, cx_std_px = 0.0, cy_std_px = 0.0;
+};
+
 // Where the principal point can be, as a box in pixels, and what bounds it.
 struct PrincipalPointRegion {
   double min_column_px = 0.0, max_column_px = 0.0, min_row_px = 0.0, max_row_px = 0.0;
   std::string bounded_by;
+  std::vector<FixedFocalFit> fixed_focal_fits;  // the sweep behind the box, when the focal length is not determined
 };
 
 struct CalibrationVerdict {
