@@ -2,6 +2,7 @@
 
 #include <catch2/catch.hpp>
 #include <cmath>
+#include <opencv2/calib3d.hpp>
 
 namespace layerscan::inspect {
 namespace {
@@ -154,6 +155,35 @@ TEST_CASE("Distortion matches OpenCV's Brown model at a known point", "[triangul
   const Eigen::Vector2d pixel = camera.project({0.2, 0.1, 1.0});
   CHECK(pixel.x() == Approx(320.0 + 800.0 * (0.2010050025 + 0.0003)).epsilon(1e-14));
   CHECK(pixel.y() == Approx(240.0 + 800.0 * (0.10050250125 + 0.00015)).epsilon(1e-14));
+}
+
+TEST_CASE("project agrees with cv::projectPoints and ray_in_camera with cv::undistortPoints", "[triangulation]") {
+  CameraIntrinsics camera;
+  camera.fx_px = 861.0;
+  camera.fy_px = 857.5;
+  camera.cx_px = 331.0;
+  camera.cy_px = 270.0;
+  camera.distortion = {-0.31, 0.14, 0.0012, -0.0007, -0.03};
+  const cv::Matx33d camera_matrix(camera.fx_px, 0, camera.cx_px, 0, camera.fy_px, camera.cy_px, 0, 0, 1);
+  const std::vector<double> distortion(camera.distortion.begin(), camera.distortion.end());
+
+  std::vector<cv::Point3d> points;
+  for (double y = -0.25; y <= 0.25; y += 0.05) {
+    for (double x = -0.35; x <= 0.35; x += 0.07) points.emplace_back(x * 90.0, y * 90.0, 90.0);
+  }
+  std::vector<cv::Point2d> projected;
+  cv::projectPoints(points, cv::Vec3d(0, 0, 0), cv::Vec3d(0, 0, 0), camera_matrix, distortion, projected);
+  std::vector<cv::Point2d> undistorted;
+  cv::undistortPoints(projected, undistorted, camera_matrix, distortion, cv::noArray(), cv::noArray(),
+                      cv::TermCriteria(cv::TermCriteria::COUNT + cv::TermCriteria::EPS, 200, 1e-15));
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    const Eigen::Vector2d pixel = camera.project({points[i].x, points[i].y, points[i].z});
+    CHECK(pixel.x() == Approx(projected[i].x).margin(1e-9));
+    CHECK(pixel.y() == Approx(projected[i].y).margin(1e-9));
+    const Eigen::Vector3d ray = camera.ray_in_camera(projected[i].x, projected[i].y);
+    CHECK(ray.x() == Approx(undistorted[i].x).margin(1e-9));
+    CHECK(ray.y() == Approx(undistorted[i].y).margin(1e-9));
+  }
 }
 
 TEST_CASE("The pinhole model gives the right height at any camera height", "[triangulation]") {
