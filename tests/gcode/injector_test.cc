@@ -141,3 +141,29 @@ TEST_CASE("injector: every shared file injects neutrally inside the bed", "[gcod
     CHECK(injected.scan_s > 0.0);
   }
 }
+
+TEST_CASE("injector: with comments stripped (geometric layers) injection is still neutral",
+          "[gcode][injector][corpus]") {
+  const auto files = testing::corpus_files();
+  if (files.empty()) {
+    WARN("shared G-code corpus not found at " << testing::corpus_directory() << ": skipped");
+    return;
+  }
+  const MachineProfile profile;
+  InjectionOptions options;
+  options.plan.schedule.every_n_layers = 5;
+  for (const auto& path : files) {
+    INFO(path.filename().string());
+    const std::string text = strip_all_comments(layerscan::read_file(path));
+    const InjectionResult result = inject_scans(text, profile, options);
+    CHECK(result.analysis.source == LayerSource::kGeometry);
+    const NeutralityReport report = verify_injection(text, result.output, profile, options.plan);
+    for (const std::string& problem : report.problems) UNSCOPED_INFO(problem);
+    CHECK(report.neutral);
+    // Layers 0, 5, 10, ... and the last, plus the reference scan.
+    const std::size_t layers = result.analysis.layers.size();
+    const std::size_t expected = (layers + 4) / 5 + ((layers - 1) % 5 != 0 ? 1 : 0) + 1;
+    CHECK(report.block_count == expected);
+    CHECK(report.lowest_clearance_mm >= options.plan.min_clearance_mm);
+  }
+}
