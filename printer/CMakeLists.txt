@@ -9,3 +9,7 @@ target_include_directories(layerscan_printer PUBLIC include PRIVATE src)
 target_link_libraries(layerscan_printer PUBLIC layerscan::common layerscan::gcode ${OpenCV_LIBS} Eigen3::Eigen
                       PRIVATE PkgConfig::SERIALPORT Threads::Threads)
 target_include_directories(layerscan_printer PUBLIC ${OpenCV_INCLUDE_DIRS})
+# The protocol client logs resends, stalls and firmware errors with the line they concern.
+target_link_libraries(layerscan_printer PRIVATE spdlog::spdlog)
+# Cameras: HTTP snapshot sources and the virtual printer's snapshot endpoint.
+target_link_libraries(layerscan_printer PUBLIC PkgConfig::HTTPLIB)

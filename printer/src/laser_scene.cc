@@ -14,6 +14,7 @@ std::string LaserCamera::check() const {
   if (width_px < 8 || height_px < 8) return "camera: width_px and height_px must be >= 8";
   if (!(focal_length_px > 0)) return "camera: focal_length_px must be > 0";
   if (!(sheet_angle_deg > 1 && sheet_angle_deg < 89)) return "camera: sheet_angle_deg must be in (1, 89)";
+  if (!(baseline_mm > 0)) return "camera: baseline_mm must be > 0";
   return {};
 }
 
@@ -33,7 +34,8 @@ bool lit_point_for_row(const HeightField& surface, const CameraPose& pose, const
   const double f = camera.focal_length_px;
   // Points of the sheet that image onto this row, parameterised by their height z.
   const auto point_at = [&](double z) {
-    return Ray{pose.x_mm + camera.sheet_offset_mm - z * cot, pose.y_mm + (row_px - camera.cy_px) * (pose.height_mm - z) / f, z};
+    return Ray{pose.x_mm - camera.baseline_mm + (pose.height_mm - z) * cot + camera.sheet_offset_mm,
+               pose.y_mm + (row_px - camera.cy_px) * (pose.height_mm - z) / f, z};
   };
   const auto under_surface = [&](double z) {
     const Ray p = point_at(z);

@@ -49,4 +49,10 @@ class SerialError : public Error {
   using Error::Error;
 };
 
+// A camera could not be opened or did not deliver a usable frame; the message names the source.
+class CameraError : public Error {
+ public:
+  using Error::Error;
+};
+
 }  // namespace layerscan

@@ -3,10 +3,11 @@
 // sample scans (`layerscan sample`) and test scenes with known geometry.
 //
 // Frames: bed coordinates X, Y (mm), Z up from the bed. The camera sits at (camera_x, camera_y, camera_height)
-// looking down; image columns run along +X, image rows along +Y. The laser sheet contains the Y direction and
-// meets the bed at X = camera_x + sheet_offset_mm; its emitter is on the -X side at the sheet angle, so a
-// surface at height h is lit at X = camera_x + sheet_offset_mm - h / tan(angle), which the camera sees at
-// smaller columns: the study's reverse geometry.
+// looking down; image columns run along +X, image rows along +Y. The laser emitter rides with the camera,
+// `baseline_mm` towards -X at the camera's height; its sheet contains the Y direction and falls at the sheet
+// angle towards +X: X(z) = camera_x - baseline + (camera_height - z) / tan(angle) (+ sheet_offset_mm, a mount
+// error). A surface at height h is lit nearer the emitter, which the camera sees at smaller columns: the
+// study's reverse geometry (at 80 mm with 37.3 mm and 65 degrees the sheet meets the bed under the camera).
 #pragma once
 
 #include <functional>
@@ -28,8 +29,9 @@ struct LaserCamera {
   double focal_length_px = 850.2;  // 10.6277 px/mm at 80 mm, the study's scale
   double cx_px = 319.5;
   double cy_px = 239.5;
+  double baseline_mm = 37.3;      // emitter beside the camera, towards -X
   double sheet_angle_deg = 65.0;  // to the bed
-  double sheet_offset_mm = 0.0;   // where the sheet meets the bed, from the point under the camera, along X
+  double sheet_offset_mm = 0.0;   // extra shift of the sheet along X (a mount error); 0 for an ideal mount
   // Red, green and blue response of the sensor to the laser (a bright red line clips to a white core).
   double red_response = 1.0;
   double green_response = 0.8;

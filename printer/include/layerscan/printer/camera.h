@@ -1,0 +1,54 @@
+// Cameras: one interface, four sources.
+//   v4l2:/dev/video0            a USB camera through OpenCV's V4L2 back end
+//   http://host:port/...        an HTTP snapshot URL (mjpg-streamer / ustreamer `?action=snapshot`)
+//   folder:DIR                  the frames of a folder, in natural order (replaying a capture)
+//   virtual                     a renderer supplied by the caller (the virtual printer's scanner head)
+// A snapshot must show the scene after the motion that preceded the call: capture() is only called once the
+// head stands still, and sources that buffer (V4L2) drain their buffer first.
+#pragma once
+
+#include <chrono>
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <opencv2/core.hpp>
+#include <string>
+
+namespace layerscan::printer {
+
+struct Snapshot {
+  cv::Mat image;  // 8-bit BGR or grey
+  std::chrono::steady_clock::time_point captured_at;
+  std::uint64_t sequence = 0;  // counts captures of this camera from 1
+  std::string origin;          // file name, URL or device the frame came from
+};
+
+class Camera {
+ public:
+  virtual ~Camera() = default;
+  // A frame exposed after this call began. Throws CameraError naming the source.
+  virtual Snapshot capture() = 0;
+  // The spec this camera was opened from, for messages and reports.
+  virtual std::string describe() const = 0;
+};
+
+struct CameraOptions {
+  int width_px = 640;  // requested (V4L2); HTTP and folder frames must have this size when check_size
+  int height_px = 480;
+  bool check_size = true;
+  double exposure = -1.0;  // V4L2: fixed exposure in the driver's units where it allows; < 0 keeps auto
+  int drain_frames = 8;    // V4L2: frames grabbed at most to get past the driver's buffer
+  std::chrono::milliseconds timeout{3000};  // HTTP request timeout
+
+  std::string check() const;
+};
+
+// Renders a frame of the virtual scanner at the head's current position.
+using FrameRenderer = std::function<cv::Mat()>;
+
+// Opens a camera from its spec (see the top of this file). `renderer` is required for "virtual".
+// Throws CameraError (unknown spec, device absent, folder empty, ...).
+std::unique_ptr<Camera> open_camera(const std::string& spec, const CameraOptions& options,
+                                    FrameRenderer renderer = {});
+
+}  // namespace layerscan::printer

@@ -1,0 +1,221 @@
+#include "layerscan/printer/camera.h"
+
+#include <httplib.h>
+
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/videoio.hpp>
+#include <sstream>
+#include <vector>
+
+#include "layerscan/common/error.h"
+#include "layerscan/common/natural_sort.h"
+
+namespace layerscan::printer {
+
+std::string CameraOptions::check() const {
+  if (width_px < 8 || height_px < 8) return "camera: width_px and height_px must be >= 8";
+  if (drain_frames < 0 || drain_frames > 64) return "camera: drain_frames must be in [0, 64]";
+  if (timeout.count() <= 0) return "camera: timeout must be > 0";
+  return {};
+}
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+void check_frame_size(const cv::Mat& image, const CameraOptions& options, const std::string& origin) {
+  if (options.check_size && (image.cols != options.width_px || image.rows != options.height_px)) {
+    throw CameraError(origin + ": frame is " + std::to_string(image.cols) + "x" + std::to_string(image.rows) +
+                      ", the profile expects " + std::to_string(options.width_px) + "x" +
+                      std::to_string(options.height_px));
+  }
+}
+
+class FolderCamera final : public Camera {
+ public:
+  FolderCamera(std::filesystem::path folder, const CameraOptions& options) : folder_(std::move(folder)), options_(options) {
+    try {
+      files_ = list_files_naturally(folder_, {".jpg", ".jpeg", ".png", ".bmp"});
+    } catch (const Error& error) {
+      throw CameraError(std::string("folder camera: ") + error.what());
+    }
+    if (files_.empty()) throw CameraError("folder camera: " + folder_.string() + " holds no images");
+  }
+
+  Snapshot capture() override {
+    if (next_ >= files_.size()) {
+      throw CameraError("folder camera: " + folder_.string() + " has no more frames (all " +
+                        std::to_string(files_.size()) + " used)");
+    }
+    const auto& file = files_[next_++];
+    Snapshot snapshot;
+    snapshot.image = cv::imread(file.string(), cv::IMREAD_COLOR);
+    if (snapshot.image.empty()) throw CameraError(file.string() + ": not a readable image");
+    check_frame_size(snapshot.image, options_, file.string());
+    snapshot.captured_at = Clock::now();
+    snapshot.sequence = next_;
+    snapshot.origin = file.string();
+    return snapshot;
+  }
+
+  std::string describe() const override { return "folder:" + folder_.string(); }
+
+ private:
+  std::filesystem::path folder_;
+  CameraOptions options_;
+  std::vector<std::filesystem::path> files_;
+  std::size_t next_ = 0;
+};
+
+// http://host[:port][/path?query]
+struct ParsedUrl {
+  std::string scheme_host_port;
+  std::string path;
+};
+
+ParsedUrl parse_url(const std::string& url) {
+  const auto scheme_end = url.find("://");
+  if (scheme_end == std::string::npos) throw CameraError(url + ": not an http:// URL");
+  const auto path_start = url.find('/', scheme_end + 3);
+  ParsedUrl parsed;
+  parsed.scheme_host_port = url.substr(0, path_start);
+  parsed.path = path_start == std::string::npos ? "/" : url.substr(path_start);
+  if (parsed.scheme_host_port.size() <= scheme_end + 3) throw CameraError(url + ": the URL names no host");
+  return parsed;
+}
+
+class HttpSnapshotCamera final : public Camera {
+ public:
+  HttpSnapshotCamera(std::string url, const CameraOptions& options)
+      : url_(std::move(url)), parsed_(parse_url(url_)), options_(options), client_(parsed_.scheme_host_port) {
+    const auto seconds = std::chrono::duration_cast<std::chrono::seconds>(options_.timeout);
+    const auto microseconds = std::chrono::duration_cast<std::chrono::microseconds>(options_.timeout - seconds);
+    client_.set_connection_timeout(seconds.count(), static_cast<time_t>(microseconds.count()));
+    client_.set_read_timeout(seconds.count(), static_cast<time_t>(microseconds.count()));
+  }
+
+  Snapshot capture() override {
+    // The request is made now, so the server captures after the head stopped.
+    const auto requested_at = Clock::now();
+    const auto response = client_.Get(parsed_.path.c_str());
+    if (!response) {
+      throw CameraError(url_ + ": no response (" + httplib::to_string(response.error()) + ")");
+    }
+    if (response->status != 200) {
+      throw CameraError(url_ + ": HTTP " + std::to_string(response->status) + " instead of a snapshot");
+    }
+    const std::vector<std::uint8_t> bytes(response->body.begin(), response->body.end());
+    Snapshot snapshot;
+    snapshot.image = bytes.empty() ? cv::Mat() : cv::imdecode(bytes, cv::IMREAD_COLOR);
+    if (snapshot.image.empty()) {
+      throw CameraError(url_ + ": the response (" + std::to_string(bytes.size()) + " bytes, " +
+                        response->get_header_value("Content-Type") + ") is not an image");
+    }
+    check_frame_size(snapshot.image, options_, url_);
+    snapshot.captured_at = requested_at;
+    snapshot.sequence = ++sequence_;
+    snapshot.origin = url_;
+    return snapshot;
+  }
+
+  std::string describe() const override { return url_; }
+
+ private:
+  std::string url_;
+  ParsedUrl parsed_;
+  CameraOptions options_;
+  httplib::Client client_;
+  std::uint64_t sequence_ = 0;
+};
+
+class V4l2Camera final : public Camera {
+ public:
+  V4l2Camera(std::string device, const CameraOptions& options) : device_(std::move(device)), options_(options) {
+    std::error_code error;
+    if (!std::filesystem::exists(device_, error)) {
+      throw CameraError("v4l2:" + device_ + ": no such device (is the camera plugged in? `ls /dev/video*`)");
+    }
+    if (!capture_.open(device_, cv::CAP_V4L2)) {
+      throw CameraError("v4l2:" + device_ + ": cannot open the device with V4L2 (busy, or not a capture device)");
+    }
+    capture_.set(cv::CAP_PROP_FRAME_WIDTH, options_.width_px);
+    capture_.set(cv::CAP_PROP_FRAME_HEIGHT, options_.height_px);
+    capture_.set(cv::CAP_PROP_BUFFERSIZE, 1);  // honoured by some drivers; draining covers the others
+    if (options_.exposure >= 0) {
+      capture_.set(cv::CAP_PROP_AUTO_EXPOSURE, 1);  // V4L2: 1 = manual
+      capture_.set(cv::CAP_PROP_EXPOSURE, options_.exposure);
+    }
+    const double fps = capture_.get(cv::CAP_PROP_FPS);
+    frame_interval_ = std::chrono::duration<double>(fps > 1 ? 1.0 / fps : 1.0 / 30);
+  }
+
+  Snapshot capture() override {
+    // Frames queued by the driver were exposed before the call (perhaps while moving). Grab until a grab has to
+    // wait for the sensor (about half a frame interval or more): that frame was exposed after the call began.
+    const auto requested_at = Clock::now();
+    for (int i = 0; i <= options_.drain_frames; ++i) {
+      const auto before = Clock::now();
+      if (!capture_.grab()) throw CameraError("v4l2:" + device_ + ": the device stopped delivering frames");
+      if (Clock::now() - before >= frame_interval_ / 2) break;
+    }
+    Snapshot snapshot;
+    if (!capture_.retrieve(snapshot.image) || snapshot.image.empty()) {
+      throw CameraError("v4l2:" + device_ + ": could not decode the frame");
+    }
+    check_frame_size(snapshot.image, options_, "v4l2:" + device_);
+    snapshot.captured_at = requested_at;
+    snapshot.sequence = ++sequence_;
+    snapshot.origin = "v4l2:" + device_;
+    return snapshot;
+  }
+
+  std::string describe() const override { return "v4l2:" + device_; }
+
+ private:
+  std::string device_;
+  CameraOptions options_;
+  cv::VideoCapture capture_;
+  std::chrono::duration<double> frame_interval_{1.0 / 30};
+  std::uint64_t sequence_ = 0;
+};
+
+class VirtualCamera final : public Camera {
+ public:
+  explicit VirtualCamera(FrameRenderer renderer) : renderer_(std::move(renderer)) {}
+
+  Snapshot capture() override {
+    Snapshot snapshot;
+    snapshot.captured_at = Clock::now();
+    snapshot.image = renderer_();
+    if (snapshot.image.empty()) throw CameraError("virtual camera: the renderer produced no frame");
+    snapshot.sequence = ++sequence_;
+    snapshot.origin = "virtual";
+    return snapshot;
+  }
+
+  std::string describe() const override { return "virtual"; }
+
+ private:
+  FrameRenderer renderer_;
+  std::uint64_t sequence_ = 0;
+};
+
+}  // namespace
+
+std::unique_ptr<Camera> open_camera(const std::string& spec, const CameraOptions& options, FrameRenderer renderer) {
+  if (const auto problem = options.check(); !problem.empty()) throw CameraError(problem);
+  if (spec.rfind("v4l2:", 0) == 0) return std::make_unique<V4l2Camera>(spec.substr(5), options);
+  if (spec.rfind("http://", 0) == 0) return std::make_unique<HttpSnapshotCamera>(spec, options);
+  if (spec.rfind("https://", 0) == 0) {
+    throw CameraError(spec + ": HTTPS snapshot URLs are not supported; use the camera's http:// address");
+  }
+  if (spec.rfind("folder:", 0) == 0) return std::make_unique<FolderCamera>(spec.substr(7), options);
+  if (spec == "virtual") {
+    if (!renderer) throw CameraError("virtual camera: only available with the virtual printer (--virtual)");
+    return std::make_unique<VirtualCamera>(std::move(renderer));
+  }
+  throw CameraError("unknown camera \"" + spec +
+                    "\": use v4l2:/dev/videoN, http://HOST:PORT/?action=snapshot, folder:DIR or virtual");
+}
+
+}  // namespace layerscan::printer
