@@ -58,6 +58,8 @@ std::string LineExtractionOptions::check() const {
     error << "max_edge_separation_px must be in (0, 200] (got " << max_edge_separation_px << ")";
   } else if (!std::isfinite(min_peak_contrast) || min_peak_contrast < 0.0) {
     error << "min_peak_contrast must be a finite number >= 0 (got " << min_peak_contrast << ")";
+  } else if (!std::isfinite(min_peak_to_noise) || min_peak_to_noise < 0.0) {
+    error << "min_peak_to_noise must be a finite number >= 0 (got " << min_peak_to_noise << ")";
   } else if (!(centroid_threshold_fraction >= 0.0 && centroid_threshold_fraction < 1.0)) {
     error << "centroid_threshold_fraction must be in [0, 1) (got " << centroid_threshold_fraction << ")";
   } else if (window_half_width_px < 2 || window_half_width_px > 100) {
@@ -436,10 +438,26 @@ class RowExtractor {
     begin_ = options.column_min_px >= 0 ? std::min(options.column_min_px, intensity.cols) : 0;
     end_ = options.column_max_px >= 0 ? std::min(options.column_max_px, intensity.cols) : intensity.cols;
     seed_half_range_ = static_cast<int>(std::ceil(options.max_edge_separation_px / 2.0)) + 3;
+    min_contrast_ = std::max(options.min_peak_contrast, options.min_peak_to_noise * noise_sigma());
     gradient_.assign(intensity.cols, 0.0f);
     usable_.assign(intensity.cols, 0);
     column_sum_.assign(intensity.cols + 2, 0);
     column_max_.assign(intensity.cols + 2, 0);
+  }
+
+  // The frame's pixel noise: mean |I(x+1) - I(x)| over every fourth row, / 1.128 (= E|d| / sigma for the
+  // difference of two independent Gaussian samples). The stripe's own edges add little (2 x height per row).
+  double noise_sigma() const {
+    long sum = 0;
+    long count = 0;
+    for (int y = 0; y < intensity_.rows; y += 4) {
+      const unsigned char* row = intensity_.ptr<unsigned char>(y);
+      int row_sum = 0;
+      for (int x = begin_ + 1; x < end_; ++x) row_sum += std::abs(row[x] - row[x - 1]);  // vectorises
+      sum += row_sum;
+      count += std::max(0, end_ - begin_ - 1);
+    }
+    return count > 0 ? static_cast<double>(sum) / count / 1.1284 : 0.0;
   }
 
   RowMeasurement measure(int y) {
@@ -493,7 +511,7 @@ class RowExtractor {
   RowMeasurement measure_candidate(int y, const unsigned char* row, const PeakCandidate& peak, double background) {
     RowMeasurement out;
     out.saturated = peak.value >= options_.saturation_level;
-    if (peak.value - background < options_.min_peak_contrast) {
+    if (peak.value - background < min_contrast_) {
       out.amplitude = options_.method == LineMethod::Seed ? 0.0 : peak.value - background;
       return out;
     }
@@ -745,7 +763,7 @@ class RowExtractor {
       }
     }
     if (!std::isfinite(mu) || mu < lo || mu > hi || s < 0.3 || s > options_.window_half_width_px || a <= 0.0 ||
-        a < options_.min_peak_contrast) {
+        a < min_contrast_) {
       return;
     }
     out.column_px = mu;
@@ -772,6 +790,7 @@ class RowExtractor {
   int begin_ = 0;
   int end_ = 0;
   int seed_half_range_ = 0;
+  double min_contrast_ = 0.0;  // min_peak_contrast, raised to min_peak_to_noise x the frame's noise
   std::vector<float> gradient_;
   std::vector<unsigned char> usable_;
   std::vector<int> column_sum_;

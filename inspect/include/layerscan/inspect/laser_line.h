@@ -39,8 +39,11 @@ struct LineExtractionOptions {
   double min_gradient = 30.0;
   // seed: a row is rejected when the outer and inner edges are further apart than this.
   double max_edge_separation_px = 30.0;
-  // centroid and gauss: a row is rejected when its peak is less than this above the row's background level.
+  // All methods: a row is rejected when its peak is less than this above the local background level, or less
+  // than min_peak_to_noise times the frame's noise (estimated from neighbouring-pixel differences), so that noise
+  // maxima in rows without laser are not taken for a stripe.
   double min_peak_contrast = 20.0;
+  double min_peak_to_noise = 6.0;
   // centroid: samples below background + fraction * (peak - background) are ignored.
   double centroid_threshold_fraction = 0.5;
   // Half-width of the window (px) the centroid and gauss estimators work in around the peak.
