@@ -9,3 +9,5 @@ target_include_directories(layerscan_inspect PUBLIC include PRIVATE src)
 target_link_libraries(layerscan_inspect PUBLIC layerscan::common ${OpenCV_LIBS} Eigen3::Eigen CGAL::CGAL
                       PRIVATE Threads::Threads)
 target_include_directories(layerscan_inspect PUBLIC ${OpenCV_INCLUDE_DIRS})
+# Boost.Graph inside CGAL's mesh slicer trips GCC 12's -Wmaybe-uninitialized (a false positive in library code).
+set_source_files_properties(src/model.cc PROPERTIES COMPILE_OPTIONS "-Wno-maybe-uninitialized")

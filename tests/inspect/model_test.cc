@@ -1,0 +1,171 @@
+#include <catch2/catch.hpp>
+
+#include <cmath>
+#include <sstream>
+
+#include "layerscan/common/error.h"
+#include "layerscan/inspect/model.h"
+#include "temp_folder.h"
+
+using layerscan::FileError;
+using layerscan::inspect::Model;
+
+namespace {
+
+using Vertex = std::array<double, 3>;
+using Facet = std::array<Vertex, 3>;
+
+// An axis-aligned box as 12 outward-facing triangles.
+std::vector<Facet> box(Vertex low, Vertex high) {
+  const auto corner = [&](int i) {
+    return Vertex{(i & 1) ? high[0] : low[0], (i & 2) ? high[1] : low[1], (i & 4) ? high[2] : low[2]};
+  };
+  const int quads[6][4] = {{0, 2, 3, 1}, {4, 5, 7, 6}, {0, 1, 5, 4}, {2, 6, 7, 3}, {0, 4, 6, 2}, {1, 3, 7, 5}};
+  std::vector<Facet> facets;
+  for (const auto& quad : quads) {
+    facets.push_back({corner(quad[0]), corner(quad[1]), corner(quad[2])});
+    facets.push_back({corner(quad[0]), corner(quad[2]), corner(quad[3])});
+  }
+  return facets;
+}
+
+std::string ascii_stl(const std::vector<Facet>& facets, const std::string& newline) {
+  std::ostringstream text;
+  text << "solid test" << newline;
+  for (const auto& facet : facets) {
+    text << "  facet normal 0 0 0" << newline << "    outer loop" << newline;
+    for (const auto& v : facet) text << "      vertex " << v[0] << " " << v[1] << " " << v[2] << newline;
+    text << "    endloop" << newline << "  endfacet" << newline;
+  }
+  text << "endsolid test" << newline;
+  return text.str();
+}
+
+std::string binary_stl(const std::vector<Facet>& facets) {
+  std::string bytes(80, ' ');
+  const auto count = static_cast<std::uint32_t>(facets.size());
+  bytes.append(reinterpret_cast<const char*>(&count), 4);
+  for (const auto& facet : facets) {
+    const float zero[3] = {0, 0, 0};
+    bytes.append(reinterpret_cast<const char*>(zero), 12);
+    for (const auto& v : facet) {
+      const float xyz[3] = {static_cast<float>(v[0]), static_cast<float>(v[1]), static_cast<float>(v[2])};
+      bytes.append(reinterpret_cast<const char*>(xyz), 12);
+    }
+    bytes.append(2, '\0');
+  }
+  return bytes;
+}
+
+std::filesystem::path shared_model(const std::string& name) {
+  const auto shared = layerscan::testing::shared_data_dir();
+  return shared.empty() ? shared : shared / "models" / name;
+}
+
+}  // namespace
+
+TEST_CASE("a box in ASCII (CRLF) and binary STL gives the same solid", "[model]") {
+  const auto facets = box({0, 0, 0}, {20, 10, 5});
+  for (const auto& bytes : {ascii_stl(facets, "\r\n"), ascii_stl(facets, "\n"), binary_stl(facets)}) {
+    Model model = Model::parse_stl(bytes, "box.stl");
+    const auto& report = model.report();
+    INFO(report.brief());
+    CHECK(report.triangles_kept == 12);
+    CHECK(report.closed);
+    CHECK_FALSE(report.self_intersecting);
+    CHECK(report.volume_mm3 == Approx(1000.0));
+    model.place({110, 110, 0}, 0.0);
+    CHECK(model.top_at(110, 110, 100).value() == Approx(5.0));
+    CHECK(model.top_at(110, 110, 2.4).value() == Approx(2.4));  // printed up to 2.4 mm
+    CHECK(model.top_at(119.9, 114.9, 100).value() == Approx(5.0));
+    CHECK_FALSE(model.top_at(121, 110, 100));
+    CHECK_FALSE(model.top_at(110, 110, -1.0));  // nothing printed yet
+  }
+}
+
+TEST_CASE("inside-out faces are re-oriented; rotation places the footprint", "[model]") {
+  auto facets = box({0, 0, 0}, {20, 10, 5});
+  for (auto& facet : facets) std::swap(facet[1], facet[2]);
+  Model model = Model::parse_stl(binary_stl(facets), "flipped.stl");
+  CHECK(model.report().orientation_fixed);
+  CHECK(model.report().volume_mm3 == Approx(1000.0));
+  model.place({50, 50, 0}, 90.0);
+  CHECK(model.placed_max_mm().x() - model.placed_min_mm().x() == Approx(10.0));
+  CHECK(model.placed_max_mm().y() - model.placed_min_mm().y() == Approx(20.0));
+  CHECK(model.top_at(50, 59, 10).value() == Approx(5.0));
+  CHECK_FALSE(model.top_at(59, 50, 10));
+}
+
+TEST_CASE("slicing gives the footprint at a height", "[model]") {
+  Model model = Model::parse_stl(binary_stl(box({0, 0, 0}, {20, 10, 5})), "box.stl");
+  const auto outlines = model.slice(2.5);
+  REQUIRE(outlines.size() == 1);
+  double area = 0.0;  // shoelace
+  const auto& outline = outlines.front();
+  for (std::size_t i = 0; i + 1 < outline.size(); ++i) {
+    area += outline[i].x() * outline[i + 1].y() - outline[i + 1].x() * outline[i].y();
+  }
+  CHECK(std::abs(area) / 2.0 == Approx(200.0));
+  CHECK(model.slice(7.0).empty());
+}
+
+TEST_CASE("bad STL files are refused with the file and line", "[model][badarg]") {
+  CHECK_THROWS_WITH(Model::parse_stl("", "empty.stl"), Catch::Contains("empty.stl: empty file"));
+  CHECK_THROWS_WITH(Model::parse_stl("hello, I am a text file\n", "notes.stl"),
+                    Catch::Contains("notes.stl:1: not an STL file"));
+  CHECK_THROWS_WITH(Model::parse_stl("solid x\nendsolid x\n", "nothing.stl"), Catch::Contains("holds no triangles"));
+  const std::string cube = ascii_stl(box({0, 0, 0}, {1, 1, 1}), "\n");
+  CHECK_THROWS_WITH(Model::parse_stl(cube.substr(0, cube.find("endloop", cube.size() / 2)), "cut.stl"),
+                    Catch::Contains("cut.stl:") && Catch::Contains("truncated"));
+  std::string bad_number = cube;
+  bad_number.replace(bad_number.find("vertex 0 0 0"), 12, "vertex 0 0 x1");
+  CHECK_THROWS_WITH(Model::parse_stl(bad_number, "nan.stl"), Catch::Contains("nan.stl:4: \"x1\" is not a number"));
+
+  auto open = box({0, 0, 0}, {1, 1, 1});
+  open.pop_back();
+  CHECK_THROWS_WITH(Model::parse_stl(binary_stl(open), "open.stl"), Catch::Contains("open.stl: the model's surface is open"));
+  layerscan::inspect::ModelLoadOptions lenient;
+  lenient.require_closed = false;
+  CHECK_FALSE(Model::parse_stl(binary_stl(open), "open.stl", lenient).report().closed);
+  CHECK_THROWS_AS(Model::load_stl("/nonexistent/part.stl"), FileError);
+}
+
+TEST_CASE("two boxes touching along an edge are reported non-manifold", "[model][badarg]") {
+  auto facets = box({0, 0, 0}, {1, 1, 1});
+  const auto second = box({1, 1, 0}, {2, 2, 1});
+  facets.insert(facets.end(), second.begin(), second.end());
+  Model model = Model::parse_stl(binary_stl(facets), "pair.stl");
+  INFO(model.report().brief());
+  CHECK(model.report().non_manifold_points > 0);
+  REQUIRE_FALSE(model.report().warnings.empty());
+  CHECK_THAT(model.report().warnings.front(), Catch::Contains("non-manifold"));
+  CHECK(model.report().volume_mm3 == Approx(2.0));
+}
+
+TEST_CASE("the shared models load and answer top heights", "[model][real]") {
+  if (shared_model("box.stl").empty()) {
+    WARN("skipped: ../shared/data is absent, the shared STL models were not loaded");
+    return;
+  }
+  for (const char* name : {"pyramid.stl", "box.stl", "cylinder.stl", "cone.stl", "sphere.stl", "torus.stl", "M3_hex_nut.stl"}) {
+    INFO(name);
+    Model model = Model::load_stl(shared_model(name));
+    INFO(model.report().brief());
+    CHECK(model.report().closed);
+    CHECK(model.report().volume_mm3 > 0.0);
+  }
+  Model pyramid = Model::load_stl(shared_model("pyramid.stl"));
+  pyramid.place({110, 110, 0}, 0.0);
+  const double height = pyramid.placed_max_mm().z();
+  const double half_base = (pyramid.placed_max_mm().x() - pyramid.placed_min_mm().x()) / 2.0;
+  // A square pyramid: the top falls linearly from the apex to the base edge.
+  for (const double offset : {0.0, 3.0, 6.5, 10.0}) {
+    CHECK(pyramid.top_at(110 + offset, 110, 100).value() == Approx(height * (1.0 - offset / half_base)).margin(1e-6));
+  }
+  Model torus = Model::load_stl(shared_model("torus.stl"));
+  torus.place({110, 110, 0}, 0.0);
+  CHECK_FALSE(torus.top_at(110, 110, 100));  // the hole
+  const double outer = (torus.placed_max_mm().x() - torus.placed_min_mm().x()) / 2.0;
+  const double tube_centre = 110 + outer - torus.placed_max_mm().z() / 2.0;
+  CHECK(torus.top_at(tube_centre, 110, 100).value() == Approx(torus.placed_max_mm().z()).margin(0.05));
+}
