@@ -1,0 +1,212 @@
+// `layerscan ports` lists serial ports, `layerscan send` streams a G-code file to a Marlin printer as it is,
+// `layerscan virtual-printer` runs the simulated Marlin printer behind a pty until SIGINT/SIGTERM.
+#include "layerscan/daemon/printer_commands.h"
+
+#include <pthread.h>
+#include <spdlog/spdlog.h>
+
+#include <atomic>
+#include <csignal>
+#include <cstdio>
+#include <fstream>
+#include <iostream>
+#include <thread>
+
+#include "layerscan/common/atomic_file.h"
+#include "layerscan/common/config.h"
+#include "layerscan/common/error.h"
+#include "layerscan/daemon/progress_bar.h"
+#include "layerscan/printer/marlin_client.h"
+#include "layerscan/printer/serial_port.h"
+#include "layerscan/printer/virtual_printer.h"
+
+namespace layerscan::daemon {
+namespace {
+
+// Turns SIGINT/SIGTERM into a flag without a signal handler or a global: the signals are blocked in every
+// thread and one watcher thread takes them with sigwait().
+class StopSignals {
+ public:
+  StopSignals() {
+    sigemptyset(&signals_);
+    sigaddset(&signals_, SIGINT);
+    sigaddset(&signals_, SIGTERM);
+    pthread_sigmask(SIG_BLOCK, &signals_, &previous_);
+    watcher_ = std::thread([this] {
+      int signal = 0;
+      sigwait(&signals_, &signal);
+      if (!closing_) requested_ = true;
+    });
+  }
+  ~StopSignals() {
+    closing_ = true;
+    pthread_kill(watcher_.native_handle(), SIGTERM);
+    watcher_.join();
+    pthread_sigmask(SIG_SETMASK, &previous_, nullptr);
+  }
+  StopSignals(const StopSignals&) = delete;
+  StopSignals& operator=(const StopSignals&) = delete;
+
+  const std::atomic<bool>& requested() const { return requested_; }
+
+ private:
+  sigset_t signals_{};
+  sigset_t previous_{};
+  std::atomic<bool> requested_{false};
+  std::atomic<bool> closing_{false};
+  std::thread watcher_;
+};
+
+void run_ports() {
+  const std::vector<printer::SerialPortInfo> ports = printer::list_serial_ports();
+  if (ports.empty()) {
+    std::printf("no serial ports found (a virtual printer's pty is not listed; pass its path to --port)\n");
+    return;
+  }
+  for (const auto& port : ports) {
+    std::printf("%-20s %-10s %s\n", port.device.c_str(), port.usb_ids.empty() ? "-" : port.usb_ids.c_str(),
+                port.description.c_str());
+  }
+}
+
+struct SendArguments {
+  std::string file;
+  std::string port;
+  int baud = 115200;
+  int window = 1;
+  double timeout_s = 10.0;
+  std::string log;
+};
+
+std::vector<std::string> read_lines(const std::string& path) {
+  std::ifstream input(path);
+  if (!input) throw FileError(path + ": cannot read the G-code file");
+  std::vector<std::string> lines;
+  for (std::string line; std::getline(input, line);) lines.push_back(std::move(line));
+  return lines;
+}
+
+void run_send(const SendArguments& arguments) {
+  const std::vector<std::string> lines = read_lines(arguments.file);
+  printer::MarlinClient::Options options;
+  options.window = arguments.window;
+  options.reply_timeout = std::chrono::milliseconds(static_cast<long long>(arguments.timeout_s * 1000.0));
+  const std::unique_ptr<printer::SerialPort> port = printer::open_serial_port(arguments.port, arguments.baud);
+  printer::MarlinClient client(*port, options);
+  StopSignals stop;
+  ProgressBar progress("send");
+  printer::StreamCallbacks callbacks;
+  callbacks.progress = [&](std::uint64_t done, std::uint64_t total) { progress.update(done, total); };
+  callbacks.cancel = &stop.requested();
+  auto write_log = [&] {
+    if (!arguments.log.empty()) write_file_atomically(arguments.log, client.log_as_json_lines());
+  };
+  printer::StreamResult result;
+  try {
+    client.connect();
+    result = client.stream(lines, callbacks);
+  } catch (const Error&) {
+    progress.finish();
+    write_log();
+    throw;
+  }
+  progress.finish();
+  write_log();
+  const auto& statistics = client.statistics();
+  if (stop.requested()) {
+    std::printf("cancelled after %llu commands (queued lines were not sent)\n",
+                static_cast<unsigned long long>(result.commands_sent));
+    return;
+  }
+  std::printf("%s: %llu commands sent in %.1f s (%llu blank/comment lines skipped), %llu resends, %llu stalls\n",
+              arguments.file.c_str(), static_cast<unsigned long long>(result.commands_sent), result.duration_s,
+              static_cast<unsigned long long>(result.lines_skipped),
+              static_cast<unsigned long long>(statistics.resends_honoured),
+              static_cast<unsigned long long>(statistics.stalls));
+  if (result.final_position) {
+    std::printf("final position X%.2f Y%.2f Z%.2f E%.2f\n", result.final_position->x_mm, result.final_position->y_mm,
+                result.final_position->z_mm, result.final_position->e_mm);
+  }
+}
+
+struct VirtualPrinterArguments {
+  std::string pty;
+  std::string config;
+  std::string faults;
+  std::optional<std::uint64_t> seed;
+  double speedup = 1.0;
+  std::string executed_log;
+  bool advanced_ok = false;
+};
+
+void run_virtual_printer(const VirtualPrinterArguments& arguments) {
+  printer::VirtualPrinterRunner::Options options;
+  if (!arguments.config.empty()) {
+    options.firmware = printer::virtual_firmware_options_from_config(load_config(arguments.config));
+  }
+  if (!arguments.faults.empty())
+    options.firmware.faults = printer::parse_fault_spec(arguments.faults, options.firmware.faults);
+  if (arguments.seed) options.firmware.faults.seed = *arguments.seed;
+  if (arguments.advanced_ok) options.firmware.advanced_ok = true;
+  options.speedup = arguments.speedup;
+  options.executed_log_path = arguments.executed_log;
+  options.symlink_path = arguments.pty;
+  StopSignals stop;  // before the runner starts, so its thread inherits the blocked signals
+  printer::VirtualPrinterRunner runner(options);
+  std::printf("%s\n", arguments.pty.empty() ? runner.slave_path().c_str() : arguments.pty.c_str());
+  std::fflush(stdout);
+  spdlog::info("virtual printer on {}{}{}, speed-up {}, faults: {}", runner.slave_path(),
+               arguments.pty.empty() ? "" : " (symlink ", arguments.pty.empty() ? "" : arguments.pty + ")",
+               arguments.speedup, arguments.faults.empty() ? "none" : arguments.faults);
+  while (!stop.requested()) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+    if (const std::string failure = runner.failure(); !failure.empty())
+      throw SerialError("virtual printer: " + failure);
+  }
+  runner.stop();
+  const auto statistics = runner.statistics();
+  spdlog::info("virtual printer stopped: {} lines received, {} commands executed, {} resends requested",
+               statistics.lines_received, runner.executed().size(), statistics.resends_requested);
+}
+
+}  // namespace
+
+void add_printer_commands(CLI::App& app) {
+  CLI::App* ports = app.add_subcommand("ports", "List the serial ports (USB printers) of this machine");
+  ports->callback(run_ports);
+
+  auto send = std::make_shared<SendArguments>();
+  CLI::App* send_command =
+      app.add_subcommand("send", "Stream a G-code file to a Marlin printer as it is (no scanning)");
+  send_command->add_option("file", send->file, "G-code file")->required()->check(CLI::ExistingFile);
+  send_command->add_option("--port,-p", send->port, "Serial device or pty (e.g. /dev/ttyUSB0)")->required();
+  send_command->add_option("--baud,-b", send->baud, "Baud rate (115200 and 250000 are common)")
+      ->check(CLI::PositiveNumber);
+  send_command->add_option("--window", send->window, "Commands in flight (1; more only for ADVANCED_OK firmware)")
+      ->check(CLI::Range(1, 64));
+  send_command->add_option("--timeout", send->timeout_s, "Seconds of silence before probing with M105")
+      ->check(CLI::PositiveNumber);
+  send_command->add_option("--log", send->log, "Write the command log (sent/acknowledged) as JSON lines");
+  send_command->callback([send] { run_send(*send); });
+
+  auto virtual_printer = std::make_shared<VirtualPrinterArguments>();
+  CLI::App* virtual_command = app.add_subcommand(
+      "virtual-printer", "Run a simulated Marlin 2 printer behind a pty (prints its path; stops on SIGINT/SIGTERM)");
+  virtual_command->add_option("--pty", virtual_printer->pty, "Symlink to create for the pty (e.g. /tmp/printer)");
+  virtual_command
+      ->add_option("--config", virtual_printer->config,
+                   "Profile with \"machine\" and \"virtual_printer\" sections (configs/ender3-virtual.json)")
+      ->check(CLI::ExistingFile);
+  virtual_command->add_option("--faults", virtual_printer->faults,
+                              "Protocol faults, e.g. corrupt=0.01,drop_ok=0.01,dup_ok=0.005,resend_without_ok=1,"
+                              "busy_storm=0.002,slow_read=0.001,reset_at=500,halt_at=800");
+  virtual_command->add_option("--seed", virtual_printer->seed, "Seed of the fault injector (reproducible runs)");
+  virtual_command->add_option("--speedup", virtual_printer->speedup, "Simulated seconds per real second")
+      ->check(CLI::PositiveNumber);
+  virtual_command->add_option("--executed-log", virtual_printer->executed_log,
+                              "Append every executed command as a JSON line to this file");
+  virtual_command->add_flag("--advanced-ok", virtual_printer->advanced_ok, "Answer \"ok N.. P.. B..\" (ADVANCED_OK)");
+  virtual_command->callback([virtual_printer] { run_virtual_printer(*virtual_printer); });
+}
+
+}  // namespace layerscan::daemon

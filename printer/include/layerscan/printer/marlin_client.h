@@ -1,0 +1,204 @@
+// The host side of the Marlin serial protocol.
+//
+// Design: a single-threaded poll loop. The thread that owns a MarlinClient (e.g. the job thread) drives it:
+// enqueue() adds commands, poll() transmits what flow control allows, reads and interprets replies and
+// handles timeouts; wait_for()/stream()/synchronize_motion() loop over poll(). There are no background threads
+// and no globals, so every protocol decision happens in one place and in a reproducible order. The one
+// cross-thread entry is emergency_stop(), which writes M112 straight to the port (the port serialises writes)
+// and makes the owner's next poll() fail.
+//
+// Exactly-once delivery rests on the firmware: every line carries N and a checksum, and Marlin executes line N
+// only right after N-1. The host's bookkeeping (ok counting, probes) only decides *when* to send; whenever it
+// guesses wrong the firmware answers with a Resend that the host honours from its history. A condition the
+// host cannot resolve without guessing (reset, halt, implausible or endless resend requests, silence) stops
+// the job with a SerialError that says what happened at which line.
+#pragma once
+
+#include <atomic>
+#include <chrono>
+#include <cstdint>
+#include <deque>
+#include <functional>
+#include <optional>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include "layerscan/printer/marlin_reply.h"
+#include "layerscan/printer/serial_port.h"
+
+namespace layerscan::printer {
+
+enum class CommandOrigin {
+  job,    // a line of the G-code being printed
+  host,   // sent by layerscan itself (M110 reset, motion sync, user commands)
+  probe,  // M105 sent after a stall to find out whether the printer is alive
+};
+const char* to_string(CommandOrigin origin);
+
+// One entry of the command log: what was queued, sent (how often) and acknowledged, in order.
+struct CommandRecord {
+  enum class State { queued, sent, acknowledged, dropped };
+  std::uint64_t id = 0;  // 1-based, in enqueue order
+  std::string command;   // the command as sent (comment stripped)
+  CommandOrigin origin = CommandOrigin::host;
+  std::optional<long long> line_number;  // assigned at the first transmission
+  int times_sent = 0;                    // > 1 after resends
+  State state = State::queued;
+  double first_sent_s = 0.0;  // seconds since the client was created
+  double acknowledged_s = 0.0;
+};
+
+struct MarlinClientStatistics {
+  std::uint64_t lines_transmitted = 0;  // including retransmissions
+  std::uint64_t resends_honoured = 0;
+  std::uint64_t lines_retransmitted = 0;
+  std::uint64_t duplicate_resends_ignored = 0;  // the repeats that follow Marlin's buffer flush
+  std::uint64_t corrupted_resends_ignored = 0;  // contradicted by the "Last Line:" of the error just before
+  std::uint64_t oks = 0;
+  std::uint64_t oks_after_resend_swallowed = 0;
+  std::uint64_t unexpected_oks = 0;  // an ok with nothing in flight (a duplicated ok)
+  std::uint64_t busy_lines = 0;
+  std::uint64_t garbage_lines = 0;  // unparseable replies (corruption on the way back)
+  std::uint64_t unknown_command_echoes = 0;
+  std::uint64_t stalls = 0;  // reply timeouts that led to an M105 probe
+  std::uint64_t probes_sent = 0;
+  std::uint64_t temperature_reports = 0;
+  std::uint64_t position_reports = 0;
+};
+
+struct StreamResult {
+  std::uint64_t commands_sent = 0;               // job commands (non-empty lines)
+  std::uint64_t lines_skipped = 0;               // blank and comment-only lines of the input
+  std::optional<PositionReport> final_position;  // from the closing M400 + M114
+  double duration_s = 0.0;
+};
+
+struct StreamCallbacks {
+  // Called now and then while acknowledgements come in, and at the end: (acknowledged, total).
+  std::function<void(std::uint64_t, std::uint64_t)> progress;
+  // When set and true, queued job lines are dropped and the stream ends after the lines in flight.
+  const std::atomic<bool>* cancel = nullptr;
+};
+
+class MarlinClient {
+ public:
+  struct Options {
+    int window = 1;  // commands in flight; more than 1 only pays off with ADVANCED_OK firmware
+    std::chrono::milliseconds reply_timeout{10000};  // silence allowed for an ordinary command
+    // Silence allowed for the commands below, until the firmware is seen to send keepalives (busy: lines,
+    // temperatures while heating); from then on reply_timeout applies to them as well.
+    std::chrono::milliseconds long_command_timeout{600000};
+    std::chrono::milliseconds probe_timeout{3000};  // per M105 probe after a stall
+    int probe_attempts = 3;
+    std::chrono::milliseconds resend_ok_grace{100};  // how long to wait for the ok that may follow a Resend
+    int max_requests_of_same_line = 12;              // the same line requested again and again: give up
+    std::size_t history_lines = 4096;                // sent lines kept for resends
+    std::chrono::milliseconds connect_timeout{5000};
+    std::vector<std::string> long_commands{"G28", "G29", "M109", "M190", "M400", "G4", "M600", "M303", "M191"};
+    // Throws ConfigError naming the bad field.
+    void check() const;
+  };
+
+  // The port must outlive the client; the client is its only reader.
+  MarlinClient(SerialPort& port, Options options);
+
+  // Resets the line numbering with "N0 M110 N0" and waits for its ok. Throws SerialError when the printer
+  // does not answer within connect_timeout.
+  void connect();
+
+  // Queues one G-code line; returns its id, or 0 when the line is blank/comment-only (never sent).
+  // Throws GcodeError when the framed line would exceed Marlin's 96-byte buffer, SerialError after a
+  // failure, and SerialError for motion after a firmware reset until G28 was queued.
+  std::uint64_t enqueue(std::string_view gcode_line, CommandOrigin origin = CommandOrigin::host);
+
+  // One step of the loop: transmit, wait up to max_wait for replies, handle them and timeouts.
+  // Throws SerialError once the link is in a state that stops the job (and on every later call).
+  void poll(std::chrono::milliseconds max_wait);
+  void wait_for(std::uint64_t id);
+  void wait_until_idle();
+
+  // Streams G-code lines as they are (comments stripped, blanks skipped). Every line is checked against the
+  // length limit before the first is sent. Ends with synchronize_motion() unless cancelled.
+  StreamResult stream(const std::vector<std::string>& lines, const StreamCallbacks& callbacks = {});
+
+  // M400 then M114: the position once every queued move has finished (the true position for a snapshot).
+  PositionReport synchronize_motion();
+
+  // M112 now, bypassing the queue and flow control. Safe to call from any thread.
+  void emergency_stop();
+
+  const std::vector<CommandRecord>& log() const { return records_; }
+  const MarlinClientStatistics& statistics() const { return statistics_; }
+  const std::vector<TemperatureReading>& temperatures() const { return temperatures_; }
+  const std::vector<std::string>& host_actions() const { return host_actions_; }
+  bool needs_homing() const { return needs_homing_; }
+  bool idle() const;
+  // Empty while the link is usable; otherwise why it stopped.
+  const std::string& failure() const { return failure_; }
+
+  // The command log as JSON lines (one object per record).
+  std::string log_as_json_lines() const;
+
+ private:
+  using Clock = std::chrono::steady_clock;
+
+  void transmit_ready_lines();
+  void transmit(long long line_number);
+  void handle_line(const std::string& line);
+  void handle_ok(const MarlinReply& reply);
+  void handle_resend(const MarlinReply& reply);
+  void acknowledge_through(long long line_number);
+  void check_timeouts();
+  void send_probe();
+  [[noreturn]] void fail(const std::string& message);
+  void throw_if_failed() const;
+  long long in_flight() const { return send_cursor_ - 1 - acknowledged_through_; }
+  bool long_command_in_flight() const;
+  CommandRecord* record_for_line(long long line_number);
+  double seconds_since_start() const;
+  std::string describe_line(long long line_number);
+
+  SerialPort& port_;
+  Options options_;
+  Clock::time_point started_ = Clock::now();
+  LineSplitter splitter_;
+
+  std::vector<CommandRecord> records_;
+  std::deque<std::size_t> pending_;                        // record indices not yet transmitted
+  std::deque<std::pair<long long, std::size_t>> history_;  // (line number, record index), contiguous numbers
+  long long next_line_number_ = 1;                         // for the next new line
+  long long send_cursor_ = 1;           // next line to transmit; below next_line_number_ while resending
+  long long acknowledged_through_ = 0;  // lines up to here are acknowledged
+
+  // Resend state.
+  long long last_resend_request_ = -1;
+  long long duplicate_requests_expected_ = 0;
+  int same_line_requests_ = 0;
+  std::optional<long long> preceding_error_last_line_;
+  bool awaiting_resend_ok_ = false;
+  Clock::time_point resend_ok_deadline_{};
+
+  // ADVANCED_OK: free buffer slots reported by the last ok, and lines sent since.
+  std::optional<int> reported_buffer_free_;
+  int sent_since_buffer_report_ = 0;
+
+  // Timeouts.
+  Clock::time_point last_activity_ = Clock::now();
+  bool keepalive_seen_ = false;  // the firmware sent busy: or periodic temperatures at least once
+  std::optional<long long> probe_line_;
+  int probes_without_reply_ = 0;
+  Clock::time_point probe_deadline_{};
+
+  std::uint64_t position_report_count_ = 0;
+  PositionReport last_position_;
+  std::vector<TemperatureReading> temperatures_;
+  std::vector<std::string> host_actions_;
+  bool needs_homing_ = false;  // set by a reset (start) until G28 is queued
+  bool connected_ = false;
+  std::string failure_;
+  std::atomic<bool> emergency_stop_requested_{false};
+  MarlinClientStatistics statistics_;
+};
+
+}  // namespace layerscan::printer

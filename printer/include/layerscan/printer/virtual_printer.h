@@ -1,0 +1,296 @@
+// A virtual Marlin 2 printer: the firmware side of the serial protocol, a motion planner with feedrate and
+// acceleration limits running on simulated time, homing, a simple thermal model, seeded protocol faults and
+// an executed-command log. VirtualFirmware is pure (bytes in, bytes out, time advanced by the caller) so tests
+// can drive it in-process; VirtualPrinterRunner puts it behind a pty on its own thread, like a real printer.
+//
+// Later pieces attach through FirmwareObserver: every executed command and every planned move (with its
+// simulated start and end time) is reported, which is what a deposition model and a camera renderer need.
+#pragma once
+
+#include <array>
+#include <atomic>
+#include <cstdint>
+#include <deque>
+#include <filesystem>
+#include <fstream>
+#include <memory>
+#include <mutex>
+#include <optional>
+#include <random>
+#include <string>
+#include <string_view>
+#include <thread>
+#include <vector>
+
+#include "layerscan/common/config.h"
+#include "layerscan/printer/serial_port.h"
+
+namespace layerscan::printer {
+
+// Seeded, reproducible protocol faults. Rates are probabilities per line (received or sent) or per command.
+struct FaultOptions {
+  double corrupt_received_rate = 0.0;   // a host->printer line gets one byte changed
+  double corrupt_sent_rate = 0.0;       // a printer->host line gets one byte changed
+  double drop_ok_rate = 0.0;            // an ok is never sent
+  double duplicate_ok_rate = 0.0;       // an ok is sent twice
+  double resend_without_ok_rate = 0.0;  // a Resend is not followed by its ok (1 = always, like some forks)
+  double busy_storm_rate = 0.0;         // a command is answered by a burst of busy lines before its ok
+  int busy_storm_lines = 40;
+  double slow_read_rate = 0.0;             // after a received line the firmware stops reading for slow_read_ms
+  double slow_read_ms = 30.0;              // real milliseconds (a stalled USB stack, not simulated time)
+  std::optional<long long> reset_at_line;  // reboot (prints "start") when line N arrives
+  std::optional<long long> halt_at_line;   // kill() ("Error:Printer halted") when line N arrives
+  std::uint64_t seed = 1;
+
+  void check() const;  // throws ConfigError
+  bool any() const;
+};
+
+// "corrupt=0.01,drop_ok=0.01,dup_ok=0.005,resend_without_ok=1,busy_storm=0.002,slow_read=0.001,reset_at=500,
+// halt_at=800,seed=7". Keys: corrupt (both ways), corrupt_in, corrupt_out, drop_ok, dup_ok, resend_without_ok,
+// busy_storm, busy_storm_lines, slow_read, slow_read_ms, reset_at, halt_at, seed. Starts from `base`.
+FaultOptions parse_fault_spec(std::string_view spec, FaultOptions base = {});
+
+struct AxesPosition {
+  double x_mm = 0.0;
+  double y_mm = 0.0;
+  double z_mm = 0.0;
+  double e_mm = 0.0;
+};
+
+// A move as the planner executes it, in machine coordinates (logical position minus G92 offsets).
+struct PlannedMove {
+  AxesPosition from;
+  AxesPosition to;
+  double feedrate_mm_s = 0.0;  // the cruise speed actually reached
+  double start_s = 0.0;        // simulated time
+  double end_s = 0.0;
+  bool homing = false;
+  std::uint64_t command_index = 0;  // the executed command that caused it
+};
+
+struct ExecutedCommand {
+  std::uint64_t index = 0;               // 1-based, in execution order
+  std::optional<long long> line_number;  // N of the line, if it had one
+  std::string command;                   // as executed (no N, no checksum, no comment)
+  double time_s = 0.0;                   // simulated time when processing started
+};
+
+class FirmwareObserver {
+ public:
+  virtual ~FirmwareObserver() = default;
+  virtual void on_command_executed(const ExecutedCommand& /*command*/) {}
+  virtual void on_move(const PlannedMove& /*move*/) {}
+  virtual void on_reset() {}
+};
+
+// Modal G-code state as firmware keeps it: G90/G91, M82/M83, G92 offsets, feedrate, G20/G21.
+// Also used by hosts to predict where a stream of commands leaves the head.
+class MotionState {
+ public:
+  struct Target {
+    AxesPosition logical;
+    double feedrate_mm_s = 0.0;
+  };
+  // The target of a G0/G1/G2/G3 (arcs are taken to their end point); nullopt for other commands.
+  std::optional<Target> motion_target(std::string_view command) const;
+  // Applies a command's effect on the modal state and logical position (moves, G28, G90/91, M82/83, G92 ...).
+  void apply(std::string_view command);
+  const AxesPosition& logical() const { return logical_; }
+  AxesPosition machine() const;
+  void set_logical(const AxesPosition& position) { logical_ = position; }
+  void reset() { *this = MotionState(); }
+  double feedrate_mm_s() const { return feedrate_mm_s_; }
+
+ private:
+  AxesPosition logical_;
+  AxesPosition offset_;  // logical = machine + offset (G92)
+  bool relative_xyz_ = false;
+  bool relative_e_ = false;
+  double units_mm_ = 1.0;
+  double feedrate_mm_s_ = 50.0;
+};
+
+class VirtualFirmware {
+ public:
+  struct Options {
+    // Machine (from the profile's "machine" section when present).
+    std::array<double, 3> axis_length_mm{220.0, 220.0, 250.0};
+    std::array<double, 4> max_feedrate_mm_s{500.0, 500.0, 5.0, 25.0};           // X Y Z E (M203)
+    std::array<double, 4> max_acceleration_mm_s2{500.0, 500.0, 100.0, 5000.0};  // M201
+    double print_acceleration_mm_s2 = 500.0;                                    // M204 P
+    double travel_acceleration_mm_s2 = 500.0;                                   // M204 T
+    double homing_feedrate_mm_s = 50.0;
+    double firmware_retract_mm = 5.0;  // G10/G11
+    // Protocol (Marlin defaults).
+    int command_buffer_size = 4;   // BUFSIZE
+    int planner_buffer_size = 16;  // BLOCK_BUFFER_SIZE
+    bool advanced_ok = false;      // "ok N.. P.. B.."
+    double busy_interval_s = 2.0;  // HOST_KEEPALIVE interval, simulated seconds
+    // Thermal model: heating at a bounded rate, first-order cooling towards ambient.
+    double ambient_c = 20.0;
+    double hotend_heating_c_per_s = 3.0;
+    double bed_heating_c_per_s = 1.0;
+    double cooling_time_constant_s = 60.0;
+    double temperature_window_c = 1.0;  // M109/M190 done when within this of the target
+    FaultOptions faults;
+
+    void check() const;  // throws ConfigError
+  };
+
+  explicit VirtualFirmware(Options options);
+
+  // Bytes from the host. Processing happens in advance().
+  void receive(std::string_view bytes);
+  // Runs the firmware up to simulated time `now_s` (monotonic).
+  void advance(double now_s);
+  // Bytes for the host produced so far (faults already applied).
+  std::string take_output();
+  // When the firmware next wants to run even without input (simulated seconds); infinity when idle.
+  double next_event_s() const;
+  // A slow-read fault asks the transport to stop reading for this many real milliseconds.
+  std::optional<double> take_read_pause_ms();
+  // Boot banner ("start", version echo). Called once by the runner when it starts; again on reset.
+  void boot();
+
+  void set_observer(FirmwareObserver* observer) { observer_ = observer; }
+  // Executed commands as JSON lines are appended to this stream (flushed per line) when set.
+  void set_executed_log(std::ostream* stream) { executed_log_ = stream; }
+
+  const std::vector<ExecutedCommand>& executed() const { return executed_; }
+  AxesPosition logical_position() const { return motion_.logical(); }
+  double hotend_c() const { return hotend_c_; }
+  double bed_c() const { return bed_c_; }
+  bool halted() const { return halted_; }
+  bool homed() const { return homed_; }
+  double now_s() const { return now_s_; }
+
+  // What the fault injector did and what the firmware saw (for soak tables).
+  struct Statistics {
+    std::uint64_t lines_received = 0;
+    std::uint64_t received_lines_corrupted = 0;
+    std::uint64_t sent_lines_corrupted = 0;
+    std::uint64_t oks_dropped = 0;
+    std::uint64_t oks_duplicated = 0;
+    std::uint64_t resends_without_ok = 0;
+    std::uint64_t busy_storms = 0;
+    std::uint64_t slow_reads = 0;
+    std::uint64_t resends_requested = 0;
+    std::uint64_t checksum_errors = 0;
+    std::uint64_t line_number_errors = 0;
+    std::uint64_t unknown_commands = 0;
+    std::uint64_t resets = 0;
+    std::uint64_t halts = 0;
+    std::uint64_t lines_received_after_stop = 0;  // numbered lines that arrived after a reset or halt
+  };
+  const Statistics& statistics() const { return statistics_; }
+
+ private:
+  struct QueuedCommand {
+    std::optional<long long> line_number;
+    std::string command;
+  };
+  enum class Wait { none, planner_slot, planner_empty, dwell, heating_hotend, heating_bed, homing };
+
+  void read_lines();
+  void accept_line(std::string line);
+  void line_error(const std::string& message);
+  void process_queue();
+  bool start_command(const QueuedCommand& queued);  // false while blocked
+  bool continue_blocked();
+  void finish_command();
+  void execute_move(const std::string& command, bool homing);
+  void update_thermal(double now_s);
+  void emit(std::string line);
+  void send_ok(std::string extra = {});
+  void do_reset();
+  void do_halt(const std::string& reason);
+  std::string temperature_report() const;
+  std::string position_report() const;
+  double planner_end_s() const;
+  int planner_free() const;
+  double move_duration_s(const AxesPosition& from, const AxesPosition& to, double feedrate_mm_s, bool travel) const;
+  bool chance(double rate) { return rate > 0.0 && uniform_(random_) < rate; }
+  std::string corrupt(std::string line);
+
+  Options options_;
+  FirmwareObserver* observer_ = nullptr;
+  std::ostream* executed_log_ = nullptr;
+  std::mt19937_64 random_;
+  std::uniform_real_distribution<double> uniform_{0.0, 1.0};
+
+  double now_s_ = 0.0;
+  std::string input_;  // received, not yet assembled into lines (models the RX buffer and the OS)
+  std::string output_;
+  std::deque<QueuedCommand> queue_;
+  long long last_line_number_ = 0;
+  std::optional<double> read_pause_ms_;
+
+  MotionState motion_;
+  std::deque<PlannedMove> planner_;
+  bool homed_ = false;
+  double feedrate_percent_ = 100.0;
+
+  Wait wait_ = Wait::none;
+  double wait_until_s_ = 0.0;
+  double next_busy_s_ = 0.0;
+  double next_temperature_report_s_ = 0.0;
+  bool current_started_ = false;  // the queue's front command has been started (and logged)
+
+  double hotend_c_ = 20.0;
+  double hotend_target_c_ = 0.0;
+  double bed_c_ = 20.0;
+  double bed_target_c_ = 0.0;
+  double thermal_updated_s_ = 0.0;
+  double autoreport_interval_s_ = 0.0;
+  double next_autoreport_s_ = 0.0;
+
+  bool halted_ = false;
+  bool stopped_by_fault_ = false;
+  std::vector<ExecutedCommand> executed_;
+  Statistics statistics_;
+};
+
+// Reads the profile: "virtual_printer" (timing, buffers, thermal model, default faults) and the machine
+// limits of "machine" when present. Unknown fields are ignored; present fields are validated.
+VirtualFirmware::Options virtual_firmware_options_from_config(const ConfigNode& root);
+
+// The firmware behind a pty, on its own thread, with simulated time running `speedup` times real time.
+class VirtualPrinterRunner {
+ public:
+  struct Options {
+    VirtualFirmware::Options firmware;
+    double speedup = 1.0;
+    std::filesystem::path executed_log_path;  // JSON lines; empty: kept in memory only
+    std::filesystem::path symlink_path;       // e.g. /tmp/printer; empty: none
+  };
+
+  explicit VirtualPrinterRunner(Options options, FirmwareObserver* observer = nullptr);
+  ~VirtualPrinterRunner();  // stops the thread
+  VirtualPrinterRunner(const VirtualPrinterRunner&) = delete;
+  VirtualPrinterRunner& operator=(const VirtualPrinterRunner&) = delete;
+
+  const std::string& slave_path() const { return pty_.slave_path(); }
+  void stop();
+  // A consistent copy taken under the runner's lock.
+  std::vector<ExecutedCommand> executed() const;
+  VirtualFirmware::Statistics statistics() const;
+  AxesPosition logical_position() const;
+  bool halted() const;
+  // An error that ended the runner thread, if any.
+  std::string failure() const;
+
+ private:
+  void run();
+
+  Options options_;
+  Pty pty_;
+  std::ofstream executed_log_;
+  mutable std::mutex mutex_;
+  VirtualFirmware firmware_;
+  std::atomic<bool> stop_{false};
+  std::string failure_;
+  std::thread thread_;
+};
+
+}  // namespace layerscan::printer

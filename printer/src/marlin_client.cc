@@ -1,0 +1,540 @@
+#include "layerscan/printer/marlin_client.h"
+
+#include <spdlog/spdlog.h>
+
+#include <algorithm>
+#include <nlohmann/json.hpp>
+
+#include "layerscan/common/error.h"
+#include "layerscan/printer/marlin_line.h"
+
+namespace layerscan::printer {
+namespace {
+
+std::string command_word(std::string_view command) {
+  std::size_t end = 0;
+  while (end < command.size() && command[end] != ' ' && command[end] != '\t') ++end;
+  std::string word(command.substr(0, end));
+  std::transform(word.begin(), word.end(), word.begin(), [](unsigned char c) { return std::toupper(c); });
+  // "G01" is G1.
+  if (word.size() > 2 && (word[0] == 'G' || word[0] == 'M') && word[1] == '0') {
+    const std::size_t first_digit = word.find_first_not_of('0', 1);
+    word = word.substr(0, 1) + (first_digit == std::string::npos ? "0" : word.substr(first_digit));
+  }
+  return word;
+}
+
+bool is_motion(std::string_view command) {
+  const std::string word = command_word(command);
+  return word == "G0" || word == "G1" || word == "G2" || word == "G3" || word == "G5";
+}
+
+std::chrono::milliseconds remaining(std::chrono::steady_clock::time_point deadline) {
+  const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
+  return std::max(left, std::chrono::milliseconds(0));
+}
+
+}  // namespace
+
+const char* to_string(CommandOrigin origin) {
+  switch (origin) {
+    case CommandOrigin::job:
+      return "job";
+    case CommandOrigin::host:
+      return "host";
+    case CommandOrigin::probe:
+      return "probe";
+  }
+  return "?";
+}
+
+void MarlinClient::Options::check() const {
+  auto fail = [](const std::string& field, const std::string& problem) {
+    throw ConfigError("printer link options: " + field + ": " + problem);
+  };
+  if (window < 1 || window > 64) fail("window", "must be within [1, 64]");
+  if (reply_timeout.count() <= 0) fail("reply_timeout", "must be positive");
+  if (long_command_timeout < reply_timeout) fail("long_command_timeout", "must be at least reply_timeout");
+  if (probe_timeout.count() <= 0) fail("probe_timeout", "must be positive");
+  if (probe_attempts < 1) fail("probe_attempts", "must be at least 1");
+  if (resend_ok_grace.count() < 0) fail("resend_ok_grace", "must not be negative");
+  if (max_requests_of_same_line < 2) fail("max_requests_of_same_line", "must be at least 2");
+  if (history_lines < static_cast<std::size_t>(window) + 8) fail("history_lines", "must exceed the window");
+}
+
+MarlinClient::MarlinClient(SerialPort& port, Options options) : port_(port), options_(std::move(options)) {
+  options_.check();
+}
+
+double MarlinClient::seconds_since_start() const {
+  return std::chrono::duration<double>(Clock::now() - started_).count();
+}
+
+void MarlinClient::fail(const std::string& message) {
+  if (failure_.empty()) {
+    failure_ = port_.name() + ": " + message;
+    spdlog::error("printer link stopped: {}", failure_);
+    for (const std::size_t index : pending_) records_[index].state = CommandRecord::State::dropped;
+    pending_.clear();
+  }
+  throw SerialError(failure_);
+}
+
+void MarlinClient::throw_if_failed() const {
+  if (!failure_.empty()) throw SerialError(failure_);
+}
+
+bool MarlinClient::idle() const { return pending_.empty() && in_flight() == 0 && send_cursor_ == next_line_number_; }
+
+CommandRecord* MarlinClient::record_for_line(long long line_number) {
+  if (history_.empty() || line_number < history_.front().first || line_number > history_.back().first) return nullptr;
+  return &records_[history_[static_cast<std::size_t>(line_number - history_.front().first)].second];
+}
+
+std::string MarlinClient::describe_line(long long line_number) {
+  const CommandRecord* record = record_for_line(line_number);
+  return "line N" + std::to_string(line_number) + (record ? " (" + record->command + ")" : std::string());
+}
+
+std::uint64_t MarlinClient::enqueue(std::string_view gcode_line, CommandOrigin origin) {
+  throw_if_failed();
+  std::string command = strip_gcode_comment(gcode_line);
+  if (command.empty()) return 0;
+  // Worst case for the line number this command can get: every queued line before it.
+  const long long worst_line_number = next_line_number_ + static_cast<long long>(pending_.size()) + 1000;
+  const std::size_t framed = frame_marlin_line(worst_line_number, command).size();
+  if (framed + 1 > kMarlinMaxCommandBytes) {
+    throw GcodeError("command too long for Marlin's " + std::to_string(kMarlinMaxCommandBytes) + "-byte line buffer (" +
+                     std::to_string(framed) + " bytes with line number and checksum): " + command);
+  }
+  if (needs_homing_ && is_motion(command)) {
+    throw SerialError(port_.name() + ": the printer was reset; queue G28 (homing) before any motion");
+  }
+  if (command_word(command) == "G28") needs_homing_ = false;
+  CommandRecord record;
+  record.id = records_.size() + 1;
+  record.command = std::move(command);
+  record.origin = origin;
+  records_.push_back(std::move(record));
+  pending_.push_back(records_.size() - 1);
+  return records_.back().id;
+}
+
+bool MarlinClient::long_command_in_flight() const {
+  if (history_.empty()) return false;
+  for (long long line = acknowledged_through_ + 1; line < send_cursor_; ++line) {
+    if (line < history_.front().first) continue;
+    const std::size_t offset = static_cast<std::size_t>(line - history_.front().first);
+    if (offset >= history_.size()) break;
+    const std::string word = command_word(records_[history_[offset].second].command);
+    if (std::find(options_.long_commands.begin(), options_.long_commands.end(), word) != options_.long_commands.end()) {
+      return true;
+    }
+  }
+  return false;
+}
+
+void MarlinClient::transmit(long long line_number) {
+  CommandRecord* record = record_for_line(line_number);
+  if (record == nullptr) fail("internal: line N" + std::to_string(line_number) + " is not in the history");
+  const std::string framed = frame_marlin_line(line_number, record->command);
+  if (framed.size() + 1 > kMarlinMaxCommandBytes) fail("line too long for the firmware: " + framed);
+  port_.write(framed + "\n");
+  if (record->times_sent == 0) record->first_sent_s = seconds_since_start();
+  ++record->times_sent;
+  if (record->state == CommandRecord::State::queued) record->state = CommandRecord::State::sent;
+  ++statistics_.lines_transmitted;
+  ++sent_since_buffer_report_;
+  spdlog::trace("send: {}", framed);
+}
+
+void MarlinClient::transmit_ready_lines() {
+  if (awaiting_resend_ok_) {
+    if (Clock::now() < resend_ok_deadline_) return;
+    awaiting_resend_ok_ = false;  // the firmware sends Resend without ok
+  }
+  while (in_flight() < options_.window) {
+    if (reported_buffer_free_ && sent_since_buffer_report_ >= std::max(*reported_buffer_free_, 1) && in_flight() > 0) {
+      return;  // ADVANCED_OK says the firmware's command buffer is full
+    }
+    if (send_cursor_ < next_line_number_) {
+      ++statistics_.lines_retransmitted;
+      transmit(send_cursor_++);
+      continue;
+    }
+    if (pending_.empty()) return;
+    const std::size_t index = pending_.front();
+    pending_.pop_front();
+    const long long line_number = next_line_number_++;
+    records_[index].line_number = line_number;
+    history_.emplace_back(line_number, index);
+    while (history_.size() > options_.history_lines) history_.pop_front();
+    transmit(send_cursor_++);
+  }
+}
+
+void MarlinClient::acknowledge_through(long long line_number) {
+  line_number = std::min(line_number, send_cursor_ - 1);
+  while (acknowledged_through_ < line_number) {
+    ++acknowledged_through_;
+    if (CommandRecord* record = record_for_line(acknowledged_through_)) {
+      record->state = CommandRecord::State::acknowledged;
+      record->acknowledged_s = seconds_since_start();
+    }
+  }
+  if (last_resend_request_ >= 0 && acknowledged_through_ >= last_resend_request_) {
+    same_line_requests_ = 0;  // progress past the requested line
+    duplicate_requests_expected_ = 0;
+  }
+  if (probe_line_ && acknowledged_through_ >= *probe_line_) {
+    probe_line_.reset();
+    probes_without_reply_ = 0;
+  }
+}
+
+void MarlinClient::handle_ok(const MarlinReply& reply) {
+  ++statistics_.oks;
+  if (reply.ok_buffer_free) {
+    reported_buffer_free_ = *reply.ok_buffer_free;
+    sent_since_buffer_report_ = 0;
+  }
+  if (!reply.temperatures.empty()) {
+    temperatures_ = reply.temperatures;
+    ++statistics_.temperature_reports;
+  }
+  if (awaiting_resend_ok_ && reply.temperatures.empty()) {
+    awaiting_resend_ok_ = false;  // the ok that follows Marlin's Resend frees the slot of the rejected line
+    ++statistics_.oks_after_resend_swallowed;
+    return;
+  }
+  if (probe_line_ && !reply.temperatures.empty()) {
+    // The probe's answer: the firmware works in order, so everything sent before the probe is done (a line it
+    // rejected would have been answered with a Resend, or will be when the next line arrives).
+    probes_without_reply_ = 0;
+    acknowledge_through(*probe_line_);
+    return;
+  }
+  if (in_flight() == 0) {
+    ++statistics_.unexpected_oks;
+    spdlog::debug("ok with nothing in flight (duplicated ok?) after N{}", acknowledged_through_);
+    return;
+  }
+  acknowledge_through(acknowledged_through_ + 1);
+}
+
+void MarlinClient::handle_resend(const MarlinReply& reply) {
+  const long long requested = reply.resend_line;
+  const std::optional<long long> error_last_line = preceding_error_last_line_;
+  awaiting_resend_ok_ = true;
+  resend_ok_deadline_ = Clock::now() + options_.resend_ok_grace;
+
+  if (requested == last_resend_request_ && duplicate_requests_expected_ > 0) {
+    --duplicate_requests_expected_;
+    ++statistics_.duplicate_resends_ignored;
+    spdlog::debug("ignoring repeated Resend: {} (a line sent before the rewind)", requested);
+    return;
+  }
+  const long long oldest = history_.empty() ? next_line_number_ : history_.front().first;
+  const bool plausible = requested >= oldest && requested <= send_cursor_;
+  if (!plausible) {
+    // A reply can be damaged on the way (no checksum from the printer): trust the Error line's "Last Line"
+    // over a Resend number that contradicts it, and let the firmware's line check resynchronise us.
+    if (error_last_line && *error_last_line + 1 != requested && *error_last_line + 1 >= oldest &&
+        *error_last_line + 1 <= send_cursor_) {
+      ++statistics_.corrupted_resends_ignored;
+      spdlog::warn("ignoring Resend: {} contradicting the preceding error's Last Line: {}", requested,
+                   *error_last_line);
+      return;
+    }
+    if (requested < oldest) {
+      fail("printer requested line N" + std::to_string(requested) + " which is older than the " +
+           std::to_string(history_.size()) + " lines kept (oldest N" + std::to_string(oldest) +
+           "); the printer and host disagree on line numbers, job stopped");
+    }
+    fail("printer requested line N" + std::to_string(requested) + " but only up to N" +
+         std::to_string(send_cursor_ - 1) + " was sent; implausible request, job stopped");
+  }
+  if (requested == last_resend_request_ && acknowledged_through_ < requested) {
+    if (++same_line_requests_ >= options_.max_requests_of_same_line) {
+      fail("printer requested " + describe_line(requested) + " " + std::to_string(same_line_requests_) +
+           " times in a row; the line cannot get through, job stopped");
+    }
+  } else {
+    same_line_requests_ = 1;
+  }
+  ++statistics_.resends_honoured;
+  spdlog::warn("Resend: {} honoured ({} in flight: N{}..N{})", requested, send_cursor_ - requested, requested,
+               send_cursor_ - 1);
+  // Lines sent after the requested one are discarded by the firmware; each may still draw a repeat request.
+  duplicate_requests_expected_ = send_cursor_ - 1 - requested;
+  last_resend_request_ = requested;
+  send_cursor_ = requested;
+  // The firmware took every line before the requested one; their oks may yet come or may have been lost, and
+  // waiting for them would deadlock a window of one, so they count as done (a late ok is then unexpected).
+  if (acknowledged_through_ > requested - 1) acknowledged_through_ = requested - 1;
+  acknowledge_through(requested - 1);
+  if (probe_line_ && *probe_line_ >= requested) probe_line_.reset();
+  reported_buffer_free_.reset();
+}
+
+void MarlinClient::handle_line(const std::string& line) {
+  if (line.empty()) return;
+  last_activity_ = Clock::now();
+  const MarlinReply reply = parse_marlin_reply(line);
+  spdlog::trace("recv: {}", line);
+  using Kind = MarlinReply::Kind;
+  std::optional<long long> error_last_line;
+  switch (reply.kind) {
+    case Kind::ok:
+      handle_ok(reply);
+      break;
+    case Kind::resend:
+      handle_resend(reply);
+      break;
+    case Kind::busy:
+      ++statistics_.busy_lines;
+      keepalive_seen_ = true;
+      break;
+    case Kind::wait:
+      break;
+    case Kind::start:
+      needs_homing_ = true;
+      if (connected_) {
+        const long long at = acknowledged_through_ + 1;
+        connected_ = false;
+        fail("printer reset ('start') while at " + describe_line(at) +
+             "; job aborted, the printer must be homed again before printing");
+      }
+      break;
+    case Kind::error:
+      if (reply.halted) fail("printer halted: \"" + reply.text + "\"");
+      error_last_line = reply.last_line;
+      spdlog::warn("printer error: {}", reply.text);
+      break;
+    case Kind::echo:
+      if (reply.unknown_command) {
+        ++statistics_.unknown_command_echoes;
+        spdlog::warn("printer: {}", reply.text);
+      }
+      break;
+    case Kind::action:
+      host_actions_.push_back(reply.action);
+      spdlog::info("printer host action: {}", reply.action);
+      if (reply.action == "cancel") fail("printer requested cancel (//action:cancel)");
+      break;
+    case Kind::temperature:
+      keepalive_seen_ = true;  // heating waits and M155 report while the firmware works
+      temperatures_ = reply.temperatures;
+      ++statistics_.temperature_reports;
+      break;
+    case Kind::position:
+      last_position_ = *reply.position;
+      ++position_report_count_;
+      ++statistics_.position_reports;
+      break;
+    case Kind::garbage:
+      ++statistics_.garbage_lines;
+      spdlog::debug("unreadable reply (corrupted?): {}", line);
+      break;
+    case Kind::other:
+      break;
+  }
+  preceding_error_last_line_ = error_last_line;
+}
+
+void MarlinClient::send_probe() {
+  CommandRecord record;
+  record.id = records_.size() + 1;
+  record.command = "M105";
+  record.origin = CommandOrigin::probe;
+  records_.push_back(record);
+  const long long line_number = next_line_number_++;
+  records_.back().line_number = line_number;
+  history_.emplace_back(line_number, records_.size() - 1);
+  while (history_.size() > options_.history_lines) history_.pop_front();
+  // The probe goes out even with the window full: it is how we learn whether the window is really full.
+  if (send_cursor_ == line_number) {
+    transmit(send_cursor_++);
+  }
+  probe_line_ = line_number;
+  probe_deadline_ = Clock::now() + options_.probe_timeout;
+  ++statistics_.probes_sent;
+}
+
+void MarlinClient::check_timeouts() {
+  const auto now = Clock::now();
+  if (probe_line_) {
+    if (now < probe_deadline_ || now < last_activity_ + options_.probe_timeout) return;
+    if (++probes_without_reply_ >= options_.probe_attempts) {
+      fail("printer not responding: no reply for " +
+           std::to_string(std::chrono::duration_cast<std::chrono::milliseconds>(now - last_activity_).count()) +
+           " ms while waiting for " + describe_line(acknowledged_through_ + 1) + ", " +
+           std::to_string(probes_without_reply_) + " M105 probes unanswered");
+    }
+    send_probe();
+    return;
+  }
+  if (in_flight() == 0) return;
+  // Firmware that keeps the host informed (busy: / temperature lines) is never silent while working, so its
+  // silence means a lost reply even during a long command; without such signs long commands get long_timeout.
+  const auto timeout =
+      long_command_in_flight() && !keepalive_seen_ ? options_.long_command_timeout : options_.reply_timeout;
+  if (now < last_activity_ + timeout) return;
+  ++statistics_.stalls;
+  spdlog::warn("no reply for {} ms while waiting for {}; probing with M105",
+               std::chrono::duration_cast<std::chrono::milliseconds>(now - last_activity_).count(),
+               describe_line(acknowledged_through_ + 1));
+  send_probe();
+}
+
+void MarlinClient::poll(std::chrono::milliseconds max_wait) {
+  throw_if_failed();
+  if (emergency_stop_requested_) fail("emergency stop (M112) sent");
+  transmit_ready_lines();
+  auto wait = max_wait;
+  if (awaiting_resend_ok_) wait = std::min(wait, remaining(resend_ok_deadline_) + std::chrono::milliseconds(1));
+  const std::string bytes = port_.read(4096, wait);
+  for (const std::string& line : splitter_.feed(bytes)) {
+    handle_line(line);
+    throw_if_failed();
+  }
+  check_timeouts();
+  transmit_ready_lines();
+}
+
+void MarlinClient::wait_for(std::uint64_t id) {
+  if (id == 0) return;
+  if (id > records_.size()) throw std::logic_error("MarlinClient::wait_for: unknown command id");
+  while (records_[id - 1].state != CommandRecord::State::acknowledged) {
+    if (records_[id - 1].state == CommandRecord::State::dropped) {
+      throw_if_failed();
+      throw SerialError(port_.name() + ": command " + records_[id - 1].command + " was dropped (job cancelled)");
+    }
+    poll(std::chrono::milliseconds(50));
+  }
+}
+
+void MarlinClient::wait_until_idle() {
+  while (!idle()) poll(std::chrono::milliseconds(50));
+}
+
+void MarlinClient::connect() {
+  throw_if_failed();
+  // Forget whatever the printer said before we came (boot banner, old replies).
+  while (!port_.read(4096, std::chrono::milliseconds(20)).empty()) {
+  }
+  splitter_.clear();
+  if (!pending_.empty() || in_flight() != 0) throw std::logic_error("MarlinClient::connect with commands queued");
+  // "N0 M110 N0": the line itself is numbered 0, and the firmware's next expected line becomes 1.
+  const auto deadline = Clock::now() + options_.connect_timeout;
+  for (int attempt = 0; attempt < 3; ++attempt) {
+    port_.write(frame_marlin_line(0, "M110 N0") + "\n");
+    const auto attempt_deadline = std::min(deadline, Clock::now() + options_.connect_timeout / 3);
+    bool rejected = false;  // an ok after an error or Resend belongs to the rejected M110, not a success
+    while (Clock::now() < attempt_deadline && !rejected) {
+      for (const std::string& line : splitter_.feed(port_.read(4096, remaining(attempt_deadline)))) {
+        const MarlinReply reply = parse_marlin_reply(line);
+        if (reply.kind == MarlinReply::Kind::error && reply.halted) fail("printer halted: \"" + reply.text + "\"");
+        if (reply.kind == MarlinReply::Kind::error || reply.kind == MarlinReply::Kind::resend) rejected = true;
+        if (reply.kind == MarlinReply::Kind::ok && !rejected) {
+          history_.clear();
+          next_line_number_ = send_cursor_ = 1;
+          acknowledged_through_ = 0;
+          last_activity_ = Clock::now();
+          connected_ = true;
+          return;
+        }
+      }
+    }
+  }
+  fail("no answer to M110 within " + std::to_string(options_.connect_timeout.count()) +
+       " ms; is a Marlin printer on this port at this baud rate?");
+}
+
+StreamResult MarlinClient::stream(const std::vector<std::string>& lines, const StreamCallbacks& callbacks) {
+  const auto started = Clock::now();
+  StreamResult result;
+  std::vector<std::string> commands;
+  const long long worst_line_number = next_line_number_ + static_cast<long long>(lines.size()) + 1000;
+  for (std::size_t i = 0; i < lines.size(); ++i) {
+    std::string command = strip_gcode_comment(lines[i]);
+    if (command.empty()) {
+      ++result.lines_skipped;
+      continue;
+    }
+    const std::size_t framed = frame_marlin_line(worst_line_number, command).size();
+    if (framed + 1 > kMarlinMaxCommandBytes) {
+      throw GcodeError("line " + std::to_string(i + 1) + ": command too long for Marlin's " +
+                       std::to_string(kMarlinMaxCommandBytes) + "-byte line buffer (" + std::to_string(framed) +
+                       " bytes framed); nothing was sent: " + command);
+    }
+    commands.push_back(std::move(command));
+  }
+  std::vector<std::uint64_t> ids;
+  ids.reserve(commands.size());
+  for (const std::string& command : commands) ids.push_back(enqueue(command, CommandOrigin::job));
+  result.commands_sent = ids.size();
+
+  std::size_t acknowledged = 0;
+  auto last_progress = Clock::now();
+  while (acknowledged < ids.size()) {
+    if (callbacks.cancel != nullptr && callbacks.cancel->load()) {
+      for (const std::size_t index : pending_) records_[index].state = CommandRecord::State::dropped;
+      pending_.clear();
+      wait_until_idle();
+      result.commands_sent = static_cast<std::uint64_t>(std::count_if(ids.begin(), ids.end(), [&](std::uint64_t id) {
+        return records_[id - 1].state == CommandRecord::State::acknowledged;
+      }));
+      result.duration_s = std::chrono::duration<double>(Clock::now() - started).count();
+      return result;
+    }
+    poll(std::chrono::milliseconds(50));
+    while (acknowledged < ids.size() && records_[ids[acknowledged] - 1].state == CommandRecord::State::acknowledged) {
+      ++acknowledged;
+    }
+    if (callbacks.progress && Clock::now() - last_progress > std::chrono::milliseconds(200)) {
+      callbacks.progress(acknowledged, ids.size());
+      last_progress = Clock::now();
+    }
+  }
+  result.final_position = synchronize_motion();
+  if (callbacks.progress) callbacks.progress(acknowledged, ids.size());
+  result.duration_s = std::chrono::duration<double>(Clock::now() - started).count();
+  return result;
+}
+
+PositionReport MarlinClient::synchronize_motion() {
+  wait_for(enqueue("M400", CommandOrigin::host));
+  for (int attempt = 0; attempt < 3; ++attempt) {
+    // Only a report that arrives after this M114 was queued counts (an older one may predate the moves).
+    const std::uint64_t reports_before = position_report_count_;
+    wait_for(enqueue("M114", CommandOrigin::host));
+    if (position_report_count_ > reports_before) return last_position_;
+    spdlog::warn("M114 acknowledged without a readable position report; asking again");
+  }
+  fail("no readable M114 position report after 3 attempts");
+}
+
+void MarlinClient::emergency_stop() {
+  port_.write("M112\n");
+  emergency_stop_requested_ = true;
+}
+
+std::string MarlinClient::log_as_json_lines() const {
+  static const char* const states[] = {"queued", "sent", "acknowledged", "dropped"};
+  std::string text;
+  for (const CommandRecord& record : records_) {
+    nlohmann::json entry{{"id", record.id},
+                         {"command", record.command},
+                         {"origin", to_string(record.origin)},
+                         {"state", states[static_cast<int>(record.state)]},
+                         {"times_sent", record.times_sent}};
+    if (record.line_number) entry["line"] = *record.line_number;
+    if (record.times_sent > 0) entry["sent_s"] = record.first_sent_s;
+    if (record.state == CommandRecord::State::acknowledged) entry["acknowledged_s"] = record.acknowledged_s;
+    text += entry.dump() + "\n";
+  }
+  return text;
+}
+
+}  // namespace layerscan::printer

@@ -1,0 +1,1074 @@
+#include "layerscan/printer/virtual_printer.h"
+
+#include <fcntl.h>
+#include <poll.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cerrno>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <limits>
+#include <nlohmann/json.hpp>
+
+#include "layerscan/common/error.h"
+#include "layerscan/gcode/parser.h"
+#include "layerscan/printer/marlin_line.h"
+
+namespace layerscan::printer {
+namespace {
+
+constexpr double kInfinity = std::numeric_limits<double>::infinity();
+
+gcode::Line parse_command(std::string_view command) {
+  gcode::Line line;
+  gcode::ParseOptions options;
+  options.verify_checksums = false;
+  gcode::parse_line(command, line, options);
+  return line;
+}
+
+std::string format_2(double value) {
+  char text[32];
+  std::snprintf(text, sizeof text, "%.2f", value);
+  return text;
+}
+
+double axis_value(const AxesPosition& position, int axis) {
+  switch (axis) {
+    case 0:
+      return position.x_mm;
+    case 1:
+      return position.y_mm;
+    case 2:
+      return position.z_mm;
+    default:
+      return position.e_mm;
+  }
+}
+
+double& axis_value(AxesPosition& position, int axis) {
+  switch (axis) {
+    case 0:
+      return position.x_mm;
+    case 1:
+      return position.y_mm;
+    case 2:
+      return position.z_mm;
+    default:
+      return position.e_mm;
+  }
+}
+
+constexpr char kAxisLetters[4] = {'X', 'Y', 'Z', 'E'};
+
+}  // namespace
+
+// ---------------------------------------------------------------------------------------------------------------
+// Faults
+
+void FaultOptions::check() const {
+  auto rate = [](const char* name, double value) {
+    if (!(value >= 0.0 && value <= 1.0)) {
+      throw ConfigError(std::string("faults: ") + name + ": rate " + std::to_string(value) + " is outside [0, 1]");
+    }
+  };
+  rate("corrupt_in", corrupt_received_rate);
+  rate("corrupt_out", corrupt_sent_rate);
+  rate("drop_ok", drop_ok_rate);
+  rate("dup_ok", duplicate_ok_rate);
+  rate("resend_without_ok", resend_without_ok_rate);
+  rate("busy_storm", busy_storm_rate);
+  rate("slow_read", slow_read_rate);
+  if (busy_storm_lines < 1 || busy_storm_lines > 10000)
+    throw ConfigError("faults: busy_storm_lines: outside [1, 10000]");
+  if (!(slow_read_ms >= 0.0 && slow_read_ms <= 60000.0)) throw ConfigError("faults: slow_read_ms: outside [0, 60000]");
+  if (reset_at_line && *reset_at_line < 1) throw ConfigError("faults: reset_at: must be a line number >= 1");
+  if (halt_at_line && *halt_at_line < 1) throw ConfigError("faults: halt_at: must be a line number >= 1");
+}
+
+bool FaultOptions::any() const {
+  return corrupt_received_rate > 0 || corrupt_sent_rate > 0 || drop_ok_rate > 0 || duplicate_ok_rate > 0 ||
+         resend_without_ok_rate > 0 || busy_storm_rate > 0 || slow_read_rate > 0 || reset_at_line || halt_at_line;
+}
+
+FaultOptions parse_fault_spec(std::string_view spec, FaultOptions faults) {
+  std::size_t start = 0;
+  while (start <= spec.size()) {
+    std::size_t end = spec.find(',', start);
+    if (end == std::string_view::npos) end = spec.size();
+    std::string_view item = spec.substr(start, end - start);
+    start = end + 1;
+    while (!item.empty() && item.front() == ' ') item.remove_prefix(1);
+    while (!item.empty() && item.back() == ' ') item.remove_suffix(1);
+    if (item.empty()) {
+      if (end == spec.size()) break;
+      continue;
+    }
+    const std::size_t equals = item.find('=');
+    if (equals == std::string_view::npos) {
+      throw ConfigError("--faults: \"" + std::string(item) + "\": expected key=value");
+    }
+    const std::string key(item.substr(0, equals));
+    const std::string value_text(item.substr(equals + 1));
+    double value = 0.0;
+    try {
+      std::size_t used = 0;
+      value = std::stod(value_text, &used);
+      if (used != value_text.size()) throw std::invalid_argument(value_text);
+    } catch (const std::exception&) {
+      throw ConfigError("--faults: " + key + ": \"" + value_text + "\" is not a number");
+    }
+    auto whole = [&]() -> long long {
+      if (value != std::floor(value)) throw ConfigError("--faults: " + key + ": expected a whole number");
+      return static_cast<long long>(value);
+    };
+    if (key == "corrupt") {
+      faults.corrupt_received_rate = faults.corrupt_sent_rate = value;
+    } else if (key == "corrupt_in") {
+      faults.corrupt_received_rate = value;
+    } else if (key == "corrupt_out") {
+      faults.corrupt_sent_rate = value;
+    } else if (key == "drop_ok") {
+      faults.drop_ok_rate = value;
+    } else if (key == "dup_ok") {
+      faults.duplicate_ok_rate = value;
+    } else if (key == "resend_without_ok") {
+      faults.resend_without_ok_rate = value;
+    } else if (key == "busy_storm") {
+      faults.busy_storm_rate = value;
+    } else if (key == "busy_storm_lines") {
+      faults.busy_storm_lines = static_cast<int>(whole());
+    } else if (key == "slow_read") {
+      faults.slow_read_rate = value;
+    } else if (key == "slow_read_ms") {
+      faults.slow_read_ms = value;
+    } else if (key == "reset_at") {
+      faults.reset_at_line = whole();
+    } else if (key == "halt_at") {
+      faults.halt_at_line = whole();
+    } else if (key == "seed") {
+      faults.seed = static_cast<std::uint64_t>(whole());
+    } else {
+      throw ConfigError("--faults: unknown fault \"" + key +
+                        "\" (known: corrupt, corrupt_in, corrupt_out, drop_ok, dup_ok, resend_without_ok, busy_storm, "
+                        "busy_storm_lines, slow_read, slow_read_ms, reset_at, halt_at, seed)");
+    }
+  }
+  faults.check();
+  return faults;
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+// Modal state
+
+std::optional<MotionState::Target> MotionState::motion_target(std::string_view command) const {
+  const gcode::Line line = parse_command(command);
+  if (line.kind != gcode::LineKind::kCommand || line.letter != 'G' || line.number < 0 || line.number > 3) {
+    return std::nullopt;
+  }
+  Target target{logical_, feedrate_mm_s_};
+  for (int axis = 0; axis < 4; ++axis) {
+    const std::optional<double> value = line.number_of(kAxisLetters[axis]);
+    if (!value) continue;
+    const bool relative = axis == 3 ? relative_e_ : relative_xyz_;
+    double& coordinate = axis_value(target.logical, axis);
+    coordinate = relative ? coordinate + *value * units_mm_ : *value * units_mm_;
+  }
+  if (const std::optional<double> feedrate = line.number_of('F'); feedrate && *feedrate > 0.0) {
+    target.feedrate_mm_s = *feedrate * units_mm_ / 60.0;
+  }
+  return target;
+}
+
+void MotionState::apply(std::string_view command) {
+  if (const std::optional<Target> target = motion_target(command)) {
+    logical_ = target->logical;
+    feedrate_mm_s_ = target->feedrate_mm_s;
+    return;
+  }
+  const gcode::Line line = parse_command(command);
+  if (line.kind != gcode::LineKind::kCommand) return;
+  if (line.letter == 'G') {
+    switch (line.number) {
+      case 20:
+        units_mm_ = 25.4;
+        break;
+      case 21:
+        units_mm_ = 1.0;
+        break;
+      case 90:
+        relative_xyz_ = relative_e_ = false;
+        break;  // Marlin: G90 makes E absolute too
+      case 91:
+        relative_xyz_ = relative_e_ = true;
+        break;
+      case 28: {
+        const bool all = !line.has('X') && !line.has('Y') && !line.has('Z');
+        for (int axis = 0; axis < 3; ++axis) {
+          if (all || line.has(kAxisLetters[axis])) {
+            axis_value(logical_, axis) = 0.0;
+            axis_value(offset_, axis) = 0.0;
+          }
+        }
+        break;
+      }
+      case 92: {
+        const bool none = !line.has('X') && !line.has('Y') && !line.has('Z') && !line.has('E');
+        for (int axis = 0; axis < 4; ++axis) {
+          const std::optional<double> value = line.number_of(kAxisLetters[axis]);
+          if (!value && !none) continue;
+          const double new_logical = value ? *value * units_mm_ : 0.0;
+          axis_value(offset_, axis) += new_logical - axis_value(logical_, axis);
+          axis_value(logical_, axis) = new_logical;
+        }
+        break;
+      }
+      default:
+        break;
+    }
+  } else if (line.letter == 'M') {
+    if (line.number == 82) relative_e_ = false;
+    if (line.number == 83) relative_e_ = true;
+  }
+}
+
+AxesPosition MotionState::machine() const {
+  return AxesPosition{logical_.x_mm - offset_.x_mm, logical_.y_mm - offset_.y_mm, logical_.z_mm - offset_.z_mm,
+                      logical_.e_mm - offset_.e_mm};
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+// Firmware
+
+void VirtualFirmware::Options::check() const {
+  auto positive = [](const std::string& name, double value) {
+    if (!(value > 0.0) || !std::isfinite(value)) throw ConfigError("virtual printer: " + name + ": must be positive");
+  };
+  for (int axis = 0; axis < 3; ++axis) positive(std::string("axis length ") + kAxisLetters[axis], axis_length_mm[axis]);
+  for (int axis = 0; axis < 4; ++axis) {
+    positive(std::string("max feedrate ") + kAxisLetters[axis], max_feedrate_mm_s[axis]);
+    positive(std::string("max acceleration ") + kAxisLetters[axis], max_acceleration_mm_s2[axis]);
+  }
+  positive("print_acceleration_mm_s2", print_acceleration_mm_s2);
+  positive("travel_acceleration_mm_s2", travel_acceleration_mm_s2);
+  positive("homing_feedrate_mm_s", homing_feedrate_mm_s);
+  if (command_buffer_size < 1 || command_buffer_size > 64)
+    throw ConfigError("virtual printer: command_buffer_size: [1, 64]");
+  if (planner_buffer_size < 1 || planner_buffer_size > 256)
+    throw ConfigError("virtual printer: planner_buffer_size: [1, 256]");
+  positive("busy_interval_s", busy_interval_s);
+  positive("hotend_heating_c_per_s", hotend_heating_c_per_s);
+  positive("bed_heating_c_per_s", bed_heating_c_per_s);
+  positive("cooling_time_constant_s", cooling_time_constant_s);
+  positive("temperature_window_c", temperature_window_c);
+  faults.check();
+}
+
+VirtualFirmware::VirtualFirmware(Options options) : options_(std::move(options)), random_(options_.faults.seed) {
+  options_.check();
+  hotend_c_ = bed_c_ = options_.ambient_c;
+}
+
+void VirtualFirmware::boot() {
+  emit("start");
+  emit("echo:Marlin 2.1.2 (layerscan virtual printer)");
+  emit("echo: Last Updated: 2026-01-01 | Author: (layerscan)");
+  emit("echo:Free Memory: 4096  PlannerBufferBytes: 1232");
+}
+
+std::string VirtualFirmware::corrupt(std::string line) {
+  // One byte changes; the position may be the line end, which then merges this line with the next.
+  std::uniform_int_distribution<std::size_t> position(0, line.size());
+  std::uniform_int_distribution<int> byte(1, 255);
+  const std::size_t at = position(random_);
+  char replacement = '\n';
+  while (replacement == '\n' || replacement == '\r' || (at < line.size() && replacement == line[at])) {
+    replacement = static_cast<char>(byte(random_));
+  }
+  if (at == line.size()) return line + replacement;  // the caller drops the newline
+  line[at] = replacement;
+  return line;
+}
+
+void VirtualFirmware::emit(std::string line) {
+  if (chance(options_.faults.corrupt_sent_rate)) {
+    ++statistics_.sent_lines_corrupted;
+    const std::size_t length = line.size();
+    std::string damaged = corrupt(std::move(line));
+    output_ += damaged;
+    if (damaged.size() == length) output_ += '\n';
+    return;
+  }
+  output_ += line;
+  output_ += '\n';
+}
+
+void VirtualFirmware::send_ok(std::string extra) {
+  if (chance(options_.faults.drop_ok_rate)) {
+    ++statistics_.oks_dropped;
+    return;
+  }
+  std::string line = "ok";
+  if (!extra.empty()) {
+    line += " " + extra;
+  } else if (options_.advanced_ok) {
+    line += " N" + std::to_string(last_line_number_) + " P" + std::to_string(planner_free()) + " B" +
+            std::to_string(options_.command_buffer_size - static_cast<int>(queue_.size()));
+  }
+  emit(line);
+  if (chance(options_.faults.duplicate_ok_rate)) {
+    ++statistics_.oks_duplicated;
+    emit(line);
+  }
+}
+
+std::string VirtualFirmware::take_output() { return std::exchange(output_, std::string()); }
+
+std::optional<double> VirtualFirmware::take_read_pause_ms() { return std::exchange(read_pause_ms_, std::nullopt); }
+
+void VirtualFirmware::receive(std::string_view bytes) {
+  if (halted_) {
+    // kill() loops without reading; count what still arrives so tests can see the host stopped.
+    statistics_.lines_received_after_stop += static_cast<std::uint64_t>(std::count(bytes.begin(), bytes.end(), '\n'));
+    return;
+  }
+  if (stopped_by_fault_) {
+    statistics_.lines_received_after_stop += static_cast<std::uint64_t>(std::count(bytes.begin(), bytes.end(), 'N'));
+  }
+  input_.append(bytes.data(), bytes.size());
+  // EMERGENCY_PARSER: M112 acts on arrival, ahead of everything queued.
+  std::size_t line_start = input_.size() - bytes.size();
+  while (line_start > 0 && input_[line_start - 1] != '\n') --line_start;
+  for (std::size_t end = input_.find('\n', line_start); end != std::string::npos; end = input_.find('\n', line_start)) {
+    const ReceivedLine parsed = parse_received_line(std::string_view(input_).substr(line_start, end - line_start));
+    if (parsed.command == "M112") {
+      do_halt("M112");
+      return;
+    }
+    line_start = end + 1;
+  }
+}
+
+void VirtualFirmware::line_error(const std::string& message) {
+  ++statistics_.resends_requested;
+  emit("Error:" + message + ", Last Line: " + std::to_string(last_line_number_));
+  // Marlin empties its RX buffer after an error; whatever lines were waiting are lost (and will be resent).
+  const std::size_t last_newline = input_.rfind('\n');
+  if (last_newline != std::string::npos) input_.erase(0, last_newline + 1);
+  emit("Resend: " + std::to_string(last_line_number_ + 1));
+  if (chance(options_.faults.resend_without_ok_rate)) {
+    ++statistics_.resends_without_ok;
+    return;
+  }
+  send_ok();
+}
+
+void VirtualFirmware::accept_line(std::string raw) {
+  ++statistics_.lines_received;
+  // Marlin drops comments while reading and ignores characters beyond MAX_CMD_SIZE - 1.
+  if (const std::size_t comment = raw.find(';'); comment != std::string::npos) raw.erase(comment);
+  if (raw.size() > kMarlinMaxCommandBytes - 1) raw.resize(kMarlinMaxCommandBytes - 1);
+  const ReceivedLine line = parse_received_line(raw);
+  if (line.command.empty() && !line.line_number) return;  // blank lines get no ok
+  if (line.line_number) {
+    const bool is_m110 = line.command.find("M110") != std::string::npos;
+    if (*line.line_number != last_line_number_ + 1 && !is_m110) {
+      ++statistics_.line_number_errors;
+      line_error("Line Number is not Last Line Number+1");
+      return;
+    }
+    if (!line.has_checksum) {
+      ++statistics_.checksum_errors;
+      line_error("No Checksum with line number");
+      return;
+    }
+    if (!line.checksum_matches) {
+      ++statistics_.checksum_errors;
+      line_error("checksum mismatch");
+      return;
+    }
+    last_line_number_ = *line.line_number;
+    if (options_.faults.reset_at_line && *line.line_number == *options_.faults.reset_at_line) {
+      options_.faults.reset_at_line.reset();
+      do_reset();
+      return;
+    }
+    if (options_.faults.halt_at_line && *line.line_number == *options_.faults.halt_at_line) {
+      options_.faults.halt_at_line.reset();
+      do_halt("fault injected at line " + std::to_string(*line.line_number));
+      return;
+    }
+  } else if (raw.find('*') != std::string::npos) {
+    // As Marlin 1.1 does: a checksum without a line number is a line whose N was damaged; never run it.
+    ++statistics_.checksum_errors;
+    line_error("No Line Number with checksum");
+    return;
+  }
+  if (line.command.empty()) return;
+  queue_.push_back(QueuedCommand{line.line_number, line.command});
+  if (chance(options_.faults.slow_read_rate)) {
+    ++statistics_.slow_reads;
+    read_pause_ms_ = options_.faults.slow_read_ms;
+  }
+}
+
+void VirtualFirmware::read_lines() {
+  while (!halted_ && static_cast<int>(queue_.size()) < options_.command_buffer_size) {
+    std::size_t end = input_.find_first_of("\n\r");
+    if (end == std::string::npos) return;
+    std::string raw = input_.substr(0, end);
+    input_.erase(0, end + 1);
+    if (raw.empty()) continue;
+    if (chance(options_.faults.corrupt_received_rate)) {
+      ++statistics_.received_lines_corrupted;
+      const std::size_t length = raw.size();
+      raw = corrupt(std::move(raw));
+      if (raw.size() != length) {
+        // The line end itself was hit: the next line runs into this one.
+        raw.pop_back();
+        end = input_.find_first_of("\n\r");
+        if (end != std::string::npos) {
+          raw += input_.substr(0, end);
+          input_.erase(0, end + 1);
+        }
+      }
+    }
+    accept_line(std::move(raw));
+  }
+}
+
+double VirtualFirmware::planner_end_s() const {
+  return planner_.empty() ? now_s_ : std::max(now_s_, planner_.back().end_s);
+}
+
+int VirtualFirmware::planner_free() const { return options_.planner_buffer_size - static_cast<int>(planner_.size()); }
+
+double VirtualFirmware::move_duration_s(const AxesPosition& from, const AxesPosition& to, double feedrate_mm_s,
+                                        bool travel) const {
+  std::array<double, 4> delta{};
+  for (int axis = 0; axis < 4; ++axis) delta[axis] = axis_value(to, axis) - axis_value(from, axis);
+  double length = std::sqrt(delta[0] * delta[0] + delta[1] * delta[1] + delta[2] * delta[2]);
+  if (length < 1e-9) length = std::abs(delta[3]);  // an extruder-only move
+  if (length < 1e-9) return 0.0;
+  double speed = feedrate_mm_s * feedrate_percent_ / 100.0;
+  double acceleration = travel ? options_.travel_acceleration_mm_s2 : options_.print_acceleration_mm_s2;
+  for (int axis = 0; axis < 4; ++axis) {
+    const double share = std::abs(delta[axis]) / length;
+    if (share < 1e-12) continue;
+    speed = std::min(speed, options_.max_feedrate_mm_s[axis] / share);
+    acceleration = std::min(acceleration, options_.max_acceleration_mm_s2[axis] / share);
+  }
+  // Trapezoid from rest to rest (no junction speed carried over: conservative, and simple to reason about).
+  if (length >= speed * speed / acceleration) return length / speed + speed / acceleration;
+  return 2.0 * std::sqrt(length / acceleration);
+}
+
+void VirtualFirmware::execute_move(const std::string& command, bool homing) {
+  const AxesPosition from = motion_.machine();
+  const std::optional<MotionState::Target> target = motion_.motion_target(command);
+  const bool travel = !target || std::abs(target->logical.e_mm - motion_.logical().e_mm) < 1e-12;
+  motion_.apply(command);
+  AxesPosition to = motion_.machine();
+  // Software endstops, as Marlin's min/max_software_endstops: the head stays on the machine.
+  bool clamped = false;
+  for (int axis = 0; axis < 3; ++axis) {
+    double& value = axis_value(to, axis);
+    const double limited = std::clamp(value, 0.0, options_.axis_length_mm[axis]);
+    if (limited != value) clamped = true;
+    value = limited;
+  }
+  if (clamped) {
+    AxesPosition logical = motion_.logical();
+    const AxesPosition machine = motion_.machine();
+    for (int axis = 0; axis < 3; ++axis) axis_value(logical, axis) += axis_value(to, axis) - axis_value(machine, axis);
+    motion_.set_logical(logical);
+  }
+  const double speed = homing ? options_.homing_feedrate_mm_s : motion_.feedrate_mm_s();
+  const double duration = move_duration_s(from, to, speed, travel || homing);
+  if (duration <= 0.0) return;
+  PlannedMove move;
+  move.from = from;
+  move.to = to;
+  move.feedrate_mm_s = speed;
+  move.start_s = planner_end_s();
+  move.end_s = move.start_s + duration;
+  move.homing = homing;
+  move.command_index = executed_.size();
+  planner_.push_back(move);
+  if (observer_ != nullptr) observer_->on_move(move);
+}
+
+std::string VirtualFirmware::temperature_report() const {
+  return "T:" + format_2(hotend_c_) + " /" + format_2(hotend_target_c_) + " B:" + format_2(bed_c_) + " /" +
+         format_2(bed_target_c_) + " @:" + (hotend_target_c_ > hotend_c_ ? "127" : "0") +
+         " B@:" + (bed_target_c_ > bed_c_ ? "127" : "0");
+}
+
+std::string VirtualFirmware::position_report() const {
+  const AxesPosition position = motion_.logical();
+  const AxesPosition machine = motion_.machine();
+  return "X:" + format_2(position.x_mm) + " Y:" + format_2(position.y_mm) + " Z:" + format_2(position.z_mm) +
+         " E:" + format_2(position.e_mm) + " Count X:" + std::to_string(std::lround(machine.x_mm * 80.0)) +
+         " Y:" + std::to_string(std::lround(machine.y_mm * 80.0)) +
+         " Z:" + std::to_string(std::lround(machine.z_mm * 400.0));
+}
+
+void VirtualFirmware::update_thermal(double now_s) {
+  const double dt = now_s - thermal_updated_s_;
+  if (dt <= 0.0) return;
+  thermal_updated_s_ = now_s;
+  auto step = [&](double& current, double target, double heating_rate) {
+    if (target > current) {
+      current = std::min(target, current + heating_rate * dt);
+    } else {
+      const double floor = std::max(target, options_.ambient_c);
+      if (current > floor) current = floor + (current - floor) * std::exp(-dt / options_.cooling_time_constant_s);
+    }
+  };
+  step(hotend_c_, hotend_target_c_, options_.hotend_heating_c_per_s);
+  step(bed_c_, bed_target_c_, options_.bed_heating_c_per_s);
+}
+
+// Starts the front command: logs it, and either completes it (true) or leaves it blocked (false).
+bool VirtualFirmware::start_command(const QueuedCommand& queued) {
+  const gcode::Line line = parse_command(queued.command);
+  const bool is_motion =
+      line.kind == gcode::LineKind::kCommand && line.letter == 'G' && line.number >= 0 && line.number <= 3;
+  if (is_motion && planner_free() <= 0) {
+    wait_ = Wait::planner_slot;  // Marlin blocks in the planner until a block frees up
+    next_busy_s_ = now_s_ + options_.busy_interval_s;
+    return false;
+  }
+  if (!current_started_) {
+    current_started_ = true;
+    ExecutedCommand executed;
+    executed.index = executed_.size() + 1;
+    executed.line_number = queued.line_number;
+    executed.command = queued.command;
+    executed.time_s = now_s_;
+    executed_.push_back(executed);
+    if (executed_log_ != nullptr) {
+      nlohmann::json entry{{"index", executed.index}, {"command", executed.command}, {"time_s", executed.time_s}};
+      entry["line"] = executed.line_number ? nlohmann::json(*executed.line_number) : nlohmann::json(nullptr);
+      *executed_log_ << entry.dump() << '\n' << std::flush;
+    }
+    if (observer_ != nullptr) observer_->on_command_executed(executed);
+  }
+  if (line.kind != gcode::LineKind::kCommand || line.letter == 0) {
+    ++statistics_.unknown_commands;
+    emit("echo:Unknown command: \"" + queued.command + "\"");
+    return true;
+  }
+  const double dwell_before = planner_end_s();
+  auto block = [&](Wait wait, double until_s) {
+    wait_ = wait;
+    wait_until_s_ = until_s;
+    next_busy_s_ = now_s_ + options_.busy_interval_s;
+    next_temperature_report_s_ = now_s_ + 1.0;
+    return false;
+  };
+  if (line.letter == 'G') {
+    switch (line.number) {
+      case 0:
+      case 1:
+      case 2:
+      case 3:
+        execute_move(queued.command, false);
+        return true;
+      case 4: {
+        const double dwell_s = line.number_of('S').value_or(0.0) + line.number_of('P').value_or(0.0) / 1000.0;
+        return block(Wait::dwell, dwell_before + std::max(dwell_s, 0.0));
+      }
+      case 10:
+      case 11: {  // firmware retraction: an E move that leaves the logical E unchanged
+        const double sign = line.number == 10 ? -1.0 : 1.0;
+        AxesPosition from = motion_.machine();
+        AxesPosition to = from;
+        to.e_mm += sign * options_.firmware_retract_mm;
+        const double duration = move_duration_s(from, to, options_.max_feedrate_mm_s[3], true);
+        PlannedMove move{from,
+                         to,
+                         options_.max_feedrate_mm_s[3],
+                         planner_end_s(),
+                         planner_end_s() + duration,
+                         false,
+                         executed_.size()};
+        if (planner_free() > 0) {
+          planner_.push_back(move);
+          if (observer_ != nullptr) observer_->on_move(move);
+        }
+        return true;
+      }
+      case 28: {
+        // Home after the queued moves: travel at the homing feedrate back to the endstops.
+        const AxesPosition from = motion_.machine();
+        AxesPosition to = from;
+        const bool all = !line.has('X') && !line.has('Y') && !line.has('Z');
+        double distance = 0.0;
+        for (int axis = 0; axis < 3; ++axis) {
+          if (all || line.has(kAxisLetters[axis])) {
+            distance += std::abs(axis_value(from, axis)) + 5.0;  // plus the bump
+            axis_value(to, axis) = 0.0;
+          }
+        }
+        const double duration = distance / options_.homing_feedrate_mm_s;
+        PlannedMove move{
+            from, to, options_.homing_feedrate_mm_s, dwell_before, dwell_before + duration, true, executed_.size()};
+        planner_.push_back(move);
+        if (observer_ != nullptr) observer_->on_move(move);
+        motion_.apply(queued.command);
+        return block(Wait::homing, move.end_s);
+      }
+      case 29:
+        return block(Wait::dwell, dwell_before + 20.0);  // probing a mesh takes a while
+      case 20:
+      case 21:
+      case 90:
+      case 91:
+      case 92:
+        motion_.apply(queued.command);
+        return true;
+      case 80:
+        return true;
+      default:
+        break;
+    }
+  } else if (line.letter == 'M') {
+    switch (line.number) {
+      case 82:
+      case 83:
+        motion_.apply(queued.command);
+        return true;
+      case 104:
+      case 109: {
+        if (const std::optional<double> target = line.number_of('S') ? line.number_of('S') : line.number_of('R')) {
+          hotend_target_c_ = std::max(0.0, *target);
+        }
+        if (line.number == 104) return true;
+        return block(Wait::heating_hotend, 0.0);
+      }
+      case 140:
+      case 190: {
+        if (const std::optional<double> target = line.number_of('S') ? line.number_of('S') : line.number_of('R')) {
+          bed_target_c_ = std::max(0.0, *target);
+        }
+        if (line.number == 140) return true;
+        return block(Wait::heating_bed, 0.0);
+      }
+      case 105:
+        send_ok(temperature_report());
+        return true;  // the ok is sent with the report
+      case 110:
+        if (const std::optional<double> number = line.number_of('N'))
+          last_line_number_ = static_cast<long long>(*number);
+        return true;
+      case 112:
+        do_halt("M112");
+        return true;
+      case 114:
+        emit(position_report());
+        return true;
+      case 115:
+        emit(
+            "FIRMWARE_NAME:Marlin 2.1.2 (layerscan virtual printer) SOURCE_CODE_URL:github.com/MarlinFirmware/Marlin "
+            "PROTOCOL_VERSION:1.0 MACHINE_TYPE:Ender-3 virtual EXTRUDER_COUNT:1");
+        emit("Cap:AUTOREPORT_TEMP:1");
+        emit(std::string("Cap:ADVANCED_OK:") + (options_.advanced_ok ? "1" : "0"));
+        emit("Cap:EMERGENCY_PARSER:1");
+        emit("Cap:HOST_ACTION_COMMANDS:1");
+        return true;
+      case 155:
+        autoreport_interval_s_ = std::max(0.0, line.number_of('S').value_or(0.0));
+        next_autoreport_s_ = now_s_ + autoreport_interval_s_;
+        return true;
+      case 201:
+        for (int axis = 0; axis < 4; ++axis) {
+          if (const auto value = line.number_of(kAxisLetters[axis]); value && *value > 0) {
+            options_.max_acceleration_mm_s2[axis] = *value;
+          }
+        }
+        return true;
+      case 203:
+        for (int axis = 0; axis < 4; ++axis) {
+          if (const auto value = line.number_of(kAxisLetters[axis]); value && *value > 0) {
+            options_.max_feedrate_mm_s[axis] = *value;
+          }
+        }
+        return true;
+      case 204:
+        if (const auto value = line.number_of('S'); value && *value > 0) {
+          options_.print_acceleration_mm_s2 = options_.travel_acceleration_mm_s2 = *value;
+        }
+        if (const auto value = line.number_of('P'); value && *value > 0) options_.print_acceleration_mm_s2 = *value;
+        if (const auto value = line.number_of('T'); value && *value > 0) options_.travel_acceleration_mm_s2 = *value;
+        return true;
+      case 220:
+        if (const auto value = line.number_of('S'); value && *value > 0) feedrate_percent_ = *value;
+        return true;
+      case 400:
+        return block(Wait::planner_empty, 0.0);
+      case 600:
+        return block(Wait::dwell, dwell_before + 10.0);  // a filament change the user confirms
+      // Accepted and not modelled: fans, steppers off, messages, progress, tuning, EEPROM, leveling state.
+      case 17:
+      case 18:
+      case 84:
+      case 106:
+      case 107:
+      case 117:
+      case 118:
+      case 73:
+      case 75:
+      case 76:
+      case 77:
+      case 205:
+      case 206:
+      case 207:
+      case 208:
+      case 209:
+      case 211:
+      case 221:
+      case 300:
+      case 420:
+      case 500:
+      case 501:
+      case 502:
+      case 503:
+      case 851:
+      case 900:
+      case 907:
+      case 92:
+      case 80:
+      case 81:
+      case 108:
+      case 119:
+      case 149:
+      case 302:
+      case 413:
+      case 31:
+      case 999:
+      case 862:
+        return true;
+      default:
+        break;
+    }
+  } else if (line.letter == 'T' && line.number == 0) {
+    return true;
+  }
+  ++statistics_.unknown_commands;
+  emit("echo:Unknown command: \"" + queued.command + "\"");
+  return true;
+}
+
+bool VirtualFirmware::continue_blocked() {
+  bool done = false;
+  switch (wait_) {
+    case Wait::none:
+      return true;
+    case Wait::planner_slot:
+      done = planner_free() > 0;
+      break;
+    case Wait::planner_empty:
+      done = planner_.empty();
+      break;
+    case Wait::dwell:
+    case Wait::homing:
+      done = now_s_ >= wait_until_s_ && (wait_ == Wait::homing || planner_.empty());
+      break;
+    case Wait::heating_hotend:
+      done = planner_.empty() && std::abs(hotend_c_ - hotend_target_c_) <= options_.temperature_window_c;
+      break;
+    case Wait::heating_bed:
+      done = planner_.empty() && std::abs(bed_c_ - bed_target_c_) <= options_.temperature_window_c;
+      break;
+  }
+  if (done) {
+    const bool was_homing = wait_ == Wait::homing;
+    wait_ = Wait::none;
+    if (was_homing) homed_ = true;
+    return true;
+  }
+  // Heating waits report temperatures every second; everything else keeps the host alive with busy.
+  if (wait_ == Wait::heating_hotend || wait_ == Wait::heating_bed) {
+    if (now_s_ >= next_temperature_report_s_) {
+      emit(temperature_report() + " W:?");
+      next_temperature_report_s_ = now_s_ + 1.0;
+    }
+  } else if (now_s_ >= next_busy_s_) {
+    emit("echo:busy: processing");
+    next_busy_s_ = now_s_ + options_.busy_interval_s;
+  }
+  return false;
+}
+
+void VirtualFirmware::finish_command() {
+  const QueuedCommand finished = queue_.front();
+  queue_.pop_front();
+  current_started_ = false;
+  if (chance(options_.faults.busy_storm_rate)) {
+    ++statistics_.busy_storms;
+    for (int i = 0; i < options_.faults.busy_storm_lines; ++i) emit("echo:busy: processing");
+  }
+  const gcode::Line line = parse_command(finished.command);
+  if (line.is('M', 105) || line.is('M', 112)) return;  // M105 answered with its report; M112 never answers
+  send_ok();
+}
+
+void VirtualFirmware::process_queue() {
+  for (int guard = 0; guard < 100000 && !halted_; ++guard) {
+    while (!planner_.empty() && planner_.front().end_s <= now_s_) planner_.pop_front();
+    if (wait_ != Wait::none) {
+      const bool waited_for_slot = wait_ == Wait::planner_slot;
+      if (!continue_blocked()) return;
+      if (!waited_for_slot) {
+        finish_command();
+        continue;
+      }
+      // A planner slot came free: the move at the front can start now.
+    } else {
+      read_lines();  // Marlin reads the serial port only between commands
+    }
+    if (halted_ || queue_.empty()) return;
+    if (!start_command(queue_.front())) {
+      if (wait_ == Wait::planner_slot) continue_blocked();
+      return;
+    }
+    if (halted_) return;
+    finish_command();
+  }
+}
+
+void VirtualFirmware::advance(double now_s) {
+  if (halted_) return;
+  now_s_ = std::max(now_s_, now_s);
+  update_thermal(now_s_);
+  process_queue();
+  if (!halted_ && autoreport_interval_s_ > 0.0 && now_s_ >= next_autoreport_s_) {
+    emit(temperature_report());
+    next_autoreport_s_ = now_s_ + autoreport_interval_s_;
+  }
+}
+
+double VirtualFirmware::next_event_s() const {
+  if (halted_) return kInfinity;
+  double next = kInfinity;
+  if (autoreport_interval_s_ > 0.0) next = std::min(next, next_autoreport_s_);
+  switch (wait_) {
+    case Wait::none:
+      if (!queue_.empty() || input_.find('\n') != std::string::npos) next = now_s_;
+      break;
+    case Wait::planner_slot:
+    case Wait::planner_empty:
+      next = std::min({next, next_busy_s_, planner_.empty() ? now_s_ : planner_.front().end_s});
+      break;
+    case Wait::dwell:
+    case Wait::homing:
+      next = std::min({next, next_busy_s_, wait_until_s_, planner_.empty() ? now_s_ : planner_.front().end_s});
+      break;
+    case Wait::heating_hotend:
+    case Wait::heating_bed:
+      next = std::min(next, now_s_ + 0.1);
+      break;
+  }
+  return next;
+}
+
+void VirtualFirmware::do_reset() {
+  ++statistics_.resets;
+  stopped_by_fault_ = true;
+  input_.clear();
+  queue_.clear();
+  planner_.clear();  // the steppers stop with the processor
+  wait_ = Wait::none;
+  current_started_ = false;
+  last_line_number_ = 0;
+  motion_.reset();
+  homed_ = false;
+  feedrate_percent_ = 100.0;
+  hotend_target_c_ = bed_target_c_ = 0.0;
+  autoreport_interval_s_ = 0.0;
+  if (observer_ != nullptr) observer_->on_reset();
+  boot();
+}
+
+void VirtualFirmware::do_halt(const std::string& reason) {
+  if (halted_) return;
+  ++statistics_.halts;
+  stopped_by_fault_ = true;
+  halted_ = true;
+  input_.clear();
+  queue_.clear();
+  planner_.clear();
+  wait_ = Wait::none;
+  hotend_target_c_ = bed_target_c_ = 0.0;
+  emit("Error:Printer halted. kill() called!");
+  (void)reason;
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+// Profile
+
+VirtualFirmware::Options virtual_firmware_options_from_config(const ConfigNode& root) {
+  VirtualFirmware::Options options;
+  const ConfigNode machine = root["machine"];
+  if (machine.is_object()) {
+    if (const auto size = machine.numbers_if("bed_size_mm"); size && size->size() >= 2) {
+      options.axis_length_mm[0] = (*size)[0];
+      options.axis_length_mm[1] = (*size)[1];
+    }
+    options.axis_length_mm[2] = machine.number_in_or("max_height_mm", 1.0, 2000.0, options.axis_length_mm[2]);
+    if (const auto feedrates = machine.numbers_if("max_feedrate_mm_s"); feedrates && feedrates->size() == 4) {
+      std::copy(feedrates->begin(), feedrates->end(), options.max_feedrate_mm_s.begin());
+    }
+    if (const auto accelerations = machine.numbers_if("max_acceleration_mm_s2");
+        accelerations && accelerations->size() == 4) {
+      std::copy(accelerations->begin(), accelerations->end(), options.max_acceleration_mm_s2.begin());
+    }
+  }
+  const ConfigNode section = root["virtual_printer"];
+  if (section.is_object()) {
+    options.command_buffer_size =
+        static_cast<int>(section.integer_or("command_buffer_size", options.command_buffer_size));
+    options.planner_buffer_size =
+        static_cast<int>(section.integer_or("planner_buffer_size", options.planner_buffer_size));
+    options.advanced_ok = section.boolean_or("advanced_ok", options.advanced_ok);
+    options.busy_interval_s = section.number_in_or("busy_interval_s", 0.01, 60.0, options.busy_interval_s);
+    options.print_acceleration_mm_s2 =
+        section.number_in_or("print_acceleration_mm_s2", 1.0, 100000.0, options.print_acceleration_mm_s2);
+    options.travel_acceleration_mm_s2 =
+        section.number_in_or("travel_acceleration_mm_s2", 1.0, 100000.0, options.travel_acceleration_mm_s2);
+    options.homing_feedrate_mm_s =
+        section.number_in_or("homing_feedrate_mm_s", 0.1, 1000.0, options.homing_feedrate_mm_s);
+    options.firmware_retract_mm = section.number_in_or("firmware_retract_mm", 0.0, 50.0, options.firmware_retract_mm);
+    options.ambient_c = section.number_in_or("ambient_c", -20.0, 60.0, options.ambient_c);
+    options.hotend_heating_c_per_s =
+        section.number_in_or("hotend_heating_c_per_s", 0.01, 100.0, options.hotend_heating_c_per_s);
+    options.bed_heating_c_per_s = section.number_in_or("bed_heating_c_per_s", 0.01, 100.0, options.bed_heating_c_per_s);
+    const ConfigNode faults = section["faults"];
+    if (faults.is_object()) {
+      FaultOptions& f = options.faults;
+      f.corrupt_received_rate = faults.number_in_or("corrupt_in", 0.0, 1.0, f.corrupt_received_rate);
+      f.corrupt_sent_rate = faults.number_in_or("corrupt_out", 0.0, 1.0, f.corrupt_sent_rate);
+      f.drop_ok_rate = faults.number_in_or("drop_ok", 0.0, 1.0, f.drop_ok_rate);
+      f.duplicate_ok_rate = faults.number_in_or("dup_ok", 0.0, 1.0, f.duplicate_ok_rate);
+      f.resend_without_ok_rate = faults.number_in_or("resend_without_ok", 0.0, 1.0, f.resend_without_ok_rate);
+      f.busy_storm_rate = faults.number_in_or("busy_storm", 0.0, 1.0, f.busy_storm_rate);
+      f.slow_read_rate = faults.number_in_or("slow_read", 0.0, 1.0, f.slow_read_rate);
+      f.slow_read_ms = faults.number_in_or("slow_read_ms", 0.0, 60000.0, f.slow_read_ms);
+      f.seed = static_cast<std::uint64_t>(faults.integer_or("seed", static_cast<long long>(f.seed)));
+    }
+  }
+  try {
+    options.check();
+  } catch (const ConfigError& error) {
+    throw ConfigError(root.file() + ": " + error.what());
+  }
+  return options;
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+// Runner
+
+VirtualPrinterRunner::VirtualPrinterRunner(Options options, FirmwareObserver* observer)
+    : options_(std::move(options)), firmware_(options_.firmware) {
+  if (!(options_.speedup > 0.0) || !std::isfinite(options_.speedup)) {
+    throw ConfigError("virtual printer: speedup must be a positive number");
+  }
+  if (!options_.executed_log_path.empty()) {
+    executed_log_.open(options_.executed_log_path, std::ios::out | std::ios::trunc);
+    if (!executed_log_) throw FileError(options_.executed_log_path.string() + ": cannot write the executed log");
+    firmware_.set_executed_log(&executed_log_);
+  }
+  firmware_.set_observer(observer);
+  if (!options_.symlink_path.empty()) pty_.create_symlink(options_.symlink_path);
+  thread_ = std::thread([this] { run(); });
+}
+
+VirtualPrinterRunner::~VirtualPrinterRunner() { stop(); }
+
+void VirtualPrinterRunner::stop() {
+  stop_ = true;
+  if (thread_.joinable()) thread_.join();
+}
+
+std::vector<ExecutedCommand> VirtualPrinterRunner::executed() const {
+  std::lock_guard lock(mutex_);
+  return firmware_.executed();
+}
+
+VirtualFirmware::Statistics VirtualPrinterRunner::statistics() const {
+  std::lock_guard lock(mutex_);
+  return firmware_.statistics();
+}
+
+AxesPosition VirtualPrinterRunner::logical_position() const {
+  std::lock_guard lock(mutex_);
+  return firmware_.logical_position();
+}
+
+bool VirtualPrinterRunner::halted() const {
+  std::lock_guard lock(mutex_);
+  return firmware_.halted();
+}
+
+std::string VirtualPrinterRunner::failure() const {
+  std::lock_guard lock(mutex_);
+  return failure_;
+}
+
+void VirtualPrinterRunner::run() {
+  // The master is non-blocking: with no host reading, output is dropped (as on a real serial line) instead of
+  // blocking the firmware.
+  const int fd = pty_.master_fd();
+  ::fcntl(fd, F_SETFL, ::fcntl(fd, F_GETFL) | O_NONBLOCK);
+  using Clock = std::chrono::steady_clock;
+  const auto started = Clock::now();
+  auto simulated_now = [&] { return std::chrono::duration<double>(Clock::now() - started).count() * options_.speedup; };
+  std::string pending_output;
+  {
+    std::lock_guard lock(mutex_);
+    firmware_.boot();
+    pending_output = firmware_.take_output();
+  }
+  char buffer[4096];
+  try {
+    while (!stop_) {
+      double wait_ms = 20.0;
+      {
+        std::lock_guard lock(mutex_);
+        const double next = firmware_.next_event_s();
+        if (std::isfinite(next)) wait_ms = std::clamp((next - simulated_now()) / options_.speedup * 1000.0, 0.0, 20.0);
+      }
+      pollfd descriptor{fd, static_cast<short>(POLLIN | (pending_output.empty() ? 0 : POLLOUT)), 0};
+      const int ready = ::poll(&descriptor, 1, static_cast<int>(std::ceil(wait_ms)));
+      std::string received;
+      if (ready > 0 && (descriptor.revents & POLLIN)) {
+        const ssize_t count = ::read(fd, buffer, sizeof buffer);
+        if (count > 0) received.assign(buffer, static_cast<std::size_t>(count));
+      }
+      std::optional<double> pause_ms;
+      {
+        std::lock_guard lock(mutex_);
+        if (!received.empty()) firmware_.receive(received);
+        firmware_.advance(simulated_now());
+        pending_output += firmware_.take_output();
+        pause_ms = firmware_.take_read_pause_ms();
+      }
+      while (!pending_output.empty()) {
+        const ssize_t count = ::write(fd, pending_output.data(), pending_output.size());
+        if (count <= 0) break;
+        pending_output.erase(0, static_cast<std::size_t>(count));
+      }
+      if (pending_output.size() > (1u << 20)) pending_output.clear();  // nobody is listening
+      if (pause_ms) std::this_thread::sleep_for(std::chrono::duration<double, std::milli>(*pause_ms));
+    }
+  } catch (const std::exception& error) {
+    std::lock_guard lock(mutex_);
+    failure_ = error.what();
+  }
+}
+
+}  // namespace layerscan::printer

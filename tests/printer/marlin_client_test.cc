@@ -1,0 +1,320 @@
+// The protocol client against a scripted printer on the other end of a real pty: the test reads exactly what
+// the client put on the wire and answers like (mis)behaving firmware would.
+#include "layerscan/printer/marlin_client.h"
+
+#include <catch2/catch.hpp>
+#include <thread>
+
+#include "layerscan/common/error.h"
+#include "layerscan/printer/marlin_line.h"
+
+using namespace layerscan::printer;
+using namespace std::chrono_literals;
+
+namespace {
+
+struct Link {
+  Pty pty;
+  std::unique_ptr<SerialPort> printer = pty.master_port();
+  std::unique_ptr<SerialPort> host = pty.open_slave_port();
+  LineSplitter splitter;
+
+  // Lines the client wrote, collected until the wire is quiet for `quiet`.
+  std::vector<std::string> sent(std::chrono::milliseconds quiet = 30ms) {
+    std::vector<std::string> lines;
+    for (;;) {
+      const std::string bytes = printer->read(4096, quiet);
+      if (bytes.empty()) return lines;
+      for (auto& line : splitter.feed(bytes)) lines.push_back(std::move(line));
+    }
+  }
+  void reply(const std::string& text) { printer->write(text); }
+};
+
+MarlinClient::Options fast_options() {
+  MarlinClient::Options options;
+  options.reply_timeout = 150ms;
+  options.long_command_timeout = 2000ms;
+  options.probe_timeout = 150ms;
+  options.probe_attempts = 2;
+  options.resend_ok_grace = 40ms;
+  options.connect_timeout = 1000ms;
+  return options;
+}
+
+// A client past its M110 handshake.
+std::unique_ptr<MarlinClient> connect(Link& link, MarlinClient::Options options = fast_options()) {
+  auto client = std::make_unique<MarlinClient>(*link.host, options);
+  std::thread printer([&] {
+    for (int i = 0; i < 100; ++i) {
+      for (const auto& line : link.sent(10ms)) {
+        if (line == frame_marlin_line(0, "M110 N0")) {
+          link.reply("ok\n");
+          return;
+        }
+      }
+    }
+  });
+  client->connect();
+  printer.join();
+  return client;
+}
+
+void pump(MarlinClient& client, std::chrono::milliseconds duration) {
+  const auto end = std::chrono::steady_clock::now() + duration;
+  while (std::chrono::steady_clock::now() < end) client.poll(5ms);
+}
+
+std::string framed(long long number, const std::string& command) { return frame_marlin_line(number, command); }
+
+}  // namespace
+
+TEST_CASE("client frames lines, skips blanks and keeps one command in flight", "[printer][client]") {
+  Link link;
+  auto client = connect(link);
+  CHECK(client->enqueue("G28 ; home") != 0);
+  CHECK(client->enqueue("   ") == 0);
+  CHECK(client->enqueue("; comment only") == 0);
+  client->enqueue("G1 X10 Y10 F3000");
+  pump(*client, 20ms);
+  CHECK(link.sent() == std::vector<std::string>{framed(1, "G28")});
+  pump(*client, 50ms);
+  CHECK(link.sent().empty());  // nothing more until the ok
+  link.reply("ok\n");
+  pump(*client, 20ms);
+  CHECK(link.sent() == std::vector<std::string>{framed(2, "G1 X10 Y10 F3000")});
+  link.reply("ok\n");
+  pump(*client, 20ms);
+  CHECK(client->idle());
+  REQUIRE(client->log().size() == 2);
+  CHECK(client->log()[0].state == CommandRecord::State::acknowledged);
+  CHECK(client->log()[1].times_sent == 1);
+}
+
+TEST_CASE("client refuses lines beyond Marlin's 96-byte buffer before sending anything", "[printer][client]") {
+  Link link;
+  auto client = connect(link);
+  const std::string long_line = "M117 " + std::string(90, 'x');
+  CHECK_THROWS_AS(client->enqueue(long_line), layerscan::GcodeError);
+  CHECK_THROWS_WITH(client->stream({"G28", "G1 X1", long_line}),
+                    Catch::Contains("line 3") && Catch::Contains("nothing was sent"));
+  pump(*client, 20ms);
+  CHECK(link.sent().empty());
+  // 95 bytes on the wire with "N1 " and "*cs" is still fine.
+  const std::string fitting = "M117 " + std::string(95 - 5 - 7 - 4, 'y');
+  CHECK(framed(1, fitting).size() <= 95);
+  CHECK_NOTHROW(client->enqueue(fitting));
+}
+
+TEST_CASE("client honours Resend with and without the following ok", "[printer][client][resend]") {
+  Link link;
+  auto client = connect(link);
+  client->enqueue("G1 X1");
+  client->enqueue("G1 X2");
+  pump(*client, 20ms);
+  REQUIRE(link.sent() == std::vector<std::string>{framed(1, "G1 X1")});
+  SECTION("Marlin: error, Resend, ok") { link.reply("Error:checksum mismatch, Last Line: 0\nResend: 1\nok\n"); }
+  SECTION("Resend without ok") { link.reply("Resend:1\n"); }
+  SECTION("Teacup/RepRap style rs") { link.reply("rs N1\nok\n"); }
+  pump(*client, 80ms);
+  CHECK(link.sent() == std::vector<std::string>{framed(1, "G1 X1")});  // exactly once more, not twice
+  link.reply("ok\n");
+  pump(*client, 20ms);
+  CHECK(link.sent() == std::vector<std::string>{framed(2, "G1 X2")});
+  CHECK(client->statistics().resends_honoured == 1);
+  CHECK(client->log()[0].times_sent == 2);
+}
+
+TEST_CASE("client ignores the repeated requests that follow Marlin's buffer flush", "[printer][client][resend]") {
+  Link link;
+  MarlinClient::Options options = fast_options();
+  options.window = 3;
+  auto client = connect(link, options);
+  for (int i = 1; i <= 3; ++i) client->enqueue("G1 X" + std::to_string(i));
+  pump(*client, 20ms);
+  REQUIRE(link.sent().size() == 3);
+  // Line 1 was damaged; lines 2 and 3 arrive afterwards and draw the same request again.
+  link.reply(
+      "Error:checksum mismatch, Last Line: 0\nResend: 1\nok\n"
+      "Error:Line Number is not Last Line Number+1, Last Line: 0\nResend: 1\nok\n"
+      "Error:Line Number is not Last Line Number+1, Last Line: 0\nResend: 1\nok\n");
+  pump(*client, 100ms);
+  CHECK(link.sent() == std::vector<std::string>{framed(1, "G1 X1"), framed(2, "G1 X2"), framed(3, "G1 X3")});
+  CHECK(client->statistics().resends_honoured == 1);
+  CHECK(client->statistics().duplicate_resends_ignored == 2);
+  link.reply("ok\nok\nok\n");
+  pump(*client, 20ms);
+  CHECK(client->idle());
+}
+
+TEST_CASE("client stops on resend requests it cannot honour safely", "[printer][client][resend]") {
+  Link link;
+  MarlinClient::Options options = fast_options();
+  options.history_lines = 10;
+  auto client = connect(link, options);
+  SECTION("older than the history") {
+    for (int i = 1; i <= 20; ++i) {
+      client->enqueue("G1 X" + std::to_string(i));
+      pump(*client, 5ms);
+      link.reply("ok\n");
+      pump(*client, 5ms);
+    }
+    pump(*client, 20ms);
+    link.sent();
+    link.reply("Resend: 2\nok\n");
+    CHECK_THROWS_WITH(pump(*client, 50ms), Catch::Contains("older than the 10 lines kept"));
+  }
+  SECTION("a line never sent") {
+    client->enqueue("G1 X1");
+    pump(*client, 20ms);
+    CHECK(link.sent().size() == 1);
+    link.reply("Resend: 99\nok\n");
+    CHECK_THROWS_WITH(pump(*client, 50ms), Catch::Contains("implausible"));
+  }
+  SECTION("the same line over and over") {
+    client->enqueue("G1 X1");
+    CHECK_THROWS_WITH(
+        [&] {
+          for (int i = 0; i < 50; ++i) {
+            pump(*client, 10ms);
+            if (!link.sent(5ms).empty()) link.reply("Error:checksum mismatch, Last Line: 0\nResend: 1\nok\n");
+          }
+        }(),
+        Catch::Contains("times in a row"));
+  }
+  // The job stops: later calls fail with the same message and nothing more goes out.
+  CHECK_FALSE(client->failure().empty());
+  CHECK_THROWS_AS(client->enqueue("G1 X5"), layerscan::SerialError);
+  CHECK(link.sent().empty());
+}
+
+TEST_CASE("client ignores a Resend number contradicted by the error before it", "[printer][client][resend]") {
+  Link link;
+  auto client = connect(link);
+  client->enqueue("G1 X1");
+  client->enqueue("G1 X2");
+  pump(*client, 20ms);
+  link.sent();
+  link.reply("Error:checksum mismatch, Last Line: 0\nResend: 9\nok\n");  // "1" damaged into "9" on the way back
+  pump(*client, 60ms);
+  CHECK(client->failure().empty());
+  CHECK(client->statistics().corrupted_resends_ignored == 1);
+  // The swallowed ok leaves line 1 in flight; a stall probe sorts it out through the firmware's own checks.
+}
+
+TEST_CASE("client probes a stalled printer with M105 and then gives up clearly", "[printer][client][timeout]") {
+  Link link;
+  auto client = connect(link);
+  client->enqueue("G1 X1");
+  pump(*client, 20ms);
+  link.sent();
+  SECTION("a lost ok is recovered by the probe") {
+    pump(*client, 200ms);
+    CHECK(link.sent() == std::vector<std::string>{framed(2, "M105")});
+    link.reply("ok T:20.00 /0.00 B:20.00 /0.00 @:0 B@:0\n");
+    pump(*client, 20ms);
+    CHECK(client->idle());
+    CHECK(client->statistics().stalls == 1);
+    CHECK(client->temperatures().size() == 2);
+  }
+  SECTION("silence ends in a clear error") {
+    CHECK_THROWS_WITH(pump(*client, 1000ms), Catch::Contains("not responding") && Catch::Contains("G1 X1"));
+  }
+}
+
+TEST_CASE("long commands may take long; busy keepalives extend the wait", "[printer][client][timeout]") {
+  Link link;
+  auto client = connect(link);
+  client->enqueue("M190 S60");
+  pump(*client, 400ms);  // far beyond reply_timeout, within long_command_timeout
+  CHECK(link.sent() == std::vector<std::string>{framed(1, "M190 S60")});
+  CHECK(client->statistics().stalls == 0);
+  link.reply("ok\n");
+  client->enqueue("G4 S1");
+  pump(*client, 20ms);
+  link.sent();
+  // An ordinary command kept alive by busy lines is not a stall either.
+  client->enqueue("G1 X1");
+  for (int i = 0; i < 6; ++i) {
+    link.reply("echo:busy: processing\n");
+    pump(*client, 100ms);
+  }
+  link.reply("ok\n");
+  pump(*client, 20ms);
+  CHECK(link.sent() == std::vector<std::string>{framed(3, "G1 X1")});
+  CHECK(client->statistics().stalls == 0);
+  CHECK(client->statistics().busy_lines == 6);
+}
+
+TEST_CASE("a reset or a halt stops the job with a clear error", "[printer][client]") {
+  Link link;
+  auto client = connect(link);
+  client->enqueue("G28");
+  client->enqueue("G1 X10");
+  client->enqueue("G1 X20");
+  pump(*client, 20ms);
+  link.reply("ok\n");
+  pump(*client, 20ms);
+  link.sent();
+  SECTION("start") {
+    link.reply("start\necho:Marlin 2.1.2\n");
+    CHECK_THROWS_WITH(pump(*client, 50ms), Catch::Contains("reset") && Catch::Contains("homed again"));
+    CHECK(client->needs_homing());
+  }
+  SECTION("halt") {
+    link.reply("Error:Printer halted. kill() called!\n");
+    CHECK_THROWS_WITH(pump(*client, 50ms), Catch::Contains("halted"));
+  }
+  SECTION("host action cancel") {
+    link.reply("//action:cancel\n");
+    CHECK_THROWS_WITH(pump(*client, 50ms), Catch::Contains("cancel"));
+  }
+  CHECK(link.sent().empty());
+  CHECK(client->log()[2].state == CommandRecord::State::dropped);
+}
+
+TEST_CASE("a duplicated ok does not acknowledge a line that was not sent", "[printer][client]") {
+  Link link;
+  auto client = connect(link);
+  client->enqueue("G1 X1");
+  pump(*client, 20ms);
+  link.reply("ok\nok\n");
+  pump(*client, 30ms);
+  CHECK(client->statistics().unexpected_oks == 1);
+  client->enqueue("G1 X2");
+  pump(*client, 20ms);
+  CHECK(link.sent() == std::vector<std::string>{framed(1, "G1 X1"), framed(2, "G1 X2")});
+  CHECK_FALSE(client->idle());
+}
+
+TEST_CASE("M112 bypasses the queue and flow control", "[printer][client]") {
+  Link link;
+  auto client = connect(link);
+  client->enqueue("G1 X1");
+  client->enqueue("G1 X2");
+  pump(*client, 20ms);
+  link.sent();
+  client->emergency_stop();
+  CHECK(link.sent() == std::vector<std::string>{"M112"});
+  CHECK_THROWS_WITH(client->poll(1ms), Catch::Contains("emergency stop"));
+}
+
+TEST_CASE("motion sync waits for M400 and reads M114", "[printer][client]") {
+  Link link;
+  auto client = connect(link);
+  std::thread printer([&] {
+    std::vector<std::string> lines;
+    while (lines.size() < 2) {
+      for (auto& line : link.sent(10ms)) {
+        lines.push_back(line);
+        if (line == framed(1, "M400")) link.reply("echo:busy: processing\nok\n");
+        if (line == framed(2, "M114")) link.reply("X:12.50 Y:30.00 Z:0.20 E:3.10 Count X:1000 Y:2400 Z:80\nok\n");
+      }
+    }
+  });
+  const PositionReport position = client->synchronize_motion();
+  printer.join();
+  CHECK(position.x_mm == Approx(12.5));
+  CHECK(position.y_mm == Approx(30.0));
+  CHECK(position.z_mm == Approx(0.2));
+}

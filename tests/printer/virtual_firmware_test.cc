@@ -1,0 +1,234 @@
+// The virtual firmware driven in-process: bytes in, simulated time advanced by the test, bytes out.
+#include <catch2/catch.hpp>
+
+#include "layerscan/common/error.h"
+#include "layerscan/printer/marlin_line.h"
+#include "layerscan/printer/marlin_reply.h"
+#include "layerscan/printer/virtual_printer.h"
+
+using namespace layerscan::printer;
+
+namespace {
+
+struct Bench {
+  explicit Bench(VirtualFirmware::Options options = {}) : firmware(std::move(options)) {}
+
+  // Sends a numbered line and runs the firmware for `seconds` of simulated time; returns what it said.
+  std::vector<std::string> send(long long number, const std::string& command, double seconds = 0.0) {
+    return raw(frame_marlin_line(number, command) + "\n", seconds);
+  }
+  std::vector<std::string> raw(const std::string& bytes, double seconds = 0.0) {
+    firmware.receive(bytes);
+    return run(seconds);
+  }
+  std::vector<std::string> run(double seconds) {
+    const double end = now + seconds;
+    do {
+      now = std::min(end, now + 0.05);
+      firmware.advance(now);
+    } while (now < end);
+    return splitter.feed(firmware.take_output());
+  }
+
+  VirtualFirmware firmware;
+  LineSplitter splitter;
+  double now = 0.0;
+};
+
+std::size_t count(const std::vector<std::string>& lines, const std::string& line) {
+  return static_cast<std::size_t>(std::count(lines.begin(), lines.end(), line));
+}
+
+}  // namespace
+
+TEST_CASE("firmware acknowledges numbered lines in order and executes each once", "[printer][firmware]") {
+  Bench bench;
+  CHECK(bench.send(0, "M110 N0") == std::vector<std::string>{"ok"});
+  CHECK(bench.send(1, "G28", 10.0) == std::vector<std::string>{"ok"});  // already at the endstops: 0.3 s
+  CHECK(bench.firmware.homed());
+  CHECK(bench.send(2, "G1 X10 Y20 F6000") == std::vector<std::string>{"ok"});
+  const auto report = bench.send(3, "M114");
+  REQUIRE(report.size() == 2);
+  CHECK(report[0].rfind("X:10.00 Y:20.00 Z:0.00 E:0.00 Count X:800 Y:1600 Z:0", 0) == 0);
+  CHECK(report[1] == "ok");
+  // Homing from (200, 200) at 50 mm/s takes 8.3 s: busy keepalives every 2 s, then ok.
+  bench.send(4, "G1 X200 Y200 F6000", 10.0);
+  const auto homing = bench.send(5, "G28", 10.0);
+  CHECK(count(homing, "echo:busy: processing") == 4);
+  CHECK(homing.back() == "ok");
+  const auto& executed = bench.firmware.executed();
+  REQUIRE(executed.size() == 6);
+  CHECK(executed[1].command == "G28");
+  CHECK(*executed[2].line_number == 2);
+  CHECK(executed[2].command == "G1 X10 Y20 F6000");
+}
+
+TEST_CASE("firmware rejects bad lines like Marlin: error, Resend, ok", "[printer][firmware]") {
+  Bench bench;
+  bench.send(0, "M110 N0");
+  bench.send(1, "G92 E0");
+  SECTION("checksum mismatch") {
+    CHECK(bench.raw("N2 G1 X5*1\n") ==
+          std::vector<std::string>{"Error:checksum mismatch, Last Line: 1", "Resend: 2", "ok"});
+  }
+  SECTION("missing checksum") {
+    CHECK(bench.raw("N2 G1 X5\n") ==
+          std::vector<std::string>{"Error:No Checksum with line number, Last Line: 1", "Resend: 2", "ok"});
+  }
+  SECTION("skipped line number; the lines queued behind it are flushed") {
+    const auto replies = bench.raw(frame_marlin_line(3, "G1 X5") + "\n" + frame_marlin_line(4, "G1 X6") + "\n");
+    CHECK(replies ==
+          std::vector<std::string>{"Error:Line Number is not Last Line Number+1, Last Line: 1", "Resend: 2", "ok"});
+  }
+  SECTION("a line already executed is not executed again") {
+    CHECK(bench.send(1, "G92 E0") ==
+          std::vector<std::string>{"Error:Line Number is not Last Line Number+1, Last Line: 1", "Resend: 2", "ok"});
+  }
+  CHECK(bench.firmware.executed().size() == 2);
+  CHECK(bench.send(2, "G1 X5") == std::vector<std::string>{"ok"});
+  CHECK(bench.firmware.executed().back().command == "G1 X5");
+}
+
+TEST_CASE("firmware stays silent for blank lines and echoes unknown commands", "[printer][firmware]") {
+  Bench bench;
+  CHECK(bench.raw("\n   \n; just a comment\n").empty());
+  CHECK(bench.raw("G999\n") == std::vector<std::string>{"echo:Unknown command: \"G999\"", "ok"});
+  CHECK(bench.raw("G1 X1 ; unnumbered lines are accepted without checks\n") == std::vector<std::string>{"ok"});
+  CHECK(bench.firmware.statistics().unknown_commands == 1);
+}
+
+TEST_CASE("M400 waits for the simulated motion; feedrate and acceleration limit it", "[printer][firmware]") {
+  Bench bench;
+  bench.send(0, "M110 N0");
+  bench.send(1, "G28", 20.0);
+  // 100 mm at 100 mm/s with 500 mm/s^2: 1 s cruise + 0.2 s for the ramps.
+  bench.send(2, "G1 X100 F6000");
+  CHECK(bench.send(3, "M400", 1.1).empty());
+  CHECK(bench.run(0.2) == std::vector<std::string>{"ok"});
+  // The Z axis is limited to 5 mm/s whatever F asks: 10 mm take about 2 s.
+  bench.send(4, "G1 Z10 F6000");
+  CHECK(count(bench.send(5, "M400", 1.9), "ok") == 0);
+  CHECK(count(bench.run(0.3), "ok") == 1);
+}
+
+TEST_CASE("heating follows the thermal model and M109/M190 block until reached", "[printer][firmware]") {
+  Bench bench;
+  bench.send(0, "M110 N0");
+  CHECK(bench.send(1, "M140 S60") == std::vector<std::string>{"ok"});
+  const auto waiting = bench.send(2, "M190 S60", 30.0);  // 40 C at 1 C/s: not yet
+  CHECK(count(waiting, "ok") == 0);
+  CHECK(std::count_if(waiting.begin(), waiting.end(), [](const std::string& line) {
+          return parse_marlin_reply(line).kind == MarlinReply::Kind::temperature;
+        }) >= 25);
+  CHECK(count(bench.run(12.0), "ok") == 1);
+  CHECK(bench.firmware.bed_c() == Approx(60.0).margin(1.0));
+  const auto report = bench.send(3, "M105");
+  REQUIRE(report.size() == 1);
+  const MarlinReply reply = parse_marlin_reply(report[0]);
+  REQUIRE(reply.kind == MarlinReply::Kind::ok);
+  REQUIRE(reply.temperatures.size() == 2);
+  CHECK(reply.temperatures[1].current_c == Approx(60.0).margin(1.0));
+  CHECK(*reply.temperatures[1].target_c == 60.0);
+}
+
+TEST_CASE("ADVANCED_OK reports line, planner and buffer", "[printer][firmware]") {
+  VirtualFirmware::Options options;
+  options.advanced_ok = true;
+  Bench bench(options);
+  CHECK(bench.send(0, "M110 N0") == std::vector<std::string>{"ok N0 P16 B4"});
+  CHECK(bench.send(1, "G1 X10 F600") == std::vector<std::string>{"ok N1 P15 B4"});
+}
+
+TEST_CASE("M155 auto-reports temperatures", "[printer][firmware]") {
+  Bench bench;
+  bench.send(0, "M110 N0");
+  bench.send(1, "M155 S1");
+  const auto lines = bench.run(3.05);
+  CHECK(std::count_if(lines.begin(), lines.end(), [](const std::string& line) {
+          return parse_marlin_reply(line).kind == MarlinReply::Kind::temperature;
+        }) == 3);
+}
+
+TEST_CASE("reset and halt faults stop the firmware at the given line", "[printer][firmware]") {
+  SECTION("reset") {
+    VirtualFirmware::Options options;
+    options.faults.reset_at_line = 3;
+    Bench bench(options);
+    bench.send(0, "M110 N0");
+    bench.send(1, "G28", 10.0);
+    bench.send(2, "G1 X10");
+    const auto replies = bench.send(3, "G1 X20");
+    REQUIRE_FALSE(replies.empty());
+    CHECK(replies.front() == "start");
+    CHECK_FALSE(bench.firmware.homed());
+    CHECK(bench.firmware.executed().back().command == "G1 X10");
+  }
+  SECTION("halt") {
+    VirtualFirmware::Options options;
+    options.faults.halt_at_line = 2;
+    Bench bench(options);
+    bench.send(0, "M110 N0");
+    bench.send(1, "G1 X10");
+    CHECK(bench.send(2, "G1 X20") == std::vector<std::string>{"Error:Printer halted. kill() called!"});
+    CHECK(bench.send(3, "G1 X30").empty());  // kill() answers nothing any more
+    CHECK(bench.firmware.halted());
+    CHECK(bench.firmware.executed().size() == 2);
+    CHECK(bench.firmware.statistics().lines_received_after_stop == 1);
+  }
+  SECTION("M112 acts on arrival, ahead of queued commands") {
+    Bench bench;
+    bench.send(0, "M110 N0");
+    bench.send(1, "G1 X200 F600");
+    bench.firmware.receive(frame_marlin_line(2, "M400") + "\n");
+    bench.run(1.0);
+    CHECK(bench.raw("M112\n") == std::vector<std::string>{"Error:Printer halted. kill() called!"});
+    CHECK(bench.firmware.halted());
+  }
+}
+
+TEST_CASE("fault injection is reproducible from its seed", "[printer][firmware]") {
+  auto run = [](std::uint64_t seed) {
+    VirtualFirmware::Options options;
+    options.faults = parse_fault_spec("corrupt=0.2,drop_ok=0.1,dup_ok=0.1,busy_storm=0.05", {});
+    options.faults.seed = seed;
+    Bench bench(options);
+    std::string transcript;
+    for (int i = 1; i <= 200; ++i) {
+      for (const auto& line : bench.send(i, "G1 X" + std::to_string(i % 50))) transcript += line + "\n";
+    }
+    return transcript;
+  };
+  CHECK(run(7) == run(7));
+  CHECK(run(7) != run(8));
+}
+
+TEST_CASE("fault specs are validated", "[printer][firmware]") {
+  const FaultOptions faults = parse_fault_spec("corrupt=0.01, drop_ok=0.02,dup_ok=0.005,reset_at=12,seed=3");
+  CHECK(faults.corrupt_received_rate == 0.01);
+  CHECK(faults.corrupt_sent_rate == 0.01);
+  CHECK(faults.drop_ok_rate == 0.02);
+  CHECK(*faults.reset_at_line == 12);
+  CHECK(faults.seed == 3);
+  CHECK_THROWS_WITH(parse_fault_spec("corupt=0.1"), Catch::Contains("unknown fault \"corupt\""));
+  CHECK_THROWS_WITH(parse_fault_spec("drop_ok=2"), Catch::Contains("drop_ok"));
+  CHECK_THROWS_WITH(parse_fault_spec("drop_ok"), Catch::Contains("key=value"));
+  CHECK_THROWS_AS(parse_fault_spec("reset_at=1.5"), layerscan::ConfigError);
+}
+
+TEST_CASE("motion state tracks modal G-code like firmware", "[printer][firmware]") {
+  MotionState state;
+  state.apply("G28");
+  state.apply("G1 X10 Y10 E1 F1200");
+  state.apply("G91");
+  state.apply("G1 X5 E0.5");
+  CHECK(state.logical().x_mm == 15.0);
+  CHECK(state.logical().e_mm == 1.5);
+  state.apply("G90");
+  state.apply("M83");
+  state.apply("G1 E2");
+  CHECK(state.logical().e_mm == 3.5);
+  state.apply("G92 E0");
+  CHECK(state.logical().e_mm == 0.0);
+  CHECK(state.machine().e_mm == 3.5);
+  CHECK(state.feedrate_mm_s() == Approx(20.0));
+}
