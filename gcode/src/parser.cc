@@ -511,6 +511,8 @@ std::string strip_comments(std::string_view text) {
     if (!in_string && c == ';') break;
     if (!in_string && c == '(') {
       in_paren = true;
+      // The comment separated what stood around it (`X()P` is the flags X and P): keep them apart.
+      if (!result.empty() && !is_space(result.back())) result += ' ';
       continue;
     }
     result += c;

@@ -196,8 +196,10 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
     if (options.settle_ms > 0) out.push_back("G4 P" + format_fixed(options.settle_ms, 0));
     out.push_back("M400");
     out.push_back("@layerscan snapshot layer=" + layer_name + " step=" + std::to_string(step.index) +
-                  " x=" + mm(step.nozzle_mm[0]) + " y=" + mm(step.nozzle_mm[1]) + " z=" + scan_z_text + " laser_x=" +
-                  mm(step.laser_mm[0]) + " laser_y=" + mm(step.laser_mm[1]) + " layer_z=" + mm(request.layer_z_mm));
+                  " x=" + mm(step.nozzle_mm[0]) + " y=" + mm(step.nozzle_mm[1]) + " z=" + scan_z_text +
+                  " laser_x=" + mm(step.laser_mm[0]) + " laser_y=" + mm(step.laser_mm[1]) +
+                  " camera_x=" + mm(step.nozzle_mm[0] + options.camera_offset_mm[0]) + " camera_y=" +
+                  mm(step.nozzle_mm[1] + options.camera_offset_mm[1]) + " layer_z=" + mm(request.layer_z_mm));
   }
   // Return at the scan height, then straight down to where the print left off.
   out.push_back("G1 X" + format_exact(state.position[kX]) + " Y" + format_exact(state.position[kY]) + " " +

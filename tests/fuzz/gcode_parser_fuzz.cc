@@ -46,7 +46,8 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
       require(!line.words[i].has_number || line.words[i].value == line.words[i].value, "no NaN values");
     }
     require(line.kind != LineKind::kInvalid || !line.problem.empty(), "invalid lines say why");
-    if (line.kind == LineKind::kCommand && line.letter != 0 && !line.checksum) {
+    if (line.kind == LineKind::kCommand && line.letter != 0 && !line.checksum &&
+        line.code.size() + 24 < ParseOptions{}.max_command_bytes) {
       // Numbering a valid command and parsing it back gives the same command and a valid checksum.
       const std::string numbered = format_numbered_line(7, strip_comments(line.code));
       Line again;

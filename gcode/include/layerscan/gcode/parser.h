@@ -103,7 +103,8 @@ void parse_line(std::string_view text, Line& out, const ParseOptions& options = 
 unsigned compute_checksum(std::string_view text);
 // "N<n> <command>*<checksum>" (command without comment, trimmed by the caller).
 std::string format_numbered_line(long long line_number, std::string_view command);
-// The line without `;` comments and `( )` comments, trailing spaces trimmed. Quoted strings are kept intact.
+// The line without `;` comments and `( )` comments (a `( )` comment between words becomes one space), trailing
+// spaces trimmed. Quoted strings are kept intact.
 std::string strip_comments(std::string_view text);
 
 // --- Streaming over text ---
