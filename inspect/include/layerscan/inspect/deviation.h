@@ -1,0 +1,69 @@
+// Comparing a measured height map with the expected one and flagging defects.
+//
+// Deviation = measured - expected on the cells of the part (plus a margin outside it, to catch blobs and
+// spaghetti). Unmeasured cells count neither as good nor as bad: they lower the coverage. Connected regions
+// beyond the thresholds become defects, classified as missing material, excess, layer shift, warping,
+// detached part or height drift.
+#pragma once
+
+#include <Eigen/Core>
+#include <array>
+#include <opencv2/core.hpp>
+#include <string>
+#include <vector>
+
+namespace layerscan::inspect {
+
+enum class DefectType { MissingMaterial, Excess, LayerShift, Warping, DetachedPart, HeightDrift };
+
+std::string to_string(DefectType type);
+
+struct DefectOptions {
+  double min_depth_mm = 0.4;         // missing material: measured lower than expected by at least this
+  double min_excess_mm = 0.4;        // excess: higher by at least this
+  double min_area_mm2 = 2.0;         // smaller regions are noise
+  double outside_margin_mm = 3.0;    // cells this close outside the part are checked for excess
+  double max_shift_mm = 3.0;         // layer-shift search range
+  double min_shift_mm = 0.3;         // a registration offset at least this large is a layer shift
+  double drift_threshold_mm = 0.25;  // a uniform offset of the whole part at least this large is height drift
+  double detached_fraction = 0.6;    // missing over this share of the part's measured area: detached part
+
+  std::string check() const;
+};
+
+struct Defect {
+  DefectType type = DefectType::MissingMaterial;
+  std::array<double, 4> bbox_mm{0, 0, 0, 0};  // xmin, ymin, xmax, ymax in bed coordinates
+  double area_mm2 = 0.0;
+  double max_deviation_mm = 0.0;  // signed, largest magnitude in the region
+  double mean_deviation_mm = 0.0;
+  Eigen::Vector2d centroid_mm{0, 0};
+  Eigen::Vector2d shift_mm{0, 0};  // LayerShift: the offset of the measured footprint
+};
+
+// A grid in bed millimetres shared by the measured and expected maps: cell (row, column) has its centre at
+// origin + (column, row) * cell_mm.
+struct GridGeometry {
+  Eigen::Vector2d origin_mm{0, 0};
+  double cell_mm = 0.2;
+
+  Eigen::Vector2d centre_of(int row, int column) const { return origin_mm + Eigen::Vector2d(column, row) * cell_mm; }
+};
+
+struct LayerComparison {
+  cv::Mat1f deviation_mm;   // measured - expected; NaN where unmeasured or outside part + margin
+  cv::Mat1b checked;        // 255 where the cell belongs to the part or its margin
+  double coverage = 0.0;    // measured share of the checked cells
+  double median_deviation_mm = 0.0;
+  double median_abs_deviation_mm = 0.0;
+  Eigen::Vector2d shift_mm{0, 0};  // best registration offset of the measured part onto the expected
+  std::vector<Defect> defects;
+};
+
+// `measured` and `expected` share `grid` and size; NaN marks unmeasured (measured) / no material (expected).
+// `expected_footprint` (optional, same size, 255 = part) defaults to the cells where expected is finite and
+// above zero. Throws DataError on size mismatch or bad options.
+LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
+                              const DefectOptions& options, const cv::Mat1b& expected_footprint = cv::Mat1b());
+
+}  // namespace layerscan::inspect

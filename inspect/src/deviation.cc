@@ -1,0 +1,266 @@
+#include "layerscan/inspect/deviation.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <opencv2/imgproc.hpp>
+
+#include "layerscan/common/error.h"
+#include "layerscan/inspect/levels.h"
+
+namespace layerscan::inspect {
+
+std::string to_string(DefectType type) {
+  switch (type) {
+    case DefectType::MissingMaterial:
+      return "missing_material";
+    case DefectType::Excess:
+      return "excess";
+    case DefectType::LayerShift:
+      return "layer_shift";
+    case DefectType::Warping:
+      return "warping";
+    case DefectType::DetachedPart:
+      return "detached_part";
+    case DefectType::HeightDrift:
+      return "height_drift";
+  }
+  return "unknown";
+}
+
+std::string DefectOptions::check() const {
+  if (!(min_depth_mm > 0) || !(min_excess_mm > 0)) return "defects: min_depth_mm and min_excess_mm must be > 0";
+  if (!(min_area_mm2 >= 0)) return "defects: min_area_mm2 must be >= 0";
+  if (!(outside_margin_mm >= 0)) return "defects: outside_margin_mm must be >= 0";
+  if (!(max_shift_mm >= 0) || !(min_shift_mm > 0)) return "defects: max_shift_mm >= 0 and min_shift_mm > 0 required";
+  if (!(drift_threshold_mm > 0)) return "defects: drift_threshold_mm must be > 0";
+  if (!(detached_fraction > 0 && detached_fraction <= 1)) return "defects: detached_fraction must be in (0, 1]";
+  return {};
+}
+
+namespace {
+
+cv::Mat1b disc(int radius_cells) {
+  const int size = 2 * std::max(radius_cells, 0) + 1;
+  return cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(size, size));
+}
+
+// Expected height with the bare bed (0) where the model has no material.
+float expected_or_bed(const cv::Mat1f& expected, int row, int column) {
+  if (row < 0 || column < 0 || row >= expected.rows || column >= expected.cols) return 0.0f;
+  const float value = expected(row, column);
+  return std::isfinite(value) ? value : 0.0f;
+}
+
+// Mean of |measured - expected shifted by (dx, dy) cells|, clipped at 2 mm, over checked measured cells.
+double registration_cost(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv::Mat1b& checked, int dx, int dy) {
+  double sum = 0.0;
+  int count = 0;
+  for (int row = 0; row < measured.rows; ++row) {
+    const float* m = measured.ptr<float>(row);
+    const std::uint8_t* c = checked.ptr<std::uint8_t>(row);
+    for (int column = 0; column < measured.cols; ++column) {
+      if (c[column] == 0 || !std::isfinite(m[column])) continue;
+      sum += std::min(2.0, static_cast<double>(std::abs(m[column] - expected_or_bed(expected, row - dy, column - dx))));
+      ++count;
+    }
+  }
+  return count > 0 ? sum / count : std::numeric_limits<double>::infinity();
+}
+
+struct Shift {
+  int dx = 0;
+  int dy = 0;
+  double cost = 0.0;
+};
+
+// Coarse-to-fine search of the integer cell shift that best maps the expected map onto the measured one.
+Shift best_shift(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv::Mat1b& checked, int range) {
+  Shift best{0, 0, registration_cost(measured, expected, checked, 0, 0)};
+  const int coarse = std::max(1, range / 6);
+  for (int dy = -range; dy <= range; dy += coarse) {
+    for (int dx = -range; dx <= range; dx += coarse) {
+      const double cost = registration_cost(measured, expected, checked, dx, dy);
+      if (cost < best.cost) best = {dx, dy, cost};
+    }
+  }
+  for (int step = coarse; step >= 1; step /= 2) {
+    bool improved = true;
+    while (improved) {
+      improved = false;
+      for (const auto& [ddx, ddy] : {std::pair{step, 0}, {-step, 0}, {0, step}, {0, -step}}) {
+        const int dx = best.dx + ddx;
+        const int dy = best.dy + ddy;
+        if (std::abs(dx) > range || std::abs(dy) > range) continue;
+        const double cost = registration_cost(measured, expected, checked, dx, dy);
+        if (cost < best.cost - 1e-12) {
+          best = {dx, dy, cost};
+          improved = true;
+        }
+      }
+    }
+    if (step == 1) break;
+  }
+  return best;
+}
+
+std::array<double, 4> bbox_of(const cv::Rect& cells, const GridGeometry& grid) {
+  const Eigen::Vector2d low = grid.centre_of(cells.y, cells.x) - Eigen::Vector2d::Constant(grid.cell_mm / 2);
+  const Eigen::Vector2d high =
+      grid.centre_of(cells.y + cells.height - 1, cells.x + cells.width - 1) + Eigen::Vector2d::Constant(grid.cell_mm / 2);
+  return {low.x(), low.y(), high.x(), high.y()};
+}
+
+}  // namespace
+
+LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
+                              const DefectOptions& options, const cv::Mat1b& expected_footprint) {
+  if (const auto problem = options.check(); !problem.empty()) throw DataError(problem);
+  if (measured.size() != expected.size() || measured.empty()) {
+    throw DataError("compare_layer: measured and expected maps must have the same, non-empty size");
+  }
+  if (!expected_footprint.empty() && expected_footprint.size() != expected.size()) {
+    throw DataError("compare_layer: the footprint must have the size of the maps");
+  }
+  if (!(grid.cell_mm > 0)) throw DataError("compare_layer: cell_mm must be > 0");
+  const double cell_area = grid.cell_mm * grid.cell_mm;
+
+  cv::Mat1b part = expected_footprint.clone();
+  if (part.empty()) {
+    part = cv::Mat1b(expected.size(), static_cast<std::uint8_t>(0));
+    for (int row = 0; row < expected.rows; ++row) {
+      for (int column = 0; column < expected.cols; ++column) {
+        const float value = expected(row, column);
+        if (std::isfinite(value) && value > 0.05f) part(row, column) = 255;
+      }
+    }
+  }
+  LayerComparison comparison;
+  cv::dilate(part, comparison.checked, disc(static_cast<int>(std::lround(options.outside_margin_mm / grid.cell_mm))));
+
+  // Registration: a layer shift moves the measured footprint against the expected one.
+  const int range = static_cast<int>(std::lround(options.max_shift_mm / grid.cell_mm));
+  const Shift unshifted{0, 0, registration_cost(measured, expected, comparison.checked, 0, 0)};
+  const Shift shift = range > 0 ? best_shift(measured, expected, comparison.checked, range) : unshifted;
+  comparison.shift_mm = Eigen::Vector2d(shift.dx, shift.dy) * grid.cell_mm;
+  const bool shifted = comparison.shift_mm.norm() >= options.min_shift_mm && shift.cost < 0.7 * unshifted.cost;
+  const int use_dx = shifted ? shift.dx : 0;
+  const int use_dy = shifted ? shift.dy : 0;
+
+  // Deviation (after the shift, so a shifted layer is not also reported as missing + excess crescents).
+  comparison.deviation_mm = cv::Mat1f(measured.size(), std::numeric_limits<float>::quiet_NaN());
+  int checked_cells = 0;
+  int measured_cells = 0;
+  std::vector<double> part_deviations;
+  for (int row = 0; row < measured.rows; ++row) {
+    for (int column = 0; column < measured.cols; ++column) {
+      if (comparison.checked(row, column) == 0) continue;
+      ++checked_cells;
+      if (!std::isfinite(measured(row, column))) continue;
+      ++measured_cells;
+      const float deviation = measured(row, column) - expected_or_bed(expected, row - use_dy, column - use_dx);
+      comparison.deviation_mm(row, column) = deviation;
+      if (part(row, column) != 0) part_deviations.push_back(deviation);
+    }
+  }
+  comparison.coverage = checked_cells > 0 ? static_cast<double>(measured_cells) / checked_cells : 0.0;
+  const RobustStats stats = robust_stats(part_deviations);
+  comparison.median_deviation_mm = stats.count > 0 ? stats.median : 0.0;
+  std::vector<double> absolute = part_deviations;
+  for (auto& value : absolute) value = std::abs(value);
+  comparison.median_abs_deviation_mm = absolute.empty() ? 0.0 : robust_stats(absolute).median;
+
+  if (shifted) {
+    Defect defect;
+    defect.type = DefectType::LayerShift;
+    defect.shift_mm = comparison.shift_mm;
+    const cv::Rect box = cv::boundingRect(part);
+    defect.bbox_mm = bbox_of(box, grid);
+    defect.area_mm2 = cv::countNonZero(part) * cell_area;
+    defect.max_deviation_mm = comparison.shift_mm.norm();
+    defect.mean_deviation_mm = comparison.shift_mm.norm();
+    defect.centroid_mm = grid.centre_of(box.y + box.height / 2, box.x + box.width / 2) + comparison.shift_mm;
+    comparison.defects.push_back(defect);
+  }
+
+  // Connected regions beyond the thresholds.
+  cv::Mat1b low(measured.size(), static_cast<std::uint8_t>(0));
+  cv::Mat1b high(measured.size(), static_cast<std::uint8_t>(0));
+  for (int row = 0; row < measured.rows; ++row) {
+    for (int column = 0; column < measured.cols; ++column) {
+      const float deviation = comparison.deviation_mm(row, column);
+      if (!std::isfinite(deviation)) continue;
+      if (deviation <= -options.min_depth_mm && part(row, column) != 0) low(row, column) = 255;
+      if (deviation >= options.min_excess_mm) high(row, column) = 255;
+    }
+  }
+  cv::Mat1b inner;
+  cv::erode(part, inner, disc(static_cast<int>(std::lround(1.5 / grid.cell_mm))));
+  const double measured_part_area = static_cast<double>(part_deviations.size()) * cell_area;
+  const auto add_regions = [&](const cv::Mat1b& mask, bool missing) {
+    cv::Mat labels, region_stats, centroids;
+    const int count = cv::connectedComponentsWithStats(mask, labels, region_stats, centroids, 8, CV_32S);
+    for (int label = 1; label < count; ++label) {
+      const double area = region_stats.at<int>(label, cv::CC_STAT_AREA) * cell_area;
+      if (area < options.min_area_mm2) continue;
+      Defect defect;
+      const cv::Rect box(region_stats.at<int>(label, cv::CC_STAT_LEFT), region_stats.at<int>(label, cv::CC_STAT_TOP),
+                         region_stats.at<int>(label, cv::CC_STAT_WIDTH), region_stats.at<int>(label, cv::CC_STAT_HEIGHT));
+      defect.bbox_mm = bbox_of(box, grid);
+      defect.area_mm2 = area;
+      defect.centroid_mm = grid.origin_mm + Eigen::Vector2d(centroids.at<double>(label, 0), centroids.at<double>(label, 1)) * grid.cell_mm;
+      double sum = 0.0;
+      double measured_sum = 0.0;
+      int cells = 0;
+      int on_edge = 0;
+      int inside = 0;
+      for (int row = box.y; row < box.y + box.height; ++row) {
+        for (int column = box.x; column < box.x + box.width; ++column) {
+          if (labels.at<int>(row, column) != label) continue;
+          const float deviation = comparison.deviation_mm(row, column);
+          sum += deviation;
+          measured_sum += measured(row, column);
+          ++cells;
+          if (std::abs(deviation) > std::abs(defect.max_deviation_mm)) defect.max_deviation_mm = deviation;
+          if (part(row, column) != 0) {
+            ++inside;
+            if (inner(row, column) == 0) ++on_edge;
+          }
+        }
+      }
+      defect.mean_deviation_mm = sum / std::max(cells, 1);
+      if (missing && area >= options.detached_fraction * measured_part_area) {
+        // Most of the part is low: gone (the bed shows through) or uniformly too low.
+        defect.type = measured_sum / std::max(cells, 1) <= 0.5 ? DefectType::DetachedPart : DefectType::HeightDrift;
+      } else if (missing) {
+        defect.type = DefectType::MissingMaterial;
+      } else {
+        // Lifted edges: excess that lies inside the part, along its outline.
+        const bool along_edge = inside >= 0.8 * cells && on_edge >= 0.6 * cells;
+        defect.type = along_edge ? DefectType::Warping : DefectType::Excess;
+      }
+      comparison.defects.push_back(defect);
+    }
+  };
+  add_regions(low, true);
+  add_regions(high, false);
+
+  // A uniform offset over the whole part that no region explains: the part grows too low or too high.
+  const bool region_explains = std::any_of(comparison.defects.begin(), comparison.defects.end(), [&](const Defect& d) {
+    return d.type == DefectType::DetachedPart || d.type == DefectType::HeightDrift || d.area_mm2 >= 0.5 * measured_part_area;
+  });
+  if (stats.count > 0 && std::abs(stats.median) >= options.drift_threshold_mm && !region_explains) {
+    Defect defect;
+    defect.type = DefectType::HeightDrift;
+    const cv::Rect box = cv::boundingRect(part);
+    defect.bbox_mm = bbox_of(box, grid);
+    defect.area_mm2 = measured_part_area;
+    defect.max_deviation_mm = stats.median;
+    defect.mean_deviation_mm = stats.median;
+    defect.centroid_mm = grid.centre_of(box.y + box.height / 2, box.x + box.width / 2);
+    comparison.defects.push_back(defect);
+  }
+  return comparison;
+}
+
+}  // namespace layerscan::inspect

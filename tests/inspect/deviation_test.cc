@@ -1,0 +1,134 @@
+#include <catch2/catch.hpp>
+
+#include <random>
+
+#include "layerscan/inspect/deviation.h"
+
+using namespace layerscan::inspect;
+
+namespace {
+
+constexpr double kCell = 0.2;
+const GridGeometry kGrid{{100.0, 100.0}, kCell};  // a 40 x 40 mm window from (100, 100)
+
+// A 20 x 20 mm block of `height` centred in the window; NaN (no material) around it.
+cv::Mat1f expected_block(double height) {
+  cv::Mat1f map(200, 200, std::numeric_limits<float>::quiet_NaN());
+  map(cv::Rect(50, 50, 100, 100)).setTo(static_cast<float>(height));
+  return map;
+}
+
+// The measurement of `truth` (NaN = bed) with noise; every cell is measured.
+cv::Mat1f measure(const cv::Mat1f& truth, double noise = 0.03, unsigned seed = 1) {
+  std::mt19937 random(seed);
+  std::normal_distribution<float> gaussian(0.0f, static_cast<float>(noise));
+  cv::Mat1f map(truth.size());
+  for (int r = 0; r < truth.rows; ++r) {
+    for (int c = 0; c < truth.cols; ++c) {
+      map(r, c) = (std::isfinite(truth(r, c)) ? truth(r, c) : 0.0f) + gaussian(random);
+    }
+  }
+  return map;
+}
+
+std::vector<Defect> of_type(const LayerComparison& comparison, DefectType type) {
+  std::vector<Defect> found;
+  for (const auto& defect : comparison.defects) {
+    if (defect.type == type) found.push_back(defect);
+  }
+  return found;
+}
+
+}  // namespace
+
+TEST_CASE("a clean layer has no defects and full coverage", "[deviation]") {
+  const auto expected = expected_block(5.0);
+  const auto comparison = compare_layer(measure(expected), expected, kGrid, DefectOptions{});
+  CHECK(comparison.defects.empty());
+  CHECK(comparison.coverage == Approx(1.0));
+  CHECK(std::abs(comparison.median_deviation_mm) < 0.01);
+  CHECK(comparison.median_abs_deviation_mm == Approx(0.03 * 0.6745).margin(0.005));
+}
+
+TEST_CASE("missing material is found where it is, at its size", "[deviation]") {
+  const auto expected = expected_block(5.0);
+  auto truth = expected.clone();
+  truth(cv::Rect(80, 60, 15, 10)).setTo(4.2f);  // 3 x 2 mm, 0.8 mm deep, at x 116-119, y 112-114
+  const auto comparison = compare_layer(measure(truth), expected, kGrid, DefectOptions{});
+  const auto missing = of_type(comparison, DefectType::MissingMaterial);
+  REQUIRE(missing.size() == 1);
+  CHECK(comparison.defects.size() == 1);
+  CHECK(missing[0].area_mm2 == Approx(6.0).epsilon(0.1));
+  CHECK(missing[0].max_deviation_mm == Approx(-0.8).margin(0.12));
+  CHECK(missing[0].bbox_mm[0] == Approx(115.9).margin(0.2));
+  CHECK(missing[0].bbox_mm[1] == Approx(111.9).margin(0.2));
+  CHECK(missing[0].bbox_mm[2] == Approx(118.9).margin(0.2));
+  CHECK(missing[0].bbox_mm[3] == Approx(113.9).margin(0.2));
+}
+
+TEST_CASE("a blob beside the part is excess; lifted edges are warping", "[deviation]") {
+  const auto expected = expected_block(5.0);
+  auto truth = expected.clone();
+  truth(cv::Rect(152, 95, 8, 8)).setTo(1.0f);  // a 1.6 x 1.6 mm, 1 mm high blob on the bed just outside the part
+  truth(cv::Rect(50, 50, 100, 5)).setTo(6.0f);  // the front edge lifted by 1 mm over its 1 mm band
+  const auto comparison = compare_layer(measure(truth), expected, kGrid, DefectOptions{});
+  const auto excess = of_type(comparison, DefectType::Excess);
+  const auto warping = of_type(comparison, DefectType::Warping);
+  REQUIRE(excess.size() == 1);
+  CHECK(excess[0].centroid_mm.x() == Approx(100 + 155.5 * kCell).margin(0.05));
+  CHECK(excess[0].centroid_mm.y() == Approx(100 + 98.5 * kCell).margin(0.05));
+  CHECK(excess[0].max_deviation_mm == Approx(1.0).margin(0.12));
+  REQUIRE(warping.size() == 1);
+  CHECK(warping[0].area_mm2 == Approx(20.0).epsilon(0.1));
+}
+
+TEST_CASE("a layer shift is registered, not reported as crescents", "[deviation]") {
+  const auto expected = expected_block(5.0);
+  cv::Mat1f truth(expected.size(), std::numeric_limits<float>::quiet_NaN());
+  truth(cv::Rect(50 + 4, 50 - 2, 100, 100)).setTo(5.0f);  // shifted by (+0.8, -0.4) mm
+  const auto comparison = compare_layer(measure(truth), expected, kGrid, DefectOptions{});
+  const auto shifts = of_type(comparison, DefectType::LayerShift);
+  REQUIRE(shifts.size() == 1);
+  CHECK(shifts[0].shift_mm.x() == Approx(0.8).margin(0.01));
+  CHECK(shifts[0].shift_mm.y() == Approx(-0.4).margin(0.01));
+  CHECK(comparison.defects.size() == 1);
+}
+
+TEST_CASE("a detached part and a uniformly low part are told apart", "[deviation]") {
+  const auto expected = expected_block(5.0);
+  cv::Mat1f gone(expected.size(), std::numeric_limits<float>::quiet_NaN());
+  auto comparison = compare_layer(measure(gone), expected, kGrid, DefectOptions{});
+  REQUIRE(comparison.defects.size() == 1);
+  CHECK(comparison.defects[0].type == DefectType::DetachedPart);
+
+  cv::Mat1f low = expected.clone();
+  low(cv::Rect(50, 50, 100, 100)).setTo(4.4f);
+  comparison = compare_layer(measure(low), expected, kGrid, DefectOptions{});
+  REQUIRE(comparison.defects.size() == 1);
+  CHECK(comparison.defects[0].type == DefectType::HeightDrift);
+  CHECK(comparison.defects[0].mean_deviation_mm == Approx(-0.6).margin(0.02));
+
+  cv::Mat1f slightly = expected.clone();
+  slightly(cv::Rect(50, 50, 100, 100)).setTo(5.3f);  // too small for a region, large enough for drift
+  comparison = compare_layer(measure(slightly), expected, kGrid, DefectOptions{});
+  REQUIRE(comparison.defects.size() == 1);
+  CHECK(comparison.defects[0].type == DefectType::HeightDrift);
+}
+
+TEST_CASE("unmeasured cells are neither good nor bad", "[deviation]") {
+  const auto expected = expected_block(5.0);
+  auto measured = measure(expected);
+  measured(cv::Rect(60, 60, 40, 40)).setTo(std::numeric_limits<float>::quiet_NaN());  // occluded, 8 x 8 mm
+  const auto comparison = compare_layer(measured, expected, kGrid, DefectOptions{});
+  CHECK(comparison.defects.empty());
+  CHECK(comparison.coverage < 0.95);
+  CHECK(comparison.coverage > 0.85);
+}
+
+TEST_CASE("comparison inputs are checked", "[deviation][badarg]") {
+  const auto expected = expected_block(5.0);
+  CHECK_THROWS(compare_layer(cv::Mat1f(10, 10, 0.0f), expected, kGrid, DefectOptions{}));
+  DefectOptions bad;
+  bad.min_depth_mm = 0;
+  CHECK_THROWS(compare_layer(expected, expected, kGrid, bad));
+}
