@@ -74,6 +74,8 @@ inspect::Calibration determined_calibration(const inspect::CameraCalibrationResu
       {"rms_reprojection_error_px", result.rms_reprojection_error_px},
       {"pixels_per_mm_source", "chessboard corner spacing"},
       {"pixels_per_mm_std", result.pixels_per_mm_std},
+      {"pixels_per_mm_along_image_x", result.pixels_per_mm_x},
+      {"pixels_per_mm_along_image_y", result.pixels_per_mm_y},
       {"camera_to_bed_mm_source", profile_source},
       {"baseline_mm_source", profile_source},
       {"camera", camera_determined ? "determined by the chessboards"

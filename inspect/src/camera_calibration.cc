@@ -85,7 +85,9 @@ double mean_corner_spacing_px(const std::vector<cv::Point2f>& corners, const cv:
 // Relative depth change across the board, from the homography board(mm) -> image. Its third row is the third
 // row of [r1 r2 t] up to scale (the camera matrix's third row is (0, 0, 1)), so h31/h33 and h32/h33 are the
 // depth gradient over the depth at the board centre: a measure of perspective that needs no focal length.
-double perspective_strength(const std::vector<cv::Point2f>& corners, const CameraCalibrationOptions& options) {
+// Also the scale along the image axes at the board centre, from the homography's Jacobian there.
+void measure_homography(const std::vector<cv::Point2f>& corners, const CameraCalibrationOptions& options,
+                        CalibrationView& view) {
   const double centre_x = 0.5 * (options.board_columns - 1) * options.square_mm;
   const double centre_y = 0.5 * (options.board_rows - 1) * options.square_mm;
   std::vector<cv::Point2f> board;
@@ -93,10 +95,17 @@ double perspective_strength(const std::vector<cv::Point2f>& corners, const Camer
     board.emplace_back(static_cast<float>(point.x - centre_x), static_cast<float>(point.y - centre_y));
   }
   const cv::Mat homography = cv::findHomography(board, corners);
-  if (homography.empty()) return 0.0;
-  const double h33 = homography.at<double>(2, 2);
-  const double gradient = std::hypot(homography.at<double>(2, 0), homography.at<double>(2, 1)) / std::abs(h33);
-  return gradient * std::hypot(centre_x, centre_y);
+  if (homography.empty()) return;
+  const cv::Matx33d h = cv::Matx33d(homography.ptr<double>()) * (1.0 / homography.at<double>(2, 2));
+  const double gradient = std::hypot(h(2, 0), h(2, 1));
+  view.perspective = gradient * std::hypot(centre_x, centre_y);
+  // d(image)/d(board) at the board centre (board point 0, where the projective denominator is 1).
+  const cv::Matx22d jacobian(h(0, 0) - h(0, 2) * h(2, 0), h(0, 1) - h(0, 2) * h(2, 1), h(1, 0) - h(1, 2) * h(2, 0),
+                             h(1, 1) - h(1, 2) * h(2, 1));
+  const cv::Matx22d board_per_pixel = jacobian.inv();
+  // One pixel along x (or y) covers |board_per_pixel * e| mm of the board.
+  view.pixels_per_mm_x = 1.0 / std::hypot(board_per_pixel(0, 0), board_per_pixel(1, 0));
+  view.pixels_per_mm_y = 1.0 / std::hypot(board_per_pixel(0, 1), board_per_pixel(1, 1));
 }
 
 void judge(CameraCalibrationResult& result, const CameraCalibrationOptions& options) {
@@ -262,7 +271,7 @@ CameraCalibrationResult calibrate_camera(const std::vector<CalibrationImage>& im
     view.found = find_board(grey, pattern, view.corners_px);
     if (view.found) {
       view.pixels_per_mm = mean_corner_spacing_px(view.corners_px, pattern) / options.square_mm;
-      view.perspective = perspective_strength(view.corners_px, options);
+      measure_homography(view.corners_px, options, view);
       image_points.push_back(view.corners_px);
       used_view_indices.push_back(result.views.size());
     } else {
@@ -312,6 +321,10 @@ CameraCalibrationResult calibrate_camera(const std::vector<CalibrationImage>& im
   double scatter = 0.0;
   for (double scale : scales) scatter += (scale - result.pixels_per_mm) * (scale - result.pixels_per_mm);
   result.pixels_per_mm_std = scales.size() > 1 ? std::sqrt(scatter / (scales.size() - 1)) : 0.0;
+  for (std::size_t index : used_view_indices) {
+    result.pixels_per_mm_x += result.views[index].pixels_per_mm_x / used_view_indices.size();
+    result.pixels_per_mm_y += result.views[index].pixels_per_mm_y / used_view_indices.size();
+  }
 
   const std::vector<std::vector<cv::Point3f>> object_points(image_points.size(), board_points_mm(options));
   int flags = 0;
@@ -421,6 +434,8 @@ std::string CameraCalibrationResult::full_report() const {
        << image_size.height << "\n";
   text << "pixel scale at the board plane: " << format_number(pixels_per_mm, 4) << " px/mm (per-view scatter "
        << format_number(pixels_per_mm_std, 4) << "), from the corner spacing: DETERMINED\n";
+  text << "  along image x (columns, the laser displacement): " << format_number(pixels_per_mm_x, 4)
+       << " px/mm; along image y (rows): " << format_number(pixels_per_mm_y, 4) << " px/mm\n";
   text << "RMS reprojection error: " << format_number(rms_reprojection_error_px, 3) << " px\n";
   text << "fitted fx, fy: " << format_number(intrinsics.fx_px, 1) << " +- " << format_number(deviations.fx_px, 1)
        << ", " << format_number(intrinsics.fy_px, 1) << " +- " << format_number(deviations.fy_px, 1) << " px\n";
@@ -464,6 +479,8 @@ nlohmann::json CameraCalibrationResult::to_json() const {
       entry["tilt_deg"] = view.tilt_deg;
       entry["perspective"] = view.perspective;
       entry["pixels_per_mm"] = view.pixels_per_mm;
+      entry["pixels_per_mm_x"] = view.pixels_per_mm_x;
+      entry["pixels_per_mm_y"] = view.pixels_per_mm_y;
     }
     views_json.push_back(entry);
   }
@@ -482,6 +499,8 @@ nlohmann::json CameraCalibrationResult::to_json() const {
       {"image_size_px", {image_size.width, image_size.height}},
       {"pixels_per_mm", pixels_per_mm},
       {"pixels_per_mm_std", pixels_per_mm_std},
+      {"pixels_per_mm_x", pixels_per_mm_x},
+      {"pixels_per_mm_y", pixels_per_mm_y},
       {"rms_reprojection_error_px", rms_reprojection_error_px},
       {"fitted",
        {{"fx_px", intrinsics.fx_px},

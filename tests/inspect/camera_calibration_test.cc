@@ -128,6 +128,8 @@ TEST_CASE("Synthetic fronto-parallel boards: the focal length is declared not de
   CHECK_FALSE(result.verdict.reasons.empty());
   // All boards at 100 mm: the scale at the board plane is f / Z = 8.5 px/mm (within 0.3%: the 3 degree tilts).
   CHECK(result.pixels_per_mm == Approx(8.5).epsilon(0.003));
+  CHECK(result.pixels_per_mm_x == Approx(8.5).epsilon(0.003));
+  CHECK(result.pixels_per_mm_y == Approx(8.5).epsilon(0.003));
   CHECK(result.max_perspective < 0.01);
   // The principal point region from the fixed-focal sweep contains the truth.
   CHECK(result.principal_point.min_column_px <= truth.cx_px);
@@ -155,6 +157,8 @@ TEST_CASE("The study's chessboards: px/mm is determined, the focal length is not
   // the per-view scatter.
   CHECK(result.pixels_per_mm == Approx(10.6277).margin(0.02));
   CHECK(result.pixels_per_mm_std < 0.05);
+  CHECK(result.pixels_per_mm_x == Approx(10.6277).margin(0.02));
+  CHECK(result.pixels_per_mm_y == Approx(10.6277).margin(0.02));
   // OpenCV fits a focal length several times too long with absurd distortion, as in the study (fx ~ 6300).
   CHECK(result.intrinsics.fx_px > 3000.0);
   CHECK(std::abs(result.intrinsics.distortion[1]) > 100.0);

@@ -53,6 +53,10 @@ struct CalibrationView {
   double tilt_deg = 0.0;                // board plane against the image plane, from the fitted pose
   double perspective = 0.0;             // relative depth change across the board (independent of the focal length)
   double pixels_per_mm = 0.0;           // mean spacing of adjacent corners / square size
+  // Scale along the image axes at the board centre (from the board-to-image homography): a displacement of the
+  // (vertical) laser line is along x, so pixels_per_mm_x is the k of the reverse geometry.
+  double pixels_per_mm_x = 0.0;
+  double pixels_per_mm_y = 0.0;
 };
 
 // Standard deviations of the intrinsics (OpenCV's stdDeviationsIntrinsics), same order as CameraIntrinsics.
@@ -95,6 +99,8 @@ struct CameraCalibrationResult {
   // Determined by any view set: the image scale at the board plane (the bed when the board lies on it).
   double pixels_per_mm = 0.0;
   double pixels_per_mm_std = 0.0;  // scatter of the per-view values
+  double pixels_per_mm_x = 0.0;    // means of the per-view values along the image axes
+  double pixels_per_mm_y = 0.0;
   PrincipalPointRegion principal_point;
 
   double max_tilt_deg = 0.0;
