@@ -117,7 +117,8 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
     }
   }
   block.scan_z_mm = std::round(scan_z * 1000.0) / 1000.0;
-  if (block.scan_z_mm < scan_z) block.scan_z_mm += 0.001;  // rounding must not go lower
+  if (block.scan_z_mm < scan_z) block.scan_z_mm += 0.001;                              // rounding must not go lower...
+  if (block.scan_z_mm > max_z) block.scan_z_mm = std::floor(max_z * 1000.0) / 1000.0;  // ...nor above max Z
 
   // Steps on a global grid (multiples of step_mm) so every scan of the print pairs with the reference scan.
   const int a = options.scan_axis;
