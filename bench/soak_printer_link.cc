@@ -1,0 +1,248 @@
+// Soak test of the printer link: every shared slicer file is printed over a real pty on the virtual printer
+// with protocol faults in both directions, and each run must come out exactly: the firmware executed the
+// intended commands once each, in order, and the head ends where the G-code says. Prints a table of the
+// faults injected and survived (and JSON with --json). Exit status 1 when any run is not exact.
+//
+// Scan blocks are not injected yet: that comes with the G-code scan injector (see issue 4).
+#include <spdlog/spdlog.h>
+
+#include <CLI/CLI.hpp>
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <nlohmann/json.hpp>
+#include <thread>
+
+#include "layerscan/common/error.h"
+#include "layerscan/common/natural_sort.h"
+#include "layerscan/printer/marlin_client.h"
+#include "layerscan/printer/marlin_line.h"
+#include "layerscan/printer/virtual_printer.h"
+
+using namespace layerscan;
+using namespace layerscan::printer;
+
+namespace {
+
+struct RunReport {
+  std::string file;
+  std::size_t commands = 0;
+  VirtualFirmware::Statistics firmware;
+  MarlinClientStatistics client;
+  bool stream_exact = false;
+  bool position_matches = false;
+  std::string error;
+  double seconds = 0.0;
+  bool ok() const { return error.empty() && stream_exact && position_matches; }
+};
+
+RunReport soak_file(const std::filesystem::path& file, const FaultOptions& faults, double speedup,
+                    std::chrono::milliseconds reply_timeout) {
+  RunReport report;
+  report.file = file.filename().string();
+  std::ifstream input(file);
+  if (!input) throw FileError(file.string() + ": cannot read");
+  std::vector<std::string> lines;
+  for (std::string line; std::getline(input, line);) lines.push_back(std::move(line));
+  std::vector<std::string> intended;
+  for (const auto& line : lines) {
+    if (std::string command = strip_gcode_comment(line); !command.empty()) intended.push_back(std::move(command));
+  }
+  report.commands = intended.size();
+
+  VirtualPrinterRunner::Options options;
+  options.firmware.faults = faults;
+  options.speedup = speedup;
+  VirtualPrinterRunner printer(options);
+  const auto port = open_serial_port(printer.slave_path(), 115200);
+  MarlinClient::Options client_options;
+  client_options.reply_timeout = reply_timeout;
+  client_options.long_command_timeout = std::chrono::milliseconds(30000);
+  client_options.probe_timeout = reply_timeout * 2;
+  client_options.probe_attempts = 5;
+  client_options.resend_ok_grace = std::chrono::milliseconds(5);
+  MarlinClient client(*port, client_options);
+  const auto started = std::chrono::steady_clock::now();
+  std::optional<PositionReport> final_position;
+  try {
+    client.connect();
+    final_position = client.stream(lines).final_position;
+  } catch (const Error& error) {
+    report.error = error.what();
+  }
+  report.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - started).count();
+  printer.stop();
+  report.firmware = printer.statistics();
+  report.client = client.statistics();
+
+  // Exactly once: the firmware's numbered executions are the client's numbered lines, and the job's share of
+  // them is the file's command stream.
+  std::vector<std::pair<long long, std::string>> executed;
+  bool unnumbered = false;
+  for (const auto& command : printer.executed()) {
+    if (!command.line_number) unnumbered = true;
+    if (command.line_number && *command.line_number >= 1) executed.emplace_back(*command.line_number, command.command);
+  }
+  std::vector<std::pair<long long, std::string>> sent;
+  std::vector<std::string> job;
+  for (const auto& record : client.log()) {
+    if (record.line_number) sent.emplace_back(*record.line_number, record.command);
+    if (record.origin == CommandOrigin::job && record.state == CommandRecord::State::acknowledged) {
+      job.push_back(record.command);
+    }
+  }
+  std::sort(sent.begin(), sent.end());
+  report.stream_exact = !unnumbered && executed == sent && job == intended;
+
+  MotionState expected;
+  for (const auto& command : intended) expected.apply(command);
+  const AxesPosition firmware_position = printer.logical_position();
+  auto near = [](double a, double b) { return std::abs(a - b) <= 0.006; };  // M114 prints two decimals
+  report.position_matches = final_position && near(final_position->x_mm, expected.logical().x_mm) &&
+                            near(final_position->y_mm, expected.logical().y_mm) &&
+                            near(final_position->z_mm, expected.logical().z_mm) &&
+                            near(final_position->e_mm, expected.logical().e_mm) &&
+                            std::abs(firmware_position.x_mm - expected.logical().x_mm) < 1e-9 &&
+                            std::abs(firmware_position.e_mm - expected.logical().e_mm) < 1e-6;
+  return report;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"Soak test of the printer link: shared G-code over a faulty pty to the virtual printer"};
+  std::string data_dir = LAYERSCAN_SHARED_DATA_DIR;
+  std::string fault_spec =
+      "corrupt_in=0.01,corrupt_out=0.01,drop_ok=0.01,dup_ok=0.005,resend_without_ok=0.5,busy_storm=0.002,"
+      "busy_storm_lines=40,slow_read=0.0005,slow_read_ms=20";
+  std::uint64_t seed = 1;
+  double speedup = 100000.0;
+  int timeout_ms = 25;
+  std::string only;
+  bool json = false;
+  bool verbose = false;
+  app.add_option("--data", data_dir, "Shared data folder (its gcode/ is streamed)");
+  app.add_option("--faults", fault_spec, "Fault spec for the virtual printer");
+  app.add_option("--seed", seed, "Base seed (file i uses seed + i)");
+  app.add_option("--speedup", speedup, "Simulated seconds per real second");
+  app.add_option("--timeout-ms", timeout_ms, "Client reply timeout before an M105 probe");
+  app.add_option("--only", only, "Only files whose name contains this");
+  app.add_flag("--json", json, "Print the results as JSON");
+  app.add_flag("-v,--verbose", verbose, "Log every resend and stall as it happens");
+  CLI11_PARSE(app, argc, argv);
+  spdlog::set_level(verbose ? spdlog::level::warn : spdlog::level::err);
+
+  const std::filesystem::path folder = std::filesystem::path(data_dir) / "gcode";
+  if (!std::filesystem::is_directory(folder)) {
+    std::printf("skipped: %s is absent (the shared data is not next to this checkout)\n", folder.c_str());
+    return 0;
+  }
+  try {
+    const FaultOptions base = parse_fault_spec(fault_spec);
+    std::vector<RunReport> reports;
+    std::uint64_t index = 0;
+    for (const auto& file : list_files_naturally(folder, {".gcode"})) {
+      if (!only.empty() && file.filename().string().find(only) == std::string::npos) continue;
+      FaultOptions faults = base;
+      faults.seed = seed + index++;
+      reports.push_back(soak_file(file, faults, speedup, std::chrono::milliseconds(timeout_ms)));
+      if (!json)
+        std::fprintf(stderr, "%s: %s\n", reports.back().file.c_str(), reports.back().ok() ? "exact" : "FAILED");
+    }
+    bool all_ok = true;
+    for (const auto& report : reports) all_ok = all_ok && report.ok();
+    if (json) {
+      nlohmann::json out = nlohmann::json::array();
+      for (const auto& r : reports) {
+        out.push_back({{"file", r.file},
+                       {"commands", r.commands},
+                       {"ok", r.ok()},
+                       {"stream_exact", r.stream_exact},
+                       {"position_matches", r.position_matches},
+                       {"error", r.error},
+                       {"seconds", r.seconds},
+                       {"injected",
+                        {{"corrupted_to_printer", r.firmware.received_lines_corrupted},
+                         {"corrupted_to_host", r.firmware.sent_lines_corrupted},
+                         {"oks_dropped", r.firmware.oks_dropped},
+                         {"oks_duplicated", r.firmware.oks_duplicated},
+                         {"resends_without_ok", r.firmware.resends_without_ok},
+                         {"busy_storms", r.firmware.busy_storms},
+                         {"slow_reads", r.firmware.slow_reads}}},
+                       {"survived",
+                        {{"resends_requested", r.firmware.resends_requested},
+                         {"resends_honoured", r.client.resends_honoured},
+                         {"duplicate_resends_ignored", r.client.duplicate_resends_ignored},
+                         {"corrupted_resends_ignored", r.client.corrupted_resends_ignored},
+                         {"unexpected_oks", r.client.unexpected_oks},
+                         {"garbage_lines", r.client.garbage_lines},
+                         {"stalls", r.client.stalls},
+                         {"probes", r.client.probes_sent}}}});
+      }
+      std::cout << out.dump(2) << "\n";
+      return all_ok ? 0 : 1;
+    }
+    std::printf("faults: %s (seed %llu, speed-up %.0f)\n", fault_spec.c_str(), static_cast<unsigned long long>(seed),
+                speedup);
+    std::printf("%-30s %7s | %6s %6s %5s %5s %5s %5s %4s | %6s %5s %5s %6s %6s | %-5s %6s\n", "file", "cmds", "cor>fw",
+                "cor>h", "drop", "dup", "rs-ok", "storm", "slow", "resend", "dupRS", "stall", "extraOK", "garb",
+                "exact", "sec");
+    VirtualFirmware::Statistics total_firmware;
+    MarlinClientStatistics total_client;
+    std::size_t total_commands = 0;
+    double total_seconds = 0.0;
+    for (const auto& r : reports) {
+      std::printf(
+          "%-30s %7zu | %6llu %6llu %5llu %5llu %5llu %5llu %4llu | %6llu %5llu %5llu %6llu %6llu | %-5s %6.1f\n",
+          r.file.c_str(), r.commands, (unsigned long long)r.firmware.received_lines_corrupted,
+          (unsigned long long)r.firmware.sent_lines_corrupted, (unsigned long long)r.firmware.oks_dropped,
+          (unsigned long long)r.firmware.oks_duplicated, (unsigned long long)r.firmware.resends_without_ok,
+          (unsigned long long)r.firmware.busy_storms, (unsigned long long)r.firmware.slow_reads,
+          (unsigned long long)r.client.resends_honoured, (unsigned long long)r.client.duplicate_resends_ignored,
+          (unsigned long long)r.client.stalls, (unsigned long long)r.client.unexpected_oks,
+          (unsigned long long)r.client.garbage_lines, r.ok() ? "yes" : "NO", r.seconds);
+      if (!r.error.empty()) std::printf("    error: %s\n", r.error.c_str());
+      if (r.error.empty() && !r.ok()) {
+        std::printf("    stream exact: %s, final position matches: %s\n", r.stream_exact ? "yes" : "no",
+                    r.position_matches ? "yes" : "no");
+      }
+      total_commands += r.commands;
+      total_seconds += r.seconds;
+      total_firmware.received_lines_corrupted += r.firmware.received_lines_corrupted;
+      total_firmware.sent_lines_corrupted += r.firmware.sent_lines_corrupted;
+      total_firmware.oks_dropped += r.firmware.oks_dropped;
+      total_firmware.oks_duplicated += r.firmware.oks_duplicated;
+      total_firmware.resends_without_ok += r.firmware.resends_without_ok;
+      total_firmware.busy_storms += r.firmware.busy_storms;
+      total_firmware.slow_reads += r.firmware.slow_reads;
+      total_client.resends_honoured += r.client.resends_honoured;
+      total_client.duplicate_resends_ignored += r.client.duplicate_resends_ignored;
+      total_client.stalls += r.client.stalls;
+      total_client.unexpected_oks += r.client.unexpected_oks;
+      total_client.garbage_lines += r.client.garbage_lines;
+    }
+    std::printf("%-30s %7zu | %6llu %6llu %5llu %5llu %5llu %5llu %4llu | %6llu %5llu %5llu %6llu %6llu | %-5s %6.1f\n",
+                "total", total_commands, (unsigned long long)total_firmware.received_lines_corrupted,
+                (unsigned long long)total_firmware.sent_lines_corrupted, (unsigned long long)total_firmware.oks_dropped,
+                (unsigned long long)total_firmware.oks_duplicated,
+                (unsigned long long)total_firmware.resends_without_ok, (unsigned long long)total_firmware.busy_storms,
+                (unsigned long long)total_firmware.slow_reads, (unsigned long long)total_client.resends_honoured,
+                (unsigned long long)total_client.duplicate_resends_ignored, (unsigned long long)total_client.stalls,
+                (unsigned long long)total_client.unexpected_oks, (unsigned long long)total_client.garbage_lines,
+                all_ok ? "yes" : "NO", total_seconds);
+    std::printf(
+        "injected: cor>fw/cor>h = lines corrupted towards firmware/host, drop/dup = oks dropped/duplicated,\n"
+        "rs-ok = Resends without ok, storm = busy storms, slow = slow reads; survived: resend = Resends\n"
+        "honoured, dupRS = repeated requests ignored, stall = M105 probes after silence, extraOK = oks with\n"
+        "nothing in flight, garb = unreadable replies. exact = executed log == intended stream and final\n"
+        "position (M114 and firmware) == the G-code's. Scan blocks are not injected yet (needs the injector).\n");
+    return all_ok ? 0 : 1;
+  } catch (const Error& error) {
+    std::fprintf(stderr, "soak_printer_link: %s\n", error.what());
+    return 2;
+  }
+}
