@@ -147,9 +147,9 @@ void judge(CameraCalibrationResult& result, const CameraCalibrationOptions& opti
   }
   if (!distortion_plausible) focal = false;
   verdict.focal_length_determined = focal;
-  // Distortion coefficients live in normalised coordinates: they mean nothing without the focal length.
-  verdict.distortion_determined = focal && distortion_plausible;
-  if (focal && !distortion_plausible) verdict.reasons.push_back("distortion not determined");
+  // Distortion coefficients live in normalised coordinates: they mean nothing without the focal length (and
+  // implausible ones already made it undetermined above).
+  verdict.distortion_determined = focal;
   verdict.principal_point_determined = focal && deviations.cx_px <= options.max_principal_point_std_px &&
                                        deviations.cy_px <= options.max_principal_point_std_px;
   if (focal && !verdict.principal_point_determined) {
@@ -170,7 +170,7 @@ void judge(CameraCalibrationResult& result, const CameraCalibrationOptions& opti
 
 // Without a determined focal length the free fit's principal point deviations are conditional on a meaningless
 // focal length. Refit with the focal length held across the plausible range instead and take the union of the
-// +-3 sigma boxes: that bound holds whatever the focal length is.
+// +-3 sigma boxes: that bound holds for any focal length in the swept range (under a k1, k2 radial model).
 void sweep_principal_point(CameraCalibrationResult& result, const CameraCalibrationOptions& options,
                            const std::vector<std::vector<cv::Point3f>>& object_points,
                            const std::vector<std::vector<cv::Point2f>>& image_points) {
