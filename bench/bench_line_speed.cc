@@ -2,11 +2,14 @@
 //
 //   bench_line_speed [--json] [--seconds S] [--method seed|centroid|gauss] [--dir DIRECTORY]...
 //
-// JPEG decoding is timed on its own and excluded from the extraction rate. The extraction rate includes the
-// colour-to-intensity conversion (luminosity), as extract_laser_line() does it.
+// JPEG decoding is timed on its own and excluded from the extraction rate, which includes the colour-to-intensity
+// conversion (luminosity) as extract_laser_line() does it. Rates are per second of wall time and per second of the
+// thread's CPU time (the fair single-core number on a shared machine). "seed (no model refinement)" is seed with
+// seed_model_refinement = false, the study's lobe mean alone.
 #include <chrono>
 #include <cstdlib>
 #include <cstring>
+#include <ctime>
 #include <filesystem>
 #include <iomanip>
 #include <iostream>
@@ -96,29 +99,55 @@ int main(int argc, char** argv) {
   report["decode_ms_per_frame"] = 1e3 * decode_s / frames.size();
   report["decode_frames_per_s"] = frames.size() / decode_s;
 
+  // Frames per second of wall time, and per second of this thread's CPU time (the rate on one core when the
+  // machine is shared: time spent waiting for the CPU does not count).
+  struct Rate {
+    double wall = 0.0;
+    double cpu = 0.0;
+  };
+  auto thread_cpu_s = [] {
+    timespec now{};
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &now);
+    return now.tv_sec + 1e-9 * now.tv_nsec;
+  };
   auto measure = [&](auto&& work) {
     long count = 0;
     const auto start = Clock::now();
+    const double cpu_start = thread_cpu_s();
     do {
       for (const cv::Mat& frame : frames) {
         work(frame);
         ++count;
       }
     } while (seconds_since(start) < budget_s);
-    return count / seconds_since(start);
+    return Rate{count / seconds_since(start), count / (thread_cpu_s() - cpu_start)};
   };
 
   // The intensity conversion alone, for reference.
-  const double intensity_rate = measure([](const cv::Mat& frame) {
+  const Rate intensity_rate = measure([](const cv::Mat& frame) {
     volatile int sink = layerscan::inspect::laser_intensity(frame, layerscan::inspect::LaserChannel::Luminosity).rows;
     (void)sink;
   });
-  report["intensity_only_frames_per_s"] = intensity_rate;
+  report["intensity_only_frames_per_s"] = intensity_rate.wall;
+  report["intensity_only_frames_per_cpu_s"] = intensity_rate.cpu;
 
-  nlohmann::json methods = nlohmann::json::array();
+  // The default seed, and seed without its model refinement (the study's lobe mean alone), for comparison.
+  struct Variant {
+    layerscan::inspect::LineMethod method;
+    bool refine;
+  };
+  std::vector<Variant> variants;
   for (auto method : method_list) {
+    variants.push_back({method, true});
+    if (method == layerscan::inspect::LineMethod::Seed) variants.push_back({method, false});
+  }
+  nlohmann::json methods = nlohmann::json::array();
+  for (const Variant& variant : variants) {
     layerscan::inspect::LineExtractionOptions options;
-    options.method = method;
+    options.method = variant.method;
+    options.seed_model_refinement = variant.refine;
+    const std::string name =
+        layerscan::inspect::to_string(variant.method) + (variant.refine ? "" : " (no model refinement)");
     long valid_rows = 0;
     long rows = 0;
     for (const cv::Mat& frame : frames) {
@@ -126,13 +155,14 @@ int main(int argc, char** argv) {
       valid_rows += line.valid_count();
       rows += static_cast<long>(line.rows.size());
     }
-    const double rate = measure([&](const cv::Mat& frame) {
+    const Rate rate = measure([&](const cv::Mat& frame) {
       volatile int sink = layerscan::inspect::extract_laser_line(frame, options).valid_count();
       (void)sink;
     });
-    methods.push_back({{"method", layerscan::inspect::to_string(method)},
-                       {"frames_per_s", rate},
-                       {"ms_per_frame", 1e3 / rate},
+    methods.push_back({{"method", name},
+                       {"frames_per_s", rate.wall},
+                       {"frames_per_cpu_s", rate.cpu},
+                       {"cpu_ms_per_frame", 1e3 / rate.cpu},
                        {"valid_row_fraction", static_cast<double>(valid_rows) / rows}});
   }
   report["methods"] = methods;
@@ -145,12 +175,14 @@ int main(int argc, char** argv) {
   std::cout << std::fixed << std::setprecision(3)
             << "JPEG decode (excluded below): " << report["decode_ms_per_frame"].get<double>() << " ms/frame ("
             << std::setprecision(0) << report["decode_frames_per_s"].get<double>() << " frames/s)\n";
-  std::cout << "intensity conversion only: " << intensity_rate << " frames/s\n";
-  std::cout << "method    frames/s   ms/frame  valid rows\n";
+  std::cout << "intensity conversion only: " << intensity_rate.wall << " frames/s wall, " << intensity_rate.cpu
+            << " frames/s CPU\n";
+  std::cout << "method                          frames/s(wall)  frames/s(CPU)  CPU ms/frame  valid rows\n";
   for (const auto& m : methods) {
-    std::cout << std::left << std::setw(9) << m["method"].get<std::string>() << std::right << std::setprecision(0)
-              << std::setw(9) << m["frames_per_s"].get<double>() << std::setprecision(4) << std::setw(11)
-              << m["ms_per_frame"].get<double>() << std::setprecision(3) << std::setw(11)
+    std::cout << std::left << std::setw(32) << m["method"].get<std::string>() << std::right << std::setprecision(0)
+              << std::setw(14) << m["frames_per_s"].get<double>() << std::setw(15)
+              << m["frames_per_cpu_s"].get<double>() << std::setprecision(4) << std::setw(14)
+              << m["cpu_ms_per_frame"].get<double>() << std::setprecision(3) << std::setw(12)
               << m["valid_row_fraction"].get<double>() << "\n";
   }
   return 0;

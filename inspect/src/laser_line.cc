@@ -461,6 +461,9 @@ class RowExtractor {
   }
 
   RowMeasurement measure(int y) {
+    // Only the row just above may lend its sigma as a start (set again by seed() when this row's fit succeeds).
+    warm_sigma_ = previous_sigma_;
+    previous_sigma_ = 0.0;
     RowMeasurement none;
     if (end_ - begin_ < 5) return none;
     const unsigned char* row = intensity_.ptr<unsigned char>(y);
@@ -635,6 +638,9 @@ class RowExtractor {
     out.width_px = separation;
     if (!(separation > 0.0) || separation > options_.max_edge_separation_px) return;
     double column = 0.5 * (outer_fit.centre + inner_fit.centre);
+    out.column_px = column;
+    out.valid = true;
+    if (!options_.seed_model_refinement) return;
 
     // Lobes are not Gaussians and are sampled once per pixel, so their mean is biased by the sub-pixel phase
     // (up to ~0.3 px at sigma 1). Refine with the exact Sobel response of a pixel-integrated Gaussian over both
@@ -644,6 +650,9 @@ class RowExtractor {
     double sigma0 = std::sqrt(std::max(0.09, 0.25 * separation * separation - 5.0 / 12.0));
     const double from_intensity = intensity_sigma(y, column, sigma0, background, clip);
     if (from_intensity > 0.0) sigma0 = from_intensity;
+    // Neighbouring rows see nearly the same stripe, and the previous row's fitted sigma (a starting value only,
+    // never a result) saves Gauss-Newton iterations on real stripes, which are not quite Gaussian.
+    if (warm_sigma_ > 0.0 && std::abs(warm_sigma_ - sigma0) < 0.3 * sigma0) sigma0 = warm_sigma_;
     // The model's samples: the lobes out to where the response has fallen to a few per cent.
     const double reach = 0.5 * separation + 2.0 * sigma0 + 1.0;
     const int fit_lo = std::max(first, static_cast<int>(std::floor(column - reach)));
@@ -659,7 +668,9 @@ class RowExtractor {
       const GradientModelFit model =
           fit_gradient_model(gradient_.data(), usable_.data(), fit_lo, fit_hi, column, sigma0, true);
       // The lobe mean is off by at most ~0.35 px; a larger move means the fit ran off on noise (few samples).
-      if (model.converged && std::abs(model.centre - column) < 0.5) column = model.centre;
+      const bool accepted = model.converged && std::abs(model.centre - column) < 0.5;
+      if (accepted) column = model.centre;
+      previous_sigma_ = accepted ? model.sigma : 0.0;
     }
     out.column_px = column;
     out.valid = true;
@@ -790,7 +801,9 @@ class RowExtractor {
   int begin_ = 0;
   int end_ = 0;
   int seed_half_range_ = 0;
-  double min_contrast_ = 0.0;  // min_peak_contrast, raised to min_peak_to_noise x the frame's noise
+  double previous_sigma_ = 0.0;  // this row's fitted stripe sigma, 0 when it has none
+  double warm_sigma_ = 0.0;      // the row above's
+  double min_contrast_ = 0.0;    // min_peak_contrast, raised to min_peak_to_noise x the frame's noise
   std::vector<float> gradient_;
   std::vector<unsigned char> usable_;
   std::vector<int> column_sum_;

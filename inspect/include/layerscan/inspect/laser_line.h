@@ -39,6 +39,10 @@ struct LineExtractionOptions {
   double min_gradient = 30.0;
   // seed: a row is rejected when the outer and inner edges are further apart than this.
   double max_edge_separation_px = 30.0;
+  // seed: refine the mean of the two lobe fits with a Gauss-Newton fit of the exact Sobel response of a
+  // pixel-integrated Gaussian. Off, the estimate is the study's lobe mean alone: about 3x faster, but biased by
+  // the sub-pixel phase for narrow stripes (up to 0.07 px RMS / 0.34 px max at sigma 1; see bench_line_accuracy).
+  bool seed_model_refinement = true;
   // All methods: a row is rejected when its peak is less than this above the local background level, or less
   // than min_peak_to_noise times the frame's noise (estimated from neighbouring-pixel differences), so that noise
   // maxima in rows without laser are not taken for a stripe.
