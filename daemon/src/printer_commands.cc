@@ -134,21 +134,24 @@ struct VirtualPrinterArguments {
   std::string config;
   std::string faults;
   std::optional<std::uint64_t> seed;
-  double speedup = 1.0;
+  std::optional<double> speedup;  // command line over the profile's virtual_printer.speedup, else 1
   std::string executed_log;
   bool advanced_ok = false;
 };
 
 void run_virtual_printer(const VirtualPrinterArguments& arguments) {
   printer::VirtualPrinterRunner::Options options;
+  std::optional<double> speedup = arguments.speedup;
   if (!arguments.config.empty()) {
-    options.firmware = printer::virtual_firmware_options_from_config(load_config(arguments.config));
+    const ConfigNode profile = load_config(arguments.config);
+    options.firmware = printer::virtual_firmware_options_from_config(profile);
+    if (!speedup) speedup = profile["virtual_printer"].number_in_or("speedup", 0.001, 1e7, 1.0);
   }
   if (!arguments.faults.empty())
     options.firmware.faults = printer::parse_fault_spec(arguments.faults, options.firmware.faults);
   if (arguments.seed) options.firmware.faults.seed = *arguments.seed;
   if (arguments.advanced_ok) options.firmware.advanced_ok = true;
-  options.speedup = arguments.speedup;
+  options.speedup = speedup.value_or(1.0);
   options.executed_log_path = arguments.executed_log;
   options.symlink_path = arguments.pty;
   StopSignals stop;  // before the runner starts, so its thread inherits the blocked signals
@@ -157,7 +160,7 @@ void run_virtual_printer(const VirtualPrinterArguments& arguments) {
   std::fflush(stdout);
   spdlog::info("virtual printer on {}{}{}, speed-up {}, faults: {}", runner.slave_path(),
                arguments.pty.empty() ? "" : " (symlink ", arguments.pty.empty() ? "" : arguments.pty + ")",
-               arguments.speedup, arguments.faults.empty() ? "none" : arguments.faults);
+               options.speedup, arguments.faults.empty() ? "none" : arguments.faults);
   while (!stop.requested()) {
     std::this_thread::sleep_for(std::chrono::milliseconds(50));
     if (const std::string failure = runner.failure(); !failure.empty())

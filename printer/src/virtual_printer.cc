@@ -216,11 +216,11 @@ void MotionState::apply(std::string_view command) {
         break;
       }
       case 92: {
-        const bool none = !line.has('X') && !line.has('Y') && !line.has('Z') && !line.has('E');
+        // Marlin sets only the axes given; a bare G92 changes nothing.
         for (int axis = 0; axis < 4; ++axis) {
           const std::optional<double> value = line.number_of(kAxisLetters[axis]);
-          if (!value && !none) continue;
-          const double new_logical = value ? *value * units_mm_ : 0.0;
+          if (!value) continue;
+          const double new_logical = *value * units_mm_;
           axis_value(offset_, axis) += new_logical - axis_value(logical_, axis);
           axis_value(logical_, axis) = new_logical;
         }
@@ -913,20 +913,30 @@ void VirtualFirmware::do_halt(const std::string& reason) {
 
 VirtualFirmware::Options virtual_firmware_options_from_config(const ConfigNode& root) {
   VirtualFirmware::Options options;
+  // The machine section is shared with the G-code model (configs/ender3-virtual.json); read what motion needs.
   const ConfigNode machine = root["machine"];
   if (machine.is_object()) {
-    if (const auto size = machine.numbers_if("bed_size_mm"); size && size->size() >= 2) {
+    if (const auto size = machine.numbers_if("bed_size_mm")) {
+      if (size->size() != 2) machine.fail("bed_size_mm", "expected [x, y]");
       options.axis_length_mm[0] = (*size)[0];
       options.axis_length_mm[1] = (*size)[1];
     }
-    options.axis_length_mm[2] = machine.number_in_or("max_height_mm", 1.0, 2000.0, options.axis_length_mm[2]);
-    if (const auto feedrates = machine.numbers_if("max_feedrate_mm_s"); feedrates && feedrates->size() == 4) {
-      std::copy(feedrates->begin(), feedrates->end(), options.max_feedrate_mm_s.begin());
+    options.axis_length_mm[2] = machine.number_in_or("max_z_mm", 1.0, 2000.0, options.axis_length_mm[2]);
+    const char* const axes[4] = {"x", "y", "z", "e"};
+    const ConfigNode feedrates = machine["max_feedrate_mm_s"];
+    const ConfigNode accelerations = machine["max_acceleration_mm_s2"];
+    for (int axis = 0; axis < 4; ++axis) {
+      options.max_feedrate_mm_s[axis] =
+          feedrates.number_in_or(axes[axis], 0.01, 10000.0, options.max_feedrate_mm_s[axis]);
+      options.max_acceleration_mm_s2[axis] =
+          accelerations.number_in_or(axes[axis], 0.1, 1000000.0, options.max_acceleration_mm_s2[axis]);
     }
-    if (const auto accelerations = machine.numbers_if("max_acceleration_mm_s2");
-        accelerations && accelerations->size() == 4) {
-      std::copy(accelerations->begin(), accelerations->end(), options.max_acceleration_mm_s2.begin());
-    }
+    options.print_acceleration_mm_s2 =
+        machine.number_in_or("print_acceleration_mm_s2", 1.0, 100000.0, options.print_acceleration_mm_s2);
+    options.travel_acceleration_mm_s2 =
+        machine.number_in_or("travel_acceleration_mm_s2", 1.0, 100000.0, options.travel_acceleration_mm_s2);
+    options.firmware_retract_mm =
+        machine["firmware"]["firmware_retraction"].number_in_or("length_mm", 0.0, 50.0, options.firmware_retract_mm);
   }
   const ConfigNode section = root["virtual_printer"];
   if (section.is_object()) {
@@ -936,13 +946,8 @@ VirtualFirmware::Options virtual_firmware_options_from_config(const ConfigNode& 
         static_cast<int>(section.integer_or("planner_buffer_size", options.planner_buffer_size));
     options.advanced_ok = section.boolean_or("advanced_ok", options.advanced_ok);
     options.busy_interval_s = section.number_in_or("busy_interval_s", 0.01, 60.0, options.busy_interval_s);
-    options.print_acceleration_mm_s2 =
-        section.number_in_or("print_acceleration_mm_s2", 1.0, 100000.0, options.print_acceleration_mm_s2);
-    options.travel_acceleration_mm_s2 =
-        section.number_in_or("travel_acceleration_mm_s2", 1.0, 100000.0, options.travel_acceleration_mm_s2);
     options.homing_feedrate_mm_s =
         section.number_in_or("homing_feedrate_mm_s", 0.1, 1000.0, options.homing_feedrate_mm_s);
-    options.firmware_retract_mm = section.number_in_or("firmware_retract_mm", 0.0, 50.0, options.firmware_retract_mm);
     options.ambient_c = section.number_in_or("ambient_c", -20.0, 60.0, options.ambient_c);
     options.hotend_heating_c_per_s =
         section.number_in_or("hotend_heating_c_per_s", 0.01, 100.0, options.hotend_heating_c_per_s);
@@ -958,6 +963,7 @@ VirtualFirmware::Options virtual_firmware_options_from_config(const ConfigNode& 
       f.busy_storm_rate = faults.number_in_or("busy_storm", 0.0, 1.0, f.busy_storm_rate);
       f.slow_read_rate = faults.number_in_or("slow_read", 0.0, 1.0, f.slow_read_rate);
       f.slow_read_ms = faults.number_in_or("slow_read_ms", 0.0, 60000.0, f.slow_read_ms);
+      f.busy_storm_lines = static_cast<int>(faults.integer_or("busy_storm_lines", f.busy_storm_lines));
       f.seed = static_cast<std::uint64_t>(faults.integer_or("seed", static_cast<long long>(f.seed)));
     }
   }

@@ -1,6 +1,7 @@
 // The virtual firmware driven in-process: bytes in, simulated time advanced by the test, bytes out.
 #include <catch2/catch.hpp>
 
+#include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
 #include "layerscan/printer/marlin_line.h"
 #include "layerscan/printer/marlin_reply.h"
@@ -231,4 +232,23 @@ TEST_CASE("motion state tracks modal G-code like firmware", "[printer][firmware]
   CHECK(state.logical().e_mm == 0.0);
   CHECK(state.machine().e_mm == 3.5);
   CHECK(state.feedrate_mm_s() == Approx(20.0));
+}
+
+TEST_CASE("virtual printer options come from the profile", "[printer][firmware][config]") {
+  const auto profile = layerscan::load_config(std::string(LAYERSCAN_SOURCE_DIR) + "/configs/ender3-virtual.json");
+  const VirtualFirmware::Options options = virtual_firmware_options_from_config(profile);
+  CHECK(options.axis_length_mm == std::array<double, 3>{220.0, 220.0, 250.0});
+  CHECK(options.max_feedrate_mm_s[2] == 5.0);
+  CHECK(options.max_acceleration_mm_s2[3] == 5000.0);
+  CHECK(options.command_buffer_size == 4);
+  CHECK(options.firmware_retract_mm == 5.0);
+  CHECK_FALSE(options.faults.any());
+
+  const auto bad = layerscan::parse_config(
+      R"({"machine": {"max_feedrate_mm_s": {"z": -1}}, "virtual_printer": {"faults": {"drop_ok": 3}}})", "bad.json");
+  CHECK_THROWS_WITH(virtual_firmware_options_from_config(bad),
+                    Catch::Contains("bad.json: machine.max_feedrate_mm_s.z"));
+  const auto bad_fault = layerscan::parse_config(R"({"virtual_printer": {"faults": {"drop_ok": 3}}})", "faults.json");
+  CHECK_THROWS_WITH(virtual_firmware_options_from_config(bad_fault),
+                    Catch::Contains("faults.json: virtual_printer.faults.drop_ok"));
 }
