@@ -12,7 +12,7 @@ using layerscan::testing::TempFolder;
 namespace {
 
 const std::string kLayerscan = LAYERSCAN_BINARY_PATH;
-std::string quoted(const std::filesystem::path& path) { return "'" + path.string() + "'"; }
+std::string shell_quoted(const std::filesystem::path& path) { return "'" + path.string() + "'"; }
 
 }  // namespace
 
@@ -23,13 +23,13 @@ TEST_CASE("phantom calibration on the real staircase brings the levels within 0.
     return;
   }
   const auto scans = shared / "scans" / "seed-report-0508";
-  const std::string folders = " --reference " + quoted(scans / "05.08.24.Reference_Scan") + " --scan " +
-                              quoted(scans / "1mmscan_stairs") + " --config " + LAYERSCAN_SOURCE_DIR +
+  const std::string folders = " --reference " + shell_quoted(scans / "05.08.24.Reference_Scan") + " --scan " +
+                              shell_quoted(scans / "1mmscan_stairs") + " --config " + LAYERSCAN_SOURCE_DIR +
                               "/configs/seed-report.json";
   TempFolder work;
   std::string output;
   REQUIRE(run_command(kLayerscan + " calibrate phantom" + folders + " --levels 4.69,9.63,14.55 -o " +
-                          quoted(work / "calibration.json"),
+                          shell_quoted(work / "calibration.json"),
                       output) == 0);
   INFO(output);
   const auto calibration = nlohmann::json::parse(layerscan::read_file(work / "calibration.json"));
@@ -39,8 +39,8 @@ TEST_CASE("phantom calibration on the real staircase brings the levels within 0.
   CHECK(camera_to_bed < 100.0);
   CHECK(calibration["provenance"]["levels"].size() == 3);
 
-  REQUIRE(run_command(kLayerscan + " replay" + folders + " --calibration " + quoted(work / "calibration.json") +
-                          " --out " + quoted(work / "replay"),
+  REQUIRE(run_command(kLayerscan + " replay" + folders + " --calibration " + shell_quoted(work / "calibration.json") +
+                          " --out " + shell_quoted(work / "replay"),
                       output) == 0);
   const auto summary = nlohmann::json::parse(layerscan::read_file(work / "replay" / "summary.json"));
   CHECK_THAT(summary["calibration"]["source"].get<std::string>(), Catch::Contains("calibration.json"));
@@ -57,20 +57,20 @@ TEST_CASE("phantom calibration on the real staircase brings the levels within 0.
 TEST_CASE("phantom calibration refuses level lists the scan cannot support", "[cli][phantom][badarg]") {
   TempFolder work;
   std::string output;
-  REQUIRE(run_command(kLayerscan + " sample --out " + quoted(work / "sample"), output) == 0);
+  REQUIRE(run_command(kLayerscan + " sample --out " + shell_quoted(work / "sample"), output) == 0);
   const std::string folders =
-      " --reference " + quoted(work / "sample" / "reference") + " --scan " + quoted(work / "sample" / "scan");
-  CHECK(run_command(kLayerscan + " calibrate phantom" + folders + " --levels 1,2,3,4 -o " + quoted(work / "c.json"),
+      " --reference " + shell_quoted(work / "sample" / "reference") + " --scan " + shell_quoted(work / "sample" / "scan");
+  CHECK(run_command(kLayerscan + " calibrate phantom" + folders + " --levels 1,2,3,4 -o " + shell_quoted(work / "c.json"),
                     output) == 1);
   CHECK_THAT(output, Catch::Contains("shows 3 flat level(s)") && Catch::Contains("--levels names 4"));
-  CHECK(run_command(kLayerscan + " calibrate phantom" + folders + " --levels 4.69,abc -o " + quoted(work / "c.json"),
+  CHECK(run_command(kLayerscan + " calibrate phantom" + folders + " --levels 4.69,abc -o " + shell_quoted(work / "c.json"),
                     output) == 1);
   CHECK_THAT(output, Catch::Contains("--levels: \"abc\""));
   CHECK_FALSE(std::filesystem::exists(work / "c.json"));
 
   // On the rendered sample (exact nominal geometry) the fit returns the nominal geometry.
   REQUIRE(run_command(kLayerscan + " calibrate phantom" + folders + " --levels 4.69,9.63,14.55 -o " +
-                          quoted(work / "c.json"),
+                          shell_quoted(work / "c.json"),
                       output) == 0);
   const auto calibration = nlohmann::json::parse(layerscan::read_file(work / "c.json"));
   CHECK(calibration["reverse_geometry"]["camera_to_bed_mm"].get<double>() == Approx(80.0).margin(0.3));

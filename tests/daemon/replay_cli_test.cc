@@ -15,7 +15,7 @@ namespace {
 
 const std::string kLayerscan = LAYERSCAN_BINARY_PATH;
 
-std::string quoted(const std::filesystem::path& path) { return "'" + path.string() + "'"; }
+std::string shell_quoted(const std::filesystem::path& path) { return "'" + path.string() + "'"; }
 
 nlohmann::json read_json(const std::filesystem::path& path) { return nlohmann::json::parse(layerscan::read_file(path)); }
 
@@ -25,7 +25,7 @@ const std::filesystem::path& sample_folder() {
   static bool made = false;
   if (!made) {
     std::string output;
-    REQUIRE(run_command(kLayerscan + " sample --out " + quoted(folder.path()), output) == 0);
+    REQUIRE(run_command(kLayerscan + " sample --out " + shell_quoted(folder.path()), output) == 0);
     made = true;
   }
   return folder.path();
@@ -37,8 +37,8 @@ TEST_CASE("replay of the rendered sample recovers the staircase through drift", 
   TempFolder out;
   std::string output;
   const int status = run_command(kLayerscan + " replay --config " + LAYERSCAN_SOURCE_DIR +
-                                     "/configs/seed-report.json --reference " + quoted(sample_folder() / "reference") +
-                                     " --scan " + quoted(sample_folder() / "scan") + " --out " + quoted(out.path()),
+                                     "/configs/seed-report.json --reference " + shell_quoted(sample_folder() / "reference") +
+                                     " --scan " + shell_quoted(sample_folder() / "scan") + " --out " + shell_quoted(out.path()),
                                  output);
   INFO(output);
   REQUIRE(status == 0);
@@ -79,8 +79,8 @@ TEST_CASE("replay refuses bad folders with the file's name and writes nothing", 
   std::filesystem::copy(sample_folder() / "reference", work / "reference");
   std::filesystem::copy(sample_folder() / "scan", work / "scan");
   const auto replay = [&](const std::string& scan, std::string& output) {
-    return run_command(kLayerscan + " replay --reference " + quoted(work / "reference") + " --scan " + quoted(scan) +
-                           " --out " + quoted(work / "out"),
+    return run_command(kLayerscan + " replay --reference " + shell_quoted(work / "reference") + " --scan " + shell_quoted(scan) +
+                           " --out " + shell_quoted(work / "out"),
                        output);
   };
   std::string output;
@@ -127,9 +127,9 @@ TEST_CASE("a bad profile is reported with file and field", "[cli][badarg]") {
   TempFolder work;
   layerscan::write_file_atomically(work / "bad.json", R"({"scanner": {"baseline_mm": "long"}})");
   std::string output;
-  CHECK(run_command(kLayerscan + " replay --config " + quoted(work / "bad.json") + " --reference " +
-                        quoted(sample_folder() / "reference") + " --scan " + quoted(sample_folder() / "scan") +
-                        " --out " + quoted(work / "out"),
+  CHECK(run_command(kLayerscan + " replay --config " + shell_quoted(work / "bad.json") + " --reference " +
+                        shell_quoted(sample_folder() / "reference") + " --scan " + shell_quoted(sample_folder() / "scan") +
+                        " --out " + shell_quoted(work / "out"),
                     output) == 1);
   CHECK_THAT(output, Catch::Contains("bad.json: scanner.baseline_mm: expected a number"));
 }
