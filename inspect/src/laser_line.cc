@@ -335,7 +335,7 @@ struct GradientModelFit {
 GradientModelFit fit_gradient_model(const float* g, const unsigned char* usable, int lo, int hi, double centre,
                                     double sigma, bool fit_sigma) {
   constexpr int kMaxSamples = 96;
-  constexpr int kMaxIterations = 5;
+  constexpr int kMaxIterations = 8;
   GradientModelFit fit;
   fit.centre = centre;
   fit.sigma = sigma;
@@ -461,9 +461,6 @@ class RowExtractor {
   }
 
   RowMeasurement measure(int y) {
-    // Only the row just above may lend its sigma as a start (set again by seed() when this row's fit succeeds).
-    warm_sigma_ = previous_sigma_;
-    previous_sigma_ = 0.0;
     RowMeasurement none;
     if (end_ - begin_ < 5) return none;
     const unsigned char* row = intensity_.ptr<unsigned char>(y);
@@ -650,9 +647,6 @@ class RowExtractor {
     double sigma0 = std::sqrt(std::max(0.09, 0.25 * separation * separation - 5.0 / 12.0));
     const double from_intensity = intensity_sigma(y, column, sigma0, background, clip);
     if (from_intensity > 0.0) sigma0 = from_intensity;
-    // Neighbouring rows see nearly the same stripe, and the previous row's fitted sigma (a starting value only,
-    // never a result) saves Gauss-Newton iterations on real stripes, which are not quite Gaussian.
-    if (warm_sigma_ > 0.0 && std::abs(warm_sigma_ - sigma0) < 0.3 * sigma0) sigma0 = warm_sigma_;
     // The model's samples: the lobes out to where the response has fallen to a few per cent.
     const double reach = 0.5 * separation + 2.0 * sigma0 + 1.0;
     const int fit_lo = std::max(first, static_cast<int>(std::floor(column - reach)));
@@ -668,9 +662,7 @@ class RowExtractor {
       const GradientModelFit model =
           fit_gradient_model(gradient_.data(), usable_.data(), fit_lo, fit_hi, column, sigma0, true);
       // The lobe mean is off by at most ~0.35 px; a larger move means the fit ran off on noise (few samples).
-      const bool accepted = model.converged && std::abs(model.centre - column) < 0.5;
-      if (accepted) column = model.centre;
-      previous_sigma_ = accepted ? model.sigma : 0.0;
+      if (model.converged && std::abs(model.centre - column) < 0.5) column = model.centre;
     }
     out.column_px = column;
     out.valid = true;
@@ -801,9 +793,7 @@ class RowExtractor {
   int begin_ = 0;
   int end_ = 0;
   int seed_half_range_ = 0;
-  double previous_sigma_ = 0.0;  // this row's fitted stripe sigma, 0 when it has none
-  double warm_sigma_ = 0.0;      // the row above's
-  double min_contrast_ = 0.0;    // min_peak_contrast, raised to min_peak_to_noise x the frame's noise
+  double min_contrast_ = 0.0;  // min_peak_contrast, raised to min_peak_to_noise x the frame's noise
   std::vector<float> gradient_;
   std::vector<unsigned char> usable_;
   std::vector<int> column_sum_;
