@@ -126,10 +126,10 @@ void run(const ExtractArguments& arguments) {
         columns.push_back(column ? nlohmann::json(*column) : nlohmann::json(nullptr));
       }
       const nlohmann::ordered_json record = {{"image", image},
-                                     {"method", inspect::to_string(line.method)},
-                                     {"channel", inspect::to_string(options.channel)},
-                                     {"valid_rows", line.valid_count()},
-                                     {"columns_px", columns}};
+                                             {"method", inspect::to_string(line.method)},
+                                             {"channel", inspect::to_string(options.channel)},
+                                             {"valid_rows", line.valid_count()},
+                                             {"columns_px", columns}};
       std::cout << record.dump() << "\n";
     } else {
       print_listing(image, line, options);
