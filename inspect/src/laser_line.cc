@@ -307,12 +307,12 @@ LobeFit fit_lobe(const float* g, int first, int last, int peak, float sign) {
     ++used;
   }
   if (used < 3) return fit;
-  Eigen::Matrix3d normal;
-  normal << s[0], s[1], s[2], s[1], s[2], s[3], s[2], s[3], s[4];
-  const Eigen::Vector3d coefficients = normal.ldlt().solve(Eigen::Vector3d(r[0], r[1], r[2]));
+  const double normal[6] = {s[0], s[1], s[2], s[2], s[3], s[4]};
+  double coefficients[3];
+  if (!solve_symmetric_3x3(normal, r, coefficients)) return fit;
   const double b = coefficients[1];
   const double c = coefficients[2];
-  if (!(c < 0.0) || !std::isfinite(b)) return fit;
+  if (!(c < 0.0)) return fit;
   const double delta = -b / (2.0 * c);
   if (std::abs(delta) > 1.5) return fit;
   fit.centre = peak + delta;
@@ -333,7 +333,7 @@ struct GradientModelFit {
 };
 
 GradientModelFit fit_gradient_model(const float* g, const unsigned char* usable, int lo, int hi, double centre,
-                                    double sigma, bool fit_sigma) {
+                                    double sigma) {
   constexpr int kMaxSamples = 96;
   constexpr int kMaxIterations = 8;
   GradientModelFit fit;
@@ -397,15 +397,8 @@ GradientModelFit fit_gradient_model(const float* g, const unsigned char* usable,
       b[1] += jc * r;
       b[2] += js * r;
     }
-    double step[3] = {0.0, 0.0, 0.0};
-    if (fit_sigma) {
-      if (!solve_symmetric_3x3(m, b, step)) return fit;
-    } else {
-      const double det = m[0] * m[3] - m[1] * m[1];
-      if (!(std::abs(det) > 1e-300)) return fit;
-      step[0] = (m[3] * b[0] - m[1] * b[1]) / det;
-      step[1] = (m[0] * b[1] - m[1] * b[0]) / det;
-    }
+    double step[3];
+    if (!solve_symmetric_3x3(m, b, step)) return fit;
     // Real stripes are not quite Gaussian; with such residuals Gauss-Newton overshoots in s (the steps alternate
     // in sign, shrinking by ~0.4). Shortening the step once that shows up makes it converge in a step or two.
     const double scale = step[2] * previous_sigma_step < 0.0 ? 0.7 : 1.0;
@@ -660,7 +653,7 @@ class RowExtractor {
     }
     if (usable_left >= 2 && usable_right >= 2 && usable_left + usable_right >= 5) {
       const GradientModelFit model =
-          fit_gradient_model(gradient_.data(), usable_.data(), fit_lo, fit_hi, column, sigma0, true);
+          fit_gradient_model(gradient_.data(), usable_.data(), fit_lo, fit_hi, column, sigma0);
       // The lobe mean is off by at most ~0.35 px; a larger move means the fit ran off on noise (few samples).
       if (model.converged && std::abs(model.centre - column) < 0.5) column = model.centre;
     }
