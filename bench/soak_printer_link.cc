@@ -3,7 +3,8 @@
 // intended commands once each, in order, and the head ends where the G-code says. Prints a table of the
 // faults injected and survived (and JSON with --json). Exit status 1 when any run is not exact.
 //
-// Scan blocks are not injected yet: that comes with the G-code scan injector (see issue 4).
+// By default every file first gets its scan blocks injected (gcode/ injector, configs/ender3-virtual.json), and
+// each "@layerscan snapshot" marker is a motion sync (M400 + M114) whose position must match the G-code's.
 #include <spdlog/spdlog.h>
 
 #include <CLI/CLI.hpp>
@@ -17,8 +18,11 @@
 #include <nlohmann/json.hpp>
 #include <thread>
 
+#include "layerscan/common/atomic_file.h"
+#include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
 #include "layerscan/common/natural_sort.h"
+#include "layerscan/gcode/injector.h"
 #include "layerscan/printer/marlin_client.h"
 #include "layerscan/printer/marlin_line.h"
 #include "layerscan/printer/virtual_printer.h"
@@ -31,6 +35,9 @@ namespace {
 struct RunReport {
   std::string file;
   std::size_t commands = 0;
+  std::size_t snapshots = 0;          // motion syncs at scan markers
+  std::size_t snapshots_matched = 0;  // ... whose M114 position was the G-code's
+  std::string injection;              // summary, or why the injector refused the file
   VirtualFirmware::Statistics firmware;
   MarlinClientStatistics client;
   bool stream_exact = false;
@@ -40,17 +47,48 @@ struct RunReport {
   bool ok() const { return error.empty() && stream_exact && position_matches; }
 };
 
+struct Injection {
+  gcode::MachineProfile machine;
+  gcode::InjectionOptions options;
+};
+
+bool near(double a, double b) { return std::abs(a - b) <= 0.006; }  // M114 prints two decimals
+
+bool same_position(const PositionReport& reported, const AxesPosition& expected) {
+  return near(reported.x_mm, expected.x_mm) && near(reported.y_mm, expected.y_mm) &&
+         near(reported.z_mm, expected.z_mm) && near(reported.e_mm, expected.e_mm);
+}
+
 RunReport soak_file(const std::filesystem::path& file, const FaultOptions& faults, double speedup,
-                    std::chrono::milliseconds reply_timeout) {
+                    std::chrono::milliseconds reply_timeout, const std::optional<Injection>& injection) {
   RunReport report;
   report.file = file.filename().string();
-  std::ifstream input(file);
-  if (!input) throw FileError(file.string() + ": cannot read");
+  std::string text = read_file(file);
+  if (injection) {
+    try {
+      const gcode::InjectionResult injected = gcode::inject_scans(text, injection->machine, injection->options);
+      text = injected.output;
+      report.injection = injected.summary();
+    } catch (const GcodeError& error) {
+      report.injection = std::string("not injected: ") + error.what();
+    }
+  }
   std::vector<std::string> lines;
-  for (std::string line; std::getline(input, line);) lines.push_back(std::move(line));
+  for (std::size_t start = 0; start < text.size();) {
+    std::size_t end = text.find('\n', start);
+    if (end == std::string::npos) end = text.size();
+    lines.emplace_back(text, start, end - start);
+    start = end + 1;
+  }
+  // Segments end at snapshot markers: the host syncs motion there, as the scanning job will.
+  std::vector<std::vector<std::string>> segments(1);
   std::vector<std::string> intended;
-  for (const auto& line : lines) {
-    if (std::string command = strip_gcode_comment(line); !command.empty()) intended.push_back(std::move(command));
+  for (auto& line : lines) {
+    std::string command = strip_gcode_comment(line);
+    const bool snapshot = command.rfind("@layerscan snapshot", 0) == 0;
+    if (!command.empty() && command.front() != '@') intended.push_back(std::move(command));
+    segments.back().push_back(std::move(line));
+    if (snapshot) segments.emplace_back();
   }
   report.commands = intended.size();
 
@@ -61,16 +99,28 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
   const auto port = open_serial_port(printer.slave_path(), 115200);
   MarlinClient::Options client_options;
   client_options.reply_timeout = reply_timeout;
-  client_options.long_command_timeout = std::chrono::milliseconds(30000);
+  // At this speed-up even G28 or M109 take milliseconds of real time.
+  client_options.long_command_timeout = std::chrono::milliseconds(250);
   client_options.probe_timeout = reply_timeout * 2;
   client_options.probe_attempts = 5;
   client_options.resend_ok_grace = std::chrono::milliseconds(5);
   MarlinClient client(*port, client_options);
   const auto started = std::chrono::steady_clock::now();
   std::optional<PositionReport> final_position;
+  MotionState expected_at_sync;
   try {
     client.connect();
-    final_position = client.stream(lines).final_position;
+    for (std::size_t i = 0; i < segments.size(); ++i) {
+      final_position = client.stream(segments[i]).final_position;
+      for (const auto& line : segments[i]) {
+        const std::string command = strip_gcode_comment(line);
+        if (!command.empty() && command.front() != '@') expected_at_sync.apply(command);
+      }
+      if (i + 1 < segments.size()) {
+        ++report.snapshots;
+        if (final_position && same_position(*final_position, expected_at_sync.logical())) ++report.snapshots_matched;
+      }
+    }
   } catch (const Error& error) {
     report.error = error.what();
   }
@@ -101,11 +151,8 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
   MotionState expected;
   for (const auto& command : intended) expected.apply(command);
   const AxesPosition firmware_position = printer.logical_position();
-  auto near = [](double a, double b) { return std::abs(a - b) <= 0.006; };  // M114 prints two decimals
-  report.position_matches = final_position && near(final_position->x_mm, expected.logical().x_mm) &&
-                            near(final_position->y_mm, expected.logical().y_mm) &&
-                            near(final_position->z_mm, expected.logical().z_mm) &&
-                            near(final_position->e_mm, expected.logical().e_mm) &&
+  report.position_matches = final_position && same_position(*final_position, expected.logical()) &&
+                            report.snapshots_matched == report.snapshots &&
                             std::abs(firmware_position.x_mm - expected.logical().x_mm) < 1e-9 &&
                             std::abs(firmware_position.e_mm - expected.logical().e_mm) < 1e-6;
   return report;
@@ -125,6 +172,8 @@ int main(int argc, char** argv) {
   std::string only;
   bool json = false;
   bool verbose = false;
+  bool no_injection = false;
+  std::string profile_path = std::string(LAYERSCAN_SOURCE_DIR) + "/configs/ender3-virtual.json";
   app.add_option("--data", data_dir, "Shared data folder (its gcode/ is streamed)");
   app.add_option("--faults", fault_spec, "Fault spec for the virtual printer");
   app.add_option("--seed", seed, "Base seed (file i uses seed + i)");
@@ -132,6 +181,8 @@ int main(int argc, char** argv) {
   app.add_option("--timeout-ms", timeout_ms, "Client reply timeout before an M105 probe");
   app.add_option("--only", only, "Only files whose name contains this");
   app.add_flag("--json", json, "Print the results as JSON");
+  app.add_flag("--no-injection", no_injection, "Stream the files as they are, without scan blocks");
+  app.add_option("--profile", profile_path, "Profile for the scan injector (machine and scan_plan sections)");
   app.add_flag("-v,--verbose", verbose, "Log every resend and stall as it happens");
   CLI11_PARSE(app, argc, argv);
   spdlog::set_level(verbose ? spdlog::level::warn : spdlog::level::err);
@@ -143,13 +194,19 @@ int main(int argc, char** argv) {
   }
   try {
     const FaultOptions base = parse_fault_spec(fault_spec);
+    std::optional<Injection> injection;
+    if (!no_injection) {
+      const ConfigNode profile = load_config(profile_path);
+      injection = Injection{gcode::MachineProfile::from_config(profile["machine"]), {}};
+      injection->options.plan = gcode::ScanPlanOptions::from_config(profile["scan_plan"]);
+    }
     std::vector<RunReport> reports;
     std::uint64_t index = 0;
     for (const auto& file : list_files_naturally(folder, {".gcode"})) {
       if (!only.empty() && file.filename().string().find(only) == std::string::npos) continue;
       FaultOptions faults = base;
       faults.seed = seed + index++;
-      reports.push_back(soak_file(file, faults, speedup, std::chrono::milliseconds(timeout_ms)));
+      reports.push_back(soak_file(file, faults, speedup, std::chrono::milliseconds(timeout_ms), injection));
       if (!json)
         std::fprintf(stderr, "%s: %s\n", reports.back().file.c_str(), reports.back().ok() ? "exact" : "FAILED");
     }
@@ -163,6 +220,9 @@ int main(int argc, char** argv) {
                        {"ok", r.ok()},
                        {"stream_exact", r.stream_exact},
                        {"position_matches", r.position_matches},
+                       {"injection", r.injection},
+                       {"snapshots", r.snapshots},
+                       {"snapshots_matched", r.snapshots_matched},
                        {"error", r.error},
                        {"seconds", r.seconds},
                        {"injected",
@@ -205,6 +265,8 @@ int main(int argc, char** argv) {
           (unsigned long long)r.client.resends_honoured, (unsigned long long)r.client.duplicate_resends_ignored,
           (unsigned long long)r.client.stalls, (unsigned long long)r.client.unexpected_oks,
           (unsigned long long)r.client.garbage_lines, r.ok() ? "yes" : "NO", r.seconds);
+      std::printf("    %s; %zu snapshot syncs, %zu at the G-code's position\n",
+                  r.injection.empty() ? "no injection" : r.injection.c_str(), r.snapshots, r.snapshots_matched);
       if (!r.error.empty()) std::printf("    error: %s\n", r.error.c_str());
       if (r.error.empty() && !r.ok()) {
         std::printf("    stream exact: %s, final position matches: %s\n", r.stream_exact ? "yes" : "no",
@@ -239,7 +301,7 @@ int main(int argc, char** argv) {
         "rs-ok = Resends without ok, storm = busy storms, slow = slow reads; survived: resend = Resends\n"
         "honoured, dupRS = repeated requests ignored, stall = M105 probes after silence, extraOK = oks with\n"
         "nothing in flight, garb = unreadable replies. exact = executed log == intended stream and final\n"
-        "position (M114 and firmware) == the G-code's. Scan blocks are not injected yet (needs the injector).\n");
+        "position (M114 at every snapshot sync and at the end, and firmware) == the G-code's.\n");
     return all_ok ? 0 : 1;
   } catch (const Error& error) {
     std::fprintf(stderr, "soak_printer_link: %s\n", error.what());

@@ -458,7 +458,7 @@ StreamResult MarlinClient::stream(const std::vector<std::string>& lines, const S
   const long long worst_line_number = next_line_number_ + static_cast<long long>(lines.size()) + 1000;
   for (std::size_t i = 0; i < lines.size(); ++i) {
     std::string command = strip_gcode_comment(lines[i]);
-    if (command.empty()) {
+    if (command.empty() || command.front() == '@') {  // '@...' are host commands (OctoPrint style), never sent
       ++result.lines_skipped;
       continue;
     }

@@ -118,8 +118,8 @@ class MarlinClient {
   void wait_for(std::uint64_t id);
   void wait_until_idle();
 
-  // Streams G-code lines as they are (comments stripped, blanks skipped). Every line is checked against the
-  // length limit before the first is sent. Ends with synchronize_motion() unless cancelled.
+  // Streams G-code lines as they are (comments stripped, blanks and '@' host-command lines skipped). Every line is
+  // checked against the length limit before the first is sent. Ends with synchronize_motion() unless cancelled.
   StreamResult stream(const std::vector<std::string>& lines, const StreamCallbacks& callbacks = {});
 
   // M400 then M114: the position once every queued move has finished (the true position for a snapshot).
