@@ -9,7 +9,12 @@
 namespace layerscan::gcode {
 namespace {
 
-std::string feed(double mm_s) { return "F" + format_fixed(mm_s * 60.0, 1); }
+// Appending (rather than "F" + string) sidesteps a GCC 12 -Wrestrict false positive.
+std::string feed(double mm_s) {
+  std::string word = "F";
+  word += format_fixed(mm_s * 60.0, 1);
+  return word;
+}
 std::string mm(double value) { return format_fixed(value, 3); }
 
 }  // namespace
