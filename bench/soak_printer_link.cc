@@ -38,6 +38,7 @@ struct RunReport {
   std::size_t snapshots = 0;          // motion syncs at scan markers
   std::size_t snapshots_matched = 0;  // ... whose M114 position was the G-code's
   std::string injection;              // summary, or why the injector refused the file
+  std::string first_mismatch;         // the first snapshot whose position was not the G-code's
   VirtualFirmware::Statistics firmware;
   MarlinClientStatistics client;
   bool stream_exact = false;
@@ -101,8 +102,8 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
   client_options.reply_timeout = reply_timeout;
   // At this speed-up even G28 or M109 take milliseconds of real time.
   client_options.long_command_timeout = std::chrono::milliseconds(250);
-  client_options.probe_timeout = reply_timeout * 2;
-  client_options.probe_attempts = 5;
+  client_options.probe_timeout = std::max(reply_timeout * 4, std::chrono::milliseconds(300));
+  client_options.probe_attempts = 6;  // a loaded machine may starve the printer thread for a while
   client_options.resend_ok_grace = std::chrono::milliseconds(5);
   MarlinClient client(*port, client_options);
   const auto started = std::chrono::steady_clock::now();
@@ -118,7 +119,17 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
       }
       if (i + 1 < segments.size()) {
         ++report.snapshots;
-        if (final_position && same_position(*final_position, expected_at_sync.logical())) ++report.snapshots_matched;
+        if (final_position && same_position(*final_position, expected_at_sync.logical())) {
+          ++report.snapshots_matched;
+        } else if (report.first_mismatch.empty()) {
+          const AxesPosition& want = expected_at_sync.logical();
+          char text[256];
+          std::snprintf(text, sizeof text, "snapshot %zu: M114 X%.3f Y%.3f Z%.3f E%.3f, G-code X%.3f Y%.3f Z%.3f E%.3f",
+                        report.snapshots, final_position ? final_position->x_mm : NAN,
+                        final_position ? final_position->y_mm : NAN, final_position ? final_position->z_mm : NAN,
+                        final_position ? final_position->e_mm : NAN, want.x_mm, want.y_mm, want.z_mm, want.e_mm);
+          report.first_mismatch = text;
+        }
       }
     }
   } catch (const Error& error) {
@@ -223,6 +234,7 @@ int main(int argc, char** argv) {
                        {"injection", r.injection},
                        {"snapshots", r.snapshots},
                        {"snapshots_matched", r.snapshots_matched},
+                       {"first_mismatch", r.first_mismatch},
                        {"error", r.error},
                        {"seconds", r.seconds},
                        {"injected",
@@ -268,6 +280,7 @@ int main(int argc, char** argv) {
       std::printf("    %s; %zu snapshot syncs, %zu at the G-code's position\n",
                   r.injection.empty() ? "no injection" : r.injection.c_str(), r.snapshots, r.snapshots_matched);
       if (!r.error.empty()) std::printf("    error: %s\n", r.error.c_str());
+      if (!r.first_mismatch.empty()) std::printf("    position: %s\n", r.first_mismatch.c_str());
       if (r.error.empty() && !r.ok()) {
         std::printf("    stream exact: %s, final position matches: %s\n", r.stream_exact ? "yes" : "no",
                     r.position_matches ? "yes" : "no");

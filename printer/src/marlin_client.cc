@@ -505,14 +505,27 @@ StreamResult MarlinClient::stream(const std::vector<std::string>& lines, const S
 
 PositionReport MarlinClient::synchronize_motion() {
   wait_for(enqueue("M400", CommandOrigin::host));
-  for (int attempt = 0; attempt < 3; ++attempt) {
+  // Replies carry no checksum and a damaged digit still parses, so the position counts only when two reports
+  // in a row agree (after M400 the head stands still, so they must).
+  std::optional<PositionReport> previous;
+  for (int attempt = 0; attempt < 6; ++attempt) {
     // Only a report that arrives after this M114 was queued counts (an older one may predate the moves).
     const std::uint64_t reports_before = position_report_count_;
     wait_for(enqueue("M114", CommandOrigin::host));
-    if (position_report_count_ > reports_before) return last_position_;
-    spdlog::warn("M114 acknowledged without a readable position report; asking again");
+    if (position_report_count_ == reports_before) {
+      spdlog::warn("M114 acknowledged without a readable position report; asking again");
+      previous.reset();
+      continue;
+    }
+    const PositionReport& report = last_position_;
+    if (previous && previous->x_mm == report.x_mm && previous->y_mm == report.y_mm && previous->z_mm == report.z_mm &&
+        previous->e_mm == report.e_mm) {
+      return report;
+    }
+    if (previous) spdlog::warn("two M114 reports disagree (a damaged reply); asking again");
+    previous = report;
   }
-  fail("no readable M114 position report after 3 attempts");
+  fail("no two agreeing M114 position reports after 6 attempts");
 }
 
 void MarlinClient::emergency_stop() {

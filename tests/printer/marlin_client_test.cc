@@ -20,7 +20,7 @@ struct Link {
   LineSplitter splitter;
 
   // Lines the client wrote, collected until the wire is quiet for `quiet`.
-  std::vector<std::string> sent(std::chrono::milliseconds quiet = 30ms) {
+  std::vector<std::string> sent(std::chrono::milliseconds quiet = 50ms) {
     std::vector<std::string> lines;
     for (;;) {
       const std::string bytes = printer->read(4096, quiet);
@@ -304,11 +304,14 @@ TEST_CASE("motion sync waits for M400 and reads M114", "[printer][client]") {
   auto client = connect(link);
   std::thread printer([&] {
     std::vector<std::string> lines;
-    while (lines.size() < 2) {
+    while (lines.size() < 4) {
       for (auto& line : link.sent(10ms)) {
         lines.push_back(line);
         if (line == framed(1, "M400")) link.reply("echo:busy: processing\nok\n");
-        if (line == framed(2, "M114")) link.reply("X:12.50 Y:30.00 Z:0.20 E:3.10 Count X:1000 Y:2400 Z:80\nok\n");
+        // The first report is damaged in a way that still parses; only agreeing reports count.
+        if (line == framed(2, "M114")) link.reply("X:12.50 Y:30900 Z:0.20 E:3.10 Count X:1000 Y:2400 Z:80\nok\n");
+        if (line == framed(3, "M114")) link.reply("X:12.50 Y:30.00 Z:0.20 E:3.10 Count X:1000 Y:2400 Z:80\nok\n");
+        if (line == framed(4, "M114")) link.reply("X:12.50 Y:30.00 Z:0.20 E:3.10 Count X:1000 Y:2400 Z:80\nok\n");
       }
     }
   });

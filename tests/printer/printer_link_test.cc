@@ -30,6 +30,7 @@ std::vector<std::string> synthetic_print(int layers) {
   double e = 0.0;
   for (int layer = 0; layer < layers; ++layer) {
     lines.push_back(";LAYER:" + std::to_string(layer));
+    lines.push_back("@layerscan snapshot layer=" + std::to_string(layer));  // a host command: never sent
     lines.push_back("G1 Z" + std::to_string(0.2 + 0.2 * layer) + " F600");
     const double corners[5][2] = {{100, 100}, {120, 100}, {120, 120}, {100, 120}, {100, 100}};
     lines.push_back("G0 X100 Y100 F6000");
@@ -49,7 +50,7 @@ std::vector<std::string> intended_commands(const std::vector<std::string>& lines
   std::vector<std::string> commands;
   for (const auto& line : lines) {
     std::string command = strip_gcode_comment(line);
-    if (!command.empty()) commands.push_back(std::move(command));
+    if (!command.empty() && command.front() != '@') commands.push_back(std::move(command));
   }
   return commands;
 }
@@ -58,7 +59,8 @@ MarlinClient::Options fast_client() {
   MarlinClient::Options options;
   options.reply_timeout = 60ms;
   options.long_command_timeout = 3000ms;
-  options.probe_timeout = 100ms;
+  options.probe_timeout = 500ms;  // generous: a loaded CI machine may starve the printer thread for a while
+  options.probe_attempts = 4;
   options.resend_ok_grace = 10ms;
   options.connect_timeout = 2000ms;
   return options;

@@ -122,7 +122,8 @@ class MarlinClient {
   // checked against the length limit before the first is sent. Ends with synchronize_motion() unless cancelled.
   StreamResult stream(const std::vector<std::string>& lines, const StreamCallbacks& callbacks = {});
 
-  // M400 then M114: the position once every queued move has finished (the true position for a snapshot).
+  // M400 then M114 (until two reports agree): the position once every queued move has finished, i.e. the true
+  // position for a snapshot.
   PositionReport synchronize_motion();
 
   // M112 now, bypassing the queue and flow control. Safe to call from any thread.
