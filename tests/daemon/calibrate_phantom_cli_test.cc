@@ -7,13 +7,12 @@
 #include "temp_folder.h"
 
 using layerscan::testing::run_command;
+using layerscan::testing::shell_quoted;
 using layerscan::testing::TempFolder;
 
 namespace {
 
 const std::string kLayerscan = LAYERSCAN_BINARY_PATH;
-std::string shell_quoted(const std::filesystem::path& path) { return "'" + path.string() + "'"; }
-
 }  // namespace
 
 TEST_CASE("phantom calibration on the real staircase brings the levels within 0.03 mm", "[cli][phantom][real]") {

@@ -9,13 +9,12 @@
 #include "temp_folder.h"
 
 using layerscan::testing::run_command;
+using layerscan::testing::shell_quoted;
 using layerscan::testing::TempFolder;
 
 namespace {
 
 const std::string kLayerscan = LAYERSCAN_BINARY_PATH;
-
-std::string shell_quoted(const std::filesystem::path& path) { return "'" + path.string() + "'"; }
 
 nlohmann::json read_json(const std::filesystem::path& path) { return nlohmann::json::parse(layerscan::read_file(path)); }
 

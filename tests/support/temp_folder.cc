@@ -32,6 +32,19 @@ std::filesystem::path shared_data_dir() {
   return std::filesystem::is_directory(candidate, ignored) ? candidate : std::filesystem::path();
 }
 
+std::string shell_quoted(const std::filesystem::path& path) {
+  std::string word = "'";
+  for (const char c : path.string()) {
+    if (c == '\'') {
+      word += "'\\''";
+    } else {
+      word += c;
+    }
+  }
+  word += '\'';
+  return word;
+}
+
 int run_command(const std::string& command, std::string& output) {
   output.clear();
   FILE* pipe = ::popen((command + " 2>&1").c_str(), "r");

@@ -23,6 +23,9 @@ class TempFolder {
 // The shared data folder (../shared/data from the source tree), or empty when it is absent.
 std::filesystem::path shared_data_dir();
 
+// The path as one single-quoted shell word.
+std::string shell_quoted(const std::filesystem::path& path);
+
 // Runs a shell command, capturing stdout+stderr; returns the exit status.
 int run_command(const std::string& command, std::string& output);
 
