@@ -8,4 +8,4 @@ bash scripts/build.sh layerscan
 ./build/daemon/layerscan sample --out out/sample
 ./build/daemon/layerscan replay --config configs/seed-report.json \
   --reference out/sample/reference --scan out/sample/scan --out out/replay
-echo "truth: $(tr -d '\n ' < out/sample/truth.json)"
+echo "rendered truth: levels 4.69 / 9.63 / 14.55 mm, bare bed 0 mm (out/sample/truth.json); results in out/replay/"
