@@ -6,6 +6,8 @@
 #include <cmath>
 #include <opencv2/imgproc.hpp>
 #include <sstream>
+#include <utility>
+#include <vector>
 
 #include "layerscan/common/error.h"
 
@@ -234,8 +236,10 @@ class NormalTable {
     const double h01 = -2.0 * t3 + 3.0 * t2;
     const double h11 = t3 - t2;
     constexpr double h = 1.0 / kPerUnit;
-    cdf = h00 * cdf_[i] + h * h10 * pdf_[i] + h01 * cdf_[i + 1] + h * h11 * pdf_[i + 1];
-    pdf = h00 * pdf_[i] + h * h10 * slope_[i] + h01 * pdf_[i + 1] + h * h11 * slope_[i + 1];
+    const Node& a = nodes_[i];
+    const Node& b = nodes_[i + 1];
+    cdf = h00 * a.cdf + h * h10 * a.pdf + h01 * b.cdf + h * h11 * b.pdf;
+    pdf = h00 * a.pdf + h * h10 * a.slope + h01 * b.pdf + h * h11 * b.slope;
   }
 
  private:
@@ -246,15 +250,19 @@ class NormalTable {
   NormalTable() {
     for (int i = 0; i < kSize; ++i) {
       const double z = -kRange + static_cast<double>(i) / kPerUnit;
-      cdf_[i] = 0.5 * std::erfc(-z * 0.70710678118654752);
-      pdf_[i] = 0.39894228040143268 * std::exp(-0.5 * z * z);
-      slope_[i] = -z * pdf_[i];
+      nodes_[i].cdf = 0.5 * std::erfc(-z * 0.70710678118654752);
+      nodes_[i].pdf = 0.39894228040143268 * std::exp(-0.5 * z * z);
+      nodes_[i].slope = -z * nodes_[i].pdf;
     }
   }
 
-  std::array<double, kSize> cdf_{};
-  std::array<double, kSize> pdf_{};
-  std::array<double, kSize> slope_{};  // d phi / dz
+  // Interleaved, so that one evaluation reads two adjacent nodes rather than six scattered values.
+  struct Node {
+    double cdf = 0.0;
+    double pdf = 0.0;
+    double slope = 0.0;  // d phi / dz
+  };
+  std::array<Node, kSize> nodes_{};
 };
 
 // Solves the symmetric 3x3 system m x = b (m row-major); false when singular.
@@ -297,7 +305,7 @@ LobeFit fit_lobe(const float* g, int first, int last, int peak, float sign) {
     const double v = sign * g[t];
     if (v <= 0.05 * peak_value) continue;
     const double w = v * v;
-    const double lv = std::log(v);
+    const double lv = std::log(static_cast<float>(v));  // logf: ample precision here, and cheaper
     double uk = 1.0;
     for (int k = 0; k < 5; ++k) {
       s[k] += w * uk;
@@ -321,10 +329,98 @@ LobeFit fit_lobe(const float* g, int first, int last, int peak, float sign) {
   return fit;
 }
 
+// The lobe mean's error on an unclipped, noise-free, pixel-integrated Gaussian stripe, as a function of sigma and
+// of the sub-pixel phase of the lobe mean itself (what a row measures). Built once by running the same lobe fits
+// on synthetic profiles; subtracting it starts Gauss-Newton within a few thousandths of a pixel on such stripes.
+class LobeBiasTable {
+ public:
+  static const LobeBiasTable& instance() {
+    static const LobeBiasTable table;  // immutable after construction (thread-safe static initialisation)
+    return table;
+  }
+
+  // Lobe mean minus true centre for a stripe of this sigma whose lobe mean is `lobe_mean`; 0 outside the table.
+  double bias(double sigma, double lobe_mean) const {
+    const double sigma_position = (sigma - kSigmaMin) / kSigmaStep;
+    if (!(sigma_position >= 0.0 && sigma_position <= kSigmas - 1)) return 0.0;
+    const int s = std::min(static_cast<int>(sigma_position), kSigmas - 2);
+    const double ts = sigma_position - s;
+    const double phase_position = (lobe_mean - std::floor(lobe_mean)) * kPhases;
+    const int p = std::min(static_cast<int>(phase_position), kPhases - 1);
+    const double tp = phase_position - p;
+    const int next = (p + 1) % kPhases;  // the phase wraps around
+    auto at = [this](int si, int pi) { return bias_[si * kPhases + pi]; };
+    const double lower = (1.0 - tp) * at(s, p) + tp * at(s, next);
+    const double upper = (1.0 - tp) * at(s + 1, p) + tp * at(s + 1, next);
+    return (1.0 - ts) * lower + ts * upper;
+  }
+
+ private:
+  static constexpr int kSigmas = 48;
+  static constexpr int kPhases = 64;
+  static constexpr double kSigmaMin = 0.6;
+  static constexpr double kSigmaStep = 0.08;  // up to 4.36 px
+  static constexpr int kTruePhases = 128;     // true centres per sigma, resampled onto the measured phases
+  static constexpr int kWidth = 40;           // room for the lobes of the widest tabulated stripe
+
+  LobeBiasTable() {
+    std::array<double, kWidth + 1> boundary_cdf{};  // Phi at the pixel edges x - 0.5
+    std::array<float, kWidth> gradient{};
+    std::vector<std::pair<double, double>> by_phase(kTruePhases);  // (measured phase, bias)
+    for (int si = 0; si < kSigmas; ++si) {
+      const double sigma = kSigmaMin + si * kSigmaStep;
+      for (int j = 0; j < kTruePhases; ++j) {
+        const double centre = kWidth / 2 + static_cast<double>(j) / kTruePhases;
+        for (int x = 0; x <= kWidth; ++x) {
+          boundary_cdf[x] = 0.5 * std::erfc(-(x - 0.5 - centre) / sigma * 0.70710678118654752);
+        }
+        // Intensity (pixel integral) I(x) = boundary_cdf[x + 1] - boundary_cdf[x]; gradient I(x + 1) - I(x - 1).
+        for (int x = 1; x + 1 < kWidth; ++x) {
+          gradient[x] =
+              static_cast<float>(boundary_cdf[x + 2] - boundary_cdf[x + 1] - boundary_cdf[x] + boundary_cdf[x - 1]);
+        }
+        // The lobes as seed() picks them: the strongest rise left of the middle, the strongest fall right of it.
+        const int mid = static_cast<int>(std::lround(centre));
+        int outer = 1;
+        for (int x = 1; x <= mid; ++x) {
+          if (gradient[x] > gradient[outer]) outer = x;
+        }
+        int inner = mid;
+        for (int x = mid; x + 1 < kWidth; ++x) {
+          if (gradient[x] < gradient[inner]) inner = x;
+        }
+        const double lobe_mean = 0.5 * (fit_lobe(gradient.data(), 1, kWidth - 2, outer, 1.0f).centre +
+                                        fit_lobe(gradient.data(), 1, kWidth - 2, inner, -1.0f).centre);
+        by_phase[j] = {lobe_mean - std::floor(lobe_mean), lobe_mean - centre};
+      }
+      // Linear interpolation in measured phase, wrapping around (sorted, then padded at both ends).
+      std::sort(by_phase.begin(), by_phase.end());
+      std::vector<std::pair<double, double>> padded;
+      padded.reserve(kTruePhases + 2);
+      padded.emplace_back(by_phase.back().first - 1.0, by_phase.back().second);
+      padded.insert(padded.end(), by_phase.begin(), by_phase.end());
+      padded.emplace_back(by_phase.front().first + 1.0, by_phase.front().second);
+      for (int p = 0; p < kPhases; ++p) {
+        const double phase = static_cast<double>(p) / kPhases;
+        const auto above = std::lower_bound(padded.begin() + 1, padded.end(), phase,
+                                            [](const auto& sample, double value) { return sample.first < value; });
+        const auto below = above - 1;
+        const double span = above->first - below->first;
+        const double t = span > 0.0 ? (phase - below->first) / span : 0.0;
+        bias_[si * kPhases + p] = (1.0 - t) * below->second + t * above->second;
+      }
+    }
+  }
+
+  std::array<double, kSigmas * kPhases> bias_{};
+};
+
 // The Sobel-X response of a Gaussian stripe, modelled exactly: intensity = Gaussian (centre c, sigma s)
 // integrated over each pixel, then the [-1 0 1] difference (the [1 2 1] vertical part only scales it):
 //   G(x) = A [F(x + 1.5) - F(x + 0.5) - F(x - 0.5) + F(x - 1.5)],  F(t) = Phi((t - c) / s).
 // Fitted by Gauss-Newton over the unclipped samples of both lobes at once; the background cancels in G.
+// fit_gradient_model() takes at most max_iterations steps from (centre, sigma) and reports convergence once the
+// centre's step is below converged_step_px.
 struct GradientModelFit {
   double centre = 0.0;
   double sigma = 0.0;
@@ -333,7 +429,7 @@ struct GradientModelFit {
 };
 
 GradientModelFit fit_gradient_model(const float* g, const unsigned char* usable, int lo, int hi, double centre,
-                                    double sigma) {
+                                    double sigma, int max_iterations, double converged_step_px) {
   constexpr int kMaxSamples = 96;
   constexpr int kMaxIterations = 8;
   GradientModelFit fit;
@@ -342,14 +438,25 @@ GradientModelFit fit_gradient_model(const float* g, const unsigned char* usable,
   const int n = hi - lo + 1;
   if (n < 5 || n > kMaxSamples) return fit;
   const NormalTable& normal_table = NormalTable::instance();
+  // The unclipped samples, gathered once, so that the loops below run without branches.
+  std::array<int, kMaxSamples> sample_at;  // offset from lo
+  std::array<double, kMaxSamples> sample_value;
+  int samples = 0;
+  for (int i = 0; i < n; ++i) {
+    if (!usable[lo + i]) continue;
+    sample_at[samples] = i;
+    sample_value[samples] = g[lo + i];
+    ++samples;
+  }
   // Per half-integer grid point t_j = lo - 1.5 + j: F = Phi(z), and dF/dc, dF/ds (z = (t - c) / s).
   std::array<double, kMaxSamples + 3> cdf;
   std::array<double, kMaxSamples + 3> d_centre;
   std::array<double, kMaxSamples + 3> d_sigma;
   auto evaluate_grid = [&](double c, double s) {
     const double inv_s = 1.0 / s;
+    const double z0 = (lo - 1.5 - c) * inv_s;
     for (int j = 0; j < n + 3; ++j) {
-      const double z = (lo - 1.5 + j - c) * inv_s;
+      const double z = z0 + j * inv_s;
       double pdf = 0.0;
       normal_table.evaluate(z, cdf[j], pdf);
       d_centre[j] = -pdf * inv_s;
@@ -365,10 +472,9 @@ GradientModelFit fit_gradient_model(const float* g, const unsigned char* usable,
   evaluate_grid(c, s);
   double numerator = 0.0;
   double denominator = 0.0;
-  for (int i = 0; i < n; ++i) {
-    if (!usable[lo + i]) continue;
-    const double d = difference(cdf, i);
-    numerator += g[lo + i] * d;
+  for (int q = 0; q < samples; ++q) {
+    const double d = difference(cdf, sample_at[q]);
+    numerator += sample_value[q] * d;
     denominator += d * d;
   }
   if (!(denominator > 0.0) || !(numerator > 0.0)) return fit;
@@ -376,17 +482,18 @@ GradientModelFit fit_gradient_model(const float* g, const unsigned char* usable,
   // height goes as A / s^2), k and s much less, so Gauss-Newton does not zig-zag between them.
   double k = numerator / denominator / (s * s);  // linear least squares for the amplitude at the start
   double previous_sigma_step = 0.0;
-  for (int iteration = 0; iteration < kMaxIterations; ++iteration) {
+  const int iterations = std::clamp(max_iterations, 1, kMaxIterations);
+  for (int iteration = 0; iteration < iterations; ++iteration) {
     double m[6] = {0, 0, 0, 0, 0, 0};
     double b[3] = {0, 0, 0};
     const double a = k * s * s;
-    for (int i = 0; i < n; ++i) {
-      if (!usable[lo + i]) continue;
+    for (int q = 0; q < samples; ++q) {
+      const int i = sample_at[q];
       const double d = difference(cdf, i);
       const double jk = s * s * d;
       const double jc = a * difference(d_centre, i);
       const double js = 2.0 * k * s * d + a * difference(d_sigma, i);
-      const double r = g[lo + i] - a * d;
+      const double r = sample_value[q] - a * d;
       m[0] += jk * jk;
       m[1] += jk * jc;
       m[2] += jk * js;
@@ -406,12 +513,11 @@ GradientModelFit fit_gradient_model(const float* g, const unsigned char* usable,
     k += scale * step[0];
     c += std::clamp(scale * step[1], -0.5, 0.5);
     s = std::clamp(s + scale * step[2], 0.5 * s, 1.5 * s);
-    // Only the centre is reported; 2e-3 px is far below the 8-bit noise floor.
-    if (std::abs(step[1]) < 2e-3) {
+    if (std::abs(step[1]) < converged_step_px) {
       fit.converged = true;
       break;
     }
-    evaluate_grid(c, s);
+    if (iteration + 1 < iterations) evaluate_grid(c, s);
   }
   const double a = k * s * s;
   if (!fit.converged || !(a > 0.0) || s < 0.2 || std::abs(c - centre) > 2.0) {
@@ -533,14 +639,19 @@ class RowExtractor {
     const unsigned char* below = intensity_.ptr<unsigned char>(below_y);
     const int width = intensity_.cols;
     // Vertical [1 2 1] sums and column maxima once per column (index shifted by one for the border column).
-    for (int x = first - 1; x <= last + 1; ++x) {
-      const int source = x < 0 ? -x : (x >= width ? 2 * width - 2 - x : x);
+    auto sum_column = [&](int x, int source) {
       const int a = above[source];
       const int c = centre[source];
       const int b = below[source];
       column_sum_[x + 1] = a + 2 * c + b;
       column_max_[x + 1] = static_cast<unsigned char>(std::max({a, b, c}));
-    }
+    };
+    // Inside the image without the border test, so that the loop vectorises; the reflected columns apart.
+    const int inside_lo = std::max(first - 1, 0);
+    const int inside_hi = std::min(last + 1, width - 1);
+    for (int x = inside_lo; x <= inside_hi; ++x) sum_column(x, x);
+    if (first - 1 < 0) sum_column(first - 1, 1 - first);
+    if (last + 1 >= width) sum_column(last + 1, 2 * width - 3 - last);
     for (int x = first; x <= last; ++x) {
       gradient_[x] = static_cast<float>(column_sum_[x + 2] - column_sum_[x]);
       usable_[x] = std::max(column_max_[x + 2], column_max_[x]) < clip_level;
@@ -566,7 +677,7 @@ class RowExtractor {
       const double v = row[x] - background;
       if (row[x] >= clip || row[x] <= floor || v <= 0.0) continue;
       const double w = v * v;
-      const double lv = std::log(v);
+      const double lv = std::log(static_cast<float>(v));  // float precision is ample for a fit weight-and-log
       const double u = x - middle;
       const double u2 = u * u;
       s[0] += w;
@@ -652,8 +763,15 @@ class RowExtractor {
       usable_right += x > column;
     }
     if (usable_left >= 2 && usable_right >= 2 && usable_left + usable_right >= 5) {
+      // One Gauss-Newton step. Unclipped rows start from the lobe mean less its tabulated bias, within a few
+      // thousandths of a pixel of a Gaussian stripe's centre. Clipped rows (most real ones) start from the lobe
+      // mean, within ~0.35 px; one step leaves an error quadratic in that, and iterating on (4-5 steps on real
+      // stripes, whose non-Gaussian shape makes Gauss-Newton crawl) cost 0.5 ms per frame for changes of a few
+      // hundredths of a pixel that did not improve the real-scan spread. A step over half a pixel is rejected.
+      const bool clipped = clip <= options_.saturation_level;
+      const double start = clipped ? column : column - LobeBiasTable::instance().bias(sigma0, column);
       const GradientModelFit model =
-          fit_gradient_model(gradient_.data(), usable_.data(), fit_lo, fit_hi, column, sigma0);
+          fit_gradient_model(gradient_.data(), usable_.data(), fit_lo, fit_hi, start, sigma0, 1, 0.5);
       // The lobe mean is off by at most ~0.35 px; a larger move means the fit ran off on noise (few samples).
       if (model.converged && std::abs(model.centre - column) < 0.5) column = model.centre;
     }
