@@ -13,3 +13,11 @@ foreach(lib common gcode printer inspect daemon)
     catch_discover_tests(${lib}_tests TEST_PREFIX "${lib}: " PROPERTIES TIMEOUT 300)
   endif()
 endforeach()
+
+# Interop with a real printer host: Printrun's printcore prints a shared file on `layerscan virtual-printer`
+# (exit 77: skipped because ../shared or printrun is absent).
+add_test(NAME "printer: printrun interop"
+         COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/printer/printrun_interop.py
+                 --layerscan $<TARGET_FILE:layerscan>
+                 --gcode ${LAYERSCAN_SHARED_DATA_DIR}/gcode/hexnut_prusa_absE.gcode)
+set_tests_properties("printer: printrun interop" PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 300)
