@@ -36,31 +36,12 @@ std::string format_2(double value) {
   return text;
 }
 
-double axis_value(const AxesPosition& position, int axis) {
-  switch (axis) {
-    case 0:
-      return position.x_mm;
-    case 1:
-      return position.y_mm;
-    case 2:
-      return position.z_mm;
-    default:
-      return position.e_mm;
-  }
-}
+// X, Y, Z, E by index 0..3.
+constexpr double AxesPosition::*kAxisMembers[4] = {&AxesPosition::x_mm, &AxesPosition::y_mm, &AxesPosition::z_mm,
+                                                   &AxesPosition::e_mm};
 
-double& axis_value(AxesPosition& position, int axis) {
-  switch (axis) {
-    case 0:
-      return position.x_mm;
-    case 1:
-      return position.y_mm;
-    case 2:
-      return position.z_mm;
-    default:
-      return position.e_mm;
-  }
-}
+double axis_value(const AxesPosition& position, int axis) { return position.*kAxisMembers[axis]; }
+double& axis_value(AxesPosition& position, int axis) { return position.*kAxisMembers[axis]; }
 
 constexpr char kAxisLetters[4] = {'X', 'Y', 'Z', 'E'};
 
