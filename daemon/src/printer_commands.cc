@@ -72,7 +72,8 @@ void run_ports() {
 struct SendArguments {
   std::string file;
   std::string port;
-  int baud = 115200;
+  std::string config;
+  int baud = 0;  // 0: the profile's serial.baud, else 115200
   int window = 1;
   double timeout_s = 10.0;
   std::string log;
@@ -86,12 +87,23 @@ std::vector<std::string> read_lines(const std::string& path) {
   return lines;
 }
 
+// The baud rate: the command line's, else the profile's serial.baud, else Marlin's usual 115200.
+int baud_rate(const std::string& config, int from_command_line) {
+  if (from_command_line > 0) return from_command_line;
+  if (config.empty()) return 115200;
+  const ConfigNode serial = load_config(config)["serial"];
+  const long long baud = serial.integer_or("baud", 115200);
+  if (baud < 300 || baud > 4000000) serial.fail("baud", "must be a baud rate between 300 and 4000000");
+  return static_cast<int>(baud);
+}
+
 void run_send(const SendArguments& arguments) {
+  const int baud = baud_rate(arguments.config, arguments.baud);
   const std::vector<std::string> lines = read_lines(arguments.file);
   printer::MarlinClient::Options options;
   options.window = arguments.window;
   options.reply_timeout = std::chrono::milliseconds(static_cast<long long>(arguments.timeout_s * 1000.0));
-  const std::unique_ptr<printer::SerialPort> port = printer::open_serial_port(arguments.port, arguments.baud);
+  const std::unique_ptr<printer::SerialPort> port = printer::open_serial_port(arguments.port, baud);
   printer::MarlinClient client(*port, options);
   StopSignals stop;
   ProgressBar progress("send");
@@ -176,14 +188,20 @@ void run_virtual_printer(const VirtualPrinterArguments& arguments) {
 
 void add_printer_commands(CLI::App& app) {
   CLI::App* ports = app.add_subcommand("ports", "List the serial ports (USB printers) of this machine");
-  ports->callback(run_ports);
+  auto ports_config = std::make_shared<std::string>();
+  ports->add_option("--config", *ports_config, "Profile (accepted for uniformity; checked, not needed to list ports)");
+  ports->callback([ports_config] {
+    if (!ports_config->empty()) load_config(*ports_config);
+    run_ports();
+  });
 
   auto send = std::make_shared<SendArguments>();
   CLI::App* send_command =
       app.add_subcommand("send", "Stream a G-code file to a Marlin printer as it is (no scanning)");
   send_command->add_option("file", send->file, "G-code file")->required()->check(CLI::ExistingFile);
   send_command->add_option("--port,-p", send->port, "Serial device or pty (e.g. /dev/ttyUSB0)")->required();
-  send_command->add_option("--baud,-b", send->baud, "Baud rate (115200 and 250000 are common)")
+  send_command->add_option("--config", send->config, "Profile; its serial.baud is the default baud rate");
+  send_command->add_option("--baud,-b", send->baud, "Baud rate (115200 and 250000 are common; default: profile)")
       ->check(CLI::PositiveNumber);
   send_command->add_option("--window", send->window, "Commands in flight (1; more only for ADVANCED_OK firmware)")
       ->check(CLI::Range(1, 64));
