@@ -1,9 +1,6 @@
 # The service pieces live in a library so tests can drive them; main.cc only parses the command line.
 file(GLOB_RECURSE daemon_sources CONFIGURE_DEPENDS src/*.cc)
 list(REMOVE_ITEM daemon_sources ${CMAKE_CURRENT_SOURCE_DIR}/src/main.cc)
-if(NOT daemon_sources)
-  set(daemon_sources ${CMAKE_SOURCE_DIR}/common/empty.cc)
-endif()
 add_library(layerscan_daemon STATIC ${daemon_sources})
 add_library(layerscan::daemon ALIAS layerscan_daemon)
 target_include_directories(layerscan_daemon PUBLIC include PRIVATE src)

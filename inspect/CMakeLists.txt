@@ -1,8 +1,4 @@
 file(GLOB_RECURSE inspect_sources CONFIGURE_DEPENDS src/*.cc)
-# An empty placeholder source keeps the target valid while a library has no code yet.
-if(NOT inspect_sources)
-  set(inspect_sources ${CMAKE_SOURCE_DIR}/common/empty.cc)
-endif()
 add_library(layerscan_inspect STATIC ${inspect_sources})
 add_library(layerscan::inspect ALIAS layerscan_inspect)
 target_include_directories(layerscan_inspect PUBLIC include PRIVATE src)

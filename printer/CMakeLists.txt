@@ -1,8 +1,4 @@
 file(GLOB_RECURSE printer_sources CONFIGURE_DEPENDS src/*.cc)
-# An empty placeholder source keeps the target valid while a library has no code yet.
-if(NOT printer_sources)
-  set(printer_sources ${CMAKE_SOURCE_DIR}/common/empty.cc)
-endif()
 add_library(layerscan_printer STATIC ${printer_sources})
 add_library(layerscan::printer ALIAS layerscan_printer)
 target_include_directories(layerscan_printer PUBLIC include PRIVATE src)

@@ -1,7 +1,4 @@
 file(GLOB support_sources CONFIGURE_DEPENDS *.cc)
-if(NOT support_sources)
-  set(support_sources ${CMAKE_SOURCE_DIR}/common/empty.cc)
-endif()
 add_library(layerscan_test_support STATIC ${support_sources})
 target_include_directories(layerscan_test_support PUBLIC .)
 target_link_libraries(layerscan_test_support PUBLIC layerscan::inspect layerscan::common)

@@ -1,1 +1,0 @@
-// Intentionally empty: lets a library target exist before it has sources of its own.
