@@ -6,22 +6,11 @@
 #include <string>
 #include <string_view>
 
+#include "fuzz_checks.h"
 #include "layerscan/gcode/parser.h"
 
-namespace {
-
-void require(bool condition, const char* what) {
-  if (!condition) {
-    std::fprintf(stderr, "invariant broken: %s\n", what);
-    std::abort();
-  }
-}
-
-bool inside(std::string_view part, std::string_view whole) {
-  return part.empty() || (part.data() >= whole.data() && part.data() + part.size() <= whole.data() + whole.size());
-}
-
-}  // namespace
+using layerscan::fuzz::inside;
+using layerscan::fuzz::require;
 
 extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size) {
   using namespace layerscan::gcode;
