@@ -35,6 +35,8 @@ std::string ScanPlanOptions::check() const {
   if (!(clearance_mm > 0)) problems << "clearance_mm must be positive; ";
   if (!(min_clearance_mm > 0 && min_clearance_mm <= clearance_mm)) problems << "min_clearance_mm in (0, clearance]; ";
   if (!(step_mm >= 0.01)) problems << "step_mm must be at least 0.01; ";
+  if (!(camera_above_nozzle_mm >= 0)) problems << "camera_above_nozzle_mm must not be negative; ";
+  if (!(fixed_camera_height_mm >= 0)) problems << "fixed_camera_height_mm must not be negative (0 = off); ";
   if (scan_axis != kX && scan_axis != kY) problems << "scan_axis must be x or y; ";
   if (!(margin_mm >= 0)) problems << "margin_mm must not be negative; ";
   if (!(travel_feedrate_mm_s > 0 && step_feedrate_mm_s > 0 && z_feedrate_mm_s > 0)) {
@@ -52,6 +54,9 @@ ScanPlanOptions ScanPlanOptions::from_config(const ConfigNode& node) {
   options.clearance_mm = node.number_in_or("clearance_mm", 0.1, 200, options.clearance_mm);
   options.min_clearance_mm = node.number_in_or("min_clearance_mm", 0.1, 200, std::min(1.0, options.clearance_mm));
   options.step_mm = node.number_in_or("step_mm", 0.01, 50, options.step_mm);
+  options.camera_above_nozzle_mm =
+      node.number_in_or("camera_above_nozzle_mm", 0, 500, options.camera_above_nozzle_mm);
+  options.fixed_camera_height_mm = node.number_in_or("fixed_camera_height_mm", 0, 1000, options.fixed_camera_height_mm);
   options.scan_axis = node.choice_or("scan_axis", {"x", "y"}, "x") == "x" ? kX : kY;
   auto pair = [&](const std::string& key, std::array<double, 2> fallback) {
     if (auto values = node.numbers_if(key)) {
@@ -112,7 +117,12 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
   // Scan height: above everything printed, never below where the head already is, never above max Z.
   const double current_z = state.machine(kZ);
   const double max_z = std::min(profile.max_z_mm, profile.travel_max_mm[kZ]);
-  double scan_z = std::max(request.top_z_mm + options.clearance_mm, current_z);
+  double wanted_z = request.top_z_mm + options.clearance_mm;
+  if (options.fixed_camera_height_mm > 0) {
+    const double fixed_z = options.fixed_camera_height_mm - options.camera_above_nozzle_mm;
+    if (fixed_z >= request.top_z_mm + options.min_clearance_mm) wanted_z = fixed_z;
+  }
+  double scan_z = std::max(wanted_z, current_z);
   if (scan_z > max_z) {
     if (max_z >= request.top_z_mm + options.min_clearance_mm && max_z >= current_z) {
       scan_z = max_z;
@@ -205,7 +215,9 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
                   " x=" + mm(step.nozzle_mm[0]) + " y=" + mm(step.nozzle_mm[1]) + " z=" + scan_z_text +
                   " laser_x=" + mm(step.laser_mm[0]) + " laser_y=" + mm(step.laser_mm[1]) +
                   " camera_x=" + mm(step.nozzle_mm[0] + options.camera_offset_mm[0]) + " camera_y=" +
-                  mm(step.nozzle_mm[1] + options.camera_offset_mm[1]) + " layer_z=" + mm(request.layer_z_mm));
+                  mm(step.nozzle_mm[1] + options.camera_offset_mm[1]) +
+                  " camera_height=" + mm(block.scan_z_mm + options.camera_above_nozzle_mm) +
+                  " layer_z=" + mm(request.layer_z_mm));
   }
   // Return at the scan height, then straight down to where the print left off.
   out.push_back("G1 X" + format_exact(state.position[kX]) + " Y" + format_exact(state.position[kY]) + " " +

@@ -79,6 +79,25 @@ TEST_CASE("scan plan: lifts to top + clearance, never lower, and stays inside th
   }
 }
 
+TEST_CASE("scan plan: a fixed camera height above the bed, while the nozzle clears the print", "[gcode][scan]") {
+  const MachineProfile profile;
+  ScanPlanOptions options;
+  options.fixed_camera_height_mm = 80.0;  // the study's camera distance; the camera rides 75 mm above the nozzle
+  const ScanBlock low =
+      plan_scan_block(homed_at(50, 50, 1.2), request_for(box(100, 90, 120, 130), 1.0), profile, options, false);
+  REQUIRE(low.valid);
+  CHECK(low.scan_z_mm == Approx(5.0));
+  REQUIRE(!low.lines.empty());
+  bool marker_has_height = false;
+  for (const auto& line : low.lines) marker_has_height |= line.find("camera_height=80 ") != std::string::npos;
+  CHECK(marker_has_height);
+  // A print taller than 80 - 75 - min clearance: back to top + clearance rather than touching the part.
+  const ScanBlock tall =
+      plan_scan_block(homed_at(50, 50, 4.6), request_for(box(100, 90, 120, 130), 4.6), profile, options, false);
+  REQUIRE(tall.valid);
+  CHECK(tall.scan_z_mm == Approx(9.6));
+}
+
 TEST_CASE("scan plan: max Z, unknown position and unhomed axes refuse the block", "[gcode][scan]") {
   const MachineProfile profile;
   const ScanPlanOptions options;

@@ -36,6 +36,12 @@ struct ScanSchedule {
 
 struct ScanPlanOptions {
   double clearance_mm = 5.0;      // scan height above the highest material
+  // The camera rides this far above the nozzle tip. With clearance + camera_above_nozzle equal to the scanner's
+  // design distance (80 mm for the study's mount) the laser sheet crosses the optical axis on the print's top.
+  double camera_above_nozzle_mm = 75.0;
+  // > 0: scan with the camera at this height above the bed (the study's fixed 80 mm) instead of top + clearance,
+  // as long as the nozzle stays min_clearance_mm above the print; otherwise top + clearance is used.
+  double fixed_camera_height_mm = 0.0;
   double min_clearance_mm = 1.0;  // below this (max Z reached) the layer is not scanned
   double step_mm = 1.0;
   int scan_axis = kX;                                 // kX or kY: the laser line lies across it
