@@ -114,13 +114,17 @@ std::array<double, 4> bbox_of(const cv::Rect& cells, const GridGeometry& grid) {
 }  // namespace
 
 LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
-                              const DefectOptions& options, const cv::Mat1b& expected_footprint) {
+                              const DefectOptions& options, const cv::Mat1b& expected_footprint,
+                              const cv::Mat1b& not_judged) {
   if (const auto problem = options.check(); !problem.empty()) throw DataError(problem);
   if (measured.size() != expected.size() || measured.empty()) {
     throw DataError("compare_layer: measured and expected maps must have the same, non-empty size");
   }
   if (!expected_footprint.empty() && expected_footprint.size() != expected.size()) {
     throw DataError("compare_layer: the footprint must have the size of the maps");
+  }
+  if (!not_judged.empty() && not_judged.size() != expected.size()) {
+    throw DataError("compare_layer: the not-judged mask must have the size of the maps");
   }
   if (!(grid.cell_mm > 0)) throw DataError("compare_layer: cell_mm must be > 0");
   const double cell_area = grid.cell_mm * grid.cell_mm;
@@ -137,6 +141,7 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   }
   LayerComparison comparison;
   cv::dilate(part, comparison.checked, disc(static_cast<int>(std::lround(options.outside_margin_mm / grid.cell_mm))));
+  if (!not_judged.empty()) comparison.checked.setTo(0, not_judged);
 
   // Registration: a layer shift moves the measured footprint against the expected one.
   const int range = static_cast<int>(std::lround(options.max_shift_mm / grid.cell_mm));

@@ -5,6 +5,7 @@
 
 #include "layerscan/common/error.h"
 #include "layerscan/inspect/model.h"
+#include "stl_builder.h"
 #include "temp_folder.h"
 
 using layerscan::FileError;
@@ -12,50 +13,12 @@ using layerscan::inspect::Model;
 
 namespace {
 
-using Vertex = std::array<double, 3>;
-using Facet = std::array<Vertex, 3>;
+using layerscan::testing::ascii_stl;
+using layerscan::testing::binary_stl;
+using Vertex = layerscan::testing::StlVertex;
+using Facet = layerscan::testing::StlFacet;
 
-// An axis-aligned box as 12 outward-facing triangles.
-std::vector<Facet> box(Vertex low, Vertex high) {
-  const auto corner = [&](int i) {
-    return Vertex{(i & 1) ? high[0] : low[0], (i & 2) ? high[1] : low[1], (i & 4) ? high[2] : low[2]};
-  };
-  const int quads[6][4] = {{0, 2, 3, 1}, {4, 5, 7, 6}, {0, 1, 5, 4}, {2, 6, 7, 3}, {0, 4, 6, 2}, {1, 3, 7, 5}};
-  std::vector<Facet> facets;
-  for (const auto& quad : quads) {
-    facets.push_back({corner(quad[0]), corner(quad[1]), corner(quad[2])});
-    facets.push_back({corner(quad[0]), corner(quad[2]), corner(quad[3])});
-  }
-  return facets;
-}
-
-std::string ascii_stl(const std::vector<Facet>& facets, const std::string& newline) {
-  std::ostringstream text;
-  text << "solid test" << newline;
-  for (const auto& facet : facets) {
-    text << "  facet normal 0 0 0" << newline << "    outer loop" << newline;
-    for (const auto& v : facet) text << "      vertex " << v[0] << " " << v[1] << " " << v[2] << newline;
-    text << "    endloop" << newline << "  endfacet" << newline;
-  }
-  text << "endsolid test" << newline;
-  return text.str();
-}
-
-std::string binary_stl(const std::vector<Facet>& facets) {
-  std::string bytes(80, ' ');
-  const auto count = static_cast<std::uint32_t>(facets.size());
-  bytes.append(reinterpret_cast<const char*>(&count), 4);
-  for (const auto& facet : facets) {
-    const float zero[3] = {0, 0, 0};
-    bytes.append(reinterpret_cast<const char*>(zero), 12);
-    for (const auto& v : facet) {
-      const float xyz[3] = {static_cast<float>(v[0]), static_cast<float>(v[1]), static_cast<float>(v[2])};
-      bytes.append(reinterpret_cast<const char*>(xyz), 12);
-    }
-    bytes.append(2, '\0');
-  }
-  return bytes;
-}
+std::vector<Facet> box(Vertex low, Vertex high) { return layerscan::testing::box_facets(low, high); }
 
 std::filesystem::path shared_model(const std::string& name) {
   const auto shared = layerscan::testing::shared_data_dir();

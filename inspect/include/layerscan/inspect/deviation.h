@@ -62,8 +62,11 @@ struct LayerComparison {
 
 // `measured` and `expected` share `grid` and size; NaN marks unmeasured (measured) / no material (expected).
 // `expected_footprint` (optional, same size, 255 = part) defaults to the cells where expected is finite and
-// above zero. Throws DataError on size mismatch or bad options.
+// above zero. `not_judged` (optional, 255 = skip) removes cells from the check altogether, e.g. the gaps a slicer
+// leaves in sparse infill: they count neither for coverage nor for defects. Throws DataError on size mismatch
+// or bad options.
 LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
-                              const DefectOptions& options, const cv::Mat1b& expected_footprint = cv::Mat1b());
+                              const DefectOptions& options, const cv::Mat1b& expected_footprint = cv::Mat1b(),
+                              const cv::Mat1b& not_judged = cv::Mat1b());
 
 }  // namespace layerscan::inspect

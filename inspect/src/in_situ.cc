@@ -1,0 +1,403 @@
+#include "layerscan/inspect/in_situ.h"
+
+#include <Eigen/Dense>
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <sstream>
+
+#include "layerscan/common/error.h"
+#include "layerscan/inspect/levels.h"
+#include "layerscan/inspect/line_filter.h"
+#include "layerscan/inspect/model.h"
+
+namespace layerscan::inspect {
+namespace {
+
+constexpr float kNaN = std::numeric_limits<float>::quiet_NaN();
+
+double median_of(std::vector<double> values) {
+  if (values.empty()) return std::numeric_limits<double>::quiet_NaN();
+  const auto middle = values.begin() + static_cast<std::ptrdiff_t>(values.size() / 2);
+  std::nth_element(values.begin(), middle, values.end());
+  return *middle;
+}
+
+// Least-squares plane z = a + b x + c y through the selected points.
+Eigen::Vector3d fit_plane(const std::vector<Eigen::Vector3d>& points, const std::vector<bool>& use) {
+  Eigen::Matrix3d normal = Eigen::Matrix3d::Zero();
+  Eigen::Vector3d right = Eigen::Vector3d::Zero();
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    if (!use[i]) continue;
+    const Eigen::Vector3d row(1.0, points[i].x(), points[i].y());
+    normal += row * row.transpose();
+    right += row * points[i].z();
+  }
+  return normal.ldlt().solve(right);
+}
+
+}  // namespace
+
+std::string InSituScanner::check() const {
+  if (auto problem = triangulator.camera.check(); !problem.empty()) return problem;
+  if (auto problem = extraction.check(); !problem.empty()) return problem;
+  if (median_rows < 1 || median_rows % 2 == 0) return "in-situ scanner: median_rows must be odd and >= 1";
+  if (!(max_height_mm > min_height_mm)) return "in-situ scanner: max_height_mm must exceed min_height_mm";
+  return {};
+}
+
+InSituScanner InSituScanner::from_profile(const ScannerProfile& profile) {
+  InSituScanner scanner;
+  scanner.triangulator =
+      triangulator_from_reverse_geometry(profile.geometry, profile.camera.width_px, profile.camera.height_px,
+                                         profile.camera.cx_px, profile.camera.cy_px, profile.camera.cx_px);
+  scanner.triangulator.camera.distortion = profile.camera.distortion;
+  scanner.extraction = profile.extraction;
+  scanner.median_rows = profile.filter.scan_median_rows;
+  return scanner;
+}
+
+FramePoints frame_points(const cv::Mat& frame, const ScanPose& pose, const InSituScanner& scanner) {
+  const CameraIntrinsics& camera = scanner.triangulator.camera;
+  if (frame.empty()) throw DataError("in-situ scan: empty frame");
+  if (frame.cols != camera.width_px || frame.rows != camera.height_px) {
+    throw DataError("in-situ scan: frame is " + std::to_string(frame.cols) + "x" + std::to_string(frame.rows) +
+                    ", the profile's camera is " + std::to_string(camera.width_px) + "x" +
+                    std::to_string(camera.height_px));
+  }
+  const LaserLine line = extract_laser_line(frame, scanner.extraction);
+  const Profile columns = smooth_median(to_profile(line), scanner.median_rows);
+  FramePoints result;
+  result.rows = frame.rows;
+  result.points_mm.reserve(static_cast<std::size_t>(frame.rows));
+  for (int row = 0; row < frame.rows; ++row) {
+    const auto& column = columns[static_cast<std::size_t>(row)];
+    if (!column) continue;
+    ++result.rows_with_line;
+    const auto point = scanner.triangulator.point_in_camera(*column, row);
+    if (!point || point->z() <= 0.0) {
+      ++result.rows_rejected;
+      continue;
+    }
+    const Eigen::Vector3d bed(pose.camera_x_mm + point->x(), pose.camera_y_mm + point->y(),
+                              pose.camera_height_mm - point->z());
+    if (!(bed.z() >= scanner.min_height_mm && bed.z() <= scanner.max_height_mm)) {
+      ++result.rows_rejected;
+      continue;
+    }
+    result.points_mm.push_back(bed);
+  }
+  return result;
+}
+
+GridGeometry GridLattice::grid_for(const Eigen::Vector2d& min_mm, const Eigen::Vector2d& max_mm, int& rows,
+                                   int& columns) const {
+  if (!(cell_mm > 0)) throw DataError("grid lattice: cell_mm must be > 0");
+  const double first_x = std::floor(min_mm.x() / cell_mm);
+  const double first_y = std::floor(min_mm.y() / cell_mm);
+  columns = std::max(1, static_cast<int>(std::ceil(max_mm.x() / cell_mm) - first_x) + 1);
+  rows = std::max(1, static_cast<int>(std::ceil(max_mm.y() / cell_mm) - first_y) + 1);
+  GridGeometry grid;
+  grid.origin_mm = Eigen::Vector2d(first_x, first_y) * cell_mm;
+  grid.cell_mm = cell_mm;
+  return grid;
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+
+BedReference BedReference::fit(const std::vector<Eigen::Vector3d>& points_mm, double map_cell_mm) {
+  if (points_mm.size() < 100) {
+    throw DataError("reference scan: only " + std::to_string(points_mm.size()) +
+                    " bed points were measured (at least 100 are needed); is the laser line visible on the bed?");
+  }
+  if (!(map_cell_mm > 0)) throw DataError("reference scan: map_cell_mm must be > 0");
+  BedReference reference;
+  std::vector<bool> use(points_mm.size(), true);
+  Eigen::Vector3d plane = fit_plane(points_mm, use);
+  double spread = 0.0;
+  for (int iteration = 0; iteration < 4; ++iteration) {
+    std::vector<double> residuals(points_mm.size());
+    for (std::size_t i = 0; i < points_mm.size(); ++i) {
+      residuals[i] = points_mm[i].z() - (plane[0] + plane[1] * points_mm[i].x() + plane[2] * points_mm[i].y());
+    }
+    std::vector<double> absolute(residuals.size());
+    std::transform(residuals.begin(), residuals.end(), absolute.begin(), [](double r) { return std::abs(r); });
+    spread = 1.4826 * median_of(absolute);
+    const double limit = 3.0 * spread + 0.02;
+    std::size_t kept = 0;
+    for (std::size_t i = 0; i < residuals.size(); ++i) {
+      use[i] = std::abs(residuals[i]) <= limit;
+      kept += use[i] ? 1 : 0;
+    }
+    if (kept < 50) break;
+    plane = fit_plane(points_mm, use);
+  }
+  if (spread > 1.0) {
+    std::ostringstream message;
+    message << "reference scan: the bed points do not lie on a plane (robust spread " << spread
+            << " mm); was something on the bed?";
+    throw DataError(message.str());
+  }
+  reference.valid_ = true;
+  reference.plane_ = plane;
+  reference.spread_mm_ = spread;
+  reference.point_count_ = points_mm.size();
+
+  // Coarse correction map: the median residual per cell, for beds that are not quite planar.
+  Eigen::Vector2d low(std::numeric_limits<double>::infinity(), std::numeric_limits<double>::infinity());
+  Eigen::Vector2d high = -low;
+  for (const auto& p : points_mm) {
+    low = low.cwiseMin(p.head<2>());
+    high = high.cwiseMax(p.head<2>());
+  }
+  reference.map_cell_mm_ = map_cell_mm;
+  reference.map_origin_mm_ = (low / map_cell_mm).array().floor().matrix() * map_cell_mm;
+  const int columns = static_cast<int>(std::ceil((high.x() - reference.map_origin_mm_.x()) / map_cell_mm)) + 1;
+  const int rows = static_cast<int>(std::ceil((high.y() - reference.map_origin_mm_.y()) / map_cell_mm)) + 1;
+  std::vector<std::vector<double>> residuals(static_cast<std::size_t>(rows) * static_cast<std::size_t>(columns));
+  for (std::size_t i = 0; i < points_mm.size(); ++i) {
+    if (!use[i]) continue;
+    const auto& p = points_mm[i];
+    const int column = static_cast<int>((p.x() - reference.map_origin_mm_.x()) / map_cell_mm);
+    const int row = static_cast<int>((p.y() - reference.map_origin_mm_.y()) / map_cell_mm);
+    if (row < 0 || column < 0 || row >= rows || column >= columns) continue;
+    residuals[static_cast<std::size_t>(row) * columns + column].push_back(
+        p.z() - (plane[0] + plane[1] * p.x() + plane[2] * p.y()));
+  }
+  reference.correction_mm_ = cv::Mat1f(rows, columns, kNaN);
+  for (int row = 0; row < rows; ++row) {
+    for (int column = 0; column < columns; ++column) {
+      auto& values = residuals[static_cast<std::size_t>(row) * columns + column];
+      if (values.size() >= 5) reference.correction_mm_(row, column) = static_cast<float>(median_of(values));
+    }
+  }
+  return reference;
+}
+
+double BedReference::height_at(double x_mm, double y_mm) const {
+  if (!valid_) return 0.0;
+  double height = plane_[0] + plane_[1] * x_mm + plane_[2] * y_mm;
+  const int column = static_cast<int>(std::floor((x_mm - map_origin_mm_.x()) / map_cell_mm_));
+  const int row = static_cast<int>(std::floor((y_mm - map_origin_mm_.y()) / map_cell_mm_));
+  if (row >= 0 && column >= 0 && row < correction_mm_.rows && column < correction_mm_.cols) {
+    const float correction = correction_mm_(row, column);
+    if (std::isfinite(correction)) height += correction;
+  }
+  return height;
+}
+
+double BedReference::tilt_mm_per_100mm() const { return 100.0 * std::hypot(plane_[1], plane_[2]); }
+
+std::string BedReference::brief() const {
+  if (!valid_) return "no reference";
+  std::ostringstream text;
+  text.precision(3);
+  text << std::fixed << point_count_ << " bed points, plane at " << plane_[0] << " mm, tilt " << tilt_mm_per_100mm()
+       << " mm/100 mm, spread " << spread_mm_ << " mm";
+  return text.str();
+}
+
+nlohmann::json BedReference::to_json() const {
+  nlohmann::json values = nlohmann::json::array();
+  for (int row = 0; row < correction_mm_.rows; ++row) {
+    for (int column = 0; column < correction_mm_.cols; ++column) {
+      const float value = correction_mm_(row, column);
+      values.push_back(std::isfinite(value) ? nlohmann::json(std::round(value * 1e5) / 1e5) : nlohmann::json());
+    }
+  }
+  return {{"format", "layerscan-bed-reference-1"},
+          {"plane", {plane_[0], plane_[1], plane_[2]}},
+          {"spread_mm", spread_mm_},
+          {"points", point_count_},
+          {"map", {{"origin_mm", {map_origin_mm_.x(), map_origin_mm_.y()}},
+                   {"cell_mm", map_cell_mm_},
+                   {"rows", correction_mm_.rows},
+                   {"columns", correction_mm_.cols},
+                   {"correction_mm", values}}}};
+}
+
+BedReference BedReference::from_json(const nlohmann::json& json, const std::string& origin) {
+  try {
+    if (json.value("format", std::string()) != "layerscan-bed-reference-1") {
+      throw DataError(origin + ": not a layerscan bed reference (field \"format\")");
+    }
+    BedReference reference;
+    const auto& plane = json.at("plane");
+    reference.plane_ = Eigen::Vector3d(plane.at(0).get<double>(), plane.at(1).get<double>(), plane.at(2).get<double>());
+    reference.spread_mm_ = json.at("spread_mm").get<double>();
+    reference.point_count_ = json.at("points").get<std::size_t>();
+    const auto& map = json.at("map");
+    reference.map_origin_mm_ = Eigen::Vector2d(map.at("origin_mm").at(0).get<double>(), map.at("origin_mm").at(1).get<double>());
+    reference.map_cell_mm_ = map.at("cell_mm").get<double>();
+    const int rows = map.at("rows").get<int>();
+    const int columns = map.at("columns").get<int>();
+    const auto& values = map.at("correction_mm");
+    if (rows < 0 || columns < 0 || !(reference.map_cell_mm_ > 0) ||
+        values.size() != static_cast<std::size_t>(rows) * static_cast<std::size_t>(columns)) {
+      throw DataError(origin + ": field \"map\" is inconsistent (rows x columns != values, or cell_mm <= 0)");
+    }
+    reference.correction_mm_ = cv::Mat1f(rows, columns, kNaN);
+    for (int i = 0; i < rows * columns; ++i) {
+      if (!values[static_cast<std::size_t>(i)].is_null()) {
+        reference.correction_mm_(i / columns, i % columns) = values[static_cast<std::size_t>(i)].get<float>();
+      }
+    }
+    reference.valid_ = true;
+    return reference;
+  } catch (const nlohmann::json::exception& error) {
+    throw DataError(origin + ": bad bed reference: " + error.what());
+  }
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+
+SurfaceSampler::SurfaceSampler(const GridGeometry& grid, int rows, int columns, double step_mm, int scan_axis)
+    : grid_(grid), rows_(rows), columns_(columns), step_mm_(step_mm), scan_axis_(scan_axis) {
+  if (rows <= 0 || columns <= 0 || !(grid.cell_mm > 0) || !(step_mm > 0) || (scan_axis != 0 && scan_axis != 1)) {
+    throw DataError("surface sampler: bad grid, step or scan axis");
+  }
+  best_distance_ = cv::Mat1f(rows, columns, std::numeric_limits<float>::infinity());
+  sum_z_ = cv::Mat1d::zeros(rows, columns);
+  sum_x_ = cv::Mat1d::zeros(rows, columns);
+  sum_y_ = cv::Mat1d::zeros(rows, columns);
+  count_ = cv::Mat1i::zeros(rows, columns);
+}
+
+void SurfaceSampler::add(const std::vector<Eigen::Vector3d>& points_mm) {
+  // Samples of one profile that land in the same cell are averaged; a profile nearer to the cell replaces them.
+  constexpr double kSameProfileMm = 0.05;
+  const double half_step = step_mm_ / 2.0 + 1e-9;
+  const int across = 1 - scan_axis_;
+  for (const auto& p : points_mm) {
+    const double along = p[scan_axis_];
+    const double cross = p[across];
+    const int cross_index = static_cast<int>(std::lround((cross - grid_.origin_mm[across]) / grid_.cell_mm));
+    const int first = static_cast<int>(std::ceil((along - half_step - grid_.origin_mm[scan_axis_]) / grid_.cell_mm));
+    const int last = static_cast<int>(std::floor((along + half_step - grid_.origin_mm[scan_axis_]) / grid_.cell_mm));
+    for (int along_index = first; along_index <= last; ++along_index) {
+      const int row = scan_axis_ == 0 ? cross_index : along_index;
+      const int column = scan_axis_ == 0 ? along_index : cross_index;
+      if (row < 0 || column < 0 || row >= rows_ || column >= columns_) continue;
+      const double centre = grid_.origin_mm[scan_axis_] + along_index * grid_.cell_mm;
+      const float distance = static_cast<float>(std::abs(along - centre));
+      float& best = best_distance_(row, column);
+      if (distance < best - kSameProfileMm) {
+        best = distance;
+        sum_z_(row, column) = sum_x_(row, column) = sum_y_(row, column) = 0.0;
+        count_(row, column) = 0;
+      } else if (distance > best + kSameProfileMm) {
+        continue;
+      }
+      sum_z_(row, column) += p.z();
+      sum_x_(row, column) += p.x();
+      sum_y_(row, column) += p.y();
+      ++count_(row, column);
+    }
+    ++point_count_;
+  }
+}
+
+cv::Mat1f SurfaceSampler::heights(const BedReference* bed) const {
+  cv::Mat1f heights(rows_, columns_, kNaN);
+  for (int row = 0; row < rows_; ++row) {
+    for (int column = 0; column < columns_; ++column) {
+      const int count = count_(row, column);
+      if (count == 0) continue;
+      double z = sum_z_(row, column) / count;
+      if (bed != nullptr) z -= bed->height_at(sum_x_(row, column) / count, sum_y_(row, column) / count);
+      heights(row, column) = static_cast<float>(z);
+    }
+  }
+  return heights;
+}
+
+cv::Mat2f SurfaceSampler::sample_positions() const {
+  cv::Mat2f positions(rows_, columns_, cv::Vec2f(kNaN, kNaN));
+  for (int row = 0; row < rows_; ++row) {
+    for (int column = 0; column < columns_; ++column) {
+      const int count = count_(row, column);
+      if (count == 0) continue;
+      positions(row, column) = cv::Vec2f(static_cast<float>(sum_x_(row, column) / count),
+                                         static_cast<float>(sum_y_(row, column) / count));
+    }
+  }
+  return positions;
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+
+ToolpathRaster::ToolpathRaster(const GridGeometry& grid, int rows, int columns) : grid_(grid) {
+  if (rows <= 0 || columns <= 0 || !(grid.cell_mm > 0)) throw DataError("toolpath raster: bad grid");
+  top_mm_ = cv::Mat1f(rows, columns, kNaN);
+}
+
+void ToolpathRaster::add_segment(const Eigen::Vector2d& a_mm, const Eigen::Vector2d& b_mm, double top_z_mm,
+                                 double width_mm) {
+  const double radius = std::max(width_mm, grid_.cell_mm) / 2.0;
+  const Eigen::Vector2d low = a_mm.cwiseMin(b_mm) - Eigen::Vector2d::Constant(radius);
+  const Eigen::Vector2d high = a_mm.cwiseMax(b_mm) + Eigen::Vector2d::Constant(radius);
+  const int first_column = std::max(0, static_cast<int>(std::ceil((low.x() - grid_.origin_mm.x()) / grid_.cell_mm)));
+  const int last_column =
+      std::min(top_mm_.cols - 1, static_cast<int>(std::floor((high.x() - grid_.origin_mm.x()) / grid_.cell_mm)));
+  const int first_row = std::max(0, static_cast<int>(std::ceil((low.y() - grid_.origin_mm.y()) / grid_.cell_mm)));
+  const int last_row =
+      std::min(top_mm_.rows - 1, static_cast<int>(std::floor((high.y() - grid_.origin_mm.y()) / grid_.cell_mm)));
+  const Eigen::Vector2d direction = b_mm - a_mm;
+  const double length_squared = direction.squaredNorm();
+  const float top = static_cast<float>(top_z_mm);
+  for (int row = first_row; row <= last_row; ++row) {
+    float* cells = top_mm_.ptr<float>(row);
+    for (int column = first_column; column <= last_column; ++column) {
+      const Eigen::Vector2d centre = grid_.centre_of(row, column);
+      const double t = length_squared > 0 ? std::clamp((centre - a_mm).dot(direction) / length_squared, 0.0, 1.0) : 0.0;
+      if ((centre - (a_mm + t * direction)).squaredNorm() > radius * radius) continue;
+      if (!(cells[column] >= top)) cells[column] = top;
+    }
+  }
+}
+
+double ToolpathRaster::top_at(double x_mm, double y_mm) const {
+  const int column = static_cast<int>(std::lround((x_mm - grid_.origin_mm.x()) / grid_.cell_mm));
+  const int row = static_cast<int>(std::lround((y_mm - grid_.origin_mm.y()) / grid_.cell_mm));
+  if (row < 0 || column < 0 || row >= top_mm_.rows || column >= top_mm_.cols) return kNaN;
+  return top_mm_(row, column);
+}
+
+ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolpaths, const GridGeometry& grid,
+                                 const cv::Mat2f& sample_positions, double z_printed_mm, double layer_height_mm,
+                                 const ExpectedLayerOptions& options) {
+  if (sample_positions.empty()) throw DataError("expected layer: empty grid");
+  const int rows = sample_positions.rows;
+  const int columns = sample_positions.cols;
+  ExpectedLayer expected;
+  expected.expected_mm = cv::Mat1f(rows, columns, kNaN);
+  expected.footprint = cv::Mat1b::zeros(rows, columns);
+  expected.not_judged = cv::Mat1b::zeros(rows, columns);
+  const double gap = std::max(options.gap_tolerance_mm, 1.5 * layer_height_mm);
+  for (int row = 0; row < rows; ++row) {
+    for (int column = 0; column < columns; ++column) {
+      const cv::Vec2f sample = sample_positions(row, column);
+      const Eigen::Vector2d at = std::isfinite(sample[0]) ? Eigen::Vector2d(sample[0], sample[1]) : grid.centre_of(row, column);
+      const std::optional<double> model_top = model.top_at(at.x(), at.y(), z_printed_mm + 1e-6);
+      const double laid = toolpaths.top_at(at.x(), at.y());
+      if (!model_top) {
+        if (std::isfinite(laid)) {
+          expected.expected_mm(row, column) = static_cast<float>(laid);
+          ++expected.toolpath_only_cells;
+        }
+        continue;
+      }
+      ++expected.model_cells;
+      expected.footprint(row, column) = 255;
+      if (std::isfinite(laid) && laid >= *model_top - gap && laid <= *model_top + gap) {
+        expected.expected_mm(row, column) = static_cast<float>(laid);  // where the slicer put the layer's top
+      } else {
+        expected.expected_mm(row, column) = static_cast<float>(*model_top);
+        expected.not_judged(row, column) = 255;
+      }
+    }
+  }
+  return expected;
+}
+
+}  // namespace layerscan::inspect

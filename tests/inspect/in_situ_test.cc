@@ -1,0 +1,172 @@
+#include "layerscan/inspect/in_situ.h"
+
+#include <catch2/catch.hpp>
+#include <cmath>
+#include <random>
+
+#include "layerscan/common/error.h"
+#include "layerscan/inspect/model.h"
+#include "stl_builder.h"
+
+using namespace layerscan::inspect;
+using layerscan::DataError;
+
+namespace {
+
+// A profile across Y at X = x (one snapshot on a flat surface of height z), samples every 0.094 mm.
+std::vector<Eigen::Vector3d> profile_at(double x, double z_of_y_low, double z_of_y_high, double y_split) {
+  std::vector<Eigen::Vector3d> points;
+  for (double y = 90.0; y <= 110.0; y += 0.094) points.emplace_back(x, y, y < y_split ? z_of_y_low : z_of_y_high);
+  return points;
+}
+
+}  // namespace
+
+TEST_CASE("in-situ: the scanner from the study's profile triangulates the bed at the design distance", "[in_situ]") {
+  const InSituScanner scanner = InSituScanner::from_profile(ScannerProfile{});
+  REQUIRE(scanner.check().empty());
+  // The sheet meets the bed (80 mm below the camera) on the optical axis: column cx, any row.
+  const auto point = scanner.triangulator.point_in_camera(319.5, 100.0);
+  REQUIRE(point);
+  CHECK(point->z() == Approx(80.0).margin(1e-3));
+  CHECK(point->x() == Approx(0.0).margin(1e-3));
+  // A surface 5 mm higher is lit nearer the emitter: smaller columns, and it triangulates at 75 mm depth.
+  const Eigen::Vector3d surface(-5.0 / std::tan(65.0 * M_PI / 180.0), 0.0, 75.0);
+  const Eigen::Vector2d pixel = scanner.triangulator.camera.project(surface);
+  CHECK(pixel.x() < 319.5);
+  const auto back = scanner.triangulator.point_in_camera(pixel.x(), pixel.y());
+  REQUIRE(back);
+  CHECK(back->z() == Approx(75.0).margin(0.02));
+}
+
+TEST_CASE("in-situ: frame_points refuses frames of the wrong size and places rows in bed coordinates", "[in_situ]") {
+  const InSituScanner scanner = InSituScanner::from_profile(ScannerProfile{});
+  CHECK_THROWS_AS(frame_points(cv::Mat(), ScanPose{}, scanner), DataError);
+  CHECK_THROWS_WITH(frame_points(cv::Mat(100, 100, CV_8UC3, cv::Scalar(0, 0, 0)), ScanPose{}, scanner),
+                    Catch::Contains("100x100"));
+  // A bright vertical stripe at the principal column: the bare bed under the camera, 80 mm below.
+  cv::Mat frame(480, 640, CV_8UC3, cv::Scalar(4, 4, 6));
+  for (int row = 0; row < 480; ++row) {
+    for (int column = 314; column <= 325; ++column) {
+      const double value = 6 + 220 * std::exp(-0.5 * std::pow((column - 319.5) / 1.6, 2));
+      frame.at<cv::Vec3b>(row, column) = cv::Vec3b(static_cast<uchar>(value * 0.8), static_cast<uchar>(value * 0.8),
+                                                    static_cast<uchar>(value));
+    }
+  }
+  const ScanPose pose{150.0, 100.0, 80.0};
+  const FramePoints points = frame_points(frame, pose, scanner);
+  CHECK(points.rows_with_line >= 470);
+  REQUIRE(points.points_mm.size() >= 470);
+  for (const auto& p : points.points_mm) {
+    CHECK(p.x() == Approx(150.0).margin(0.02));
+    CHECK(p.z() == Approx(0.0).margin(0.03));
+  }
+  // Rows run along +Y: the first row is at y = 100 - cy / f * 80.
+  CHECK(points.points_mm.front().y() == Approx(100.0 - 239.5 * 80.0 / 850.216).margin(0.05));
+}
+
+TEST_CASE("in-situ: cells take the nearest profile along the scan, never an interpolation", "[in_situ]") {
+  GridLattice lattice{0.2};
+  int rows = 0, columns = 0;
+  const GridGeometry grid = lattice.grid_for({95.0, 90.0}, {105.0, 110.0}, rows, columns);
+  CHECK(grid.origin_mm.x() == Approx(95.0));
+  SurfaceSampler sampler(grid, rows, columns, 1.0, 0);
+  sampler.add(profile_at(100.0, 1.0, 1.0, 0));
+  sampler.add(profile_at(101.0, 3.0, 3.0, 0));
+  const cv::Mat1f heights = sampler.heights();
+  const cv::Mat2f samples = sampler.sample_positions();
+  const auto column_of = [&](double x) { return static_cast<int>(std::lround((x - grid.origin_mm.x()) / 0.2)); };
+  const int row = rows / 2;
+  CHECK(heights(row, column_of(99.6)) == Approx(1.0));
+  CHECK(heights(row, column_of(100.4)) == Approx(1.0));
+  CHECK(heights(row, column_of(100.6)) == Approx(3.0));
+  CHECK(samples(row, column_of(100.6))[0] == Approx(101.0));
+  CHECK(heights(row, column_of(101.4)) == Approx(3.0));
+  CHECK(std::isnan(heights(row, column_of(101.8))));  // more than half a step from any profile
+  CHECK(std::isnan(heights(row, column_of(99.2))));
+  // A step inside a profile keeps its edge: no sample mixes the two sides.
+  SurfaceSampler step(grid, rows, columns, 1.0, 0);
+  step.add(profile_at(100.0, 0.0, 5.0, 100.0));
+  const cv::Mat1f stepped = step.heights();
+  int mixed = 0;
+  for (int r = 0; r < rows; ++r) {
+    const float value = stepped(r, column_of(100.0));
+    if (std::isfinite(value) && value > 0.01f && value < 4.99f) ++mixed;
+  }
+  CHECK(mixed <= 1);  // only the cell that straddles y = 100 may average both sides
+}
+
+TEST_CASE("in-situ: the bed reference fits a tilted bed robustly and survives a JSON round trip", "[in_situ]") {
+  std::mt19937 random(3);
+  std::normal_distribution<double> noise(0.0, 0.02);
+  std::vector<Eigen::Vector3d> points;
+  for (double x = 60; x <= 160; x += 1.0) {
+    for (double y = 80; y <= 120; y += 0.1) points.emplace_back(x, y, 0.1 + 0.002 * x - 0.001 * y + noise(random));
+  }
+  for (int i = 0; i < 300; ++i) points.emplace_back(100.0 + i * 0.01, 100.0, 4.0);  // dust: an outlier cluster
+  const BedReference bed = BedReference::fit(points);
+  REQUIRE(bed.valid());
+  CHECK(bed.height_at(100, 100) == Approx(0.1 + 0.2 - 0.1).margin(0.01));
+  CHECK(bed.height_at(150, 85) == Approx(0.1 + 0.3 - 0.085).margin(0.01));
+  CHECK(bed.spread_mm() == Approx(0.02).margin(0.005));
+  const BedReference copy = BedReference::from_json(bed.to_json(), "test");
+  CHECK(copy.height_at(120, 110) == Approx(bed.height_at(120, 110)).margin(1e-4));
+  CHECK_THROWS_WITH(BedReference::fit({{0, 0, 0}}), Catch::Contains("only 1 bed points"));
+  CHECK_THROWS_WITH(BedReference::from_json(nlohmann::json{{"format", "x"}}, "ref.json"), Catch::Contains("ref.json"));
+  std::vector<Eigen::Vector3d> rough;
+  std::uniform_real_distribution<double> chaos(-5, 5);
+  for (int i = 0; i < 1000; ++i) rough.emplace_back(i * 0.1, (i % 37) * 0.5, chaos(random));
+  CHECK_THROWS_WITH(BedReference::fit(rough), Catch::Contains("do not lie on a plane"));
+}
+
+TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gaps are not judged", "[in_situ]") {
+  // A 10 x 10 x 2 mm box at (100..110, 100..110); printed up to z = 1.0.
+  Model placed = Model::parse_stl(layerscan::testing::ascii_stl(layerscan::testing::box_facets({0, 0, 0}, {10, 10, 2})),
+                                  "box.stl");
+  placed.place(Eigen::Vector3d(105, 105, 0), 0.0);
+  GridLattice lattice{0.2};
+  int rows = 0, columns = 0;
+  const GridGeometry grid = lattice.grid_for({95, 95}, {115, 115}, rows, columns);
+  ToolpathRaster raster(GridGeometry{grid.origin_mm, 0.1}, rows * 2, columns * 2);
+  // Perimeter loop and a sparse infill line at x = 105; a brim line outside at y = 98.
+  const double z = 1.0;
+  raster.add_segment({100.2, 100.2}, {109.8, 100.2}, z, 0.45);
+  raster.add_segment({109.8, 100.2}, {109.8, 109.8}, z, 0.45);
+  raster.add_segment({109.8, 109.8}, {100.2, 109.8}, z, 0.45);
+  raster.add_segment({100.2, 109.8}, {100.2, 100.2}, z, 0.45);
+  raster.add_segment({105, 100.2}, {105, 109.8}, z, 0.45);
+  raster.add_segment({98, 98}, {112, 98}, 0.2, 0.45);
+  CHECK(raster.top_at(105, 103) == Approx(1.0));
+  CHECK(std::isnan(raster.top_at(103, 103)));
+
+  const cv::Mat2f unsampled(rows, columns, cv::Vec2f(NAN, NAN));
+  const ExpectedLayer expected = expected_for_layer(placed, raster, grid, unsampled, z, 0.2);
+  const auto cell = [&](double x, double y) {
+    return cv::Point(static_cast<int>(std::lround((x - grid.origin_mm.x()) / 0.2)),
+                     static_cast<int>(std::lround((y - grid.origin_mm.y()) / 0.2)));
+  };
+  CHECK(expected.footprint(cell(105, 103)) == 255);
+  CHECK(expected.not_judged(cell(105, 103)) == 0);  // the infill line: judged
+  CHECK(expected.expected_mm(cell(105, 103)) == Approx(1.0));
+  CHECK(expected.not_judged(cell(103, 103)) == 255);  // the gap beside it
+  CHECK(expected.expected_mm(cell(98, 98)) == Approx(0.2));  // brim: material outside the model
+  CHECK(expected.footprint(cell(98, 98)) == 0);
+  CHECK(std::isnan(expected.expected_mm(cell(96, 112))));  // bare bed
+  CHECK(expected.toolpath_only_cells > 0);
+
+  // compare_layer skips the gaps: a measurement that is low in the gaps flags nothing.
+  cv::Mat1f measured(rows, columns, 0.0f);
+  for (int r = 0; r < rows; ++r) {
+    for (int c = 0; c < columns; ++c) {
+      if (expected.footprint(r, c)) measured(r, c) = expected.not_judged(r, c) ? 0.2f : 1.0f;
+      else if (std::isfinite(expected.expected_mm(r, c))) measured(r, c) = expected.expected_mm(r, c);
+    }
+  }
+  const LayerComparison clean = compare_layer(measured, expected.expected_mm, grid, DefectOptions{}, expected.footprint,
+                                              expected.not_judged);
+  CHECK(clean.defects.empty());
+  CHECK(clean.coverage == Approx(1.0));
+  // The same low gaps judged against the model would be a defect.
+  const LayerComparison strict = compare_layer(measured, expected.expected_mm, grid, DefectOptions{}, expected.footprint);
+  CHECK_FALSE(strict.defects.empty());
+}
