@@ -1,0 +1,123 @@
+// The reports of an inspection job (a monitored print, or a replay checked against its model).
+//
+//   JOBDIR/layers/NNNN/measured.png, expected.png, deviation.png   pictures with scale bars (deviation: diverging
+//                                                                  colour map, defect outlines)
+//   JOBDIR/layers/NNNN/measured.tiff, expected.tiff, deviation.tiff raw float32 height maps (mm, NaN unmeasured)
+//   JOBDIR/layers/NNNN/layer.json                                  numbers of the layer, defects
+//   JOBDIR/report.json, report.html                                every layer so far, defect table, plot
+//   JOBDIR/points.ply                                              the cumulative measured surface
+//
+// Every file is written atomically and report.json / report.html are rewritten after each layer, so a job folder
+// that survives a crash of the process holds every completed layer and a readable report of them.
+#pragma once
+
+#include <Eigen/Core>
+#include <filesystem>
+#include <nlohmann/json.hpp>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "layerscan/inspect/deviation.h"
+
+namespace layerscan::inspect {
+
+struct JobInfo {
+  std::string job;         // job name (e.g. the G-code file's stem plus start time)
+  std::string gcode_file;  // empty for a replay
+  std::string model_file;
+  std::string model_summary;                    // ModelReport::brief()
+  Eigen::Vector3d model_placement_mm{0, 0, 0};  // where the model's bounding-box centre (bottom) was put
+  double model_rotation_deg = 0.0;
+  std::string placement_source;  // "registered to the first layers' toolpaths", "explicit", "registered to the scan"
+  std::string profile;           // profile name / file
+  std::string camera;            // camera spec
+  std::string printer;           // port, "virtual"
+  std::string started_at;        // ISO 8601 local time
+  int layer_count = 0;           // layers in the G-code (0 unknown)
+};
+
+// One inspected (or skipped) layer.
+struct LayerResult {
+  int index = 0;      // 0-based layer index of the print (-1: the reference bed scan)
+  double z_mm = 0.0;  // the layer's Z (top of the material printed so far)
+  bool scanned = false;
+  std::string unscanned_reason;  // why not, when !scanned (camera failed, not scheduled, ...)
+  int frames = 0;                // snapshots taken
+  int frames_failed = 0;         // snapshots that could not be taken or read
+  double scan_seconds = 0.0;     // wall time the scan added to the print
+  GridGeometry grid;
+  cv::Mat1f measured_mm;  // NaN where unmeasured
+  cv::Mat1f expected_mm;  // NaN where no material expected
+  cv::Mat1b not_judged;   // optional: 255 where the cell is not judged (sparse infill gaps)
+  LayerComparison comparison;
+  std::vector<std::string> notes;  // what the user should know about this layer
+  // Rows x columns of the maps; filled in by the writer when it releases the maps (0 x 0: the layer had none).
+  cv::Size grid_size;
+
+  // The maps' size: of measured_mm while it is held, else grid_size.
+  cv::Size map_size() const { return measured_mm.empty() ? grid_size : measured_mm.size(); }
+};
+
+struct JobSummary {
+  std::string state = "running";  // running, finished, stopped, failed, paused
+  std::string message;            // why it stopped / failed
+  double print_time_s = 0.0;      // wall time of the whole job
+  double scan_overhead_s = 0.0;   // sum of the layers' scan_seconds (+ reference scan)
+  int layers_printed = 0;
+};
+
+// The layer.json content, and its entry in report.json's "layers".
+nlohmann::json layer_json(const LayerResult& layer);
+// report.json: {"job":..., "model":..., "layers":[{"index","z_mm","coverage","defects":[{"type","bbox_mm",
+// "area_mm2","max_deviation_mm"}...]}...], "scan_overhead_s":..., "print_time_s":..., ...}
+nlohmann::json report_json(const JobInfo& info, const std::vector<LayerResult>& layers, const JobSummary& summary);
+
+struct JobReportOptions {
+  int flush_every = 10;                     // rewrite the surface PLY every this many layers (and on finish)
+  std::string surface_file = "points.ply";  // name of the cumulative surface in the job folder
+
+  std::string check() const;
+};
+
+// Writes a job folder as the job goes. Not thread-safe: one writer thread.
+class JobReportWriter {
+ public:
+  // Creates the folder (and layers/). Throws FileError when it cannot.
+  JobReportWriter(std::filesystem::path job_folder, JobInfo info);
+  JobReportWriter(std::filesystem::path job_folder, JobInfo info, JobReportOptions options);
+
+  // layers/NNNN/* for this layer, then report.json and report.html again. The images of a layer are not kept in
+  // memory afterwards (only its numbers), so long prints stay small.
+  void add_layer(const LayerResult& layer);
+  // The cumulative surface: every layer's measured cells overwrite that bed-wide grid (same cell size as the
+  // layers'; memory bounded by the bed, not by the print). points.ply (one vertex per measured cell, coloured by
+  // height) is rewritten from it on finish() and every `flush_every` layers. Called by add_layer as well.
+  void update_surface(const GridGeometry& grid, const cv::Mat1f& measured_mm);
+  // Final state; rewrites report.json, report.html and points.ply.
+  void finish(const JobSummary& summary);
+  // Rewrites report.json / report.html with the state so far (e.g. paused).
+  void update(const JobSummary& summary);
+
+  const std::filesystem::path& folder() const { return folder_; }
+  std::filesystem::path layer_folder(int index) const;  // layers/0007 (reference: layers/reference)
+  const JobInfo& info() const { return info_; }
+  // The layers added so far (numbers only).
+  const std::vector<LayerResult>& layers() const { return layers_; }
+
+ private:
+  void write_reports();
+  void write_surface();
+
+  std::filesystem::path folder_;
+  JobInfo info_;
+  JobSummary summary_;
+  std::vector<LayerResult> layers_;  // numbers only (maps released after writing)
+  GridGeometry surface_grid_;
+  cv::Mat1f surface_mm_;  // grows to cover every layer's grid
+  int flush_every_ = 10;
+  int since_flush_ = 0;
+  std::string surface_file_ = "points.ply";
+};
+
+}  // namespace layerscan::inspect
