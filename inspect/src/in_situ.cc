@@ -251,74 +251,118 @@ BedReference BedReference::from_json(const nlohmann::json& json, const std::stri
 
 // ---------------------------------------------------------------------------------------------------------------
 
-SurfaceSampler::SurfaceSampler(const GridGeometry& grid, int rows, int columns, double step_mm, int scan_axis)
-    : grid_(grid), rows_(rows), columns_(columns), step_mm_(step_mm), scan_axis_(scan_axis) {
-  if (rows <= 0 || columns <= 0 || !(grid.cell_mm > 0) || !(step_mm > 0) || (scan_axis != 0 && scan_axis != 1)) {
-    throw DataError("surface sampler: bad grid, step or scan axis");
+SurfaceSampler::SurfaceSampler(const GridGeometry& grid, int rows, int columns, double step_mm, int scan_axis,
+                               double edge_mm)
+    : grid_(grid), rows_(rows), columns_(columns), step_mm_(step_mm), scan_axis_(scan_axis), edge_mm_(edge_mm) {
+  if (rows <= 0 || columns <= 0 || !(grid.cell_mm > 0) || !(step_mm > 0) || (scan_axis != 0 && scan_axis != 1) ||
+      !(edge_mm > 0)) {
+    throw DataError("surface sampler: bad grid, step, scan axis or edge height");
   }
-  best_distance_ = cv::Mat1f(rows, columns, std::numeric_limits<float>::infinity());
-  sum_z_ = cv::Mat1d::zeros(rows, columns);
-  sum_x_ = cv::Mat1d::zeros(rows, columns);
-  sum_y_ = cv::Mat1d::zeros(rows, columns);
-  count_ = cv::Mat1i::zeros(rows, columns);
+  lines_.resize(static_cast<std::size_t>(scan_axis == 0 ? rows : columns));
 }
 
 void SurfaceSampler::add(const std::vector<Eigen::Vector3d>& points_mm) {
-  // Samples of one profile that land in the same cell are averaged; a profile nearer to the cell replaces them.
-  constexpr double kSameProfileMm = 0.05;
-  const double half_step = step_mm_ / 2.0 + 1e-9;
   const int across = 1 - scan_axis_;
   for (const auto& p : points_mm) {
-    const double along = p[scan_axis_];
-    const double cross = p[across];
-    const int cross_index = static_cast<int>(std::lround((cross - grid_.origin_mm[across]) / grid_.cell_mm));
-    const int first = static_cast<int>(std::ceil((along - half_step - grid_.origin_mm[scan_axis_]) / grid_.cell_mm));
-    const int last = static_cast<int>(std::floor((along + half_step - grid_.origin_mm[scan_axis_]) / grid_.cell_mm));
-    for (int along_index = first; along_index <= last; ++along_index) {
-      const int row = scan_axis_ == 0 ? cross_index : along_index;
-      const int column = scan_axis_ == 0 ? along_index : cross_index;
-      if (row < 0 || column < 0 || row >= rows_ || column >= columns_) continue;
-      const double centre = grid_.origin_mm[scan_axis_] + along_index * grid_.cell_mm;
-      const float distance = static_cast<float>(std::abs(along - centre));
-      float& best = best_distance_(row, column);
-      if (distance < best - kSameProfileMm) {
-        best = distance;
-        sum_z_(row, column) = sum_x_(row, column) = sum_y_(row, column) = 0.0;
-        count_(row, column) = 0;
-      } else if (distance > best + kSameProfileMm) {
-        continue;
-      }
-      sum_z_(row, column) += p.z();
-      sum_x_(row, column) += p.x();
-      sum_y_(row, column) += p.y();
-      ++count_(row, column);
-    }
+    const int index = static_cast<int>(std::lround((p[across] - grid_.origin_mm[across]) / grid_.cell_mm));
+    if (index < 0 || index >= static_cast<int>(lines_.size())) continue;
+    lines_[static_cast<std::size_t>(index)].push_back(
+        {static_cast<float>(p[scan_axis_]), static_cast<float>(p.x()), static_cast<float>(p.y()), static_cast<float>(p.z())});
     ++point_count_;
   }
+  resolved_ = false;
+}
+
+void SurfaceSampler::resolve() const {
+  if (resolved_) return;
+  // Samples of one profile that fall in the same line of cells are within this distance along the scan.
+  constexpr double kSameProfileMm = 0.05;
+  z_mm_ = cv::Mat1f(rows_, columns_, kNaN);
+  x_mm_ = cv::Mat1f(rows_, columns_, kNaN);
+  y_mm_ = cv::Mat1f(rows_, columns_, kNaN);
+  edge_cells_ = 0;
+  const int along_cells = scan_axis_ == 0 ? columns_ : rows_;
+  const double origin = grid_.origin_mm[scan_axis_];
+  std::vector<Group> groups;
+  for (std::size_t line = 0; line < lines_.size(); ++line) {
+    std::vector<Sample> samples = lines_[line];
+    if (samples.empty()) continue;
+    std::sort(samples.begin(), samples.end(), [](const Sample& a, const Sample& b) { return a.along_mm < b.along_mm; });
+    groups.clear();
+    for (std::size_t first = 0; first < samples.size();) {
+      std::size_t last = first;
+      while (last + 1 < samples.size() && samples[last + 1].along_mm - samples[first].along_mm <= kSameProfileMm) ++last;
+      Group group;
+      group.min_z_mm = std::numeric_limits<double>::infinity();
+      group.max_z_mm = -group.min_z_mm;
+      for (std::size_t i = first; i <= last; ++i) {
+        group.along_mm += samples[i].along_mm;
+        group.x_mm += samples[i].x_mm;
+        group.y_mm += samples[i].y_mm;
+        group.z_mm += samples[i].z_mm;
+        group.min_z_mm = std::min<double>(group.min_z_mm, samples[i].z_mm);
+        group.max_z_mm = std::max<double>(group.max_z_mm, samples[i].z_mm);
+      }
+      const double count = static_cast<double>(last - first + 1);
+      group.along_mm /= count;
+      group.x_mm /= count;
+      group.y_mm /= count;
+      group.z_mm /= count;
+      groups.push_back(group);
+      first = last + 1;
+    }
+    std::size_t next = 0;  // first group at or beyond the cell centre
+    for (int cell = 0; cell < along_cells; ++cell) {
+      const double centre = origin + cell * grid_.cell_mm;
+      while (next < groups.size() && groups[next].along_mm < centre) ++next;
+      const Group* before = next > 0 ? &groups[next - 1] : nullptr;
+      const Group* after = next < groups.size() ? &groups[next] : nullptr;
+      const Group* nearest = before;
+      const Group* other = after;
+      if (!before || (after && after->along_mm - centre < centre - before->along_mm)) std::swap(nearest, other);
+      if (!nearest || std::abs(nearest->along_mm - centre) > step_mm_ / 2.0 + 1e-6) continue;
+      const bool wall = nearest->max_z_mm - nearest->min_z_mm > edge_mm_;
+      const bool edge = other && std::abs(other->along_mm - centre) <= step_mm_ + 1e-6 &&
+                        std::abs(other->z_mm - nearest->z_mm) > edge_mm_;
+      const int row = scan_axis_ == 0 ? static_cast<int>(line) : cell;
+      const int column = scan_axis_ == 0 ? cell : static_cast<int>(line);
+      if (wall || edge) {
+        ++edge_cells_;
+        continue;
+      }
+      z_mm_(row, column) = static_cast<float>(nearest->z_mm);
+      x_mm_(row, column) = static_cast<float>(nearest->x_mm);
+      y_mm_(row, column) = static_cast<float>(nearest->y_mm);
+    }
+  }
+  resolved_ = true;
+}
+
+std::size_t SurfaceSampler::edge_cells() const {
+  resolve();
+  return edge_cells_;
 }
 
 cv::Mat1f SurfaceSampler::heights(const BedReference* bed) const {
-  cv::Mat1f heights(rows_, columns_, kNaN);
+  resolve();
+  cv::Mat1f heights = z_mm_.clone();
+  if (bed == nullptr) return heights;
   for (int row = 0; row < rows_; ++row) {
     for (int column = 0; column < columns_; ++column) {
-      const int count = count_(row, column);
-      if (count == 0) continue;
-      double z = sum_z_(row, column) / count;
-      if (bed != nullptr) z -= bed->height_at(sum_x_(row, column) / count, sum_y_(row, column) / count);
-      heights(row, column) = static_cast<float>(z);
+      if (std::isfinite(heights(row, column))) {
+        heights(row, column) -= static_cast<float>(bed->height_at(x_mm_(row, column), y_mm_(row, column)));
+      }
     }
   }
   return heights;
 }
 
 cv::Mat2f SurfaceSampler::sample_positions() const {
+  resolve();
   cv::Mat2f positions(rows_, columns_, cv::Vec2f(kNaN, kNaN));
   for (int row = 0; row < rows_; ++row) {
     for (int column = 0; column < columns_; ++column) {
-      const int count = count_(row, column);
-      if (count == 0) continue;
-      positions(row, column) = cv::Vec2f(static_cast<float>(sum_x_(row, column) / count),
-                                         static_cast<float>(sum_y_(row, column) / count));
+      if (std::isfinite(z_mm_(row, column))) positions(row, column) = cv::Vec2f(x_mm_(row, column), y_mm_(row, column));
     }
   }
   return positions;

@@ -72,16 +72,16 @@ TEST_CASE("in-situ: cells take the nearest profile along the scan, never an inte
   CHECK(grid.origin_mm.x() == Approx(95.0));
   SurfaceSampler sampler(grid, rows, columns, 1.0, 0);
   sampler.add(profile_at(100.0, 1.0, 1.0, 0));
-  sampler.add(profile_at(101.0, 3.0, 3.0, 0));
+  sampler.add(profile_at(101.0, 1.6, 1.6, 0));
   const cv::Mat1f heights = sampler.heights();
   const cv::Mat2f samples = sampler.sample_positions();
   const auto column_of = [&](double x) { return static_cast<int>(std::lround((x - grid.origin_mm.x()) / 0.2)); };
   const int row = rows / 2;
   CHECK(heights(row, column_of(99.6)) == Approx(1.0));
   CHECK(heights(row, column_of(100.4)) == Approx(1.0));
-  CHECK(heights(row, column_of(100.6)) == Approx(3.0));
+  CHECK(heights(row, column_of(100.6)) == Approx(1.6));
   CHECK(samples(row, column_of(100.6))[0] == Approx(101.0));
-  CHECK(heights(row, column_of(101.4)) == Approx(3.0));
+  CHECK(heights(row, column_of(101.4)) == Approx(1.6));
   CHECK(std::isnan(heights(row, column_of(101.8))));  // more than half a step from any profile
   CHECK(std::isnan(heights(row, column_of(99.2))));
   // A step inside a profile keeps its edge: no sample mixes the two sides.
@@ -94,6 +94,28 @@ TEST_CASE("in-situ: cells take the nearest profile along the scan, never an inte
     if (std::isfinite(value) && value > 0.01f && value < 4.99f) ++mixed;
   }
   CHECK(mixed <= 1);  // only the cell that straddles y = 100 may average both sides
+}
+
+TEST_CASE("in-situ: cells on an edge between profiles, or on a wall seen side-on, stay unmeasured", "[in_situ]") {
+  GridLattice lattice{0.2};
+  int rows = 0, columns = 0;
+  const GridGeometry grid = lattice.grid_for({95.0, 90.0}, {108.0, 110.0}, rows, columns);
+  SurfaceSampler sampler(grid, rows, columns, 1.0, 0);
+  sampler.add(profile_at(99.0, 0.0, 0.0, 0));
+  sampler.add(profile_at(100.0, 0.0, 0.0, 0));
+  sampler.add(profile_at(101.0, 5.0, 5.0, 0));  // the top of a 5 mm step begins somewhere in 100..101
+  // The sheet climbing the wall at x = 103: three snapshots light the same X at different heights.
+  sampler.add(profile_at(103.0, 0.5, 0.5, 0));
+  sampler.add(profile_at(103.01, 2.5, 2.5, 0));
+  sampler.add(profile_at(103.02, 4.5, 4.5, 0));
+  const cv::Mat1f heights = sampler.heights();
+  const auto column_of = [&](double x) { return static_cast<int>(std::lround((x - grid.origin_mm.x()) / 0.2)); };
+  const int row = rows / 2;
+  CHECK(heights(row, column_of(99.4)) == Approx(0.0));   // both neighbours on the bed
+  CHECK(std::isnan(heights(row, column_of(100.2))));     // between the bed and the top: unknowable
+  CHECK(std::isnan(heights(row, column_of(100.8))));
+  CHECK(std::isnan(heights(row, column_of(103.0))));     // the wall
+  CHECK(sampler.edge_cells() > 0);
 }
 
 TEST_CASE("in-situ: the bed reference fits a tilted bed robustly and survives a JSON round trip", "[in_situ]") {

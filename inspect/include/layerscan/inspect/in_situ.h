@@ -99,10 +99,14 @@ class BedReference {
   cv::Mat1f correction_mm_;  // median residual per coarse cell, NaN where the reference saw nothing
 };
 
-// Collects the profiles of one scan onto a grid (see "Sampling" above).
+// Collects the profiles of one scan onto a grid (see "Sampling" above). A cell between two profiles whose
+// heights differ by more than `edge_mm` lies on an edge the sampling cannot place (somewhere between them), and a
+// profile group that itself spans more than `edge_mm` in height is a vertical wall seen side-on: such cells stay
+// unmeasured rather than taking a height that belongs to neither side.
 class SurfaceSampler {
  public:
-  SurfaceSampler(const GridGeometry& grid, int rows, int columns, double step_mm, int scan_axis);
+  SurfaceSampler(const GridGeometry& grid, int rows, int columns, double step_mm, int scan_axis,
+                 double edge_mm = 1.0);
   void add(const std::vector<Eigen::Vector3d>& points_mm);
 
   const GridGeometry& grid() const { return grid_; }
@@ -113,17 +117,29 @@ class SurfaceSampler {
   // Bed position of each measured cell's sample (x, y); NaN where unmeasured.
   cv::Mat2f sample_positions() const;
   std::size_t point_count() const { return point_count_; }
+  std::size_t edge_cells() const;  // cells left unmeasured because they lie on an edge or a wall
 
  private:
+  struct Sample {
+    float along_mm, x_mm, y_mm, z_mm;
+  };
+  struct Group {  // the samples of one profile in one line of cells across the scan
+    double along_mm = 0, x_mm = 0, y_mm = 0, z_mm = 0, min_z_mm = 0, max_z_mm = 0;
+  };
+  void resolve() const;
+
   GridGeometry grid_;
   int rows_ = 0;
   int columns_ = 0;
   double step_mm_ = 1.0;
   int scan_axis_ = 0;
+  double edge_mm_ = 1.0;
   std::size_t point_count_ = 0;
-  cv::Mat1f best_distance_;  // |scan coordinate of the sample - cell centre|
-  cv::Mat1d sum_z_, sum_x_, sum_y_;
-  cv::Mat1i count_;
+  std::vector<std::vector<Sample>> lines_;  // per cell index across the scan axis
+  // Resolved lazily: z, x, y of the chosen group per cell (NaN unmeasured) and the edge count.
+  mutable bool resolved_ = false;
+  mutable cv::Mat1f z_mm_, x_mm_, y_mm_;
+  mutable std::size_t edge_cells_ = 0;
 };
 
 // What the G-code laid so far: per cell of a fine lattice, the top of the highest bead that covers it.
