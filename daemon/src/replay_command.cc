@@ -1,12 +1,25 @@
-// `layerscan replay`: offline replay of a captured snapshot folder against its reference bed scan.
+// `layerscan replay`: offline replay of a captured snapshot folder against its reference bed scan; with
+// --model, the scan is also checked against the part's STL (report.json, report.html, layers/0000/).
 #include <spdlog/spdlog.h>
 
+#include <chrono>
+#include <cmath>
+#include <ctime>
 #include <iostream>
+#include <opencv2/imgproc.hpp>
+#include <optional>
+#include <set>
+#include <sstream>
 
+#include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/commands.h"
 #include "layerscan/daemon/progress_bar.h"
 #include "layerscan/daemon/scan_setup.h"
+#include "layerscan/inspect/deviation.h"
+#include "layerscan/inspect/job_report.h"
+#include "layerscan/inspect/model.h"
+#include "layerscan/inspect/model_registration.h"
 #include "layerscan/inspect/replay.h"
 
 namespace layerscan::daemon {
@@ -17,10 +30,227 @@ struct ReplayArguments {
   std::string out;
   bool trace = false;
   bool json = false;
+  std::string model;           // STL to check the scan against
+  std::string placement;       // "X,Y[,ROT]": where the model's bounding-box centre stands; empty: registered
+  std::string defects_config;  // JSON with DefectOptions fields (top level or under "defects")
+  bool search_rotation = false;
 };
+
+// Defect thresholds from a JSON file; every field optional, unknown fields refused (a typo would be silent).
+inspect::DefectOptions load_defect_options(const std::string& file) {
+  const ConfigNode root = load_config(file);
+  const ConfigNode node = root.has("defects") ? root["defects"] : root;
+  inspect::DefectOptions options;
+  struct Field {
+    const char* key;
+    double* value;
+  };
+  const Field fields[] = {{"min_depth_mm", &options.min_depth_mm},
+                          {"min_excess_mm", &options.min_excess_mm},
+                          {"min_area_mm2", &options.min_area_mm2},
+                          {"outside_margin_mm", &options.outside_margin_mm},
+                          {"max_shift_mm", &options.max_shift_mm},
+                          {"min_shift_mm", &options.min_shift_mm},
+                          {"drift_threshold_mm", &options.drift_threshold_mm},
+                          {"detached_fraction", &options.detached_fraction}};
+  std::set<std::string> known;
+  for (const auto& field : fields) {
+    *field.value = node.number_or(field.key, *field.value);
+    known.insert(field.key);
+  }
+  if (node.json() != nullptr && node.json()->is_object()) {
+    for (const auto& item : node.json()->items()) {
+      if (known.count(item.key()) == 0) node.fail(item.key(), "unknown field");
+    }
+  }
+  if (const auto problem = options.check(); !problem.empty()) {
+    std::string message = file;
+    message += ": ";
+    message += problem;
+    throw ConfigError(message);
+  }
+  return options;
+}
+
+// "X,Y" or "X,Y,ROT" in mm / degrees.
+Eigen::Vector3d parse_placement(const std::string& text) {
+  std::vector<double> values;
+  std::stringstream stream(text);
+  std::string item;
+  while (std::getline(stream, item, ',')) {
+    std::size_t used = 0;
+    double value = 0.0;
+    try {
+      value = std::stod(item, &used);
+    } catch (const std::exception&) {
+      used = 0;
+    }
+    if (used == 0 || item.find_first_not_of(" \t", used) != std::string::npos || !std::isfinite(value)) {
+      std::string message = "--placement ";
+      message += text;
+      message += ": expected X,Y[,ROT] in mm and degrees";
+      throw ConfigError(message);
+    }
+    values.push_back(value);
+  }
+  if (values.size() != 2 && values.size() != 3) {
+    std::string message = "--placement ";
+    message += text;
+    message += ": expected X,Y[,ROT] in mm and degrees";
+    throw ConfigError(message);
+  }
+  return {values[0], values[1], values.size() == 3 ? values[2] : 0.0};
+}
+
+std::string local_time_iso() {
+  const std::time_t now = std::chrono::system_clock::to_time_t(std::chrono::system_clock::now());
+  std::tm local{};
+  localtime_r(&now, &local);
+  char text[32];
+  std::strftime(text, sizeof(text), "%Y-%m-%dT%H:%M:%S", &local);
+  return text;
+}
+
+// Cells whose 3 x 3 neighbourhood in the expected map (bed where there is no material) spans more than `step_mm`:
+// a vertical wall runs through them, and a measured cell there mixes top and bed, so it cannot be judged.
+cv::Mat1b wall_cells(const cv::Mat1f& expected, double step_mm) {
+  cv::Mat1f surface = expected.clone();
+  cv::patchNaNs(surface, 0.0);
+  cv::Mat1f highest, lowest;
+  const cv::Mat kernel = cv::getStructuringElement(cv::MORPH_RECT, cv::Size(3, 3));
+  cv::dilate(surface, highest, kernel, cv::Point(-1, -1), 1, cv::BORDER_REPLICATE);
+  cv::erode(surface, lowest, kernel, cv::Point(-1, -1), 1, cv::BORDER_REPLICATE);
+  return (highest - lowest) > step_mm;
+}
+
+struct ModelCheck {
+  inspect::LayerComparison comparison;
+  std::string placement_text;
+  std::string report_folder;
+};
+
+// The scan against the model: registration (or the given placement), expected heights of the whole part on the
+// scan's grid, comparison, and the job report in `out`.
+// The inputs of the model check, read before the replay runs so that bad ones fail fast and write nothing.
+struct ModelInputs {
+  inspect::Model model;
+  inspect::DefectOptions defect_options;
+  std::optional<Eigen::Vector3d> placement;  // x, y, rotation
+};
+
+ModelInputs read_model_inputs(const ReplayArguments& arguments) {
+  ModelInputs inputs{inspect::Model::load_stl(arguments.model), {}, std::nullopt};
+  for (const auto& warning : inputs.model.report().warnings) spdlog::warn("{}: {}", arguments.model, warning);
+  if (!arguments.defects_config.empty()) inputs.defect_options = load_defect_options(arguments.defects_config);
+  if (!arguments.placement.empty()) inputs.placement = parse_placement(arguments.placement);
+  return inputs;
+}
+
+ModelCheck check_against_model(const inspect::ReplayResult& result, const inspect::ReplayOptions& options,
+                               const ReplayArguments& arguments, ModelInputs& inputs) {
+  inspect::Model& model = inputs.model;
+  const inspect::DefectOptions& defect_options = inputs.defect_options;
+
+  // Every cell column must see a frame: cells at least one scan step wide.
+  const double cell_mm = std::max(result.bed_grid.cell_mm, options.profile.step_mm);
+  const inspect::BedHeightMap grid_map = cell_mm == result.bed_grid.cell_mm
+                                             ? result.bed_grid
+                                             : inspect::BedHeightMap::from_points(result.points_mm, cell_mm);
+  if (grid_map.height_mm.empty()) throw DataError("replay --model: the scan measured no point to compare");
+
+  inspect::LayerResult layer;
+  inspect::JobInfo info;
+  Eigen::Vector3d placement;
+  if (inputs.placement) {
+    placement = *inputs.placement;
+    info.placement_source = "explicit";
+  } else {
+    inspect::HeightRegistrationOptions registration_options;
+    registration_options.search_rotation = arguments.search_rotation;
+    // On the replay's own fine grid: its cells hold the points of one frame each, so edges are not smeared.
+    const inspect::HeightRegistration fit =
+        inspect::register_model_to_heights(model, result.bed_grid, registration_options);
+    if (!fit.valid) {
+      std::string message = arguments.model;
+      message += ": cannot place the model on the scan: ";
+      message += fit.message;
+      message += " (give --placement X,Y[,ROT])";
+      throw DataError(message);
+    }
+    placement = {fit.centre_mm.x(), fit.centre_mm.y(), fit.rotation_deg};
+    info.placement_source = "registered to the scan";
+    layer.notes.push_back(fit.brief());
+    if (fit.model_mismatch) spdlog::warn("{}: {}", arguments.model, fit.message);
+  }
+  model.place({placement.x(), placement.y(), 0.0}, placement.z());
+  const double top_mm = model.placed_max_mm().z();
+
+  layer.index = 0;
+  layer.z_mm = top_mm;
+  layer.scanned = true;
+  layer.frames = static_cast<int>(result.pairing.count);
+  layer.grid.origin_mm = grid_map.origin_mm;
+  layer.grid.cell_mm = grid_map.cell_mm;
+  layer.measured_mm = grid_map.height_mm;
+  layer.expected_mm = model.expected_heights(grid_map.origin_mm, grid_map.cell_mm, grid_map.height_mm.cols,
+                                             grid_map.height_mm.rows, top_mm + 1.0);
+  layer.not_judged = wall_cells(layer.expected_mm, defect_options.min_depth_mm);
+  layer.comparison = inspect::compare_layer(layer.measured_mm, layer.expected_mm, layer.grid, defect_options,
+                                            cv::Mat1b(), layer.not_judged);
+  {
+    std::string note = std::to_string(cv::countNonZero(layer.not_judged));
+    note += " cells along vertical walls are not judged (a ";
+    std::ostringstream cell;
+    cell << cell_mm;
+    note += cell.str();
+    note += " mm cell there mixes the top and what lies below)";
+    layer.notes.push_back(note);
+  }
+  for (const auto& warning : result.warnings) layer.notes.push_back(warning);
+
+  info.job = std::filesystem::path(options.scan_folder).filename().string();
+  if (info.job.empty()) info.job = options.scan_folder.string();
+  info.model_file = arguments.model;
+  info.model_summary = model.report().brief();
+  info.model_placement_mm = {placement.x(), placement.y(), 0.0};
+  info.model_rotation_deg = placement.z();
+  info.profile = options.profile.source.empty() ? options.profile.name : options.profile.source;
+  info.camera = std::to_string(result.frame_size.width);
+  info.camera += "x";
+  info.camera += std::to_string(result.frame_size.height);
+  info.camera += " frames, geometry: ";
+  info.camera += options.geometry_source;
+  info.printer = "offline replay of ";
+  info.printer += options.scan_folder.string();
+  info.started_at = local_time_iso();
+  info.layer_count = 1;
+
+  inspect::JobReportOptions report_options;
+  report_options.surface_file = "surface.ply";  // points.ply is the replay's point cloud
+  inspect::JobReportWriter writer(arguments.out, info, report_options);
+  writer.add_layer(layer);
+  inspect::JobSummary summary;
+  summary.state = "finished";
+  summary.message = "offline replay checked against the model";
+  summary.print_time_s = result.timings.wall_s;
+  summary.layers_printed = 1;
+  writer.finish(summary);
+
+  ModelCheck check;
+  check.comparison = layer.comparison;
+  std::ostringstream text;
+  text.setf(std::ios::fixed);
+  text.precision(2);
+  text << "(" << placement.x() << ", " << placement.y() << ") mm, rotation " << placement.z() << " deg ("
+       << info.placement_source << ")";
+  check.placement_text = text.str();
+  return check;
+}
 
 void run(const ReplayArguments& arguments) {
   inspect::ReplayOptions options = make_replay_options(arguments.setup);
+  std::optional<ModelInputs> model_inputs;
+  if (!arguments.model.empty()) model_inputs.emplace(read_model_inputs(arguments));
   options.keep_overlays = arguments.trace;
   ProgressBar progress("replay");
   options.progress = [&](std::size_t done, std::size_t total) { progress.update(done, total); };
@@ -28,9 +258,18 @@ void run(const ReplayArguments& arguments) {
   progress.finish();
   inspect::write_replay_outputs(result, options, arguments.out);
   for (const auto& warning : result.warnings) spdlog::warn("{}", warning);
+  std::optional<ModelCheck> model_check;
+  if (model_inputs) model_check = check_against_model(result, options, arguments, *model_inputs);
 
   if (arguments.json) {
-    std::cout << inspect::replay_summary(result, options).dump() << "\n";
+    nlohmann::json summary = inspect::replay_summary(result, options);
+    if (model_check) {
+      summary["model_check"] = {{"report", "report.json"},
+                                {"placement", model_check->placement_text},
+                                {"coverage", model_check->comparison.coverage},
+                                {"defects", model_check->comparison.defects.size()}};
+    }
+    std::cout << summary.dump() << "\n";
     return;
   }
   std::printf("%zu frames, %.1f %% of cells measured, %.1f %% occluded (method %s, geometry: %s)\n",
@@ -42,11 +281,22 @@ void run(const ReplayArguments& arguments) {
   const auto levels = result.object_levels();
   if (levels.empty()) std::printf("no flat level above the bed\n");
   for (const auto& level : levels) {
-    std::printf("level %7.3f mm  spread %.3f mm  area %7.1f mm2\n", level.height_mm, level.spread_mm,
-                level.area_mm2);
+    std::printf("level %7.3f mm  spread %.3f mm  area %7.1f mm2\n", level.height_mm, level.spread_mm, level.area_mm2);
   }
-  std::printf("outputs in %s (heights.csv, heightmap.png, heightmap_bed.tiff, points.ply, summary.json%s)\n",
-              arguments.out.c_str(), arguments.trace ? ", trace/" : "");
+  if (model_check) {
+    const auto& comparison = model_check->comparison;
+    std::printf("model %s: coverage %.1f %%, median deviation %+.3f mm, %zu defect(s)\n",
+                model_check->placement_text.c_str(), 100.0 * comparison.coverage, comparison.median_deviation_mm,
+                comparison.defects.size());
+    for (const auto& defect : comparison.defects) {
+      std::printf("  %-16s at (%.1f, %.1f) mm, %.1f mm2, max deviation %+.2f mm\n",
+                  inspect::to_string(defect.type).c_str(), defect.centroid_mm.x(), defect.centroid_mm.y(),
+                  defect.area_mm2, defect.max_deviation_mm);
+    }
+  }
+  std::printf("outputs in %s (heights.csv, heightmap.png, heightmap_bed.tiff, points.ply, summary.json%s%s)\n",
+              arguments.out.c_str(), arguments.trace ? ", trace/" : "",
+              model_check ? ", report.json, report.html, layers/, surface.ply" : "");
 }
 
 }  // namespace
@@ -58,6 +308,16 @@ void add_replay_command(CLI::App& app) {
   command->add_option("--out,-o", arguments->out, "Output folder")->required();
   command->add_flag("--trace", arguments->trace, "Also write per-frame overlays of the traced line (trace/NNNN.png)");
   command->add_flag("--json", arguments->json, "Print the summary as JSON on stdout");
+  CLI::Option* model = command->add_option("--model", arguments->model,
+                                           "STL of the scanned part: compare the scan with it (report.html)");
+  command
+      ->add_option("--placement", arguments->placement,
+                   "X,Y[,ROT]: the model's bounding-box centre on the scan (mm) and rotation (deg); default: "
+                   "registered to the scan")
+      ->needs(model);
+  command->add_option("--defects-config", arguments->defects_config, "JSON file of defect thresholds")->needs(model);
+  command->add_flag("--search-rotation", arguments->search_rotation, "Let the registration also search the rotation")
+      ->needs(model);
   command->callback([arguments] { run(*arguments); });
 }
 
