@@ -236,6 +236,7 @@ void VirtualFirmware::Options::check() const {
   positive("print_acceleration_mm_s2", print_acceleration_mm_s2);
   positive("travel_acceleration_mm_s2", travel_acceleration_mm_s2);
   positive("homing_feedrate_mm_s", homing_feedrate_mm_s);
+  positive("arc_segment_mm", arc_segment_mm);
   if (command_buffer_size < 1 || command_buffer_size > 64)
     throw ConfigError("virtual printer: command_buffer_size: [1, 64]");
   if (planner_buffer_size < 1 || planner_buffer_size > 256)
@@ -296,7 +297,7 @@ void VirtualFirmware::send_ok(std::string extra) {
   if (!extra.empty()) {
     line += " " + extra;
   } else if (options_.advanced_ok) {
-    line += " N" + std::to_string(last_line_number_) + " P" + std::to_string(planner_free()) + " B" +
+    line += " N" + std::to_string(last_line_number_) + " P" + std::to_string(std::max(0, planner_free())) + " B" +
             std::to_string(options_.command_buffer_size - static_cast<int>(queue_.size()));
   }
   emit(line);
@@ -447,27 +448,8 @@ double VirtualFirmware::move_duration_s(const AxesPosition& from, const AxesPosi
   return 2.0 * std::sqrt(length / acceleration);
 }
 
-void VirtualFirmware::execute_move(const std::string& command, bool homing) {
-  const AxesPosition from = motion_.machine();
-  const std::optional<MotionState::Target> target = motion_.motion_target(command);
-  const bool travel = !target || std::abs(target->logical.e_mm - motion_.logical().e_mm) < 1e-12;
-  motion_.apply(command);
-  AxesPosition to = motion_.machine();
-  // Software endstops, as Marlin's min/max_software_endstops: the head stays on the machine.
-  bool clamped = false;
-  for (int axis = 0; axis < 3; ++axis) {
-    double& value = axis_value(to, axis);
-    const double limited = std::clamp(value, 0.0, options_.axis_length_mm[axis]);
-    if (limited != value) clamped = true;
-    value = limited;
-  }
-  if (clamped) {
-    AxesPosition logical = motion_.logical();
-    const AxesPosition machine = motion_.machine();
-    for (int axis = 0; axis < 3; ++axis) axis_value(logical, axis) += axis_value(to, axis) - axis_value(machine, axis);
-    motion_.set_logical(logical);
-  }
-  const double speed = homing ? options_.homing_feedrate_mm_s : motion_.feedrate_mm_s();
+void VirtualFirmware::plan_move(const AxesPosition& from, const AxesPosition& to, double speed, bool travel,
+                                bool homing) {
   const double duration = move_duration_s(from, to, speed, travel || homing);
   if (duration <= 0.0) return;
   PlannedMove move;
@@ -480,6 +462,88 @@ void VirtualFirmware::execute_move(const std::string& command, bool homing) {
   move.command_index = executed_.size();
   planner_.push_back(move);
   if (observer_ != nullptr) observer_->on_move(move);
+}
+
+void VirtualFirmware::execute_move(const std::string& command, bool homing) {
+  const AxesPosition from = motion_.machine();
+  const std::optional<MotionState::Target> target = motion_.motion_target(command);
+  const bool travel = !target || std::abs(target->logical.e_mm - motion_.logical().e_mm) < 1e-12;
+  motion_.apply(command);
+  AxesPosition to = motion_.machine();
+  // Software endstops, as Marlin's min/max_software_endstops: the head stays on the machine.
+  auto clamp_to_machine = [&](AxesPosition& position) {
+    bool clamped = false;
+    for (int axis = 0; axis < 3; ++axis) {
+      double& value = axis_value(position, axis);
+      const double limited = std::clamp(value, 0.0, options_.axis_length_mm[axis]);
+      if (limited != value) clamped = true;
+      value = limited;
+    }
+    return clamped;
+  };
+  if (clamp_to_machine(to)) {
+    AxesPosition logical = motion_.logical();
+    const AxesPosition machine = motion_.machine();
+    for (int axis = 0; axis < 3; ++axis) axis_value(logical, axis) += axis_value(to, axis) - axis_value(machine, axis);
+    motion_.set_logical(logical);
+  }
+  const double speed = homing ? options_.homing_feedrate_mm_s : motion_.feedrate_mm_s();
+
+  // G2/G3 in the XY plane (Marlin's plan_arc): centre from I/J (relative to the start) or R, chords of at most
+  // arc_segment_mm, Z and E interpolated linearly; every chord is its own planner block and observer move.
+  const gcode::Line line = parse_command(command);
+  if (!homing && line.letter == 'G' && (line.number == 2 || line.number == 3)) {
+    const bool clockwise = line.number == 2;
+    const double units = motion_.units_mm();
+    const double dx = to.x_mm - from.x_mm;
+    const double dy = to.y_mm - from.y_mm;
+    double centre_x = from.x_mm;
+    double centre_y = from.y_mm;
+    bool valid = true;
+    if (const std::optional<double> r_word = line.number_of('R')) {
+      const double r = *r_word * units;
+      const double chord = std::hypot(dx, dy);
+      valid = chord > 0.0 && std::abs(r) * 2.0 >= chord - 1e-6;
+      if (valid) {
+        const double offset = std::sqrt(std::max(0.0, r * r - chord * chord / 4.0));
+        double sign = clockwise ? -1.0 : 1.0;
+        if (r < 0) sign = -sign;  // R < 0: the arc longer than half a circle
+        centre_x = from.x_mm + dx / 2.0 - sign * offset * dy / chord;
+        centre_y = from.y_mm + dy / 2.0 + sign * offset * dx / chord;
+      }
+    } else {
+      centre_x += line.number_of('I').value_or(0.0) * units;
+      centre_y += line.number_of('J').value_or(0.0) * units;
+      valid = line.has('I') || line.has('J');
+    }
+    const double radius = std::hypot(from.x_mm - centre_x, from.y_mm - centre_y);
+    if (valid && radius > 1e-6) {
+      const double start_angle = std::atan2(from.y_mm - centre_y, from.x_mm - centre_x);
+      double sweep = std::atan2(to.y_mm - centre_y, to.x_mm - centre_x) - start_angle;
+      constexpr double kTwoPi = 2.0 * 3.14159265358979323846;
+      if (clockwise && sweep >= -1e-9) sweep -= kTwoPi;  // equal start and end: a full circle
+      if (!clockwise && sweep <= 1e-9) sweep += kTwoPi;
+      const double length = std::abs(sweep) * radius;
+      const int segments = std::clamp(static_cast<int>(std::ceil(length / options_.arc_segment_mm)), 1, 100000);
+      AxesPosition previous = from;
+      for (int i = 1; i <= segments; ++i) {
+        AxesPosition point = to;
+        if (i < segments) {
+          const double t = static_cast<double>(i) / segments;
+          point.x_mm = centre_x + radius * std::cos(start_angle + sweep * t);
+          point.y_mm = centre_y + radius * std::sin(start_angle + sweep * t);
+          point.z_mm = from.z_mm + (to.z_mm - from.z_mm) * t;
+          point.e_mm = from.e_mm + (to.e_mm - from.e_mm) * t;
+          clamp_to_machine(point);
+        }
+        plan_move(previous, point, speed, travel, false);
+        previous = point;
+      }
+      return;
+    }
+    // An arc Marlin cannot construct runs as a line to its end point.
+  }
+  plan_move(from, to, speed, travel, homing);
 }
 
 std::string VirtualFirmware::temperature_report() const {
@@ -629,6 +693,8 @@ bool VirtualFirmware::start_command(const QueuedCommand& queued) {
           hotend_target_c_ = std::max(0.0, *target);
         }
         if (line.number == 104) return true;
+        // Marlin: M109 S waits only while heating, M109 R waits for heating or cooling.
+        wait_for_cooling_ = !line.has('S') && line.has('R');
         return block(Wait::heating_hotend, 0.0);
       }
       case 140:
@@ -637,6 +703,7 @@ bool VirtualFirmware::start_command(const QueuedCommand& queued) {
           bed_target_c_ = std::max(0.0, *target);
         }
         if (line.number == 140) return true;
+        wait_for_cooling_ = !line.has('S') && line.has('R');
         return block(Wait::heating_bed, 0.0);
       }
       case 105:
@@ -760,11 +827,15 @@ bool VirtualFirmware::continue_blocked() {
       done = now_s_ >= wait_until_s_ && (wait_ == Wait::homing || planner_.empty());
       break;
     case Wait::heating_hotend:
-      done = planner_.empty() && std::abs(hotend_c_ - hotend_target_c_) <= options_.temperature_window_c;
+    case Wait::heating_bed: {
+      const bool hotend = wait_ == Wait::heating_hotend;
+      const double current = hotend ? hotend_c_ : bed_c_;
+      const double target = hotend ? hotend_target_c_ : bed_target_c_;
+      const bool reached = wait_for_cooling_ ? std::abs(current - target) <= options_.temperature_window_c
+                                             : current >= target - options_.temperature_window_c;
+      done = planner_.empty() && reached;
       break;
-    case Wait::heating_bed:
-      done = planner_.empty() && std::abs(bed_c_ - bed_target_c_) <= options_.temperature_window_c;
-      break;
+    }
   }
   if (done) {
     const bool was_homing = wait_ == Wait::homing;
@@ -918,6 +989,7 @@ VirtualFirmware::Options virtual_firmware_options_from_config(const ConfigNode& 
         machine.number_in_or("travel_acceleration_mm_s2", 1.0, 100000.0, options.travel_acceleration_mm_s2);
     options.firmware_retract_mm =
         machine["firmware"]["firmware_retraction"].number_in_or("length_mm", 0.0, 50.0, options.firmware_retract_mm);
+    options.arc_segment_mm = machine.number_in_or("arc_segment_mm", 0.01, 10.0, options.arc_segment_mm);
   }
   const ConfigNode section = root["virtual_printer"];
   if (section.is_object()) {

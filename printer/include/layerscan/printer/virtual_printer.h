@@ -58,7 +58,8 @@ struct AxesPosition {
   double e_mm = 0.0;
 };
 
-// A move as the planner executes it, in machine coordinates (logical position minus G92 offsets).
+// A move as the planner executes it, in machine coordinates (logical position minus G92 offsets). G2/G3 arcs
+// are executed (and reported) as chords of at most Options::arc_segment_mm, as Marlin does.
 struct PlannedMove {
   AxesPosition from;
   AxesPosition to;
@@ -101,6 +102,7 @@ class MotionState {
   void set_logical(const AxesPosition& position) { logical_ = position; }
   void reset() { *this = MotionState(); }
   double feedrate_mm_s() const { return feedrate_mm_s_; }
+  double units_mm() const { return units_mm_; }  // 1 (G21) or 25.4 (G20)
 
  private:
   AxesPosition logical_;
@@ -122,6 +124,7 @@ class VirtualFirmware {
     double travel_acceleration_mm_s2 = 500.0;                                   // M204 T
     double homing_feedrate_mm_s = 50.0;
     double firmware_retract_mm = 5.0;  // G10/G11
+    double arc_segment_mm = 1.0;       // G2/G3 run as chords this long at most (Marlin's MM_PER_ARC_SEGMENT)
     // Protocol (Marlin defaults).
     int command_buffer_size = 4;   // BUFSIZE
     int planner_buffer_size = 16;  // BLOCK_BUFFER_SIZE
@@ -200,6 +203,7 @@ class VirtualFirmware {
   bool continue_blocked();
   void finish_command();
   void execute_move(const std::string& command, bool homing);
+  void plan_move(const AxesPosition& from, const AxesPosition& to, double speed, bool travel, bool homing);
   void update_thermal(double now_s);
   void emit(std::string line);
   void send_ok(std::string extra = {});
@@ -241,6 +245,7 @@ class VirtualFirmware {
   double hotend_target_c_ = 0.0;
   double bed_c_ = 20.0;
   double bed_target_c_ = 0.0;
+  bool wait_for_cooling_ = false;  // M109/M190 R waits for cooling too; S only waits while heating
   double thermal_updated_s_ = 0.0;
   double autoreport_interval_s_ = 0.0;
   double next_autoreport_s_ = 0.0;
