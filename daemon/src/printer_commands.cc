@@ -16,9 +16,13 @@
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/progress_bar.h"
+#include "layerscan/printer/camera.h"
+#include "layerscan/printer/deposition.h"
 #include "layerscan/printer/marlin_client.h"
 #include "layerscan/printer/serial_port.h"
+#include "layerscan/printer/snapshot_server.h"
 #include "layerscan/printer/virtual_printer.h"
+#include "layerscan/printer/virtual_scanner.h"
 
 namespace layerscan::daemon {
 namespace {
@@ -149,6 +153,8 @@ struct VirtualPrinterArguments {
   std::optional<double> speedup;  // command line over the profile's virtual_printer.speedup, else 1
   std::string executed_log;
   bool advanced_ok = false;
+  std::string defects;               // print defects for the deposition model (parse_print_defects)
+  std::optional<int> snapshot_port;  // serve the scanner head's frames over HTTP (0: any free port)
 };
 
 void run_virtual_printer(const VirtualPrinterArguments& arguments) {
@@ -166,9 +172,30 @@ void run_virtual_printer(const VirtualPrinterArguments& arguments) {
   options.speedup = speedup.value_or(1.0);
   options.executed_log_path = arguments.executed_log;
   options.symlink_path = arguments.pty;
+  // The printed part and the scanner head riding on the nozzle, when asked for.
+  std::unique_ptr<printer::DepositionModel> deposition;
+  std::unique_ptr<printer::VirtualScanner> scanner;
+  if (!arguments.defects.empty() || arguments.snapshot_port) {
+    const ConfigNode profile =
+        arguments.config.empty() ? parse_config("{}", "(built-in defaults)") : load_config(arguments.config);
+    deposition = std::make_unique<printer::DepositionModel>(printer::DepositionOptions::from_config(profile),
+                                                            printer::parse_print_defects(arguments.defects));
+    scanner =
+        std::make_unique<printer::VirtualScanner>(*deposition, printer::VirtualScannerOptions::from_config(profile));
+  }
   StopSignals stop;  // before the runner starts, so its thread inherits the blocked signals
-  printer::VirtualPrinterRunner runner(options);
+  printer::VirtualPrinterRunner runner(options, deposition.get());
+  std::unique_ptr<printer::Camera> camera;
+  std::unique_ptr<printer::SnapshotServer> snapshots;
+  if (arguments.snapshot_port) {
+    printer::CameraOptions camera_options;
+    camera_options.width_px = scanner->options().camera.width_px;
+    camera_options.height_px = scanner->options().camera.height_px;
+    camera = printer::open_camera("virtual", camera_options, [&scanner] { return scanner->render(); });
+    snapshots = std::make_unique<printer::SnapshotServer>(*camera, "127.0.0.1", *arguments.snapshot_port);
+  }
   std::printf("%s\n", arguments.pty.empty() ? runner.slave_path().c_str() : arguments.pty.c_str());
+  if (snapshots) std::printf("%s\n", snapshots->snapshot_url().c_str());
   std::fflush(stdout);
   spdlog::info("virtual printer on {}{}{}, speed-up {}, faults: {}", runner.slave_path(),
                arguments.pty.empty() ? "" : " (symlink ", arguments.pty.empty() ? "" : arguments.pty + ")",
@@ -178,7 +205,14 @@ void run_virtual_printer(const VirtualPrinterArguments& arguments) {
     if (const std::string failure = runner.failure(); !failure.empty())
       throw SerialError("virtual printer: " + failure);
   }
+  snapshots.reset();  // no more frames while the firmware stops
   runner.stop();
+  if (deposition) {
+    const auto printed = deposition->statistics();
+    spdlog::info("deposition: {} extruding moves, {:.1f} mm3 extruded ({:.1f} fell, {:.1f} wiped), top at {:.2f} mm",
+                 printed.extruding_moves, printed.extruded_volume_mm3, printed.fallen_volume_mm3,
+                 printed.wiped_volume_mm3, deposition->max_height_mm());
+  }
   const auto statistics = runner.statistics();
   spdlog::info("virtual printer stopped: {} lines received, {} commands executed, {} resends requested",
                statistics.lines_received, runner.executed().size(), statistics.resends_requested);
@@ -227,6 +261,14 @@ void add_printer_commands(CLI::App& app) {
   virtual_command->add_option("--executed-log", virtual_printer->executed_log,
                               "Append every executed command as a JSON line to this file");
   virtual_command->add_flag("--advanced-ok", virtual_printer->advanced_ok, "Answer \"ok N.. P.. B..\" (ADVANCED_OK)");
+  virtual_command->add_option("--defects", virtual_printer->defects,
+                              "Print defects, e.g. skip:z=2.0-2.6,box=100/100/104/104;factor:factor=0.7,z=1-3;"
+                              "shift:z=3,dx=0.5;blob:z=2.4,at=110/110,d=1,h=1;detach:z=4,box=90/90/130/130");
+  virtual_command
+      ->add_option("--snapshot-port", virtual_printer->snapshot_port,
+                   "Serve the scanner head's frames at http://127.0.0.1:N/?action=snapshot (0: a free port; the URL "
+                   "is printed after the pty)")
+      ->check(CLI::Range(0, 65535));
   virtual_command->callback([virtual_printer] { run_virtual_printer(*virtual_printer); });
 }
 

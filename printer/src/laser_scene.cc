@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 #include <random>
 #include <vector>
 
@@ -91,28 +92,49 @@ cv::Mat render_laser_frame(const HeightField& surface, const CameraPose& pose, c
   const double ambient[3] = {appearance.ambient_other_channels, appearance.ambient_other_channels,
                              appearance.background};
 
-  cv::Mat frame(camera.height_px, camera.width_px, CV_8UC3);
-  std::vector<double> profile(static_cast<std::size_t>(camera.width_px));
+  // Speckle draws from its own generator so the sensor noise is the same with and without it.
+  std::mt19937 speckle_random(seed ^ 0x5bd1e995u);
+  std::normal_distribution<double> speckle_noise(0.0, 1.0);
+  const double speckle_memory = std::exp(-1.0 / std::max(appearance.speckle_length_px, 0.1));
+  double speckle_state = speckle_noise(speckle_random);
+
+  // The light on the sensor first (the stripe per row), then blur, then sensor noise and quantisation.
+  cv::Mat1d light(camera.height_px, camera.width_px, 0.0);
   const double sigma = std::max(appearance.stripe_sigma_px, 0.05);
   const double area_to_peak = sigma * std::sqrt(2.0 * kPi);
   for (int row = 0; row < camera.height_px; ++row) {
-    std::fill(profile.begin(), profile.end(), 0.0);
+    double* profile = light[row];
     double x, y, z, column;
     if (lit_point_for_row(surface, pose, camera, row, x, y, z, column)) {
-      const double amplitude = appearance.peak_intensity * (z > 0.05 ? appearance.part_albedo : 1.0);
+      double amplitude = appearance.peak_intensity * (z > 0.05 ? appearance.part_albedo : 1.0);
+      if (appearance.speckle_contrast > 0.0) {
+        // AR(1) along the rows keeps unit variance with the requested correlation length.
+        speckle_state = speckle_memory * speckle_state +
+                        std::sqrt(1.0 - speckle_memory * speckle_memory) * speckle_noise(speckle_random);
+        amplitude *= std::max(0.0, 1.0 + appearance.speckle_contrast * speckle_state);
+      }
       const int first = std::max(0, static_cast<int>(std::floor(column - 6 * sigma)));
       const int last = std::min(camera.width_px - 1, static_cast<int>(std::ceil(column + 6 * sigma)));
       for (int c = first; c <= last; ++c) {
         // Pixel c covers [c - 0.5, c + 0.5): integrate the Gaussian over it.
         const double lower = std::erf((c - 0.5 - column) / (sigma * std::sqrt(2.0)));
         const double upper = std::erf((c + 0.5 - column) / (sigma * std::sqrt(2.0)));
-        profile[static_cast<std::size_t>(c)] = amplitude * 0.5 * (upper - lower) * area_to_peak;
+        profile[c] = amplitude * 0.5 * (upper - lower) * area_to_peak;
       }
     }
+  }
+  if (appearance.blur_sigma_px > 0.0) {
+    cv::GaussianBlur(light, light, cv::Size(0, 0), appearance.blur_sigma_px, appearance.blur_sigma_px,
+                     cv::BORDER_REPLICATE);
+  }
+
+  cv::Mat frame(camera.height_px, camera.width_px, CV_8UC3);
+  for (int row = 0; row < camera.height_px; ++row) {
+    const double* profile = light[row];
     auto* pixels = frame.ptr<cv::Vec3b>(row);
     for (int c = 0; c < camera.width_px; ++c) {
       for (int channel = 0; channel < 3; ++channel) {
-        const double value = ambient[channel] + responses[channel] * profile[static_cast<std::size_t>(c)] + noise(random);
+        const double value = ambient[channel] + responses[channel] * profile[c] + noise(random);
         pixels[c][channel] = static_cast<std::uint8_t>(std::clamp(std::lround(value), 0l, 255l));
       }
     }

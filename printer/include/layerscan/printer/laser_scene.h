@@ -48,6 +48,10 @@ struct LaserAppearance {
   double ambient_other_channels = 4.0;
   double noise_sigma = 1.5;          // additive sensor noise (grey levels)
   int jpeg_quality = 0;              // > 0: round-trip through JPEG at this quality
+  // Effects of a real head; at 0 the frame is exactly what it was without them.
+  double speckle_contrast = 0.0;   // laser speckle: the stripe's brightness varies along it (std dev, relative)
+  double speckle_length_px = 3.0;  // correlation length of the speckle along the stripe (rows)
+  double blur_sigma_px = 0.0;      // optical blur (defocus) applied to the light before sensor noise
 };
 
 struct CameraPose {

@@ -1,0 +1,119 @@
+#include "layerscan/printer/virtual_scanner.h"
+
+#include <cmath>
+
+#include "layerscan/common/error.h"
+
+namespace layerscan::printer {
+
+std::string VirtualScannerOptions::check() const {
+  if (std::string problem = camera.check(); !problem.empty()) return problem;
+  if (!(camera_above_nozzle_mm > 1.0 && camera_above_nozzle_mm < 1000.0))
+    return "camera_above_nozzle_mm must be in (1, 1000)";
+  if (!(vibration_jitter_mm >= 0.0 && vibration_jitter_mm <= 5.0)) return "vibration_jitter_mm must be in [0, 5]";
+  if (!(std::abs(camera_offset_mm[0]) <= 500.0 && std::abs(camera_offset_mm[1]) <= 500.0))
+    return "camera_offset_mm must be within +-500";
+  if (!(appearance.stripe_sigma_px > 0.0)) return "stripe_sigma_px must be > 0";
+  if (!(appearance.noise_sigma >= 0.0)) return "noise_sigma must be >= 0";
+  if (appearance.jpeg_quality < 0 || appearance.jpeg_quality > 100) return "jpeg_quality must be in [0, 100]";
+  if (!(appearance.speckle_contrast >= 0.0 && appearance.speckle_contrast <= 1.0))
+    return "speckle_contrast must be in [0, 1]";
+  if (!(appearance.blur_sigma_px >= 0.0 && appearance.blur_sigma_px <= 20.0)) return "blur_sigma_px must be in [0, 20]";
+  return {};
+}
+
+VirtualScannerOptions VirtualScannerOptions::from_config(const ConfigNode& root) {
+  VirtualScannerOptions options;
+  LaserCamera& camera = options.camera;
+  const ConfigNode camera_node = root["camera"];
+  camera.width_px = static_cast<int>(camera_node.integer_or("width_px", camera.width_px));
+  camera.height_px = static_cast<int>(camera_node.integer_or("height_px", camera.height_px));
+  if (camera.width_px < 8 || camera.width_px > 20000) camera_node.fail("width_px", "must be between 8 and 20000");
+  if (camera.height_px < 8 || camera.height_px > 20000) camera_node.fail("height_px", "must be between 8 and 20000");
+  camera.cx_px = (camera.width_px - 1) / 2.0;
+  camera.cy_px = (camera.height_px - 1) / 2.0;
+  camera.focal_length_px = camera_node.number_in_or("focal_length_px", 1.0, 1e6, camera.focal_length_px);
+  if (const auto principal = camera_node.numbers_if("principal_point_px")) {
+    if (principal->size() != 2) camera_node.fail("principal_point_px", "expected [column, row]");
+    camera.cx_px = (*principal)[0];
+    camera.cy_px = (*principal)[1];
+  }
+  const ConfigNode scanner = root["scanner"];
+  camera.baseline_mm = scanner.number_in_or("baseline_mm", 0.1, 2000.0, camera.baseline_mm);
+  camera.sheet_angle_deg = scanner.number_in_or("laser_angle_deg", 1.0, 89.0, camera.sheet_angle_deg);
+  camera.sheet_offset_mm = scanner.number_in_or("sheet_offset_mm", -100.0, 100.0, camera.sheet_offset_mm);
+
+  const ConfigNode plan = root["scan_plan"];
+  if (const auto offset = plan.numbers_if("camera_offset_mm")) {
+    if (offset->size() != 2) plan.fail("camera_offset_mm", "expected [x, y]");
+    options.camera_offset_mm = {(*offset)[0], (*offset)[1]};
+  }
+  options.camera_above_nozzle_mm =
+      plan.number_in_or("camera_above_nozzle_mm", 1.0, 1000.0, options.camera_above_nozzle_mm);
+
+  const ConfigNode looks = root["virtual_printer"]["scanner"];
+  LaserAppearance& appearance = options.appearance;
+  appearance.stripe_sigma_px = looks.number_in_or("stripe_sigma_px", 0.05, 50.0, appearance.stripe_sigma_px);
+  appearance.peak_intensity = looks.number_in_or("peak_intensity", 0.0, 10000.0, appearance.peak_intensity);
+  appearance.part_albedo = looks.number_in_or("part_albedo", 0.0, 10.0, appearance.part_albedo);
+  appearance.background = looks.number_in_or("background", 0.0, 255.0, appearance.background);
+  appearance.ambient_other_channels =
+      looks.number_in_or("ambient_other_channels", 0.0, 255.0, appearance.ambient_other_channels);
+  appearance.noise_sigma = looks.number_in_or("noise_sigma", 0.0, 100.0, appearance.noise_sigma);
+  appearance.jpeg_quality = static_cast<int>(looks.number_in_or("jpeg_quality", 0.0, 100.0, appearance.jpeg_quality));
+  appearance.speckle_contrast = looks.number_in_or("speckle_contrast", 0.0, 1.0, appearance.speckle_contrast);
+  appearance.speckle_length_px = looks.number_in_or("speckle_length_px", 0.1, 1000.0, appearance.speckle_length_px);
+  appearance.blur_sigma_px = looks.number_in_or("blur_sigma_px", 0.0, 20.0, appearance.blur_sigma_px);
+  options.vibration_jitter_mm = looks.number_in_or("vibration_jitter_mm", 0.0, 5.0, options.vibration_jitter_mm);
+  const long long seed = looks.integer_or("seed", static_cast<long long>(options.seed));
+  if (seed < 0) looks.fail("seed", "must be >= 0");
+  options.seed = static_cast<std::uint64_t>(seed);
+  if (const std::string problem = options.check(); !problem.empty()) {
+    throw ConfigError(root.file() + ": virtual scanner: " + problem);
+  }
+  return options;
+}
+
+VirtualScanner::VirtualScanner(const DepositionModel& deposition, VirtualScannerOptions options)
+    : deposition_(deposition), options_(std::move(options)), jitter_random_(options_.seed) {
+  if (const std::string problem = options_.check(); !problem.empty()) throw ConfigError("virtual scanner: " + problem);
+}
+
+const VirtualScannerOptions& VirtualScanner::options() const { return options_; }
+
+std::uint64_t VirtualScanner::frames_rendered() const {
+  std::lock_guard lock(mutex_);
+  return frames_;
+}
+
+CameraPose VirtualScanner::pose_for(const AxesPosition& nozzle) const {
+  CameraPose pose;
+  pose.x_mm = nozzle.x_mm + options_.camera_offset_mm[0];
+  pose.y_mm = nozzle.y_mm + options_.camera_offset_mm[1];
+  pose.height_mm = nozzle.z_mm + options_.camera_above_nozzle_mm;
+  return pose;
+}
+
+cv::Mat VirtualScanner::render() { return render_at(deposition_.head_position()); }
+
+cv::Mat VirtualScanner::render_at(const AxesPosition& nozzle) {
+  CameraPose pose = pose_for(nozzle);
+  unsigned frame_seed = 0;
+  {
+    std::lock_guard lock(mutex_);
+    ++frames_;
+    if (options_.vibration_jitter_mm > 0.0) {
+      std::normal_distribution<double> jitter(0.0, options_.vibration_jitter_mm);
+      pose.x_mm += jitter(jitter_random_);
+      pose.y_mm += jitter(jitter_random_);
+    }
+    frame_seed = static_cast<unsigned>((options_.seed * 1000003u + frames_) & 0xffffffffu);
+  }
+  cv::Mat frame;
+  deposition_.with_surface([&](const HeightField& surface) {
+    frame = render_laser_frame(surface, pose, options_.camera, options_.appearance, frame_seed);
+  });
+  return frame;
+}
+
+}  // namespace layerscan::printer
