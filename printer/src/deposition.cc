@@ -588,6 +588,16 @@ void DepositionModel::deposit_station_locked(double ax, double ay, double bx, do
     return true;
   };
 
+  if (contact && nearest_gap_mm > options_.contact_gap_mm) {
+    // The path runs over a hole (an infill gap under a solid layer) but the bead rests on its edge: it spans
+    // the hole like a bridge, anchored there; the height field keeps its top.
+    anchored_ = true;
+    free_length_mm_ = 0.0;
+    for (const auto& [key, index] : scratch_) {
+      if (key <= half_width) raise(index, std::max(static_cast<double>(cells[index]), z));
+    }
+    return;
+  }
   if (contact) {
     anchored_ = true;
     free_length_mm_ = 0.0;
