@@ -497,7 +497,7 @@ StreamResult MarlinClient::stream(const std::vector<std::string>& lines, const S
       last_progress = Clock::now();
     }
   }
-  result.final_position = synchronize_motion();
+  if (callbacks.synchronize) result.final_position = synchronize_motion();
   if (callbacks.progress) callbacks.progress(acknowledged, ids.size());
   result.duration_s = std::chrono::duration<double>(Clock::now() - started).count();
   return result;
@@ -508,10 +508,14 @@ PositionReport MarlinClient::synchronize_motion() {
   // Replies carry no checksum and a damaged digit still parses, so the position counts only when two reports
   // in a row agree (after M400 the head stands still, so they must).
   std::optional<PositionReport> previous;
-  for (int attempt = 0; attempt < 6; ++attempt) {
+  for (int attempt = 0; attempt < 8; ++attempt) {
     // Only a report that arrives after this M114 was queued counts (an older one may predate the moves).
     const std::uint64_t reports_before = position_report_count_;
     wait_for(enqueue("M114", CommandOrigin::host));
+    // A stray ok (duplicated, or owed to an earlier line) can acknowledge the M114 before its report arrives;
+    // the report then follows shortly, ahead of the M114's own ok.
+    const auto grace_end = Clock::now() + std::max(options_.resend_ok_grace * 4, std::chrono::milliseconds(100));
+    while (position_report_count_ == reports_before && Clock::now() < grace_end) poll(std::chrono::milliseconds(10));
     if (position_report_count_ == reports_before) {
       spdlog::warn("M114 acknowledged without a readable position report; asking again");
       previous.reset();
@@ -525,7 +529,7 @@ PositionReport MarlinClient::synchronize_motion() {
     if (previous) spdlog::warn("two M114 reports disagree (a damaged reply); asking again");
     previous = report;
   }
-  fail("no two agreeing M114 position reports after 6 attempts");
+  fail("no two agreeing M114 position reports after 8 attempts");
 }
 
 void MarlinClient::emergency_stop() {

@@ -79,6 +79,9 @@ struct StreamCallbacks {
   std::function<void(std::uint64_t, std::uint64_t)> progress;
   // When set and true, queued job lines are dropped and the stream ends after the lines in flight.
   const std::atomic<bool>* cancel = nullptr;
+  // End with synchronize_motion() (M400 + M114). Off: return once every line is acknowledged, i.e. buffered
+  // by the firmware, so the next batch follows without the head stopping.
+  bool synchronize = true;
 };
 
 class MarlinClient {
@@ -119,7 +122,8 @@ class MarlinClient {
   void wait_until_idle();
 
   // Streams G-code lines as they are (comments stripped, blanks and '@' host-command lines skipped). Every line is
-  // checked against the length limit before the first is sent. Ends with synchronize_motion() unless cancelled.
+  // checked against the length limit before the first is sent. Ends with synchronize_motion() unless cancelled
+  // or callbacks.synchronize is off.
   StreamResult stream(const std::vector<std::string>& lines, const StreamCallbacks& callbacks = {});
 
   // M400 then M114 (until two reports agree): the position once every queued move has finished, i.e. the true
