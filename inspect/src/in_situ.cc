@@ -4,6 +4,7 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <opencv2/imgproc.hpp>
 #include <sstream>
 
 #include "layerscan/common/error.h"
@@ -418,10 +419,21 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
   expected.footprint = cv::Mat1b::zeros(rows, columns);
   expected.not_judged = cv::Mat1b::zeros(rows, columns);
   const double gap = std::max(options.gap_tolerance_mm, 1.5 * layer_height_mm);
+  // The model's top at the cell centres (0 where there is no material), to find its outlines: a sample within
+  // edge_tolerance_mm of a step in the model cannot say which side it belongs to.
+  const cv::Mat1f centre_top = model.expected_heights(grid.origin_mm, grid.cell_mm, columns, rows, z_printed_mm + 1e-6);
+  cv::Mat1f top_or_bed;
+  cv::patchNaNs(top_or_bed = centre_top.clone(), 0.0);
+  const int radius = std::max(1, static_cast<int>(std::lround(options.edge_tolerance_mm / grid.cell_mm)));
+  const cv::Mat kernel = cv::Mat::ones(2 * radius + 1, 2 * radius + 1, CV_8U);
+  cv::Mat1f highest, lowest;
+  cv::dilate(top_or_bed, highest, kernel);
+  cv::erode(top_or_bed, lowest, kernel);
   for (int row = 0; row < rows; ++row) {
     for (int column = 0; column < columns; ++column) {
       const cv::Vec2f sample = sample_positions(row, column);
       const Eigen::Vector2d at = std::isfinite(sample[0]) ? Eigen::Vector2d(sample[0], sample[1]) : grid.centre_of(row, column);
+      const bool near_edge = highest(row, column) - lowest(row, column) > gap;
       const std::optional<double> model_top = model.top_at(at.x(), at.y(), z_printed_mm + 1e-6);
       const double laid = toolpaths.top_at(at.x(), at.y());
       if (!model_top) {
@@ -429,16 +441,49 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
           expected.expected_mm(row, column) = static_cast<float>(laid);
           ++expected.toolpath_only_cells;
         }
+        if (near_edge) expected.not_judged(row, column) = 255;
         continue;
       }
       ++expected.model_cells;
       expected.footprint(row, column) = 255;
-      if (std::isfinite(laid) && laid >= *model_top - gap && laid <= *model_top + gap) {
+      if (!near_edge && std::isfinite(laid) && laid >= *model_top - gap && laid <= *model_top + gap) {
         expected.expected_mm(row, column) = static_cast<float>(laid);  // where the slicer put the layer's top
       } else {
         expected.expected_mm(row, column) = static_cast<float>(*model_top);
         expected.not_judged(row, column) = 255;
       }
+    }
+  }
+  return expected;
+}
+
+ExpectedLayer expected_from_toolpaths(const ToolpathRaster& toolpaths, const GridGeometry& grid,
+                                      const cv::Mat2f& sample_positions, double gap_close_mm) {
+  if (sample_positions.empty()) throw DataError("expected layer: empty grid");
+  const int rows = sample_positions.rows;
+  const int columns = sample_positions.cols;
+  ExpectedLayer expected;
+  expected.expected_mm = cv::Mat1f(rows, columns, kNaN);
+  expected.not_judged = cv::Mat1b::zeros(rows, columns);
+  cv::Mat1b laid = cv::Mat1b::zeros(rows, columns);
+  for (int row = 0; row < rows; ++row) {
+    for (int column = 0; column < columns; ++column) {
+      const cv::Vec2f sample = sample_positions(row, column);
+      const Eigen::Vector2d at = std::isfinite(sample[0]) ? Eigen::Vector2d(sample[0], sample[1]) : grid.centre_of(row, column);
+      const double top = toolpaths.top_at(at.x(), at.y());
+      if (!std::isfinite(top)) continue;
+      expected.expected_mm(row, column) = static_cast<float>(top);
+      laid(row, column) = 255;
+      ++expected.toolpath_only_cells;
+    }
+  }
+  // The printed region: what was laid, with the gaps between lines closed.
+  const int radius = std::max(1, static_cast<int>(std::lround(gap_close_mm / 2.0 / grid.cell_mm)));
+  const cv::Mat kernel = cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(2 * radius + 1, 2 * radius + 1));
+  cv::morphologyEx(laid, expected.footprint, cv::MORPH_CLOSE, kernel);
+  for (int row = 0; row < rows; ++row) {
+    for (int column = 0; column < columns; ++column) {
+      if (expected.footprint(row, column) != 0 && laid(row, column) == 0) expected.not_judged(row, column) = 255;
     }
   }
   return expected;

@@ -169,6 +169,9 @@ struct ExpectedLayerOptions {
   // A cell whose toolpaths end lower than the model's top by more than this is a gap the slicer left (sparse
   // infill): not judged. Taken as max(tolerance, 1.5 layer heights).
   double gap_tolerance_mm = 0.3;
+  // Samples this close to a step of the model's surface (an outline, the edge of a lower top) are not judged:
+  // the scan places them only to within about half a step, and either side would be a false defect.
+  double edge_tolerance_mm = 0.4;
 };
 
 // Expected surface after printing up to `z_printed_mm`, at the positions the sampler measured (cell centres
@@ -177,5 +180,10 @@ struct ExpectedLayerOptions {
 ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolpaths, const GridGeometry& grid,
                                  const cv::Mat2f& sample_positions, double z_printed_mm, double layer_height_mm,
                                  const ExpectedLayerOptions& options = {});
+
+// Without a model: the surface the G-code's own toolpaths describe. Cells the toolpaths never covered inside
+// the printed region (closed gaps of up to `gap_close_mm`) are not judged; outside it the bare bed is expected.
+ExpectedLayer expected_from_toolpaths(const ToolpathRaster& toolpaths, const GridGeometry& grid,
+                                      const cv::Mat2f& sample_positions, double gap_close_mm = 3.0);
 
 }  // namespace layerscan::inspect
