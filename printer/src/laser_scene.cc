@@ -86,8 +86,6 @@ cv::Mat render_laser_frame(const HeightField& surface, const CameraPose& pose, c
                            const LaserAppearance& appearance, unsigned seed) {
   if (const auto problem = camera.check(); !problem.empty()) throw ConfigError(problem);
   if (!surface.height_mm) throw ConfigError("render_laser_frame: the height field has no function");
-  std::mt19937 random(seed);
-  std::normal_distribution<double> noise(0.0, std::max(appearance.noise_sigma, 0.0));
   const double responses[3] = {camera.blue_response, camera.green_response, camera.red_response};  // BGR
   const double ambient[3] = {appearance.ambient_other_channels, appearance.ambient_other_channels,
                              appearance.background};
@@ -99,11 +97,11 @@ cv::Mat render_laser_frame(const HeightField& surface, const CameraPose& pose, c
   double speckle_state = speckle_noise(speckle_random);
 
   // The light on the sensor first (the stripe per row), then blur, then sensor noise and quantisation.
-  cv::Mat1d light(camera.height_px, camera.width_px, 0.0);
+  cv::Mat1f light(camera.height_px, camera.width_px, 0.0f);
   const double sigma = std::max(appearance.stripe_sigma_px, 0.05);
   const double area_to_peak = sigma * std::sqrt(2.0 * kPi);
   for (int row = 0; row < camera.height_px; ++row) {
-    double* profile = light[row];
+    float* profile = light[row];
     double x, y, z, column;
     if (lit_point_for_row(surface, pose, camera, row, x, y, z, column)) {
       double amplitude = appearance.peak_intensity * (z > 0.05 ? appearance.part_albedo : 1.0);
@@ -119,7 +117,7 @@ cv::Mat render_laser_frame(const HeightField& surface, const CameraPose& pose, c
         // Pixel c covers [c - 0.5, c + 0.5): integrate the Gaussian over it.
         const double lower = std::erf((c - 0.5 - column) / (sigma * std::sqrt(2.0)));
         const double upper = std::erf((c + 0.5 - column) / (sigma * std::sqrt(2.0)));
-        profile[c] = amplitude * 0.5 * (upper - lower) * area_to_peak;
+        profile[c] = static_cast<float>(amplitude * 0.5 * (upper - lower) * area_to_peak);
       }
     }
   }
@@ -128,13 +126,19 @@ cv::Mat render_laser_frame(const HeightField& surface, const CameraPose& pose, c
                      cv::BORDER_REPLICATE);
   }
 
+  // Sensor noise for the whole frame at once (OpenCV's generator is several times faster than drawing each
+  // sample from <random>, and the renderer runs for every snapshot of the virtual printer).
+  cv::Mat3f sensor_noise(camera.height_px, camera.width_px);
+  cv::RNG noise_random(seed);
+  noise_random.fill(sensor_noise, cv::RNG::NORMAL, 0.0, std::max(appearance.noise_sigma, 0.0));
   cv::Mat frame(camera.height_px, camera.width_px, CV_8UC3);
   for (int row = 0; row < camera.height_px; ++row) {
-    const double* profile = light[row];
+    const float* profile = light[row];
+    const auto* noise_row = sensor_noise.ptr<cv::Vec3f>(row);
     auto* pixels = frame.ptr<cv::Vec3b>(row);
     for (int c = 0; c < camera.width_px; ++c) {
       for (int channel = 0; channel < 3; ++channel) {
-        const double value = ambient[channel] + responses[channel] * profile[c] + noise(random);
+        const double value = ambient[channel] + responses[channel] * profile[c] + noise_row[c][channel];
         pixels[c][channel] = static_cast<std::uint8_t>(std::clamp(std::lround(value), 0l, 255l));
       }
     }
