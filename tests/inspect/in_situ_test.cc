@@ -157,9 +157,10 @@ TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gap
   raster.add_segment({109.8, 109.8}, {100.2, 109.8}, z, 0.45);
   raster.add_segment({100.2, 109.8}, {100.2, 100.2}, z, 0.45);
   raster.add_segment({105, 100.2}, {105, 109.8}, z, 0.45);
+  for (double y = 100.65; y <= 102.5; y += 0.45) raster.add_segment({100.2, y}, {109.8, y}, z, 0.45);  // solid band
   raster.add_segment({98, 98}, {112, 98}, 0.2, 0.45);
-  CHECK(raster.top_at(105, 103) == Approx(1.0));
-  CHECK(std::isnan(raster.top_at(103, 103)));
+  CHECK(raster.top_at(105, 105) == Approx(1.0));
+  CHECK(std::isnan(raster.top_at(103, 105)));
 
   const cv::Mat2f unsampled(rows, columns, cv::Vec2f(NAN, NAN));
   const ExpectedLayer expected = expected_for_layer(placed, raster, grid, unsampled, z, 0.2);
@@ -167,10 +168,12 @@ TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gap
     return cv::Point(static_cast<int>(std::lround((x - grid.origin_mm.x()) / 0.2)),
                      static_cast<int>(std::lround((y - grid.origin_mm.y()) / 0.2)));
   };
-  CHECK(expected.footprint(cell(105, 103)) == 255);
-  CHECK(expected.not_judged(cell(105, 103)) == 0);  // the infill line: judged
-  CHECK(expected.expected_mm(cell(105, 103)) == Approx(1.0));
-  CHECK(expected.not_judged(cell(103, 103)) == 255);  // the gap beside it
+  CHECK(expected.footprint(cell(105, 105)) == 255);
+  CHECK(expected.not_judged(cell(105, 105)) == 255);  // a lone infill line: too thin to judge
+  CHECK(expected.not_judged(cell(103, 105)) == 255);  // the gap beside it
+  CHECK(expected.not_judged(cell(104, 101.5)) == 0);  // the solid band: judged against the layer's top
+  CHECK(expected.expected_mm(cell(104, 101.5)) == Approx(1.0));
+  CHECK(expected.not_judged(cell(100.1, 105)) == 255);  // on the outline: either side would be a false defect
   CHECK(expected.expected_mm(cell(98, 98)) == Approx(0.2));  // brim: material outside the model
   CHECK(expected.footprint(cell(98, 98)) == 0);
   CHECK(std::isnan(expected.expected_mm(cell(96, 112))));  // bare bed

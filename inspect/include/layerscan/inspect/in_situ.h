@@ -172,6 +172,10 @@ struct ExpectedLayerOptions {
   // Samples this close to a step of the model's surface (an outline, the edge of a lower top) are not judged:
   // the scan places them only to within about half a step, and either side would be a false defect.
   double edge_tolerance_mm = 0.4;
+  // A cell is judged only where at least this share of the cells within density_radius_mm carry the layer's
+  // material: solid layers and perimeter bands, not the lone lines of sparse infill.
+  double density_radius_mm = 0.6;
+  double min_density = 0.6;
 };
 
 // Expected surface after printing up to `z_printed_mm`, at the positions the sampler measured (cell centres
