@@ -28,6 +28,7 @@ int main(int argc, char** argv) {
   layerscan::daemon::add_sample_command(app);
   layerscan::daemon::add_inject_command(app);
   layerscan::daemon::add_printer_commands(app);
+  layerscan::daemon::add_print_commands(app);
 
   try {
     app.parse(argc, argv);

@@ -429,22 +429,23 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
   cv::Mat1f highest, lowest;
   cv::dilate(top_or_bed, highest, kernel);
   cv::erode(top_or_bed, lowest, kernel);
-  // Where the toolpaths cover the model's top densely (solid layers, bands of perimeters). A lone infill line
-  // between gaps is too thin for the scan to judge: the sheet finds its flanks as often as its top.
-  cv::Mat1f laid_solid(rows, columns, 0.0f);
+  // Where the toolpaths lay the model's top as a surface at least solid_width_mm wide (solid layers, bands of
+  // perimeters): a lone infill line, or two meeting, is too thin for the scan to judge, since the sheet finds
+  // its flanks as often as its top.
+  cv::Mat1b laid_solid = cv::Mat1b::zeros(rows, columns);
   for (int row = 0; row < rows; ++row) {
     for (int column = 0; column < columns; ++column) {
       const float top = centre_top(row, column);
       if (!std::isfinite(top)) continue;
       const Eigen::Vector2d centre = grid.centre_of(row, column);
       const double laid = toolpaths.top_at(centre.x(), centre.y());
-      if (std::isfinite(laid) && std::abs(laid - top) <= gap) laid_solid(row, column) = 1.0f;
+      if (std::isfinite(laid) && std::abs(laid - top) <= gap) laid_solid(row, column) = 255;
     }
   }
-  const int density_radius = std::max(1, static_cast<int>(std::lround(options.density_radius_mm / grid.cell_mm)));
-  cv::Mat1f density;
-  cv::blur(laid_solid, density, cv::Size(2 * density_radius + 1, 2 * density_radius + 1), cv::Point(-1, -1),
-           cv::BORDER_CONSTANT);
+  const int solid_radius = std::max(1, static_cast<int>(std::lround(options.solid_width_mm / 2.0 / grid.cell_mm)));
+  cv::Mat1b wide;
+  cv::morphologyEx(laid_solid, wide, cv::MORPH_OPEN,
+                   cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(2 * solid_radius + 1, 2 * solid_radius + 1)));
   for (int row = 0; row < rows; ++row) {
     for (int column = 0; column < columns; ++column) {
       const cv::Vec2f sample = sample_positions(row, column);
@@ -462,7 +463,7 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
       }
       ++expected.model_cells;
       expected.footprint(row, column) = 255;
-      if (!near_edge && density(row, column) >= options.min_density && std::isfinite(laid) &&
+      if (!near_edge && wide(row, column) != 0 && std::isfinite(laid) &&
           laid >= *model_top - gap && laid <= *model_top + gap) {
         expected.expected_mm(row, column) = static_cast<float>(laid);  // where the slicer put the layer's top
       } else {

@@ -10,5 +10,6 @@ void add_extract_command(CLI::App& app);    // extract_command.cc
 void add_calibrate_command(CLI::App& app);  // calibrate_command.cc: `calibrate camera`, `calibrate phantom`
 void add_replay_command(CLI::App& app);     // replay_command.cc
 void add_sample_command(CLI::App& app);     // sample_command.cc
+void add_print_commands(CLI::App& app);     // print_command.cc: `print`, `demo`
 
 }  // namespace layerscan::daemon

@@ -160,7 +160,7 @@ class ToolpathRaster {
 struct ExpectedLayer {
   cv::Mat1f expected_mm;  // NaN: no material expected (bare bed around the part)
   cv::Mat1b footprint;    // 255: the model's part at this height
-  cv::Mat1b not_judged;   // 255: inside the part, but the G-code left the cell open (sparse infill, gaps)
+  cv::Mat1b not_judged;   // 255: not judged (sparse infill and its gaps, outlines)
   int model_cells = 0;
   int toolpath_only_cells = 0;  // material the G-code laid outside the model (brim, skirt, supports)
 };
@@ -172,10 +172,9 @@ struct ExpectedLayerOptions {
   // Samples this close to a step of the model's surface (an outline, the edge of a lower top) are not judged:
   // the scan places them only to within about half a step, and either side would be a false defect.
   double edge_tolerance_mm = 0.4;
-  // A cell is judged only where at least this share of the cells within density_radius_mm carry the layer's
-  // material: solid layers and perimeter bands, not the lone lines of sparse infill.
-  double density_radius_mm = 0.6;
-  double min_density = 0.6;
+  // A cell is judged only where the toolpaths lay the top as a surface at least this wide: solid layers and
+  // bands of perimeters, not the lone lines of sparse infill.
+  double solid_width_mm = 1.0;
 };
 
 // Expected surface after printing up to `z_printed_mm`, at the positions the sampler measured (cell centres

@@ -1,0 +1,362 @@
+// Defect benchmark: the virtual printer prints real slicer G-code with print defects injected, the monitoring job
+// scans and compares, and the reports are scored against the ground truth the simulator knows (the defective
+// height field against a clean twin deposited from the same moves). Prints recall, precision, localisation
+// error and detection delay per defect kind, and the false-alarm rate on clean prints of every shared model.
+//
+// A defect is "present" at a scanned layer when the true deviation reaches the detection thresholds (at least
+// 0.4 mm over at least 2 mm2), or from its layer on for a layer shift or a detached part. It is "found" when a
+// reported defect's box (grown by 2 mm) holds the true region's centre. Delay: first found layer minus first
+// present layer, in layers.
+#include <spdlog/spdlog.h>
+
+#include <CLI/CLI.hpp>
+#include <cmath>
+#include <cstdio>
+#include <iostream>
+#include <map>
+#include <mutex>
+#include <nlohmann/json.hpp>
+
+#include "layerscan/common/config.h"
+#include "layerscan/common/error.h"
+#include "layerscan/daemon/print_job.h"
+#include "layerscan/daemon/virtual_rig.h"
+#include "temp_folder.h"
+
+using namespace layerscan;
+using namespace layerscan::daemon;
+
+namespace {
+
+struct Part {
+  std::string name;
+  std::filesystem::path gcode;
+  std::filesystem::path model;
+};
+
+struct Case {
+  Part part;
+  std::string kind;  // skip2, skip4, under30, shift05, blob1, detach
+  std::string spec;  // for parse_print_defects
+  std::vector<int> layers;  // scanned
+  int defect_layer = 0;
+};
+
+struct Truth {
+  bool present = false;
+  Eigen::Vector2d centre{0, 0};
+  double area_mm2 = 0;
+};
+
+struct CaseResult {
+  Case c;
+  bool found = false;
+  int first_present = -1;
+  int first_found = -1;
+  double localisation_mm = NAN;
+  int reported = 0;
+  int matched_reports = 0;
+  double seconds = 0;
+  std::string error;
+};
+
+// The true deviation near `region` from the two height fields, at the simulator's resolution.
+Truth true_deviation(const printer::DepositionModel& faulty, const printer::DepositionModel& clean,
+                     const std::array<double, 4>& region) {
+  Truth truth;
+  const double cell = faulty.options().cell_mm;
+  double sx = 0, sy = 0;
+  int count = 0;
+  for (double y = region[1]; y <= region[3]; y += cell) {
+    for (double x = region[0]; x <= region[2]; x += cell) {
+      if (std::abs(faulty.height_at(x, y) - clean.height_at(x, y)) >= 0.4) {
+        sx += x;
+        sy += y;
+        ++count;
+      }
+    }
+  }
+  truth.area_mm2 = count * cell * cell;
+  truth.present = truth.area_mm2 >= 2.0;
+  if (count > 0) truth.centre = {sx / count, sy / count};
+  return truth;
+}
+
+PrintJobSettings settings_for(const ConfigNode& profile, const Part& part, const std::filesystem::path& out,
+                              const std::vector<int>& layers) {
+  PrintJobSettings settings = PrintJobSettings::from_config(profile);
+  settings.gcode_file = part.gcode;
+  settings.model_file = part.model;
+  settings.out_folder = out;
+  gcode::ScanSchedule schedule;
+  schedule.every_n_layers = 0;
+  schedule.include_last = false;
+  schedule.layers = layers;
+  settings.injection.plan.schedule = schedule;
+  return settings;
+}
+
+CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, const std::filesystem::path& out) {
+  CaseResult result;
+  result.c = c;
+  const auto started = std::chrono::steady_clock::now();
+  try {
+    VirtualRigOptions options;
+    options.defects = printer::parse_print_defects(c.spec);
+    options.clean_twin = true;
+    options.speedup = speedup;
+    VirtualRig rig(profile, options);
+    // The region the truth is looked for in: the defect's own box, grown by 5 mm (the whole part for detach/shift).
+    std::array<double, 4> region = options.defects.front().region_mm;
+    if (c.kind == "blob1") {
+      const auto& d = options.defects.front();
+      region = {d.centre_mm[0] - d.diameter_mm, d.centre_mm[1] - d.diameter_mm, d.centre_mm[0] + d.diameter_mm,
+                d.centre_mm[1] + d.diameter_mm};
+    }
+    std::map<int, Truth> truths;
+    std::map<int, std::vector<inspect::Defect>> reports;
+    std::mutex mutex;
+    PrintJobHooks hooks;
+    std::array<double, 4> search = region;
+    PrintJob job(settings_for(profile, c.part, out, c.layers), hooks);
+    if (c.kind == "shift05" || c.kind == "detach") {
+      const auto& layer = job.injection().analysis.layers[static_cast<std::size_t>(c.defect_layer)];
+      search = {layer.bbox.min_x - 3, layer.bbox.min_y - 3, layer.bbox.max_x + 3, layer.bbox.max_y + 3};
+    } else {
+      search = {region[0] - 5, region[1] - 5, region[2] + 5, region[3] + 5};
+    }
+    hooks.scan_taken = [&](int layer) {
+      if (layer < 0) return;
+      Truth truth = true_deviation(rig.deposition(), *rig.clean_deposition(), search);
+      if ((c.kind == "shift05" || c.kind == "detach") && layer >= c.defect_layer) truth.present = true;
+      std::lock_guard lock(mutex);
+      truths[layer] = truth;
+    };
+    hooks.layer_done = [&](const inspect::LayerResult& layer) {
+      std::lock_guard lock(mutex);
+      reports[layer.index] = layer.comparison.defects;
+    };
+    PrintJob hooked(settings_for(profile, c.part, out, c.layers), hooks);
+    JobControl control;
+    const PrintJobResult run = hooked.run(rig.port(), rig.camera(), control);
+    if (run.summary.state != "finished") throw Error("job " + run.summary.state + ": " + run.summary.message);
+    for (const auto& [layer, truth] : truths) {
+      const auto& found = reports[layer];
+      result.reported += static_cast<int>(found.size());
+      if (truth.present && result.first_present < 0) result.first_present = layer;
+      for (const auto& defect : found) {
+        const bool holds = truth.present && truth.centre.x() >= defect.bbox_mm[0] - 2 &&
+                           truth.centre.x() <= defect.bbox_mm[2] + 2 && truth.centre.y() >= defect.bbox_mm[1] - 2 &&
+                           truth.centre.y() <= defect.bbox_mm[3] + 2;
+        const bool whole_part = c.kind == "shift05" || c.kind == "detach";
+        if (holds || (whole_part && truth.present)) {
+          ++result.matched_reports;
+          if (result.first_found < 0) {
+            result.first_found = layer;
+            result.found = true;
+            result.localisation_mm = whole_part ? 0.0 : (defect.centroid_mm - truth.centre).norm();
+          }
+        }
+      }
+    }
+  } catch (const Error& error) {
+    result.error = error.what();
+  }
+  result.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - started).count();
+  return result;
+}
+
+std::vector<int> window(int from, int to, int layer_count) {
+  std::vector<int> layers;
+  for (int l = std::max(0, from); l <= std::min(to, layer_count - 1); ++l) layers.push_back(l);
+  return layers;
+}
+
+std::string box_spec(double x0, double y0, double x1, double y1) {
+  char text[96];
+  std::snprintf(text, sizeof text, "box=%.2f/%.2f/%.2f/%.2f", x0, y0, x1, y1);
+  return text;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"Defect benchmark: recall, precision, localisation and delay on the virtual printer"};
+  std::string data_dir = LAYERSCAN_SHARED_DATA_DIR;
+  std::string source_dir = LAYERSCAN_SOURCE_DIR;
+  double speedup = 3000.0;
+  std::string only;
+  std::string kinds = "skip2,skip4,under30,shift05,blob1,detach";
+  bool clean = true;
+  int clean_every = 3;
+  bool json_output = false;
+  app.add_option("--data", data_dir, "Shared data folder (gcode/ and models/)");
+  app.add_option("--speedup", speedup, "Virtual printer speed-up");
+  app.add_option("--only", only, "Only parts whose name contains this");
+  app.add_option("--kinds", kinds, "Defect kinds to run");
+  app.add_option("--clean-every", clean_every, "Clean prints: scan every N-th layer (0: no clean runs)");
+  app.add_flag("--json", json_output, "Print the results as JSON");
+  CLI11_PARSE(app, argc, argv);
+  spdlog::set_level(spdlog::level::err);
+  clean = clean_every > 0;
+
+  const ConfigNode profile = load_config(std::filesystem::path(source_dir) / "configs/ender3-virtual.json");
+  std::vector<Part> parts{{"demo_step", std::filesystem::path(source_dir) / "daemon/demo/demo_step.gcode",
+                           std::filesystem::path(source_dir) / "daemon/demo/demo_step.stl"}};
+  const std::filesystem::path shared(data_dir);
+  if (std::filesystem::is_directory(shared / "gcode")) {
+    const std::vector<std::array<std::string, 2>> shared_parts{
+        {"box_prusa_relE_zhop.gcode", "box.stl"},         {"cylinder_prusa_fwretract.gcode", "cylinder.stl"},
+        {"pyramid_prusa_absE.gcode", "pyramid.stl"},      {"hexnut_prusa_absE.gcode", "M3_hex_nut.stl"},
+        {"torus_prusa_absE.gcode", "torus.stl"},          {"cone_cura.gcode", "cone.stl"},
+        {"cylinder_cura.gcode", "cylinder.stl"},          {"sphere_cura_zhop.gcode", "sphere.stl"}};
+    for (const auto& [gcode, stl] : shared_parts) {
+      parts.push_back({std::filesystem::path(gcode).stem().string(), shared / "gcode" / gcode, shared / "models" / stl});
+    }
+  } else {
+    std::fprintf(stderr, "note: %s is absent; only the bundled demo part is used\n", (shared / "gcode").c_str());
+  }
+  testing::TempFolder work;
+  std::vector<CaseResult> results;
+  std::vector<nlohmann::json> clean_results;
+  int index = 0;
+  for (const Part& part : parts) {
+    if (!only.empty() && part.name.find(only) == std::string::npos) continue;
+    // Where to put defects: the middle layer's cross-section, on its -Y side (walls are judged; infill gaps not).
+    gcode::PrintAnalysis analysis;
+    try {
+      PrintJob probe(settings_for(profile, part, work / "probe", {0}), {});
+      analysis = probe.injection().analysis;
+    } catch (const Error& error) {
+      std::fprintf(stderr, "%s: skipped: %s\n", part.name.c_str(), error.what());
+      continue;
+    }
+    const int count = static_cast<int>(analysis.layers.size());
+    const int mid = count / 2;
+    const auto& layer = analysis.layers[static_cast<std::size_t>(mid)];
+    const double z = layer.z_mm;
+    const double h = layer.height_mm > 0 ? layer.height_mm : 0.2;
+    const double cx = (layer.bbox.min_x + layer.bbox.max_x) / 2;
+    const double y0 = layer.bbox.min_y;
+    const auto z_range = [&](int layers) {
+      char text[64];
+      std::snprintf(text, sizeof text, "z=%.3f-%.3f", z - 0.01, z + (layers - 1) * h + 0.01);
+      return std::string(text);
+    };
+    std::vector<Case> cases;
+    if (kinds.find("skip2") != std::string::npos)
+      cases.push_back({part, "skip2", "skip:" + z_range(3) + "," + box_spec(cx - 1, y0 - 0.5, cx + 1, y0 + 1.5),
+                       window(mid - 1, mid + 3, count), mid});
+    if (kinds.find("skip4") != std::string::npos)
+      cases.push_back({part, "skip4", "skip:" + z_range(3) + "," + box_spec(cx - 2, y0 - 0.5, cx + 2, y0 + 3.5),
+                       window(mid - 1, mid + 3, count), mid});
+    if (kinds.find("under30") != std::string::npos)
+      cases.push_back({part, "under30",
+                       "factor:factor=0.7," + z_range(8) + "," + box_spec(cx - 2.5, y0 - 0.5, cx + 2.5, y0 + 4.5),
+                       window(mid - 1, mid + 8, count), mid});
+    if (kinds.find("shift05") != std::string::npos) {
+      char spec[96];
+      std::snprintf(spec, sizeof spec, "shift:z=%.3f,dx=0,dy=0.5", z - 0.01);
+      cases.push_back({part, "shift05", spec, window(mid - 1, mid + 2, count), mid});
+    }
+    if (kinds.find("blob1") != std::string::npos) {
+      char spec[128];
+      std::snprintf(spec, sizeof spec, "blob:z=%.3f,at=%.2f/%.2f,d=2.5,h=1", z - 0.01, cx,
+                    (layer.bbox.min_y + layer.bbox.max_y) / 2);
+      cases.push_back({part, "blob1", spec, window(mid - 1, mid + 1, count), mid});
+    }
+    if (kinds.find("detach") != std::string::npos)
+      cases.push_back({part, "detach",
+                       "detach:z=" + gcode::format_fixed(z - 0.01, 3) + "," +
+                           box_spec(layer.bbox_so_far.min_x - 1, layer.bbox_so_far.min_y - 1, layer.bbox_so_far.max_x + 1,
+                                    layer.bbox_so_far.max_y + 1),
+                       window(mid - 1, mid + 1, count), mid});
+    for (const Case& c : cases) {
+      results.push_back(run_case(profile, c, speedup, work / ("case" + std::to_string(index++))));
+      const CaseResult& r = results.back();
+      std::fprintf(stderr, "%-28s %-8s %s%s (%.0f s)\n", part.name.c_str(), c.kind.c_str(),
+                   r.error.empty() ? (r.found ? "found" : "MISSED") : "error: ", r.error.c_str(), r.seconds);
+    }
+    if (clean) {
+      std::vector<int> layers;
+      for (int l = 0; l < count; l += clean_every) layers.push_back(l);
+      const auto started = std::chrono::steady_clock::now();
+      nlohmann::json entry{{"part", part.name}, {"layers_scanned", 0}, {"layers_with_alarm", 0}};
+      try {
+        VirtualRigOptions options;
+        options.speedup = speedup;
+        VirtualRig rig(profile, options);
+        PrintJob job(settings_for(profile, part, work / ("clean" + std::to_string(index++)), layers), {});
+        JobControl control;
+        const PrintJobResult run = job.run(rig.port(), rig.camera(), control);
+        int alarms = 0;
+        const nlohmann::json report = nlohmann::json::parse(read_file(run.folder / "report.json"));
+        std::vector<double> top_errors;
+        for (const auto& l : report["layers"]) {
+          if (!l["defects"].empty()) ++alarms;
+        }
+        entry["layers_scanned"] = run.layers_scanned;
+        entry["layers_with_alarm"] = alarms;
+        entry["state"] = run.summary.state;
+      } catch (const Error& error) {
+        entry["error"] = error.what();
+      }
+      entry["seconds"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - started).count();
+      std::fprintf(stderr, "%-28s clean    %d/%d layers with an alarm (%.0f s)\n", part.name.c_str(),
+                   entry["layers_with_alarm"].get<int>(), entry["layers_scanned"].get<int>(),
+                   entry["seconds"].get<double>());
+      clean_results.push_back(entry);
+    }
+  }
+
+  // Summary per kind.
+  std::map<std::string, std::vector<const CaseResult*>> by_kind;
+  for (const auto& r : results) by_kind[r.c.kind].push_back(&r);
+  if (json_output) {
+    nlohmann::json out{{"cases", nlohmann::json::array()}, {"clean", clean_results}};
+    for (const auto& r : results) {
+      out["cases"].push_back({{"part", r.c.part.name}, {"kind", r.c.kind}, {"spec", r.c.spec}, {"found", r.found},
+                              {"first_present", r.first_present}, {"first_found", r.first_found},
+                              {"localisation_mm", std::isfinite(r.localisation_mm) ? nlohmann::json(r.localisation_mm) : nlohmann::json()},
+                              {"reported", r.reported}, {"matched", r.matched_reports}, {"error", r.error}, {"seconds", r.seconds}});
+    }
+    std::cout << out.dump(2) << "\n";
+    return 0;
+  }
+  std::printf("%-8s %5s %7s %9s %10s %9s\n", "kind", "cases", "recall", "precision", "loc_mm", "delay");
+  for (const auto& [kind, list] : by_kind) {
+    int found = 0, present = 0, reported = 0, matched = 0, delays = 0;
+    double localisation = 0, delay = 0;
+    int localised = 0;
+    for (const CaseResult* r : list) {
+      if (r->first_present >= 0) ++present;
+      if (r->found) ++found;
+      reported += r->reported;
+      matched += r->matched_reports;
+      if (std::isfinite(r->localisation_mm)) {
+        localisation += r->localisation_mm;
+        ++localised;
+      }
+      if (r->found && r->first_present >= 0) {
+        delay = std::max(delay, static_cast<double>(r->first_found - r->first_present));
+        ++delays;
+      }
+    }
+    std::printf("%-8s %5zu %7.2f %9.2f %10.2f %9.0f\n", kind.c_str(), list.size(),
+                present > 0 ? static_cast<double>(found) / present : 0.0,
+                reported > 0 ? static_cast<double>(matched) / reported : 1.0, localised ? localisation / localised : NAN,
+                delays ? delay : NAN);
+  }
+  int scanned = 0, alarms = 0;
+  for (const auto& entry : clean_results) {
+    scanned += entry["layers_scanned"].get<int>();
+    alarms += entry["layers_with_alarm"].get<int>();
+    std::printf("clean %-28s %3d/%3d scanned layers with a false alarm%s\n", entry["part"].get<std::string>().c_str(),
+                entry["layers_with_alarm"].get<int>(), entry["layers_scanned"].get<int>(),
+                entry.contains("error") ? (" (" + entry["error"].get<std::string>() + ")").c_str() : "");
+  }
+  if (scanned > 0) std::printf("false alarms: %.1f %% of %d scanned layers of clean prints\n", 100.0 * alarms / scanned, scanned);
+  std::printf("recall: present cases found; precision: reports that match a true defect; loc: reported centroid to "
+              "true centre; delay: worst first-found minus first-present layer\n");
+  return 0;
+}

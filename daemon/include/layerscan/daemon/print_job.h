@@ -1,0 +1,113 @@
+// The in-situ monitoring job: print a G-code file with scan blocks between layers, take a snapshot at every scan
+// step, and check each scanned layer against the model while the print goes on.
+//
+//   job thread:    stream the injected file -> at each "@layerscan snapshot": M400 + M114, check the position,
+//                  capture -> hand the frame to the worker -> resume at once
+//   worker thread: frame -> laser line -> points at the camera's real pose -> layer height map; at the end of a
+//                  scan block: expected surface (model + toolpaths), comparison, defects, layer report
+// The print never waits for image processing. Pausing and stopping (by the user, by a signal, or because of a
+// defect) take effect where the head is parked above the print: at a scan step, retracted, clear of the part.
+#pragma once
+
+#include <Eigen/Core>
+#include <atomic>
+#include <filesystem>
+#include <functional>
+#include <optional>
+#include <string>
+
+#include "layerscan/gcode/injector.h"
+#include "layerscan/gcode/machine_state.h"
+#include "layerscan/inspect/deviation.h"
+#include "layerscan/inspect/job_report.h"
+#include "layerscan/inspect/scanner_profile.h"
+#include "layerscan/printer/camera.h"
+#include "layerscan/printer/marlin_client.h"
+#include "layerscan/printer/serial_port.h"
+
+namespace layerscan {
+class ConfigNode;
+}
+
+namespace layerscan::daemon {
+
+enum class OnDefect { Continue, Pause, Stop };
+std::optional<OnDefect> parse_on_defect(const std::string& text);
+
+// Requests from outside the job thread (signals, the command line, the service API).
+struct JobControl {
+  std::atomic<bool> stop{false};    // end the print safely, keep the results
+  std::atomic<bool> pause{false};   // park at the next scan step and wait
+  std::atomic<bool> resume{false};  // leave a pause
+  std::atomic<bool> paused{false};  // (state, set by the job)
+};
+
+struct PrintJobSettings {
+  std::filesystem::path gcode_file;
+  std::filesystem::path model_file;  // empty: no model; layers are judged against the G-code's toolpaths
+  std::filesystem::path out_folder;  // the job folder
+  // Explicit placement: the model's bounding-box centre at (x, y), rotated by z degrees about its own axis.
+  std::optional<Eigen::Vector3d> placement;
+  gcode::MachineProfile machine;
+  gcode::InjectionOptions injection;  // scan plan and schedule
+  inspect::ScannerProfile scanner;
+  inspect::DefectOptions defects;
+  double cell_mm = 0.2;  // height-map grid
+  double bead_flank_mm = 0.0;  // each side of a bead taken as its rounded flank, not its top (not judged)
+  OnDefect on_defect = OnDefect::Continue;
+  std::filesystem::path reference_file;  // reuse this stored bed reference instead of scanning the bare bed
+  double reference_drift_limit_mm = 0.1;  // a reused reference whose bed reads further off than this is refused
+  double position_tolerance_mm = 0.05;    // M114 against the planned snapshot position
+  printer::MarlinClient::Options client;
+  std::string profile_name;
+  std::string camera_name;
+  std::string printer_name;
+  std::string time_scale_note;  // e.g. "virtual printer at 200x speed-up: wall times are compressed"
+
+  // Reads "machine", "scan_plan", the scanner sections and "defects"/"heightmap" of a profile.
+  static PrintJobSettings from_config(const ConfigNode& root);
+};
+
+// Called on the worker thread as layers finish, and on the job thread for state changes.
+struct PrintJobHooks {
+  std::function<void(const inspect::LayerResult&)> layer_done;
+  std::function<void(const std::string& state, const std::string& message)> state_changed;
+  std::function<void(std::size_t layer, std::size_t layer_count)> progress;
+  // On the job thread, right after a scan block's last snapshot, before the print resumes (-1: the reference).
+  std::function<void(int layer)> scan_taken;
+};
+
+struct PrintJobResult {
+  inspect::JobSummary summary;
+  std::filesystem::path folder;
+  int layers_scanned = 0;
+  int layers_unscanned = 0;
+  int defects = 0;
+  std::vector<std::string> defect_lines;  // "layer 7 (z 2.40): missing_material at (104.2, 98.7) 4.1 mm2 -0.92 mm"
+  double estimated_print_s = 0.0;  // the kinematic estimate for the real machine
+  double estimated_scan_s = 0.0;
+};
+
+class PrintJob {
+ public:
+  // Reads and checks the G-code and the model, plans the scans and places the model. Throws layerscan::Error
+  // (GcodeError, FileError, DataError "model does not match the G-code") before anything is sent.
+  PrintJob(PrintJobSettings settings, PrintJobHooks hooks = {});
+  ~PrintJob();
+  PrintJob(const PrintJob&) = delete;
+  PrintJob& operator=(const PrintJob&) = delete;
+
+  // Connects and prints. Printer errors end the job with state "failed" (the results so far are kept);
+  // camera errors only leave layers unscanned.
+  PrintJobResult run(printer::SerialPort& port, printer::Camera& camera, JobControl& control);
+
+  const std::string& placement_source() const;
+  Eigen::Vector3d placement() const;  // x, y, rotation in degrees
+  const gcode::InjectionResult& injection() const;
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace layerscan::daemon

@@ -1,0 +1,60 @@
+// A complete virtual printer for the job: the Marlin firmware behind a pty, the deposition model that turns its
+// extrusion into a height field (with injected print defects), and the scanner head that renders the camera
+// frames over it. `layerscan print --virtual`, `layerscan demo` and the defect benchmark all use it.
+#pragma once
+
+#include <filesystem>
+#include <memory>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "layerscan/common/config.h"
+#include "layerscan/printer/camera.h"
+#include "layerscan/printer/deposition.h"
+#include "layerscan/printer/serial_port.h"
+#include "layerscan/printer/snapshot_server.h"
+#include "layerscan/printer/virtual_printer.h"
+#include "layerscan/printer/virtual_scanner.h"
+
+namespace layerscan::daemon {
+
+struct VirtualRigOptions {
+  std::vector<printer::PrintDefect> defects;
+  std::string faults;               // protocol fault spec (printer/virtual_printer.h); empty: the profile's
+  std::optional<std::uint64_t> seed;
+  std::optional<double> speedup;    // empty: the profile's virtual_printer.speedup
+  bool clean_twin = false;          // also deposit without defects (ground truth for benchmarks)
+  bool serve_snapshots = false;     // the camera is the HTTP snapshot URL of the scanner (exercises that path)
+  std::filesystem::path executed_log;
+};
+
+class VirtualRig {
+ public:
+  VirtualRig(const ConfigNode& profile, const VirtualRigOptions& options);
+  ~VirtualRig();
+  VirtualRig(const VirtualRig&) = delete;
+  VirtualRig& operator=(const VirtualRig&) = delete;
+
+  printer::SerialPort& port() { return *port_; }
+  printer::Camera& camera() { return camera_ ? *camera_ : *virtual_camera_; }
+  const printer::DepositionModel& deposition() const { return *deposition_; }
+  const printer::DepositionModel* clean_deposition() const { return clean_.get(); }
+  printer::VirtualPrinterRunner& printer() { return *runner_; }
+  double speedup() const { return speedup_; }
+  std::string describe() const;  // "virtual printer on /dev/pts/3 (speed-up 300x)"
+
+ private:
+  double speedup_ = 1.0;
+  std::unique_ptr<printer::DepositionModel> deposition_;
+  std::unique_ptr<printer::DepositionModel> clean_;
+  printer::FanoutObserver fanout_;
+  std::unique_ptr<printer::VirtualScanner> scanner_;
+  std::unique_ptr<printer::VirtualPrinterRunner> runner_;
+  std::unique_ptr<printer::SerialPort> port_;
+  std::unique_ptr<printer::Camera> virtual_camera_;
+  std::unique_ptr<printer::SnapshotServer> server_;
+  std::unique_ptr<printer::Camera> camera_;
+};
+
+}  // namespace layerscan::daemon

@@ -1,0 +1,272 @@
+// `layerscan print`: a print that is scanned between layers and checked against its model while it prints,
+// and `layerscan demo`: the same on the virtual printer with a bundled model and a defect injected part-way.
+#include <spdlog/spdlog.h>
+#include <unistd.h>
+
+#include <cstdio>
+#include <iostream>
+#include <sstream>
+#include <thread>
+
+#include "layerscan/common/config.h"
+#include "layerscan/common/error.h"
+#include "layerscan/daemon/commands.h"
+#include "layerscan/daemon/print_job.h"
+#include "layerscan/daemon/progress_bar.h"
+#include "layerscan/daemon/stop_signals.h"
+#include "layerscan/daemon/virtual_rig.h"
+#include "layerscan/gcode/time_estimate.h"
+
+namespace layerscan::daemon {
+namespace {
+
+std::filesystem::path data_dir() {
+  if (const char* override_dir = std::getenv("LAYERSCAN_DATA_DIR")) return override_dir;
+  return LAYERSCAN_DATA_DIR;
+}
+
+struct PrintArguments {
+  std::string gcode;
+  std::string model;
+  std::string port;
+  bool virtual_printer = false;
+  std::string config;
+  std::string out;
+  std::string scan = "profile";
+  std::string on_defect = "continue";
+  std::string camera;
+  std::string placement;
+  std::string reference;
+  int baud = 0;
+  // Virtual printer only.
+  std::string defects;
+  std::string faults;
+  std::optional<double> speedup;
+  std::optional<std::uint64_t> seed;
+  bool serve_snapshots = false;
+};
+
+// "every", "N" (every N layers), "2mm" (every 2 mm of height), "0,5,9" (these layers), "profile".
+void apply_scan_schedule(const std::string& spec, gcode::ScanSchedule& schedule) {
+  if (spec == "profile") return;
+  gcode::ScanSchedule chosen;
+  chosen.every_n_layers = 0;
+  chosen.include_last = true;
+  try {
+    if (spec == "every") {
+      chosen.every_n_layers = 1;
+    } else if (spec.size() > 2 && spec.compare(spec.size() - 2, 2, "mm") == 0) {
+      chosen.every_mm = std::stod(spec.substr(0, spec.size() - 2));
+      if (!(chosen.every_mm > 0)) throw std::invalid_argument("height");
+    } else if (spec.find(',') != std::string::npos) {
+      std::stringstream list(spec);
+      for (std::string item; std::getline(list, item, ',');) chosen.layers.push_back(std::stoi(item));
+    } else {
+      std::size_t used = 0;
+      chosen.every_n_layers = std::stoi(spec, &used);
+      if (used != spec.size() || chosen.every_n_layers < 1) throw std::invalid_argument("count");
+    }
+  } catch (const std::logic_error&) {
+    throw ConfigError("--scan " + spec + ": expected every, N (every N layers), Hmm (every H mm) or a list 0,5,9");
+  }
+  schedule = chosen;
+}
+
+Eigen::Vector3d parse_placement(const std::string& text) {
+  std::stringstream list(text);
+  std::vector<double> values;
+  try {
+    for (std::string item; std::getline(list, item, ',');) values.push_back(std::stod(item));
+  } catch (const std::logic_error&) {
+    values.clear();
+  }
+  if (values.size() != 2 && values.size() != 3) throw ConfigError("--placement " + text + ": expected X,Y[,ROTATION_DEG]");
+  return {values[0], values[1], values.size() == 3 ? values[2] : 0.0};
+}
+
+std::string default_job_folder(const std::string& gcode) {
+  char stamp[32];
+  const std::time_t now = std::time(nullptr);
+  std::tm local{};
+  localtime_r(&now, &local);
+  std::strftime(stamp, sizeof stamp, "%Y%m%d-%H%M%S", &local);
+  std::string name = "jobs/";
+  name += std::filesystem::path(gcode).stem().string();
+  name += "-";
+  name += stamp;
+  return name;
+}
+
+void print_summary(const PrintJobResult& result, const PrintJob& job, double speedup) {
+  const auto& summary = result.summary;
+  std::printf("%s: %d layers printed, %d scanned, %d unscanned; %d defect%s\n", summary.state.c_str(),
+              summary.layers_printed, result.layers_scanned, result.layers_unscanned, result.defects,
+              result.defects == 1 ? "" : "s");
+  if (!summary.message.empty()) std::printf("  %s\n", summary.message.c_str());
+  for (const auto& line : result.defect_lines) std::printf("  %s\n", line.c_str());
+  if (job.placement_source().rfind("no model", 0) == 0) {
+    std::printf("%s\n", job.placement_source().c_str());
+  } else {
+    std::printf("model placed at (%.2f, %.2f), rotation %.1f deg (%s)\n", job.placement().x(), job.placement().y(),
+                job.placement().z(), job.placement_source().c_str());
+  }
+  const double share = summary.print_time_s > summary.scan_overhead_s
+                           ? 100.0 * summary.scan_overhead_s / (summary.print_time_s - summary.scan_overhead_s)
+                           : 0.0;
+  std::printf("wall time %.1f s, of which scanning %.1f s (%.0f %% on top of printing)%s\n", summary.print_time_s,
+              summary.scan_overhead_s, share, speedup > 1.0 ? " at the virtual printer's speed-up" : "");
+  std::printf("on the real machine (kinematic estimate): print %s, scans %s (%.0f %%)\n",
+              gcode::format_duration(result.estimated_print_s).c_str(),
+              gcode::format_duration(result.estimated_scan_s).c_str(),
+              result.estimated_print_s > 0 ? 100.0 * result.estimated_scan_s / result.estimated_print_s : 0.0);
+  std::printf("report: %s\n", (result.folder / "report.html").c_str());
+}
+
+int run_print(const PrintArguments& arguments, bool demo) {
+  if (arguments.virtual_printer == !arguments.port.empty()) {
+    throw ConfigError("print: give either --port DEVICE or --virtual");
+  }
+  std::string config = arguments.config;
+  if (config.empty() && arguments.virtual_printer) config = (data_dir() / "configs" / "ender3-virtual.json").string();
+  if (config.empty()) throw ConfigError("print: --config PROFILE is required with a real printer");
+  const ConfigNode profile = load_config(config);
+  PrintJobSettings settings = PrintJobSettings::from_config(profile);
+  settings.gcode_file = arguments.gcode;
+  settings.model_file = arguments.model;
+  settings.out_folder = arguments.out.empty() ? default_job_folder(arguments.gcode) : arguments.out;
+  apply_scan_schedule(arguments.scan, settings.injection.plan.schedule);
+  const auto on_defect = parse_on_defect(arguments.on_defect);
+  if (!on_defect) throw ConfigError("--on-defect " + arguments.on_defect + ": expected continue, pause or stop");
+  settings.on_defect = *on_defect;
+  if (!arguments.placement.empty()) settings.placement = parse_placement(arguments.placement);
+  settings.reference_file = arguments.reference;
+
+  StopSignals signals;  // before any thread starts
+  JobControl control;
+  signals.forward_to(&control.stop);
+
+  std::unique_ptr<VirtualRig> rig;
+  std::unique_ptr<printer::SerialPort> port;
+  std::unique_ptr<printer::Camera> camera;
+  if (arguments.virtual_printer) {
+    VirtualRigOptions options;
+    options.defects = printer::parse_print_defects(arguments.defects);
+    options.faults = arguments.faults;
+    options.seed = arguments.seed;
+    options.speedup = arguments.speedup;
+    options.serve_snapshots = arguments.serve_snapshots || arguments.camera.rfind("http", 0) == 0;
+    rig = std::make_unique<VirtualRig>(profile, options);
+    settings.printer_name = rig->describe();
+    // At a speed-up the printer's seconds pass quickly: the link's timeouts must not be shorter than its work.
+    settings.client.long_command_timeout = std::chrono::milliseconds(600000);
+  } else {
+    const long long baud = arguments.baud > 0 ? arguments.baud : profile["serial"].integer_or("baud", 115200);
+    port = printer::open_serial_port(arguments.port, static_cast<int>(baud));
+    settings.printer_name = arguments.port;
+    printer::CameraOptions camera_options;
+    camera_options.width_px = settings.scanner.camera.width_px;
+    camera_options.height_px = settings.scanner.camera.height_px;
+    const std::string spec = arguments.camera.empty() ? profile["camera"].string_or("source", "v4l2:/dev/video0")
+                                                      : arguments.camera;
+    camera = printer::open_camera(spec, camera_options);
+  }
+  printer::SerialPort& link = rig ? rig->port() : *port;
+  printer::Camera& frames = rig ? rig->camera() : *camera;
+  settings.camera_name = frames.describe();
+
+  ProgressBar progress(demo ? "demo" : "print");
+  PrintJobHooks hooks;
+  hooks.progress = [&](std::size_t layer, std::size_t count) { progress.update(layer, count); };
+  hooks.state_changed = [&](const std::string& state, const std::string& message) {
+    if (state == "paused") {
+      progress.finish();
+      std::fprintf(stderr, "%s: type 'resume' and Enter to continue, 'stop' to end the print safely\n",
+                   message.c_str());
+    } else if (state != "printing" && state != "connecting") {
+      spdlog::info("job {}{}{}", state, message.empty() ? "" : ": ", message);
+    }
+  };
+  PrintJob job(settings, hooks);
+  if (arguments.model.empty()) {
+    spdlog::info("{}: {}; {}", arguments.gcode, job.injection().summary(), job.placement_source());
+  } else {
+    spdlog::info("{}: {}; model {} placed at ({:.2f}, {:.2f}) ({})", arguments.gcode, job.injection().summary(),
+                 arguments.model, job.placement().x(), job.placement().y(), job.placement_source());
+  }
+  // Commands on standard input while printing: resume, pause, stop.
+  std::thread console([&control] {
+    for (std::string line; std::getline(std::cin, line);) {
+      if (line == "resume" || line == "r") control.resume = true;
+      if (line == "pause" || line == "p") control.pause = true;
+      if (line == "stop" || line == "s") control.stop = true;
+    }
+  });
+  console.detach();  // blocked in getline until stdin closes; nothing of the job is left for it to touch
+  const PrintJobResult result = job.run(link, frames, control);
+  progress.finish();
+  print_summary(result, job, rig ? rig->speedup() : 1.0);
+  return result.summary.state == "finished" ? 0 : 1;
+}
+
+void add_print_options(CLI::App& command, PrintArguments& arguments) {
+  command.add_option("--config", arguments.config,
+                     "Printer and scanner profile (default with --virtual: configs/ender3-virtual.json)");
+  command.add_option("--out,-o", arguments.out, "Job folder for the reports (default: jobs/<file>-<time>)");
+  command.add_option("--scan", arguments.scan,
+                     "Which layers to scan: every, N (every N layers), Hmm (every H mm), 0,5,9, or profile");
+  command.add_option("--on-defect", arguments.on_defect, "continue, pause (park and wait for resume) or stop");
+  command.add_option("--placement", arguments.placement,
+                     "X,Y[,ROT]: the model's bounding-box centre on the bed (default: from the G-code)");
+  command.add_option("--reference", arguments.reference, "Reuse this stored bed reference (reference.json of a job)");
+  command.add_option("--defects", arguments.defects,
+                     "Virtual printer: print defects to inject, e.g. skip:z=2-2.6,box=100/100/104/104");
+  command.add_option("--faults", arguments.faults, "Virtual printer: protocol faults, e.g. corrupt=0.01,drop_ok=0.01");
+  command.add_option("--speedup", arguments.speedup, "Virtual printer: simulated seconds per real second");
+  command.add_option("--seed", arguments.seed, "Virtual printer: fault seed");
+  command.add_flag("--serve-snapshots", arguments.serve_snapshots,
+                   "Virtual printer: take frames through its HTTP snapshot URL (like mjpg-streamer)");
+}
+
+}  // namespace
+
+void add_print_commands(CLI::App& app) {
+  auto arguments = std::make_shared<PrintArguments>();
+  CLI::App* print = app.add_subcommand("print", "Print a G-code file, scanning between layers and checking each "
+                                                "scanned layer against the model");
+  print->add_option("gcode", arguments->gcode, "G-code file")->required()->check(CLI::ExistingFile);
+  print->add_option("--model", arguments->model,
+                    "The part's STL (binary or ASCII); without it layers are judged against the G-code's toolpaths");
+  print->add_option("--port", arguments->port, "Serial port of the printer");
+  print->add_flag("--virtual", arguments->virtual_printer, "Print on the virtual printer and its scanner");
+  print->add_option("--camera", arguments->camera,
+                    "v4l2:/dev/video0, http://HOST:PORT/?action=snapshot, folder:DIR or virtual (overrides the profile)");
+  print->add_option("--baud", arguments->baud, "Baud rate (default: the profile's serial.baud)");
+  add_print_options(*print, *arguments);
+  print->callback([arguments] {
+    const int status = run_print(*arguments, false);
+    if (status != 0) throw CLI::RuntimeError(status);
+  });
+
+  auto demo = std::make_shared<PrintArguments>();
+  CLI::App* demo_command = app.add_subcommand(
+      "demo", "No hardware: print the bundled part on the virtual printer with a defect injected part-way, scan, "
+              "compare, report");
+  demo_command->add_option("--out,-o", demo->out, "Job folder (default: demo-job)");
+  demo_command->add_option("--defects", demo->defects, "Print defects to inject instead of the demo's");
+  demo_command->add_option("--speedup", demo->speedup, "Virtual printer speed-up (default 400)");
+  demo_command->callback([demo] {
+    PrintArguments arguments = *demo;
+    const std::filesystem::path folder = data_dir() / "daemon" / "demo";
+    arguments.gcode = (folder / "demo_step.gcode").string();
+    arguments.model = (folder / "demo_step.stl").string();
+    arguments.virtual_printer = true;
+    if (arguments.out.empty()) arguments.out = "demo-job";
+    // A 4 x 4 mm patch of the base's solid top left out for its three top layers (2.4-3.0 mm): missing material.
+    if (arguments.defects.empty()) arguments.defects = "skip:z=2.35-3.05,box=100/106/104/110";
+    if (!arguments.speedup) arguments.speedup = 400.0;
+    const int status = run_print(arguments, true);
+    if (status != 0) throw CLI::RuntimeError(status);
+  });
+}
+
+}  // namespace layerscan::daemon

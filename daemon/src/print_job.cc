@@ -1,0 +1,642 @@
+#include "layerscan/daemon/print_job.h"
+
+#include <spdlog/spdlog.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <condition_variable>
+#include <ctime>
+#include <deque>
+#include <mutex>
+#include <thread>
+#include <variant>
+
+#include "layerscan/common/atomic_file.h"
+#include "layerscan/common/config.h"
+#include "layerscan/common/error.h"
+#include "layerscan/gcode/parser.h"
+#include "layerscan/gcode/time_estimate.h"
+#include "layerscan/inspect/in_situ.h"
+#include "layerscan/inspect/model.h"
+#include "layerscan/inspect/model_registration.h"
+#include "layerscan/printer/marlin_line.h"
+
+namespace layerscan::daemon {
+
+std::optional<OnDefect> parse_on_defect(const std::string& text) {
+  if (text == "continue") return OnDefect::Continue;
+  if (text == "pause") return OnDefect::Pause;
+  if (text == "stop") return OnDefect::Stop;
+  return std::nullopt;
+}
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+double seconds_since(Clock::time_point start) { return std::chrono::duration<double>(Clock::now() - start).count(); }
+
+std::string local_time_iso8601() {
+  const std::time_t now = std::time(nullptr);
+  std::tm local{};
+  localtime_r(&now, &local);
+  char text[32];
+  std::strftime(text, sizeof text, "%Y-%m-%dT%H:%M:%S%z", &local);
+  return text;
+}
+
+inspect::DefectOptions defect_options_from_config(const ConfigNode& node) {
+  inspect::DefectOptions options;
+  options.min_depth_mm = node.number_in_or("min_depth_mm", 0.01, 100, options.min_depth_mm);
+  options.min_excess_mm = node.number_in_or("min_excess_mm", 0.01, 100, options.min_excess_mm);
+  options.min_area_mm2 = node.number_in_or("min_area_mm2", 0, 10000, options.min_area_mm2);
+  options.outside_margin_mm = node.number_in_or("outside_margin_mm", 0, 50, options.outside_margin_mm);
+  options.max_shift_mm = node.number_in_or("max_shift_mm", 0, 50, options.max_shift_mm);
+  options.min_shift_mm = node.number_in_or("min_shift_mm", 0.01, 50, options.min_shift_mm);
+  options.drift_threshold_mm = node.number_in_or("drift_threshold_mm", 0.01, 100, options.drift_threshold_mm);
+  options.detached_fraction = node.number_in_or("detached_fraction", 0.01, 1, options.detached_fraction);
+  if (const auto problem = options.check(); !problem.empty()) node.fail("", problem);
+  return options;
+}
+
+// The pieces of an "@layerscan ..." line: the marker's verb and its key=value fields.
+struct Marker {
+  std::string verb;  // begin, snapshot, end
+  gcode::Line line;
+};
+
+std::optional<Marker> parse_marker(const std::string& text) {
+  const std::string_view view(text);
+  const std::size_t start = view.find_first_not_of(" \t");
+  if (start == std::string_view::npos || view.compare(start, 10, "@layerscan") != 0) return std::nullopt;
+  gcode::Line line;
+  gcode::parse_line(text, line);
+  Marker marker;
+  const std::size_t verb_start = view.find_first_not_of(" \t", start + 10);
+  if (verb_start == std::string_view::npos) return std::nullopt;
+  const std::size_t verb_end = view.find_first_of(" \t;", verb_start);
+  marker.verb = std::string(view.substr(verb_start, verb_end == std::string_view::npos ? std::string_view::npos
+                                                                                        : verb_end - verb_start));
+  marker.line = std::move(line);
+  return marker;
+}
+
+double marker_number(const Marker& marker, std::string_view key) {
+  const auto value = gcode::marker_field(marker.line, key);
+  if (!value) throw GcodeError("@layerscan " + marker.verb + " marker without " + std::string(key) + "=");
+  return std::stod(std::string(*value));
+}
+
+int marker_layer(const Marker& marker) {
+  const auto value = gcode::marker_field(marker.line, "layer");
+  if (!value) throw GcodeError("@layerscan " + marker.verb + " marker without layer=");
+  return *value == "reference" ? -1 : std::stoi(std::string(*value));
+}
+
+std::vector<std::string> split_lines(const std::string& text) {
+  std::vector<std::string> lines;
+  for (std::size_t start = 0; start < text.size();) {
+    std::size_t end = text.find('\n', start);
+    if (end == std::string::npos) end = text.size();
+    std::size_t stop = end;
+    if (stop > start && text[stop - 1] == '\r') --stop;
+    lines.emplace_back(text, start, stop - start);
+    start = end + 1;
+  }
+  return lines;
+}
+
+// Work for the image-processing thread.
+struct FrameItem {
+  int layer = 0;
+  int step = 0;
+  cv::Mat image;
+  inspect::ScanPose pose;
+};
+struct ScanEndItem {
+  int layer = 0;
+  double scan_seconds = 0.0;
+  int frames = 0;
+  int frames_failed = 0;
+  std::string failure;  // the first camera or position problem of the block
+};
+using WorkItem = std::variant<FrameItem, ScanEndItem>;
+
+}  // namespace
+
+PrintJobSettings PrintJobSettings::from_config(const ConfigNode& root) {
+  PrintJobSettings settings;
+  settings.machine = gcode::MachineProfile::from_config(root["machine"]);
+  settings.injection.plan = gcode::ScanPlanOptions::from_config(root["scan_plan"]);
+  settings.scanner = inspect::scanner_profile_from_config(root);
+  settings.defects = defect_options_from_config(root["defects"]);
+  settings.cell_mm = root["inspection"].number_in_or("cell_mm", 0.02, 5.0, settings.cell_mm);
+  settings.profile_name = root.file();
+  return settings;
+}
+
+struct PrintJob::Impl {
+  PrintJobSettings settings;
+  PrintJobHooks hooks;
+  gcode::InjectionResult injected;
+  gcode::PrintAnalysis analysis;  // of the original file, with its extrusion segments
+  std::vector<std::string> lines;
+  std::optional<inspect::Model> model;
+  Eigen::Vector3d placement{0, 0, 0};
+  std::string placement_source;
+  gcode::TimeEstimate estimate;
+  inspect::InSituScanner scanner;
+
+  // Worker state (only the worker thread touches it after start).
+  std::mutex mutex;
+  std::condition_variable ready;
+  std::deque<WorkItem> queue;
+  bool no_more_work = false;
+  std::optional<inspect::JobReportWriter> writer;
+  std::optional<inspect::BedReference> bed;
+  std::vector<Eigen::Vector3d> reference_points;
+  std::optional<inspect::SurfaceSampler> sampler;
+  int sampler_layer = -2;
+  int frames_processed_in_layer = 0;
+  int frames_unreadable_in_layer = 0;
+  std::optional<inspect::ToolpathRaster> raster;
+  int raster_layers = 0;  // layers 0..raster_layers-1 are in the raster
+  std::atomic<bool> defect_found{false};
+  std::atomic<int> layers_scanned{0};
+  std::atomic<int> layers_unscanned{0};
+  std::vector<std::string> defect_lines;  // worker writes, read after join
+  int defect_count = 0;
+  double scan_seconds_total = 0.0;
+  std::string worker_failure;
+
+  void prepare();
+  void place_model();
+  void work();
+  void process(FrameItem& item);
+  void finish_scan(const ScanEndItem& item);
+  inspect::GridGeometry grid_for_layer(int layer, int& rows, int& columns) const;
+  void push(WorkItem item) {
+    {
+      std::lock_guard lock(mutex);
+      queue.push_back(std::move(item));
+    }
+    ready.notify_one();
+  }
+};
+
+void PrintJob::Impl::prepare() {
+  const std::string text = read_file(settings.gcode_file);
+  if (!settings.reference_file.empty()) settings.injection.plan.reference_scan = false;
+  try {
+    injected = gcode::inject_scans(text, settings.machine, settings.injection);
+  } catch (const GcodeError& error) {
+    throw GcodeError(settings.gcode_file.string() + ": " + error.what());
+  }
+  gcode::AnalysisOptions analysis_options = settings.injection.analysis;
+  analysis_options.keep_segments = true;
+  analysis = gcode::analyze_print(text, settings.machine, analysis_options);
+  if (analysis.layers.size() != injected.analysis.layers.size()) {
+    throw GcodeError(settings.gcode_file.string() + ": layer detection is not repeatable (internal error)");
+  }
+  lines = split_lines(injected.output);
+  // Every line must fit Marlin's buffer: refuse the file now rather than stop the print half-way.
+  for (std::size_t i = 0; i < lines.size(); ++i) {
+    const std::string command = printer::strip_gcode_comment(lines[i]);
+    if (command.empty() || command.front() == '@') continue;
+    if (printer::frame_marlin_line(9999999, command).size() + 1 > printer::kMarlinMaxCommandBytes) {
+      throw GcodeError(settings.gcode_file.string() + ": a line is too long for Marlin's " +
+                       std::to_string(printer::kMarlinMaxCommandBytes) + "-byte buffer: " + command);
+    }
+  }
+  estimate = gcode::estimate_print_time(injected.output, settings.machine, settings.injection.plan.snapshot_time_s);
+  scanner = inspect::InSituScanner::from_profile(settings.scanner);
+  if (const auto problem = scanner.check(); !problem.empty()) throw ConfigError(problem);
+  if (!settings.model_file.empty()) {
+    model = inspect::Model::load_stl(settings.model_file);
+    place_model();
+  } else {
+    placement_source = "no model: layers are judged against the G-code's own toolpaths";
+  }
+  if (!settings.reference_file.empty()) {
+    bed = inspect::BedReference::from_json(nlohmann::json::parse(read_file(settings.reference_file), nullptr, false),
+                                           settings.reference_file.string());
+  }
+}
+
+void PrintJob::Impl::place_model() {
+  const gcode::BedBox& box = analysis.print_bbox;
+  if (analysis.layers.empty()) throw GcodeError(settings.gcode_file.string() + ": no layers to print");
+  if (settings.placement) {
+    placement = *settings.placement;
+    placement_source = "explicit";
+  } else {
+    // Register the model's footprint onto the first layers' extrusion (skirts and brims left out).
+    std::vector<std::array<Eigen::Vector2d, 2>> segments;
+    const std::size_t layers = std::min<std::size_t>(2, analysis.layers.size());
+    for (std::size_t l = 0; l < layers; ++l) {
+      const gcode::Layer& layer = analysis.layers[l];
+      for (std::size_t i = layer.segment_begin; i < layer.segment_end && i < analysis.segments.size(); ++i) {
+        const gcode::Segment& segment = analysis.segments[i];
+        std::string feature = analysis.feature_names[segment.feature];
+        std::transform(feature.begin(), feature.end(), feature.begin(), [](unsigned char c) { return std::tolower(c); });
+        if (feature.find("skirt") != std::string::npos || feature.find("brim") != std::string::npos) continue;
+        segments.push_back({Eigen::Vector2d(segment.from[0], segment.from[1]), Eigen::Vector2d(segment.to[0], segment.to[1])});
+      }
+    }
+    inspect::ToolpathRegistrationOptions options;
+    options.first_layer_height_mm = analysis.layers.front().height_mm > 0 ? analysis.layers.front().height_mm : 0.2;
+    options.toolpath_top_mm = analysis.layers[layers - 1].z_mm;
+    const inspect::ToolpathRegistration fit = inspect::register_model_to_toolpaths(*model, segments, options);
+    if (!fit.valid || fit.model_mismatch) {
+      throw DataError("model does not match the G-code: " + fit.brief() + " (" + settings.model_file.string() +
+                      " vs " + settings.gcode_file.string() + "); give --placement X,Y[,ROT] if it is placed on purpose");
+    }
+    placement = Eigen::Vector3d(fit.centre_mm.x(), fit.centre_mm.y(), fit.rotation_deg);
+    placement_source = "registered to the first layers' toolpaths (score " + gcode::format_fixed(fit.score, 2) + ")";
+  }
+  model->place(Eigen::Vector3d(placement.x(), placement.y(), 0.0), placement.z());
+  // A model that does not match the G-code would flag every layer: refuse it with the numbers.
+  const Eigen::Vector3d low = model->placed_min_mm();
+  const Eigen::Vector3d high = model->placed_max_mm();
+  const double height = high.z() - low.z();
+  const double tolerance = std::max(1.0, 2.0 * analysis.layers.back().height_mm);
+  std::string problem;
+  if (std::abs(height - analysis.top_z_mm) > tolerance) {
+    problem = "the model is " + gcode::format_fixed(height, 2) + " mm tall, the G-code prints " +
+              gcode::format_fixed(analysis.top_z_mm, 2) + " mm";
+  } else if (low.x() < box.min_x - 2.0 || low.y() < box.min_y - 2.0 || high.x() > box.max_x + 2.0 ||
+             high.y() > box.max_y + 2.0) {
+    problem = "the placed model (" + gcode::format_fixed(high.x() - low.x(), 1) + " x " +
+              gcode::format_fixed(high.y() - low.y(), 1) + " mm) reaches beyond the printed area (" +
+              gcode::format_fixed(box.max_x - box.min_x, 1) + " x " + gcode::format_fixed(box.max_y - box.min_y, 1) +
+              " mm)";
+  }
+  if (!problem.empty()) {
+    throw DataError("model does not match the G-code: " + problem + " (" + settings.model_file.string() + " vs " +
+                    settings.gcode_file.string() + ")");
+  }
+}
+
+inspect::GridGeometry PrintJob::Impl::grid_for_layer(int layer, int& rows, int& columns) const {
+  const gcode::BedBox& box = layer < 0 ? analysis.print_bbox : analysis.layers[static_cast<std::size_t>(layer)].bbox_so_far;
+  const double margin = settings.defects.outside_margin_mm + 2.0;
+  inspect::GridLattice lattice{settings.cell_mm};
+  return lattice.grid_for({box.min_x - margin, box.min_y - margin}, {box.max_x + margin, box.max_y + margin}, rows,
+                          columns);
+}
+
+void PrintJob::Impl::work() {
+  for (;;) {
+    WorkItem item;
+    {
+      std::unique_lock lock(mutex);
+      ready.wait(lock, [&] { return !queue.empty() || no_more_work; });
+      if (queue.empty()) return;
+      item = std::move(queue.front());
+      queue.pop_front();
+    }
+    try {
+      if (auto* frame = std::get_if<FrameItem>(&item)) {
+        process(*frame);
+      } else {
+        finish_scan(std::get<ScanEndItem>(item));
+      }
+    } catch (const std::exception& error) {
+      // A bad frame or layer never takes down the print: it is reported and skipped.
+      spdlog::error("inspection: {}", error.what());
+      if (worker_failure.empty()) worker_failure = error.what();
+    }
+  }
+}
+
+void PrintJob::Impl::process(FrameItem& item) {
+  if (item.layer != sampler_layer) {
+    sampler_layer = item.layer;
+    frames_processed_in_layer = frames_unreadable_in_layer = 0;
+    int rows = 0, columns = 0;
+    const inspect::GridGeometry grid = grid_for_layer(item.layer, rows, columns);
+    sampler.emplace(grid, rows, columns, settings.injection.plan.step_mm, settings.injection.plan.scan_axis);
+  }
+  inspect::FramePoints points;
+  try {
+    points = inspect::frame_points(item.image, item.pose, scanner);
+  } catch (const DataError& error) {
+    ++frames_unreadable_in_layer;
+    spdlog::warn("layer {} step {}: {}", item.layer, item.step, error.what());
+    return;
+  }
+  ++frames_processed_in_layer;
+  if (item.layer < 0) {
+    reference_points.insert(reference_points.end(), points.points_mm.begin(), points.points_mm.end());
+  }
+  sampler->add(points.points_mm);
+}
+
+void PrintJob::Impl::finish_scan(const ScanEndItem& item) {
+  scan_seconds_total += item.scan_seconds;
+  const bool have_frames = sampler && sampler_layer == item.layer && frames_processed_in_layer > 0;
+  if (item.layer < 0) {
+    if (!have_frames) throw DataError("reference scan: no frame could be processed" +
+                                      (item.failure.empty() ? std::string() : " (" + item.failure + ")"));
+    bed = inspect::BedReference::fit(reference_points);
+    write_file_atomically(writer->folder() / "reference.json", bed->to_json().dump(1) + "\n");
+    spdlog::info("reference bed scan: {}", bed->brief());
+    reference_points.clear();
+    reference_points.shrink_to_fit();
+    sampler.reset();
+    return;
+  }
+  inspect::LayerResult result;
+  result.index = item.layer;
+  const gcode::Layer& layer = analysis.layers[static_cast<std::size_t>(item.layer)];
+  result.z_mm = layer.top_z_so_far_mm;
+  result.frames = item.frames;
+  result.frames_failed = item.frames_failed + (have_frames ? frames_unreadable_in_layer : 0);
+  result.scan_seconds = item.scan_seconds;
+  if (!item.failure.empty()) result.notes.push_back(item.failure);
+  if (!have_frames) {
+    result.scanned = false;
+    result.unscanned_reason = item.failure.empty() ? "no frame could be processed" : item.failure;
+    ++layers_unscanned;
+    writer->add_layer(result);
+    if (hooks.layer_done) hooks.layer_done(result);
+    return;
+  }
+  result.scanned = true;
+  result.grid = sampler->grid();
+  result.measured_mm = sampler->heights(bed ? &*bed : nullptr);
+  if (!bed) result.notes.push_back("no bed reference: heights are relative to the nominal bed plane");
+
+  // What should be there: the model up to this layer, and where the G-code laid material.
+  if (!raster) {
+    int rows = 0, columns = 0;
+    inspect::GridLattice fine{std::min(0.1, settings.cell_mm / 2.0)};
+    const inspect::GridGeometry grid = grid_for_layer(-1, rows, columns);
+    const Eigen::Vector2d high = grid.centre_of(rows - 1, columns - 1);
+    const inspect::GridGeometry raster_grid = fine.grid_for(grid.origin_mm, high, rows, columns);
+    raster.emplace(raster_grid, rows, columns);
+  }
+  for (; raster_layers <= item.layer; ++raster_layers) {
+    const gcode::Layer& added = analysis.layers[static_cast<std::size_t>(raster_layers)];
+    for (std::size_t i = added.segment_begin; i < added.segment_end && i < analysis.segments.size(); ++i) {
+      const gcode::Segment& segment = analysis.segments[i];
+      // The bead's flat top only: its rounded flanks are where the sheet reads a lower height.
+      const double width = segment.width_mm > 0 ? segment.width_mm : 0.45;
+      raster->add_segment({segment.from[0], segment.from[1]}, {segment.to[0], segment.to[1]}, segment.to[2],
+                          std::max(0.1, width - 2.0 * settings.bead_flank_mm));
+    }
+  }
+  const inspect::ExpectedLayer expected =
+      model ? inspect::expected_for_layer(*model, *raster, result.grid, sampler->sample_positions(), result.z_mm,
+                                          std::max(layer.height_mm, 0.05))
+            : inspect::expected_from_toolpaths(*raster, result.grid, sampler->sample_positions());
+  result.expected_mm = expected.expected_mm;
+  result.not_judged = expected.not_judged;
+  result.comparison = inspect::compare_layer(result.measured_mm, expected.expected_mm, result.grid, settings.defects,
+                                             expected.footprint, expected.not_judged);
+
+  // The bare bed around the part should read 0: a reused reference that drifted shows here first.
+  std::vector<double> bed_cells;
+  for (int row = 0; row < result.measured_mm.rows; ++row) {
+    for (int column = 0; column < result.measured_mm.cols; ++column) {
+      if (std::isfinite(result.measured_mm(row, column)) && !std::isfinite(expected.expected_mm(row, column)) &&
+          expected.footprint(row, column) == 0) {
+        bed_cells.push_back(result.measured_mm(row, column));
+      }
+    }
+  }
+  if (bed_cells.size() > 50) {
+    std::nth_element(bed_cells.begin(), bed_cells.begin() + static_cast<std::ptrdiff_t>(bed_cells.size() / 2),
+                     bed_cells.end());
+    const double bed_offset = bed_cells[bed_cells.size() / 2];
+    if (std::abs(bed_offset) > settings.reference_drift_limit_mm) {
+      result.notes.push_back("the bare bed around the part reads " + gcode::format_fixed(bed_offset, 3) +
+                             " mm: the bed reference may have drifted (re-scan it)");
+    }
+  }
+  ++layers_scanned;
+  for (const auto& defect : result.comparison.defects) {
+    ++defect_count;
+    char line[256];
+    std::snprintf(line, sizeof line, "layer %d (z %.2f): %s at (%.1f, %.1f) %.1f mm2 %+.2f mm", result.index,
+                  result.z_mm, inspect::to_string(defect.type).c_str(), defect.centroid_mm.x(), defect.centroid_mm.y(),
+                  defect.area_mm2, defect.max_deviation_mm);
+    defect_lines.emplace_back(line);
+    spdlog::warn("defect: {}", line);
+  }
+  if (!result.comparison.defects.empty()) defect_found = true;
+  writer->add_layer(result);
+  if (hooks.layer_done) hooks.layer_done(result);
+  sampler.reset();
+  sampler_layer = -2;
+}
+
+PrintJob::PrintJob(PrintJobSettings settings, PrintJobHooks hooks) : impl_(std::make_unique<Impl>()) {
+  impl_->settings = std::move(settings);
+  impl_->hooks = std::move(hooks);
+  impl_->prepare();
+}
+
+PrintJob::~PrintJob() = default;
+
+const std::string& PrintJob::placement_source() const { return impl_->placement_source; }
+Eigen::Vector3d PrintJob::placement() const { return impl_->placement; }
+const gcode::InjectionResult& PrintJob::injection() const { return impl_->injected; }
+
+PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera, JobControl& control) {
+  Impl& job = *impl_;
+  const PrintJobSettings& settings = job.settings;
+  const gcode::ScanPlanOptions& plan = settings.injection.plan;
+
+  inspect::JobInfo info;
+  info.job = settings.gcode_file.stem().string() + " " + local_time_iso8601();
+  info.gcode_file = settings.gcode_file.string();
+  info.model_file = settings.model_file.string();
+  info.model_summary = job.model ? job.model->report().brief() : "none (judged against the toolpaths)";
+  info.model_placement_mm = Eigen::Vector3d(job.placement.x(), job.placement.y(), 0.0);
+  info.model_rotation_deg = job.placement.z();
+  info.placement_source = job.placement_source;
+  info.profile = settings.profile_name;
+  info.camera = settings.camera_name.empty() ? camera.describe() : settings.camera_name;
+  info.printer = settings.printer_name;
+  info.started_at = local_time_iso8601();
+  info.layer_count = static_cast<int>(job.injected.analysis.layers.size());
+  job.writer.emplace(settings.out_folder, info);
+
+  inspect::JobSummary summary;
+  const auto set_state = [&](const std::string& state, const std::string& message) {
+    summary.state = state;
+    summary.message = message;
+    if (job.hooks.state_changed) job.hooks.state_changed(state, message);
+  };
+  std::thread worker([&job] { job.work(); });
+  const auto started = Clock::now();
+  printer::MarlinClient client(port, settings.client);
+  bool printer_usable = false;
+  int layers_printed = 0;
+  try {
+    set_state("connecting", port.name());
+    client.connect();
+    printer_usable = true;
+    set_state("printing", "");
+    std::vector<std::string> batch;
+    int block_layer = -2;
+    int block_frames = 0;
+    int block_failed = 0;
+    std::string block_failure;
+    Clock::time_point block_started;
+    printer::StreamCallbacks stream_options;
+    stream_options.cancel = &control.stop;
+    const auto flush = [&](bool synchronize) {
+      stream_options.synchronize = synchronize;
+      printer::StreamResult result = client.stream(batch, stream_options);
+      batch.clear();
+      return result;
+    };
+    // Where the head is parked above the print (at a scan step): the one place to pause or stop.
+    const auto park_point = [&] {
+      if (!control.stop && (control.pause || (settings.on_defect != OnDefect::Continue && job.defect_found))) {
+        if (settings.on_defect == OnDefect::Stop && job.defect_found && !control.pause) {
+          control.stop = true;
+          summary.message = "stopped on a defect";
+          return;
+        }
+        control.paused = true;
+        set_state("paused", job.defect_found ? "paused on a defect; resume to continue" : "paused");
+        while (!control.stop && !control.resume) {
+          client.poll(std::chrono::milliseconds(100));  // keeps reading temperatures and keepalives
+        }
+        control.pause = false;
+        control.resume = false;
+        control.paused = false;
+        job.defect_found = false;
+        if (!control.stop) set_state("printing", "resumed");
+      }
+    };
+    for (std::size_t i = 0; i < job.lines.size() && !control.stop; ++i) {
+      const std::string& line = job.lines[i];
+      const std::optional<Marker> marker = line.find("@layerscan") != std::string::npos ? parse_marker(line) : std::nullopt;
+      if (!marker) {
+        batch.push_back(line);
+        continue;
+      }
+      if (marker->verb == "begin") {
+        flush(false);  // the layer so far: buffered by the firmware, the head keeps moving
+        block_layer = marker_layer(*marker);
+        block_frames = block_failed = 0;
+        block_failure.clear();
+        block_started = Clock::now();
+        if (block_layer >= 0) {
+          layers_printed = block_layer + 1;
+          if (job.hooks.progress) job.hooks.progress(static_cast<std::size_t>(block_layer), job.injected.analysis.layers.size());
+        }
+      } else if (marker->verb == "snapshot") {
+        const printer::StreamResult synced = flush(true);  // ends with M400 + M114
+        if (control.stop) break;
+        ++block_frames;
+        const double x = marker_number(*marker, "x");
+        const double y = marker_number(*marker, "y");
+        const double z = marker_number(*marker, "z");
+        const auto& position = synced.final_position;
+        if (!position || std::abs(position->x_mm - x) > settings.position_tolerance_mm ||
+            std::abs(position->y_mm - y) > settings.position_tolerance_mm ||
+            std::abs(position->z_mm - z) > settings.position_tolerance_mm) {
+          ++block_failed;
+          if (block_failure.empty()) {
+            block_failure = "the head was not at the planned snapshot position (M114 " +
+                            (position ? gcode::format_fixed(position->x_mm, 2) + ", " + gcode::format_fixed(position->y_mm, 2) +
+                                            ", " + gcode::format_fixed(position->z_mm, 2)
+                                      : std::string("unreadable")) +
+                            ")";
+          }
+        } else {
+          try {
+            printer::Snapshot snapshot = camera.capture();
+            FrameItem frame;
+            frame.layer = block_layer;
+            frame.step = static_cast<int>(marker_number(*marker, "step"));
+            frame.image = std::move(snapshot.image);
+            frame.pose.camera_x_mm = position->x_mm + plan.camera_offset_mm[0];
+            frame.pose.camera_y_mm = position->y_mm + plan.camera_offset_mm[1];
+            frame.pose.camera_height_mm = position->z_mm + plan.camera_above_nozzle_mm;
+            job.push(std::move(frame));
+          } catch (const CameraError& error) {
+            ++block_failed;
+            if (block_failure.empty()) block_failure = std::string("camera failed: ") + error.what();
+            spdlog::warn("layer {}: {}", block_layer, error.what());
+          }
+        }
+        park_point();
+      } else if (marker->verb == "end") {
+        if (job.hooks.scan_taken) job.hooks.scan_taken(block_layer);
+        flush(false);  // the return to the print
+        ScanEndItem end;
+        end.layer = block_layer;
+        end.scan_seconds = seconds_since(block_started);
+        end.frames = block_frames;
+        end.frames_failed = block_failed;
+        end.failure = block_failure;
+        job.push(end);
+        block_layer = -2;
+      }
+    }
+    if (!control.stop) flush(true);
+    if (control.stop) {
+      set_state("stopping", summary.message.empty() ? "stop requested" : summary.message);
+    }
+  } catch (const Error& error) {
+    summary.message = error.what();
+    summary.state = "failed";
+    spdlog::error("print stopped: {}", error.what());
+  }
+
+  // A stopped or failed print is left safe: nozzle off the part, heaters off.
+  if (control.stop || summary.state == "failed") {
+    if (printer_usable && client.failure().empty()) {
+      try {
+        const double lift = std::min(10.0, settings.machine.max_z_mm - 1.0);
+        client.stream({"M83", "G1 E-2 F2400", "G91", "G1 Z" + gcode::format_fixed(std::max(lift, 0.0), 1) + " F600",
+                       "G90", "M104 S0", "M140 S0", "M107"});
+      } catch (const Error& error) {
+        spdlog::error("could not leave the printer safe: {}", error.what());
+      }
+    } else if (printer_usable) {
+      spdlog::error("the printer link failed; check the printer (heaters may still be on)");
+    }
+  }
+  {
+    std::lock_guard lock(job.mutex);
+    job.no_more_work = true;
+  }
+  job.ready.notify_one();
+  worker.join();
+
+  summary.print_time_s = seconds_since(started);
+  summary.scan_overhead_s = job.scan_seconds_total;
+  summary.layers_printed = layers_printed;
+  if (summary.state != "failed") {
+    if (control.stop) {
+      summary.state = "stopped";
+      if (summary.message.empty()) summary.message = "stopped on request";
+    } else {
+      summary.state = "finished";
+    }
+  }
+  if (!job.worker_failure.empty() && summary.message.empty()) summary.message = "inspection: " + job.worker_failure;
+  job.writer->finish(summary);
+  set_state(summary.state, summary.message);
+
+  PrintJobResult result;
+  result.summary = summary;
+  result.folder = job.writer->folder();
+  result.layers_scanned = job.layers_scanned;
+  result.layers_unscanned = job.layers_unscanned;
+  result.defects = job.defect_count;
+  result.defect_lines = job.defect_lines;
+  result.estimated_print_s = job.estimate.print_s;
+  result.estimated_scan_s = job.estimate.scan_s;
+  return result;
+}
+
+}  // namespace layerscan::daemon

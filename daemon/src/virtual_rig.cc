@@ -1,0 +1,51 @@
+#include "layerscan/daemon/virtual_rig.h"
+
+namespace layerscan::daemon {
+
+VirtualRig::VirtualRig(const ConfigNode& profile, const VirtualRigOptions& options) {
+  const ConfigNode section = profile["virtual_printer"];
+  speedup_ = options.speedup.value_or(section.number_in_or("speedup", 0.001, 1e7, 1.0));
+  const printer::DepositionOptions deposition = printer::DepositionOptions::from_config(profile);
+  deposition_ = std::make_unique<printer::DepositionModel>(deposition, options.defects);
+  fanout_.add(deposition_.get());
+  if (options.clean_twin) {
+    clean_ = std::make_unique<printer::DepositionModel>(deposition);
+    fanout_.add(clean_.get());
+  }
+  scanner_ = std::make_unique<printer::VirtualScanner>(*deposition_, printer::VirtualScannerOptions::from_config(profile));
+
+  printer::VirtualPrinterRunner::Options runner;
+  runner.firmware = printer::virtual_firmware_options_from_config(profile);
+  if (!options.faults.empty()) runner.firmware.faults = printer::parse_fault_spec(options.faults, runner.firmware.faults);
+  if (options.seed) runner.firmware.faults.seed = *options.seed;
+  runner.speedup = speedup_;
+  runner.executed_log_path = options.executed_log;
+  runner_ = std::make_unique<printer::VirtualPrinterRunner>(runner, &fanout_);
+  const long long baud = profile["serial"].integer_or("baud", 115200);
+  port_ = printer::open_serial_port(runner_->slave_path(), static_cast<int>(baud));
+
+  printer::CameraOptions camera;
+  camera.width_px = scanner_->options().camera.width_px;
+  camera.height_px = scanner_->options().camera.height_px;
+  virtual_camera_ = printer::open_camera("virtual", camera, [this] { return scanner_->render(); });
+  if (options.serve_snapshots) {
+    server_ = std::make_unique<printer::SnapshotServer>(*virtual_camera_);
+    camera_ = printer::open_camera(server_->snapshot_url(), camera);
+  }
+}
+
+VirtualRig::~VirtualRig() {
+  // The runner's thread calls the observers: stop it before they go.
+  if (runner_) runner_->stop();
+}
+
+std::string VirtualRig::describe() const {
+  std::string text = "virtual printer on ";
+  text += runner_->slave_path();
+  text += " (speed-up ";
+  text += std::to_string(static_cast<long long>(speedup_));
+  text += "x)";
+  return text;
+}
+
+}  // namespace layerscan::daemon

@@ -1,0 +1,226 @@
+// The monitoring job end to end: the bundled part printed on the virtual printer (firmware behind a real pty,
+// deposition, rendered scanner frames), scanned, compared with its STL, reported.
+#include "layerscan/daemon/print_job.h"
+
+#include <catch2/catch.hpp>
+#include <fstream>
+#include <nlohmann/json.hpp>
+
+#include "layerscan/common/atomic_file.h"
+#include "layerscan/common/config.h"
+#include "layerscan/common/error.h"
+#include "layerscan/daemon/virtual_rig.h"
+#include "stl_builder.h"
+#include "temp_folder.h"
+
+using namespace layerscan;
+using namespace layerscan::daemon;
+using layerscan::testing::TempFolder;
+
+namespace {
+
+const std::filesystem::path kSource = LAYERSCAN_SOURCE_DIR;
+const std::filesystem::path kDemoGcode = kSource / "daemon/demo/demo_step.gcode";
+const std::filesystem::path kDemoModel = kSource / "daemon/demo/demo_step.stl";
+
+ConfigNode virtual_profile() { return load_config(kSource / "configs/ender3-virtual.json"); }
+
+PrintJobSettings demo_settings(const std::filesystem::path& out, std::vector<int> layers) {
+  PrintJobSettings settings = PrintJobSettings::from_config(virtual_profile());
+  settings.gcode_file = kDemoGcode;
+  settings.model_file = kDemoModel;
+  settings.out_folder = out;
+  gcode::ScanSchedule schedule;
+  schedule.every_n_layers = 0;
+  schedule.include_last = false;
+  schedule.layers = std::move(layers);
+  settings.injection.plan.schedule = schedule;
+  return settings;
+}
+
+VirtualRigOptions fast_rig(const std::string& defects = {}) {
+  VirtualRigOptions options;
+  options.defects = printer::parse_print_defects(defects);
+  options.speedup = 2000.0;
+  return options;
+}
+
+// A camera that fails while a window of captures is under way (a USB camera unplugged and plugged back in).
+class FlakyCamera : public printer::Camera {
+ public:
+  FlakyCamera(printer::Camera& inner, std::uint64_t first_failure, std::uint64_t last_failure)
+      : inner_(inner), first_(first_failure), last_(last_failure) {}
+  printer::Snapshot capture() override {
+    ++count_;
+    if (count_ >= first_ && count_ <= last_) throw CameraError("v4l2:/dev/video0: select() timeout");
+    return inner_.capture();
+  }
+  std::string describe() const override { return "flaky " + inner_.describe(); }
+
+ private:
+  printer::Camera& inner_;
+  std::uint64_t first_, last_, count_ = 0;
+};
+
+nlohmann::json read_json(const std::filesystem::path& path) { return nlohmann::json::parse(read_file(path)); }
+
+}  // namespace
+
+TEST_CASE("print job: a clean print is scanned, matches its model and reports every scanned layer", "[job]") {
+  TempFolder work;
+  VirtualRig rig(virtual_profile(), fast_rig());
+  PrintJob job(demo_settings(work / "job", {0, 9, 19}), {});
+  // The model registers onto the G-code's first layers where slic3r put it (--print-center 110,110).
+  CHECK(job.placement().x() == Approx(110.0).margin(0.2));
+  CHECK(job.placement().y() == Approx(110.0).margin(0.2));
+  JobControl control;
+  const PrintJobResult result = job.run(rig.port(), rig.camera(), control);
+  INFO(result.summary.message);
+  REQUIRE(result.summary.state == "finished");
+  CHECK(result.layers_scanned == 3);
+  CHECK(result.defects == 0);
+  for (const auto& line : result.defect_lines) WARN(line);
+
+  const nlohmann::json report = read_json(work / "job/report.json");
+  REQUIRE(report["layers"].size() == 3);
+  for (const auto& layer : report["layers"]) {
+    CHECK(layer["coverage"].get<double>() > 0.8);
+    CHECK(layer["defects"].empty());
+  }
+  CHECK(report["scan_overhead_s"].get<double>() > 0.0);
+  CHECK(report["print_time_s"].get<double>() > report["scan_overhead_s"].get<double>());
+  // Solid top surfaces (the finished base at 3.0 mm, the tower's top at 6.0 mm) read their height.
+  const nlohmann::json last = read_json(work / "job/layers/0019/layer.json");
+  CHECK(std::abs(last["median_deviation_mm"].get<double>()) <= 0.05);
+  CHECK(last["median_abs_deviation_mm"].get<double>() <= 0.05);
+  CHECK(std::filesystem::exists(work / "job/reference.json"));
+  CHECK(std::filesystem::exists(work / "job/report.html"));
+  CHECK(std::filesystem::exists(work / "job/points.ply"));
+}
+
+TEST_CASE("print job: missing material is flagged where and when it happens", "[job]") {
+  TempFolder work;
+  // The base's three top solid layers (z 2.4 .. 3.0) are left out over 4 x 4 mm at x 100..104, y 106..110.
+  VirtualRig rig(virtual_profile(), fast_rig("skip:z=2.35-3.05,box=100/106/104/110"));
+  PrintJob job(demo_settings(work / "job", {6, 7, 8, 9, 10}), {});
+  JobControl control;
+  const PrintJobResult result = job.run(rig.port(), rig.camera(), control);
+  REQUIRE(result.summary.state == "finished");
+  const nlohmann::json report = read_json(work / "job/report.json");
+  std::map<int, int> found;
+  for (const auto& layer : report["layers"]) {
+    for (const auto& defect : layer["defects"]) {
+      const auto box = defect["bbox_mm"];
+      const double cx = (box[0].get<double>() + box[2].get<double>()) / 2;
+      const double cy = (box[1].get<double>() + box[3].get<double>()) / 2;
+      INFO("layer " << layer["index"] << " " << defect.dump());
+      CHECK(defect["type"] == "missing_material");
+      CHECK(cx == Approx(102.0).margin(1.5));
+      CHECK(cy == Approx(108.0).margin(1.5));
+      CHECK(defect["area_mm2"].get<double>() > 4.0);
+      ++found[layer["index"].get<int>()];
+    }
+  }
+  CHECK(found.count(6) == 0);  // before the defect
+  // Layer 7 (z 2.4) is the first left out: 0.3 mm deep, under the 0.4 mm threshold. By layer 8 it is 0.6 mm
+  // deep and must be flagged (a delay of at most one layer), and it stays flagged while it is open.
+  CHECK(found.count(8) == 1);
+  CHECK(found.count(9) == 1);
+}
+
+TEST_CASE("print job: a camera failing mid-print leaves layers unscanned and the print finishes", "[job]") {
+  TempFolder work;
+  VirtualRig rig(virtual_profile(), fast_rig());
+  PrintJob job(demo_settings(work / "job", {0, 1, 2}), {});
+  const std::size_t steps = job.injection().scans.front().step_count;  // the reference scan's
+  // Fail every capture of the second scan (layer 0) after the reference.
+  const std::size_t layer0_steps = job.injection().scans[1].step_count;
+  FlakyCamera camera(rig.camera(), steps + 1, steps + layer0_steps);
+  JobControl control;
+  const PrintJobResult result = job.run(rig.port(), camera, control);
+  REQUIRE(result.summary.state == "finished");
+  CHECK(result.layers_unscanned == 1);
+  CHECK(result.layers_scanned == 2);
+  const nlohmann::json layer = read_json(work / "job/layers/0000/layer.json");
+  CHECK_FALSE(layer["scanned"].get<bool>());
+  CHECK_THAT(layer["unscanned_reason"].get<std::string>(), Catch::Contains("camera failed"));
+  // The print itself went on to the end: the firmware executed the end code.
+  const auto executed = rig.printer().executed();
+  CHECK(std::any_of(executed.begin(), executed.end(), [](const auto& command) { return command.command == "M84"; }));
+}
+
+TEST_CASE("print job: a stop request ends the print safely and keeps the layers done so far", "[job]") {
+  TempFolder work;
+  VirtualRig rig(virtual_profile(), fast_rig());
+  JobControl control;
+  PrintJobHooks hooks;
+  hooks.layer_done = [&](const inspect::LayerResult& layer) {
+    if (layer.index == 1) control.stop = true;  // as Ctrl-C would, from another thread
+  };
+  PrintJob job(demo_settings(work / "job", {0, 1, 2, 3, 4, 5, 6, 7}), hooks);
+  const PrintJobResult result = job.run(rig.port(), rig.camera(), control);
+  CHECK(result.summary.state == "stopped");
+  CHECK(result.layers_scanned >= 2);
+  CHECK(result.layers_scanned < 8);
+  CHECK(std::filesystem::exists(work / "job/layers/0001/layer.json"));
+  const nlohmann::json report = read_json(work / "job/report.json");
+  CHECK(report["state"] == "stopped");
+  // Left safe: the hot end and the bed were switched off after the last printed move, and nothing moved after.
+  const auto executed = rig.printer().executed();
+  bool hotend_off = false;
+  for (const auto& command : executed) hotend_off |= command.command == "M104 S0";
+  CHECK(hotend_off);
+  CHECK(std::none_of(executed.begin(), executed.end(), [](const auto& command) { return command.command == "M84"; }));
+}
+
+TEST_CASE("print job: a model that does not match the G-code, and broken STL files, are refused up front",
+          "[job][badarg]") {
+  TempFolder work;
+  PrintJobSettings settings = demo_settings(work / "job", {0});
+  // A 10 mm cube is not the 30 x 20 x 6 mm part the G-code prints.
+  write_file_atomically(work / "cube.stl", testing::ascii_stl(testing::box_facets({0, 0, 0}, {10, 10, 10})));
+  settings.model_file = work / "cube.stl";
+  CHECK_THROWS_WITH(PrintJob(settings, {}), Catch::Contains("model does not match the G-code"));
+  // CRLF ASCII is fine (the same part), empty and non-STL files name the file.
+  std::string crlf = read_file(kDemoModel);
+  std::string converted;
+  for (char c : crlf) {
+    if (c == '\n') converted += '\r';
+    converted += c;
+  }
+  write_file_atomically(work / "crlf.stl", converted);
+  settings.model_file = work / "crlf.stl";
+  CHECK_NOTHROW(PrintJob(settings, {}));
+  write_file_atomically(work / "empty.stl", "");
+  settings.model_file = work / "empty.stl";
+  CHECK_THROWS_WITH(PrintJob(settings, {}), Catch::Contains("empty.stl"));
+  write_file_atomically(work / "notes.stl", "these are not triangles\n");
+  settings.model_file = work / "notes.stl";
+  CHECK_THROWS_WITH(PrintJob(settings, {}), Catch::Contains("notes.stl"));
+  // Nothing was written for refused jobs.
+  CHECK_FALSE(std::filesystem::exists(work / "job"));
+}
+
+TEST_CASE("print job: prints complete under the link faults of the printer-link soak", "[job][faults]") {
+  TempFolder work;
+  VirtualRigOptions options = fast_rig();
+  options.faults = "corrupt_in=0.01,corrupt_out=0.01,drop_ok=0.01,dup_ok=0.005,resend_without_ok=0.5,busy_storm=0.002";
+  options.seed = 11;
+  VirtualRig rig(virtual_profile(), options);
+  PrintJobSettings settings = demo_settings(work / "job", {0, 5});
+  settings.client.reply_timeout = std::chrono::milliseconds(100);
+  settings.client.probe_timeout = std::chrono::milliseconds(400);
+  settings.client.probe_attempts = 6;
+  settings.client.resend_ok_grace = std::chrono::milliseconds(5);
+  settings.client.long_command_timeout = std::chrono::milliseconds(2000);
+  PrintJob job(settings, {});
+  JobControl control;
+  const PrintJobResult result = job.run(rig.port(), rig.camera(), control);
+  INFO(result.summary.message);
+  REQUIRE(result.summary.state == "finished");
+  CHECK(result.layers_scanned == 2);
+  CHECK(result.defects == 0);
+  const auto statistics = rig.printer().statistics();
+  CHECK(statistics.received_lines_corrupted > 0);
+  CHECK(statistics.oks_dropped > 0);
+}
