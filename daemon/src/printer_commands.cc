@@ -2,7 +2,6 @@
 // `layerscan virtual-printer` runs the simulated Marlin printer behind a pty until SIGINT/SIGTERM.
 #include "layerscan/daemon/printer_commands.h"
 
-#include <pthread.h>
 #include <spdlog/spdlog.h>
 
 #include <atomic>
@@ -16,6 +15,7 @@
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/progress_bar.h"
+#include "layerscan/daemon/stop_signals.h"
 #include "layerscan/printer/camera.h"
 #include "layerscan/printer/deposition.h"
 #include "layerscan/printer/marlin_client.h"
@@ -26,40 +26,6 @@
 
 namespace layerscan::daemon {
 namespace {
-
-// Turns SIGINT/SIGTERM into a flag without a signal handler or a global: the signals are blocked in every
-// thread and one watcher thread takes them with sigwait().
-class StopSignals {
- public:
-  StopSignals() {
-    sigemptyset(&signals_);
-    sigaddset(&signals_, SIGINT);
-    sigaddset(&signals_, SIGTERM);
-    pthread_sigmask(SIG_BLOCK, &signals_, &previous_);
-    watcher_ = std::thread([this] {
-      int signal = 0;
-      sigwait(&signals_, &signal);
-      if (!closing_) requested_ = true;
-    });
-  }
-  ~StopSignals() {
-    closing_ = true;
-    pthread_kill(watcher_.native_handle(), SIGTERM);
-    watcher_.join();
-    pthread_sigmask(SIG_SETMASK, &previous_, nullptr);
-  }
-  StopSignals(const StopSignals&) = delete;
-  StopSignals& operator=(const StopSignals&) = delete;
-
-  const std::atomic<bool>& requested() const { return requested_; }
-
- private:
-  sigset_t signals_{};
-  sigset_t previous_{};
-  std::atomic<bool> requested_{false};
-  std::atomic<bool> closing_{false};
-  std::thread watcher_;
-};
 
 void run_ports() {
   const std::vector<printer::SerialPortInfo> ports = printer::list_serial_ports();
