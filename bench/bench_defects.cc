@@ -17,6 +17,7 @@
 #include <mutex>
 #include <nlohmann/json.hpp>
 
+#include "layerscan/common/atomic_file.h"
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/print_job.h"
@@ -116,27 +117,26 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, co
     std::map<int, Truth> truths;
     std::map<int, std::vector<inspect::Defect>> reports;
     std::mutex mutex;
-    PrintJobHooks hooks;
-    std::array<double, 4> search = region;
-    PrintJob job(settings_for(profile, c.part, out, c.layers), hooks);
-    if (c.kind == "shift05" || c.kind == "detach") {
-      const auto& layer = job.injection().analysis.layers[static_cast<std::size_t>(c.defect_layer)];
-      search = {layer.bbox.min_x - 3, layer.bbox.min_y - 3, layer.bbox.max_x + 3, layer.bbox.max_y + 3};
-    } else {
-      search = {region[0] - 5, region[1] - 5, region[2] + 5, region[3] + 5};
-    }
-    hooks.scan_taken = [&](int layer) {
+    PrintJobHooks hooks_for_case;
+    std::array<double, 4> search = region;  // set once the job has analysed the file; read by the hooks
+    hooks_for_case.scan_taken = [&](int layer) {
       if (layer < 0) return;
       Truth truth = true_deviation(rig.deposition(), *rig.clean_deposition(), search);
       if ((c.kind == "shift05" || c.kind == "detach") && layer >= c.defect_layer) truth.present = true;
       std::lock_guard lock(mutex);
       truths[layer] = truth;
     };
-    hooks.layer_done = [&](const inspect::LayerResult& layer) {
+    hooks_for_case.layer_done = [&](const inspect::LayerResult& layer) {
       std::lock_guard lock(mutex);
       reports[layer.index] = layer.comparison.defects;
     };
-    PrintJob hooked(settings_for(profile, c.part, out, c.layers), hooks);
+    PrintJob hooked(settings_for(profile, c.part, out, c.layers), hooks_for_case);
+    if (c.kind == "shift05" || c.kind == "detach") {
+      const auto& layer = hooked.injection().analysis.layers[static_cast<std::size_t>(c.defect_layer)];
+      search = {layer.bbox.min_x - 3, layer.bbox.min_y - 3, layer.bbox.max_x + 3, layer.bbox.max_y + 3};
+    } else {
+      search = {region[0] - 5, region[1] - 5, region[2] + 5, region[3] + 5};
+    }
     JobControl control;
     const PrintJobResult run = hooked.run(rig.port(), rig.camera(), control);
     if (run.summary.state != "finished") throw Error("job " + run.summary.state + ": " + run.summary.message);
@@ -190,12 +190,16 @@ int main(int argc, char** argv) {
   bool clean = true;
   int clean_every = 3;
   bool json_output = false;
+  std::string clean_faults;
   app.add_option("--data", data_dir, "Shared data folder (gcode/ and models/)");
   app.add_option("--speedup", speedup, "Virtual printer speed-up");
   app.add_option("--only", only, "Only parts whose name contains this");
   app.add_option("--kinds", kinds, "Defect kinds to run");
   app.add_option("--clean-every", clean_every, "Clean prints: scan every N-th layer (0: no clean runs)");
   app.add_flag("--json", json_output, "Print the results as JSON");
+  app.add_option("--clean-faults", clean_faults,
+                 "Protocol faults for the clean prints, e.g. the printer-link soak's "
+                 "corrupt_in=0.01,corrupt_out=0.01,drop_ok=0.01,dup_ok=0.005,resend_without_ok=0.5,busy_storm=0.002");
   CLI11_PARSE(app, argc, argv);
   spdlog::set_level(spdlog::level::err);
   clean = clean_every > 0;
@@ -285,16 +289,31 @@ int main(int argc, char** argv) {
       try {
         VirtualRigOptions options;
         options.speedup = speedup;
+        options.faults = clean_faults;
         VirtualRig rig(profile, options);
-        PrintJob job(settings_for(profile, part, work / ("clean" + std::to_string(index++)), layers), {});
+        PrintJobSettings settings = settings_for(profile, part, work / ("clean" + std::to_string(index++)), layers);
+        if (!clean_faults.empty()) {
+          // The soak's link settings: short timeouts, so faults are resolved quickly at the speed-up.
+          settings.client.reply_timeout = std::chrono::milliseconds(100);
+          settings.client.probe_timeout = std::chrono::milliseconds(400);
+          settings.client.probe_attempts = 6;
+          settings.client.resend_ok_grace = std::chrono::milliseconds(5);
+          settings.client.long_command_timeout = std::chrono::milliseconds(2000);
+        }
+        PrintJob job(settings, {});
         JobControl control;
         const PrintJobResult run = job.run(rig.port(), rig.camera(), control);
         int alarms = 0;
         const nlohmann::json report = nlohmann::json::parse(read_file(run.folder / "report.json"));
-        std::vector<double> top_errors;
+        double worst_median_abs = 0.0;
+        double coverage = 0.0;
         for (const auto& l : report["layers"]) {
           if (!l["defects"].empty()) ++alarms;
+          worst_median_abs = std::max(worst_median_abs, l.value("median_abs_deviation_mm", 0.0));
+          coverage += l.value("coverage", 0.0);
         }
+        entry["worst_median_abs_deviation_mm"] = worst_median_abs;
+        entry["mean_coverage"] = report["layers"].empty() ? 0.0 : coverage / report["layers"].size();
         entry["layers_scanned"] = run.layers_scanned;
         entry["layers_with_alarm"] = alarms;
         entry["state"] = run.summary.state;
@@ -351,8 +370,10 @@ int main(int argc, char** argv) {
   for (const auto& entry : clean_results) {
     scanned += entry["layers_scanned"].get<int>();
     alarms += entry["layers_with_alarm"].get<int>();
-    std::printf("clean %-28s %3d/%3d scanned layers with a false alarm%s\n", entry["part"].get<std::string>().c_str(),
-                entry["layers_with_alarm"].get<int>(), entry["layers_scanned"].get<int>(),
+    std::printf("clean %-28s %3d/%3d scanned layers with a false alarm; worst layer median |dev| %.3f mm; coverage %.2f%s\n",
+                entry["part"].get<std::string>().c_str(), entry["layers_with_alarm"].get<int>(),
+                entry["layers_scanned"].get<int>(), entry.value("worst_median_abs_deviation_mm", 0.0),
+                entry.value("mean_coverage", 0.0),
                 entry.contains("error") ? (" (" + entry["error"].get<std::string>() + ")").c_str() : "");
   }
   if (scanned > 0) std::printf("false alarms: %.1f %% of %d scanned layers of clean prints\n", 100.0 * alarms / scanned, scanned);

@@ -136,6 +136,10 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
     report.error = error.what();
   }
   report.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - started).count();
+  if (const std::string failure = printer.failure(); !failure.empty()) {
+    report.error += report.error.empty() ? "" : "; ";
+    report.error += "the virtual printer stopped: " + failure;
+  }
   printer.stop();
   report.firmware = printer.statistics();
   report.client = client.statistics();

@@ -99,22 +99,31 @@ std::string default_job_folder(const std::string& gcode) {
 
 void print_summary(const PrintJobResult& result, const PrintJob& job, double speedup) {
   const auto& summary = result.summary;
-  std::printf("%s: %d layers printed, %d scanned, %d unscanned; %d defect%s\n", summary.state.c_str(),
-              summary.layers_printed, result.layers_scanned, result.layers_unscanned, result.defects,
-              result.defects == 1 ? "" : "s");
+  std::printf("%s: %d layers printed, %d scanned, %d unscanned; %zu defect%s\n", summary.state.c_str(),
+              summary.layers_printed, result.layers_scanned, result.layers_unscanned, result.defect_tracks.size(),
+              result.defect_tracks.size() == 1 ? "" : "s");
   if (!summary.message.empty()) std::printf("  %s\n", summary.message.c_str());
-  for (const auto& line : result.defect_lines) std::printf("  %s\n", line.c_str());
+  for (const auto& track : result.defect_tracks) {
+    std::printf("  %s at (%.1f, %.1f) mm: first seen on layer %d (z %.2f mm)", track.type.c_str(), track.centroid_mm.x(),
+                track.centroid_mm.y(), track.first_layer, track.first_z_mm);
+    if (track.layers > 1) std::printf(", on %d scans up to layer %d", track.layers, track.last_layer);
+    std::printf("; up to %.1f mm2, %+.2f mm\n", track.max_area_mm2, track.worst_deviation_mm);
+  }
   if (job.placement_source().rfind("no model", 0) == 0) {
     std::printf("%s\n", job.placement_source().c_str());
   } else {
     std::printf("model placed at (%.2f, %.2f), rotation %.1f deg (%s)\n", job.placement().x(), job.placement().y(),
                 job.placement().z(), job.placement_source().c_str());
   }
-  const double share = summary.print_time_s > summary.scan_overhead_s
-                           ? 100.0 * summary.scan_overhead_s / (summary.print_time_s - summary.scan_overhead_s)
-                           : 0.0;
-  std::printf("wall time %.1f s, of which scanning %.1f s (%.0f %% on top of printing)%s\n", summary.print_time_s,
-              summary.scan_overhead_s, share, speedup > 1.0 ? " at the virtual printer's speed-up" : "");
+  if (speedup > 1.0) {
+    std::printf("wall time %.1f s, scanning %.1f s of it (the virtual printer moves %.0fx faster than real time; "
+                "its frames are rendered)\n",
+                summary.print_time_s, summary.scan_overhead_s, speedup);
+  } else {
+    const double printing = summary.print_time_s - summary.scan_overhead_s;
+    std::printf("time %.0f s, of which the scans added %.0f s (%.0f %% of the printing time)\n", summary.print_time_s,
+                summary.scan_overhead_s, printing > 0 ? 100.0 * summary.scan_overhead_s / printing : 0.0);
+  }
   std::printf("on the real machine (kinematic estimate): print %s, scans %s (%.0f %%)\n",
               gcode::format_duration(result.estimated_print_s).c_str(),
               gcode::format_duration(result.estimated_scan_s).c_str(),

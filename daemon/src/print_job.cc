@@ -166,6 +166,7 @@ struct PrintJob::Impl {
   std::atomic<int> layers_scanned{0};
   std::atomic<int> layers_unscanned{0};
   std::vector<std::string> defect_lines;  // worker writes, read after join
+  std::vector<PrintJobResult::DefectTrack> defect_tracks;
   int defect_count = 0;
   double scan_seconds_total = 0.0;
   std::string worker_failure;
@@ -423,7 +424,28 @@ void PrintJob::Impl::finish_scan(const ScanEndItem& item) {
                   result.z_mm, inspect::to_string(defect.type).c_str(), defect.centroid_mm.x(), defect.centroid_mm.y(),
                   defect.area_mm2, defect.max_deviation_mm);
     defect_lines.emplace_back(line);
-    spdlog::warn("defect: {}", line);
+    const std::string type = inspect::to_string(defect.type);
+    auto track = std::find_if(defect_tracks.begin(), defect_tracks.end(), [&](const PrintJobResult::DefectTrack& t) {
+      return t.type == type && (t.centroid_mm - defect.centroid_mm).norm() <= 3.0;
+    });
+    if (track == defect_tracks.end()) {
+      spdlog::warn("defect: {}", line);
+      PrintJobResult::DefectTrack fresh;
+      fresh.type = type;
+      fresh.first_layer = result.index;
+      fresh.first_z_mm = result.z_mm;
+      defect_tracks.push_back(fresh);
+      track = defect_tracks.end() - 1;
+    } else {
+      spdlog::debug("defect still there: {}", line);
+    }
+    if (track->last_layer != result.index || track->layers == 0) ++track->layers;
+    track->last_layer = result.index;
+    track->centroid_mm = defect.centroid_mm;
+    track->max_area_mm2 = std::max(track->max_area_mm2, defect.area_mm2);
+    if (std::abs(defect.max_deviation_mm) > std::abs(track->worst_deviation_mm)) {
+      track->worst_deviation_mm = defect.max_deviation_mm;
+    }
   }
   if (!result.comparison.defects.empty()) defect_found = true;
   writer->add_layer(result);
@@ -634,6 +656,7 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
   result.layers_unscanned = job.layers_unscanned;
   result.defects = job.defect_count;
   result.defect_lines = job.defect_lines;
+  result.defect_tracks = job.defect_tracks;
   result.estimated_print_s = job.estimate.print_s;
   result.estimated_scan_s = job.estimate.scan_s;
   return result;
