@@ -21,3 +21,18 @@ add_test(NAME "printer: printrun interop"
                  --layerscan $<TARGET_FILE:layerscan>
                  --gcode ${LAYERSCAN_SHARED_DATA_DIR}/gcode/hexnut_prusa_absE.gcode)
 set_tests_properties("printer: printrun interop" PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 300)
+
+# `layerscan serve` (issue 6): curl as the slicers' OctoPrint uploaders call it, the live page in headless
+# Chromium over WebDriver (screenshot: build/serve-page.png), and 100 event subscribers with slow and dropping
+# clients (exit 77: skipped because curl, chromium or chromium-driver is absent).
+add_test(NAME "daemon: serve OctoPrint-compatible API (curl)"
+         COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/daemon/serve_api_test.sh $<TARGET_FILE:layerscan> ${CMAKE_SOURCE_DIR})
+add_test(NAME "daemon: serve web page in headless Chromium"
+         COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/web/browser_test.py --layerscan $<TARGET_FILE:layerscan>
+                 --source ${CMAKE_SOURCE_DIR} --screenshot-dir ${CMAKE_BINARY_DIR})
+add_test(NAME "daemon: serve 100 event subscribers, slow and dropping clients"
+         COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/bench/soak_service.py --layerscan $<TARGET_FILE:layerscan>
+                 --source ${CMAKE_SOURCE_DIR} --subscribers 100 --churn 20 --jobs 1 --scan 2 --check)
+set_tests_properties("daemon: serve OctoPrint-compatible API (curl)" "daemon: serve web page in headless Chromium"
+                     "daemon: serve 100 event subscribers, slow and dropping clients"
+                     PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 300)

@@ -11,5 +11,6 @@ void add_calibrate_command(CLI::App& app);  // calibrate_command.cc: `calibrate 
 void add_replay_command(CLI::App& app);     // replay_command.cc
 void add_sample_command(CLI::App& app);     // sample_command.cc
 void add_print_commands(CLI::App& app);     // print_command.cc: `print`, `demo`
+void add_serve_command(CLI::App& app);      // serve_command.cc
 
 }  // namespace layerscan::daemon
