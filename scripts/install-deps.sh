@@ -8,6 +8,8 @@ packages=(
   catch2 libcli11-dev libspdlog-dev libcpp-httplib-dev
   # test peers: a real printer host (Printrun) and pty tools
   python3 printrun socat
+  # `layerscan serve` tests: curl as the slicers' uploaders, a real browser for the web page
+  curl chromium chromium-driver
 )
 
 missing=()

@@ -1,0 +1,20 @@
+// Pieces shared by the commands that set up a print job (`serve`; `print` and `demo` keep their own copies
+// until they switch to these).
+#pragma once
+
+#include <filesystem>
+#include <string>
+
+#include "layerscan/gcode/scan_plan.h"
+
+namespace layerscan::daemon {
+
+// The checkout's folder with configs/, daemon/demo/ and daemon/web/ (the LAYERSCAN_DATA_DIR environment
+// variable overrides the one compiled in).
+std::filesystem::path data_dir();
+
+// Which layers to scan: "every", "N" (every N layers), "Hmm" (every H mm of height), "0,5,9" (these layers), or
+// "profile" (leave the profile's schedule). Throws ConfigError naming `option` for anything else.
+void apply_scan_schedule(const std::string& spec, gcode::ScanSchedule& schedule, const std::string& option = "--scan");
+
+}  // namespace layerscan::daemon

@@ -1,0 +1,175 @@
+// `layerscan serve`: the long-running service for one printer (foreground, logs to stderr, stops cleanly on
+// SIGTERM/SIGINT), with the HTTP API, the OctoPrint-compatible upload and the live web page.
+#include <spdlog/spdlog.h>
+
+#include <optional>
+
+#include "layerscan/common/config.h"
+#include "layerscan/common/error.h"
+#include "layerscan/daemon/commands.h"
+#include "layerscan/daemon/job_setup.h"
+#include "layerscan/daemon/service.h"
+#include "layerscan/daemon/stop_signals.h"
+#include "layerscan/daemon/virtual_rig.h"
+
+namespace layerscan::daemon {
+namespace {
+
+struct ServeArguments {
+  std::string config;
+  bool virtual_printer = false;
+  std::string port;
+  std::string camera;
+  int baud = 0;
+  int http_port = 8080;
+  std::string bind = "127.0.0.1";
+  std::string api_key;
+  std::string data = "layerscan-data";
+  double max_upload_mb = 256;
+  int max_subscribers = 200;
+  double heartbeat_s = 15.0;
+  std::string scan = "profile";
+  // Virtual printer only.
+  std::optional<double> speedup;
+  std::string virtual_defects;
+  std::string faults;
+};
+
+class VirtualSession : public PrinterSession {
+ public:
+  VirtualSession(const ConfigNode& profile, const VirtualRigOptions& options) : rig_(profile, options) {}
+  printer::SerialPort& port() override { return rig_.port(); }
+  printer::Camera& camera() override { return rig_.camera(); }
+  std::string describe() const override { return rig_.describe(); }
+
+ private:
+  VirtualRig rig_;
+};
+
+class HardwareSession : public PrinterSession {
+ public:
+  HardwareSession(std::unique_ptr<printer::SerialPort> port, std::unique_ptr<printer::Camera> camera)
+      : port_(std::move(port)), camera_(std::move(camera)) {}
+  printer::SerialPort& port() override { return *port_; }
+  printer::Camera& camera() override { return *camera_; }
+  std::string describe() const override { return port_->name(); }
+
+ private:
+  std::unique_ptr<printer::SerialPort> port_;
+  std::unique_ptr<printer::Camera> camera_;
+};
+
+PrinterAccess printer_access(const ServeArguments& arguments, const ConfigNode& profile) {
+  PrinterAccess access;
+  if (arguments.virtual_printer) {
+    VirtualRigOptions options;
+    options.defects = printer::parse_print_defects(arguments.virtual_defects);  // checked now, not at the first job
+    options.faults = arguments.faults;
+    options.speedup = arguments.speedup;
+    const double speedup = arguments.speedup.value_or(profile["virtual_printer"].number_or("speedup", 1.0));
+    access.open = [profile, options] { return std::make_unique<VirtualSession>(profile, options); };
+    access.description = "virtual printer (speed-up " + std::to_string(static_cast<int>(speedup)) + "x)";
+    access.port_name = "VIRTUAL";
+    access.is_virtual = true;
+    access.long_link_timeouts = true;
+    if (speedup > 1.0) {
+      access.time_scale_note = "virtual printer at " + std::to_string(static_cast<int>(speedup)) +
+                               "x speed-up: wall times are compressed";
+    }
+    return access;
+  }
+  const int baud = arguments.baud > 0 ? arguments.baud : static_cast<int>(profile["serial"].integer_or("baud", 115200));
+  const std::string camera_spec =
+      arguments.camera.empty() ? profile["camera"].string_or("source", "v4l2:/dev/video0") : arguments.camera;
+  printer::CameraOptions camera_options;
+  camera_options.width_px = static_cast<int>(profile["camera"].integer_or("width_px", 640));
+  camera_options.height_px = static_cast<int>(profile["camera"].integer_or("height_px", 480));
+  const std::string device = arguments.port;
+  access.open = [device, baud, camera_spec, camera_options] {
+    auto port = printer::open_serial_port(device, baud);
+    auto camera = printer::open_camera(camera_spec, camera_options);
+    return std::make_unique<HardwareSession>(std::move(port), std::move(camera));
+  };
+  access.description = device + " at " + std::to_string(baud) + " baud, camera " + camera_spec;
+  access.port_name = device;
+  access.baud = baud;
+  return access;
+}
+
+void run_serve(const ServeArguments& arguments) {
+  if (arguments.virtual_printer == !arguments.port.empty()) throw ConfigError("serve: give either --port DEVICE or --virtual");
+  if (!arguments.virtual_printer && (!arguments.virtual_defects.empty() || arguments.speedup || !arguments.faults.empty())) {
+    throw ConfigError("serve: --speedup, --virtual-defects and --faults apply to --virtual only");
+  }
+  if (!(arguments.max_upload_mb >= 0.001 && arguments.max_upload_mb <= 1 << 20)) {
+    throw ConfigError("serve: --max-upload-mb must be within 0.001..1048576");
+  }
+  std::string config = arguments.config;
+  if (config.empty() && arguments.virtual_printer) config = (data_dir() / "configs" / "ender3-virtual.json").string();
+  if (config.empty()) throw ConfigError("serve: --config PROFILE is required with a real printer");
+  const ConfigNode profile = load_config(config);
+
+  ServiceOptions options;
+  options.data_folder = arguments.data;
+  options.bind_address = arguments.bind;
+  options.http_port = arguments.http_port;
+  options.api_key = arguments.api_key;
+  options.max_upload_bytes = static_cast<std::size_t>(arguments.max_upload_mb * 1024.0 * 1024.0);
+  options.web_folder = data_dir() / "daemon" / "web";
+  options.default_scan = arguments.scan;
+  options.heartbeat = std::chrono::milliseconds(static_cast<long long>(arguments.heartbeat_s * 1000.0));
+  options.events.max_subscribers = static_cast<std::size_t>(std::max(1, arguments.max_subscribers));
+
+  StopSignals signals;  // before any thread starts, so that every thread inherits the blocked signals
+  Service service(options, profile, printer_access(arguments, profile));
+  if (arguments.bind != "127.0.0.1" && arguments.bind != "localhost" && arguments.bind != "::1") {
+    spdlog::warn("listening on {}: reads need the API key from other machines", arguments.bind);
+  }
+  spdlog::info("layerscan serve: http://{}:{}/ ({}, profile {})", arguments.bind, service.port(),
+               arguments.virtual_printer ? "virtual printer" : arguments.port, config);
+  if (service.api_key_file().empty()) {
+    spdlog::info("API key: the one given with --api-key");
+  } else {
+    spdlog::info("API key file: {}", service.api_key_file().string());
+  }
+  service.run(signals.requested());
+  spdlog::info("layerscan serve: stopped");
+}
+
+}  // namespace
+
+void add_serve_command(CLI::App& app) {
+  auto arguments = std::make_shared<ServeArguments>();
+  CLI::App* serve = app.add_subcommand(
+      "serve", "Run the service for one printer: HTTP API (own and OctoPrint-compatible), live web page, jobs");
+  serve->add_option("--config", arguments->config,
+                    "Printer and scanner profile (default with --virtual: configs/ender3-virtual.json)");
+  serve->add_flag("--virtual", arguments->virtual_printer, "Drive the virtual printer and its scanner");
+  serve->add_option("--port", arguments->port, "Serial port of the printer");
+  serve->add_option("--baud", arguments->baud, "Baud rate (default: the profile's serial.baud)");
+  serve->add_option("--camera", arguments->camera,
+                    "v4l2:/dev/video0, http://HOST:PORT/?action=snapshot or folder:DIR (default: the profile's)");
+  serve->add_option("--http-port", arguments->http_port, "HTTP port (0: any free port, logged)")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 65535));
+  serve->add_option("--bind", arguments->bind, "Address to listen on; other than loopback only on purpose")
+      ->capture_default_str();
+  serve->add_option("--api-key", arguments->api_key, "API key (default: DATA/api_key, generated on first start)");
+  serve->add_option("--data", arguments->data, "Folder for uploads, jobs and the API key")->capture_default_str();
+  serve->add_option("--max-upload-mb", arguments->max_upload_mb, "Largest accepted upload in MB")->capture_default_str();
+  serve->add_option("--max-subscribers", arguments->max_subscribers, "Most concurrent event-stream clients")
+      ->capture_default_str();
+  serve->add_option("--heartbeat-s", arguments->heartbeat_s, "Comment line on idle event streams every this many seconds")
+      ->capture_default_str()
+      ->check(CLI::Range(0.1, 3600.0));
+  serve->add_option("--scan", arguments->scan,
+                    "Layers to scan in jobs that do not say (uploads): every, N, Hmm, 0,5,9 or profile")
+      ->capture_default_str();
+  serve->add_option("--speedup", arguments->speedup, "Virtual printer: simulated seconds per real second");
+  serve->add_option("--virtual-defects", arguments->virtual_defects,
+                    "Virtual printer: print defects to inject in every job, e.g. skip:z=4.2-4.8,box=121/100/125/104");
+  serve->add_option("--faults", arguments->faults, "Virtual printer: protocol faults, e.g. corrupt=0.01");
+  serve->callback([arguments] { run_serve(*arguments); });
+}
+
+}  // namespace layerscan::daemon

@@ -1,0 +1,595 @@
+// The service's job manager: one printer, one job at a time on its own thread, its state for the API and the
+// events it publishes.
+#include "layerscan/daemon/service.h"
+
+#include <fcntl.h>
+#include <malloc.h>
+#include <spdlog/spdlog.h>
+#include <sys/socket.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cerrno>
+#include <cstring>
+#include <ctime>
+#include <random>
+
+#include "layerscan/common/atomic_file.h"
+#include "layerscan/daemon/job_setup.h"
+#include "layerscan/inspect/job_report.h"
+#include "service_impl.h"
+
+namespace layerscan::daemon {
+namespace {
+
+namespace fs = std::filesystem;
+
+std::string local_time_iso8601() {
+  const std::time_t now = std::time(nullptr);
+  std::tm local{};
+  localtime_r(&now, &local);
+  char text[32];
+  std::strftime(text, sizeof text, "%Y-%m-%dT%H:%M:%S%z", &local);
+  return text;
+}
+
+std::string random_hex(std::size_t bytes) {
+  std::random_device device;  // /dev/urandom
+  static constexpr char kDigits[] = "0123456789abcdef";
+  std::string text;
+  for (std::size_t i = 0; i < bytes; ++i) {
+    const unsigned value = device() & 0xffu;
+    text += kDigits[value >> 4];
+    text += kDigits[value & 0xfu];
+  }
+  return text;
+}
+
+std::string trimmed(std::string text) {
+  while (!text.empty() && std::isspace(static_cast<unsigned char>(text.back()))) text.pop_back();
+  std::size_t start = 0;
+  while (start < text.size() && std::isspace(static_cast<unsigned char>(text[start]))) ++start;
+  return text.substr(start);
+}
+
+std::string layer_folder_name(int index) {
+  char name[16];
+  std::snprintf(name, sizeof name, "%04d", index);
+  return name;
+}
+
+std::int64_t unix_seconds(const fs::file_time_type& time) {
+  const auto system = std::chrono::file_clock::to_sys(time);
+  return std::chrono::duration_cast<std::chrono::seconds>(system.time_since_epoch()).count();
+}
+
+double seconds_since(std::chrono::steady_clock::time_point start) {
+  return std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+}
+
+bool has_extension(const std::string& name, std::initializer_list<const char*> extensions) {
+  std::string lower = fs::path(name).extension().string();
+  std::transform(lower.begin(), lower.end(), lower.begin(), [](unsigned char c) { return std::tolower(c); });
+  return std::any_of(extensions.begin(), extensions.end(), [&](const char* extension) { return lower == extension; });
+}
+
+}  // namespace
+
+std::string file_name_problem(std::string_view name) {
+  if (name.empty()) return "the file name is empty";
+  if (name.size() > 200) return "the file name is longer than 200 bytes";
+  if (name == "." || name == ".." || name.find("..") != std::string_view::npos) return "the file name contains ..";
+  for (const char c : name) {
+    if (c == '/' || c == '\\') return "the file name contains a slash (folders are not supported)";
+    if (c == '\0') return "the file name contains a NUL byte";
+    if (static_cast<unsigned char>(c) < 0x20 || c == 0x7f) return "the file name contains a control character";
+  }
+  if (name.front() == '.') return "hidden file names (starting with '.') are not accepted";
+  if (name.front() == '-' || name.front() == ' ' || name.back() == ' ') {
+    return "the file name starts with '-' or starts or ends with a space";
+  }
+  return {};
+}
+
+std::string ServiceOptions::check() const {
+  if (data_folder.empty()) return "the data folder is empty";
+  if (bind_address.empty()) return "the bind address is empty";
+  if (http_port < 0 || http_port > 65535) return "the HTTP port must be within 0..65535";
+  if (!api_key.empty() && api_key.size() < 8) return "the API key must have at least 8 characters";
+  for (const char c : api_key) {
+    if (!std::isgraph(static_cast<unsigned char>(c))) return "the API key must be printable ASCII without spaces";
+  }
+  if (max_upload_bytes < 1024) return "the upload limit must be at least 1 KiB";
+  if (heartbeat.count() < 100) return "the event-stream heartbeat must be at least 100 ms";
+  try {
+    gcode::ScanSchedule schedule;
+    apply_scan_schedule(default_scan, schedule, "--scan");
+  } catch (const ConfigError& error) {
+    return error.what();
+  }
+  return events.check();
+}
+
+Service::Impl::Impl(ServiceOptions service_options, ConfigNode printer_profile, PrinterAccess access)
+    : options(std::move(service_options)),
+      profile(std::move(printer_profile)),
+      printer(std::move(access)),
+      bus(options.events) {}
+
+void Service::Impl::load_api_key() {
+  if (!options.api_key.empty()) {
+    api_key = options.api_key;
+    return;
+  }
+  key_file = options.data_folder / "api_key";
+  const int created = ::open(key_file.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, 0600);
+  if (created >= 0) {
+    api_key = random_hex(16);
+    const std::string line = api_key + "\n";
+    const bool written = ::write(created, line.data(), line.size()) == static_cast<ssize_t>(line.size());
+    ::close(created);
+    if (!written) throw FileError(key_file.string() + ": cannot write the API key");
+    spdlog::info("generated a new API key in {}", key_file.string());
+    return;
+  }
+  if (errno != EEXIST) throw FileError(key_file.string() + ": cannot create: " + std::strerror(errno));
+  struct stat info {};
+  if (::stat(key_file.c_str(), &info) == 0 && (info.st_mode & 077) != 0) {
+    spdlog::warn("{} was readable by others; its permissions are now 0600", key_file.string());
+    ::chmod(key_file.c_str(), 0600);
+  }
+  api_key = trimmed(read_file(key_file));
+  if (api_key.size() < 8) throw FileError(key_file.string() + ": the API key in it is shorter than 8 characters");
+}
+
+// Until the job can judge a print against its toolpaths alone, a job without a model needs one: the named
+// upload, else <name>.stl next to the G-code.
+fs::path Service::Impl::resolve_model(const std::string& gcode_name, const std::string& model_name) const {
+  if (!model_name.empty()) {
+    if (const auto problem = file_name_problem(model_name); !problem.empty()) {
+      throw HttpError(400, "model " + model_name + ": " + problem);
+    }
+    const fs::path model = uploads / model_name;
+    if (!fs::is_regular_file(model)) throw HttpError(404, "model " + model_name + " has not been uploaded");
+    return model;
+  }
+  for (const char* extension : {".stl", ".STL"}) {
+    const fs::path model = uploads / (fs::path(gcode_name).stem().string() + extension);
+    if (fs::is_regular_file(model)) return model;
+  }
+  throw HttpError(409, "no model to compare " + gcode_name + " with: upload " + fs::path(gcode_name).stem().string() +
+                           ".stl (the part's STL) first, or name one with \"model\"");
+}
+
+bool Service::Impl::busy() const { return starting || (job && job->running); }
+
+nlohmann::json Service::Impl::start_job(const StartRequest& request) {
+  if (const auto problem = file_name_problem(request.file); !problem.empty()) {
+    throw HttpError(400, "file " + request.file + ": " + problem);
+  }
+  if (!has_extension(request.file, {".gcode", ".gco", ".g"})) {
+    throw HttpError(415, request.file + ": only G-code files (.gcode, .gco, .g) can be printed");
+  }
+  const fs::path gcode = uploads / request.file;
+  if (!fs::is_regular_file(gcode)) throw HttpError(404, "file " + request.file + " has not been uploaded");
+  const fs::path model = resolve_model(request.file, request.model);
+  const auto on_defect = parse_on_defect(request.on_defect);
+  if (!on_defect) throw HttpError(400, "on_defect " + request.on_defect + ": expected continue, pause or stop");
+
+  {
+    std::lock_guard lock(mutex);
+    if (shutting_down) throw HttpError(503, "the service is shutting down");
+    if (busy()) throw HttpError(409, "the printer is busy with job " + (job ? job->id : std::string("(starting)")));
+    starting = true;
+  }
+  struct StartingGuard {
+    Impl& impl;
+    ~StartingGuard() {
+      std::lock_guard lock(impl.mutex);
+      impl.starting = false;
+    }
+  } guard{*this};
+  if (job_thread.joinable()) job_thread.join();  // the previous job has ended (not busy)
+
+  PrintJobSettings settings = PrintJobSettings::from_config(profile);
+  settings.gcode_file = gcode;
+  settings.model_file = model;
+  try {
+    apply_scan_schedule(request.scan.empty() ? options.default_scan : request.scan, settings.injection.plan.schedule,
+                        "scan");
+  } catch (const ConfigError& error) {
+    throw HttpError(400, error.what());
+  }
+  settings.on_defect = *on_defect;
+  settings.printer_name = printer.description;
+  settings.time_scale_note = printer.time_scale_note;
+  if (printer.long_link_timeouts) settings.client.long_command_timeout = std::chrono::milliseconds(600000);
+
+  std::string id = fs::path(request.file).stem().string();
+  {
+    char stamp[32];
+    const std::time_t now = std::time(nullptr);
+    std::tm local{};
+    localtime_r(&now, &local);
+    std::strftime(stamp, sizeof stamp, "-%Y%m%d-%H%M%S", &local);
+    id += stamp;
+    const std::string base = id;
+    for (int n = 2; fs::exists(jobs / id); ++n) id = base + "-" + std::to_string(n);
+  }
+  settings.out_folder = jobs / id;
+
+  PrintJobHooks hooks;
+  hooks.state_changed = [this, id](const std::string& state, const std::string& message) {
+    {
+      std::lock_guard lock(mutex);
+      if (!job || job->id != id) return;
+      job->state = state;
+      job->message = message;
+    }
+    spdlog::info("job {}: {}{}{}", id, state, message.empty() ? "" : ": ", message);
+    publish_state();
+  };
+  hooks.progress = [this, id](std::size_t layer, std::size_t count) {
+    nlohmann::json event;
+    {
+      std::lock_guard lock(mutex);
+      if (!job || job->id != id) return;
+      job->layer = static_cast<int>(layer);
+      job->layer_count = static_cast<int>(count);
+      event = {{"job", id},
+               {"layer", layer},
+               {"layer_count", count},
+               {"completion", count > 0 ? 100.0 * static_cast<double>(layer + 1) / static_cast<double>(count) : 0.0}};
+    }
+    bus.publish("progress", event);
+  };
+  hooks.layer_done = [this, id](const inspect::LayerResult& layer) {
+    nlohmann::json event = inspect::layer_json(layer);
+    event["job"] = id;
+    const std::string base = "/api/layerscan/jobs/" + id + "/layers/" + layer_folder_name(layer.index) + "/";
+    nlohmann::json urls = nlohmann::json::object();
+    for (const auto& [kind, file] : event["images"].items()) urls[kind] = base + file.get<std::string>();
+    event["urls"] = urls;
+    std::vector<nlohmann::json> defects;
+    for (const auto& defect : event["defects"]) {
+      nlohmann::json entry = defect;
+      entry["job"] = id;
+      entry["layer"] = layer.index;
+      entry["z_mm"] = layer.z_mm;
+      if (urls.contains("deviation")) entry["thumbnail"] = urls["deviation"];
+      defects.push_back(std::move(entry));
+    }
+    {
+      std::lock_guard lock(mutex);
+      if (!job || job->id != id) return;
+      job->latest_layer = event;
+      if (layer.scanned) ++job->layers_scanned;
+      job->defect_count += static_cast<int>(defects.size());
+      for (const auto& defect : defects) {
+        job->defects.push_back(defect);
+        if (job->defects.size() > kMaxDefectsKept) job->defects.pop_front();
+      }
+    }
+    bus.publish("layer", event);
+    for (const auto& defect : defects) bus.publish("defect", defect);
+  };
+
+  std::unique_ptr<PrintJob> print_job;
+  try {
+    print_job = std::make_unique<PrintJob>(settings, hooks);
+  } catch (const HttpError&) {
+    throw;
+  } catch (const Error& error) {
+    throw HttpError(400, error.what());
+  }
+
+  JobRecord record;
+  record.id = id;
+  record.file = request.file;
+  record.model = model.filename().string();
+  record.folder = settings.out_folder;
+  record.started_at = local_time_iso8601();
+  record.started = std::chrono::steady_clock::now();
+  record.layer_count = static_cast<int>(print_job->injection().analysis.layers.size());
+  record.file_size = fs::file_size(gcode);
+  record.file_date = unix_seconds(fs::last_write_time(gcode));
+  spdlog::info("job {}: {} with model {}: {}", id, request.file, record.model, print_job->injection().summary());
+  nlohmann::json answer;
+  {
+    std::lock_guard lock(mutex);
+    job = std::move(record);
+    selected_file = request.file;
+    control = std::make_unique<JobControl>();
+    job_thread = std::thread(&Impl::run_job, this, std::move(print_job), control.get(), id);
+    answer = job_json_locked();
+  }
+  publish_state();
+  return answer;
+}
+
+void Service::Impl::run_job(std::unique_ptr<PrintJob> print_job, JobControl* job_control, std::string id) {
+  std::string state;
+  std::string message;
+  try {
+    std::unique_ptr<PrinterSession> session = printer.open();
+    const PrintJobResult result = print_job->run(session->port(), session->camera(), *job_control);
+    state = result.summary.state;
+    message = result.summary.message;
+    spdlog::info("job {}: {}: {} layers printed, {} scanned, {} defect{}; report {}", id, state,
+                 result.summary.layers_printed, result.layers_scanned, result.defects, result.defects == 1 ? "" : "s",
+                 (result.folder / "report.html").string());
+  } catch (const std::exception& error) {
+    state = "failed";
+    message = error.what();
+    spdlog::error("job {}: {}", id, message);
+  }
+  print_job.reset();
+  // A job frees hundreds of MB of frames and maps across its threads' malloc arenas; hand them back to the system
+  // so that an idle service stays small between prints.
+  malloc_trim(0);
+  {
+    std::lock_guard lock(mutex);
+    if (job && job->id == id) {
+      job->state = state;
+      job->message = message;
+      job->running = false;
+      job->elapsed_s = seconds_since(job->started);
+    }
+  }
+  publish_state();
+}
+
+void Service::Impl::command_job(const std::string& command) {
+  std::lock_guard lock(mutex);
+  if (!job || !job->running || !control) throw HttpError(409, "no job is printing");
+  const bool paused = control->paused || job->state == "paused";
+  if (command == "cancel") {
+    control->stop = true;
+  } else if (command == "pause" || (command == "toggle" && !paused)) {
+    if (!paused) control->pause = true;
+  } else if (command == "resume" || command == "toggle") {
+    if (paused) {
+      control->resume = true;
+    } else {
+      control->pause = false;  // a pause asked for but not reached yet
+    }
+  } else {
+    throw HttpError(400, "unknown job command " + command);
+  }
+}
+
+void Service::Impl::stop_job_and_wait() {
+  for (;;) {
+    {
+      std::lock_guard lock(mutex);
+      shutting_down = true;
+      if (!starting) {  // a start under way finishes first: then its job is stopped like any other
+        if (control && job && job->running) {
+          spdlog::info("stopping job {} safely (its results are kept)", job->id);
+          control->stop = true;
+        }
+        break;
+      }
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  }
+  if (job_thread.joinable()) job_thread.join();
+}
+
+std::string Service::Impl::octoprint_state_locked() const {
+  if (starting) return "Starting";
+  if (!job || !job->running) return "Operational";
+  if (control && control->stop) return "Cancelling";
+  if (job->state == "paused") return "Paused";
+  if (control && control->pause) return "Pausing";
+  if (job->state == "starting" || job->state == "connecting") return "Starting";
+  if (job->state == "stopping") return "Cancelling";
+  return "Printing";
+}
+
+nlohmann::json Service::Impl::job_json_locked() const {
+  if (!job) return nullptr;
+  const double elapsed = job->running ? seconds_since(job->started) : job->elapsed_s;
+  std::string state = job->state;
+  if (job->running && control && control->pause && state == "printing") state = "pausing";
+  if (job->running && control && control->stop && state != "stopping") state = "stopping";
+  return {
+      {"id", job->id},
+      {"file", job->file},
+      {"model", job->model},
+      {"state", state},
+      {"message", job->message},
+      {"running", job->running},
+      {"layer", job->layer},
+      {"layer_count", job->layer_count},
+      {"completion", job->layer_count > 0 && job->layer >= 0 ? 100.0 * (job->layer + 1) / job->layer_count : 0.0},
+      {"layers_scanned", job->layers_scanned},
+      {"defect_count", job->defect_count},
+      {"started_at", job->started_at},
+      {"elapsed_s", elapsed},
+      {"latest_layer", job->latest_layer},
+      {"defects", nlohmann::json(std::vector<nlohmann::json>(job->defects.begin(), job->defects.end()))},
+      {"report", "/api/layerscan/jobs/" + job->id + "/report.html"},
+  };
+}
+
+nlohmann::json Service::Impl::state_json() const {
+  std::lock_guard lock(mutex);
+  return {
+      {"printer",
+       {{"state", octoprint_state_locked()},
+        {"description", printer.description},
+        {"virtual", printer.is_virtual},
+        {"busy", busy()}}},
+      {"job", job_json_locked()},
+      {"selected_file", selected_file},
+      {"subscribers", bus.subscribers()},
+  };
+}
+
+void Service::Impl::publish_state() { bus.publish("state", state_json()); }
+
+nlohmann::json Service::Impl::history_json() const {
+  std::vector<nlohmann::json> entries;
+  std::error_code error;
+  for (const auto& entry : fs::directory_iterator(jobs, error)) {
+    const std::string id = entry.path().filename().string();
+    if (!entry.is_directory() || !file_name_problem(id).empty()) continue;
+    const fs::path report = entry.path() / "report.json";
+    if (!fs::is_regular_file(report)) continue;
+    nlohmann::json json;
+    try {
+      json = nlohmann::json::parse(read_file(report));
+    } catch (const std::exception&) {
+      continue;  // being replaced (written atomically, so only in a race with deletion) or foreign
+    }
+    entries.push_back({
+        {"id", id},
+        {"job", json.value("job", "")},
+        {"file", fs::path(json.value("gcode_file", "")).filename().string()},
+        {"state", json.value("state", "")},
+        {"message", json.value("message", "")},
+        {"started_at", json.value("started_at", "")},
+        {"layer_count", json.value("layer_count", 0)},
+        {"layers_scanned", json.value("layers_scanned", 0)},
+        {"defect_count", json.value("defect_count", 0)},
+        {"print_time_s", json.value("print_time_s", 0.0)},
+        {"report", "/api/layerscan/jobs/" + id + "/report.html"},
+    });
+  }
+  std::sort(entries.begin(), entries.end(), [](const nlohmann::json& a, const nlohmann::json& b) {
+    return a["started_at"].get<std::string>() > b["started_at"].get<std::string>();
+  });
+  return {{"jobs", entries}};
+}
+
+nlohmann::json Service::Impl::calibration_json() const {
+  const PrintJobSettings settings = PrintJobSettings::from_config(profile);
+  const inspect::ScannerProfile& scanner = settings.scanner;
+  const gcode::ScanPlanOptions& plan = settings.injection.plan;
+  return {
+      {"profile", profile.file()},
+      {"scanner", scanner.name},
+      {"camera",
+       {{"width_px", scanner.camera.width_px},
+        {"height_px", scanner.camera.height_px},
+        {"focal_length_px", {scanner.camera.fx_px, scanner.camera.fy_px}},
+        {"principal_point_px", {scanner.camera.cx_px, scanner.camera.cy_px}},
+        {"distortion", scanner.camera.distortion}}},
+      {"geometry",
+       {{"camera_to_bed_mm", scanner.geometry.camera_to_bed_mm},
+        {"baseline_mm", scanner.geometry.baseline_mm},
+        {"pixels_per_mm", scanner.geometry.pixels_per_mm},
+        {"laser_angle_deg", scanner.laser_angle_deg}}},
+      {"scan",
+       {{"step_mm", plan.step_mm},
+        {"scan_axis", std::string(1, scanner.scan_axis)},
+        {"camera_offset_mm", {plan.camera_offset_mm[0], plan.camera_offset_mm[1]}},
+        {"laser_offset_mm", {plan.laser_offset_mm[0], plan.laser_offset_mm[1]}},
+        {"camera_above_nozzle_mm", plan.camera_above_nozzle_mm},
+        {"clearance_mm", plan.clearance_mm}}},
+      {"cell_mm", settings.cell_mm},
+  };
+}
+
+nlohmann::json Service::Impl::file_json(const std::string& name, const std::string& base_url) const {
+  const fs::path path = uploads / name;
+  const bool gcode = has_extension(name, {".gcode", ".gco", ".g"});
+  nlohmann::json json = {
+      {"name", name},
+      {"display", name},
+      {"path", name},
+      {"origin", "local"},
+      {"type", gcode ? "machinecode" : "model"},
+      {"typePath", gcode ? nlohmann::json{"machinecode", "gcode"} : nlohmann::json{"model", "stl"}},
+      {"refs",
+       {{"resource", base_url + "/api/files/local/" + name}, {"download", base_url + "/downloads/files/local/" + name}}},
+  };
+  std::error_code error;
+  const auto size = fs::file_size(path, error);
+  if (!error) json["size"] = size;
+  const auto time = fs::last_write_time(path, error);
+  if (!error) json["date"] = unix_seconds(time);
+  return json;
+}
+
+nlohmann::json Service::Impl::files_json(const std::string& base_url) const {
+  std::vector<std::string> names;
+  std::error_code error;
+  for (const auto& entry : fs::directory_iterator(uploads, error)) {
+    const std::string name = entry.path().filename().string();
+    if (entry.is_regular_file() && file_name_problem(name).empty()) names.push_back(name);
+  }
+  std::sort(names.begin(), names.end());
+  nlohmann::json files = nlohmann::json::array();
+  for (const auto& name : names) files.push_back(file_json(name, base_url));
+  const fs::space_info space = fs::space(uploads, error);
+  return {{"files", files}, {"free", error ? 0 : space.available}, {"total", error ? 0 : space.capacity}};
+}
+
+Service::Service(ServiceOptions options, ConfigNode profile, PrinterAccess printer) {
+  if (const auto problem = options.check(); !problem.empty()) throw ConfigError("serve: " + problem);
+  if (!printer.open) throw ConfigError("serve: no printer to open");
+  impl_ = std::make_unique<Impl>(std::move(options), std::move(profile), std::move(printer));
+  Impl& impl = *impl_;
+  impl.uploads = impl.options.data_folder / "uploads";
+  impl.jobs = impl.options.data_folder / "jobs";
+  for (const fs::path& folder : {impl.options.data_folder, impl.uploads, impl.jobs}) {
+    std::error_code error;
+    fs::create_directories(folder, error);
+    if (error || !fs::is_directory(folder)) {
+      throw FileError(folder.string() + ": cannot create the folder: " + error.message());
+    }
+  }
+  impl.load_api_key();
+  PrintJobSettings::from_config(impl.profile);  // a bad profile fails now, not at the first job
+  impl.setup_routes();
+  // httplib listens with a backlog of 5: a burst of event-stream clients (a hundred browsers reconnecting after a
+  // restart) would see dropped SYNs and one-second retries. Listening again on the bound socket raises it.
+  int listening_socket = -1;
+  impl.server.set_socket_options([&listening_socket](int socket) {
+    httplib::default_socket_options(socket);
+    listening_socket = socket;
+  });
+  impl.port = impl.options.http_port == 0 ? impl.server.bind_to_any_port(impl.options.bind_address)
+                                         : (impl.server.bind_to_port(impl.options.bind_address, impl.options.http_port)
+                                                ? impl.options.http_port
+                                                : -1);
+  if (impl.port <= 0) {
+    throw ConfigError("serve: cannot listen on " + impl.options.bind_address + ":" +
+                      std::to_string(impl.options.http_port) + " (in use, or not an address of this machine)");
+  }
+  if (listening_socket >= 0) ::listen(listening_socket, SOMAXCONN);
+}
+
+Service::~Service() {
+  if (!impl_) return;
+  impl_->stop_job_and_wait();
+  impl_->bus.close();
+  impl_->server.stop();
+}
+
+int Service::port() const { return impl_->port; }
+
+const fs::path& Service::api_key_file() const { return impl_->key_file; }
+
+void Service::run(const std::atomic<bool>& stop) {
+  Impl& impl = *impl_;
+  std::atomic<bool> listening_ended{false};
+  std::thread listener([&impl, &listening_ended] {
+    impl.server.listen_after_bind();
+    listening_ended = true;
+  });
+  // stop() before the accept loop runs would be lost: wait for it (or for its failure).
+  while (!impl.server.is_running() && !listening_ended) std::this_thread::sleep_for(std::chrono::milliseconds(1));
+  while (!stop && !listening_ended) std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  spdlog::info("shutting down");
+  impl.stop_job_and_wait();
+  impl.bus.close();  // event streams end (after the final state event)
+  impl.server.stop();
+  listener.join();
+  if (!stop) throw Error("serve: the HTTP server stopped unexpectedly");
+}
+
+}  // namespace layerscan::daemon

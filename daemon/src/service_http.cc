@@ -1,0 +1,614 @@
+// The service's HTTP side: authentication, the routes of layerscan's own API, the OctoPrint-compatible subset,
+// the event stream and the web page. Every error is JSON {"error": "..."} with a status code that means it.
+#include <spdlog/spdlog.h>
+
+#include <algorithm>
+#include <cstdlib>
+#include <fstream>
+#include <map>
+#include <random>
+
+#include "layerscan/common/atomic_file.h"
+#include "service_impl.h"
+
+namespace layerscan::daemon {
+namespace {
+
+namespace fs = std::filesystem;
+using httplib::Request;
+using httplib::Response;
+
+constexpr const char* kOctoPrintVersion = "1.10.0";
+constexpr const char* kLayerscanVersion = "0.1.0";
+constexpr std::size_t kMaxFormFieldBytes = 4096;
+constexpr std::size_t kMultipartOverheadBytes = 64 * 1024;  // part headers and the small fields around the file
+
+void reply(Response& response, int status, const nlohmann::json& body) {
+  response.status = status;
+  response.set_header("Cache-Control", "no-store");
+  response.set_content(body.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace), "application/json");
+}
+
+void reply_error(Response& response, int status, const std::string& message) {
+  reply(response, status, {{"error", message}});
+}
+
+std::string status_text(int status) {
+  switch (status) {
+    case 400: return "bad request";
+    case 401: return "an API key is required (X-Api-Key header)";
+    case 403: return "the API key is not valid";
+    case 404: return "not found";
+    case 405: return "method not allowed";
+    case 409: return "conflict";
+    case 413: return "the request is larger than the upload limit";
+    case 414: return "the request URI is too long";
+    case 415: return "unsupported media type";
+    case 503: return "service unavailable";
+    default: return status >= 500 ? "internal error" : "error";
+  }
+}
+
+bool is_loopback(const std::string& address) {
+  return address.rfind("127.", 0) == 0 || address == "::1" || address.rfind("::ffff:127.", 0) == 0;
+}
+
+std::string presented_key(const Request& request) {
+  if (const std::string key = request.get_header_value("X-Api-Key"); !key.empty()) return key;
+  const std::string authorization = request.get_header_value("Authorization");
+  if (authorization.rfind("Bearer ", 0) == 0) return authorization.substr(7);
+  if (request.has_param("apikey")) return request.get_param_value("apikey");  // EventSource cannot set headers
+  return {};
+}
+
+bool keys_equal(const std::string& presented, const std::string& expected) {
+  // Constant time in the key's content.
+  unsigned difference = presented.size() == expected.size() ? 0u : 1u;
+  for (std::size_t i = 0; i < expected.size(); ++i) {
+    difference |= static_cast<unsigned char>(expected[i]) ^
+                  static_cast<unsigned char>(i < presented.size() ? presented[i] : 0);
+  }
+  return difference == 0;
+}
+
+bool truthy(const std::string& value) {
+  std::string lower = value;
+  std::transform(lower.begin(), lower.end(), lower.begin(), [](unsigned char c) { return std::tolower(c); });
+  return lower == "true" || lower == "1" || lower == "yes" || lower == "on";
+}
+
+bool json_flag(const nlohmann::json& body, const std::string& key) {
+  if (!body.contains(key)) return false;
+  const nlohmann::json& value = body[key];
+  if (value.is_boolean()) return value.get<bool>();
+  if (value.is_string()) return truthy(value.get<std::string>());
+  return value.is_number() && value.get<double>() != 0.0;
+}
+
+nlohmann::json json_body(const Request& request) {
+  nlohmann::json body = nlohmann::json::parse(request.body, nullptr, false);
+  if (body.is_discarded() || !body.is_object()) throw HttpError(400, "the request body must be a JSON object");
+  return body;
+}
+
+std::string string_field(const nlohmann::json& body, const std::string& key, const std::string& fallback = {}) {
+  if (!body.contains(key) || body[key].is_null()) return fallback;
+  if (!body[key].is_string()) throw HttpError(400, "\"" + key + "\" must be a string");
+  return body[key].get<std::string>();
+}
+
+std::string content_type_for(const fs::path& path) {
+  const std::string extension = path.extension().string();
+  if (extension == ".html") return "text/html; charset=utf-8";
+  if (extension == ".js") return "text/javascript; charset=utf-8";
+  if (extension == ".css") return "text/css; charset=utf-8";
+  if (extension == ".json") return "application/json";
+  if (extension == ".png") return "image/png";
+  if (extension == ".tiff") return "image/tiff";
+  if (extension == ".md" || extension == ".txt") return "text/plain; charset=utf-8";
+  return "application/octet-stream";
+}
+
+// Streams a file in 64 KiB pieces (job folders hold surface PLYs of several MB).
+void reply_file(Response& response, const fs::path& path) {
+  std::error_code error;
+  const auto size = fs::file_size(path, error);
+  auto stream = std::make_shared<std::ifstream>(path, std::ios::binary);
+  if (error || !*stream) throw HttpError(404, "not found: " + path.filename().string());
+  response.status = 200;
+  response.set_header("Cache-Control", "no-cache");
+  response.set_content_provider(static_cast<std::size_t>(size), content_type_for(path),
+                                [stream](std::size_t offset, std::size_t length, httplib::DataSink& sink) {
+                                  char buffer[64 * 1024];
+                                  stream->seekg(static_cast<std::streamoff>(offset));
+                                  stream->read(buffer, static_cast<std::streamsize>(std::min(length, sizeof buffer)));
+                                  const auto count = stream->gcount();
+                                  return count > 0 && sink.write(buffer, static_cast<std::size_t>(count));
+                                });
+}
+
+std::string base_url(const Request& request, const std::string& bind_address, int port) {
+  std::string host = request.get_header_value("Host");
+  if (host.empty() || host.find_first_of("/\\ \r\n") != std::string::npos) host = bind_address + ":" + std::to_string(port);
+  return "http://" + host;
+}
+
+bool has_gcode_extension(const std::string& name) {
+  std::string lower = fs::path(name).extension().string();
+  std::transform(lower.begin(), lower.end(), lower.begin(), [](unsigned char c) { return std::tolower(c); });
+  return lower == ".gcode" || lower == ".gco" || lower == ".g";
+}
+
+bool has_model_extension(const std::string& name) {
+  std::string lower = fs::path(name).extension().string();
+  std::transform(lower.begin(), lower.end(), lower.begin(), [](unsigned char c) { return std::tolower(c); });
+  return lower == ".stl";
+}
+
+std::string random_suffix() {
+  std::random_device device;
+  return std::to_string(device()) + std::to_string(device());
+}
+
+}  // namespace
+
+void Service::Impl::setup_routes() {
+  const std::size_t threads = options.http_threads > 0 ? options.http_threads : options.events.max_subscribers + 16;
+  // Every event stream holds one thread for as long as it is open: size the pool for the subscriber limit.
+  server.new_task_queue = [threads] { return new httplib::ThreadPool(threads); };
+  server.set_payload_max_length(options.max_upload_bytes + kMultipartOverheadBytes);
+  server.set_keep_alive_max_count(100);
+  server.set_read_timeout(10, 0);
+  server.set_write_timeout(5, 0);  // a reader this slow loses its event stream
+
+  // Anything that changes something needs the key; reads are open to loopback clients. A wrong key is refused
+  // everywhere, so a slicer's connection test tells its user.
+  const auto access_status = [this](const Request& request) {
+    const std::string key = presented_key(request);
+    if (!key.empty()) return keys_equal(key, api_key) ? 0 : 403;
+    const bool changes = request.method != "GET" && request.method != "HEAD";
+    if (changes) return 401;
+    if (!is_loopback(request.remote_addr) && request.path.rfind("/api/", 0) == 0) return 401;
+    return 0;
+  };
+  server.set_pre_routing_handler([access_status](const Request& request, Response& response) {
+    if (const int status = access_status(request); status != 0) {
+      reply_error(response, status, status_text(status));
+      spdlog::debug("{} {} from {}: {}", request.method, request.path, request.remote_addr, status);
+      return httplib::Server::HandlerResponse::Handled;
+    }
+    return httplib::Server::HandlerResponse::Unhandled;
+  });
+  // Before the client sends a large body: refuse it early when it could not be accepted anyway.
+  const std::size_t payload_limit = options.max_upload_bytes + kMultipartOverheadBytes;
+  const std::size_t upload_mb = options.max_upload_bytes >> 20;
+  server.set_expect_100_continue_handler([access_status, payload_limit, upload_mb](const Request& request, Response& response) {
+    if (const int status = access_status(request); status != 0) {
+      reply_error(response, status, status_text(status));
+      return status;
+    }
+    if (request.has_header("Content-Length") &&
+        std::strtoull(request.get_header_value("Content-Length").c_str(), nullptr, 10) > payload_limit) {
+      reply_error(response, 413, status_text(413) + " (" + std::to_string(upload_mb) + " MB)");
+      return 413;
+    }
+    return 100;
+  });
+  server.set_error_handler([upload_mb](const Request& request, Response& response) {
+    if (!response.body.empty()) return;
+    std::string message = status_text(response.status);
+    if (response.status == 413) message += " (" + std::to_string(upload_mb) + " MB)";
+    if (response.status == 404) message += ": " + request.path;
+    reply(response, response.status, {{"error", message}});
+  });
+  server.set_exception_handler([](const Request& request, Response& response, std::exception_ptr failure) {
+    try {
+      if (failure) std::rethrow_exception(failure);
+    } catch (const HttpError& error) {
+      reply_error(response, error.status(), error.what());
+    } catch (const Error& error) {
+      reply_error(response, 400, error.what());
+    } catch (const std::exception& error) {
+      spdlog::error("{} {}: {}", request.method, request.path, error.what());
+      reply_error(response, 500, error.what());
+    }
+  });
+  server.set_logger([](const Request& request, const Response& response) {
+    spdlog::debug("{} {} from {}: {}", request.method, request.path, request.remote_addr, response.status);
+  });
+
+  // The web page.
+  for (const char* file : {"index.html", "app.js", "style.css", "API.md"}) {
+    const std::string route = std::string(file) == "index.html" ? "/" : "/" + std::string(file);
+    server.Get(route, [this, file](const Request&, Response& response) {
+      const fs::path path = options.web_folder / file;
+      if (!fs::is_regular_file(path)) throw HttpError(404, path.string() + " is missing (set LAYERSCAN_DATA_DIR)");
+      response.set_header("Cache-Control", "no-cache");
+      response.set_content(read_file(path), content_type_for(path));
+    });
+  }
+
+  // --- OctoPrint-compatible subset -------------------------------------------------------------------------
+  server.Get("/api/version", [](const Request&, Response& response) {
+    reply(response, 200,
+          {{"api", "0.1"},
+           {"server", kOctoPrintVersion},
+           {"text", std::string("OctoPrint ") + kOctoPrintVersion + " (layerscan " + kLayerscanVersion + ")"}});
+  });
+  server.Get("/api/server", [](const Request&, Response& response) {
+    reply(response, 200, {{"version", kOctoPrintVersion}, {"safemode", nullptr}});
+  });
+  const auto list_files = [this](const Request& request, Response& response) {
+    reply(response, 200, files_json(base_url(request, options.bind_address, port)));
+  };
+  server.Get("/api/files", list_files);
+  server.Get("/api/files/local", list_files);
+  server.Get(R"(/api/files/local/([^/]+))", [this](const Request& request, Response& response) {
+    const std::string name = request.matches[1];
+    if (!file_name_problem(name).empty() || !fs::is_regular_file(uploads / name)) {
+      throw HttpError(404, "file " + name + " has not been uploaded");
+    }
+    reply(response, 200, file_json(name, base_url(request, options.bind_address, port)));
+  });
+  server.Get(R"(/downloads/files/local/([^/]+))", [this](const Request& request, Response& response) {
+    const std::string name = request.matches[1];
+    if (!file_name_problem(name).empty()) throw HttpError(404, "file " + name + " has not been uploaded");
+    reply_file(response, uploads / name);
+  });
+
+  // Upload (multipart "file", optional "select" / "print" / "path"), streamed to disk: memory stays small.
+  server.Post("/api/files/local", [this](const Request& request, Response& response,
+                                         const httplib::ContentReader& reader) {
+    std::map<std::string, std::string> fields;
+    std::string part_name;
+    bool in_file = false;
+    bool have_file = false;
+    std::string name;
+    std::string name_problem;
+    fs::path temp;
+    std::ofstream out;
+    std::size_t written = 0;
+    bool too_large = false;
+    struct TempRemover {
+      fs::path& path;
+      ~TempRemover() {
+        std::error_code ignored;
+        if (!path.empty()) fs::remove(path, ignored);
+      }
+    } remover{temp};
+    bool read = false;
+    if (!request.is_multipart_form_data()) {
+      reader([](const char*, std::size_t) { return true; });
+      throw HttpError(400, "expected a multipart/form-data upload with a \"file\" field");
+    }
+    read = reader(
+        [&](const httplib::MultipartFormData& part) {
+          part_name = part.name;
+          in_file = part.name == "file" && !have_file;
+          if (in_file) {
+            have_file = true;
+            name = part.filename;
+            name_problem = file_name_problem(name);
+            if (name_problem.empty()) {
+              temp = uploads / (".upload-" + random_suffix());
+              out.open(temp, std::ios::binary | std::ios::trunc);
+            }
+          }
+          return true;
+        },
+        [&](const char* data, std::size_t size) {
+          if (in_file) {
+            written += size;
+            if (written > options.max_upload_bytes) {
+              too_large = true;
+              return false;
+            }
+            if (out.is_open()) out.write(data, static_cast<std::streamsize>(size));
+          } else if (fields[part_name].size() + size <= kMaxFormFieldBytes) {
+            fields[part_name].append(data, size);
+          }
+          return true;
+        });
+    const bool written_ok = !out.is_open() || static_cast<bool>(out.flush());
+    out.close();
+    if (too_large) {
+      throw HttpError(413, "the file is larger than the upload limit (" +
+                               std::to_string(options.max_upload_bytes >> 20) + " MB)");
+    }
+    if (!read) throw HttpError(400, "the upload could not be read (truncated multipart body?)");
+    if (!have_file) throw HttpError(400, "no \"file\" field in the upload");
+    if (!name_problem.empty()) throw HttpError(400, "file name \"" + name + "\": " + name_problem);
+    const std::string folder = fields.count("path") ? fields["path"] : "";
+    if (!folder.empty() && folder != "/") throw HttpError(400, "folders are not supported (path \"" + folder + "\")");
+    if (!has_gcode_extension(name) && !has_model_extension(name)) {
+      throw HttpError(415, name + ": only G-code (.gcode, .gco, .g) and STL (.stl) files are accepted");
+    }
+    if (!written_ok) throw FileError(temp.string() + ": cannot write the upload");
+    {
+      std::lock_guard lock(mutex);
+      if (job && job->running && job->file == name) throw HttpError(409, name + " is being printed");
+    }
+    std::error_code error;
+    fs::rename(temp, uploads / name, error);
+    if (error) throw FileError((uploads / name).string() + ": cannot store the upload: " + error.message());
+    temp.clear();
+    spdlog::info("upload {} ({} bytes) from {}", name, written, request.remote_addr);
+
+    const bool print = truthy(fields["print"]) && has_gcode_extension(name);
+    const bool select = (truthy(fields["select"]) || print) && has_gcode_extension(name);
+    if (select) {
+      std::lock_guard lock(mutex);
+      selected_file = name;
+    }
+    const std::string url = base_url(request, options.bind_address, port);
+    nlohmann::json answer = {{"files", {{"local", file_json(name, url)}}},
+                             {"done", true},
+                             {"effectiveSelect", select},
+                             {"effectivePrint", print}};
+    response.set_header("Location", url + "/api/files/local/" + name);
+    if (print) {
+      try {
+        start_job(StartRequest{name, {}, {}, "continue"});
+      } catch (const HttpError& failure) {
+        // Stored, but not printing: say so with the status of the reason.
+        answer["error"] = failure.what();
+        answer["effectivePrint"] = false;
+        reply(response, failure.status(), answer);
+        return;
+      }
+    }
+    reply(response, 201, answer);
+  });
+
+  // File commands: {"command": "select", "print": true}.
+  server.Post(R"(/api/files/local/([^/]+))", [this](const Request& request, Response& response) {
+    const std::string name = request.matches[1];
+    const nlohmann::json body = json_body(request);
+    if (!file_name_problem(name).empty() || !fs::is_regular_file(uploads / name)) {
+      throw HttpError(404, "file " + name + " has not been uploaded");
+    }
+    const std::string command = string_field(body, "command");
+    if (command != "select") throw HttpError(400, "unsupported file command \"" + command + "\" (only select)");
+    if (!has_gcode_extension(name)) throw HttpError(415, name + " is not a G-code file");
+    {
+      std::lock_guard lock(mutex);
+      if (busy()) throw HttpError(409, "the printer is busy");
+      selected_file = name;
+    }
+    if (json_flag(body, "print")) start_job(StartRequest{name, {}, {}, "continue"});
+    response.status = 204;
+  });
+  server.Delete(R"(/api/files/local/([^/]+))", [this](const Request& request, Response& response) {
+    const std::string name = request.matches[1];
+    if (!file_name_problem(name).empty() || !fs::is_regular_file(uploads / name)) {
+      throw HttpError(404, "file " + name + " has not been uploaded");
+    }
+    std::lock_guard lock(mutex);
+    if (job && job->running && job->file == name) throw HttpError(409, name + " is being printed");
+    fs::remove(uploads / name);
+    if (selected_file == name) selected_file.clear();
+    response.status = 204;
+  });
+
+  server.Get("/api/job", [this](const Request&, Response& response) {
+    std::lock_guard lock(mutex);
+    const std::string state = octoprint_state_locked();
+    const std::string name = job ? job->file : selected_file;
+    nlohmann::json file = {{"name", nullptr}, {"path", nullptr}, {"display", nullptr}, {"origin", nullptr},
+                           {"size", nullptr}, {"date", nullptr}};
+    if (!name.empty()) {
+      file = {{"name", name}, {"path", name}, {"display", name}, {"origin", "local"}, {"size", nullptr}, {"date", nullptr}};
+      std::error_code error;
+      const auto size = fs::file_size(uploads / name, error);
+      if (!error) file["size"] = size;
+      if (job && job->file == name) file["date"] = job->file_date;
+    }
+    nlohmann::json progress = {{"completion", nullptr}, {"filepos", nullptr}, {"printTime", nullptr},
+                               {"printTimeLeft", nullptr}, {"printTimeLeftOrigin", nullptr}};
+    if (job) {
+      const nlohmann::json current = job_json_locked();
+      progress["completion"] = current["completion"];
+      progress["printTime"] = static_cast<long long>(current["elapsed_s"].get<double>());
+    }
+    nlohmann::json answer = {
+        {"job",
+         {{"file", file}, {"estimatedPrintTime", nullptr}, {"lastPrintTime", nullptr}, {"filament", nullptr},
+          {"user", nullptr}}},
+        {"progress", progress},
+        {"state", state},
+    };
+    if (job && job->state == "failed") answer["error"] = job->message;
+    if (job) answer["layerscan"] = {{"id", job->id}, {"state", job->state}, {"layer", job->layer},
+                                    {"layer_count", job->layer_count}, {"layers_scanned", job->layers_scanned},
+                                    {"defect_count", job->defect_count}};
+    reply(response, 200, answer);
+  });
+  server.Post("/api/job", [this](const Request& request, Response& response) {
+    const nlohmann::json body = json_body(request);
+    const std::string command = string_field(body, "command");
+    if (command == "start") {
+      std::string file;
+      {
+        std::lock_guard lock(mutex);
+        if (busy()) throw HttpError(409, "a print job is already active");
+        file = selected_file;
+      }
+      if (file.empty()) throw HttpError(409, "no file is selected");
+      start_job(StartRequest{file, {}, {}, "continue"});
+    } else if (command == "cancel") {
+      command_job("cancel");
+    } else if (command == "pause") {
+      const std::string action = string_field(body, "action", "toggle");
+      if (action != "pause" && action != "resume" && action != "toggle") {
+        throw HttpError(400, "unknown pause action \"" + action + "\" (pause, resume or toggle)");
+      }
+      command_job(action);
+    } else if (command == "restart") {
+      throw HttpError(409, "restart is not supported: cancel, then start");
+    } else {
+      throw HttpError(400, "unknown job command \"" + command + "\" (start, cancel or pause)");
+    }
+    response.status = 204;
+  });
+
+  server.Get("/api/printer", [this](const Request&, Response& response) {
+    std::string state;
+    bool is_busy = false;
+    {
+      std::lock_guard lock(mutex);
+      state = octoprint_state_locked();
+      is_busy = busy();
+    }
+    // The job's link does not report temperatures to the service yet.
+    const nlohmann::json heater = {{"actual", 0.0}, {"target", 0.0}, {"offset", 0}};
+    reply(response, 200,
+          {{"temperature", {{"tool0", heater}, {"bed", heater}}},
+           {"sd", {{"ready", false}}},
+           {"state",
+            {{"text", state},
+             {"flags",
+              {{"operational", true},
+               {"printing", state == "Printing" || state == "Starting"},
+               {"pausing", state == "Pausing"},
+               {"paused", state == "Paused"},
+               {"cancelling", state == "Cancelling"},
+               {"resuming", false},
+               {"finishing", false},
+               {"sdReady", false},
+               {"error", false},
+               {"ready", !is_busy},
+               {"closedOrError", false}}}}}});
+  });
+
+  server.Get("/api/connection", [this](const Request&, Response& response) {
+    std::string state;
+    {
+      std::lock_guard lock(mutex);
+      state = octoprint_state_locked();
+    }
+    const nlohmann::json profiles = nlohmann::json::array({{{"id", "_default"}, {"name", profile.file()}}});
+    reply(response, 200,
+          {{"current", {{"state", state}, {"port", printer.port_name}, {"baudrate", printer.baud},
+                        {"printerProfile", "_default"}}},
+           {"options",
+            {{"ports", {printer.port_name}},
+             {"baudrates", {printer.baud}},
+             {"printerProfiles", profiles},
+             {"portPreference", printer.port_name},
+             {"baudratePreference", printer.baud},
+             {"printerProfilePreference", "_default"},
+             {"autoconnect", true}}}});
+  });
+  server.Post("/api/connection", [this](const Request& request, Response& response) {
+    const std::string command = string_field(json_body(request), "command");
+    if (command == "disconnect") {
+      std::lock_guard lock(mutex);
+      if (busy()) throw HttpError(409, "a print job is active: cancel it first");
+    } else if (command != "connect" && command != "fake_ack") {
+      throw HttpError(400, "unknown connection command \"" + command + "\" (connect, disconnect or fake_ack)");
+    }
+    // The serial link is opened for each job and closed after it: connect and disconnect change nothing.
+    response.status = 204;
+  });
+
+  // --- layerscan's own API --------------------------------------------------------------------------------
+  server.Get("/api/layerscan/state", [this](const Request&, Response& response) { reply(response, 200, state_json()); });
+  server.Get("/api/layerscan/calibration",
+             [this](const Request&, Response& response) { reply(response, 200, calibration_json()); });
+  server.Get("/api/layerscan/jobs", [this](const Request&, Response& response) { reply(response, 200, history_json()); });
+  server.Post("/api/layerscan/jobs", [this](const Request& request, Response& response) {
+    const nlohmann::json body = json_body(request);
+    StartRequest start;
+    start.file = string_field(body, "file");
+    start.model = string_field(body, "model");
+    start.scan = string_field(body, "scan", start.scan);
+    start.on_defect = string_field(body, "on_defect", start.on_defect);
+    if (start.file.empty()) throw HttpError(400, "\"file\" (an uploaded G-code file) is required");
+    const nlohmann::json job_state = start_job(start);
+    response.set_header("Location", "/api/layerscan/jobs/" + job_state["id"].get<std::string>());
+    reply(response, 201, job_state);
+  });
+  server.Post(R"(/api/layerscan/job/(pause|resume|cancel))", [this](const Request& request, Response& response) {
+    command_job(request.matches[1]);
+    reply(response, 200, state_json());
+  });
+  server.Get(R"(/api/layerscan/jobs/([^/]+))", [this](const Request& request, Response& response) {
+    const std::string id = request.matches[1];
+    if (!file_name_problem(id).empty() || !fs::is_directory(jobs / id)) throw HttpError(404, "no job " + id);
+    if (fs::is_regular_file(jobs / id / "report.json")) {
+      reply_file(response, jobs / id / "report.json");
+      return;
+    }
+    std::lock_guard lock(mutex);
+    if (!job || job->id != id) throw HttpError(404, "job " + id + " has no report");
+    reply(response, 200, job_json_locked());  // started, no layer reported yet
+  });
+  // Any file of a job folder: report.html (and the pictures it links to relatively), report.json, points.ply,
+  // reference.json, layers/NNNN/{measured,expected,deviation}.png, *.tiff, layer.json.
+  server.Get(R"(/api/layerscan/jobs/([^/]+)/(.+))", [this](const Request& request, Response& response) {
+    const std::string id = request.matches[1];
+    if (!file_name_problem(id).empty()) throw HttpError(404, "no job " + id);
+    fs::path path = jobs / id;
+    std::vector<std::string> parts;
+    std::string rest = request.matches[2];
+    for (std::size_t start = 0; start <= rest.size();) {
+      const std::size_t end = std::min(rest.find('/', start), rest.size());
+      parts.push_back(rest.substr(start, end - start));
+      start = end + 1;
+    }
+    if (parts.size() > 3) throw HttpError(404, "not found: " + rest);
+    for (std::size_t i = 0; i < parts.size(); ++i) {
+      std::string part = parts[i];
+      if (!file_name_problem(part).empty()) throw HttpError(404, "not found: " + rest);
+      // layers/7/... means layers/0007/...
+      if (i == 1 && parts[0] == "layers" && part.find_first_not_of("0123456789") == std::string::npos) {
+        char padded[16];
+        std::snprintf(padded, sizeof padded, "%04d", std::stoi(part.substr(0, 9)));
+        part = padded;
+      }
+      path /= part;
+    }
+    if (!fs::is_regular_file(path)) throw HttpError(404, "not found: " + rest);
+    reply_file(response, path);
+  });
+
+  // Live events: state, progress, layer, defect; a comment line every heartbeat keeps proxies and dead-peer
+  // detection going.
+  server.Get("/api/layerscan/events", [this](const Request& request, Response& response) {
+    auto subscription = bus.subscribe();
+    if (!subscription) throw HttpError(503, "too many event subscribers (" + std::to_string(options.events.max_subscribers) + ")");
+    spdlog::debug("event subscriber from {} ({} now)", request.remote_addr, bus.subscribers());
+    std::string greeting = "retry: 3000\nevent: state\ndata: ";
+    greeting += state_json().dump(-1, ' ', false, nlohmann::json::error_handler_t::replace);
+    greeting += "\n\n";
+    auto first = std::make_shared<std::string>(std::move(greeting));
+    const auto heartbeat = options.heartbeat;
+    response.set_header("Cache-Control", "no-store");
+    response.set_header("X-Accel-Buffering", "no");
+    response.set_chunked_content_provider(
+        "text/event-stream",
+        [subscription, first, heartbeat](std::size_t, httplib::DataSink& sink) mutable {
+          if (first) {
+            const bool ok = sink.write(first->data(), first->size());
+            first.reset();
+            return ok;
+          }
+          std::shared_ptr<const std::string> event;
+          switch (subscription->next(heartbeat, event)) {
+            case EventBus::Subscription::Status::Event:
+              return sink.write(event->data(), event->size());
+            case EventBus::Subscription::Status::Timeout: {
+              static constexpr char kHeartbeat[] = ": heartbeat\n\n";
+              return sink.write(kHeartbeat, sizeof kHeartbeat - 1);
+            }
+            case EventBus::Subscription::Status::Closed:
+              sink.done();
+              return true;
+          }
+          return false;
+        },
+        [this, subscription](bool) { bus.unsubscribe(subscription); });
+  });
+}
+
+}  // namespace layerscan::daemon

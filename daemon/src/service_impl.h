@@ -1,0 +1,91 @@
+// The service's inside, shared by service.cc (jobs, state) and service_http.cc (routes, authentication).
+#pragma once
+
+#include <optional>
+#include <thread>
+
+#include "layerscan/daemon/print_job.h"
+#include "layerscan/daemon/service.h"
+// After Eigen (via print_job.h): <resolv.h>, which httplib includes, defines _res, an Eigen parameter name.
+#include <httplib.h>
+
+namespace layerscan::daemon {
+
+struct StartRequest {
+  std::string file;                   // an uploaded G-code file
+  std::string model;                  // an uploaded STL; empty: see resolve_model()
+  std::string scan;                   // schedule, as `layerscan print --scan`; empty: the service's default
+  std::string on_defect = "continue";
+};
+
+// The current (or last) job, as the API reports it. Guarded by Service::Impl::mutex.
+struct JobRecord {
+  std::string id;    // folder name under DATA/jobs
+  std::string file;  // upload name
+  std::string model;
+  std::filesystem::path folder;
+  std::string state = "starting";  // starting, connecting, printing, paused, stopping, finished, stopped, failed
+  std::string message;
+  int layer = -1;  // the layer being scanned or last scanned (0-based)
+  int layer_count = 0;
+  int layers_scanned = 0;
+  int defect_count = 0;
+  bool running = true;
+  std::string started_at;  // ISO 8601 local time
+  std::chrono::steady_clock::time_point started;
+  double elapsed_s = 0.0;  // when finished
+  double estimated_print_s = 0.0;
+  std::uintmax_t file_size = 0;
+  std::int64_t file_date = 0;  // unix seconds
+  nlohmann::json latest_layer;  // the last layer event's data (null before the first)
+  std::deque<nlohmann::json> defects;  // the most recent ones (kMaxDefectsKept)
+};
+
+struct Service::Impl {
+  static constexpr std::size_t kMaxDefectsKept = 50;
+
+  ServiceOptions options;
+  ConfigNode profile;
+  PrinterAccess printer;
+  std::filesystem::path uploads;
+  std::filesystem::path jobs;
+  std::filesystem::path key_file;  // empty when the key came from the command line
+  std::string api_key;
+  EventBus bus;
+  httplib::Server server;
+  int port = 0;
+
+  mutable std::mutex mutex;  // everything below
+  std::optional<JobRecord> job;
+  bool starting = false;  // a start is being prepared outside the lock
+  bool shutting_down = false;
+  std::unique_ptr<JobControl> control;
+  std::thread job_thread;
+  std::string selected_file;
+
+  Impl(ServiceOptions service_options, ConfigNode printer_profile, PrinterAccess access);
+
+  // service.cc
+  void load_api_key();
+  std::filesystem::path resolve_model(const std::string& gcode_name, const std::string& model_name) const;
+  nlohmann::json start_job(const StartRequest& request);
+  void run_job(std::unique_ptr<PrintJob> print_job, JobControl* job_control, std::string id);
+  // "pause", "resume", "toggle", "cancel"; HttpError 409 when there is no job to apply it to.
+  void command_job(const std::string& command);
+  // Refuses new jobs, stops the running one safely and waits for it (called by the thread that owns the service).
+  void stop_job_and_wait();
+  bool busy() const;  // a job is starting or running (lock held by the caller)
+  nlohmann::json state_json() const;
+  nlohmann::json job_json_locked() const;
+  nlohmann::json history_json() const;
+  nlohmann::json calibration_json() const;
+  nlohmann::json files_json(const std::string& base_url) const;
+  nlohmann::json file_json(const std::string& name, const std::string& base_url) const;
+  std::string octoprint_state_locked() const;  // "Operational", "Printing", "Pausing", "Paused", "Cancelling"
+  void publish_state();
+
+  // service_http.cc
+  void setup_routes();
+};
+
+}  // namespace layerscan::daemon

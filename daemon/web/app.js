@@ -1,0 +1,239 @@
+// layerscan's live page: the state from /api/layerscan/state, then live from the event stream
+// (/api/layerscan/events: state, progress, layer, defect). No framework, no build step.
+'use strict';
+
+const $ = (id) => document.getElementById(id);
+const KEY_STORAGE = 'layerscan.apiKey';
+let apiKey = localStorage.getItem(KEY_STORAGE) || '';
+let currentJob = null;   // id of the job whose layers are shown
+const shownLayers = new Set();
+const shownDefects = new Set();
+
+function pad4(n) { return String(n).padStart(4, '0'); }
+function fixed(x, digits) { return typeof x === 'number' ? x.toFixed(digits) : '—'; }
+function element(tag, text, attributes = {}) {
+  const node = document.createElement(tag);
+  if (text !== undefined && text !== null) node.textContent = text;
+  for (const [name, value] of Object.entries(attributes)) node.setAttribute(name, value);
+  return node;
+}
+function showError(message) { $('error').textContent = message || ''; }
+function withKey(url) { return apiKey ? url + (url.includes('?') ? '&' : '?') + 'apikey=' + encodeURIComponent(apiKey) : url; }
+
+function askKey() {
+  const key = window.prompt('layerscan API key (printed in the log of `layerscan serve`, file DATA/api_key):', apiKey);
+  if (key === null) return false;
+  apiKey = key.trim();
+  localStorage.setItem(KEY_STORAGE, apiKey);
+  return apiKey !== '';
+}
+
+// Calls the API; asks for the key once when a request needs it (401) or the stored one is wrong (403).
+async function api(method, path, body, asked = false) {
+  const options = { method, headers: {} };
+  if (apiKey) options.headers['X-Api-Key'] = apiKey;
+  if (body instanceof FormData) {
+    options.body = body;
+  } else if (body !== undefined) {
+    options.headers['Content-Type'] = 'application/json';
+    options.body = JSON.stringify(body);
+  }
+  const response = await fetch(path, options);
+  if ((response.status === 401 || response.status === 403) && !asked) {
+    if (askKey()) return api(method, path, body, true);
+  }
+  const text = await response.text();
+  const data = text ? JSON.parse(text) : null;
+  if (!response.ok) throw new Error((data && data.error) || response.statusText);
+  return data;
+}
+
+function layerUrl(job, index, image) { return withKey(`/api/layerscan/jobs/${job}/layers/${pad4(index)}/${image}`); }
+
+function renderState(state) {
+  const printer = state.printer;
+  $('printer-state').textContent = printer.state;
+  $('printer-state').className = 'badge ' + printer.state;
+  $('printer-description').textContent = printer.description;
+  const job = state.job;
+  $('pause').textContent = job && (job.state === 'paused' || job.state === 'pausing') ? 'Resume' : 'Pause';
+  $('pause').disabled = !(job && job.running);
+  $('cancel').disabled = !(job && job.running);
+  $('start').disabled = printer.busy;
+  if (!job) return;
+  $('job-file').textContent = job.file + (job.model ? ' (model ' + job.model + ')' : '');
+  $('job-state').textContent = job.state;
+  $('job-layer').textContent = job.layer >= 0 ? job.layer : '—';
+  $('job-layer-count').textContent = job.layer_count;
+  $('job-scanned').textContent = job.layers_scanned;
+  $('job-defects').textContent = job.defect_count;
+  $('job-progress').value = job.completion;
+  $('job-message').textContent = job.message;
+  $('job-report').href = withKey(job.report);
+  $('job-report').hidden = false;
+  if (job.id !== currentJob) showJob(job);
+  if (job.latest_layer) showLatest(job.latest_layer);
+  for (const defect of job.defects) addDefect(defect);
+  if (!job.running) loadHistory();
+}
+
+// A new job (or the page opened mid-job): start its lists from its report so far.
+async function showJob(job) {
+  currentJob = job.id;
+  shownLayers.clear();
+  shownDefects.clear();
+  $('layers').replaceChildren();
+  $('defects').replaceChildren();
+  $('no-defects').hidden = false;
+  try {
+    const report = await api('GET', `/api/layerscan/jobs/${job.id}`);
+    for (const layer of report.layers || []) {
+      addLayer(Object.assign({ job: job.id }, layer));
+      for (const defect of layer.defects) addDefect(Object.assign({ job: job.id, layer: layer.index, z_mm: layer.z_mm }, defect));
+    }
+  } catch (error) {
+    // No report before the first layer: the events fill the lists.
+  }
+}
+
+function showLatest(layer) {
+  addLayer(layer);
+  if (layer.job !== currentJob) return;
+  $('latest-layer-number').textContent = layer.index;
+  $('latest-layer-summary').textContent = layer.scanned
+    ? `z ${fixed(layer.z_mm, 2)} mm, coverage ${fixed(100 * layer.coverage, 0)} %, median deviation ` +
+      `${fixed(layer.median_deviation_mm, 3)} mm, ${layer.defects.length} defect(s)`
+    : `not scanned: ${layer.unscanned_reason}`;
+  if (layer.images && layer.images.deviation) {
+    const measured = layerUrl(layer.job, layer.index, layer.images.measured);
+    const deviation = layerUrl(layer.job, layer.index, layer.images.deviation);
+    if ($('latest-deviation').getAttribute('src') !== deviation) {
+      $('latest-measured').src = measured;
+      $('latest-deviation').src = deviation;
+      $('latest-deviation').dataset.layer = layer.index;
+    }
+  }
+}
+
+function addLayer(layer) {
+  if (layer.job !== currentJob || shownLayers.has(layer.index)) return;
+  shownLayers.add(layer.index);
+  const row = element('tr', null, { 'data-layer': layer.index, 'data-scanned': layer.scanned ? 1 : 0 });
+  if (layer.defects.length) row.className = 'has-defect';
+  row.append(element('td', layer.index, { class: 'num' }), element('td', fixed(layer.z_mm, 2), { class: 'num' }),
+             element('td', layer.scanned ? fixed(100 * layer.coverage, 0) + ' %' : 'not scanned', { class: 'num' }),
+             element('td', layer.scanned ? fixed(layer.median_deviation_mm, 3) : '—', { class: 'num' }),
+             element('td', layer.defects.length, { class: 'num' }));
+  // Newest first.
+  $('layers').prepend(row);
+}
+
+function addDefect(defect) {
+  if (defect.job !== currentJob) return;
+  const key = `${defect.layer}:${fixed(defect.centroid_mm[0], 1)}:${fixed(defect.centroid_mm[1], 1)}:${defect.type}`;
+  if (shownDefects.has(key)) return;
+  shownDefects.add(key);
+  $('no-defects').hidden = true;
+  const item = element('li', null, { 'data-layer': defect.layer });
+  const thumbnail = element('img', null, { alt: `layer ${defect.layer} deviation` });
+  thumbnail.src = layerUrl(defect.job, defect.layer, 'deviation.png');
+  const link = element('a', null, { href: thumbnail.src, target: '_blank' });
+  link.append(thumbnail);
+  const text = element('span',
+    `layer ${defect.layer} (z ${fixed(defect.z_mm, 2)} mm): ${defect.type.replace(/_/g, ' ')} at ` +
+    `(${fixed(defect.centroid_mm[0], 1)}, ${fixed(defect.centroid_mm[1], 1)}) mm, ${fixed(defect.area_mm2, 1)} mm², ` +
+    `${defect.max_deviation_mm > 0 ? '+' : ''}${fixed(defect.max_deviation_mm, 2)} mm`);
+  item.append(link, text);
+  $('defects').prepend(item);
+}
+
+async function loadHistory() {
+  try {
+    const history = await api('GET', '/api/layerscan/jobs');
+    const rows = history.jobs.map((job) => {
+      const row = element('tr', null, { 'data-job': job.id });
+      const link = element('a', 'report', { href: withKey(job.report), target: '_blank' });
+      const report = element('td');
+      report.append(link);
+      row.append(element('td', job.started_at.replace('T', ' ').slice(0, 19)), element('td', job.file),
+                 element('td', job.state), element('td', `${job.layers_scanned} / ${job.layer_count}`, { class: 'num' }),
+                 element('td', job.defect_count, { class: 'num' }), report);
+      return row;
+    });
+    $('history').replaceChildren(...rows);
+  } catch (error) {
+    showError('history: ' + error.message);
+  }
+}
+
+async function loadFiles() {
+  try {
+    const files = await api('GET', '/api/files/local');
+    const select = $('start-file');
+    const chosen = select.value;
+    select.replaceChildren(...files.files.filter((file) => file.type === 'machinecode')
+      .map((file) => element('option', file.name, { value: file.name })));
+    if (chosen) select.value = chosen;
+  } catch (error) {
+    showError('files: ' + error.message);
+  }
+}
+
+async function command(method, path, body) {
+  showError('');
+  try {
+    await api(method, path, body);
+  } catch (error) {
+    showError(error.message);
+  }
+}
+
+$('start').addEventListener('click', () => {
+  const file = $('start-file').value;
+  if (!file) { showError('upload a G-code file (and its STL) first'); return; }
+  command('POST', '/api/layerscan/jobs', { file });
+});
+$('pause').addEventListener('click', () =>
+  command('POST', '/api/layerscan/job/' + ($('pause').textContent === 'Resume' ? 'resume' : 'pause')));
+$('cancel').addEventListener('click', () => {
+  if (window.confirm('Cancel the print? The head is parked safely and the results so far are kept.')) {
+    command('POST', '/api/layerscan/job/cancel');
+  }
+});
+$('upload-form').addEventListener('submit', async (event) => {
+  event.preventDefault();
+  const input = $('upload-file');
+  if (!input.files.length) return;
+  const form = new FormData();
+  form.append('file', input.files[0]);
+  await command('POST', '/api/files/local', form);
+  input.value = '';
+  loadFiles();
+});
+
+function connect() {
+  const events = new EventSource(withKey('/api/layerscan/events'));
+  events.addEventListener('open', () => { $('live').textContent = '● live'; });
+  events.addEventListener('error', () => { $('live').textContent = '○ reconnecting'; });  // EventSource retries
+  events.addEventListener('state', (event) => renderState(JSON.parse(event.data)));
+  events.addEventListener('progress', (event) => {
+    const progress = JSON.parse(event.data);
+    if (progress.job !== currentJob) return;
+    $('job-layer').textContent = progress.layer;
+    $('job-layer-count').textContent = progress.layer_count;
+    $('job-progress').value = progress.completion;
+  });
+  events.addEventListener('layer', (event) => {
+    const layer = JSON.parse(event.data);
+    showLatest(layer);
+    $('job-scanned').textContent = document.querySelectorAll('#layers tr[data-scanned="1"]').length;
+  });
+  events.addEventListener('defect', (event) => {
+    addDefect(JSON.parse(event.data));
+    $('job-defects').textContent = shownDefects.size;
+  });
+}
+
+loadFiles();
+loadHistory();
+connect();

@@ -1,0 +1,153 @@
+#!/usr/bin/env bash
+# `layerscan serve` through the OctoPrint-compatible endpoints, called with curl the way PrusaSlicer's and Cura's
+# "send to OctoPrint" call them (issue 6, acceptance 1): version check with X-Api-Key, multipart upload with
+# print=true; the upload prints on the virtual printer with scans. Plus: missing key 401, wrong key 403,
+# oversize upload 413, "../" and hidden names 400, busy 409, a generated key file with mode 0600, SIGTERM.
+#
+#   bash tests/daemon/serve_api_test.sh LAYERSCAN_BINARY SOURCE_DIR
+#
+# Exit status: 0 pass, 1 failure, 77 skipped (curl or python3 absent).
+set -euo pipefail
+
+layerscan=${1:?usage: serve_api_test.sh LAYERSCAN_BINARY SOURCE_DIR}
+source_dir=${2:?usage: serve_api_test.sh LAYERSCAN_BINARY SOURCE_DIR}
+for tool in curl python3; do
+  command -v "$tool" >/dev/null || { echo "skipped: $tool is not installed"; exit 77; }
+done
+demo="$source_dir/daemon/demo"
+work=$(mktemp -d /tmp/layerscan-serve-api.XXXXXX)
+server_pid=""
+cleanup() {
+  if [ -n "$server_pid" ] && kill -0 "$server_pid" 2>/dev/null; then kill -TERM "$server_pid"; wait "$server_pid" || true; fi
+  rm -rf "$work"
+}
+trap cleanup EXIT
+fail() { echo "FAIL: $*"; echo "--- serve log:"; tail -40 "$work/serve.log" || true; exit 1; }
+
+# Starts `layerscan serve` on a free port; sets server_pid and base.
+start_server() {
+  "$layerscan" serve --virtual --http-port 0 "$@" 2>"$work/serve.log" &
+  server_pid=$!
+  for _ in $(seq 100); do
+    port=$(sed -n 's|.*layerscan serve: http://127.0.0.1:\([0-9]*\)/.*|\1|p' "$work/serve.log")
+    [ -n "$port" ] && break
+    kill -0 "$server_pid" 2>/dev/null || fail "layerscan serve exited at start"
+    sleep 0.1
+  done
+  [ -n "$port" ] || fail "layerscan serve did not report its port"
+  base="http://127.0.0.1:$port"
+}
+stop_server() {
+  kill -TERM "$server_pid"
+  local status=0
+  wait "$server_pid" || status=$?
+  server_pid=""
+  [ "$status" -eq 0 ] || fail "layerscan serve exited with $status on SIGTERM"
+}
+
+# status METHOD URL [curl options...]: prints the HTTP status, the body goes to $work/body.
+status() {
+  local method=$1 url=$2
+  shift 2
+  curl -s -o "$work/body" -w '%{http_code}' -X "$method" "$@" "$url"
+}
+expect() {  # expect STATUS WHAT METHOD URL [curl options...]
+  local want=$1 what=$2
+  shift 2
+  local got
+  got=$(status "$@")
+  [ "$got" = "$want" ] || fail "$what: HTTP $got, expected $want: $(head -c 300 "$work/body" | tr -cd '[:print:]')"
+  echo "ok: $what -> $got $(head -c 160 "$work/body" | tr -cd '[:print:]')"
+}
+json() {  # json EXPRESSION: evaluates a Python expression over the last body (as `d`)
+  python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print($1)" "$work/body"
+}
+
+key=serve-api-test-key
+start_server --data "$work/data" --api-key "$key" --speedup 5000 --scan 5 --max-upload-mb 1
+auth=(-H "X-Api-Key: $key")
+
+# PrusaSlicer's connection test: GET /api/version with the key; its "text" must start with "OctoPrint".
+expect 200 "version check" GET "$base/api/version" "${auth[@]}"
+[ "$(json 'd["text"].startswith("OctoPrint") and d["api"] == "0.1"')" = True ] || fail "version text: $(cat "$work/body")"
+expect 403 "version check with a wrong key" GET "$base/api/version" -H "X-Api-Key: not-the-key"
+
+# A slicer without (or with the wrong) key: refused before anything is stored.
+expect 401 "upload without a key" POST "$base/api/files/local" -F "file=@$demo/demo_step.gcode" -F print=true
+expect 403 "upload with a wrong key" POST "$base/api/files/local" -H "X-Api-Key: wrong" -F "file=@$demo/demo_step.gcode"
+expect 401 "job command without a key" POST "$base/api/job" -H "Content-Type: application/json" -d '{"command":"start"}'
+[ -z "$(ls -A "$work/data/uploads")" ] || fail "a refused upload left files: $(ls -A "$work/data/uploads")"
+
+# Names that would escape the upload folder or hide in it.
+expect 400 "../ in the file name" POST "$base/api/files/local" "${auth[@]}" -F "file=@$demo/demo_step.gcode;filename=../evil.gcode"
+expect 400 "slash in the file name" POST "$base/api/files/local" "${auth[@]}" -F "file=@$demo/demo_step.gcode;filename=sub/evil.gcode"
+expect 400 "hidden file name" POST "$base/api/files/local" "${auth[@]}" -F "file=@$demo/demo_step.gcode;filename=.evil.gcode"
+expect 415 "not a G-code or STL file" POST "$base/api/files/local" "${auth[@]}" -F "file=@$demo/demo_step.gcode;filename=evil.sh"
+[ ! -e "$work/data/evil.gcode" ] && [ ! -e "$work/evil.gcode" ] || fail "../evil.gcode was written outside uploads/"
+
+# 2 MB against --max-upload-mb 1.
+head -c 2097152 /dev/zero | tr '\0' 'G' >"$work/big.gcode"
+expect 413 "2 MB upload with a 1 MB limit" POST "$base/api/files/local" "${auth[@]}" -F "file=@$work/big.gcode"
+[ "$(json '"error" in d')" = True ] || fail "413 without a JSON error"
+[ -z "$(ls -A "$work/data/uploads")" ] || fail "the oversize upload left files: $(ls -A "$work/data/uploads")"
+
+# Printing a G-code without its model is refused with the reason; the upload itself is kept.
+expect 409 "print=true before the STL is there" POST "$base/api/files/local" "${auth[@]}" -F "file=@$demo/demo_step.gcode" -F print=true
+[ "$(json '"demo_step.stl" in d["error"] and d["files"]["local"]["name"] == "demo_step.gcode"')" = True ] || fail "409 body: $(cat "$work/body")"
+
+# Cura's OctoPrint plugin: multipart with select/print fields (here the model, not printed).
+expect 201 "STL upload (Cura style fields)" POST "$base/api/files/local" "${auth[@]}" -F "select=false" -F "print=false" -F "file=@$demo/demo_step.stl"
+# PrusaSlicer: fields print and path, then the file part; print=true starts the job.
+expect 201 "G-code upload with print=true (PrusaSlicer style)" POST "$base/api/files/local" "${auth[@]}" -F "print=true" -F "path=" -F "file=@$demo/demo_step.gcode"
+[ "$(json 'd["done"] and d["effectivePrint"] and d["files"]["local"]["origin"] == "local"')" = True ] || fail "upload answer: $(cat "$work/body")"
+
+expect 409 "start while printing" POST "$base/api/job" "${auth[@]}" -H "Content-Type: application/json" -d '{"command":"start"}'
+expect 200 "printer state" GET "$base/api/printer"
+[ "$(json 'd["state"]["flags"]["operational"] and "tool0" in d["temperature"]')" = True ] || fail "printer: $(cat "$work/body")"
+expect 200 "connection" GET "$base/api/connection"
+
+# The job runs on the virtual printer; poll /api/job as the slicers' monitors do.
+deadline=$((SECONDS + 120))
+while :; do
+  expect 200 "job" GET "$base/api/job" >/dev/null
+  state=$(json 'd["state"] + " " + d.get("layerscan", {}).get("state", "")')
+  [ "$state" = "Operational finished" ] && break
+  case "$state" in *failed*|*stopped*) fail "the job ended: $(cat "$work/body")" ;; esac
+  [ $SECONDS -lt $deadline ] || fail "the job did not finish in 120 s: $(cat "$work/body")"
+  sleep 0.5
+done
+echo "ok: job finished: $(head -c 300 "$work/body")"
+
+report=$(ls "$work"/data/jobs/*/report.json)
+[ "$(python3 -c 'import json,sys; d=json.load(open(sys.argv[1])); print(d["state"] == "finished" and d["layers_scanned"] >= 5 and all(l["scanned"] for l in d["layers"]))' "$report")" = True ] \
+  || fail "report.json: $(head -c 600 "$report")"
+job_id=$(basename "$(dirname "$report")")
+expect 200 "job history" GET "$base/api/layerscan/jobs"
+[ "$(json "d['jobs'][0]['id'] == '$job_id' and d['jobs'][0]['layers_scanned'] >= 5")" = True ] || fail "history: $(cat "$work/body")"
+expect 200 "job report.json" GET "$base/api/layerscan/jobs/$job_id"
+[ "$(json 'len([l for l in d["layers"] if l["scanned"]])')" -ge 5 ] || fail "report through the API: $(head -c 300 "$work/body")"
+expect 200 "deviation picture of layer 5" GET "$base/api/layerscan/jobs/$job_id/layers/5/deviation.png"
+[ "$(head -c 4 "$work/body" | od -An -tx1 | tr -d ' ')" = "89504e47" ] || fail "layers/5/deviation.png is not a PNG"
+expect 200 "report.html" GET "$base/api/layerscan/jobs/$job_id/report.html"
+expect 404 "unknown job" GET "$base/api/layerscan/jobs/no-such-job"
+expect 404 "job file outside the job folder" GET "$base/api/layerscan/jobs/$job_id/..%2F..%2Fapi_key"
+expect 200 "calibration in force" GET "$base/api/layerscan/calibration"
+[ "$(json 'd["geometry"]["baseline_mm"]')" = 37.3 ] || fail "calibration: $(cat "$work/body")"
+expect 409 "cancel with no job" POST "$base/api/job" "${auth[@]}" -H "Content-Type: application/json" -d '{"command":"cancel"}'
+expect 400 "unknown job command" POST "$base/api/job" "${auth[@]}" -H "Content-Type: application/json" -d '{"command":"explode"}'
+stop_server
+
+# Without --api-key: a key is generated on first start, kept 0600, and works.
+start_server --data "$work/data-generated" --speedup 5000
+key_file="$work/data-generated/api_key"
+grep -q "API key file: $key_file" "$work/serve.log" || fail "the key file's path is not logged"
+[ "$(stat -c %a "$key_file")" = 600 ] || fail "api_key has mode $(stat -c %a "$key_file")"
+generated=$(cat "$key_file")
+[[ "$generated" =~ ^[0-9a-f]{32}$ ]] || fail "generated key '$generated' is not 32 hex digits"
+expect 204 "connect with the generated key" POST "$base/api/connection" -H "X-Api-Key: $generated" -H "Content-Type: application/json" -d '{"command":"connect"}'
+expect 403 "the first server's key" POST "$base/api/connection" -H "X-Api-Key: $key" -H "Content-Type: application/json" -d '{"command":"connect"}'
+stop_server
+start_server --data "$work/data-generated" --speedup 5000
+[ "$(cat "$key_file")" = "$generated" ] || fail "the key changed on the second start"
+stop_server
+echo "PASS"
