@@ -388,9 +388,12 @@ void PrintJob::Impl::finish_scan(const ScanEndItem& item) {
                           std::max(0.1, width - 2.0 * settings.bead_flank_mm));
     }
   }
+  inspect::ExpectedLayerOptions expected_options;
+  expected_options.scan_axis = settings.injection.plan.scan_axis == gcode::kX ? 0 : 1;
+  expected_options.edge_tolerance_mm = std::max(0.4, settings.injection.plan.step_mm * 0.4);
   const inspect::ExpectedLayer expected =
       model ? inspect::expected_for_layer(*model, *raster, result.grid, sampler->sample_positions(), result.z_mm,
-                                          std::max(layer.height_mm, 0.05))
+                                          std::max(layer.height_mm, 0.05), expected_options)
             : inspect::expected_from_toolpaths(*raster, result.grid, sampler->sample_positions());
   result.expected_mm = expected.expected_mm;
   result.not_judged = expected.not_judged;

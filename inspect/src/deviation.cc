@@ -141,12 +141,15 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   }
   LayerComparison comparison;
   cv::dilate(part, comparison.checked, disc(static_cast<int>(std::lround(options.outside_margin_mm / grid.cell_mm))));
-  if (!not_judged.empty()) comparison.checked.setTo(0, not_judged);
+  // Cells not judged are still checked for excess (a blob over sparse infill is a blob), never for missing
+  // material, and they take no part in the registration or the part's statistics.
+  cv::Mat1b judged = comparison.checked.clone();
+  if (!not_judged.empty()) judged.setTo(0, not_judged);
 
   // Registration: a layer shift moves the measured footprint against the expected one.
   const int range = static_cast<int>(std::lround(options.max_shift_mm / grid.cell_mm));
-  const Shift unshifted{0, 0, registration_cost(measured, expected, comparison.checked, 0, 0)};
-  const Shift shift = range > 0 ? best_shift(measured, expected, comparison.checked, range) : unshifted;
+  const Shift unshifted{0, 0, registration_cost(measured, expected, judged, 0, 0)};
+  const Shift shift = range > 0 ? best_shift(measured, expected, judged, range) : unshifted;
   comparison.shift_mm = Eigen::Vector2d(shift.dx, shift.dy) * grid.cell_mm;
   const bool shifted = comparison.shift_mm.norm() >= options.min_shift_mm && shift.cost < 0.7 * unshifted.cost;
   const int use_dx = shifted ? shift.dx : 0;
@@ -165,7 +168,7 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
       ++measured_cells;
       const float deviation = measured(row, column) - expected_or_bed(expected, row - use_dy, column - use_dx);
       comparison.deviation_mm(row, column) = deviation;
-      if (part(row, column) != 0) part_deviations.push_back(deviation);
+      if (part(row, column) != 0 && judged(row, column) != 0) part_deviations.push_back(deviation);
     }
   }
   comparison.coverage = checked_cells > 0 ? static_cast<double>(measured_cells) / checked_cells : 0.0;
@@ -195,7 +198,7 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
     for (int column = 0; column < measured.cols; ++column) {
       const float deviation = comparison.deviation_mm(row, column);
       if (!std::isfinite(deviation)) continue;
-      if (deviation <= -options.min_depth_mm && part(row, column) != 0) low(row, column) = 255;
+      if (deviation <= -options.min_depth_mm && part(row, column) != 0 && judged(row, column) != 0) low(row, column) = 255;
       if (deviation >= options.min_excess_mm) high(row, column) = 255;
     }
   }

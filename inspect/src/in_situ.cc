@@ -424,8 +424,11 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
   const cv::Mat1f centre_top = model.expected_heights(grid.origin_mm, grid.cell_mm, columns, rows, z_printed_mm + 1e-6);
   cv::Mat1f top_or_bed;
   cv::patchNaNs(top_or_bed = centre_top.clone(), 0.0);
-  const int radius = std::max(1, static_cast<int>(std::lround(options.edge_tolerance_mm / grid.cell_mm)));
-  const cv::Mat kernel = cv::Mat::ones(2 * radius + 1, 2 * radius + 1, CV_8U);
+  // Along the scan axis a sample is placed only to within half a step; across it, to within a cell.
+  const int along = std::max(1, static_cast<int>(std::lround(options.edge_tolerance_mm / grid.cell_mm)));
+  const int rx = options.scan_axis == 0 ? along : 1;
+  const int ry = options.scan_axis == 0 ? 1 : along;
+  const cv::Mat kernel = cv::Mat::ones(2 * ry + 1, 2 * rx + 1, CV_8U);
   cv::Mat1f highest, lowest;
   cv::dilate(top_or_bed, highest, kernel);
   cv::erode(top_or_bed, lowest, kernel);

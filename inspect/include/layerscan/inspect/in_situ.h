@@ -169,9 +169,11 @@ struct ExpectedLayerOptions {
   // A cell whose toolpaths end lower than the model's top by more than this is a gap the slicer left (sparse
   // infill): not judged. Taken as max(tolerance, 1.5 layer heights).
   double gap_tolerance_mm = 0.3;
-  // Samples this close to a step of the model's surface (an outline, the edge of a lower top) are not judged:
-  // the scan places them only to within about half a step, and either side would be a false defect.
+  // Samples this close along the scan axis to a step of the model's surface (an outline, the edge of a lower
+  // top) are not judged: the scan places them only to within about half a step there (across it, to within
+  // a cell), and either side would be a false defect.
   double edge_tolerance_mm = 0.4;
+  int scan_axis = 0;  // 0: the head steps along X, 1: along Y
   // A cell is judged only where the toolpaths lay the top as a surface at least this wide: solid layers and
   // bands of perimeters, not the lone lines of sparse infill.
   double solid_width_mm = 1.0;
