@@ -11,6 +11,7 @@
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/commands.h"
+#include "layerscan/daemon/job_setup.h"
 #include "layerscan/daemon/print_job.h"
 #include "layerscan/daemon/progress_bar.h"
 #include "layerscan/daemon/stop_signals.h"
@@ -19,11 +20,6 @@
 
 namespace layerscan::daemon {
 namespace {
-
-std::filesystem::path data_dir() {
-  if (const char* override_dir = std::getenv("LAYERSCAN_DATA_DIR")) return override_dir;
-  return LAYERSCAN_DATA_DIR;
-}
 
 struct PrintArguments {
   std::string gcode;
@@ -45,32 +41,6 @@ struct PrintArguments {
   std::optional<std::uint64_t> seed;
   bool serve_snapshots = false;
 };
-
-// "every", "N" (every N layers), "2mm" (every 2 mm of height), "0,5,9" (these layers), "profile".
-void apply_scan_schedule(const std::string& spec, gcode::ScanSchedule& schedule) {
-  if (spec == "profile") return;
-  gcode::ScanSchedule chosen;
-  chosen.every_n_layers = 0;
-  chosen.include_last = true;
-  try {
-    if (spec == "every") {
-      chosen.every_n_layers = 1;
-    } else if (spec.size() > 2 && spec.compare(spec.size() - 2, 2, "mm") == 0) {
-      chosen.every_mm = std::stod(spec.substr(0, spec.size() - 2));
-      if (!(chosen.every_mm > 0)) throw std::invalid_argument("height");
-    } else if (spec.find(',') != std::string::npos) {
-      std::stringstream list(spec);
-      for (std::string item; std::getline(list, item, ',');) chosen.layers.push_back(std::stoi(item));
-    } else {
-      std::size_t used = 0;
-      chosen.every_n_layers = std::stoi(spec, &used);
-      if (used != spec.size() || chosen.every_n_layers < 1) throw std::invalid_argument("count");
-    }
-  } catch (const std::logic_error&) {
-    throw ConfigError("--scan " + spec + ": expected every, N (every N layers), Hmm (every H mm) or a list 0,5,9");
-  }
-  schedule = chosen;
-}
 
 Eigen::Vector3d parse_placement(const std::string& text) {
   std::stringstream list(text);

@@ -528,7 +528,7 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
           return;
         }
         control.paused = true;
-        set_state("paused", job.defect_found ? "paused on a defect; resume to continue" : "paused");
+        set_state("paused", control.pause ? "paused on request" : "paused on a defect; resume to continue");
         while (!control.stop && !control.resume) {
           client.poll(std::chrono::milliseconds(100));  // keeps reading temperatures and keepalives
         }
@@ -536,7 +536,10 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
         control.resume = false;
         control.paused = false;
         job.defect_found = false;
-        if (!control.stop) set_state("printing", "resumed");
+        if (!control.stop) {
+          set_state("printing", "resumed");
+          summary.message.clear();  // "resumed" describes the moment, not how the job ends
+        }
       }
     };
     for (std::size_t i = 0; i < job.lines.size() && !control.stop; ++i) {

@@ -1,5 +1,4 @@
-// Pieces shared by the commands that set up a print job (`serve`; `print` and `demo` keep their own copies
-// until they switch to these).
+// Pieces shared by the commands that set up a print job: `print`, `demo` and `serve`.
 #pragma once
 
 #include <filesystem>
