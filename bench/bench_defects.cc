@@ -7,6 +7,10 @@
 // 0.4 mm over at least 2 mm2), or from its layer on for a layer shift or a detached part. It is "found" when a
 // reported defect's box (grown by 2 mm) holds the true region's centre. Delay: first found layer minus first
 // present layer, in layers.
+//
+// Placement: missing material and under-extrusion go into the part's top solid layers at the centre of the
+// cross-section, what the job judges (it does not judge sparse infill, and one scan pass sees 45 mm across the
+// scan axis); a layer shift, a blob and a detachment at mid-height.
 #include <spdlog/spdlog.h>
 
 #include <CLI/CLI.hpp>
@@ -226,7 +230,9 @@ int main(int argc, char** argv) {
   int index = 0;
   for (const Part& part : parts) {
     if (!only.empty() && part.name.find(only) == std::string::npos) continue;
-    // Where to put defects: the middle layer's cross-section, on its -Y side (walls are judged; infill gaps not).
+    // Where to put defects: material defects in the part's top solid layers, at the centre of the cross-section
+    // (solid surfaces are what the job judges, and the centre is in the camera's view); a shift, a blob and a
+    // detachment at mid-height.
     gcode::PrintAnalysis analysis;
     try {
       PrintJob probe(settings_for(profile, part, work / "probe", {0}), {});
@@ -237,27 +243,30 @@ int main(int argc, char** argv) {
     }
     const int count = static_cast<int>(analysis.layers.size());
     const int mid = count / 2;
+    const int top = std::max(1, count - 4);
     const auto& layer = analysis.layers[static_cast<std::size_t>(mid)];
+    const auto& top_layer = analysis.layers[static_cast<std::size_t>(top)];
     const double z = layer.z_mm;
-    const double h = layer.height_mm > 0 ? layer.height_mm : 0.2;
-    const double cx = (layer.bbox.min_x + layer.bbox.max_x) / 2;
-    const double y0 = layer.bbox.min_y;
+    const double z_top = top_layer.z_mm;
+    const double h = top_layer.height_mm > 0 ? top_layer.height_mm : 0.2;
+    const double cx = (top_layer.bbox.min_x + top_layer.bbox.max_x) / 2;
+    const double cy = (top_layer.bbox.min_y + top_layer.bbox.max_y) / 2;
     const auto z_range = [&](int layers) {
       char text[64];
-      std::snprintf(text, sizeof text, "z=%.3f-%.3f", z - 0.01, z + (layers - 1) * h + 0.01);
+      std::snprintf(text, sizeof text, "z=%.3f-%.3f", z_top - 0.01, z_top + (layers - 1) * h + 0.01);
       return std::string(text);
     };
     std::vector<Case> cases;
     if (kinds.find("skip2") != std::string::npos)
-      cases.push_back({part, "skip2", "skip:" + z_range(3) + "," + box_spec(cx - 1, y0 - 0.5, cx + 1, y0 + 1.5),
-                       window(mid - 1, mid + 3, count), mid});
+      cases.push_back({part, "skip2", "skip:" + z_range(3) + "," + box_spec(cx - 1, cy - 1, cx + 1, cy + 1),
+                       window(top - 1, count - 1, count), top});
     if (kinds.find("skip4") != std::string::npos)
-      cases.push_back({part, "skip4", "skip:" + z_range(3) + "," + box_spec(cx - 2, y0 - 0.5, cx + 2, y0 + 3.5),
-                       window(mid - 1, mid + 3, count), mid});
+      cases.push_back({part, "skip4", "skip:" + z_range(3) + "," + box_spec(cx - 2, cy - 2, cx + 2, cy + 2),
+                       window(top - 1, count - 1, count), top});
     if (kinds.find("under30") != std::string::npos)
       cases.push_back({part, "under30",
-                       "factor:factor=0.7," + z_range(8) + "," + box_spec(cx - 2.5, y0 - 0.5, cx + 2.5, y0 + 4.5),
-                       window(mid - 1, mid + 8, count), mid});
+                       "factor:factor=0.7," + z_range(4) + "," + box_spec(cx - 2.5, cy - 2.5, cx + 2.5, cy + 2.5),
+                       window(top - 1, count - 1, count), top});
     if (kinds.find("shift05") != std::string::npos) {
       char spec[96];
       std::snprintf(spec, sizeof spec, "shift:z=%.3f,dx=0,dy=0.5", z - 0.01);
