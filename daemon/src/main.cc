@@ -29,6 +29,7 @@ int main(int argc, char** argv) {
   layerscan::daemon::add_inject_command(app);
   layerscan::daemon::add_printer_commands(app);
   layerscan::daemon::add_print_commands(app);
+  layerscan::daemon::add_proxy_command(app);
   layerscan::daemon::add_serve_command(app);
 
   try {

@@ -8,6 +8,7 @@
 // blocks as sent) and, at exit, forwarded.jsonl (every command sent to the printer, in order, with its source).
 #include <spdlog/spdlog.h>
 
+#include <algorithm>
 #include <cctype>
 #include <chrono>
 #include <cmath>
@@ -106,7 +107,7 @@ class Proxy {
         plan_(gcode::ScanPlanOptions::from_config(profile["scan_plan"])),
         camera_(camera),
         host_(host_port),
-        client_(printer_port, client_options()),
+        client_(printer_port, client_options(arguments)),
         detector_(machine_),
         stop_(stop),
         out_(arguments.out) {
@@ -133,8 +134,16 @@ class Proxy {
   }
 
   void write_records() const {
+    // In the order the printer runs them: by line number (a probe is numbered ahead of lines queued before it).
+    std::vector<const printer::CommandRecord*> records;
+    for (const printer::CommandRecord& record : client_.log()) records.push_back(&record);
+    std::stable_sort(records.begin(), records.end(), [](const auto* a, const auto* b) {
+      return a->line_number.value_or(std::numeric_limits<long long>::max()) <
+             b->line_number.value_or(std::numeric_limits<long long>::max());
+    });
     std::string text;
-    for (const printer::CommandRecord& record : client_.log()) {
+    for (const printer::CommandRecord* pointer : records) {
+      const printer::CommandRecord& record = *pointer;
       nlohmann::json entry;
       entry["command"] = record.command;
       entry["source"] = host_ids_.count(record.id) > 0                      ? "host"
@@ -171,9 +180,14 @@ class Proxy {
     Clock::time_point since = Clock::now();
   };
 
-  static printer::MarlinClient::Options client_options() {
+  static printer::MarlinClient::Options client_options(const ProxyArguments& arguments) {
     printer::MarlinClient::Options options;
     options.long_command_timeout = std::chrono::milliseconds(600000);
+    if (arguments.virtual_printer) {
+      // Simulated time runs fast: a lost ok is noticed after 0.3 s of real time, not after ten.
+      options.reply_timeout = std::chrono::milliseconds(300);
+      options.probe_timeout = std::chrono::milliseconds(500);
+    }
     return options;
   }
 

@@ -11,6 +11,7 @@ void add_calibrate_command(CLI::App& app);  // calibrate_command.cc: `calibrate 
 void add_replay_command(CLI::App& app);     // replay_command.cc
 void add_sample_command(CLI::App& app);     // sample_command.cc
 void add_print_commands(CLI::App& app);     // print_command.cc: `print`, `demo`
+void add_proxy_command(CLI::App& app);      // proxy_command.cc
 void add_serve_command(CLI::App& app);      // serve_command.cc
 
 }  // namespace layerscan::daemon
