@@ -26,6 +26,7 @@
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/commands.h"
+#include "layerscan/daemon/job_setup.h"
 #include "layerscan/daemon/stop_signals.h"
 #include "layerscan/daemon/virtual_rig.h"
 #include "layerscan/gcode/parser.h"
@@ -40,11 +41,6 @@ namespace layerscan::daemon {
 namespace {
 
 using Clock = std::chrono::steady_clock;
-
-std::filesystem::path data_dir() {
-  if (const char* override_dir = std::getenv("LAYERSCAN_DATA_DIR")) return override_dir;
-  return LAYERSCAN_DATA_DIR;
-}
 
 struct ProxyArguments {
   std::string printer;
@@ -61,27 +57,6 @@ struct ProxyArguments {
   std::string executed_log;
   double position_tolerance_mm = 0.05;
 };
-
-// --scan: "profile", "every" or N (every N-th layer).
-void apply_scan_every(const std::string& spec, gcode::ScanSchedule& schedule) {
-  if (spec == "profile") return;
-  gcode::ScanSchedule chosen;
-  chosen.include_last = false;
-  if (spec == "every") {
-    chosen.every_n_layers = 1;
-  } else {
-    std::size_t used = 0;
-    int every = 0;
-    try {
-      every = std::stoi(spec, &used);
-    } catch (const std::logic_error&) {
-      used = 0;
-    }
-    if (used != spec.size() || every < 1) throw ConfigError("--scan " + spec + ": expected every or N (every N layers)");
-    chosen.every_n_layers = every;
-  }
-  schedule = chosen;
-}
 
 std::string command_word(std::string_view command) {
   std::string word;
@@ -111,7 +86,7 @@ class Proxy {
         detector_(machine_),
         stop_(stop),
         out_(arguments.out) {
-    apply_scan_every(arguments.scan, plan_.schedule);
+    apply_scan_schedule(arguments.scan, plan_.schedule);
     plan_.reference_scan = false;  // the print's extent is unknown before it is printed
     if (const auto problem = plan_.check(); !problem.empty()) throw ConfigError("scan_plan: " + problem);
     std::filesystem::create_directories(out_ / "layers");
@@ -460,7 +435,7 @@ void add_proxy_command(CLI::App& app) {
   command->add_option("--config", arguments->config, "Printer profile (default for --virtual: ender3-virtual)");
   command->add_option("--camera", arguments->camera, "Camera spec (default: the profile's camera.source)");
   command->add_option("--out", arguments->out, "Folder for the snapshots and scans.json")->capture_default_str();
-  command->add_option("--scan", arguments->scan, "Layers to scan: profile, every, or N (every N-th layer)")
+  command->add_option("--scan", arguments->scan, "Layers to scan: profile, every, N (every N-th layer), Hmm (every H mm) or 0,5,9")
       ->capture_default_str();
   command->add_option("--baud", arguments->baud, "Printer baud rate (default: the profile's)");
   command->add_option("--faults", arguments->faults, "Virtual printer: link faults, e.g. corrupt=0.01,drop_ok=0.01");
