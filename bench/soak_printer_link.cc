@@ -134,6 +134,7 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
     }
   } catch (const Error& error) {
     report.error = error.what();
+    report.error += " [virtual printer: " + printer.describe_state() + "]";
   }
   report.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - started).count();
   if (const std::string failure = printer.failure(); !failure.empty()) {

@@ -352,10 +352,10 @@ void MarlinClient::send_probe() {
   records_.back().line_number = line_number;
   history_.emplace_back(line_number, records_.size() - 1);
   while (history_.size() > options_.history_lines) history_.pop_front();
-  // The probe goes out even with the window full: it is how we learn whether the window is really full.
-  if (send_cursor_ == line_number) {
-    transmit(send_cursor_++);
-  }
+  // The probe goes out even with the window full: it is how we learn whether the window is really full. Lines
+  // rewound by a Resend and not yet retransmitted go first (Marlin takes N only after N-1); without them the
+  // probe would wait behind a line whose ok was lost, and the link would stall for good.
+  while (send_cursor_ <= line_number) transmit(send_cursor_++);
   probe_line_ = line_number;
   probe_deadline_ = Clock::now() + options_.probe_timeout;
   ++statistics_.probes_sent;

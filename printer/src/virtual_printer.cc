@@ -1073,6 +1073,26 @@ bool VirtualPrinterRunner::halted() const {
   return firmware_.halted();
 }
 
+std::string VirtualFirmware::describe_state() const {
+  static const char* const kWaits[] = {"none", "planner slot", "planner empty", "dwell", "heating hotend",
+                                       "heating bed", "homing"};
+  std::string text = "waiting for ";
+  text += kWaits[static_cast<int>(wait_)];
+  text += ", " + std::to_string(queue_.size()) + " queued";
+  if (!queue_.empty()) text += " (front: " + queue_.front().command + ")";
+  text += ", planner " + std::to_string(planner_.size());
+  if (!planner_.empty()) text += " (front ends at " + std::to_string(planner_.front().end_s) + " s)";
+  text += ", now " + std::to_string(now_s_) + " s, next event " + std::to_string(next_event_s()) + " s, last line " +
+          std::to_string(last_line_number_) + ", " + std::to_string(input_.size()) + " bytes unread" +
+          (halted_ ? ", halted" : "");
+  return text;
+}
+
+std::string VirtualPrinterRunner::describe_state() const {
+  std::lock_guard lock(mutex_);
+  return firmware_.describe_state();
+}
+
 std::string VirtualPrinterRunner::failure() const {
   std::lock_guard lock(mutex_);
   return failure_;

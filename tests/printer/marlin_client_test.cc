@@ -222,6 +222,42 @@ TEST_CASE("client probes a stalled printer with M105 and then gives up clearly",
   }
 }
 
+TEST_CASE("a probe after a Resend whose ok was lost retransmits the rewound lines first", "[printer][client][timeout]") {
+  // Found by the soak: line 2 arrives damaged and the Resend that answers it is lost; the client probes (3),
+  // Marlin asks for 2 again, the client resends 2 (window 1) and keeps 3 back; 2's ok is lost. The next probe
+  // (4) must not wait behind 3, or nothing ever moves again.
+  Link link;
+  auto client = connect(link);
+  client->enqueue("G1 X1");
+  client->enqueue("G1 X2");
+  client->enqueue("G1 X3");
+  pump(*client, 20ms);
+  REQUIRE(link.sent() == std::vector<std::string>{framed(1, "G1 X1")});
+  link.reply("ok\n");
+  pump(*client, 20ms);
+  REQUIRE(link.sent() == std::vector<std::string>{framed(2, "G1 X2")});
+  pump(*client, 200ms);  // silence: the first probe
+  REQUIRE(link.sent() == std::vector<std::string>{framed(3, "M105")});
+  link.reply("Error:Line Number is not Last Line Number+1, Last Line: 1\nResend: 2\nok\n");
+  pump(*client, 80ms);
+  REQUIRE(link.sent() == std::vector<std::string>{framed(2, "G1 X2")});  // the resend; its ok never comes
+  pump(*client, 200ms);
+  const std::vector<std::string> probes = link.sent();
+  REQUIRE(probes.size() >= 2);  // another probe may follow if the wire stays quiet long enough
+  CHECK(probes[0] == framed(3, "M105"));
+  CHECK(probes[1] == framed(4, "M105"));
+  std::string oks;
+  for (std::size_t i = 0; i < probes.size(); ++i) oks += "ok T:20.00 /0.00 B:20.00 /0.00 @:0 B@:0\n";
+  link.reply("ok\n" + oks);  // line 2's ok after all, then every probe's
+  pump(*client, 30ms);
+  const std::vector<std::string> last = link.sent();
+  REQUIRE(last.size() == 1);
+  CHECK(parse_received_line(last[0]).command == "G1 X3");
+  link.reply("ok\n");
+  pump(*client, 30ms);
+  CHECK(client->idle());
+}
+
 TEST_CASE("long commands may take long; busy keepalives extend the wait", "[printer][client][timeout]") {
   Link link;
   auto client = connect(link);

@@ -187,6 +187,8 @@ class VirtualFirmware {
     std::uint64_t lines_received_after_stop = 0;  // numbered lines that arrived after a reset or halt
   };
   const Statistics& statistics() const { return statistics_; }
+  // One line on what the firmware is doing (waiting for what, queue and planner, time): for diagnosing stalls.
+  std::string describe_state() const;
 
  private:
   struct QueuedCommand {
@@ -284,6 +286,7 @@ class VirtualPrinterRunner {
   bool halted() const;
   // An error that ended the runner thread, if any.
   std::string failure() const;
+  std::string describe_state() const;  // VirtualFirmware::describe_state() under the lock
 
  private:
   void run();
