@@ -396,9 +396,9 @@ void PrintJob::Impl::finish_scan(const ScanEndItem& item) {
                                           std::max(layer.height_mm, 0.05), expected_options)
             : inspect::expected_from_toolpaths(*raster, result.grid, sampler->sample_positions());
   result.expected_mm = expected.expected_mm;
-  result.not_judged = expected.not_judged;
+  result.not_judged = expected.not_judged | expected.excess_only;  // hatched in the pictures: not judged for missing
   result.comparison = inspect::compare_layer(result.measured_mm, expected.expected_mm, result.grid, settings.defects,
-                                             expected.footprint, expected.not_judged);
+                                             expected.footprint, expected.not_judged, expected.excess_only);
 
   // The bare bed around the part should read 0: a reused reference that drifted shows here first.
   std::vector<double> bed_cells;

@@ -115,7 +115,7 @@ std::array<double, 4> bbox_of(const cv::Rect& cells, const GridGeometry& grid) {
 
 LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
                               const DefectOptions& options, const cv::Mat1b& expected_footprint,
-                              const cv::Mat1b& not_judged) {
+                              const cv::Mat1b& not_judged, const cv::Mat1b& excess_only) {
   if (const auto problem = options.check(); !problem.empty()) throw DataError(problem);
   if (measured.size() != expected.size() || measured.empty()) {
     throw DataError("compare_layer: measured and expected maps must have the same, non-empty size");
@@ -123,8 +123,9 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   if (!expected_footprint.empty() && expected_footprint.size() != expected.size()) {
     throw DataError("compare_layer: the footprint must have the size of the maps");
   }
-  if (!not_judged.empty() && not_judged.size() != expected.size()) {
-    throw DataError("compare_layer: the not-judged mask must have the size of the maps");
+  if ((!not_judged.empty() && not_judged.size() != expected.size()) ||
+      (!excess_only.empty() && excess_only.size() != expected.size())) {
+    throw DataError("compare_layer: the not-judged and excess-only masks must have the size of the maps");
   }
   if (!(grid.cell_mm > 0)) throw DataError("compare_layer: cell_mm must be > 0");
   const double cell_area = grid.cell_mm * grid.cell_mm;
@@ -141,10 +142,11 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   }
   LayerComparison comparison;
   cv::dilate(part, comparison.checked, disc(static_cast<int>(std::lround(options.outside_margin_mm / grid.cell_mm))));
-  // Cells not judged are still checked for excess (a blob over sparse infill is a blob), never for missing
-  // material, and they take no part in the registration or the part's statistics.
+  if (!not_judged.empty()) comparison.checked.setTo(0, not_judged);
+  // Excess-only cells are checked for excess (a blob over sparse infill is a blob), never for missing material,
+  // and they take no part in the registration or the part's statistics.
   cv::Mat1b judged = comparison.checked.clone();
-  if (!not_judged.empty()) judged.setTo(0, not_judged);
+  if (!excess_only.empty()) judged.setTo(0, excess_only);
 
   // Registration: a layer shift moves the measured footprint against the expected one.
   const int range = static_cast<int>(std::lround(options.max_shift_mm / grid.cell_mm));

@@ -418,6 +418,7 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
   expected.expected_mm = cv::Mat1f(rows, columns, kNaN);
   expected.footprint = cv::Mat1b::zeros(rows, columns);
   expected.not_judged = cv::Mat1b::zeros(rows, columns);
+  expected.excess_only = cv::Mat1b::zeros(rows, columns);
   const double gap = std::max(options.gap_tolerance_mm, 1.5 * layer_height_mm);
   // The model's top at the cell centres (0 where there is no material), to find its outlines: a sample within
   // edge_tolerance_mm of a step in the model cannot say which side it belongs to.
@@ -466,12 +467,15 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
       }
       ++expected.model_cells;
       expected.footprint(row, column) = 255;
-      if (!near_edge && wide(row, column) != 0 && std::isfinite(laid) &&
-          laid >= *model_top - gap && laid <= *model_top + gap) {
+      if (near_edge) {
+        expected.expected_mm(row, column) = static_cast<float>(*model_top);
+        expected.not_judged(row, column) = 255;
+      } else if (wide(row, column) != 0 && std::isfinite(laid) && laid >= *model_top - gap &&
+                 laid <= *model_top + gap) {
         expected.expected_mm(row, column) = static_cast<float>(laid);  // where the slicer put the layer's top
       } else {
         expected.expected_mm(row, column) = static_cast<float>(*model_top);
-        expected.not_judged(row, column) = 255;
+        expected.excess_only(row, column) = 255;
       }
     }
   }
@@ -486,6 +490,7 @@ ExpectedLayer expected_from_toolpaths(const ToolpathRaster& toolpaths, const Gri
   ExpectedLayer expected;
   expected.expected_mm = cv::Mat1f(rows, columns, kNaN);
   expected.not_judged = cv::Mat1b::zeros(rows, columns);
+  expected.excess_only = cv::Mat1b::zeros(rows, columns);
   cv::Mat1b laid = cv::Mat1b::zeros(rows, columns);
   for (int row = 0; row < rows; ++row) {
     for (int column = 0; column < columns; ++column) {
@@ -504,7 +509,7 @@ ExpectedLayer expected_from_toolpaths(const ToolpathRaster& toolpaths, const Gri
   cv::morphologyEx(laid, expected.footprint, cv::MORPH_CLOSE, kernel);
   for (int row = 0; row < rows; ++row) {
     for (int column = 0; column < columns; ++column) {
-      if (expected.footprint(row, column) != 0 && laid(row, column) == 0) expected.not_judged(row, column) = 255;
+      if (expected.footprint(row, column) != 0 && laid(row, column) == 0) expected.excess_only(row, column) = 255;
     }
   }
   return expected;

@@ -169,9 +169,10 @@ TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gap
                      static_cast<int>(std::lround((y - grid.origin_mm.y()) / 0.2)));
   };
   CHECK(expected.footprint(cell(105, 105)) == 255);
-  CHECK(expected.not_judged(cell(105, 105)) == 255);  // a lone infill line: too thin to judge
-  CHECK(expected.not_judged(cell(103, 105)) == 255);  // the gap beside it
-  CHECK(expected.not_judged(cell(104, 101.5)) == 0);  // the solid band: judged against the layer's top
+  CHECK(expected.excess_only(cell(105, 105)) == 255);  // a lone infill line: too thin to judge missing material
+  CHECK(expected.excess_only(cell(103, 105)) == 255);  // the gap beside it
+  CHECK(expected.excess_only(cell(104, 101.5)) == 0);  // the solid band: judged against the layer's top
+  CHECK(expected.not_judged(cell(104, 101.5)) == 0);
   CHECK(expected.expected_mm(cell(104, 101.5)) == Approx(1.0));
   CHECK(expected.not_judged(cell(100.1, 105)) == 255);  // on the outline: either side would be a false defect
   CHECK(expected.expected_mm(cell(98, 98)) == Approx(0.2));  // brim: material outside the model
@@ -183,14 +184,24 @@ TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gap
   cv::Mat1f measured(rows, columns, 0.0f);
   for (int r = 0; r < rows; ++r) {
     for (int c = 0; c < columns; ++c) {
-      if (expected.footprint(r, c)) measured(r, c) = expected.not_judged(r, c) ? 0.2f : 1.0f;
+      if (expected.footprint(r, c)) measured(r, c) = expected.excess_only(r, c) || expected.not_judged(r, c) ? 0.2f : 1.0f;
       else if (std::isfinite(expected.expected_mm(r, c))) measured(r, c) = expected.expected_mm(r, c);
     }
   }
   const LayerComparison clean = compare_layer(measured, expected.expected_mm, grid, DefectOptions{}, expected.footprint,
-                                              expected.not_judged);
+                                              expected.not_judged, expected.excess_only);
   CHECK(clean.defects.empty());
   CHECK(clean.coverage == Approx(1.0));
+  // A blob over the sparse infill is excess wherever it sits.
+  cv::Mat1f blob = measured.clone();
+  for (double y = 105.0; y <= 107.0; y += 0.2) {
+    for (double x = 102.0; x <= 104.0; x += 0.2) blob(cell(x, y)) = 2.5f;
+  }
+  const LayerComparison blobbed = compare_layer(blob, expected.expected_mm, grid, DefectOptions{}, expected.footprint,
+                                                expected.not_judged, expected.excess_only);
+  REQUIRE(blobbed.defects.size() == 1);
+  CHECK(blobbed.defects[0].type == DefectType::Excess);
+  CHECK(blobbed.defects[0].centroid_mm.x() == Approx(103.0).margin(0.3));
   // The same low gaps judged against the model would be a defect.
   const LayerComparison strict = compare_layer(measured, expected.expected_mm, grid, DefectOptions{}, expected.footprint);
   CHECK_FALSE(strict.defects.empty());

@@ -52,7 +52,7 @@ struct GridGeometry {
 
 struct LayerComparison {
   cv::Mat1f deviation_mm;   // measured - expected; NaN where unmeasured or outside part + margin
-  cv::Mat1b checked;        // 255 where the cell belongs to the part or its margin (judged or checked for excess)
+  cv::Mat1b checked;        // 255 where the cell belongs to the part or its margin (judged, or checked for excess)
   double coverage = 0.0;    // measured share of the checked cells
   double median_deviation_mm = 0.0;
   double median_abs_deviation_mm = 0.0;
@@ -62,12 +62,13 @@ struct LayerComparison {
 
 // `measured` and `expected` share `grid` and size; NaN marks unmeasured (measured) / no material (expected).
 // `expected_footprint` (optional, same size, 255 = part) defaults to the cells where expected is finite and
-// above zero. `not_judged` (optional, 255 = skip) marks cells whose expected height is uncertain, e.g. the gaps
-// a slicer leaves in sparse infill: they are checked for excess only (a blob is a blob), never for missing
-// material, and take no part in the registration or the statistics. Throws DataError on size mismatch or bad
-// options.
+// above zero. `not_judged` (optional, 255 = skip) removes cells from the check altogether (e.g. cells on a wall
+// the scan cannot place): they count neither for coverage nor for defects. `excess_only` (optional) marks cells
+// whose expected height is uncertain, e.g. the gaps a slicer leaves in sparse infill: they are checked for excess
+// (a blob is a blob) but never for missing material, and take no part in the registration or the statistics.
+// Throws DataError on size mismatch or bad options.
 LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
                               const DefectOptions& options, const cv::Mat1b& expected_footprint = cv::Mat1b(),
-                              const cv::Mat1b& not_judged = cv::Mat1b());
+                              const cv::Mat1b& not_judged = cv::Mat1b(), const cv::Mat1b& excess_only = cv::Mat1b());
 
 }  // namespace layerscan::inspect

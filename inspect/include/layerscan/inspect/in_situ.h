@@ -160,7 +160,8 @@ class ToolpathRaster {
 struct ExpectedLayer {
   cv::Mat1f expected_mm;  // NaN: no material expected (bare bed around the part)
   cv::Mat1b footprint;    // 255: the model's part at this height
-  cv::Mat1b not_judged;   // 255: not judged (sparse infill and its gaps, outlines)
+  cv::Mat1b not_judged;   // 255: not judged at all (samples the scan cannot place: on outlines)
+  cv::Mat1b excess_only;  // 255: checked for excess only (sparse infill and its gaps)
   int model_cells = 0;
   int toolpath_only_cells = 0;  // material the G-code laid outside the model (brim, skirt, supports)
 };
@@ -187,7 +188,8 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
                                  const ExpectedLayerOptions& options = {});
 
 // Without a model: the surface the G-code's own toolpaths describe. Cells the toolpaths never covered inside
-// the printed region (closed gaps of up to `gap_close_mm`) are not judged; outside it the bare bed is expected.
+// the printed region (closed gaps of up to `gap_close_mm`) are checked for excess only; outside it the bare bed
+// is expected.
 ExpectedLayer expected_from_toolpaths(const ToolpathRaster& toolpaths, const GridGeometry& grid,
                                       const cv::Mat2f& sample_positions, double gap_close_mm = 3.0);
 
