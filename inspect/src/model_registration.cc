@@ -207,12 +207,10 @@ std::string ToolpathRegistrationOptions::check() const {
   return {};
 }
 
-std::string ToolpathRegistration::brief() const {
-  if (!valid) {
-    std::string text = "no registration: ";
-    text += message;
-    return text;
-  }
+namespace {
+
+// "model at (x, y) mm, rotation r deg; "
+std::string placement_text(const Eigen::Vector2d& centre_mm, double rotation_deg) {
   std::string text = "model at (";
   text += mm(centre_mm.x());
   text += ", ";
@@ -220,6 +218,18 @@ std::string ToolpathRegistration::brief() const {
   text += ") mm, rotation ";
   text += mm(rotation_deg);
   text += " deg; ";
+  return text;
+}
+
+}  // namespace
+
+std::string ToolpathRegistration::brief() const {
+  if (!valid) {
+    std::string text = "no registration: ";
+    text += message;
+    return text;
+  }
+  std::string text = placement_text(centre_mm, rotation_deg);
   text += percent(inside_fraction);
   text += " of the extrusion inside the footprint, ";
   text += percent(covered_fraction);
@@ -445,13 +455,7 @@ std::string HeightRegistration::brief() const {
     text += message;
     return text;
   }
-  std::string text = "model at (";
-  text += mm(centre_mm.x());
-  text += ", ";
-  text += mm(centre_mm.y());
-  text += ") mm, rotation ";
-  text += mm(rotation_deg);
-  text += " deg; ";
+  std::string text = placement_text(centre_mm, rotation_deg);
   text += percent(object_agreement);
   text += " of the measured part and ";
   text += percent(agreement);
