@@ -302,12 +302,7 @@ int main(int argc, char** argv) {
         VirtualRig rig(profile, options);
         PrintJobSettings settings = settings_for(profile, part, work / ("clean" + std::to_string(index++)), layers);
         if (!clean_faults.empty()) {
-          // The soak's link settings: short timeouts, so faults are resolved quickly at the speed-up.
-          settings.client.reply_timeout = std::chrono::milliseconds(100);
-          settings.client.probe_timeout = std::chrono::milliseconds(400);
-          settings.client.probe_attempts = 6;
-          settings.client.resend_ok_grace = std::chrono::milliseconds(5);
-          settings.client.long_command_timeout = std::chrono::milliseconds(2000);
+          settings.client = fast_faulty_link_options();
         }
         PrintJob job(settings, {});
         JobControl control;

@@ -1,12 +1,22 @@
 #include "layerscan/daemon/job_setup.h"
 
 #include <cstdlib>
+#include <ctime>
 #include <sstream>
 #include <stdexcept>
 
 #include "layerscan/common/error.h"
 
 namespace layerscan::daemon {
+
+std::string local_time(const char* strftime_format) {
+  const std::time_t now = std::time(nullptr);
+  std::tm local{};
+  localtime_r(&now, &local);
+  char text[64];
+  std::strftime(text, sizeof text, strftime_format, &local);
+  return text;
+}
 
 std::filesystem::path data_dir() {
   if (const char* override_dir = std::getenv("LAYERSCAN_DATA_DIR")) return override_dir;

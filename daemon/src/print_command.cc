@@ -55,15 +55,9 @@ Eigen::Vector3d parse_placement(const std::string& text) {
 }
 
 std::string default_job_folder(const std::string& gcode) {
-  char stamp[32];
-  const std::time_t now = std::time(nullptr);
-  std::tm local{};
-  localtime_r(&now, &local);
-  std::strftime(stamp, sizeof stamp, "%Y%m%d-%H%M%S", &local);
   std::string name = "jobs/";
   name += std::filesystem::path(gcode).stem().string();
-  name += "-";
-  name += stamp;
+  name += local_time("-%Y%m%d-%H%M%S");
   return name;
 }
 

@@ -15,6 +15,7 @@
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
+#include "layerscan/daemon/job_setup.h"
 #include "layerscan/gcode/parser.h"
 #include "layerscan/gcode/time_estimate.h"
 #include "layerscan/inspect/in_situ.h"
@@ -37,14 +38,6 @@ using Clock = std::chrono::steady_clock;
 
 double seconds_since(Clock::time_point start) { return std::chrono::duration<double>(Clock::now() - start).count(); }
 
-std::string local_time_iso8601() {
-  const std::time_t now = std::time(nullptr);
-  std::tm local{};
-  localtime_r(&now, &local);
-  char text[32];
-  std::strftime(text, sizeof text, "%Y-%m-%dT%H:%M:%S%z", &local);
-  return text;
-}
 
 inspect::DefectOptions defect_options_from_config(const ConfigNode& node) {
   inspect::DefectOptions options;
@@ -475,7 +468,7 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
   const gcode::ScanPlanOptions& plan = settings.injection.plan;
 
   inspect::JobInfo info;
-  info.job = settings.gcode_file.stem().string() + " " + local_time_iso8601();
+  info.job = settings.gcode_file.stem().string() + " " + local_time();
   info.gcode_file = settings.gcode_file.string();
   info.model_file = settings.model_file.string();
   info.model_summary = job.model ? job.model->report().brief() : "none (judged against the toolpaths)";
@@ -485,7 +478,7 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
   info.profile = settings.profile_name;
   info.camera = settings.camera_name.empty() ? camera.describe() : settings.camera_name;
   info.printer = settings.printer_name;
-  info.started_at = local_time_iso8601();
+  info.started_at = local_time();
   info.layer_count = static_cast<int>(job.injected.analysis.layers.size());
   job.writer.emplace(settings.out_folder, info);
 

@@ -25,14 +25,6 @@ namespace {
 
 namespace fs = std::filesystem;
 
-std::string local_time_iso8601() {
-  const std::time_t now = std::time(nullptr);
-  std::tm local{};
-  localtime_r(&now, &local);
-  char text[32];
-  std::strftime(text, sizeof text, "%Y-%m-%dT%H:%M:%S%z", &local);
-  return text;
-}
 
 std::string random_hex(std::size_t bytes) {
   std::random_device device;  // /dev/urandom
@@ -208,12 +200,7 @@ nlohmann::json Service::Impl::start_job(const StartRequest& request) {
 
   std::string id = fs::path(request.file).stem().string();
   {
-    char stamp[32];
-    const std::time_t now = std::time(nullptr);
-    std::tm local{};
-    localtime_r(&now, &local);
-    std::strftime(stamp, sizeof stamp, "-%Y%m%d-%H%M%S", &local);
-    id += stamp;
+    id += local_time("-%Y%m%d-%H%M%S");
     const std::string base = id;
     for (int n = 2; fs::exists(jobs / id); ++n) id = base + "-" + std::to_string(n);
   }
@@ -289,7 +276,7 @@ nlohmann::json Service::Impl::start_job(const StartRequest& request) {
   record.file = request.file;
   record.model = model.filename().string();
   record.folder = settings.out_folder;
-  record.started_at = local_time_iso8601();
+  record.started_at = local_time();
   record.started = std::chrono::steady_clock::now();
   record.layer_count = static_cast<int>(print_job->injection().analysis.layers.size());
   record.file_size = fs::file_size(gcode);

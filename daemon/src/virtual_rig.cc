@@ -2,6 +2,16 @@
 
 namespace layerscan::daemon {
 
+printer::MarlinClient::Options fast_faulty_link_options() {
+  printer::MarlinClient::Options options;
+  options.reply_timeout = std::chrono::milliseconds(100);
+  options.probe_timeout = std::chrono::milliseconds(400);
+  options.probe_attempts = 6;
+  options.resend_ok_grace = std::chrono::milliseconds(5);
+  options.long_command_timeout = std::chrono::milliseconds(2000);
+  return options;
+}
+
 VirtualRig::VirtualRig(const ConfigNode& profile, const VirtualRigOptions& options) {
   const ConfigNode section = profile["virtual_printer"];
   speedup_ = options.speedup.value_or(section.number_in_or("speedup", 0.001, 1e7, 1.0));

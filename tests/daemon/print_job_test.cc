@@ -208,11 +208,7 @@ TEST_CASE("print job: prints complete under the link faults of the printer-link 
   options.seed = 11;
   VirtualRig rig(virtual_profile(), options);
   PrintJobSettings settings = demo_settings(work / "job", {0, 5});
-  settings.client.reply_timeout = std::chrono::milliseconds(100);
-  settings.client.probe_timeout = std::chrono::milliseconds(400);
-  settings.client.probe_attempts = 6;
-  settings.client.resend_ok_grace = std::chrono::milliseconds(5);
-  settings.client.long_command_timeout = std::chrono::milliseconds(2000);
+  settings.client = fast_faulty_link_options();
   PrintJob job(settings, {});
   JobControl control;
   const PrintJobResult result = job.run(rig.port(), rig.camera(), control);

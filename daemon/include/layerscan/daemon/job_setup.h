@@ -16,4 +16,8 @@ std::filesystem::path data_dir();
 // "profile" (leave the profile's schedule). Throws ConfigError naming `option` for anything else.
 void apply_scan_schedule(const std::string& spec, gcode::ScanSchedule& schedule, const std::string& option = "--scan");
 
+// The local time now, formatted with strftime: "%Y-%m-%dT%H:%M:%S%z" (ISO 8601) for reports, "%Y%m%d-%H%M%S" for
+// job folder names.
+std::string local_time(const char* strftime_format = "%Y-%m-%dT%H:%M:%S%z");
+
 }  // namespace layerscan::daemon

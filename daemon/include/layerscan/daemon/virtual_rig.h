@@ -12,6 +12,7 @@
 #include "layerscan/common/config.h"
 #include "layerscan/printer/camera.h"
 #include "layerscan/printer/deposition.h"
+#include "layerscan/printer/marlin_client.h"
 #include "layerscan/printer/serial_port.h"
 #include "layerscan/printer/snapshot_server.h"
 #include "layerscan/printer/virtual_printer.h"
@@ -28,6 +29,10 @@ struct VirtualRigOptions {
   bool serve_snapshots = false;     // the camera is the HTTP snapshot URL of the scanner (exercises that path)
   std::filesystem::path executed_log;
 };
+
+// Link settings for the virtual printer at a high speed-up with protocol faults on (the printer-link soak's):
+// short reply and probe timeouts, so that a lost ok costs milliseconds rather than the real-printer 10 s.
+printer::MarlinClient::Options fast_faulty_link_options();
 
 class VirtualRig {
  public:
