@@ -100,6 +100,56 @@ std::vector<std::string> split_lines(const std::string& text) {
   return lines;
 }
 
+// Splits the injected output's blocks into what a host sends: each step's moves, then the return to the print.
+std::vector<HostScanBlock> host_blocks_from(const std::vector<std::string>& lines,
+                                            const std::vector<gcode::PlannedScan>& scans) {
+  std::vector<HostScanBlock> blocks;
+  HostScanBlock* block = nullptr;
+  std::vector<std::string> pending;
+  for (const std::string& line : lines) {
+    const std::optional<Marker> marker = line.find("@layerscan") != std::string::npos ? parse_marker(line) : std::nullopt;
+    if (marker && marker->verb == "begin") {
+      blocks.emplace_back();
+      block = &blocks.back();
+      block->layer = marker_layer(*marker);
+      const auto planned = std::find_if(scans.begin(), scans.end(),
+                                        [&](const gcode::PlannedScan& scan) { return scan.layer_index == block->layer; });
+      if (planned != scans.end()) {
+        block->before_line = planned->before_line;
+        block->z_mm = planned->layer_z_mm;
+      }
+      pending.clear();
+    } else if (marker && block && marker->verb == "snapshot") {
+      HostScanBlock::Step step;
+      step.commands = std::move(pending);
+      pending.clear();
+      step.step = static_cast<int>(marker_number(*marker, "step"));
+      step.position_mm = {marker_number(*marker, "x"), marker_number(*marker, "y"), marker_number(*marker, "z")};
+      block->steps.push_back(std::move(step));
+    } else if (marker && block && marker->verb == "end") {
+      block->finish = std::move(pending);
+      pending.clear();
+      block = nullptr;
+    } else if (block) {
+      std::string command = printer::strip_gcode_comment(line);
+      if (!command.empty() && command.front() != '@') pending.push_back(std::move(command));
+    }
+  }
+  return blocks;
+}
+
+// Why the head is not where a snapshot was planned ("" when it is).
+std::string position_problem(const std::optional<Eigen::Vector3d>& reported, const Eigen::Vector3d& planned,
+                             double tolerance_mm) {
+  if (reported && (*reported - planned).cwiseAbs().maxCoeff() <= tolerance_mm) return "";
+  return "the head was not at the planned snapshot position (M114 " +
+         (reported ? gcode::format_fixed(reported->x(), 2) + ", " + gcode::format_fixed(reported->y(), 2) + ", " +
+                         gcode::format_fixed(reported->z(), 2)
+                   : std::string("unreadable")) +
+         ", planned " + gcode::format_fixed(planned.x(), 2) + ", " + gcode::format_fixed(planned.y(), 2) + ", " +
+         gcode::format_fixed(planned.z(), 2) + ")";
+}
+
 // Work for the image-processing thread.
 struct FrameItem {
   int layer = 0;
@@ -164,8 +214,18 @@ struct PrintJob::Impl {
   double scan_seconds_total = 0.0;
   std::string worker_failure;
 
+  std::vector<HostScanBlock> host_blocks;
+  std::thread worker;  // runs work() from the start of a run until conclude()
+
   void prepare();
   void place_model();
+  void open_report(const std::string& camera_description);
+  // Takes one frame at the head's reported position for (layer, step) and hands it to the worker; "" when it
+  // did, else why not (the camera's error starts with "camera failed").
+  std::string capture(printer::Camera& camera, int layer, int step, const Eigen::Vector3d& head_mm);
+  // Waits for the worker, writes the job's report and makes the result.
+  PrintJobResult conclude(inspect::JobSummary& summary, double print_seconds, int layers_printed,
+                          const std::function<void(const std::string&, const std::string&)>& set_state);
   void work();
   void process(FrameItem& item);
   void finish_scan(const ScanEndItem& item);
@@ -194,6 +254,7 @@ void PrintJob::Impl::prepare() {
     throw GcodeError(settings.gcode_file.string() + ": layer detection is not repeatable (internal error)");
   }
   lines = split_lines(injected.output);
+  host_blocks = host_blocks_from(lines, injected.scans);
   // Every line must fit Marlin's buffer: refuse the file now rather than stop the print half-way.
   for (std::size_t i = 0; i < lines.size(); ++i) {
     const std::string command = printer::strip_gcode_comment(lines[i]);
@@ -456,31 +517,91 @@ PrintJob::PrintJob(PrintJobSettings settings, PrintJobHooks hooks) : impl_(std::
   impl_->prepare();
 }
 
-PrintJob::~PrintJob() = default;
+PrintJob::~PrintJob() {
+  if (impl_->worker.joinable()) {  // a run left by an exception
+    {
+      std::lock_guard lock(impl_->mutex);
+      impl_->no_more_work = true;
+    }
+    impl_->ready.notify_one();
+    impl_->worker.join();
+  }
+}
 
 const std::string& PrintJob::placement_source() const { return impl_->placement_source; }
 Eigen::Vector3d PrintJob::placement() const { return impl_->placement; }
 const gcode::InjectionResult& PrintJob::injection() const { return impl_->injected; }
+const std::vector<HostScanBlock>& PrintJob::host_blocks() const { return impl_->host_blocks; }
 
-PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera, JobControl& control) {
-  Impl& job = *impl_;
-  const PrintJobSettings& settings = job.settings;
-  const gcode::ScanPlanOptions& plan = settings.injection.plan;
-
+void PrintJob::Impl::open_report(const std::string& camera_description) {
   inspect::JobInfo info;
   info.job = settings.gcode_file.stem().string() + " " + local_time();
   info.gcode_file = settings.gcode_file.string();
   info.model_file = settings.model_file.string();
-  info.model_summary = job.model ? job.model->report().brief() : "none (judged against the toolpaths)";
-  info.model_placement_mm = Eigen::Vector3d(job.placement.x(), job.placement.y(), 0.0);
-  info.model_rotation_deg = job.placement.z();
-  info.placement_source = job.placement_source;
+  info.model_summary = model ? model->report().brief() : "none (judged against the toolpaths)";
+  info.model_placement_mm = Eigen::Vector3d(placement.x(), placement.y(), 0.0);
+  info.model_rotation_deg = placement.z();
+  info.placement_source = placement_source;
   info.profile = settings.profile_name;
-  info.camera = settings.camera_name.empty() ? camera.describe() : settings.camera_name;
+  info.camera = camera_description;
   info.printer = settings.printer_name;
   info.started_at = local_time();
-  info.layer_count = static_cast<int>(job.injected.analysis.layers.size());
-  job.writer.emplace(settings.out_folder, info);
+  info.layer_count = static_cast<int>(injected.analysis.layers.size());
+  writer.emplace(settings.out_folder, info);
+}
+
+std::string PrintJob::Impl::capture(printer::Camera& camera, int layer, int step, const Eigen::Vector3d& head_mm) {
+  const gcode::ScanPlanOptions& plan = settings.injection.plan;
+  try {
+    printer::Snapshot snapshot = camera.capture();
+    FrameItem frame;
+    frame.layer = layer;
+    frame.step = step;
+    frame.image = std::move(snapshot.image);
+    frame.pose.camera_x_mm = head_mm.x() + plan.camera_offset_mm[0];
+    frame.pose.camera_y_mm = head_mm.y() + plan.camera_offset_mm[1];
+    frame.pose.camera_height_mm = head_mm.z() + plan.camera_above_nozzle_mm;
+    push(std::move(frame));
+    return "";
+  } catch (const CameraError& error) {
+    spdlog::warn("layer {}: {}", layer, error.what());
+    return std::string("camera failed: ") + error.what();
+  }
+}
+
+PrintJobResult PrintJob::Impl::conclude(inspect::JobSummary& summary, double print_seconds, int layers_printed,
+                                        const std::function<void(const std::string&, const std::string&)>& set_state) {
+  {
+    std::lock_guard lock(mutex);
+    no_more_work = true;
+  }
+  ready.notify_one();
+  if (worker.joinable()) worker.join();
+  summary.print_time_s = print_seconds;
+  summary.scan_overhead_s = scan_seconds_total;
+  summary.layers_printed = layers_printed;
+  if (!worker_failure.empty() && summary.message.empty()) summary.message = "inspection: " + worker_failure;
+  writer->finish(summary);
+  set_state(summary.state, summary.message);
+
+  PrintJobResult result;
+  result.summary = summary;
+  result.folder = writer->folder();
+  result.layers_scanned = layers_scanned;
+  result.layers_unscanned = layers_unscanned;
+  result.defects = defect_count;
+  result.defect_lines = defect_lines;
+  result.defect_tracks = defect_tracks;
+  result.estimated_print_s = estimate.print_s;
+  result.estimated_scan_s = estimate.scan_s;
+  return result;
+}
+
+PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera, JobControl& control) {
+  Impl& job = *impl_;
+  const PrintJobSettings& settings = job.settings;
+
+  job.open_report(settings.camera_name.empty() ? camera.describe() : settings.camera_name);
 
   inspect::JobSummary summary;
   const auto set_state = [&](const std::string& state, const std::string& message) {
@@ -488,7 +609,7 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
     summary.message = message;
     if (job.hooks.state_changed) job.hooks.state_changed(state, message);
   };
-  std::thread worker([&job] { job.work(); });
+  job.worker = std::thread([&job] { job.work(); });
   const auto started = Clock::now();
   printer::MarlinClient client(port, settings.client);
   bool printer_usable = false;
@@ -559,34 +680,15 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
         const double x = marker_number(*marker, "x");
         const double y = marker_number(*marker, "y");
         const double z = marker_number(*marker, "z");
-        const auto& position = synced.final_position;
-        if (!position || std::abs(position->x_mm - x) > settings.position_tolerance_mm ||
-            std::abs(position->y_mm - y) > settings.position_tolerance_mm ||
-            std::abs(position->z_mm - z) > settings.position_tolerance_mm) {
+        const auto& reported = synced.final_position;
+        const std::optional<Eigen::Vector3d> head =
+            reported ? std::optional<Eigen::Vector3d>(Eigen::Vector3d(reported->x_mm, reported->y_mm, reported->z_mm))
+                     : std::nullopt;
+        std::string problem = position_problem(head, Eigen::Vector3d(x, y, z), settings.position_tolerance_mm);
+        if (problem.empty()) problem = job.capture(camera, block_layer, static_cast<int>(marker_number(*marker, "step")), *head);
+        if (!problem.empty()) {
           ++block_failed;
-          if (block_failure.empty()) {
-            block_failure = "the head was not at the planned snapshot position (M114 " +
-                            (position ? gcode::format_fixed(position->x_mm, 2) + ", " + gcode::format_fixed(position->y_mm, 2) +
-                                            ", " + gcode::format_fixed(position->z_mm, 2)
-                                      : std::string("unreadable")) +
-                            ")";
-          }
-        } else {
-          try {
-            printer::Snapshot snapshot = camera.capture();
-            FrameItem frame;
-            frame.layer = block_layer;
-            frame.step = static_cast<int>(marker_number(*marker, "step"));
-            frame.image = std::move(snapshot.image);
-            frame.pose.camera_x_mm = position->x_mm + plan.camera_offset_mm[0];
-            frame.pose.camera_y_mm = position->y_mm + plan.camera_offset_mm[1];
-            frame.pose.camera_height_mm = position->z_mm + plan.camera_above_nozzle_mm;
-            job.push(std::move(frame));
-          } catch (const CameraError& error) {
-            ++block_failed;
-            if (block_failure.empty()) block_failure = std::string("camera failed: ") + error.what();
-            spdlog::warn("layer {}: {}", block_layer, error.what());
-          }
+          if (block_failure.empty()) block_failure = problem;
         }
         park_point();
       } else if (marker->verb == "end") {
@@ -626,16 +728,6 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
       spdlog::error("the printer link failed; check the printer (heaters may still be on)");
     }
   }
-  {
-    std::lock_guard lock(job.mutex);
-    job.no_more_work = true;
-  }
-  job.ready.notify_one();
-  worker.join();
-
-  summary.print_time_s = seconds_since(started);
-  summary.scan_overhead_s = job.scan_seconds_total;
-  summary.layers_printed = layers_printed;
   if (summary.state != "failed") {
     if (control.stop) {
       summary.state = "stopped";
@@ -644,21 +736,203 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
       summary.state = "finished";
     }
   }
-  if (!job.worker_failure.empty() && summary.message.empty()) summary.message = "inspection: " + job.worker_failure;
-  job.writer->finish(summary);
-  set_state(summary.state, summary.message);
+  return job.conclude(summary, seconds_since(started), layers_printed, set_state);
+}
 
-  PrintJobResult result;
-  result.summary = summary;
-  result.folder = job.writer->folder();
-  result.layers_scanned = job.layers_scanned;
-  result.layers_unscanned = job.layers_unscanned;
-  result.defects = job.defect_count;
-  result.defect_lines = job.defect_lines;
-  result.defect_tracks = job.defect_tracks;
-  result.estimated_print_s = job.estimate.print_s;
-  result.estimated_scan_s = job.estimate.scan_s;
-  return result;
+
+HostReply HostChannel::call(HostEvent event, std::chrono::milliseconds timeout) {
+  auto reply = std::make_shared<std::promise<HostReply>>();
+  std::future<HostReply> answer = reply->get_future();
+  {
+    std::lock_guard lock(mutex_);
+    if (closed_) return HostReply{409, "the job has ended", "stop", ""};
+    queue_.push_back({std::move(event), reply});
+  }
+  ready_.notify_one();
+  if (answer.wait_for(timeout) != std::future_status::ready) {
+    return HostReply{409, "the job did not answer within " + std::to_string(timeout.count() / 1000) + " s", "continue", ""};
+  }
+  return answer.get();
+}
+
+std::optional<HostChannel::Pending> HostChannel::next(std::chrono::milliseconds timeout) {
+  std::unique_lock lock(mutex_);
+  ready_.wait_for(lock, timeout, [&] { return !queue_.empty() || closed_; });
+  if (queue_.empty()) return std::nullopt;
+  Pending pending = std::move(queue_.front());
+  queue_.pop_front();
+  return pending;
+}
+
+void HostChannel::close() {
+  std::deque<Pending> refused;
+  {
+    std::lock_guard lock(mutex_);
+    closed_ = true;
+    refused.swap(queue_);
+  }
+  ready_.notify_all();
+  for (Pending& pending : refused) pending.reply->set_value(HostReply{409, "the job has ended", "stop", ""});
+}
+
+bool HostChannel::closed() const {
+  std::lock_guard lock(mutex_);
+  return closed_;
+}
+
+PrintJobResult PrintJob::run_for_host(HostChannel& channel, printer::Camera& camera, JobControl& control) {
+  Impl& job = *impl_;
+  const PrintJobSettings& settings = job.settings;
+  job.open_report(settings.camera_name.empty() ? camera.describe() : settings.camera_name);
+
+  inspect::JobSummary summary;
+  const auto set_state = [&](const std::string& state, const std::string& message) {
+    summary.state = state;
+    summary.message = message;
+    if (job.hooks.state_changed) job.hooks.state_changed(state, message);
+  };
+  job.worker = std::thread([&job] { job.work(); });
+  const auto started = Clock::now();
+  set_state("printing", "the host prints; layerscan scans between layers");
+
+  // The block the host is running, and what went wrong in it so far.
+  struct Block {
+    int layer = -2;
+    int frames = 0;
+    int failed = 0;
+    std::string failure;
+    Clock::time_point started;
+  } block;
+  int layers_printed = 0;
+  bool stop_told = false;  // the host was told to stop; it finishes the print on its side
+  const auto find_block = [&](int layer) -> const HostScanBlock* {
+    for (const HostScanBlock& candidate : job.host_blocks) {
+      if (candidate.layer == layer) return &candidate;
+    }
+    return nullptr;
+  };
+  const auto begin_block = [&](int layer) {
+    if (block.layer == layer) return;
+    block = Block{};
+    block.layer = layer;
+    block.started = Clock::now();
+    if (layer >= 0) {
+      layers_printed = layer + 1;
+      if (job.hooks.progress) job.hooks.progress(static_cast<std::size_t>(layer), job.injected.analysis.layers.size());
+    }
+    if (summary.state == "paused") set_state("printing", "resumed by the host");
+  };
+
+  bool finished = false;
+  while (!finished) {
+    std::optional<HostChannel::Pending> pending = channel.next(std::chrono::milliseconds(200));
+    if (!pending) {
+      if (channel.closed()) {
+        summary.message = "ended before the host finished the print (the service stopped, or the host started another print)";
+        control.stop = true;
+        break;
+      }
+      if (control.stop && !stop_told && summary.state != "stopping") set_state("stopping", "cancel asked: the host stops at its next scan");
+      continue;
+    }
+    const HostEvent& event = pending->event;
+    HostReply reply;
+    try {
+      switch (event.kind) {
+        case HostEvent::Kind::Begin:
+          if (!find_block(event.layer)) {
+            reply = {404, "no scan block is planned for layer " + std::to_string(event.layer), "continue", ""};
+          } else {
+            begin_block(event.layer);
+          }
+          break;
+        case HostEvent::Kind::Capture: {
+          const HostScanBlock* planned = find_block(event.layer);
+          const auto step = planned ? std::find_if(planned->steps.begin(), planned->steps.end(),
+                                                   [&](const HostScanBlock::Step& s) { return s.step == event.step; })
+                                    : std::vector<HostScanBlock::Step>::const_iterator{};
+          if (!planned || step == planned->steps.end()) {
+            reply = {404, "no snapshot " + std::to_string(event.step) + " is planned for layer " + std::to_string(event.layer),
+                     "continue", ""};
+            break;
+          }
+          begin_block(event.layer);
+          ++block.frames;
+          std::string problem = position_problem(event.position_mm, step->position_mm, settings.position_tolerance_mm);
+          const bool position_wrong = !problem.empty();
+          if (problem.empty()) problem = job.capture(camera, event.layer, event.step, event.position_mm);
+          if (!problem.empty()) {
+            ++block.failed;
+            if (block.failure.empty()) block.failure = problem;
+            reply = {position_wrong ? 409 : 503, problem, "continue", ""};
+          }
+          break;
+        }
+        case HostEvent::Kind::ScanDone: {
+          if (!find_block(event.layer)) {
+            reply = {404, "no scan block is planned for layer " + std::to_string(event.layer), "continue", ""};
+            break;
+          }
+          begin_block(event.layer);
+          if (job.hooks.scan_taken) job.hooks.scan_taken(event.layer);
+          ScanEndItem end;
+          end.layer = event.layer;
+          end.scan_seconds = seconds_since(block.started);
+          end.frames = block.frames;
+          end.frames_failed = block.failed;
+          end.failure = block.failure;
+          job.push(end);
+          block = Block{};
+          // What the host should do now, from what is known (the worker may still be inspecting this layer).
+          const bool defect = job.defect_found.exchange(false);
+          const bool stop_for_defect = defect && settings.on_defect == OnDefect::Stop;
+          const bool pause_for_defect = defect && settings.on_defect == OnDefect::Pause;
+          if (control.stop || stop_for_defect) {
+            reply.action = "stop";
+            reply.message = control.stop ? "cancelled in layerscan" : "stopped on a defect";
+            control.stop = true;
+            stop_told = true;
+            set_state("stopping", reply.message);
+          } else if (control.pause.exchange(false) || pause_for_defect) {
+            reply.action = "pause";
+            reply.message = pause_for_defect ? "paused on a defect; resume in the host to continue"
+                                             : "paused in layerscan; resume in the host to continue";
+            set_state("paused", reply.message);
+          }
+          break;
+        }
+        case HostEvent::Kind::Finish:
+          finished = true;
+          if (event.state == "cancelled" || event.state == "stopped") {
+            control.stop = true;
+            summary.message = event.message.empty() ? "cancelled in the host" : event.message;
+          } else if (event.state == "failed") {
+            summary.state = "failed";
+            summary.message = event.message.empty() ? "the host reported the print failed" : event.message;
+          } else if (event.state != "finished") {
+            reply = {400, "state " + event.state + ": expected finished, cancelled or failed", "continue", ""};
+            finished = false;
+          }
+          break;
+      }
+    } catch (const std::exception& error) {
+      reply = {500, error.what(), "continue", ""};
+    }
+    pending->reply->set_value(reply);
+  }
+  channel.close();
+  if (summary.state != "failed") {
+    if (control.stop) {
+      summary.state = "stopped";
+      if (summary.message.empty() || summary.message == "cancel asked: the host stops at its next scan") {
+        summary.message = stop_told ? "stopped: the host was told to stop" : "stopped on request";
+      }
+    } else {
+      summary.state = "finished";
+      summary.message.clear();
+    }
+  }
+  return job.conclude(summary, seconds_since(started), layers_printed, set_state);
 }
 
 }  // namespace layerscan::daemon

@@ -59,9 +59,27 @@ class HardwareSession : public PrinterSession {
   std::unique_ptr<printer::Camera> camera_;
 };
 
+std::function<std::unique_ptr<printer::Camera>()> camera_opener(const std::string& spec, const ConfigNode& profile) {
+  printer::CameraOptions camera_options;
+  camera_options.width_px = static_cast<int>(profile["camera"].integer_or("width_px", 640));
+  camera_options.height_px = static_cast<int>(profile["camera"].integer_or("height_px", 480));
+  return [spec, camera_options] { return printer::open_camera(spec, camera_options); };
+}
+
 PrinterAccess printer_access(const ServeArguments& arguments, const ConfigNode& profile) {
   PrinterAccess access;
+  const std::string camera_spec =
+      arguments.camera.empty() ? profile["camera"].string_or("source", "v4l2:/dev/video0") : arguments.camera;
+  if (!arguments.virtual_printer && arguments.port.empty()) {
+    // Host mode: the host (OctoPrint with the bridge plugin) owns the printer; layerscan owns the camera.
+    access.open_camera = camera_opener(camera_spec, profile);
+    access.description = "no printer of its own (a host prints through the bridge), camera " + camera_spec;
+    access.port_name = "HOST";
+    return access;
+  }
   if (arguments.virtual_printer) {
+    // The rig's camera sees the rig's own print; a host's print needs a camera of its own (--camera).
+    if (!arguments.camera.empty()) access.open_camera = camera_opener(arguments.camera, profile);
     VirtualRigOptions options;
     options.defects = printer::parse_print_defects(arguments.virtual_defects);  // checked now, not at the first job
     options.faults = arguments.faults;
@@ -79,8 +97,7 @@ PrinterAccess printer_access(const ServeArguments& arguments, const ConfigNode& 
     return access;
   }
   const int baud = arguments.baud > 0 ? arguments.baud : static_cast<int>(profile["serial"].integer_or("baud", 115200));
-  const std::string camera_spec =
-      arguments.camera.empty() ? profile["camera"].string_or("source", "v4l2:/dev/video0") : arguments.camera;
+  access.open_camera = camera_opener(camera_spec, profile);
   printer::CameraOptions camera_options;
   camera_options.width_px = static_cast<int>(profile["camera"].integer_or("width_px", 640));
   camera_options.height_px = static_cast<int>(profile["camera"].integer_or("height_px", 480));
@@ -97,7 +114,11 @@ PrinterAccess printer_access(const ServeArguments& arguments, const ConfigNode& 
 }
 
 void run_serve(const ServeArguments& arguments) {
-  if (arguments.virtual_printer == !arguments.port.empty()) throw ConfigError("serve: give either --port DEVICE or --virtual");
+  if (arguments.virtual_printer && !arguments.port.empty()) throw ConfigError("serve: give either --port DEVICE or --virtual");
+  const bool host_mode = !arguments.virtual_printer && arguments.port.empty();
+  if (host_mode && arguments.camera.empty()) {
+    throw ConfigError("serve: give --port DEVICE, --virtual, or (for a host that prints through the bridge) --camera SPEC");
+  }
   if (!arguments.virtual_printer && (!arguments.virtual_defects.empty() || arguments.speedup || !arguments.faults.empty())) {
     throw ConfigError("serve: --speedup, --virtual-defects and --faults apply to --virtual only");
   }
@@ -106,7 +127,7 @@ void run_serve(const ServeArguments& arguments) {
   }
   std::string config = arguments.config;
   if (config.empty() && arguments.virtual_printer) config = (data_dir() / "configs" / "ender3-virtual.json").string();
-  if (config.empty()) throw ConfigError("serve: --config PROFILE is required with a real printer");
+  if (config.empty()) throw ConfigError("serve: --config PROFILE is required with a real printer or a host");
   const ConfigNode profile = load_config(config);
 
   ServiceOptions options;
@@ -126,7 +147,8 @@ void run_serve(const ServeArguments& arguments) {
     spdlog::warn("listening on {}: reads need the API key from other machines", arguments.bind);
   }
   spdlog::info("layerscan serve: http://{}:{}/ ({}, profile {})", arguments.bind, service.port(),
-               arguments.virtual_printer ? "virtual printer" : arguments.port, config);
+               arguments.virtual_printer ? "virtual printer" : host_mode ? "host mode: " + arguments.camera : arguments.port,
+               config);
   if (service.api_key_file().empty()) {
     spdlog::info("API key: the one given with --api-key");
   } else {

@@ -135,8 +135,8 @@ void Service::Impl::load_api_key() {
   if (api_key.size() < 8) throw FileError(key_file.string() + ": the API key in it is shorter than 8 characters");
 }
 
-// Until the job can judge a print against its toolpaths alone, a job without a model needs one: the named
-// upload, else <name>.stl next to the G-code.
+// The named upload, else <name>.stl next to the G-code, else none: slicer uploads carry no STL, and a job without a
+// model judges each layer against the G-code's own toolpaths.
 fs::path Service::Impl::resolve_model(const std::string& gcode_name, const std::string& model_name) const {
   if (!model_name.empty()) {
     if (const auto problem = file_name_problem(model_name); !problem.empty()) {
@@ -150,8 +150,7 @@ fs::path Service::Impl::resolve_model(const std::string& gcode_name, const std::
     const fs::path model = uploads / (fs::path(gcode_name).stem().string() + extension);
     if (fs::is_regular_file(model)) return model;
   }
-  throw HttpError(409, "no model to compare " + gcode_name + " with: upload " + fs::path(gcode_name).stem().string() +
-                           ".stl (the part's STL) first, or name one with \"model\"");
+  return {};
 }
 
 bool Service::Impl::busy() const { return starting || (job && job->running); }
@@ -169,11 +168,27 @@ nlohmann::json Service::Impl::start_job(const StartRequest& request) {
   const auto on_defect = parse_on_defect(request.on_defect);
   if (!on_defect) throw HttpError(400, "on_defect " + request.on_defect + ": expected continue, pause or stop");
 
+  if (request.for_host && !printer.open_camera) {
+    throw HttpError(409, "this service has no camera for a host's print: start it with --camera SPEC");
+  }
+  if (!request.for_host && !printer.open) {
+    throw HttpError(409, "this service has no printer (host mode): prints come from the host through the bridge");
+  }
+  std::shared_ptr<HostChannel> stale;
   {
     std::lock_guard lock(mutex);
     if (shutting_down) throw HttpError(503, "the service is shutting down");
-    if (busy()) throw HttpError(409, "the printer is busy with job " + (job ? job->id : std::string("(starting)")));
+    if (request.for_host && !starting && job && job->running && job->host_driven && host_channel) {
+      // One printer, one host: a new print from it means the last one ended without its "finish".
+      stale = host_channel;
+    } else if (busy()) {
+      throw HttpError(409, "the printer is busy with job " + (job ? job->id : std::string("(starting)")));
+    }
     starting = true;
+  }
+  if (stale) {
+    spdlog::warn("job {}: the host started another print without finishing this one; ending it", job->id);
+    stale->close();
   }
   struct StartingGuard {
     Impl& impl;
@@ -194,8 +209,9 @@ nlohmann::json Service::Impl::start_job(const StartRequest& request) {
     throw HttpError(400, error.what());
   }
   settings.on_defect = *on_defect;
-  settings.printer_name = printer.description;
-  settings.time_scale_note = printer.time_scale_note;
+  settings.printer_name = request.for_host ? "printed by the host" + (request.host.empty() ? std::string() : " (" + request.host + ")")
+                                           : printer.description;
+  if (!request.for_host) settings.time_scale_note = printer.time_scale_note;
   if (printer.long_link_timeouts) settings.client.long_command_timeout = std::chrono::milliseconds(600000);
 
   std::string id = fs::path(request.file).stem().string();
@@ -275,20 +291,32 @@ nlohmann::json Service::Impl::start_job(const StartRequest& request) {
   record.id = id;
   record.file = request.file;
   record.model = model.filename().string();
+  record.host_driven = request.for_host;
+  record.host = request.host;
   record.folder = settings.out_folder;
   record.started_at = local_time();
   record.started = std::chrono::steady_clock::now();
   record.layer_count = static_cast<int>(print_job->injection().analysis.layers.size());
   record.file_size = fs::file_size(gcode);
   record.file_date = unix_seconds(fs::last_write_time(gcode));
-  spdlog::info("job {}: {} with model {}: {}", id, request.file, record.model, print_job->injection().summary());
+  spdlog::info("job {}: {} with {}{}: {}", id, request.file,
+               record.model.empty() ? "no model (judged against its toolpaths)" : "model " + record.model,
+               request.for_host ? ", printed by the host" : "", print_job->injection().summary());
   nlohmann::json answer;
   {
     std::lock_guard lock(mutex);
     job = std::move(record);
     selected_file = request.file;
     control = std::make_unique<JobControl>();
-    job_thread = std::thread(&Impl::run_job, this, std::move(print_job), control.get(), id);
+    if (request.for_host) {
+      host_channel = std::make_shared<HostChannel>();
+      host_blocks = std::make_shared<const std::vector<HostScanBlock>>(print_job->host_blocks());
+      job_thread = std::thread(&Impl::run_host_job, this, std::move(print_job), control.get(), host_channel, id);
+    } else {
+      host_channel.reset();
+      host_blocks.reset();
+      job_thread = std::thread(&Impl::run_job, this, std::move(print_job), control.get(), id);
+    }
     answer = job_json_locked();
   }
   publish_state();
@@ -312,6 +340,32 @@ void Service::Impl::run_job(std::unique_ptr<PrintJob> print_job, JobControl* job
     spdlog::error("job {}: {}", id, message);
   }
   print_job.reset();
+  end_job(id, state, message);
+}
+
+void Service::Impl::run_host_job(std::unique_ptr<PrintJob> print_job, JobControl* job_control,
+                                 std::shared_ptr<HostChannel> channel, std::string id) {
+  std::string state;
+  std::string message;
+  try {
+    std::unique_ptr<printer::Camera> camera = printer.open_camera();
+    const PrintJobResult result = print_job->run_for_host(*channel, *camera, *job_control);
+    state = result.summary.state;
+    message = result.summary.message;
+    spdlog::info("job {}: {}: {} layers printed by the host, {} scanned, {} defect{}; report {}", id, state,
+                 result.summary.layers_printed, result.layers_scanned, result.defects, result.defects == 1 ? "" : "s",
+                 (result.folder / "report.html").string());
+  } catch (const std::exception& error) {
+    state = "failed";
+    message = error.what();
+    spdlog::error("job {}: {}", id, message);
+  }
+  channel->close();  // the host's further calls are answered "the job has ended"
+  print_job.reset();
+  end_job(id, state, message);
+}
+
+void Service::Impl::end_job(const std::string& id, const std::string& state, const std::string& message) {
   // A job frees hundreds of MB of frames and maps across its threads' malloc arenas; hand them back to the system
   // so that an idle service stays small between prints.
   malloc_trim(0);
@@ -327,10 +381,72 @@ void Service::Impl::run_job(std::unique_ptr<PrintJob> print_job, JobControl* job
   publish_state();
 }
 
+void Service::Impl::wait_until_ended(const std::string& id, std::chrono::milliseconds timeout) {
+  const auto deadline = std::chrono::steady_clock::now() + timeout;
+  while (std::chrono::steady_clock::now() < deadline) {
+    {
+      std::lock_guard lock(mutex);
+      if (!job || job->id != id || !job->running) return;
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  }
+}
+
+HostReply Service::Impl::host_call(const std::string& id, HostEvent event, std::chrono::milliseconds timeout) {
+  std::shared_ptr<HostChannel> channel;
+  {
+    std::lock_guard lock(mutex);
+    if (!job || job->id != id || !job->host_driven || !host_channel) throw HttpError(404, "no host job " + id);
+    if (!job->running) throw HttpError(409, "job " + id + " has ended (" + job->state + ")");
+    channel = host_channel;
+  }
+  return channel->call(std::move(event), timeout);
+}
+
+nlohmann::json Service::Impl::host_block_json(const std::string& id, int layer) {
+  std::shared_ptr<const std::vector<HostScanBlock>> blocks;
+  const double tolerance = PrintJobSettings{}.position_tolerance_mm;
+  {
+    std::lock_guard lock(mutex);
+    if (!job || job->id != id || !job->host_driven || !host_blocks) throw HttpError(404, "no host job " + id);
+    blocks = host_blocks;
+  }
+  for (const HostScanBlock& block : *blocks) {
+    if (block.layer != layer) continue;
+    nlohmann::json steps = nlohmann::json::array();
+    for (const HostScanBlock::Step& step : block.steps) {
+      steps.push_back({{"commands", step.commands},
+                       {"snapshot",
+                        {{"step", step.step}, {"x", step.position_mm.x()}, {"y", step.position_mm.y()}, {"z", step.position_mm.z()}}}});
+    }
+    return {{"layer", block.layer}, {"before_line", block.before_line}, {"z_mm", block.z_mm},
+            {"tolerance_mm", tolerance}, {"steps", steps},   {"finish", block.finish}};
+  }
+  throw HttpError(404, "job " + id + " has no scan planned for layer " + std::to_string(layer));
+}
+
 void Service::Impl::command_job(const std::string& command) {
   std::lock_guard lock(mutex);
   if (!job || !job->running || !control) throw HttpError(409, "no job is printing");
   const bool paused = control->paused || job->state == "paused";
+  if (job->host_driven) {
+    // The host prints: a pause or cancel is passed on at its next scan; resuming is the host's.
+    if (command == "cancel") {
+      if (control->stop && host_channel) {
+        spdlog::warn("job {}: cancelled twice while the host has not finished; ending it here", job->id);
+        host_channel->close();
+      }
+      control->stop = true;
+    } else if (command == "pause" || (command == "toggle" && !paused)) {
+      control->pause = true;
+    } else if (command == "resume" || command == "toggle") {
+      if (paused) throw HttpError(409, "the host paused this print: resume it there");
+      control->pause = false;
+    } else {
+      throw HttpError(400, "unknown job command " + command);
+    }
+    return;
+  }
   if (command == "cancel") {
     control->stop = true;
   } else if (command == "pause" || (command == "toggle" && !paused)) {
@@ -355,6 +471,7 @@ void Service::Impl::stop_job_and_wait() {
         if (control && job && job->running) {
           spdlog::info("stopping job {} safely (its results are kept)", job->id);
           control->stop = true;
+          if (job->host_driven && host_channel) host_channel->close();  // the host's print goes on without scans
         }
         break;
       }
@@ -398,6 +515,7 @@ nlohmann::json Service::Impl::job_json_locked() const {
       {"latest_layer", job->latest_layer},
       {"defects", nlohmann::json(std::vector<nlohmann::json>(job->defects.begin(), job->defects.end()))},
       {"report", "/api/layerscan/jobs/" + job->id + "/report.html"},
+      {"printed_by", job->host_driven ? (job->host.empty() ? std::string("host") : job->host) : std::string("layerscan")},
   };
 }
 
@@ -517,7 +635,7 @@ nlohmann::json Service::Impl::files_json(const std::string& base_url) const {
 
 Service::Service(ServiceOptions options, ConfigNode profile, PrinterAccess printer) {
   if (const auto problem = options.check(); !problem.empty()) throw ConfigError("serve: " + problem);
-  if (!printer.open) throw ConfigError("serve: no printer to open");
+  if (!printer.open && !printer.open_camera) throw ConfigError("serve: neither a printer nor a camera to open");
   impl_ = std::make_unique<Impl>(std::move(options), std::move(profile), std::move(printer));
   Impl& impl = *impl_;
   impl.uploads = impl.options.data_folder / "uploads";

@@ -348,7 +348,7 @@ void Service::Impl::setup_routes() {
     response.set_header("Location", url + "/api/files/local/" + name);
     if (print) {
       try {
-        start_job(StartRequest{name, {}, {}, "continue"});
+        start_job(StartRequest{name, {}, {}, "continue", false, {}});
       } catch (const HttpError& failure) {
         // Stored, but not printing: say so with the status of the reason.
         answer["error"] = failure.what();
@@ -375,7 +375,7 @@ void Service::Impl::setup_routes() {
       if (busy()) throw HttpError(409, "the printer is busy");
       selected_file = name;
     }
-    if (json_flag(body, "print")) start_job(StartRequest{name, {}, {}, "continue"});
+    if (json_flag(body, "print")) start_job(StartRequest{name, {}, {}, "continue", false, {}});
     response.status = 204;
   });
   server.Delete(R"(/api/files/local/([^/]+))", [this](const Request& request, Response& response) {
@@ -434,7 +434,7 @@ void Service::Impl::setup_routes() {
         file = selected_file;
       }
       if (file.empty()) throw HttpError(409, "no file is selected");
-      start_job(StartRequest{file, {}, {}, "continue"});
+      start_job(StartRequest{file, {}, {}, "continue", false, {}});
     } else if (command == "cancel") {
       command_job("cancel");
     } else if (command == "pause") {
@@ -570,6 +570,100 @@ void Service::Impl::setup_routes() {
     }
     if (!fs::is_regular_file(path)) throw HttpError(404, "not found: " + rest);
     reply_file(response, path);
+  });
+
+  // --- the bridge: a host (OctoPrint with the OctoPrint-Layerscan plugin) prints, layerscan scans ------------
+  server.Post("/api/layerscan/bridge/jobs", [this](const Request& request, Response& response) {
+    const nlohmann::json body = json_body(request);
+    StartRequest start;
+    start.for_host = true;
+    start.file = string_field(body, "file");
+    start.model = string_field(body, "model");
+    start.scan = string_field(body, "scan", start.scan);
+    start.on_defect = string_field(body, "on_defect", start.on_defect);
+    start.host = string_field(body, "host");
+    if (start.file.empty()) throw HttpError(400, "\"file\" (the uploaded G-code file the host prints) is required");
+    nlohmann::json answer = start_job(start);
+    const std::string id = answer["id"];
+    nlohmann::json scans = nlohmann::json::array();
+    {
+      std::lock_guard lock(mutex);
+      if (host_blocks) {
+        for (const HostScanBlock& block : *host_blocks) {
+          scans.push_back({{"layer", block.layer}, {"before_line", block.before_line}, {"z_mm", block.z_mm},
+                           {"steps", block.steps.size()}});
+        }
+      }
+    }
+    answer["scans"] = scans;
+    response.set_header("Location", "/api/layerscan/jobs/" + id);
+    reply(response, 201, answer);
+  });
+  const auto layer_number = [](const std::string& text) {
+    if (text == "reference") return -1;
+    try {
+      std::size_t used = 0;
+      const int layer = std::stoi(text, &used);
+      if (used == text.size()) return layer;
+    } catch (const std::exception&) {
+    }
+    throw HttpError(400, "layer " + text + ": expected a layer index, -1 or \"reference\"");
+  };
+  const auto int_field = [](const nlohmann::json& body, const char* key) {
+    if (!body.contains(key) || !body[key].is_number_integer()) {
+      throw HttpError(400, std::string("\"") + key + "\" (an integer) is required");
+    }
+    return body[key].get<int>();
+  };
+  const auto number_field = [](const nlohmann::json& body, const char* key) {
+    if (!body.contains(key) || !body[key].is_number()) throw HttpError(400, std::string("\"") + key + "\" (mm) is required");
+    return body[key].get<double>();
+  };
+  constexpr std::chrono::milliseconds kHostCallTimeout{30000};
+  server.Get(R"(/api/layerscan/bridge/jobs/([^/]+)/scans/([^/]+))", [this, layer_number](const Request& request, Response& response) {
+    const std::string id = request.matches[1];
+    const int layer = layer_number(request.matches[2]);
+    nlohmann::json block = host_block_json(id, layer);
+    HostEvent begin;
+    begin.kind = HostEvent::Kind::Begin;
+    begin.layer = layer;
+    host_call(id, begin, kHostCallTimeout);  // the scan starts now (progress, timing)
+    reply(response, 200, block);
+  });
+  server.Post(R"(/api/layerscan/bridge/jobs/([^/]+)/capture)", [this, int_field, number_field](const Request& request, Response& response) {
+    const nlohmann::json body = json_body(request);
+    HostEvent event;
+    event.kind = HostEvent::Kind::Capture;
+    event.layer = int_field(body, "layer");
+    event.step = int_field(body, "step");
+    event.position_mm = {number_field(body, "x"), number_field(body, "y"), number_field(body, "z")};
+    const HostReply answer = host_call(request.matches[1], event, kHostCallTimeout);
+    nlohmann::json out = {{"captured", answer.status == 200}};
+    if (!answer.error.empty()) out["error"] = answer.error;
+    reply(response, answer.status, out);
+  });
+  server.Post(R"(/api/layerscan/bridge/jobs/([^/]+)/scan_done)", [this, int_field](const Request& request, Response& response) {
+    const nlohmann::json body = json_body(request);
+    HostEvent event;
+    event.kind = HostEvent::Kind::ScanDone;
+    event.layer = int_field(body, "layer");
+    const HostReply answer = host_call(request.matches[1], event, kHostCallTimeout);
+    nlohmann::json out = {{"action", answer.action}, {"message", answer.message}};
+    if (!answer.error.empty()) out["error"] = answer.error;
+    reply(response, answer.status, out);
+  });
+  server.Post(R"(/api/layerscan/bridge/jobs/([^/]+)/finish)", [this](const Request& request, Response& response) {
+    const nlohmann::json body = json_body(request);
+    const std::string id = request.matches[1];
+    HostEvent event;
+    event.kind = HostEvent::Kind::Finish;
+    event.state = string_field(body, "state", "finished");
+    event.message = string_field(body, "message");
+    const HostReply answer = host_call(id, event, kHostCallTimeout);
+    if (answer.status != 200) throw HttpError(answer.status, answer.error);
+    wait_until_ended(id, std::chrono::milliseconds(120000));  // the worker's last layers and the report
+    std::lock_guard lock(mutex);
+    reply(response, 200, job && job->id == id ? job_json_locked() : nlohmann::json{{"id", id}});
   });
 
   // Live events: state, progress, layer, defect; a comment line every heartbeat keeps proxies and dead-peer

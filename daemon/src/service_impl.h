@@ -16,6 +16,8 @@ struct StartRequest {
   std::string model;                  // an uploaded STL; empty: see resolve_model()
   std::string scan;                   // schedule, as `layerscan print --scan`; empty: the service's default
   std::string on_defect = "continue";
+  bool for_host = false;  // the host prints the file and runs the scan blocks (the OctoPrint bridge)
+  std::string host;       // "OctoPrint 1.10.2", for the record
 };
 
 // The current (or last) job, as the API reports it. Guarded by Service::Impl::mutex.
@@ -31,6 +33,8 @@ struct JobRecord {
   int layers_scanned = 0;
   int defect_count = 0;
   bool running = true;
+  bool host_driven = false;  // printed by a host through the bridge
+  std::string host;
   std::string started_at;  // ISO 8601 local time
   std::chrono::steady_clock::time_point started;
   double elapsed_s = 0.0;  // when finished
@@ -62,6 +66,9 @@ struct Service::Impl {
   std::unique_ptr<JobControl> control;
   std::thread job_thread;
   std::string selected_file;
+  // A host-driven job: its rendezvous with the HTTP threads and its scan blocks.
+  std::shared_ptr<HostChannel> host_channel;
+  std::shared_ptr<const std::vector<HostScanBlock>> host_blocks;
 
   Impl(ServiceOptions service_options, ConfigNode printer_profile, PrinterAccess access);
 
@@ -70,6 +77,14 @@ struct Service::Impl {
   std::filesystem::path resolve_model(const std::string& gcode_name, const std::string& model_name) const;
   nlohmann::json start_job(const StartRequest& request);
   void run_job(std::unique_ptr<PrintJob> print_job, JobControl* job_control, std::string id);
+  void run_host_job(std::unique_ptr<PrintJob> print_job, JobControl* job_control, std::shared_ptr<HostChannel> channel,
+                    std::string id);
+  // The bridge: hands an event to the running host job `id` (HttpError 404 when there is none).
+  HostReply host_call(const std::string& id, HostEvent event, std::chrono::milliseconds timeout);
+  nlohmann::json host_block_json(const std::string& id, int layer);
+  // Waits (up to `timeout`) until job `id` has ended and written its report.
+  void wait_until_ended(const std::string& id, std::chrono::milliseconds timeout);
+  void end_job(const std::string& id, const std::string& state, const std::string& message);
   // "pause", "resume", "toggle", "cancel"; HttpError 409 when there is no job to apply it to.
   void command_job(const std::string& command);
   // Refuses new jobs, stops the running one safely and waits for it (called by the thread that owns the service).

@@ -91,9 +91,9 @@ expect 413 "2 MB upload with a 1 MB limit" POST "$base/api/files/local" "${auth[
 [ "$(json '"error" in d')" = True ] || fail "413 without a JSON error"
 [ -z "$(ls -A "$work/data/uploads")" ] || fail "the oversize upload left files: $(ls -A "$work/data/uploads")"
 
-# Printing a G-code without its model is refused with the reason; the upload itself is kept.
-expect 409 "print=true before the STL is there" POST "$base/api/files/local" "${auth[@]}" -F "file=@$demo/demo_step.gcode" -F print=true
-[ "$(json '"demo_step.stl" in d["error"] and d["files"]["local"]["name"] == "demo_step.gcode"')" = True ] || fail "409 body: $(cat "$work/body")"
+# A plain upload (no print): kept, nothing starts.
+expect 201 "G-code upload without print" POST "$base/api/files/local" "${auth[@]}" -F "file=@$demo/demo_step.gcode"
+[ "$(json 'd["files"]["local"]["name"] == "demo_step.gcode" and not d["effectivePrint"]')" = True ] || fail "upload body: $(cat "$work/body")"
 
 # Cura's OctoPrint plugin: multipart with select/print fields (here the model, not printed).
 expect 201 "STL upload (Cura style fields)" POST "$base/api/files/local" "${auth[@]}" -F "select=false" -F "print=false" -F "file=@$demo/demo_step.stl"
@@ -101,6 +101,8 @@ expect 201 "STL upload (Cura style fields)" POST "$base/api/files/local" "${auth
 expect 201 "G-code upload with print=true (PrusaSlicer style)" POST "$base/api/files/local" "${auth[@]}" -F "print=true" -F "path=" -F "file=@$demo/demo_step.gcode"
 [ "$(json 'd["done"] and d["effectivePrint"] and d["files"]["local"]["origin"] == "local"')" = True ] || fail "upload answer: $(cat "$work/body")"
 
+expect 200 "state" GET "$base/api/layerscan/state"
+[ "$(json 'd["job"]["model"] == "demo_step.stl" and d["job"]["printed_by"] == "layerscan"')" = True ] || fail "the job's model: $(cat "$work/body")"
 expect 409 "start while printing" POST "$base/api/job" "${auth[@]}" -H "Content-Type: application/json" -d '{"command":"start"}'
 expect 200 "printer state" GET "$base/api/printer"
 [ "$(json 'd["state"]["flags"]["operational"] and "tool0" in d["temperature"]')" = True ] || fail "printer: $(cat "$work/body")"

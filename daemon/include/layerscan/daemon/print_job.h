@@ -11,10 +11,17 @@
 
 #include <Eigen/Core>
 #include <atomic>
+#include <chrono>
+#include <condition_variable>
+#include <deque>
 #include <filesystem>
 #include <functional>
+#include <future>
+#include <memory>
+#include <mutex>
 #include <optional>
 #include <string>
+#include <vector>
 
 #include "layerscan/gcode/injector.h"
 #include "layerscan/gcode/machine_state.h"
@@ -68,6 +75,62 @@ struct PrintJobSettings {
   static PrintJobSettings from_config(const ConfigNode& root);
 };
 
+// Another host (OctoPrint with the bridge plugin) streams the file and runs the scan blocks through its own link;
+// the job hands it the blocks, checks the positions it reports, captures and inspects. One scan block as the host
+// sends it: per step the moves (then M400 and M114 from the host, and a capture), then the return to the print.
+struct HostScanBlock {
+  struct Step {
+    std::vector<std::string> commands;  // plain G-code, no line numbers or comments
+    int step = 0;
+    Eigen::Vector3d position_mm{0, 0, 0};  // where M114 must report the head before the capture
+  };
+  int layer = 0;                // -1: the reference bed scan
+  std::size_t before_line = 0;  // 1-based line of the original file the block goes before
+  double z_mm = 0.0;            // the layer's top
+  std::vector<Step> steps;
+  std::vector<std::string> finish;
+};
+
+// What the host reports, handed from the HTTP threads to the job thread (HostChannel below).
+struct HostEvent {
+  enum class Kind { Begin, Capture, ScanDone, Finish };
+  Kind kind = Kind::Capture;
+  int layer = 0;
+  int step = 0;
+  Eigen::Vector3d position_mm{0, 0, 0};  // Capture: what M114 reported
+  std::string state;                     // Finish: finished, cancelled, failed
+  std::string message;
+};
+struct HostReply {
+  int status = 200;  // HTTP meaning: 200, 404 unknown layer/step, 409 wrong position or no job, 503 camera failed
+  std::string error;
+  std::string action = "continue";  // ScanDone: continue, pause, stop
+  std::string message;
+};
+
+// A rendezvous between the HTTP threads (call) and the job thread (next/reply). Thread-safe.
+class HostChannel {
+ public:
+  struct Pending {
+    HostEvent event;
+    std::shared_ptr<std::promise<HostReply>> reply;
+  };
+  // Hands `event` to the job and waits for its reply; a 409 reply when the job has ended or does not answer
+  // within `timeout`.
+  HostReply call(HostEvent event, std::chrono::milliseconds timeout);
+  // The job thread: the next event, or nullopt after `timeout` or once closed.
+  std::optional<Pending> next(std::chrono::milliseconds timeout);
+  // The job has ended, or the service is shutting down: pending and later calls are refused.
+  void close();
+  bool closed() const;
+
+ private:
+  mutable std::mutex mutex_;
+  std::condition_variable ready_;
+  std::deque<Pending> queue_;
+  bool closed_ = false;
+};
+
 // Called on the worker thread as layers finish, and on the job thread for state changes.
 struct PrintJobHooks {
   std::function<void(const inspect::LayerResult&)> layer_done;
@@ -112,6 +175,13 @@ class PrintJob {
   // Connects and prints. Printer errors end the job with state "failed" (the results so far are kept);
   // camera errors only leave layers unscanned.
   PrintJobResult run(printer::SerialPort& port, printer::Camera& camera, JobControl& control);
+
+  // The scan blocks for a host that prints the file itself (in file order; the reference first).
+  const std::vector<HostScanBlock>& host_blocks() const;
+  // Follows a host's print through `channel` until the host finishes it, or the channel is closed (the service
+  // stops: state "stopped"). A cancel or pause in `control` is answered to the host at its next scan_done; a
+  // second cancel while the host has not finished ends the job at once.
+  PrintJobResult run_for_host(HostChannel& channel, printer::Camera& camera, JobControl& control);
 
   const std::string& placement_source() const;
   Eigen::Vector3d placement() const;  // x, y, rotation in degrees

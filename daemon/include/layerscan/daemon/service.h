@@ -110,7 +110,9 @@ class PrinterSession {
 
 // How the service reaches its printer. The link is opened for each job (a virtual printer gets a fresh bed).
 struct PrinterAccess {
-  std::function<std::unique_ptr<PrinterSession>()> open;
+  std::function<std::unique_ptr<PrinterSession>()> open;  // empty: no printer (host mode: bridge jobs only)
+  // The camera alone, for the jobs a host (OctoPrint with the bridge plugin) prints itself; empty: none.
+  std::function<std::unique_ptr<printer::Camera>()> open_camera;
   std::string description;  // "virtual printer (speed-up 400x)", "/dev/ttyUSB0 at 115200 baud"
   std::string port_name;    // for /api/connection
   int baud = 115200;
