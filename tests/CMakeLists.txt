@@ -45,3 +45,11 @@ add_test(NAME "printer: proxy interop"
                  --gcode ${CMAKE_SOURCE_DIR}/daemon/demo/demo_step.gcode --scan 4
                  --faults corrupt_in=0.01,corrupt_out=0.01,drop_ok=0.01,dup_ok=0.005,resend_without_ok=0.5,busy_storm=0.002)
 set_tests_properties("printer: proxy interop" PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 180)
+
+# The OctoPrint bridge plugin (issue 6) in a stand-in of OctoPrint: printcore streams the demo part through the
+# plugin's hooks to `layerscan virtual-printer`, `layerscan serve --camera` (host mode) scans; plus stand-in-only
+# failure cases (exit 77: the real print skipped because printrun is absent).
+add_test(NAME "integrations: OctoPrint bridge plugin"
+         COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/integrations/octoprint-layerscan/tests/test_bridge.py
+                 --layerscan $<TARGET_FILE:layerscan> --source ${CMAKE_SOURCE_DIR} --scan 5)
+set_tests_properties("integrations: OctoPrint bridge plugin" PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 120)
