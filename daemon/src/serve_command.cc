@@ -1,5 +1,6 @@
 // `layerscan serve`: the long-running service for one printer (foreground, logs to stderr, stops cleanly on
 // SIGTERM/SIGINT), with the HTTP API, the OctoPrint-compatible upload and the live web page.
+#include <malloc.h>
 #include <spdlog/spdlog.h>
 
 #include <optional>
@@ -141,6 +142,12 @@ void run_serve(const ServeArguments& arguments) {
   options.heartbeat = std::chrono::milliseconds(static_cast<long long>(arguments.heartbeat_s * 1000.0));
   options.events.max_subscribers = static_cast<std::size_t>(std::max(1, arguments.max_subscribers));
 
+  // A long-running service must not grow from print to print. Frames and height maps (0.3-20 MB) come and go with
+  // every job; under glibc's dynamic mmap threshold they soon land in per-thread arenas, which keep their pages
+  // (RSS grew ~20 MB per job, with under 8 MB in use). A fixed threshold maps and unmaps them, and two arenas
+  // bound what the smaller allocations of the job's threads can keep. Before any thread starts.
+  mallopt(M_MMAP_THRESHOLD, 256 * 1024);
+  mallopt(M_ARENA_MAX, 2);
   StopSignals signals;  // before any thread starts, so that every thread inherits the blocked signals
   Service service(options, profile, printer_access(arguments, profile));
   if (arguments.bind != "127.0.0.1" && arguments.bind != "localhost" && arguments.bind != "::1") {

@@ -369,6 +369,9 @@ void Service::Impl::end_job(const std::string& id, const std::string& state, con
   // A job frees hundreds of MB of frames and maps across its threads' malloc arenas; hand them back to the system
   // so that an idle service stays small between prints.
   malloc_trim(0);
+  const struct mallinfo2 heap = mallinfo2();
+  spdlog::info("job {}: after it, malloc holds {:.1f} MB in use, {:.1f} MB free in its arenas", id,
+               static_cast<double>(heap.uordblks + heap.hblkhd) / 1048576.0, static_cast<double>(heap.fordblks) / 1048576.0);
   {
     std::lock_guard lock(mutex);
     if (job && job->id == id) {
