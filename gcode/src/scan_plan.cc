@@ -39,6 +39,7 @@ std::string ScanPlanOptions::check() const {
   if (!(fixed_camera_height_mm >= 0)) problems << "fixed_camera_height_mm must not be negative (0 = off); ";
   if (scan_axis != kX && scan_axis != kY) problems << "scan_axis must be x or y; ";
   if (!(margin_mm >= 0)) problems << "margin_mm must not be negative; ";
+  if (!(pass_width_mm == 0 || pass_width_mm >= 1)) problems << "pass_width_mm must be 0 (one pass) or at least 1; ";
   if (!(travel_feedrate_mm_s > 0 && step_feedrate_mm_s > 0 && z_feedrate_mm_s > 0)) {
     problems << "feedrates must be positive; ";
   }
@@ -68,6 +69,7 @@ ScanPlanOptions ScanPlanOptions::from_config(const ConfigNode& node) {
   options.laser_offset_mm = pair("laser_offset_mm", options.laser_offset_mm);
   options.camera_offset_mm = pair("camera_offset_mm", options.camera_offset_mm);
   options.margin_mm = node.number_in_or("margin_mm", 0, 100, options.margin_mm);
+  options.pass_width_mm = node.number_in_or("pass_width_mm", 0, 1000, options.pass_width_mm);
   options.travel_feedrate_mm_s = node.number_in_or("travel_feedrate_mm_s", 1, 1000, options.travel_feedrate_mm_s);
   options.step_feedrate_mm_s = node.number_in_or("step_feedrate_mm_s", 1, 1000, options.step_feedrate_mm_s);
   options.z_feedrate_mm_s = node.number_in_or("z_feedrate_mm_s", 0.1, 100, options.z_feedrate_mm_s);
@@ -144,28 +146,35 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
   const double high = region_max[a] + options.margin_mm;
   const long long first = static_cast<long long>(std::floor(low / options.step_mm + 1e-9));
   const long long last = static_cast<long long>(std::ceil(high / options.step_mm - 1e-9));
-  const double cross_centre = (region_min[c] + region_max[c]) / 2.0;
-  double nozzle_cross = cross_centre - options.laser_offset_mm[c];
   const double bed_min[2] = {profile.bed_min_mm[0], profile.bed_min_mm[1]};
   const double bed_max[2] = {profile.bed_max_mm[0], profile.bed_max_mm[1]};
-  if (nozzle_cross < bed_min[c] || nozzle_cross > bed_max[c]) {
-    nozzle_cross = std::clamp(nozzle_cross, bed_min[c], bed_max[c]);
-    block.clipped = true;
-  }
-  for (long long k = first; k <= last && k - first < 100000; ++k) {
-    const double laser = static_cast<double>(k) * options.step_mm;
-    const double nozzle = laser - options.laser_offset_mm[a];
-    if (nozzle < bed_min[a] - 1e-9 || nozzle > bed_max[a] + 1e-9) {
+  // Passes side by side across the scan axis, each centred on its share of the region; alternate directions.
+  const double across = region_max[c] - region_min[c];
+  const int passes = options.pass_width_mm > 0 ? std::max(1, static_cast<int>(std::ceil(across / options.pass_width_mm - 1e-9)))
+                                               : 1;
+  for (int pass = 0; pass < passes; ++pass) {
+    const double cross_centre = region_min[c] + across * (pass + 0.5) / passes;
+    double nozzle_cross = cross_centre - options.laser_offset_mm[c];
+    if (nozzle_cross < bed_min[c] || nozzle_cross > bed_max[c]) {
+      nozzle_cross = std::clamp(nozzle_cross, bed_min[c], bed_max[c]);
       block.clipped = true;
-      continue;
     }
-    ScanStep step;
-    step.index = static_cast<int>(block.steps.size());
-    step.nozzle_mm[a] = nozzle;
-    step.nozzle_mm[c] = nozzle_cross;
-    step.laser_mm[a] = laser;
-    step.laser_mm[c] = nozzle_cross + options.laser_offset_mm[c];
-    block.steps.push_back(step);
+    for (long long n = 0; n <= last - first && n < 100000; ++n) {
+      const long long k = pass % 2 == 0 ? first + n : last - n;
+      const double laser = static_cast<double>(k) * options.step_mm;
+      const double nozzle = laser - options.laser_offset_mm[a];
+      if (nozzle < bed_min[a] - 1e-9 || nozzle > bed_max[a] + 1e-9) {
+        block.clipped = true;
+        continue;
+      }
+      ScanStep step;
+      step.index = static_cast<int>(block.steps.size());
+      step.nozzle_mm[a] = nozzle;
+      step.nozzle_mm[c] = nozzle_cross;
+      step.laser_mm[a] = laser;
+      step.laser_mm[c] = nozzle_cross + options.laser_offset_mm[c];
+      block.steps.push_back(step);
+    }
   }
   if (block.steps.empty()) {
     block.problem = "the laser cannot reach the printed region from inside the bed";
@@ -207,8 +216,10 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
     out.push_back("G1 Z" + mm(logical(kZ, block.scan_z_mm)) + " " + feed(z_feed));
   }
   for (const ScanStep& step : block.steps) {
+    // The first step of a pass is a travel move (to the start, or across to the next pass).
+    const bool starts_pass = step.index == 0 || step.nozzle_mm[c] != block.steps[static_cast<std::size_t>(step.index) - 1].nozzle_mm[c];
     out.push_back("G1 X" + mm(logical(kX, step.nozzle_mm[0])) + " Y" + mm(logical(kY, step.nozzle_mm[1])) + " " +
-                  feed(step.index == 0 ? travel : step_feed));
+                  feed(starts_pass ? travel : step_feed));
     if (options.settle_ms > 0) out.push_back("G4 P" + format_fixed(options.settle_ms, 0));
     out.push_back("M400");
     out.push_back("@layerscan snapshot layer=" + layer_name + " step=" + std::to_string(step.index) +

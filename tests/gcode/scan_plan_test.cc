@@ -79,6 +79,36 @@ TEST_CASE("scan plan: lifts to top + clearance, never lower, and stays inside th
   }
 }
 
+TEST_CASE("scan plan: a region wider than one pass is scanned in passes side by side", "[gcode][scan]") {
+  const MachineProfile profile;
+  ScanPlanOptions options;
+  options.pass_width_mm = 40.0;
+  // 90 mm across the scan axis (Y): three passes centred at 45, 75 and 105, each 31 steps along X.
+  const ScanBlock block =
+      plan_scan_block(homed_at(50, 50, 1.2), request_for(box(100, 30, 120, 120), 1.0), profile, options, false);
+  REQUIRE(block.valid);
+  REQUIRE(block.steps.size() == 3 * 31);
+  for (int pass = 0; pass < 3; ++pass) {
+    const ScanStep& first = block.steps[static_cast<std::size_t>(pass * 31)];
+    const ScanStep& last = block.steps[static_cast<std::size_t>(pass * 31 + 30)];
+    CHECK(first.laser_mm[1] == Approx(45.0 + 30.0 * pass));
+    CHECK(last.laser_mm[1] == Approx(45.0 + 30.0 * pass));
+    // Alternating directions: no return travel between passes.
+    CHECK(first.laser_mm[0] == (pass % 2 == 0 ? 95.0 : 125.0));
+    CHECK(last.laser_mm[0] == (pass % 2 == 0 ? 125.0 : 95.0));
+  }
+  for (std::size_t i = 0; i < block.steps.size(); ++i) CHECK(block.steps[i].index == static_cast<int>(i));
+  // A pass's first step is a travel move, the others step at the step feedrate.
+  int travel_moves = 0;
+  for (const std::string& line : block.lines) travel_moves += line.rfind("G1 X", 0) == 0 && line.find(" F9000") != std::string::npos;
+  CHECK(travel_moves == 3 + 1);  // three pass starts and the return
+
+  // One pass when the region fits, or when passes are off.
+  CHECK(plan_scan_block(homed_at(50, 50, 1.2), request_for(box(100, 90, 120, 130), 1.0), profile, options, false).steps.size() == 31);
+  options.pass_width_mm = 0.0;
+  CHECK(plan_scan_block(homed_at(50, 50, 1.2), request_for(box(100, 30, 120, 120), 1.0), profile, options, false).steps.size() == 31);
+}
+
 TEST_CASE("scan plan: a fixed camera height above the bed, while the nozzle clears the print", "[gcode][scan]") {
   const MachineProfile profile;
   ScanPlanOptions options;

@@ -1,7 +1,8 @@
 // Planning the scan block injected at a layer boundary: retract what is not retracted yet, lift to the top of
 // the print + clearance (never lower, never above max Z), step the laser line across the printed region along
-// the scan axis (nozzle = laser position - laser offset, clamped to the bed), `M400` and an `@layerscan snapshot`
-// marker at each step, then return, lower, unretract and restore G90/G91, M82/M83, G20/G21, feedrate and E.
+// the scan axis (nozzle = laser position - laser offset, clamped to the bed), in as many passes side by side as
+// the region's width across the scan axis needs, `M400` and an `@layerscan snapshot` marker at each step, then
+// return, lower, unretract and restore G90/G91, M82/M83, G20/G21, feedrate and E.
 //
 // Block layout (absolute coordinates inside; every number that restores state is written exactly):
 //   @layerscan begin layer=12 z=2.6 steps=41 scan_z=7.6
@@ -48,6 +49,9 @@ struct ScanPlanOptions {
   std::array<double, 2> laser_offset_mm{40.0, 0.0};   // laser line on the bed relative to the nozzle
   std::array<double, 2> camera_offset_mm{40.0, 0.0};  // camera axis relative to the nozzle (for the markers)
   double margin_mm = 5.0;                             // beyond the printed region along the scan axis
+  // What one pass sees across the scan axis (the laser line's length in the camera's field, less some overlap).
+  // A region wider than this is scanned in several passes side by side, alternating direction; 0: always one.
+  double pass_width_mm = 40.0;
   double travel_feedrate_mm_s = 150.0;
   double step_feedrate_mm_s = 50.0;
   double z_feedrate_mm_s = 5.0;
