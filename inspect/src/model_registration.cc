@@ -271,12 +271,14 @@ ToolpathRegistration register_model_to_toolpaths(const Model& model,
     }
   }
 
-  // The footprint in the model's frame (pivot at the origin): slices at the layers' mid-heights, united.
+  // The footprint in the model's frame (pivot at the origin): slices from the first layer's mid-height up to the
+  // top of the toolpaths, at most 0.1 mm apart, united. (The layers above the first can be thinner: a sphere's
+  // second 0.1 mm layer, over a 0.3 mm first one, is already far wider than the first.)
   const double bottom = model.placed_min_mm().z();
   const double top = model.placed_max_mm().z();
   std::vector<double> heights{bottom + options.first_layer_height_mm / 2.0};
-  for (double z = bottom + 1.5 * options.first_layer_height_mm; z < bottom + options.toolpath_top_mm;
-       z += options.first_layer_height_mm) {
+  const double slice_spacing = std::min(0.1, options.first_layer_height_mm / 2.0);
+  for (double z = heights.front() + slice_spacing; z < bottom + options.toolpath_top_mm - 1e-6; z += slice_spacing) {
     heights.push_back(z);
   }
   std::vector<std::vector<std::vector<Eigen::Vector2d>>> slices;

@@ -143,6 +143,35 @@ TEST_CASE("a box's first layer is found where the G-code put it", "[registration
   }
 }
 
+TEST_CASE("a sphere registers although its second, thinner layer is much wider than its first", "[registration]") {
+  const auto sphere_file = shared_model("sphere.stl");
+  if (sphere_file.empty()) {
+    WARN("skipped: ../shared/data/models/sphere.stl is absent");
+    return;
+  }
+  // Cura's sphere: a 0.3 mm first layer, then 0.1 mm layers. Each layer's outline as its outer perimeter.
+  Model truth = Model::load_stl(sphere_file);
+  truth.place({117.5, 117.5, 0.0}, 0.0);
+  std::vector<Segment> segments;
+  for (const double z : {0.15, 0.35}) {
+    for (auto outline : truth.slice(z)) {
+      outline.push_back(outline.front());
+      for (std::size_t i = 0; i + 1 < outline.size(); ++i) segments.push_back({outline[i], outline[i + 1]});
+    }
+  }
+  const Model sphere = Model::load_stl(sphere_file);
+  ToolpathRegistrationOptions options;
+  options.first_layer_height_mm = 0.3;
+  options.toolpath_top_mm = 0.4;
+  const ToolpathRegistration fit = register_model_to_toolpaths(sphere, segments, options);
+  INFO(fit.brief());
+  REQUIRE(fit.valid);
+  CHECK_FALSE(fit.model_mismatch);  // (the second layer's ring lay outside a footprint sliced at 0.15 mm only)
+  CHECK(fit.inside_fraction > 0.95);
+  CHECK(fit.centre_mm.x() == Approx(117.5).margin(0.1));
+  CHECK(fit.centre_mm.y() == Approx(117.5).margin(0.1));
+}
+
 TEST_CASE("a model that does not match the G-code scores low", "[registration]") {
   const auto box_file = shared_model("box.stl");
   const auto sphere_file = shared_model("sphere.stl");
