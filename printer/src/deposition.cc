@@ -404,6 +404,8 @@ void DepositionModel::fire_one_shot_locked(double z_mm, bool extruding) {
     const PrintDefect& defect = defects_[i];
     if (fired_[i] || z_mm < defect.from_z_mm - 1e-6) continue;
     if (defect.type == PrintDefectType::LayerShift) {
+      // With z=A-B the steps are lost at a move in that range only (not on a scan or travel above it).
+      if (z_mm > defect.to_z_mm + 1e-6) continue;
       offset_mm_[0] += defect.shift_mm[0];
       offset_mm_[1] += defect.shift_mm[1];
     } else if (extruding && defect.type == PrintDefectType::Blob) {

@@ -313,6 +313,12 @@ TEST_CASE("a layer shift moves the layers above it and the head with them", "[pr
   const Bounds changed = difference_bounds(twins.clean.heights(), twins.faulty.heights(), 0.1, 0.005);
   CHECK(changed.min_x >= 100.0 - 0.5);
   CHECK(changed.max_x <= 120.5 + 0.5);
+  // With a range, a move above it (a scan, a travel lift) does not fire it; the first move within it does.
+  DepositionModel ranged(DepositionOptions{}, parse_print_defects("shift:z=1.0-1.1,dx=0.5"));
+  print(ranged, {"G28", "G1 Z5 F600", "G1 X10 Y10"});
+  CHECK(ranged.head_offset_mm() == std::array<double, 2>{0.0, 0.0});
+  print(ranged, {"G1 Z1.05", "G1 X20"});
+  CHECK(ranged.head_offset_mm() == std::array<double, 2>{0.5, 0.0});
   // A G28 finds the true position again.
   DepositionModel homed(DepositionOptions{}, parse_print_defects("shift:z=1.0,dy=-1"));
   print(homed, {"G28", "G1 Z2 F600", "G28"});

@@ -29,8 +29,10 @@
 //  * skip: no plastic leaves the nozzle on path inside the region while the nozzle Z is in [from_z, to_z].
 //  * factor: the volume on path inside the region is scaled by `factor` in that Z range.
 //  * shift: from the first move with commanded Z >= from_z on, the head's true position is commanded + shift
-//    (lost steps: it stays, whatever Z does later); beads land there and head_position() reports it. A homing
-//    move (G28) finds the true position again and clears every shift that has fired.
+//    (lost steps: it stays, whatever Z does later); beads land there and head_position() reports it. With a range
+//    z=A-B it fires at the first move whose commanded Z lies in [A, B] (a move to a scan height or a travel above
+//    the print does not fire it). A homing move (G28) finds the true position again and clears every shift that
+//    has fired.
 //  * blob: once, when the nozzle first extrudes at Z >= from_z, a dome of `diameter_mm` rising `height_mm`
 //    above the surface at its centre is added at centre_mm (bed coordinates).
 //  * detach: when the nozzle first extrudes at Z >= from_z, everything inside the region is gone (heights back
