@@ -627,10 +627,17 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
     Clock::time_point block_started;
     printer::StreamCallbacks stream_options;
     stream_options.cancel = &control.stop;
+    std::uint64_t temperature_reports = 0;
+    const auto report_temperatures = [&] {
+      if (!job.hooks.temperatures || client.statistics().temperature_reports == temperature_reports) return;
+      temperature_reports = client.statistics().temperature_reports;
+      job.hooks.temperatures(client.temperatures());
+    };
     const auto flush = [&](bool synchronize) {
       stream_options.synchronize = synchronize;
       printer::StreamResult result = client.stream(batch, stream_options);
       batch.clear();
+      report_temperatures();
       return result;
     };
     // Where the head is parked above the print (at a scan step): the one place to pause or stop.
@@ -645,6 +652,7 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
         set_state("paused", control.pause ? "paused on request" : "paused on a defect; resume to continue");
         while (!control.stop && !control.resume) {
           client.poll(std::chrono::milliseconds(100));  // keeps reading temperatures and keepalives
+          report_temperatures();
         }
         control.pause = false;
         control.resume = false;

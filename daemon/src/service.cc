@@ -278,6 +278,20 @@ nlohmann::json Service::Impl::start_job(const StartRequest& request) {
     for (const auto& defect : defects) bus.publish("defect", defect);
   };
 
+  hooks.temperatures = [this, id](const std::vector<printer::TemperatureReading>& readings) {
+    nlohmann::json heaters = nlohmann::json::object();
+    for (const auto& reading : readings) {
+      // Marlin's T (or T0) is OctoPrint's tool0, B its bed.
+      const std::string name = reading.sensor == "T" || reading.sensor == "T0" ? "tool0"
+                               : reading.sensor == "B"                       ? "bed"
+                                                                             : "";
+      if (name.empty()) continue;
+      heaters[name] = {{"actual", reading.current_c}, {"target", reading.target_c.value_or(0.0)}, {"offset", 0}};
+    }
+    std::lock_guard lock(mutex);
+    if (job && job->id == id) job->temperatures = heaters;
+  };
+
   std::unique_ptr<PrintJob> print_job;
   try {
     print_job = std::make_unique<PrintJob>(settings, hooks);

@@ -454,15 +454,19 @@ void Service::Impl::setup_routes() {
   server.Get("/api/printer", [this](const Request&, Response& response) {
     std::string state;
     bool is_busy = false;
+    // As the firmware last reported them during the running job (heating waits, M105 answers); 0 otherwise.
+    nlohmann::json temperature = {{"tool0", {{"actual", 0.0}, {"target", 0.0}, {"offset", 0}}},
+                                  {"bed", {{"actual", 0.0}, {"target", 0.0}, {"offset", 0}}}};
     {
       std::lock_guard lock(mutex);
       state = octoprint_state_locked();
       is_busy = busy();
+      if (job && job->running && job->temperatures.is_object()) {
+        for (const auto& [name, heater] : job->temperatures.items()) temperature[name] = heater;
+      }
     }
-    // The job's link does not report temperatures to the service yet.
-    const nlohmann::json heater = {{"actual", 0.0}, {"target", 0.0}, {"offset", 0}};
     reply(response, 200,
-          {{"temperature", {{"tool0", heater}, {"bed", heater}}},
+          {{"temperature", temperature},
            {"sd", {{"ready", false}}},
            {"state",
             {{"text", state},

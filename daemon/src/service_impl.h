@@ -43,6 +43,7 @@ struct JobRecord {
   std::int64_t file_date = 0;  // unix seconds
   nlohmann::json latest_layer;  // the last layer event's data (null before the first)
   std::deque<nlohmann::json> defects;  // the most recent ones (kMaxDefectsKept)
+  nlohmann::json temperatures;  // OctoPrint's {"tool0": {"actual", "target", "offset"}, "bed": ...}, as last reported
 };
 
 struct Service::Impl {

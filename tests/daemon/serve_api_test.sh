@@ -110,7 +110,13 @@ expect 200 "connection" GET "$base/api/connection"
 
 # The job runs on the virtual printer; poll /api/job as the slicers' monitors do.
 deadline=$((SECONDS + 120))
+heated=False
 while :; do
+  # The firmware's temperatures reach /api/printer (M109 S200 at the start of the file).
+  if [ "$heated" != True ]; then
+    expect 200 "printer" GET "$base/api/printer" >/dev/null
+    heated=$(json 'd["temperature"]["tool0"]["target"] == 200 and d["temperature"]["tool0"]["actual"] > 150')
+  fi
   expect 200 "job" GET "$base/api/job" >/dev/null
   state=$(json 'd["state"] + " " + d.get("layerscan", {}).get("state", "")')
   [ "$state" = "Operational finished" ] && break
@@ -119,6 +125,7 @@ while :; do
   sleep 0.5
 done
 echo "ok: job finished: $(head -c 300 "$work/body")"
+[ "$heated" = True ] || fail "/api/printer never showed the hotend at its M109 S200 target during the job"
 
 report=$(ls "$work"/data/jobs/*/report.json)
 [ "$(python3 -c 'import json,sys; d=json.load(open(sys.argv[1])); print(d["state"] == "finished" and d["layers_scanned"] >= 5 and all(l["scanned"] for l in d["layers"]))' "$report")" = True ] \

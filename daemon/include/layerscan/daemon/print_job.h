@@ -138,6 +138,8 @@ struct PrintJobHooks {
   std::function<void(std::size_t layer, std::size_t layer_count)> progress;
   // On the job thread, right after a scan block's last snapshot, before the print resumes (-1: the reference).
   std::function<void(int layer)> scan_taken;
+  // On the job thread, when the firmware has reported new temperatures (heating waits, M105 answers).
+  std::function<void(const std::vector<printer::TemperatureReading>&)> temperatures;
 };
 
 struct PrintJobResult {
