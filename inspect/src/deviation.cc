@@ -33,8 +33,12 @@ std::string DefectOptions::check() const {
   if (!(min_area_mm2 >= 0)) return "defects: min_area_mm2 must be >= 0";
   if (!(outside_margin_mm >= 0)) return "defects: outside_margin_mm must be >= 0";
   if (!(max_shift_mm >= 0) || !(min_shift_mm > 0)) return "defects: max_shift_mm >= 0 and min_shift_mm > 0 required";
+  if (!(max_slope_step_mm > 0) || !(step_clearance_mm >= 0)) {
+    return "defects: max_slope_step_mm > 0 and step_clearance_mm >= 0 required";
+  }
   if (!(drift_threshold_mm > 0)) return "defects: drift_threshold_mm must be > 0";
   if (!(detached_fraction > 0 && detached_fraction <= 1)) return "defects: detached_fraction must be in (0, 1]";
+  if (!(bed_level_mm >= 0)) return "defects: bed_level_mm must be >= 0";
   return {};
 }
 
@@ -53,7 +57,8 @@ float expected_or_bed(const cv::Mat1f& expected, int row, int column) {
 }
 
 // Mean of |measured - expected shifted by (dx, dy) cells|, clipped at 2 mm, over checked measured cells.
-double registration_cost(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv::Mat1b& checked, int dx, int dy) {
+double registration_cost(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv::Mat1b& checked, int dx, int dy,
+                         int* cells = nullptr) {
   double sum = 0.0;
   int count = 0;
   for (int row = 0; row < measured.rows; ++row) {
@@ -65,6 +70,7 @@ double registration_cost(const cv::Mat1f& measured, const cv::Mat1f& expected, c
       ++count;
     }
   }
+  if (cells != nullptr) *cells = count;
   return count > 0 ? sum / count : std::numeric_limits<double>::infinity();
 }
 
@@ -142,18 +148,59 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   }
   LayerComparison comparison;
   cv::dilate(part, comparison.checked, disc(static_cast<int>(std::lround(options.outside_margin_mm / grid.cell_mm))));
+  const cv::Mat1b checked_or_not = comparison.checked.clone();  // the part and its margin, not-judged cells too
   if (!not_judged.empty()) comparison.checked.setTo(0, not_judged);
   // Excess-only cells are checked for excess (a blob over sparse infill is a blob), never for missing material,
   // and they take no part in the registration or the part's statistics.
   cv::Mat1b judged = comparison.checked.clone();
   if (!excess_only.empty()) judged.setTo(0, excess_only);
 
-  // Registration: a layer shift moves the measured footprint against the expected one.
+  // Registration: a layer shift moves what the camera sees of the part against the expected surface. Cells not
+  // judged on a slope take part: on a cone or a pyramid the slopes below the top are where a shift shows. Cells
+  // near a step of the expected surface do not (the scan places a step to within half a step_mm, and either
+  // side is off by its height), nor do the gaps of sparse infill (their expected height is unknown).
+  cv::Mat1b registered = comparison.checked.clone();
+  {
+    cv::Mat1f surface = expected.clone();
+    cv::patchNaNs(surface, 0.0);
+    cv::Mat1f jump(surface.size(), 0.0f);
+    for (int row = 0; row < surface.rows; ++row) {
+      for (int column = 0; column < surface.cols; ++column) {
+        const float here = surface(row, column);
+        if (column + 1 < surface.cols) {
+          const float step = std::abs(surface(row, column + 1) - here);
+          jump(row, column) = std::max(jump(row, column), step);
+          jump(row, column + 1) = std::max(jump(row, column + 1), step);
+        }
+        if (row + 1 < surface.rows) {
+          const float step = std::abs(surface(row + 1, column) - here);
+          jump(row, column) = std::max(jump(row, column), step);
+          jump(row + 1, column) = std::max(jump(row + 1, column), step);
+        }
+      }
+    }
+    const int reach = std::max(1, static_cast<int>(std::lround(options.step_clearance_mm / grid.cell_mm)));
+    cv::dilate(jump, jump, cv::Mat::ones(2 * reach + 1, 2 * reach + 1, CV_8U));
+    for (int row = 0; row < surface.rows; ++row) {
+      for (int column = 0; column < surface.cols; ++column) {
+        if (checked_or_not(row, column) != 0 && jump(row, column) <= options.max_slope_step_mm)
+          registered(row, column) = 255;
+      }
+    }
+  }
+  if (!excess_only.empty()) registered.setTo(0, excess_only);
   const int range = static_cast<int>(std::lround(options.max_shift_mm / grid.cell_mm));
-  const Shift unshifted{0, 0, registration_cost(measured, expected, judged, 0, 0)};
-  const Shift shift = range > 0 ? best_shift(measured, expected, judged, range) : unshifted;
+  int registered_cells = 0;
+  const Shift unshifted{0, 0, registration_cost(measured, expected, registered, 0, 0, &registered_cells)};
+  const Shift shift = range > 0 ? best_shift(measured, expected, registered, range) : unshifted;
   comparison.shift_mm = Eigen::Vector2d(shift.dx, shift.dy) * grid.cell_mm;
-  const bool shifted = comparison.shift_mm.norm() >= options.min_shift_mm && shift.cost < 0.7 * unshifted.cost;
+  // A shift must explain a misfit at least the size of the smallest defect (min_area_mm2 at min_depth_mm), not
+  // just a share of the noise of a layer that already fits. It need not explain most of the misfit: after a shift
+  // the new layers are where they should be in the camera's view (it lost the steps with the nozzle) and only
+  // the layers below are off, so the shifted expected surface fits those and misfits the new top.
+  const double explained_mm3 = (unshifted.cost - shift.cost) * registered_cells * cell_area;
+  const bool shifted = comparison.shift_mm.norm() >= options.min_shift_mm && shift.cost < 0.9 * unshifted.cost &&
+                       explained_mm3 >= options.min_area_mm2 * options.min_depth_mm;
   const int use_dx = shifted ? shift.dx : 0;
   const int use_dy = shifted ? shift.dy : 0;
 
@@ -190,6 +237,45 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
     defect.max_deviation_mm = comparison.shift_mm.norm();
     defect.mean_deviation_mm = comparison.shift_mm.norm();
     defect.centroid_mm = grid.centre_of(box.y + box.height / 2, box.x + box.width / 2) + comparison.shift_mm;
+    comparison.defects.push_back(defect);
+  }
+
+  // A detached part: the bare bed shows through most of the part's measured footprint, the cells of sparse
+  // infill included (a gap in it never reaches the bed). Then the missing regions are that one defect.
+  cv::Mat1b on_bed(measured.size(), static_cast<std::uint8_t>(0));
+  int footprint_measured = 0;
+  for (int row = 0; row < measured.rows; ++row) {
+    for (int column = 0; column < measured.cols; ++column) {
+      if (part(row, column) == 0 || comparison.checked(row, column) == 0) continue;
+      const float deviation = comparison.deviation_mm(row, column);
+      if (!std::isfinite(deviation)) continue;
+      ++footprint_measured;
+      if (measured(row, column) <= options.bed_level_mm && deviation <= -options.min_depth_mm)
+        on_bed(row, column) = 255;
+    }
+  }
+  const int on_bed_cells = cv::countNonZero(on_bed);
+  const bool detached = on_bed_cells * cell_area >= options.min_area_mm2 &&
+                        on_bed_cells >= options.detached_fraction * footprint_measured;
+  if (detached) {
+    Defect defect;
+    defect.type = DefectType::DetachedPart;
+    const cv::Rect box = cv::boundingRect(on_bed);
+    defect.bbox_mm = bbox_of(box, grid);
+    defect.area_mm2 = on_bed_cells * cell_area;
+    const cv::Moments moments = cv::moments(on_bed, true);
+    defect.centroid_mm =
+        grid.origin_mm + Eigen::Vector2d(moments.m10 / moments.m00, moments.m01 / moments.m00) * grid.cell_mm;
+    double sum = 0.0;
+    for (int row = box.y; row < box.y + box.height; ++row) {
+      for (int column = box.x; column < box.x + box.width; ++column) {
+        if (on_bed(row, column) == 0) continue;
+        const float deviation = comparison.deviation_mm(row, column);
+        sum += deviation;
+        if (deviation < defect.max_deviation_mm) defect.max_deviation_mm = deviation;
+      }
+    }
+    defect.mean_deviation_mm = sum / on_bed_cells;
     comparison.defects.push_back(defect);
   }
 
@@ -252,14 +338,16 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
       comparison.defects.push_back(defect);
     }
   };
-  add_regions(low, true);
+  if (!detached) add_regions(low, true);
   add_regions(high, false);
 
   // A uniform offset over the whole part that no region explains: the part grows too low or too high.
   const bool region_explains = std::any_of(comparison.defects.begin(), comparison.defects.end(), [&](const Defect& d) {
     return d.type == DefectType::DetachedPart || d.type == DefectType::HeightDrift || d.area_mm2 >= 0.5 * measured_part_area;
   });
-  if (stats.count > 0 && std::abs(stats.median) >= options.drift_threshold_mm && !region_explains) {
+  // Judged over at least min_area_mm2, like any region: the median of a few cells is no drift of the part.
+  if (stats.count > 0 && measured_part_area >= options.min_area_mm2 &&
+      std::abs(stats.median) >= options.drift_threshold_mm && !region_explains) {
     Defect defect;
     defect.type = DefectType::HeightDrift;
     const cv::Rect box = cv::boundingRect(part);

@@ -115,6 +115,74 @@ TEST_CASE("a detached part and a uniformly low part are told apart", "[deviation
   CHECK(comparison.defects[0].type == DefectType::HeightDrift);
 }
 
+TEST_CASE("a detached part is found where only excess is judged (sparse infill)", "[deviation]") {
+  const auto expected = expected_block(5.0);
+  cv::Mat1b infill(expected.size(), static_cast<std::uint8_t>(0));
+  infill(cv::Rect(50, 50, 100, 100)).setTo(255);  // the whole cross-section is sparse infill
+  cv::Mat1f gone(expected.size(), std::numeric_limits<float>::quiet_NaN());
+  auto comparison =
+      compare_layer(measure(gone, 0.02), expected, kGrid, DefectOptions{}, cv::Mat1b(), cv::Mat1b(), infill);
+  REQUIRE(comparison.defects.size() == 1);
+  CHECK(comparison.defects[0].type == DefectType::DetachedPart);
+  CHECK(comparison.defects[0].area_mm2 == Approx(400.0).epsilon(0.05));
+  CHECK(comparison.defects[0].centroid_mm.x() == Approx(100 + 99.5 * kCell).margin(0.2));
+
+  // Gaps of sparse infill reach down to the bottom layers, never to the bed: not a detached part.
+  cv::Mat1f gaps = expected.clone();
+  gaps(cv::Rect(50, 50, 100, 100)).setTo(0.8f);
+  comparison = compare_layer(measure(gaps, 0.02), expected, kGrid, DefectOptions{}, cv::Mat1b(), cv::Mat1b(), infill);
+  CHECK(comparison.defects.empty());
+}
+
+TEST_CASE("a layer shift is registered on slopes that are not judged", "[deviation]") {
+  // A 20 x 20 mm pyramid on a 1 mm base, its sides rising 0.5 mm per mm, all of it and 1 mm around it not
+  // judged: the scan sees the layers below shifted by 0.6 mm in Y, the outline within the unjudged band.
+  cv::Mat1f expected(200, 200, std::numeric_limits<float>::quiet_NaN());
+  cv::Mat1f truth = expected.clone();
+  for (int r = 50; r < 150; ++r) {
+    for (int c = 50; c < 150; ++c) {
+      const int inside = std::min({r - 50, 149 - r, c - 50, 149 - c});
+      expected(r, c) = 1.0f + 0.5f * inside * static_cast<float>(kCell);
+      truth(r + 3, c) = expected(r, c);
+    }
+  }
+  cv::Mat1b not_judged(expected.size(), static_cast<std::uint8_t>(0));
+  not_judged(cv::Rect(45, 45, 110, 110)).setTo(255);
+  const auto comparison =
+      compare_layer(measure(truth, 0.02), expected, kGrid, DefectOptions{}, cv::Mat1b(), not_judged);
+  const auto shifts = of_type(comparison, DefectType::LayerShift);
+  REQUIRE(shifts.size() == 1);
+  CHECK(shifts[0].shift_mm.x() == Approx(0.0).margin(0.01));
+  CHECK(shifts[0].shift_mm.y() == Approx(0.6).margin(0.01));
+
+  // Samples next to a step (the outlines across the scan axis, not judged) cannot place it: both walls read
+  // 0.4 mm to the right, the flat top as it should be, is no shift.
+  const auto block = expected_block(5.0);
+  cv::Mat1f walls = block.clone();
+  walls(cv::Rect(50, 50, 2, 100)).setTo(std::numeric_limits<float>::quiet_NaN());
+  walls(cv::Rect(150, 50, 2, 100)).setTo(5.0f);
+  cv::Mat1b outline(block.size(), static_cast<std::uint8_t>(0));
+  outline(cv::Rect(48, 50, 5, 100)).setTo(255);
+  outline(cv::Rect(148, 50, 5, 100)).setTo(255);
+  const auto clean = compare_layer(measure(walls, 0.02), block, kGrid, DefectOptions{}, cv::Mat1b(), outline);
+  CHECK(of_type(clean, DefectType::LayerShift).empty());
+}
+
+TEST_CASE("a height drift is judged over at least the smallest defect's area", "[deviation]") {
+  // A pyramid's tip: 1 mm2 judged, 0.3 mm low (a drift's offset, a region's area too small).
+  cv::Mat1f expected(200, 200, std::numeric_limits<float>::quiet_NaN());
+  expected(cv::Rect(100, 100, 5, 5)).setTo(20.0f);
+  cv::Mat1f tip = expected.clone();
+  tip(cv::Rect(100, 100, 5, 5)).setTo(19.7f);
+  CHECK(compare_layer(measure(tip, 0.01), expected, kGrid, DefectOptions{}).defects.empty());
+  cv::Mat1f top = expected_block(20.0);
+  cv::Mat1f low = top.clone();
+  low(cv::Rect(50, 50, 100, 100)).setTo(19.7f);
+  const auto comparison = compare_layer(measure(low, 0.01), top, kGrid, DefectOptions{});
+  REQUIRE(comparison.defects.size() == 1);
+  CHECK(comparison.defects[0].type == DefectType::HeightDrift);
+}
+
 TEST_CASE("unmeasured cells are neither good nor bad", "[deviation]") {
   const auto expected = expected_block(5.0);
   auto measured = measure(expected);

@@ -25,8 +25,16 @@ struct DefectOptions {
   double outside_margin_mm = 3.0;    // cells this close outside the part are checked for excess
   double max_shift_mm = 3.0;         // layer-shift search range
   double min_shift_mm = 0.3;         // a registration offset at least this large is a layer shift
+  // Cells not judged take part in the registration where the expected surface is a slope: no two neighbouring
+  // cells within step_clearance_mm differ by more than max_slope_step_mm (nearer a step, the scan cannot say
+  // which side of it a sample is on).
+  double max_slope_step_mm = 0.5;
+  double step_clearance_mm = 0.4;
   double drift_threshold_mm = 0.25;  // a uniform offset of the whole part at least this large is height drift
   double detached_fraction = 0.6;    // missing over this share of the part's measured area: detached part
+  // A cell of the part measured at most this high is the bare bed showing through: never an infill gap (the
+  // bottom layers are below every gap), so it counts for a detached part even where only excess is judged.
+  double bed_level_mm = 0.1;
 
   std::string check() const;
 };
@@ -63,7 +71,8 @@ struct LayerComparison {
 // `measured` and `expected` share `grid` and size; NaN marks unmeasured (measured) / no material (expected).
 // `expected_footprint` (optional, same size, 255 = part) defaults to the cells where expected is finite and
 // above zero. `not_judged` (optional, 255 = skip) removes cells from the check altogether (e.g. cells on a wall
-// the scan cannot place): they count neither for coverage nor for defects. `excess_only` (optional) marks cells
+// the scan cannot place): they count neither for coverage nor for defects (those on a slope, away from any
+// step of `expected`, still take part in the layer-shift registration). `excess_only` (optional) marks cells
 // whose expected height is uncertain, e.g. the gaps a slicer leaves in sparse infill: they are checked for excess
 // (a blob is a blob) but never for missing material, and take no part in the registration or the statistics.
 // Throws DataError on size mismatch or bad options.
