@@ -4,13 +4,15 @@
 // error and detection delay per defect kind, and the false-alarm rate on clean prints of every shared model.
 //
 // A defect is "present" at a scanned layer when the true deviation reaches the detection thresholds (at least
-// 0.4 mm over at least 2 mm2), or from its layer on for a layer shift or a detached part. It is "found" when a
-// reported defect's box (grown by 2 mm) holds the true region's centre. Delay: first found layer minus first
-// present layer, in layers.
+// 0.4 mm over at least 2 mm2), or from its layer on for a layer shift or a detached part (for a shift also as soon
+// as the head has lost its steps, which may be at the layer change before the scan of the layer below). It is
+// "found" when a reported defect's box (grown by 2 mm) holds the true region's centre. Delay: first found layer
+// minus first present layer, in layers.
 //
 // Placement: missing material and under-extrusion go into the part's top solid layers at the centre of the
 // cross-section, what the job judges (it does not judge sparse infill, and one scan pass sees 45 mm across the
-// scan axis); a layer shift, a blob and a detachment at mid-height.
+// scan axis); a layer shift, a blob and a detachment at mid-height. "Centre" is the most interior point of the
+// layer's cross-section (the middle of a torus's band, not its hole, where nothing is printed).
 #include <spdlog/spdlog.h>
 
 #include <CLI/CLI.hpp>
@@ -20,6 +22,7 @@
 #include <map>
 #include <mutex>
 #include <nlohmann/json.hpp>
+#include <opencv2/imgproc.hpp>
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/config.h"
@@ -63,6 +66,7 @@ struct CaseResult {
   int matched_reports = 0;
   double seconds = 0;
   std::string error;
+  std::vector<std::string> trace;  // per scanned layer: the truth and the reports (--verbose)
 };
 
 // The true deviation near `region` from the two height fields, at the simulator's resolution.
@@ -127,6 +131,9 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, co
       if (layer < 0) return;
       Truth truth = true_deviation(rig.deposition(), *rig.clean_deposition(), search);
       if ((c.kind == "shift05" || c.kind == "detach") && layer >= c.defect_layer) truth.present = true;
+      // The head has lost its steps (at the layer change, before this layer's scan): the scan sees the part shifted.
+      const auto offset = rig.deposition().head_offset_mm();
+      if (c.kind == "shift05" && (offset[0] != 0.0 || offset[1] != 0.0)) truth.present = true;
       std::lock_guard lock(mutex);
       truths[layer] = truth;
     };
@@ -147,6 +154,18 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, co
     for (const auto& [layer, truth] : truths) {
       const auto& found = reports[layer];
       result.reported += static_cast<int>(found.size());
+      char line[160];
+      std::snprintf(line, sizeof line, "layer %d: truth %s %.1f mm2 at (%.1f, %.1f); %zu reported", layer,
+                    truth.present ? "present" : "absent", truth.area_mm2, truth.centre.x(), truth.centre.y(),
+                    found.size());
+      result.trace.emplace_back(line);
+      for (const auto& defect : found) {
+        std::snprintf(line, sizeof line, "    %s at (%.1f, %.1f) box %.1f/%.1f/%.1f/%.1f %.1f mm2 %+.2f mm",
+                      inspect::to_string(defect.type).c_str(), defect.centroid_mm.x(), defect.centroid_mm.y(),
+                      defect.bbox_mm[0], defect.bbox_mm[1], defect.bbox_mm[2], defect.bbox_mm[3], defect.area_mm2,
+                      defect.max_deviation_mm);
+        result.trace.emplace_back(line);
+      }
       if (truth.present && result.first_present < 0) result.first_present = layer;
       for (const auto& defect : found) {
         const bool holds = truth.present && truth.centre.x() >= defect.bbox_mm[0] - 2 &&
@@ -168,6 +187,51 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, co
   }
   result.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - started).count();
   return result;
+}
+
+// Where a defect goes on a layer: `centre` when the layer's cross-section (its extrusion with the gaps of sparse
+// infill closed) holds it, else the most interior point of the cross-section (the middle of a torus's band rather
+// than its hole), ties going to the point nearest `centre`.
+Eigen::Vector2d interior_point(const gcode::PrintAnalysis& analysis, int layer_index, const Eigen::Vector2d& centre) {
+  const gcode::Layer& layer = analysis.layers[static_cast<std::size_t>(layer_index)];
+  constexpr double kCell = 0.1;
+  const double x0 = layer.bbox.min_x - 2, y0 = layer.bbox.min_y - 2;
+  const int columns = static_cast<int>((layer.bbox.max_x - layer.bbox.min_x + 4) / kCell) + 1;
+  const int rows = static_cast<int>((layer.bbox.max_y - layer.bbox.min_y + 4) / kCell) + 1;
+  if (columns <= 0 || rows <= 0 || columns > 20000 || rows > 20000) return centre;
+  cv::Mat1b laid = cv::Mat1b::zeros(rows, columns);
+  const auto pixel = [&](const std::array<double, 3>& p) {
+    return cv::Point(static_cast<int>(std::lround((p[0] - x0) / kCell)),
+                     static_cast<int>(std::lround((p[1] - y0) / kCell)));
+  };
+  for (std::size_t i = layer.segment_begin; i < layer.segment_end && i < analysis.segments.size(); ++i) {
+    const gcode::Segment& segment = analysis.segments[i];
+    const double width = segment.width_mm > 0 ? segment.width_mm : 0.45;
+    cv::line(laid, pixel(segment.from), pixel(segment.to), 255,
+             std::max(1, static_cast<int>(std::lround(width / kCell))));
+  }
+  const int close = static_cast<int>(std::lround(8.0 / kCell));
+  cv::morphologyEx(laid, laid, cv::MORPH_CLOSE, cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(close, close)));
+  const cv::Point at_centre(static_cast<int>(std::lround((centre.x() - x0) / kCell)),
+                            static_cast<int>(std::lround((centre.y() - y0) / kCell)));
+  if (at_centre.inside(cv::Rect(0, 0, columns, rows)) && laid(at_centre) != 0) return centre;
+  cv::Mat1f distance;
+  cv::distanceTransform(laid, distance, cv::DIST_L2, 5);
+  double best_score = -1e9;
+  Eigen::Vector2d best = centre;
+  for (int r = 0; r < rows; ++r) {
+    for (int c = 0; c < columns; ++c) {
+      if (laid(r, c) == 0) continue;
+      const Eigen::Vector2d at(x0 + c * kCell, y0 + r * kCell);
+      // Within 0.5 mm of the deepest distance counts as a tie.
+      const double score = std::floor(distance(r, c) * kCell / 0.5) - 1e-3 * (at - centre).norm();
+      if (score > best_score) {
+        best_score = score;
+        best = at;
+      }
+    }
+  }
+  return best;
 }
 
 std::vector<int> window(int from, int to, int layer_count) {
@@ -195,6 +259,10 @@ int main(int argc, char** argv) {
   int clean_every = 3;
   bool json_output = false;
   std::string clean_faults;
+  std::string keep;
+  bool verbose = false;
+  app.add_option("--keep", keep, "Keep the job folders (layer reports) in this folder instead of a temporary one");
+  app.add_flag("--verbose", verbose, "Per case and scanned layer: the truth and the reported defects");
   app.add_option("--data", data_dir, "Shared data folder (gcode/ and models/)");
   app.add_option("--speedup", speedup, "Virtual printer speed-up");
   app.add_option("--only", only, "Only parts whose name contains this");
@@ -224,10 +292,11 @@ int main(int argc, char** argv) {
   } else {
     std::fprintf(stderr, "note: %s is absent; only the bundled demo part is used\n", (shared / "gcode").c_str());
   }
-  testing::TempFolder work;
+  testing::TempFolder temporary;
+  const std::filesystem::path work = keep.empty() ? temporary.path() : std::filesystem::path(keep);
+  if (!keep.empty()) std::filesystem::create_directories(work);
   std::vector<CaseResult> results;
   std::vector<nlohmann::json> clean_results;
-  int index = 0;
   for (const Part& part : parts) {
     if (!only.empty() && part.name.find(only) == std::string::npos) continue;
     // Where to put defects: material defects in the part's top solid layers, at the centre of the cross-section
@@ -236,7 +305,11 @@ int main(int argc, char** argv) {
     gcode::PrintAnalysis analysis;
     try {
       PrintJob probe(settings_for(profile, part, work / "probe", {0}), {});
-      analysis = probe.injection().analysis;
+      gcode::AnalysisOptions with_segments = settings_for(profile, part, work / "probe", {0}).injection.analysis;
+      with_segments.keep_segments = true;
+      analysis = gcode::analyze_print(read_file(part.gcode), gcode::MachineProfile::from_config(profile["machine"]),
+                                      with_segments);
+      if (analysis.layers.size() != probe.injection().analysis.layers.size()) throw Error("layer count differs");
     } catch (const Error& error) {
       std::fprintf(stderr, "%s: skipped: %s\n", part.name.c_str(), error.what());
       continue;
@@ -249,8 +322,13 @@ int main(int argc, char** argv) {
     const double z = layer.z_mm;
     const double z_top = top_layer.z_mm;
     const double h = top_layer.height_mm > 0 ? top_layer.height_mm : 0.2;
-    const double cx = (top_layer.bbox.min_x + top_layer.bbox.max_x) / 2;
-    const double cy = (top_layer.bbox.min_y + top_layer.bbox.max_y) / 2;
+    const Eigen::Vector2d top_centre = interior_point(
+        analysis, top,
+        {(top_layer.bbox.min_x + top_layer.bbox.max_x) / 2, (top_layer.bbox.min_y + top_layer.bbox.max_y) / 2});
+    const Eigen::Vector2d mid_centre = interior_point(
+        analysis, mid, {(layer.bbox.min_x + layer.bbox.max_x) / 2, (layer.bbox.min_y + layer.bbox.max_y) / 2});
+    const double cx = top_centre.x();
+    const double cy = top_centre.y();
     const auto z_range = [&](int layers) {
       char text[64];
       std::snprintf(text, sizeof text, "z=%.3f-%.3f", z_top - 0.01, z_top + (layers - 1) * h + 0.01);
@@ -269,13 +347,14 @@ int main(int argc, char** argv) {
                        window(top - 1, count - 1, count), top});
     if (kinds.find("shift05") != std::string::npos) {
       char spec[96];
-      std::snprintf(spec, sizeof spec, "shift:z=%.3f,dx=0,dy=0.5", z - 0.01);
+      // The steps are lost when the head comes down to the mid layer: a range, so that the reference scan or a
+      // scan block above the print (of a part lower than the scan clearance) does not shift the whole print.
+      std::snprintf(spec, sizeof spec, "shift:z=%.3f-%.3f,dx=0,dy=0.5", z - 0.01, z + 0.01);
       cases.push_back({part, "shift05", spec, window(mid - 1, mid + 2, count), mid});
     }
     if (kinds.find("blob1") != std::string::npos) {
       char spec[128];
-      std::snprintf(spec, sizeof spec, "blob:z=%.3f,at=%.2f/%.2f,d=2.5,h=1", z - 0.01, cx,
-                    (layer.bbox.min_y + layer.bbox.max_y) / 2);
+      std::snprintf(spec, sizeof spec, "blob:z=%.3f,at=%.2f/%.2f,d=2.5,h=1", z - 0.01, mid_centre.x(), mid_centre.y());
       cases.push_back({part, "blob1", spec, window(mid - 1, mid + 1, count), mid});
     }
     if (kinds.find("detach") != std::string::npos)
@@ -285,10 +364,14 @@ int main(int argc, char** argv) {
                                     layer.bbox_so_far.max_y + 1),
                        window(mid - 1, mid + 1, count), mid});
     for (const Case& c : cases) {
-      results.push_back(run_case(profile, c, speedup, work / ("case" + std::to_string(index++))));
+      results.push_back(run_case(profile, c, speedup, work / (part.name + "_" + c.kind)));
       const CaseResult& r = results.back();
       std::fprintf(stderr, "%-28s %-8s %s%s (%.0f s)\n", part.name.c_str(), c.kind.c_str(),
                    r.error.empty() ? (r.found ? "found" : "MISSED") : "error: ", r.error.c_str(), r.seconds);
+      if (verbose) {
+        std::fprintf(stderr, "    %s\n", c.spec.c_str());
+        for (const auto& line : r.trace) std::fprintf(stderr, "    %s\n", line.c_str());
+      }
     }
     if (clean) {
       std::vector<int> layers;
@@ -300,7 +383,7 @@ int main(int argc, char** argv) {
         options.speedup = speedup;
         options.faults = clean_faults;
         VirtualRig rig(profile, options);
-        PrintJobSettings settings = settings_for(profile, part, work / ("clean" + std::to_string(index++)), layers);
+        PrintJobSettings settings = settings_for(profile, part, work / (part.name + "_clean"), layers);
         if (!clean_faults.empty()) {
           settings.client = fast_faulty_link_options();
         }
