@@ -42,7 +42,7 @@ set_tests_properties("daemon: serve OctoPrint-compatible API (curl)" "daemon: se
 add_test(NAME "printer: proxy interop"
          COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/printer/proxy_interop.py
                  --layerscan $<TARGET_FILE:layerscan> --config ${CMAKE_SOURCE_DIR}/configs/ender3-virtual.json
-                 --gcode ${CMAKE_SOURCE_DIR}/daemon/demo/demo_step.gcode --scan 4
+                 --gcode ${CMAKE_SOURCE_DIR}/daemon/demo/demo_step.gcode --scan 4 --last-layer 19
                  --faults corrupt_in=0.01,corrupt_out=0.01,drop_ok=0.01,dup_ok=0.005,resend_without_ok=0.5,busy_storm=0.002)
 set_tests_properties("printer: proxy interop" PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 180)
 

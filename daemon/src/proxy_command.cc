@@ -2,7 +2,8 @@
 // the printer (HostLink answers it like Marlin); its lines go on to the real printer through MarlinClient with
 // layerscan's own numbering, and each host line is acknowledged only once the printer has accepted it. Layer
 // changes are found in the host's (comment-stripped) stream geometrically; before the line that starts a new layer
-// the host's lines are held while a scan block runs, with a snapshot at each step.
+// the host's lines are held while a scan block runs, with a snapshot at each step. The finished part is scanned
+// when the host's end code turns the hotend off.
 //
 // Output folder: layers/NNNN/step_MMM.png, scans.json (every snapshot with its camera pose), injected.gcode (the
 // blocks as sent) and, at exit, forwarded.jsonl (every command sent to the printer, in order, with its source).
@@ -65,6 +66,16 @@ std::string command_word(std::string_view command) {
     word += static_cast<char>(std::toupper(static_cast<unsigned char>(c)));
   }
   return word;
+}
+
+// M104 S0 / M109 S0: the hotend turned off (the slicers' end code).
+bool turns_hotend_off(const std::string& command) {
+  const std::string word = command_word(command);
+  if (word != "M104" && word != "M109") return false;
+  gcode::Line line;
+  gcode::parse_line(command, line);
+  const std::optional<double> target = line.number_of('S');
+  return target && *target == 0.0;
 }
 
 std::string zero_padded(int value, int width) {
@@ -205,8 +216,17 @@ class Proxy {
       pending_.push_back(pending);
       return;
     }
+    // A stream has no end to wait for: the slicers' end code turning the hotend off is where the last layer is
+    // known to be complete. The finished part is scanned before that line goes on.
+    if (!host_has_blocks_ && !finished_part_scanned_ && turns_hotend_off(command.command)) {
+      if (const std::optional<gcode::CompletedLayer> last = detector_.finish(); last && last->index != last_scanned_index_) {
+        finished_part_scanned_ = true;
+        spdlog::info("the host turns the hotend off after layer {}: scanning the finished part", last->index);
+        scan_if_due(*last, detector_.state(), true);
+      }
+    }
     const gcode::StreamLayerDetector::Fed fed = detector_.feed(command.command);
-    if (fed.change && !host_has_blocks_) scan_if_due(fed.change->completed);
+    if (fed.change && !host_has_blocks_) scan_if_due(fed.change->completed, detector_.state_before_last_line(), false);
     try {
       pending.id = client_.enqueue(command.command, printer::CommandOrigin::job);
     } catch (const GcodeError& error) {
@@ -245,10 +265,11 @@ class Proxy {
     }
   }
 
-  void scan_if_due(const gcode::CompletedLayer& layer) {
-    if (!plan_.schedule.selects(layer.index, std::numeric_limits<int>::max(), layer.z_mm, last_scanned_z_)) return;
-    if (plan_.schedule.skip_unchanged && layer.segment_count == 0) return;
-    const gcode::MachineState& state = detector_.state_before_last_line();
+  // `state`: the machine where the block goes in; `is_last`: the print's last layer (the schedule's include_last).
+  void scan_if_due(const gcode::CompletedLayer& layer, const gcode::MachineState& state, bool is_last) {
+    const int layer_count = is_last ? layer.index + 1 : std::numeric_limits<int>::max();
+    if (!plan_.schedule.selects(layer.index, layer_count, layer.z_mm, last_scanned_z_)) return;
+    if (plan_.schedule.skip_unchanged && layer.segment_count == 0 && !is_last) return;
     if (!state.all_homed() || !state.xyz_known() || !state.position_known[gcode::kE]) {
       spdlog::warn("layer {}: the head position is not known here (no G28 yet?); not scanned", layer.index);
       ++skipped_;
@@ -267,6 +288,7 @@ class Proxy {
       return;
     }
     last_scanned_z_ = layer.z_mm;
+    last_scanned_index_ = layer.index;
     for (const std::string& line : block.lines) injected_ << line << '\n';
     injected_.flush();
     spdlog::info("layer {} (z {:.2f}) done: scanning {} steps while the host waits", layer.index, layer.z_mm,
@@ -364,6 +386,8 @@ class Proxy {
   bool host_has_blocks_ = false;
   int block_layer_ = -1;
   double last_scanned_z_ = 0.0;
+  int last_scanned_index_ = -1;
+  bool finished_part_scanned_ = false;
   int scans_ = 0;
   int skipped_ = 0;
   int snapshots_ = 0;

@@ -139,6 +139,9 @@ def run(args, folder, faults):
             current = None
     if [b[1] for b in blocks] != runs:
         return f"scan commands sent ({len(runs)} runs) are not the {len(blocks)} injected blocks, whole and in order"
+    # The finished part is scanned when the host's end code turns the hotend off.
+    if args.last_layer is not None and blocks[-1][0] != args.last_layer:
+        return f"the last block is for layer {blocks[-1][0]}, not the finished part (layer {args.last_layer})"
     # Snapshots on disk for every scanned layer.
     manifest = json.load(open(os.path.join(out, "scans.json")))["snapshots"]
     snapshots = 0
@@ -166,6 +169,7 @@ def main():
     parser.add_argument("--faults", action="append", default=[],
                         help="also run with these link faults between proxy and printer (repeatable)")
     parser.add_argument("--timeout", type=float, default=120.0)
+    parser.add_argument("--last-layer", type=int, help="the file's last layer: its scan must come last")
     args = parser.parse_args()
     try:
         import printrun.printcore  # noqa: F401
