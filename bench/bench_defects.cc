@@ -11,8 +11,8 @@
 //
 // Placement: missing material and under-extrusion go into the part's top solid layers at the centre of the
 // cross-section, what the job judges (it does not judge sparse infill, and one scan pass sees 45 mm across the
-// scan axis); a layer shift, a blob and a detachment at mid-height. "Centre" is the most interior point of the
-// layer's cross-section (the middle of a torus's band, not its hole, where nothing is printed).
+// scan axis); a layer shift, a blob and a detachment at mid-height. When the centre is not on the cross-section
+// (a torus's hole, where nothing is printed) the defect goes to the cross-section's most interior point.
 #include <spdlog/spdlog.h>
 
 #include <CLI/CLI.hpp>
