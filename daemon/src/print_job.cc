@@ -219,13 +219,21 @@ struct PrintJob::Impl {
 
   void prepare();
   void place_model();
+  inspect::JobSummary summary;  // of the run under way (job thread)
+
+  // The start of either run: the job folder's report, and the worker.
+  void start(printer::Camera& camera);
   void open_report(const std::string& camera_description);
+  void set_state(const std::string& state, const std::string& message) {
+    summary.state = state;
+    summary.message = message;
+    if (hooks.state_changed) hooks.state_changed(state, message);
+  }
   // Takes one frame at the head's reported position for (layer, step) and hands it to the worker; "" when it
   // did, else why not (the camera's error starts with "camera failed").
   std::string capture(printer::Camera& camera, int layer, int step, const Eigen::Vector3d& head_mm);
   // Waits for the worker, writes the job's report and makes the result.
-  PrintJobResult conclude(inspect::JobSummary& summary, double print_seconds, int layers_printed,
-                          const std::function<void(const std::string&, const std::string&)>& set_state);
+  PrintJobResult conclude(double print_seconds, int layers_printed);
   void work();
   void process(FrameItem& item);
   void finish_scan(const ScanEndItem& item);
@@ -569,8 +577,13 @@ std::string PrintJob::Impl::capture(printer::Camera& camera, int layer, int step
   }
 }
 
-PrintJobResult PrintJob::Impl::conclude(inspect::JobSummary& summary, double print_seconds, int layers_printed,
-                                        const std::function<void(const std::string&, const std::string&)>& set_state) {
+void PrintJob::Impl::start(printer::Camera& camera) {
+  open_report(settings.camera_name.empty() ? camera.describe() : settings.camera_name);
+  summary = {};
+  worker = std::thread([this] { work(); });
+}
+
+PrintJobResult PrintJob::Impl::conclude(double print_seconds, int layers_printed) {
   {
     std::lock_guard lock(mutex);
     no_more_work = true;
@@ -601,24 +614,17 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
   Impl& job = *impl_;
   const PrintJobSettings& settings = job.settings;
 
-  job.open_report(settings.camera_name.empty() ? camera.describe() : settings.camera_name);
-
-  inspect::JobSummary summary;
-  const auto set_state = [&](const std::string& state, const std::string& message) {
-    summary.state = state;
-    summary.message = message;
-    if (job.hooks.state_changed) job.hooks.state_changed(state, message);
-  };
-  job.worker = std::thread([&job] { job.work(); });
+  job.start(camera);
+  inspect::JobSummary& summary = job.summary;
   const auto started = Clock::now();
   printer::MarlinClient client(port, settings.client);
   bool printer_usable = false;
   int layers_printed = 0;
   try {
-    set_state("connecting", port.name());
+    job.set_state("connecting", port.name());
     client.connect();
     printer_usable = true;
-    set_state("printing", "");
+    job.set_state("printing", "");
     std::vector<std::string> batch;
     int block_layer = -2;
     int block_frames = 0;
@@ -649,7 +655,7 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
           return;
         }
         control.paused = true;
-        set_state("paused", control.pause ? "paused on request" : "paused on a defect; resume to continue");
+        job.set_state("paused", control.pause ? "paused on request" : "paused on a defect; resume to continue");
         while (!control.stop && !control.resume) {
           client.poll(std::chrono::milliseconds(100));  // keeps reading temperatures and keepalives
           report_temperatures();
@@ -659,7 +665,7 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
         control.paused = false;
         job.defect_found = false;
         if (!control.stop) {
-          set_state("printing", "resumed");
+          job.set_state("printing", "resumed");
           summary.message.clear();  // "resumed" describes the moment, not how the job ends
         }
       }
@@ -714,7 +720,7 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
     }
     if (!control.stop) flush(true);
     if (control.stop) {
-      set_state("stopping", summary.message.empty() ? "stop requested" : summary.message);
+      job.set_state("stopping", summary.message.empty() ? "stop requested" : summary.message);
     }
   } catch (const Error& error) {
     summary.message = error.what();
@@ -744,7 +750,7 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
       summary.state = "finished";
     }
   }
-  return job.conclude(summary, seconds_since(started), layers_printed, set_state);
+  return job.conclude(seconds_since(started), layers_printed);
 }
 
 
@@ -791,17 +797,10 @@ bool HostChannel::closed() const {
 PrintJobResult PrintJob::run_for_host(HostChannel& channel, printer::Camera& camera, JobControl& control) {
   Impl& job = *impl_;
   const PrintJobSettings& settings = job.settings;
-  job.open_report(settings.camera_name.empty() ? camera.describe() : settings.camera_name);
-
-  inspect::JobSummary summary;
-  const auto set_state = [&](const std::string& state, const std::string& message) {
-    summary.state = state;
-    summary.message = message;
-    if (job.hooks.state_changed) job.hooks.state_changed(state, message);
-  };
-  job.worker = std::thread([&job] { job.work(); });
+  job.start(camera);
+  inspect::JobSummary& summary = job.summary;
   const auto started = Clock::now();
-  set_state("printing", "the host prints; layerscan scans between layers");
+  job.set_state("printing", "the host prints; layerscan scans between layers");
 
   // The block the host is running, and what went wrong in it so far.
   struct Block {
@@ -828,7 +827,7 @@ PrintJobResult PrintJob::run_for_host(HostChannel& channel, printer::Camera& cam
       layers_printed = layer + 1;
       if (job.hooks.progress) job.hooks.progress(static_cast<std::size_t>(layer), job.injected.analysis.layers.size());
     }
-    if (summary.state == "paused") set_state("printing", "resumed by the host");
+    if (summary.state == "paused") job.set_state("printing", "resumed by the host");
   };
 
   bool finished = false;
@@ -840,7 +839,7 @@ PrintJobResult PrintJob::run_for_host(HostChannel& channel, printer::Camera& cam
         control.stop = true;
         break;
       }
-      if (control.stop && !stop_told && summary.state != "stopping") set_state("stopping", "cancel asked: the host stops at its next scan");
+      if (control.stop && !stop_told && summary.state != "stopping") job.set_state("stopping", "cancel asked: the host stops at its next scan");
       continue;
     }
     const HostEvent& event = pending->event;
@@ -900,12 +899,12 @@ PrintJobResult PrintJob::run_for_host(HostChannel& channel, printer::Camera& cam
             reply.message = control.stop ? "cancelled in layerscan" : "stopped on a defect";
             control.stop = true;
             stop_told = true;
-            set_state("stopping", reply.message);
+            job.set_state("stopping", reply.message);
           } else if (control.pause.exchange(false) || pause_for_defect) {
             reply.action = "pause";
             reply.message = pause_for_defect ? "paused on a defect; resume in the host to continue"
                                              : "paused in layerscan; resume in the host to continue";
-            set_state("paused", reply.message);
+            job.set_state("paused", reply.message);
           }
           break;
         }
@@ -940,7 +939,7 @@ PrintJobResult PrintJob::run_for_host(HostChannel& channel, printer::Camera& cam
       summary.message.clear();
     }
   }
-  return job.conclude(summary, seconds_since(started), layers_printed, set_state);
+  return job.conclude(seconds_since(started), layers_printed);
 }
 
 }  // namespace layerscan::daemon

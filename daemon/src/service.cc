@@ -338,43 +338,37 @@ nlohmann::json Service::Impl::start_job(const StartRequest& request) {
 }
 
 void Service::Impl::run_job(std::unique_ptr<PrintJob> print_job, JobControl* job_control, std::string id) {
-  std::string state;
-  std::string message;
-  try {
+  run_to_end(std::move(print_job), id, "", [&](PrintJob& job) {
     std::unique_ptr<PrinterSession> session = printer.open();
-    const PrintJobResult result = print_job->run(session->port(), session->camera(), *job_control);
-    state = result.summary.state;
-    message = result.summary.message;
-    spdlog::info("job {}: {}: {} layers printed, {} scanned, {} defect{}; report {}", id, state,
-                 result.summary.layers_printed, result.layers_scanned, result.defects, result.defects == 1 ? "" : "s",
-                 (result.folder / "report.html").string());
-  } catch (const std::exception& error) {
-    state = "failed";
-    message = error.what();
-    spdlog::error("job {}: {}", id, message);
-  }
-  print_job.reset();
-  end_job(id, state, message);
+    return job.run(session->port(), session->camera(), *job_control);
+  });
 }
 
 void Service::Impl::run_host_job(std::unique_ptr<PrintJob> print_job, JobControl* job_control,
                                  std::shared_ptr<HostChannel> channel, std::string id) {
+  run_to_end(std::move(print_job), id, " by the host", [&](PrintJob& job) {
+    std::unique_ptr<printer::Camera> camera = printer.open_camera();
+    return job.run_for_host(*channel, *camera, *job_control);
+  });
+  channel->close();  // the host's further calls are answered "the job has ended"
+}
+
+void Service::Impl::run_to_end(std::unique_ptr<PrintJob> print_job, const std::string& id, const char* printed_by,
+                               const std::function<PrintJobResult(PrintJob&)>& run) {
   std::string state;
   std::string message;
   try {
-    std::unique_ptr<printer::Camera> camera = printer.open_camera();
-    const PrintJobResult result = print_job->run_for_host(*channel, *camera, *job_control);
+    const PrintJobResult result = run(*print_job);
     state = result.summary.state;
     message = result.summary.message;
-    spdlog::info("job {}: {}: {} layers printed by the host, {} scanned, {} defect{}; report {}", id, state,
-                 result.summary.layers_printed, result.layers_scanned, result.defects, result.defects == 1 ? "" : "s",
-                 (result.folder / "report.html").string());
+    spdlog::info("job {}: {}: {} layers printed{}, {} scanned, {} defect{}; report {}", id, state,
+                 result.summary.layers_printed, printed_by, result.layers_scanned, result.defects,
+                 result.defects == 1 ? "" : "s", (result.folder / "report.html").string());
   } catch (const std::exception& error) {
     state = "failed";
     message = error.what();
     spdlog::error("job {}: {}", id, message);
   }
-  channel->close();  // the host's further calls are answered "the job has ended"
   print_job.reset();
   end_job(id, state, message);
 }

@@ -80,6 +80,9 @@ struct Service::Impl {
   void run_job(std::unique_ptr<PrintJob> print_job, JobControl* job_control, std::string id);
   void run_host_job(std::unique_ptr<PrintJob> print_job, JobControl* job_control, std::shared_ptr<HostChannel> channel,
                     std::string id);
+  // Runs a job on the job thread, logs how it ended and records that (end_job), whatever happens.
+  void run_to_end(std::unique_ptr<PrintJob> print_job, const std::string& id, const char* printed_by,
+                  const std::function<PrintJobResult(PrintJob&)>& run);
   // The bridge: hands an event to the running host job `id` (HttpError 404 when there is none).
   HostReply host_call(const std::string& id, HostEvent event, std::chrono::milliseconds timeout);
   nlohmann::json host_block_json(const std::string& id, int layer);
