@@ -8,7 +8,6 @@ Exit status: 0 pass, 1 mismatch or failure, 77 skipped (no printrun module or no
 Printrun comes from Debian's `printrun` package, installed for the system Python (/usr/bin/python3).
 """
 import argparse
-import json
 import os
 import re
 import signal
@@ -16,6 +15,9 @@ import subprocess
 import sys
 import tempfile
 import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from executed_log import read_jsonl, wait_until_quiet  # noqa: E402
 
 SKIP = 77
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -32,12 +34,6 @@ def intended_commands(lines):
             commands.append(command)
     return commands
 
-
-def read_executed(path):
-    if not os.path.exists(path):
-        return []
-    with open(path) as log:
-        return [json.loads(line) for line in log if line.endswith("\n")]
 
 
 def main():
@@ -88,13 +84,7 @@ def main():
             if host.printing:
                 print(f"FAIL: the print did not finish within {args.timeout} s")
                 return 1
-            # printcore stops "printing" once the last line is sent; wait for the firmware to run it.
-            last_count, quiet_since = -1, time.monotonic()
-            while time.monotonic() - quiet_since < 1.0 and time.monotonic() < deadline:
-                count = len(read_executed(executed_log))
-                if count != last_count:
-                    last_count, quiet_since = count, time.monotonic()
-                time.sleep(0.1)
+            wait_until_quiet(executed_log, deadline)
         finally:
             if host is not None:
                 host.disconnect()
@@ -108,7 +98,7 @@ def main():
             return 1
 
         # printcore's own housekeeping: unnumbered M105 while connecting, numbered M110 to reset line numbers.
-        executed = [entry["command"] for entry in read_executed(executed_log)
+        executed = [entry["command"] for entry in read_jsonl(executed_log)
                     if entry["line"] is not None and not entry["command"].startswith("M110")]
         if executed != expected:
             for index, (got, want) in enumerate(zip(executed + [None] * len(expected), expected + [None] * len(executed))):

@@ -20,6 +20,9 @@ import sys
 import tempfile
 import time
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from executed_log import read_jsonl, wait_until_quiet  # noqa: E402
+
 SKIP = 77
 COMMENT = re.compile(r"\(.*\)|;.*")  # printcore's comment stripping (printrun.gcoder)
 
@@ -27,12 +30,6 @@ COMMENT = re.compile(r"\(.*\)|;.*")  # printcore's comment stripping (printrun.g
 def commands_of(lines):
     return [c for c in (COMMENT.sub("", line).strip() for line in lines) if c]
 
-
-def read_jsonl(path):
-    if not os.path.exists(path):
-        return []
-    with open(path) as log:
-        return [json.loads(line) for line in log if line.endswith("\n")]
 
 
 def injected_blocks(path):
@@ -87,12 +84,7 @@ def run(args, folder, faults):
             time.sleep(0.1)
         if host.printing:
             return f"the print did not finish within {args.timeout} s"
-        last_count, quiet_since = -1, time.monotonic()
-        while time.monotonic() - quiet_since < 1.0 and time.monotonic() < deadline:
-            count = len(read_jsonl(executed_log))
-            if count != last_count:
-                last_count, quiet_since = count, time.monotonic()
-            time.sleep(0.1)
+        wait_until_quiet(executed_log, deadline)
     finally:
         if host is not None:
             host.disconnect()
