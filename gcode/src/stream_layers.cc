@@ -70,17 +70,9 @@ void StreamLayerDetector::on_extrusion(const std::array<double, 4>& from, const 
 }
 
 void StreamLayerDetector::start_layer(std::size_t boundary_line, double z, bool completes_previous, Fed& fed) {
-  if (completes_previous) {
-    CompletedLayer completed;
-    completed.index = completed_count_;
-    completed.z_mm = layer_z_;
-    completed.height_mm = layer_z_ - previous_layer_z_;
-    completed.start_line = layer_start_line_;
-    completed.segment_count = layer_segments_;
-    completed.bbox = layer_bbox_;
+  if (completes_previous) {  // (only ever with a layer started)
+    const CompletedLayer completed = *finish();  // the layer so far is the layer done
     so_far_.add(layer_bbox_);
-    completed.bbox_so_far = so_far_;
-    completed.top_z_so_far_mm = top_z_;
     previous_layer_z_ = layer_z_;
     ++completed_count_;
     LayerChange change;
