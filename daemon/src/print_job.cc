@@ -49,6 +49,11 @@ inspect::DefectOptions defect_options_from_config(const ConfigNode& node) {
   options.min_shift_mm = node.number_in_or("min_shift_mm", 0.01, 50, options.min_shift_mm);
   options.drift_threshold_mm = node.number_in_or("drift_threshold_mm", 0.01, 100, options.drift_threshold_mm);
   options.detached_fraction = node.number_in_or("detached_fraction", 0.01, 1, options.detached_fraction);
+  options.under_extrusion_mm = node.number_in_or("under_extrusion_mm", 0.001, 100, options.under_extrusion_mm);
+  options.under_extrusion_window_mm =
+      node.number_in_or("under_extrusion_window_mm", 0.01, 50, options.under_extrusion_window_mm);
+  options.min_under_extrusion_area_mm2 =
+      node.number_in_or("min_under_extrusion_area_mm2", 0, 10000, options.min_under_extrusion_area_mm2);
   if (const auto problem = options.check(); !problem.empty()) node.fail("", problem);
   return options;
 }
@@ -459,7 +464,10 @@ void PrintJob::Impl::finish_scan(const ScanEndItem& item) {
             : inspect::expected_from_toolpaths(*raster, result.grid, sampler->sample_positions());
   result.expected_mm = expected.expected_mm;
   result.not_judged = expected.not_judged | expected.excess_only;  // hatched in the pictures: not judged for missing
-  result.comparison = inspect::compare_layer(result.measured_mm, expected.expected_mm, result.grid, settings.defects,
+  inspect::DefectOptions defect_options = settings.defects;
+  defect_options.scan_step_mm = settings.injection.plan.step_mm;
+  defect_options.scan_axis = expected_options.scan_axis;
+  result.comparison = inspect::compare_layer(result.measured_mm, expected.expected_mm, result.grid, defect_options,
                                              expected.footprint, expected.not_judged, expected.excess_only);
 
   // The bare bed around the part should read 0: a reused reference that drifted shows here first.

@@ -52,7 +52,10 @@ inspect::DefectOptions load_defect_options(const std::string& file) {
                           {"max_shift_mm", &options.max_shift_mm},
                           {"min_shift_mm", &options.min_shift_mm},
                           {"drift_threshold_mm", &options.drift_threshold_mm},
-                          {"detached_fraction", &options.detached_fraction}};
+                          {"detached_fraction", &options.detached_fraction},
+                          {"under_extrusion_mm", &options.under_extrusion_mm},
+                          {"under_extrusion_window_mm", &options.under_extrusion_window_mm},
+                          {"min_under_extrusion_area_mm2", &options.min_under_extrusion_area_mm2}};
   std::set<std::string> known;
   for (const auto& field : fields) {
     *field.value = node.number_or(field.key, *field.value);

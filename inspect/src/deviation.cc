@@ -14,6 +14,8 @@ std::string to_string(DefectType type) {
   switch (type) {
     case DefectType::MissingMaterial:
       return "missing_material";
+    case DefectType::UnderExtrusion:
+      return "under_extrusion";
     case DefectType::Excess:
       return "excess";
     case DefectType::LayerShift:
@@ -39,6 +41,13 @@ std::string DefectOptions::check() const {
   if (!(drift_threshold_mm > 0)) return "defects: drift_threshold_mm must be > 0";
   if (!(detached_fraction > 0 && detached_fraction <= 1)) return "defects: detached_fraction must be in (0, 1]";
   if (!(bed_level_mm >= 0)) return "defects: bed_level_mm must be >= 0";
+  if (!(scan_step_mm >= 0) || (scan_axis != 0 && scan_axis != 1)) {
+    return "defects: scan_step_mm must be >= 0 and scan_axis 0 (X) or 1 (Y)";
+  }
+  if (!(under_extrusion_mm > 0) || !(under_extrusion_window_mm > 0) || !(min_under_extrusion_area_mm2 >= 0)) {
+    return "defects: under_extrusion_mm > 0, under_extrusion_window_mm > 0 and min_under_extrusion_area_mm2 >= 0 "
+           "required";
+  }
   return {};
 }
 
@@ -115,6 +124,65 @@ std::array<double, 4> bbox_of(const cv::Rect& cells, const GridGeometry& grid) {
   const Eigen::Vector2d high =
       grid.centre_of(cells.y + cells.height - 1, cells.x + cells.width - 1) + Eigen::Vector2d::Constant(grid.cell_mm / 2);
   return {low.x(), low.y(), high.x(), high.y()};
+}
+
+
+// The under-extrusion regions: cells of `eligible` where the mean of (deviation - median) over a square window of
+// under_extrusion_window_mm (over the eligible cells in it, at least 40 % of the window) is at most
+// -under_extrusion_mm, in connected regions of at least min_under_extrusion_area_mm2.
+std::vector<Defect> under_extrusion_regions(const cv::Mat1f& deviation, const cv::Mat1b& eligible, double median,
+                                            const GridGeometry& grid, const DefectOptions& options) {
+  cv::Mat1f sum(deviation.size(), 0.0f);
+  cv::Mat1f weight(deviation.size(), 0.0f);
+  for (int row = 0; row < deviation.rows; ++row) {
+    for (int column = 0; column < deviation.cols; ++column) {
+      if (eligible(row, column) == 0) continue;
+      sum(row, column) = static_cast<float>(deviation(row, column) - median);
+      weight(row, column) = 1.0f;
+    }
+  }
+  const int window = std::max(1, static_cast<int>(std::lround(options.under_extrusion_window_mm / grid.cell_mm))) | 1;
+  cv::boxFilter(sum, sum, -1, cv::Size(window, window), cv::Point(-1, -1), false, cv::BORDER_CONSTANT);
+  cv::boxFilter(weight, weight, -1, cv::Size(window, window), cv::Point(-1, -1), false, cv::BORDER_CONSTANT);
+  const float least_weight = 0.4f * static_cast<float>(window * window);
+  cv::Mat1b dip(deviation.size(), static_cast<std::uint8_t>(0));
+  for (int row = 0; row < deviation.rows; ++row) {
+    for (int column = 0; column < deviation.cols; ++column) {
+      if (eligible(row, column) != 0 && weight(row, column) >= least_weight &&
+          sum(row, column) / weight(row, column) <= -options.under_extrusion_mm)
+        dip(row, column) = 255;
+    }
+  }
+  std::vector<Defect> defects;
+  const double cell_area = grid.cell_mm * grid.cell_mm;
+  cv::Mat labels, region_stats, centroids;
+  const int count = cv::connectedComponentsWithStats(dip, labels, region_stats, centroids, 8, CV_32S);
+  for (int label = 1; label < count; ++label) {
+    const double area = region_stats.at<int>(label, cv::CC_STAT_AREA) * cell_area;
+    if (area < options.min_under_extrusion_area_mm2) continue;
+    Defect defect;
+    defect.type = DefectType::UnderExtrusion;
+    const cv::Rect box(region_stats.at<int>(label, cv::CC_STAT_LEFT), region_stats.at<int>(label, cv::CC_STAT_TOP),
+                       region_stats.at<int>(label, cv::CC_STAT_WIDTH), region_stats.at<int>(label, cv::CC_STAT_HEIGHT));
+    defect.bbox_mm = bbox_of(box, grid);
+    defect.area_mm2 = area;
+    defect.centroid_mm =
+        grid.origin_mm + Eigen::Vector2d(centroids.at<double>(label, 0), centroids.at<double>(label, 1)) * grid.cell_mm;
+    double total = 0.0;
+    int cells = 0;
+    for (int row = box.y; row < box.y + box.height; ++row) {
+      for (int column = box.x; column < box.x + box.width; ++column) {
+        if (labels.at<int>(row, column) != label) continue;
+        const float value = deviation(row, column);
+        total += value;
+        ++cells;
+        if (value < defect.max_deviation_mm) defect.max_deviation_mm = value;
+      }
+    }
+    defect.mean_deviation_mm = total / std::max(cells, 1);
+    defects.push_back(defect);
+  }
+  return defects;
 }
 
 }  // namespace
@@ -199,7 +267,13 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   // the new layers are where they should be in the camera's view (it lost the steps with the nozzle) and only
   // the layers below are off, so the shifted expected surface fits those and misfits the new top.
   const double explained_mm3 = (unshifted.cost - shift.cost) * registered_cells * cell_area;
-  const bool shifted = comparison.shift_mm.norm() >= options.min_shift_mm && shift.cost < 0.9 * unshifted.cost &&
+  // Along the scan axis the map holds one profile per step: an offset under a step is where the samples fell.
+  const double along = std::abs(options.scan_axis == 0 ? comparison.shift_mm.x() : comparison.shift_mm.y());
+  const double across = std::abs(options.scan_axis == 0 ? comparison.shift_mm.y() : comparison.shift_mm.x());
+  const bool large_enough =
+      comparison.shift_mm.norm() >= options.min_shift_mm &&
+      (across >= options.min_shift_mm || along >= std::max(options.min_shift_mm, options.scan_step_mm) - 1e-6);
+  const bool shifted = large_enough && shift.cost < 0.9 * unshifted.cost &&
                        explained_mm3 >= options.min_area_mm2 * options.min_depth_mm;
   const int use_dx = shifted ? shift.dx : 0;
   const int use_dy = shifted ? shift.dy : 0;
@@ -340,6 +414,24 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   };
   if (!detached) add_regions(low, true);
   add_regions(high, false);
+
+  // Under-extrusion: a wide, shallow dip of the judged part, taken against the part's median (a uniform offset is
+  // a height drift), away from holes (reported or too small: a dip around them is theirs, e.g. the gaps a bridge
+  // leaves over sparse infill) and from excess (a blob's foot is not under-extruded).
+  if (!detached && stats.count > 0) {
+    cv::Mat1b eligible(measured.size(), static_cast<std::uint8_t>(0));
+    for (int row = 0; row < measured.rows; ++row) {
+      for (int column = 0; column < measured.cols; ++column) {
+        if (part(row, column) != 0 && judged(row, column) != 0 && std::isfinite(comparison.deviation_mm(row, column)))
+          eligible(row, column) = 255;
+      }
+    }
+    cv::Mat1b away = low | high;
+    cv::dilate(away, away, disc(static_cast<int>(std::lround(options.under_extrusion_window_mm / grid.cell_mm))));
+    eligible.setTo(0, away);
+    for (Defect& defect : under_extrusion_regions(comparison.deviation_mm, eligible, stats.median, grid, options))
+      comparison.defects.push_back(defect);
+  }
 
   // A uniform offset over the whole part that no region explains: the part grows too low or too high.
   const bool region_explains = std::any_of(comparison.defects.begin(), comparison.defects.end(), [&](const Defect& d) {

@@ -66,6 +66,45 @@ TEST_CASE("missing material is found where it is, at its size", "[deviation]") {
   CHECK(missing[0].bbox_mm[3] == Approx(113.9).margin(0.2));
 }
 
+TEST_CASE("under-extrusion is a wide, shallow, grooved dip", "[deviation]") {
+  const auto expected = expected_block(5.0);
+  auto truth = expected.clone();
+  // 6 x 6 mm at x 114-120, y 120-126: thin beads, a 0.2 mm groove 0.24 mm deep after every 0.4 mm of bead. No
+  // cell is 0.4 mm low, the mean is 0.08 mm low.
+  for (int row = 100; row < 130; ++row) {
+    if (row % 3 == 0) truth(cv::Rect(70, row, 30, 1)).setTo(4.76f);
+  }
+  auto comparison = compare_layer(measure(truth, 0.02), expected, kGrid, DefectOptions{});
+  REQUIRE(comparison.defects.size() == 1);
+  const Defect& dip = comparison.defects[0];
+  CHECK(dip.type == DefectType::UnderExtrusion);
+  CHECK(dip.centroid_mm.x() == Approx(116.9).margin(0.5));
+  CHECK(dip.centroid_mm.y() == Approx(122.9).margin(0.5));
+  CHECK(dip.area_mm2 > 9.0);
+  CHECK(dip.area_mm2 < 36.0);
+  CHECK(dip.mean_deviation_mm < -0.05);
+  CHECK(to_string(dip.type) == "under_extrusion");
+
+  SECTION("a uniform offset of the part is not a dip, nor is noise") {
+    cv::Mat1f low = expected.clone();
+    low.setTo(4.9f, low == low);  // NaN != NaN: only the part
+    CHECK(compare_layer(measure(low, 0.03), expected, kGrid, DefectOptions{}).defects.empty());
+  }
+  SECTION("the rim of a hole belongs to the hole") {
+    auto hole = expected.clone();
+    hole(cv::Rect(90, 90, 20, 20)).setTo(4.92f);  // a 4 x 4 mm shelf 0.08 mm low ...
+    hole(cv::Rect(95, 95, 10, 10)).setTo(4.0f);   // ... around a 2 x 2 mm, 1 mm deep hole
+    comparison = compare_layer(measure(hole, 0.02), expected, kGrid, DefectOptions{});
+    REQUIRE(comparison.defects.size() == 1);
+    CHECK(comparison.defects[0].type == DefectType::MissingMaterial);
+  }
+  SECTION("smaller than min_under_extrusion_area_mm2 is not reported") {
+    DefectOptions options;
+    options.min_under_extrusion_area_mm2 = 40.0;
+    CHECK(compare_layer(measure(truth, 0.02), expected, kGrid, options).defects.empty());
+  }
+}
+
 TEST_CASE("a blob beside the part is excess; lifted edges are warping", "[deviation]") {
   const auto expected = expected_block(5.0);
   auto truth = expected.clone();
@@ -92,6 +131,31 @@ TEST_CASE("a layer shift is registered, not reported as crescents", "[deviation]
   CHECK(shifts[0].shift_mm.x() == Approx(0.8).margin(0.01));
   CHECK(shifts[0].shift_mm.y() == Approx(-0.4).margin(0.01));
   CHECK(comparison.defects.size() == 1);
+}
+
+TEST_CASE("a shift along the scan axis counts from one scan step on", "[deviation]") {
+  const auto expected = expected_block(5.0);
+  DefectOptions options;
+  options.scan_step_mm = 1.0;
+  options.scan_axis = 0;  // profiles 1 mm apart along X
+  cv::Mat1f along(expected.size(), std::numeric_limits<float>::quiet_NaN());
+  along(cv::Rect(50 + 3, 50, 100, 100)).setTo(5.0f);  // 0.6 mm along X: where the samples fell
+  auto comparison = compare_layer(measure(along), expected, kGrid, options);
+  CHECK(of_type(comparison, DefectType::LayerShift).empty());
+  CHECK(comparison.shift_mm.x() == Approx(0.6).margin(0.01));  // still registered, and reported as the offset
+
+  cv::Mat1f across(expected.size(), std::numeric_limits<float>::quiet_NaN());
+  across(cv::Rect(50, 50 + 3, 100, 100)).setTo(5.0f);  // 0.6 mm across the scan axis (Y)
+  REQUIRE(of_type(compare_layer(measure(across), expected, kGrid, options), DefectType::LayerShift).size() == 1);
+
+  cv::Mat1f far(expected.size(), std::numeric_limits<float>::quiet_NaN());
+  far(cv::Rect(50 + 5, 50, 100, 100)).setTo(5.0f);  // one step along X
+  const auto shifts = of_type(compare_layer(measure(far), expected, kGrid, options), DefectType::LayerShift);
+  REQUIRE(shifts.size() == 1);
+  CHECK(shifts[0].shift_mm.x() == Approx(1.0).margin(0.01));
+
+  options.scan_axis = 2;
+  CHECK_THROWS_WITH(compare_layer(measure(far), expected, kGrid, options), Catch::Contains("scan_axis"));
 }
 
 TEST_CASE("a detached part and a uniformly low part are told apart", "[deviation]") {

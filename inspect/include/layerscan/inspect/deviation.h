@@ -2,8 +2,8 @@
 //
 // Deviation = measured - expected on the cells of the part (plus a margin outside it, to catch blobs and
 // spaghetti). Unmeasured cells count neither as good nor as bad: they lower the coverage. Connected regions
-// beyond the thresholds become defects, classified as missing material, excess, layer shift, warping,
-// detached part or height drift.
+// beyond the thresholds become defects, classified as missing material, under-extrusion, excess, layer shift,
+// warping, detached part or height drift.
 #pragma once
 
 #include <Eigen/Core>
@@ -14,7 +14,7 @@
 
 namespace layerscan::inspect {
 
-enum class DefectType { MissingMaterial, Excess, LayerShift, Warping, DetachedPart, HeightDrift };
+enum class DefectType { MissingMaterial, UnderExtrusion, Excess, LayerShift, Warping, DetachedPart, HeightDrift };
 
 std::string to_string(DefectType type);
 
@@ -25,6 +25,10 @@ struct DefectOptions {
   double outside_margin_mm = 3.0;    // cells this close outside the part are checked for excess
   double max_shift_mm = 3.0;         // layer-shift search range
   double min_shift_mm = 0.3;         // a registration offset at least this large is a layer shift
+  // The profiles are scan_step_mm apart along scan_axis (0: X, 1: Y); 0 means one cell. Along that axis an edge is
+  // placed only to within a step, so an offset along it counts as a shift only from one step on.
+  double scan_step_mm = 0.0;
+  int scan_axis = 0;
   // Cells not judged take part in the registration where the expected surface is a slope: no two neighbouring
   // cells within step_clearance_mm differ by more than max_slope_step_mm (nearer a step, the scan cannot say
   // which side of it a sample is on).
@@ -35,6 +39,13 @@ struct DefectOptions {
   // A cell of the part measured at most this high is the bare bed showing through: never an infill gap (the
   // bottom layers are below every gap), so it counts for a detached part even where only excess is judged.
   double bed_level_mm = 0.1;
+  // Under-extrusion: thin beads leave grooves narrower than a scan's cell, so few cells reach min_depth_mm but the
+  // surface reads low on average. A region of the judged part whose mean deviation over a window of
+  // under_extrusion_window_mm, taken against the part's median, is at most -under_extrusion_mm, over at least
+  // min_under_extrusion_area_mm2 (larger than min_area_mm2: a shallow dip must be wide to be told from noise).
+  double under_extrusion_mm = 0.06;
+  double under_extrusion_window_mm = 2.0;
+  double min_under_extrusion_area_mm2 = 9.0;
 
   std::string check() const;
 };
