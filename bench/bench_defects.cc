@@ -4,10 +4,12 @@
 // error and detection delay per defect kind, and the false-alarm rate on clean prints of every shared model.
 //
 // A defect is "present" at a scanned layer when the true deviation reaches the detection thresholds (at least
-// 0.4 mm over at least 2 mm2), or from its layer on for a layer shift or a detached part (for a shift also as soon
-// as the head has lost its steps, which may be at the layer change before the scan of the layer below). It is
-// "found" when a reported defect's box (grown by 2 mm) holds the true region's centre. Delay: first found layer
-// minus first present layer, in layers.
+// 0.4 mm over at least 2 mm2 of a region wider than the 1 mm scan step), for under-extrusion when the surface
+// over its box is at least 0.05 mm low on average, and from its layer on for a layer shift or a detached part
+// (for a shift also as soon as the head has lost its steps, which may be at the layer change before the scan of
+// the layer below). It is "found" when a reported defect's box (grown by 2 mm) holds the true region's centre.
+// Precision: a report is true when it is of a present defect or of a smaller true deviation (some cell 0.4 mm
+// off, a dip of 0.02 mm). Delay: first found layer minus first present layer, in layers.
 //
 // Placement: missing material and under-extrusion go into the part's top solid layers at the centre of the
 // cross-section, what the job judges (it does not judge sparse infill, and one scan pass sees 45 mm across the
@@ -51,9 +53,11 @@ struct Case {
 };
 
 struct Truth {
-  bool present = false;
+  bool present = false;      // at least as large as the targets' smallest defect
   Eigen::Vector2d centre{0, 0};
   double area_mm2 = 0;
+  bool any = false;          // some true deviation, maybe smaller: a report there is not a false alarm
+  Eigen::Vector2d any_centre{0, 0};
 };
 
 struct CaseResult {
@@ -69,25 +73,60 @@ struct CaseResult {
   std::vector<std::string> trace;  // per scanned layer: the truth and the reports (--verbose)
 };
 
-// The true deviation near `region` from the two height fields, at the simulator's resolution.
+// The true deviation near `region` from the two height fields, at the simulator's resolution. A defect is as
+// wide as the targets speak of (2 x 2 mm) only where it is wider than a scan step: the cells 0.4 mm off are opened
+// with a 1 mm disc before their area is taken, so the narrow gaps of sparse infill that a skipped layer uncovers
+// do not count. Any cell off (before the opening) makes a report there a true one.
 Truth true_deviation(const printer::DepositionModel& faulty, const printer::DepositionModel& clean,
                      const std::array<double, 4>& region) {
   Truth truth;
   const double cell = faulty.options().cell_mm;
-  double sx = 0, sy = 0;
-  int count = 0;
-  for (double y = region[1]; y <= region[3]; y += cell) {
-    for (double x = region[0]; x <= region[2]; x += cell) {
-      if (std::abs(faulty.height_at(x, y) - clean.height_at(x, y)) >= 0.4) {
-        sx += x;
-        sy += y;
-        ++count;
-      }
+  const int columns = static_cast<int>((region[2] - region[0]) / cell) + 1;
+  const int rows = static_cast<int>((region[3] - region[1]) / cell) + 1;
+  if (columns <= 0 || rows <= 0) return truth;
+  cv::Mat1b off = cv::Mat1b::zeros(rows, columns);
+  for (int r = 0; r < rows; ++r) {
+    for (int c = 0; c < columns; ++c) {
+      const double x = region[0] + c * cell, y = region[1] + r * cell;
+      if (std::abs(faulty.height_at(x, y) - clean.height_at(x, y)) >= 0.4) off(r, c) = 255;
     }
   }
+  const auto centre_of = [&](const cv::Mat1b& cells) {
+    const cv::Moments moments = cv::moments(cells, true);
+    return Eigen::Vector2d(region[0] + moments.m10 / moments.m00 * cell, region[1] + moments.m01 / moments.m00 * cell);
+  };
+  truth.any = cv::countNonZero(off) > 0;
+  if (truth.any) truth.any_centre = centre_of(off);
+  const int radius = std::max(1, static_cast<int>(std::lround(0.5 / cell)));
+  cv::Mat1b wide;
+  cv::morphologyEx(off, wide, cv::MORPH_OPEN,
+                   cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(2 * radius + 1, 2 * radius + 1)));
+  const int count = cv::countNonZero(wide);
   truth.area_mm2 = count * cell * cell;
   truth.present = truth.area_mm2 >= 2.0;
-  if (count > 0) truth.centre = {sx / count, sy / count};
+  truth.centre = count > 0 ? centre_of(wide) : truth.any_centre;
+  return truth;
+}
+
+// Under-extrusion leaves grooves, not holes: present while the true surface over the defect's box is at least
+// 0.05 mm low on average (30 % of a 0.2 mm layer is 0.06 mm).
+Truth true_dip(const printer::DepositionModel& faulty, const printer::DepositionModel& clean,
+               const std::array<double, 4>& box) {
+  Truth truth;
+  const double cell = faulty.options().cell_mm;
+  double sum = 0;
+  int count = 0;
+  for (double y = box[1]; y <= box[3]; y += cell) {
+    for (double x = box[0]; x <= box[2]; x += cell) {
+      sum += faulty.height_at(x, y) - clean.height_at(x, y);
+      ++count;
+    }
+  }
+  const double mean = count > 0 ? sum / count : 0.0;
+  truth.present = mean <= -0.05;
+  truth.any = mean <= -0.02;
+  truth.centre = truth.any_centre = {(box[0] + box[2]) / 2, (box[1] + box[3]) / 2};
+  truth.area_mm2 = truth.present ? (box[2] - box[0]) * (box[3] - box[1]) : 0.0;
   return truth;
 }
 
@@ -129,7 +168,8 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, co
     std::array<double, 4> search = region;  // set once the job has analysed the file; read by the hooks
     hooks_for_case.scan_taken = [&](int layer) {
       if (layer < 0) return;
-      Truth truth = true_deviation(rig.deposition(), *rig.clean_deposition(), search);
+      Truth truth = c.kind == "under30" ? true_dip(rig.deposition(), *rig.clean_deposition(), region)
+                                        : true_deviation(rig.deposition(), *rig.clean_deposition(), search);
       if ((c.kind == "shift05" || c.kind == "detach") && layer >= c.defect_layer) truth.present = true;
       // The head has lost its steps (at the layer change, before this layer's scan): the scan sees the part shifted.
       const auto offset = rig.deposition().head_offset_mm();
@@ -167,13 +207,17 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, co
         result.trace.emplace_back(line);
       }
       if (truth.present && result.first_present < 0) result.first_present = layer;
+      const auto holds = [](const Eigen::Vector2d& at, const inspect::Defect& defect) {
+        return at.x() >= defect.bbox_mm[0] - 2 && at.x() <= defect.bbox_mm[2] + 2 && at.y() >= defect.bbox_mm[1] - 2 &&
+               at.y() <= defect.bbox_mm[3] + 2;
+      };
       for (const auto& defect : found) {
-        const bool holds = truth.present && truth.centre.x() >= defect.bbox_mm[0] - 2 &&
-                           truth.centre.x() <= defect.bbox_mm[2] + 2 && truth.centre.y() >= defect.bbox_mm[1] - 2 &&
-                           truth.centre.y() <= defect.bbox_mm[3] + 2;
         const bool whole_part = c.kind == "shift05" || c.kind == "detach";
-        if (holds || (whole_part && truth.present)) {
-          ++result.matched_reports;
+        const bool finds = (truth.present && holds(truth.centre, defect)) || (whole_part && truth.present);
+        // A report of a real deviation, if smaller than the targets' smallest, is no false alarm.
+        const bool real = finds || (truth.any && (whole_part || holds(truth.any_centre, defect)));
+        if (real) ++result.matched_reports;
+        if (finds) {
           if (result.first_found < 0) {
             result.first_found = layer;
             result.found = true;
@@ -261,6 +305,8 @@ int main(int argc, char** argv) {
   std::string clean_faults;
   std::string keep;
   bool verbose = false;
+  std::string config_file = std::string(LAYERSCAN_SOURCE_DIR) + "/configs/ender3-virtual.json";
+  app.add_option("--config", config_file, "Printer and scanner profile (its \"defects\" section sets the thresholds)");
   app.add_option("--keep", keep, "Keep the job folders (layer reports) in this folder instead of a temporary one");
   app.add_flag("--verbose", verbose, "Per case and scanned layer: the truth and the reported defects");
   app.add_option("--data", data_dir, "Shared data folder (gcode/ and models/)");
@@ -276,7 +322,7 @@ int main(int argc, char** argv) {
   spdlog::set_level(spdlog::level::err);
   clean = clean_every > 0;
 
-  const ConfigNode profile = load_config(std::filesystem::path(source_dir) / "configs/ender3-virtual.json");
+  const ConfigNode profile = load_config(config_file);
   std::vector<Part> parts{{"demo_step", std::filesystem::path(source_dir) / "daemon/demo/demo_step.gcode",
                            std::filesystem::path(source_dir) / "daemon/demo/demo_step.stl"}};
   const std::filesystem::path shared(data_dir);
@@ -335,12 +381,22 @@ int main(int argc, char** argv) {
       return std::string(text);
     };
     std::vector<Case> cases;
+    // Missing material as deep as the targets ask (>= 0.4 mm): three layers, more where layers are thin, ending
+    // where the others end (one layer below the top ones).
+    const int skipped = std::max(3, static_cast<int>(std::ceil(0.45 / h - 1e-9)));
+    const int skip_top = std::max(1, top + 3 - skipped);
+    const auto skip_range = [&]() {
+      char text[64];
+      const double from = analysis.layers[static_cast<std::size_t>(skip_top)].z_mm;
+      std::snprintf(text, sizeof text, "z=%.3f-%.3f", from - 0.01, z_top + 2 * h + 0.01);
+      return std::string(text);
+    };
     if (kinds.find("skip2") != std::string::npos)
-      cases.push_back({part, "skip2", "skip:" + z_range(3) + "," + box_spec(cx - 1, cy - 1, cx + 1, cy + 1),
-                       window(top - 1, count - 1, count), top});
+      cases.push_back({part, "skip2", "skip:" + skip_range() + "," + box_spec(cx - 1, cy - 1, cx + 1, cy + 1),
+                       window(skip_top - 1, count - 1, count), skip_top});
     if (kinds.find("skip4") != std::string::npos)
-      cases.push_back({part, "skip4", "skip:" + z_range(3) + "," + box_spec(cx - 2, cy - 2, cx + 2, cy + 2),
-                       window(top - 1, count - 1, count), top});
+      cases.push_back({part, "skip4", "skip:" + skip_range() + "," + box_spec(cx - 2, cy - 2, cx + 2, cy + 2),
+                       window(skip_top - 1, count - 1, count), skip_top});
     if (kinds.find("under30") != std::string::npos)
       cases.push_back({part, "under30",
                        "factor:factor=0.7," + z_range(4) + "," + box_spec(cx - 2.5, cy - 2.5, cx + 2.5, cy + 2.5),
