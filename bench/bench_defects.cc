@@ -23,6 +23,8 @@
 #include <iostream>
 #include <map>
 #include <mutex>
+#include <set>
+#include <tuple>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -46,11 +48,13 @@ struct Part {
 
 struct Case {
   Part part;
-  std::string kind;  // skip2, skip4, under30, shift05, blob1, detach
+  std::string kind;  // skip2, skip4, under30, shift05 (Y), shift05x, shift10x (along the scan axis), blob1, detach
   std::string spec;  // for parse_print_defects
   std::vector<int> layers;  // scanned
   int defect_layer = 0;
 };
+
+bool is_shift(const std::string& kind) { return kind.rfind("shift", 0) == 0; }
 
 struct Truth {
   bool present = false;      // at least as large as the targets' smallest defect
@@ -65,6 +69,8 @@ struct CaseResult {
   bool found = false;
   int first_present = -1;
   int first_found = -1;
+  double largest_mm2 = 0;    // the largest true region over the scanned layers
+  bool target_size = false;  // the targets' population: at least 2 x 2 mm at some scanned layer
   double localisation_mm = NAN;
   int reported = 0;
   int matched_reports = 0;
@@ -170,10 +176,10 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, co
       if (layer < 0) return;
       Truth truth = c.kind == "under30" ? true_dip(rig.deposition(), *rig.clean_deposition(), region)
                                         : true_deviation(rig.deposition(), *rig.clean_deposition(), search);
-      if ((c.kind == "shift05" || c.kind == "detach") && layer >= c.defect_layer) truth.present = true;
+      if ((is_shift(c.kind) || c.kind == "detach") && layer >= c.defect_layer) truth.present = true;
       // The head has lost its steps (at the layer change, before this layer's scan): the scan sees the part shifted.
       const auto offset = rig.deposition().head_offset_mm();
-      if (c.kind == "shift05" && (offset[0] != 0.0 || offset[1] != 0.0)) truth.present = true;
+      if (is_shift(c.kind) && (offset[0] != 0.0 || offset[1] != 0.0)) truth.present = true;
       std::lock_guard lock(mutex);
       truths[layer] = truth;
     };
@@ -182,7 +188,7 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, co
       reports[layer.index] = layer.comparison.defects;
     };
     PrintJob hooked(settings_for(profile, c.part, out, c.layers), hooks_for_case);
-    if (c.kind == "shift05" || c.kind == "detach") {
+    if (is_shift(c.kind) || c.kind == "detach") {
       const auto& layer = hooked.injection().analysis.layers[static_cast<std::size_t>(c.defect_layer)];
       search = {layer.bbox.min_x - 3, layer.bbox.min_y - 3, layer.bbox.max_x + 3, layer.bbox.max_y + 3};
     } else {
@@ -207,12 +213,13 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, co
         result.trace.emplace_back(line);
       }
       if (truth.present && result.first_present < 0) result.first_present = layer;
+      result.largest_mm2 = std::max(result.largest_mm2, truth.area_mm2);
       const auto holds = [](const Eigen::Vector2d& at, const inspect::Defect& defect) {
         return at.x() >= defect.bbox_mm[0] - 2 && at.x() <= defect.bbox_mm[2] + 2 && at.y() >= defect.bbox_mm[1] - 2 &&
                at.y() <= defect.bbox_mm[3] + 2;
       };
       for (const auto& defect : found) {
-        const bool whole_part = c.kind == "shift05" || c.kind == "detach";
+        const bool whole_part = is_shift(c.kind) || c.kind == "detach";
         const bool finds = (truth.present && holds(truth.centre, defect)) || (whole_part && truth.present);
         // A report of a real deviation, if smaller than the targets' smallest, is no false alarm.
         const bool real = finds || (truth.any && (whole_part || holds(truth.any_centre, defect)));
@@ -226,6 +233,9 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, co
         }
       }
     }
+    // Shifts and detachments are whole-part defects; under-extrusion is a dip over its 5 x 5 mm box.
+    result.target_size = result.first_present >= 0 &&
+                         (is_shift(c.kind) || c.kind == "detach" || c.kind == "under30" || result.largest_mm2 >= 4.0);
   } catch (const Error& error) {
     result.error = error.what();
   }
@@ -298,7 +308,7 @@ int main(int argc, char** argv) {
   std::string source_dir = LAYERSCAN_SOURCE_DIR;
   double speedup = 3000.0;
   std::string only;
-  std::string kinds = "skip2,skip4,under30,shift05,blob1,detach";
+  std::string kinds = "skip2,skip4,under30,shift05,shift05x,shift10x,blob1,detach";
   bool clean = true;
   int clean_every = 3;
   bool json_output = false;
@@ -319,6 +329,13 @@ int main(int argc, char** argv) {
                  "Protocol faults for the clean prints, e.g. the printer-link soak's "
                  "corrupt_in=0.01,corrupt_out=0.01,drop_ok=0.01,dup_ok=0.005,resend_without_ok=0.5,busy_storm=0.002");
   CLI11_PARSE(app, argc, argv);
+  std::set<std::string> wanted_kinds;
+  for (std::size_t start = 0; start <= kinds.size();) {
+    const std::size_t comma = std::min(kinds.find(',', start), kinds.size());
+    if (comma > start) wanted_kinds.insert(kinds.substr(start, comma - start));
+    start = comma + 1;
+  }
+  const auto wanted = [&](const std::string& kind) { return wanted_kinds.count(kind) > 0; };
   spdlog::set_level(spdlog::level::err);
   clean = clean_every > 0;
 
@@ -391,29 +408,31 @@ int main(int argc, char** argv) {
       std::snprintf(text, sizeof text, "z=%.3f-%.3f", from - 0.01, z_top + 2 * h + 0.01);
       return std::string(text);
     };
-    if (kinds.find("skip2") != std::string::npos)
+    if (wanted("skip2"))
       cases.push_back({part, "skip2", "skip:" + skip_range() + "," + box_spec(cx - 1, cy - 1, cx + 1, cy + 1),
                        window(skip_top - 1, count - 1, count), skip_top});
-    if (kinds.find("skip4") != std::string::npos)
+    if (wanted("skip4"))
       cases.push_back({part, "skip4", "skip:" + skip_range() + "," + box_spec(cx - 2, cy - 2, cx + 2, cy + 2),
                        window(skip_top - 1, count - 1, count), skip_top});
-    if (kinds.find("under30") != std::string::npos)
+    if (wanted("under30"))
       cases.push_back({part, "under30",
                        "factor:factor=0.7," + z_range(4) + "," + box_spec(cx - 2.5, cy - 2.5, cx + 2.5, cy + 2.5),
                        window(top - 1, count - 1, count), top});
-    if (kinds.find("shift05") != std::string::npos) {
+    // The steps are lost when the head comes down to the mid layer: a range, so that the reference scan or a
+    // scan block above the print (of a part lower than the scan clearance) does not shift the whole print.
+    // Across the scan axis (Y) and along it (X, where the profiles are one 1 mm step apart).
+    for (const auto& [kind, dx, dy] : {std::tuple{"shift05", 0.0, 0.5}, {"shift05x", 0.5, 0.0}, {"shift10x", 1.0, 0.0}}) {
+      if (!wanted(kind)) continue;
       char spec[96];
-      // The steps are lost when the head comes down to the mid layer: a range, so that the reference scan or a
-      // scan block above the print (of a part lower than the scan clearance) does not shift the whole print.
-      std::snprintf(spec, sizeof spec, "shift:z=%.3f-%.3f,dx=0,dy=0.5", z - 0.01, z + 0.01);
-      cases.push_back({part, "shift05", spec, window(mid - 1, mid + 2, count), mid});
+      std::snprintf(spec, sizeof spec, "shift:z=%.3f-%.3f,dx=%.1f,dy=%.1f", z - 0.01, z + 0.01, dx, dy);
+      cases.push_back({part, kind, spec, window(mid - 1, mid + 2, count), mid});
     }
-    if (kinds.find("blob1") != std::string::npos) {
+    if (wanted("blob1")) {
       char spec[128];
       std::snprintf(spec, sizeof spec, "blob:z=%.3f,at=%.2f/%.2f,d=2.5,h=1", z - 0.01, mid_centre.x(), mid_centre.y());
       cases.push_back({part, "blob1", spec, window(mid - 1, mid + 1, count), mid});
     }
-    if (kinds.find("detach") != std::string::npos)
+    if (wanted("detach"))
       cases.push_back({part, "detach",
                        "detach:z=" + gcode::format_fixed(z - 0.01, 3) + "," +
                            box_spec(layer.bbox_so_far.min_x - 1, layer.bbox_so_far.min_y - 1, layer.bbox_so_far.max_x + 1,
@@ -479,20 +498,26 @@ int main(int argc, char** argv) {
     for (const auto& r : results) {
       out["cases"].push_back({{"part", r.c.part.name}, {"kind", r.c.kind}, {"spec", r.c.spec}, {"found", r.found},
                               {"first_present", r.first_present}, {"first_found", r.first_found},
+                              {"largest_mm2", r.largest_mm2}, {"target_size", r.target_size},
                               {"localisation_mm", std::isfinite(r.localisation_mm) ? nlohmann::json(r.localisation_mm) : nlohmann::json()},
                               {"reported", r.reported}, {"matched", r.matched_reports}, {"error", r.error}, {"seconds", r.seconds}});
     }
     std::cout << out.dump(2) << "\n";
     return 0;
   }
-  std::printf("%-8s %5s %7s %9s %10s %9s\n", "kind", "cases", "recall", "precision", "loc_mm", "delay");
+  std::printf("%-8s %5s %7s %7s %13s %9s %10s %9s\n", "kind", "cases", "present", "recall", "target_recall",
+              "precision", "loc_mm", "delay");
   for (const auto& [kind, list] : by_kind) {
-    int found = 0, present = 0, reported = 0, matched = 0, delays = 0;
+    int found = 0, present = 0, reported = 0, matched = 0, delays = 0, targets = 0, targets_found = 0;
     double localisation = 0, delay = 0;
     int localised = 0;
     for (const CaseResult* r : list) {
       if (r->first_present >= 0) ++present;
       if (r->found) ++found;
+      if (r->target_size) {
+        ++targets;
+        if (r->found) ++targets_found;
+      }
       reported += r->reported;
       matched += r->matched_reports;
       if (std::isfinite(r->localisation_mm)) {
@@ -504,8 +529,11 @@ int main(int argc, char** argv) {
         ++delays;
       }
     }
-    std::printf("%-8s %5zu %7.2f %9.2f %10.2f %9.0f\n", kind.c_str(), list.size(),
-                present > 0 ? static_cast<double>(found) / present : 0.0,
+    char target_recall[32];
+    std::snprintf(target_recall, sizeof target_recall, "%.2f (%d)",
+                  targets > 0 ? static_cast<double>(targets_found) / targets : 0.0, targets);
+    std::printf("%-8s %5zu %7d %7.2f %13s %9.2f %10.2f %9.0f\n", kind.c_str(), list.size(), present,
+                present > 0 ? static_cast<double>(found) / present : 0.0, target_recall,
                 reported > 0 ? static_cast<double>(matched) / reported : 1.0, localised ? localisation / localised : NAN,
                 delays ? delay : NAN);
   }
@@ -520,7 +548,8 @@ int main(int argc, char** argv) {
                 entry.contains("error") ? (" (" + entry["error"].get<std::string>() + ")").c_str() : "");
   }
   if (scanned > 0) std::printf("false alarms: %.1f %% of %d scanned layers of clean prints\n", 100.0 * alarms / scanned, scanned);
-  std::printf("recall: present cases found; precision: reports that match a true defect; loc: reported centroid to "
-              "true centre; delay: worst first-found minus first-present layer\n");
+  std::printf("recall: present cases found; target_recall: of those at least 2 x 2 mm (0.4 mm off over 4 mm2) at some "
+              "scanned layer, and their count; precision: reports that match a true deviation; loc: reported centroid "
+              "to true centre; delay: worst first-found minus first-present layer\n");
   return 0;
 }
