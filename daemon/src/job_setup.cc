@@ -2,12 +2,50 @@
 
 #include <cstdlib>
 #include <ctime>
+#include <set>
 #include <sstream>
 #include <stdexcept>
 
 #include "layerscan/common/error.h"
 
 namespace layerscan::daemon {
+
+inspect::DefectOptions defect_options_from_config(const ConfigNode& node) {
+  inspect::DefectOptions options;
+  struct Field {
+    const char* key;
+    double* value;
+    double min, max;
+  };
+  const Field fields[] = {
+      {"min_depth_mm", &options.min_depth_mm, 0.01, 100},
+      {"min_excess_mm", &options.min_excess_mm, 0.01, 100},
+      {"min_area_mm2", &options.min_area_mm2, 0, 10000},
+      {"outside_margin_mm", &options.outside_margin_mm, 0, 50},
+      {"max_shift_mm", &options.max_shift_mm, 0, 50},
+      {"min_shift_mm", &options.min_shift_mm, 0.01, 50},
+      {"max_slope_step_mm", &options.max_slope_step_mm, 0.01, 100},
+      {"step_clearance_mm", &options.step_clearance_mm, 0, 10},
+      {"drift_threshold_mm", &options.drift_threshold_mm, 0.01, 100},
+      {"detached_fraction", &options.detached_fraction, 0.01, 1},
+      {"bed_level_mm", &options.bed_level_mm, 0, 10},
+      {"under_extrusion_mm", &options.under_extrusion_mm, 0.001, 100},
+      {"under_extrusion_window_mm", &options.under_extrusion_window_mm, 0.01, 50},
+      {"min_under_extrusion_area_mm2", &options.min_under_extrusion_area_mm2, 0, 10000},
+  };
+  std::set<std::string> known;
+  for (const Field& field : fields) {
+    *field.value = node.number_in_or(field.key, field.min, field.max, *field.value);
+    known.insert(field.key);
+  }
+  if (node.json() != nullptr && node.json()->is_object()) {
+    for (const auto& item : node.json()->items()) {
+      if (known.count(item.key()) == 0) node.fail(item.key(), "unknown field");
+    }
+  }
+  if (const auto problem = options.check(); !problem.empty()) node.fail("", problem);
+  return options;
+}
 
 std::string local_time(const char* strftime_format) {
   const std::time_t now = std::time(nullptr);

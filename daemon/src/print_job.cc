@@ -38,26 +38,6 @@ using Clock = std::chrono::steady_clock;
 
 double seconds_since(Clock::time_point start) { return std::chrono::duration<double>(Clock::now() - start).count(); }
 
-
-inspect::DefectOptions defect_options_from_config(const ConfigNode& node) {
-  inspect::DefectOptions options;
-  options.min_depth_mm = node.number_in_or("min_depth_mm", 0.01, 100, options.min_depth_mm);
-  options.min_excess_mm = node.number_in_or("min_excess_mm", 0.01, 100, options.min_excess_mm);
-  options.min_area_mm2 = node.number_in_or("min_area_mm2", 0, 10000, options.min_area_mm2);
-  options.outside_margin_mm = node.number_in_or("outside_margin_mm", 0, 50, options.outside_margin_mm);
-  options.max_shift_mm = node.number_in_or("max_shift_mm", 0, 50, options.max_shift_mm);
-  options.min_shift_mm = node.number_in_or("min_shift_mm", 0.01, 50, options.min_shift_mm);
-  options.drift_threshold_mm = node.number_in_or("drift_threshold_mm", 0.01, 100, options.drift_threshold_mm);
-  options.detached_fraction = node.number_in_or("detached_fraction", 0.01, 1, options.detached_fraction);
-  options.under_extrusion_mm = node.number_in_or("under_extrusion_mm", 0.001, 100, options.under_extrusion_mm);
-  options.under_extrusion_window_mm =
-      node.number_in_or("under_extrusion_window_mm", 0.01, 50, options.under_extrusion_window_mm);
-  options.min_under_extrusion_area_mm2 =
-      node.number_in_or("min_under_extrusion_area_mm2", 0, 10000, options.min_under_extrusion_area_mm2);
-  if (const auto problem = options.check(); !problem.empty()) node.fail("", problem);
-  return options;
-}
-
 // The pieces of an "@layerscan ..." line: the marker's verb and its key=value fields.
 struct Marker {
   std::string verb;  // begin, snapshot, end

@@ -8,12 +8,12 @@
 #include <iostream>
 #include <opencv2/imgproc.hpp>
 #include <optional>
-#include <set>
 #include <sstream>
 
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/commands.h"
+#include "layerscan/daemon/job_setup.h"
 #include "layerscan/daemon/progress_bar.h"
 #include "layerscan/daemon/scan_setup.h"
 #include "layerscan/inspect/deviation.h"
@@ -36,43 +36,10 @@ struct ReplayArguments {
   bool search_rotation = false;
 };
 
-// Defect thresholds from a JSON file; every field optional, unknown fields refused (a typo would be silent).
+// Defect thresholds from a JSON file (top level or under "defects"), as in a profile.
 inspect::DefectOptions load_defect_options(const std::string& file) {
   const ConfigNode root = load_config(file);
-  const ConfigNode node = root.has("defects") ? root["defects"] : root;
-  inspect::DefectOptions options;
-  struct Field {
-    const char* key;
-    double* value;
-  };
-  const Field fields[] = {{"min_depth_mm", &options.min_depth_mm},
-                          {"min_excess_mm", &options.min_excess_mm},
-                          {"min_area_mm2", &options.min_area_mm2},
-                          {"outside_margin_mm", &options.outside_margin_mm},
-                          {"max_shift_mm", &options.max_shift_mm},
-                          {"min_shift_mm", &options.min_shift_mm},
-                          {"drift_threshold_mm", &options.drift_threshold_mm},
-                          {"detached_fraction", &options.detached_fraction},
-                          {"under_extrusion_mm", &options.under_extrusion_mm},
-                          {"under_extrusion_window_mm", &options.under_extrusion_window_mm},
-                          {"min_under_extrusion_area_mm2", &options.min_under_extrusion_area_mm2}};
-  std::set<std::string> known;
-  for (const auto& field : fields) {
-    *field.value = node.number_or(field.key, *field.value);
-    known.insert(field.key);
-  }
-  if (node.json() != nullptr && node.json()->is_object()) {
-    for (const auto& item : node.json()->items()) {
-      if (known.count(item.key()) == 0) node.fail(item.key(), "unknown field");
-    }
-  }
-  if (const auto problem = options.check(); !problem.empty()) {
-    std::string message = file;
-    message += ": ";
-    message += problem;
-    throw ConfigError(message);
-  }
-  return options;
+  return defect_options_from_config(root.has("defects") ? root["defects"] : root);
 }
 
 // "X,Y" or "X,Y,ROT" in mm / degrees.

@@ -4,7 +4,9 @@
 #include <filesystem>
 #include <string>
 
+#include "layerscan/common/config.h"
 #include "layerscan/gcode/scan_plan.h"
+#include "layerscan/inspect/deviation.h"
 
 namespace layerscan::daemon {
 
@@ -15,6 +17,11 @@ std::filesystem::path data_dir();
 // Which layers to scan: "every", "N" (every N layers), "Hmm" (every H mm of height), "0,5,9" (these layers), or
 // "profile" (leave the profile's schedule). Throws ConfigError naming `option` for anything else.
 void apply_scan_schedule(const std::string& spec, gcode::ScanSchedule& schedule, const std::string& option = "--scan");
+
+// Defect thresholds from a profile's "defects" section (or a --defects-config file): every DefectOptions field
+// is optional and range-checked; an unknown field is refused (a typo would silently keep the default).
+// Throws ConfigError naming the file and field.
+inspect::DefectOptions defect_options_from_config(const ConfigNode& node);
 
 // The local time now, formatted with strftime: "%Y-%m-%dT%H:%M:%S%z" (ISO 8601) for reports, "%Y%m%d-%H%M%S" for
 // job folder names.
