@@ -119,6 +119,11 @@ Shift best_shift(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv:
   return best;
 }
 
+cv::Rect region_box(const cv::Mat& region_stats, int label) {
+  return {region_stats.at<int>(label, cv::CC_STAT_LEFT), region_stats.at<int>(label, cv::CC_STAT_TOP),
+          region_stats.at<int>(label, cv::CC_STAT_WIDTH), region_stats.at<int>(label, cv::CC_STAT_HEIGHT)};
+}
+
 std::array<double, 4> bbox_of(const cv::Rect& cells, const GridGeometry& grid) {
   const Eigen::Vector2d low = grid.centre_of(cells.y, cells.x) - Eigen::Vector2d::Constant(grid.cell_mm / 2);
   const Eigen::Vector2d high =
@@ -126,6 +131,19 @@ std::array<double, 4> bbox_of(const cv::Rect& cells, const GridGeometry& grid) {
   return {low.x(), low.y(), high.x(), high.y()};
 }
 
+
+// A defect for connected region `label` of connectedComponentsWithStats: its box, area and centroid.
+Defect region_defect(DefectType type, const cv::Mat& region_stats, const cv::Mat& centroids, int label,
+                     const GridGeometry& grid) {
+  Defect defect;
+  defect.type = type;
+  const cv::Rect box = region_box(region_stats, label);
+  defect.bbox_mm = bbox_of(box, grid);
+  defect.area_mm2 = region_stats.at<int>(label, cv::CC_STAT_AREA) * grid.cell_mm * grid.cell_mm;
+  defect.centroid_mm =
+      grid.origin_mm + Eigen::Vector2d(centroids.at<double>(label, 0), centroids.at<double>(label, 1)) * grid.cell_mm;
+  return defect;
+}
 
 // The under-extrusion regions: cells of `eligible` where the mean of (deviation - median) over a square window of
 // under_extrusion_window_mm (over the eligible cells in it, at least 40 % of the window) is at most
@@ -160,14 +178,8 @@ std::vector<Defect> under_extrusion_regions(const cv::Mat1f& deviation, const cv
   for (int label = 1; label < count; ++label) {
     const double area = region_stats.at<int>(label, cv::CC_STAT_AREA) * cell_area;
     if (area < options.min_under_extrusion_area_mm2) continue;
-    Defect defect;
-    defect.type = DefectType::UnderExtrusion;
-    const cv::Rect box(region_stats.at<int>(label, cv::CC_STAT_LEFT), region_stats.at<int>(label, cv::CC_STAT_TOP),
-                       region_stats.at<int>(label, cv::CC_STAT_WIDTH), region_stats.at<int>(label, cv::CC_STAT_HEIGHT));
-    defect.bbox_mm = bbox_of(box, grid);
-    defect.area_mm2 = area;
-    defect.centroid_mm =
-        grid.origin_mm + Eigen::Vector2d(centroids.at<double>(label, 0), centroids.at<double>(label, 1)) * grid.cell_mm;
+    Defect defect = region_defect(DefectType::UnderExtrusion, region_stats, centroids, label, grid);
+    const cv::Rect box = region_box(region_stats, label);
     double total = 0.0;
     int cells = 0;
     for (int row = box.y; row < box.y + box.height; ++row) {
@@ -373,12 +385,8 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
     for (int label = 1; label < count; ++label) {
       const double area = region_stats.at<int>(label, cv::CC_STAT_AREA) * cell_area;
       if (area < options.min_area_mm2) continue;
-      Defect defect;
-      const cv::Rect box(region_stats.at<int>(label, cv::CC_STAT_LEFT), region_stats.at<int>(label, cv::CC_STAT_TOP),
-                         region_stats.at<int>(label, cv::CC_STAT_WIDTH), region_stats.at<int>(label, cv::CC_STAT_HEIGHT));
-      defect.bbox_mm = bbox_of(box, grid);
-      defect.area_mm2 = area;
-      defect.centroid_mm = grid.origin_mm + Eigen::Vector2d(centroids.at<double>(label, 0), centroids.at<double>(label, 1)) * grid.cell_mm;
+      Defect defect = region_defect(DefectType::MissingMaterial, region_stats, centroids, label, grid);
+      const cv::Rect box = region_box(region_stats, label);
       double sum = 0.0;
       double measured_sum = 0.0;
       int cells = 0;
