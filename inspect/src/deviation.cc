@@ -65,9 +65,20 @@ float expected_or_bed(const cv::Mat1f& expected, int row, int column) {
   return std::isfinite(value) ? value : 0.0f;
 }
 
-// Mean of |measured - expected shifted by (dx, dy) cells|, clipped at 2 mm, over checked measured cells.
+// What the camera sees of the part if its layers are shifted by (dx, dy) cells. Whole: the expected surface moved
+// (on a cone or a pyramid the layers below the top are its slopes, and they are what shows). Ledge: only the layers
+// below are moved, and the new ones stand where they belong (the camera lost the steps with the nozzle), so on a
+// prismatic part the old layers stick out as a ledge along the walls facing away from the shift.
+enum class ShiftModel { Whole, Ledge };
+
+float shifted_expected(const cv::Mat1f& expected, int row, int column, int dx, int dy, ShiftModel model) {
+  const float moved = expected_or_bed(expected, row - dy, column - dx);
+  return model == ShiftModel::Whole ? moved : std::max(moved, expected_or_bed(expected, row, column));
+}
+
+// Mean of |measured - shifted expected|, clipped at 2 mm, over checked measured cells.
 double registration_cost(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv::Mat1b& checked, int dx, int dy,
-                         int* cells = nullptr) {
+                         ShiftModel model, int* cells = nullptr) {
   double sum = 0.0;
   int count = 0;
   for (int row = 0; row < measured.rows; ++row) {
@@ -75,7 +86,7 @@ double registration_cost(const cv::Mat1f& measured, const cv::Mat1f& expected, c
     const std::uint8_t* c = checked.ptr<std::uint8_t>(row);
     for (int column = 0; column < measured.cols; ++column) {
       if (c[column] == 0 || !std::isfinite(m[column])) continue;
-      sum += std::min(2.0, static_cast<double>(std::abs(m[column] - expected_or_bed(expected, row - dy, column - dx))));
+      sum += std::min(2.0, static_cast<double>(std::abs(m[column] - shifted_expected(expected, row, column, dx, dy, model))));
       ++count;
     }
   }
@@ -90,12 +101,14 @@ struct Shift {
 };
 
 // Coarse-to-fine search of the integer cell shift that best maps the expected map onto the measured one.
-Shift best_shift(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv::Mat1b& checked, int range) {
-  Shift best{0, 0, registration_cost(measured, expected, checked, 0, 0)};
+Shift best_shift(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv::Mat1b& checked, int range,
+                 ShiftModel model) {
+  const auto cost_at = [&](int dx, int dy) { return registration_cost(measured, expected, checked, dx, dy, model); };
+  Shift best{0, 0, cost_at(0, 0)};
   const int coarse = std::max(1, range / 6);
   for (int dy = -range; dy <= range; dy += coarse) {
     for (int dx = -range; dx <= range; dx += coarse) {
-      const double cost = registration_cost(measured, expected, checked, dx, dy);
+      const double cost = cost_at(dx, dy);
       if (cost < best.cost) best = {dx, dy, cost};
     }
   }
@@ -107,7 +120,7 @@ Shift best_shift(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv:
         const int dx = best.dx + ddx;
         const int dy = best.dy + ddy;
         if (std::abs(dx) > range || std::abs(dy) > range) continue;
-        const double cost = registration_cost(measured, expected, checked, dx, dy);
+        const double cost = cost_at(dx, dy);
         if (cost < best.cost - 1e-12) {
           best = {dx, dy, cost};
           improved = true;
@@ -235,60 +248,91 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   cv::Mat1b judged = comparison.checked.clone();
   if (!excess_only.empty()) judged.setTo(0, excess_only);
 
-  // Registration: a layer shift moves what the camera sees of the part against the expected surface. Cells not
-  // judged on a slope take part: on a cone or a pyramid the slopes below the top are where a shift shows. Cells
-  // near a step of the expected surface do not (the scan places a step to within half a step_mm, and either
-  // side is off by its height), nor do the gaps of sparse infill (their expected height is unknown).
+  // Registration: a layer shift moves what the camera sees of the part against the expected surface, found by
+  // trying both shift models over the cells that can tell. Whole: cells not judged on a slope take part (on a cone
+  // or a pyramid the slopes below the top are where a shift shows); cells near a step of the expected surface do
+  // not (the scan places a step to within half a step_mm, and either side is off by its height), nor do the gaps
+  // of sparse infill (their expected height is unknown). Ledge: the ledge lies along the walls, so cells near a
+  // wall across the scan axis take part from one cell away (the scan places those walls to within a cell); near
+  // a wall along it they do not, as for the whole model.
   cv::Mat1b registered = comparison.checked.clone();
+  cv::Mat1b ledge_registered(expected.size(), static_cast<std::uint8_t>(0));
   {
     cv::Mat1f surface = expected.clone();
     cv::patchNaNs(surface, 0.0);
-    cv::Mat1f jump(surface.size(), 0.0f);
+    cv::Mat1f jump_x(surface.size(), 0.0f);  // steps between neighbouring columns: walls facing along X
+    cv::Mat1f jump_y(surface.size(), 0.0f);  // steps between neighbouring rows: walls facing along Y
     for (int row = 0; row < surface.rows; ++row) {
       for (int column = 0; column < surface.cols; ++column) {
         const float here = surface(row, column);
         if (column + 1 < surface.cols) {
           const float step = std::abs(surface(row, column + 1) - here);
-          jump(row, column) = std::max(jump(row, column), step);
-          jump(row, column + 1) = std::max(jump(row, column + 1), step);
+          jump_x(row, column) = std::max(jump_x(row, column), step);
+          jump_x(row, column + 1) = std::max(jump_x(row, column + 1), step);
         }
         if (row + 1 < surface.rows) {
           const float step = std::abs(surface(row + 1, column) - here);
-          jump(row, column) = std::max(jump(row, column), step);
-          jump(row + 1, column) = std::max(jump(row + 1, column), step);
+          jump_y(row, column) = std::max(jump_y(row, column), step);
+          jump_y(row + 1, column) = std::max(jump_y(row + 1, column), step);
         }
       }
     }
     const int reach = std::max(1, static_cast<int>(std::lround(options.step_clearance_mm / grid.cell_mm)));
+    cv::Mat1f jump = cv::max(jump_x, jump_y);
     cv::dilate(jump, jump, cv::Mat::ones(2 * reach + 1, 2 * reach + 1, CV_8U));
+    cv::Mat1f& along = options.scan_axis == 0 ? jump_x : jump_y;
+    const cv::Mat1f& across = options.scan_axis == 0 ? jump_y : jump_x;
+    cv::dilate(along, along,
+               options.scan_axis == 0 ? cv::Mat::ones(1, 2 * reach + 1, CV_8U) : cv::Mat::ones(2 * reach + 1, 1, CV_8U));
     for (int row = 0; row < surface.rows; ++row) {
       for (int column = 0; column < surface.cols; ++column) {
-        if (checked_or_not(row, column) != 0 && jump(row, column) <= options.max_slope_step_mm)
-          registered(row, column) = 255;
+        if (checked_or_not(row, column) == 0) continue;
+        if (jump(row, column) <= options.max_slope_step_mm) registered(row, column) = 255;
+        if (std::max(along(row, column), across(row, column)) <= options.max_slope_step_mm)
+          ledge_registered(row, column) = 255;
       }
     }
   }
-  if (!excess_only.empty()) registered.setTo(0, excess_only);
+  if (!excess_only.empty()) {
+    registered.setTo(0, excess_only);
+    ledge_registered.setTo(0, excess_only);
+  }
   const int range = static_cast<int>(std::lround(options.max_shift_mm / grid.cell_mm));
-  int registered_cells = 0;
-  const Shift unshifted{0, 0, registration_cost(measured, expected, registered, 0, 0, &registered_cells)};
-  const Shift shift = range > 0 ? best_shift(measured, expected, registered, range) : unshifted;
-  comparison.shift_mm = Eigen::Vector2d(shift.dx, shift.dy) * grid.cell_mm;
-  // A shift must explain a misfit at least the size of the smallest defect (min_area_mm2 at min_depth_mm), not
-  // just a share of the noise of a layer that already fits. It need not explain most of the misfit: after a shift
-  // the new layers are where they should be in the camera's view (it lost the steps with the nozzle) and only
-  // the layers below are off, so the shifted expected surface fits those and misfits the new top.
-  const double explained_mm3 = (unshifted.cost - shift.cost) * registered_cells * cell_area;
-  // Along the scan axis the map holds one profile per step: an offset under a step is where the samples fell.
-  const double along = std::abs(options.scan_axis == 0 ? comparison.shift_mm.x() : comparison.shift_mm.y());
-  const double across = std::abs(options.scan_axis == 0 ? comparison.shift_mm.y() : comparison.shift_mm.x());
-  const bool large_enough =
-      comparison.shift_mm.norm() >= options.min_shift_mm &&
-      (across >= options.min_shift_mm || along >= std::max(options.min_shift_mm, options.scan_step_mm) - 1e-6);
-  const bool shifted = large_enough && shift.cost < 0.9 * unshifted.cost &&
-                       explained_mm3 >= options.min_area_mm2 * options.min_depth_mm;
-  const int use_dx = shifted ? shift.dx : 0;
-  const int use_dy = shifted ? shift.dy : 0;
+  struct Registration {
+    ShiftModel model = ShiftModel::Whole;
+    Shift shift;
+    double explained_mm3 = 0.0;
+    bool accepted = false;
+  };
+  const auto register_with = [&](const cv::Mat1b& cells, ShiftModel model) {
+    Registration registration;
+    registration.model = model;
+    int registered_cells = 0;
+    const Shift unshifted{0, 0, registration_cost(measured, expected, cells, 0, 0, model, &registered_cells)};
+    registration.shift = range > 0 ? best_shift(measured, expected, cells, range, model) : unshifted;
+    // A shift must explain a misfit at least the size of the smallest defect (min_area_mm2 at min_depth_mm), not
+    // just a share of the noise of a layer that already fits. It need not explain most of the misfit: after a
+    // shift the new layers are where they should be in the camera's view and only the layers below are off.
+    registration.explained_mm3 = (unshifted.cost - registration.shift.cost) * registered_cells * cell_area;
+    const Eigen::Vector2d offset = Eigen::Vector2d(registration.shift.dx, registration.shift.dy) * grid.cell_mm;
+    // Along the scan axis the map holds one profile per step: an offset under a step is where the samples fell.
+    const double along = std::abs(options.scan_axis == 0 ? offset.x() : offset.y());
+    const double across = std::abs(options.scan_axis == 0 ? offset.y() : offset.x());
+    const bool large_enough =
+        offset.norm() >= options.min_shift_mm &&
+        (across >= options.min_shift_mm || along >= std::max(options.min_shift_mm, options.scan_step_mm) - 1e-6);
+    registration.accepted = large_enough && registration.shift.cost < 0.9 * unshifted.cost &&
+                            registration.explained_mm3 >= options.min_area_mm2 * options.min_depth_mm;
+    return registration;
+  };
+  const Registration whole = register_with(registered, ShiftModel::Whole);
+  const Registration ledge = register_with(ledge_registered, ShiftModel::Ledge);
+  const bool by_ledge = ledge.accepted && (!whole.accepted || ledge.explained_mm3 > whole.explained_mm3);
+  const Registration& registration = by_ledge ? ledge : whole;
+  comparison.shift_mm = Eigen::Vector2d(registration.shift.dx, registration.shift.dy) * grid.cell_mm;
+  const bool shifted = registration.accepted;
+  const int use_dx = shifted ? registration.shift.dx : 0;
+  const int use_dy = shifted ? registration.shift.dy : 0;
 
   // Deviation (after the shift, so a shifted layer is not also reported as missing + excess crescents).
   comparison.deviation_mm = cv::Mat1f(measured.size(), std::numeric_limits<float>::quiet_NaN());
@@ -301,7 +345,8 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
       ++checked_cells;
       if (!std::isfinite(measured(row, column))) continue;
       ++measured_cells;
-      const float deviation = measured(row, column) - expected_or_bed(expected, row - use_dy, column - use_dx);
+      const float deviation =
+          measured(row, column) - shifted_expected(expected, row, column, use_dx, use_dy, registration.model);
       comparison.deviation_mm(row, column) = deviation;
       if (part(row, column) != 0 && judged(row, column) != 0) part_deviations.push_back(deviation);
     }

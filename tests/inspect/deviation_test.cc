@@ -232,6 +232,34 @@ TEST_CASE("a layer shift is registered on slopes that are not judged", "[deviati
   CHECK(of_type(clean, DefectType::LayerShift).empty());
 }
 
+TEST_CASE("a shift of a prismatic part shows as a ledge of the layers below", "[deviation]") {
+  // The head lost 0.6 mm in Y three layers ago, the camera with it: the new layers stand where the model has
+  // them, the old ones (0.6 mm lower) stick out as a 0.6 mm ledge along the -Y wall, which the scan places to
+  // within a cell (Y is across the scan axis). Moving the whole expected block explains nothing.
+  const auto expected = expected_block(5.0);
+  DefectOptions options;
+  options.scan_step_mm = 1.0;
+  cv::Mat1f truth(expected.size(), std::numeric_limits<float>::quiet_NaN());
+  truth(cv::Rect(50, 50 - 3, 100, 100)).setTo(4.4f);
+  truth(cv::Rect(50, 50, 100, 100)).setTo(5.0f);
+  const auto comparison = compare_layer(measure(truth, 0.02), expected, kGrid, options);
+  const auto shifts = of_type(comparison, DefectType::LayerShift);
+  REQUIRE(shifts.size() == 1);
+  CHECK(shifts[0].shift_mm.x() == Approx(0.0).margin(0.01));
+  CHECK(shifts[0].shift_mm.y() == Approx(-0.6).margin(0.01));
+  CHECK(comparison.defects.size() == 1);  // the ledge is the shift's, not an excess beside the part
+
+  // Walls one cell wider than the model all round, and a 0.4 mm ledge of the first layer (an elephant's foot)
+  // along one wall, are no shift.
+  cv::Mat1f wide(expected.size(), std::numeric_limits<float>::quiet_NaN());
+  wide(cv::Rect(49, 49, 102, 102)).setTo(5.0f);
+  CHECK(of_type(compare_layer(measure(wide, 0.02), expected, kGrid, options), DefectType::LayerShift).empty());
+  cv::Mat1f foot(expected.size(), std::numeric_limits<float>::quiet_NaN());
+  foot(cv::Rect(50, 50 - 2, 100, 100)).setTo(0.2f);
+  foot(cv::Rect(50, 50, 100, 100)).setTo(5.0f);
+  CHECK(of_type(compare_layer(measure(foot, 0.02), expected, kGrid, options), DefectType::LayerShift).empty());
+}
+
 TEST_CASE("a height drift is judged over at least the smallest defect's area", "[deviation]") {
   // A pyramid's tip: 1 mm2 judged, 0.3 mm low (a drift's offset, a region's area too small).
   cv::Mat1f expected(200, 200, std::numeric_limits<float>::quiet_NaN());
