@@ -468,13 +468,21 @@ int main(int argc, char** argv) {
         int alarms = 0;
         const nlohmann::json report = nlohmann::json::parse(read_file(run.folder / "report.json"));
         double worst_median_abs = 0.0;
+        double worst_surface = 0.0;  // over the layers with a solid surface of at least 2 x 2 mm
+        int surface_layers = 0;
         double coverage = 0.0;
         for (const auto& l : report["layers"]) {
           if (!l["defects"].empty()) ++alarms;
           worst_median_abs = std::max(worst_median_abs, l.value("median_abs_deviation_mm", 0.0));
+          if (l.value("surface_area_mm2", 0.0) >= 4.0) {
+            ++surface_layers;
+            worst_surface = std::max(worst_surface, l.value("surface_median_abs_deviation_mm", 0.0));
+          }
           coverage += l.value("coverage", 0.0);
         }
         entry["worst_median_abs_deviation_mm"] = worst_median_abs;
+        entry["worst_surface_median_abs_deviation_mm"] = worst_surface;
+        entry["surface_layers"] = surface_layers;
         entry["mean_coverage"] = report["layers"].empty() ? 0.0 : coverage / report["layers"].size();
         entry["layers_scanned"] = run.layers_scanned;
         entry["layers_with_alarm"] = alarms;
@@ -541,9 +549,11 @@ int main(int argc, char** argv) {
   for (const auto& entry : clean_results) {
     scanned += entry["layers_scanned"].get<int>();
     alarms += entry["layers_with_alarm"].get<int>();
-    std::printf("clean %-28s %3d/%3d scanned layers with a false alarm; worst layer median |dev| %.3f mm; coverage %.2f%s\n",
+    std::printf("clean %-28s %3d/%3d scanned layers with a false alarm; worst layer median |dev| %.3f mm, on solid "
+                "surfaces %.3f mm (%d layers); coverage %.2f%s\n",
                 entry["part"].get<std::string>().c_str(), entry["layers_with_alarm"].get<int>(),
                 entry["layers_scanned"].get<int>(), entry.value("worst_median_abs_deviation_mm", 0.0),
+                entry.value("worst_surface_median_abs_deviation_mm", 0.0), entry.value("surface_layers", 0),
                 entry.value("mean_coverage", 0.0),
                 entry.contains("error") ? (" (" + entry["error"].get<std::string>() + ")").c_str() : "");
   }

@@ -146,16 +146,37 @@ std::array<double, 4> bbox_of(const cv::Rect& cells, const GridGeometry& grid) {
 
 
 // A defect for connected region `label` of connectedComponentsWithStats: its box, area and centroid.
-Defect region_defect(DefectType type, const cv::Mat& region_stats, const cv::Mat& centroids, int label,
-                     const GridGeometry& grid) {
+// The 8-connected regions of `mask` of at least `min_area_mm2`, each as a defect of `type` with its box, area and
+// centroid filled in, and the cells that make it up.
+struct Region {
   Defect defect;
-  defect.type = type;
-  const cv::Rect box = region_box(region_stats, label);
-  defect.bbox_mm = bbox_of(box, grid);
-  defect.area_mm2 = region_stats.at<int>(label, cv::CC_STAT_AREA) * grid.cell_mm * grid.cell_mm;
-  defect.centroid_mm =
-      grid.origin_mm + Eigen::Vector2d(centroids.at<double>(label, 0), centroids.at<double>(label, 1)) * grid.cell_mm;
-  return defect;
+  std::vector<cv::Point> cells;  // (x = column, y = row)
+};
+
+std::vector<Region> regions_of(const cv::Mat1b& mask, double min_area_mm2, DefectType type, const GridGeometry& grid) {
+  cv::Mat labels, region_stats, centroids;
+  const int count = cv::connectedComponentsWithStats(mask, labels, region_stats, centroids, 8, CV_32S);
+  std::vector<Region> regions(static_cast<std::size_t>(std::max(count, 1)));
+  for (int label = 1; label < count; ++label) {
+    Defect& defect = regions[static_cast<std::size_t>(label)].defect;
+    defect.type = type;
+    defect.bbox_mm = bbox_of(region_box(region_stats, label), grid);
+    defect.area_mm2 = region_stats.at<int>(label, cv::CC_STAT_AREA) * grid.cell_mm * grid.cell_mm;
+    defect.centroid_mm =
+        grid.origin_mm + Eigen::Vector2d(centroids.at<double>(label, 0), centroids.at<double>(label, 1)) * grid.cell_mm;
+  }
+  for (int row = 0; row < labels.rows; ++row) {
+    for (int column = 0; column < labels.cols; ++column) {
+      const int label = labels.at<int>(row, column);
+      if (label > 0) regions[static_cast<std::size_t>(label)].cells.emplace_back(column, row);
+    }
+  }
+  std::vector<Region> large;
+  for (int label = 1; label < count; ++label) {
+    if (regions[static_cast<std::size_t>(label)].defect.area_mm2 >= min_area_mm2)
+      large.push_back(std::move(regions[static_cast<std::size_t>(label)]));
+  }
+  return large;
 }
 
 // The under-extrusion regions: cells of `eligible` where the mean of (deviation - median) over a square window of
@@ -185,26 +206,15 @@ std::vector<Defect> under_extrusion_regions(const cv::Mat1f& deviation, const cv
     }
   }
   std::vector<Defect> defects;
-  const double cell_area = grid.cell_mm * grid.cell_mm;
-  cv::Mat labels, region_stats, centroids;
-  const int count = cv::connectedComponentsWithStats(dip, labels, region_stats, centroids, 8, CV_32S);
-  for (int label = 1; label < count; ++label) {
-    const double area = region_stats.at<int>(label, cv::CC_STAT_AREA) * cell_area;
-    if (area < options.min_under_extrusion_area_mm2) continue;
-    Defect defect = region_defect(DefectType::UnderExtrusion, region_stats, centroids, label, grid);
-    const cv::Rect box = region_box(region_stats, label);
+  for (Region& region : regions_of(dip, options.min_under_extrusion_area_mm2, DefectType::UnderExtrusion, grid)) {
+    Defect& defect = region.defect;
     double total = 0.0;
-    int cells = 0;
-    for (int row = box.y; row < box.y + box.height; ++row) {
-      for (int column = box.x; column < box.x + box.width; ++column) {
-        if (labels.at<int>(row, column) != label) continue;
-        const float value = deviation(row, column);
-        total += value;
-        ++cells;
-        if (value < defect.max_deviation_mm) defect.max_deviation_mm = value;
-      }
+    for (const cv::Point& cell : region.cells) {
+      const float value = deviation(cell.y, cell.x);
+      total += value;
+      if (value < defect.max_deviation_mm) defect.max_deviation_mm = value;
     }
-    defect.mean_deviation_mm = total / std::max(cells, 1);
+    defect.mean_deviation_mm = total / std::max<std::size_t>(region.cells.size(), 1);
     defects.push_back(defect);
   }
   return defects;
@@ -254,7 +264,7 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   // not (the scan places a step to within half a step_mm, and either side is off by its height), nor do the gaps
   // of sparse infill (their expected height is unknown). Ledge: the ledge lies along the walls, so cells near a
   // wall across the scan axis take part from one cell away (the scan places those walls to within a cell); near
-  // a wall along it they do not, as for the whole model.
+  // a wall along it they do not, out to half a scan step more than for the whole model.
   cv::Mat1b registered = comparison.checked.clone();
   cv::Mat1b ledge_registered(expected.size(), static_cast<std::uint8_t>(0));
   {
@@ -282,8 +292,12 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
     cv::dilate(jump, jump, cv::Mat::ones(2 * reach + 1, 2 * reach + 1, CV_8U));
     cv::Mat1f& along = options.scan_axis == 0 ? jump_x : jump_y;
     const cv::Mat1f& across = options.scan_axis == 0 ? jump_y : jump_x;
+    // Along the scan axis a wall is placed to within half a step: the clearance grows by that much.
+    const int reach_along =
+        std::max(reach, static_cast<int>(std::lround((options.step_clearance_mm + options.scan_step_mm / 2) / grid.cell_mm)));
     cv::dilate(along, along,
-               options.scan_axis == 0 ? cv::Mat::ones(1, 2 * reach + 1, CV_8U) : cv::Mat::ones(2 * reach + 1, 1, CV_8U));
+               options.scan_axis == 0 ? cv::Mat::ones(1, 2 * reach_along + 1, CV_8U)
+                                      : cv::Mat::ones(2 * reach_along + 1, 1, CV_8U));
     for (int row = 0; row < surface.rows; ++row) {
       for (int column = 0; column < surface.cols; ++column) {
         if (checked_or_not(row, column) == 0) continue;
@@ -323,6 +337,27 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
         (across >= options.min_shift_mm || along >= std::max(options.min_shift_mm, options.scan_step_mm) - 1e-6);
     registration.accepted = large_enough && registration.shift.cost < 0.9 * unshifted.cost &&
                             registration.explained_mm3 >= options.min_area_mm2 * options.min_depth_mm;
+    if (registration.accepted && model == ShiftModel::Ledge) {
+      // The ledge adds material and takes none away, so it can explain any excess along a wall unless the cells
+      // it adds are seen: most of them measured (not in the shadow of the wall), and most of those nearer the
+      // ledge than the bed.
+      int ledge_cells = 0, seen = 0, fitting = 0;
+      for (int row = 0; row < measured.rows; ++row) {
+        for (int column = 0; column < measured.cols; ++column) {
+          if (cells(row, column) == 0) continue;
+          const float here = expected_or_bed(expected, row, column);
+          const float ledge =
+              shifted_expected(expected, row, column, registration.shift.dx, registration.shift.dy, model);
+          if (ledge - here < options.min_depth_mm) continue;
+          ++ledge_cells;
+          const float value = measured(row, column);
+          if (!std::isfinite(value)) continue;
+          ++seen;
+          if (std::abs(value - ledge) < std::abs(value - here)) ++fitting;
+        }
+      }
+      registration.accepted = seen >= 0.5 * ledge_cells && fitting >= 0.5 * seen;
+    }
     return registration;
   };
   const Registration whole = register_with(registered, ShiftModel::Whole);
@@ -357,6 +392,19 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   std::vector<double> absolute = part_deviations;
   for (auto& value : absolute) value = std::abs(value);
   comparison.median_abs_deviation_mm = absolute.empty() ? 0.0 : robust_stats(absolute).median;
+  {
+    cv::Mat1b surface = part & judged;
+    cv::erode(surface, surface, disc(static_cast<int>(std::lround(1.0 / grid.cell_mm))));
+    std::vector<double> on_surface;
+    for (int row = 0; row < surface.rows; ++row) {
+      for (int column = 0; column < surface.cols; ++column) {
+        const float deviation = comparison.deviation_mm(row, column);
+        if (surface(row, column) != 0 && std::isfinite(deviation)) on_surface.push_back(std::abs(deviation));
+      }
+    }
+    comparison.surface_area_mm2 = static_cast<double>(on_surface.size()) * cell_area;
+    comparison.surface_median_abs_deviation_mm = on_surface.empty() ? 0.0 : robust_stats(on_surface).median;
+  }
 
   if (shifted) {
     Defect defect;
@@ -425,34 +473,25 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   cv::erode(part, inner, disc(static_cast<int>(std::lround(1.5 / grid.cell_mm))));
   const double measured_part_area = static_cast<double>(part_deviations.size()) * cell_area;
   const auto add_regions = [&](const cv::Mat1b& mask, bool missing) {
-    cv::Mat labels, region_stats, centroids;
-    const int count = cv::connectedComponentsWithStats(mask, labels, region_stats, centroids, 8, CV_32S);
-    for (int label = 1; label < count; ++label) {
-      const double area = region_stats.at<int>(label, cv::CC_STAT_AREA) * cell_area;
-      if (area < options.min_area_mm2) continue;
-      Defect defect = region_defect(DefectType::MissingMaterial, region_stats, centroids, label, grid);
-      const cv::Rect box = region_box(region_stats, label);
+    for (Region& region : regions_of(mask, options.min_area_mm2, DefectType::MissingMaterial, grid)) {
+      Defect& defect = region.defect;
       double sum = 0.0;
       double measured_sum = 0.0;
-      int cells = 0;
+      const int cells = static_cast<int>(region.cells.size());
       int on_edge = 0;
       int inside = 0;
-      for (int row = box.y; row < box.y + box.height; ++row) {
-        for (int column = box.x; column < box.x + box.width; ++column) {
-          if (labels.at<int>(row, column) != label) continue;
-          const float deviation = comparison.deviation_mm(row, column);
-          sum += deviation;
-          measured_sum += measured(row, column);
-          ++cells;
-          if (std::abs(deviation) > std::abs(defect.max_deviation_mm)) defect.max_deviation_mm = deviation;
-          if (part(row, column) != 0) {
-            ++inside;
-            if (inner(row, column) == 0) ++on_edge;
-          }
+      for (const cv::Point& cell : region.cells) {
+        const float deviation = comparison.deviation_mm(cell.y, cell.x);
+        sum += deviation;
+        measured_sum += measured(cell.y, cell.x);
+        if (std::abs(deviation) > std::abs(defect.max_deviation_mm)) defect.max_deviation_mm = deviation;
+        if (part(cell.y, cell.x) != 0) {
+          ++inside;
+          if (inner(cell.y, cell.x) == 0) ++on_edge;
         }
       }
       defect.mean_deviation_mm = sum / std::max(cells, 1);
-      if (missing && area >= options.detached_fraction * measured_part_area) {
+      if (missing && defect.area_mm2 >= options.detached_fraction * measured_part_area) {
         // Most of the part is low: gone (the bed shows through) or uniformly too low.
         defect.type = measured_sum / std::max(cells, 1) <= 0.5 ? DefectType::DetachedPart : DefectType::HeightDrift;
       } else if (missing) {

@@ -93,6 +93,8 @@ TEST_CASE("print job: a clean print is scanned, matches its model and reports ev
   const nlohmann::json last = read_json(work / "job/layers/0019/layer.json");
   CHECK(std::abs(last["median_deviation_mm"].get<double>()) <= 0.05);
   CHECK(last["median_abs_deviation_mm"].get<double>() <= 0.05);
+  CHECK(last["surface_area_mm2"].get<double>() > 25.0);
+  CHECK(last["surface_median_abs_deviation_mm"].get<double>() <= 0.05);
   CHECK(std::filesystem::exists(work / "job/reference.json"));
   CHECK(std::filesystem::exists(work / "job/report.html"));
   CHECK(std::filesystem::exists(work / "job/points.ply"));

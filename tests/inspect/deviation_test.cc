@@ -48,6 +48,30 @@ TEST_CASE("a clean layer has no defects and full coverage", "[deviation]") {
   CHECK(comparison.coverage == Approx(1.0));
   CHECK(std::abs(comparison.median_deviation_mm) < 0.01);
   CHECK(comparison.median_abs_deviation_mm == Approx(0.03 * 0.6745).margin(0.005));
+  CHECK(comparison.surface_area_mm2 == Approx(18.0 * 18.0).margin(1.0));  // 1 mm in from the outline
+  CHECK(comparison.surface_median_abs_deviation_mm == Approx(0.03 * 0.6745).margin(0.005));
+}
+
+TEST_CASE("height accuracy is taken on solid surfaces, not on the flanks of beads", "[deviation]") {
+  // A 20 x 20 mm top whose outer 0.6 mm (the rounded flanks of its perimeters) reads 0.15 mm low, and a
+  // 1.2 mm band of perimeters around a hole that reads 0.1 mm low all over.
+  const auto expected = expected_block(5.0);
+  cv::Mat1f truth = expected.clone();
+  truth(cv::Rect(50, 50, 100, 100)).setTo(4.85f);
+  truth(cv::Rect(53, 53, 94, 94)).setTo(5.0f);
+  const auto top = compare_layer(measure(truth, 0.01), expected, kGrid, DefectOptions{});
+  CHECK(top.surface_median_abs_deviation_mm < 0.02);
+  CHECK(top.surface_area_mm2 == Approx(18.0 * 18.0).margin(1.0));
+
+  cv::Mat1f band = expected.clone();
+  band(cv::Rect(56, 56, 88, 88)).setTo(std::numeric_limits<float>::quiet_NaN());
+  cv::Mat1f low = band.clone();
+  low(cv::Rect(50, 50, 100, 100)).setTo(4.9f);
+  low(cv::Rect(56, 56, 88, 88)).setTo(std::numeric_limits<float>::quiet_NaN());
+  const auto ring = compare_layer(measure(low, 0.01), band, kGrid, DefectOptions{});
+  CHECK(ring.median_abs_deviation_mm == Approx(0.1).margin(0.01));
+  CHECK(ring.surface_area_mm2 == 0.0);
+  CHECK(ring.surface_median_abs_deviation_mm == 0.0);
 }
 
 TEST_CASE("missing material is found where it is, at its size", "[deviation]") {
@@ -254,6 +278,22 @@ TEST_CASE("a shift of a prismatic part shows as a ledge of the layers below", "[
   cv::Mat1f wide(expected.size(), std::numeric_limits<float>::quiet_NaN());
   wide(cv::Rect(49, 49, 102, 102)).setTo(5.0f);
   CHECK(of_type(compare_layer(measure(wide, 0.02), expected, kGrid, options), DefectType::LayerShift).empty());
+  // A round part whose +X outline reads up to 0.6 mm wide where the scan sees it, with the wall's shadow
+  // beyond: a ledge there would lie mostly in the shadow, unseen, so it explains nothing.
+  cv::Mat1f round(expected.size(), std::numeric_limits<float>::quiet_NaN());
+  cv::Mat1f smeared = round.clone();
+  for (int r = 0; r < round.rows; ++r) {
+    for (int c = 0; c < round.cols; ++c) {
+      const double radius = std::hypot(r - 100.0, c - 100.0) * kCell;
+      if (radius <= 10.0) round(r, c) = smeared(r, c) = 5.0f;
+      if (c > 100 && radius > 10.0 && radius <= 10.6) smeared(r, c) = 5.0f;
+      if (c > 100 && radius > 10.0 && (c - 100) * kCell > 4.0) smeared(r, c) = -1.0f;  // shadow (below: NaN)
+    }
+  }
+  cv::Mat1f seen = measure(smeared, 0.02);
+  seen.setTo(std::numeric_limits<float>::quiet_NaN(), smeared == -1.0f);
+  CHECK(of_type(compare_layer(seen, round, kGrid, options), DefectType::LayerShift).empty());
+
   cv::Mat1f foot(expected.size(), std::numeric_limits<float>::quiet_NaN());
   foot(cv::Rect(50, 50 - 2, 100, 100)).setTo(0.2f);
   foot(cv::Rect(50, 50, 100, 100)).setTo(5.0f);

@@ -75,6 +75,11 @@ struct LayerComparison {
   double coverage = 0.0;    // measured share of the checked cells
   double median_deviation_mm = 0.0;
   double median_abs_deviation_mm = 0.0;
+  // Height accuracy on solid surfaces: the median |deviation| over the judged part cells at least 1 mm inside the
+  // judged region (the flanks of the beads at an outline, or a lone band of perimeters, are no surface), and the
+  // area of those cells (0 when the layer has no such surface).
+  double surface_median_abs_deviation_mm = 0.0;
+  double surface_area_mm2 = 0.0;
   Eigen::Vector2d shift_mm{0, 0};  // best registration offset of the measured part onto the expected
   std::vector<Defect> defects;
 };
