@@ -43,11 +43,15 @@ bool lit_point_for_row(const HeightField& surface, const CameraPose& pose, const
     return surface.height_mm(p.x_mm, p.y_mm) >= z;
   };
   // Light travels down the sheet from the emitter's side: the lit point is the highest z at which the sheet is
-  // at or below the surface. Coarse search from the top, then bisection.
+  // at or below the surface. Coarse search from the top, then bisection. The coarse heights are whole multiples
+  // of the step, so what a frame shows does not depend on the tallest thing on the bed, and the step is finer
+  // than the slivers the sheet cuts near an edge (at 0.05 mm, a 1 mm blob elsewhere made the sheet miss the top
+  // of a strip along the demo's edge and light the wall 0.1-0.3 mm lower).
   const double top = std::min(surface.max_height_mm + 0.01, pose.height_mm * 0.95);
-  constexpr double kStep = 0.05;
+  constexpr double kStep = 0.01;
   double z_hit = -1.0;
-  for (double z = top; z >= 0.0; z -= kStep) {
+  for (long step = static_cast<long>(std::floor(top / kStep)); step >= 0; --step) {
+    const double z = static_cast<double>(step) * kStep;
     if (under_surface(z)) {
       double above = z + kStep;
       double below = z;

@@ -112,3 +112,24 @@ TEST_CASE("a lit wall hidden from the camera is unmeasured, not a height", "[sce
   CHECK(x == Approx(60.0).margin(0.01));
   CHECK(column == Approx(camera.cx_px).margin(0.1));  // 80 / tan(65 deg) = 37.305, not quite 37.3
 }
+
+TEST_CASE("the lit point does not depend on the tallest thing elsewhere on the bed", "[scene]") {
+  // A fin 0.02 mm wide and 3 mm tall: the sheet runs through it over 0.02 mm of height only. A pillar far
+  // off the sheet's path sets the scene's tallest point; whatever its height, the fin's top is lit.
+  const printer::LaserCamera camera;
+  const double cot = 1.0 / std::tan(camera.sheet_angle_deg * 3.14159265358979323846 / 180.0);
+  printer::CameraPose pose;
+  pose.x_mm = 2.01 + 3.0 * cot;  // the sheet meets z = 3 at x = 2.01
+  for (const double pillar : {3.0, 3.013, 3.027, 3.041, 4.0, 5.5}) {
+    INFO("pillar " << pillar << " mm");
+    const printer::HeightField scene{[pillar](double x, double) {
+                                       if (x >= 2.0 && x <= 2.02) return 3.0;
+                                       return (x >= 40.0 && x <= 41.0) ? pillar : 0.0;
+                                     },
+                                     pillar};
+    double x, y, z, column;
+    REQUIRE(printer::lit_point_for_row(scene, pose, camera, 240.0, x, y, z, column));
+    CHECK(z == Approx(3.0).margin(1e-9));
+    CHECK(x == Approx(2.01).margin(0.02));
+  }
+}
