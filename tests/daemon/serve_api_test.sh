@@ -122,7 +122,9 @@ while :; do
   [ "$state" = "Operational finished" ] && break
   case "$state" in *failed*|*stopped*) fail "the job ended: $(cat "$work/body")" ;; esac
   [ $SECONDS -lt $deadline ] || fail "the job did not finish in 120 s: $(cat "$work/body")"
-  sleep 0.5
+  # At 5000x the hotend is at its target for a few seconds of wall time: poll often enough to see it on a
+  # loaded machine.
+  sleep 0.1
 done
 echo "ok: job finished: $(head -c 300 "$work/body")"
 [ "$heated" = True ] || fail "/api/printer never showed the hotend at its M109 S200 target during the job"
