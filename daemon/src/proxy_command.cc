@@ -280,6 +280,7 @@ class Proxy {
     request.layer_z_mm = layer.z_mm;
     request.region = layer.bbox_so_far;
     request.top_z_mm = layer.top_z_so_far_mm;
+    request.scan_number = scans_planned_;
     const gcode::ScanBlock block =
         gcode::plan_scan_block(state, request, machine_, plan_, detector_.uses_firmware_retraction());
     if (!block.valid) {
@@ -289,6 +290,7 @@ class Proxy {
     }
     last_scanned_z_ = layer.z_mm;
     last_scanned_index_ = layer.index;
+    ++scans_planned_;
     for (const std::string& line : block.lines) injected_ << line << '\n';
     injected_.flush();
     spdlog::info("layer {} (z {:.2f}) done: scanning {} steps while the host waits", layer.index, layer.z_mm,
@@ -387,6 +389,7 @@ class Proxy {
   int block_layer_ = -1;
   double last_scanned_z_ = 0.0;
   int last_scanned_index_ = -1;
+  int scans_planned_ = 0;  // layer scans injected so far (successive ones are staggered)
   bool finished_part_scanned_ = false;
   int scans_ = 0;
   int skipped_ = 0;

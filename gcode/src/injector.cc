@@ -74,6 +74,7 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
     requests[print.layers[0].start_line] = {reference, print.layers[0].start_line};
   }
   double last_scanned_z = 0.0;
+  int scan_number = 0;
   for (const Layer& layer : print.layers) {
     if (!options.plan.schedule.selects(layer.index, layer_count, layer.z_mm, last_scanned_z)) continue;
     if (options.plan.schedule.skip_unchanged && layer.segment_count == 0) {
@@ -91,6 +92,7 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
     request.layer_z_mm = layer.z_mm;
     request.region = layer.bbox_so_far;
     request.top_z_mm = layer.top_z_so_far_mm;
+    request.scan_number = scan_number++;
     requests[before] = {request, before};
     if (std::isfinite(layer.z_mm)) last_scanned_z = layer.z_mm;
   }

@@ -58,6 +58,7 @@ ScanPlanOptions ScanPlanOptions::from_config(const ConfigNode& node) {
   options.camera_above_nozzle_mm =
       node.number_in_or("camera_above_nozzle_mm", 0, 500, options.camera_above_nozzle_mm);
   options.fixed_camera_height_mm = node.number_in_or("fixed_camera_height_mm", 0, 1000, options.fixed_camera_height_mm);
+  options.stagger_steps = node.boolean_or("stagger_steps", options.stagger_steps);
   options.scan_axis = node.choice_or("scan_axis", {"x", "y"}, "x") == "x" ? kX : kY;
   auto pair = [&](const std::string& key, std::array<double, 2> fallback) {
     if (auto values = node.numbers_if(key)) {
@@ -137,15 +138,17 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
   if (block.scan_z_mm < scan_z) block.scan_z_mm += 0.001;                              // rounding must not go lower...
   if (block.scan_z_mm > max_z) block.scan_z_mm = std::floor(max_z * 1000.0) / 1000.0;  // ...nor above max Z
 
-  // Steps on a global grid (multiples of step_mm) so every scan of the print pairs with the reference scan.
+  // Steps on a global grid: multiples of step_mm, or for every other layer scan (staggered) the points halfway
+  // between them, so that successive scans sample the scan axis at step_mm / 2 between them.
   const int a = options.scan_axis;
+  const double phase = options.stagger_steps && request.layer_index >= 0 && request.scan_number % 2 != 0 ? 0.5 : 0.0;
   const int c = a == kX ? kY : kX;
   const double region_min[2] = {request.region.min_x, request.region.min_y};
   const double region_max[2] = {request.region.max_x, request.region.max_y};
   const double low = region_min[a] - options.margin_mm;
   const double high = region_max[a] + options.margin_mm;
-  const long long first = static_cast<long long>(std::floor(low / options.step_mm + 1e-9));
-  const long long last = static_cast<long long>(std::ceil(high / options.step_mm - 1e-9));
+  const long long first = static_cast<long long>(std::floor(low / options.step_mm - phase + 1e-9));
+  const long long last = static_cast<long long>(std::ceil(high / options.step_mm - phase - 1e-9));
   const double bed_min[2] = {profile.bed_min_mm[0], profile.bed_min_mm[1]};
   const double bed_max[2] = {profile.bed_max_mm[0], profile.bed_max_mm[1]};
   // Passes side by side across the scan axis, each centred on its share of the region; alternate directions.
@@ -161,7 +164,7 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
     }
     for (long long n = 0; n <= last - first && n < 100000; ++n) {
       const long long k = pass % 2 == 0 ? first + n : last - n;
-      const double laser = static_cast<double>(k) * options.step_mm;
+      const double laser = (static_cast<double>(k) + phase) * options.step_mm;
       const double nozzle = laser - options.laser_offset_mm[a];
       if (nozzle < bed_min[a] - 1e-9 || nozzle > bed_max[a] + 1e-9) {
         block.clipped = true;

@@ -69,6 +69,16 @@ TEST_CASE("injector: a small print gets neutral blocks with markers", "[gcode][i
     CHECK(result.scans[1].step_count == 31);
     CHECK(result.output.find("@layerscan snapshot layer=0 step=0 x=55 y=110 z=5.2 laser_x=95 laser_y=110") !=
           std::string::npos);
+    CHECK(result.scans[2].step_count == 31);  // not staggered unless asked
+    // Staggered: the next layer's scan steps halfway between, 94.5..125.5; the one after it on the grid again.
+    options.plan.stagger_steps = true;
+    const InjectionResult staggered = inject_scans(text, profile, options);
+    REQUIRE(staggered.scans.size() == 4);
+    CHECK(staggered.scans[1].step_count == 31);
+    CHECK(staggered.scans[2].step_count == 32);
+    CHECK(staggered.output.find("@layerscan snapshot layer=1 step=0 x=54.5 y=110 ") != std::string::npos);
+    CHECK(staggered.scans[3].step_count == 31);
+    CHECK(verify_injection(text, staggered.output, profile, options.plan).neutral);
   }
 }
 

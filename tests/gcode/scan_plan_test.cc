@@ -252,6 +252,36 @@ TEST_CASE("scan plan: schedules", "[gcode][scan]") {
   CHECK(listed.selects(9, 10, 0, 0));  // include_last
 }
 
+TEST_CASE("scan plan: successive layer scans step halfway between each other's steps", "[gcode][scan]") {
+  const MachineProfile profile;
+  ScanPlanOptions options;
+  options.stagger_steps = true;  // off by default
+  const auto lasers = [&](int layer_index, int scan_number) {
+    ScanRequest request = request_for(box(100, 90, 120, 130), 1.0);
+    request.layer_index = layer_index;
+    request.scan_number = scan_number;
+    const ScanBlock block = plan_scan_block(homed_at(50, 50, 1.2), request, profile, options, false);
+    REQUIRE(block.valid);
+    std::vector<double> positions;
+    for (const ScanStep& step : block.steps) positions.push_back(step.laser_mm[0]);
+    return positions;
+  };
+  const std::vector<double> even = lasers(4, 0);
+  const std::vector<double> odd = lasers(5, 1);
+  REQUIRE(even.size() == 31);  // 95..125
+  REQUIRE(odd.size() == 32);   // 94.5..125.5: still covers the region and its margins
+  CHECK(odd.front() == 94.5);
+  CHECK(odd.back() == 125.5);
+  for (std::size_t i = 0; i < even.size(); ++i) CHECK(odd[i + 1] - even[i] == 0.5);
+  CHECK(lasers(6, 2) == even);
+  CHECK(lasers(-1, 1) == even);  // the reference bed scan is never staggered
+  options.stagger_steps = false;
+  CHECK(lasers(5, 1) == even);
+  CHECK_FALSE(ScanPlanOptions{}.stagger_steps);
+  const auto root = layerscan::parse_config(R"({"scan_plan": {"stagger_steps": true}})", "p.json");
+  CHECK(ScanPlanOptions::from_config(root["scan_plan"]).stagger_steps);
+}
+
 TEST_CASE("scan plan: options from the profile, with field-naming errors", "[gcode][scan]") {
   const auto root = layerscan::parse_config(
       R"({"scan_plan": {"clearance_mm": 3, "step_mm": 0.5, "scan_axis": "y", "laser_offset_mm": [0, 35],

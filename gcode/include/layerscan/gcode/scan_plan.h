@@ -45,6 +45,12 @@ struct ScanPlanOptions {
   double fixed_camera_height_mm = 0.0;
   double min_clearance_mm = 1.0;  // below this (max Z reached) the layer is not scanned
   double step_mm = 1.0;
+  // Alternate layer scans step halfway between the multiples of step_mm, so two successive scans together
+  // sample the scan axis every step_mm / 2: an edge along it that one scan misses between its profiles (the
+  // ledge a layer shift along the scan axis leaves) falls on a profile of the next. Off by default: the defect
+  // thresholds were measured on the unstaggered sampling, and the staggered one meets other aliasing of the
+  // beads (bench/README.md, "Staggered steps").
+  bool stagger_steps = false;
   int scan_axis = kX;                                 // kX or kY: the laser line lies across it
   std::array<double, 2> laser_offset_mm{40.0, 0.0};   // laser line on the bed relative to the nozzle
   std::array<double, 2> camera_offset_mm{40.0, 0.0};  // camera axis relative to the nozzle (for the markers)
@@ -70,6 +76,7 @@ struct ScanRequest {
   double layer_z_mm = 0.0;
   BedBox region;          // what the laser must cover (machine XY)
   double top_z_mm = 0.0;  // highest material on the bed
+  int scan_number = 0;    // 0-based count of the layer scans before this one (odd ones are staggered)
 };
 
 struct ScanStep {
