@@ -181,7 +181,8 @@ std::vector<Region> regions_of(const cv::Mat1b& mask, double min_area_mm2, Defec
 
 // The under-extrusion regions: cells of `eligible` where the mean of (deviation - median) over a square window of
 // under_extrusion_window_mm (over the eligible cells in it, at least 40 % of the window) is at most
-// -under_extrusion_mm, in connected regions of at least min_under_extrusion_area_mm2.
+// -under_extrusion_mm, in connected regions of at least min_under_extrusion_area_mm2 whose cells at least half
+// that low span 1.5 scan steps along the scan axis and a window across it.
 std::vector<Defect> under_extrusion_regions(const cv::Mat1f& deviation, const cv::Mat1b& eligible, double median,
                                             const GridGeometry& grid, const DefectOptions& options) {
   cv::Mat1f sum(deviation.size(), 0.0f);
@@ -205,15 +206,31 @@ std::vector<Defect> under_extrusion_regions(const cv::Mat1f& deviation, const cv
         dip(row, column) = 255;
     }
   }
+  // The cells at least half that low must span two profiles along the scan axis (a profile that happens to run
+  // along the groove between two beads of a wall parallel to it reads low all along) and a window across it (a
+  // row of pits along one bead, or a seam, is narrower): a thin layer lowers a surface, not a line.
+  const double step_mm = options.scan_step_mm > 0 ? options.scan_step_mm : grid.cell_mm;
+  const int least_along = std::max(2, static_cast<int>(std::ceil(1.5 * step_mm / grid.cell_mm - 1e-9)));
+  const int least_across = std::max(2, static_cast<int>(std::lround(options.under_extrusion_window_mm / grid.cell_mm)));
   std::vector<Defect> defects;
   for (Region& region : regions_of(dip, options.min_under_extrusion_area_mm2, DefectType::UnderExtrusion, grid)) {
     Defect& defect = region.defect;
     double total = 0.0;
+    cv::Point low_from(std::numeric_limits<int>::max(), std::numeric_limits<int>::max());
+    cv::Point low_to(std::numeric_limits<int>::min(), std::numeric_limits<int>::min());
     for (const cv::Point& cell : region.cells) {
       const float value = deviation(cell.y, cell.x);
       total += value;
       if (value < defect.max_deviation_mm) defect.max_deviation_mm = value;
+      if (value - median <= -options.under_extrusion_mm / 2) {
+        low_from = {std::min(low_from.x, cell.x), std::min(low_from.y, cell.y)};
+        low_to = {std::max(low_to.x, cell.x), std::max(low_to.y, cell.y)};
+      }
     }
+    const cv::Point span = low_to - low_from + cv::Point(1, 1);
+    const int along = options.scan_axis == 0 ? span.x : span.y;
+    const int across = options.scan_axis == 0 ? span.y : span.x;
+    if (along < least_along || across < least_across) continue;
     defect.mean_deviation_mm = total / std::max<std::size_t>(region.cells.size(), 1);
     defects.push_back(defect);
   }

@@ -122,6 +122,29 @@ TEST_CASE("under-extrusion is a wide, shallow, grooved dip", "[deviation]") {
     REQUIRE(comparison.defects.size() == 1);
     CHECK(comparison.defects[0].type == DefectType::MissingMaterial);
   }
+  SECTION("one profile running along the groove between two beads is no dip; two profiles are") {
+    DefectOptions options;
+    options.scan_step_mm = 1.0;  // along X
+    cv::Mat1f groove = expected.clone();
+    groove(cv::Rect(60, 60, 5, 60)).setTo(4.82f);  // one profile's cells, 12 mm along a wall's beads
+    CHECK(compare_layer(measure(groove, 0.01), expected, kGrid, options).defects.empty());
+    groove(cv::Rect(60, 60, 10, 60)).setTo(4.82f);
+    const auto two =
+        of_type(compare_layer(measure(groove, 0.01), expected, kGrid, options), DefectType::UnderExtrusion);
+    CHECK(two.size() == 1);
+  }
+  SECTION("a row of pits across the profiles, 0.8 mm wide, is a line, not a thin layer") {
+    DefectOptions options;
+    options.scan_step_mm = 1.0;
+    cv::Mat1f pits = expected.clone();
+    pits(cv::Rect(60, 80, 50, 4)).setTo(4.65f);  // 10 mm along X, on every profile
+    const auto dips = [&]() {
+      return of_type(compare_layer(measure(pits, 0.01), expected, kGrid, options), DefectType::UnderExtrusion).size();
+    };
+    CHECK(dips() == 0);
+    pits(cv::Rect(60, 80, 50, 12)).setTo(4.8f);  // 2.4 mm across: a dip
+    CHECK(dips() == 1);
+  }
   SECTION("smaller than min_under_extrusion_area_mm2 is not reported") {
     DefectOptions options;
     options.min_under_extrusion_area_mm2 = 40.0;

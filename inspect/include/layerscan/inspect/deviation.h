@@ -42,7 +42,9 @@ struct DefectOptions {
   // Under-extrusion: thin beads leave grooves narrower than a scan's cell, so few cells reach min_depth_mm but the
   // surface reads low on average. A region of the judged part whose mean deviation over a window of
   // under_extrusion_window_mm, taken against the part's median, is at most -under_extrusion_mm, over at least
-  // min_under_extrusion_area_mm2 (larger than min_area_mm2: a shallow dip must be wide to be told from noise).
+  // min_under_extrusion_area_mm2 (larger than min_area_mm2: a shallow dip must be wide to be told from noise), seen
+  // on two profiles at least and over a window across them (a profile that runs along the groove between two beads
+  // reads low all along; a row of pits along one bead is a line, not a thin layer).
   double under_extrusion_mm = 0.06;
   double under_extrusion_window_mm = 2.0;
   double min_under_extrusion_area_mm2 = 9.0;
