@@ -24,6 +24,8 @@ inspect::DefectOptions defect_options_from_config(const ConfigNode& node) {
       {"outside_margin_mm", &options.outside_margin_mm, 0, 50},
       {"max_shift_mm", &options.max_shift_mm, 0, 50},
       {"min_shift_mm", &options.min_shift_mm, 0.01, 50},
+      {"min_ledge_mm", &options.min_ledge_mm, 0.001, 50},
+      {"min_ledge_share", &options.min_ledge_share, 0.001, 1},
       {"max_slope_step_mm", &options.max_slope_step_mm, 0.01, 100},
       {"step_clearance_mm", &options.step_clearance_mm, 0, 10},
       {"drift_threshold_mm", &options.drift_threshold_mm, 0.01, 100},

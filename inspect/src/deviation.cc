@@ -38,6 +38,9 @@ std::string DefectOptions::check() const {
   if (!(max_slope_step_mm > 0) || !(step_clearance_mm >= 0)) {
     return "defects: max_slope_step_mm > 0 and step_clearance_mm >= 0 required";
   }
+  if (!(min_ledge_mm > 0) || !(min_ledge_share > 0 && min_ledge_share <= 1)) {
+    return "defects: min_ledge_mm > 0 and min_ledge_share in (0, 1] required";
+  }
   if (!(drift_threshold_mm > 0)) return "defects: drift_threshold_mm must be > 0";
   if (!(detached_fraction > 0 && detached_fraction <= 1)) return "defects: detached_fraction must be in (0, 1]";
   if (!(bed_level_mm >= 0)) return "defects: bed_level_mm must be >= 0";
@@ -237,11 +240,53 @@ std::vector<Defect> under_extrusion_regions(const cv::Mat1f& deviation, const cv
   return defects;
 }
 
+// A layer shift along the scan axis, seen by the ledge the layers below leave along the walls facing that axis
+// (see DefectOptions::min_ledge_mm). Its lines: those across the part (rows when the scan axis is X) that hold a
+// sample off the model by at least min_ledge_mm, at least min_excess_mm above what is expected there (the bed, or
+// a brim the toolpaths laid). Returns the offset along the axis, signed towards the ledge (the median over those
+// lines of the widest ledge seen on each: the shift is at least that), or 0 when there is no such ledge.
+double ledge_along_scan_axis(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv::Mat1b& part,
+                             const cv::Mat1b& checked, const cv::Mat1f& beyond_wall_mm, const DefectOptions& options) {
+  const bool rows_are_lines = options.scan_axis == 0;
+  const int lines = rows_are_lines ? measured.rows : measured.cols;
+  const int length = rows_are_lines ? measured.cols : measured.rows;
+  int part_lines = 0;
+  std::vector<double> widths[2];  // per side (0: the wall's - side, 1: its + side), the widest ledge of each line
+  for (int line = 0; line < lines; ++line) {
+    bool on_part = false;
+    double widest[2] = {0.0, 0.0};
+    for (int i = 0; i < length; ++i) {
+      const int row = rows_are_lines ? line : i;
+      const int column = rows_are_lines ? i : line;
+      if (part(row, column) != 0) on_part = true;
+      const float beyond = beyond_wall_mm(row, column);
+      const float value = measured(row, column);
+      if (checked(row, column) == 0 || !std::isfinite(beyond) || !std::isfinite(value)) continue;
+      if (part(row, column) != 0 || value < expected_or_bed(expected, row, column) + options.min_excess_mm) continue;
+      if (std::abs(beyond) < options.min_ledge_mm || std::abs(beyond) > options.max_shift_mm) continue;
+      double& side = widest[beyond > 0 ? 1 : 0];
+      side = std::max(side, static_cast<double>(std::abs(beyond)));
+    }
+    if (on_part) ++part_lines;
+    for (int side = 0; side < 2; ++side) {
+      if (widest[side] > 0) widths[side].push_back(widest[side]);
+    }
+  }
+  if (part_lines == 0) return 0.0;
+  const int side = widths[1].size() > widths[0].size() ? 1 : 0;
+  const std::size_t seen = widths[side].size();
+  if (seen < options.min_ledge_share * part_lines || widths[1 - side].size() * 5 > seen) return 0.0;
+  std::vector<double>& found = widths[side];
+  std::nth_element(found.begin(), found.begin() + static_cast<std::ptrdiff_t>(seen / 2), found.end());
+  return (side == 1 ? 1.0 : -1.0) * found[seen / 2];
+}
+
 }  // namespace
 
 LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
                               const DefectOptions& options, const cv::Mat1b& expected_footprint,
-                              const cv::Mat1b& not_judged, const cv::Mat1b& excess_only) {
+                              const cv::Mat1b& not_judged, const cv::Mat1b& excess_only,
+                              const cv::Mat1f& beyond_wall_mm) {
   if (const auto problem = options.check(); !problem.empty()) throw DataError(problem);
   if (measured.size() != expected.size() || measured.empty()) {
     throw DataError("compare_layer: measured and expected maps must have the same, non-empty size");
@@ -252,6 +297,9 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   if ((!not_judged.empty() && not_judged.size() != expected.size()) ||
       (!excess_only.empty() && excess_only.size() != expected.size())) {
     throw DataError("compare_layer: the not-judged and excess-only masks must have the size of the maps");
+  }
+  if (!beyond_wall_mm.empty() && beyond_wall_mm.size() != expected.size()) {
+    throw DataError("compare_layer: the beyond-wall map must have the size of the maps");
   }
   if (!(grid.cell_mm > 0)) throw DataError("compare_layer: cell_mm must be > 0");
   const double cell_area = grid.cell_mm * grid.cell_mm;
@@ -382,9 +430,21 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   const bool by_ledge = ledge.accepted && (!whole.accepted || ledge.explained_mm3 > whole.explained_mm3);
   const Registration& registration = by_ledge ? ledge : whole;
   comparison.shift_mm = Eigen::Vector2d(registration.shift.dx, registration.shift.dy) * grid.cell_mm;
-  const bool shifted = registration.accepted;
-  const int use_dx = shifted ? registration.shift.dx : 0;
-  const int use_dy = shifted ? registration.shift.dy : 0;
+  bool shifted = registration.accepted;
+  double ledge_along = 0.0;  // a shift along the scan axis seen by its ledge: signed towards the ledge
+  // Registration moves whole cells, and along the scan axis a cell is placed only to within a step: a shift along
+  // it by less than a step shows instead as the ledge just off the walls facing the axis. The deviation stays
+  // unshifted: the ledge is not judged.
+  if (!shifted && !beyond_wall_mm.empty()) {
+    ledge_along = ledge_along_scan_axis(measured, expected, part, checked_or_not, beyond_wall_mm, options);
+    if (ledge_along != 0.0) {
+      shifted = true;
+      comparison.shift_mm =
+          options.scan_axis == 0 ? Eigen::Vector2d(ledge_along, 0.0) : Eigen::Vector2d(0.0, ledge_along);
+    }
+  }
+  const int use_dx = registration.accepted ? registration.shift.dx : 0;
+  const int use_dy = registration.accepted ? registration.shift.dy : 0;
 
   // Deviation (after the shift, so a shifted layer is not also reported as missing + excess crescents).
   comparison.deviation_mm = cv::Mat1f(measured.size(), std::numeric_limits<float>::quiet_NaN());
@@ -497,6 +557,7 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
       const int cells = static_cast<int>(region.cells.size());
       int on_edge = 0;
       int inside = 0;
+      int ledge_cells = 0;  // off the model on the side of a ledge along the scan axis
       for (const cv::Point& cell : region.cells) {
         const float deviation = comparison.deviation_mm(cell.y, cell.x);
         sum += deviation;
@@ -505,6 +566,10 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
         if (part(cell.y, cell.x) != 0) {
           ++inside;
           if (inner(cell.y, cell.x) == 0) ++on_edge;
+        } else if (ledge_along != 0.0) {
+          const float beyond = beyond_wall_mm(cell.y, cell.x);
+          if (std::isfinite(beyond) && beyond * ledge_along > 0 && std::abs(beyond) <= options.max_shift_mm)
+            ++ledge_cells;
         }
       }
       defect.mean_deviation_mm = sum / std::max(cells, 1);
@@ -513,6 +578,8 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
         defect.type = measured_sum / std::max(cells, 1) <= 0.5 ? DefectType::DetachedPart : DefectType::HeightDrift;
       } else if (missing) {
         defect.type = DefectType::MissingMaterial;
+      } else if (ledge_along != 0.0 && ledge_cells >= 0.8 * cells) {
+        continue;  // the ledge of the shift along the scan axis, reported as that
       } else {
         // Lifted edges: excess that lies inside the part, along its outline.
         const bool along_edge = inside >= 0.8 * cells && on_edge >= 0.6 * cells;

@@ -408,6 +408,55 @@ double ToolpathRaster::top_at(double x_mm, double y_mm) const {
   return top_mm_(row, column);
 }
 
+namespace {
+
+// A sample at `at` (of cell row, column) lies off the model: its signed distance along the scan axis from the
+// nearest wall within options.beyond_wall_mm (> 0: the sample is on the wall's + side), NaN if there is none.
+// The nearer side's wall is found on the cell-centre map `centre_top`, then placed by bisection on the model; a
+// wall nearer across the axis than along it does not count (NaN).
+double distance_beyond_wall(const Model& model, const cv::Mat1f& centre_top, const GridGeometry& grid, int row,
+                            int column, const Eigen::Vector2d& at, double z_printed_mm,
+                            const ExpectedLayerOptions& options) {
+  const int axis = options.scan_axis;
+  const int reach = static_cast<int>(std::ceil(options.beyond_wall_mm / grid.cell_mm)) + 1;
+  const auto material = [&](const Eigen::Vector2d& point) {
+    return model.top_at(point.x(), point.y(), z_printed_mm + 1e-6).has_value();
+  };
+  double best = kNaN;
+  for (const int direction : {-1, 1}) {
+    for (int n = 0; n <= reach; ++n) {
+      const int r = axis == 0 ? row : row + direction * n;
+      const int c = axis == 0 ? column + direction * n : column;
+      if (r < 0 || c < 0 || r >= centre_top.rows || c >= centre_top.cols) break;
+      if (!std::isfinite(centre_top(r, c))) continue;
+      // Material at this cell's centre: the wall lies between the sample and it.
+      Eigen::Vector2d off = at;
+      Eigen::Vector2d on = at;
+      on[axis] = grid.centre_of(r, c)[axis];
+      if (!material(on)) break;  // a sliver the centre map shows but the model does not: no wall to measure
+      for (int i = 0; i < 8; ++i) {
+        Eigen::Vector2d middle = (off + on) / 2.0;
+        (material(middle) ? on : off) = middle;
+      }
+      const double distance = (at[axis] - (off[axis] + on[axis]) / 2.0);
+      if (std::abs(distance) <= options.beyond_wall_mm && !(std::abs(distance) >= std::abs(best))) best = distance;
+      break;
+    }
+  }
+  // Only a wall that faces the scan axis more than across it: near a round wall's tangent to the axis a sample off
+  // it by a hair across is far off along.
+  if (std::isfinite(best)) {
+    for (const int direction : {-1, 1}) {
+      Eigen::Vector2d across = at;
+      across[1 - axis] += direction * std::abs(best);
+      if (material(across)) return kNaN;
+    }
+  }
+  return best;
+}
+
+}  // namespace
+
 ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolpaths, const GridGeometry& grid,
                                  const cv::Mat2f& sample_positions, double z_printed_mm, double layer_height_mm,
                                  const ExpectedLayerOptions& options) {
@@ -419,6 +468,7 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
   expected.footprint = cv::Mat1b::zeros(rows, columns);
   expected.not_judged = cv::Mat1b::zeros(rows, columns);
   expected.excess_only = cv::Mat1b::zeros(rows, columns);
+  expected.beyond_wall_mm = cv::Mat1f(rows, columns, kNaN);
   const double gap = std::max(options.gap_tolerance_mm, 1.5 * layer_height_mm);
   // The model's top at the cell centres (0 where there is no material), to find its outlines: a sample within
   // edge_tolerance_mm of a step in the model cannot say which side it belongs to.
@@ -458,6 +508,10 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
       const std::optional<double> model_top = model.top_at(at.x(), at.y(), z_printed_mm + 1e-6);
       const double laid = toolpaths.top_at(at.x(), at.y());
       if (!model_top) {
+        if (std::isfinite(sample[0]) && options.beyond_wall_mm > 0) {
+          expected.beyond_wall_mm(row, column) =
+              static_cast<float>(distance_beyond_wall(model, centre_top, grid, row, column, at, z_printed_mm, options));
+        }
         if (std::isfinite(laid)) {
           expected.expected_mm(row, column) = static_cast<float>(laid);
           ++expected.toolpath_only_cells;

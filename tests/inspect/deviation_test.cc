@@ -323,6 +323,82 @@ TEST_CASE("a shift of a prismatic part shows as a ledge of the layers below", "[
   CHECK(of_type(compare_layer(measure(foot, 0.02), expected, kGrid, options), DefectType::LayerShift).empty());
 }
 
+// For the block of expected_block: the along-X distance of each cell off the block's -X / +X walls, within 3 mm
+// on the rows the block spans (what expected_for_layer gives when each cell's sample is at its centre).
+cv::Mat1f beyond_block_walls() {
+  cv::Mat1f beyond(200, 200, std::numeric_limits<float>::quiet_NaN());
+  for (int r = 50; r < 150; ++r) {
+    for (int c = 35; c < 50; ++c) beyond(r, c) = static_cast<float>((c - 49.5) * kCell);
+    for (int c = 150; c < 165; ++c) beyond(r, c) = static_cast<float>((c - 149.5) * kCell);
+  }
+  return beyond;
+}
+
+TEST_CASE("a shift along the scan axis shows as a ledge just off the walls facing it", "[deviation]") {
+  // The head lost steps along X, the scan axis: the layers below stick out 0.5 mm beyond the -X wall, 0.6 mm
+  // lower than the top. One profile lit that ledge 0.3 mm off the wall; the cells around it take its sample (and
+  // near the wall, as on any wall along the scan axis, are not judged). Registration cannot place it: within half
+  // a scan step of the wall.
+  const auto expected = expected_block(5.0);
+  DefectOptions options;
+  options.scan_step_mm = 1.0;
+  cv::Mat1b not_judged(expected.size(), static_cast<std::uint8_t>(0));
+  not_judged.colRange(47, 53).setTo(255);
+  not_judged.colRange(147, 153).setTo(255);
+  cv::Mat1f truth = expected.clone();
+  truth(cv::Rect(46, 50, 4, 100)).setTo(4.4f);  // out to a cell beyond those not judged: no excess, the shift's
+  cv::Mat1f beyond = beyond_block_walls();
+  beyond(cv::Rect(46, 50, 4, 100)).setTo(-0.3f);
+  const auto comparison =
+      compare_layer(measure(truth, 0.02), expected, kGrid, options, cv::Mat1b(), not_judged, cv::Mat1b(), beyond);
+  const auto shifts = of_type(comparison, DefectType::LayerShift);
+  REQUIRE(shifts.size() == 1);
+  CHECK(shifts[0].shift_mm.x() == Approx(-0.3).margin(0.01));  // at least: the ledge seen
+  CHECK(shifts[0].shift_mm.y() == 0.0);
+  CHECK(comparison.defects.size() == 1);
+  // Without the samples' positions nothing tells the ledge from a wall placed within half a step.
+  CHECK(of_type(compare_layer(measure(truth, 0.02), expected, kGrid, options, cv::Mat1b(), not_judged),
+                DefectType::LayerShift)
+            .empty());
+
+  const auto shift_in = [&](const cv::Mat1f& seen, const cv::Mat1f& off) {
+    return !of_type(compare_layer(seen, expected, kGrid, options, cv::Mat1b(), not_judged, cv::Mat1b(), off),
+                    DefectType::LayerShift)
+                .empty();
+  };
+  SECTION("a seam's blob on a few lines is no ledge") {
+    cv::Mat1f blob = expected.clone();
+    blob(cv::Rect(48, 90, 2, 12)).setTo(4.8f);
+    cv::Mat1f off = beyond_block_walls();
+    off(cv::Rect(48, 90, 2, 12)).setTo(-0.3f);
+    CHECK_FALSE(shift_in(measure(blob, 0.02), off));
+  }
+  SECTION("walls wider than the model on both sides are no shift") {
+    cv::Mat1f wide = expected.clone();
+    wide(cv::Rect(48, 50, 2, 100)).setTo(5.0f);
+    wide(cv::Rect(150, 50, 2, 100)).setTo(5.0f);
+    cv::Mat1f off = beyond_block_walls();
+    off(cv::Rect(48, 50, 2, 100)).setTo(-0.2f);
+    off(cv::Rect(150, 50, 2, 100)).setTo(0.2f);
+    CHECK_FALSE(shift_in(measure(wide, 0.02), off));
+  }
+  SECTION("a bead's rounded edge a few hundredths off the wall is no ledge") {
+    cv::Mat1f off = beyond_block_walls();
+    off(cv::Rect(46, 50, 4, 100)).setTo(-0.05f);
+    CHECK_FALSE(shift_in(measure(truth, 0.02), off));
+  }
+  SECTION("an elephant's foot along the wall is too low to be a ledge") {
+    cv::Mat1f foot = expected.clone();
+    foot(cv::Rect(48, 50, 2, 100)).setTo(0.25f);
+    cv::Mat1f off = beyond_block_walls();
+    off(cv::Rect(48, 50, 2, 100)).setTo(-0.3f);
+    CHECK_FALSE(shift_in(measure(foot, 0.02), off));
+  }
+  SECTION("the bare bed off the walls is no ledge") {
+    CHECK_FALSE(shift_in(measure(expected, 0.02), beyond_block_walls()));
+  }
+}
+
 TEST_CASE("a height drift is judged over at least the smallest defect's area", "[deviation]") {
   // A pyramid's tip: 1 mm2 judged, 0.3 mm low (a drift's offset, a region's area too small).
   cv::Mat1f expected(200, 200, std::numeric_limits<float>::quiet_NaN());
@@ -350,6 +426,12 @@ TEST_CASE("unmeasured cells are neither good nor bad", "[deviation]") {
 
 TEST_CASE("comparison inputs are checked", "[deviation][badarg]") {
   const auto expected = expected_block(5.0);
+  CHECK_THROWS_WITH(compare_layer(expected, expected, kGrid, DefectOptions{}, cv::Mat1b(), cv::Mat1b(), cv::Mat1b(),
+                                  cv::Mat1f(10, 10, 0.0f)),
+                    Catch::Contains("beyond-wall map"));
+  DefectOptions no_share;
+  no_share.min_ledge_share = 0;
+  CHECK_THROWS_WITH(compare_layer(expected, expected, kGrid, no_share), Catch::Contains("min_ledge_share"));
   CHECK_THROWS(compare_layer(cv::Mat1f(10, 10, 0.0f), expected, kGrid, DefectOptions{}));
   DefectOptions bad;
   bad.min_depth_mm = 0;

@@ -206,3 +206,66 @@ TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gap
   const LayerComparison strict = compare_layer(measured, expected.expected_mm, grid, DefectOptions{}, expected.footprint);
   CHECK_FALSE(strict.defects.empty());
 }
+
+TEST_CASE("in-situ: samples just off a wall along the scan axis know how far off they are", "[in_situ]") {
+  // The 10 x 10 x 2 mm box at (100..110, 100..110), printed up to z = 1; X is the scan axis.
+  Model placed = Model::parse_stl(layerscan::testing::ascii_stl(layerscan::testing::box_facets({0, 0, 0}, {10, 10, 2})),
+                                  "box.stl");
+  placed.place(Eigen::Vector3d(105, 105, 0), 0.0);
+  GridLattice lattice{0.2};
+  int rows = 0, columns = 0;
+  const GridGeometry grid = lattice.grid_for({95, 95}, {115, 115}, rows, columns);
+  ToolpathRaster raster(GridGeometry{grid.origin_mm, 0.1}, rows * 2, columns * 2);
+  const auto cell = [&](double x, double y) {
+    return cv::Point(static_cast<int>(std::lround((x - grid.origin_mm.x()) / 0.2)),
+                     static_cast<int>(std::lround((y - grid.origin_mm.y()) / 0.2)));
+  };
+  // Samples (where the laser lit the surface) at the cells' centres, except three cells whose sample lies
+  // elsewhere, as a cell takes the nearest profile's sample.
+  cv::Mat2f samples(rows, columns);
+  for (int r = 0; r < rows; ++r) {
+    for (int c = 0; c < columns; ++c) {
+      const Eigen::Vector2d centre = grid.centre_of(r, c);
+      samples(r, c) = cv::Vec2f(static_cast<float>(centre.x()), static_cast<float>(centre.y()));
+    }
+  }
+  samples(cell(99.6, 105)) = cv::Vec2f(99.73f, 105.0f);    // 0.27 mm off the -X wall
+  samples(cell(110.2, 105)) = cv::Vec2f(110.41f, 105.0f);  // 0.41 mm off the +X wall
+  samples(cell(99.8, 103)) = cv::Vec2f(100.3f, 103.0f);    // a cell off the model whose sample is on it
+  const ExpectedLayer expected = expected_for_layer(placed, raster, grid, samples, 1.0, 0.2);
+  CHECK(expected.beyond_wall_mm(cell(99.6, 105)) == Approx(-0.27).margin(0.01));
+  CHECK(expected.beyond_wall_mm(cell(110.2, 105)) == Approx(0.41).margin(0.01));
+  CHECK(expected.beyond_wall_mm(cell(97.2, 107)) == Approx(-2.8).margin(0.01));
+  CHECK(std::isnan(expected.beyond_wall_mm(cell(99.8, 103))));  // on the model
+  CHECK(std::isnan(expected.beyond_wall_mm(cell(105, 105))));
+  CHECK(std::isnan(expected.beyond_wall_mm(cell(96.0, 105))));  // 4 mm off: beyond the search
+  CHECK(std::isnan(expected.beyond_wall_mm(cell(105, 99.0))));  // off a wall across the scan axis
+  // The box turned 30 degrees: off its wall facing 30 degrees from X a sample counts (0.3 mm off it is 0.35 mm off
+  // along X); off the wall facing 120 degrees it does not (nearer across X than along it).
+  Model turned = Model::parse_stl(layerscan::testing::ascii_stl(layerscan::testing::box_facets({0, 0, 0}, {10, 10, 2})),
+                                  "box.stl");
+  turned.place(Eigen::Vector3d(105, 105, 0), 30.0);
+  const auto off_wall = [&](double normal_deg, double distance) {
+    const double a = normal_deg * M_PI / 180.0;
+    return Eigen::Vector2d(105 + (5 + distance) * std::cos(a), 105 + (5 + distance) * std::sin(a));
+  };
+  cv::Mat2f turned_samples = samples.clone();
+  const Eigen::Vector2d facing = off_wall(30, 0.3), sideways = off_wall(120, 0.3);
+  turned_samples(cell(facing.x(), facing.y())) =
+      cv::Vec2f(static_cast<float>(facing.x()), static_cast<float>(facing.y()));
+  turned_samples(cell(sideways.x(), sideways.y())) =
+      cv::Vec2f(static_cast<float>(sideways.x()), static_cast<float>(sideways.y()));
+  const ExpectedLayer of_turned = expected_for_layer(turned, raster, grid, turned_samples, 1.0, 0.2);
+  CHECK(of_turned.beyond_wall_mm(cell(facing.x(), facing.y())) == Approx(0.3 / std::cos(M_PI / 6)).margin(0.01));
+  CHECK(std::isnan(of_turned.beyond_wall_mm(cell(sideways.x(), sideways.y()))));
+
+  // Across the scan axis when the head steps along Y.
+  ExpectedLayerOptions along_y;
+  along_y.scan_axis = 1;
+  const ExpectedLayer by_y = expected_for_layer(placed, raster, grid, samples, 1.0, 0.2, along_y);
+  CHECK(by_y.beyond_wall_mm(cell(105, 99.0)) == Approx(-1.0).margin(0.01));
+  CHECK(std::isnan(by_y.beyond_wall_mm(cell(99.6, 105))));
+  along_y.beyond_wall_mm = 0;  // off: NaN everywhere
+  const cv::Mat1f off = expected_for_layer(placed, raster, grid, samples, 1.0, 0.2, along_y).beyond_wall_mm;
+  CHECK(cv::countNonZero(off == off) == 0);
+}

@@ -25,6 +25,13 @@ struct DefectOptions {
   double outside_margin_mm = 3.0;    // cells this close outside the part are checked for excess
   double max_shift_mm = 3.0;         // layer-shift search range
   double min_shift_mm = 0.3;         // a registration offset at least this large is a layer shift
+  // A shift along the scan axis leaves the layers below sticking out of the walls facing it by less than a step,
+  // where registration cannot place them. It shows instead as samples off the model (beyond_wall_mm) by at least
+  // min_ledge_mm, min_excess_mm above the bed (or brim), on at least min_ledge_share of the lines across the part along
+  // one side and on at most a fifth as many on the other (a clean wall's rounded edge stays within a few hundredths of
+  // a mm of the model's; a blob or a seam covers a few lines).
+  double min_ledge_mm = 0.1;
+  double min_ledge_share = 0.2;
   // The profiles are scan_step_mm apart along scan_axis (0: X, 1: Y); 0 means one cell. Along that axis an edge is
   // placed only to within a step, so an offset along it counts as a shift only from one step on.
   double scan_step_mm = 0.0;
@@ -93,9 +100,14 @@ struct LayerComparison {
 // step of `expected`, still take part in the layer-shift registration). `excess_only` (optional) marks cells
 // whose expected height is uncertain, e.g. the gaps a slicer leaves in sparse infill: they are checked for excess
 // (a blob is a blob) but never for missing material, and take no part in the registration or the statistics.
+// `beyond_wall_mm` (optional, NaN elsewhere): for measured cells whose sample lies off the model near a wall facing
+// the scan axis, the sample's signed distance from that wall along the axis (> 0: on the wall's + side;
+// ExpectedLayer::beyond_wall_mm). It finds the shifts along that axis that registration, which moves whole cells,
+// cannot place to within a step.
 // Throws DataError on size mismatch or bad options.
 LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
                               const DefectOptions& options, const cv::Mat1b& expected_footprint = cv::Mat1b(),
-                              const cv::Mat1b& not_judged = cv::Mat1b(), const cv::Mat1b& excess_only = cv::Mat1b());
+                              const cv::Mat1b& not_judged = cv::Mat1b(), const cv::Mat1b& excess_only = cv::Mat1b(),
+                              const cv::Mat1f& beyond_wall_mm = cv::Mat1f());
 
 }  // namespace layerscan::inspect

@@ -162,6 +162,10 @@ struct ExpectedLayer {
   cv::Mat1b footprint;    // 255: the model's part at this height
   cv::Mat1b not_judged;   // 255: not judged at all (samples the scan cannot place: on outlines)
   cv::Mat1b excess_only;  // 255: checked for excess only (sparse infill and its gaps)
+  // Measured cells whose sample lies off the model but within ExpectedLayerOptions::beyond_wall_mm of a wall facing
+  // the scan axis: the sample's signed distance from that wall along the axis (> 0: on the wall's + side). NaN
+  // elsewhere. Material there is what a layer shift along the scan axis leaves (compare_layer).
+  cv::Mat1f beyond_wall_mm;
   int model_cells = 0;
   int toolpath_only_cells = 0;  // material the G-code laid outside the model (brim, skirt, supports)
 };
@@ -178,6 +182,8 @@ struct ExpectedLayerOptions {
   // A cell is judged only where the toolpaths lay the top as a surface at least this wide: solid layers and
   // bands of perimeters, not the lone lines of sparse infill.
   double solid_width_mm = 1.0;
+  // How far off a wall along the scan axis beyond_wall_mm is looked for (0: not at all).
+  double beyond_wall_mm = 3.0;
 };
 
 // Expected surface after printing up to `z_printed_mm`, at the positions the sampler measured (cell centres
