@@ -361,42 +361,28 @@ TEST_CASE("a shift along the scan axis shows as a ledge just off the walls facin
                 DefectType::LayerShift)
             .empty());
 
-  const auto shift_in = [&](const cv::Mat1f& seen, const cv::Mat1f& off) {
-    return !of_type(compare_layer(seen, expected, kGrid, options, cv::Mat1b(), not_judged, cv::Mat1b(), off),
-                    DefectType::LayerShift)
-                .empty();
+  // A shift found with `cells` (left, top, width, height) reading `height`, their samples `off_wall` mm off the
+  // nearer wall along X (and `cells2` likewise, if given).
+  const auto shift_with = [&](cv::Rect cells, float height, float off_wall, cv::Rect cells2 = {}, float off_wall2 = 0) {
+    cv::Mat1f seen = expected.clone();
+    cv::Mat1f off = beyond_block_walls();
+    for (const auto& [rect, value] : {std::pair{cells, off_wall}, {cells2, off_wall2}}) {
+      if (rect.area() == 0) continue;
+      seen(rect).setTo(height);
+      off(rect).setTo(value);
+    }
+    const auto compared =
+        compare_layer(measure(seen, 0.02), expected, kGrid, options, cv::Mat1b(), not_judged, cv::Mat1b(), off);
+    return !of_type(compared, DefectType::LayerShift).empty();
   };
-  SECTION("a seam's blob on a few lines is no ledge") {
-    cv::Mat1f blob = expected.clone();
-    blob(cv::Rect(48, 90, 2, 12)).setTo(4.8f);
-    cv::Mat1f off = beyond_block_walls();
-    off(cv::Rect(48, 90, 2, 12)).setTo(-0.3f);
-    CHECK_FALSE(shift_in(measure(blob, 0.02), off));
-  }
-  SECTION("walls wider than the model on both sides are no shift") {
-    cv::Mat1f wide = expected.clone();
-    wide(cv::Rect(48, 50, 2, 100)).setTo(5.0f);
-    wide(cv::Rect(150, 50, 2, 100)).setTo(5.0f);
-    cv::Mat1f off = beyond_block_walls();
-    off(cv::Rect(48, 50, 2, 100)).setTo(-0.2f);
-    off(cv::Rect(150, 50, 2, 100)).setTo(0.2f);
-    CHECK_FALSE(shift_in(measure(wide, 0.02), off));
-  }
-  SECTION("a bead's rounded edge a few hundredths off the wall is no ledge") {
-    cv::Mat1f off = beyond_block_walls();
-    off(cv::Rect(46, 50, 4, 100)).setTo(-0.05f);
-    CHECK_FALSE(shift_in(measure(truth, 0.02), off));
-  }
-  SECTION("an elephant's foot along the wall is too low to be a ledge") {
-    cv::Mat1f foot = expected.clone();
-    foot(cv::Rect(48, 50, 2, 100)).setTo(0.25f);
-    cv::Mat1f off = beyond_block_walls();
-    off(cv::Rect(48, 50, 2, 100)).setTo(-0.3f);
-    CHECK_FALSE(shift_in(measure(foot, 0.02), off));
-  }
-  SECTION("the bare bed off the walls is no ledge") {
-    CHECK_FALSE(shift_in(measure(expected, 0.02), beyond_block_walls()));
-  }
+  CHECK(shift_with(cv::Rect(46, 50, 4, 100), 4.4f, -0.3f));
+  // A seam's blob on a few lines is no ledge; nor are walls wider than the model on both sides, a bead's rounded
+  // edge a few hundredths off the wall, an elephant's foot along it (too low), or the bare bed.
+  CHECK_FALSE(shift_with(cv::Rect(48, 90, 2, 12), 4.8f, -0.3f));
+  CHECK_FALSE(shift_with(cv::Rect(48, 50, 2, 100), 5.0f, -0.2f, cv::Rect(150, 50, 2, 100), 0.2f));
+  CHECK_FALSE(shift_with(cv::Rect(46, 50, 4, 100), 4.4f, -0.05f));
+  CHECK_FALSE(shift_with(cv::Rect(48, 50, 2, 100), 0.25f, -0.3f));
+  CHECK_FALSE(shift_with(cv::Rect(), 0.0f, 0.0f));
 }
 
 TEST_CASE("a height drift is judged over at least the smallest defect's area", "[deviation]") {

@@ -20,6 +20,30 @@ std::vector<Eigen::Vector3d> profile_at(double x, double z_of_y_low, double z_of
   return points;
 }
 
+// A 10 x 10 x 2 mm box placed at (100..110, 100..110), a 0.2 mm grid over (95..115)^2 and an empty toolpath
+// raster at half its cell.
+struct BoxScene {
+  Model model;
+  GridGeometry grid;
+  int rows = 0, columns = 0;
+  ToolpathRaster raster;
+  // The cell whose centre is nearest (x, y).
+  cv::Point cell(double x, double y) const {
+    return cv::Point(static_cast<int>(std::lround((x - grid.origin_mm.x()) / grid.cell_mm)),
+                     static_cast<int>(std::lround((y - grid.origin_mm.y()) / grid.cell_mm)));
+  }
+};
+
+BoxScene box_scene(double rotation_deg = 0.0) {
+  Model model = Model::parse_stl(layerscan::testing::ascii_stl(layerscan::testing::box_facets({0, 0, 0}, {10, 10, 2})),
+                                 "box.stl");
+  model.place(Eigen::Vector3d(105, 105, 0), rotation_deg);
+  int rows = 0, columns = 0;
+  const GridGeometry grid = GridLattice{0.2}.grid_for({95, 95}, {115, 115}, rows, columns);
+  ToolpathRaster raster(GridGeometry{grid.origin_mm, 0.1}, rows * 2, columns * 2);
+  return {std::move(model), grid, rows, columns, std::move(raster)};
+}
+
 }  // namespace
 
 TEST_CASE("in-situ: the scanner from the study's profile triangulates the bed at the design distance", "[in_situ]") {
@@ -142,14 +166,12 @@ TEST_CASE("in-situ: the bed reference fits a tilted bed robustly and survives a 
 }
 
 TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gaps are not judged", "[in_situ]") {
-  // A 10 x 10 x 2 mm box at (100..110, 100..110); printed up to z = 1.0.
-  Model placed = Model::parse_stl(layerscan::testing::ascii_stl(layerscan::testing::box_facets({0, 0, 0}, {10, 10, 2})),
-                                  "box.stl");
-  placed.place(Eigen::Vector3d(105, 105, 0), 0.0);
-  GridLattice lattice{0.2};
-  int rows = 0, columns = 0;
-  const GridGeometry grid = lattice.grid_for({95, 95}, {115, 115}, rows, columns);
-  ToolpathRaster raster(GridGeometry{grid.origin_mm, 0.1}, rows * 2, columns * 2);
+  // The box printed up to z = 1.0.
+  BoxScene scene = box_scene();
+  const Model& placed = scene.model;
+  const GridGeometry& grid = scene.grid;
+  const int rows = scene.rows, columns = scene.columns;
+  ToolpathRaster& raster = scene.raster;
   // Perimeter loop and a sparse infill line at x = 105; a brim line outside at y = 98.
   const double z = 1.0;
   raster.add_segment({100.2, 100.2}, {109.8, 100.2}, z, 0.45);
@@ -164,10 +186,7 @@ TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gap
 
   const cv::Mat2f unsampled(rows, columns, cv::Vec2f(NAN, NAN));
   const ExpectedLayer expected = expected_for_layer(placed, raster, grid, unsampled, z, 0.2);
-  const auto cell = [&](double x, double y) {
-    return cv::Point(static_cast<int>(std::lround((x - grid.origin_mm.x()) / 0.2)),
-                     static_cast<int>(std::lround((y - grid.origin_mm.y()) / 0.2)));
-  };
+  const auto cell = [&](double x, double y) { return scene.cell(x, y); };
   CHECK(expected.footprint(cell(105, 105)) == 255);
   CHECK(expected.excess_only(cell(105, 105)) == 255);  // a lone infill line: too thin to judge missing material
   CHECK(expected.excess_only(cell(103, 105)) == 255);  // the gap beside it
@@ -208,18 +227,13 @@ TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gap
 }
 
 TEST_CASE("in-situ: samples just off a wall along the scan axis know how far off they are", "[in_situ]") {
-  // The 10 x 10 x 2 mm box at (100..110, 100..110), printed up to z = 1; X is the scan axis.
-  Model placed = Model::parse_stl(layerscan::testing::ascii_stl(layerscan::testing::box_facets({0, 0, 0}, {10, 10, 2})),
-                                  "box.stl");
-  placed.place(Eigen::Vector3d(105, 105, 0), 0.0);
-  GridLattice lattice{0.2};
-  int rows = 0, columns = 0;
-  const GridGeometry grid = lattice.grid_for({95, 95}, {115, 115}, rows, columns);
-  ToolpathRaster raster(GridGeometry{grid.origin_mm, 0.1}, rows * 2, columns * 2);
-  const auto cell = [&](double x, double y) {
-    return cv::Point(static_cast<int>(std::lround((x - grid.origin_mm.x()) / 0.2)),
-                     static_cast<int>(std::lround((y - grid.origin_mm.y()) / 0.2)));
-  };
+  // The box printed up to z = 1; X is the scan axis.
+  const BoxScene scene = box_scene();
+  const Model& placed = scene.model;
+  const GridGeometry& grid = scene.grid;
+  const int rows = scene.rows, columns = scene.columns;
+  const ToolpathRaster& raster = scene.raster;
+  const auto cell = [&](double x, double y) { return scene.cell(x, y); };
   // Samples (where the laser lit the surface) at the cells' centres, except three cells whose sample lies
   // elsewhere, as a cell takes the nearest profile's sample.
   cv::Mat2f samples(rows, columns);
@@ -242,9 +256,7 @@ TEST_CASE("in-situ: samples just off a wall along the scan axis know how far off
   CHECK(std::isnan(expected.beyond_wall_mm(cell(105, 99.0))));  // off a wall across the scan axis
   // The box turned 30 degrees: off its wall facing 30 degrees from X a sample counts (0.3 mm off it is 0.35 mm off
   // along X); off the wall facing 120 degrees it does not (nearer across X than along it).
-  Model turned = Model::parse_stl(layerscan::testing::ascii_stl(layerscan::testing::box_facets({0, 0, 0}, {10, 10, 2})),
-                                  "box.stl");
-  turned.place(Eigen::Vector3d(105, 105, 0), 30.0);
+  const Model turned = box_scene(30.0).model;
   const auto off_wall = [&](double normal_deg, double distance) {
     const double a = normal_deg * M_PI / 180.0;
     return Eigen::Vector2d(105 + (5 + distance) * std::cos(a), 105 + (5 + distance) * std::sin(a));
