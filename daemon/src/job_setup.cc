@@ -26,6 +26,7 @@ inspect::DefectOptions defect_options_from_config(const ConfigNode& node) {
       {"min_shift_mm", &options.min_shift_mm, 0.01, 50},
       {"min_ledge_mm", &options.min_ledge_mm, 0.001, 50},
       {"min_ledge_share", &options.min_ledge_share, 0.001, 1},
+      {"min_fit_slope", &options.min_fit_slope, 0.01, 100},
       {"max_slope_step_mm", &options.max_slope_step_mm, 0.01, 100},
       {"step_clearance_mm", &options.step_clearance_mm, 0, 10},
       {"drift_threshold_mm", &options.drift_threshold_mm, 0.01, 100},

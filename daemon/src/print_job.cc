@@ -449,7 +449,7 @@ void PrintJob::Impl::finish_scan(const ScanEndItem& item) {
   defect_options.scan_axis = expected_options.scan_axis;
   result.comparison = inspect::compare_layer(result.measured_mm, expected.expected_mm, result.grid, defect_options,
                                              expected.footprint, expected.not_judged, expected.excess_only,
-                                             expected.beyond_wall_mm);
+                                             expected.beyond_wall_mm, expected.model_slope);
 
   // The bare bed around the part should read 0: a reused reference that drifted shows here first.
   std::vector<double> bed_cells;

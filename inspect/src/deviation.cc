@@ -38,8 +38,8 @@ std::string DefectOptions::check() const {
   if (!(max_slope_step_mm > 0) || !(step_clearance_mm >= 0)) {
     return "defects: max_slope_step_mm > 0 and step_clearance_mm >= 0 required";
   }
-  if (!(min_ledge_mm > 0) || !(min_ledge_share > 0 && min_ledge_share <= 1)) {
-    return "defects: min_ledge_mm > 0 and min_ledge_share in (0, 1] required";
+  if (!(min_ledge_mm > 0) || !(min_ledge_share > 0 && min_ledge_share <= 1) || !(min_fit_slope > 0)) {
+    return "defects: min_ledge_mm > 0, min_ledge_share in (0, 1] and min_fit_slope > 0 required";
   }
   if (!(drift_threshold_mm > 0)) return "defects: drift_threshold_mm must be > 0";
   if (!(detached_fraction > 0 && detached_fraction <= 1)) return "defects: detached_fraction must be in (0, 1]";
@@ -281,12 +281,52 @@ double ledge_along_scan_axis(const cv::Mat1f& measured, const cv::Mat1f& expecte
   return (side == 1 ? 1.0 : -1.0) * found[seen / 2];
 }
 
+// A shift s along the scan axis fitted on slopes, where the measured surface reads expected - slope * s: least
+// squares over `cells` that are measured and slope by at least min_fit_slope (deviations clipped at 2 mm), with
+// the mean |deviation| before and after it.
+struct SlopeFit {
+  double shift_mm = 0.0;
+  double cost_before = 0.0;
+  double cost_after = 0.0;
+  int cells = 0;
+};
+
+SlopeFit fit_shift_on_slopes(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv::Mat1b& cells,
+                             const cv::Mat1f& model_slope, const DefectOptions& options) {
+  std::vector<std::pair<double, double>> samples;  // (deviation, slope)
+  double dot = 0.0, norm = 0.0;
+  for (int row = 0; row < measured.rows; ++row) {
+    for (int column = 0; column < measured.cols; ++column) {
+      const float slope = model_slope(row, column);
+      const float value = measured(row, column);
+      if (cells(row, column) == 0 || !std::isfinite(slope) || !std::isfinite(value)) continue;
+      if (std::abs(slope) < options.min_fit_slope) continue;
+      const double deviation =
+          std::clamp(static_cast<double>(value - expected_or_bed(expected, row, column)), -2.0, 2.0);
+      samples.emplace_back(deviation, slope);
+      dot += deviation * slope;
+      norm += static_cast<double>(slope) * slope;
+    }
+  }
+  SlopeFit fit;
+  fit.cells = static_cast<int>(samples.size());
+  if (samples.empty() || !(norm > 0)) return fit;
+  fit.shift_mm = -dot / norm;
+  for (const auto& [deviation, slope] : samples) {
+    fit.cost_before += std::abs(deviation);
+    fit.cost_after += std::abs(deviation + slope * fit.shift_mm);
+  }
+  fit.cost_before /= fit.cells;
+  fit.cost_after /= fit.cells;
+  return fit;
+}
+
 }  // namespace
 
 LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
                               const DefectOptions& options, const cv::Mat1b& expected_footprint,
                               const cv::Mat1b& not_judged, const cv::Mat1b& excess_only,
-                              const cv::Mat1f& beyond_wall_mm) {
+                              const cv::Mat1f& beyond_wall_mm, const cv::Mat1f& model_slope) {
   if (const auto problem = options.check(); !problem.empty()) throw DataError(problem);
   if (measured.size() != expected.size() || measured.empty()) {
     throw DataError("compare_layer: measured and expected maps must have the same, non-empty size");
@@ -298,8 +338,9 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
       (!excess_only.empty() && excess_only.size() != expected.size())) {
     throw DataError("compare_layer: the not-judged and excess-only masks must have the size of the maps");
   }
-  if (!beyond_wall_mm.empty() && beyond_wall_mm.size() != expected.size()) {
-    throw DataError("compare_layer: the beyond-wall map must have the size of the maps");
+  if ((!beyond_wall_mm.empty() && beyond_wall_mm.size() != expected.size()) ||
+      (!model_slope.empty() && model_slope.size() != expected.size())) {
+    throw DataError("compare_layer: the beyond-wall and slope maps must have the size of the maps");
   }
   if (!(grid.cell_mm > 0)) throw DataError("compare_layer: cell_mm must be > 0");
   const double cell_area = grid.cell_mm * grid.cell_mm;
@@ -433,14 +474,30 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   bool shifted = registration.accepted;
   double ledge_along = 0.0;  // a shift along the scan axis seen by its ledge: signed towards the ledge
   // Registration moves whole cells, and along the scan axis a cell is placed only to within a step: a shift along
-  // it by less than a step shows instead as the ledge just off the walls facing the axis. The deviation stays
-  // unshifted: the ledge is not judged.
+  // it by less than a step shows instead as the ledge just off the walls facing the axis, or on slopes as the
+  // model's slope times the shift. The deviation stays unshifted: neither the ledge nor such slopes are judged.
+  const auto along_axis = [&](double offset) {
+    return options.scan_axis == 0 ? Eigen::Vector2d(offset, 0.0) : Eigen::Vector2d(0.0, offset);
+  };
   if (!shifted && !beyond_wall_mm.empty()) {
     ledge_along = ledge_along_scan_axis(measured, expected, part, checked_or_not, beyond_wall_mm, options);
     if (ledge_along != 0.0) {
       shifted = true;
-      comparison.shift_mm =
-          options.scan_axis == 0 ? Eigen::Vector2d(ledge_along, 0.0) : Eigen::Vector2d(0.0, ledge_along);
+      comparison.shift_mm = along_axis(ledge_along);
+    }
+  }
+  if (!shifted && !model_slope.empty()) {
+    cv::Mat1b on_part = part & checked_or_not;
+    if (!excess_only.empty()) on_part.setTo(0, excess_only);
+    const SlopeFit fit = fit_shift_on_slopes(measured, expected, on_part, model_slope, options);
+    // It must explain the slopes: most of their misfit, to within half the depth threshold, over at least five
+    // times the smallest defect's area (a few cells on the flanks of an outline misfit by anything).
+    const double explained_mm3 = (fit.cost_before - fit.cost_after) * fit.cells * cell_area;
+    if (std::abs(fit.shift_mm) >= options.min_shift_mm && std::abs(fit.shift_mm) <= options.max_shift_mm &&
+        fit.cells * cell_area >= 5 * options.min_area_mm2 && fit.cost_after < 0.5 * fit.cost_before &&
+        fit.cost_after <= 0.5 * options.min_depth_mm && explained_mm3 >= options.min_area_mm2 * options.min_depth_mm) {
+      shifted = true;
+      comparison.shift_mm = along_axis(fit.shift_mm);
     }
   }
   const int use_dx = registration.accepted ? registration.shift.dx : 0;

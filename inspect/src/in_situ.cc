@@ -469,6 +469,7 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
   expected.not_judged = cv::Mat1b::zeros(rows, columns);
   expected.excess_only = cv::Mat1b::zeros(rows, columns);
   expected.beyond_wall_mm = cv::Mat1f(rows, columns, kNaN);
+  expected.model_slope = cv::Mat1f(rows, columns, kNaN);
   const double gap = std::max(options.gap_tolerance_mm, 1.5 * layer_height_mm);
   // The model's top at the cell centres (0 where there is no material), to find its outlines: a sample within
   // edge_tolerance_mm of a step in the model cannot say which side it belongs to.
@@ -521,6 +522,15 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
       }
       ++expected.model_cells;
       expected.footprint(row, column) = 255;
+      if (std::isfinite(sample[0])) {
+        constexpr double kDelta = 0.1;  // the model either side of the sample along the scan axis
+        Eigen::Vector2d before = at, after = at;
+        before[options.scan_axis] -= kDelta;
+        after[options.scan_axis] += kDelta;
+        const auto low = model.top_at(before.x(), before.y(), z_printed_mm + 1e-6);
+        const auto high = model.top_at(after.x(), after.y(), z_printed_mm + 1e-6);
+        if (low && high) expected.model_slope(row, column) = static_cast<float>((*high - *low) / (2 * kDelta));
+      }
       if (near_edge) {
         expected.expected_mm(row, column) = static_cast<float>(*model_top);
         expected.not_judged(row, column) = 255;

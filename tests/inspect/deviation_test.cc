@@ -385,6 +385,49 @@ TEST_CASE("a shift along the scan axis shows as a ledge just off the walls facin
   CHECK_FALSE(shift_with(cv::Rect(), 0.0f, 0.0f));
 }
 
+TEST_CASE("a shift along the scan axis under a step is fitted on the slopes of a cone", "[deviation]") {
+  // A cone 10 mm in radius, 6 mm high (slope 0.6), centred in the window; the layers below the top are its slopes
+  // (`bias`: its +X half reads that much high). The head lost 0.5 mm along X, the scan axis: cells cannot place
+  // that, the model's slope at the samples can.
+  const auto cone = [](double shift_x, double bias) {
+    cv::Mat1f map(200, 200, std::numeric_limits<float>::quiet_NaN());
+    for (int r = 0; r < map.rows; ++r) {
+      for (int c = 0; c < map.cols; ++c) {
+        const double radius = std::hypot(c * kCell - 20.0 - shift_x, r * kCell - 20.0);
+        if (radius < 10.0) map(r, c) = static_cast<float>(0.6 * (10.0 - radius) + (c > 100 ? bias : 0.0));
+      }
+    }
+    return map;
+  };
+  cv::Mat1f slope(200, 200, std::numeric_limits<float>::quiet_NaN());
+  for (int r = 0; r < slope.rows; ++r) {
+    for (int c = 0; c < slope.cols; ++c) {
+      const double dx = c * kCell - 20.0, radius = std::hypot(dx, r * kCell - 20.0);
+      if (radius > 0.3 && radius < 9.9) slope(r, c) = static_cast<float>(-0.6 * dx / radius);
+    }
+  }
+  const cv::Mat1f expected = cone(0.0, 0.0);
+  DefectOptions options;
+  options.scan_step_mm = 1.0;
+  const auto compare = [&](const cv::Mat1f& seen, const cv::Mat1f& slopes) {
+    return compare_layer(seen, expected, kGrid, options, cv::Mat1b(), cv::Mat1b(), cv::Mat1b(), cv::Mat1f(), slopes);
+  };
+  const cv::Mat1f shifted = measure(cone(0.5, 0.0), 0.02);
+  const auto shifts = of_type(compare(shifted, slope), DefectType::LayerShift);
+  REQUIRE(shifts.size() == 1);
+  CHECK(shifts[0].shift_mm.x() == Approx(0.5).margin(0.05));
+  CHECK(shifts[0].shift_mm.y() == 0.0);
+  // Registration alone finds an offset under a step along the scan axis, which it cannot tell from sampling.
+  CHECK(of_type(compare(shifted, cv::Mat1f()), DefectType::LayerShift).empty());
+  // A clean cone, and one whose +X half reads 0.05 mm high (its layers' staircase), are not shifted.
+  CHECK(of_type(compare(measure(expected, 0.02), slope), DefectType::LayerShift).empty());
+  CHECK(of_type(compare(measure(cone(0.0, 0.05), 0.02), slope), DefectType::LayerShift).empty());
+  // Nor is a cone whose slopes are seen on a few cells only (5 mm2), however well they fit.
+  cv::Mat1f few = cv::Mat1f(slope.size(), std::numeric_limits<float>::quiet_NaN());
+  slope(cv::Rect(60, 95, 25, 5)).copyTo(few(cv::Rect(60, 95, 25, 5)));
+  CHECK(of_type(compare(shifted, few), DefectType::LayerShift).empty());
+}
+
 TEST_CASE("a height drift is judged over at least the smallest defect's area", "[deviation]") {
   // A pyramid's tip: 1 mm2 judged, 0.3 mm low (a drift's offset, a region's area too small).
   cv::Mat1f expected(200, 200, std::numeric_limits<float>::quiet_NaN());
@@ -414,7 +457,7 @@ TEST_CASE("comparison inputs are checked", "[deviation][badarg]") {
   const auto expected = expected_block(5.0);
   CHECK_THROWS_WITH(compare_layer(expected, expected, kGrid, DefectOptions{}, cv::Mat1b(), cv::Mat1b(), cv::Mat1b(),
                                   cv::Mat1f(10, 10, 0.0f)),
-                    Catch::Contains("beyond-wall map"));
+                    Catch::Contains("beyond-wall and slope maps"));
   DefectOptions no_share;
   no_share.min_ledge_share = 0;
   CHECK_THROWS_WITH(compare_layer(expected, expected, kGrid, no_share), Catch::Contains("min_ledge_share"));

@@ -226,6 +226,38 @@ TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gap
   CHECK_FALSE(strict.defects.empty());
 }
 
+TEST_CASE("in-situ: samples on the model know its slope along the scan axis", "[in_situ]") {
+  // A wedge over (100..110, 100..110): a ramp rising 0.5 mm per mm along X to 5 mm at x = 110.
+  using layerscan::testing::StlVertex;
+  const StlVertex a{0, 0, 0}, b{10, 0, 0}, c{10, 10, 0}, d{0, 10, 0}, e{10, 0, 5}, f{10, 10, 5};
+  Model wedge = Model::parse_stl(
+      layerscan::testing::ascii_stl({{a, d, c}, {a, c, b}, {b, c, f}, {b, f, e}, {a, e, f}, {a, f, d}, {a, b, e}, {d, f, c}}),
+      "wedge.stl");
+  wedge.place(Eigen::Vector3d(105, 105, 0), 0.0);
+  BoxScene scene = box_scene();
+  cv::Mat2f samples(scene.rows, scene.columns);
+  for (int r = 0; r < scene.rows; ++r) {
+    for (int c = 0; c < scene.columns; ++c) {
+      const Eigen::Vector2d centre = scene.grid.centre_of(r, c);
+      samples(r, c) = cv::Vec2f(static_cast<float>(centre.x()), static_cast<float>(centre.y()));
+    }
+  }
+  samples(scene.cell(109.8, 105)) = cv::Vec2f(109.95f, 105.0f);  // 0.05 mm inside the outline
+  const ExpectedLayer full = expected_for_layer(wedge, scene.raster, scene.grid, samples, 5.0, 0.2);
+  CHECK(full.model_slope(scene.cell(103, 105)) == Approx(0.5).margin(0.01));
+  CHECK(full.model_slope(scene.cell(109.6, 105)) == Approx(0.5).margin(0.01));
+  CHECK(std::isnan(full.model_slope(scene.cell(109.8, 105))));  // the model ends within 0.1 mm
+  CHECK(std::isnan(full.model_slope(scene.cell(98, 105))));      // off the model
+  // Printed up to 2 mm: flat where the ramp is higher.
+  const ExpectedLayer low = expected_for_layer(wedge, scene.raster, scene.grid, samples, 2.0, 0.2);
+  CHECK(low.model_slope(scene.cell(102, 105)) == Approx(0.5).margin(0.01));
+  CHECK(low.model_slope(scene.cell(108, 105)) == Approx(0.0).margin(0.01));
+  ExpectedLayerOptions along_y;
+  along_y.scan_axis = 1;
+  CHECK(expected_for_layer(wedge, scene.raster, scene.grid, samples, 5.0, 0.2, along_y).model_slope(scene.cell(103, 105)) ==
+        Approx(0.0).margin(0.01));
+}
+
 TEST_CASE("in-situ: samples just off a wall along the scan axis know how far off they are", "[in_situ]") {
   // The box printed up to z = 1; X is the scan axis.
   const BoxScene scene = box_scene();

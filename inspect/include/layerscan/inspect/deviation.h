@@ -32,6 +32,10 @@ struct DefectOptions {
   // a mm of the model's; a blob or a seam covers a few lines).
   double min_ledge_mm = 0.1;
   double min_ledge_share = 0.2;
+  // On the slopes of a cone or a sphere such a shift is fitted from the model's slope along the axis at the
+  // samples (model_slope), over the judged-or-not part cells that slope by at least min_fit_slope (on shallower
+  // ones the staircase of the layers weighs more than the shift); it must pass a registration's tests.
+  double min_fit_slope = 0.3;
   // The profiles are scan_step_mm apart along scan_axis (0: X, 1: Y); 0 means one cell. Along that axis an edge is
   // placed only to within a step, so an offset along it counts as a shift only from one step on.
   double scan_step_mm = 0.0;
@@ -102,12 +106,14 @@ struct LayerComparison {
 // (a blob is a blob) but never for missing material, and take no part in the registration or the statistics.
 // `beyond_wall_mm` (optional, NaN elsewhere): for measured cells whose sample lies off the model near a wall facing
 // the scan axis, the sample's signed distance from that wall along the axis (> 0: on the wall's + side;
-// ExpectedLayer::beyond_wall_mm). It finds the shifts along that axis that registration, which moves whole cells,
-// cannot place to within a step.
+// ExpectedLayer::beyond_wall_mm). `model_slope` (optional, NaN elsewhere): for measured cells on the model, its
+// slope along the scan axis at the sample (ExpectedLayer::model_slope). They find the shifts along that axis that
+// registration, which moves whole cells, cannot place to within a step.
 // Throws DataError on size mismatch or bad options.
 LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
                               const DefectOptions& options, const cv::Mat1b& expected_footprint = cv::Mat1b(),
                               const cv::Mat1b& not_judged = cv::Mat1b(), const cv::Mat1b& excess_only = cv::Mat1b(),
-                              const cv::Mat1f& beyond_wall_mm = cv::Mat1f());
+                              const cv::Mat1f& beyond_wall_mm = cv::Mat1f(),
+                              const cv::Mat1f& model_slope = cv::Mat1f());
 
 }  // namespace layerscan::inspect

@@ -166,6 +166,10 @@ struct ExpectedLayer {
   // the scan axis: the sample's signed distance from that wall along the axis (> 0: on the wall's + side). NaN
   // elsewhere. Material there is what a layer shift along the scan axis leaves (compare_layer).
   cv::Mat1f beyond_wall_mm;
+  // Measured cells whose sample lies on the model: the slope of its surface along the scan axis there (mm of height
+  // per mm along), NaN where the model ends within 0.1 mm either side. On slopes a shift s along the axis reads
+  // as a deviation of -slope * s (compare_layer).
+  cv::Mat1f model_slope;
   int model_cells = 0;
   int toolpath_only_cells = 0;  // material the G-code laid outside the model (brim, skirt, supports)
 };
