@@ -9,7 +9,7 @@
 // (for a shift also as soon as the head has lost its steps, which may be at the layer change before the scan of
 // the layer below). It is "found" when a reported defect's box (grown by 2 mm) holds the true region's centre.
 // Precision: a report is true when it is of a present defect or of a smaller true deviation (some cell 0.4 mm
-// off, a dip of 0.02 mm). Delay: first found layer minus first present layer, in layers.
+// off, or the surface over an under-extrusion's or a skip's box 0.02 mm low on average). Delay: first found layer minus first present layer, in layers.
 //
 // Placement: missing material and under-extrusion go into the part's top solid layers at the centre of the
 // cross-section, what the job judges (it does not judge sparse infill, and one scan pass sees 45 mm across the
@@ -176,6 +176,14 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, co
       if (layer < 0) return;
       Truth truth = c.kind == "under30" ? true_dip(rig.deposition(), *rig.clean_deposition(), region)
                                         : true_deviation(rig.deposition(), *rig.clean_deposition(), search);
+      if (c.kind == "skip2" || c.kind == "skip4") {
+        // A skip shallower than the depth threshold so far (its first layer) is still a real dip over its box.
+        const Truth dip = true_dip(rig.deposition(), *rig.clean_deposition(), region);
+        if (dip.any && !truth.any) {
+          truth.any = true;
+          truth.any_centre = dip.any_centre;
+        }
+      }
       if ((is_shift(c.kind) || c.kind == "detach") && layer >= c.defect_layer) truth.present = true;
       // The head has lost its steps (at the layer change, before this layer's scan): the scan sees the part shifted.
       const auto offset = rig.deposition().head_offset_mm();
@@ -469,6 +477,7 @@ int main(int argc, char** argv) {
         const nlohmann::json report = nlohmann::json::parse(read_file(run.folder / "report.json"));
         double worst_median_abs = 0.0;
         double worst_surface = 0.0;  // over the layers with a solid surface of at least 2 x 2 mm
+        double lowest_surface = 0.0, highest_surface = 0.0;  // their signed median deviation
         int surface_layers = 0;
         double coverage = 0.0;
         for (const auto& l : report["layers"]) {
@@ -477,11 +486,14 @@ int main(int argc, char** argv) {
           if (l.value("surface_area_mm2", 0.0) >= 4.0) {
             ++surface_layers;
             worst_surface = std::max(worst_surface, l.value("surface_median_abs_deviation_mm", 0.0));
+            lowest_surface = std::min(lowest_surface, l.value("surface_median_deviation_mm", 0.0));
+            highest_surface = std::max(highest_surface, l.value("surface_median_deviation_mm", 0.0));
           }
           coverage += l.value("coverage", 0.0);
         }
         entry["worst_median_abs_deviation_mm"] = worst_median_abs;
         entry["worst_surface_median_abs_deviation_mm"] = worst_surface;
+        entry["surface_median_deviation_range_mm"] = {lowest_surface, highest_surface};
         entry["surface_layers"] = surface_layers;
         entry["mean_coverage"] = report["layers"].empty() ? 0.0 : coverage / report["layers"].size();
         entry["layers_scanned"] = run.layers_scanned;
@@ -550,10 +562,12 @@ int main(int argc, char** argv) {
     scanned += entry["layers_scanned"].get<int>();
     alarms += entry["layers_with_alarm"].get<int>();
     std::printf("clean %-28s %3d/%3d scanned layers with a false alarm; worst layer median |dev| %.3f mm, on solid "
-                "surfaces %.3f mm (%d layers); coverage %.2f%s\n",
+                "surfaces %.3f mm (%d layers, signed median %+.3f..%+.3f mm); coverage %.2f%s\n",
                 entry["part"].get<std::string>().c_str(), entry["layers_with_alarm"].get<int>(),
                 entry["layers_scanned"].get<int>(), entry.value("worst_median_abs_deviation_mm", 0.0),
                 entry.value("worst_surface_median_abs_deviation_mm", 0.0), entry.value("surface_layers", 0),
+                entry.value("surface_median_deviation_range_mm", std::vector<double>{0.0, 0.0})[0],
+                entry.value("surface_median_deviation_range_mm", std::vector<double>{0.0, 0.0})[1],
                 entry.value("mean_coverage", 0.0),
                 entry.contains("error") ? (" (" + entry["error"].get<std::string>() + ")").c_str() : "");
   }

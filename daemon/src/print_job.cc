@@ -8,6 +8,7 @@
 #include <condition_variable>
 #include <ctime>
 #include <deque>
+#include <limits>
 #include <mutex>
 #include <thread>
 #include <variant>
@@ -190,6 +191,10 @@ struct PrintJob::Impl {
   int frames_unreadable_in_layer = 0;
   std::optional<inspect::ToolpathRaster> raster;
   int raster_layers = 0;  // layers 0..raster_layers-1 are in the raster
+  // The part's solid surface against the model on the first layer that had one and no defect, its bottom layers
+  // as a rule (NaN: none yet): a whole top that reads lower than that is under-extruded. Kept, not followed: an
+  // under-extrusion grows a few hundredths of a mm a layer (DefectOptions::surface_baseline_mm).
+  double surface_baseline_mm = std::numeric_limits<double>::quiet_NaN();
   std::atomic<bool> defect_found{false};
   std::atomic<int> layers_scanned{0};
   std::atomic<int> layers_unscanned{0};
@@ -447,9 +452,14 @@ void PrintJob::Impl::finish_scan(const ScanEndItem& item) {
   inspect::DefectOptions defect_options = settings.defects;
   defect_options.scan_step_mm = settings.injection.plan.step_mm;
   defect_options.scan_axis = expected_options.scan_axis;
+  defect_options.surface_baseline_mm = surface_baseline_mm;
   result.comparison = inspect::compare_layer(result.measured_mm, expected.expected_mm, result.grid, defect_options,
                                              expected.footprint, expected.not_judged, expected.excess_only,
                                              expected.beyond_wall_mm, expected.model_slope);
+  if (!std::isfinite(surface_baseline_mm) && result.comparison.defects.empty() &&
+      result.comparison.surface_area_mm2 >= 0.5 * defect_options.min_under_extrusion_area_mm2) {
+    surface_baseline_mm = result.comparison.surface_median_deviation_mm;
+  }
 
   // The bare bed around the part should read 0: a reused reference that drifted shows here first.
   std::vector<double> bed_cells;

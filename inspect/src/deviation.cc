@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <optional>
 #include <opencv2/imgproc.hpp>
 
 #include "layerscan/common/error.h"
@@ -238,6 +239,34 @@ std::vector<Defect> under_extrusion_regions(const cv::Mat1f& deviation, const cv
     defects.push_back(defect);
   }
   return defects;
+}
+
+// Under-extrusion of the whole top: the median deviation over the `surface` cells (the solid surface, away from
+// holes and excess) at least under_extrusion_mm below the baseline of earlier layers, over at least
+// min_under_extrusion_area_mm2 / 2 (a median over a surface is steadier than a window's mean). Its box is the
+// surface's.
+std::optional<Defect> whole_surface_dip(const cv::Mat1f& deviation, const cv::Mat1b& surface, const GridGeometry& grid,
+                                        const DefectOptions& options) {
+  if (!std::isfinite(options.surface_baseline_mm)) return std::nullopt;
+  std::vector<double> values;
+  for (int row = 0; row < surface.rows; ++row) {
+    for (int column = 0; column < surface.cols; ++column) {
+      if (surface(row, column) != 0 && std::isfinite(deviation(row, column))) values.push_back(deviation(row, column));
+    }
+  }
+  const double area = static_cast<double>(values.size()) * grid.cell_mm * grid.cell_mm;
+  if (values.empty() || area < 0.5 * options.min_under_extrusion_area_mm2) return std::nullopt;
+  const double median = robust_stats(values).median;
+  if (median - options.surface_baseline_mm > -options.under_extrusion_mm) return std::nullopt;
+  Defect defect;
+  defect.type = DefectType::UnderExtrusion;
+  const cv::Rect box = cv::boundingRect(surface);
+  defect.bbox_mm = bbox_of(box, grid);
+  defect.area_mm2 = area;
+  defect.max_deviation_mm = *std::min_element(values.begin(), values.end());
+  defect.mean_deviation_mm = median;
+  defect.centroid_mm = grid.centre_of(box.y + box.height / 2, box.x + box.width / 2);
+  return defect;
 }
 
 // A layer shift along the scan axis, seen by the ledge the layers below leave along the walls facing that axis
@@ -526,18 +555,22 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   std::vector<double> absolute = part_deviations;
   for (auto& value : absolute) value = std::abs(value);
   comparison.median_abs_deviation_mm = absolute.empty() ? 0.0 : robust_stats(absolute).median;
+  cv::Mat1b surface = part & judged;  // the solid surface: judged part cells at least 1 mm inside
+  cv::erode(surface, surface, disc(static_cast<int>(std::lround(1.0 / grid.cell_mm))));
   {
-    cv::Mat1b surface = part & judged;
-    cv::erode(surface, surface, disc(static_cast<int>(std::lround(1.0 / grid.cell_mm))));
     std::vector<double> on_surface;
     for (int row = 0; row < surface.rows; ++row) {
       for (int column = 0; column < surface.cols; ++column) {
         const float deviation = comparison.deviation_mm(row, column);
-        if (surface(row, column) != 0 && std::isfinite(deviation)) on_surface.push_back(std::abs(deviation));
+        if (surface(row, column) != 0 && std::isfinite(deviation)) on_surface.push_back(deviation);
       }
     }
     comparison.surface_area_mm2 = static_cast<double>(on_surface.size()) * cell_area;
-    comparison.surface_median_abs_deviation_mm = on_surface.empty() ? 0.0 : robust_stats(on_surface).median;
+    if (!on_surface.empty()) {
+      comparison.surface_median_deviation_mm = robust_stats(on_surface).median;
+      for (double& value : on_surface) value = std::abs(value);
+      comparison.surface_median_abs_deviation_mm = robust_stats(on_surface).median;
+    }
   }
 
   if (shifted) {
@@ -662,8 +695,13 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
     cv::Mat1b away = low | high;
     cv::dilate(away, away, disc(static_cast<int>(std::lround(options.under_extrusion_window_mm / grid.cell_mm))));
     eligible.setTo(0, away);
-    for (Defect& defect : under_extrusion_regions(comparison.deviation_mm, eligible, stats.median, grid, options))
-      comparison.defects.push_back(defect);
+    std::vector<Defect> dips = under_extrusion_regions(comparison.deviation_mm, eligible, stats.median, grid, options);
+    // A part whose whole top is thin has no dip against its own median; its solid surface reads low against the
+    // earlier layers' instead (short of a height drift, which the whole part's median reaches).
+    if (dips.empty() && std::abs(stats.median) < options.drift_threshold_mm) {
+      if (auto whole = whole_surface_dip(comparison.deviation_mm, surface & eligible, grid, options)) dips.push_back(*whole);
+    }
+    comparison.defects.insert(comparison.defects.end(), dips.begin(), dips.end());
   }
 
   // A uniform offset over the whole part that no region explains: the part grows too low or too high.

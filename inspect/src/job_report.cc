@@ -569,6 +569,7 @@ nlohmann::json layer_json(const LayerResult& layer) {
       {"median_deviation_mm", layer.comparison.median_deviation_mm},
       {"median_abs_deviation_mm", layer.comparison.median_abs_deviation_mm},
       {"surface_median_abs_deviation_mm", layer.comparison.surface_median_abs_deviation_mm},
+      {"surface_median_deviation_mm", layer.comparison.surface_median_deviation_mm},
       {"surface_area_mm2", layer.comparison.surface_area_mm2},
       {"shift_mm", vector_json(layer.comparison.shift_mm)},
       {"defects", defects},

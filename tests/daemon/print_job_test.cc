@@ -130,6 +130,33 @@ TEST_CASE("print job: missing material is flagged where and when it happens", "[
   CHECK(found.count(9) == 1);
 }
 
+TEST_CASE("print job: a whole top under-extruded reads low against the part's first solid layers", "[job]") {
+  TempFolder work;
+  // The base's three top solid layers (z 2.4 .. 3.0) at 70 % of their volume, all over the part: no dip against
+  // the part's own median, but its top lower than its first layers' (layer 1, the baseline) read.
+  VirtualRig rig(virtual_profile(), fast_rig("factor:factor=0.7,z=2.35-3.05,box=90/95/130/125"));
+  PrintJob job(demo_settings(work / "job", {1, 8, 9}), {});
+  JobControl control;
+  const PrintJobResult result = job.run(rig.port(), rig.camera(), control);
+  REQUIRE(result.summary.state == "finished");
+  const nlohmann::json report = read_json(work / "job/report.json");
+  std::map<int, std::vector<std::string>> types;
+  for (const auto& layer : report["layers"]) {
+    INFO("layer " << layer["index"] << ": " << layer.dump().substr(0, 400));
+    for (const auto& defect : layer["defects"]) types[layer["index"].get<int>()].push_back(defect["type"]);
+  }
+  CHECK(types.count(1) == 0);
+  REQUIRE(types.count(9) == 1);
+  CHECK(types[9] == std::vector<std::string>{"under_extrusion"});
+  // One defect over the base's solid top, 1 mm in from its outline (where the tower will stand is not judged).
+  const nlohmann::json& dip = report["layers"][2]["defects"][0];
+  CHECK(dip["area_mm2"].get<double>() > 200.0);
+  CHECK(dip["bbox_mm"][0].get<double>() < 97.0);
+  CHECK(dip["bbox_mm"][1].get<double>() < 102.0);
+  CHECK(dip["bbox_mm"][3].get<double>() > 118.0);
+  CHECK(dip["mean_deviation_mm"].get<double>() < -0.06);
+}
+
 TEST_CASE("print job: a camera failing mid-print leaves layers unscanned and the print finishes", "[job]") {
   TempFolder work;
   VirtualRig rig(virtual_profile(), fast_rig());

@@ -114,6 +114,24 @@ TEST_CASE("under-extrusion is a wide, shallow, grooved dip", "[deviation]") {
     low.setTo(4.9f, low == low);  // NaN != NaN: only the part
     CHECK(compare_layer(measure(low, 0.03), expected, kGrid, DefectOptions{}).defects.empty());
   }
+  SECTION("a whole top thinner than the part's first solid layers read is one") {
+    cv::Mat1f low = expected.clone();
+    low.setTo(4.9f, low == low);
+    DefectOptions options;
+    options.surface_baseline_mm = 0.0;  // the bottom layers read the model
+    comparison = compare_layer(measure(low, 0.03), expected, kGrid, options);
+    REQUIRE(comparison.defects.size() == 1);
+    const Defect& whole = comparison.defects[0];
+    CHECK(whole.type == DefectType::UnderExtrusion);
+    CHECK(whole.mean_deviation_mm == Approx(-0.1).margin(0.01));
+    CHECK(whole.area_mm2 == Approx(18.0 * 18.0).margin(1.0));  // the solid surface, 1 mm in from the outline
+    CHECK(whole.centroid_mm.x() == Approx(120.0).margin(0.3));
+    options.surface_baseline_mm = -0.08;  // they read as low: an offset from the start (a Z offset), no defect
+    CHECK(compare_layer(measure(low, 0.03), expected, kGrid, options).defects.empty());
+    options.surface_baseline_mm = 0.0;
+    options.min_under_extrusion_area_mm2 = 2 * 18.0 * 18.0 + 10.0;  // the surface is under half of it
+    CHECK(compare_layer(measure(low, 0.03), expected, kGrid, options).defects.empty());
+  }
   SECTION("the rim of a hole belongs to the hole") {
     auto hole = expected.clone();
     hole(cv::Rect(90, 90, 20, 20)).setTo(4.92f);  // a 4 x 4 mm shelf 0.08 mm low ...
@@ -214,7 +232,9 @@ TEST_CASE("a detached part and a uniformly low part are told apart", "[deviation
 
   cv::Mat1f low = expected.clone();
   low(cv::Rect(50, 50, 100, 100)).setTo(4.4f);
-  comparison = compare_layer(measure(low), expected, kGrid, DefectOptions{});
+  DefectOptions with_baseline;
+  with_baseline.surface_baseline_mm = 0.0;  // a drift, not also an under-extrusion of the whole top
+  comparison = compare_layer(measure(low), expected, kGrid, with_baseline);
   REQUIRE(comparison.defects.size() == 1);
   CHECK(comparison.defects[0].type == DefectType::HeightDrift);
   CHECK(comparison.defects[0].mean_deviation_mm == Approx(-0.6).margin(0.02));

@@ -8,6 +8,7 @@
 
 #include <Eigen/Core>
 #include <array>
+#include <limits>
 #include <opencv2/core.hpp>
 #include <string>
 #include <vector>
@@ -59,6 +60,13 @@ struct DefectOptions {
   double under_extrusion_mm = 0.06;
   double under_extrusion_window_mm = 2.0;
   double min_under_extrusion_area_mm2 = 9.0;
+  // A part whose whole top is thin has no dip against its own median. Its solid surface reads low instead, against
+  // what the same part's solid surface read on earlier layers: surface_baseline_mm, the median deviation of its
+  // first solid surface without a defect (LayerComparison::surface_median_deviation_mm), set by the job; NaN: none. A
+  // median at least under_extrusion_mm below it, over at least half min_under_extrusion_area_mm2, is an
+  // under-extrusion of the whole top. A uniform offset from the start (a Z offset, the bed reference) is no
+  // defect; past drift_threshold_mm it is a height drift.
+  double surface_baseline_mm = std::numeric_limits<double>::quiet_NaN();
 
   std::string check() const;
 };
@@ -90,8 +98,9 @@ struct LayerComparison {
   double median_abs_deviation_mm = 0.0;
   // Height accuracy on solid surfaces: the median |deviation| over the judged part cells at least 1 mm inside the
   // judged region (the flanks of the beads at an outline, or a lone band of perimeters, are no surface), and the
-  // area of those cells (0 when the layer has no such surface).
+  // area of those cells (0 when the layer has no such surface), and their median signed deviation.
   double surface_median_abs_deviation_mm = 0.0;
+  double surface_median_deviation_mm = 0.0;
   double surface_area_mm2 = 0.0;
   Eigen::Vector2d shift_mm{0, 0};  // best registration offset of the measured part onto the expected
   std::vector<Defect> defects;
