@@ -516,7 +516,7 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
     }
   }
   if (!shifted && !model_slope.empty()) {
-    cv::Mat1b on_part = part & checked_or_not;
+    cv::Mat1b on_part = part.clone();  // judged or not
     if (!excess_only.empty()) on_part.setTo(0, excess_only);
     const SlopeFit fit = fit_shift_on_slopes(measured, expected, on_part, model_slope, options);
     // It must explain the slopes: most of their misfit, to within half the depth threshold, over at least five

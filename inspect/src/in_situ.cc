@@ -455,6 +455,17 @@ double distance_beyond_wall(const Model& model, const cv::Mat1f& centre_top, con
   return best;
 }
 
+// The model's slope along the scan axis at `at` (its top 0.1 mm either side), NaN where either side is off it.
+double slope_along_scan_axis(const Model& model, const Eigen::Vector2d& at, double z_printed_mm, int axis) {
+  constexpr double kDelta = 0.1;
+  Eigen::Vector2d before = at, after = at;
+  before[axis] -= kDelta;
+  after[axis] += kDelta;
+  const auto low = model.top_at(before.x(), before.y(), z_printed_mm + 1e-6);
+  const auto high = model.top_at(after.x(), after.y(), z_printed_mm + 1e-6);
+  return low && high ? (*high - *low) / (2 * kDelta) : kNaN;
+}
+
 }  // namespace
 
 ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolpaths, const GridGeometry& grid,
@@ -523,13 +534,8 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
       ++expected.model_cells;
       expected.footprint(row, column) = 255;
       if (std::isfinite(sample[0])) {
-        constexpr double kDelta = 0.1;  // the model either side of the sample along the scan axis
-        Eigen::Vector2d before = at, after = at;
-        before[options.scan_axis] -= kDelta;
-        after[options.scan_axis] += kDelta;
-        const auto low = model.top_at(before.x(), before.y(), z_printed_mm + 1e-6);
-        const auto high = model.top_at(after.x(), after.y(), z_printed_mm + 1e-6);
-        if (low && high) expected.model_slope(row, column) = static_cast<float>((*high - *low) / (2 * kDelta));
+        expected.model_slope(row, column) =
+            static_cast<float>(slope_along_scan_axis(model, at, z_printed_mm, options.scan_axis));
       }
       if (near_edge) {
         expected.expected_mm(row, column) = static_cast<float>(*model_top);
