@@ -455,7 +455,8 @@ void PrintJob::Impl::finish_scan(const ScanEndItem& item) {
   defect_options.surface_baseline_mm = surface_baseline_mm;
   result.comparison = inspect::compare_layer(result.measured_mm, expected.expected_mm, result.grid, defect_options,
                                              expected.footprint, expected.not_judged, expected.excess_only,
-                                             expected.beyond_wall_mm, expected.model_slope);
+                                             expected.beyond_wall_mm, expected.model_slope,
+                                             expected.beyond_wall_across_mm);
   if (!std::isfinite(surface_baseline_mm) && result.comparison.defects.empty() &&
       result.comparison.surface_area_mm2 >= 0.5 * defect_options.min_under_extrusion_area_mm2) {
     surface_baseline_mm = result.comparison.surface_median_deviation_mm;

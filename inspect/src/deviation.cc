@@ -269,14 +269,16 @@ std::optional<Defect> whole_surface_dip(const cv::Mat1f& deviation, const cv::Ma
   return defect;
 }
 
-// A layer shift along the scan axis, seen by the ledge the layers below leave along the walls facing that axis
-// (see DefectOptions::min_ledge_mm). Its lines: those across the part (rows when the scan axis is X) that hold a
-// sample off the model by at least min_ledge_mm, at least min_excess_mm above what is expected there (the bed, or
-// a brim the toolpaths laid). Returns the offset along the axis, signed towards the ledge (the median over those
-// lines of the widest ledge seen on each: the shift is at least that), or 0 when there is no such ledge.
-double ledge_along_scan_axis(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv::Mat1b& part,
-                             const cv::Mat1b& checked, const cv::Mat1f& beyond_wall_mm, const DefectOptions& options) {
-  const bool rows_are_lines = options.scan_axis == 0;
+// A layer shift along `axis` (0: X, 1: Y), seen by the ledge the layers below leave along the walls facing that
+// axis (see DefectOptions::min_ledge_mm); `beyond_wall_mm` holds the samples' distances off those walls along it.
+// Its lines: those across the part (rows for X) that hold a sample off the model by at least min_ledge_mm, at
+// least min_excess_mm above what is expected there (the bed, or a brim the toolpaths laid). Returns the offset
+// along the axis, signed towards the ledge (the median over those lines of the widest ledge seen on each: the
+// shift is at least that), or 0 when there is no such ledge.
+double ledge_off_walls(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv::Mat1b& part,
+                       const cv::Mat1b& checked, const cv::Mat1f& beyond_wall_mm, int axis,
+                       const DefectOptions& options) {
+  const bool rows_are_lines = axis == 0;
   const int lines = rows_are_lines ? measured.rows : measured.cols;
   const int length = rows_are_lines ? measured.cols : measured.rows;
   int part_lines = 0;
@@ -355,7 +357,8 @@ SlopeFit fit_shift_on_slopes(const cv::Mat1f& measured, const cv::Mat1f& expecte
 LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
                               const DefectOptions& options, const cv::Mat1b& expected_footprint,
                               const cv::Mat1b& not_judged, const cv::Mat1b& excess_only,
-                              const cv::Mat1f& beyond_wall_mm, const cv::Mat1f& model_slope) {
+                              const cv::Mat1f& beyond_wall_mm, const cv::Mat1f& model_slope,
+                              const cv::Mat1f& beyond_wall_across_mm) {
   if (const auto problem = options.check(); !problem.empty()) throw DataError(problem);
   if (measured.size() != expected.size() || measured.empty()) {
     throw DataError("compare_layer: measured and expected maps must have the same, non-empty size");
@@ -368,7 +371,8 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
     throw DataError("compare_layer: the not-judged and excess-only masks must have the size of the maps");
   }
   if ((!beyond_wall_mm.empty() && beyond_wall_mm.size() != expected.size()) ||
-      (!model_slope.empty() && model_slope.size() != expected.size())) {
+      (!model_slope.empty() && model_slope.size() != expected.size()) ||
+      (!beyond_wall_across_mm.empty() && beyond_wall_across_mm.size() != expected.size())) {
     throw DataError("compare_layer: the beyond-wall and slope maps must have the size of the maps");
   }
   if (!(grid.cell_mm > 0)) throw DataError("compare_layer: cell_mm must be > 0");
@@ -501,20 +505,25 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   const Registration& registration = by_ledge ? ledge : whole;
   comparison.shift_mm = Eigen::Vector2d(registration.shift.dx, registration.shift.dy) * grid.cell_mm;
   bool shifted = registration.accepted;
-  double ledge_along = 0.0;  // a shift along the scan axis seen by its ledge: signed towards the ledge
+  // A shift seen by its ledge: the offset, signed towards the ledge, and the distances off the walls it was seen on.
+  double ledge_offset = 0.0;
+  const cv::Mat1f* ledge_beyond = nullptr;
   // Registration moves whole cells, and along the scan axis a cell is placed only to within a step: a shift along
   // it by less than a step shows instead as the ledge just off the walls facing the axis, or on slopes as the
   // model's slope times the shift. The deviation stays unshifted: neither the ledge nor such slopes are judged.
-  const auto along_axis = [&](double offset) {
-    return options.scan_axis == 0 ? Eigen::Vector2d(offset, 0.0) : Eigen::Vector2d(0.0, offset);
+  const auto on_axis = [](int axis, double offset) {
+    return axis == 0 ? Eigen::Vector2d(offset, 0.0) : Eigen::Vector2d(0.0, offset);
   };
-  if (!shifted && !beyond_wall_mm.empty()) {
-    ledge_along = ledge_along_scan_axis(measured, expected, part, checked_or_not, beyond_wall_mm, options);
-    if (ledge_along != 0.0) {
-      shifted = true;
-      comparison.shift_mm = along_axis(ledge_along);
-    }
-  }
+  const auto along_axis = [&](double offset) { return on_axis(options.scan_axis, offset); };
+  const auto try_ledge = [&](const cv::Mat1f& beyond, int axis) {
+    if (shifted || beyond.empty()) return;
+    ledge_offset = ledge_off_walls(measured, expected, part, checked_or_not, beyond, axis, options);
+    if (ledge_offset == 0.0) return;
+    shifted = true;
+    ledge_beyond = &beyond;
+    comparison.shift_mm = on_axis(axis, ledge_offset);
+  };
+  try_ledge(beyond_wall_mm, options.scan_axis);
   if (!shifted && !model_slope.empty()) {
     cv::Mat1b on_part = part.clone();  // judged or not
     if (!excess_only.empty()) on_part.setTo(0, excess_only);
@@ -529,6 +538,9 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
       comparison.shift_mm = along_axis(fit.shift_mm);
     }
   }
+  // Across the scan axis registration places a shift to within a cell, but on a small part the cells near its walls,
+  // which it leaves out, are most of what changed: the ledge off the walls facing that axis is then the shift.
+  try_ledge(beyond_wall_across_mm, 1 - options.scan_axis);
   const int use_dx = registration.accepted ? registration.shift.dx : 0;
   const int use_dy = registration.accepted ? registration.shift.dy : 0;
 
@@ -647,7 +659,7 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
       const int cells = static_cast<int>(region.cells.size());
       int on_edge = 0;
       int inside = 0;
-      int ledge_cells = 0;  // off the model on the side of a ledge along the scan axis
+      int ledge_cells = 0;  // off the model on the side of a shift's ledge
       for (const cv::Point& cell : region.cells) {
         const float deviation = comparison.deviation_mm(cell.y, cell.x);
         sum += deviation;
@@ -656,9 +668,9 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
         if (part(cell.y, cell.x) != 0) {
           ++inside;
           if (inner(cell.y, cell.x) == 0) ++on_edge;
-        } else if (ledge_along != 0.0) {
-          const float beyond = beyond_wall_mm(cell.y, cell.x);
-          if (std::isfinite(beyond) && beyond * ledge_along > 0 && std::abs(beyond) <= options.max_shift_mm)
+        } else if (ledge_beyond != nullptr) {
+          const float beyond = (*ledge_beyond)(cell.y, cell.x);
+          if (std::isfinite(beyond) && beyond * ledge_offset > 0 && std::abs(beyond) <= options.max_shift_mm)
             ++ledge_cells;
         }
       }
@@ -668,8 +680,8 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
         defect.type = measured_sum / std::max(cells, 1) <= 0.5 ? DefectType::DetachedPart : DefectType::HeightDrift;
       } else if (missing) {
         defect.type = DefectType::MissingMaterial;
-      } else if (ledge_along != 0.0 && ledge_cells >= 0.8 * cells) {
-        continue;  // the ledge of the shift along the scan axis, reported as that
+      } else if (ledge_beyond != nullptr && ledge_cells >= 0.8 * cells) {
+        continue;  // the ledge of the shift, reported as that
       } else {
         // Lifted edges: excess that lies inside the part, along its outline.
         const bool along_edge = inside >= 0.8 * cells && on_edge >= 0.6 * cells;

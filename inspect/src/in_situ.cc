@@ -410,14 +410,13 @@ double ToolpathRaster::top_at(double x_mm, double y_mm) const {
 
 namespace {
 
-// A sample at `at` (of cell row, column) lies off the model: its signed distance along the scan axis from the
-// nearest wall within options.beyond_wall_mm (> 0: the sample is on the wall's + side), NaN if there is none.
+// A sample at `at` (of cell row, column) lies off the model: its signed distance along `axis` (0: X, 1: Y) from
+// the nearest wall within options.beyond_wall_mm (> 0: the sample is on the wall's + side), NaN if there is none.
 // The nearer side's wall is found on the cell-centre map `centre_top`, then placed by bisection on the model; a
-// wall nearer across the axis than along it does not count (NaN).
+// wall nearer along the other axis than along this one does not count (NaN).
 double distance_beyond_wall(const Model& model, const cv::Mat1f& centre_top, const GridGeometry& grid, int row,
                             int column, const Eigen::Vector2d& at, double z_printed_mm,
-                            const ExpectedLayerOptions& options) {
-  const int axis = options.scan_axis;
+                            const ExpectedLayerOptions& options, int axis) {
   const int reach = static_cast<int>(std::ceil(options.beyond_wall_mm / grid.cell_mm)) + 1;
   const auto material = [&](const Eigen::Vector2d& point) {
     return model.top_at(point.x(), point.y(), z_printed_mm + 1e-6).has_value();
@@ -443,7 +442,7 @@ double distance_beyond_wall(const Model& model, const cv::Mat1f& centre_top, con
       break;
     }
   }
-  // Only a wall that faces the scan axis more than across it: near a round wall's tangent to the axis a sample off
+  // Only a wall that faces the axis more than the other one: near a round wall's tangent to the axis a sample off
   // it by a hair across is far off along.
   if (std::isfinite(best)) {
     for (const int direction : {-1, 1}) {
@@ -480,6 +479,7 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
   expected.not_judged = cv::Mat1b::zeros(rows, columns);
   expected.excess_only = cv::Mat1b::zeros(rows, columns);
   expected.beyond_wall_mm = cv::Mat1f(rows, columns, kNaN);
+  expected.beyond_wall_across_mm = cv::Mat1f(rows, columns, kNaN);
   expected.model_slope = cv::Mat1f(rows, columns, kNaN);
   const double gap = std::max(options.gap_tolerance_mm, 1.5 * layer_height_mm);
   // The model's top at the cell centres (0 where there is no material), to find its outlines: a sample within
@@ -521,8 +521,10 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
       const double laid = toolpaths.top_at(at.x(), at.y());
       if (!model_top) {
         if (std::isfinite(sample[0]) && options.beyond_wall_mm > 0) {
-          expected.beyond_wall_mm(row, column) =
-              static_cast<float>(distance_beyond_wall(model, centre_top, grid, row, column, at, z_printed_mm, options));
+          expected.beyond_wall_mm(row, column) = static_cast<float>(
+              distance_beyond_wall(model, centre_top, grid, row, column, at, z_printed_mm, options, options.scan_axis));
+          expected.beyond_wall_across_mm(row, column) = static_cast<float>(distance_beyond_wall(
+              model, centre_top, grid, row, column, at, z_printed_mm, options, 1 - options.scan_axis));
         }
         if (std::isfinite(laid)) {
           expected.expected_mm(row, column) = static_cast<float>(laid);

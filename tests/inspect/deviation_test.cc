@@ -405,6 +405,36 @@ TEST_CASE("a shift along the scan axis shows as a ledge just off the walls facin
   CHECK_FALSE(shift_with(cv::Rect(), 0.0f, 0.0f));
 }
 
+TEST_CASE("a small part's shift across the scan axis shows as a ledge off the walls facing it", "[deviation]") {
+  // A 6 x 6 mm part 1.2 mm high (a nut's top) whose head lost 0.5 mm along Y, across the scan axis: the layers
+  // below, 1.0 mm high, stick out beyond its -Y wall as one rounded bead (0.8 mm, 0.1 and 0.3 mm off the wall).
+  // Registration leaves out the cells that close to a wall, and the part has nothing else that moved.
+  cv::Mat1f expected(200, 200, std::numeric_limits<float>::quiet_NaN());
+  expected(cv::Rect(85, 85, 30, 30)).setTo(1.2f);
+  cv::Mat1f truth = expected.clone();
+  truth(cv::Rect(85, 83, 30, 2)).setTo(0.8f);
+  cv::Mat1f across(expected.size(), std::numeric_limits<float>::quiet_NaN());
+  for (int r = 70; r < 85; ++r) across.row(r).colRange(85, 115).setTo(static_cast<float>((r - 84.5) * kCell));
+  for (int r = 115; r < 130; ++r) across.row(r).colRange(85, 115).setTo(static_cast<float>((r - 114.5) * kCell));
+  DefectOptions options;
+  options.scan_step_mm = 1.0;
+  const auto compare = [&](const cv::Mat1f& seen, const cv::Mat1f& off) {
+    return compare_layer(measure(seen, 0.02), expected, kGrid, options, cv::Mat1b(), cv::Mat1b(), cv::Mat1b(),
+                         cv::Mat1f(), cv::Mat1f(), off);
+  };
+  const auto comparison = compare(truth, across);
+  const auto shifts = of_type(comparison, DefectType::LayerShift);
+  REQUIRE(shifts.size() == 1);
+  CHECK(shifts[0].shift_mm.x() == 0.0);
+  CHECK(shifts[0].shift_mm.y() == Approx(-0.3).margin(0.01));  // at least: the widest ledge seen
+  CHECK(comparison.defects.size() == 1);  // the ledge is the shift's, not excess
+  CHECK(of_type(compare(truth, cv::Mat1f()), DefectType::LayerShift).empty());  // registration alone: none
+  // The same bead on both sides is a wide wall, not a shift; nor is the clean part.
+  truth(cv::Rect(85, 115, 30, 2)).setTo(0.8f);
+  CHECK(of_type(compare(truth, across), DefectType::LayerShift).empty());
+  CHECK(compare(expected, across).defects.empty());
+}
+
 TEST_CASE("a shift along the scan axis under a step is fitted on the slopes of a cone", "[deviation]") {
   // A cone 10 mm in radius, 6 mm high (slope 0.6), centred in the window; the layers below the top are its slopes
   // (`bias`: its +X half reads that much high). The head lost 0.5 mm along X, the scan axis: cells cannot place

@@ -302,14 +302,24 @@ TEST_CASE("in-situ: samples just off a wall along the scan axis know how far off
   const ExpectedLayer of_turned = expected_for_layer(turned, raster, grid, turned_samples, 1.0, 0.2);
   CHECK(of_turned.beyond_wall_mm(cell(facing.x(), facing.y())) == Approx(0.3 / std::cos(M_PI / 6)).margin(0.01));
   CHECK(std::isnan(of_turned.beyond_wall_mm(cell(sideways.x(), sideways.y()))));
+  // Across the scan axis (Y here), off the walls facing it; the wall facing 120 degrees faces Y more than X.
+  CHECK(expected.beyond_wall_across_mm(cell(105, 99.0)) == Approx(-1.0).margin(0.01));
+  CHECK(expected.beyond_wall_across_mm(cell(105, 110.6)) == Approx(0.6).margin(0.01));
+  CHECK(std::isnan(expected.beyond_wall_across_mm(cell(99.6, 105))));
+  CHECK(std::isnan(expected.beyond_wall_across_mm(cell(105, 105))));
+  CHECK(of_turned.beyond_wall_across_mm(cell(sideways.x(), sideways.y())) ==
+        Approx(0.3 / std::cos(M_PI / 6)).margin(0.01));
+  CHECK(std::isnan(of_turned.beyond_wall_across_mm(cell(facing.x(), facing.y()))));
 
-  // Across the scan axis when the head steps along Y.
+  // When the head steps along Y the two swap.
   ExpectedLayerOptions along_y;
   along_y.scan_axis = 1;
   const ExpectedLayer by_y = expected_for_layer(placed, raster, grid, samples, 1.0, 0.2, along_y);
   CHECK(by_y.beyond_wall_mm(cell(105, 99.0)) == Approx(-1.0).margin(0.01));
   CHECK(std::isnan(by_y.beyond_wall_mm(cell(99.6, 105))));
+  CHECK(by_y.beyond_wall_across_mm(cell(99.6, 105)) == Approx(-0.27).margin(0.01));
   along_y.beyond_wall_mm = 0;  // off: NaN everywhere
-  const cv::Mat1f off = expected_for_layer(placed, raster, grid, samples, 1.0, 0.2, along_y).beyond_wall_mm;
-  CHECK(cv::countNonZero(off == off) == 0);
+  const ExpectedLayer none = expected_for_layer(placed, raster, grid, samples, 1.0, 0.2, along_y);
+  CHECK(cv::countNonZero(none.beyond_wall_mm == none.beyond_wall_mm) == 0);
+  CHECK(cv::countNonZero(none.beyond_wall_across_mm == none.beyond_wall_across_mm) == 0);
 }

@@ -30,7 +30,8 @@ struct DefectOptions {
   // where registration cannot place them. It shows instead as samples off the model (beyond_wall_mm) by at least
   // min_ledge_mm, min_excess_mm above the bed (or brim), on at least min_ledge_share of the lines across the part along
   // one side and on at most a fifth as many on the other (a clean wall's rounded edge stays within a few hundredths of
-  // a mm of the model's; a blob or a seam covers a few lines).
+  // a mm of the model's; a blob or a seam covers a few lines). Across the scan axis, where registration failed (a
+  // part so small that the cells near its walls, which registration leaves out, are all that moved), likewise.
   double min_ledge_mm = 0.1;
   double min_ledge_share = 0.2;
   // On the slopes of a cone or a sphere such a shift is fitted from the model's slope along the axis at the
@@ -117,12 +118,15 @@ struct LayerComparison {
 // the scan axis, the sample's signed distance from that wall along the axis (> 0: on the wall's + side;
 // ExpectedLayer::beyond_wall_mm). `model_slope` (optional, NaN elsewhere): for measured cells on the model, its
 // slope along the scan axis at the sample (ExpectedLayer::model_slope). They find the shifts along that axis that
-// registration, which moves whole cells, cannot place to within a step.
+// registration, which moves whole cells, cannot place to within a step. `beyond_wall_across_mm` (optional): the
+// same distances across the scan axis (ExpectedLayer::beyond_wall_across_mm), for a shift of a part too small for
+// registration to see.
 // Throws DataError on size mismatch or bad options.
 LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
                               const DefectOptions& options, const cv::Mat1b& expected_footprint = cv::Mat1b(),
                               const cv::Mat1b& not_judged = cv::Mat1b(), const cv::Mat1b& excess_only = cv::Mat1b(),
                               const cv::Mat1f& beyond_wall_mm = cv::Mat1f(),
-                              const cv::Mat1f& model_slope = cv::Mat1f());
+                              const cv::Mat1f& model_slope = cv::Mat1f(),
+                              const cv::Mat1f& beyond_wall_across_mm = cv::Mat1f());
 
 }  // namespace layerscan::inspect

@@ -166,6 +166,9 @@ struct ExpectedLayer {
   // the scan axis: the sample's signed distance from that wall along the axis (> 0: on the wall's + side). NaN
   // elsewhere. Material there is what a layer shift along the scan axis leaves (compare_layer).
   cv::Mat1f beyond_wall_mm;
+  // The same across the scan axis: off a wall facing the other axis, the distance along that one. Registration
+  // finds most shifts across the scan axis; on a small part the ledge is all it leaves to see.
+  cv::Mat1f beyond_wall_across_mm;
   // Measured cells whose sample lies on the model: the slope of its surface along the scan axis there (mm of height
   // per mm along), NaN where the model ends within 0.1 mm either side. On slopes a shift s along the axis reads
   // as a deviation of -slope * s (compare_layer).
@@ -186,7 +189,7 @@ struct ExpectedLayerOptions {
   // A cell is judged only where the toolpaths lay the top as a surface at least this wide: solid layers and
   // bands of perimeters, not the lone lines of sparse infill.
   double solid_width_mm = 1.0;
-  // How far off a wall along the scan axis beyond_wall_mm is looked for (0: not at all).
+  // How far off a wall beyond_wall_mm (along the scan axis) and beyond_wall_across_mm are looked for (0: not at all).
   double beyond_wall_mm = 3.0;
 };
 
