@@ -9,7 +9,8 @@
 // (for a shift also as soon as the head has lost its steps, which may be at the layer change before the scan of
 // the layer below). It is "found" when a reported defect's box (grown by 2 mm) holds the true region's centre.
 // Precision: a report is true when it is of a present defect or of a smaller true deviation (some cell 0.4 mm
-// off, or the surface over an under-extrusion's or a skip's box 0.02 mm low on average). Delay: first found layer minus first present layer, in layers.
+// off, or the surface over an under-extrusion's or a skip's box 0.02 mm low on average). Delay: first found layer
+// minus first present layer, in layers.
 //
 // Placement: missing material and under-extrusion go into the part's top solid layers at the centre of the
 // cross-section, what the job judges (it does not judge sparse infill, and one scan pass sees 45 mm across the
@@ -561,13 +562,13 @@ int main(int argc, char** argv) {
   for (const auto& entry : clean_results) {
     scanned += entry["layers_scanned"].get<int>();
     alarms += entry["layers_with_alarm"].get<int>();
+    const auto signed_range = entry.value("surface_median_deviation_range_mm", std::vector<double>{0.0, 0.0});
     std::printf("clean %-28s %3d/%3d scanned layers with a false alarm; worst layer median |dev| %.3f mm, on solid "
                 "surfaces %.3f mm (%d layers, signed median %+.3f..%+.3f mm); coverage %.2f%s\n",
                 entry["part"].get<std::string>().c_str(), entry["layers_with_alarm"].get<int>(),
                 entry["layers_scanned"].get<int>(), entry.value("worst_median_abs_deviation_mm", 0.0),
                 entry.value("worst_surface_median_abs_deviation_mm", 0.0), entry.value("surface_layers", 0),
-                entry.value("surface_median_deviation_range_mm", std::vector<double>{0.0, 0.0})[0],
-                entry.value("surface_median_deviation_range_mm", std::vector<double>{0.0, 0.0})[1],
+                signed_range[0], signed_range[1],
                 entry.value("mean_coverage", 0.0),
                 entry.contains("error") ? (" (" + entry["error"].get<std::string>() + ")").c_str() : "");
   }

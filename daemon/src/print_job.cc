@@ -457,10 +457,8 @@ void PrintJob::Impl::finish_scan(const ScanEndItem& item) {
                                              expected.footprint, expected.not_judged, expected.excess_only,
                                              expected.beyond_wall_mm, expected.model_slope,
                                              expected.beyond_wall_across_mm);
-  if (!std::isfinite(surface_baseline_mm) && result.comparison.defects.empty() &&
-      result.comparison.surface_area_mm2 >= 0.5 * defect_options.min_under_extrusion_area_mm2) {
-    surface_baseline_mm = result.comparison.surface_median_deviation_mm;
-  }
+  if (!std::isfinite(surface_baseline_mm))
+    surface_baseline_mm = inspect::surface_baseline_of(result.comparison, defect_options);
 
   // The bare bed around the part should read 0: a reused reference that drifted shows here first.
   std::vector<double> bed_cells;

@@ -148,6 +148,27 @@ std::array<double, 4> bbox_of(const cv::Rect& cells, const GridGeometry& grid) {
   return {low.x(), low.y(), high.x(), high.y()};
 }
 
+// A defect of the whole of `cells` (the part, its solid surface): their bounding box, centred on it.
+Defect over_box_of(const cv::Mat1b& cells, DefectType type, const GridGeometry& grid) {
+  Defect defect;
+  defect.type = type;
+  const cv::Rect box = cv::boundingRect(cells);
+  defect.bbox_mm = bbox_of(box, grid);
+  defect.centroid_mm = grid.centre_of(box.y + box.height / 2, box.x + box.width / 2);
+  return defect;
+}
+
+// The finite values of `map` on the cells of `mask`.
+std::vector<double> finite_values(const cv::Mat1f& map, const cv::Mat1b& mask) {
+  std::vector<double> values;
+  for (int row = 0; row < mask.rows; ++row) {
+    for (int column = 0; column < mask.cols; ++column) {
+      if (mask(row, column) != 0 && std::isfinite(map(row, column))) values.push_back(map(row, column));
+    }
+  }
+  return values;
+}
+
 
 // A defect for connected region `label` of connectedComponentsWithStats: its box, area and centroid.
 // The 8-connected regions of `mask` of at least `min_area_mm2`, each as a defect of `type` with its box, area and
@@ -241,31 +262,25 @@ std::vector<Defect> under_extrusion_regions(const cv::Mat1f& deviation, const cv
   return defects;
 }
 
+// The least solid surface a whole top is judged by (and a baseline taken from): a median over a surface is steadier
+// than a window's mean, so half the least dip's area.
+double least_whole_surface_mm2(const DefectOptions& options) { return 0.5 * options.min_under_extrusion_area_mm2; }
+
 // Under-extrusion of the whole top: the median deviation over the `surface` cells (the solid surface, away from
 // holes and excess) at least under_extrusion_mm below the baseline of earlier layers, over at least
-// min_under_extrusion_area_mm2 / 2 (a median over a surface is steadier than a window's mean). Its box is the
-// surface's.
+// least_whole_surface_mm2. Its box is the surface's.
 std::optional<Defect> whole_surface_dip(const cv::Mat1f& deviation, const cv::Mat1b& surface, const GridGeometry& grid,
                                         const DefectOptions& options) {
   if (!std::isfinite(options.surface_baseline_mm)) return std::nullopt;
-  std::vector<double> values;
-  for (int row = 0; row < surface.rows; ++row) {
-    for (int column = 0; column < surface.cols; ++column) {
-      if (surface(row, column) != 0 && std::isfinite(deviation(row, column))) values.push_back(deviation(row, column));
-    }
-  }
+  const std::vector<double> values = finite_values(deviation, surface);
   const double area = static_cast<double>(values.size()) * grid.cell_mm * grid.cell_mm;
-  if (values.empty() || area < 0.5 * options.min_under_extrusion_area_mm2) return std::nullopt;
+  if (values.empty() || area < least_whole_surface_mm2(options)) return std::nullopt;
   const double median = robust_stats(values).median;
   if (median - options.surface_baseline_mm > -options.under_extrusion_mm) return std::nullopt;
-  Defect defect;
-  defect.type = DefectType::UnderExtrusion;
-  const cv::Rect box = cv::boundingRect(surface);
-  defect.bbox_mm = bbox_of(box, grid);
+  Defect defect = over_box_of(surface, DefectType::UnderExtrusion, grid);
   defect.area_mm2 = area;
   defect.max_deviation_mm = *std::min_element(values.begin(), values.end());
   defect.mean_deviation_mm = median;
-  defect.centroid_mm = grid.centre_of(box.y + box.height / 2, box.x + box.width / 2);
   return defect;
 }
 
@@ -514,7 +529,6 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   const auto on_axis = [](int axis, double offset) {
     return axis == 0 ? Eigen::Vector2d(offset, 0.0) : Eigen::Vector2d(0.0, offset);
   };
-  const auto along_axis = [&](double offset) { return on_axis(options.scan_axis, offset); };
   const auto try_ledge = [&](const cv::Mat1f& beyond, int axis) {
     if (shifted || beyond.empty()) return;
     ledge_offset = ledge_off_walls(measured, expected, part, checked_or_not, beyond, axis, options);
@@ -535,7 +549,7 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
         fit.cells * cell_area >= 5 * options.min_area_mm2 && fit.cost_after < 0.5 * fit.cost_before &&
         fit.cost_after <= 0.5 * options.min_depth_mm && explained_mm3 >= options.min_area_mm2 * options.min_depth_mm) {
       shifted = true;
-      comparison.shift_mm = along_axis(fit.shift_mm);
+      comparison.shift_mm = on_axis(options.scan_axis, fit.shift_mm);
     }
   }
   // Across the scan axis registration places a shift to within a cell, but on a small part the cells near its walls,
@@ -570,13 +584,7 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   cv::Mat1b surface = part & judged;  // the solid surface: judged part cells at least 1 mm inside
   cv::erode(surface, surface, disc(static_cast<int>(std::lround(1.0 / grid.cell_mm))));
   {
-    std::vector<double> on_surface;
-    for (int row = 0; row < surface.rows; ++row) {
-      for (int column = 0; column < surface.cols; ++column) {
-        const float deviation = comparison.deviation_mm(row, column);
-        if (surface(row, column) != 0 && std::isfinite(deviation)) on_surface.push_back(deviation);
-      }
-    }
+    std::vector<double> on_surface = finite_values(comparison.deviation_mm, surface);
     comparison.surface_area_mm2 = static_cast<double>(on_surface.size()) * cell_area;
     if (!on_surface.empty()) {
       comparison.surface_median_deviation_mm = robust_stats(on_surface).median;
@@ -586,15 +594,12 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   }
 
   if (shifted) {
-    Defect defect;
-    defect.type = DefectType::LayerShift;
+    Defect defect = over_box_of(part, DefectType::LayerShift, grid);
     defect.shift_mm = comparison.shift_mm;
-    const cv::Rect box = cv::boundingRect(part);
-    defect.bbox_mm = bbox_of(box, grid);
     defect.area_mm2 = cv::countNonZero(part) * cell_area;
     defect.max_deviation_mm = comparison.shift_mm.norm();
     defect.mean_deviation_mm = comparison.shift_mm.norm();
-    defect.centroid_mm = grid.centre_of(box.y + box.height / 2, box.x + box.width / 2) + comparison.shift_mm;
+    defect.centroid_mm += comparison.shift_mm;
     comparison.defects.push_back(defect);
   }
 
@@ -711,7 +716,8 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
     // A part whose whole top is thin has no dip against its own median; its solid surface reads low against the
     // earlier layers' instead (short of a height drift, which the whole part's median reaches).
     if (dips.empty() && std::abs(stats.median) < options.drift_threshold_mm) {
-      if (auto whole = whole_surface_dip(comparison.deviation_mm, surface & eligible, grid, options)) dips.push_back(*whole);
+      if (auto whole = whole_surface_dip(comparison.deviation_mm, surface & eligible, grid, options))
+        dips.push_back(*whole);
     }
     comparison.defects.insert(comparison.defects.end(), dips.begin(), dips.end());
   }
@@ -723,17 +729,19 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   // Judged over at least min_area_mm2, like any region: the median of a few cells is no drift of the part.
   if (stats.count > 0 && measured_part_area >= options.min_area_mm2 &&
       std::abs(stats.median) >= options.drift_threshold_mm && !region_explains) {
-    Defect defect;
-    defect.type = DefectType::HeightDrift;
-    const cv::Rect box = cv::boundingRect(part);
-    defect.bbox_mm = bbox_of(box, grid);
+    Defect defect = over_box_of(part, DefectType::HeightDrift, grid);
     defect.area_mm2 = measured_part_area;
     defect.max_deviation_mm = stats.median;
     defect.mean_deviation_mm = stats.median;
-    defect.centroid_mm = grid.centre_of(box.y + box.height / 2, box.x + box.width / 2);
     comparison.defects.push_back(defect);
   }
   return comparison;
+}
+
+double surface_baseline_of(const LayerComparison& comparison, const DefectOptions& options) {
+  if (!comparison.defects.empty() || comparison.surface_area_mm2 < least_whole_surface_mm2(options))
+    return std::numeric_limits<double>::quiet_NaN();
+  return comparison.surface_median_deviation_mm;
 }
 
 }  // namespace layerscan::inspect

@@ -32,6 +32,17 @@ struct BoxScene {
     return cv::Point(static_cast<int>(std::lround((x - grid.origin_mm.x()) / grid.cell_mm)),
                      static_cast<int>(std::lround((y - grid.origin_mm.y()) / grid.cell_mm)));
   }
+  // A sample at every cell's centre.
+  cv::Mat2f centred_samples() const {
+    cv::Mat2f samples(rows, columns);
+    for (int r = 0; r < rows; ++r) {
+      for (int c = 0; c < columns; ++c) {
+        const Eigen::Vector2d centre = grid.centre_of(r, c);
+        samples(r, c) = cv::Vec2f(static_cast<float>(centre.x()), static_cast<float>(centre.y()));
+      }
+    }
+    return samples;
+  }
 };
 
 BoxScene box_scene(double rotation_deg = 0.0) {
@@ -231,17 +242,12 @@ TEST_CASE("in-situ: samples on the model know its slope along the scan axis", "[
   using layerscan::testing::StlVertex;
   const StlVertex a{0, 0, 0}, b{10, 0, 0}, c{10, 10, 0}, d{0, 10, 0}, e{10, 0, 5}, f{10, 10, 5};
   Model wedge = Model::parse_stl(
-      layerscan::testing::ascii_stl({{a, d, c}, {a, c, b}, {b, c, f}, {b, f, e}, {a, e, f}, {a, f, d}, {a, b, e}, {d, f, c}}),
+      layerscan::testing::ascii_stl(
+          {{a, d, c}, {a, c, b}, {b, c, f}, {b, f, e}, {a, e, f}, {a, f, d}, {a, b, e}, {d, f, c}}),
       "wedge.stl");
   wedge.place(Eigen::Vector3d(105, 105, 0), 0.0);
   BoxScene scene = box_scene();
-  cv::Mat2f samples(scene.rows, scene.columns);
-  for (int r = 0; r < scene.rows; ++r) {
-    for (int c = 0; c < scene.columns; ++c) {
-      const Eigen::Vector2d centre = scene.grid.centre_of(r, c);
-      samples(r, c) = cv::Vec2f(static_cast<float>(centre.x()), static_cast<float>(centre.y()));
-    }
-  }
+  cv::Mat2f samples = scene.centred_samples();
   samples(scene.cell(109.8, 105)) = cv::Vec2f(109.95f, 105.0f);  // 0.05 mm inside the outline
   const ExpectedLayer full = expected_for_layer(wedge, scene.raster, scene.grid, samples, 5.0, 0.2);
   CHECK(full.model_slope(scene.cell(103, 105)) == Approx(0.5).margin(0.01));
@@ -254,8 +260,8 @@ TEST_CASE("in-situ: samples on the model know its slope along the scan axis", "[
   CHECK(low.model_slope(scene.cell(108, 105)) == Approx(0.0).margin(0.01));
   ExpectedLayerOptions along_y;
   along_y.scan_axis = 1;
-  CHECK(expected_for_layer(wedge, scene.raster, scene.grid, samples, 5.0, 0.2, along_y).model_slope(scene.cell(103, 105)) ==
-        Approx(0.0).margin(0.01));
+  const ExpectedLayer by_y = expected_for_layer(wedge, scene.raster, scene.grid, samples, 5.0, 0.2, along_y);
+  CHECK(by_y.model_slope(scene.cell(103, 105)) == Approx(0.0).margin(0.01));
 }
 
 TEST_CASE("in-situ: samples just off a wall along the scan axis know how far off they are", "[in_situ]") {
@@ -263,18 +269,11 @@ TEST_CASE("in-situ: samples just off a wall along the scan axis know how far off
   const BoxScene scene = box_scene();
   const Model& placed = scene.model;
   const GridGeometry& grid = scene.grid;
-  const int rows = scene.rows, columns = scene.columns;
   const ToolpathRaster& raster = scene.raster;
   const auto cell = [&](double x, double y) { return scene.cell(x, y); };
   // Samples (where the laser lit the surface) at the cells' centres, except three cells whose sample lies
   // elsewhere, as a cell takes the nearest profile's sample.
-  cv::Mat2f samples(rows, columns);
-  for (int r = 0; r < rows; ++r) {
-    for (int c = 0; c < columns; ++c) {
-      const Eigen::Vector2d centre = grid.centre_of(r, c);
-      samples(r, c) = cv::Vec2f(static_cast<float>(centre.x()), static_cast<float>(centre.y()));
-    }
-  }
+  cv::Mat2f samples = scene.centred_samples();
   samples(cell(99.6, 105)) = cv::Vec2f(99.73f, 105.0f);    // 0.27 mm off the -X wall
   samples(cell(110.2, 105)) = cv::Vec2f(110.41f, 105.0f);  // 0.41 mm off the +X wall
   samples(cell(99.8, 103)) = cv::Vec2f(100.3f, 103.0f);    // a cell off the model whose sample is on it

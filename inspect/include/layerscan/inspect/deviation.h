@@ -129,4 +129,8 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
                               const cv::Mat1f& model_slope = cv::Mat1f(),
                               const cv::Mat1f& beyond_wall_across_mm = cv::Mat1f());
 
+// What a compared layer gives as DefectOptions::surface_baseline_mm for the layers after it: its solid surface's
+// median deviation, if it has no defect and enough solid surface to judge a whole top by; NaN otherwise.
+double surface_baseline_of(const LayerComparison& comparison, const DefectOptions& options);
+
 }  // namespace layerscan::inspect
