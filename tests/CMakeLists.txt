@@ -53,3 +53,13 @@ add_test(NAME "integrations: OctoPrint bridge plugin"
          COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/integrations/octoprint-layerscan/tests/test_bridge.py
                  --layerscan $<TARGET_FILE:layerscan> --source ${CMAKE_SOURCE_DIR} --scan 5)
 set_tests_properties("integrations: OctoPrint bridge plugin" PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 120)
+
+# The plugin inside a real OctoPrint (issue 14): runs where an OctoPrint source tree is given at configure time
+# (-DLAYERSCAN_OCTOPRINT_TREE=DIR, -DLAYERSCAN_OCTOPRINT_PYLIB=DIR; see real_octoprint.sh), "skipped" otherwise.
+set(LAYERSCAN_OCTOPRINT_TREE "" CACHE PATH "An OctoPrint source tree for the real-OctoPrint plugin test")
+set(LAYERSCAN_OCTOPRINT_PYLIB "" CACHE PATH "Pure-Python modules OctoPrint needs beyond Debian's packages")
+add_test(NAME "integrations: OctoPrint plugin in a real OctoPrint"
+         COMMAND bash ${CMAKE_SOURCE_DIR}/integrations/octoprint-layerscan/tests/real_octoprint.sh
+                 --octoprint "${LAYERSCAN_OCTOPRINT_TREE}" --pylib "${LAYERSCAN_OCTOPRINT_PYLIB}"
+                 --layerscan $<TARGET_FILE:layerscan> --kill-mid-scan)
+set_tests_properties("integrations: OctoPrint plugin in a real OctoPrint" PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 900)

@@ -9,6 +9,8 @@
 #include <cstdio>
 #include <fstream>
 #include <iostream>
+#include <memory>
+#include <nlohmann/json.hpp>
 #include <thread>
 
 #include "layerscan/common/atomic_file.h"
@@ -121,6 +123,7 @@ struct VirtualPrinterArguments {
   bool advanced_ok = false;
   std::string defects;               // print defects for the deposition model (parse_print_defects)
   std::optional<int> snapshot_port;  // serve the scanner head's frames over HTTP (0: any free port)
+  std::string capture_log;           // one JSON line per frame served: where the head was, after which command
 };
 
 void run_virtual_printer(const VirtualPrinterArguments& arguments) {
@@ -157,7 +160,25 @@ void run_virtual_printer(const VirtualPrinterArguments& arguments) {
     printer::CameraOptions camera_options;
     camera_options.width_px = scanner->options().camera.width_px;
     camera_options.height_px = scanner->options().camera.height_px;
-    camera = printer::open_camera("virtual", camera_options, [&scanner] { return scanner->render(); });
+    std::shared_ptr<std::ofstream> capture_log;
+    if (!arguments.capture_log.empty()) {
+      capture_log = std::make_shared<std::ofstream>(arguments.capture_log, std::ios::out | std::ios::trunc);
+      if (!*capture_log) throw FileError(arguments.capture_log + ": cannot write the capture log");
+    }
+    // A host-side check of scan placement: each frame's true head position, whether it was still moving, and
+    // how many commands the firmware had started by then.
+    camera = printer::open_camera("virtual", camera_options, [&scanner, &deposition, &runner, capture_log] {
+      const printer::AxesPosition head = deposition->head_position();
+      const bool moving = runner.in_motion();
+      const std::size_t after_command = runner.executed_count();
+      cv::Mat frame = scanner->render_at(head);
+      if (capture_log) {
+        const nlohmann::json entry{{"after_command", after_command}, {"moving", moving}, {"x", head.x_mm},
+                                   {"y", head.y_mm},           {"z", head.z_mm}};
+        *capture_log << entry.dump() << '\n' << std::flush;
+      }
+      return frame;
+    });
     snapshots = std::make_unique<printer::SnapshotServer>(*camera, "127.0.0.1", *arguments.snapshot_port);
   }
   std::printf("%s\n", arguments.pty.empty() ? runner.slave_path().c_str() : arguments.pty.c_str());
@@ -235,6 +256,9 @@ void add_printer_commands(CLI::App& app) {
                    "Serve the scanner head's frames at http://127.0.0.1:N/?action=snapshot (0: a free port; the URL "
                    "is printed after the pty)")
       ->check(CLI::Range(0, 65535));
+  virtual_command->add_option("--capture-log", virtual_printer->capture_log,
+                              "With --snapshot-port: append one JSON line per frame served (head position x/y/z in "
+                              "mm, moving, after_command: the executed log's index of the last command started)");
   virtual_command->callback([virtual_printer] { run_virtual_printer(*virtual_printer); });
 }
 

@@ -66,6 +66,22 @@ bool has_extension(const std::string& name, std::initializer_list<const char*> e
   return std::any_of(extensions.begin(), extensions.end(), [&](const char* extension) { return lower == extension; });
 }
 
+// One scan block as the bridge hands it to the host (API.md, GET .../scans/{layer}).
+nlohmann::json host_block_to_json(const HostScanBlock& block) {
+  nlohmann::json steps = nlohmann::json::array();
+  for (const HostScanBlock::Step& step : block.steps) {
+    steps.push_back({{"commands", step.commands},
+                     {"snapshot",
+                      {{"step", step.step}, {"x", step.position_mm.x()}, {"y", step.position_mm.y()}, {"z", step.position_mm.z()}}}});
+  }
+  return {{"layer", block.layer},
+          {"before_line", block.before_line},
+          {"z_mm", block.z_mm},
+          {"tolerance_mm", PrintJobSettings{}.position_tolerance_mm},
+          {"steps", steps},
+          {"finish", block.finish}};
+}
+
 }  // namespace
 
 std::string file_name_problem(std::string_view name) {
@@ -325,6 +341,12 @@ nlohmann::json Service::Impl::start_job(const StartRequest& request) {
     if (request.for_host) {
       host_channel = std::make_shared<HostChannel>();
       host_blocks = std::make_shared<const std::vector<HostScanBlock>>(print_job->host_blocks());
+      // The whole plan in the job folder: what the host was asked to run, for checks after the print.
+      nlohmann::json plan{{"blocks", nlohmann::json::array()}};
+      for (const HostScanBlock& block : *host_blocks) plan["blocks"].push_back(host_block_to_json(block));
+      std::error_code ignored;  // a folder that cannot be made fails the write below, with its path
+      fs::create_directories(settings.out_folder, ignored);
+      write_file_atomically(settings.out_folder / "scan_blocks.json", plan.dump(1));
       job_thread = std::thread(&Impl::run_host_job, this, std::move(print_job), control.get(), host_channel, id);
     } else {
       host_channel.reset();
@@ -416,22 +438,13 @@ HostReply Service::Impl::host_call(const std::string& id, HostEvent event, std::
 
 nlohmann::json Service::Impl::host_block_json(const std::string& id, int layer) {
   std::shared_ptr<const std::vector<HostScanBlock>> blocks;
-  const double tolerance = PrintJobSettings{}.position_tolerance_mm;
   {
     std::lock_guard lock(mutex);
     if (!job || job->id != id || !job->host_driven || !host_blocks) throw HttpError(404, "no host job " + id);
     blocks = host_blocks;
   }
   for (const HostScanBlock& block : *blocks) {
-    if (block.layer != layer) continue;
-    nlohmann::json steps = nlohmann::json::array();
-    for (const HostScanBlock::Step& step : block.steps) {
-      steps.push_back({{"commands", step.commands},
-                       {"snapshot",
-                        {{"step", step.step}, {"x", step.position_mm.x()}, {"y", step.position_mm.y()}, {"z", step.position_mm.z()}}}});
-    }
-    return {{"layer", block.layer}, {"before_line", block.before_line}, {"z_mm", block.z_mm},
-            {"tolerance_mm", tolerance}, {"steps", steps},   {"finish", block.finish}};
+    if (block.layer == layer) return host_block_to_json(block);
   }
   throw HttpError(404, "job " + id + " has no scan planned for layer " + std::to_string(layer));
 }

@@ -1063,6 +1063,16 @@ VirtualFirmware::Statistics VirtualPrinterRunner::statistics() const {
   return firmware_.statistics();
 }
 
+std::size_t VirtualPrinterRunner::executed_count() const {
+  std::lock_guard lock(mutex_);
+  return firmware_.executed().size();
+}
+
+bool VirtualPrinterRunner::in_motion() const {
+  std::lock_guard lock(mutex_);
+  return firmware_.in_motion();
+}
+
 AxesPosition VirtualPrinterRunner::logical_position() const {
   std::lock_guard lock(mutex_);
   return firmware_.logical_position();

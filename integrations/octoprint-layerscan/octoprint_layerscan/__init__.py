@@ -12,6 +12,11 @@ import octoprint.plugin
 
 from .bridge import LOG_PREFIX, Bridge, Options
 
+try:  # OctoPrint's own comment stripper, so that we count the file's commands exactly as it does
+    from octoprint.util.comm import strip_comment as _octoprint_strip_comment
+except ImportError:  # an OctoPrint without it: the bridge's copy of its rule
+    _octoprint_strip_comment = None
+
 __version__ = "0.1.0"
 
 
@@ -110,8 +115,16 @@ class LayerscanPlugin(octoprint.plugin.SettingsPlugin, octoprint.plugin.EventHan
     def _get_bridge(self):
         if self._bridge is None:
             host = "OctoPrint " + str(getattr(octoprint, "__version__", "")).strip()
-            self._bridge = Bridge(self._printer, self._read_options(), self._logger, host_name=host.strip())
+            self._bridge = Bridge(self._printer, self._read_options(), self._logger, host_name=host.strip(),
+                                  strip_comment=_octoprint_strip_comment)
         return self._bridge
+
+
+def extension_tree(*args, **kwargs):
+    """``octoprint.filemanager.extension_tree``: lets OctoPrint take the part's STL next to its G-code (stock
+    OctoPrint answers 415 to an .stl upload; ``full_extension_tree()`` in ``octoprint/filemanager/__init__.py``
+    merges this in)."""
+    return {"model": {"stl": ["stl"]}}
 
 
 __plugin_name__ = "Layerscan"
@@ -127,4 +140,5 @@ def __plugin_load__():
     __plugin_hooks__ = {
         "octoprint.comm.protocol.gcode.queuing": __plugin_implementation__.on_gcode_queuing,
         "octoprint.comm.protocol.gcode.received": __plugin_implementation__.on_gcode_received,
+        "octoprint.filemanager.extension_tree": extension_tree,
     }

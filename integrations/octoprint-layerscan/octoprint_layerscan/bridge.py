@@ -65,21 +65,58 @@ def tag_value(tags, name):
     return None
 
 
-def command_lines(path):
-    """The 1-based numbers of the lines of a G-code file that hold a command once comments are stripped
-    (the lines OctoPrint streams: it skips empty and comment-only lines)."""
-    numbers = []
-    with open(path, "rb") as source:
-        for number, raw in enumerate(source, start=1):
-            text = raw.decode("utf-8", "replace")
-            if strip_comment(text):
-                numbers.append(number)
-    return numbers
+class FileCommands(object):
+    """OctoPrint's numbering of a file's commands, and the daemon's physical line of each.
+
+    OctoPrint (1.9 to 1.11, ``src/octoprint/util/comm.py``) does not number a file's lines but its commands:
+    ``PrintingGcodeFileInformation.start()`` opens the file with ``encoding="utf-8-sig", errors="replace",
+    newline=""`` (so ``\\r``, ``\\n`` and ``\\r\\n`` each end a line) and starts the byte position after a BOM;
+    ``getNext()`` reads a line, adds ``len(line.encode("utf-8"))`` to the position, drops the line when
+    ``process_gcode_line()`` (``strip_comment()``, then ``strip()``) leaves nothing, and counts it otherwise; and
+    ``_send_from_job()`` tags the command ``fileline:<count>`` and ``filepos:<position after it>``. The daemon's
+    ``before_line`` is a physical line: 1-based, lines ended by ``\\n`` (daemon/web/API.md). This reads the file
+    the way OctoPrint does and keeps, for command n, its physical line and its ``filepos``.
+    """
+
+    def __init__(self, path, strip=None):
+        strip = strip or strip_comment
+        self.physical_lines = []  # [n - 1]: the physical line of OctoPrint's command n
+        self.positions = []  # [n - 1]: OctoPrint's filepos tag of command n
+        self._number_at_position = {}
+        with open(path, "rb") as probe:
+            position = 3 if probe.read(3) == b"\xef\xbb\xbf" else 0
+        physical_line = 1
+        with open(path, encoding="utf-8-sig", errors="replace", newline="") as source:
+            for line in iter(source.readline, ""):
+                position += len(line.encode("utf-8"))
+                if strip(line).strip():
+                    self.physical_lines.append(physical_line)
+                    self.positions.append(position)
+                    self._number_at_position[position] = len(self.positions)
+                physical_line += line.count("\n")
+
+    @property
+    def count(self):
+        return len(self.physical_lines)
+
+    @property
+    def last_physical_line(self):
+        return self.physical_lines[-1] if self.physical_lines else None
+
+    def physical_line(self, fileline, filepos=None):
+        """The physical line of the command OctoPrint tagged ``fileline:N`` (and ``filepos:P``), or None when the
+        tags match no command of this file. ``filepos`` decides when the two disagree: OctoPrint restarts its count
+        at 0 when a print starts from a file position (``seek()``), its byte position does not."""
+        if fileline is not None and 1 <= fileline <= self.count and (
+                filepos is None or self.positions[fileline - 1] == filepos):
+            return self.physical_lines[fileline - 1]
+        number = self._number_at_position.get(filepos)
+        return None if number is None else self.physical_lines[number - 1]
 
 
 def strip_comment(line):
-    """A G-code line without its ``;`` comment and surrounding whitespace (OctoPrint's ``strip_comment``:
-    ``\\;`` is an escaped semicolon, not a comment)."""
+    """A G-code line without its ``;`` comment and surrounding whitespace (OctoPrint's ``strip_comment`` and
+    ``process_gcode_line``: ``\\;`` is an escaped semicolon, not a comment)."""
     if ";" not in line:
         return line.strip()
     escaped = False
@@ -309,7 +346,8 @@ class PositionWaiter(object):
 
 
 class ScanSchedule(object):
-    """The job's scans (``[{"layer", "before_line", ...}]``) in file order; each is taken once."""
+    """The job's scans (``[{"layer", "before_line", ...}]``) in file order; each is taken once. Lines here are
+    the daemon's physical lines (``FileCommands`` turns OctoPrint's tags into them)."""
 
     def __init__(self, scans, last_command_line):
         self._pending = sorted((dict(scan) for scan in scans), key=lambda scan: (int(scan["before_line"]),
@@ -317,27 +355,27 @@ class ScanSchedule(object):
         self.last_command_line = last_command_line
         self.count = len(self._pending)
 
-    def take_before(self, fileline):
-        """The scans to run before the command on ``fileline``: every pending scan whose ``before_line`` is at or
-        before it (a ``before_line`` on a comment or blank line runs before the next command)."""
+    def take_before(self, line):
+        """The scans to run before the command on physical ``line``: every pending scan whose ``before_line`` is at
+        or before it (a ``before_line`` on a comment or blank line runs before the next command)."""
         due = []
-        while self._pending and int(self._pending[0]["before_line"]) <= fileline:
+        while self._pending and int(self._pending[0]["before_line"]) <= line:
             due.append(self._pending.pop(0))
         return due
 
-    def take_after(self, fileline):
-        """The scans to run after the command on ``fileline`` when it is the file's last command (``before_line``
-        past it, e.g. line_count + 1)."""
-        if self.last_command_line is None or fileline < self.last_command_line:
+    def take_after(self, line):
+        """The scans to run after the command on physical ``line`` when it is the file's last command
+        (``before_line`` past it, e.g. line_count + 1)."""
+        if self.last_command_line is None or line < self.last_command_line:
             return []
         due, self._pending = self._pending, []
         return due
 
-    def has_due(self, fileline):
+    def has_due(self, line):
         if not self._pending:
             return False
-        return int(self._pending[0]["before_line"]) <= fileline or (
-            self.last_command_line is not None and fileline >= self.last_command_line)
+        return int(self._pending[0]["before_line"]) <= line or (
+            self.last_command_line is not None and line >= self.last_command_line)
 
     @property
     def remaining(self):
@@ -353,6 +391,7 @@ class PrintSession(object):
         self.ready = threading.Event()  # set when setup is over (job created, or scans given up)
         self.abort = threading.Event()  # set when the print ends while a scan block runs
         self.job_id = None
+        self.commands = None  # FileCommands of the file being printed
         self.schedule = None
         self.scans_off_reason = None
         self.scans_run = 0
@@ -431,8 +470,9 @@ class Bridge(object):
 
     EVENT_TIMEOUT_S = 15.0  # PrintStarted reaches plugins within milliseconds of the first streamed line
 
-    def __init__(self, printer, options, logger, host_name=None, client=None):
+    def __init__(self, printer, options, logger, host_name=None, client=None, strip_comment=None):
         self._printer = printer
+        self._strip_comment = strip_comment  # the host's own comment stripper (OctoPrint's), else ours
         self.options = options
         self._log = logger
         self._host_name = host_name
@@ -511,11 +551,14 @@ class Bridge(object):
         then on hold, and a worker sends it after the scan block)."""
         if not tags or "source:file" not in tags:
             return None
-        fileline_text = tag_value(tags, "fileline")
         try:
-            fileline = int(fileline_text)
+            fileline = int(tag_value(tags, "fileline"))
         except (TypeError, ValueError):
             return None
+        try:
+            filepos = int(tag_value(tags, "filepos"))
+        except (TypeError, ValueError):
+            filepos = None
         with self._lock:
             session = self._session
             if session is None:
@@ -526,18 +569,28 @@ class Bridge(object):
             if session.abort.is_set() or (session.ready.is_set() and not session.scanning):
                 return None
             if session.ready.is_set():
-                if not session.schedule.has_due(fileline):
+                line = self._physical_line(session, fileline, filepos)
+                if line is None or not session.schedule.has_due(line):
                     return None
-                before = session.schedule.take_before(fileline)
-                after = session.schedule.take_after(fileline)
+                before = session.schedule.take_before(line)
+                after = session.schedule.take_after(line)
             else:
                 before = after = None  # decided by the worker once setup is over
             take_command = before is None or bool(before)
         # Still on the host's send thread: the hold takes effect before it reads the next file line.
         self._printer.set_job_on_hold(True)
-        self._spawn("layerscan-scan", self._hold_worker, session, command if take_command else None, fileline,
-                    before, after)
+        self._spawn("layerscan-scan", self._hold_worker, session, command if take_command else None,
+                    (fileline, filepos), before, after)
         return (None,) if take_command else None
+
+    def _physical_line(self, session, fileline, filepos):
+        """The daemon's line of OctoPrint's command, or None (scans are then off: the file is not what we read)."""
+        line = session.commands.physical_line(fileline, filepos)
+        if line is None:
+            self._scans_off(session, "OctoPrint's fileline:{} filepos:{} is no command of the file we read "
+                                     "({} commands); the file changed on disk?".format(fileline, filepos,
+                                                                                      session.commands.count))
+        return line
 
     def on_received(self, line):
         self._positions.feed(line)
@@ -547,7 +600,7 @@ class Bridge(object):
     def _setup(self, session, gcode_path, model_path):
         name = os.path.basename(gcode_path)
         try:
-            last_command_line = (command_lines(gcode_path) or [None])[-1]
+            commands = FileCommands(gcode_path, self._strip_comment)
             self._client.upload(gcode_path, name)
             model_name = None
             if model_path:
@@ -564,7 +617,7 @@ class Bridge(object):
             scans = job.get("scans")
             if not isinstance(scans, list) or "id" not in job:
                 raise DaemonError("POST /api/layerscan/bridge/jobs answered without id or scans", status=201)
-            schedule = ScanSchedule(scans, last_command_line)
+            schedule = ScanSchedule(scans, commands.last_physical_line)
         except DaemonError as error:
             self._scans_off(session, str(error))
             return
@@ -573,6 +626,7 @@ class Bridge(object):
             return
         with self._lock:
             session.job_id = job["id"]
+            session.commands = commands
             session.schedule = schedule
             self.created_job = job
             ended = session.abort.is_set()
@@ -592,7 +646,7 @@ class Bridge(object):
             self._log.warning(LOG_PREFIX + "%s; printing without scans", reason)
         session.ready.set()
 
-    def _hold_worker(self, session, command, fileline, before, after):
+    def _hold_worker(self, session, command, file_tags, before, after):
         """Runs while the job is on hold: the scans due, then the taken command; always releases the hold."""
         started = time.monotonic()
         action, message, layers = "continue", "", []
@@ -605,9 +659,10 @@ class Bridge(object):
                 if not session.ready.wait(self.options.setup_timeout_s):
                     self._scans_off(session, "setup took longer than {:g} s".format(self.options.setup_timeout_s))
                 with self._lock:
-                    if session.scanning and session.schedule.has_due(fileline):
-                        before = session.schedule.take_before(fileline)
-                        after = session.schedule.take_after(fileline)
+                    line = self._physical_line(session, *file_tags) if session.scanning else None
+                    if line is not None and session.schedule.has_due(line):
+                        before = session.schedule.take_before(line)
+                        after = session.schedule.take_after(line)
                     else:
                         before, after = [], []
             for index, scan in enumerate(before + after):

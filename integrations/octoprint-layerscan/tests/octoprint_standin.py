@@ -1,23 +1,31 @@
-"""A small stand-in for the few OctoPrint pieces the plugin uses (OctoPrint itself cannot be installed here).
+"""A stand-in for the OctoPrint pieces the plugin uses, derived from OctoPrint 1.10.3's source (read it in a fetched
+tree: ``src/octoprint/util/comm.py``, ``src/octoprint/printer/standard.py``, ``src/octoprint/filemanager/__init__.py``).
+CI cannot run OctoPrint; ``real_octoprint.sh`` runs the plugin in the real one where a source tree is at hand.
 
-What it models, after OctoPrint 1.10's ``octoprint.util.comm.MachineCom`` and ``octoprint.printer.standard``:
+What it models, each after the OctoPrint function named:
 
 - ``octoprint.plugin`` with ``SettingsPlugin``, ``EventHandlerPlugin``, ``StartupPlugin`` (injected in sys.modules),
   the plugin's ``_settings`` (``get``, ``get_boolean``, ``get_float``, ``get_int``), ``_printer``,
-  ``_file_manager.path_on_disk``, ``_logger``; loading through ``__plugin_load__`` / ``__plugin_hooks__``.
-- ``Printer``: ``set_job_on_hold`` (a counted hold, as OctoPrint's), ``commands(list, tags=set)``,
-  ``pause_print``, ``resume_print``, ``cancel_print``.
+  ``_file_manager.path_on_disk``, ``_logger``; loading through ``__plugin_load__`` / ``__plugin_hooks__``; the
+  ``octoprint.filemanager.extension_tree`` hook merged as ``full_extension_tree()`` does, to decide uploads.
+- ``Printer``: ``set_job_on_hold`` (counted, ``MachineCom.set_job_on_hold``), ``commands(list, tags=set)``
+  (``Printer.commands``: each through ``MachineCom.sendCommand``), ``pause_print``, ``resume_print``,
+  ``cancel_print``.
 - Events dispatched on their own thread, in order, after the fact (``PrintStarted`` may reach the plugin after the
   first lines were queued, as in OctoPrint).
-- ``Comm``, the send loop: the file is read line by line, comments stripped (``strip_comment``: ``;`` unless
-  escaped), empty lines skipped, each command tagged ``source:file``, ``fileline:N`` (1-based, counting every line),
-  ``filepos:P`` and passed through the queuing hooks (None: unchanged; ``(None,)``: suppressed; a string or a tuple:
-  replaced; a list: several). Commands from ``Printer.commands`` go through the hooks too and are sent before the
-  next file line, also while the job is on hold; the file is not read while the job is on hold or paused. Every line
-  from the printer goes through the received hooks.
+- ``FileReader`` (``PrintingGcodeFileInformation.start`` / ``getNext``): lines split on ``\\r``, ``\\n``,
+  ``\\r\\n``; ``fileline:N`` counts **commands** (blank and comment-only lines are read and not counted);
+  ``filepos:P`` is the byte position after the line.
+- ``Comm`` (``MachineCom``): ``sendCommand`` (job queue, command queue while printing and not on hold, else the
+  send queue at once), ``_continue_sending`` (command queue, then nothing more while on hold, then job queue, then
+  the file), ``_send_from_job`` (a suppressed file command makes it read the next unless now on hold), the end of
+  the file (``_get_next_from_job``: ``M400`` as part of the job, then ``PrintDone``), the queuing hooks
+  (``_process_command_phase``: None unchanged, ``(None,)`` suppressed, strings/tuples/lists replace), and the
+  commands OctoPrint adds on its own: ``M105`` temperature polls (``_poll_temperature``, not during long-running
+  commands), ``M113 S2`` the first time the printer says ``busy:`` (``_monitor``'s busy-protocol handling).
 - Two links under ``Comm``: ``PrintcoreLink`` sends through Printrun's ``printcore`` (numbered, checksummed, one
   line in flight, resends) to a real serial port; ``FakeFirmwareLink`` answers in-process (for cases that need no
-  printer: ``ok`` to everything, M114 reports the tracked position).
+  printer: ``ok`` to everything, M114 reports the tracked position, ``echo:busy:`` on M400 if asked).
 """
 import collections
 import logging
@@ -119,13 +127,49 @@ class Settings(object):
 
 
 class FileManager(object):
-    def __init__(self, uploads_dir):
+    """``octoprint.filemanager``: ``path_on_disk`` and the upload check of ``full_extension_tree()`` (machinecode
+    gcode/gco/g, merged with every ``octoprint.filemanager.extension_tree`` hook's tree)."""
+
+    def __init__(self, uploads_dir, extension_tree_hooks=()):
         self.uploads_dir = uploads_dir
+        self._extension_tree_hooks = list(extension_tree_hooks)
+
+    def full_extension_tree(self):
+        tree = {"machinecode": {"gcode": ["gcode", "gco", "g"]}}
+        for hook in self._extension_tree_hooks:
+            result = hook()
+            if isinstance(result, dict):
+                _merge_tree(tree, result)
+        return tree
+
+    def accepts(self, filename):
+        """What ``/api/files/local`` checks (``octoprint.filemanager.valid_file_type``): otherwise 415."""
+        extension = filename.rsplit(".", 1)[-1].lower() if "." in filename else ""
+
+        def leaves(tree):
+            for value in tree.values():
+                if isinstance(value, dict):
+                    yield from leaves(value)
+                else:
+                    yield value
+
+        return any(extension in [e.lower() for e in leaf] for leaf in leaves(self.full_extension_tree()))
 
     def path_on_disk(self, origin, path):
         if origin != "local":
             raise RuntimeError("path_on_disk: only local files have a path on disk, not " + origin)
         return os.path.join(self.uploads_dir, path)
+
+
+def _merge_tree(into, other):
+    """``octoprint.util.dict_merge`` with ``full_extension_tree``'s leaf merger (lists of extensions append)."""
+    for key, value in other.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            _merge_tree(into[key], value)
+        elif isinstance(value, list) and isinstance(into.get(key), list):
+            into[key] = into[key] + value
+        else:
+            into[key] = value
 
 
 class EventBus(object):
@@ -182,6 +226,7 @@ class Printer(object):
         return self._hold_count
 
     def set_job_on_hold(self, value, blocking=True):
+        """``MachineCom.set_job_on_hold``: a counted hold (``CountedEvent``); the last release continues sending."""
         with self.comm.lock:
             if value:
                 self._hold_count += 1
@@ -195,10 +240,16 @@ class Printer(object):
         return True
 
     def commands(self, commands, tags=None, force=False, *args, **kwargs):
-        if isinstance(commands, str):
+        """``Printer.commands`` (octoprint/printer/standard.py): adds trigger:printer.commands to the caller's
+        tags and hands each command to ``MachineCom.sendCommand``."""
+        if not isinstance(commands, (list, tuple)):
             commands = [commands]
+        if tags is None:
+            tags = set()
+        tags |= {"trigger:printer.commands"}
         self.calls.append((time.monotonic(), "commands", self._hold_count))
-        self.comm.send_commands(commands, set(tags or ()) | {"trigger:printer.commands"})
+        for command in commands:
+            self.comm.sendCommand(command, tags=tags, force=force)
 
     def pause_print(self, *args, **kwargs):
         self.calls.append((time.monotonic(), "pause_print", self._hold_count))
@@ -227,91 +278,186 @@ class Printer(object):
 
 
 def strip_comment(line):
-    """octoprint.util.comm.strip_comment: everything from an unescaped ``;`` on, then whitespace."""
+    """``strip_comment`` in octoprint/util/comm.py: everything before the first unescaped ``;`` (not stripped)."""
     if ";" not in line:
-        return line.strip()
+        return line
     escaped = False
-    for index, char in enumerate(line):
-        if escaped:
-            escaped = False
-        elif char == "\\":
-            escaped = True
-        elif char == ";":
-            return line[:index].strip()
-    return line.strip()
+    result = []
+    for char in line:
+        if char == ";" and not escaped:
+            break
+        result.append(char)
+        escaped = (char == "\\") and not escaped
+    return "".join(result)
+
+
+def process_gcode_line(line):
+    """``process_gcode_line`` in octoprint/util/comm.py (no temperature offsets): None for nothing left."""
+    line = strip_comment(line).strip()
+    return line or None
 
 
 _GCODE = re.compile(r"^\s*([GMT])(\d+)(?:\.(\d+))?", re.IGNORECASE)
 
+# settings.py's default serial.longRunningCommands: no temperature poll while one of them runs.
+LONG_RUNNING_COMMANDS = ("G4", "G28", "G29", "G30", "G32", "M400", "M226", "M600")
+
+
+def gcode_of(command):
+    match = _GCODE.match(command)
+    return (match.group(1).upper() + match.group(2)) if match else None
+
+
+class FileReader(object):
+    """``PrintingGcodeFileInformation`` (octoprint/util/comm.py): ``start()`` opens the file with
+    encoding utf-8-sig, errors replace, newline "" (``\r``, ``\n`` and ``\r\n`` end a line) and starts the position
+    after a BOM; ``getNext()`` reads lines until one has a command after ``process_gcode_line``, adds every line's
+    ``len(line.encode("utf-8"))`` to the position and counts only the commands (``_read_lines``)."""
+
+    def __init__(self, path):
+        with open(path, "rb") as probe:
+            self.pos = 3 if probe.read(3) == b"\xef\xbb\xbf" else 0
+        self._handle = open(path, encoding="utf-8-sig", errors="replace", newline="")
+        self.read_lines = 0
+
+    def get_next(self):
+        """(command, pos, lineno), or (None, None, None) at the end of the file."""
+        while True:
+            if self._handle is None:
+                return None, None, None
+            line = self._handle.readline()
+            self.pos += len(line.encode("utf-8"))
+            if not line:
+                self.close()
+            processed = process_gcode_line(line)
+            if processed is not None:
+                self.read_lines += 1
+                return processed, self.pos, self.read_lines
+
+    def close(self):
+        if self._handle is not None:
+            self._handle.close()
+            self._handle = None
+
 
 class Comm(object):
-    """MachineCom's send side while printing a local file (see the module's docstring)."""
+    """``MachineCom``'s send side while printing a local file (octoprint/util/comm.py, 1.10.3); each method names
+    the one it follows. The link calls ``next_command()`` when the printer is clear to send (after its ``ok``)."""
 
-    def __init__(self, printer, events, queuing_hooks, received_hooks):
+    def __init__(self, printer, events, queuing_hooks, received_hooks, temperature_interval_s=None,
+                 busy_protocol=True):
         self.lock = threading.RLock()
         self._condition = threading.Condition(self.lock)
         self._printer = printer
         self._events = events
         self._queuing_hooks = list(queuing_hooks)
         self._received_hooks = list(received_hooks)
-        self._outgoing = collections.deque()  # the send queue: already through the hooks, sent first
-        self._command_queue = collections.deque()  # commands from Printer.commands, sent before file lines
+        self._send_queue = collections.deque()  # _send_queue: through the queuing hooks, sent in order
+        self._command_queue = collections.deque()  # _command_queue: sendCommand while printing, not on hold
+        self._job_queue = collections.deque()  # _job_queue: part_of_job commands (the M400 at the end)
         self._file = None
-        self._fileline = 0
         self._payload = None
+        self._finalize_pending = False
+        self._busy_protocol = busy_protocol
+        self._busy_protocol_detected = False
+        self._long_running_command = False
         self.state = "Operational"
-        self.sent = []  # (source, command) in the order handed to the link
+        self.sent = []  # (tags, command) in the order handed to the link
         self.received = []
         self.hook_errors = []
+        self._poller = None
+        if temperature_interval_s:
+            self._poller = threading.Thread(target=self._poll_temperature_loop, args=(temperature_interval_s,),
+                                            name="standin-temperature-poll", daemon=True)
+            self._poller.start()
 
-    # file streaming
+    # sending
+
+    def sendCommand(self, cmd, cmd_type=None, part_of_job=False, tags=None, force=False):
+        """``MachineCom.sendCommand``: part_of_job into the job queue; while printing and not on hold into the
+        command queue (one entry per cmd_type, ``TypeAlreadyInQueue``); else straight through ``_sendCommand``."""
+        with self._condition:
+            if cmd is not _FINALIZE:
+                cmd = process_gcode_line(cmd)
+                if not cmd:
+                    return False
+            tags = set(tags or ())
+            if part_of_job:
+                self._job_queue.append((cmd, cmd_type, tags | {"source:job"}))
+                result = True
+            elif self.state == "Printing" and self._printer.hold_count == 0 and not force:
+                if cmd_type is not None and any(entry[1] == cmd_type for entry in self._command_queue):
+                    return False
+                self._command_queue.append((cmd, cmd_type, tags))
+                result = True
+            else:
+                result = self._send_command(cmd, cmd_type, tags)
+            self._condition.notify_all()
+            return result
+
+    def _send_command(self, cmd, cmd_type, tags):
+        """``MachineCom._sendCommand``: the queuing phase's hooks, then into the send queue."""
+        if cmd is _FINALIZE:
+            self._send_queue.append((tags, cmd))
+            return True
+        produced = self._through_queuing_hooks(cmd, cmd_type, tags)
+        for command, item_tags in produced:
+            self._send_queue.append((item_tags, command))
+        return bool(produced)
+
+    def next_command(self, poll_s=0.02):
+        """``_send_loop`` + ``_continue_sending``: the next command for the printer; None when the print is over."""
+        with self._condition:
+            while True:
+                if self._send_queue:
+                    tags, command = self._send_queue.popleft()
+                    if command is _FINALIZE:  # SendQueueMarker(finalize) of _get_next_from_job
+                        self.state = "Operational"
+                        self._finalize_pending = False
+                        continue
+                    self.sent.append((tags, command))
+                    self._long_running_command = gcode_of(command) in LONG_RUNNING_COMMANDS
+                    return command
+                if self.state in ("Cancelled", "Operational") and not self._finalize_pending:
+                    return None
+                if self._command_queue:
+                    self._send_command(*self._command_queue.popleft())
+                    continue
+                if self._printer.hold_count > 0 or self.state == "Paused":
+                    self._condition.wait(poll_s)  # job_on_hold: neither the job queue nor the file
+                    continue
+                if self._job_queue:
+                    self._send_command(*self._job_queue.popleft())
+                    continue
+                if self._file is not None and self.state == "Printing":
+                    self._send_from_job()
+                    continue
+                self._condition.wait(poll_s)
+
+    def _send_from_job(self):
+        """``_send_from_job``: the next file command, tagged source:file, filepos, fileline; a command the hooks
+        suppressed makes it read the next one unless the job went on hold meanwhile; at the end of the file
+        ``_get_next_from_job`` queues M400 as part of the job, PrintDone fires, and a finalize marker follows."""
+        while self.state == "Printing" and self._printer.hold_count == 0:
+            line, pos, lineno = self._file.get_next()
+            if line is None:
+                self._file = None
+                self.state = "Finishing"
+                self._finalize_pending = True
+                self.sendCommand("M400", part_of_job=True)
+                self._events.fire("PrintDone", dict(self._payload, time=0.0))
+                self.sendCommand(_FINALIZE, part_of_job=True)
+                return
+            tags = {"source:file", "filepos:{}".format(pos), "fileline:{}".format(lineno)}
+            if self._send_command(line, None, tags):
+                return
 
     def start_print(self, path_on_disk, payload):
         with self.lock:
-            self._file = open(path_on_disk, "rb")
-            self._fileline = 0
+            self._file = FileReader(path_on_disk)
             self._payload = payload
             self.state = "Printing"
         self._events.fire("PrintStarted", payload)
-
-    def next_command(self, poll_s=0.02):
-        """The next command for the printer; None when the print is over (done or cancelled)."""
-        with self._condition:
-            while True:
-                if self._outgoing:
-                    source, command = self._outgoing.popleft()
-                    self.sent.append((source, command))
-                    return command
-                if self.state == "Cancelled" or self._file is None:
-                    return None
-                if self._command_queue:
-                    self._outgoing.append(self._command_queue.popleft())
-                    continue
-                if self._printer.hold_count > 0 or self.state == "Paused":
-                    self._condition.wait(poll_s)
-                    continue
-                position = self._file.tell()
-                raw = self._file.readline()
-                if not raw:
-                    self._file.close()
-                    self._file = None
-                    self.state = "Operational"
-                    self._events.fire("PrintDone", dict(self._payload, time=0.0))
-                    return None
-                self._fileline += 1
-                command = strip_comment(raw.decode("utf-8", "replace"))
-                if not command:
-                    continue
-                tags = {"source:file", "fileline:{}".format(self._fileline), "filepos:{}".format(position)}
-                for produced in self._through_queuing_hooks(command, tags):
-                    self._outgoing.append(("file", produced))
-
-    def send_commands(self, commands, tags):
-        with self._condition:
-            for command in commands:
-                for produced in self._through_queuing_hooks(command.strip(), set(tags)):
-                    self._command_queue.append(("commands", produced))
-            self._condition.notify_all()
 
     def wake(self):
         with self._condition:
@@ -340,27 +486,44 @@ class Comm(object):
                 self._events.fire("PrintCancelled", dict(self._payload, time=0.0))
                 self._condition.notify_all()
 
-    def _through_queuing_hooks(self, command, tags):
-        items = [(command, None, tags)]
+    def close(self):
+        with self._condition:
+            self._poller = None
+            self._condition.notify_all()
+
+    def _poll_temperature_loop(self, interval_s):
+        """``_poll_temperature`` on its RepeatedTimer: M105 (cmd_type temperature_poll), not while a long-running
+        command is outstanding."""
+        while self._poller is not None:
+            time.sleep(interval_s)
+            with self._condition:
+                if self.state in ("Printing", "Paused", "Finishing") and not self._long_running_command:
+                    self.sendCommand("M105", cmd_type="temperature_poll", tags={"trigger:comm.poll_temperature"})
+
+    def _through_queuing_hooks(self, command, cmd_type, tags):
+        """``_process_command_phase("queuing", ...)``; returns [(command, tags)]."""
+        items = [(command, cmd_type, tags)]
         for hook in self._queuing_hooks:
             produced = []
-            for cmd, cmd_type, item_tags in items:
+            for cmd, item_type, item_tags in items:
                 match = _GCODE.match(cmd)
                 gcode = (match.group(1).upper() + match.group(2)) if match else None
                 subcode = match.group(3) if match else None
                 try:
-                    result = hook(self, "queuing", cmd, cmd_type, gcode, subcode=subcode, tags=item_tags)
+                    result = hook(self, "queuing", cmd, item_type, gcode, subcode=subcode, tags=item_tags)
                 except Exception as error:  # OctoPrint logs a failing hook and sends the command unchanged
                     self.hook_errors.append(repr(error))
                     logging.getLogger("standin").exception("queuing hook raised")
                     result = None
-                produced.extend(_normalise_hook_result(result, cmd, cmd_type, item_tags))
+                produced.extend(_normalise_hook_result(result, cmd, item_type, item_tags))
             items = produced
-        return [cmd for cmd, _, _ in items]
+        return [(cmd, item_tags) for cmd, _, item_tags in items]
 
     # received lines
 
     def receive(self, line):
+        """``_readline`` hands every line to the received hooks; ``_monitor``'s busy-protocol handling sends
+        ``M113 S<communicationBusy - 1>`` (S2) the first time the printer says ``busy:``."""
         line = line.rstrip("\r\n")
         self.received.append(line)
         for hook in self._received_hooks:
@@ -372,6 +535,15 @@ class Comm(object):
                 continue
             if result is not None:
                 line = result
+        if (line.startswith("echo:busy:") or line.startswith("busy:")) and self._busy_protocol and \
+                not self._busy_protocol_detected:
+            self._busy_protocol_detected = True
+            self.sendCommand("M113 S2", tags={"trigger:comm.set_busy_protocol_interval"})
+        if line.startswith("ok"):
+            self._long_running_command = False
+
+
+_FINALIZE = object()  # SendQueueMarker(finalize): back to Operational once everything before it is sent
 
 
 def _normalise_hook_result(result, cmd, cmd_type, tags):
@@ -400,10 +572,12 @@ def _normalise_hook_result(result, cmd, cmd_type, tags):
 
 class FakeFirmware(object):
     """In-process answers for cases without a printer: ``ok`` to everything; M114 reports the position the
-    commands so far lead to (G90/G91, M82/M83, G92, G28, G0/G1)."""
+    commands so far lead to (G90/G91, M82/M83, G92, G28, G0/G1); with ``busy``, M400 first answers
+    ``echo:busy: processing`` (Marlin's host keepalive while it waits)."""
 
-    def __init__(self, report_position=True):
+    def __init__(self, report_position=True, busy=False):
         self.report_position = report_position
+        self.busy = busy
         self.position = {"X": 0.0, "Y": 0.0, "Z": 0.0, "E": 0.0}
         self.relative = False
         self.relative_e = False
@@ -440,6 +614,8 @@ class FakeFirmware(object):
                     continue
                 relative = self.relative_e if axis == "E" else self.relative
                 self.position[axis] = self.position[axis] + value if relative else value
+        elif code == "M400" and self.busy:
+            return ["echo:busy: processing", "ok"]
         elif code == "M114" and self.report_position:
             p = self.position
             return ["X:{:.2f} Y:{:.2f} Z:{:.2f} E:{:.2f} Count X:0 Y:0 Z:0".format(p["X"], p["Y"], p["Z"], p["E"]),
@@ -552,15 +728,16 @@ class ListHandler(logging.Handler):
 class OctoPrintStandIn(object):
     """Loads the plugin, gives it OctoPrint's objects, runs prints through Comm and a link."""
 
-    def __init__(self, uploads_dir, settings=None, echo_log=False):
+    def __init__(self, uploads_dir, settings=None, echo_log=False, temperature_interval_s=0.05):
         self.module, self.plugin, self.hooks = load_plugin()
         self.printer = Printer()
         self.events = EventBus(self._dispatch)
         queuing = [self.hooks["octoprint.comm.protocol.gcode.queuing"]]
         received = [self.hooks["octoprint.comm.protocol.gcode.received"]]
-        self.comm = Comm(self.printer, self.events, queuing, received)
+        self.comm = Comm(self.printer, self.events, queuing, received, temperature_interval_s=temperature_interval_s)
         self.printer.comm = self.comm
-        self.file_manager = FileManager(uploads_dir)
+        extension_hooks = [hook for name, hook in self.hooks.items() if name == "octoprint.filemanager.extension_tree"]
+        self.file_manager = FileManager(uploads_dir, extension_hooks)
         self.log = ListHandler()
         logger = logging.getLogger("octoprint.plugins.layerscan.{}".format(id(self)))
         logger.setLevel(logging.DEBUG)

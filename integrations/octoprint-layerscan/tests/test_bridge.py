@@ -37,7 +37,10 @@ import urllib.request
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
+sys.path.insert(0, os.path.join(HERE, "..", "..", "..", "tests", "printer"))
+
 import octoprint_standin as standin  # noqa: E402
+import scan_placement  # noqa: E402
 
 standin.install_fake_octoprint()
 sys.path.insert(0, standin.PLUGIN_ROOT)
@@ -53,53 +56,26 @@ def demo_path(name):
     return os.path.join(ARGS.source, "daemon", "demo", name)
 
 
-def file_commands(path):
-    """[(1-based line, command)] as OctoPrint streams the file."""
-    commands = []
-    with open(path, "rb") as source:
-        for number, raw in enumerate(source, start=1):
-            command = standin.strip_comment(raw.decode("utf-8", "replace"))
-            if command:
-                commands.append((number, command))
-    return commands
-
-
-def block_commands(block, steps=None):
-    """What the plugin sends for a scan block: each step's commands + M400 + M114 (the first ``steps`` steps),
-    then finish."""
-    commands = []
-    for step in block["steps"][:steps]:
-        commands += list(step["commands"]) + ["M400", "M114"]
-    return commands + list(block["finish"])
+file_commands = scan_placement.file_commands
+block_commands = scan_placement.block_commands
+first_difference = scan_placement.first_difference
+without_host_commands = scan_placement.without_host_commands
 
 
 def expected_stream(path, scans, blocks, partial=None):
-    """The file's commands with each scan's block before the first command at or after its before_line;
-    ``partial`` = {layer: steps} for blocks cut short."""
-    partial = partial or {}
-    pending = sorted(scans, key=lambda scan: scan["before_line"])
-    stream = []
-
-    def block(layer):
-        return block_commands(blocks[layer], partial.get(layer))
-
-    for number, command in file_commands(path):
-        while pending and pending[0]["before_line"] <= number:
-            stream += block(pending.pop(0)["layer"])
-        stream.append(command)
-    for scan in pending:
-        stream += block(scan["layer"])
-    return stream
+    """The file's commands with each planned scan's block before its before_line (scan_placement's rule)."""
+    return scan_placement.expected_stream(path, {scan["layer"]: blocks[scan["layer"]] for scan in scans}, partial)
 
 
-def first_difference(got, want):
-    for index in range(max(len(got), len(want))):
-        a = got[index] if index < len(got) else None
-        b = want[index] if index < len(want) else None
-        if a != b:
-            return "at command {}: executed {!r}, expected {!r} ({} executed, {} expected)".format(
-                index, a, b, len(got), len(want))
-    return None
+def host_own(tags):
+    """A command OctoPrint sent of its own accord: temperature polls, the busy interval (trigger:comm.*), the M400
+    after the file's last line (source:job)."""
+    return "source:job" in tags or any(tag.startswith("trigger:comm.") for tag in tags)
+
+
+def printed_by(octo):
+    """What the printer executed, less OctoPrint's own commands: the file's commands and the plugin's."""
+    return [command for tags, command in octo.comm.sent if not host_own(tags)]
 
 
 def read_bytes(path):
@@ -261,7 +237,7 @@ class PureLogicTest(unittest.TestCase):
         self.assertEqual(bridge.strip_comment("G1 X1 ; move\n"), "G1 X1")
         self.assertEqual(bridge.strip_comment(";LAYER_CHANGE"), "")
         self.assertEqual(bridge.strip_comment("M117 a\\;b ; c"), "M117 a\\;b")
-        numbers = bridge.command_lines(demo_path("demo_step.gcode"))
+        numbers = bridge.FileCommands(demo_path("demo_step.gcode")).physical_lines
         self.assertEqual(numbers, [number for number, _ in file_commands(demo_path("demo_step.gcode"))])
 
     def test_schedule(self):
@@ -274,6 +250,33 @@ class PureLogicTest(unittest.TestCase):
         self.assertEqual([s["layer"] for s in schedule.take_before(100)], [4])
         self.assertEqual([s["layer"] for s in schedule.take_after(100)], [9])  # line_count + 1: after the last
         self.assertEqual(schedule.remaining, 0)
+
+    def test_file_commands_number_as_octoprint_does(self):
+        folder = tempfile.mkdtemp(prefix="layerscan-numbering-")
+        self.addCleanup(shutil.rmtree, folder, True)
+        path = os.path.join(folder, "odd.gcode")
+        # A BOM, CRLF, blank and comment-only lines, an escaped semicolon, a lone CR inside line 6.
+        with open(path, "wb") as out:
+            out.write(b"\xef\xbb\xbfG28 ; home\r\n\r\n;LAYER_CHANGE\r\n   ; indented\r\nM117 a\\;b ; c\r\n"
+                      b"G1 X1\rG1 X2\r\n\r\nG1 X3")
+        commands = bridge.FileCommands(path)
+        self.assertEqual(commands.physical_lines, [1, 5, 6, 6, 8])
+        self.assertEqual(commands.last_physical_line, 8)
+        # OctoPrint's filepos: the byte after each command's line, the BOM included.
+        self.assertEqual(commands.positions, [15, 62, 68, 75, 82])
+        reader = standin.FileReader(path)  # the stand-in's getNext() agrees, command for command
+        tags = []
+        while True:
+            command, pos, lineno = reader.get_next()
+            if command is None:
+                break
+            tags.append((lineno, pos))
+        self.assertEqual(tags, list(zip(range(1, 6), commands.positions)))
+        self.assertEqual(commands.physical_line(2, 62), 5)
+        self.assertEqual(commands.physical_line(2), 5)
+        self.assertEqual(commands.physical_line(1, 68), 6)  # a print started at a position: fileline restarts
+        self.assertIsNone(commands.physical_line(6))
+        self.assertIsNone(commands.physical_line(2, 63))
 
     def test_options_check(self):
         self.assertIsNone(bridge.Options().check())
@@ -301,15 +304,17 @@ class StandInTest(unittest.TestCase):
             self.daemon.stop()
         shutil.rmtree(self.folder, ignore_errors=True)
 
-    def run_print(self, daemon_url, firmware=None, timeout_s=10.0, **settings):
+    def run_print(self, daemon_url, firmware=None, timeout_s=10.0, name="demo_step.gcode", temperature_interval_s=0.05,
+                  **settings):
         options = {"daemon_url": daemon_url, "api_key": API_KEY, "scan": "every", "http_timeout_s": 2.0,
                    "position_timeout_s": 2.0}
         options.update(settings)
-        octo = standin.OctoPrintStandIn(self.uploads, options, echo_log=ARGS.verbose)
+        octo = standin.OctoPrintStandIn(self.uploads, options, echo_log=ARGS.verbose,
+                                        temperature_interval_s=temperature_interval_s)
         self.firmware = firmware or standin.FakeFirmware()
         link = standin.FakeFirmwareLink(octo.comm, self.firmware)
         started = time.monotonic()
-        octo.start_print("demo_step.gcode", link)
+        octo.start_print(name, link)
         self.assertTrue(link.wait(timeout_s), "the print did not end within {} s (comm state {}, hold {})".format(
             timeout_s, octo.comm.state, octo.printer.hold_count))
         self.elapsed_s = time.monotonic() - started
@@ -326,12 +331,67 @@ class StandInTest(unittest.TestCase):
         self.assertTrue(any(re.search(pattern, message) for message in messages),
                         "no log line matches {!r}; the log:\n  {}".format(pattern, "\n  ".join(messages)))
 
+    def test_scans_at_their_planned_commands_in_an_odd_file(self):
+        """Blank and comment-only lines (OctoPrint does not count them), CRLF and a BOM: every block runs before
+        the command the daemon planned it for, one planned on a blank line before the next command."""
+        with open(self.gcode, "rb") as source:
+            lines = source.read().split(b"\n")
+        odd = [b"\xef\xbb\xbf" + lines[0]]
+        for number, line in enumerate(lines[1:], start=2):
+            odd.append(line)
+            if number % 7 == 0:
+                odd += [b"", b"   ; a comment OctoPrint reads and does not count", b"\t"]
+        odd_path = os.path.join(self.uploads, "odd.gcode")
+        with open(odd_path, "wb") as out:
+            out.write(b"\r\n".join(odd))
+        shutil.copy(demo_path("demo_step.stl"), os.path.join(self.uploads, "odd.stl"))
+        scans, blocks = fake_plan(odd_path)
+        blank = next(number for number, line in enumerate(odd, start=1) if number > scans[1]["before_line"] + 40
+                     and line == b"")
+        scans.append({"layer": 7, "before_line": blank, "z_mm": 7.0, "steps": 3})
+        blocks[7] = dict(blocks[3], layer=7, before_line=blank)
+        self.daemon = FakeDaemon(scans, blocks)
+        octo = self.run_print(self.daemon.url, name="odd.gcode")
+        self.assertIsNone(first_difference(printed_by(octo), expected_stream(odd_path, scans, blocks)))
+        self.assertEqual([r["json"]["layer"] for r in self.daemon.requested("POST", "/scan_done")], [-1, 3, 7])
+        self.assert_hold_always_released(octo)
+        self.assertEqual([r.getMessage() for r in octo.log.records if r.levelname in ("WARNING", "ERROR")], [])
+
+    def test_octoprints_own_commands_inside_blocks(self):
+        """OctoPrint sends M105 polls and, once the printer says busy, M113 S2 while a block runs: the plugin waits
+        for its own M114's report, the stream is the file and the blocks, and each capture is at its step."""
+        scans, blocks = fake_plan(self.gcode)
+        self.daemon = FakeDaemon(scans, blocks)
+        octo = self.run_print(self.daemon.url, firmware=standin.FakeFirmware(busy=True), temperature_interval_s=0.002)
+        sent = [command for _, command in octo.comm.sent]
+        self.assertEqual(sent.count("M113 S2"), 1)
+        self.assertGreater(sent.count("M105"), 0, "no temperature poll during the print")
+        at = sent.index("M113 S2")
+        plugin = [index for index, (tags, _) in enumerate(octo.comm.sent) if "plugin:layerscan" in tags]
+        self.assertTrue(any(index < at for index in plugin) and any(index > at for index in plugin[:30]),
+                        "M113 S2 was not sent inside the reference block")
+        self.assertIsNone(first_difference(printed_by(octo), expected_stream(self.gcode, scans, blocks)))
+        captures = self.daemon.requested("POST", "/capture")
+        self.assertEqual(len(captures), 6)
+        for request in captures:
+            snapshot = blocks[request["json"]["layer"]]["steps"][request["json"]["step"]]["snapshot"]
+            self.assertEqual([request["json"][k] for k in "xyz"], [snapshot[k] for k in "xyz"])
+        self.assert_hold_always_released(octo)
+
+    def test_stl_uploads_are_accepted_with_the_plugin(self):
+        octo = standin.OctoPrintStandIn(self.uploads, {"enabled": False})
+        self.assertTrue(octo.file_manager.accepts("part.stl"))
+        self.assertTrue(octo.file_manager.accepts("part.gcode"))
+        self.assertFalse(octo.file_manager.accepts("part.obj"))
+        stock = standin.FileManager(self.uploads)  # OctoPrint without the plugin's hook: 415 for an STL
+        self.assertFalse(stock.accepts("part.stl"))
+
     def test_daemon_unreachable_print_goes_on(self):
         url = "http://127.0.0.1:{}".format(free_port())  # nothing listens there
         octo = self.run_print(url)
         self.assertEqual(octo.comm.state, "Operational")
         self.assertIn("PrintDone", octo.events.names())
-        self.assertEqual(self.firmware.executed, [command for _, command in file_commands(self.gcode)])
+        self.assertEqual(printed_by(octo), [command for _, command in file_commands(self.gcode)])
         self.assert_hold_always_released(octo)
         self.assertLessEqual(octo.printer.max_hold_count, 1, "nested holds")
         self.assert_log(octo, r"POST /api/files/local at http://127\.0\.0\.1:\d+: daemon unreachable .*"
@@ -345,7 +405,7 @@ class StandInTest(unittest.TestCase):
             octo = self.run_print("http://127.0.0.1:{}".format(silent.getsockname()[1]), upload_timeout_s=0.5)
         finally:
             silent.close()
-        self.assertEqual(self.firmware.executed, [command for _, command in file_commands(self.gcode)])
+        self.assertEqual(printed_by(octo), [command for _, command in file_commands(self.gcode)])
         self.assert_hold_always_released(octo)
         self.assertLess(octo.printer.hold_seconds(), 3.0)
         self.assert_log(octo, r"POST /api/files/local at .*: (no answer within 0\.5 s|daemon unreachable \(timed out\))"
@@ -357,7 +417,7 @@ class StandInTest(unittest.TestCase):
         octo = self.run_print(self.daemon.url)
         # The reference whole; layer 3 up to the step whose capture found the daemon gone, then its finish.
         want = expected_stream(self.gcode, scans, blocks, partial={3: 2})
-        self.assertIsNone(first_difference(self.firmware.executed, want))
+        self.assertIsNone(first_difference(printed_by(octo), want))
         self.assertIn("PrintDone", octo.events.names())
         self.assert_hold_always_released(octo)
         self.assert_log(octo, r"layer 3 step 1: POST /api/layerscan/bridge/jobs/job1/capture at .*: daemon unreachable"
@@ -371,7 +431,7 @@ class StandInTest(unittest.TestCase):
         octo = self.run_print(self.daemon.url)
         want = expected_stream(self.gcode, scans, blocks)
         self.assertEqual(want[-len(block_commands(blocks[3])):], block_commands(blocks[3]))
-        self.assertIsNone(first_difference(self.firmware.executed, want))
+        self.assertIsNone(first_difference(printed_by(octo), want))
         self.assertEqual([r["json"]["layer"] for r in self.daemon.requested("POST", "/scan_done")], [-1, 3])
         self.assertEqual([r["json"] for r in self.daemon.requested("POST", "/finish")], [{"state": "finished"}])
         self.assert_hold_always_released(octo)
@@ -381,7 +441,7 @@ class StandInTest(unittest.TestCase):
         refusal = {"captured": False, "error": "the head was not at the planned snapshot position (x 61.3, y 110)"}
         self.daemon = FakeDaemon(scans, blocks, capture_answers={(3, 1): (409, refusal)})
         octo = self.run_print(self.daemon.url)
-        self.assertIsNone(first_difference(self.firmware.executed, expected_stream(self.gcode, scans, blocks)))
+        self.assertIsNone(first_difference(printed_by(octo), expected_stream(self.gcode, scans, blocks)))
         captures = [(r["json"]["layer"], r["json"]["step"]) for r in self.daemon.requested("POST", "/capture")]
         self.assertEqual(captures, [(-1, 0), (-1, 1), (-1, 2), (3, 0), (3, 1), (3, 2)])
         # Each capture carries what M114 reported: the step's planned position.
@@ -417,7 +477,7 @@ class StandInTest(unittest.TestCase):
         self.assertGreaterEqual(pauses[0][0], octo.printer.hold_history[-1][0])
         # The block's finish and the taken line went out before the pause; the file did not run to its end.
         want = expected_stream(self.gcode, scans, blocks)
-        sent_so_far = list(firmware.executed)
+        sent_so_far = list(printed_by(octo))
         self.assertEqual(sent_so_far, want[:len(sent_so_far)])
         before = len([n for n, _ in file_commands(self.gcode) if n < scans[1]["before_line"]])
         after_block = before + len(block_commands(blocks[-1])) + len(block_commands(blocks[3])) + 1
@@ -426,7 +486,7 @@ class StandInTest(unittest.TestCase):
         octo.printer.resume_print()
         self.assertTrue(link.wait(10.0))
         self.assertTrue(octo.settle(5.0))
-        self.assertEqual(firmware.executed, want)
+        self.assertEqual(printed_by(octo), want)
         self.assertEqual(octo.events.names(), ["PrintStarted", "PrintPaused", "PrintResumed", "PrintDone"])
         self.assert_hold_always_released(octo)
         self.assert_log(octo, r"the daemon asks to pause the print: defect")
@@ -449,7 +509,7 @@ class StandInTest(unittest.TestCase):
                               position_timeout_s=0.3)
         # The reference's first step, its finish, the file; no capture, and no later scan.
         want = expected_stream(self.gcode, scans[:1], blocks, partial={-1: 1})
-        self.assertIsNone(first_difference(self.firmware.executed, want))
+        self.assertIsNone(first_difference(printed_by(octo), want))
         self.assertEqual(self.daemon.requested("POST", "/capture"), [])
         self.assertEqual(self.daemon.requested("GET", "/scans/3"), [])
         self.assertEqual([r["json"] for r in self.daemon.requested("POST", "/finish")], [{"state": "finished"}])
@@ -531,11 +591,13 @@ class RealPrintTest(unittest.TestCase):
         gcode = os.path.join(uploads, "demo_step.gcode")
         pty = os.path.join(self.folder, "printer")
         executed_log = os.path.join(self.folder, "executed.jsonl")
+        capture_log = os.path.join(self.folder, "captures.jsonl")
         started = time.monotonic()
 
         printer, _ = self.spawn("virtual-printer", [
             ARGS.layerscan, "virtual-printer", "--pty", pty, "--config", config, "--snapshot-port", "0",
-            "--executed-log", executed_log, "--speedup", "400"], stdout=subprocess.PIPE, text=True)
+            "--executed-log", executed_log, "--capture-log", capture_log, "--speedup", "400"],
+            stdout=subprocess.PIPE, text=True)
         announced = self.read_lines(printer, 2, 15.0)
         self.assertEqual(len(announced), 2, "virtual-printer printed {!r}\n{}".format(announced, self.log_tail()))
         self.assertEqual(announced[0], pty)
@@ -629,10 +691,12 @@ class RealPrintTest(unittest.TestCase):
                 self.assertEqual(scan["steps"], len(blocks[scan["layer"]]["steps"]))
 
         # The executed log: exactly the file's commands plus the daemon's blocks, in order.
-        executed = [entry["command"] for entry in read_jsonl(executed_log)
-                    if entry["line"] is not None and not entry["command"].startswith("M110")]
-        want = expected_stream(gcode, planned, blocks)
-        self.assertIsNone(first_difference(executed, want))
+        # On the printer's side: the file with every block before its planned line (and the M400 OctoPrint's
+        # _get_next_from_job adds after the file), each frame at its step's position, at rest.
+        executed_entries = read_jsonl(executed_log)
+        self.assertIsNone(scan_placement.check_stream(executed_entries, gcode, blocks, trailing=["M400"]))
+        self.assertEqual(scan_placement.check_captures(executed_entries, read_jsonl(capture_log), blocks), [])
+        executed = without_host_commands([e["command"] for e in executed_entries if e["line"] is not None])
 
         # The report: every planned layer scanned with coverage, the reference taken, no defect.
         report = self.get_json("{}/api/layerscan/jobs/{}".format(url, urllib.request.quote(str(job_id), safe="")))
@@ -652,6 +716,10 @@ class RealPrintTest(unittest.TestCase):
                 url, urllib.request.quote(str(job_id), safe="")), timeout=10) as answer:
             self.assertEqual(answer.status, 200)
             self.assertGreater(len(answer.read()), 0)
+        # The job folder keeps the plan the host ran (what real_octoprint.py checks against).
+        kept = self.get_json("{}/api/layerscan/jobs/{}/scan_blocks.json".format(
+            url, urllib.request.quote(str(job_id), safe="")))
+        self.assertEqual({block["layer"]: block for block in kept["blocks"]}, blocks)
         steps = sum(len(block["steps"]) for block in blocks.values())
         print("\n    real print: {} commands executed, {} scans (layer@before_line: {}; last command on line {}), "
               "{} steps captured, longest hold {:.1f} s, {:.1f} s".format(

@@ -161,6 +161,8 @@ class VirtualFirmware {
   void set_executed_log(std::ostream* stream) { executed_log_ = stream; }
 
   const std::vector<ExecutedCommand>& executed() const { return executed_; }
+  // True while a planned move is still running at the current simulated time (the head is moving).
+  bool in_motion() const { return planner_end_s() > now_s_; }
   AxesPosition logical_position() const { return motion_.logical(); }
   double hotend_c() const { return hotend_c_; }
   double bed_c() const { return bed_c_; }
@@ -283,6 +285,9 @@ class VirtualPrinterRunner {
   std::vector<ExecutedCommand> executed() const;
   VirtualFirmware::Statistics statistics() const;
   AxesPosition logical_position() const;
+  // Under the lock: how many commands have started, and whether the head is moving now (for capture logs).
+  std::size_t executed_count() const;
+  bool in_motion() const;
   bool halted() const;
   // An error that ended the runner thread, if any.
   std::string failure() const;
