@@ -24,6 +24,7 @@ struct ServeArguments {
   int baud = 0;
   int http_port = 8080;
   std::string bind = "127.0.0.1";
+  std::vector<std::string> allow_hosts;
   std::string api_key;
   std::string data = "layerscan-data";
   double max_upload_mb = 256;
@@ -134,6 +135,7 @@ void run_serve(const ServeArguments& arguments) {
   ServiceOptions options;
   options.data_folder = arguments.data;
   options.bind_address = arguments.bind;
+  options.allowed_hosts = arguments.allow_hosts;
   options.http_port = arguments.http_port;
   options.api_key = arguments.api_key;
   options.max_upload_bytes = static_cast<std::size_t>(arguments.max_upload_mb * 1024.0 * 1024.0);
@@ -181,6 +183,9 @@ void add_serve_command(CLI::App& app) {
   serve->add_option("--http-port", arguments->http_port, "HTTP port (0: any free port, logged)")
       ->capture_default_str()
       ->check(CLI::Range(0, 65535));
+  serve->add_option("--allow-host", arguments->allow_hosts,
+                    "A host name the page may be reached by (Host header), besides IP addresses and localhost; "
+                    "repeatable (e.g. --allow-host octopi.local)");
   serve->add_option("--bind", arguments->bind, "Address to listen on; other than loopback only on purpose")
       ->capture_default_str();
   serve->add_option("--api-key", arguments->api_key, "API key (default: DATA/api_key, generated on first start)");

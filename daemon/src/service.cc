@@ -5,6 +5,7 @@
 #include <fcntl.h>
 #include <malloc.h>
 #include <spdlog/spdlog.h>
+#include <sys/file.h>
 #include <sys/socket.h>
 #include <sys/stat.h>
 #include <unistd.h>
@@ -110,6 +111,10 @@ std::string ServiceOptions::check() const {
   }
   if (max_upload_bytes < 1024) return "the upload limit must be at least 1 KiB";
   if (heartbeat.count() < 100) return "the event-stream heartbeat must be at least 100 ms";
+  if (max_connections < events.max_subscribers + 8) {
+    return "the connection limit (" + std::to_string(max_connections) + ") must exceed the event subscribers' (" +
+           std::to_string(events.max_subscribers) + ") by at least 8, or streams could hold every connection";
+  }
   try {
     gcode::ScanSchedule schedule;
     apply_scan_schedule(default_scan, schedule, "--scan");
@@ -124,6 +129,49 @@ Service::Impl::Impl(ServiceOptions service_options, ConfigNode printer_profile, 
       profile(std::move(printer_profile)),
       printer(std::move(access)),
       bus(options.events) {}
+
+Service::Impl::~Impl() {
+  if (data_lock >= 0) ::close(data_lock);  // releases the flock, also when the constructor failed later
+}
+
+void Service::Impl::lock_data_folder() {
+  const fs::path lock_path = options.data_folder / ".lock";
+  data_lock = ::open(lock_path.c_str(), O_RDWR | O_CREAT | O_NOFOLLOW | O_CLOEXEC, 0600);
+  if (data_lock < 0) throw FileError(lock_path.string() + ": cannot open the lock file: " + std::strerror(errno));
+  if (::flock(data_lock, LOCK_EX | LOCK_NB) != 0) {
+    char holder[32] = {};
+    const ssize_t count = ::pread(data_lock, holder, sizeof holder - 1, 0);
+    ::close(data_lock);
+    data_lock = -1;
+    throw FileError(options.data_folder.string() + ": in use by another layerscan serve" +
+                    (count > 0 ? " (pid " + trimmed(std::string(holder, count)) + ")" : std::string()) +
+                    "; give each printer its own --data folder");
+  }
+  const std::string pid = std::to_string(::getpid()) + "\n";
+  if (::ftruncate(data_lock, 0) != 0 || ::pwrite(data_lock, pid.data(), pid.size(), 0) < 0) {
+    spdlog::warn("{}: cannot record our pid: {}", lock_path.string(), std::strerror(errno));
+  }
+}
+
+// A job whose service died (SIGKILL, power loss) left report.json saying "running": it is not, and never will be.
+void Service::Impl::mark_interrupted_jobs() {
+  std::error_code error;
+  for (const auto& entry : fs::directory_iterator(jobs, error)) {
+    const fs::path report = entry.path() / "report.json";
+    if (!entry.is_directory() || !fs::is_regular_file(report)) continue;
+    try {
+      nlohmann::json json = nlohmann::json::parse(read_file(report));
+      const std::string state = json.value("state", "");
+      if (state != "running" && state != "paused") continue;
+      json["state"] = "interrupted";
+      json["message"] = "the service stopped while this job was " + state + " (found at the next start)";
+      write_file_atomically(report, json.dump(2) + "\n");
+      spdlog::warn("job {} was left {}: now marked interrupted", entry.path().filename().string(), state);
+    } catch (const std::exception& failure) {
+      spdlog::warn("{}: cannot check it: {}", report.string(), failure.what());
+    }
+  }
+}
 
 void Service::Impl::load_api_key() {
   if (!options.api_key.empty()) {
@@ -142,12 +190,28 @@ void Service::Impl::load_api_key() {
     return;
   }
   if (errno != EEXIST) throw FileError(key_file.string() + ": cannot create: " + std::strerror(errno));
-  struct stat info {};
-  if (::stat(key_file.c_str(), &info) == 0 && (info.st_mode & 077) != 0) {
-    spdlog::warn("{} was readable by others; its permissions are now 0600", key_file.string());
-    ::chmod(key_file.c_str(), 0600);
+  // Never through a link: whoever can place one would choose what we read and what we chmod.
+  const int existing = ::open(key_file.c_str(), O_RDONLY | O_NOFOLLOW | O_CLOEXEC);
+  if (existing < 0) {
+    if (errno == ELOOP) {
+      throw FileError(key_file.string() + ": is a symbolic link; refusing to follow it (put the key file itself there)");
+    }
+    throw FileError(key_file.string() + ": cannot read: " + std::strerror(errno));
   }
-  api_key = trimmed(read_file(key_file));
+  struct stat info {};
+  std::string content;
+  if (::fstat(existing, &info) == 0 && S_ISREG(info.st_mode)) {
+    if ((info.st_mode & 077) != 0) {
+      spdlog::warn("{} was readable by others; its permissions are now 0600", key_file.string());
+      ::fchmod(existing, 0600);
+    }
+    char buffer[256];
+    ssize_t count = 0;
+    while (content.size() < 4096 && (count = ::read(existing, buffer, sizeof buffer)) > 0) content.append(buffer, count);
+  }
+  ::close(existing);
+  if (!S_ISREG(info.st_mode)) throw FileError(key_file.string() + ": is not a regular file");
+  api_key = trimmed(content);
   if (api_key.size() < 8) throw FileError(key_file.string() + ": the API key in it is shorter than 8 characters");
 }
 
@@ -671,7 +735,11 @@ Service::Service(ServiceOptions options, ConfigNode profile, PrinterAccess print
       throw FileError(folder.string() + ": cannot create the folder: " + error.message());
     }
   }
+  impl.lock_data_folder();
+  impl.mark_interrupted_jobs();
   impl.load_api_key();
+  impl.access_policy.api_key = impl.api_key;
+  impl.access_policy.allowed_hosts = impl.options.allowed_hosts;
   PrintJobSettings::from_config(impl.profile);  // a bad profile fails now, not at the first job
   impl.setup_routes();
   // httplib listens with a backlog of 5: a burst of event-stream clients (a hundred browsers reconnecting after a
@@ -702,6 +770,8 @@ Service::~Service() {
 int Service::port() const { return impl_->port; }
 
 const fs::path& Service::api_key_file() const { return impl_->key_file; }
+
+const std::vector<HttpRoute>& Service::routes() const { return impl_->routes; }
 
 void Service::run(const std::atomic<bool>& stop) {
   Impl& impl = *impl_;

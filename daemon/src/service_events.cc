@@ -7,6 +7,7 @@ namespace layerscan::daemon {
 
 std::string EventBus::Options::check() const {
   if (max_subscribers < 1) return "events: max_subscribers must be at least 1";
+  if (max_subscribers_per_client < 1) return "events: max_subscribers_per_client must be at least 1";
   if (queue_events < 2) return "events: queue_events must be at least 2";
   return {};
 }
@@ -17,10 +18,16 @@ EventBus::EventBus(Options options) : options_(options) {
   if (const auto problem = options_.check(); !problem.empty()) throw ConfigError(problem);
 }
 
-std::shared_ptr<EventBus::Subscription> EventBus::subscribe() {
+std::shared_ptr<EventBus::Subscription> EventBus::subscribe(const std::string& client) {
   std::lock_guard lock(mutex_);
   if (closed_ || subscribers_.size() >= options_.max_subscribers) return nullptr;
+  if (!client.empty()) {
+    const auto from_client = std::count_if(subscribers_.begin(), subscribers_.end(),
+                                           [&](const auto& subscriber) { return subscriber->client_ == client; });
+    if (static_cast<std::size_t>(from_client) >= options_.max_subscribers_per_client) return nullptr;
+  }
   auto subscription = std::make_shared<Subscription>();
+  subscription->client_ = client;
   subscribers_.push_back(subscription);
   ++counters_.subscribed;
   return subscription;

@@ -3,6 +3,8 @@
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
+#include <chrono>
+#include <cstdio>
 #include <cstdlib>
 #include <fstream>
 #include <map>
@@ -10,6 +12,8 @@
 
 #include "layerscan/common/atomic_file.h"
 #include "service_impl.h"
+// After service_impl.h, which orders httplib after Eigen.
+#include "connection_threads.h"
 
 namespace layerscan::daemon {
 namespace {
@@ -49,26 +53,26 @@ std::string status_text(int status) {
   }
 }
 
-bool is_loopback(const std::string& address) {
-  return address.rfind("127.", 0) == 0 || address == "::1" || address.rfind("::ffff:127.", 0) == 0;
-}
-
+// The key from a header only: keys in URLs end up in logs, histories and Referer headers.
 std::string presented_key(const Request& request) {
   if (const std::string key = request.get_header_value("X-Api-Key"); !key.empty()) return key;
   const std::string authorization = request.get_header_value("Authorization");
   if (authorization.rfind("Bearer ", 0) == 0) return authorization.substr(7);
-  if (request.has_param("apikey")) return request.get_param_value("apikey");  // EventSource cannot set headers
   return {};
 }
 
-bool keys_equal(const std::string& presented, const std::string& expected) {
-  // Constant time in the key's content.
-  unsigned difference = presented.size() == expected.size() ? 0u : 1u;
-  for (std::size_t i = 0; i < expected.size(); ++i) {
-    difference |= static_cast<unsigned char>(expected[i]) ^
-                  static_cast<unsigned char>(i < presented.size() ? presented[i] : 0);
+// The page's session cookie (layerscan_session=TOKEN), or empty.
+std::string session_cookie(const Request& request) {
+  const std::string cookies = request.get_header_value("Cookie");
+  constexpr std::string_view kName = "layerscan_session=";
+  for (std::size_t start = 0; start < cookies.size();) {
+    while (start < cookies.size() && (cookies[start] == ' ' || cookies[start] == ';')) ++start;
+    const std::size_t end = std::min(cookies.find(';', start), cookies.size());
+    const std::string_view cookie = std::string_view(cookies).substr(start, end - start);
+    if (cookie.rfind(kName, 0) == 0) return std::string(cookie.substr(kName.size()));
+    start = end;
   }
-  return difference == 0;
+  return {};
 }
 
 bool truthy(const std::string& value) {
@@ -152,40 +156,77 @@ std::string random_suffix() {
 
 }  // namespace
 
+std::string Service::Impl::new_session() {
+  std::random_device device;
+  std::string token;
+  for (int i = 0; i < 4; ++i) {
+    char part[9];
+    std::snprintf(part, sizeof part, "%08x", device());
+    token += part;
+  }
+  const auto now = std::chrono::steady_clock::now();
+  std::lock_guard lock(session_mutex);
+  for (auto it = sessions.begin(); it != sessions.end();) it = it->second < now ? sessions.erase(it) : std::next(it);
+  if (sessions.size() >= 1000) sessions.erase(sessions.begin());  // bounded: the oldest token goes
+  sessions[token] = now + kSessionLifetime;
+  return token;
+}
+
+bool Service::Impl::session_valid(const std::string& token) const {
+  if (token.empty()) return false;
+  std::lock_guard lock(session_mutex);
+  const auto it = sessions.find(token);
+  return it != sessions.end() && it->second > std::chrono::steady_clock::now();
+}
+
 void Service::Impl::setup_routes() {
-  const std::size_t threads = options.http_threads > 0 ? options.http_threads : options.events.max_subscribers + 16;
-  // Every event stream holds one thread for as long as it is open: size the pool for the subscriber limit.
-  server.new_task_queue = [threads] { return new httplib::ThreadPool(threads); };
+  // A thread per connection (connection_threads.h): slow, idle and streaming clients cannot starve the others.
+  const std::size_t max_connections = options.max_connections;
+  server.new_task_queue = [max_connections] { return new ConnectionThreads(max_connections); };
   server.set_payload_max_length(options.max_upload_bytes + kMultipartOverheadBytes);
   server.set_keep_alive_max_count(100);
-  server.set_read_timeout(10, 0);
+  server.set_keep_alive_timeout(5);  // an idle keep-alive connection is closed after 5 s
+  server.set_read_timeout(5, 0);     // a request whose next bytes do not come within 5 s is dropped
   server.set_write_timeout(5, 0);  // a reader this slow loses its event stream
 
   // Anything that changes something needs the key; reads are open to loopback clients. A wrong key is refused
   // everywhere, so a slicer's connection test tells its user.
+  // One access rule for every route (http_access.h).
   const auto access_status = [this](const Request& request) {
     const std::string key = presented_key(request);
-    if (!key.empty()) return keys_equal(key, api_key) ? 0 : 403;
-    const bool changes = request.method != "GET" && request.method != "HEAD";
-    if (changes) return 401;
-    if (!is_loopback(request.remote_addr) && request.path.rfind("/api/", 0) == 0) return 401;
-    return 0;
+    const std::string host = request.get_header_value("Host");  // kept: the request below only views it
+    HttpAccessRequest asked;
+    asked.method = request.method;
+    asked.path = request.path;
+    asked.remote_address = request.remote_addr;
+    asked.host_header = host;
+    asked.presented_key = key;
+    asked.valid_session = key.empty() && session_valid(session_cookie(request));
+    return access_policy.decide(asked);
   };
   server.set_pre_routing_handler([access_status](const Request& request, Response& response) {
-    if (const int status = access_status(request); status != 0) {
-      reply_error(response, status, status_text(status));
-      spdlog::debug("{} {} from {}: {}", request.method, request.path, request.remote_addr, status);
+    if (const HttpAccessDecision decision = access_status(request); !decision.allowed()) {
+      reply_error(response, decision.status, decision.reason);
+      spdlog::debug("{} {} from {}: {} ({})", request.method, request.path, request.remote_addr, decision.status,
+                    decision.reason);
       return httplib::Server::HandlerResponse::Handled;
     }
     return httplib::Server::HandlerResponse::Unhandled;
   });
+  // No framing by other sites, no scripts but our own, no sniffing, no Referer carrying paths elsewhere.
+  server.set_default_headers({{"X-Frame-Options", "DENY"},
+                              {"Content-Security-Policy",
+                               "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' "
+                               "data: blob:; frame-ancestors 'none'; base-uri 'none'; form-action 'self'"},
+                              {"X-Content-Type-Options", "nosniff"},
+                              {"Referrer-Policy", "no-referrer"}});
   // Before the client sends a large body: refuse it early when it could not be accepted anyway.
   const std::size_t payload_limit = options.max_upload_bytes + kMultipartOverheadBytes;
   const std::size_t upload_mb = options.max_upload_bytes >> 20;
   server.set_expect_100_continue_handler([access_status, payload_limit, upload_mb](const Request& request, Response& response) {
-    if (const int status = access_status(request); status != 0) {
-      reply_error(response, status, status_text(status));
-      return status;
+    if (const HttpAccessDecision decision = access_status(request); !decision.allowed()) {
+      reply_error(response, decision.status, decision.reason);
+      return decision.status;
     }
     if (request.has_header("Content-Length") &&
         std::strtoull(request.get_header_value("Content-Length").c_str(), nullptr, 10) > payload_limit) {
@@ -220,7 +261,7 @@ void Service::Impl::setup_routes() {
   // The web page.
   for (const char* file : {"index.html", "app.js", "style.css", "API.md"}) {
     const std::string route = std::string(file) == "index.html" ? "/" : "/" + std::string(file);
-    server.Get(route, [this, file](const Request&, Response& response) {
+    add_route("GET", route, [this, file](const Request&, Response& response) {
       const fs::path path = options.web_folder / file;
       if (!fs::is_regular_file(path)) throw HttpError(404, path.string() + " is missing (set LAYERSCAN_DATA_DIR)");
       response.set_header("Cache-Control", "no-cache");
@@ -228,36 +269,54 @@ void Service::Impl::setup_routes() {
     });
   }
 
+  // The page's session: the key once in a header, then a cookie for reads (images, links, the event stream),
+  // so that the key never travels in a URL. SameSite=Strict: other sites' pages do not send it.
+  add_route("POST", "/api/layerscan/session", [this](const Request&, Response& response) {
+    const std::string token = new_session();
+    const long long seconds = std::chrono::duration_cast<std::chrono::seconds>(kSessionLifetime).count();
+    response.set_header("Set-Cookie", "layerscan_session=" + token + "; Path=/; HttpOnly; SameSite=Strict; Max-Age=" +
+                                          std::to_string(seconds));
+    reply(response, 200, {{"expires_in_s", seconds}});
+  });
+  add_route("DELETE", "/api/layerscan/session", [this](const Request& request, Response& response) {
+    {
+      std::lock_guard lock(session_mutex);
+      sessions.erase(session_cookie(request));
+    }
+    response.set_header("Set-Cookie", "layerscan_session=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0");
+    response.status = 204;
+  });
+
   // --- OctoPrint-compatible subset -------------------------------------------------------------------------
-  server.Get("/api/version", [](const Request&, Response& response) {
+  add_route("GET", "/api/version", [](const Request&, Response& response) {
     reply(response, 200,
           {{"api", "0.1"},
            {"server", kOctoPrintVersion},
            {"text", std::string("OctoPrint ") + kOctoPrintVersion + " (layerscan " + kLayerscanVersion + ")"}});
   });
-  server.Get("/api/server", [](const Request&, Response& response) {
+  add_route("GET", "/api/server", [](const Request&, Response& response) {
     reply(response, 200, {{"version", kOctoPrintVersion}, {"safemode", nullptr}});
   });
   const auto list_files = [this](const Request& request, Response& response) {
     reply(response, 200, files_json(base_url(request, options.bind_address, port)));
   };
-  server.Get("/api/files", list_files);
-  server.Get("/api/files/local", list_files);
-  server.Get(R"(/api/files/local/([^/]+))", [this](const Request& request, Response& response) {
+  add_route("GET", "/api/files", list_files);
+  add_route("GET", "/api/files/local", list_files);
+  add_route("GET", R"(/api/files/local/([^/]+))", [this](const Request& request, Response& response) {
     const std::string name = request.matches[1];
     if (!file_name_problem(name).empty() || !fs::is_regular_file(uploads / name)) {
       throw HttpError(404, "file " + name + " has not been uploaded");
     }
     reply(response, 200, file_json(name, base_url(request, options.bind_address, port)));
   });
-  server.Get(R"(/downloads/files/local/([^/]+))", [this](const Request& request, Response& response) {
+  add_route("GET", R"(/downloads/files/local/([^/]+))", [this](const Request& request, Response& response) {
     const std::string name = request.matches[1];
     if (!file_name_problem(name).empty()) throw HttpError(404, "file " + name + " has not been uploaded");
     reply_file(response, uploads / name);
   });
 
   // Upload (multipart "file", optional "select" / "print" / "path"), streamed to disk: memory stays small.
-  server.Post("/api/files/local", [this](const Request& request, Response& response,
+  add_route("POST", "/api/files/local", [this](const Request& request, Response& response,
                                          const httplib::ContentReader& reader) {
     std::map<std::string, std::string> fields;
     std::string part_name;
@@ -277,6 +336,15 @@ void Service::Impl::setup_routes() {
       }
     } remover{temp};
     bool read = false;
+    // Clients that send no "Expect: 100-continue" (Cura, most scripts) get the same answer as those that do: httplib
+    // refuses to read a body over the payload limit, which would otherwise look like a truncated upload.
+    if (request.has_header("Content-Length") &&
+        std::strtoull(request.get_header_value("Content-Length").c_str(), nullptr, 10) >
+            options.max_upload_bytes + kMultipartOverheadBytes) {
+      response.set_header("Connection", "close");
+      throw HttpError(413, "the request is larger than the upload limit (" +
+                               std::to_string(options.max_upload_bytes >> 20) + " MB)");
+    }
     if (!request.is_multipart_form_data()) {
       reader([](const char*, std::size_t) { return true; });
       throw HttpError(400, "expected a multipart/form-data upload with a \"file\" field");
@@ -326,7 +394,9 @@ void Service::Impl::setup_routes() {
     if (!written_ok) throw FileError(temp.string() + ": cannot write the upload");
     {
       std::lock_guard lock(mutex);
-      if (job && job->running && job->file == name) throw HttpError(409, name + " is being printed");
+      if (job && job->running && (job->file == name || job->model == name)) {
+        throw HttpError(409, name + " is in use by the running job; upload it under another name");
+      }
     }
     std::error_code error;
     fs::rename(temp, uploads / name, error);
@@ -361,7 +431,7 @@ void Service::Impl::setup_routes() {
   });
 
   // File commands: {"command": "select", "print": true}.
-  server.Post(R"(/api/files/local/([^/]+))", [this](const Request& request, Response& response) {
+  add_route("POST", R"(/api/files/local/([^/]+))", [this](const Request& request, Response& response) {
     const std::string name = request.matches[1];
     const nlohmann::json body = json_body(request);
     if (!file_name_problem(name).empty() || !fs::is_regular_file(uploads / name)) {
@@ -378,19 +448,21 @@ void Service::Impl::setup_routes() {
     if (json_flag(body, "print")) start_job(StartRequest{name, {}, {}, "continue", false, {}});
     response.status = 204;
   });
-  server.Delete(R"(/api/files/local/([^/]+))", [this](const Request& request, Response& response) {
+  add_route("DELETE", R"(/api/files/local/([^/]+))", [this](const Request& request, Response& response) {
     const std::string name = request.matches[1];
     if (!file_name_problem(name).empty() || !fs::is_regular_file(uploads / name)) {
       throw HttpError(404, "file " + name + " has not been uploaded");
     }
     std::lock_guard lock(mutex);
-    if (job && job->running && job->file == name) throw HttpError(409, name + " is being printed");
+    if (job && job->running && (job->file == name || job->model == name)) {
+      throw HttpError(409, name + " is in use by the running job");
+    }
     fs::remove(uploads / name);
     if (selected_file == name) selected_file.clear();
     response.status = 204;
   });
 
-  server.Get("/api/job", [this](const Request&, Response& response) {
+  add_route("GET", "/api/job", [this](const Request&, Response& response) {
     std::lock_guard lock(mutex);
     const std::string state = octoprint_state_locked();
     const std::string name = job ? job->file : selected_file;
@@ -423,7 +495,7 @@ void Service::Impl::setup_routes() {
                                     {"defect_count", job->defect_count}};
     reply(response, 200, answer);
   });
-  server.Post("/api/job", [this](const Request& request, Response& response) {
+  add_route("POST", "/api/job", [this](const Request& request, Response& response) {
     const nlohmann::json body = json_body(request);
     const std::string command = string_field(body, "command");
     if (command == "start") {
@@ -451,7 +523,7 @@ void Service::Impl::setup_routes() {
     response.status = 204;
   });
 
-  server.Get("/api/printer", [this](const Request&, Response& response) {
+  add_route("GET", "/api/printer", [this](const Request&, Response& response) {
     std::string state;
     bool is_busy = false;
     // As the firmware last reported them during the running job (heating waits, M105 answers); 0 otherwise.
@@ -484,7 +556,7 @@ void Service::Impl::setup_routes() {
                {"closedOrError", false}}}}}});
   });
 
-  server.Get("/api/connection", [this](const Request&, Response& response) {
+  add_route("GET", "/api/connection", [this](const Request&, Response& response) {
     std::string state;
     {
       std::lock_guard lock(mutex);
@@ -503,7 +575,7 @@ void Service::Impl::setup_routes() {
              {"printerProfilePreference", "_default"},
              {"autoconnect", true}}}});
   });
-  server.Post("/api/connection", [this](const Request& request, Response& response) {
+  add_route("POST", "/api/connection", [this](const Request& request, Response& response) {
     const std::string command = string_field(json_body(request), "command");
     if (command == "disconnect") {
       std::lock_guard lock(mutex);
@@ -516,11 +588,11 @@ void Service::Impl::setup_routes() {
   });
 
   // --- layerscan's own API --------------------------------------------------------------------------------
-  server.Get("/api/layerscan/state", [this](const Request&, Response& response) { reply(response, 200, state_json()); });
-  server.Get("/api/layerscan/calibration",
+  add_route("GET", "/api/layerscan/state", [this](const Request&, Response& response) { reply(response, 200, state_json()); });
+  add_route("GET", "/api/layerscan/calibration",
              [this](const Request&, Response& response) { reply(response, 200, calibration_json()); });
-  server.Get("/api/layerscan/jobs", [this](const Request&, Response& response) { reply(response, 200, history_json()); });
-  server.Post("/api/layerscan/jobs", [this](const Request& request, Response& response) {
+  add_route("GET", "/api/layerscan/jobs", [this](const Request&, Response& response) { reply(response, 200, history_json()); });
+  add_route("POST", "/api/layerscan/jobs", [this](const Request& request, Response& response) {
     const nlohmann::json body = json_body(request);
     StartRequest start;
     start.file = string_field(body, "file");
@@ -532,11 +604,11 @@ void Service::Impl::setup_routes() {
     response.set_header("Location", "/api/layerscan/jobs/" + job_state["id"].get<std::string>());
     reply(response, 201, job_state);
   });
-  server.Post(R"(/api/layerscan/job/(pause|resume|cancel))", [this](const Request& request, Response& response) {
+  add_route("POST", R"(/api/layerscan/job/(pause|resume|cancel))", [this](const Request& request, Response& response) {
     command_job(request.matches[1]);
     reply(response, 200, state_json());
   });
-  server.Get(R"(/api/layerscan/jobs/([^/]+))", [this](const Request& request, Response& response) {
+  add_route("GET", R"(/api/layerscan/jobs/([^/]+))", [this](const Request& request, Response& response) {
     const std::string id = request.matches[1];
     if (!file_name_problem(id).empty() || !fs::is_directory(jobs / id)) throw HttpError(404, "no job " + id);
     if (fs::is_regular_file(jobs / id / "report.json")) {
@@ -549,7 +621,7 @@ void Service::Impl::setup_routes() {
   });
   // Any file of a job folder: report.html (and the pictures it links to relatively), report.json, points.ply,
   // reference.json, layers/NNNN/{measured,expected,deviation}.png, *.tiff, layer.json.
-  server.Get(R"(/api/layerscan/jobs/([^/]+)/(.+))", [this](const Request& request, Response& response) {
+  add_route("GET", R"(/api/layerscan/jobs/([^/]+)/(.+))", [this](const Request& request, Response& response) {
     const std::string id = request.matches[1];
     if (!file_name_problem(id).empty()) throw HttpError(404, "no job " + id);
     fs::path path = jobs / id;
@@ -577,7 +649,7 @@ void Service::Impl::setup_routes() {
   });
 
   // --- the bridge: a host (OctoPrint with the OctoPrint-Layerscan plugin) prints, layerscan scans ------------
-  server.Post("/api/layerscan/bridge/jobs", [this](const Request& request, Response& response) {
+  add_route("POST", "/api/layerscan/bridge/jobs", [this](const Request& request, Response& response) {
     const nlohmann::json body = json_body(request);
     StartRequest start;
     start.for_host = true;
@@ -623,8 +695,8 @@ void Service::Impl::setup_routes() {
     if (!body.contains(key) || !body[key].is_number()) throw HttpError(400, std::string("\"") + key + "\" (mm) is required");
     return body[key].get<double>();
   };
-  constexpr std::chrono::milliseconds kHostCallTimeout{30000};
-  server.Get(R"(/api/layerscan/bridge/jobs/([^/]+)/scans/([^/]+))", [this, layer_number](const Request& request, Response& response) {
+  static constexpr std::chrono::milliseconds kHostCallTimeout{30000};
+  add_route("GET", R"(/api/layerscan/bridge/jobs/([^/]+)/scans/([^/]+))", [this, layer_number](const Request& request, Response& response) {
     const std::string id = request.matches[1];
     const int layer = layer_number(request.matches[2]);
     nlohmann::json block = host_block_json(id, layer);
@@ -634,7 +706,7 @@ void Service::Impl::setup_routes() {
     host_call(id, begin, kHostCallTimeout);  // the scan starts now (progress, timing)
     reply(response, 200, block);
   });
-  server.Post(R"(/api/layerscan/bridge/jobs/([^/]+)/capture)", [this, int_field, number_field](const Request& request, Response& response) {
+  add_route("POST", R"(/api/layerscan/bridge/jobs/([^/]+)/capture)", [this, int_field, number_field](const Request& request, Response& response) {
     const nlohmann::json body = json_body(request);
     HostEvent event;
     event.kind = HostEvent::Kind::Capture;
@@ -646,7 +718,7 @@ void Service::Impl::setup_routes() {
     if (!answer.error.empty()) out["error"] = answer.error;
     reply(response, answer.status, out);
   });
-  server.Post(R"(/api/layerscan/bridge/jobs/([^/]+)/scan_done)", [this, int_field](const Request& request, Response& response) {
+  add_route("POST", R"(/api/layerscan/bridge/jobs/([^/]+)/scan_done)", [this, int_field](const Request& request, Response& response) {
     const nlohmann::json body = json_body(request);
     HostEvent event;
     event.kind = HostEvent::Kind::ScanDone;
@@ -656,7 +728,7 @@ void Service::Impl::setup_routes() {
     if (!answer.error.empty()) out["error"] = answer.error;
     reply(response, answer.status, out);
   });
-  server.Post(R"(/api/layerscan/bridge/jobs/([^/]+)/finish)", [this](const Request& request, Response& response) {
+  add_route("POST", R"(/api/layerscan/bridge/jobs/([^/]+)/finish)", [this](const Request& request, Response& response) {
     const nlohmann::json body = json_body(request);
     const std::string id = request.matches[1];
     HostEvent event;
@@ -672,9 +744,14 @@ void Service::Impl::setup_routes() {
 
   // Live events: state, progress, layer, defect; a comment line every heartbeat keeps proxies and dead-peer
   // detection going.
-  server.Get("/api/layerscan/events", [this](const Request& request, Response& response) {
-    auto subscription = bus.subscribe();
-    if (!subscription) throw HttpError(503, "too many event subscribers (" + std::to_string(options.events.max_subscribers) + ")");
+  add_route("GET", "/api/layerscan/events", [this](const Request& request, Response& response) {
+    // Loopback clients are not counted per address: a local reverse proxy brings every browser from 127.0.0.1.
+    auto subscription =
+        bus.subscribe(HttpAccessPolicy::is_loopback(request.remote_addr) ? std::string() : request.remote_addr);
+    if (!subscription) {
+      throw HttpError(503, "too many event subscribers (" + std::to_string(options.events.max_subscribers) + ", " +
+                               std::to_string(options.events.max_subscribers_per_client) + " per client address)");
+    }
     spdlog::debug("event subscriber from {} ({} now)", request.remote_addr, bus.subscribers());
     std::string greeting = "retry: 3000\nevent: state\ndata: ";
     greeting += state_json().dump(-1, ' ', false, nlohmann::json::error_handler_t::replace);

@@ -1,9 +1,13 @@
 // The service's inside, shared by service.cc (jobs, state) and service_http.cc (routes, authentication).
 #pragma once
 
+#include <map>
 #include <optional>
+#include <stdexcept>
 #include <thread>
+#include <type_traits>
 
+#include "layerscan/daemon/http_access.h"
 #include "layerscan/daemon/print_job.h"
 #include "layerscan/daemon/service.h"
 // After Eigen (via print_job.h): <resolv.h>, which httplib includes, defines _res, an Eigen parameter name.
@@ -56,9 +60,17 @@ struct Service::Impl {
   std::filesystem::path jobs;
   std::filesystem::path key_file;  // empty when the key came from the command line
   std::string api_key;
+  int data_lock = -1;  // DATA/.lock, held for the service's life
   EventBus bus;
   httplib::Server server;
   int port = 0;
+  HttpAccessPolicy access_policy;
+  std::vector<HttpRoute> routes;  // every route registered, for Service::routes()
+
+  // The page's sessions (cookie token -> expiry): reads without the key in the URL. Guarded by session_mutex.
+  static constexpr std::chrono::hours kSessionLifetime{24};
+  mutable std::mutex session_mutex;
+  std::map<std::string, std::chrono::steady_clock::time_point> sessions;
 
   mutable std::mutex mutex;  // everything below
   std::optional<JobRecord> job;
@@ -72,8 +84,13 @@ struct Service::Impl {
   std::shared_ptr<const std::vector<HostScanBlock>> host_blocks;
 
   Impl(ServiceOptions service_options, ConfigNode printer_profile, PrinterAccess access);
+  ~Impl();
+  Impl(const Impl&) = delete;
+  Impl& operator=(const Impl&) = delete;
 
   // service.cc
+  void lock_data_folder();       // flock on DATA/.lock: one service per data folder
+  void mark_interrupted_jobs();  // jobs left "running" by a service that died
   void load_api_key();
   std::filesystem::path resolve_model(const std::string& gcode_name, const std::string& model_name) const;
   nlohmann::json start_job(const StartRequest& request);
@@ -105,6 +122,22 @@ struct Service::Impl {
 
   // service_http.cc
   void setup_routes();
+  // Registers a route with httplib and in `routes`.
+  template <class Handler>
+  void add_route(const std::string& method, const std::string& pattern, Handler handler) {
+    routes.push_back({method, pattern});
+    if constexpr (std::is_invocable_v<Handler&, const httplib::Request&, httplib::Response&>) {
+      if (method == "GET") server.Get(pattern, std::move(handler));
+      else if (method == "POST") server.Post(pattern, std::move(handler));
+      else if (method == "DELETE") server.Delete(pattern, std::move(handler));
+      else throw std::logic_error("add_route: no such method " + method);
+    } else {  // reads its body itself (uploads)
+      if (method != "POST") throw std::logic_error("add_route: a content reader for " + method);
+      server.Post(pattern, httplib::Server::HandlerWithContentReader(std::move(handler)));
+    }
+  }
+  std::string new_session();
+  bool session_valid(const std::string& token) const;
 };
 
 }  // namespace layerscan::daemon

@@ -18,13 +18,20 @@ function element(tag, text, attributes = {}) {
   return node;
 }
 function showError(message) { $('error').textContent = message || ''; }
-function withKey(url) { return apiKey ? url + (url.includes('?') ? '&' : '?') + 'apikey=' + encodeURIComponent(apiKey) : url; }
+// Images, report links and the event stream cannot send a header: with a key, the page opens a session once
+// (the key in a header) and the browser then sends its cookie. The key never goes into a URL.
+async function openSession() {
+  if (!apiKey) return;
+  const response = await fetch('/api/layerscan/session', { method: 'POST', headers: { 'X-Api-Key': apiKey } });
+  if (!response.ok) showError('the stored API key was refused (' + response.status + ')');
+}
 
 function askKey() {
   const key = window.prompt('layerscan API key (printed in the log of `layerscan serve`, file DATA/api_key):', apiKey);
   if (key === null) return false;
   apiKey = key.trim();
   localStorage.setItem(KEY_STORAGE, apiKey);
+  if (apiKey !== '') openSession();
   return apiKey !== '';
 }
 
@@ -48,7 +55,7 @@ async function api(method, path, body, asked = false) {
   return data;
 }
 
-function layerUrl(job, index, image) { return withKey(`/api/layerscan/jobs/${job}/layers/${pad4(index)}/${image}`); }
+function layerUrl(job, index, image) { return `/api/layerscan/jobs/${job}/layers/${pad4(index)}/${image}`; }
 
 function renderState(state) {
   const printer = state.printer;
@@ -69,7 +76,7 @@ function renderState(state) {
   $('job-defects').textContent = job.defect_count;
   $('job-progress').value = job.completion;
   $('job-message').textContent = job.message;
-  $('job-report').href = withKey(job.report);
+  $('job-report').href = job.report;
   $('job-report').hidden = false;
   if (job.id !== currentJob) showJob(job);
   if (job.latest_layer) showLatest(job.latest_layer);
@@ -152,7 +159,7 @@ async function loadHistory() {
     const history = await api('GET', '/api/layerscan/jobs');
     const rows = history.jobs.map((job) => {
       const row = element('tr', null, { 'data-job': job.id });
-      const link = element('a', 'report', { href: withKey(job.report), target: '_blank' });
+      const link = element('a', 'report', { href: job.report, target: '_blank' });
       const report = element('td');
       report.append(link);
       row.append(element('td', job.started_at.replace('T', ' ').slice(0, 19)), element('td', job.file),
@@ -212,7 +219,7 @@ $('upload-form').addEventListener('submit', async (event) => {
 });
 
 function connect() {
-  const events = new EventSource(withKey('/api/layerscan/events'));
+  const events = new EventSource('/api/layerscan/events');
   events.addEventListener('open', () => { $('live').textContent = '● live'; });
   events.addEventListener('error', () => { $('live').textContent = '○ reconnecting'; });  // EventSource retries
   events.addEventListener('state', (event) => renderState(JSON.parse(event.data)));
@@ -234,6 +241,8 @@ function connect() {
   });
 }
 
-loadFiles();
-loadHistory();
-connect();
+openSession().finally(() => {
+  loadFiles();
+  loadHistory();
+  connect();
+});

@@ -53,7 +53,6 @@ struct BridgeRig {
     options.data_folder = work / "data";
     options.http_port = 0;
     options.api_key = kKey;
-    options.http_threads = 8;
     options.web_folder = kSource / "daemon/web";
     PrinterAccess access;  // no printer: the host prints
     access.open_camera = [this] { return std::make_unique<LentCamera>(rig.camera()); };

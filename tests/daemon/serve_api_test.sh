@@ -18,11 +18,22 @@ demo="$source_dir/daemon/demo"
 work=$(mktemp -d /tmp/layerscan-serve-api.XXXXXX)
 server_pid=""
 cleanup() {
-  if [ -n "$server_pid" ] && kill -0 "$server_pid" 2>/dev/null; then kill -TERM "$server_pid"; wait "$server_pid" || true; fi
+  if [ -n "$server_pid" ] && kill -0 "$server_pid" 2>/dev/null; then
+    kill -TERM "$server_pid"
+    for _ in $(seq 100); do kill -0 "$server_pid" 2>/dev/null || break; sleep 0.1; done
+    kill -KILL "$server_pid" 2>/dev/null || true
+    wait "$server_pid" 2>/dev/null || true
+  fi
   rm -rf "$work"
 }
 trap cleanup EXIT
-fail() { echo "FAIL: $*"; echo "--- serve log:"; tail -40 "$work/serve.log" || true; exit 1; }
+# KEEP_GOING=1 reports every failure instead of stopping at the first (to see what an older build gets wrong).
+failures=0
+fail() {
+  echo "FAIL: $*"
+  if [ "${KEEP_GOING:-0}" = 1 ]; then failures=$((failures + 1)); return 0; fi
+  echo "--- serve log:"; tail -40 "$work/serve.log" || true; exit 1
+}
 
 # Starts `layerscan serve` on a free port; sets server_pid and base.
 start_server() {
@@ -90,6 +101,26 @@ head -c 2097152 /dev/zero | tr '\0' 'G' >"$work/big.gcode"
 expect 413 "2 MB upload with a 1 MB limit" POST "$base/api/files/local" "${auth[@]}" -F "file=@$work/big.gcode"
 [ "$(json '"error" in d')" = True ] || fail "413 without a JSON error"
 [ -z "$(ls -A "$work/data/uploads")" ] || fail "the oversize upload left files: $(ls -A "$work/data/uploads")"
+# The same without "Expect: 100-continue" (Cura, most scripts): 413 too, not "truncated multipart body".
+expect 413 "2 MB upload with a 1 MB limit, no Expect header" POST "$base/api/files/local" "${auth[@]}" -H "Expect:" -F "file=@$work/big.gcode"
+[ -z "$(ls -A "$work/data/uploads")" ] || fail "the oversize upload left files: $(ls -A "$work/data/uploads")"
+
+# Keys only in headers; the Host header must name this service (no DNS rebinding); security headers.
+expect 401 "the key in the URL is not taken" POST "$base/api/connection?apikey=$key" -H "Content-Type: application/json" -d '{"command":"connect"}'
+expect 403 "a foreign Host header (DNS rebinding)" GET "$base/api/layerscan/state" -H "Host: rebind.example:$port"
+expect 403 "a foreign Host header, even with the key" GET "$base/api/version" "${auth[@]}" -H "Host: rebind.example"
+expect 200 "Host localhost" GET "$base/api/version" "${auth[@]}" -H "Host: localhost:$port"
+headers=$(curl -s -D - -o /dev/null "$base/")
+for header in "X-Frame-Options: DENY" "Content-Security-Policy: default-src 'self'" "X-Content-Type-Options: nosniff"; do
+  grep -qi "^$header" <<<"$headers" || fail "the page is served without '$header': $headers"
+done
+echo "ok: security headers on the page"
+# A second service on the same data folder is refused (two daemons would corrupt each other's jobs).
+if timeout 10 "$layerscan" serve --virtual --http-port 0 --data "$work/data" --api-key "$key" 2>"$work/second.log"; then
+  fail "a second serve on the same data folder started"
+fi
+grep -q "in use by another layerscan serve (pid $server_pid)" "$work/second.log" || fail "second serve: $(cat "$work/second.log")"
+echo "ok: a second serve on the same data folder: $(tail -1 "$work/second.log")"
 
 # A plain upload (no print): kept, nothing starts.
 expect 201 "G-code upload without print" POST "$base/api/files/local" "${auth[@]}" -F "file=@$demo/demo_step.gcode"
@@ -104,6 +135,10 @@ expect 201 "G-code upload with print=true (PrusaSlicer style)" POST "$base/api/f
 expect 200 "state" GET "$base/api/layerscan/state"
 [ "$(json 'd["job"]["model"] == "demo_step.stl" and d["job"]["printed_by"] == "layerscan"')" = True ] || fail "the job's model: $(cat "$work/body")"
 expect 409 "start while printing" POST "$base/api/job" "${auth[@]}" -H "Content-Type: application/json" -d '{"command":"start"}'
+# The running job's files stay as they are until it ends.
+expect 409 "deleting the running job's model" DELETE "$base/api/files/local/demo_step.stl" "${auth[@]}"
+expect 409 "replacing the running job's model" POST "$base/api/files/local" "${auth[@]}" -F "file=@$demo/demo_step.stl"
+expect 409 "replacing the running job's G-code" POST "$base/api/files/local" "${auth[@]}" -F "file=@$demo/demo_step.gcode"
 expect 200 "printer state" GET "$base/api/printer"
 [ "$(json 'd["state"]["flags"]["operational"] and "tool0" in d["temperature"]')" = True ] || fail "printer: $(cat "$work/body")"
 expect 200 "connection" GET "$base/api/connection"
@@ -161,4 +196,70 @@ stop_server
 start_server --data "$work/data-generated" --speedup 5000
 [ "$(cat "$key_file")" = "$generated" ] || fail "the key changed on the second start"
 stop_server
+
+# A symbolic link as the key file is refused, and its target left alone.
+mkdir -p "$work/data-link"
+echo "0123456789abcdef" >"$work/elsewhere"
+chmod 644 "$work/elsewhere"
+ln -s "$work/elsewhere" "$work/data-link/api_key"
+if timeout 10 "$layerscan" serve --virtual --http-port 0 --data "$work/data-link" 2>"$work/link.log"; then fail "serve followed a linked api_key"; fi
+grep -q "api_key: is a symbolic link; refusing to follow it" "$work/link.log" || fail "linked key: $(cat "$work/link.log")"
+[ "$(stat -c %a "$work/elsewhere")" = 644 ] || fail "the link's target was chmodded"
+echo "ok: a linked api_key is refused"
+
+# A job whose service was killed is not "running" forever: the next start marks it interrupted.
+python3 - "$report" <<'PY'
+import json, sys
+report = json.load(open(sys.argv[1]))
+report["state"] = "running"  # as a SIGKILL mid-print leaves it
+json.dump(report, open(sys.argv[1], "w"))
+PY
+start_server --data "$work/data" --api-key "$key" --speedup 5000
+expect 200 "job history after a killed job" GET "$base/api/layerscan/jobs"
+[ "$(json "[j['state'] for j in d['jobs'] if j['id'] == '$job_id']")" = "['interrupted']" ] || fail "stale job: $(cat "$work/body")"
+stop_server
+
+# From another machine: a client in a network namespace of our own (skipped where namespaces cannot be made).
+netns=ls-api-$$
+veth=lsv$$
+if ip netns add "$netns" 2>/dev/null; then
+  trap 'status=$?; cleanup; ip netns del "$netns" 2>/dev/null || true; ip link del "${veth}a" 2>/dev/null || true; exit $status' EXIT
+  ip link add "${veth}a" type veth peer name "${veth}b"
+  ip link set "${veth}b" netns "$netns"
+  ip addr add 10.203.77.1/30 dev "${veth}a" && ip link set "${veth}a" up
+  ip netns exec "$netns" ip addr add 10.203.77.2/30 dev "${veth}b"
+  ip netns exec "$netns" ip link set "${veth}b" up
+  "$layerscan" serve --virtual --bind 10.203.77.1 --http-port 0 --data "$work/data" --api-key "$key" 2>"$work/serve.log" &
+  server_pid=$!
+  for _ in $(seq 100); do
+    port=$(sed -n 's|.*layerscan serve: http://10.203.77.1:\([0-9]*\)/.*|\1|p' "$work/serve.log")
+    [ -n "$port" ] && break
+    sleep 0.1
+  done
+  [ -n "$port" ] || fail "serve on 10.203.77.1 did not report its port"
+  remote="http://10.203.77.1:$port"
+  far() { ip netns exec "$netns" "$@"; }
+  rexpect() {  # rexpect STATUS WHAT METHOD URL [curl options...], from the namespace
+    local want=$1 what=$2 method=$3 url=$4
+    shift 4
+    local got
+    got=$(far curl -s -o "$work/body" -w '%{http_code}' -X "$method" "$@" "$url")
+    [ "$got" = "$want" ] || fail "remote $what: HTTP $got, expected $want: $(head -c 300 "$work/body" | tr -cd '[:print:]')"
+    echo "ok: remote $what -> $got"
+  }
+  rexpect 200 "page without a key" GET "$remote/"
+  rexpect 401 "download without a key" GET "$remote/downloads/files/local/demo_step.gcode"
+  rexpect 401 "version without a key" GET "$remote/api/version"
+  rexpect 401 "job report without a key" GET "$remote/api/layerscan/jobs/$job_id/report.html"
+  rexpect 200 "download with the key" GET "$remote/downloads/files/local/demo_step.gcode" -H "X-Api-Key: $key"
+  rexpect 200 "a session for the page" POST "$remote/api/layerscan/session" -H "X-Api-Key: $key" -d '' -c "$work/cookies"
+  grep -q "layerscan_session" "$work/cookies" || fail "no session cookie: $(cat "$work/cookies")"
+  rexpect 200 "job report with the session cookie" GET "$remote/api/layerscan/jobs/$job_id/report.html" -b "$work/cookies"
+  rexpect 401 "a change with the session cookie only" POST "$remote/api/connection" -b "$work/cookies" -H "Content-Type: application/json" -d '{"command":"connect"}'
+  rexpect 401 "a made-up session cookie" GET "$remote/api/layerscan/state" -b "layerscan_session=0123456789abcdef"
+  stop_server
+else
+  echo "skipped: access from another address (cannot create a network namespace here)"
+fi
+[ "$failures" -eq 0 ] || { echo "$failures failures"; exit 1; }
 echo "PASS"

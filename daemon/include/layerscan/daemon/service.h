@@ -51,6 +51,7 @@ class EventBus {
  public:
   struct Options {
     std::size_t max_subscribers = 200;
+    std::size_t max_subscribers_per_client = 50;  // per client address: one client cannot take every stream
     std::size_t queue_events = 128;
 
     std::string check() const;
@@ -69,6 +70,7 @@ class EventBus {
     mutable std::mutex mutex_;
     std::condition_variable ready_;
     std::deque<std::shared_ptr<const std::string>> queue_;
+    std::string client_;  // the subscriber's address
     bool closed_ = false;
     bool overflowed_ = false;
   };
@@ -81,8 +83,9 @@ class EventBus {
 
   EventBus();
   explicit EventBus(Options options);
-  // nullptr when max_subscribers are already subscribed (or the bus is closed).
-  std::shared_ptr<Subscription> subscribe();
+  // nullptr when max_subscribers are already subscribed, or max_subscribers_per_client from `client` (an
+  // address; empty: not counted per client), or the bus is closed.
+  std::shared_ptr<Subscription> subscribe(const std::string& client = {});
   void unsubscribe(const std::shared_ptr<Subscription>& subscription);
   void publish(const std::string& type, const nlohmann::json& data);
   // Ends every subscription and refuses new ones (shutdown).
@@ -131,10 +134,17 @@ struct ServiceOptions {
   std::string default_scan = "profile";  // scan schedule of jobs that name none (slicer uploads)
   std::filesystem::path web_folder;  // index.html, app.js, style.css
   std::chrono::milliseconds heartbeat{15000};  // comment line on idle event streams
-  std::size_t http_threads = 0;                // 0: events.max_subscribers + 16
+  // Open HTTP connections at once, each on its own thread (event streams included); more wait in the backlog.
+  std::size_t max_connections = 1024;
+  std::vector<std::string> allowed_hosts;  // Host header names besides IP literals and localhost
   EventBus::Options events;
 
   std::string check() const;
+};
+
+struct HttpRoute {
+  std::string method;   // GET, POST, DELETE
+  std::string pattern;  // as registered (a regular expression for paths with parameters)
 };
 
 class Service {
@@ -147,6 +157,7 @@ class Service {
 
   int port() const;
   const std::filesystem::path& api_key_file() const;  // empty when the key was given
+  const std::vector<HttpRoute>& routes() const;       // every HTTP route, for tests of the access rule
   // Serves until `stop` is raised; then stops a running job safely (keeping its results) and returns.
   void run(const std::atomic<bool>& stop);
 
