@@ -10,7 +10,6 @@
 #include <fstream>
 #include <iostream>
 #include <memory>
-#include <nlohmann/json.hpp>
 #include <thread>
 
 #include "layerscan/common/atomic_file.h"
@@ -160,24 +159,10 @@ void run_virtual_printer(const VirtualPrinterArguments& arguments) {
     printer::CameraOptions camera_options;
     camera_options.width_px = scanner->options().camera.width_px;
     camera_options.height_px = scanner->options().camera.height_px;
-    std::shared_ptr<std::ofstream> capture_log;
-    if (!arguments.capture_log.empty()) {
-      capture_log = std::make_shared<std::ofstream>(arguments.capture_log, std::ios::out | std::ios::trunc);
-      if (!*capture_log) throw FileError(arguments.capture_log + ": cannot write the capture log");
-    }
-    // A host-side check of scan placement: each frame's true head position, whether it was still moving, and
-    // how many commands the firmware had started by then.
+    std::shared_ptr<printer::CaptureLog> capture_log;
+    if (!arguments.capture_log.empty()) capture_log = std::make_shared<printer::CaptureLog>(arguments.capture_log);
     camera = printer::open_camera("virtual", camera_options, [&scanner, &deposition, &runner, capture_log] {
-      const printer::AxesPosition head = deposition->head_position();
-      const bool moving = runner.in_motion();
-      const std::size_t after_command = runner.executed_count();
-      cv::Mat frame = scanner->render_at(head);
-      if (capture_log) {
-        const nlohmann::json entry{{"after_command", after_command}, {"moving", moving}, {"x", head.x_mm},
-                                   {"y", head.y_mm},           {"z", head.z_mm}};
-        *capture_log << entry.dump() << '\n' << std::flush;
-      }
-      return frame;
+      return printer::render_frame(*scanner, *deposition, runner, capture_log.get());
     });
     snapshots = std::make_unique<printer::SnapshotServer>(*camera, "127.0.0.1", *arguments.snapshot_port);
   }

@@ -56,6 +56,7 @@ struct ProxyArguments {
   std::optional<double> speedup;
   std::optional<std::uint64_t> seed;
   std::string executed_log;
+  std::string capture_log;
   double position_tolerance_mm = 0.05;
 };
 
@@ -333,6 +334,7 @@ class Proxy {
     entry["layer"] = layer;
     entry["step"] = step;
     entry["z_mm"] = number("z");
+    entry["planned_mm"] = {number("x"), number("y"), number("z")};
     entry["nozzle_mm"] = {position->x_mm, position->y_mm, position->z_mm};
     entry["camera_mm"] = {position->x_mm + plan_.camera_offset_mm[0], position->y_mm + plan_.camera_offset_mm[1],
                           position->z_mm + plan_.camera_above_nozzle_mm};
@@ -417,6 +419,7 @@ int run_proxy(const ProxyArguments& arguments) {
     options.seed = arguments.seed;
     options.speedup = arguments.speedup;
     options.executed_log = arguments.executed_log;
+    options.capture_log = arguments.capture_log;
     rig = std::make_unique<VirtualRig>(profile, options);
   } else {
     const long long baud = arguments.baud > 0 ? arguments.baud : profile["serial"].integer_or("baud", 115200);
@@ -469,6 +472,8 @@ void add_proxy_command(CLI::App& app) {
   command->add_option("--speedup", arguments->speedup, "Virtual printer: simulated seconds per real second");
   command->add_option("--seed", arguments->seed, "Virtual printer: fault seed");
   command->add_option("--executed-log", arguments->executed_log, "Virtual printer: executed commands (JSON lines)");
+  command->add_option("--capture-log", arguments->capture_log,
+                      "Virtual printer: one JSON line per camera frame (the head's true position, moving or not)");
   command->add_option("--position-tolerance", arguments->position_tolerance_mm,
                       "Largest M114 distance from a planned snapshot position, mm")
       ->capture_default_str();

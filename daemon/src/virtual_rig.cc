@@ -37,7 +37,10 @@ VirtualRig::VirtualRig(const ConfigNode& profile, const VirtualRigOptions& optio
   printer::CameraOptions camera;
   camera.width_px = scanner_->options().camera.width_px;
   camera.height_px = scanner_->options().camera.height_px;
-  virtual_camera_ = printer::open_camera("virtual", camera, [this] { return scanner_->render(); });
+  if (!options.capture_log.empty()) capture_log_ = std::make_unique<printer::CaptureLog>(options.capture_log);
+  virtual_camera_ = printer::open_camera("virtual", camera, [this] {
+    return printer::render_frame(*scanner_, *deposition_, *runner_, capture_log_.get());
+  });
   if (options.serve_snapshots) {
     server_ = std::make_unique<printer::SnapshotServer>(*virtual_camera_);
     camera_ = printer::open_camera(server_->snapshot_url(), camera);

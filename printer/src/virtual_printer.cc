@@ -1,5 +1,8 @@
 #include "layerscan/printer/virtual_printer.h"
 
+#include "layerscan/printer/deposition.h"
+#include "layerscan/printer/virtual_scanner.h"
+
 #include <fcntl.h>
 #include <poll.h>
 #include <unistd.h>
@@ -1158,6 +1161,16 @@ void VirtualPrinterRunner::run() {
     std::lock_guard lock(mutex_);
     failure_ = error.what();
   }
+}
+
+cv::Mat render_frame(VirtualScanner& scanner, const DepositionModel& deposition, const VirtualPrinterRunner& runner,
+                     CaptureLog* log) {
+  const AxesPosition head = deposition.head_position();
+  const bool moving = runner.in_motion();
+  const std::size_t after_command = runner.executed_count();
+  cv::Mat frame = scanner.render_at(head);
+  if (log != nullptr) log->record(head, moving, after_command);
+  return frame;
 }
 
 }  // namespace layerscan::printer

@@ -1,6 +1,7 @@
 #include "layerscan/printer/virtual_scanner.h"
 
 #include <cmath>
+#include <nlohmann/json.hpp>
 
 #include "layerscan/common/error.h"
 
@@ -114,6 +115,17 @@ cv::Mat VirtualScanner::render_at(const AxesPosition& nozzle) {
     frame = render_laser_frame(surface, pose, options_.camera, options_.appearance, frame_seed);
   });
   return frame;
+}
+
+CaptureLog::CaptureLog(const std::filesystem::path& path) : out_(path, std::ios::out | std::ios::trunc) {
+  if (!out_) throw FileError(path.string() + ": cannot write the capture log");
+}
+
+void CaptureLog::record(const AxesPosition& head, bool moving, std::size_t after_command) {
+  const nlohmann::json entry{
+      {"after_command", after_command}, {"moving", moving}, {"x", head.x_mm}, {"y", head.y_mm}, {"z", head.z_mm}};
+  std::lock_guard lock(mutex_);
+  out_ << entry.dump() << '\n' << std::flush;
 }
 
 }  // namespace layerscan::printer

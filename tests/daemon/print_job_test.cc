@@ -68,7 +68,9 @@ nlohmann::json read_json(const std::filesystem::path& path) { return nlohmann::j
 
 TEST_CASE("print job: a clean print is scanned, matches its model and reports every scanned layer", "[job]") {
   TempFolder work;
-  VirtualRig rig(virtual_profile(), fast_rig());
+  VirtualRigOptions rig_options = fast_rig();
+  rig_options.capture_log = work / "captures.jsonl";
+  VirtualRig rig(virtual_profile(), rig_options);
   PrintJob job(demo_settings(work / "job", {0, 9, 19}), {});
   // The model registers onto the G-code's first layers where slic3r put it (--print-center 110,110).
   CHECK(job.placement().x() == Approx(110.0).margin(0.2));
@@ -98,6 +100,25 @@ TEST_CASE("print job: a clean print is scanned, matches its model and reports ev
   CHECK(std::filesystem::exists(work / "job/reference.json"));
   CHECK(std::filesystem::exists(work / "job/report.html"));
   CHECK(std::filesystem::exists(work / "job/points.ply"));
+
+  // On the printer's side (as tests/printer/scan_placement.py checks the host paths): every frame was taken
+  // with the head at rest at its step's planned position, one frame per step, in the plan's order.
+  std::vector<nlohmann::json> frames;
+  std::ifstream captures(work / "captures.jsonl");
+  for (std::string line; std::getline(captures, line);) frames.push_back(nlohmann::json::parse(line));
+  std::size_t frame = 0;
+  for (const HostScanBlock& block : job.host_blocks()) {
+    for (const HostScanBlock::Step& step : block.steps) {
+      INFO("layer " << block.layer << " step " << step.step);
+      REQUIRE(frame < frames.size());
+      CHECK_FALSE(frames[frame]["moving"].get<bool>());
+      CHECK(frames[frame]["x"].get<double>() == Approx(step.position_mm.x()).margin(0.01));
+      CHECK(frames[frame]["y"].get<double>() == Approx(step.position_mm.y()).margin(0.01));
+      CHECK(frames[frame]["z"].get<double>() == Approx(step.position_mm.z()).margin(0.01));
+      ++frame;
+    }
+  }
+  CHECK(frame == frames.size());
 }
 
 TEST_CASE("print job: missing material is flagged where and when it happens", "[job]") {

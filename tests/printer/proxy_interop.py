@@ -58,8 +58,10 @@ def run(args, folder, faults):
     link = os.path.join(folder, "pty")
     out = os.path.join(folder, "scans")
     executed_log = os.path.join(folder, "executed.jsonl")
+    capture_log = os.path.join(folder, "captures.jsonl")
     command = [args.layerscan, "proxy", "--virtual", "--listen", link, "--config", args.config, "--out", out,
-               "--speedup", args.speedup, "--executed-log", executed_log, "--scan", args.scan]
+               "--speedup", args.speedup, "--executed-log", executed_log, "--capture-log", capture_log,
+               "--scan", args.scan]
     if faults:
         command += ["--faults", faults]
     started = time.monotonic()
@@ -145,6 +147,17 @@ def run(args, folder, faults):
             if not os.path.getsize(os.path.join(out, s["image"])) > 0:
                 return f"layer {layer}: empty image {s['image']}"
         snapshots += steps
+    # On the printer's side: every frame taken with the head at rest at its step's planned position.
+    frames = read_jsonl(capture_log)
+    taken = [s for s in manifest if "image" in s]
+    if len(frames) != len(taken):
+        return f"{len(frames)} frames taken by the camera, {len(taken)} snapshots saved"
+    for snapshot, frame in zip(taken, frames):
+        off = max(abs(frame[axis] - planned) for axis, planned in zip("xyz", snapshot["planned_mm"]))
+        if frame["moving"] or off > 0.01:
+            return (f"layer {snapshot['layer']} step {snapshot['step']}: frame with the head at "
+                    f"({frame['x']:.3f}, {frame['y']:.3f}, {frame['z']:.3f}){' moving' if frame['moving'] else ''}, "
+                    f"planned {snapshot['planned_mm']}")
     print(f"ok{' with faults ' + faults if faults else ''}: {len(host_lines)} host lines, {len(blocks)} layers scanned "
           f"({[b[0] for b in blocks][:6]}...), {snapshots} snapshots, {len(executed)} commands executed, "
           f"{elapsed:.1f} s\n    proxy: {summary.splitlines()[-1] if summary else ''}")

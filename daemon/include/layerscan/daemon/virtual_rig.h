@@ -28,6 +28,7 @@ struct VirtualRigOptions {
   bool clean_twin = false;          // also deposit without defects (ground truth for benchmarks)
   bool serve_snapshots = false;     // the camera is the HTTP snapshot URL of the scanner (exercises that path)
   std::filesystem::path executed_log;
+  std::filesystem::path capture_log;  // one JSON line per frame (printer::CaptureLog); empty: none
 };
 
 // Link settings for the virtual printer at a high speed-up with protocol faults on (the printer-link soak's):
@@ -55,6 +56,7 @@ class VirtualRig {
   std::unique_ptr<printer::DepositionModel> clean_;
   printer::FanoutObserver fanout_;
   std::unique_ptr<printer::VirtualScanner> scanner_;
+  std::unique_ptr<printer::CaptureLog> capture_log_;
   std::unique_ptr<printer::VirtualPrinterRunner> runner_;
   std::unique_ptr<printer::SerialPort> port_;
   std::unique_ptr<printer::Camera> virtual_camera_;

@@ -9,6 +9,7 @@
 
 #include <array>
 #include <atomic>
+#include <opencv2/core.hpp>
 #include <cstdint>
 #include <deque>
 #include <filesystem>
@@ -305,5 +306,14 @@ class VirtualPrinterRunner {
   std::string failure_;
   std::thread thread_;
 };
+
+class CaptureLog;
+class DepositionModel;
+class VirtualScanner;
+
+// A frame of the scanner head at the head's true position; with a log, recorded with the firmware's state
+// (virtual_scanner.h).
+cv::Mat render_frame(VirtualScanner& scanner, const DepositionModel& deposition, const VirtualPrinterRunner& runner,
+                     CaptureLog* log);
 
 }  // namespace layerscan::printer

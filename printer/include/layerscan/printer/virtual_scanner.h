@@ -11,6 +11,8 @@
 
 #include <array>
 #include <cstdint>
+#include <filesystem>
+#include <fstream>
 #include <mutex>
 #include <opencv2/core.hpp>
 #include <random>
@@ -57,6 +59,19 @@ class VirtualScanner {
   mutable std::mutex mutex_;  // guards the jitter generator and the frame counter
   std::mt19937_64 jitter_random_;
   std::uint64_t frames_ = 0;
+};
+
+// The virtual camera's record of the frames it took, for host-side checks of scan placement
+// (tests/printer/scan_placement.py): one JSON line per frame with the head's TRUE position (x, y, z in mm),
+// whether it was still moving, and after_command, the executed log's index of the last command started.
+class CaptureLog {
+ public:
+  explicit CaptureLog(const std::filesystem::path& path);  // truncates; throws FileError
+  void record(const AxesPosition& head, bool moving, std::size_t after_command);
+
+ private:
+  std::mutex mutex_;
+  std::ofstream out_;
 };
 
 }  // namespace layerscan::printer
