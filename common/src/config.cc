@@ -73,6 +73,24 @@ long long ConfigNode::integer_or(const std::string& key, long long fallback) con
   return has(key) ? integer(key) : fallback;
 }
 
+long long ConfigNode::integer_in(const std::string& key, long long min, long long max) const {
+  const nlohmann::json* value = child(key);
+  if (value == nullptr) fail(key, "missing (an integer is required)");
+  // Unsigned values above LLONG_MAX would wrap in get<long long>(): compare before converting.
+  const bool too_large =
+      value->is_number_unsigned() && value->get<unsigned long long>() > static_cast<unsigned long long>(max);
+  const long long result = value->is_number_integer() && !too_large ? value->get<long long>() : 0;
+  if (!value->is_number_integer()) fail(key, "expected an integer, got " + value->dump());
+  if (too_large || result < min || result > max) {
+    fail(key, "value " + value->dump() + " is outside [" + std::to_string(min) + ", " + std::to_string(max) + "]");
+  }
+  return result;
+}
+
+long long ConfigNode::integer_in_or(const std::string& key, long long min, long long max, long long fallback) const {
+  return has(key) ? integer_in(key, min, max) : fallback;
+}
+
 bool ConfigNode::boolean_or(const std::string& key, bool fallback) const {
   const nlohmann::json* value = child(key);
   if (value == nullptr) return fallback;

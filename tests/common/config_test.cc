@@ -46,3 +46,18 @@ TEST_CASE("every shipped profile parses", "[config]") {
     CHECK_NOTHROW(layerscan::load_config(entry.path()));
   }
 }
+
+TEST_CASE("config integers are range-checked before any narrowing", "[config]") {
+  const auto root = parse_config(R"({"s": {"small": 7, "huge": 18446744073709551615, "wraps": 4294967936,
+                                     "negative": -3, "fraction": 2.5}})",
+                                 "p.json");
+  const auto s = root["s"];
+  CHECK(s.integer_in("small", 1, 10) == 7);
+  CHECK(s.integer_in_or("absent", 1, 10, 4) == 4);
+  CHECK_THROWS_WITH(s.integer_in("huge", 1, 100000),
+                    Catch::Contains("p.json: s.huge: value 18446744073709551615 is outside [1, 100000]"));
+  // 4294967936 would be 640 after a cast to int: it must be refused, not read as a plausible width.
+  CHECK_THROWS_WITH(s.integer_in("wraps", 8, 20000), Catch::Contains("s.wraps: value 4294967936 is outside"));
+  CHECK_THROWS_WITH(s.integer_in("negative", 0, 10), Catch::Contains("s.negative: value -3 is outside [0, 10]"));
+  CHECK_THROWS_WITH(s.integer_in("fraction", 0, 10), Catch::Contains("s.fraction: expected an integer, got 2.5"));
+}

@@ -33,6 +33,9 @@ class ConfigNode {
   double number_in_or(const std::string& key, double min, double max, double fallback) const;
   long long integer(const std::string& key) const;
   long long integer_or(const std::string& key, long long fallback) const;
+  // An integer that must lie within [min, max]; the error names the field and the range.
+  long long integer_in(const std::string& key, long long min, long long max) const;
+  long long integer_in_or(const std::string& key, long long min, long long max, long long fallback) const;
   bool boolean_or(const std::string& key, bool fallback) const;
   std::string string(const std::string& key) const;
   std::string string_or(const std::string& key, const std::string& fallback) const;
