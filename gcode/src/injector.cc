@@ -45,7 +45,6 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
     throw GcodeError(at_line(print.first_layerscan_line) +
                      "the file already contains @layerscan blocks; refusing to inject twice");
   }
-  if (print.layers.empty()) throw GcodeError("no layers found (no slicer markers and no extrusion)");
   if (print.out_of_bounds_count > 0) {
     std::string message = "moves outside the machine";
     for (const Warning& warning : print.warnings) {
@@ -57,6 +56,8 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
     throw GcodeError(at_line(print.first_out_of_bounds_line) + message + " (" +
                      std::to_string(print.out_of_bounds_count) + " such moves); refusing to inject");
   }
+  // After the bounds check: a refused arc extrudes nothing, and its line is the better message.
+  if (print.layers.empty()) throw GcodeError("no layers found (no slicer markers and no extrusion)");
 
   // Which layers, and where their blocks go: a layer's scan precedes the next layer's first line.
   struct Request {

@@ -48,6 +48,14 @@ double Move::xyz_length_mm() const {
                    (to[kZ] - from[kZ]) * (to[kZ] - from[kZ]));
 }
 
+std::size_t arc_segment_count(const Move& move, double max_segment_mm) {
+  if (move.kind != Move::Kind::kArc) return 1;
+  const double arc_length = std::abs(move.sweep_rad) * move.radius_mm;
+  const double segments = std::floor(arc_length / (max_segment_mm > 0 ? max_segment_mm : 1.0)) + 1;
+  if (!(segments < static_cast<double>(kMaxArcSegments))) return kMaxArcSegments;  // NaN included
+  return static_cast<std::size_t>(segments);
+}
+
 std::string MachineProfile::check() const {
   std::ostringstream problems;
   for (int i = 0; i < 2; ++i) {
@@ -60,6 +68,10 @@ std::string MachineProfile::check() const {
   if (!(filament_diameter_mm > 0.5 && filament_diameter_mm < 5)) problems << "filament_diameter_mm implausible; ";
   if (retract_length_mm < 0 || retract_length_mm > 20) problems << "retract_length_mm outside [0, 20]; ";
   if (!(arc_segment_mm > 0)) problems << "arc_segment_mm must be positive; ";
+  if (!(max_arc_radius_mm > 0)) problems << "max_arc_radius_mm must be positive; ";
+  if (max_arc_segments < 1 || max_arc_segments > kMaxArcSegments) {
+    problems << "max_arc_segments must be in [1, " << kMaxArcSegments << "]; ";
+  }
   return problems.str();
 }
 
@@ -105,6 +117,10 @@ MachineProfile MachineProfile::from_config(const ConfigNode& machine) {
   limits.junction_deviation_mm = machine.number_in_or("junction_deviation_mm", 0, 10, limits.junction_deviation_mm);
   profile.filament_diameter_mm = machine.number_in_or("filament_diameter_mm", 0.5, 5, profile.filament_diameter_mm);
   profile.arc_segment_mm = machine.number_in_or("arc_segment_mm", 0.01, 10, profile.arc_segment_mm);
+  profile.max_arc_radius_mm = machine.number_in_or("max_arc_radius_mm", 1, 1e6, profile.max_arc_radius_mm);
+  profile.max_arc_segments =
+      static_cast<std::size_t>(machine.integer_in_or("max_arc_segments", 1, static_cast<long long>(kMaxArcSegments),
+                                                     static_cast<long long>(profile.max_arc_segments)));
 
   const ConfigNode firmware = machine["firmware"];
   const bool g90_sets_e_mode = firmware.boolean_or("g90_sets_e_mode", true);
@@ -212,20 +228,83 @@ void Machine::account_e(double e_filament_mm) {
   }
 }
 
+void Machine::out_of_bounds(std::size_t line_number, std::string message) {
+  if (out_of_bounds_count_++ == 0) first_out_of_bounds_line_ = line_number;
+  warn(line_number, Warning::Kind::kOutOfBounds, std::move(message));
+}
+
 void Machine::check_bounds(std::size_t line_number) {
   constexpr double kTolerance = 1e-3;
   for (int axis = 0; axis < 3; ++axis) {
     if (!state_.position_known[axis]) continue;
     const double where = state_.machine(static_cast<Axis>(axis));
     if (where < profile_.travel_min_mm[axis] - kTolerance || where > profile_.travel_max_mm[axis] + kTolerance) {
-      if (out_of_bounds_count_++ == 0) first_out_of_bounds_line_ = line_number;
       std::ostringstream message;
       message << "move to " << kAxisLetters[axis] << "=" << format_fixed(where, 3) << " outside the machine ["
               << format_fixed(profile_.travel_min_mm[axis], 3) << ", " << format_fixed(profile_.travel_max_mm[axis], 3)
               << "]";
-      warn(line_number, Warning::Kind::kOutOfBounds, message.str());
+      out_of_bounds(line_number, message.str());
     }
   }
+}
+
+// The arc in move_ against the machine: its radius, the box its sweep covers (not only its end points, which
+// check_bounds saw) and the chords it needs. Returns false (with an out-of-bounds warning) when it is refused.
+bool Machine::check_arc(std::size_t line_number) {
+  const int a = move_.plane_axes[0];
+  const int b = move_.plane_axes[1];
+  if (!(move_.radius_mm <= profile_.max_arc_radius_mm)) {
+    out_of_bounds(line_number, "arc radius " + format_fixed(move_.radius_mm, 3) +
+                                   " mm is beyond the machine's limit (" + format_fixed(profile_.max_arc_radius_mm, 3) +
+                                   " mm, machine.max_arc_radius_mm)");
+    return false;
+  }
+  const std::size_t segments = arc_segment_count(move_, profile_.arc_segment_mm);
+  if (segments > profile_.max_arc_segments) {
+    out_of_bounds(line_number, "arc of " + format_fixed(std::abs(move_.sweep_rad) * move_.radius_mm, 1) + " mm needs " +
+                                   std::to_string(segments) + " chords of " + format_fixed(profile_.arc_segment_mm, 3) +
+                                   " mm, more than machine.max_arc_segments (" +
+                                   std::to_string(profile_.max_arc_segments) + ")");
+    return false;
+  }
+  if (!state_.position_known[a] || !state_.position_known[b]) return true;
+  // The swept box: the end points and every quadrant point (0, 90, 180, 270 degrees) the sweep passes.
+  constexpr double kTwoPi = 2 * std::numbers::pi;
+  const double start_angle = std::atan2(move_.from[b] - move_.centre[1], move_.from[a] - move_.centre[0]);
+  std::array<double, 2> low{std::min(move_.from[a], move_.to[a]), std::min(move_.from[b], move_.to[b])};
+  std::array<double, 2> high{std::max(move_.from[a], move_.to[a]), std::max(move_.from[b], move_.to[b])};
+  for (int quadrant = 0; quadrant < 4; ++quadrant) {
+    const double angle = quadrant * std::numbers::pi / 2;
+    double travelled = move_.sweep_rad > 0 ? angle - start_angle : start_angle - angle;
+    travelled = std::fmod(std::fmod(travelled, kTwoPi) + kTwoPi, kTwoPi);
+    if (travelled > std::abs(move_.sweep_rad)) continue;
+    const double point[2] = {move_.centre[0] + move_.radius_mm * std::cos(angle),
+                             move_.centre[1] + move_.radius_mm * std::sin(angle)};
+    for (int i = 0; i < 2; ++i) {
+      low[i] = std::min(low[i], point[i]);
+      high[i] = std::max(high[i], point[i]);
+    }
+  }
+  constexpr double kTolerance = 1e-3;
+  const int axes[2] = {a, b};
+  for (int i = 0; i < 2; ++i) {
+    const int axis = axes[i];
+    // In machine coordinates, as move_ is; travel limits are machine coordinates too.
+    double outside = 0.0;
+    if (low[i] < profile_.travel_min_mm[axis] - kTolerance) {
+      outside = low[i];
+    } else if (high[i] > profile_.travel_max_mm[axis] + kTolerance) {
+      outside = high[i];
+    } else {
+      continue;
+    }
+    out_of_bounds(line_number, "arc sweeps to " + std::string(1, kAxisLetters[axis]) + "=" + format_fixed(outside, 3) +
+                                   " outside the machine [" + format_fixed(profile_.travel_min_mm[axis], 3) + ", " +
+                                   format_fixed(profile_.travel_max_mm[axis], 3) + "] (radius " +
+                                   format_fixed(move_.radius_mm, 3) + " mm)");
+    return false;
+  }
+  return true;
 }
 
 void Machine::linear_move(const Line& line, std::size_t line_number, bool rapid) {
@@ -355,6 +434,8 @@ void Machine::arc_move(const Line& line, std::size_t line_number, bool clockwise
   move_.centre = {centre_a, centre_b};
   move_.radius_mm = radius;
   move_.sweep_rad = sweep;
+  // A refused arc counts as out of bounds; it is not expanded (a chord to its end point stands in for it).
+  if (!check_arc(line_number)) move_.kind = Move::Kind::kLinear;
 }
 
 void Machine::home(const Line* line, std::size_t line_number) {

@@ -1,5 +1,6 @@
 #include "layerscan/gcode/injector.h"
 
+#include <algorithm>
 #include <catch2/catch.hpp>
 #include <string>
 
@@ -175,5 +176,22 @@ TEST_CASE("injector: with comments stripped (geometric layers) injection is stil
     const std::size_t expected = (layers + 4) / 5 + ((layers - 1) % 5 != 0 ? 1 : 0) + 1;
     CHECK(report.block_count == expected);
     CHECK(report.lowest_clearance_mm >= options.plan.min_clearance_mm);
+  }
+}
+
+// Issue 15, case 5: one arc line must not make a huge block (or minutes of work); the error names the line.
+TEST_CASE("injector: refuses an arc whose sweep leaves the machine, naming its line", "[gcode][injector][arc]") {
+  const MachineProfile profile;
+  const InjectionOptions options;
+  for (const std::string arc : {"G3 X50 Y55 I1000000 J0 E1", "G2 X100 Y100 I100000 J0 E1", "G2 I150 J0 E1"}) {
+    INFO(arc);
+    std::string text = small_print("M83");
+    const std::size_t at = text.find("G1 X120 Y100");  // the first extrusion of layer 0
+    text.insert(text.find('\n', at) + 1, arc + "\n");
+    const std::size_t arc_line =
+        static_cast<std::size_t>(std::count(text.begin(), text.begin() + text.find(arc), '\n')) + 1;
+    CHECK_THROWS_WITH(
+        inject_scans(text, profile, options),
+        Catch::StartsWith("line " + std::to_string(arc_line) + ": ") && Catch::Contains("refusing to inject"));
   }
 }

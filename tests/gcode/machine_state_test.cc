@@ -255,3 +255,67 @@ TEST_CASE("machine: profile reads the machine section with field-naming errors",
   const auto bad = layerscan::parse_config(R"({"machine": {"max_z_mm": -3}})", "bad.json");
   CHECK_THROWS_WITH(MachineProfile::from_config(bad["machine"]), Catch::Contains("bad.json: machine.max_z_mm"));
 }
+
+// Issue 15, case 5: arcs are checked against the machine like straight moves, over their whole sweep.
+TEST_CASE("machine: an arc bulging outside the machine is out of bounds though its end points are inside",
+          "[gcode][machine][arc]") {
+  Run run;
+  run("G28");
+  run("G1 X5 Y100 Z0.2");
+  // Clockwise half circle around (5, 110) from (5, 100) to (5, 120): it passes X = -5, left of the bed.
+  const Move& arc = run("G2 X5 Y120 I0 J10 E1");
+  CHECK(arc.kind != Move::Kind::kNone);
+  CHECK(run.machine.out_of_bounds_count() == 1);
+  CHECK(run.machine.first_out_of_bounds_line() == 3);
+  REQUIRE_FALSE(run.machine.warnings().empty());
+  CHECK(run.machine.warnings().back().kind == Warning::Kind::kOutOfBounds);
+  CHECK_THAT(run.machine.warnings().back().message, Catch::Contains("X=-5") && Catch::Contains("outside the machine"));
+  // The same half circle the other way round stays on the bed (X up to 15).
+  run("G1 X5 Y100");
+  run("G3 X5 Y120 I0 J10 E2");
+  CHECK(run.machine.out_of_bounds_count() == 1);
+}
+
+TEST_CASE("machine: a full circle is checked over its whole extent", "[gcode][machine][arc]") {
+  Run run;
+  run("G28");
+  run("G1 X100 Y100 Z0.2");
+  run("G2 I100000 J0 E1");  // end point omitted: a full circle of radius 100 m around (100100, 100)
+  CHECK(run.machine.out_of_bounds_count() == 1);
+  run("G1 X100 Y100");
+  run("G2 X100 Y100 I10 J0 E2");  // a full circle of radius 10: inside
+  CHECK(run.machine.out_of_bounds_count() == 1);
+}
+
+TEST_CASE("machine: an arc radius beyond the machine's limit is refused even when its sweep is tiny",
+          "[gcode][machine][arc]") {
+  Run run;
+  run("G28");
+  run("G1 X50 Y50 Z0.2");
+  // 10 mm of a circle of radius 1 km: its bulge is 12.5 um, but no slicer or firmware means such an arc.
+  const Move& arc = run("G2 X60 Y50 R1000000 E1");
+  CHECK(arc.kind != Move::Kind::kArc);  // not expanded
+  CHECK(run.machine.out_of_bounds_count() == 1);
+  REQUIRE_FALSE(run.machine.warnings().empty());
+  CHECK_THAT(run.machine.warnings().back().message, Catch::Contains("radius") && Catch::Contains("1000000"));
+  // ArcWelder's largest radius (9999 mm) is accepted.
+  run("G2 X70 Y50 R9999 E2");
+  CHECK(run.machine.out_of_bounds_count() == 1);
+}
+
+TEST_CASE("machine: an arc needing more chords than the cap is refused, not silently coarsened",
+          "[gcode][machine][arc]") {
+  MachineProfile profile;
+  profile.bed_max_mm = {2000, 2000};
+  profile.travel_max_mm = {2000, 2000, 250};
+  profile.arc_segment_mm = 0.01;  // the smallest the profile allows
+  Run run(profile);
+  run("G28");
+  run("G1 X100 Y1000 Z0.2");
+  // A full circle of radius 900 mm: 5655 mm of arc, 565487 chords of 0.01 mm.
+  const Move& arc = run("G2 I900 J0 E1");
+  CHECK(arc.kind != Move::Kind::kArc);
+  CHECK(run.machine.out_of_bounds_count() == 1);
+  REQUIRE_FALSE(run.machine.warnings().empty());
+  CHECK_THAT(run.machine.warnings().back().message, Catch::Contains("chords"));
+}

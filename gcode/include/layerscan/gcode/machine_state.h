@@ -71,6 +71,11 @@ struct MachineProfile {
   double retract_feedrate_mm_s = 45.0;
   double unretract_feedrate_mm_s = 45.0;
   double arc_segment_mm = 1.0;  // arcs are expanded into chords this long at most
+  // Larger arc radii are refused: ArcWelder's largest is 9999 mm; beyond that an arc is an error in the file,
+  // and its circle, not its end points, decides where the head goes.
+  double max_arc_radius_mm = 10000.0;
+  // An arc needing more chords of arc_segment_mm than this is refused (one line must not become unbounded work).
+  std::size_t max_arc_segments = 20000;
   // Extended commands (start macros) that home all axes, e.g. "PRINT_START" on a Klipper printer.
   std::vector<std::string> homing_commands;
 
@@ -135,6 +140,11 @@ struct Move {
   double xyz_length_mm() const;
 };
 
+// Number of chords of at most `max_segment_mm` an arc move is expanded into (1 for other moves); at most
+// kMaxArcSegments, a backstop: Machine refuses arcs beyond MachineProfile::max_arc_segments before that.
+inline constexpr std::size_t kMaxArcSegments = 100000;
+std::size_t arc_segment_count(const Move& move, double max_segment_mm);
+
 // Calls `point(p)` for the chord end points of an arc move (not its start), `max_segment_mm` apart at most;
 // E and the helical axis are interpolated linearly. For a linear move calls it once with `to`.
 template <typename PointFunction>
@@ -173,6 +183,8 @@ class Machine {
   void set_position(const Line& line, std::size_t line_number);
   void account_e(double e_filament_mm);
   void check_bounds(std::size_t line_number);
+  bool check_arc(std::size_t line_number);
+  void out_of_bounds(std::size_t line_number, std::string message);
   void lose_position(int axis, std::size_t line_number);
   double linear_units(double value) const { return state_.inches ? value * 25.4 : value; }
   double e_to_filament(double e_mm) const;
@@ -197,9 +209,7 @@ void for_each_move_point(const Move& move, double max_segment_mm, PointFunction&
     point(move.to);
     return;
   }
-  const double arc_length = std::abs(move.sweep_rad) * move.radius_mm;
-  int segments = static_cast<int>(arc_length / (max_segment_mm > 0 ? max_segment_mm : 1.0)) + 1;
-  if (segments > 100000) segments = 100000;
+  const int segments = static_cast<int>(arc_segment_count(move, max_segment_mm));
   const int a = move.plane_axes[0];
   const int b = move.plane_axes[1];
   const int h = move.plane_axes[2];
