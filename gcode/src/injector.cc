@@ -45,6 +45,10 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
     throw GcodeError(at_line(print.first_layerscan_line) +
                      "the file already contains @layerscan blocks; refusing to inject twice");
   }
+  if (print.first_non_finite_line > 0) {
+    throw GcodeError(at_line(print.first_non_finite_line) + "\"" + print.non_finite_word +
+                     "\" is not a finite number (NaN or Inf), which a firmware would execute; refusing to inject");
+  }
   if (print.out_of_bounds_count > 0) {
     std::string message = "moves outside the machine";
     for (const Warning& warning : print.warnings) {

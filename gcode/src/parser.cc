@@ -75,6 +75,18 @@ bool is_valid_utf8(std::string_view text) {
   return true;
 }
 
+// `nan`, `inf` or `infinity` (any case, optionally signed) up to the end of the word: strtod, and with it a
+// firmware, reads these as numbers.
+bool is_non_finite_number(std::string_view text) {
+  if (!text.empty() && (text.front() == '-' || text.front() == '+')) text.remove_prefix(1);
+  std::size_t end = 0;
+  while (end < text.size() && is_letter(text[end])) ++end;
+  if (end < text.size() && !is_space(text[end]) && text[end] != '(') return false;
+  std::string word(text.substr(0, end));
+  for (char& c : word) c = to_upper(c);
+  return word == "NAN" || word == "INF" || word == "INFINITY";
+}
+
 std::string_view trim(std::string_view text) {
   while (!text.empty() && is_space(text.front())) text.remove_prefix(1);
   while (!text.empty() && (is_space(text.back()) || text.back() == '\r')) text.remove_suffix(1);
@@ -234,10 +246,14 @@ bool parse_words(std::string_view raw, std::size_t code_end, std::size_t i, Line
         i = k;
       } else {
         // A flag word; it must stand alone, or `XNaN`, `X-` and `X{var}` would be silently misread.
+        if (number_start < code_end && is_non_finite_number(raw.substr(number_start, code_end - number_start))) {
+          fail(out, kNonFiniteNumber, i);  // `X nan` too: strtod skips the space
+          return false;
+        }
         k = i + 1;
         if (k < code_end && !is_space(raw[k]) && raw[k] != '(') {
           if (is_letter(raw[k])) {
-            fail(out, "letters without a number (NaN, Inf or a word?)", i);
+            fail(out, "letters without a number (a word?)", i);
           } else if (raw[k] == '-' || raw[k] == '+' || raw[k] == '.') {
             fail(out, "malformed number", k);
           } else {
@@ -519,6 +535,11 @@ std::string strip_comments(std::string_view text) {
   }
   while (!result.empty() && is_space(result.back())) result.pop_back();
   return result;
+}
+
+bool uses_cr_line_endings(std::string_view text) {
+  const std::size_t end = text.find_first_of("\r\n");
+  return end != std::string_view::npos && text[end] == '\r' && (end + 1 == text.size() || text[end + 1] != '\n');
 }
 
 bool LineSplitter::next(std::string_view& line, std::size_t& number) {

@@ -6,6 +6,8 @@
 #include <cstring>
 #include <numbers>
 
+#include "layerscan/common/error.h"
+
 namespace layerscan::gcode {
 namespace {
 
@@ -139,6 +141,11 @@ std::string strip_all_comments(std::string_view text) {
 }
 
 PrintAnalysis analyze_print(std::string_view text, const MachineProfile& profile, const AnalysisOptions& options) {
+  if (uses_cr_line_endings(text)) {
+    throw GcodeError(
+        "line 1: the file uses CR line endings (classic Mac OS), so it reads as one line; convert it to LF or CRLF "
+        "line endings (e.g. tr '\\r' '\\n')");
+  }
   PrintAnalysis result;
   Machine machine(profile);
   Line line;
@@ -166,6 +173,12 @@ PrintAnalysis analyze_print(std::string_view text, const MachineProfile& profile
 
   while (splitter.next(view, number)) {
     parse_line(view, line, options.parse);
+    if (line.kind == LineKind::kInvalid && line.problem == kNonFiniteNumber && result.first_non_finite_line == 0) {
+      result.first_non_finite_line = number;
+      const std::size_t word_start = line.problem_column - 1;
+      const std::size_t word_end = std::min(line.raw.find_first_of(" \t;(", word_start + 2), line.raw.size());
+      result.non_finite_word = std::string(line.raw.substr(word_start, word_end - word_start));
+    }
     if (line.kind == LineKind::kEmpty && !line.comment.empty() && line.comment_is_valid_utf8) {
       const std::string_view c = line.comment;
       if (starts_with(c, "TYPE:")) {

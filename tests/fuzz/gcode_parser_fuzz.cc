@@ -48,7 +48,13 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
     machine.execute(line, number);
   }
   if (size > 8192) return 0;
-  const PrintAnalysis analysis = analyze_print(text, MachineProfile{});
+  PrintAnalysis analysis;
+  try {
+    analysis = analyze_print(text, MachineProfile{});
+  } catch (const layerscan::GcodeError&) {
+    require(uses_cr_line_endings(text), "analysis refuses only CR-only files");
+    return 0;
+  }
   require(analysis.line_count == number, "analysis sees every line");
   try {
     const InjectionOptions options;

@@ -195,3 +195,34 @@ TEST_CASE("injector: refuses an arc whose sweep leaves the machine, naming its l
         Catch::StartsWith("line " + std::to_string(arc_line) + ": ") && Catch::Contains("refusing to inject"));
   }
 }
+
+// Issue 15, case 12: a firmware reads `Xnan` as a number (strtod does); such a file is refused, naming the line.
+TEST_CASE("injector: refuses a non-finite number, naming its line", "[gcode][injector][nan]") {
+  const MachineProfile profile;
+  const InjectionOptions options;
+  // Alone after homing: before, this said "no layers found".
+  CHECK_THROWS_WITH(inject_scans("G28\nG1 Z0.2 F600\nG1 Xnan Y10 E1\n", profile, options),
+                    Catch::StartsWith("line 3: ") && Catch::Contains("not a finite number") && Catch::Contains("Xnan"));
+  // Inside a print whose next move makes the position known again: before, this was injected silently.
+  std::string text = small_print("M83");
+  text.insert(text.find("G1 X120 Y120"), "G1 X110 Y-inf E1\n");
+  const std::size_t line =
+      static_cast<std::size_t>(std::count(text.begin(), text.begin() + text.find("Y-inf"), '\n')) + 1;
+  CHECK_THROWS_WITH(inject_scans(text, profile, options),
+                    Catch::StartsWith("line " + std::to_string(line) + ": ") && Catch::Contains("Y-inf"));
+}
+
+// Issue 15, case 12: a file with CR-only line endings is one 60 kB line to us (and to most hosts): say so.
+TEST_CASE("injector: a file with CR-only line endings is refused as such", "[gcode][injector][line_endings]") {
+  const MachineProfile profile;
+  const InjectionOptions options;
+  std::string text = small_print("M83");
+  std::replace(text.begin(), text.end(), '\n', '\r');
+  CHECK_THROWS_WITH(inject_scans(text, profile, options), Catch::Contains("CR line endings"));
+  // CRLF stays accepted, and the output keeps it.
+  std::string crlf;
+  for (const char c : small_print("M83")) crlf += c == '\n' ? std::string("\r\n") : std::string(1, c);
+  const InjectionResult result = inject_scans(crlf, profile, options);
+  CHECK(result.scans.size() == 4);
+  CHECK(result.output.find("\r\n@layerscan begin") != std::string::npos);
+}

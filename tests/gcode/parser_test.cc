@@ -103,7 +103,12 @@ TEST_CASE("parser: malformed lines are invalid with a column, never reinterprete
     std::string problem;
   };
   const Case cases[] = {
-      {"G1 XNaN Y10", "letters without a number (NaN, Inf or a word?)"},
+      {"G1 XNaN Y10", "not a finite number (NaN or Inf)"},
+      {"G1 X10 Y-inf", "not a finite number (NaN or Inf)"},
+      {"G1 E+Infinity", "not a finite number (NaN or Inf)"},
+      {"G1 Xnan", "not a finite number (NaN or Inf)"},
+      {"G1 X nan", "not a finite number (NaN or Inf)"},
+      {"G1 Xnanny", "letters without a number (a word?)"},
       {"G1 X1.2.3", "number with two dots"},
       {"G1 X0 Y{machine_depth}", "unexpected character after a word letter"},
       {"G1 X-", "malformed number"},

@@ -85,6 +85,10 @@ struct Line {
   std::optional<std::string_view> argument(std::string_view key) const;
 };
 
+// Line::problem of a word whose value is NaN or Inf (`G1 Xnan`): a firmware's strtod reads it as a number, so
+// callers refuse such a file rather than skip the line.
+inline constexpr std::string_view kNonFiniteNumber = "not a finite number (NaN or Inf)";
+
 struct ParseOptions {
   // Longer lines are invalid (Marlin's own buffer is 96 bytes; slicer config comments reach ~500).
   std::size_t max_line_bytes = 4096;
@@ -109,7 +113,14 @@ std::string strip_comments(std::string_view text);
 
 // --- Streaming over text ---
 
-// Splits text into lines without copying. Handles "\n", "\r\n" and a last line without a newline.
+// True when the text's first line ending is a lone CR (classic Mac OS). Such files are refused, not split at CR:
+// every line splitter here, the stream reader and the hosts we feed (OctoPrint counts LF) end lines at LF, the
+// neutrality proof compares line for line, and a lone CR elsewhere is junk to report rather than a line break.
+// No current slicer writes CR-only files; converting one is a single `tr`.
+bool uses_cr_line_endings(std::string_view text);
+
+// Splits text into lines without copying. Handles "\n", "\r\n" and a last line without a newline; a lone CR is
+// not a line end (see uses_cr_line_endings).
 class LineSplitter {
  public:
   explicit LineSplitter(std::string_view text) : text_(text) {}

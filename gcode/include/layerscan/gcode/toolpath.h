@@ -85,11 +85,15 @@ struct PrintAnalysis {
   bool uses_firmware_retraction = false;
   std::size_t out_of_bounds_count = 0;
   std::size_t first_out_of_bounds_line = 0;
+  // The first line with a NaN or Inf number (0: none) and that word ("Xnan"): a firmware would execute it.
+  std::size_t first_non_finite_line = 0;
+  std::string non_finite_word;
   std::vector<Warning> warnings;
   std::size_t warning_count = 0;
   double total_extruded_mm = 0.0;
 };
 
+// Throws GcodeError for a file with CR-only line endings (see uses_cr_line_endings).
 PrintAnalysis analyze_print(std::string_view text, const MachineProfile& profile, const AnalysisOptions& options = {});
 
 // The text with every `;` and `( )` comment removed (lines left empty by it dropped): what a host that strips
