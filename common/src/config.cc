@@ -1,6 +1,9 @@
 #include "layerscan/common/config.h"
 
+#include <algorithm>
 #include <cmath>
+#include <iterator>
+#include <map>
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
@@ -138,13 +141,164 @@ std::optional<std::vector<double>> ConfigNode::numbers_if(const std::string& key
   return numbers(key);
 }
 
-ConfigNode parse_config(const std::string& text, const std::string& origin) {
-  std::shared_ptr<nlohmann::json> document;
-  try {
-    document = std::make_shared<nlohmann::json>(nlohmann::json::parse(text));
-  } catch (const nlohmann::json::parse_error& error) {
-    throw ConfigError(origin + ": not valid JSON (byte " + std::to_string(error.byte) + "): " + error.what());
+namespace {
+
+// Input for nlohmann's SAX parser that publishes how far the lexer has read, so a key can be given its line.
+class TrackingIterator {
+ public:
+  using iterator_category = std::input_iterator_tag;
+  using value_type = char;
+  using difference_type = std::ptrdiff_t;
+  using pointer = const char*;
+  using reference = const char&;
+
+  TrackingIterator(const char* at, const char** cursor) : at_(at), cursor_(cursor) {}
+  reference operator*() const { return *at_; }
+  TrackingIterator& operator++() {
+    *cursor_ = ++at_;
+    return *this;
   }
+  bool operator==(const TrackingIterator& other) const { return at_ == other.at_; }
+  bool operator!=(const TrackingIterator& other) const { return at_ != other.at_; }
+
+ private:
+  const char* at_;
+  const char** cursor_;
+};
+
+// Builds the document like nlohmann's own DOM parser, but refuses duplicate keys (nlohmann keeps the last one,
+// so a second "scanner" section silently replaced the first) and names the field of every error.
+class ConfigBuilder final : public nlohmann::json_sax<nlohmann::json> {
+ public:
+  ConfigBuilder(const std::string& text, const std::string& origin, const char* const* cursor)
+      : text_(text), origin_(origin), cursor_(cursor) {}
+
+  nlohmann::json& document() { return document_; }
+
+  bool null() override { return add(nullptr); }
+  bool boolean(bool value) override { return add(value); }
+  bool number_integer(number_integer_t value) override { return add(value); }
+  bool number_unsigned(number_unsigned_t value) override { return add(value); }
+  bool number_float(number_float_t value, const string_t&) override { return add(value); }
+  bool string(string_t& value) override { return add(std::move(value)); }
+  bool binary(binary_t& value) override { return add(nlohmann::json::binary(std::move(value))); }
+  bool start_object(std::size_t) override { return open(nlohmann::json::object()); }
+  bool start_array(std::size_t) override { return open(nlohmann::json::array()); }
+  bool end_object() override { return close(); }
+  bool end_array() override { return close(); }
+
+  bool key(string_t& key) override {
+    Frame& frame = frames_.back();
+    const std::size_t line = line_at(static_cast<std::size_t>(*cursor_ - text_.data()));
+    frame.key = key;
+    const auto [first, inserted] = frame.key_lines.emplace(key, line);
+    if (!inserted) {
+      throw ConfigError(origin_ + ": line " + std::to_string(line) + ": " + path() + ": duplicate key (first on line " +
+                        std::to_string(first->second) +
+                        "); a JSON reader keeps only one of them, so remove or rename one");
+    }
+    return true;
+  }
+
+  bool parse_error(std::size_t position, const std::string&, const nlohmann::detail::exception& error) override {
+    std::string what = error.what();
+    if (const std::size_t prefix = what.find("] ");
+        what.rfind("[json.exception.", 0) == 0 && prefix != std::string::npos) {
+      what.erase(0, prefix + 2);
+    }
+    const std::string where = origin_ + ": line " + std::to_string(line_at(position)) + ": ";
+    if (error.id == 406) {  // out_of_range: a number beyond a double (1e999)
+      throw ConfigError(where + path() + ": " + what + " (not a finite number)");
+    }
+    throw ConfigError(origin_ + ": not valid JSON (line " + std::to_string(line_at(position)) + ", byte " +
+                      std::to_string(position) + "): " + what);
+  }
+
+ private:
+  struct Frame {
+    nlohmann::json* value = nullptr;
+    std::string key;                               // objects: the key being read
+    std::map<std::string, std::size_t> key_lines;  // objects: keys seen, with their lines
+  };
+
+  // 1-based line of a byte offset; counts on from the last answer, as the parser only moves forward.
+  std::size_t line_at(std::size_t byte) {
+    byte = std::min(byte, text_.size());
+    if (byte < counted_bytes_) counted_bytes_ = counted_newlines_ = 0;
+    counted_newlines_ +=
+        static_cast<std::size_t>(std::count(text_.begin() + static_cast<std::ptrdiff_t>(counted_bytes_),
+                                            text_.begin() + static_cast<std::ptrdiff_t>(byte), '\n'));
+    counted_bytes_ = byte;
+    return counted_newlines_ + 1;
+  }
+
+  // "scanner.baseline_mm", "list[1].x": where the parser is.
+  std::string path() const {
+    std::string result;
+    for (std::size_t i = 0; i < frames_.size(); ++i) {
+      const Frame& frame = frames_[i];
+      if (frame.value->is_object()) {
+        if (!result.empty()) result += '.';
+        result += frame.key;
+      } else {
+        const std::size_t size = frame.value->size();
+        result += "[" + std::to_string(i + 1 < frames_.size() && size > 0 ? size - 1 : size) + "]";
+      }
+    }
+    return result.empty() ? std::string("(top level)") : result;
+  }
+
+  template <typename Value>
+  nlohmann::json* insert(Value&& value) {
+    if (frames_.empty()) {
+      document_ = nlohmann::json(std::forward<Value>(value));
+      return &document_;
+    }
+    nlohmann::json& parent = *frames_.back().value;
+    if (parent.is_array()) {
+      parent.emplace_back(std::forward<Value>(value));
+      return &parent.back();
+    }
+    nlohmann::json& slot = parent[frames_.back().key];
+    slot = nlohmann::json(std::forward<Value>(value));
+    return &slot;
+  }
+
+  template <typename Value>
+  bool add(Value&& value) {
+    insert(std::forward<Value>(value));
+    return true;
+  }
+
+  bool open(nlohmann::json container) {
+    nlohmann::json* inserted = insert(std::move(container));
+    frames_.push_back(Frame{inserted, {}, {}});
+    return true;
+  }
+
+  bool close() {
+    frames_.pop_back();
+    return true;
+  }
+
+  const std::string& text_;
+  const std::string& origin_;
+  const char* const* cursor_;
+  nlohmann::json document_;
+  std::vector<Frame> frames_;
+  std::size_t counted_bytes_ = 0;
+  std::size_t counted_newlines_ = 0;
+};
+
+}  // namespace
+
+ConfigNode parse_config(const std::string& text, const std::string& origin) {
+  const char* cursor = text.data();
+  ConfigBuilder builder(text, origin, &cursor);
+  const TrackingIterator first(text.data(), &cursor);
+  const TrackingIterator last(text.data() + text.size(), &cursor);
+  nlohmann::json::sax_parse(first, last, &builder);  // every error throws ConfigError from the builder
+  auto document = std::make_shared<nlohmann::json>(std::move(builder.document()));
   if (!document->is_object()) throw ConfigError(origin + ": expected a JSON object at the top level");
   return ConfigNode(document, document.get(), origin, "");
 }

@@ -61,3 +61,41 @@ TEST_CASE("config integers are range-checked before any narrowing", "[config]") 
   CHECK_THROWS_WITH(s.integer_in("negative", 0, 10), Catch::Contains("s.negative: value -3 is outside [0, 10]"));
   CHECK_THROWS_WITH(s.integer_in("fraction", 0, 10), Catch::Contains("s.fraction: expected an integer, got 2.5"));
 }
+
+// Issue 15, case 11: nlohmann reports 1e999 as out_of_range, which escaped as "internal error" without the file.
+TEST_CASE("config: a number too large for a double names the file, the line and the field", "[config][badarg]") {
+  const std::string text = "{\n  \"scanner\": {\n    \"baseline_mm\": 1e999\n  }\n}\n";
+  CHECK_THROWS_AS(parse_config(text, "p.json"), ConfigError);
+  CHECK_THROWS_WITH(parse_config(text, "p.json"),
+                    Catch::StartsWith("p.json: line 3: scanner.baseline_mm: ") && Catch::Contains("1e999"));
+  CHECK_THROWS_WITH(parse_config(R"({"levels": [1, 2, -1e400]})", "q.json"),
+                    Catch::StartsWith("q.json: line 1: levels[2]: "));
+}
+
+// Issue 15, case 12: a second "scanner" section silently replaced the first.
+TEST_CASE("config: a duplicate key is an error naming the key, both lines and the file", "[config][badarg]") {
+  const std::string text =
+      "{\n  \"scanner\": {\"baseline_mm\": 37.3},\n  \"camera\": {\"width_px\": 640},\n"
+      "  \"scanner\": {\"baseline_mm\": 40}\n}\n";
+  CHECK_THROWS_AS(parse_config(text, "dup.json"), ConfigError);
+  CHECK_THROWS_WITH(parse_config(text, "dup.json"),
+                    Catch::StartsWith("dup.json: line 4: scanner: duplicate key") && Catch::Contains("line 2"));
+  // Nested, and inside an array of objects.
+  CHECK_THROWS_WITH(parse_config(R"({"a": {"b": 1, "c": 2, "b": 3}})", "n.json"),
+                    Catch::StartsWith("n.json: line 1: a.b: duplicate key"));
+  CHECK_THROWS_WITH(parse_config(R"({"list": [{"x": 1}, {"x": 2, "x": 3}]})", "l.json"),
+                    Catch::StartsWith("l.json: line 1: list[1].x: duplicate key"));
+  // The same key in different objects is fine, and values come through unchanged.
+  const auto root =
+      parse_config(R"({"a": {"x": 1}, "b": {"x": 2.5, "s": "t", "l": [1, {"y": null}], "f": false}})", "ok.json");
+  CHECK(root["a"].integer("x") == 1);
+  CHECK(root["b"].number("x") == 2.5);
+  CHECK(root["b"].string("s") == "t");
+  CHECK_FALSE(root["b"].boolean_or("f", true));
+  CHECK(root.json()->dump() == R"({"a":{"x":1},"b":{"f":false,"l":[1,{"y":null}],"s":"t","x":2.5}})");
+}
+
+TEST_CASE("config: syntax errors name the line as well as the byte", "[config][badarg]") {
+  CHECK_THROWS_WITH(parse_config("{\n  \"a\": 1,\n  \"b\": ]\n}", "s.json"),
+                    Catch::StartsWith("s.json: not valid JSON (line 3"));
+}
