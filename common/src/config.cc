@@ -141,6 +141,18 @@ std::optional<std::vector<double>> ConfigNode::numbers_if(const std::string& key
   return numbers(key);
 }
 
+std::vector<std::string> ConfigNode::unknown_keys(const std::vector<std::string>& known) const {
+  std::vector<std::string> messages;
+  if (node_ == nullptr || !node_->is_object()) return messages;
+  for (const auto& [key, value] : node_->items()) {
+    if (std::find(known.begin(), known.end(), key) != known.end()) continue;
+    std::string list;
+    for (const auto& name : known) list += (list.empty() ? "" : ", ") + name;
+    messages.push_back(where(key) + ": unknown key, ignored (known: " + list + ")");
+  }
+  return messages;
+}
+
 namespace {
 
 // Input for nlohmann's SAX parser that publishes how far the lexer has read, so a key can be given its line.

@@ -12,6 +12,7 @@
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/calibrate_phantom.h"
 #include "layerscan/daemon/commands.h"
+#include "layerscan/daemon/scan_setup.h"
 #include "layerscan/inspect/calibration_file.h"
 #include "layerscan/inspect/camera_calibration.h"
 #include "layerscan/inspect/scanner_profile.h"
@@ -102,6 +103,7 @@ void run_camera(const CameraArguments& arguments) {
   if (const std::string error = options.check(); !error.empty()) throw ConfigError("calibrate camera: " + error);
   const inspect::ScannerProfile profile =
       arguments.config.empty() ? inspect::ScannerProfile{} : inspect::load_scanner_profile(arguments.config);
+  log_profile_warnings(profile);
 
   spdlog::info("calibrating from {} ({} board, {} mm squares)", arguments.images, arguments.board, arguments.square_mm);
   const inspect::CameraCalibrationResult result = inspect::calibrate_camera_from_folder(arguments.images, options);

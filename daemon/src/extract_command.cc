@@ -17,6 +17,7 @@
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/commands.h"
+#include "layerscan/daemon/scan_setup.h"
 #include "layerscan/inspect/laser_line.h"
 #include "layerscan/inspect/scanner_profile.h"
 
@@ -61,7 +62,11 @@ std::filesystem::path overlay_path(const std::filesystem::path& out, std::size_t
 
 inspect::LineExtractionOptions make_options(const ExtractArguments& arguments) {
   inspect::LineExtractionOptions options;
-  if (!arguments.config.empty()) options = inspect::load_scanner_profile(arguments.config).extraction;
+  if (!arguments.config.empty()) {
+    const inspect::ScannerProfile profile = inspect::load_scanner_profile(arguments.config);
+    log_profile_warnings(profile);
+    options = profile.extraction;
+  }
   if (!arguments.method.empty()) {
     const auto method = inspect::parse_line_method(arguments.method);
     if (!method) throw ConfigError("--method: unknown method \"" + arguments.method + "\" (seed, centroid, gauss)");

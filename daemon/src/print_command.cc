@@ -14,6 +14,7 @@
 #include "layerscan/daemon/job_setup.h"
 #include "layerscan/daemon/print_job.h"
 #include "layerscan/daemon/progress_bar.h"
+#include "layerscan/daemon/scan_setup.h"
 #include "layerscan/daemon/stop_signals.h"
 #include "layerscan/daemon/virtual_rig.h"
 #include "layerscan/gcode/time_estimate.h"
@@ -104,6 +105,7 @@ int run_print(const PrintArguments& arguments, bool demo) {
   if (config.empty()) throw ConfigError("print: --config PROFILE is required with a real printer");
   const ConfigNode profile = load_config(config);
   PrintJobSettings settings = PrintJobSettings::from_config(profile);
+  log_profile_warnings(settings.scanner);
   settings.gcode_file = arguments.gcode;
   settings.model_file = arguments.model;
   settings.out_folder = arguments.out.empty() ? default_job_folder(arguments.gcode) : arguments.out;

@@ -11,6 +11,7 @@
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/commands.h"
 #include "layerscan/daemon/progress_bar.h"
+#include "layerscan/daemon/scan_setup.h"
 #include "layerscan/inspect/scanner_profile.h"
 #include "layerscan/printer/laser_scene.h"
 
@@ -49,6 +50,7 @@ void write_frame(const std::filesystem::path& path, const cv::Mat& frame, int qu
 void run(const SampleArguments& arguments) {
   inspect::ScannerProfile profile;
   if (!arguments.config.empty()) profile = inspect::load_scanner_profile(arguments.config);
+  log_profile_warnings(profile);
   printer::LaserCamera camera;
   camera.width_px = profile.camera.width_px;
   camera.height_px = profile.camera.height_px;

@@ -1,5 +1,7 @@
 #include "layerscan/daemon/scan_setup.h"
 
+#include <spdlog/spdlog.h>
+
 #include "layerscan/common/error.h"
 #include "layerscan/inspect/calibration_file.h"
 #include "layerscan/inspect/scanner_profile.h"
@@ -21,11 +23,16 @@ void add_scan_setup_options(CLI::App& command, ScanSetupArguments& arguments, bo
   command.add_option("--threads", arguments.threads, "Worker threads (0: one per core)")->check(CLI::NonNegativeNumber);
 }
 
+void log_profile_warnings(const inspect::ScannerProfile& profile) {
+  for (const std::string& warning : profile.warnings) spdlog::warn("{}", warning);
+}
+
 inspect::ReplayOptions make_replay_options(const ScanSetupArguments& arguments) {
   inspect::ReplayOptions options;
   options.reference_folder = arguments.reference;
   options.scan_folder = arguments.scan;
   if (!arguments.config.empty()) options.profile = inspect::load_scanner_profile(arguments.config);
+  log_profile_warnings(options.profile);
   options.geometry = options.profile.geometry;
   options.geometry_source = arguments.config.empty() ? "built-in defaults (the study's nominal geometry)"
                                                       : "profile " + arguments.config;

@@ -17,6 +17,7 @@
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/daemon/job_setup.h"
+#include "layerscan/daemon/scan_setup.h"
 #include "layerscan/inspect/job_report.h"
 #include "service_impl.h"
 
@@ -672,7 +673,8 @@ Service::Service(ServiceOptions options, ConfigNode profile, PrinterAccess print
     }
   }
   impl.load_api_key();
-  PrintJobSettings::from_config(impl.profile);  // a bad profile fails now, not at the first job
+  // A bad profile fails now, not at the first job; its warnings are logged once, here.
+  log_profile_warnings(PrintJobSettings::from_config(impl.profile).scanner);
   impl.setup_routes();
   // httplib listens with a backlog of 5: a burst of event-stream clients (a hundred browsers reconnecting after a
   // restart) would see dropped SYNs and one-second retries. Listening again on the bound socket raises it.

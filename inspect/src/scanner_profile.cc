@@ -19,6 +19,28 @@ std::string HeightMapOptions::check() const {
 
 namespace {
 
+// The keys each section may hold. "scanner.sheet_offset_mm" is the virtual scanner's (printer::VirtualScanner).
+const std::vector<std::string> kCameraKeys{"width_px", "height_px",          "focal_length_px", "fx_px",
+                                           "fy_px",    "principal_point_px", "distortion"};
+const std::vector<std::string> kScannerKeys{"camera_to_bed_mm", "laser_angle_deg", "baseline_mm",  "pixels_per_mm",
+                                            "step_mm",          "scan_axis",       "laser_colour", "sheet_offset_mm"};
+const std::vector<std::string> kExtractionKeys{"method",
+                                               "channel",
+                                               "min_gradient",
+                                               "max_edge_separation_px",
+                                               "min_peak_contrast",
+                                               "centroid_threshold_fraction",
+                                               "window_half_width_px",
+                                               "column_min_px",
+                                               "column_max_px"};
+const std::vector<std::string> kFilterKeys{"reference_window_rows", "scan_median_rows"};
+const std::vector<std::string> kDriftKeys{"enabled", "fit_tilt", "bed_band_px", "min_bed_fraction"};
+const std::vector<std::string> kHeightMapKeys{"cell_mm"};
+
+void warn_unknown_keys(const ConfigNode& node, const std::vector<std::string>& known, ScannerProfile& profile) {
+  for (std::string& message : node.unknown_keys(known)) profile.warnings.push_back(std::move(message));
+}
+
 void read_camera(const ConfigNode& node, CameraIntrinsics& camera) {
   camera.width_px = static_cast<int>(node.integer_or("width_px", camera.width_px));
   camera.height_px = static_cast<int>(node.integer_or("height_px", camera.height_px));
@@ -53,6 +75,7 @@ void read_scanner(const ConfigNode& node, ScannerProfile& profile) {
   profile.step_mm = node.number_in_or("step_mm", 0.001, 100.0, profile.step_mm);
   const std::string axis = node.choice_or("scan_axis", {"x", "y"}, "x");
   profile.scan_axis = axis[0];
+  profile.laser_colour = node.choice_or("laser_colour", kLaserColours, profile.laser_colour);
 }
 
 void read_extraction(const ConfigNode& node, LineExtractionOptions& options) {
@@ -89,6 +112,13 @@ ScannerProfile scanner_profile_from_config(const ConfigNode& root) {
   read_camera(root["camera"], profile.camera);
   read_scanner(root["scanner"], profile);
   read_extraction(root["extraction"], profile.extraction);
+  const bool red_channel =
+      profile.extraction.channel == LaserChannel::Red || profile.extraction.channel == LaserChannel::RedMinusOther;
+  if (red_channel && profile.laser_colour != "red") {
+    root["extraction"].fail("channel", "\"" + to_string(profile.extraction.channel) +
+                                           "\" reads the red channel, but scanner.laser_colour is \"" +
+                                           profile.laser_colour + "\" (use \"luminosity\")");
+  }
 
   const ConfigNode filter = root["filter"];
   profile.filter.reference_window_rows =
@@ -109,6 +139,13 @@ ScannerProfile scanner_profile_from_config(const ConfigNode& root) {
 
   if (const std::string problem = profile.geometry.check(); !problem.empty()) root["scanner"].fail("", problem);
   if (const std::string problem = profile.camera.check(); !problem.empty()) root["camera"].fail("", problem);
+
+  warn_unknown_keys(root["camera"], kCameraKeys, profile);
+  warn_unknown_keys(root["scanner"], kScannerKeys, profile);
+  warn_unknown_keys(root["extraction"], kExtractionKeys, profile);
+  warn_unknown_keys(filter, kFilterKeys, profile);
+  warn_unknown_keys(drift, kDriftKeys, profile);
+  warn_unknown_keys(heightmap, kHeightMapKeys, profile);
   return profile;
 }
 

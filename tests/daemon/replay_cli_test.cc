@@ -132,3 +132,18 @@ TEST_CASE("a bad profile is reported with file and field", "[cli][badarg]") {
                     output) == 1);
   CHECK_THAT(output, Catch::Contains("bad.json: scanner.baseline_mm: expected a number"));
 }
+
+// Issue 15, case 12: a misspelt key kept its default silently, and laser_colour was never checked.
+TEST_CASE("replay warns about a profile's unknown keys and refuses an unknown laser_colour", "[cli][badarg]") {
+  TempFolder work;
+  const std::string folders = " --reference " + shell_quoted(sample_folder() / "reference") + " --scan " +
+                              shell_quoted(sample_folder() / "scan") + " --out " + shell_quoted(work / "out");
+  layerscan::write_file_atomically(work / "typo.json", R"({"scanner": {"baseline": 37.3, "step_mm": 1.0}})");
+  std::string output;
+  CHECK(run_command(kLayerscan + " replay --config " + shell_quoted(work / "typo.json") + folders, output) == 0);
+  CHECK_THAT(output, Catch::Contains("[warning]") && Catch::Contains("typo.json: scanner.baseline: unknown key"));
+
+  layerscan::write_file_atomically(work / "colour.json", R"({"scanner": {"laser_colour": "purple"}})");
+  CHECK(run_command(kLayerscan + " replay --config " + shell_quoted(work / "colour.json") + folders, output) == 1);
+  CHECK_THAT(output, Catch::Contains("colour.json: scanner.laser_colour: \"purple\" is not one of: red, green, blue"));
+}

@@ -40,3 +40,30 @@ TEST_CASE("profile errors name the file and the field", "[profile]") {
                     Catch::Contains("p.json: heightmap.cell_mm"));
   CHECK_THROWS_AS(load_scanner_profile("/nonexistent.json"), layerscan::ConfigError);
 }
+
+// Issue 15, case 12: laser_colour was not read at all, so "purple" (or "rde") passed silently.
+TEST_CASE("profile: laser_colour must be one of the allowed values, which the error lists", "[profile][badarg]") {
+  CHECK_THROWS_WITH(scanner_profile_from_config(parse_config(R"({"scanner": {"laser_colour": "purple"}})", "p.json")),
+                    Catch::Contains("p.json: scanner.laser_colour: \"purple\" is not one of: red, green, blue"));
+  CHECK(scanner_profile_from_config(parse_config(R"({"scanner": {"laser_colour": "green"}})", "p.json")).laser_colour ==
+        "green");
+  // The red channels only see a red laser.
+  CHECK_THROWS_WITH(scanner_profile_from_config(parse_config(
+                        R"({"scanner": {"laser_colour": "green"}, "extraction": {"channel": "red"}})", "p.json")),
+                    Catch::Contains("p.json: extraction.channel") && Catch::Contains("green"));
+}
+
+// Issue 15, case 12: a misspelt key ("baseline" for "baseline_mm") silently kept the default.
+TEST_CASE("profile: unknown keys in its sections are warned about by name", "[profile]") {
+  const auto profile = scanner_profile_from_config(parse_config(
+      R"({"scanner": {"baseline": 40, "step_mm": 1}, "heightmap": {"cell": 0.5}, "machine": {"anything": 1}})",
+      "p.json"));
+  REQUIRE(profile.warnings.size() == 2);
+  CHECK_THAT(profile.warnings[0], Catch::StartsWith("p.json: scanner.baseline: unknown key, ignored"));
+  CHECK_THAT(profile.warnings[1],
+             Catch::StartsWith("p.json: heightmap.cell: unknown key, ignored") && Catch::Contains("cell_mm"));
+  for (const char* shipped : {"configs/seed-report.json", "configs/ender3-virtual.json"}) {
+    INFO(shipped);
+    CHECK(load_scanner_profile(std::filesystem::path(LAYERSCAN_SOURCE_DIR) / shipped).warnings.empty());
+  }
+}

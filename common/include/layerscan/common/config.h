@@ -45,6 +45,10 @@ class ConfigNode {
   std::vector<double> numbers(const std::string& key) const;
   std::optional<std::vector<double>> numbers_if(const std::string& key) const;
 
+  // One message per key of this object not in `known` ("file: scanner.baseline: unknown key, ignored (known:
+  // ...)"), for readers to warn about: a misspelt key would otherwise keep its default silently.
+  std::vector<std::string> unknown_keys(const std::vector<std::string>& known) const;
+
   const std::string& file() const { return file_; }
   // "file: a.b.key" for messages about a field of this node.
   std::string where(const std::string& key) const;

@@ -25,4 +25,7 @@ void add_scan_setup_options(CLI::App& command, ScanSetupArguments& arguments, bo
 // Loads the profile and calibration and applies the overrides. Throws layerscan::Error naming the bad input.
 inspect::ReplayOptions make_replay_options(const ScanSetupArguments& arguments);
 
+// Logs the profile's warnings (unknown keys) once, as spdlog warnings.
+void log_profile_warnings(const inspect::ScannerProfile& profile);
+
 }  // namespace layerscan::daemon

@@ -5,6 +5,7 @@
 
 #include <filesystem>
 #include <string>
+#include <vector>
 
 #include "layerscan/common/config.h"
 #include "layerscan/inspect/laser_line.h"
@@ -39,11 +40,17 @@ struct ScannerProfile {
   double laser_angle_deg = 65.0;  // sheet angle to the bed; d = D / tan(angle) for the study's mount
   double step_mm = 1.0;           // head step between snapshots
   char scan_axis = 'x';           // bed axis the head steps along
+  std::string laser_colour = "red";  // one of kLaserColours; the red extraction channels need "red"
   LineExtractionOptions extraction;
   LineFilterOptions filter;
   DriftOptions drift;
   HeightMapOptions heightmap;
+  // Unknown keys in the sections read ("p.json: scanner.baseline: unknown key, ignored (known: ...)"): for the
+  // caller to log; they do not stop the profile from loading.
+  std::vector<std::string> warnings;
 };
+
+inline const std::vector<std::string> kLaserColours{"red", "green", "blue"};
 
 // Reads the "camera", "scanner", "extraction", "filter", "drift" and "heightmap" sections of a profile (all optional).
 ScannerProfile scanner_profile_from_config(const ConfigNode& root);
