@@ -93,14 +93,14 @@ cv::Mat1b wall_cells(const cv::Mat1f& expected, double step_mm) {
   return (highest - lowest) > step_mm;
 }
 
+// The scan against the model, computed but not yet written: the job report's one layer and its header.
 struct ModelCheck {
   inspect::LayerComparison comparison;
   std::string placement_text;
-  std::string report_folder;
+  inspect::LayerResult layer;
+  inspect::JobInfo info;
 };
 
-// The scan against the model: registration (or the given placement), expected heights of the whole part on the
-// scan's grid, comparison, and the job report in `out`.
 // The inputs of the model check, read before the replay runs so that bad ones fail fast and write nothing.
 struct ModelInputs {
   inspect::Model model;
@@ -116,6 +116,8 @@ ModelInputs read_model_inputs(const ReplayArguments& arguments) {
   return inputs;
 }
 
+// The scan against the model: registration (or the given placement), expected heights of the whole part on the
+// scan's grid and the comparison. Writes nothing, so a failure here leaves no replay output behind.
 ModelCheck check_against_model(const inspect::ReplayResult& result, const inspect::ReplayOptions& options,
                                const ReplayArguments& arguments, ModelInputs& inputs) {
   inspect::Model& model = inputs.model;
@@ -195,17 +197,6 @@ ModelCheck check_against_model(const inspect::ReplayResult& result, const inspec
   info.started_at = local_time_iso();
   info.layer_count = 1;
 
-  inspect::JobReportOptions report_options;
-  report_options.surface_file = "surface.ply";  // points.ply is the replay's point cloud
-  inspect::JobReportWriter writer(arguments.out, info, report_options);
-  writer.add_layer(layer);
-  inspect::JobSummary summary;
-  summary.state = "finished";
-  summary.message = "offline replay checked against the model";
-  summary.print_time_s = result.timings.wall_s;
-  summary.layers_printed = 1;
-  writer.finish(summary);
-
   ModelCheck check;
   check.comparison = layer.comparison;
   std::ostringstream text;
@@ -214,7 +205,24 @@ ModelCheck check_against_model(const inspect::ReplayResult& result, const inspec
   text << "(" << placement.x() << ", " << placement.y() << ") mm, rotation " << placement.z() << " deg ("
        << info.placement_source << ")";
   check.placement_text = text.str();
+  check.layer = std::move(layer);
+  check.info = std::move(info);
   return check;
+}
+
+// report.json, report.html, layers/0000/ and surface.ply of the model check in `out`.
+void write_model_report(const ModelCheck& check, const inspect::ReplayResult& result,
+                        const ReplayArguments& arguments) {
+  inspect::JobReportOptions report_options;
+  report_options.surface_file = "surface.ply";  // points.ply is the replay's point cloud
+  inspect::JobReportWriter writer(arguments.out, check.info, report_options);
+  writer.add_layer(check.layer);
+  inspect::JobSummary summary;
+  summary.state = "finished";
+  summary.message = "offline replay checked against the model";
+  summary.print_time_s = result.timings.wall_s;
+  summary.layers_printed = 1;
+  writer.finish(summary);
 }
 
 void run(const ReplayArguments& arguments) {
@@ -226,10 +234,12 @@ void run(const ReplayArguments& arguments) {
   options.progress = [&](std::size_t done, std::size_t total) { progress.update(done, total); };
   const inspect::ReplayResult result = inspect::run_replay(options);
   progress.finish();
-  inspect::write_replay_outputs(result, options, arguments.out);
-  for (const auto& warning : result.warnings) spdlog::warn("{}", warning);
+  // Everything that can fail on the input runs before the first file is written: a failed replay writes nothing.
   std::optional<ModelCheck> model_check;
   if (model_inputs) model_check = check_against_model(result, options, arguments, *model_inputs);
+  inspect::write_replay_outputs(result, options, arguments.out);
+  if (model_check) write_model_report(*model_check, result, arguments);
+  for (const auto& warning : result.warnings) spdlog::warn("{}", warning);
 
   if (arguments.json) {
     nlohmann::json summary = inspect::replay_summary(result, options);

@@ -6,7 +6,18 @@
 #include <opencv2/imgproc.hpp>
 #include <sstream>
 
+#include "layerscan/common/error.h"
+
 namespace layerscan::inspect {
+
+void check_grid_size(double columns, double rows, const std::string& what) {
+  if (columns >= 0 && rows >= 0 && columns * rows <= kMaxGridCells) return;
+  std::ostringstream message;
+  message.precision(12);
+  message << what << ": a grid of " << columns << " x " << rows << " cells is more than the "
+          << static_cast<long long>(kMaxGridCells) << " allowed";
+  throw DataError(message.str());
+}
 
 std::string to_string(CellState state) {
   switch (state) {
@@ -48,8 +59,15 @@ BedHeightMap BedHeightMap::from_points(const std::vector<Eigen::Vector3d>& point
     high = high.cwiseMax(point.head<2>());
   }
   map.origin_mm = low;
-  const int columns = static_cast<int>(std::floor((high.x() - low.x()) / cell_mm + 0.5)) + 1;
-  const int rows = static_cast<int>(std::floor((high.y() - low.y()) / cell_mm + 0.5)) + 1;
+  const double column_count = std::floor((high.x() - low.x()) / cell_mm + 0.5) + 1;
+  const double row_count = std::floor((high.y() - low.y()) / cell_mm + 0.5) + 1;
+  {
+    std::ostringstream what;
+    what << "bed height map of " << high.x() - low.x() << " x " << high.y() - low.y() << " mm at cell_mm " << cell_mm;
+    check_grid_size(column_count, row_count, what.str());
+  }
+  const int columns = static_cast<int>(column_count);
+  const int rows = static_cast<int>(row_count);
   cv::Mat1d sum(rows, columns, 0.0);
   map.samples = cv::Mat1w(rows, columns, static_cast<std::uint16_t>(0));
   for (const auto& point : points_mm) {

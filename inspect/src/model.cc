@@ -21,6 +21,7 @@
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
+#include "layerscan/inspect/height_map.h"
 
 namespace layerscan::inspect {
 
@@ -123,6 +124,11 @@ std::vector<Triangle> read_ascii(const std::string& bytes, const std::string& or
 
 }  // namespace
 
+std::string ModelLoadOptions::check() const {
+  if (!(max_extent_mm > 0)) return "model load options: max_extent_mm must be > 0";
+  return {};
+}
+
 std::string ModelReport::brief() const {
   std::ostringstream text;
   text.precision(4);
@@ -156,6 +162,7 @@ Model Model::load_stl(const std::filesystem::path& path, const ModelLoadOptions&
 }
 
 Model Model::parse_stl(const std::string& bytes, const std::string& origin, const ModelLoadOptions& options) {
+  if (const std::string problem = options.check(); !problem.empty()) throw ConfigError(problem);
   auto impl = std::make_unique<Impl>();
   ModelReport& report = impl->report;
   report.file = origin;
@@ -167,6 +174,28 @@ Model Model::parse_stl(const std::string& bytes, const std::string& origin, cons
   triangles = report.binary ? read_binary(bytes, count, origin) : read_ascii(bytes, origin);
   report.triangles_read = triangles.size();
   if (triangles.empty()) throw FileError(origin + ": the STL holds no triangles");
+  {
+    // The extent before any CGAL work: a model no printer could hold is refused while it is cheap to.
+    std::array<double, 3> low = triangles.front()[0];
+    std::array<double, 3> high = low;
+    for (const auto& triangle : triangles) {
+      for (const auto& vertex : triangle) {
+        for (std::size_t c = 0; c < 3; ++c) {
+          low[c] = std::min(low[c], vertex[c]);
+          high[c] = std::max(high[c], vertex[c]);
+        }
+      }
+    }
+    const double size[3] = {high[0] - low[0], high[1] - low[1], high[2] - low[2]};
+    if (std::max({size[0], size[1], size[2]}) > options.max_extent_mm) {
+      std::ostringstream message;
+      message.precision(10);
+      message << origin << ": the model is " << size[0] << " x " << size[1] << " x " << size[2]
+              << " mm, larger than any printer (at most " << options.max_extent_mm
+              << " mm along an axis): is it in micrometres, or scaled by mistake?";
+      throw FileError(message.str());
+    }
+  }
 
   // Polygon soup -> repaired, oriented, manifold mesh.
   std::vector<Point> points;
@@ -288,6 +317,7 @@ std::optional<double> Model::top_at(double x_mm, double y_mm, double z_printed_m
 
 cv::Mat1f Model::expected_heights(const Eigen::Vector2d& origin_mm, double cell_mm, int columns, int rows,
                                   double z_printed_mm) const {
+  check_grid_size(columns, rows, "expected heights of " + impl_->report.file);
   cv::Mat1f heights(rows, columns, std::numeric_limits<float>::quiet_NaN());
   for (int row = 0; row < rows; ++row) {
     for (int column = 0; column < columns; ++column) {

@@ -305,8 +305,10 @@ ToolpathRegistration register_model_to_toolpaths(const Model& model,
   footprint_distance.cell_mm = cell;
   footprint_distance.origin_mm = model_low - Eigen::Vector2d::Constant(margin);
   footprint_distance.outside = static_cast<float>(options.clip_mm);
-  const cv::Size model_size(static_cast<int>(std::ceil((model_high.x() - model_low.x() + 2 * margin) / cell)) + 1,
-                            static_cast<int>(std::ceil((model_high.y() - model_low.y() + 2 * margin) / cell)) + 1);
+  const double footprint_columns = std::ceil((model_high.x() - model_low.x() + 2 * margin) / cell) + 1;
+  const double footprint_rows = std::ceil((model_high.y() - model_low.y() + 2 * margin) / cell) + 1;
+  check_grid_size(footprint_columns, footprint_rows, "register_model_to_toolpaths: the model's footprint at cell_mm");
+  const cv::Size model_size(static_cast<int>(footprint_columns), static_cast<int>(footprint_rows));
   cv::Mat1b footprint(model_size, static_cast<std::uint8_t>(0));
   constexpr int kShift = 8;  // sub-pixel vertex positions for the rasterisers
   const auto fixed_point = [&](const Field& field, const Eigen::Vector2d& point) {
@@ -362,13 +364,14 @@ ToolpathRegistration register_model_to_toolpaths(const Model& model,
   segment_distance.cell_mm = cell;
   segment_distance.origin_mm = low - Eigen::Vector2d::Constant(margin);
   segment_distance.outside = static_cast<float>(options.clip_mm);
-  const cv::Size bed_size(static_cast<int>(std::ceil((high.x() - low.x() + 2 * margin) / cell)) + 1,
-                          static_cast<int>(std::ceil((high.y() - low.y() + 2 * margin) / cell)) + 1);
-  if (static_cast<double>(bed_size.area()) > 60e6) {
+  const double bed_columns = std::ceil((high.x() - low.x() + 2 * margin) / cell) + 1;
+  const double bed_rows = std::ceil((high.y() - low.y() + 2 * margin) / cell) + 1;
+  if (!(bed_columns * bed_rows <= 60e6)) {  // checked before the narrowing to int
     std::string message = "register_model_to_toolpaths: the segments span too large an area for cell_mm ";
     message += mm(cell);
     throw DataError(message);
   }
+  const cv::Size bed_size(static_cast<int>(bed_columns), static_cast<int>(bed_rows));
   cv::Mat1b lines(bed_size, static_cast<std::uint8_t>(255));
   for (const auto& [from, to] : segments) {
     cv::line(lines, fixed_point(segment_distance, from), fixed_point(segment_distance, to), cv::Scalar(0), 1,
@@ -485,8 +488,11 @@ HeightRegistration register_model_to_heights(const Model& model, const BedHeight
   // Samples half a cell off the bounding box: none falls exactly on a vertical wall of the model, where the
   // inside/outside answer of a ray depends on rounding (a bias of half a cell on one side only).
   const int border = 2;
-  const int columns = static_cast<int>(std::ceil((placed_high.x() - placed_low.x()) / cell)) + 2 * border;
-  const int rows = static_cast<int>(std::ceil((placed_high.y() - placed_low.y()) / cell)) + 2 * border;
+  const double column_count = std::ceil((placed_high.x() - placed_low.x()) / cell) + 2 * border;
+  const double row_count = std::ceil((placed_high.y() - placed_low.y()) / cell) + 2 * border;
+  check_grid_size(column_count, row_count, "register_model_to_heights: the model's grid at model_cell_mm");
+  const int columns = static_cast<int>(column_count);
+  const int rows = static_cast<int>(row_count);
   const Eigen::Vector2d bed_origin = placed_low.head<2>() - Eigen::Vector2d::Constant((border - 0.5) * cell);
   cv::Mat1f expected = model.expected_heights(bed_origin, cell, columns, rows, placed_low.z() + options.z_printed_mm);
   cv::Mat1b material(expected.size(), static_cast<std::uint8_t>(0));

@@ -222,7 +222,12 @@ ReplayResult run_replay(const ReplayOptions& options) {
       level_samples.push_back({height, options.profile.step_mm * mm_per_px});
     }
   }
-  result.bed_grid = BedHeightMap::from_points(result.points_mm, options.profile.heightmap.cell_mm);
+  try {
+    result.bed_grid = BedHeightMap::from_points(result.points_mm, options.profile.heightmap.cell_mm);
+  } catch (const DataError& error) {
+    throw DataError(std::string(error.what()) + " (choose a larger heightmap.cell_mm" +
+                    (options.profile.source.empty() ? std::string() : " in " + options.profile.source) + ")");
+  }
 
   // Levels, and which one is the bare bed (the lowest level within 1 mm of zero).
   result.levels = find_levels(level_samples, options.levels);

@@ -13,7 +13,8 @@ std::string DriftOptions::check() const {
 }
 
 std::string HeightMapOptions::check() const {
-  if (!(cell_mm > 0.0 && cell_mm <= 50.0)) return "heightmap.cell_mm must be in (0, 50]";
+  // Below 0.01 mm a cell is far smaller than a camera pixel on the bed (~0.1 mm) and the grid explodes.
+  if (!(cell_mm >= 0.01 && cell_mm <= 50.0)) return "heightmap.cell_mm must be in [0.01, 50]";
   return {};
 }
 
@@ -134,7 +135,7 @@ ScannerProfile scanner_profile_from_config(const ConfigNode& root) {
   if (const std::string problem = profile.drift.check(); !problem.empty()) drift.fail("", problem);
 
   const ConfigNode heightmap = root["heightmap"];
-  profile.heightmap.cell_mm = heightmap.number_or("cell_mm", profile.heightmap.cell_mm);
+  profile.heightmap.cell_mm = heightmap.number_in_or("cell_mm", 0.01, 50.0, profile.heightmap.cell_mm);
   if (const std::string problem = profile.heightmap.check(); !problem.empty()) heightmap.fail("cell_mm", problem);
 
   if (const std::string problem = profile.geometry.check(); !problem.empty()) root["scanner"].fail("", problem);

@@ -9,6 +9,7 @@
 #include "layerscan/inspect/model.h"
 #include "layerscan/inspect/scanner_profile.h"
 #include "layerscan/printer/laser_scene.h"
+#include "stl_builder.h"
 #include "temp_folder.h"
 
 using layerscan::testing::run_command;
@@ -229,4 +230,42 @@ TEST_CASE("replay --model refuses bad options with what was wrong", "[cli][repla
   // Bad input is refused before the replay runs: nothing is written.
   CHECK_FALSE(std::filesystem::exists(work / "out" / "summary.json"));
   CHECK_FALSE(std::filesystem::exists(work / "out" / "report.json"));
+}
+
+// Issue 15, case 11: a model check that fails after the replay left the replay's five files behind (and a model
+// scaled x1e6 failed as "internal error" in OpenCV). Every input is checked, and every result computed, first.
+TEST_CASE("replay --model that fails writes nothing, whatever stage fails", "[cli][replay][model][badarg]") {
+  if (box_stl().empty()) {
+    WARN("skipped: ../shared/data/models/box.stl is absent");
+    return;
+  }
+  TempFolder work;
+  std::string output;
+  const auto run = [&](const std::string& model) {
+    std::string command = kLayerscan;
+    command += " replay --reference " + shell_quoted(rendered_scans() / "reference") + " --scan " +
+               shell_quoted(rendered_scans() / "good") + " --out " + shell_quoted(work / "out") + " --model " +
+               shell_quoted(work / model);
+    return run_command(command, output);
+  };
+  SECTION("a model scaled x1e6") {
+    layerscan::write_file_atomically(work / "huge.stl", layerscan::testing::binary_stl(layerscan::testing::box_facets(
+                                                            {0, 0, 0}, {20e6, 10e6, 5e6})));
+    CHECK(run("huge.stl") == 1);
+    CHECK_THAT(output, Catch::Contains("huge.stl") && Catch::Contains("larger than"));
+  }
+  SECTION("a model the registration cannot place (it fails after the replay)") {
+    // 10 um tall: no cell of it stands out of the bed, so there is nothing to register.
+    layerscan::write_file_atomically(
+        work / "flat.stl", layerscan::testing::binary_stl(layerscan::testing::box_facets({0, 0, 0}, {10, 10, 0.01})));
+    CHECK(run("flat.stl") == 1);
+    CHECK_THAT(output, Catch::Contains("flat.stl: cannot place the model"));
+  }
+  INFO(output);
+  CHECK_THAT(output, !Catch::Contains("internal error"));
+  for (const char* file : {"heights.csv", "heightmap.png", "heightmap_bed.tiff", "points.ply", "summary.json",
+                           "report.json", "report.html"}) {
+    INFO(file);
+    CHECK_FALSE(std::filesystem::exists(work / "out" / file));
+  }
 }

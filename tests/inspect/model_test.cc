@@ -132,3 +132,18 @@ TEST_CASE("the shared models load and answer top heights", "[model][real]") {
   const double tube_centre = 110 + outer - torus.placed_max_mm().z() / 2.0;
   CHECK(torus.top_at(tube_centre, 110, 100).value() == Approx(torus.placed_max_mm().z()).margin(0.05));
 }
+
+// Issue 15, case 11: a model scaled x1e6 (micrometres read as mm) made OpenCV try to allocate 2.2 PB.
+TEST_CASE("a model larger than any machine is refused at load, naming the file", "[model][badarg]") {
+  CHECK_THROWS_WITH(Model::parse_stl(binary_stl(box({0, 0, 0}, {30e6, 20e6, 6e6})), "huge.stl"),
+                    Catch::Contains("huge.stl") && Catch::Contains("30000000") && Catch::Contains("larger than"));
+  CHECK_NOTHROW(Model::parse_stl(binary_stl(box({0, 0, 0}, {300, 200, 60})), "big.stl"));
+}
+
+TEST_CASE("expected heights refuse a grid beyond the cell cap before allocating", "[model][badarg]") {
+  Model model = Model::parse_stl(binary_stl(box({0, 0, 0}, {20, 10, 5})), "box.stl");
+  CHECK_THROWS_AS(model.expected_heights({0, 0}, 0.001, 1000000, 1000000, 10.0), layerscan::DataError);
+  CHECK_THROWS_AS(model.expected_heights({0, 0}, 0.1, -5, 10, 10.0), layerscan::DataError);
+  CHECK(model.expected_heights({0, 0}, 1.0, 30, 20, 10.0).total() == 600u);
+}
+

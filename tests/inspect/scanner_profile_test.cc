@@ -38,6 +38,9 @@ TEST_CASE("profile errors name the file and the field", "[profile]") {
                     Catch::Contains("p.json: camera.distortion: expected 5 numbers"));
   CHECK_THROWS_WITH(scanner_profile_from_config(parse_config(R"({"heightmap": {"cell_mm": 0}})", "p.json")),
                     Catch::Contains("p.json: heightmap.cell_mm"));
+  // Issue 15, case 11: 1e-6 mm cells asked OpenCV for 23 PB ("internal error").
+  CHECK_THROWS_WITH(scanner_profile_from_config(parse_config(R"({"heightmap": {"cell_mm": 1e-6}})", "p.json")),
+                    Catch::Contains("p.json: heightmap.cell_mm") && Catch::Contains("0.01"));
   CHECK_THROWS_AS(load_scanner_profile("/nonexistent.json"), layerscan::ConfigError);
 }
 

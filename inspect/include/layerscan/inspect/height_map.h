@@ -12,6 +12,14 @@
 
 namespace layerscan::inspect {
 
+// Grids in bed millimetres (height maps, expected heights, registration fields) hold at most this many cells: a
+// 220 mm bed at 0.05 mm is 19.4 million. Sizes come from profiles and models, so they are checked before allocating.
+inline constexpr double kMaxGridCells = 20e6;
+
+// Throws DataError("<what>: a grid of C x R cells is more than ...") unless 0 <= columns, rows and
+// columns * rows <= kMaxGridCells. Takes doubles so that sizes are checked before any narrowing to int.
+void check_grid_size(double columns, double rows, const std::string& what);
+
 enum class CellState : std::uint8_t {
   Valid = 0,
   Occluded = 1,     // the reference saw the laser on this row but the scan did not (laser shadow, camera occlusion)

@@ -39,6 +39,11 @@ struct ModelReport {
 struct ModelLoadOptions {
   bool check_self_intersections = true;
   bool require_closed = true;  // an open surface has no inside: refuse it
+  // A model larger than this along any axis is refused: no printer is, and a model in micrometres (x1000) or
+  // scaled by mistake would ask for grids of petabytes.
+  double max_extent_mm = 2000.0;
+
+  std::string check() const;
 };
 
 class Model {
@@ -67,6 +72,7 @@ class Model {
   std::optional<double> top_at(double x_mm, double y_mm, double z_printed_mm) const;
 
   // top_at over a grid: cell (row, column) centre at origin + (column, row) * cell_mm; NaN where no material.
+  // Throws DataError for a grid beyond kMaxGridCells (height_map.h) or of negative size.
   cv::Mat1f expected_heights(const Eigen::Vector2d& origin_mm, double cell_mm, int columns, int rows,
                              double z_printed_mm) const;
 
