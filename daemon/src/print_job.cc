@@ -161,6 +161,8 @@ PrintJobSettings PrintJobSettings::from_config(const ConfigNode& root) {
   settings.scanner = inspect::scanner_profile_from_config(root);
   settings.defects = defect_options_from_config(root["defects"]);
   settings.cell_mm = root["inspection"].number_in_or("cell_mm", 0.02, 5.0, settings.cell_mm);
+  settings.model_options.max_triangles = static_cast<std::size_t>(root["inspection"].integer_in_or(
+      "max_model_triangles", 1, 100000000, static_cast<long long>(settings.model_options.max_triangles)));
   settings.profile_name = root.file();
   return settings;
 }
@@ -266,7 +268,7 @@ void PrintJob::Impl::prepare() {
   scanner = inspect::InSituScanner::from_profile(settings.scanner);
   if (const auto problem = scanner.check(); !problem.empty()) throw ConfigError(problem);
   if (!settings.model_file.empty()) {
-    model = inspect::Model::load_stl(settings.model_file);
+    model = inspect::Model::load_stl(settings.model_file, settings.model_options);
     place_model();
   } else {
     placement_source = "no model: layers are judged against the G-code's own toolpaths";

@@ -34,6 +34,7 @@ struct ReplayArguments {
   std::string placement;       // "X,Y[,ROT]": where the model's bounding-box centre stands; empty: registered
   std::string defects_config;  // JSON with DefectOptions fields (top level or under "defects")
   bool search_rotation = false;
+  std::size_t max_triangles = inspect::ModelLoadOptions{}.max_triangles;
 };
 
 // Defect thresholds from a JSON file (top level or under "defects"), as in a profile.
@@ -109,7 +110,9 @@ struct ModelInputs {
 };
 
 ModelInputs read_model_inputs(const ReplayArguments& arguments) {
-  ModelInputs inputs{inspect::Model::load_stl(arguments.model), {}, std::nullopt};
+  inspect::ModelLoadOptions load_options;
+  load_options.max_triangles = arguments.max_triangles;
+  ModelInputs inputs{inspect::Model::load_stl(arguments.model, load_options), {}, std::nullopt};
   for (const auto& warning : inputs.model.report().warnings) spdlog::warn("{}: {}", arguments.model, warning);
   if (!arguments.defects_config.empty()) inputs.defect_options = load_defect_options(arguments.defects_config);
   if (!arguments.placement.empty()) inputs.placement = parse_placement(arguments.placement);
@@ -297,6 +300,11 @@ void add_replay_command(CLI::App& app) {
       ->needs(model);
   command->add_option("--defects-config", arguments->defects_config, "JSON file of defect thresholds")->needs(model);
   command->add_flag("--search-rotation", arguments->search_rotation, "Let the registration also search the rotation")
+      ->needs(model);
+  command
+      ->add_option("--max-triangles", arguments->max_triangles,
+                   "Refuse a model with more triangles (default " + std::to_string(arguments->max_triangles) + ")")
+      ->check(CLI::PositiveNumber)
       ->needs(model);
   command->callback([arguments] { run(*arguments); });
 }

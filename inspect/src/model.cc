@@ -13,10 +13,14 @@
 #include <CGAL/Polygon_mesh_slicer.h>
 #include <CGAL/Surface_mesh.h>
 
+#include <spdlog/spdlog.h>
+
 #include <algorithm>
 #include <array>
+#include <chrono>
 #include <cmath>
 #include <cstring>
+#include <fstream>
 #include <sstream>
 
 #include "layerscan/common/atomic_file.h"
@@ -38,13 +42,47 @@ using Triangle = std::array<std::array<double, 3>, 3>;
 
 // ---- STL reading (our own, for messages that name the file and line) ----
 
-bool looks_binary(const std::string& bytes, std::uint32_t& count) {
-  if (bytes.size() < 84) return false;
-  std::memcpy(&count, bytes.data() + 80, 4);
-  return bytes.size() == 84 + 50ull * count;
+constexpr std::uint64_t kBinaryHeaderBytes = 84;
+constexpr std::uint64_t kBinaryTriangleBytes = 50;
+
+std::uint64_t binary_size(std::uint32_t count) { return kBinaryHeaderBytes + kBinaryTriangleBytes * count; }
+
+// Printable ASCII and line breaks only, as an ASCII STL's start is (a binary one's triangle count rarely is).
+bool looks_like_text(std::string_view bytes) {
+  return std::all_of(bytes.begin(), bytes.end(), [](char c) {
+    const auto byte = static_cast<unsigned char>(c);
+    return (byte >= 0x20 && byte < 0x7F) || byte == '\t' || byte == '\r' || byte == '\n';
+  });
 }
 
-std::vector<Triangle> read_binary(const std::string& bytes, std::uint32_t count, const std::string& origin) {
+// Binary when the size matches the header's count exactly; otherwise binary (and then truncated or padded) unless
+// the start reads as the text of an ASCII STL. Files shorter than a binary header go to the ASCII reader.
+bool looks_binary(const std::string& bytes, std::uint32_t& count) {
+  if (bytes.size() < kBinaryHeaderBytes) return false;
+  std::memcpy(&count, bytes.data() + 80, 4);
+  if (bytes.size() == binary_size(count)) return true;
+  const std::string_view start(bytes.data(), kBinaryHeaderBytes);
+  return !looks_like_text(start);
+}
+
+FileError too_many_triangles(const std::string& origin, std::size_t count, std::size_t max_triangles) {
+  return FileError(origin + ": " + std::to_string(count) + " triangles, more than the " +
+                   std::to_string(max_triangles) + " allowed (raise the limit, or simplify the model)");
+}
+
+std::vector<Triangle> read_binary(const std::string& bytes, std::uint32_t count, const std::string& origin,
+                                  std::size_t max_triangles) {
+  // The header's count against the file size and the cap, before anything is reserved.
+  if (bytes.size() != binary_size(count)) {
+    const std::string expected = std::to_string(binary_size(count)) + " bytes for " + std::to_string(count) +
+                                 " triangles, got " + std::to_string(bytes.size());
+    if (bytes.size() < binary_size(count)) throw FileError(origin + ": truncated binary STL: expected " + expected);
+    throw FileError(origin + ": binary STL longer than its header says (expected " + expected +
+                    "): trailing data or a corrupt triangle count");
+  }
+  if (count > max_triangles) {
+    throw too_many_triangles(origin, count, max_triangles);
+  }
   std::vector<Triangle> triangles;
   triangles.reserve(count);
   for (std::uint32_t i = 0; i < count; ++i) {
@@ -65,7 +103,7 @@ std::vector<Triangle> read_binary(const std::string& bytes, std::uint32_t count,
   return triangles;
 }
 
-std::vector<Triangle> read_ascii(const std::string& bytes, const std::string& origin) {
+std::vector<Triangle> read_ascii(const std::string& bytes, const std::string& origin, std::size_t max_triangles) {
   std::istringstream stream(bytes);
   std::string line;
   int line_number = 0;
@@ -107,6 +145,9 @@ std::vector<Triangle> read_ascii(const std::string& bytes, const std::string& or
       ++vertices;
     } else if (keyword == "endfacet") {
       if (vertices != 3) fail("a facet needs exactly three vertices, this one has " + std::to_string(std::max(vertices, 0)));
+      if (triangles.size() == max_triangles) {
+        fail("more than " + std::to_string(max_triangles) + " triangles (raise the limit, or simplify the model)");
+      }
       triangles.push_back(current);
       vertices = -1;
     } else if (keyword == "endsolid") {
@@ -121,11 +162,35 @@ std::vector<Triangle> read_ascii(const std::string& bytes, const std::string& or
   return triangles;  // a missing endsolid is tolerated, as slicers do
 }
 
+// Logs each stage of loading a large model (CGAL's steps take seconds each at a million triangles).
+class LoadProgress {
+ public:
+  LoadProgress(const std::string& origin, const ModelLoadOptions& options) : origin_(origin), options_(options) {}
+
+  // Starts logging once the model is known to be large.
+  void triangles(std::size_t count) {
+    count_ = count;
+    enabled_ = count >= options_.progress_triangles;
+  }
+  void stage(const char* what) const {
+    if (enabled_) spdlog::info("{}: {} triangles: {} ({:.1f} s)", origin_, count_, what, seconds());
+  }
+
+ private:
+  double seconds() const { return std::chrono::duration<double>(std::chrono::steady_clock::now() - start_).count(); }
+
+  const std::string& origin_;
+  const ModelLoadOptions& options_;
+  std::chrono::steady_clock::time_point start_ = std::chrono::steady_clock::now();
+  std::size_t count_ = 0;
+  bool enabled_ = false;
+};
 
 }  // namespace
 
 std::string ModelLoadOptions::check() const {
   if (!(max_extent_mm > 0)) return "model load options: max_extent_mm must be > 0";
+  if (max_triangles < 1) return "model load options: max_triangles must be >= 1";
   return {};
 }
 
@@ -158,6 +223,20 @@ Model& Model::operator=(Model&&) noexcept = default;
 Model::~Model() = default;
 
 Model Model::load_stl(const std::filesystem::path& path, const ModelLoadOptions& options) {
+  // A binary STL over the triangle cap is refused from its header and size, before the file is read.
+  std::error_code error;
+  const std::uintmax_t size = std::filesystem::file_size(path, error);
+  if (!error && size >= kBinaryHeaderBytes) {
+    std::ifstream in(path, std::ios::binary);
+    std::string header(kBinaryHeaderBytes, '\0');
+    std::uint32_t count = 0;
+    if (in.read(header.data(), static_cast<std::streamsize>(header.size()))) {
+      std::memcpy(&count, header.data() + 80, 4);
+      if (size == binary_size(count) && count > options.max_triangles) {
+        throw too_many_triangles(path.string(), count, options.max_triangles);
+      }
+    }
+  }
   return parse_stl(read_file(path), path.string(), options);
 }
 
@@ -170,10 +249,17 @@ Model Model::parse_stl(const std::string& bytes, const std::string& origin, cons
 
   std::uint32_t count = 0;
   std::vector<Triangle> triangles;
+  LoadProgress progress(origin, options);
   report.binary = looks_binary(bytes, count);
-  triangles = report.binary ? read_binary(bytes, count, origin) : read_ascii(bytes, origin);
+  if (report.binary && bytes.size() == binary_size(count) && count <= options.max_triangles) {
+    progress.triangles(count);
+    progress.stage("reading");
+  }
+  triangles = report.binary ? read_binary(bytes, count, origin, options.max_triangles)
+                            : read_ascii(bytes, origin, options.max_triangles);
   report.triangles_read = triangles.size();
   if (triangles.empty()) throw FileError(origin + ": the STL holds no triangles");
+  progress.triangles(triangles.size());
   {
     // The extent before any CGAL work: a model no printer could hold is refused while it is cheap to.
     std::array<double, 3> low = triangles.front()[0];
@@ -198,6 +284,7 @@ Model Model::parse_stl(const std::string& bytes, const std::string& origin, cons
   }
 
   // Polygon soup -> repaired, oriented, manifold mesh.
+  progress.stage("merging points, removing degenerate and duplicate triangles");
   std::vector<Point> points;
   std::vector<std::vector<std::size_t>> polygons;
   points.reserve(triangles.size() * 3);
@@ -214,6 +301,7 @@ Model Model::parse_stl(const std::string& bytes, const std::string& origin, cons
   report.points_merged = points_before - points.size();
   report.triangles_kept = polygons.size();
   if (polygons.empty()) throw FileError(origin + ": every triangle is degenerate");
+  progress.stage("orienting the faces");
   const std::size_t points_before_orient = points.size();
   const bool manifold = PMP::orient_polygon_soup(points, polygons);
   report.non_manifold_points = points.size() - points_before_orient;
@@ -221,6 +309,7 @@ Model Model::parse_stl(const std::string& bytes, const std::string& origin, cons
     report.warnings.push_back("non-manifold: " + std::to_string(report.non_manifold_points) +
                               " vertices were duplicated to separate the surface sheets");
   }
+  progress.stage("building the mesh");
   PMP::polygon_soup_to_polygon_mesh(points, polygons, impl->model_mesh);
 
   Mesh& mesh = impl->model_mesh;
@@ -239,6 +328,7 @@ Model Model::parse_stl(const std::string& bytes, const std::string& origin, cons
     report.volume_mm3 = PMP::volume(mesh);
   }
   if (options.check_self_intersections) {
+    progress.stage("checking for self-intersections");
     report.self_intersecting = PMP::does_self_intersect(mesh);
     if (report.self_intersecting) {
       report.warnings.push_back("the surface intersects itself: heights near the intersections may be wrong");
@@ -248,7 +338,9 @@ Model Model::parse_stl(const std::string& bytes, const std::string& origin, cons
   report.min_mm = {box.xmin(), box.ymin(), box.zmin()};
   report.max_mm = {box.xmax(), box.ymax(), box.zmax()};
   impl->mesh = mesh;
+  progress.stage("building the search tree");
   impl->rebuild_tree();
+  progress.stage("loaded");
   return Model(std::move(impl));
 }
 

@@ -1,5 +1,7 @@
-#include <catch2/catch.hpp>
+#include <spdlog/sinks/ostream_sink.h>
+#include <spdlog/spdlog.h>
 
+#include <catch2/catch.hpp>
 #include <cmath>
 #include <sstream>
 
@@ -147,3 +149,50 @@ TEST_CASE("expected heights refuse a grid beyond the cell cap before allocating"
   CHECK(model.expected_heights({0, 0}, 1.0, 30, 20, 10.0).total() == 600u);
 }
 
+// Issue 15, case 12: a cut binary STL fell through to the ASCII reader: "not an STL file".
+TEST_CASE("a truncated binary STL is reported as truncated, with the sizes", "[model][badarg]") {
+  const std::string bytes = binary_stl(box({0, 0, 0}, {20, 10, 5}));  // 84 + 12 * 50 = 684 bytes
+  REQUIRE(bytes.size() == 684);
+  CHECK_THROWS_WITH(Model::parse_stl(bytes.substr(0, 500), "cut.stl"),
+                    Catch::Contains("cut.stl: truncated binary STL: expected 684 bytes for 12 triangles, got 500"));
+  // Its header may start with "solid", as some exporters write it.
+  std::string solid_header = bytes;
+  solid_header.replace(0, 5, "solid");
+  CHECK_THROWS_WITH(Model::parse_stl(solid_header.substr(0, 300), "cut.stl"),
+                    Catch::Contains("truncated binary STL: expected 684 bytes for 12 triangles, got 300"));
+  CHECK_THROWS_WITH(Model::parse_stl(bytes + "extra", "long.stl"),
+                    Catch::Contains("long.stl: binary STL longer than its header says") && Catch::Contains("got 689"));
+  // Issue 15, case 7: the header's count is checked against the file size before anything is reserved.
+  std::string claims_millions = bytes;
+  const std::uint32_t five_million = 5000000;
+  claims_millions.replace(80, 4, reinterpret_cast<const char*>(&five_million), 4);
+  CHECK_THROWS_WITH(Model::parse_stl(claims_millions, "claims.stl"),
+                    Catch::Contains("expected 250000084 bytes for 5000000 triangles, got 684"));
+  // Text that is not an STL is still called that.
+  CHECK_THROWS_WITH(Model::parse_stl(std::string(200, 'x') + "\n", "text.stl"), Catch::Contains("not an STL file"));
+}
+
+// Issue 15, case 7: a 5 M-triangle STL took minutes and 3 GB without a word.
+TEST_CASE("a model over the triangle cap is refused; a large one logs its loading stages", "[model][badarg]") {
+  const auto facets = box({0, 0, 0}, {20, 10, 5});
+  layerscan::inspect::ModelLoadOptions capped;
+  capped.max_triangles = 11;
+  CHECK_THROWS_WITH(Model::parse_stl(binary_stl(facets), "many.stl", capped),
+                    Catch::Contains("many.stl: 12 triangles, more than the 11 allowed"));
+  CHECK_THROWS_WITH(Model::parse_stl(ascii_stl(facets), "many.stl", capped),
+                    Catch::Contains("many.stl:") && Catch::Contains("more than 11 triangles"));
+
+  std::ostringstream log;
+  const auto previous = spdlog::default_logger();
+  spdlog::set_default_logger(
+      std::make_shared<spdlog::logger>("test", std::make_shared<spdlog::sinks::ostream_sink_mt>(log)));
+  CHECK_NOTHROW(Model::parse_stl(binary_stl(facets), "small.stl"));  // below progress_triangles: quiet
+  layerscan::inspect::ModelLoadOptions verbose;
+  verbose.progress_triangles = 12;
+  CHECK_NOTHROW(Model::parse_stl(binary_stl(facets), "large.stl", verbose));
+  spdlog::set_default_logger(previous);
+  CHECK_THAT(log.str(), !Catch::Contains("small.stl"));
+  CHECK_THAT(log.str(), Catch::Contains("large.stl: 12 triangles: reading") &&
+                            Catch::Contains("large.stl: 12 triangles: checking for self-intersections") &&
+                            Catch::Contains("large.stl: 12 triangles: loaded"));
+}

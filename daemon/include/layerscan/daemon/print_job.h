@@ -27,6 +27,7 @@
 #include "layerscan/gcode/machine_state.h"
 #include "layerscan/inspect/deviation.h"
 #include "layerscan/inspect/job_report.h"
+#include "layerscan/inspect/model.h"
 #include "layerscan/inspect/scanner_profile.h"
 #include "layerscan/printer/camera.h"
 #include "layerscan/printer/marlin_client.h"
@@ -60,6 +61,7 @@ struct PrintJobSettings {
   inspect::ScannerProfile scanner;
   inspect::DefectOptions defects;
   double cell_mm = 0.2;  // height-map grid
+  inspect::ModelLoadOptions model_options;  // inspection.max_model_triangles: the STL's triangle cap
   double bead_flank_mm = 0.0;  // each side of a bead taken as its rounded flank, not its top (not judged)
   OnDefect on_defect = OnDefect::Continue;
   std::filesystem::path reference_file;  // reuse this stored bed reference instead of scanning the bare bed

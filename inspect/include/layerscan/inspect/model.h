@@ -42,14 +42,20 @@ struct ModelLoadOptions {
   // A model larger than this along any axis is refused: no printer is, and a model in micrometres (x1000) or
   // scaled by mistake would ask for grids of petabytes.
   double max_extent_mm = 2000.0;
+  // More triangles are refused before the CGAL work (5 million took minutes and 3 GB): a print's STL rarely has a
+  // million. The profile's inspection.max_model_triangles, or replay --max-triangles, changes it.
+  std::size_t max_triangles = 2000000;
+  // From this many triangles on, each loading stage is logged (spdlog info), as it takes seconds.
+  std::size_t progress_triangles = 200000;
 
   std::string check() const;
 };
 
 class Model {
  public:
-  // Reads and checks an STL. Throws FileError naming the file for unreadable, empty or malformed files (with the
-  // line for ASCII), and for open surfaces when require_closed.
+  // Reads and checks an STL. Throws FileError naming the file for unreadable, empty, malformed (with the line for
+  // ASCII) or truncated files (binary: 84 + 50 bytes per triangle), for more than max_triangles or a size beyond
+  // max_extent_mm, and for open surfaces when require_closed.
   static Model load_stl(const std::filesystem::path& path, const ModelLoadOptions& options = {});
   // The same from bytes in memory; `origin` names them in messages.
   static Model parse_stl(const std::string& bytes, const std::string& origin, const ModelLoadOptions& options = {});
