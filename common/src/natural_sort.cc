@@ -50,13 +50,18 @@ std::vector<std::filesystem::path> list_files_naturally(const std::filesystem::p
   std::filesystem::directory_iterator it(directory, error);
   if (error) throw FileError(directory.string() + ": cannot list: " + error.message());
   for (const auto& entry : it) {
-    if (!entry.is_regular_file(error)) continue;
     std::string extension = entry.path().extension().string();
     std::transform(extension.begin(), extension.end(), extension.begin(),
                    [](unsigned char c) { return static_cast<char>(std::tolower(c)); });
-    if (std::find(extensions.begin(), extensions.end(), extension) != extensions.end()) {
-      files.push_back(entry.path());
+    if (std::find(extensions.begin(), extensions.end(), extension) == extensions.end()) continue;
+    // A link to nowhere would drop out silently and shift every later frame's pairing: name it instead.
+    if (entry.is_symlink(error) && !entry.exists(error)) {
+      std::error_code ignored;
+      const auto target = std::filesystem::read_symlink(entry.path(), ignored);
+      throw FileError(entry.path().string() + ": a symbolic link to " + target.string() +
+                      ", which does not exist (remove the link or restore its file)");
     }
+    if (entry.is_regular_file(error)) files.push_back(entry.path());
   }
   std::sort(files.begin(), files.end(), [](const auto& a, const auto& b) {
     return natural_less(a.filename().string(), b.filename().string());

@@ -51,3 +51,18 @@ TEST_CASE("atomic writes replace whole files and leave no temp files", "[files]"
   CHECK_THROWS_WITH(layerscan::write_file_atomically(folder / "no-such-dir" / "x.txt", "x"),
                     Catch::Contains("no-such-dir"));
 }
+
+// Issue 15, case 12: a dangling frame symlink was skipped silently, and replay then only saw a count mismatch.
+TEST_CASE("listing a folder names a dangling symlink among its files", "[files][badarg]") {
+  layerscan::testing::TempFolder folder;
+  std::ofstream(folder / "frame1.jpg") << "x";
+  std::filesystem::create_symlink(folder / "frame1.jpg", folder / "frame2.jpg");  // a good link is a frame
+  std::filesystem::create_symlink(folder / "gone.jpg", folder / "frame3.jpg");
+  std::filesystem::create_symlink(folder / "gone.txt", folder / "notes.txt");  // not an image: not our business
+  CHECK_THROWS_AS(layerscan::list_files_naturally(folder.path(), {".jpg"}), layerscan::FileError);
+  CHECK_THROWS_WITH(layerscan::list_files_naturally(folder.path(), {".jpg"}),
+                    Catch::Contains("frame3.jpg: a symbolic link to") && Catch::Contains("gone.jpg") &&
+                        Catch::Contains("does not exist"));
+  std::filesystem::remove(folder / "frame3.jpg");
+  CHECK(layerscan::list_files_naturally(folder.path(), {".jpg"}).size() == 2);
+}
