@@ -6,6 +6,7 @@
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
+#include "layerscan/common/image_file.h"
 #include "layerscan/common/natural_sort.h"
 
 namespace layerscan::inspect {
@@ -56,18 +57,37 @@ cv::Mat load_frame(const std::filesystem::path& file, cv::Size expected_size) {
     throw ImageError(error.what());
   }
   if (bytes.empty()) throw ImageError(file.string() + ": empty file");
-  const auto byte = [&](std::size_t i) { return static_cast<unsigned char>(bytes[i]); };
-  const bool is_jpeg = bytes.size() >= 3 && byte(0) == 0xFF && byte(1) == 0xD8 && byte(2) == 0xFF;
-  const bool is_png = bytes.size() >= 8 && bytes.compare(1, 3, "PNG") == 0 && byte(0) == 0x89;
+  // The size from the header first: a 20000 x 20000 frame is refused without decoding 1.2 GB.
+  const auto header = read_image_header(bytes);
+  if (!header) {
+    throw ImageError(file.string() + ": not a readable image (no JPEG, PNG, BMP or TIFF header, or a damaged one)");
+  }
+  check_image_size(*header, file.string());
+  const cv::Size header_size(static_cast<int>(header->width_px), static_cast<int>(header->height_px));
+  if (!expected_size.empty() && header_size != expected_size) {
+    throw ImageError(file.string() + ": frame is " + std::to_string(header_size.width) + "x" +
+                     std::to_string(header_size.height) + ", expected " + std::to_string(expected_size.width) + "x" +
+                     std::to_string(expected_size.height) + " like the other frames");
+  }
+  const bool is_jpeg = header->format == ImageFormat::kJpeg;
   if (is_jpeg && !ends_with_jpeg_end_marker(bytes)) {
     throw ImageError(file.string() + ": truncated JPEG (no end-of-image marker)");
   }
-  if (is_png && bytes.find("IEND") == std::string::npos) throw ImageError(file.string() + ": truncated PNG (no IEND)");
+  if (header->format == ImageFormat::kPng && bytes.find("IEND") == std::string::npos) {
+    throw ImageError(file.string() + ": truncated PNG (no IEND)");
+  }
 
   cv::Mat frame;
   try {
-    const cv::Mat buffer(1, static_cast<int>(bytes.size()), CV_8UC1, bytes.data());
-    frame = cv::imdecode(buffer, cv::IMREAD_UNCHANGED);
+    // JPEGs through libjpeg directly, so that corrupt data is an error naming the file, not a warning on stderr.
+    const bool decoded = is_jpeg && decode_jpeg(bytes, file.string(), [&](int width, int height, int channels) {
+                           frame.create(height, width, CV_8UC(channels));
+                           return frame.data;
+                         });
+    if (!decoded) {
+      const cv::Mat buffer(1, static_cast<int>(bytes.size()), CV_8UC1, bytes.data());
+      frame = cv::imdecode(buffer, cv::IMREAD_UNCHANGED);
+    }
   } catch (const cv::Exception& error) {
     throw ImageError(file.string() + ": cannot decode image: " + error.what());
   }

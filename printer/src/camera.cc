@@ -3,11 +3,14 @@
 #include <httplib.h>
 
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 #include <opencv2/videoio.hpp>
 #include <sstream>
 #include <vector>
 
+#include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
+#include "layerscan/common/image_file.h"
 #include "layerscan/common/natural_sort.h"
 
 namespace layerscan::printer {
@@ -31,6 +34,38 @@ void check_frame_size(const cv::Mat& image, const CameraOptions& options, const 
   }
 }
 
+// A snapshot file or HTTP body as a BGR frame. The size is checked from the header before decoding (a huge frame
+// is refused without allocating it), and a JPEG with corrupt data is refused (OpenCV only warns on stderr).
+// Returns an empty Mat for bytes that are no JPEG, PNG, BMP or TIFF (other formats are not sized first, so they are
+// not decoded at all); throws CameraError naming `origin` for a bad size or damaged data.
+cv::Mat decode_snapshot(const std::string& bytes, const CameraOptions& options, const std::string& origin) {
+  const auto header = read_image_header(bytes);
+  if (!header) return {};
+  cv::Mat image;
+  try {
+    check_image_size(*header, origin);
+    if (options.check_size && (header->width_px != static_cast<std::uint32_t>(options.width_px) ||
+                               header->height_px != static_cast<std::uint32_t>(options.height_px))) {
+      throw CameraError(origin + ": frame is " + std::to_string(header->width_px) + "x" +
+                        std::to_string(header->height_px) + ", the profile expects " +
+                        std::to_string(options.width_px) + "x" + std::to_string(options.height_px));
+    }
+    const bool decoded = header->format == ImageFormat::kJpeg && decode_jpeg(bytes, origin, [&](int w, int h, int c) {
+                           image.create(h, w, CV_8UC(c));
+                           return image.data;
+                         });
+    if (!decoded) image = cv::imdecode(std::vector<std::uint8_t>(bytes.begin(), bytes.end()), cv::IMREAD_COLOR);
+  } catch (const CameraError&) {
+    throw;
+  } catch (const Error& error) {
+    throw CameraError(error.what());
+  } catch (const cv::Exception& error) {
+    throw CameraError(origin + ": cannot decode the image: " + error.what());
+  }
+  if (image.channels() == 1) cv::cvtColor(image, image, cv::COLOR_GRAY2BGR);
+  return image;
+}
+
 class FolderCamera final : public Camera {
  public:
   FolderCamera(std::filesystem::path folder, const CameraOptions& options) : folder_(std::move(folder)), options_(options) {
@@ -49,8 +84,16 @@ class FolderCamera final : public Camera {
     }
     const auto& file = files_[next_++];
     Snapshot snapshot;
-    snapshot.image = cv::imread(file.string(), cv::IMREAD_COLOR);
-    if (snapshot.image.empty()) throw CameraError(file.string() + ": not a readable image");
+    std::string bytes;
+    try {
+      bytes = read_file(file);
+    } catch (const FileError& error) {
+      throw CameraError(error.what());
+    }
+    snapshot.image = decode_snapshot(bytes, options_, file.string());
+    if (snapshot.image.empty()) {
+      throw CameraError(file.string() + ": not a readable image (a JPEG, PNG, BMP or TIFF file is expected)");
+    }
     check_frame_size(snapshot.image, options_, file.string());
     snapshot.captured_at = Clock::now();
     snapshot.sequence = next_;
@@ -104,9 +147,9 @@ class HttpSnapshotCamera final : public Camera {
     if (response->status != 200) {
       throw CameraError(url_ + ": HTTP " + std::to_string(response->status) + " instead of a snapshot");
     }
-    const std::vector<std::uint8_t> bytes(response->body.begin(), response->body.end());
+    const std::string& bytes = response->body;
     Snapshot snapshot;
-    snapshot.image = bytes.empty() ? cv::Mat() : cv::imdecode(bytes, cv::IMREAD_COLOR);
+    snapshot.image = decode_snapshot(bytes, options_, url_);
     if (snapshot.image.empty()) {
       throw CameraError(url_ + ": the response (" + std::to_string(bytes.size()) + " bytes, " +
                         response->get_header_value("Content-Type") + ") is not an image");

@@ -2,6 +2,7 @@
 
 #include <httplib.h>
 
+#include <fstream>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <thread>
@@ -101,4 +102,35 @@ TEST_CASE("camera specs are checked", "[camera][badarg]") {
   CHECK_THROWS_AS(open_camera("virtual", bad, [] { return cv::Mat(); }), CameraError);
   auto empty = open_camera("virtual", CameraOptions{}, [] { return cv::Mat(); });
   CHECK_THROWS_WITH(empty->capture(), Catch::Contains("produced no frame"));
+}
+
+// Issue 15, cases 7 and 12: a folder camera's frame is sized from its header before decoding, and a JPEG whose
+// data is corrupt is refused naming the file (libjpeg only warned on stderr).
+TEST_CASE("a folder camera refuses oversize and corrupt frames by name, before using them", "[camera][badarg]") {
+  layerscan::testing::TempFolder folder;
+  cv::Mat noise(480, 640, CV_8UC3);
+  cv::randu(noise, cv::Scalar::all(0), cv::Scalar::all(255));
+  std::vector<std::uint8_t> encoded;
+  REQUIRE(cv::imencode(".jpg", noise, encoded));
+  std::string jpeg(encoded.begin(), encoded.end());
+  const std::size_t scan = jpeg.find("\xFF\xDA");
+  REQUIRE(scan != std::string::npos);
+  jpeg.erase(scan + 2000, 20000);  // data missing, end marker kept
+  {
+    std::ofstream out((folder / "a_corrupt.jpg").string(), std::ios::binary);
+    out << jpeg;
+  }
+  // Bigger than the profile's camera, with junk for pixels: only its header can tell.
+  {
+    std::ofstream out((folder / "b_wrong_size.png").string(), std::ios::binary);
+    const std::string ihdr_crc_covered =
+        std::string("IHDR") + std::string("\x00\x00\x05\x00\x00\x00\x03\xC0\x08\x02\x00\x00\x00", 13);
+    out << std::string("\x89PNG\r\n\x1a\n\x00\x00\x00\x0D", 12) << ihdr_crc_covered
+        << std::string("\x00\x00\x00\x00", 4)
+        << std::string("\x00\x00\x00\x04IDATjunk\x00\x00\x00\x00\x00\x00\x00\x00IEND\xAE\x42\x60\x82", 28);
+  }
+  auto camera = open_camera("folder:" + folder.path().string(), CameraOptions{});
+  CHECK_THROWS_WITH(camera->capture(), Catch::Contains("a_corrupt.jpg: corrupt JPEG data"));
+  CHECK_THROWS_WITH(camera->capture(),
+                    Catch::Contains("b_wrong_size.png: frame is 1280x960, the profile expects 640x480"));
 }

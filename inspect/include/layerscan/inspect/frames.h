@@ -26,9 +26,10 @@ struct FramePairing {
 FramePairing pair_frames(const std::filesystem::path& reference_folder, std::size_t reference_total,
                          const std::filesystem::path& scan_folder, std::size_t scan_total, bool allow_mismatch);
 
-// Loads a frame as 8-bit BGR or grey. Throws ImageError naming the file when it is missing, empty, not an
-// image, truncated (JPEG without its end marker, PNG without IEND), or, when expected_size is not empty,
-// of a different size.
+// Loads a frame as 8-bit BGR or grey. Throws ImageError naming the file when it is missing, empty, not a JPEG, PNG,
+// BMP or TIFF image, truncated (JPEG without its end marker, PNG without IEND), a JPEG with corrupt data, larger
+// than kMaxImagePixels or, when expected_size is not empty, of a different size; the size is read from the header,
+// before decoding.
 cv::Mat load_frame(const std::filesystem::path& file, cv::Size expected_size = {});
 
 }  // namespace layerscan::inspect
