@@ -45,6 +45,11 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
     throw GcodeError(at_line(print.first_layerscan_line) +
                      "the file already contains @layerscan blocks; refusing to inject twice");
   }
+  if (print.first_over_long_line > 0) {
+    throw GcodeError(at_line(print.first_over_long_line) + "over-long line (" + std::to_string(print.over_long_bytes) +
+                     " bytes, at most " + std::to_string(options.analysis.parse.max_line_bytes) +
+                     "): not G-code a firmware reads; refusing to inject");
+  }
   if (print.first_non_finite_line > 0) {
     throw GcodeError(at_line(print.first_non_finite_line) + "\"" + print.non_finite_word +
                      "\" is not a finite number (NaN or Inf), which a firmware would execute; refusing to inject");

@@ -179,6 +179,10 @@ PrintAnalysis analyze_print(std::string_view text, const MachineProfile& profile
       const std::size_t word_end = std::min(line.raw.find_first_of(" \t;(", word_start + 2), line.raw.size());
       result.non_finite_word = std::string(line.raw.substr(word_start, word_end - word_start));
     }
+    if (view.size() > options.parse.max_line_bytes && result.first_over_long_line == 0) {
+      result.first_over_long_line = number;
+      result.over_long_bytes = view.size();
+    }
     if (line.kind == LineKind::kEmpty && !line.comment.empty() && line.comment_is_valid_utf8) {
       const std::string_view c = line.comment;
       if (starts_with(c, "TYPE:")) {

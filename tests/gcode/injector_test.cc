@@ -226,3 +226,16 @@ TEST_CASE("injector: a file with CR-only line endings is refused as such", "[gco
   CHECK(result.scans.size() == 4);
   CHECK(result.output.find("\r\n@layerscan begin") != std::string::npos);
 }
+
+// Issue 15, case 5: a 20 MB line was warned about and then copied into the output for the firmware to choke on.
+TEST_CASE("injector: refuses an over-long line, naming it and its length", "[gcode][injector][line_length]") {
+  const MachineProfile profile;
+  const InjectionOptions options;
+  std::string text = small_print("M83");
+  const std::size_t at = text.find(";LAYER_CHANGE");
+  text.insert(at, "G1 X100 ;" + std::string(100000, 'a') + "\n");
+  const std::size_t line = static_cast<std::size_t>(std::count(text.begin(), text.begin() + at, '\n')) + 1;
+  CHECK_THROWS_WITH(inject_scans(text, profile, options), Catch::StartsWith("line " + std::to_string(line) + ": ") &&
+                                                              Catch::Contains("100009 bytes") &&
+                                                              Catch::Contains("4096"));
+}

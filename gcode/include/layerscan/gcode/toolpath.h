@@ -88,6 +88,9 @@ struct PrintAnalysis {
   // The first line with a NaN or Inf number (0: none) and that word ("Xnan"): a firmware would execute it.
   std::size_t first_non_finite_line = 0;
   std::string non_finite_word;
+  // The first line longer than ParseOptions::max_line_bytes (0: none) and its length: no firmware takes it.
+  std::size_t first_over_long_line = 0;
+  std::size_t over_long_bytes = 0;
   std::vector<Warning> warnings;
   std::size_t warning_count = 0;
   double total_extruded_mm = 0.0;
