@@ -33,6 +33,9 @@ class ConfigNode {
   double number_in_or(const std::string& key, double min, double max, double fallback) const;
   long long integer(const std::string& key) const;
   long long integer_or(const std::string& key, long long fallback) const;
+  // An integer that must lie within [min, max]; the error names the field and the range.
+  long long integer_in(const std::string& key, long long min, long long max) const;
+  long long integer_in_or(const std::string& key, long long min, long long max, long long fallback) const;
   bool boolean_or(const std::string& key, bool fallback) const;
   std::string string(const std::string& key) const;
   std::string string_or(const std::string& key, const std::string& fallback) const;
@@ -41,6 +44,10 @@ class ConfigNode {
                         const std::string& fallback) const;
   std::vector<double> numbers(const std::string& key) const;
   std::optional<std::vector<double>> numbers_if(const std::string& key) const;
+
+  // One message per key of this object not in `known` ("file: scanner.baseline: unknown key, ignored (known:
+  // ...)"), for readers to warn about: a misspelt key would otherwise keep its default silently.
+  std::vector<std::string> unknown_keys(const std::vector<std::string>& known) const;
 
   const std::string& file() const { return file_; }
   // "file: a.b.key" for messages about a field of this node.
