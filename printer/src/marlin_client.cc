@@ -29,11 +29,6 @@ bool is_motion(std::string_view command) {
   return word == "G0" || word == "G1" || word == "G2" || word == "G3" || word == "G5";
 }
 
-std::chrono::milliseconds remaining(std::chrono::steady_clock::time_point deadline) {
-  const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
-  return std::max(left, std::chrono::milliseconds(0));
-}
-
 }  // namespace
 
 const char* to_string(CommandOrigin origin) {
@@ -64,11 +59,19 @@ void MarlinClient::Options::check() const {
 
 MarlinClient::MarlinClient(SerialPort& port, Options options) : port_(port), options_(std::move(options)) {
   options_.check();
+  started_ = last_activity_ = now();
 }
 
-double MarlinClient::seconds_since_start() const {
-  return std::chrono::duration<double>(Clock::now() - started_).count();
+MarlinClient::TimePoint MarlinClient::now() const {
+  return options_.clock != nullptr ? options_.clock->now() : std::chrono::steady_clock::now();
 }
+
+std::chrono::milliseconds MarlinClient::remaining(TimePoint deadline) const {
+  const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - now());
+  return std::max(left, std::chrono::milliseconds(0));
+}
+
+double MarlinClient::seconds_since_start() const { return std::chrono::duration<double>(now() - started_).count(); }
 
 void MarlinClient::fail(const std::string& message) {
   if (failure_.empty()) {
@@ -150,7 +153,7 @@ void MarlinClient::transmit(long long line_number) {
 
 void MarlinClient::transmit_ready_lines() {
   if (awaiting_resend_ok_) {
-    if (Clock::now() < resend_ok_deadline_) return;
+    if (now() < resend_ok_deadline_) return;
     awaiting_resend_ok_ = false;  // the firmware sends Resend without ok
   }
   while (in_flight() < options_.window) {
@@ -226,7 +229,7 @@ void MarlinClient::handle_resend(const MarlinReply& reply) {
   const long long requested = reply.resend_line;
   const std::optional<long long> error_last_line = preceding_error_last_line_;
   awaiting_resend_ok_ = true;
-  resend_ok_deadline_ = Clock::now() + options_.resend_ok_grace;
+  resend_ok_deadline_ = now() + options_.resend_ok_grace;
 
   if (requested == last_resend_request_ && duplicate_requests_expected_ > 0) {
     --duplicate_requests_expected_;
@@ -279,7 +282,7 @@ void MarlinClient::handle_resend(const MarlinReply& reply) {
 
 void MarlinClient::handle_line(const std::string& line) {
   if (line.empty()) return;
-  last_activity_ = Clock::now();
+  last_activity_ = now();
   const MarlinReply reply = parse_marlin_reply(line);
   spdlog::trace("recv: {}", line);
   using Kind = MarlinReply::Kind;
@@ -357,17 +360,17 @@ void MarlinClient::send_probe() {
   // probe would wait behind a line whose ok was lost, and the link would stall for good.
   while (send_cursor_ <= line_number) transmit(send_cursor_++);
   probe_line_ = line_number;
-  probe_deadline_ = Clock::now() + options_.probe_timeout;
+  probe_deadline_ = now() + options_.probe_timeout;
   ++statistics_.probes_sent;
 }
 
 void MarlinClient::check_timeouts() {
-  const auto now = Clock::now();
+  const TimePoint current = now();
   if (probe_line_) {
-    if (now < probe_deadline_ || now < last_activity_ + options_.probe_timeout) return;
+    if (current < probe_deadline_ || current < last_activity_ + options_.probe_timeout) return;
     if (++probes_without_reply_ >= options_.probe_attempts) {
       fail("printer not responding: no reply for " +
-           std::to_string(std::chrono::duration_cast<std::chrono::milliseconds>(now - last_activity_).count()) +
+           std::to_string(std::chrono::duration_cast<std::chrono::milliseconds>(current - last_activity_).count()) +
            " ms while waiting for " + describe_line(acknowledged_through_ + 1) + ", " +
            std::to_string(probes_without_reply_) + " M105 probes unanswered");
     }
@@ -379,10 +382,10 @@ void MarlinClient::check_timeouts() {
   // silence means a lost reply even during a long command; without such signs long commands get long_timeout.
   const auto timeout =
       long_command_in_flight() && !keepalive_seen_ ? options_.long_command_timeout : options_.reply_timeout;
-  if (now < last_activity_ + timeout) return;
+  if (current < last_activity_ + timeout) return;
   ++statistics_.stalls;
   spdlog::warn("no reply for {} ms while waiting for {}; probing with M105",
-               std::chrono::duration_cast<std::chrono::milliseconds>(now - last_activity_).count(),
+               std::chrono::duration_cast<std::chrono::milliseconds>(current - last_activity_).count(),
                describe_line(acknowledged_through_ + 1));
   send_probe();
 }
@@ -426,12 +429,12 @@ void MarlinClient::connect() {
   splitter_.clear();
   if (!pending_.empty() || in_flight() != 0) throw std::logic_error("MarlinClient::connect with commands queued");
   // "N0 M110 N0": the line itself is numbered 0, and the firmware's next expected line becomes 1.
-  const auto deadline = Clock::now() + options_.connect_timeout;
+  const auto deadline = now() + options_.connect_timeout;
   for (int attempt = 0; attempt < 3; ++attempt) {
     port_.write(frame_marlin_line(0, "M110 N0") + "\n");
-    const auto attempt_deadline = std::min(deadline, Clock::now() + options_.connect_timeout / 3);
+    const auto attempt_deadline = std::min(deadline, now() + options_.connect_timeout / 3);
     bool rejected = false;  // an ok after an error or Resend belongs to the rejected M110, not a success
-    while (Clock::now() < attempt_deadline && !rejected) {
+    while (now() < attempt_deadline && !rejected) {
       for (const std::string& line : splitter_.feed(port_.read(4096, remaining(attempt_deadline)))) {
         const MarlinReply reply = parse_marlin_reply(line);
         if (reply.kind == MarlinReply::Kind::error && reply.halted) fail("printer halted: \"" + reply.text + "\"");
@@ -440,7 +443,7 @@ void MarlinClient::connect() {
           history_.clear();
           next_line_number_ = send_cursor_ = 1;
           acknowledged_through_ = 0;
-          last_activity_ = Clock::now();
+          last_activity_ = now();
           connected_ = true;
           return;
         }
@@ -452,7 +455,7 @@ void MarlinClient::connect() {
 }
 
 StreamResult MarlinClient::stream(const std::vector<std::string>& lines, const StreamCallbacks& callbacks) {
-  const auto started = Clock::now();
+  const auto started = now();
   StreamResult result;
   std::vector<std::string> commands;
   const long long worst_line_number = next_line_number_ + static_cast<long long>(lines.size()) + 1000;
@@ -476,7 +479,7 @@ StreamResult MarlinClient::stream(const std::vector<std::string>& lines, const S
   result.commands_sent = ids.size();
 
   std::size_t acknowledged = 0;
-  auto last_progress = Clock::now();
+  auto last_progress = now();
   while (acknowledged < ids.size()) {
     if (callbacks.cancel != nullptr && callbacks.cancel->load()) {
       for (const std::size_t index : pending_) records_[index].state = CommandRecord::State::dropped;
@@ -485,21 +488,21 @@ StreamResult MarlinClient::stream(const std::vector<std::string>& lines, const S
       result.commands_sent = static_cast<std::uint64_t>(std::count_if(ids.begin(), ids.end(), [&](std::uint64_t id) {
         return records_[id - 1].state == CommandRecord::State::acknowledged;
       }));
-      result.duration_s = std::chrono::duration<double>(Clock::now() - started).count();
+      result.duration_s = std::chrono::duration<double>(now() - started).count();
       return result;
     }
     poll(std::chrono::milliseconds(50));
     while (acknowledged < ids.size() && records_[ids[acknowledged] - 1].state == CommandRecord::State::acknowledged) {
       ++acknowledged;
     }
-    if (callbacks.progress && Clock::now() - last_progress > std::chrono::milliseconds(200)) {
+    if (callbacks.progress && now() - last_progress > std::chrono::milliseconds(200)) {
       callbacks.progress(acknowledged, ids.size());
-      last_progress = Clock::now();
+      last_progress = now();
     }
   }
   if (callbacks.synchronize) result.final_position = synchronize_motion();
   if (callbacks.progress) callbacks.progress(acknowledged, ids.size());
-  result.duration_s = std::chrono::duration<double>(Clock::now() - started).count();
+  result.duration_s = std::chrono::duration<double>(now() - started).count();
   return result;
 }
 
@@ -514,8 +517,8 @@ PositionReport MarlinClient::synchronize_motion() {
     wait_for(enqueue("M114", CommandOrigin::host));
     // A stray ok (duplicated, or owed to an earlier line) can acknowledge the M114 before its report arrives;
     // the report then follows shortly, ahead of the M114's own ok.
-    const auto grace_end = Clock::now() + std::max(options_.resend_ok_grace * 4, std::chrono::milliseconds(100));
-    while (position_report_count_ == reports_before && Clock::now() < grace_end) poll(std::chrono::milliseconds(10));
+    const auto grace_end = now() + std::max(options_.resend_ok_grace * 4, std::chrono::milliseconds(100));
+    while (position_report_count_ == reports_before && now() < grace_end) poll(std::chrono::milliseconds(10));
     if (position_report_count_ == reports_before) {
       spdlog::warn("M114 acknowledged without a readable position report; asking again");
       previous.reset();

@@ -84,6 +84,15 @@ struct StreamCallbacks {
   bool synchronize = true;
 };
 
+// Where the client reads the time. Every timeout and the command log's times come from it, so tests can pass a
+// clock they advance themselves and make the client's timing decisions independent of the machine's load.
+class SteadyClock {
+ public:
+  using time_point = std::chrono::steady_clock::time_point;
+  virtual ~SteadyClock() = default;
+  virtual time_point now() const = 0;
+};
+
 class MarlinClient {
  public:
   struct Options {
@@ -99,6 +108,7 @@ class MarlinClient {
     std::size_t history_lines = 4096;                // sent lines kept for resends
     std::chrono::milliseconds connect_timeout{5000};
     std::vector<std::string> long_commands{"G28", "G29", "M109", "M190", "M400", "G4", "M600", "M303", "M191"};
+    const SteadyClock* clock = nullptr;  // null: std::chrono::steady_clock; else it must outlive the client
     // Throws ConfigError naming the bad field.
     void check() const;
   };
@@ -146,7 +156,7 @@ class MarlinClient {
   std::string log_as_json_lines() const;
 
  private:
-  using Clock = std::chrono::steady_clock;
+  using TimePoint = SteadyClock::time_point;
 
   void transmit_ready_lines();
   void transmit(long long line_number);
@@ -161,12 +171,14 @@ class MarlinClient {
   long long in_flight() const { return send_cursor_ - 1 - acknowledged_through_; }
   bool long_command_in_flight() const;
   CommandRecord* record_for_line(long long line_number);
+  TimePoint now() const;
+  std::chrono::milliseconds remaining(TimePoint deadline) const;
   double seconds_since_start() const;
   std::string describe_line(long long line_number);
 
   SerialPort& port_;
   Options options_;
-  Clock::time_point started_ = Clock::now();
+  TimePoint started_;
   LineSplitter splitter_;
 
   std::vector<CommandRecord> records_;
@@ -182,18 +194,18 @@ class MarlinClient {
   int same_line_requests_ = 0;
   std::optional<long long> preceding_error_last_line_;
   bool awaiting_resend_ok_ = false;
-  Clock::time_point resend_ok_deadline_{};
+  TimePoint resend_ok_deadline_{};
 
   // ADVANCED_OK: free buffer slots reported by the last ok, and lines sent since.
   std::optional<int> reported_buffer_free_;
   int sent_since_buffer_report_ = 0;
 
   // Timeouts.
-  Clock::time_point last_activity_ = Clock::now();
+  TimePoint last_activity_;
   bool keepalive_seen_ = false;  // the firmware sent busy: or periodic temperatures at least once
   std::optional<long long> probe_line_;
   int probes_without_reply_ = 0;
-  Clock::time_point probe_deadline_{};
+  TimePoint probe_deadline_{};
 
   std::uint64_t position_report_count_ = 0;
   PositionReport last_position_;
