@@ -55,6 +55,7 @@ void MarlinClient::Options::check() const {
   if (resend_ok_grace.count() < 0) fail("resend_ok_grace", "must not be negative");
   if (max_requests_of_same_line < 2) fail("max_requests_of_same_line", "must be at least 2");
   if (history_lines < static_cast<std::size_t>(window) + 8) fail("history_lines", "must exceed the window");
+  if (max_unreadable_lines < 1) fail("max_unreadable_lines", "must be at least 1");
 }
 
 MarlinClient::MarlinClient(SerialPort& port, Options options) : port_(port), options_(std::move(options)) {
@@ -97,6 +98,11 @@ CommandRecord* MarlinClient::record_for_line(long long line_number) {
 std::string MarlinClient::describe_line(long long line_number) {
   const CommandRecord* record = record_for_line(line_number);
   return "line N" + std::to_string(line_number) + (record ? " (" + record->command + ")" : std::string());
+}
+
+std::string MarlinClient::describe_wait() {
+  if (in_flight() == 0) return "with no command in flight";
+  return "while waiting for " + describe_line(acknowledged_through_ + 1);
 }
 
 std::uint64_t MarlinClient::enqueue(std::string_view gcode_line, CommandOrigin origin) {
@@ -282,10 +288,22 @@ void MarlinClient::handle_resend(const MarlinReply& reply) {
 
 void MarlinClient::handle_line(const std::string& line) {
   if (line.empty()) return;
-  last_activity_ = now();
   const MarlinReply reply = parse_marlin_reply(line);
   spdlog::trace("recv: {}", line);
   using Kind = MarlinReply::Kind;
+  // Only a reply the firmware could have meant is a sign of life: noise (or unrecognised text) must not keep a
+  // link open whose printer never answers.
+  if (reply.kind == Kind::garbage) {
+    ++statistics_.garbage_lines;
+    spdlog::debug("unreadable reply (corrupted?): {}", line);
+    if (++unreadable_lines_ >= options_.max_unreadable_lines) {
+      fail("the printer sends no valid replies: " + std::to_string(unreadable_lines_) + " unreadable lines in a row " +
+           describe_wait() + "; is the baud rate right, the cable sound?");
+    }
+  } else if (reply.kind != Kind::other) {
+    last_activity_ = now();
+    unreadable_lines_ = 0;
+  }
   std::optional<long long> error_last_line;
   switch (reply.kind) {
     case Kind::ok:
@@ -335,10 +353,7 @@ void MarlinClient::handle_line(const std::string& line) {
       ++position_report_count_;
       ++statistics_.position_reports;
       break;
-    case Kind::garbage:
-      ++statistics_.garbage_lines;
-      spdlog::debug("unreadable reply (corrupted?): {}", line);
-      break;
+    case Kind::garbage:  // counted above
     case Kind::other:
       break;
   }
@@ -369,10 +384,16 @@ void MarlinClient::check_timeouts() {
   if (probe_line_) {
     if (current < probe_deadline_ || current < last_activity_ + options_.probe_timeout) return;
     if (++probes_without_reply_ >= options_.probe_attempts) {
-      fail("printer not responding: no reply for " +
-           std::to_string(std::chrono::duration_cast<std::chrono::milliseconds>(current - last_activity_).count()) +
-           " ms while waiting for " + describe_line(acknowledged_through_ + 1) + ", " +
-           std::to_string(probes_without_reply_) + " M105 probes unanswered");
+      const std::string silence =
+          std::to_string(std::chrono::duration_cast<std::chrono::milliseconds>(current - last_activity_).count()) +
+          " ms";
+      const std::string probes = std::to_string(probes_without_reply_) + " M105 probes unanswered";
+      if (unreadable_lines_ > 0) {
+        fail("the printer sends no valid replies: nothing readable for " + silence + " (" +
+             std::to_string(unreadable_lines_) + " unreadable lines) " + describe_wait() + ", " + probes +
+             "; is the baud rate right, the cable sound?");
+      }
+      fail("printer not responding: no reply for " + silence + " " + describe_wait() + ", " + probes);
     }
     send_probe();
     return;
@@ -430,6 +451,8 @@ void MarlinClient::connect() {
   if (!pending_.empty() || in_flight() != 0) throw std::logic_error("MarlinClient::connect with commands queued");
   // "N0 M110 N0": the line itself is numbered 0, and the firmware's next expected line becomes 1.
   const auto deadline = now() + options_.connect_timeout;
+  std::uint64_t unreadable_lines = 0;
+  std::uint64_t valid_lines = 0;
   for (int attempt = 0; attempt < 3; ++attempt) {
     port_.write(frame_marlin_line(0, "M110 N0") + "\n");
     const auto attempt_deadline = std::min(deadline, now() + options_.connect_timeout / 3);
@@ -437,6 +460,8 @@ void MarlinClient::connect() {
     while (now() < attempt_deadline && !rejected) {
       for (const std::string& line : splitter_.feed(port_.read(4096, remaining(attempt_deadline)))) {
         const MarlinReply reply = parse_marlin_reply(line);
+        if (reply.kind == MarlinReply::Kind::garbage) ++unreadable_lines;
+        if (reply.kind != MarlinReply::Kind::garbage && reply.kind != MarlinReply::Kind::other) ++valid_lines;
         if (reply.kind == MarlinReply::Kind::error && reply.halted) fail("printer halted: \"" + reply.text + "\"");
         if (reply.kind == MarlinReply::Kind::error || reply.kind == MarlinReply::Kind::resend) rejected = true;
         if (reply.kind == MarlinReply::Kind::ok && !rejected) {
@@ -449,6 +474,11 @@ void MarlinClient::connect() {
         }
       }
     }
+  }
+  if (unreadable_lines > 0 && valid_lines == 0) {
+    fail("the printer sends no valid replies: no answer to M110 within " +
+         std::to_string(options_.connect_timeout.count()) + " ms, " + std::to_string(unreadable_lines) +
+         " unreadable lines; is the baud rate right, the cable sound?");
   }
   fail("no answer to M110 within " + std::to_string(options_.connect_timeout.count()) +
        " ms; is a Marlin printer on this port at this baud rate?");

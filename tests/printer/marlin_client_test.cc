@@ -3,6 +3,7 @@
 #include "layerscan/printer/marlin_client.h"
 
 #include <catch2/catch.hpp>
+#include <random>
 #include <thread>
 
 #include "layerscan/common/error.h"
@@ -29,6 +30,20 @@ struct Link {
     }
   }
   void reply(const std::string& text) { printer->write(text); }
+};
+
+// Time that moves only when the test says so: the client's timeout decisions then follow the script, whatever
+// the machine's load.
+class ManualClock : public SteadyClock {
+ public:
+  time_point now() const override { return now_; }
+  void advance(std::chrono::milliseconds step) { now_ += step; }
+  std::chrono::milliseconds elapsed() const {
+    return std::chrono::duration_cast<std::chrono::milliseconds>(now_ - time_point{});
+  }
+
+ private:
+  time_point now_{};
 };
 
 MarlinClient::Options fast_options() {
@@ -66,6 +81,16 @@ void pump(MarlinClient& client, std::chrono::milliseconds duration) {
 }
 
 std::string framed(long long number, const std::string& command) { return frame_marlin_line(number, command); }
+
+// One poll; the link's error message if it stopped.
+std::string poll_once(MarlinClient& client, std::chrono::milliseconds wait = 5ms) {
+  try {
+    client.poll(wait);
+  } catch (const layerscan::SerialError& error) {
+    return error.what();
+  }
+  return {};
+}
 
 }  // namespace
 
@@ -356,4 +381,73 @@ TEST_CASE("motion sync waits for M400 and reads M114", "[printer][client]") {
   CHECK(position.x_mm == Approx(12.5));
   CHECK(position.y_mm == Approx(30.0));
   CHECK(position.z_mm == Approx(0.2));
+}
+
+TEST_CASE("a printer flooding random bytes ends the link: it sends no valid replies", "[printer][client][garbage]") {
+  ManualClock clock;  // stands still: only the flood itself can end the link
+  Link link;
+  MarlinClient::Options options = fast_options();
+  options.clock = &clock;
+  auto client = connect(link, options);
+  client->enqueue("G1 X1");
+  poll_once(*client);
+  REQUIRE(link.sent() == std::vector<std::string>{framed(1, "G1 X1")});
+  // Noise as from a printer at another baud rate: random bytes, a line end now and then.
+  std::mt19937 random(7);
+  std::string error;
+  for (int i = 0; i < 2000 && error.empty(); ++i) {
+    std::string bytes(512, '\0');
+    for (char& byte : bytes) byte = static_cast<char>(random() & 0xff);
+    link.reply(bytes);
+    error = poll_once(*client, 20ms);
+  }
+  CHECK_THAT(error, Catch::Contains("sends no valid replies") && Catch::Contains("G1 X1"));
+  CHECK(client->statistics().garbage_lines == static_cast<std::uint64_t>(options.max_unreadable_lines));
+  CHECK_FALSE(client->failure().empty());
+}
+
+TEST_CASE("unreadable lines are no sign of life: a trickle of them ends the link in bounded time",
+          "[printer][client][garbage]") {
+  ManualClock clock;
+  Link link;
+  MarlinClient::Options options = fast_options();
+  options.clock = &clock;
+  options.reply_timeout = 1000ms;
+  options.probe_timeout = 500ms;
+  options.probe_attempts = 2;
+  options.max_unreadable_lines = 100000;  // only the silence can end it here
+  auto client = connect(link, options);
+  client->enqueue("G1 X1");
+  poll_once(*client);
+  REQUIRE(link.sent() == std::vector<std::string>{framed(1, "G1 X1")});
+  const auto start = clock.elapsed();
+  std::string error;
+  for (int i = 0; i < 200 && error.empty(); ++i) {  // one damaged line every 50 ms, for up to 10 s
+    link.reply(std::string("o\x8b\x01 T:2\xf0\n"));
+    clock.advance(50ms);
+    error = poll_once(*client, 20ms);
+  }
+  CHECK_THAT(error, Catch::Contains("sends no valid replies") && Catch::Contains("G1 X1"));
+  // The silence of a dead printer: reply_timeout, then two probes of probe_timeout each went unanswered.
+  CHECK(client->statistics().probes_sent == 2);
+  CHECK(clock.elapsed() - start == 2000ms);
+}
+
+TEST_CASE("connecting to a printer that answers only with noise says so", "[printer][client][garbage]") {
+  Link link;
+  MarlinClient::Options options = fast_options();
+  options.connect_timeout = 300ms;
+  MarlinClient client(*link.host, options);
+  std::thread printer([&] {  // every M110 is answered, but at the wrong baud rate
+    for (int answered = 0, i = 0; answered < 3 && i < 200; ++i) {
+      for (const auto& line : link.sent(10ms)) {
+        if (line == frame_marlin_line(0, "M110 N0")) {
+          link.reply("\xf8\x80\xfe\x1c\x8f\n");
+          ++answered;
+        }
+      }
+    }
+  });
+  CHECK_THROWS_WITH(client.connect(), Catch::Contains("sends no valid replies") && Catch::Contains("M110"));
+  printer.join();
 }

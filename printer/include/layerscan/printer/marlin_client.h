@@ -10,8 +10,9 @@
 // Exactly-once delivery rests on the firmware: every line carries N and a checksum, and Marlin executes line N
 // only right after N-1. The host's bookkeeping (ok counting, probes) only decides *when* to send; whenever it
 // guesses wrong the firmware answers with a Resend that the host honours from its history. A condition the
-// host cannot resolve without guessing (reset, halt, implausible or endless resend requests, silence) stops
-// the job with a SerialError that says what happened at which line.
+// host cannot resolve without guessing (reset, halt, implausible or endless resend requests, silence, nothing
+// but unreadable replies: only a valid reply counts as a sign of life) stops the job with a SerialError that
+// says what happened at which line.
 #pragma once
 
 #include <atomic>
@@ -107,6 +108,9 @@ class MarlinClient {
     int max_requests_of_same_line = 12;              // the same line requested again and again: give up
     std::size_t history_lines = 4096;                // sent lines kept for resends
     std::chrono::milliseconds connect_timeout{5000};
+    // Unreadable lines in a row, with no valid reply among them, after which the link counts as talking noise
+    // (wrong baud rate, a bad cable): a valid reply is one of the kinds the parser knows, not garbage.
+    int max_unreadable_lines = 100;
     std::vector<std::string> long_commands{"G28", "G29", "M109", "M190", "M400", "G4", "M600", "M303", "M191"};
     const SteadyClock* clock = nullptr;  // null: std::chrono::steady_clock; else it must outlive the client
     // Throws ConfigError naming the bad field.
@@ -175,6 +179,7 @@ class MarlinClient {
   std::chrono::milliseconds remaining(TimePoint deadline) const;
   double seconds_since_start() const;
   std::string describe_line(long long line_number);
+  std::string describe_wait();  // "while waiting for line N12 (G1 X1)"
 
   SerialPort& port_;
   Options options_;
@@ -201,7 +206,8 @@ class MarlinClient {
   int sent_since_buffer_report_ = 0;
 
   // Timeouts.
-  TimePoint last_activity_;
+  TimePoint last_activity_;      // the last valid reply
+  int unreadable_lines_ = 0;     // garbage lines since then
   bool keepalive_seen_ = false;  // the firmware sent busy: or periodic temperatures at least once
   std::optional<long long> probe_line_;
   int probes_without_reply_ = 0;
