@@ -837,13 +837,9 @@ bool VirtualFirmware::continue_blocked() {
       break;
     }
   }
-  if (done) {
-    const bool was_homing = wait_ == Wait::homing;
-    wait_ = Wait::none;
-    if (was_homing) homed_ = true;
-    return true;
-  }
-  // Heating waits report temperatures every second; everything else keeps the host alive with busy.
+  // Heating waits report temperatures every second; everything else keeps the host alive with busy. Before the
+  // wait ends: one that lasted beyond the interval printed its keepalive, however coarse the simulation's steps
+  // (at a high speed-up one step can span the whole wait).
   if (wait_ == Wait::heating_hotend || wait_ == Wait::heating_bed) {
     if (now_s_ >= next_temperature_report_s_) {
       emit(temperature_report() + " W:?");
@@ -852,6 +848,12 @@ bool VirtualFirmware::continue_blocked() {
   } else if (now_s_ >= next_busy_s_) {
     emit("echo:busy: processing");
     next_busy_s_ = now_s_ + options_.busy_interval_s;
+  }
+  if (done) {
+    const bool was_homing = wait_ == Wait::homing;
+    wait_ = Wait::none;
+    if (was_homing) homed_ = true;
+    return true;
   }
   return false;
 }

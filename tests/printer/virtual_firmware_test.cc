@@ -132,6 +132,28 @@ TEST_CASE("heating follows the thermal model and M109/M190 block until reached",
   CHECK(*reply.temperatures[1].target_c == 60.0);
 }
 
+TEST_CASE("a wait longer than the keepalive interval prints its keepalive, however coarse the steps",
+          "[printer][firmware]") {
+  // At a high speed-up the runner advances the firmware by many simulated seconds at a time; Marlin would have
+  // printed temperatures during a heating wait and busy lines during homing, so the host must see them too.
+  Bench bench;
+  bench.send(0, "M110 N0");
+  bench.send(1, "M140 S60");
+  bench.firmware.receive(frame_marlin_line(2, "M190 S60") + "\n");
+  bench.firmware.advance(0.001);
+  bench.firmware.advance(100.0);  // one step across the whole 40 s wait
+  const auto heating = bench.splitter.feed(bench.firmware.take_output());
+  REQUIRE_FALSE(heating.empty());
+  CHECK(parse_marlin_reply(heating.front()).kind == MarlinReply::Kind::temperature);
+  CHECK(heating.back() == "ok");
+  bench.firmware.receive(frame_marlin_line(3, "G1 X200 Y200 F6000") + "\n" + frame_marlin_line(4, "G28") + "\n");
+  bench.firmware.advance(100.001);
+  bench.firmware.advance(200.0);  // homing takes 8.3 s
+  const auto homing = bench.splitter.feed(bench.firmware.take_output());
+  CHECK(count(homing, "echo:busy: processing") >= 1);
+  CHECK(homing.back() == "ok");
+}
+
 TEST_CASE("ADVANCED_OK reports line, planner and buffer", "[printer][firmware]") {
   VirtualFirmware::Options options;
   options.advanced_ok = true;
