@@ -45,6 +45,9 @@ struct RunReport {
   bool position_matches = false;
   std::string error;
   double seconds = 0.0;
+  double clean_seconds = -1.0;    // the same file over a clean link (--compare-clean), else negative
+  bool clean_exact = false;
+  long long stall_timeout_ms = 0;  // the client's stall timeout at the end of the run
   bool ok() const { return error.empty() && stream_exact && position_matches; }
 };
 
@@ -60,8 +63,14 @@ bool same_position(const PositionReport& reported, const AxesPosition& expected)
          near(reported.z_mm, expected.z_mm) && near(reported.e_mm, expected.e_mm);
 }
 
+struct LinkTimeouts {
+  std::chrono::milliseconds reply{10000};  // the stall timeout's ceiling (the client's default)
+  std::chrono::milliseconds floor{2};      // and its floor: at this speed-up a round trip takes well under 1 ms
+  double round_trip_factor = 4.0;
+};
+
 RunReport soak_file(const std::filesystem::path& file, const FaultOptions& faults, double speedup,
-                    std::chrono::milliseconds reply_timeout, const std::optional<Injection>& injection) {
+                    const LinkTimeouts& timeouts, const std::optional<Injection>& injection) {
   RunReport report;
   report.file = file.filename().string();
   std::string text = read_file(file);
@@ -99,10 +108,12 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
   VirtualPrinterRunner printer(options);
   const auto port = open_serial_port(printer.slave_path(), 115200);
   MarlinClient::Options client_options;
-  client_options.reply_timeout = reply_timeout;
+  client_options.reply_timeout = timeouts.reply;
+  client_options.min_reply_timeout = timeouts.floor;
+  client_options.round_trip_factor = timeouts.round_trip_factor;
   // At this speed-up even G28 or M109 take milliseconds of real time.
-  client_options.long_command_timeout = std::chrono::milliseconds(250);
-  client_options.probe_timeout = std::max(reply_timeout * 4, std::chrono::milliseconds(300));
+  client_options.long_command_timeout = std::max(timeouts.reply, std::chrono::milliseconds(250));
+  client_options.probe_timeout = std::max(timeouts.reply / 4, std::chrono::milliseconds(300));
   client_options.probe_attempts = 6;  // a loaded machine may starve the printer thread for a while
   client_options.resend_ok_grace = std::chrono::milliseconds(5);
   MarlinClient client(*port, client_options);
@@ -144,6 +155,7 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
   printer.stop();
   report.firmware = printer.statistics();
   report.client = client.statistics();
+  report.stall_timeout_ms = client.stall_timeout().count();
 
   // Exactly once: the firmware's numbered executions are the client's numbered lines, and the job's share of
   // them is the file's command stream.
@@ -184,7 +196,10 @@ int main(int argc, char** argv) {
       "busy_storm_lines=40,slow_read=0.0005,slow_read_ms=20";
   std::uint64_t seed = 1;
   double speedup = 100000.0;
-  int timeout_ms = 25;
+  LinkTimeouts timeouts;
+  int timeout_ms = static_cast<int>(timeouts.reply.count());
+  int floor_ms = static_cast<int>(timeouts.floor.count());
+  bool compare_clean = false;
   std::string only;
   bool json = false;
   bool verbose = false;
@@ -194,13 +209,19 @@ int main(int argc, char** argv) {
   app.add_option("--faults", fault_spec, "Fault spec for the virtual printer");
   app.add_option("--seed", seed, "Base seed (file i uses seed + i)");
   app.add_option("--speedup", speedup, "Simulated seconds per real second");
-  app.add_option("--timeout-ms", timeout_ms, "Client reply timeout before an M105 probe");
+  app.add_option("--timeout-ms", timeout_ms, "Longest silence before an M105 probe (the stall timeout's ceiling)");
+  app.add_option("--min-timeout-ms", floor_ms, "Shortest stall timeout (its floor; the ceiling makes it fixed)");
+  app.add_option("--round-trip-factor", timeouts.round_trip_factor,
+                 "Stall timeout = factor x the 99th percentile of the link's silences");
+  app.add_flag("--compare-clean", compare_clean, "Also print each file over a clean link, and compare the times");
   app.add_option("--only", only, "Only files whose name contains this");
   app.add_flag("--json", json, "Print the results as JSON");
   app.add_flag("--no-injection", no_injection, "Stream the files as they are, without scan blocks");
   app.add_option("--profile", profile_path, "Profile for the scan injector (machine and scan_plan sections)");
   app.add_flag("-v,--verbose", verbose, "Log every resend and stall as it happens");
   CLI11_PARSE(app, argc, argv);
+  timeouts.reply = std::chrono::milliseconds(timeout_ms);
+  timeouts.floor = std::chrono::milliseconds(floor_ms);
   spdlog::set_level(verbose ? spdlog::level::warn : spdlog::level::err);
 
   const std::filesystem::path folder = std::filesystem::path(data_dir) / "gcode";
@@ -222,12 +243,19 @@ int main(int argc, char** argv) {
       if (!only.empty() && file.filename().string().find(only) == std::string::npos) continue;
       FaultOptions faults = base;
       faults.seed = seed + index++;
-      reports.push_back(soak_file(file, faults, speedup, std::chrono::milliseconds(timeout_ms), injection));
+      reports.push_back(soak_file(file, faults, speedup, timeouts, injection));
+      if (compare_clean) {
+        FaultOptions clean;
+        clean.seed = faults.seed;
+        const RunReport clean_run = soak_file(file, clean, speedup, timeouts, injection);
+        reports.back().clean_seconds = clean_run.seconds;
+        reports.back().clean_exact = clean_run.ok();
+      }
       if (!json)
         std::fprintf(stderr, "%s: %s\n", reports.back().file.c_str(), reports.back().ok() ? "exact" : "FAILED");
     }
     bool all_ok = true;
-    for (const auto& report : reports) all_ok = all_ok && report.ok();
+    for (const auto& report : reports) all_ok = all_ok && report.ok() && (!compare_clean || report.clean_exact);
     if (json) {
       nlohmann::json out = nlohmann::json::array();
       for (const auto& r : reports) {
@@ -242,6 +270,9 @@ int main(int argc, char** argv) {
                        {"first_mismatch", r.first_mismatch},
                        {"error", r.error},
                        {"seconds", r.seconds},
+                       {"clean_seconds", r.clean_seconds},
+                       {"clean_exact", r.clean_exact},
+                       {"stall_timeout_ms", r.stall_timeout_ms},
                        {"injected",
                         {{"corrupted_to_printer", r.firmware.received_lines_corrupted},
                          {"corrupted_to_host", r.firmware.sent_lines_corrupted},
@@ -314,6 +345,22 @@ int main(int argc, char** argv) {
                 (unsigned long long)total_client.duplicate_resends_ignored, (unsigned long long)total_client.stalls,
                 (unsigned long long)total_client.unexpected_oks, (unsigned long long)total_client.garbage_lines,
                 all_ok ? "yes" : "NO", total_seconds);
+    if (compare_clean) {
+      std::printf("\n%-30s %7s | %8s %8s %8s | %6s %7s | %-11s\n", "file", "cmds", "clean s", "faulty s", "extra",
+                  "stalls", "stallTO", "exact c/f");
+      double clean_total = 0.0;
+      for (const auto& r : reports) {
+        clean_total += r.clean_seconds;
+        std::printf("%-30s %7zu | %8.1f %8.1f %+7.1f%% | %6llu %5lldms | %-3s / %-3s\n", r.file.c_str(), r.commands,
+                    r.clean_seconds, r.seconds, 100.0 * (r.seconds - r.clean_seconds) / r.clean_seconds,
+                    (unsigned long long)r.client.stalls, r.stall_timeout_ms, r.clean_exact ? "yes" : "NO",
+                    r.ok() ? "yes" : "NO");
+      }
+      std::printf("%-30s %7zu | %8.1f %8.1f %+7.1f%% | %6llu\n", "total", total_commands, clean_total, total_seconds,
+                  100.0 * (total_seconds - clean_total) / clean_total, (unsigned long long)total_client.stalls);
+      std::printf("clean s / faulty s = wall time over a clean link / with the faults, stallTO = the stall timeout the\n"
+                  "client had learnt at the end of the faulty run.\n");
+    }
     std::printf(
         "injected: cor>fw/cor>h = lines corrupted towards firmware/host, drop/dup = oks dropped/duplicated,\n"
         "rs-ok = Resends without ok, storm = busy storms, slow = slow reads; survived: resend = Resends\n"

@@ -226,7 +226,9 @@ void add_printer_commands(CLI::App& app) {
       ->check(CLI::PositiveNumber);
   send_command->add_option("--window", send->window, "Commands in flight (1; more only for ADVANCED_OK firmware)")
       ->check(CLI::Range(1, 64));
-  send_command->add_option("--timeout", send->timeout_s, "Seconds of silence before probing with M105")
+  send_command
+      ->add_option("--timeout", send->timeout_s,
+                   "Longest silence before probing with M105 (sooner once the link's round trips are known)")
       ->check(CLI::PositiveNumber);
   send_command->add_option("--log", send->log, "Write the command log (sent/acknowledged) as JSON lines");
   send_command->callback([send] { run_send(*send); });

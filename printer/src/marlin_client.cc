@@ -49,6 +49,8 @@ void MarlinClient::Options::check() const {
   };
   if (window < 1 || window > 64) fail("window", "must be within [1, 64]");
   if (reply_timeout.count() <= 0) fail("reply_timeout", "must be positive");
+  if (min_reply_timeout.count() <= 0) fail("min_reply_timeout", "must be positive");
+  if (!(round_trip_factor >= 1.0 && round_trip_factor <= 1000.0)) fail("round_trip_factor", "must be within [1, 1000]");
   if (long_command_timeout < reply_timeout) fail("long_command_timeout", "must be at least reply_timeout");
   if (probe_timeout.count() <= 0) fail("probe_timeout", "must be positive");
   if (probe_attempts < 1) fail("probe_attempts", "must be at least 1");
@@ -60,7 +62,7 @@ void MarlinClient::Options::check() const {
 
 MarlinClient::MarlinClient(SerialPort& port, Options options) : port_(port), options_(std::move(options)) {
   options_.check();
-  started_ = last_activity_ = now();
+  started_ = silence_started_ = now();
 }
 
 MarlinClient::TimePoint MarlinClient::now() const {
@@ -129,6 +131,51 @@ std::uint64_t MarlinClient::enqueue(std::string_view gcode_line, CommandOrigin o
   return records_.back().id;
 }
 
+void MarlinClient::SilenceStatistics::add(std::chrono::microseconds silence) {
+  constexpr std::size_t kKept = 256;
+  constexpr std::size_t kEnough = 8;
+  recent_.push_back(silence);
+  if (recent_.size() > kKept) recent_.pop_front();
+  if (recent_.size() < kEnough) return;
+  std::vector<std::chrono::microseconds> sorted(recent_.begin(), recent_.end());
+  const std::size_t rank = (sorted.size() * 99 + 99) / 100 - 1;  // nearest rank of the 99th percentile
+  std::nth_element(sorted.begin(), sorted.begin() + static_cast<std::ptrdiff_t>(rank), sorted.end());
+  high_percentile_ = sorted[rank];
+}
+
+std::chrono::milliseconds MarlinClient::adaptive_timeout(const SilenceStatistics& silences) const {
+  const std::optional<std::chrono::microseconds> high = silences.high_percentile();
+  if (!high) return options_.reply_timeout;
+  const auto scaled = std::chrono::duration_cast<std::chrono::milliseconds>(
+      std::chrono::duration<double, std::micro>(static_cast<double>(high->count()) * options_.round_trip_factor));
+  return std::clamp(scaled, std::min(options_.min_reply_timeout, options_.reply_timeout), options_.reply_timeout);
+}
+
+bool MarlinClient::working_wait() const { return busy_since_ok_ || long_command_in_flight(); }
+
+std::chrono::milliseconds MarlinClient::fixed_timeout() const {
+  return working_wait() && !keepalive_seen_ ? options_.long_command_timeout : options_.reply_timeout;
+}
+
+std::chrono::milliseconds MarlinClient::current_stall_timeout() const {
+  // Firmware that keeps the host informed (busy: / temperature lines) is never silent for long while working, so
+  // its silence means a lost reply even during a long command; without such signs long commands get long_timeout.
+  if (!working_wait()) return adaptive_timeout(reply_silences_);
+  if (!keepalive_seen_) return options_.long_command_timeout;
+  return adaptive_timeout(keepalive_silences_);
+}
+
+void MarlinClient::note_valid_reply(TimePoint at) {
+  // A silence that ended in a reply is a sample of how long this link keeps quiet; not the silence of a stall,
+  // which ends in the probe's answer (its length is the timeout's doing, and would feed back into it).
+  if (in_flight() > 0 && probe_lines_.empty()) {
+    const auto silence = std::chrono::duration_cast<std::chrono::microseconds>(at - silence_started_);
+    (working_wait() ? keepalive_silences_ : reply_silences_).add(silence);
+  }
+  silence_started_ = at;
+  unreadable_lines_ = 0;
+}
+
 bool MarlinClient::long_command_in_flight() const {
   if (history_.empty()) return false;
   for (long long line = acknowledged_through_ + 1; line < send_cursor_; ++line) {
@@ -149,6 +196,7 @@ void MarlinClient::transmit(long long line_number) {
   const std::string framed = frame_marlin_line(line_number, record->command);
   if (framed.size() + 1 > kMarlinMaxCommandBytes) fail("line too long for the firmware: " + framed);
   port_.write(framed + "\n");
+  if (line_number == acknowledged_through_ + 1) silence_started_ = now();  // the wait for a reply starts here
   if (record->times_sent == 0) record->first_sent_s = seconds_since_start();
   ++record->times_sent;
   if (record->state == CommandRecord::State::queued) record->state = CommandRecord::State::sent;
@@ -184,6 +232,7 @@ void MarlinClient::transmit_ready_lines() {
 
 void MarlinClient::acknowledge_through(long long line_number) {
   line_number = std::min(line_number, send_cursor_ - 1);
+  if (acknowledged_through_ < line_number) busy_since_ok_ = false;
   while (acknowledged_through_ < line_number) {
     ++acknowledged_through_;
     if (CommandRecord* record = record_for_line(acknowledged_through_)) {
@@ -195,9 +244,9 @@ void MarlinClient::acknowledge_through(long long line_number) {
     same_line_requests_ = 0;  // progress past the requested line
     duplicate_requests_expected_ = 0;
   }
-  if (probe_line_ && acknowledged_through_ >= *probe_line_) {
-    probe_line_.reset();
-    probes_without_reply_ = 0;
+  if (!probe_lines_.empty() && acknowledged_through_ >= probe_lines_.front()) {
+    probe_lines_.clear();  // the stall is over; later probes are in flight like any line, answered in turn
+    probes_unanswered_ = 0;
   }
 }
 
@@ -216,11 +265,10 @@ void MarlinClient::handle_ok(const MarlinReply& reply) {
     ++statistics_.oks_after_resend_swallowed;
     return;
   }
-  if (probe_line_ && !reply.temperatures.empty()) {
-    // The probe's answer: the firmware works in order, so everything sent before the probe is done (a line it
-    // rejected would have been answered with a Resend, or will be when the next line arrives).
-    probes_without_reply_ = 0;
-    acknowledge_through(*probe_line_);
+  if (!probe_lines_.empty() && !reply.temperatures.empty()) {
+    // A probe's answer, the oldest probe's (the firmware works in order): everything sent before it is done (a
+    // line it rejected would have been answered with a Resend, or will be when the next line arrives).
+    acknowledge_through(probe_lines_.front());
     return;
   }
   if (in_flight() == 0) {
@@ -282,7 +330,10 @@ void MarlinClient::handle_resend(const MarlinReply& reply) {
   // waiting for them would deadlock a window of one, so they count as done (a late ok is then unexpected).
   if (acknowledged_through_ > requested - 1) acknowledged_through_ = requested - 1;
   acknowledge_through(requested - 1);
-  if (probe_line_ && *probe_line_ >= requested) probe_line_.reset();
+  if (!probe_lines_.empty() && probe_lines_.back() >= requested) {
+    probe_lines_.clear();  // the firmware answered; the probes are among the lines to retransmit
+    probes_unanswered_ = 0;
+  }
   reported_buffer_free_.reset();
 }
 
@@ -301,8 +352,7 @@ void MarlinClient::handle_line(const std::string& line) {
            describe_wait() + "; is the baud rate right, the cable sound?");
     }
   } else if (reply.kind != Kind::other) {
-    last_activity_ = now();
-    unreadable_lines_ = 0;
+    note_valid_reply(now());
   }
   std::optional<long long> error_last_line;
   switch (reply.kind) {
@@ -315,6 +365,7 @@ void MarlinClient::handle_line(const std::string& line) {
     case Kind::busy:
       ++statistics_.busy_lines;
       keepalive_seen_ = true;
+      busy_since_ok_ = true;
       break;
     case Kind::wait:
       break;
@@ -374,39 +425,41 @@ void MarlinClient::send_probe() {
   // rewound by a Resend and not yet retransmitted go first (Marlin takes N only after N-1); without them the
   // probe would wait behind a line whose ok was lost, and the link would stall for good.
   while (send_cursor_ <= line_number) transmit(send_cursor_++);
-  probe_line_ = line_number;
-  probe_deadline_ = now() + options_.probe_timeout;
+  probe_lines_.push_back(line_number);
+  // The first probe's answer gets the stall timeout, each further one twice the last wait, up to probe_timeout.
+  // A keepalive does not restart the doubling: a false alarm during a long wait costs a few probes, not a flood.
+  probe_wait_ = std::min(probes_unanswered_ == 0 ? current_stall_timeout() : probe_wait_ * 2, options_.probe_timeout);
+  probe_deadline_ = now() + probe_wait_;
+  ++probes_unanswered_;
   ++statistics_.probes_sent;
 }
 
 void MarlinClient::check_timeouts() {
   const TimePoint current = now();
-  if (probe_line_) {
-    if (current < probe_deadline_ || current < last_activity_ + options_.probe_timeout) return;
-    if (++probes_without_reply_ >= options_.probe_attempts) {
-      const std::string silence =
-          std::to_string(std::chrono::duration_cast<std::chrono::milliseconds>(current - last_activity_).count()) +
-          " ms";
-      const std::string probes = std::to_string(probes_without_reply_) + " M105 probes unanswered";
+  const auto silence = current - silence_started_;
+  if (!probe_lines_.empty()) {
+    const auto give_up = fixed_timeout() + options_.probe_attempts * options_.probe_timeout;
+    if (probes_unanswered_ >= options_.probe_attempts && silence >= give_up) {
+      const std::string silent_for =
+          std::to_string(std::chrono::duration_cast<std::chrono::milliseconds>(silence).count()) + " ms";
+      const std::string probes = std::to_string(probes_unanswered_) + " M105 probes unanswered";
       if (unreadable_lines_ > 0) {
-        fail("the printer sends no valid replies: nothing readable for " + silence + " (" +
+        fail("the printer sends no valid replies: nothing readable for " + silent_for + " (" +
              std::to_string(unreadable_lines_) + " unreadable lines) " + describe_wait() + ", " + probes +
              "; is the baud rate right, the cable sound?");
       }
-      fail("printer not responding: no reply for " + silence + " " + describe_wait() + ", " + probes);
+      fail("printer not responding: no reply for " + silent_for + " " + describe_wait() + ", " + probes);
     }
+    if (current < probe_deadline_ || silence < probe_wait_) return;
     send_probe();
     return;
   }
   if (in_flight() == 0) return;
-  // Firmware that keeps the host informed (busy: / temperature lines) is never silent while working, so its
-  // silence means a lost reply even during a long command; without such signs long commands get long_timeout.
-  const auto timeout =
-      long_command_in_flight() && !keepalive_seen_ ? options_.long_command_timeout : options_.reply_timeout;
-  if (current < last_activity_ + timeout) return;
+  const auto timeout = current_stall_timeout();
+  if (silence < timeout) return;
   ++statistics_.stalls;
-  spdlog::warn("no reply for {} ms while waiting for {}; probing with M105",
-               std::chrono::duration_cast<std::chrono::milliseconds>(current - last_activity_).count(),
+  spdlog::warn("no reply for {} ms (stall timeout {} ms) while waiting for {}; probing with M105",
+               std::chrono::duration_cast<std::chrono::milliseconds>(silence).count(), timeout.count(),
                describe_line(acknowledged_through_ + 1));
   send_probe();
 }
@@ -417,6 +470,12 @@ void MarlinClient::poll(std::chrono::milliseconds max_wait) {
   transmit_ready_lines();
   auto wait = max_wait;
   if (awaiting_resend_ok_) wait = std::min(wait, remaining(resend_ok_deadline_) + std::chrono::milliseconds(1));
+  // Wake up for the next timeout: with a stall timeout of a few milliseconds, a 50 ms read would be the delay.
+  if (!probe_lines_.empty()) {
+    wait = std::min(wait, remaining(probe_deadline_) + std::chrono::milliseconds(1));
+  } else if (in_flight() > 0) {
+    wait = std::min(wait, remaining(silence_started_ + current_stall_timeout()) + std::chrono::milliseconds(1));
+  }
   const std::string bytes = port_.read(4096, wait);
   for (const std::string& line : splitter_.feed(bytes)) {
     handle_line(line);
@@ -468,7 +527,7 @@ void MarlinClient::connect() {
           history_.clear();
           next_line_number_ = send_cursor_ = 1;
           acknowledged_through_ = 0;
-          last_activity_ = now();
+          silence_started_ = now();
           connected_ = true;
           return;
         }
@@ -538,22 +597,32 @@ StreamResult MarlinClient::stream(const std::vector<std::string>& lines, const S
 
 PositionReport MarlinClient::synchronize_motion() {
   wait_for(enqueue("M400", CommandOrigin::host));
-  // Replies carry no checksum and a damaged digit still parses, so the position counts only when two reports
-  // in a row agree (after M400 the head stands still, so they must).
+  // Replies carry no checksum and a damaged digit still parses, so the position counts only when two readable
+  // reports in a row agree (after M400 the head stands still, so they must; an unreadable one between them
+  // proves nothing, and on a noisy link is common).
+  constexpr int kReadableReports = 8;
+  constexpr int kAttempts = 32;
   std::optional<PositionReport> previous;
-  for (int attempt = 0; attempt < 8; ++attempt) {
+  int readable = 0;
+  int asked = 0;
+  for (; asked < kAttempts && readable < kReadableReports; ++asked) {
     // Only a report that arrives after this M114 was queued counts (an older one may predate the moves).
     const std::uint64_t reports_before = position_report_count_;
     wait_for(enqueue("M114", CommandOrigin::host));
     // A stray ok (duplicated, or owed to an earlier line) can acknowledge the M114 before its report arrives;
-    // the report then follows shortly, ahead of the M114's own ok.
-    const auto grace_end = now() + std::max(options_.resend_ok_grace * 4, std::chrono::milliseconds(100));
-    while (position_report_count_ == reports_before && now() < grace_end) poll(std::chrono::milliseconds(10));
+    // the report then follows shortly, ahead of the M114's own ok: within a round trip, i.e. before the link
+    // would count a reply as lost.
+    const auto grace =
+        std::min(std::max(options_.resend_ok_grace * 4, std::chrono::milliseconds(100)), stall_timeout());
+    const auto grace_end = now() + grace;
+    while (position_report_count_ == reports_before && now() < grace_end) {
+      poll(std::min(std::chrono::milliseconds(10), remaining(grace_end) + std::chrono::milliseconds(1)));
+    }
     if (position_report_count_ == reports_before) {
       spdlog::warn("M114 acknowledged without a readable position report; asking again");
-      previous.reset();
       continue;
     }
+    ++readable;
     const PositionReport& report = last_position_;
     if (previous && previous->x_mm == report.x_mm && previous->y_mm == report.y_mm && previous->z_mm == report.z_mm &&
         previous->e_mm == report.e_mm) {
@@ -562,7 +631,8 @@ PositionReport MarlinClient::synchronize_motion() {
     if (previous) spdlog::warn("two M114 reports disagree (a damaged reply); asking again");
     previous = report;
   }
-  fail("no two agreeing M114 position reports after 8 attempts");
+  fail("no two agreeing M114 position reports: " + std::to_string(readable) + " readable ones in the replies to " +
+       std::to_string(asked) + " M114s");
 }
 
 void MarlinClient::emergency_stop() {

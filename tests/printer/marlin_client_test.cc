@@ -2,6 +2,7 @@
 // the client put on the wire and answers like (mis)behaving firmware would.
 #include "layerscan/printer/marlin_client.h"
 
+#include <atomic>
 #include <catch2/catch.hpp>
 #include <random>
 #include <thread>
@@ -450,4 +451,251 @@ TEST_CASE("connecting to a printer that answers only with noise says so", "[prin
   });
   CHECK_THROWS_WITH(client.connect(), Catch::Contains("sends no valid replies") && Catch::Contains("M110"));
   printer.join();
+}
+
+namespace {
+
+// The production timeouts (10 s reply, 3 s probe, 3 probes, 600 s long commands) on a manual clock.
+MarlinClient::Options production_options(const ManualClock& clock) {
+  MarlinClient::Options options;
+  options.min_reply_timeout = 200ms;
+  options.round_trip_factor = 4.0;
+  options.clock = &clock;
+  return options;
+}
+
+// Polls (the clock standing still) until the client has read what the printer wrote and has nothing in flight.
+void settle(MarlinClient& client) {
+  for (int i = 0; i < 200 && !client.idle(); ++i) poll_once(client, 10ms);
+}
+
+// `count` commands, each acknowledged `round_trip` after it went out.
+void exchange(Link& link, MarlinClient& client, ManualClock& clock, int count, std::chrono::milliseconds round_trip) {
+  for (int i = 0; i < count; ++i) {
+    client.enqueue("G1 X" + std::to_string(i));
+    poll_once(client);
+    clock.advance(round_trip);
+    link.reply("ok\n");
+    settle(client);
+  }
+  link.sent();
+}
+
+// Advances the clock in 50 ms steps until the client writes something; returns how long that took (capped).
+std::chrono::milliseconds time_to_next_line(Link& link, MarlinClient& client, ManualClock& clock,
+                                            std::vector<std::string>& written, std::chrono::milliseconds cap) {
+  std::chrono::milliseconds waited{0};
+  written.clear();
+  while (written.empty() && waited < cap) {
+    clock.advance(50ms);
+    waited += 50ms;
+    poll_once(client);
+    written = link.sent(10ms);
+  }
+  return waited;
+}
+
+const char* const kProbeAnswer = "ok T:20.00 /0.00 B:20.00 /0.00 @:0 B@:0\n";
+
+}  // namespace
+
+TEST_CASE("a lost ok is probed after a few of the link's round trips, not after reply_timeout",
+          "[printer][client][timeout][adaptive]") {
+  ManualClock clock;
+  Link link;
+  auto client = connect(link, production_options(clock));
+  exchange(link, *client, clock, 40, 100ms);  // this link answers in 100 ms
+  client->enqueue("G1 X100");
+  poll_once(*client);
+  REQUIRE(link.sent() == std::vector<std::string>{framed(41, "G1 X100")});
+  // Its ok is lost: the probe follows 4 round trips later, not after the 10 s ceiling.
+  std::vector<std::string> written;
+  CHECK(time_to_next_line(link, *client, clock, written, 12000ms) == 400ms);
+  CHECK(written == std::vector<std::string>{framed(42, "M105")});
+  link.reply(kProbeAnswer);
+  settle(*client);
+  CHECK(client->idle());
+  CHECK(client->statistics().stalls == 1);
+  CHECK(client->stall_timeout() == 400ms);
+}
+
+TEST_CASE("stalls one after another do not stretch the stall timeout", "[printer][client][timeout][adaptive]") {
+  ManualClock clock;
+  Link link;
+  auto client = connect(link, production_options(clock));
+  exchange(link, *client, clock, 40, 30ms);  // 4 x 30 ms is under the floor: 200 ms
+  long long line = 41;
+  for (int lost = 0; lost < 10; ++lost) {
+    INFO("lost ok " << lost + 1);
+    client->enqueue("G1 Y" + std::to_string(lost));
+    poll_once(*client);
+    REQUIRE(link.sent() == std::vector<std::string>{framed(line++, "G1 Y" + std::to_string(lost))});
+    std::vector<std::string> written;
+    CHECK(time_to_next_line(link, *client, clock, written, 12000ms) == 200ms);
+    CHECK(written == std::vector<std::string>{framed(line++, "M105")});
+    clock.advance(30ms);
+    link.reply(kProbeAnswer);
+    settle(*client);
+    REQUIRE(client->idle());
+  }
+  CHECK(client->statistics().stalls == 10);
+  CHECK(client->stall_timeout() == 200ms);
+}
+
+TEST_CASE("a lost ok of a long command is probed after a few of the firmware's keepalive intervals",
+          "[printer][client][timeout][adaptive]") {
+  ManualClock clock;
+  Link link;
+  auto client = connect(link, production_options(clock));
+  exchange(link, *client, clock, 40, 20ms);
+  // Homing, with the firmware saying it is busy every 250 ms: the link learns how long a working firmware is quiet.
+  client->enqueue("G28");
+  poll_once(*client);
+  for (int i = 0; i < 12; ++i) {
+    clock.advance(250ms);
+    link.reply("echo:busy: processing\n");
+    for (int k = 0; k < 20 && client->statistics().busy_lines < static_cast<std::uint64_t>(i + 1); ++k) {
+      poll_once(*client, 10ms);
+    }
+  }
+  link.reply("ok\n");
+  settle(*client);
+  link.sent();
+  // An M400 whose ok is lost: probed after 4 keepalive intervals (1 s), not after the 10 s ceiling.
+  client->enqueue("M400");
+  poll_once(*client);
+  REQUIRE(link.sent() == std::vector<std::string>{framed(42, "M400")});
+  std::vector<std::string> written;
+  CHECK(time_to_next_line(link, *client, clock, written, 12000ms) == 1000ms);
+  CHECK(written == std::vector<std::string>{framed(43, "M105")});
+}
+
+TEST_CASE("long commands keep their long rule while the stall timeout is short",
+          "[printer][client][timeout][adaptive]") {
+  ManualClock clock;
+  Link link;
+  MarlinClient::Options options = production_options(clock);
+  options.long_command_timeout = 60000ms;
+  auto client = connect(link, options);
+  exchange(link, *client, clock, 40, 20ms);
+  REQUIRE(client->stall_timeout() == 200ms);
+  // Heating without keepalives: silence is what this firmware does while it waits, for up to a minute.
+  client->enqueue("M190 S60");
+  poll_once(*client);
+  link.sent();
+  for (int i = 0; i < 50; ++i) {
+    clock.advance(1000ms);
+    poll_once(*client, 1ms);
+  }
+  CHECK(link.sent(10ms).empty());
+  link.reply("ok\n");
+  settle(*client);
+  // Homing with a busy line every 2 s (Marlin's HOST_KEEPALIVE): quiet for 2 s at a time is normal while working.
+  client->enqueue("G28");
+  poll_once(*client);
+  link.sent();
+  for (int i = 0; i < 12; ++i) {
+    clock.advance(2000ms);
+    link.reply("echo:busy: processing\n");
+    for (int k = 0; k < 20 && client->statistics().busy_lines < static_cast<std::uint64_t>(i + 1); ++k) {
+      poll_once(*client, 10ms);
+    }
+  }
+  link.reply("ok\n");
+  settle(*client);
+  CHECK(link.sent(10ms).empty());
+  CHECK(client->statistics().stalls == 0);
+  // Ordinary commands still get the short timeout.
+  CHECK(client->stall_timeout() == 200ms);
+}
+
+TEST_CASE("with a short stall timeout a silent printer still gets the full time before the link gives up",
+          "[printer][client][timeout][adaptive]") {
+  ManualClock clock;
+  Link link;
+  auto client = connect(link, production_options(clock));
+  exchange(link, *client, clock, 40, 20ms);
+  client->enqueue("G1 X100");
+  poll_once(*client);
+  link.sent();
+  std::string error;
+  std::chrono::milliseconds waited{0};
+  while (error.empty() && waited < 60000ms) {
+    clock.advance(50ms);
+    waited += 50ms;
+    error = poll_once(*client, 1ms);
+  }
+  CHECK_THAT(error, Catch::Contains("not responding") && Catch::Contains("G1 X100"));
+  // reply_timeout + probe_attempts x probe_timeout, as with fixed timeouts: 10 s + 3 x 3 s.
+  CHECK(waited == 19000ms);
+  // The probes back off (200 ms, doubling up to probe_timeout): a few, not one every 200 ms.
+  const auto probes = client->statistics().probes_sent;
+  CHECK(probes >= 3);
+  CHECK(probes <= 12);
+}
+
+TEST_CASE("a false alarm during a long wait costs a few probes, not a flood", "[printer][client][timeout][adaptive]") {
+  ManualClock clock;
+  Link link;
+  auto client = connect(link, production_options(clock));
+  exchange(link, *client, clock, 40, 20ms);
+  // The firmware's keepalives have been seen, and its long commands so far were quick (M400s ending at once).
+  link.reply("echo:busy: processing\n");
+  for (int i = 0; i < 10; ++i) {
+    client->enqueue("M400");
+    poll_once(*client);
+    clock.advance(20ms);
+    link.reply("ok\n");
+    settle(*client);
+  }
+  link.sent();
+  // Bed levelling for a minute, a busy line every 2 s (Marlin's HOST_KEEPALIVE): quieter than ever seen so far.
+  client->enqueue("G29");
+  poll_once(*client);
+  REQUIRE(link.sent() == std::vector<std::string>{framed(51, "G29")});
+  std::size_t probes = 0;
+  for (int second = 0; second < 60; ++second) {
+    for (int step = 0; step < 20; ++step) {
+      clock.advance(50ms);
+      REQUIRE(poll_once(*client, 1ms).empty());
+    }
+    probes += link.sent(1ms).size();
+    if (second % 2 == 1) link.reply("echo:busy: processing\n");
+  }
+  CHECK(probes >= 1);  // the silence was longer than this link's stall timeout: probed, once or a few times
+  CHECK(probes <= 5);
+  CHECK(client->failure().empty());
+}
+
+TEST_CASE("motion sync: unreadable reports between readable ones do not count against it", "[printer][client]") {
+  // With many damaged replies, a readable report often has an unreadable one on either side; any two readable
+  // reports after the M400 must agree, whatever came between them.
+  Link link;
+  auto client = connect(link);
+  const std::string report = "X:12.50 Y:30.00 Z:0.20 E:3.10 Count X:1000 Y:2400 Z:80\n";
+  const std::string damaged = "X:12.50 Y:30.00 Z:0.20 E:3.10 Co\x9ant X:1000 Y:2400 Z:80\n";
+  std::atomic<int> m114s{0};
+  std::atomic<bool> done{false};
+  std::thread printer([&] {
+    while (!done) {
+      for (const auto& line : link.sent(10ms)) {
+        const ReceivedLine received = parse_received_line(line);
+        if (received.command == "M400") link.reply("ok\n");
+        if (received.command == "M114") link.reply((m114s++ % 2 == 0 ? report : damaged) + "ok\n");
+      }
+    }
+  });
+  std::optional<PositionReport> position;
+  std::string error;
+  try {
+    position = client->synchronize_motion();
+  } catch (const layerscan::SerialError& e) {
+    error = e.what();
+  }
+  done = true;
+  printer.join();
+  INFO(error);
+  REQUIRE(position.has_value());
+  CHECK(position->y_mm == Approx(30.0));
+  CHECK(m114s == 3);  // readable, unreadable, readable
 }

@@ -98,11 +98,21 @@ class MarlinClient {
  public:
   struct Options {
     int window = 1;  // commands in flight; more than 1 only pays off with ADVANCED_OK firmware
-    std::chrono::milliseconds reply_timeout{10000};  // silence allowed for an ordinary command
-    // Silence allowed for the commands below, until the firmware is seen to send keepalives (busy: lines,
-    // temperatures while heating); from then on reply_timeout applies to them as well.
+    // Silence longer than the stall timeout means a lost reply: an M105 probe goes out. The stall timeout follows
+    // the link: round_trip_factor x the 99th percentile of its recent silences that ended in a reply, within
+    // [min_reply_timeout, reply_timeout]; reply_timeout alone until 8 replies were timed, or when it is below
+    // min_reply_timeout.
+    std::chrono::milliseconds reply_timeout{10000};
+    std::chrono::milliseconds min_reply_timeout{250};
+    double round_trip_factor = 4.0;
+    // Silence allowed for the commands below (and for one the firmware reports busy on), until the firmware is
+    // seen to send keepalives (busy: lines, temperatures while heating); from then on their stall timeout is
+    // learnt like the one above, from the firmware's silences while it works.
     std::chrono::milliseconds long_command_timeout{600000};
-    std::chrono::milliseconds probe_timeout{3000};  // per M105 probe after a stall
+    // The longest wait for a probe's answer: the waits start at the stall timeout and double. The printer counts
+    // as not responding once probe_attempts probes are unanswered and nothing valid came for reply_timeout (or
+    // long_command_timeout) + probe_attempts x probe_timeout, however short the stall timeout.
+    std::chrono::milliseconds probe_timeout{3000};
     int probe_attempts = 3;
     std::chrono::milliseconds resend_ok_grace{100};  // how long to wait for the ok that may follow a Resend
     int max_requests_of_same_line = 12;              // the same line requested again and again: give up
@@ -153,6 +163,8 @@ class MarlinClient {
   const std::vector<std::string>& host_actions() const { return host_actions_; }
   bool needs_homing() const { return needs_homing_; }
   bool idle() const;
+  // The silence after which an ordinary command counts as stalled, as learnt from the link so far.
+  std::chrono::milliseconds stall_timeout() const { return adaptive_timeout(reply_silences_); }
   // Empty while the link is usable; otherwise why it stopped.
   const std::string& failure() const { return failure_; }
 
@@ -161,6 +173,17 @@ class MarlinClient {
 
  private:
   using TimePoint = SteadyClock::time_point;
+
+  // Recent silences that ended in a valid reply (the last 256), and their 99th percentile.
+  class SilenceStatistics {
+   public:
+    void add(std::chrono::microseconds silence);
+    std::optional<std::chrono::microseconds> high_percentile() const { return high_percentile_; }
+
+   private:
+    std::deque<std::chrono::microseconds> recent_;
+    std::optional<std::chrono::microseconds> high_percentile_;  // from 8 samples on
+  };
 
   void transmit_ready_lines();
   void transmit(long long line_number);
@@ -174,6 +197,13 @@ class MarlinClient {
   void throw_if_failed() const;
   long long in_flight() const { return send_cursor_ - 1 - acknowledged_through_; }
   bool long_command_in_flight() const;
+  bool working_wait() const;  // a long command in flight, or the firmware said busy since the last ok
+  std::chrono::milliseconds adaptive_timeout(const SilenceStatistics& silences) const;
+  std::chrono::milliseconds current_stall_timeout() const;
+  // The stall timeout before any learning: reply_timeout, or long_command_timeout while a firmware without
+  // keepalives works.
+  std::chrono::milliseconds fixed_timeout() const;
+  void note_valid_reply(TimePoint at);
   CommandRecord* record_for_line(long long line_number);
   TimePoint now() const;
   std::chrono::milliseconds remaining(TimePoint deadline) const;
@@ -206,11 +236,15 @@ class MarlinClient {
   int sent_since_buffer_report_ = 0;
 
   // Timeouts.
-  TimePoint last_activity_;      // the last valid reply
-  int unreadable_lines_ = 0;     // garbage lines since then
+  TimePoint silence_started_;    // the last valid reply, or the transmission that ended an idle link
+  int unreadable_lines_ = 0;     // garbage lines since the last valid reply
   bool keepalive_seen_ = false;  // the firmware sent busy: or periodic temperatures at least once
-  std::optional<long long> probe_line_;
-  int probes_without_reply_ = 0;
+  bool busy_since_ok_ = false;
+  SilenceStatistics reply_silences_;      // waiting for ordinary commands
+  SilenceStatistics keepalive_silences_;  // waiting while the firmware works (working_wait())
+  std::deque<long long> probe_lines_;     // the probes of the current stall, oldest first
+  int probes_unanswered_ = 0;             // probes sent since a probe was last answered
+  std::chrono::milliseconds probe_wait_{0};
   TimePoint probe_deadline_{};
 
   std::uint64_t position_report_count_ = 0;
