@@ -10,8 +10,9 @@
 // Exactly-once delivery rests on the firmware: every line carries N and a checksum, and Marlin executes line N
 // only right after N-1. The host's bookkeeping (ok counting, probes) only decides *when* to send; whenever it
 // guesses wrong the firmware answers with a Resend that the host honours from its history. A condition the
-// host cannot resolve without guessing (reset, halt, implausible or endless resend requests, silence) stops
-// the job with a SerialError that says what happened at which line.
+// host cannot resolve without guessing (reset, halt, implausible or endless resend requests, silence, nothing
+// but unreadable replies: only a valid reply counts as a sign of life) stops the job with a SerialError that
+// says what happened at which line.
 #pragma once
 
 #include <atomic>
@@ -84,21 +85,44 @@ struct StreamCallbacks {
   bool synchronize = true;
 };
 
+// Where the client reads the time. Every timeout and the command log's times come from it, so tests can pass a
+// clock they advance themselves and make the client's timing decisions independent of the machine's load.
+class SteadyClock {
+ public:
+  using time_point = std::chrono::steady_clock::time_point;
+  virtual ~SteadyClock() = default;
+  virtual time_point now() const = 0;
+};
+
 class MarlinClient {
  public:
   struct Options {
     int window = 1;  // commands in flight; more than 1 only pays off with ADVANCED_OK firmware
-    std::chrono::milliseconds reply_timeout{10000};  // silence allowed for an ordinary command
-    // Silence allowed for the commands below, until the firmware is seen to send keepalives (busy: lines,
-    // temperatures while heating); from then on reply_timeout applies to them as well.
+    // Silence longer than the stall timeout means a lost reply: an M105 probe goes out. The stall timeout follows
+    // the link: round_trip_factor x the 99th percentile of its recent silences that ended in a reply, within
+    // [min_reply_timeout, reply_timeout]; reply_timeout alone until 8 replies were timed, or when it is below
+    // min_reply_timeout.
+    std::chrono::milliseconds reply_timeout{10000};
+    std::chrono::milliseconds min_reply_timeout{250};
+    double round_trip_factor = 4.0;
+    // Silence allowed for the commands below (and for one the firmware reports busy on), until the firmware is
+    // seen to send keepalives (busy: lines, temperatures while heating); from then on their stall timeout is
+    // learnt like the one above, from the firmware's silences while it works.
     std::chrono::milliseconds long_command_timeout{600000};
-    std::chrono::milliseconds probe_timeout{3000};  // per M105 probe after a stall
+    // The longest wait for a probe's answer: the waits start at the stall timeout and double. The printer counts
+    // as not responding once probe_attempts probes are unanswered and nothing valid came for reply_timeout (or
+    // long_command_timeout) + probe_attempts x probe_timeout, however short the stall timeout.
+    std::chrono::milliseconds probe_timeout{3000};
     int probe_attempts = 3;
     std::chrono::milliseconds resend_ok_grace{100};  // how long to wait for the ok that may follow a Resend
     int max_requests_of_same_line = 12;              // the same line requested again and again: give up
     std::size_t history_lines = 4096;                // sent lines kept for resends
     std::chrono::milliseconds connect_timeout{5000};
+    // Unreadable lines in a row, with no valid reply among them, after which the link counts as talking noise
+    // (wrong baud rate, a bad cable): a valid reply is one of the kinds the parser knows, not garbage.
+    int max_unreadable_lines = 100;
     std::vector<std::string> long_commands{"G28", "G29", "M109", "M190", "M400", "G4", "M600", "M303", "M191"};
+    const SteadyClock* clock = nullptr;  // null: std::chrono::steady_clock; else it must outlive the client
     // Throws ConfigError naming the bad field.
     void check() const;
   };
@@ -139,6 +163,8 @@ class MarlinClient {
   const std::vector<std::string>& host_actions() const { return host_actions_; }
   bool needs_homing() const { return needs_homing_; }
   bool idle() const;
+  // The silence after which an ordinary command counts as stalled, as learnt from the link so far.
+  std::chrono::milliseconds stall_timeout() const { return adaptive_timeout(reply_silences_); }
   // Empty while the link is usable; otherwise why it stopped.
   const std::string& failure() const { return failure_; }
 
@@ -146,7 +172,18 @@ class MarlinClient {
   std::string log_as_json_lines() const;
 
  private:
-  using Clock = std::chrono::steady_clock;
+  using TimePoint = SteadyClock::time_point;
+
+  // Recent silences that ended in a valid reply (the last 256), and their 99th percentile.
+  class SilenceStatistics {
+   public:
+    void add(std::chrono::microseconds silence);
+    std::optional<std::chrono::microseconds> high_percentile() const { return high_percentile_; }
+
+   private:
+    std::deque<std::chrono::microseconds> recent_;
+    std::optional<std::chrono::microseconds> high_percentile_;  // from 8 samples on
+  };
 
   void transmit_ready_lines();
   void transmit(long long line_number);
@@ -160,13 +197,23 @@ class MarlinClient {
   void throw_if_failed() const;
   long long in_flight() const { return send_cursor_ - 1 - acknowledged_through_; }
   bool long_command_in_flight() const;
+  bool working_wait() const;  // a long command in flight, or the firmware said busy since the last ok
+  std::chrono::milliseconds adaptive_timeout(const SilenceStatistics& silences) const;
+  std::chrono::milliseconds current_stall_timeout() const;
+  // The stall timeout before any learning: reply_timeout, or long_command_timeout while a firmware without
+  // keepalives works.
+  std::chrono::milliseconds fixed_timeout() const;
+  void note_valid_reply(TimePoint at);
   CommandRecord* record_for_line(long long line_number);
+  TimePoint now() const;
+  std::chrono::milliseconds remaining(TimePoint deadline) const;
   double seconds_since_start() const;
   std::string describe_line(long long line_number);
+  std::string describe_wait();  // "while waiting for line N12 (G1 X1)"
 
   SerialPort& port_;
   Options options_;
-  Clock::time_point started_ = Clock::now();
+  TimePoint started_;
   LineSplitter splitter_;
 
   std::vector<CommandRecord> records_;
@@ -182,18 +229,23 @@ class MarlinClient {
   int same_line_requests_ = 0;
   std::optional<long long> preceding_error_last_line_;
   bool awaiting_resend_ok_ = false;
-  Clock::time_point resend_ok_deadline_{};
+  TimePoint resend_ok_deadline_{};
 
   // ADVANCED_OK: free buffer slots reported by the last ok, and lines sent since.
   std::optional<int> reported_buffer_free_;
   int sent_since_buffer_report_ = 0;
 
   // Timeouts.
-  Clock::time_point last_activity_ = Clock::now();
+  TimePoint silence_started_;    // the last valid reply, or the transmission that ended an idle link
+  int unreadable_lines_ = 0;     // garbage lines since the last valid reply
   bool keepalive_seen_ = false;  // the firmware sent busy: or periodic temperatures at least once
-  std::optional<long long> probe_line_;
-  int probes_without_reply_ = 0;
-  Clock::time_point probe_deadline_{};
+  bool busy_since_ok_ = false;
+  SilenceStatistics reply_silences_;      // waiting for ordinary commands
+  SilenceStatistics keepalive_silences_;  // waiting while the firmware works (working_wait())
+  std::deque<long long> probe_lines_;     // the probes of the current stall, oldest first
+  int probes_unanswered_ = 0;             // probes sent since a probe was last answered
+  std::chrono::milliseconds probe_wait_{0};
+  TimePoint probe_deadline_{};
 
   std::uint64_t position_report_count_ = 0;
   PositionReport last_position_;
