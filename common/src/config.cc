@@ -80,8 +80,8 @@ long long ConfigNode::integer_in(const std::string& key, long long min, long lon
   const nlohmann::json* value = child(key);
   if (value == nullptr) fail(key, "missing (an integer is required)");
   // Unsigned values above LLONG_MAX would wrap in get<long long>(): compare before converting.
-  const bool too_large =
-      value->is_number_unsigned() && value->get<unsigned long long>() > static_cast<unsigned long long>(max);
+  const bool too_large = value->is_number_unsigned() &&
+                         (max < 0 || value->get<unsigned long long>() > static_cast<unsigned long long>(max));
   const long long result = value->is_number_integer() && !too_large ? value->get<long long>() : 0;
   if (!value->is_number_integer()) fail(key, "expected an integer, got " + value->dump());
   if (too_large || result < min || result > max) {

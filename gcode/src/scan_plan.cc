@@ -78,12 +78,14 @@ ScanPlanOptions ScanPlanOptions::from_config(const ConfigNode& node) {
   options.snapshot_time_s = node.number_in_or("snapshot_time_s", 0, 60, options.snapshot_time_s);
   options.reference_scan = node.boolean_or("reference_scan", options.reference_scan);
   const ConfigNode schedule = node["schedule"];
-  options.schedule.every_n_layers = static_cast<int>(schedule.integer_or("every_n_layers", 1));
+  options.schedule.every_n_layers = static_cast<int>(schedule.integer_in_or("every_n_layers", 0, 1000000, 1));
   options.schedule.every_mm = schedule.number_in_or("every_mm", 0, 1000, 0.0);
-  options.schedule.first_layers = static_cast<int>(schedule.integer_or("first_layers", 0));
+  options.schedule.first_layers = static_cast<int>(schedule.integer_in_or("first_layers", 0, 1000000, 0));
   if (auto layers = schedule.numbers_if("layers")) {
     for (double layer : *layers) {
-      if (layer < 0 || layer != std::floor(layer)) schedule.fail("layers", "expected 0-based layer indices");
+      if (!(layer >= 0 && layer <= 1e6) || layer != std::floor(layer)) {
+        schedule.fail("layers", "expected 0-based layer indices");
+      }
       options.schedule.layers.push_back(static_cast<int>(layer));
     }
   }

@@ -27,10 +27,8 @@ ReverseGeometry read_reverse_geometry(const ConfigNode& section) {
 
 CameraIntrinsics read_camera(const ConfigNode& section) {
   CameraIntrinsics camera;
-  camera.width_px = static_cast<int>(section.integer("width_px"));
-  camera.height_px = static_cast<int>(section.integer("height_px"));
-  if (camera.width_px <= 0 || camera.width_px > 100000) section.fail("width_px", "must lie in [1, 100000]");
-  if (camera.height_px <= 0 || camera.height_px > 100000) section.fail("height_px", "must lie in [1, 100000]");
+  camera.width_px = static_cast<int>(section.integer_in("width_px", 1, 100000));
+  camera.height_px = static_cast<int>(section.integer_in("height_px", 1, 100000));
   camera.fx_px = section.number_in("fx_px", 1e-6, kLargePx);
   camera.fy_px = section.number_in("fy_px", 1e-6, kLargePx);
   camera.cx_px = section.number_in("cx_px", 0.0, camera.width_px);

@@ -43,10 +43,8 @@ void warn_unknown_keys(const ConfigNode& node, const std::vector<std::string>& k
 }
 
 void read_camera(const ConfigNode& node, CameraIntrinsics& camera) {
-  camera.width_px = static_cast<int>(node.integer_or("width_px", camera.width_px));
-  camera.height_px = static_cast<int>(node.integer_or("height_px", camera.height_px));
-  if (camera.width_px < 8 || camera.width_px > 20000) node.fail("width_px", "must be between 8 and 20000");
-  if (camera.height_px < 8 || camera.height_px > 20000) node.fail("height_px", "must be between 8 and 20000");
+  camera.width_px = static_cast<int>(node.integer_in_or("width_px", 8, 20000, camera.width_px));
+  camera.height_px = static_cast<int>(node.integer_in_or("height_px", 8, 20000, camera.height_px));
   camera.cx_px = (camera.width_px - 1) / 2.0;
   camera.cy_px = (camera.height_px - 1) / 2.0;
   if (node.has("focal_length_px")) {
@@ -98,9 +96,9 @@ void read_extraction(const ConfigNode& node, LineExtractionOptions& options) {
   options.centroid_threshold_fraction =
       node.number_in_or("centroid_threshold_fraction", 0.0, 1.0, options.centroid_threshold_fraction);
   options.window_half_width_px =
-      static_cast<int>(node.integer_or("window_half_width_px", options.window_half_width_px));
-  options.column_min_px = static_cast<int>(node.integer_or("column_min_px", options.column_min_px));
-  options.column_max_px = static_cast<int>(node.integer_or("column_max_px", options.column_max_px));
+      static_cast<int>(node.integer_in_or("window_half_width_px", 2, 100, options.window_half_width_px));
+  options.column_min_px = static_cast<int>(node.integer_in_or("column_min_px", -1, 20000, options.column_min_px));
+  options.column_max_px = static_cast<int>(node.integer_in_or("column_max_px", -1, 20000, options.column_max_px));
   if (const std::string problem = options.check(); !problem.empty()) node.fail("", problem);
 }
 
@@ -123,8 +121,9 @@ ScannerProfile scanner_profile_from_config(const ConfigNode& root) {
 
   const ConfigNode filter = root["filter"];
   profile.filter.reference_window_rows =
-      static_cast<int>(filter.integer_or("reference_window_rows", profile.filter.reference_window_rows));
-  profile.filter.scan_median_rows = static_cast<int>(filter.integer_or("scan_median_rows", profile.filter.scan_median_rows));
+      static_cast<int>(filter.integer_in_or("reference_window_rows", 1, 201, profile.filter.reference_window_rows));
+  profile.filter.scan_median_rows =
+      static_cast<int>(filter.integer_in_or("scan_median_rows", 1, 101, profile.filter.scan_median_rows));
   if (const std::string problem = profile.filter.check(); !problem.empty()) filter.fail("", problem);
 
   const ConfigNode drift = root["drift"];

@@ -994,9 +994,9 @@ VirtualFirmware::Options virtual_firmware_options_from_config(const ConfigNode& 
   const ConfigNode section = root["virtual_printer"];
   if (section.is_object()) {
     options.command_buffer_size =
-        static_cast<int>(section.integer_or("command_buffer_size", options.command_buffer_size));
+        static_cast<int>(section.integer_in_or("command_buffer_size", 1, 64, options.command_buffer_size));
     options.planner_buffer_size =
-        static_cast<int>(section.integer_or("planner_buffer_size", options.planner_buffer_size));
+        static_cast<int>(section.integer_in_or("planner_buffer_size", 1, 256, options.planner_buffer_size));
     options.advanced_ok = section.boolean_or("advanced_ok", options.advanced_ok);
     options.busy_interval_s = section.number_in_or("busy_interval_s", 0.01, 60.0, options.busy_interval_s);
     options.homing_feedrate_mm_s =
@@ -1016,8 +1016,9 @@ VirtualFirmware::Options virtual_firmware_options_from_config(const ConfigNode& 
       f.busy_storm_rate = faults.number_in_or("busy_storm", 0.0, 1.0, f.busy_storm_rate);
       f.slow_read_rate = faults.number_in_or("slow_read", 0.0, 1.0, f.slow_read_rate);
       f.slow_read_ms = faults.number_in_or("slow_read_ms", 0.0, 60000.0, f.slow_read_ms);
-      f.busy_storm_lines = static_cast<int>(faults.integer_or("busy_storm_lines", f.busy_storm_lines));
-      f.seed = static_cast<std::uint64_t>(faults.integer_or("seed", static_cast<long long>(f.seed)));
+      f.busy_storm_lines = static_cast<int>(faults.integer_in_or("busy_storm_lines", 1, 10000, f.busy_storm_lines));
+      f.seed = static_cast<std::uint64_t>(
+          faults.integer_in_or("seed", 0, std::numeric_limits<long long>::max(), static_cast<long long>(f.seed)));
     }
   }
   try {

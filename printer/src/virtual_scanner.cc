@@ -1,6 +1,7 @@
 #include "layerscan/printer/virtual_scanner.h"
 
 #include <cmath>
+#include <limits>
 
 #include "layerscan/common/error.h"
 
@@ -26,10 +27,8 @@ VirtualScannerOptions VirtualScannerOptions::from_config(const ConfigNode& root)
   VirtualScannerOptions options;
   LaserCamera& camera = options.camera;
   const ConfigNode camera_node = root["camera"];
-  camera.width_px = static_cast<int>(camera_node.integer_or("width_px", camera.width_px));
-  camera.height_px = static_cast<int>(camera_node.integer_or("height_px", camera.height_px));
-  if (camera.width_px < 8 || camera.width_px > 20000) camera_node.fail("width_px", "must be between 8 and 20000");
-  if (camera.height_px < 8 || camera.height_px > 20000) camera_node.fail("height_px", "must be between 8 and 20000");
+  camera.width_px = static_cast<int>(camera_node.integer_in_or("width_px", 8, 20000, camera.width_px));
+  camera.height_px = static_cast<int>(camera_node.integer_in_or("height_px", 8, 20000, camera.height_px));
   camera.cx_px = (camera.width_px - 1) / 2.0;
   camera.cy_px = (camera.height_px - 1) / 2.0;
   camera.focal_length_px = camera_node.number_in_or("focal_length_px", 1.0, 1e6, camera.focal_length_px);
@@ -65,9 +64,8 @@ VirtualScannerOptions VirtualScannerOptions::from_config(const ConfigNode& root)
   appearance.speckle_length_px = looks.number_in_or("speckle_length_px", 0.1, 1000.0, appearance.speckle_length_px);
   appearance.blur_sigma_px = looks.number_in_or("blur_sigma_px", 0.0, 20.0, appearance.blur_sigma_px);
   options.vibration_jitter_mm = looks.number_in_or("vibration_jitter_mm", 0.0, 5.0, options.vibration_jitter_mm);
-  const long long seed = looks.integer_or("seed", static_cast<long long>(options.seed));
-  if (seed < 0) looks.fail("seed", "must be >= 0");
-  options.seed = static_cast<std::uint64_t>(seed);
+  options.seed = static_cast<std::uint64_t>(
+      looks.integer_in_or("seed", 0, std::numeric_limits<long long>::max(), static_cast<long long>(options.seed)));
   if (const std::string problem = options.check(); !problem.empty()) {
     throw ConfigError(root.file() + ": virtual scanner: " + problem);
   }

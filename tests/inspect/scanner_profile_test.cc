@@ -38,6 +38,12 @@ TEST_CASE("profile errors name the file and the field", "[profile]") {
                     Catch::Contains("p.json: camera.distortion: expected 5 numbers"));
   CHECK_THROWS_WITH(scanner_profile_from_config(parse_config(R"({"heightmap": {"cell_mm": 0}})", "p.json")),
                     Catch::Contains("p.json: heightmap.cell_mm"));
+  // Issue 15, case 11: integers were cast to int before the range check, so 2^32 + 640 read as 640.
+  CHECK_THROWS_WITH(scanner_profile_from_config(parse_config(R"({"camera": {"width_px": 4294967936}})", "p.json")),
+                    Catch::Contains("p.json: camera.width_px: value 4294967936 is outside [8, 20000]"));
+  CHECK_THROWS_WITH(
+      scanner_profile_from_config(parse_config(R"({"filter": {"scan_median_rows": 18446744073709551615}})", "p.json")),
+      Catch::Contains("p.json: filter.scan_median_rows: value 18446744073709551615 is outside"));
   // Issue 15, case 11: 1e-6 mm cells asked OpenCV for 23 PB ("internal error").
   CHECK_THROWS_WITH(scanner_profile_from_config(parse_config(R"({"heightmap": {"cell_mm": 1e-6}})", "p.json")),
                     Catch::Contains("p.json: heightmap.cell_mm") && Catch::Contains("0.01"));
