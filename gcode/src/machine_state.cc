@@ -80,7 +80,10 @@ MachineProfile MachineProfile::from_config(const ConfigNode& machine) {
   if (!machine.is_object()) machine.fail("", "missing (the \"machine\" section is required)");
   profile.name = machine.string_or("name", profile.name);
   if (auto bed = machine.numbers_if("bed_size_mm")) {
-    if (bed->size() != 2 || (*bed)[0] <= 0 || (*bed)[1] <= 0) machine.fail("bed_size_mm", "expected [x, y] > 0");
+    // 10 m: larger than any printer, small enough that every grid over the bed stays bounded.
+    if (bed->size() != 2 || !((*bed)[0] > 0 && (*bed)[0] <= 10000) || !((*bed)[1] > 0 && (*bed)[1] <= 10000)) {
+      machine.fail("bed_size_mm", "expected [x, y], each in (0, 10000]");
+    }
     profile.bed_max_mm = {profile.bed_min_mm[0] + (*bed)[0], profile.bed_min_mm[1] + (*bed)[1]};
   }
   if (auto origin = machine.numbers_if("bed_origin_mm")) {

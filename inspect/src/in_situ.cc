@@ -8,6 +8,7 @@
 #include <sstream>
 
 #include "layerscan/common/error.h"
+#include "layerscan/inspect/height_map.h"
 #include "layerscan/inspect/levels.h"
 #include "layerscan/inspect/line_filter.h"
 #include "layerscan/inspect/model.h"
@@ -96,8 +97,11 @@ GridGeometry GridLattice::grid_for(const Eigen::Vector2d& min_mm, const Eigen::V
   if (!(cell_mm > 0)) throw DataError("grid lattice: cell_mm must be > 0");
   const double first_x = std::floor(min_mm.x() / cell_mm);
   const double first_y = std::floor(min_mm.y() / cell_mm);
-  columns = std::max(1, static_cast<int>(std::ceil(max_mm.x() / cell_mm) - first_x) + 1);
-  rows = std::max(1, static_cast<int>(std::ceil(max_mm.y() / cell_mm) - first_y) + 1);
+  const double column_count = std::max(1.0, std::ceil(max_mm.x() / cell_mm) - first_x + 1);
+  const double row_count = std::max(1.0, std::ceil(max_mm.y() / cell_mm) - first_y + 1);
+  check_grid_size(column_count, row_count, "grid lattice at cell_mm " + std::to_string(cell_mm));
+  columns = static_cast<int>(column_count);
+  rows = static_cast<int>(row_count);
   GridGeometry grid;
   grid.origin_mm = Eigen::Vector2d(first_x, first_y) * cell_mm;
   grid.cell_mm = cell_mm;
@@ -153,8 +157,11 @@ BedReference BedReference::fit(const std::vector<Eigen::Vector3d>& points_mm, do
   }
   reference.map_cell_mm_ = map_cell_mm;
   reference.map_origin_mm_ = (low / map_cell_mm).array().floor().matrix() * map_cell_mm;
-  const int columns = static_cast<int>(std::ceil((high.x() - reference.map_origin_mm_.x()) / map_cell_mm)) + 1;
-  const int rows = static_cast<int>(std::ceil((high.y() - reference.map_origin_mm_.y()) / map_cell_mm)) + 1;
+  const double column_count = std::ceil((high.x() - reference.map_origin_mm_.x()) / map_cell_mm) + 1;
+  const double row_count = std::ceil((high.y() - reference.map_origin_mm_.y()) / map_cell_mm) + 1;
+  check_grid_size(column_count, row_count, "bed reference map at cell_mm " + std::to_string(map_cell_mm));
+  const int columns = static_cast<int>(column_count);
+  const int rows = static_cast<int>(row_count);
   std::vector<std::vector<double>> residuals(static_cast<std::size_t>(rows) * static_cast<std::size_t>(columns));
   for (std::size_t i = 0; i < points_mm.size(); ++i) {
     if (!use[i]) continue;

@@ -254,6 +254,10 @@ TEST_CASE("machine: profile reads the machine section with field-naming errors",
   CHECK(profile.limits.max_feedrate_mm_s[kZ] == 5.0);
   const auto bad = layerscan::parse_config(R"({"machine": {"max_z_mm": -3}})", "bad.json");
   CHECK_THROWS_WITH(MachineProfile::from_config(bad["machine"]), Catch::Contains("bad.json: machine.max_z_mm"));
+  // Issue 15, case 11: every grid over the bed is sized from it, so an absurd bed is refused by name.
+  const auto huge = layerscan::parse_config(R"({"machine": {"bed_size_mm": [1e9, 220]}})", "huge.json");
+  CHECK_THROWS_WITH(MachineProfile::from_config(huge["machine"]),
+                    Catch::Contains("huge.json: machine.bed_size_mm: expected [x, y], each in (0, 10000]"));
 }
 
 // Issue 15, case 5: arcs are checked against the machine like straight moves, over their whole sweep.

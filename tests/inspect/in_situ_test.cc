@@ -322,3 +322,14 @@ TEST_CASE("in-situ: samples just off a wall along the scan axis know how far off
   CHECK(cv::countNonZero(none.beyond_wall_mm == none.beyond_wall_mm) == 0);
   CHECK(cv::countNonZero(none.beyond_wall_across_mm == none.beyond_wall_across_mm) == 0);
 }
+
+// Issue 15, case 11: a grid's size is checked before the narrowing to int and before allocating.
+TEST_CASE("grid lattice: a grid beyond the cell cap is refused", "[in_situ][badarg]") {
+  int rows = 0;
+  int columns = 0;
+  CHECK_THROWS_AS(GridLattice{0.02}.grid_for({0, 0}, {1e6, 1e6}, rows, columns), DataError);
+  CHECK_THROWS_WITH(GridLattice{0.02}.grid_for({0, 0}, {1e6, 1e6}, rows, columns), Catch::Contains("cell_mm 0.02"));
+  GridLattice{0.2}.grid_for({95, 95}, {115, 115}, rows, columns);
+  CHECK(rows == 101);
+  CHECK(columns == 101);
+}
