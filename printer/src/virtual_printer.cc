@@ -321,14 +321,23 @@ void VirtualFirmware::receive(std::string_view bytes) {
     statistics_.lines_received_after_stop += static_cast<std::uint64_t>(std::count(bytes.begin(), bytes.end(), 'N'));
   }
   input_.append(bytes.data(), bytes.size());
-  // EMERGENCY_PARSER: M112 acts on arrival, ahead of everything queued.
+  // EMERGENCY_PARSER: M112 and M108 act on arrival, ahead of everything queued (the lines stay in the input and
+  // are read later like any other: M108 is then a no-op that draws its ok).
   std::size_t line_start = input_.size() - bytes.size();
   while (line_start > 0 && input_[line_start - 1] != '\n') --line_start;
   for (std::size_t end = input_.find('\n', line_start); end != std::string::npos; end = input_.find('\n', line_start)) {
     const ReceivedLine parsed = parse_received_line(std::string_view(input_).substr(line_start, end - line_start));
     if (parsed.command == "M112") {
+      emergency_commands_.push_back(
+          ExecutedCommand{emergency_commands_.size() + 1, parsed.line_number, "M112", now_s_});
       do_halt("M112");
       return;
+    }
+    if (parsed.command == "M108") {
+      // Marlin: wait_for_heatup = false (and wait_for_user), so an M109/M190 wait ends at its next check.
+      emergency_commands_.push_back(
+          ExecutedCommand{emergency_commands_.size() + 1, parsed.line_number, "M108", now_s_});
+      if (wait_ == Wait::heating_hotend || wait_ == Wait::heating_bed) heating_wait_broken_ = true;
     }
     line_start = end + 1;
   }
@@ -833,7 +842,9 @@ bool VirtualFirmware::continue_blocked() {
       const double target = hotend ? hotend_target_c_ : bed_target_c_;
       const bool reached = wait_for_cooling_ ? std::abs(current - target) <= options_.temperature_window_c
                                              : current >= target - options_.temperature_window_c;
-      done = planner_.empty() && reached;
+      done = (planner_.empty() && reached) || heating_wait_broken_;
+      if (heating_wait_broken_ && !(planner_.empty() && reached)) ++statistics_.heating_waits_broken;
+      heating_wait_broken_ = false;
       break;
     }
   }
@@ -937,6 +948,7 @@ void VirtualFirmware::do_reset() {
   queue_.clear();
   planner_.clear();  // the steppers stop with the processor
   wait_ = Wait::none;
+  heating_wait_broken_ = false;
   current_started_ = false;
   last_line_number_ = 0;
   motion_.reset();
@@ -1073,6 +1085,11 @@ std::size_t VirtualPrinterRunner::executed_count() const {
 bool VirtualPrinterRunner::in_motion() const {
   std::lock_guard lock(mutex_);
   return firmware_.in_motion();
+}
+
+std::vector<ExecutedCommand> VirtualPrinterRunner::emergency_commands() const {
+  std::lock_guard lock(mutex_);
+  return firmware_.emergency_commands();
 }
 
 AxesPosition VirtualPrinterRunner::logical_position() const {

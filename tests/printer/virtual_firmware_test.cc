@@ -154,6 +154,29 @@ TEST_CASE("a wait longer than the keepalive interval prints its keepalive, howev
   CHECK(homing.back() == "ok");
 }
 
+TEST_CASE("M108 breaks an M109 or M190 wait at once, as Marlin's emergency parser does", "[printer][firmware]") {
+  const bool bed = GENERATE(false, true);
+  const std::string wait = bed ? "M190 S60" : "M109 S200";
+  INFO(wait);
+  Bench bench;
+  bench.send(0, "M110 N0");
+  CHECK(count(bench.send(1, wait, 5.0), "ok") == 0);  // heating: 40 s (bed) or 60 s (hot end) to go
+  // Unnumbered and out of band: acted on at arrival, although the firmware reads no commands while it waits.
+  const auto broken = bench.raw("M108\n", 0.1);
+  CHECK(count(broken, "ok") == 2);  // the wait's ok, then the M108 line's own (a no-op once it is read)
+  CHECK(bench.firmware.statistics().heating_waits_broken == 1);
+  CHECK((bed ? bench.firmware.bed_c() : bench.firmware.hotend_c()) < (bed ? 40.0 : 100.0));
+  REQUIRE(bench.firmware.emergency_commands().size() == 1);
+  CHECK(bench.firmware.emergency_commands()[0].command == "M108");
+  CHECK(bench.firmware.emergency_commands()[0].time_s == Approx(5.0).margin(0.06));
+  // The next line runs right away; the target stays set (Marlin only stops waiting).
+  CHECK(bench.send(2, "G4 P0", 0.1) == std::vector<std::string>{"ok"});
+  CHECK(bench.firmware.executed().back().command == "G4 P0");
+  // Without a wait to break, M108 does nothing but draw its ok.
+  CHECK(bench.raw("M108\n", 0.1) == std::vector<std::string>{"ok"});
+  CHECK(bench.firmware.statistics().heating_waits_broken == 1);
+}
+
 TEST_CASE("ADVANCED_OK reports line, planner and buffer", "[printer][firmware]") {
   VirtualFirmware::Options options;
   options.advanced_ok = true;

@@ -161,6 +161,8 @@ class VirtualFirmware {
   void set_executed_log(std::ostream* stream) { executed_log_ = stream; }
 
   const std::vector<ExecutedCommand>& executed() const { return executed_; }
+  // What the emergency parser acted on as it arrived (M108, M112), ahead of the queue; time_s is when.
+  const std::vector<ExecutedCommand>& emergency_commands() const { return emergency_commands_; }
   // True while a planned move is still running at the current simulated time (the head is moving).
   bool in_motion() const { return planner_end_s() > now_s_; }
   AxesPosition logical_position() const { return motion_.logical(); }
@@ -187,6 +189,7 @@ class VirtualFirmware {
     std::uint64_t resets = 0;
     std::uint64_t halts = 0;
     std::uint64_t lines_received_after_stop = 0;  // numbered lines that arrived after a reset or halt
+    std::uint64_t heating_waits_broken = 0;       // M109/M190 waits ended by M108 (Marlin: wait_for_heatup = false)
   };
   const Statistics& statistics() const { return statistics_; }
   // One line on what the firmware is doing (waiting for what, queue and planner, time): for diagnosing stalls.
@@ -257,6 +260,8 @@ class VirtualFirmware {
   bool halted_ = false;
   bool stopped_by_fault_ = false;
   std::vector<ExecutedCommand> executed_;
+  std::vector<ExecutedCommand> emergency_commands_;
+  bool heating_wait_broken_ = false;  // an M108 arrived during the current heating wait
   Statistics statistics_;
 };
 
@@ -285,6 +290,7 @@ class VirtualPrinterRunner {
   std::vector<ExecutedCommand> executed() const;
   VirtualFirmware::Statistics statistics() const;
   AxesPosition logical_position() const;
+  std::vector<ExecutedCommand> emergency_commands() const;
   // Under the lock: how many commands have started, and whether the head is moving now (for capture logs).
   std::size_t executed_count() const;
   bool in_motion() const;
