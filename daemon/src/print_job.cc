@@ -637,6 +637,8 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
       temperature_reports = client.statistics().temperature_reports;
       job.hooks.temperatures(client.temperatures());
     };
+    // While a batch streams too: an M109/M190 wait reports the heaters once a second, without any ok.
+    stream_options.temperatures = [&](const std::vector<printer::TemperatureReading>&) { report_temperatures(); };
     const auto flush = [&](bool synchronize) {
       stream_options.synchronize = synchronize;
       printer::StreamResult result = client.stream(batch, stream_options);

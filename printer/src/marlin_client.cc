@@ -58,6 +58,7 @@ void MarlinClient::Options::check() const {
   if (max_requests_of_same_line < 2) fail("max_requests_of_same_line", "must be at least 2");
   if (history_lines < static_cast<std::size_t>(window) + 8) fail("history_lines", "must exceed the window");
   if (max_unreadable_lines < 1) fail("max_unreadable_lines", "must be at least 1");
+  if (heating_break_repeat.count() <= 0) fail("heating_break_repeat", "must be positive");
 }
 
 MarlinClient::MarlinClient(SerialPort& port, Options options) : port_(port), options_(std::move(options)) {
@@ -176,16 +177,14 @@ void MarlinClient::note_valid_reply(TimePoint at) {
   unreadable_lines_ = 0;
 }
 
-bool MarlinClient::long_command_in_flight() const {
+bool MarlinClient::command_in_flight(const std::vector<std::string>& words) const {
   if (history_.empty()) return false;
   for (long long line = acknowledged_through_ + 1; line < send_cursor_; ++line) {
     if (line < history_.front().first) continue;
     const std::size_t offset = static_cast<std::size_t>(line - history_.front().first);
     if (offset >= history_.size()) break;
     const std::string word = command_word(records_[history_[offset].second].command);
-    if (std::find(options_.long_commands.begin(), options_.long_commands.end(), word) != options_.long_commands.end()) {
-      return true;
-    }
+    if (std::find(words.begin(), words.end(), word) != words.end()) return true;
   }
   return false;
 }
@@ -267,8 +266,14 @@ void MarlinClient::handle_ok(const MarlinReply& reply) {
   }
   if (!probe_lines_.empty() && !reply.temperatures.empty()) {
     // A probe's answer, the oldest probe's (the firmware works in order): everything sent before it is done (a
-    // line it rejected would have been answered with a Resend, or will be when the next line arrives).
+    // line it rejected would have been answered with a Resend, or will be when the next line arrives), and an
+    // unnumbered line sent before it has had its ok, or lost it.
+    while (!unnumbered_oks_.empty() && unnumbered_oks_.front() < probe_lines_.front()) unnumbered_oks_.pop_front();
     acknowledge_through(probe_lines_.front());
+    return;
+  }
+  if (!unnumbered_oks_.empty() && unnumbered_oks_.front() <= acknowledged_through_) {
+    unnumbered_oks_.pop_front();  // an M108's: the firmware reads it after the lines sent before it
     return;
   }
   if (in_flight() == 0) {
@@ -569,11 +574,26 @@ StreamResult MarlinClient::stream(const std::vector<std::string>& lines, const S
 
   std::size_t acknowledged = 0;
   auto last_progress = now();
+  std::uint64_t temperature_reports = statistics_.temperature_reports;
+  const auto report_temperatures = [&] {
+    if (!callbacks.temperatures || statistics_.temperature_reports == temperature_reports) return;
+    temperature_reports = statistics_.temperature_reports;
+    callbacks.temperatures(temperatures_);
+  };
   while (acknowledged < ids.size()) {
     if (callbacks.cancel != nullptr && callbacks.cancel->load()) {
       for (const std::size_t index : pending_) records_[index].state = CommandRecord::State::dropped;
       pending_.clear();
-      wait_until_idle();
+      // Cancel means now: a heating wait in flight would otherwise run its course.
+      std::optional<TimePoint> next_break;
+      while (!idle()) {
+        if (heating_wait_in_flight() && (!next_break || now() >= *next_break)) {
+          break_heating_wait();
+          next_break = now() + options_.heating_break_repeat;
+        }
+        poll(std::chrono::milliseconds(50));
+        report_temperatures();
+      }
       result.commands_sent = static_cast<std::uint64_t>(std::count_if(ids.begin(), ids.end(), [&](std::uint64_t id) {
         return records_[id - 1].state == CommandRecord::State::acknowledged;
       }));
@@ -581,6 +601,7 @@ StreamResult MarlinClient::stream(const std::vector<std::string>& lines, const S
       return result;
     }
     poll(std::chrono::milliseconds(50));
+    report_temperatures();
     while (acknowledged < ids.size() && records_[ids[acknowledged] - 1].state == CommandRecord::State::acknowledged) {
       ++acknowledged;
     }
@@ -633,6 +654,16 @@ PositionReport MarlinClient::synchronize_motion() {
   }
   fail("no two agreeing M114 position reports: " + std::to_string(readable) + " readable ones in the replies to " +
        std::to_string(asked) + " M114s");
+}
+
+bool MarlinClient::break_heating_wait() {
+  throw_if_failed();
+  if (!heating_wait_in_flight()) return false;
+  port_.write("M108\n");
+  unnumbered_oks_.push_back(send_cursor_ - 1);
+  ++statistics_.heating_wait_breaks_sent;
+  spdlog::info("M108 sent to end the heating wait ({} in flight)", describe_line(acknowledged_through_ + 1));
+  return true;
 }
 
 void MarlinClient::emergency_stop() {

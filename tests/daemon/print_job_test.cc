@@ -249,3 +249,54 @@ TEST_CASE("print job: prints complete under the link faults of the printer-link 
   CHECK(statistics.received_lines_corrupted > 0);
   CHECK(statistics.oks_dropped > 0);
 }
+
+TEST_CASE("print job: a cancel during heat-up ends the wait at once (M108); temperatures are reported meanwhile",
+          "[job][cancel]") {
+  TempFolder work;
+  VirtualRigOptions options = fast_rig();
+  options.speedup = 20.0;  // the demo's M109 S200 from room temperature: about 60 simulated s, 3 s of real time
+  VirtualRig rig(virtual_profile(), options);
+  JobControl control;
+  PrintJobHooks hooks;
+  std::vector<printer::TemperatureReading> first_report;  // the first report that shows the hot end heating
+  hooks.temperatures = [&](const std::vector<printer::TemperatureReading>& readings) {
+    for (const auto& reading : readings) {
+      if (reading.sensor == "T" && reading.target_c.value_or(0.0) > 0.0 && first_report.empty()) {
+        first_report = readings;
+        control.stop = true;  // cancel as soon as the job shows it heating
+      }
+    }
+  };
+  PrintJob job(demo_settings(work / "job", {0}), hooks);
+  const PrintJobResult result = job.run(rig.port(), rig.camera(), control);
+  CHECK(result.summary.state == "stopped");
+  // The temperatures reached the job during the wait: the hot end far from its target.
+  REQUIRE_FALSE(first_report.empty());
+  CHECK(first_report[0].current_c < 150.0);
+  CHECK(first_report[0].target_c == 200.0);
+  // What the firmware did: M108 arrived during the M109 and ended it, then the safe stop ran.
+  const auto executed = rig.printer().executed();
+  const auto heating = std::find_if(executed.begin(), executed.end(),
+                                    [](const auto& command) { return command.command == "M109 S200"; });
+  REQUIRE(heating != executed.end());
+  REQUIRE(heating + 1 != executed.end());
+  const double wait_started_s = heating->time_s;
+  const double wait_ended_s = (heating + 1)->time_s;  // the next command starts when the wait is over
+  const auto emergency = rig.printer().emergency_commands();
+  REQUIRE_FALSE(emergency.empty());
+  CHECK(emergency.front().command == "M108");
+  CHECK(emergency.front().time_s >= wait_started_s);
+  CHECK(emergency.front().time_s <= wait_ended_s);
+  CHECK(rig.printer().statistics().heating_waits_broken == 1);
+  CHECK(wait_ended_s - wait_started_s < 30.0);  // heating to the target would take about 60 s
+  bool hotend_off = false;
+  for (auto command = heating + 1; command != executed.end(); ++command) {
+    hotend_off |= command->command == "M104 S0";
+    const bool extrudes =
+        command->command.find(" E") != std::string::npos && command->command.find("E-") == std::string::npos;
+    CHECK_FALSE(extrudes);  // nothing printed after the cancel (a retraction is fine)
+  }
+  CHECK(hotend_off);
+  // The job ended shortly after the wait was broken: the safe stop, not the heat-up, is what remained.
+  CHECK(executed.back().time_s - wait_started_s < 30.0);
+}

@@ -699,3 +699,56 @@ TEST_CASE("motion sync: unreadable reports between readable ones do not count ag
   CHECK(position->y_mm == Approx(30.0));
   CHECK(m114s == 3);  // readable, unreadable, readable
 }
+
+TEST_CASE("a cancel during a heating wait sends M108 at once, out of band, and keeps the ok count right",
+          "[printer][client][cancel]") {
+  Link link;
+  auto client = connect(link);
+  std::atomic<bool> cancel{false};
+  std::atomic<bool> m108_seen{false};
+  std::vector<std::string> wire;  // what the printer received, in order
+  std::atomic<bool> done{false};
+  std::thread printer([&] {
+    bool heating = false;
+    while (!done) {
+      for (const auto& line : link.sent(10ms)) {
+        wire.push_back(line);
+        const ReceivedLine received = parse_received_line(line);
+        if (received.command == "M109 S200") heating = true;
+        if (line == "M108" && heating) {  // Marlin's emergency parser: the wait ends, M109's ok follows
+          m108_seen = true;
+          heating = false;
+          link.reply("ok\n");
+        }
+        // The M108 line itself is read after the wait, as a no-op: its ok comes before the next line's.
+        if (received.line_number && received.command == "M104 S0") link.reply("ok\n");
+      }
+      if (heating) link.reply(" T:25.0 /200.0 B:20.0 /0.0 @:127 B@:0 W:?\n");  // M109's wait output, no ok
+    }
+  });
+  StreamCallbacks callbacks;
+  callbacks.cancel = &cancel;
+  callbacks.synchronize = false;
+  std::size_t temperature_reports = 0;
+  callbacks.temperatures = [&](const std::vector<TemperatureReading>& readings) {
+    ++temperature_reports;
+    REQUIRE_FALSE(readings.empty());
+    CHECK(readings[0].target_c == 200.0);
+    cancel = true;  // Ctrl-C while it heats
+  };
+  const StreamResult result = client->stream({"M109 S200", "G1 X10 F3000", "G1 X20"}, callbacks);
+  CHECK(m108_seen);
+  CHECK(temperature_reports >= 1);  // reported while the wait went on, not after it
+  CHECK(result.commands_sent == 1);
+  // After the cancel, the safe stop's first line gets its own ok, not the M108's.
+  client->enqueue("M104 S0");
+  pump(*client, 100ms);
+  done = true;
+  printer.join();
+  const std::vector<std::string> expected{framed(1, "M109 S200"), "M108", framed(2, "M104 S0")};
+  CHECK(wire == expected);
+  CHECK(client->log().back().command == "M104 S0");
+  CHECK(client->log().back().state == CommandRecord::State::sent);  // the printer did not acknowledge it
+  CHECK(client->statistics().unexpected_oks == 0);
+  CHECK(client->statistics().heating_wait_breaks_sent == 1);
+}

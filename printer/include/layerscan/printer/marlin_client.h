@@ -66,6 +66,7 @@ struct MarlinClientStatistics {
   std::uint64_t probes_sent = 0;
   std::uint64_t temperature_reports = 0;
   std::uint64_t position_reports = 0;
+  std::uint64_t heating_wait_breaks_sent = 0;  // M108s sent to end a heating wait on cancel
 };
 
 struct StreamResult {
@@ -78,11 +79,14 @@ struct StreamResult {
 struct StreamCallbacks {
   // Called now and then while acknowledgements come in, and at the end: (acknowledged, total).
   std::function<void(std::uint64_t, std::uint64_t)> progress;
-  // When set and true, queued job lines are dropped and the stream ends after the lines in flight.
+  // When set and true, queued job lines are dropped and the stream ends after the lines in flight; a heating
+  // wait among them is ended with M108 (break_heating_wait()).
   const std::atomic<bool>* cancel = nullptr;
   // End with synchronize_motion() (M400 + M114). Off: return once every line is acknowledged, i.e. buffered
   // by the firmware, so the next batch follows without the head stopping.
   bool synchronize = true;
+  // Called with every new temperature report as it arrives (an M109/M190 wait prints one a second).
+  std::function<void(const std::vector<TemperatureReading>&)> temperatures;
 };
 
 // Where the client reads the time. Every timeout and the command log's times come from it, so tests can pass a
@@ -122,6 +126,10 @@ class MarlinClient {
     // (wrong baud rate, a bad cable): a valid reply is one of the kinds the parser knows, not garbage.
     int max_unreadable_lines = 100;
     std::vector<std::string> long_commands{"G28", "G29", "M109", "M190", "M400", "G4", "M600", "M303", "M191"};
+    // Waits that Marlin's M108 ends (wait_for_heatup); on a cancel M108 is sent, and again at this interval
+    // while the wait goes on (an M108 that arrives before the wait began does nothing).
+    std::vector<std::string> heating_wait_commands{"M109", "M190", "M191"};
+    std::chrono::milliseconds heating_break_repeat{1000};
     const SteadyClock* clock = nullptr;  // null: std::chrono::steady_clock; else it must outlive the client
     // Throws ConfigError naming the bad field.
     void check() const;
@@ -156,6 +164,12 @@ class MarlinClient {
 
   // M112 now, bypassing the queue and flow control. Safe to call from any thread.
   void emergency_stop();
+
+  // M108 now, unnumbered and bypassing the queue, when an M109/M190/M191 is in flight: Marlin's emergency
+  // parser (EMERGENCY_PARSER) ends the wait at once; without it the firmware runs M108 as a no-op after the
+  // wait. Either way the line draws an ok of its own, which the client expects. Returns false, sending nothing,
+  // when no heating wait is in flight. On the owner's thread.
+  bool break_heating_wait();
 
   const std::vector<CommandRecord>& log() const { return records_; }
   const MarlinClientStatistics& statistics() const { return statistics_; }
@@ -196,7 +210,9 @@ class MarlinClient {
   [[noreturn]] void fail(const std::string& message);
   void throw_if_failed() const;
   long long in_flight() const { return send_cursor_ - 1 - acknowledged_through_; }
-  bool long_command_in_flight() const;
+  bool command_in_flight(const std::vector<std::string>& words) const;
+  bool long_command_in_flight() const { return command_in_flight(options_.long_commands); }
+  bool heating_wait_in_flight() const { return command_in_flight(options_.heating_wait_commands); }
   bool working_wait() const;  // a long command in flight, or the firmware said busy since the last ok
   std::chrono::milliseconds adaptive_timeout(const SilenceStatistics& silences) const;
   std::chrono::milliseconds current_stall_timeout() const;
@@ -234,6 +250,9 @@ class MarlinClient {
   // ADVANCED_OK: free buffer slots reported by the last ok, and lines sent since.
   std::optional<int> reported_buffer_free_;
   int sent_since_buffer_report_ = 0;
+
+  // Oks owed to unnumbered lines sent out of band (M108): for each, the last numbered line sent before it.
+  std::deque<long long> unnumbered_oks_;
 
   // Timeouts.
   TimePoint silence_started_;    // the last valid reply, or the transmission that ended an idle link
