@@ -115,6 +115,24 @@ for header in "X-Frame-Options: DENY" "Content-Security-Policy: default-src 'sel
   grep -qi "^$header" <<<"$headers" || fail "the page is served without '$header': $headers"
 done
 echo "ok: security headers on the page"
+# 250 clients that connect and never finish a request (httplib's old fixed pool had 216 threads): the service
+# still answers everyone else (bench/bench_service_connections.py measures how fast).
+python3 - "$port" "$key" <<'PY' || fail "the service did not answer while 250 slow clients held connections"
+import http.client, socket, sys
+port, key = int(sys.argv[1]), sys.argv[2]
+slow = []
+for index in range(250):
+    sock = socket.create_connection(("127.0.0.1", port), timeout=5)
+    sock.sendall(b"GET /api/version HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+    slow.append(sock)
+connection = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+connection.request("GET", "/api/version", headers={"X-Api-Key": key})
+status = connection.getresponse().status
+for sock in slow:
+    sock.close()
+sys.exit(0 if status == 200 else 1)
+PY
+echo "ok: /api/version answered with 250 slow clients connected"
 # A second service on the same data folder is refused (two daemons would corrupt each other's jobs).
 if timeout 10 "$layerscan" serve --virtual --http-port 0 --data "$work/data" --api-key "$key" 2>"$work/second.log"; then
   fail "a second serve on the same data folder started"
