@@ -44,11 +44,15 @@ ReceivedLine parse_received_line(std::string_view raw) {
     result.checksum_matches = !digits.empty() && error == std::errc() && end == digits.data() + digits.size() &&
                               expected == marlin_checksum(body);
   }
+  // As Marlin's strtol: spaces may follow the N, and an N without digits is line 0 (which the firmware's line
+  // check then rejects, as it rejects a damaged number).
   long long number = 0;
   const char* begin = body.data() + 1;
+  while (begin < body.data() + body.size() && (*begin == ' ' || *begin == '\t')) ++begin;
   const auto [end, error] = std::from_chars(begin, body.data() + body.size(), number);
   if (error != std::errc() || end == begin) {
-    result.command = std::string(trim(body));  // "N" not followed by a number: Marlin treats it as unnumbered
+    result.line_number = 0;
+    result.command = std::string(trim(body.substr(static_cast<std::size_t>(begin - body.data()))));
     return result;
   }
   result.line_number = number;

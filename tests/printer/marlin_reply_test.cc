@@ -145,4 +145,5 @@ TEST_CASE("host lines are framed with number and checksum", "[printer][line]") {
   CHECK_FALSE(damaged.checksum_matches);
   CHECK_FALSE(parse_received_line("N12 G1 X1").has_checksum);
   CHECK_FALSE(parse_received_line("G28").line_number.has_value());
+  CHECK(parse_received_line("N G28").line_number == 0);  // as Marlin's strtol: "N" without digits is line 0
 }

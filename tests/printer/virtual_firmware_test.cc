@@ -81,6 +81,11 @@ TEST_CASE("firmware rejects bad lines like Marlin: error, Resend, ok", "[printer
     CHECK(replies ==
           std::vector<std::string>{"Error:Line Number is not Last Line Number+1, Last Line: 1", "Resend: 2", "ok"});
   }
+  SECTION("a line whose number was damaged into a comment is not run as an unnumbered one") {
+    // "N2 G1 X5*.." with its first digit turned into ';': Marlin reads "N", whose number (0) is not 2.
+    CHECK(bench.raw("N;2 G1 X5*99\n") ==
+          std::vector<std::string>{"Error:Line Number is not Last Line Number+1, Last Line: 1", "Resend: 2", "ok"});
+  }
   SECTION("a line already executed is not executed again") {
     CHECK(bench.send(1, "G92 E0") ==
           std::vector<std::string>{"Error:Line Number is not Last Line Number+1, Last Line: 1", "Resend: 2", "ok"});
