@@ -39,6 +39,7 @@ struct RunReport {
   std::size_t snapshots_matched = 0;  // ... whose M114 position was the G-code's
   std::string injection;              // summary, or why the injector refused the file
   std::string first_mismatch;         // the first snapshot whose position was not the G-code's
+  std::string stream_difference;      // where the executed stream first parts from the sent one
   VirtualFirmware::Statistics firmware;
   MarlinClientStatistics client;
   bool stream_exact = false;
@@ -162,6 +163,10 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
   std::vector<std::pair<long long, std::string>> executed;
   bool unnumbered = false;
   for (const auto& command : printer.executed()) {
+    if (!command.line_number && !unnumbered) {
+      report.stream_difference = "an unnumbered line was executed (#" + std::to_string(command.index) + "): \"" +
+                                 command.command + "\"; ";
+    }
     if (!command.line_number) unnumbered = true;
     if (command.line_number && *command.line_number >= 1) executed.emplace_back(*command.line_number, command.command);
   }
@@ -175,6 +180,21 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
   }
   std::sort(sent.begin(), sent.end());
   report.stream_exact = !unnumbered && executed == sent && job == intended;
+  if (executed != sent) {
+    std::size_t at = 0;
+    while (at < executed.size() && at < sent.size() && executed[at] == sent[at]) ++at;
+    auto show = [](const std::vector<std::pair<long long, std::string>>& entries, std::size_t i) {
+      return i < entries.size() ? "N" + std::to_string(entries[i].first) + " " + entries[i].second : std::string("-");
+    };
+    report.stream_difference += "executed/sent part at entry " + std::to_string(at) + " of " +
+                               std::to_string(executed.size()) + "/" + std::to_string(sent.size()) + ":";
+    for (std::size_t i = at >= 2 ? at - 2 : 0; i < at + 3; ++i) {
+      report.stream_difference += " [" + show(executed, i) + " | " + show(sent, i) + "]";
+    }
+  } else if (job != intended) {
+    report.stream_difference += "the acknowledged job commands are not the file's (" + std::to_string(job.size()) +
+                               " of " + std::to_string(intended.size()) + ")";
+  }
 
   MotionState expected;
   for (const auto& command : intended) expected.apply(command);
@@ -321,6 +341,7 @@ int main(int argc, char** argv) {
         std::printf("    stream exact: %s, final position matches: %s\n", r.stream_exact ? "yes" : "no",
                     r.position_matches ? "yes" : "no");
       }
+      if (!r.stream_difference.empty()) std::printf("    stream: %s\n", r.stream_difference.c_str());
       total_commands += r.commands;
       total_seconds += r.seconds;
       total_firmware.received_lines_corrupted += r.firmware.received_lines_corrupted;
