@@ -46,7 +46,7 @@ struct RunReport {
   bool position_matches = false;
   std::string error;
   double seconds = 0.0;
-  double clean_seconds = -1.0;    // the same file over a clean link (--compare-clean), else negative
+  double clean_seconds = -1.0;  // the same file over a clean link (--compare-clean), else negative
   bool clean_exact = false;
   long long stall_timeout_ms = 0;  // the client's stall timeout at the end of the run
   bool ok() const { return error.empty() && stream_exact && position_matches; }
@@ -164,8 +164,8 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
   bool unnumbered = false;
   for (const auto& command : printer.executed()) {
     if (!command.line_number && !unnumbered) {
-      report.stream_difference = "an unnumbered line was executed (#" + std::to_string(command.index) + "): \"" +
-                                 command.command + "\"; ";
+      report.stream_difference =
+          "an unnumbered line was executed (#" + std::to_string(command.index) + "): \"" + command.command + "\"; ";
     }
     if (!command.line_number) unnumbered = true;
     if (command.line_number && *command.line_number >= 1) executed.emplace_back(*command.line_number, command.command);
@@ -187,13 +187,13 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
       return i < entries.size() ? "N" + std::to_string(entries[i].first) + " " + entries[i].second : std::string("-");
     };
     report.stream_difference += "executed/sent part at entry " + std::to_string(at) + " of " +
-                               std::to_string(executed.size()) + "/" + std::to_string(sent.size()) + ":";
+                                std::to_string(executed.size()) + "/" + std::to_string(sent.size()) + ":";
     for (std::size_t i = at >= 2 ? at - 2 : 0; i < at + 3; ++i) {
       report.stream_difference += " [" + show(executed, i) + " | " + show(sent, i) + "]";
     }
   } else if (job != intended) {
     report.stream_difference += "the acknowledged job commands are not the file's (" + std::to_string(job.size()) +
-                               " of " + std::to_string(intended.size()) + ")";
+                                " of " + std::to_string(intended.size()) + ")";
   }
 
   MotionState expected;
@@ -379,8 +379,9 @@ int main(int argc, char** argv) {
       }
       std::printf("%-30s %7zu | %8.1f %8.1f %+7.1f%% | %6llu\n", "total", total_commands, clean_total, total_seconds,
                   100.0 * (total_seconds - clean_total) / clean_total, (unsigned long long)total_client.stalls);
-      std::printf("clean s / faulty s = wall time over a clean link / with the faults, stallTO = the stall timeout the\n"
-                  "client had learnt at the end of the faulty run.\n");
+      std::printf(
+          "clean s / faulty s = wall time over a clean link / with the faults, stallTO = the stall timeout the\n"
+          "client had learnt at the end of the faulty run.\n");
     }
     std::printf(
         "injected: cor>fw/cor>h = lines corrupted towards firmware/host, drop/dup = oks dropped/duplicated,\n"
