@@ -4,15 +4,40 @@
 #include <cmath>
 #include <iterator>
 #include <map>
+#include <mutex>
+#include <set>
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
 
 namespace layerscan {
 
+struct ConfigNode::ReadLog {
+  std::mutex mutex;  // a profile is read by the threads of the jobs it configures
+  std::set<std::string> read;      // field paths a reader asked for, present or not
+  std::set<std::string> reported;  // unread field paths take_unread_keys() already named
+
+  void add_read(const std::string& path) {
+    const std::lock_guard<std::mutex> lock(mutex);
+    read.insert(path);
+  }
+};
+
+namespace {
+
+std::string join_path(const std::string& parent, const std::string& key) {
+  return parent.empty() ? key : parent + "." + key;
+}
+
+}  // namespace
+
 ConfigNode::ConfigNode(std::shared_ptr<const nlohmann::json> root, const nlohmann::json* node, std::string file,
-                       std::string field_path)
-    : root_(std::move(root)), node_(node), file_(std::move(file)), field_path_(std::move(field_path)) {}
+                       std::string field_path, std::shared_ptr<ReadLog> read_log)
+    : root_(std::move(root)),
+      node_(node),
+      file_(std::move(file)),
+      field_path_(std::move(field_path)),
+      read_log_(std::move(read_log)) {}
 
 std::string ConfigNode::where(const std::string& key) const {
   std::string field = field_path_.empty() ? key : (key.empty() ? field_path_ : field_path_ + "." + key);
@@ -24,6 +49,7 @@ void ConfigNode::fail(const std::string& key, const std::string& problem) const 
 }
 
 const nlohmann::json* ConfigNode::child(const std::string& key) const {
+  if (read_log_) read_log_->add_read(join_path(field_path_, key));
   if (node_ == nullptr || !node_->is_object()) return nullptr;
   const auto it = node_->find(key);
   if (it == node_->end() || it->is_null()) return nullptr;
@@ -33,7 +59,7 @@ const nlohmann::json* ConfigNode::child(const std::string& key) const {
 ConfigNode ConfigNode::operator[](const std::string& key) const {
   const nlohmann::json* found = child(key);
   if (found != nullptr && !found->is_object()) fail(key, "expected an object");
-  return ConfigNode(root_, found, file_, field_path_.empty() ? key : field_path_ + "." + key);
+  return ConfigNode(root_, found, file_, join_path(field_path_, key), read_log_);
 }
 
 bool ConfigNode::has(const std::string& key) const { return child(key) != nullptr; }
@@ -141,15 +167,36 @@ std::optional<std::vector<double>> ConfigNode::numbers_if(const std::string& key
   return numbers(key);
 }
 
-std::vector<std::string> ConfigNode::unknown_keys(const std::vector<std::string>& known) const {
+std::vector<std::string> ConfigNode::take_unread_keys() const {
   std::vector<std::string> messages;
-  if (node_ == nullptr || !node_->is_object()) return messages;
-  for (const auto& [key, value] : node_->items()) {
-    if (std::find(known.begin(), known.end(), key) != known.end()) continue;
+  if (!read_log_ || node_ == nullptr || !node_->is_object()) return messages;
+  const std::lock_guard<std::mutex> lock(read_log_->mutex);
+  // The keys readers asked for in the object at `path`, for the message's hint.
+  auto known_in = [&](const std::string& path) {
+    const std::string prefix = path.empty() ? "" : path + ".";
     std::string list;
-    for (const auto& name : known) list += (list.empty() ? "" : ", ") + name;
-    messages.push_back(where(key) + ": unknown key, ignored (known: " + list + ")");
-  }
+    for (const std::string& field : read_log_->read) {
+      if (field.compare(0, prefix.size(), prefix) != 0) continue;
+      const std::string key = field.substr(prefix.size());
+      if (key.find('.') == std::string::npos) list += (list.empty() ? "" : ", ") + key;
+    }
+    return list;
+  };
+  auto walk = [&](auto&& self, const nlohmann::json& object, const std::string& path) -> void {
+    for (const auto& [key, value] : object.items()) {
+      const std::string field = join_path(path, key);
+      if (read_log_->reported.count(field) != 0) continue;
+      if (read_log_->read.count(field) == 0) {
+        const std::string known = known_in(path);
+        messages.push_back(file_ + ": " + field + ": unknown key, ignored" +
+                           (known.empty() ? std::string() : " (known: " + known + ")"));
+        read_log_->reported.insert(field);
+      } else if (value.is_object()) {
+        self(self, value, field);
+      }
+    }
+  };
+  walk(walk, *node_, field_path_);
   return messages;
 }
 
@@ -312,7 +359,7 @@ ConfigNode parse_config(const std::string& text, const std::string& origin) {
   nlohmann::json::sax_parse(first, last, &builder);  // every error throws ConfigError from the builder
   auto document = std::make_shared<nlohmann::json>(std::move(builder.document()));
   if (!document->is_object()) throw ConfigError(origin + ": expected a JSON object at the top level");
-  return ConfigNode(document, document.get(), origin, "");
+  return ConfigNode(document, document.get(), origin, "", std::make_shared<ConfigNode::ReadLog>());
 }
 
 ConfigNode load_config(const std::filesystem::path& path) {

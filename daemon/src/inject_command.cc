@@ -1,5 +1,6 @@
 // `layerscan inject`: plans and injects the scan blocks, proves the result neutral, then writes it atomically.
 #include "layerscan/daemon/inject_command.h"
+#include "layerscan/daemon/job_setup.h"
 
 #include <spdlog/spdlog.h>
 
@@ -28,6 +29,7 @@ void run(const InjectArguments& arguments) {
   gcode::InjectionOptions options;
   if (!arguments.config.empty()) {
     const ConfigNode root = load_config(arguments.config);
+    check_and_log_profile(root);
     profile = gcode::MachineProfile::from_config(root["machine"]);
     options.plan = gcode::ScanPlanOptions::from_config(root["scan_plan"]);
   }

@@ -6,7 +6,13 @@
 #include <sstream>
 #include <stdexcept>
 
+#include <spdlog/spdlog.h>
+
 #include "layerscan/common/error.h"
+#include "layerscan/daemon/print_job.h"
+#include "layerscan/printer/deposition.h"
+#include "layerscan/printer/virtual_printer.h"
+#include "layerscan/printer/virtual_scanner.h"
 
 namespace layerscan::daemon {
 
@@ -48,6 +54,33 @@ inspect::DefectOptions defect_options_from_config(const ConfigNode& node) {
   }
   if (const auto problem = options.check(); !problem.empty()) node.fail("", problem);
   return options;
+}
+
+std::vector<std::string> check_profile(const ConfigNode& root) {
+  root.mark_read("name");
+  root.mark_read("description");
+  std::vector<std::string> warnings;
+  if (root.has("machine")) {
+    const PrintJobSettings settings = PrintJobSettings::from_config(root);  // machine, scan plan, scanner, defects
+    warnings = settings.scanner.warnings;
+  } else {
+    warnings = inspect::scanner_profile_from_config(root).warnings;
+    if (root.has("scan_plan")) gcode::ScanPlanOptions::from_config(root["scan_plan"]);
+    if (root.has("defects")) defect_options_from_config(root["defects"]);
+  }
+  root["serial"].integer_in_or("baud", 300, 4000000, 115200);
+  if (root.has("virtual_printer")) {
+    root["virtual_printer"].number_in_or("speedup", 0.001, 1e7, 1.0);
+    printer::virtual_firmware_options_from_config(root);
+    printer::DepositionOptions::from_config(root);
+    printer::VirtualScannerOptions::from_config(root);
+  }
+  for (std::string& warning : root.take_unread_keys()) warnings.push_back(std::move(warning));
+  return warnings;
+}
+
+void check_and_log_profile(const ConfigNode& root) {
+  for (const std::string& warning : check_profile(root)) spdlog::warn("{}", warning);
 }
 
 std::string local_time(const char* strftime_format) {

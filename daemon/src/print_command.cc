@@ -104,8 +104,8 @@ int run_print(const PrintArguments& arguments, bool demo) {
   if (config.empty() && arguments.virtual_printer) config = (data_dir() / "configs" / "ender3-virtual.json").string();
   if (config.empty()) throw ConfigError("print: --config PROFILE is required with a real printer");
   const ConfigNode profile = load_config(config);
+  check_and_log_profile(profile);
   PrintJobSettings settings = PrintJobSettings::from_config(profile);
-  log_profile_warnings(settings.scanner);
   settings.gcode_file = arguments.gcode;
   settings.model_file = arguments.model;
   settings.out_folder = arguments.out.empty() ? default_job_folder(arguments.gcode) : arguments.out;

@@ -1,6 +1,7 @@
 // `layerscan ports` lists serial ports, `layerscan send` streams a G-code file to a Marlin printer as it is,
 // `layerscan virtual-printer` runs the simulated Marlin printer behind a pty until SIGINT/SIGTERM.
 #include "layerscan/daemon/printer_commands.h"
+#include "layerscan/daemon/job_setup.h"
 
 #include <spdlog/spdlog.h>
 
@@ -130,6 +131,7 @@ void run_virtual_printer(const VirtualPrinterArguments& arguments) {
   std::optional<double> speedup = arguments.speedup;
   if (!arguments.config.empty()) {
     const ConfigNode profile = load_config(arguments.config);
+    check_and_log_profile(profile);
     options.firmware = printer::virtual_firmware_options_from_config(profile);
     if (!speedup) speedup = profile["virtual_printer"].number_in_or("speedup", 0.001, 1e7, 1.0);
   }

@@ -408,6 +408,7 @@ int run_proxy(const ProxyArguments& arguments) {
   if (config.empty() && arguments.virtual_printer) config = (data_dir() / "configs" / "ender3-virtual.json").string();
   if (config.empty()) throw ConfigError("proxy: --config PROFILE is required with a real printer");
   const ConfigNode profile = load_config(config);
+  check_and_log_profile(profile);
 
   StopSignals signals;  // before any thread starts
   std::unique_ptr<VirtualRig> rig;

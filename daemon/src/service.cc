@@ -742,7 +742,7 @@ Service::Service(ServiceOptions options, ConfigNode profile, PrinterAccess print
   impl.access_policy.api_key = impl.api_key;
   impl.access_policy.allowed_hosts = impl.options.allowed_hosts;
   // A bad profile fails now, not at the first job; its warnings are logged once, here.
-  log_profile_warnings(PrintJobSettings::from_config(impl.profile).scanner);
+  check_and_log_profile(impl.profile);
   impl.setup_routes();
   // httplib listens with a backlog of 5: a burst of event-stream clients (a hundred browsers reconnecting after a
   // restart) would see dropped SYNs and one-second retries. Listening again on the bound socket raises it.

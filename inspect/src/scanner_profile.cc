@@ -20,28 +20,6 @@ std::string HeightMapOptions::check() const {
 
 namespace {
 
-// The keys each section may hold. "scanner.sheet_offset_mm" is the virtual scanner's (printer::VirtualScanner).
-const std::vector<std::string> kCameraKeys{"width_px", "height_px",          "focal_length_px", "fx_px",
-                                           "fy_px",    "principal_point_px", "distortion"};
-const std::vector<std::string> kScannerKeys{"camera_to_bed_mm", "laser_angle_deg", "baseline_mm",  "pixels_per_mm",
-                                            "step_mm",          "scan_axis",       "laser_colour", "sheet_offset_mm"};
-const std::vector<std::string> kExtractionKeys{"method",
-                                               "channel",
-                                               "min_gradient",
-                                               "max_edge_separation_px",
-                                               "min_peak_contrast",
-                                               "centroid_threshold_fraction",
-                                               "window_half_width_px",
-                                               "column_min_px",
-                                               "column_max_px"};
-const std::vector<std::string> kFilterKeys{"reference_window_rows", "scan_median_rows"};
-const std::vector<std::string> kDriftKeys{"enabled", "fit_tilt", "bed_band_px", "min_bed_fraction"};
-const std::vector<std::string> kHeightMapKeys{"cell_mm"};
-
-void warn_unknown_keys(const ConfigNode& node, const std::vector<std::string>& known, ScannerProfile& profile) {
-  for (std::string& message : node.unknown_keys(known)) profile.warnings.push_back(std::move(message));
-}
-
 void read_camera(const ConfigNode& node, CameraIntrinsics& camera) {
   camera.width_px = static_cast<int>(node.integer_in_or("width_px", 8, 20000, camera.width_px));
   camera.height_px = static_cast<int>(node.integer_in_or("height_px", 8, 20000, camera.height_px));
@@ -140,12 +118,12 @@ ScannerProfile scanner_profile_from_config(const ConfigNode& root) {
   if (const std::string problem = profile.geometry.check(); !problem.empty()) root["scanner"].fail("", problem);
   if (const std::string problem = profile.camera.check(); !problem.empty()) root["camera"].fail("", problem);
 
-  warn_unknown_keys(root["camera"], kCameraKeys, profile);
-  warn_unknown_keys(root["scanner"], kScannerKeys, profile);
-  warn_unknown_keys(root["extraction"], kExtractionKeys, profile);
-  warn_unknown_keys(filter, kFilterKeys, profile);
-  warn_unknown_keys(drift, kDriftKeys, profile);
-  warn_unknown_keys(heightmap, kHeightMapKeys, profile);
+  // Keys of these sections that other readers own: the camera to open, the virtual scanner's sheet offset.
+  root["camera"].mark_read("source");
+  root["scanner"].mark_read("sheet_offset_mm");
+  for (const char* section : {"camera", "scanner", "extraction", "filter", "drift", "heightmap"}) {
+    for (std::string& message : root[section].take_unread_keys()) profile.warnings.push_back(std::move(message));
+  }
   return profile;
 }
 

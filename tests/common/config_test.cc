@@ -99,3 +99,31 @@ TEST_CASE("config: syntax errors name the line as well as the byte", "[config][b
   CHECK_THROWS_WITH(parse_config("{\n  \"a\": 1,\n  \"b\": ]\n}", "s.json"),
                     Catch::StartsWith("s.json: not valid JSON (line 3"));
 }
+
+TEST_CASE("config: keys no reader asked for are named once, with the keys that were read", "[config][badarg]") {
+  const auto root = parse_config(R"({"scanner": {"baseline_mm": 37.3, "baseline": 40, "sub": {"a": 1, "b": 2}},
+                                     "other": {"x": 1}, "typo_section": {"y": 2}})",
+                                 "p.json");
+  root["scanner"].number("baseline_mm");
+  root["scanner"]["sub"].integer("a");
+  root["other"].mark_read("x");
+  const std::vector<std::string> unread = root.take_unread_keys();
+  REQUIRE(unread.size() == 3);
+  CHECK(unread[0] == "p.json: scanner.baseline: unknown key, ignored (known: baseline_mm, sub)");
+  CHECK(unread[1] == "p.json: scanner.sub.b: unknown key, ignored (known: a)");
+  CHECK(unread[2] == "p.json: typo_section: unknown key, ignored (known: other, scanner)");
+  // Named once per document: a second reader's check does not repeat them.
+  CHECK(root.take_unread_keys().empty());
+  CHECK(root["scanner"].take_unread_keys().empty());
+}
+
+TEST_CASE("config: a section's unread keys can be taken on their own", "[config]") {
+  const auto root = parse_config(R"({"camera": {"width_px": 640, "widht_px": 1}, "machine": {"z": 1}})", "p.json");
+  root["camera"].integer("width_px");
+  const std::vector<std::string> camera = root["camera"].take_unread_keys();
+  REQUIRE(camera.size() == 1);
+  CHECK_THAT(camera[0], Catch::StartsWith("p.json: camera.widht_px: unknown key"));
+  const std::vector<std::string> rest = root.take_unread_keys();
+  REQUIRE(rest.size() == 1);  // the machine section nobody read is one message
+  CHECK_THAT(rest[0], Catch::StartsWith("p.json: machine: unknown key"));
+}

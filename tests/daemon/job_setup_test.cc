@@ -3,7 +3,10 @@
 
 #include <catch2/catch.hpp>
 
+#include <cstring>
+
 #include "layerscan/common/error.h"
+#include "layerscan/common/atomic_file.h"
 
 using namespace layerscan;
 using namespace layerscan::daemon;
@@ -50,4 +53,51 @@ TEST_CASE("defect thresholds: bad fields are named", "[job_setup][badarg]") {
                     Catch::Contains("defects.under_extrusion_mm"));
   CHECK_THROWS_WITH(read(R"({"defects": {"min_depth_mm": "deep"}})"), Catch::Contains("defects.min_depth_mm"));
   CHECK_THROWS_AS(read(R"({"defects": {"detached_fraction": 2}})"), ConfigError);
+}
+
+TEST_CASE("profile check: the shipped profiles have no unknown keys", "[job_setup]") {
+  for (const char* name : {"ender3-virtual.json", "seed-report.json"}) {
+    const ConfigNode root = load_config(data_dir() / "configs" / name);
+    const std::vector<std::string> warnings = check_profile(root);
+    INFO(name);
+    for (const std::string& warning : warnings) UNSCOPED_INFO(warning);
+    CHECK(warnings.empty());
+  }
+}
+
+TEST_CASE("profile check: a misspelt key in any section is named, with its file and field", "[job_setup][badarg]") {
+  std::string text = read_file(data_dir() / "configs" / "ender3-virtual.json");
+  // One typo in each section the product reads, including those the scanner profile does not own.
+  const std::pair<const char*, const char*> typos[] = {
+      {"\"max_z_mm\"", "\"max_z\""},
+      {"\"clearance_mm\"", "\"clearence_mm\""},
+      {"\"every_n_layers\"", "\"every_n_layer\""},
+      {"\"command_buffer_size\"", "\"command_buffer\""},
+      {"\"bead_width_mm\"", "\"bead_width\""},
+      {"\"noise_sigma\"", "\"noise\""},
+      {"\"baud\"", "\"baudrate\""},
+      {"\"baseline_mm\"", "\"baseline\""},
+  };
+  for (const auto& [from, to] : typos) {
+    const std::size_t at = text.find(from);
+    REQUIRE(at != std::string::npos);
+    text.replace(at, std::strlen(from), to);
+  }
+  text.insert(text.rfind('}'), ", \"sanner\": {}");
+  const std::vector<std::string> warnings = check_profile(parse_config(text, "typo.json"));
+  std::string all;
+  for (const std::string& warning : warnings) all += warning + "\n";
+  INFO(all);
+  for (const char* field : {"machine.max_z", "scan_plan.clearence_mm", "scan_plan.schedule.every_n_layer",
+                            "virtual_printer.command_buffer", "virtual_printer.deposition.bead_width",
+                            "virtual_printer.scanner.noise", "serial.baudrate", "scanner.baseline", "sanner"}) {
+    CHECK_THAT(all, Catch::Contains(std::string("typo.json: ") + field + ": unknown key, ignored"));
+  }
+  CHECK(warnings.size() == 9);  // each once
+}
+
+TEST_CASE("profile check: a bad value in a section only the virtual printer reads fails at once", "[job_setup][badarg]") {
+  const ConfigNode root =
+      parse_config(R"({"virtual_printer": {"deposition": {"bead_width_mm": -1}}})", "bad.json");
+  CHECK_THROWS_WITH(check_profile(root), Catch::Contains("bad.json: virtual_printer.deposition.bead_width_mm"));
 }

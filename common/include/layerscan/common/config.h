@@ -18,8 +18,11 @@ namespace layerscan {
 
 class ConfigNode {
  public:
+  // Which fields of one document its readers asked for, so that keys nobody reads can be reported.
+  struct ReadLog;
+
   ConfigNode(std::shared_ptr<const nlohmann::json> root, const nlohmann::json* node, std::string file,
-             std::string field_path);
+             std::string field_path, std::shared_ptr<ReadLog> read_log = nullptr);
 
   // Child object; a missing child yields an empty node whose reads report the full field path.
   ConfigNode operator[](const std::string& key) const;
@@ -45,9 +48,13 @@ class ConfigNode {
   std::vector<double> numbers(const std::string& key) const;
   std::optional<std::vector<double>> numbers_if(const std::string& key) const;
 
-  // One message per key of this object not in `known` ("file: scanner.baseline: unknown key, ignored (known:
-  // ...)"), for readers to warn about: a misspelt key would otherwise keep its default silently.
-  std::vector<std::string> unknown_keys(const std::vector<std::string>& known) const;
+  // After the readers ran: one message per key, anywhere below this node, that no reader asked for ("p.json:
+  // scanner.baseline: unknown key, ignored (known: baseline_mm, ...)"): a misspelt key would otherwise keep its
+  // default silently. An object no reader entered is one message. Each key is named once per document, so
+  // several readers of one profile can each report what is left. Empty for nodes not from load/parse_config.
+  std::vector<std::string> take_unread_keys() const;
+  // Counts `key` as read, for a key another reader owns (so take_unread_keys() does not name it).
+  void mark_read(const std::string& key) const { (void)child(key); }
 
   const std::string& file() const { return file_; }
   // "file: a.b.key" for messages about a field of this node.
@@ -62,6 +69,7 @@ class ConfigNode {
   const nlohmann::json* node_;                  // null when the object does not exist in the file
   std::string file_;
   std::string field_path_;
+  std::shared_ptr<ReadLog> read_log_;  // shared by every node of the document; null: not tracked
 };
 
 // Parses a JSON file; syntax errors are reported with the file name and the byte position.

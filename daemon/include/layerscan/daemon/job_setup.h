@@ -3,6 +3,7 @@
 
 #include <filesystem>
 #include <string>
+#include <vector>
 
 #include "layerscan/common/config.h"
 #include "layerscan/gcode/scan_plan.h"
@@ -22,6 +23,13 @@ void apply_scan_schedule(const std::string& spec, gcode::ScanSchedule& schedule,
 // is optional and range-checked; an unknown field is refused (a typo would silently keep the default).
 // Throws ConfigError naming the file and field.
 inspect::DefectOptions defect_options_from_config(const ConfigNode& node);
+
+// Reads every section of a profile the way the commands that use it do (machine, scan plan, scanner, defects,
+// inspection, serial, virtual printer), so a bad value fails at start-up and not at the first job, and returns a
+// warning for every key no reader asked for, naming file and field. Throws ConfigError for a bad value.
+std::vector<std::string> check_profile(const ConfigNode& root);
+// check_profile, with its warnings logged once.
+void check_and_log_profile(const ConfigNode& root);
 
 // The local time now, formatted with strftime: "%Y-%m-%dT%H:%M:%S%z" (ISO 8601) for reports, "%Y%m%d-%H%M%S" for
 // job folder names.
