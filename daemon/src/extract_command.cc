@@ -10,6 +10,7 @@
 #include <nlohmann/json.hpp>
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 #include <optional>
 #include <string>
 #include <vector>
@@ -18,6 +19,7 @@
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/commands.h"
 #include "layerscan/daemon/scan_setup.h"
+#include "layerscan/inspect/frames.h"
 #include "layerscan/inspect/laser_line.h"
 #include "layerscan/inspect/scanner_profile.h"
 
@@ -34,19 +36,14 @@ struct ExtractArguments {
   bool json = false;
 };
 
+// The frame readers' checks (size from the header before decoding, truncation, corrupt JPEG data named by file),
+// then colour as cv::imread(IMREAD_COLOR) gave it before.
 cv::Mat read_image(const std::string& path) {
-  std::error_code error;
-  if (!std::filesystem::is_regular_file(path, error)) {
-    throw ImageError(path + ": no such image file");
-  }
-  cv::Mat image;
-  try {
-    image = cv::imread(path, cv::IMREAD_COLOR);
-  } catch (const cv::Exception& exception) {
-    throw ImageError(path + ": cannot be decoded as an image (" + exception.what() + ")");
-  }
-  if (image.empty()) throw ImageError(path + ": not a readable image (unknown format, truncated or unreadable)");
-  return image;
+  const cv::Mat frame = inspect::load_frame(path);
+  if (frame.channels() == 3) return frame;
+  cv::Mat colour;
+  cv::cvtColor(frame, colour, cv::COLOR_GRAY2BGR);
+  return colour;
 }
 
 // Where the overlay of image `index` (of `count`) goes: OUT itself for one image, else OUT's stem with a 1-based
