@@ -1,5 +1,6 @@
 #include "layerscan/daemon/job_setup.h"
 
+#include <algorithm>
 #include <cstdlib>
 #include <ctime>
 #include <set>
@@ -10,6 +11,7 @@
 
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/print_job.h"
+#include "layerscan/gcode/parser.h"
 #include "layerscan/printer/deposition.h"
 #include "layerscan/printer/virtual_printer.h"
 #include "layerscan/printer/virtual_scanner.h"
@@ -77,6 +79,12 @@ std::vector<std::string> check_profile(const ConfigNode& root) {
   }
   for (std::string& warning : root.take_unread_keys()) warnings.push_back(std::move(warning));
   return warnings;
+}
+
+std::vector<std::string> safe_stop_commands(double max_z_mm) {
+  const double lift = std::max(0.0, std::min(10.0, max_z_mm - 1.0));
+  return {"M83", "G1 E-2 F2400", "G91", "G1 Z" + gcode::format_fixed(lift, 1) + " F600", "G90", "M104 S0", "M140 S0",
+          "M107"};
 }
 
 void check_and_log_profile(const ConfigNode& root) {

@@ -734,9 +734,7 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
   if (control.stop || summary.state == "failed") {
     if (printer_usable && client.failure().empty()) {
       try {
-        const double lift = std::min(10.0, settings.machine.max_z_mm - 1.0);
-        client.stream({"M83", "G1 E-2 F2400", "G91", "G1 Z" + gcode::format_fixed(std::max(lift, 0.0), 1) + " F600",
-                       "G90", "M104 S0", "M140 S0", "M107"});
+        client.stream(safe_stop_commands(settings.machine.max_z_mm));
       } catch (const Error& error) {
         spdlog::error("could not leave the printer safe: {}", error.what());
       }

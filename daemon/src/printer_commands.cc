@@ -1,7 +1,6 @@
 // `layerscan ports` lists serial ports, `layerscan send` streams a G-code file to a Marlin printer as it is,
 // `layerscan virtual-printer` runs the simulated Marlin printer behind a pty until SIGINT/SIGTERM.
 #include "layerscan/daemon/printer_commands.h"
-#include "layerscan/daemon/job_setup.h"
 
 #include <spdlog/spdlog.h>
 
@@ -16,6 +15,7 @@
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
+#include "layerscan/daemon/job_setup.h"
 #include "layerscan/daemon/progress_bar.h"
 #include "layerscan/daemon/stop_signals.h"
 #include "layerscan/printer/camera.h"
@@ -49,6 +49,7 @@ struct SendArguments {
   int window = 1;
   double timeout_s = 10.0;
   std::string log;
+  bool safe_stop = true;  // on a cancel: retract, lift, heaters off (--no-safe-stop: just stop sending)
 };
 
 std::vector<std::string> read_lines(const std::string& path) {
@@ -100,6 +101,15 @@ void run_send(const SendArguments& arguments) {
   if (stop.requested()) {
     std::printf("cancelled after %llu commands (queued lines were not sent)\n",
                 static_cast<unsigned long long>(result.commands_sent));
+    if (arguments.safe_stop && client.failure().empty()) {
+      const double max_z_mm =
+          arguments.config.empty()
+              ? gcode::MachineProfile{}.max_z_mm
+              : load_config(arguments.config)["machine"].number_in_or("max_z_mm", 1, 2000, gcode::MachineProfile{}.max_z_mm);
+      client.stream(safe_stop_commands(max_z_mm));
+      std::printf("printer left safe: nozzle lifted, heaters and fan off (--no-safe-stop to skip)\n");
+    }
+    write_log();
     return;
   }
   std::printf("%s: %llu commands sent in %.1f s (%llu blank/comment lines skipped), %llu resends, %llu stalls\n",
@@ -213,6 +223,8 @@ void add_printer_commands(CLI::App& app) {
       ->check(CLI::PositiveNumber);
   send_command->add_option("--window", send->window, "Commands in flight (1; more only for ADVANCED_OK firmware)")
       ->check(CLI::Range(1, 64));
+  send_command->add_flag("!--no-safe-stop", send->safe_stop,
+                         "On Ctrl-C, only stop sending (default: retract, lift 10 mm, heaters and fan off)");
   send_command
       ->add_option("--timeout", send->timeout_s,
                    "Longest silence before probing with M105 (sooner once the link's round trips are known)")

@@ -31,6 +31,10 @@ std::vector<std::string> check_profile(const ConfigNode& root);
 // check_profile, with its warnings logged once.
 void check_and_log_profile(const ConfigNode& root);
 
+// What a stopped or failed print sends to leave the printer safe: a small retraction, the nozzle lifted off the
+// part (10 mm, less under a low ceiling), heaters and part fan off.
+std::vector<std::string> safe_stop_commands(double max_z_mm);
+
 // The local time now, formatted with strftime: "%Y-%m-%dT%H:%M:%S%z" (ISO 8601) for reports, "%Y%m%d-%H%M%S" for
 // job folder names.
 std::string local_time(const char* strftime_format = "%Y-%m-%dT%H:%M:%S%z");
