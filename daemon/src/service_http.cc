@@ -9,11 +9,14 @@
 #include <fstream>
 #include <map>
 #include <random>
+#include <string_view>
+#include <utility>
 
 #include "layerscan/common/atomic_file.h"
 #include "service_impl.h"
 // After service_impl.h, which orders httplib after Eigen.
 #include "connection_threads.h"
+#include "upload_receiver.h"
 
 namespace layerscan::daemon {
 namespace {
@@ -149,10 +152,32 @@ bool has_model_extension(const std::string& name) {
   return lower == ".stl";
 }
 
-std::string random_suffix() {
-  std::random_device device;
-  return std::to_string(device()) + std::to_string(device());
+// "7", "-1" or "reference" (the bed's reference scan) as a layer index.
+int layer_number(const std::string& text) {
+  if (text == "reference") return -1;
+  try {
+    std::size_t used = 0;
+    const int layer = std::stoi(text, &used);
+    if (used == text.size()) return layer;
+  } catch (const std::exception&) {
+  }
+  throw HttpError(400, "layer " + text + ": expected a layer index, -1 or \"reference\"");
 }
+
+int int_field(const nlohmann::json& body, const char* key) {
+  if (!body.contains(key) || !body[key].is_number_integer()) {
+    throw HttpError(400, std::string("\"") + key + "\" (an integer) is required");
+  }
+  return body[key].get<int>();
+}
+
+double number_field(const nlohmann::json& body, const char* key) {
+  if (!body.contains(key) || !body[key].is_number()) throw HttpError(400, std::string("\"") + key + "\" (mm) is required");
+  return body[key].get<double>();
+}
+
+// How long a bridge call waits for the job thread's answer.
+constexpr std::chrono::milliseconds kHostCallTimeout{30000};
 
 }  // namespace
 
@@ -179,7 +204,29 @@ bool Service::Impl::session_valid(const std::string& token) const {
   return it != sessions.end() && it->second > std::chrono::steady_clock::now();
 }
 
+HttpAccessDecision Service::Impl::access_decision(const Request& request) const {
+  const std::string key = presented_key(request);
+  const std::string host = request.get_header_value("Host");  // kept: the request below only views it
+  HttpAccessRequest asked;
+  asked.method = request.method;
+  asked.path = request.path;
+  asked.remote_address = request.remote_addr;
+  asked.host_header = host;
+  asked.presented_key = key;
+  asked.valid_session = key.empty() && session_valid(session_cookie(request));
+  return access_policy.decide(asked);
+}
+
+// Routes, in the groups API.md documents; each names its handler below.
 void Service::Impl::setup_routes() {
+  configure_server();
+  add_page_routes();
+  add_octoprint_routes();
+  add_layerscan_routes();
+  add_bridge_routes();
+}
+
+void Service::Impl::configure_server() {
   // A thread per connection (connection_threads.h): slow, idle and streaming clients cannot starve the others.
   const std::size_t max_connections = options.max_connections;
   server.new_task_queue = [max_connections] { return new ConnectionThreads(max_connections); };
@@ -189,21 +236,9 @@ void Service::Impl::setup_routes() {
   server.set_read_timeout(5, 0);     // a request whose next bytes do not come within 5 s is dropped
   server.set_write_timeout(5, 0);  // a reader this slow loses its event stream
 
-  // Anything that changes something needs the key; reads are open to loopback clients. A wrong key is refused
-  // everywhere, so a slicer's connection test tells its user.
-  // One access rule for every route (http_access.h).
-  const auto access_status = [this](const Request& request) {
-    const std::string key = presented_key(request);
-    const std::string host = request.get_header_value("Host");  // kept: the request below only views it
-    HttpAccessRequest asked;
-    asked.method = request.method;
-    asked.path = request.path;
-    asked.remote_address = request.remote_addr;
-    asked.host_header = host;
-    asked.presented_key = key;
-    asked.valid_session = key.empty() && session_valid(session_cookie(request));
-    return access_policy.decide(asked);
-  };
+  // One access rule for every route (http_access.h): anything that changes something needs the key; reads are
+  // open to loopback clients; a wrong key is refused everywhere, so a slicer's connection test tells its user.
+  const auto access_status = [this](const Request& request) { return access_decision(request); };
   server.set_pre_routing_handler([access_status](const Request& request, Response& response) {
     if (const HttpAccessDecision decision = access_status(request); !decision.allowed()) {
       reply_error(response, decision.status, decision.reason);
@@ -257,533 +292,509 @@ void Service::Impl::setup_routes() {
   server.set_logger([](const Request& request, const Response& response) {
     spdlog::debug("{} {} from {}: {}", request.method, request.path, request.remote_addr, response.status);
   });
+}
 
-  // The web page.
-  for (const char* file : {"index.html", "app.js", "style.css", "API.md"}) {
-    const std::string route = std::string(file) == "index.html" ? "/" : "/" + std::string(file);
-    add_route("GET", route, [this, file](const Request&, Response& response) {
-      const fs::path path = options.web_folder / file;
-      if (!fs::is_regular_file(path)) throw HttpError(404, path.string() + " is missing (set LAYERSCAN_DATA_DIR)");
-      response.set_header("Cache-Control", "no-cache");
-      response.set_content(read_file(path), content_type_for(path));
-    });
+// The web page, and its session: the key once in a header, then a cookie for reads (images, links, the event
+// stream), so that the key never travels in a URL. SameSite=Strict: other sites' pages do not send it.
+void Service::Impl::add_page_routes() {
+  static constexpr std::pair<const char*, const char*> kPageFiles[] = {
+      {"/", "index.html"}, {"/app.js", "app.js"}, {"/style.css", "style.css"}, {"/API.md", "API.md"}};
+  for (const auto& [route, file] : kPageFiles) {
+    add_route("GET", route, [this, file](const Request&, Response& response) { get_page_file(file, response); });
   }
+  add_route("POST", "/api/layerscan/session", bind(&Impl::post_session));
+  add_route("DELETE", "/api/layerscan/session", bind(&Impl::delete_session));
+}
 
-  // The page's session: the key once in a header, then a cookie for reads (images, links, the event stream),
-  // so that the key never travels in a URL. SameSite=Strict: other sites' pages do not send it.
-  add_route("POST", "/api/layerscan/session", [this](const Request&, Response& response) {
-    const std::string token = new_session();
-    const long long seconds = std::chrono::duration_cast<std::chrono::seconds>(kSessionLifetime).count();
-    response.set_header("Set-Cookie", "layerscan_session=" + token + "; Path=/; HttpOnly; SameSite=Strict; Max-Age=" +
-                                          std::to_string(seconds));
-    reply(response, 200, {{"expires_in_s", seconds}});
-  });
-  add_route("DELETE", "/api/layerscan/session", [this](const Request& request, Response& response) {
-    {
-      std::lock_guard lock(session_mutex);
-      sessions.erase(session_cookie(request));
-    }
-    response.set_header("Set-Cookie", "layerscan_session=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0");
-    response.status = 204;
-  });
+// The OctoPrint-compatible subset: what slicers and OctoPrint clients call.
+void Service::Impl::add_octoprint_routes() {
+  add_route("GET", "/api/version", bind(&Impl::get_version));
+  add_route("GET", "/api/server", bind(&Impl::get_server));
+  add_route("GET", "/api/files", bind(&Impl::get_files));
+  add_route("GET", "/api/files/local", bind(&Impl::get_files));
+  add_route("GET", R"(/api/files/local/([^/]+))", bind(&Impl::get_file));
+  add_route("GET", R"(/downloads/files/local/([^/]+))", bind(&Impl::download_file));
+  add_route("POST", "/api/files/local",
+            [this](const Request& request, Response& response, const httplib::ContentReader& reader) {
+              post_upload(request, response, reader);
+            });
+  add_route("POST", R"(/api/files/local/([^/]+))", bind(&Impl::post_file_command));
+  add_route("DELETE", R"(/api/files/local/([^/]+))", bind(&Impl::delete_file));
+  add_route("GET", "/api/job", bind(&Impl::get_job));
+  add_route("POST", "/api/job", bind(&Impl::post_job_command));
+  add_route("GET", "/api/printer", bind(&Impl::get_printer));
+  add_route("GET", "/api/connection", bind(&Impl::get_connection));
+  add_route("POST", "/api/connection", bind(&Impl::post_connection_command));
+}
 
-  // --- OctoPrint-compatible subset -------------------------------------------------------------------------
-  add_route("GET", "/api/version", [](const Request&, Response& response) {
-    reply(response, 200,
-          {{"api", "0.1"},
-           {"server", kOctoPrintVersion},
-           {"text", std::string("OctoPrint ") + kOctoPrintVersion + " (layerscan " + kLayerscanVersion + ")"}});
-  });
-  add_route("GET", "/api/server", [](const Request&, Response& response) {
-    reply(response, 200, {{"version", kOctoPrintVersion}, {"safemode", nullptr}});
-  });
-  const auto list_files = [this](const Request& request, Response& response) {
-    reply(response, 200, files_json(base_url(request, options.bind_address, port)));
-  };
-  add_route("GET", "/api/files", list_files);
-  add_route("GET", "/api/files/local", list_files);
-  add_route("GET", R"(/api/files/local/([^/]+))", [this](const Request& request, Response& response) {
-    const std::string name = request.matches[1];
-    if (!file_name_problem(name).empty() || !fs::is_regular_file(uploads / name)) {
-      throw HttpError(404, "file " + name + " has not been uploaded");
-    }
-    reply(response, 200, file_json(name, base_url(request, options.bind_address, port)));
-  });
-  add_route("GET", R"(/downloads/files/local/([^/]+))", [this](const Request& request, Response& response) {
-    const std::string name = request.matches[1];
-    if (!file_name_problem(name).empty()) throw HttpError(404, "file " + name + " has not been uploaded");
-    reply_file(response, uploads / name);
-  });
-
-  // Upload (multipart "file", optional "select" / "print" / "path"), streamed to disk: memory stays small.
-  add_route("POST", "/api/files/local", [this](const Request& request, Response& response,
-                                         const httplib::ContentReader& reader) {
-    std::map<std::string, std::string> fields;
-    std::string part_name;
-    bool in_file = false;
-    bool have_file = false;
-    std::string name;
-    std::string name_problem;
-    fs::path temp;
-    std::ofstream out;
-    std::size_t written = 0;
-    bool too_large = false;
-    struct TempRemover {
-      fs::path& path;
-      ~TempRemover() {
-        std::error_code ignored;
-        if (!path.empty()) fs::remove(path, ignored);
-      }
-    } remover{temp};
-    bool read = false;
-    // Clients that send no "Expect: 100-continue" (Cura, most scripts) get the same answer as those that do: httplib
-    // refuses to read a body over the payload limit, which would otherwise look like a truncated upload.
-    if (request.has_header("Content-Length") &&
-        std::strtoull(request.get_header_value("Content-Length").c_str(), nullptr, 10) >
-            options.max_upload_bytes + kMultipartOverheadBytes) {
-      response.set_header("Connection", "close");
-      throw HttpError(413, "the request is larger than the upload limit (" +
-                               std::to_string(options.max_upload_bytes >> 20) + " MB)");
-    }
-    if (!request.is_multipart_form_data()) {
-      reader([](const char*, std::size_t) { return true; });
-      throw HttpError(400, "expected a multipart/form-data upload with a \"file\" field");
-    }
-    read = reader(
-        [&](const httplib::MultipartFormData& part) {
-          part_name = part.name;
-          in_file = part.name == "file" && !have_file;
-          if (in_file) {
-            have_file = true;
-            name = part.filename;
-            name_problem = file_name_problem(name);
-            if (name_problem.empty()) {
-              temp = uploads / (".upload-" + random_suffix());
-              out.open(temp, std::ios::binary | std::ios::trunc);
-            }
-          }
-          return true;
-        },
-        [&](const char* data, std::size_t size) {
-          if (in_file) {
-            written += size;
-            if (written > options.max_upload_bytes) {
-              too_large = true;
-              return false;
-            }
-            if (out.is_open()) out.write(data, static_cast<std::streamsize>(size));
-          } else if (fields[part_name].size() + size <= kMaxFormFieldBytes) {
-            fields[part_name].append(data, size);
-          }
-          return true;
-        });
-    const bool written_ok = !out.is_open() || static_cast<bool>(out.flush());
-    out.close();
-    if (too_large) {
-      throw HttpError(413, "the file is larger than the upload limit (" +
-                               std::to_string(options.max_upload_bytes >> 20) + " MB)");
-    }
-    if (!read) throw HttpError(400, "the upload could not be read (truncated multipart body?)");
-    if (!have_file) throw HttpError(400, "no \"file\" field in the upload");
-    if (!name_problem.empty()) throw HttpError(400, "file name \"" + name + "\": " + name_problem);
-    const std::string folder = fields.count("path") ? fields["path"] : "";
-    if (!folder.empty() && folder != "/") throw HttpError(400, "folders are not supported (path \"" + folder + "\")");
-    if (!has_gcode_extension(name) && !has_model_extension(name)) {
-      throw HttpError(415, name + ": only G-code (.gcode, .gco, .g) and STL (.stl) files are accepted");
-    }
-    if (!written_ok) throw FileError(temp.string() + ": cannot write the upload");
-    {
-      std::lock_guard lock(mutex);
-      if (job && job->running && (job->file == name || job->model == name)) {
-        throw HttpError(409, name + " is in use by the running job; upload it under another name");
-      }
-    }
-    std::error_code error;
-    fs::rename(temp, uploads / name, error);
-    if (error) throw FileError((uploads / name).string() + ": cannot store the upload: " + error.message());
-    temp.clear();
-    spdlog::info("upload {} ({} bytes) from {}", name, written, request.remote_addr);
-
-    const bool print = truthy(fields["print"]) && has_gcode_extension(name);
-    const bool select = (truthy(fields["select"]) || print) && has_gcode_extension(name);
-    if (select) {
-      std::lock_guard lock(mutex);
-      selected_file = name;
-    }
-    const std::string url = base_url(request, options.bind_address, port);
-    nlohmann::json answer = {{"files", {{"local", file_json(name, url)}}},
-                             {"done", true},
-                             {"effectiveSelect", select},
-                             {"effectivePrint", print}};
-    response.set_header("Location", url + "/api/files/local/" + name);
-    if (print) {
-      try {
-        start_job(StartRequest{name, {}, {}, "continue", false, {}});
-      } catch (const HttpError& failure) {
-        // Stored, but not printing: say so with the status of the reason.
-        answer["error"] = failure.what();
-        answer["effectivePrint"] = false;
-        reply(response, failure.status(), answer);
-        return;
-      }
-    }
-    reply(response, 201, answer);
-  });
-
-  // File commands: {"command": "select", "print": true}.
-  add_route("POST", R"(/api/files/local/([^/]+))", [this](const Request& request, Response& response) {
-    const std::string name = request.matches[1];
-    const nlohmann::json body = json_body(request);
-    if (!file_name_problem(name).empty() || !fs::is_regular_file(uploads / name)) {
-      throw HttpError(404, "file " + name + " has not been uploaded");
-    }
-    const std::string command = string_field(body, "command");
-    if (command != "select") throw HttpError(400, "unsupported file command \"" + command + "\" (only select)");
-    if (!has_gcode_extension(name)) throw HttpError(415, name + " is not a G-code file");
-    {
-      std::lock_guard lock(mutex);
-      if (busy()) throw HttpError(409, "the printer is busy");
-      selected_file = name;
-    }
-    if (json_flag(body, "print")) start_job(StartRequest{name, {}, {}, "continue", false, {}});
-    response.status = 204;
-  });
-  add_route("DELETE", R"(/api/files/local/([^/]+))", [this](const Request& request, Response& response) {
-    const std::string name = request.matches[1];
-    if (!file_name_problem(name).empty() || !fs::is_regular_file(uploads / name)) {
-      throw HttpError(404, "file " + name + " has not been uploaded");
-    }
-    std::lock_guard lock(mutex);
-    if (job && job->running && (job->file == name || job->model == name)) {
-      throw HttpError(409, name + " is in use by the running job");
-    }
-    fs::remove(uploads / name);
-    if (selected_file == name) selected_file.clear();
-    response.status = 204;
-  });
-
-  add_route("GET", "/api/job", [this](const Request&, Response& response) {
-    std::lock_guard lock(mutex);
-    const std::string state = octoprint_state_locked();
-    const std::string name = job ? job->file : selected_file;
-    nlohmann::json file = {{"name", nullptr}, {"path", nullptr}, {"display", nullptr}, {"origin", nullptr},
-                           {"size", nullptr}, {"date", nullptr}};
-    if (!name.empty()) {
-      file = {{"name", name}, {"path", name}, {"display", name}, {"origin", "local"}, {"size", nullptr}, {"date", nullptr}};
-      std::error_code error;
-      const auto size = fs::file_size(uploads / name, error);
-      if (!error) file["size"] = size;
-      if (job && job->file == name) file["date"] = job->file_date;
-    }
-    nlohmann::json progress = {{"completion", nullptr}, {"filepos", nullptr}, {"printTime", nullptr},
-                               {"printTimeLeft", nullptr}, {"printTimeLeftOrigin", nullptr}};
-    if (job) {
-      const nlohmann::json current = job_json_locked();
-      progress["completion"] = current["completion"];
-      progress["printTime"] = static_cast<long long>(current["elapsed_s"].get<double>());
-    }
-    nlohmann::json answer = {
-        {"job",
-         {{"file", file}, {"estimatedPrintTime", nullptr}, {"lastPrintTime", nullptr}, {"filament", nullptr},
-          {"user", nullptr}}},
-        {"progress", progress},
-        {"state", state},
-    };
-    if (job && job->state == "failed") answer["error"] = job->message;
-    if (job) answer["layerscan"] = {{"id", job->id}, {"state", job->state}, {"layer", job->layer},
-                                    {"layer_count", job->layer_count}, {"layers_scanned", job->layers_scanned},
-                                    {"defect_count", job->defect_count}};
-    reply(response, 200, answer);
-  });
-  add_route("POST", "/api/job", [this](const Request& request, Response& response) {
-    const nlohmann::json body = json_body(request);
-    const std::string command = string_field(body, "command");
-    if (command == "start") {
-      std::string file;
-      {
-        std::lock_guard lock(mutex);
-        if (busy()) throw HttpError(409, "a print job is already active");
-        file = selected_file;
-      }
-      if (file.empty()) throw HttpError(409, "no file is selected");
-      start_job(StartRequest{file, {}, {}, "continue", false, {}});
-    } else if (command == "cancel") {
-      command_job("cancel");
-    } else if (command == "pause") {
-      const std::string action = string_field(body, "action", "toggle");
-      if (action != "pause" && action != "resume" && action != "toggle") {
-        throw HttpError(400, "unknown pause action \"" + action + "\" (pause, resume or toggle)");
-      }
-      command_job(action);
-    } else if (command == "restart") {
-      throw HttpError(409, "restart is not supported: cancel, then start");
-    } else {
-      throw HttpError(400, "unknown job command \"" + command + "\" (start, cancel or pause)");
-    }
-    response.status = 204;
-  });
-
-  add_route("GET", "/api/printer", [this](const Request&, Response& response) {
-    std::string state;
-    bool is_busy = false;
-    // As the firmware last reported them during the running job (heating waits, M105 answers); 0 otherwise.
-    nlohmann::json temperature = {{"tool0", {{"actual", 0.0}, {"target", 0.0}, {"offset", 0}}},
-                                  {"bed", {{"actual", 0.0}, {"target", 0.0}, {"offset", 0}}}};
-    {
-      std::lock_guard lock(mutex);
-      state = octoprint_state_locked();
-      is_busy = busy();
-      if (job && job->running && job->temperatures.is_object()) {
-        for (const auto& [name, heater] : job->temperatures.items()) temperature[name] = heater;
-      }
-    }
-    reply(response, 200,
-          {{"temperature", temperature},
-           {"sd", {{"ready", false}}},
-           {"state",
-            {{"text", state},
-             {"flags",
-              {{"operational", true},
-               {"printing", state == "Printing" || state == "Starting"},
-               {"pausing", state == "Pausing"},
-               {"paused", state == "Paused"},
-               {"cancelling", state == "Cancelling"},
-               {"resuming", false},
-               {"finishing", false},
-               {"sdReady", false},
-               {"error", false},
-               {"ready", !is_busy},
-               {"closedOrError", false}}}}}});
-  });
-
-  add_route("GET", "/api/connection", [this](const Request&, Response& response) {
-    std::string state;
-    {
-      std::lock_guard lock(mutex);
-      state = octoprint_state_locked();
-    }
-    const nlohmann::json profiles = nlohmann::json::array({{{"id", "_default"}, {"name", profile.file()}}});
-    reply(response, 200,
-          {{"current", {{"state", state}, {"port", printer.port_name}, {"baudrate", printer.baud},
-                        {"printerProfile", "_default"}}},
-           {"options",
-            {{"ports", {printer.port_name}},
-             {"baudrates", {printer.baud}},
-             {"printerProfiles", profiles},
-             {"portPreference", printer.port_name},
-             {"baudratePreference", printer.baud},
-             {"printerProfilePreference", "_default"},
-             {"autoconnect", true}}}});
-  });
-  add_route("POST", "/api/connection", [this](const Request& request, Response& response) {
-    const std::string command = string_field(json_body(request), "command");
-    if (command == "disconnect") {
-      std::lock_guard lock(mutex);
-      if (busy()) throw HttpError(409, "a print job is active: cancel it first");
-    } else if (command != "connect" && command != "fake_ack") {
-      throw HttpError(400, "unknown connection command \"" + command + "\" (connect, disconnect or fake_ack)");
-    }
-    // The serial link is opened for each job and closed after it: connect and disconnect change nothing.
-    response.status = 204;
-  });
-
-  // --- layerscan's own API --------------------------------------------------------------------------------
+// layerscan's own API, and the live events.
+void Service::Impl::add_layerscan_routes() {
   add_route("GET", "/api/layerscan/state", [this](const Request&, Response& response) { reply(response, 200, state_json()); });
   add_route("GET", "/api/layerscan/calibration",
-             [this](const Request&, Response& response) { reply(response, 200, calibration_json()); });
+            [this](const Request&, Response& response) { reply(response, 200, calibration_json()); });
   add_route("GET", "/api/layerscan/jobs", [this](const Request&, Response& response) { reply(response, 200, history_json()); });
-  add_route("POST", "/api/layerscan/jobs", [this](const Request& request, Response& response) {
-    const nlohmann::json body = json_body(request);
-    StartRequest start;
-    start.file = string_field(body, "file");
-    start.model = string_field(body, "model");
-    start.scan = string_field(body, "scan", start.scan);
-    start.on_defect = string_field(body, "on_defect", start.on_defect);
-    if (start.file.empty()) throw HttpError(400, "\"file\" (an uploaded G-code file) is required");
-    const nlohmann::json job_state = start_job(start);
-    response.set_header("Location", "/api/layerscan/jobs/" + job_state["id"].get<std::string>());
-    reply(response, 201, job_state);
-  });
+  add_route("POST", "/api/layerscan/jobs", bind(&Impl::post_layerscan_job));
   add_route("POST", R"(/api/layerscan/job/(pause|resume|cancel))", [this](const Request& request, Response& response) {
     command_job(request.matches[1]);
     reply(response, 200, state_json());
   });
-  add_route("GET", R"(/api/layerscan/jobs/([^/]+))", [this](const Request& request, Response& response) {
-    const std::string id = request.matches[1];
-    if (!file_name_problem(id).empty() || !fs::is_directory(jobs / id)) throw HttpError(404, "no job " + id);
-    if (fs::is_regular_file(jobs / id / "report.json")) {
-      reply_file(response, jobs / id / "report.json");
+  add_route("GET", R"(/api/layerscan/jobs/([^/]+))", bind(&Impl::get_layerscan_job));
+  add_route("GET", R"(/api/layerscan/jobs/([^/]+)/(.+))", bind(&Impl::get_job_folder_file));
+  add_route("GET", "/api/layerscan/events", bind(&Impl::get_events));
+}
+
+// The bridge: a host (OctoPrint with the OctoPrint-Layerscan plugin) prints, layerscan scans.
+void Service::Impl::add_bridge_routes() {
+  add_route("POST", "/api/layerscan/bridge/jobs", bind(&Impl::post_bridge_job));
+  add_route("GET", R"(/api/layerscan/bridge/jobs/([^/]+)/scans/([^/]+))", bind(&Impl::get_bridge_scan));
+  add_route("POST", R"(/api/layerscan/bridge/jobs/([^/]+)/capture)", bind(&Impl::post_bridge_capture));
+  add_route("POST", R"(/api/layerscan/bridge/jobs/([^/]+)/scan_done)", bind(&Impl::post_bridge_scan_done));
+  add_route("POST", R"(/api/layerscan/bridge/jobs/([^/]+)/finish)", bind(&Impl::post_bridge_finish));
+}
+
+// --- the page and its session ------------------------------------------------------------------------------
+
+void Service::Impl::get_page_file(const char* file, Response& response) {
+  const fs::path path = options.web_folder / file;
+  if (!fs::is_regular_file(path)) throw HttpError(404, path.string() + " is missing (set LAYERSCAN_DATA_DIR)");
+  response.set_header("Cache-Control", "no-cache");
+  response.set_content(read_file(path), content_type_for(path));
+}
+
+void Service::Impl::post_session(const Request&, Response& response) {
+  const std::string token = new_session();
+  const long long seconds = std::chrono::duration_cast<std::chrono::seconds>(kSessionLifetime).count();
+  response.set_header("Set-Cookie", "layerscan_session=" + token + "; Path=/; HttpOnly; SameSite=Strict; Max-Age=" +
+                                        std::to_string(seconds));
+  reply(response, 200, {{"expires_in_s", seconds}});
+}
+
+void Service::Impl::delete_session(const Request& request, Response& response) {
+  {
+    std::lock_guard lock(session_mutex);
+    sessions.erase(session_cookie(request));
+  }
+  response.set_header("Set-Cookie", "layerscan_session=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0");
+  response.status = 204;
+}
+
+// --- the OctoPrint-compatible subset -----------------------------------------------------------------------
+
+void Service::Impl::get_version(const Request&, Response& response) {
+  reply(response, 200,
+        {{"api", "0.1"},
+         {"server", kOctoPrintVersion},
+         {"text", std::string("OctoPrint ") + kOctoPrintVersion + " (layerscan " + kLayerscanVersion + ")"}});
+}
+
+void Service::Impl::get_server(const Request&, Response& response) {
+  reply(response, 200, {{"version", kOctoPrintVersion}, {"safemode", nullptr}});
+}
+
+void Service::Impl::get_files(const Request& request, Response& response) {
+  reply(response, 200, files_json(base_url(request, options.bind_address, port)));
+}
+
+void Service::Impl::get_file(const Request& request, Response& response) {
+  const std::string name = request.matches[1];
+  if (!file_name_problem(name).empty() || !fs::is_regular_file(uploads / name)) {
+    throw HttpError(404, "file " + name + " has not been uploaded");
+  }
+  reply(response, 200, file_json(name, base_url(request, options.bind_address, port)));
+}
+
+void Service::Impl::download_file(const Request& request, Response& response) {
+  const std::string name = request.matches[1];
+  if (!file_name_problem(name).empty()) throw HttpError(404, "file " + name + " has not been uploaded");
+  reply_file(response, uploads / name);
+}
+
+// Upload (multipart "file", optional "select" / "print" / "path"), streamed to disk: memory stays small.
+void Service::Impl::post_upload(const Request& request, Response& response, const httplib::ContentReader& reader) {
+  UploadReceiver upload(uploads, {options.max_upload_bytes, options.max_upload_bytes + kMultipartOverheadBytes,
+                                  kMaxFormFieldBytes});
+  try {
+    upload.receive(request, reader);
+  } catch (const HttpError& error) {
+    if (error.status() == 413) response.set_header("Connection", "close");  // the rest of the body is not read
+    throw;
+  }
+  const std::string& name = upload.file_name();
+  const std::string folder = upload.field("path");
+  if (!folder.empty() && folder != "/") throw HttpError(400, "folders are not supported (path \"" + folder + "\")");
+  if (!has_gcode_extension(name) && !has_model_extension(name)) {
+    throw HttpError(415, name + ": only G-code (.gcode, .gco, .g) and STL (.stl) files are accepted");
+  }
+  {
+    std::lock_guard lock(mutex);
+    if (job && job->running && (job->file == name || job->model == name)) {
+      throw HttpError(409, name + " is in use by the running job; upload it under another name");
+    }
+  }
+  upload.store();
+  spdlog::info("upload {} ({} bytes) from {}", name, upload.file_bytes(), request.remote_addr);
+
+  const bool print = truthy(upload.field("print")) && has_gcode_extension(name);
+  const bool select = (truthy(upload.field("select")) || print) && has_gcode_extension(name);
+  if (select) {
+    std::lock_guard lock(mutex);
+    selected_file = name;
+  }
+  const std::string url = base_url(request, options.bind_address, port);
+  nlohmann::json answer = {{"files", {{"local", file_json(name, url)}}},
+                           {"done", true},
+                           {"effectiveSelect", select},
+                           {"effectivePrint", print}};
+  response.set_header("Location", url + "/api/files/local/" + name);
+  if (print) {
+    try {
+      start_job(StartRequest{name, {}, {}, "continue", false, {}});
+    } catch (const HttpError& failure) {
+      // Stored, but not printing: say so with the status of the reason.
+      answer["error"] = failure.what();
+      answer["effectivePrint"] = false;
+      reply(response, failure.status(), answer);
       return;
     }
-    std::lock_guard lock(mutex);
-    if (!job || job->id != id) throw HttpError(404, "job " + id + " has no report");
-    reply(response, 200, job_json_locked());  // started, no layer reported yet
-  });
-  // Any file of a job folder: report.html (and the pictures it links to relatively), report.json, points.ply,
-  // reference.json, layers/NNNN/{measured,expected,deviation}.png, *.tiff, layer.json.
-  add_route("GET", R"(/api/layerscan/jobs/([^/]+)/(.+))", [this](const Request& request, Response& response) {
-    const std::string id = request.matches[1];
-    if (!file_name_problem(id).empty()) throw HttpError(404, "no job " + id);
-    fs::path path = jobs / id;
-    std::vector<std::string> parts;
-    std::string rest = request.matches[2];
-    for (std::size_t start = 0; start <= rest.size();) {
-      const std::size_t end = std::min(rest.find('/', start), rest.size());
-      parts.push_back(rest.substr(start, end - start));
-      start = end + 1;
-    }
-    if (parts.size() > 3) throw HttpError(404, "not found: " + rest);
-    for (std::size_t i = 0; i < parts.size(); ++i) {
-      std::string part = parts[i];
-      if (!file_name_problem(part).empty()) throw HttpError(404, "not found: " + rest);
-      // layers/7/... means layers/0007/...
-      if (i == 1 && parts[0] == "layers" && part.find_first_not_of("0123456789") == std::string::npos) {
-        char padded[16];
-        std::snprintf(padded, sizeof padded, "%04d", std::stoi(part.substr(0, 9)));
-        part = padded;
-      }
-      path /= part;
-    }
-    if (!fs::is_regular_file(path)) throw HttpError(404, "not found: " + rest);
-    reply_file(response, path);
-  });
+  }
+  reply(response, 201, answer);
+}
 
-  // --- the bridge: a host (OctoPrint with the OctoPrint-Layerscan plugin) prints, layerscan scans ------------
-  add_route("POST", "/api/layerscan/bridge/jobs", [this](const Request& request, Response& response) {
-    const nlohmann::json body = json_body(request);
-    StartRequest start;
-    start.for_host = true;
-    start.file = string_field(body, "file");
-    start.model = string_field(body, "model");
-    start.scan = string_field(body, "scan", start.scan);
-    start.on_defect = string_field(body, "on_defect", start.on_defect);
-    start.host = string_field(body, "host");
-    if (start.file.empty()) throw HttpError(400, "\"file\" (the uploaded G-code file the host prints) is required");
-    nlohmann::json answer = start_job(start);
-    const std::string id = answer["id"];
-    nlohmann::json scans = nlohmann::json::array();
+// File commands: {"command": "select", "print": true}.
+void Service::Impl::post_file_command(const Request& request, Response& response) {
+  const std::string name = request.matches[1];
+  const nlohmann::json body = json_body(request);
+  if (!file_name_problem(name).empty() || !fs::is_regular_file(uploads / name)) {
+    throw HttpError(404, "file " + name + " has not been uploaded");
+  }
+  const std::string command = string_field(body, "command");
+  if (command != "select") throw HttpError(400, "unsupported file command \"" + command + "\" (only select)");
+  if (!has_gcode_extension(name)) throw HttpError(415, name + " is not a G-code file");
+  {
+    std::lock_guard lock(mutex);
+    if (busy()) throw HttpError(409, "the printer is busy");
+    selected_file = name;
+  }
+  if (json_flag(body, "print")) start_job(StartRequest{name, {}, {}, "continue", false, {}});
+  response.status = 204;
+}
+
+void Service::Impl::delete_file(const Request& request, Response& response) {
+  const std::string name = request.matches[1];
+  if (!file_name_problem(name).empty() || !fs::is_regular_file(uploads / name)) {
+    throw HttpError(404, "file " + name + " has not been uploaded");
+  }
+  std::lock_guard lock(mutex);
+  if (job && job->running && (job->file == name || job->model == name)) {
+    throw HttpError(409, name + " is in use by the running job");
+  }
+  fs::remove(uploads / name);
+  if (selected_file == name) selected_file.clear();
+  response.status = 204;
+}
+
+void Service::Impl::get_job(const Request&, Response& response) {
+  std::lock_guard lock(mutex);
+  const std::string state = octoprint_state_locked();
+  const std::string name = job ? job->file : selected_file;
+  nlohmann::json file = {{"name", nullptr}, {"path", nullptr}, {"display", nullptr}, {"origin", nullptr},
+                         {"size", nullptr}, {"date", nullptr}};
+  if (!name.empty()) {
+    file = {{"name", name}, {"path", name}, {"display", name}, {"origin", "local"}, {"size", nullptr}, {"date", nullptr}};
+    std::error_code error;
+    const auto size = fs::file_size(uploads / name, error);
+    if (!error) file["size"] = size;
+    if (job && job->file == name) file["date"] = job->file_date;
+  }
+  nlohmann::json progress = {{"completion", nullptr}, {"filepos", nullptr}, {"printTime", nullptr},
+                             {"printTimeLeft", nullptr}, {"printTimeLeftOrigin", nullptr}};
+  if (job) {
+    const nlohmann::json current = job_json_locked();
+    progress["completion"] = current["completion"];
+    progress["printTime"] = static_cast<long long>(current["elapsed_s"].get<double>());
+  }
+  nlohmann::json answer = {
+      {"job",
+       {{"file", file}, {"estimatedPrintTime", nullptr}, {"lastPrintTime", nullptr}, {"filament", nullptr},
+        {"user", nullptr}}},
+      {"progress", progress},
+      {"state", state},
+  };
+  if (job && job->state == "failed") answer["error"] = job->message;
+  if (job) answer["layerscan"] = {{"id", job->id}, {"state", job->state}, {"layer", job->layer},
+                                  {"layer_count", job->layer_count}, {"layers_scanned", job->layers_scanned},
+                                  {"defect_count", job->defect_count}};
+  reply(response, 200, answer);
+}
+
+void Service::Impl::post_job_command(const Request& request, Response& response) {
+  const nlohmann::json body = json_body(request);
+  const std::string command = string_field(body, "command");
+  if (command == "start") {
+    std::string file;
     {
       std::lock_guard lock(mutex);
-      if (host_blocks) {
-        for (const HostScanBlock& block : *host_blocks) {
-          scans.push_back({{"layer", block.layer}, {"before_line", block.before_line}, {"z_mm", block.z_mm},
-                           {"steps", block.steps.size()}});
+      if (busy()) throw HttpError(409, "a print job is already active");
+      file = selected_file;
+    }
+    if (file.empty()) throw HttpError(409, "no file is selected");
+    start_job(StartRequest{file, {}, {}, "continue", false, {}});
+  } else if (command == "cancel") {
+    command_job("cancel");
+  } else if (command == "pause") {
+    const std::string action = string_field(body, "action", "toggle");
+    if (action != "pause" && action != "resume" && action != "toggle") {
+      throw HttpError(400, "unknown pause action \"" + action + "\" (pause, resume or toggle)");
+    }
+    command_job(action);
+  } else if (command == "restart") {
+    throw HttpError(409, "restart is not supported: cancel, then start");
+  } else {
+    throw HttpError(400, "unknown job command \"" + command + "\" (start, cancel or pause)");
+  }
+  response.status = 204;
+}
+
+void Service::Impl::get_printer(const Request&, Response& response) {
+  std::string state;
+  bool is_busy = false;
+  // As the firmware last reported them during the running job (heating waits, M105 answers); 0 otherwise.
+  nlohmann::json temperature = {{"tool0", {{"actual", 0.0}, {"target", 0.0}, {"offset", 0}}},
+                                {"bed", {{"actual", 0.0}, {"target", 0.0}, {"offset", 0}}}};
+  {
+    std::lock_guard lock(mutex);
+    state = octoprint_state_locked();
+    is_busy = busy();
+    if (job && job->running && job->temperatures.is_object()) {
+      for (const auto& [name, heater] : job->temperatures.items()) temperature[name] = heater;
+    }
+  }
+  reply(response, 200,
+        {{"temperature", temperature},
+         {"sd", {{"ready", false}}},
+         {"state",
+          {{"text", state},
+           {"flags",
+            {{"operational", true},
+             {"printing", state == "Printing" || state == "Starting"},
+             {"pausing", state == "Pausing"},
+             {"paused", state == "Paused"},
+             {"cancelling", state == "Cancelling"},
+             {"resuming", false},
+             {"finishing", false},
+             {"sdReady", false},
+             {"error", false},
+             {"ready", !is_busy},
+             {"closedOrError", false}}}}}});
+}
+
+void Service::Impl::get_connection(const Request&, Response& response) {
+  std::string state;
+  {
+    std::lock_guard lock(mutex);
+    state = octoprint_state_locked();
+  }
+  const nlohmann::json profiles = nlohmann::json::array({{{"id", "_default"}, {"name", profile.file()}}});
+  reply(response, 200,
+        {{"current", {{"state", state}, {"port", printer.port_name}, {"baudrate", printer.baud},
+                      {"printerProfile", "_default"}}},
+         {"options",
+          {{"ports", {printer.port_name}},
+           {"baudrates", {printer.baud}},
+           {"printerProfiles", profiles},
+           {"portPreference", printer.port_name},
+           {"baudratePreference", printer.baud},
+           {"printerProfilePreference", "_default"},
+           {"autoconnect", true}}}});
+}
+
+void Service::Impl::post_connection_command(const Request& request, Response& response) {
+  const std::string command = string_field(json_body(request), "command");
+  if (command == "disconnect") {
+    std::lock_guard lock(mutex);
+    if (busy()) throw HttpError(409, "a print job is active: cancel it first");
+  } else if (command != "connect" && command != "fake_ack") {
+    throw HttpError(400, "unknown connection command \"" + command + "\" (connect, disconnect or fake_ack)");
+  }
+  // The serial link is opened for each job and closed after it: connect and disconnect change nothing.
+  response.status = 204;
+}
+
+// --- layerscan's own API ------------------------------------------------------------------------------------
+
+void Service::Impl::post_layerscan_job(const Request& request, Response& response) {
+  const nlohmann::json body = json_body(request);
+  StartRequest start;
+  start.file = string_field(body, "file");
+  start.model = string_field(body, "model");
+  start.scan = string_field(body, "scan", start.scan);
+  start.on_defect = string_field(body, "on_defect", start.on_defect);
+  if (start.file.empty()) throw HttpError(400, "\"file\" (an uploaded G-code file) is required");
+  const nlohmann::json job_state = start_job(start);
+  response.set_header("Location", "/api/layerscan/jobs/" + job_state["id"].get<std::string>());
+  reply(response, 201, job_state);
+}
+
+void Service::Impl::get_layerscan_job(const Request& request, Response& response) {
+  const std::string id = request.matches[1];
+  if (!file_name_problem(id).empty() || !fs::is_directory(jobs / id)) throw HttpError(404, "no job " + id);
+  if (fs::is_regular_file(jobs / id / "report.json")) {
+    reply_file(response, jobs / id / "report.json");
+    return;
+  }
+  std::lock_guard lock(mutex);
+  if (!job || job->id != id) throw HttpError(404, "job " + id + " has no report");
+  reply(response, 200, job_json_locked());  // started, no layer reported yet
+}
+
+// Any file of a job folder: report.html (and the pictures it links to relatively), report.json, points.ply,
+// reference.json, layers/NNNN/{measured,expected,deviation}.png, *.tiff, layer.json.
+void Service::Impl::get_job_folder_file(const Request& request, Response& response) {
+  const std::string id = request.matches[1];
+  if (!file_name_problem(id).empty()) throw HttpError(404, "no job " + id);
+  fs::path path = jobs / id;
+  std::vector<std::string> parts;
+  std::string rest = request.matches[2];
+  for (std::size_t start = 0; start <= rest.size();) {
+    const std::size_t end = std::min(rest.find('/', start), rest.size());
+    parts.push_back(rest.substr(start, end - start));
+    start = end + 1;
+  }
+  if (parts.size() > 3) throw HttpError(404, "not found: " + rest);
+  for (std::size_t i = 0; i < parts.size(); ++i) {
+    std::string part = parts[i];
+    if (!file_name_problem(part).empty()) throw HttpError(404, "not found: " + rest);
+    // layers/7/... means layers/0007/...
+    if (i == 1 && parts[0] == "layers" && part.find_first_not_of("0123456789") == std::string::npos) {
+      char padded[16];
+      std::snprintf(padded, sizeof padded, "%04d", std::stoi(part.substr(0, 9)));
+      part = padded;
+    }
+    path /= part;
+  }
+  if (!fs::is_regular_file(path)) throw HttpError(404, "not found: " + rest);
+  reply_file(response, path);
+}
+
+// Live events: state, progress, layer, defect; a comment line every heartbeat keeps proxies and dead-peer
+// detection going.
+void Service::Impl::get_events(const Request& request, Response& response) {
+  // Loopback clients are not counted per address: a local reverse proxy brings every browser from 127.0.0.1.
+  auto subscription =
+      bus.subscribe(HttpAccessPolicy::is_loopback(request.remote_addr) ? std::string() : request.remote_addr);
+  if (!subscription) {
+    throw HttpError(503, "too many event subscribers (" + std::to_string(options.events.max_subscribers) + ", " +
+                             std::to_string(options.events.max_subscribers_per_client) + " per client address)");
+  }
+  spdlog::debug("event subscriber from {} ({} now)", request.remote_addr, bus.subscribers());
+  std::string greeting = "retry: 3000\nevent: state\ndata: ";
+  greeting += state_json().dump(-1, ' ', false, nlohmann::json::error_handler_t::replace);
+  greeting += "\n\n";
+  auto first = std::make_shared<std::string>(std::move(greeting));
+  const auto heartbeat = options.heartbeat;
+  response.set_header("Cache-Control", "no-store");
+  response.set_header("X-Accel-Buffering", "no");
+  response.set_chunked_content_provider(
+      "text/event-stream",
+      [subscription, first, heartbeat](std::size_t, httplib::DataSink& sink) mutable {
+        if (first) {
+          const bool ok = sink.write(first->data(), first->size());
+          first.reset();
+          return ok;
         }
+        std::shared_ptr<const std::string> event;
+        switch (subscription->next(heartbeat, event)) {
+          case EventBus::Subscription::Status::Event:
+            return sink.write(event->data(), event->size());
+          case EventBus::Subscription::Status::Timeout: {
+            static constexpr char kHeartbeat[] = ": heartbeat\n\n";
+            return sink.write(kHeartbeat, sizeof kHeartbeat - 1);
+          }
+          case EventBus::Subscription::Status::Closed:
+            sink.done();
+            return true;
+        }
+        return false;
+      },
+      [this, subscription](bool) { bus.unsubscribe(subscription); });
+}
+
+// --- the bridge ----------------------------------------------------------------------------------------------
+
+void Service::Impl::post_bridge_job(const Request& request, Response& response) {
+  const nlohmann::json body = json_body(request);
+  StartRequest start;
+  start.for_host = true;
+  start.file = string_field(body, "file");
+  start.model = string_field(body, "model");
+  start.scan = string_field(body, "scan", start.scan);
+  start.on_defect = string_field(body, "on_defect", start.on_defect);
+  start.host = string_field(body, "host");
+  if (start.file.empty()) throw HttpError(400, "\"file\" (the uploaded G-code file the host prints) is required");
+  nlohmann::json answer = start_job(start);
+  const std::string id = answer["id"];
+  nlohmann::json scans = nlohmann::json::array();
+  {
+    std::lock_guard lock(mutex);
+    if (host_blocks) {
+      for (const HostScanBlock& block : *host_blocks) {
+        scans.push_back({{"layer", block.layer}, {"before_line", block.before_line}, {"z_mm", block.z_mm},
+                         {"steps", block.steps.size()}});
       }
     }
-    answer["scans"] = scans;
-    response.set_header("Location", "/api/layerscan/jobs/" + id);
-    reply(response, 201, answer);
-  });
-  const auto layer_number = [](const std::string& text) {
-    if (text == "reference") return -1;
-    try {
-      std::size_t used = 0;
-      const int layer = std::stoi(text, &used);
-      if (used == text.size()) return layer;
-    } catch (const std::exception&) {
-    }
-    throw HttpError(400, "layer " + text + ": expected a layer index, -1 or \"reference\"");
-  };
-  const auto int_field = [](const nlohmann::json& body, const char* key) {
-    if (!body.contains(key) || !body[key].is_number_integer()) {
-      throw HttpError(400, std::string("\"") + key + "\" (an integer) is required");
-    }
-    return body[key].get<int>();
-  };
-  const auto number_field = [](const nlohmann::json& body, const char* key) {
-    if (!body.contains(key) || !body[key].is_number()) throw HttpError(400, std::string("\"") + key + "\" (mm) is required");
-    return body[key].get<double>();
-  };
-  static constexpr std::chrono::milliseconds kHostCallTimeout{30000};
-  add_route("GET", R"(/api/layerscan/bridge/jobs/([^/]+)/scans/([^/]+))", [this, layer_number](const Request& request, Response& response) {
-    const std::string id = request.matches[1];
-    const int layer = layer_number(request.matches[2]);
-    nlohmann::json block = host_block_json(id, layer);
-    HostEvent begin;
-    begin.kind = HostEvent::Kind::Begin;
-    begin.layer = layer;
-    host_call(id, begin, kHostCallTimeout);  // the scan starts now (progress, timing)
-    reply(response, 200, block);
-  });
-  add_route("POST", R"(/api/layerscan/bridge/jobs/([^/]+)/capture)", [this, int_field, number_field](const Request& request, Response& response) {
-    const nlohmann::json body = json_body(request);
-    HostEvent event;
-    event.kind = HostEvent::Kind::Capture;
-    event.layer = int_field(body, "layer");
-    event.step = int_field(body, "step");
-    event.position_mm = {number_field(body, "x"), number_field(body, "y"), number_field(body, "z")};
-    const HostReply answer = host_call(request.matches[1], event, kHostCallTimeout);
-    nlohmann::json out = {{"captured", answer.status == 200}};
-    if (!answer.error.empty()) out["error"] = answer.error;
-    reply(response, answer.status, out);
-  });
-  add_route("POST", R"(/api/layerscan/bridge/jobs/([^/]+)/scan_done)", [this, int_field](const Request& request, Response& response) {
-    const nlohmann::json body = json_body(request);
-    HostEvent event;
-    event.kind = HostEvent::Kind::ScanDone;
-    event.layer = int_field(body, "layer");
-    const HostReply answer = host_call(request.matches[1], event, kHostCallTimeout);
-    nlohmann::json out = {{"action", answer.action}, {"message", answer.message}};
-    if (!answer.error.empty()) out["error"] = answer.error;
-    reply(response, answer.status, out);
-  });
-  add_route("POST", R"(/api/layerscan/bridge/jobs/([^/]+)/finish)", [this](const Request& request, Response& response) {
-    const nlohmann::json body = json_body(request);
-    const std::string id = request.matches[1];
-    HostEvent event;
-    event.kind = HostEvent::Kind::Finish;
-    event.state = string_field(body, "state", "finished");
-    event.message = string_field(body, "message");
-    const HostReply answer = host_call(id, event, kHostCallTimeout);
-    if (answer.status != 200) throw HttpError(answer.status, answer.error);
-    wait_until_ended(id, std::chrono::milliseconds(120000));  // the worker's last layers and the report
-    std::lock_guard lock(mutex);
-    reply(response, 200, job && job->id == id ? job_json_locked() : nlohmann::json{{"id", id}});
-  });
+  }
+  answer["scans"] = scans;
+  response.set_header("Location", "/api/layerscan/jobs/" + id);
+  reply(response, 201, answer);
+}
 
-  // Live events: state, progress, layer, defect; a comment line every heartbeat keeps proxies and dead-peer
-  // detection going.
-  add_route("GET", "/api/layerscan/events", [this](const Request& request, Response& response) {
-    // Loopback clients are not counted per address: a local reverse proxy brings every browser from 127.0.0.1.
-    auto subscription =
-        bus.subscribe(HttpAccessPolicy::is_loopback(request.remote_addr) ? std::string() : request.remote_addr);
-    if (!subscription) {
-      throw HttpError(503, "too many event subscribers (" + std::to_string(options.events.max_subscribers) + ", " +
-                               std::to_string(options.events.max_subscribers_per_client) + " per client address)");
-    }
-    spdlog::debug("event subscriber from {} ({} now)", request.remote_addr, bus.subscribers());
-    std::string greeting = "retry: 3000\nevent: state\ndata: ";
-    greeting += state_json().dump(-1, ' ', false, nlohmann::json::error_handler_t::replace);
-    greeting += "\n\n";
-    auto first = std::make_shared<std::string>(std::move(greeting));
-    const auto heartbeat = options.heartbeat;
-    response.set_header("Cache-Control", "no-store");
-    response.set_header("X-Accel-Buffering", "no");
-    response.set_chunked_content_provider(
-        "text/event-stream",
-        [subscription, first, heartbeat](std::size_t, httplib::DataSink& sink) mutable {
-          if (first) {
-            const bool ok = sink.write(first->data(), first->size());
-            first.reset();
-            return ok;
-          }
-          std::shared_ptr<const std::string> event;
-          switch (subscription->next(heartbeat, event)) {
-            case EventBus::Subscription::Status::Event:
-              return sink.write(event->data(), event->size());
-            case EventBus::Subscription::Status::Timeout: {
-              static constexpr char kHeartbeat[] = ": heartbeat\n\n";
-              return sink.write(kHeartbeat, sizeof kHeartbeat - 1);
-            }
-            case EventBus::Subscription::Status::Closed:
-              sink.done();
-              return true;
-          }
-          return false;
-        },
-        [this, subscription](bool) { bus.unsubscribe(subscription); });
-  });
+void Service::Impl::get_bridge_scan(const Request& request, Response& response) {
+  const std::string id = request.matches[1];
+  const int layer = layer_number(request.matches[2]);
+  nlohmann::json block = host_block_json(id, layer);
+  HostEvent begin;
+  begin.kind = HostEvent::Kind::Begin;
+  begin.layer = layer;
+  host_call(id, begin, kHostCallTimeout);  // the scan starts now (progress, timing)
+  reply(response, 200, block);
+}
+
+void Service::Impl::post_bridge_capture(const Request& request, Response& response) {
+  const nlohmann::json body = json_body(request);
+  HostEvent event;
+  event.kind = HostEvent::Kind::Capture;
+  event.layer = int_field(body, "layer");
+  event.step = int_field(body, "step");
+  event.position_mm = {number_field(body, "x"), number_field(body, "y"), number_field(body, "z")};
+  const HostReply answer = host_call(request.matches[1], event, kHostCallTimeout);
+  nlohmann::json out = {{"captured", answer.status == 200}};
+  if (!answer.error.empty()) out["error"] = answer.error;
+  reply(response, answer.status, out);
+}
+
+void Service::Impl::post_bridge_scan_done(const Request& request, Response& response) {
+  const nlohmann::json body = json_body(request);
+  HostEvent event;
+  event.kind = HostEvent::Kind::ScanDone;
+  event.layer = int_field(body, "layer");
+  const HostReply answer = host_call(request.matches[1], event, kHostCallTimeout);
+  nlohmann::json out = {{"action", answer.action}, {"message", answer.message}};
+  if (!answer.error.empty()) out["error"] = answer.error;
+  reply(response, answer.status, out);
+}
+
+void Service::Impl::post_bridge_finish(const Request& request, Response& response) {
+  const nlohmann::json body = json_body(request);
+  const std::string id = request.matches[1];
+  HostEvent event;
+  event.kind = HostEvent::Kind::Finish;
+  event.state = string_field(body, "state", "finished");
+  event.message = string_field(body, "message");
+  const HostReply answer = host_call(id, event, kHostCallTimeout);
+  if (answer.status != 200) throw HttpError(answer.status, answer.error);
+  wait_until_ended(id, std::chrono::milliseconds(120000));  // the worker's last layers and the report
+  std::lock_guard lock(mutex);
+  reply(response, 200, job && job->id == id ? job_json_locked() : nlohmann::json{{"id", id}});
 }
 
 }  // namespace layerscan::daemon

@@ -120,8 +120,15 @@ struct Service::Impl {
   std::string octoprint_state_locked() const;  // "Operational", "Printing", "Pausing", "Paused", "Cancelling"
   void publish_state();
 
-  // service_http.cc
+  // service_http.cc: the server's rules (time-outs, access, headers, errors), then the routes in groups, each
+  // with a named handler.
   void setup_routes();
+  void configure_server();
+  HttpAccessDecision access_decision(const httplib::Request& request) const;
+  void add_page_routes();
+  void add_octoprint_routes();
+  void add_layerscan_routes();
+  void add_bridge_routes();
   // Registers a route with httplib and in `routes`.
   template <class Handler>
   void add_route(const std::string& method, const std::string& pattern, Handler handler) {
@@ -136,6 +143,41 @@ struct Service::Impl {
       server.Post(pattern, httplib::Server::HandlerWithContentReader(std::move(handler)));
     }
   }
+  using Handler = void (Impl::*)(const httplib::Request&, httplib::Response&);
+  auto bind(Handler handler) {
+    return [this, handler](const httplib::Request& request, httplib::Response& response) {
+      (this->*handler)(request, response);
+    };
+  }
+  // The page and its session.
+  void get_page_file(const char* file, httplib::Response& response);
+  void post_session(const httplib::Request& request, httplib::Response& response);
+  void delete_session(const httplib::Request& request, httplib::Response& response);
+  // The OctoPrint-compatible subset.
+  void get_version(const httplib::Request& request, httplib::Response& response);
+  void get_server(const httplib::Request& request, httplib::Response& response);
+  void get_files(const httplib::Request& request, httplib::Response& response);
+  void get_file(const httplib::Request& request, httplib::Response& response);
+  void download_file(const httplib::Request& request, httplib::Response& response);
+  void post_upload(const httplib::Request& request, httplib::Response& response, const httplib::ContentReader& reader);
+  void post_file_command(const httplib::Request& request, httplib::Response& response);
+  void delete_file(const httplib::Request& request, httplib::Response& response);
+  void get_job(const httplib::Request& request, httplib::Response& response);
+  void post_job_command(const httplib::Request& request, httplib::Response& response);
+  void get_printer(const httplib::Request& request, httplib::Response& response);
+  void get_connection(const httplib::Request& request, httplib::Response& response);
+  void post_connection_command(const httplib::Request& request, httplib::Response& response);
+  // layerscan's own API.
+  void post_layerscan_job(const httplib::Request& request, httplib::Response& response);
+  void get_layerscan_job(const httplib::Request& request, httplib::Response& response);
+  void get_job_folder_file(const httplib::Request& request, httplib::Response& response);
+  void get_events(const httplib::Request& request, httplib::Response& response);
+  // The bridge.
+  void post_bridge_job(const httplib::Request& request, httplib::Response& response);
+  void get_bridge_scan(const httplib::Request& request, httplib::Response& response);
+  void post_bridge_capture(const httplib::Request& request, httplib::Response& response);
+  void post_bridge_scan_done(const httplib::Request& request, httplib::Response& response);
+  void post_bridge_finish(const httplib::Request& request, httplib::Response& response);
   std::string new_session();
   bool session_valid(const std::string& token) const;
 };
