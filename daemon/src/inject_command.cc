@@ -1,6 +1,5 @@
 // `layerscan inject`: plans and injects the scan blocks, proves the result neutral, then writes it atomically.
 #include "layerscan/daemon/inject_command.h"
-#include "layerscan/daemon/job_setup.h"
 
 #include <spdlog/spdlog.h>
 
@@ -11,6 +10,7 @@
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
+#include "layerscan/daemon/job_setup.h"
 #include "layerscan/gcode/injector.h"
 #include "layerscan/gcode/time_estimate.h"
 
