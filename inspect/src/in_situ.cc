@@ -7,6 +7,7 @@
 #include <opencv2/imgproc.hpp>
 #include <sstream>
 
+#include "layerscan/common/check.h"
 #include "layerscan/common/error.h"
 #include "layerscan/inspect/height_map.h"
 #include "layerscan/inspect/levels.h"
@@ -94,7 +95,7 @@ FramePoints frame_points(const cv::Mat& frame, const ScanPose& pose, const InSit
 
 GridGeometry GridLattice::grid_for(const Eigen::Vector2d& min_mm, const Eigen::Vector2d& max_mm, int& rows,
                                    int& columns) const {
-  if (!(cell_mm > 0)) throw DataError("grid lattice: cell_mm must be > 0");
+  LAYERSCAN_CHECK(cell_mm > 0, "grid lattice: cell_mm must be > 0 (the profile reader checks it)");
   const double first_x = std::floor(min_mm.x() / cell_mm);
   const double first_y = std::floor(min_mm.y() / cell_mm);
   const double column_count = std::max(1.0, std::ceil(max_mm.x() / cell_mm) - first_x + 1);
@@ -115,7 +116,7 @@ BedReference BedReference::fit(const std::vector<Eigen::Vector3d>& points_mm, do
     throw DataError("reference scan: only " + std::to_string(points_mm.size()) +
                     " bed points were measured (at least 100 are needed); is the laser line visible on the bed?");
   }
-  if (!(map_cell_mm > 0)) throw DataError("reference scan: map_cell_mm must be > 0");
+  LAYERSCAN_CHECK(map_cell_mm > 0, "reference scan: map_cell_mm must be > 0");
   BedReference reference;
   std::vector<bool> use(points_mm.size(), true);
   Eigen::Vector3d plane = fit_plane(points_mm, use);
@@ -477,7 +478,7 @@ double slope_along_scan_axis(const Model& model, const Eigen::Vector2d& at, doub
 ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolpaths, const GridGeometry& grid,
                                  const cv::Mat2f& sample_positions, double z_printed_mm, double layer_height_mm,
                                  const ExpectedLayerOptions& options) {
-  if (sample_positions.empty()) throw DataError("expected layer: empty grid");
+  LAYERSCAN_CHECK(!sample_positions.empty(), "expected layer: empty grid");
   const int rows = sample_positions.rows;
   const int columns = sample_positions.cols;
   ExpectedLayer expected;
@@ -563,7 +564,7 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
 
 ExpectedLayer expected_from_toolpaths(const ToolpathRaster& toolpaths, const GridGeometry& grid,
                                       const cv::Mat2f& sample_positions, double gap_close_mm) {
-  if (sample_positions.empty()) throw DataError("expected layer: empty grid");
+  LAYERSCAN_CHECK(!sample_positions.empty(), "expected layer: empty grid");
   const int rows = sample_positions.rows;
   const int columns = sample_positions.cols;
   ExpectedLayer expected;
