@@ -41,6 +41,12 @@ void read_camera(const ConfigNode& node, CameraIntrinsics& camera) {
   }
 }
 
+void read_mount(const ConfigNode& node, CameraMount& mount) {
+  mount.rotation_deg = static_cast<int>(node.integer_in_or("rotation_deg", 0, 270, mount.rotation_deg));
+  mount.mirrored = node.boolean_or("mirrored", mount.mirrored);
+  if (const std::string problem = mount.check(); !problem.empty()) node.fail("rotation_deg", "must be 0, 90, 180 or 270");
+}
+
 void read_scanner(const ConfigNode& node, ScannerProfile& profile) {
   auto& geometry = profile.geometry;
   geometry.camera_to_bed_mm = node.number_in_or("camera_to_bed_mm", 1.0, 2000.0, geometry.camera_to_bed_mm);
@@ -87,6 +93,7 @@ ScannerProfile scanner_profile_from_config(const ConfigNode& root) {
   profile.source = root.file();
   profile.name = root.string_or("name", profile.name);
   read_camera(root["camera"], profile.camera);
+  read_mount(root["camera"]["mount"], profile.mount);
   read_scanner(root["scanner"], profile);
   read_extraction(root["extraction"], profile.extraction);
   const bool red_channel =

@@ -76,3 +76,15 @@ TEST_CASE("profile: unknown keys in its sections are warned about by name", "[pr
     CHECK(load_scanner_profile(std::filesystem::path(LAYERSCAN_SOURCE_DIR) / shipped).warnings.empty());
   }
 }
+
+TEST_CASE("profile: the camera's mount (rotation, mirror) is read from camera.mount", "[profile]") {
+  const auto profile = scanner_profile_from_config(
+      layerscan::parse_config(R"({"camera": {"mount": {"rotation_deg": 90, "mirrored": true}}})", "m.json"));
+  CHECK(profile.mount.rotation_deg == 90);
+  CHECK(profile.mount.mirrored);
+  CHECK(profile.warnings.empty());
+  CHECK(scanner_profile_from_config(layerscan::parse_config("{}", "d.json")).mount.rotation_deg == 0);
+  CHECK_THROWS_WITH(scanner_profile_from_config(layerscan::parse_config(
+                        R"({"camera": {"mount": {"rotation_deg": 45}}})", "bad.json")),
+                    Catch::Contains("bad.json: camera.mount.rotation_deg: must be 0, 90, 180 or 270"));
+}

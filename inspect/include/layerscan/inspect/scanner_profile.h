@@ -8,6 +8,7 @@
 #include <vector>
 
 #include "layerscan/common/config.h"
+#include "layerscan/inspect/camera_frame.h"
 #include "layerscan/inspect/laser_line.h"
 #include "layerscan/inspect/line_filter.h"
 #include "layerscan/inspect/triangulation.h"
@@ -36,6 +37,7 @@ struct ScannerProfile {
   std::string name = "default";
   std::string source;  // file the profile came from ("" for built-in defaults)
   CameraIntrinsics camera;
+  CameraMount mount;  // how the camera sits on the head (camera_frame.h): "camera": {"mount": {...}}
   ReverseGeometry geometry;
   double laser_angle_deg = 65.0;  // sheet angle to the bed; d = D / tan(angle) for the study's mount
   double step_mm = 1.0;           // head step between snapshots
