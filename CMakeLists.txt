@@ -34,11 +34,13 @@ find_package(Threads REQUIRED)
 # The shared location of the study's data; tests skip (and say so) when it is absent.
 set(LAYERSCAN_SHARED_DATA_DIR "${CMAKE_SOURCE_DIR}/../shared/data" CACHE PATH "Shared real data (scans, G-code, models)")
 
-# One library per top-level folder; dependencies point one way: daemon -> inspect, printer, gcode -> common.
+# One library per top-level folder; dependencies point one way: daemon -> sim, inspect, printer, gcode -> common,
+# with sim (the virtual printer and scanner) -> printer, gcode. Only daemon uses sim.
 add_subdirectory(common)
 add_subdirectory(gcode)
 add_subdirectory(printer)
 add_subdirectory(inspect)
+add_subdirectory(sim)
 add_subdirectory(daemon)
 
 # Test helpers (synthetic stripe renderer, temp dirs, data location), shared by tests and benchmarks.

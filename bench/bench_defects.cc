@@ -33,11 +33,12 @@
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/print_job.h"
-#include "layerscan/daemon/virtual_rig.h"
+#include "layerscan/sim/virtual_rig.h"
 #include "temp_folder.h"
 
 using namespace layerscan;
 using namespace layerscan::daemon;
+using namespace layerscan::sim;
 
 namespace {
 
@@ -84,7 +85,7 @@ struct CaseResult {
 // wide as the targets speak of (2 x 2 mm) only where it is wider than a scan step: the cells 0.4 mm off are opened
 // with a 1 mm disc before their area is taken, so the narrow gaps of sparse infill that a skipped layer uncovers
 // do not count. Any cell off (before the opening) makes a report there a true one.
-Truth true_deviation(const printer::DepositionModel& faulty, const printer::DepositionModel& clean,
+Truth true_deviation(const sim::DepositionModel& faulty, const sim::DepositionModel& clean,
                      const std::array<double, 4>& region) {
   Truth truth;
   const double cell = faulty.options().cell_mm;
@@ -117,7 +118,7 @@ Truth true_deviation(const printer::DepositionModel& faulty, const printer::Depo
 
 // Under-extrusion leaves grooves, not holes: present while the true surface over the defect's box is at least
 // 0.05 mm low on average (30 % of a 0.2 mm layer is 0.06 mm).
-Truth true_dip(const printer::DepositionModel& faulty, const printer::DepositionModel& clean,
+Truth true_dip(const sim::DepositionModel& faulty, const sim::DepositionModel& clean,
                const std::array<double, 4>& box) {
   Truth truth;
   const double cell = faulty.options().cell_mm;
@@ -157,7 +158,7 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, co
   const auto started = std::chrono::steady_clock::now();
   try {
     VirtualRigOptions options;
-    options.defects = printer::parse_print_defects(c.spec);
+    options.defects = sim::parse_print_defects(c.spec);
     options.clean_twin = true;
     options.speedup = speedup;
     VirtualRig rig(profile, options);

@@ -25,10 +25,11 @@
 #include "layerscan/gcode/injector.h"
 #include "layerscan/printer/marlin_client.h"
 #include "layerscan/printer/marlin_line.h"
-#include "layerscan/printer/virtual_printer.h"
+#include "layerscan/sim/virtual_printer.h"
 
 using namespace layerscan;
 using namespace layerscan::printer;
+using namespace layerscan::sim;
 
 namespace {
 

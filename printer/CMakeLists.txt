@@ -1,5 +1,11 @@
-file(GLOB_RECURSE printer_sources CONFIGURE_DEPENDS src/*.cc)
-add_library(layerscan_printer STATIC ${printer_sources})
+# The printer link: serial ports and ptys, the Marlin protocol, the host link, cameras. The simulator is in sim/.
+add_library(layerscan_printer STATIC
+  src/camera.cc
+  src/host_link.cc
+  src/marlin_client.cc
+  src/marlin_line.cc
+  src/marlin_reply.cc
+  src/serial_port.cc)
 add_library(layerscan::printer ALIAS layerscan_printer)
 target_include_directories(layerscan_printer PUBLIC include PRIVATE src)
 target_link_libraries(layerscan_printer PUBLIC layerscan::common layerscan::gcode ${OpenCV_LIBS} Eigen3::Eigen
@@ -7,5 +13,5 @@ target_link_libraries(layerscan_printer PUBLIC layerscan::common layerscan::gcod
 target_include_directories(layerscan_printer PUBLIC ${OpenCV_INCLUDE_DIRS})
 # The protocol client logs resends, stalls and firmware errors with the line they concern.
 target_link_libraries(layerscan_printer PRIVATE spdlog::spdlog)
-# Cameras: HTTP snapshot sources and the virtual printer's snapshot endpoint.
+# Cameras: HTTP snapshot sources.
 target_link_libraries(layerscan_printer PUBLIC PkgConfig::HTTPLIB)

@@ -2,13 +2,17 @@ find_package(Catch2 2 REQUIRED)
 include(Catch)
 
 # One test program per library: tests/<lib>/*_test.cc.
-foreach(lib common gcode printer inspect daemon)
+foreach(lib common gcode printer inspect sim daemon)
   file(GLOB ${lib}_tests CONFIGURE_DEPENDS ${lib}/*_test.cc)
   if(${lib}_tests)
     add_executable(${lib}_tests main_test.cc ${${lib}_tests})
     target_link_libraries(${lib}_tests PRIVATE layerscan::${lib} layerscan_test_support Catch2::Catch2 spdlog::spdlog)
     if(lib STREQUAL "daemon")
       add_dependencies(${lib}_tests layerscan)
+    endif()
+    # The link tests run the protocol client against the virtual firmware; the daemon's against the virtual rig.
+    if(lib STREQUAL "printer" OR lib STREQUAL "daemon")
+      target_link_libraries(${lib}_tests PRIVATE layerscan::sim)
     endif()
     catch_discover_tests(${lib}_tests TEST_PREFIX "${lib}: " PROPERTIES TIMEOUT 300)
   endif()

@@ -10,9 +10,9 @@
 
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/print_job.h"
-#include "layerscan/printer/deposition.h"
-#include "layerscan/printer/virtual_printer.h"
-#include "layerscan/printer/virtual_scanner.h"
+#include "layerscan/sim/deposition.h"
+#include "layerscan/sim/virtual_printer.h"
+#include "layerscan/sim/virtual_scanner.h"
 
 namespace layerscan::daemon {
 
@@ -71,9 +71,9 @@ std::vector<std::string> check_profile(const ConfigNode& root) {
   root["serial"].integer_in_or("baud", 300, 4000000, 115200);
   if (root.has("virtual_printer")) {
     root["virtual_printer"].number_in_or("speedup", 0.001, 1e7, 1.0);
-    printer::virtual_firmware_options_from_config(root);
-    printer::DepositionOptions::from_config(root);
-    printer::VirtualScannerOptions::from_config(root);
+    sim::virtual_firmware_options_from_config(root);
+    sim::DepositionOptions::from_config(root);
+    sim::VirtualScannerOptions::from_config(root);
   }
   for (std::string& warning : root.take_unread_keys()) warnings.push_back(std::move(warning));
   return warnings;

@@ -16,8 +16,8 @@
 #include "layerscan/daemon/progress_bar.h"
 #include "layerscan/daemon/scan_setup.h"
 #include "layerscan/daemon/stop_signals.h"
-#include "layerscan/daemon/virtual_rig.h"
 #include "layerscan/gcode/time_estimate.h"
+#include "layerscan/sim/virtual_rig.h"
 
 namespace layerscan::daemon {
 namespace {
@@ -120,17 +120,17 @@ int run_print(const PrintArguments& arguments, bool demo) {
   JobControl control;
   signals.forward_to(&control.stop);
 
-  std::unique_ptr<VirtualRig> rig;
+  std::unique_ptr<sim::VirtualRig> rig;
   std::unique_ptr<printer::SerialPort> port;
   std::unique_ptr<printer::Camera> camera;
   if (arguments.virtual_printer) {
-    VirtualRigOptions options;
-    options.defects = printer::parse_print_defects(arguments.defects);
+    sim::VirtualRigOptions options;
+    options.defects = sim::parse_print_defects(arguments.defects);
     options.faults = arguments.faults;
     options.seed = arguments.seed;
     options.speedup = arguments.speedup;
     options.serve_snapshots = arguments.serve_snapshots || arguments.camera.rfind("http", 0) == 0;
-    rig = std::make_unique<VirtualRig>(profile, options);
+    rig = std::make_unique<sim::VirtualRig>(profile, options);
     settings.printer_name = rig->describe();
     // At a speed-up the printer's seconds pass quickly: the link's timeouts must not be shorter than its work.
     settings.client.long_command_timeout = std::chrono::milliseconds(600000);

@@ -19,12 +19,12 @@
 #include "layerscan/daemon/progress_bar.h"
 #include "layerscan/daemon/stop_signals.h"
 #include "layerscan/printer/camera.h"
-#include "layerscan/printer/deposition.h"
 #include "layerscan/printer/marlin_client.h"
 #include "layerscan/printer/serial_port.h"
-#include "layerscan/printer/snapshot_server.h"
-#include "layerscan/printer/virtual_printer.h"
-#include "layerscan/printer/virtual_scanner.h"
+#include "layerscan/sim/deposition.h"
+#include "layerscan/sim/snapshot_server.h"
+#include "layerscan/sim/virtual_printer.h"
+#include "layerscan/sim/virtual_scanner.h"
 
 namespace layerscan::daemon {
 namespace {
@@ -127,46 +127,45 @@ struct VirtualPrinterArguments {
 };
 
 void run_virtual_printer(const VirtualPrinterArguments& arguments) {
-  printer::VirtualPrinterRunner::Options options;
+  sim::VirtualPrinterRunner::Options options;
   std::optional<double> speedup = arguments.speedup;
   if (!arguments.config.empty()) {
     const ConfigNode profile = load_config(arguments.config);
     check_and_log_profile(profile);
-    options.firmware = printer::virtual_firmware_options_from_config(profile);
+    options.firmware = sim::virtual_firmware_options_from_config(profile);
     if (!speedup) speedup = profile["virtual_printer"].number_in_or("speedup", 0.001, 1e7, 1.0);
   }
   if (!arguments.faults.empty())
-    options.firmware.faults = printer::parse_fault_spec(arguments.faults, options.firmware.faults);
+    options.firmware.faults = sim::parse_fault_spec(arguments.faults, options.firmware.faults);
   if (arguments.seed) options.firmware.faults.seed = *arguments.seed;
   if (arguments.advanced_ok) options.firmware.advanced_ok = true;
   options.speedup = speedup.value_or(1.0);
   options.executed_log_path = arguments.executed_log;
   options.symlink_path = arguments.pty;
   // The printed part and the scanner head riding on the nozzle, when asked for.
-  std::unique_ptr<printer::DepositionModel> deposition;
-  std::unique_ptr<printer::VirtualScanner> scanner;
+  std::unique_ptr<sim::DepositionModel> deposition;
+  std::unique_ptr<sim::VirtualScanner> scanner;
   if (!arguments.defects.empty() || arguments.snapshot_port) {
     const ConfigNode profile =
         arguments.config.empty() ? parse_config("{}", "(built-in defaults)") : load_config(arguments.config);
-    deposition = std::make_unique<printer::DepositionModel>(printer::DepositionOptions::from_config(profile),
-                                                            printer::parse_print_defects(arguments.defects));
-    scanner =
-        std::make_unique<printer::VirtualScanner>(*deposition, printer::VirtualScannerOptions::from_config(profile));
+    deposition = std::make_unique<sim::DepositionModel>(sim::DepositionOptions::from_config(profile),
+                                                        sim::parse_print_defects(arguments.defects));
+    scanner = std::make_unique<sim::VirtualScanner>(*deposition, sim::VirtualScannerOptions::from_config(profile));
   }
   StopSignals stop;  // before the runner starts, so its thread inherits the blocked signals
-  printer::VirtualPrinterRunner runner(options, deposition.get());
+  sim::VirtualPrinterRunner runner(options, deposition.get());
   std::unique_ptr<printer::Camera> camera;
-  std::unique_ptr<printer::SnapshotServer> snapshots;
+  std::unique_ptr<sim::SnapshotServer> snapshots;
   if (arguments.snapshot_port) {
     printer::CameraOptions camera_options;
     camera_options.width_px = scanner->options().camera.width_px;
     camera_options.height_px = scanner->options().camera.height_px;
-    std::shared_ptr<printer::CaptureLog> capture_log;
-    if (!arguments.capture_log.empty()) capture_log = std::make_shared<printer::CaptureLog>(arguments.capture_log);
+    std::shared_ptr<sim::CaptureLog> capture_log;
+    if (!arguments.capture_log.empty()) capture_log = std::make_shared<sim::CaptureLog>(arguments.capture_log);
     camera = printer::open_camera("virtual", camera_options, [&scanner, &deposition, &runner, capture_log] {
-      return printer::render_frame(*scanner, *deposition, runner, capture_log.get());
+      return sim::render_frame(*scanner, *deposition, runner, capture_log.get());
     });
-    snapshots = std::make_unique<printer::SnapshotServer>(*camera, "127.0.0.1", *arguments.snapshot_port);
+    snapshots = std::make_unique<sim::SnapshotServer>(*camera, "127.0.0.1", *arguments.snapshot_port);
   }
   std::printf("%s\n", arguments.pty.empty() ? runner.slave_path().c_str() : arguments.pty.c_str());
   if (snapshots) std::printf("%s\n", snapshots->snapshot_url().c_str());

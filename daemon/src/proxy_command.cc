@@ -29,7 +29,6 @@
 #include "layerscan/daemon/commands.h"
 #include "layerscan/daemon/job_setup.h"
 #include "layerscan/daemon/stop_signals.h"
-#include "layerscan/daemon/virtual_rig.h"
 #include "layerscan/gcode/parser.h"
 #include "layerscan/gcode/scan_plan.h"
 #include "layerscan/gcode/stream_layers.h"
@@ -37,6 +36,7 @@
 #include "layerscan/printer/host_link.h"
 #include "layerscan/printer/marlin_client.h"
 #include "layerscan/printer/serial_port.h"
+#include "layerscan/sim/virtual_rig.h"
 
 namespace layerscan::daemon {
 namespace {
@@ -411,17 +411,17 @@ int run_proxy(const ProxyArguments& arguments) {
   check_and_log_profile(profile);
 
   StopSignals signals;  // before any thread starts
-  std::unique_ptr<VirtualRig> rig;
+  std::unique_ptr<sim::VirtualRig> rig;
   std::unique_ptr<printer::SerialPort> port;
   std::unique_ptr<printer::Camera> camera;
   if (arguments.virtual_printer) {
-    VirtualRigOptions options;
+    sim::VirtualRigOptions options;
     options.faults = arguments.faults;
     options.seed = arguments.seed;
     options.speedup = arguments.speedup;
     options.executed_log = arguments.executed_log;
     options.capture_log = arguments.capture_log;
-    rig = std::make_unique<VirtualRig>(profile, options);
+    rig = std::make_unique<sim::VirtualRig>(profile, options);
   } else {
     const long long baud = arguments.baud > 0 ? arguments.baud : profile["serial"].integer_or("baud", 115200);
     port = printer::open_serial_port(arguments.printer, static_cast<int>(baud));

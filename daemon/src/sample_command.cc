@@ -13,7 +13,7 @@
 #include "layerscan/daemon/progress_bar.h"
 #include "layerscan/daemon/scan_setup.h"
 #include "layerscan/inspect/scanner_profile.h"
-#include "layerscan/printer/laser_scene.h"
+#include "layerscan/sim/laser_scene.h"
 
 namespace layerscan::daemon {
 namespace {
@@ -51,7 +51,7 @@ void run(const SampleArguments& arguments) {
   inspect::ScannerProfile profile;
   if (!arguments.config.empty()) profile = inspect::load_scanner_profile(arguments.config);
   log_profile_warnings(profile);
-  printer::LaserCamera camera;
+  sim::LaserCamera camera;
   camera.width_px = profile.camera.width_px;
   camera.height_px = profile.camera.height_px;
   camera.focal_length_px = profile.geometry.pixels_per_mm * profile.geometry.camera_to_bed_mm;
@@ -59,7 +59,7 @@ void run(const SampleArguments& arguments) {
   camera.cy_px = profile.camera.cy_px;
   camera.baseline_mm = profile.geometry.baseline_mm;
   camera.sheet_angle_deg = std::atan(profile.geometry.camera_to_bed_mm / profile.geometry.baseline_mm) * 180.0 / M_PI;
-  printer::LaserAppearance appearance;
+  sim::LaserAppearance appearance;
   appearance.noise_sigma = arguments.noise;
   appearance.jpeg_quality = 0;  // the frames are written as JPEG once, below
 
@@ -69,26 +69,26 @@ void run(const SampleArguments& arguments) {
     std::filesystem::create_directories(out / folder, error);
     if (error) throw FileError((out / folder).string() + ": cannot create folder: " + error.message());
   }
-  const printer::HeightField bare_bed{[](double, double) { return 0.0; }, 0.0};
-  const printer::HeightField staircase{staircase_height, kLevels[2]};
+  const sim::HeightField bare_bed{[](double, double) { return 0.0; }, 0.0};
+  const sim::HeightField staircase{staircase_height, kLevels[2]};
   constexpr int kSteps = 65;
   ProgressBar progress("sample");
   for (int step = 0; step < kSteps; ++step) {
-    printer::CameraPose pose;
+    sim::CameraPose pose;
     pose.x_mm = step * profile.step_mm;
     pose.height_mm = profile.geometry.camera_to_bed_mm;
     char name[64];
     std::snprintf(name, sizeof(name), "frame%04d.jpg", step);
-    printer::LaserCamera reference_camera = camera;
+    sim::LaserCamera reference_camera = camera;
     write_frame(out / "reference" / name,
-                printer::render_laser_frame(bare_bed, pose, reference_camera, appearance, arguments.seed * 1000 + step),
+                sim::render_laser_frame(bare_bed, pose, reference_camera, appearance, arguments.seed * 1000 + step),
                 arguments.jpeg_quality);
     // The scan's image drifts against the reference's (the camera turned slightly on its mount), growing along
     // the scan as in the study's captures: the bare bed then reads below zero until re-registered.
-    printer::LaserCamera scan_camera = camera;
+    sim::LaserCamera scan_camera = camera;
     scan_camera.cx_px += arguments.drift_px + arguments.drift_per_step_px * step;
     write_frame(out / "scan" / name,
-                printer::render_laser_frame(staircase, pose, scan_camera, appearance, arguments.seed * 1000 + 500 + step),
+                sim::render_laser_frame(staircase, pose, scan_camera, appearance, arguments.seed * 1000 + 500 + step),
                 arguments.jpeg_quality);
     progress.update(static_cast<std::size_t>(step + 1), kSteps);
   }

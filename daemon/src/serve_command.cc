@@ -11,7 +11,7 @@
 #include "layerscan/daemon/job_setup.h"
 #include "layerscan/daemon/service.h"
 #include "layerscan/daemon/stop_signals.h"
-#include "layerscan/daemon/virtual_rig.h"
+#include "layerscan/sim/virtual_rig.h"
 
 namespace layerscan::daemon {
 namespace {
@@ -39,13 +39,13 @@ struct ServeArguments {
 
 class VirtualSession : public PrinterSession {
  public:
-  VirtualSession(const ConfigNode& profile, const VirtualRigOptions& options) : rig_(profile, options) {}
+  VirtualSession(const ConfigNode& profile, const sim::VirtualRigOptions& options) : rig_(profile, options) {}
   printer::SerialPort& port() override { return rig_.port(); }
   printer::Camera& camera() override { return rig_.camera(); }
   std::string describe() const override { return rig_.describe(); }
 
  private:
-  VirtualRig rig_;
+  sim::VirtualRig rig_;
 };
 
 class HardwareSession : public PrinterSession {
@@ -82,8 +82,8 @@ PrinterAccess printer_access(const ServeArguments& arguments, const ConfigNode& 
   if (arguments.virtual_printer) {
     // The rig's camera sees the rig's own print; a host's print needs a camera of its own (--camera).
     if (!arguments.camera.empty()) access.open_camera = camera_opener(arguments.camera, profile);
-    VirtualRigOptions options;
-    options.defects = printer::parse_print_defects(arguments.virtual_defects);  // checked now, not at the first job
+    sim::VirtualRigOptions options;
+    options.defects = sim::parse_print_defects(arguments.virtual_defects);  // checked now, not at the first job
     options.faults = arguments.faults;
     options.speedup = arguments.speedup;
     const double speedup = arguments.speedup.value_or(profile["virtual_printer"].number_or("speedup", 1.0));

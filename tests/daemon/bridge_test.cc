@@ -11,15 +11,16 @@
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/config.h"
 #include "layerscan/daemon/service.h"
-#include "layerscan/daemon/virtual_rig.h"
 #include "layerscan/printer/marlin_client.h"
 #include "layerscan/printer/marlin_line.h"
+#include "layerscan/sim/virtual_rig.h"
 #include "temp_folder.h"
 // After Eigen: <resolv.h>, which httplib includes, defines _res, an Eigen parameter name.
 #include <httplib.h>
 
 using namespace layerscan;
 using namespace layerscan::daemon;
+using namespace layerscan::sim;
 using layerscan::testing::TempFolder;
 
 namespace {
@@ -69,7 +70,7 @@ struct BridgeRig {
   }
   static VirtualRigOptions rig_options(const std::string& defects) {
     VirtualRigOptions options;
-    options.defects = printer::parse_print_defects(defects);
+    options.defects = sim::parse_print_defects(defects);
     options.speedup = 2000.0;
     return options;
   }

@@ -9,12 +9,13 @@
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
-#include "layerscan/daemon/virtual_rig.h"
+#include "layerscan/sim/virtual_rig.h"
 #include "stl_builder.h"
 #include "temp_folder.h"
 
 using namespace layerscan;
 using namespace layerscan::daemon;
+using namespace layerscan::sim;
 using layerscan::testing::TempFolder;
 
 namespace {
@@ -40,7 +41,7 @@ PrintJobSettings demo_settings(const std::filesystem::path& out, std::vector<int
 
 VirtualRigOptions fast_rig(const std::string& defects = {}) {
   VirtualRigOptions options;
-  options.defects = printer::parse_print_defects(defects);
+  options.defects = sim::parse_print_defects(defects);
   options.speedup = 2000.0;
   return options;
 }

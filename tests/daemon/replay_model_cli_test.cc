@@ -8,7 +8,7 @@
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/inspect/model.h"
 #include "layerscan/inspect/scanner_profile.h"
-#include "layerscan/printer/laser_scene.h"
+#include "layerscan/sim/laser_scene.h"
 #include "stl_builder.h"
 #include "temp_folder.h"
 
@@ -75,7 +75,7 @@ const std::filesystem::path& rendered_scans() {
   const double top = model.placed_max_mm().z() + kBlobHeight;
 
   const layerscan::inspect::ScannerProfile profile;
-  layerscan::printer::LaserCamera camera;
+  layerscan::sim::LaserCamera camera;
   camera.width_px = profile.camera.width_px;
   camera.height_px = profile.camera.height_px;
   camera.focal_length_px = profile.geometry.pixels_per_mm * profile.geometry.camera_to_bed_mm;
@@ -83,19 +83,19 @@ const std::filesystem::path& rendered_scans() {
   camera.cy_px = profile.camera.cy_px;
   camera.baseline_mm = profile.geometry.baseline_mm;
   camera.sheet_angle_deg = std::atan(profile.geometry.camera_to_bed_mm / profile.geometry.baseline_mm) * 180.0 / M_PI;
-  layerscan::printer::LaserAppearance appearance;
-  const layerscan::printer::HeightField bare{[](double, double) { return 0.0; }, 0.0};
-  const layerscan::printer::HeightField good{surface, top};
-  const layerscan::printer::HeightField blob{with_blob, top};
+  layerscan::sim::LaserAppearance appearance;
+  const layerscan::sim::HeightField bare{[](double, double) { return 0.0; }, 0.0};
+  const layerscan::sim::HeightField good{surface, top};
+  const layerscan::sim::HeightField blob{with_blob, top};
   for (const char* name : {"reference", "good", "blob"}) std::filesystem::create_directories(folder / name);
   for (int step = 0; step < kSteps; ++step) {
-    layerscan::printer::CameraPose pose;
+    layerscan::sim::CameraPose pose;
     pose.x_mm = kScanStart_mm + step * profile.step_mm;
     pose.height_mm = profile.geometry.camera_to_bed_mm;
     char name[32];
     std::snprintf(name, sizeof(name), "frame%04d.png", step);
-    const auto write = [&](const char* scan, const layerscan::printer::HeightField& field, unsigned seed) {
-      const cv::Mat frame = layerscan::printer::render_laser_frame(field, pose, camera, appearance, seed);
+    const auto write = [&](const char* scan, const layerscan::sim::HeightField& field, unsigned seed) {
+      const cv::Mat frame = layerscan::sim::render_laser_frame(field, pose, camera, appearance, seed);
       REQUIRE(cv::imwrite((folder.path() / scan / name).string(), frame, {cv::IMWRITE_PNG_COMPRESSION, 1}));
     };
     write("reference", bare, 1000 + step);

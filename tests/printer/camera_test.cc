@@ -9,7 +9,7 @@
 
 #include "layerscan/common/error.h"
 #include "layerscan/printer/camera.h"
-#include "layerscan/printer/snapshot_server.h"
+#include "layerscan/sim/snapshot_server.h"
 #include "temp_folder.h"
 
 using layerscan::CameraError;
@@ -52,7 +52,7 @@ TEST_CASE("a folder camera takes the frames in natural order and says when they 
 TEST_CASE("an HTTP snapshot camera fetches fresh frames from a snapshot server", "[camera][http]") {
   int rendered = 0;
   auto virtual_camera = open_camera("virtual", CameraOptions{}, [&] { return numbered_frame(++rendered); });
-  layerscan::printer::SnapshotServer server(*virtual_camera);
+  layerscan::sim::SnapshotServer server(*virtual_camera);
   auto camera = open_camera(server.snapshot_url(), CameraOptions{});
   for (int expected = 1; expected <= 3; ++expected) {
     const auto snapshot = camera->capture();

@@ -8,9 +8,10 @@
 #include "layerscan/common/error.h"
 #include "layerscan/printer/marlin_client.h"
 #include "layerscan/printer/marlin_line.h"
-#include "layerscan/printer/virtual_printer.h"
+#include "layerscan/sim/virtual_printer.h"
 
 using namespace layerscan::printer;
+using namespace layerscan::sim;
 using namespace std::chrono_literals;
 
 namespace {

@@ -9,7 +9,7 @@
 //   ExpectedLayer expected = expected_for_layer(model, toolpaths, sampler, z_printed, layer_height);
 //
 // Frames: bed X, Y (mm) and Z up from the bed; the camera looks straight down with image columns along +X and
-// image rows along +Y (the scanner head's mount; see printer/laser_scene.h). The laser sheet is a plane fixed in
+// image rows along +Y (the scanner head's mount; see sim/laser_scene.h). The laser sheet is a plane fixed in
 // the camera frame, so triangulation is valid at any camera height: the camera rides with the head.
 //
 // Sampling: a snapshot gives one profile across the scan axis; profiles are `step_mm` apart along it. A grid

@@ -2,7 +2,7 @@
 //   v4l2:/dev/video0            a USB camera through OpenCV's V4L2 back end
 //   http://host:port/...        an HTTP snapshot URL (mjpg-streamer / ustreamer `?action=snapshot`)
 //   folder:DIR                  the frames of a folder, in natural order (replaying a capture)
-//   virtual                     a renderer supplied by the caller (the virtual printer's scanner head)
+//   virtual                     a renderer supplied by the caller (sim/'s virtual scanner head)
 // A snapshot must show the scene after the motion that preceded the call: capture() is only called once the
 // head stands still, and sources that buffer (V4L2) drain their buffer first.
 #pragma once

@@ -1,5 +1,5 @@
 // The firmware side of the Marlin serial protocol, towards a host (OctoPrint, Printrun, Repetier) that believes it
-// talks to a printer: what `layerscan proxy` shows on its pty. It answers exactly as VirtualFirmware (and Marlin)
+// talks to a printer: what `layerscan proxy` shows on its pty. It answers exactly as sim::VirtualFirmware (and Marlin)
 // does: numbered lines must carry N = last + 1 and a matching checksum, else "Error:<why>, Last Line: L",
 // "Resend: L+1", "ok" and the rest of the input is dropped; M110 sets the line number; unnumbered lines are taken
 // as they are. Accepted commands wait in order for the owner, which sends each one's ok once the real printer has

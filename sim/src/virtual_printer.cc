@@ -1,7 +1,7 @@
-#include "layerscan/printer/virtual_printer.h"
+#include "layerscan/sim/virtual_printer.h"
 
-#include "layerscan/printer/deposition.h"
-#include "layerscan/printer/virtual_scanner.h"
+#include "layerscan/sim/deposition.h"
+#include "layerscan/sim/virtual_scanner.h"
 
 #include <fcntl.h>
 #include <poll.h>
@@ -20,7 +20,7 @@
 #include "layerscan/gcode/parser.h"
 #include "layerscan/printer/marlin_line.h"
 
-namespace layerscan::printer {
+namespace layerscan::sim {
 namespace {
 
 constexpr double kInfinity = std::numeric_limits<double>::infinity();
@@ -329,7 +329,8 @@ void VirtualFirmware::receive(std::string_view bytes) {
   std::size_t line_start = input_.size() - bytes.size();
   while (line_start > 0 && input_[line_start - 1] != '\n') --line_start;
   for (std::size_t end = input_.find('\n', line_start); end != std::string::npos; end = input_.find('\n', line_start)) {
-    const ReceivedLine parsed = parse_received_line(std::string_view(input_).substr(line_start, end - line_start));
+    const printer::ReceivedLine parsed =
+        printer::parse_received_line(std::string_view(input_).substr(line_start, end - line_start));
     if (parsed.command == "M112") {
       emergency_commands_.push_back(
           ExecutedCommand{emergency_commands_.size() + 1, parsed.line_number, "M112", now_s_});
@@ -364,8 +365,8 @@ void VirtualFirmware::accept_line(std::string raw) {
   ++statistics_.lines_received;
   // Marlin drops comments while reading and ignores characters beyond MAX_CMD_SIZE - 1.
   if (const std::size_t comment = raw.find(';'); comment != std::string::npos) raw.erase(comment);
-  if (raw.size() > kMarlinMaxCommandBytes - 1) raw.resize(kMarlinMaxCommandBytes - 1);
-  const ReceivedLine line = parse_received_line(raw);
+  if (raw.size() > printer::kMarlinMaxCommandBytes - 1) raw.resize(printer::kMarlinMaxCommandBytes - 1);
+  const printer::ReceivedLine line = printer::parse_received_line(raw);
   if (line.command.empty() && !line.line_number) return;  // blank lines get no ok
   if (line.line_number) {
     const bool is_m110 = line.command.find("M110") != std::string::npos;
@@ -1107,8 +1108,8 @@ bool VirtualPrinterRunner::halted() const {
 }
 
 std::string VirtualFirmware::describe_state() const {
-  static const char* const kWaits[] = {"none", "planner slot", "planner empty", "dwell", "heating hotend",
-                                       "heating bed", "homing"};
+  static const char* const kWaits[] = {"none",           "planner slot", "planner empty", "dwell",
+                                       "heating hotend", "heating bed",  "homing"};
   std::string text = "waiting for ";
   text += kWaits[static_cast<int>(wait_)];
   text += ", " + std::to_string(queue_.size()) + " queued";
@@ -1193,4 +1194,4 @@ cv::Mat render_frame(VirtualScanner& scanner, const DepositionModel& deposition,
   return frame;
 }
 
-}  // namespace layerscan::printer
+}  // namespace layerscan::sim

@@ -19,10 +19,10 @@
 #include <string>
 
 #include "layerscan/common/config.h"
-#include "layerscan/printer/deposition.h"
-#include "layerscan/printer/laser_scene.h"
+#include "layerscan/sim/deposition.h"
+#include "layerscan/sim/laser_scene.h"
 
-namespace layerscan::printer {
+namespace layerscan::sim {
 
 struct VirtualScannerOptions {
   LaserCamera camera;          // from "camera" (width, height, focal) and "scanner" (baseline d, laser angle)
@@ -74,4 +74,4 @@ class CaptureLog {
   std::ofstream out_;
 };
 
-}  // namespace layerscan::printer
+}  // namespace layerscan::sim

@@ -5,9 +5,10 @@
 #include "layerscan/common/error.h"
 #include "layerscan/printer/marlin_line.h"
 #include "layerscan/printer/marlin_reply.h"
-#include "layerscan/printer/virtual_printer.h"
+#include "layerscan/sim/virtual_printer.h"
 
 using namespace layerscan::printer;
+using namespace layerscan::sim;
 
 namespace {
 

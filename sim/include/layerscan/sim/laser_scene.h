@@ -14,7 +14,7 @@
 #include <opencv2/core.hpp>
 #include <string>
 
-namespace layerscan::printer {
+namespace layerscan::sim {
 
 // The surface under the scanner: height above the bed at (x, y) in mm (0 for the bare bed), and an upper bound
 // of that height (the renderer searches the sheet below it).
@@ -41,13 +41,13 @@ struct LaserCamera {
 };
 
 struct LaserAppearance {
-  double stripe_sigma_px = 1.6;      // Gaussian width of the imaged stripe
-  double peak_intensity = 240.0;     // on the bare bed; values above 255 saturate
-  double part_albedo = 0.9;          // relative brightness of the stripe on the part (z > 0.05 mm)
-  double background = 6.0;           // ambient level of the red channel
+  double stripe_sigma_px = 1.6;   // Gaussian width of the imaged stripe
+  double peak_intensity = 240.0;  // on the bare bed; values above 255 saturate
+  double part_albedo = 0.9;       // relative brightness of the stripe on the part (z > 0.05 mm)
+  double background = 6.0;        // ambient level of the red channel
   double ambient_other_channels = 4.0;
-  double noise_sigma = 1.5;          // additive sensor noise (grey levels)
-  int jpeg_quality = 0;              // > 0: round-trip through JPEG at this quality
+  double noise_sigma = 1.5;  // additive sensor noise (grey levels)
+  int jpeg_quality = 0;      // > 0: round-trip through JPEG at this quality
   // Effects of a real head; at 0 the frame is exactly what it was without them.
   double speckle_contrast = 0.0;   // laser speckle: the stripe's brightness varies along it (std dev, relative)
   double speckle_length_px = 3.0;  // correlation length of the speckle along the stripe (rows)
@@ -69,4 +69,4 @@ cv::Mat render_laser_frame(const HeightField& surface, const CameraPose& pose, c
 bool lit_point_for_row(const HeightField& surface, const CameraPose& pose, const LaserCamera& camera, double row_px,
                        double& x_mm, double& y_mm, double& z_mm, double& column_px);
 
-}  // namespace layerscan::printer
+}  // namespace layerscan::sim

@@ -1,11 +1,11 @@
-#include "layerscan/printer/deposition.h"
+#include "layerscan/sim/deposition.h"
 
 #include <algorithm>
 #include <cmath>
 
 #include "layerscan/common/error.h"
 
-namespace layerscan::printer {
+namespace layerscan::sim {
 namespace {
 
 constexpr double kPi = 3.14159265358979323846;
@@ -682,4 +682,4 @@ void FanoutObserver::on_reset() {
   for (FirmwareObserver* observer : observers_) observer->on_reset();
 }
 
-}  // namespace layerscan::printer
+}  // namespace layerscan::sim

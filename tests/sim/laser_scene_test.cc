@@ -6,7 +6,7 @@
 
 #include "layerscan/inspect/laser_line.h"
 #include "layerscan/inspect/triangulation.h"
-#include "layerscan/printer/laser_scene.h"
+#include "layerscan/sim/laser_scene.h"
 
 using namespace layerscan;
 
@@ -15,8 +15,8 @@ namespace {
 // A 10 mm block, 20 x 30 mm, its near edge 2 mm into the sheet's path.
 double block(double x, double y) { return (x >= 2.0 && x < 22.0 && std::abs(y) < 15.0) ? 10.0 : 0.0; }
 
-printer::LaserAppearance appearance() {
-  printer::LaserAppearance looks;
+sim::LaserAppearance appearance() {
+  sim::LaserAppearance looks;
   looks.noise_sigma = 2.0;
   looks.jpeg_quality = 90;
   return looks;
@@ -25,13 +25,13 @@ printer::LaserAppearance appearance() {
 }  // namespace
 
 TEST_CASE("rendered block reads 10 mm through the study's reverse geometry", "[scene]") {
-  const printer::LaserCamera camera;  // the study's optics: 850 px, 37.3 mm baseline, 65 degrees, 80 mm
-  const printer::HeightField bed{[](double, double) { return 0.0; }, 0.0};
-  const printer::HeightField scene{block, 10.0};
-  printer::CameraPose pose;
+  const sim::LaserCamera camera;  // the study's optics: 850 px, 37.3 mm baseline, 65 degrees, 80 mm
+  const sim::HeightField bed{[](double, double) { return 0.0; }, 0.0};
+  const sim::HeightField scene{block, 10.0};
+  sim::CameraPose pose;
   pose.x_mm = 10.0;  // the sheet meets the bed under the camera; the block top is lit at x = 10 - 4.66
-  const cv::Mat reference = printer::render_laser_frame(bed, pose, camera, appearance(), 1);
-  const cv::Mat scan = printer::render_laser_frame(scene, pose, camera, appearance(), 2);
+  const cv::Mat reference = sim::render_laser_frame(bed, pose, camera, appearance(), 1);
+  const cv::Mat scan = sim::render_laser_frame(scene, pose, camera, appearance(), 2);
 
   inspect::LineExtractionOptions options;
   const auto reference_line = inspect::extract_laser_line(reference, options);
@@ -60,8 +60,8 @@ TEST_CASE("rendered block reads 10 mm through the study's reverse geometry", "[s
 
 TEST_CASE("the camera rides on the head: the pinhole + laser-plane model reads the block at any head height",
           "[scene]") {
-  const printer::LaserCamera camera;
-  const printer::HeightField scene{block, 10.0};
+  const sim::LaserCamera camera;
+  const sim::HeightField scene{block, 10.0};
   const inspect::ReverseGeometry geometry{80.0, 37.3, 850.2 / 80.0};
   const auto triangulator =
       inspect::triangulator_from_reverse_geometry(geometry, 640, 480, camera.cx_px, camera.cy_px, camera.cx_px);
@@ -69,11 +69,11 @@ TEST_CASE("the camera rides on the head: the pinhole + laser-plane model reads t
   // 55 to 100 mm below it.
   for (const double camera_height : {70.0, 90.0, 100.0}) {
     INFO("camera height " << camera_height);
-    printer::CameraPose pose;
+    sim::CameraPose pose;
     pose.height_mm = camera_height;
     // Put the lit line on the block top: the sheet reaches z = 10 at x = -37.3 + (H - 10) / tan(65 deg).
     pose.x_mm = 12.0 + 37.3 - (camera_height - 10.0) / std::tan(65.0 * M_PI / 180.0);
-    const auto line = inspect::extract_laser_line(printer::render_laser_frame(scene, pose, camera, appearance(), 3),
+    const auto line = inspect::extract_laser_line(sim::render_laser_frame(scene, pose, camera, appearance(), 3),
                                                   inspect::LineExtractionOptions{});
     int measured = 0;
     for (int row = 100; row < 380; ++row) {
@@ -91,23 +91,23 @@ TEST_CASE("the camera rides on the head: the pinhole + laser-plane model reads t
 }
 
 TEST_CASE("a lit wall hidden from the camera is unmeasured, not a height", "[scene]") {
-  const printer::LaserCamera camera;
-  const printer::HeightField scene{block, 10.0};
+  const sim::LaserCamera camera;
+  const sim::HeightField scene{block, 10.0};
   double x, y, z, column;
-  printer::CameraPose pose;
+  sim::CameraPose pose;
   // With the camera at x = 5 the sheet strikes the block's near wall (x = 2) at z = 6.4; the block's top edge
   // stands between that point and the camera.
   pose.x_mm = 5.0;
-  CHECK_FALSE(printer::lit_point_for_row(scene, pose, camera, 240.0, x, y, z, column));
+  CHECK_FALSE(sim::lit_point_for_row(scene, pose, camera, 240.0, x, y, z, column));
   // At x = 12 the sheet lights the top at 10 mm, nearer the emitter than under the camera.
   pose.x_mm = 12.0;
-  REQUIRE(printer::lit_point_for_row(scene, pose, camera, 240.0, x, y, z, column));
+  REQUIRE(sim::lit_point_for_row(scene, pose, camera, 240.0, x, y, z, column));
   CHECK(z == Approx(10.0).margin(1e-9));
   CHECK(x == Approx(12.0 - 10.0 * 37.3 / 80.0).margin(0.01));
   CHECK(column < camera.cx_px - 50.0);
   // Far from the block the bed is lit under the camera.
   pose.x_mm = 60.0;
-  REQUIRE(printer::lit_point_for_row(scene, pose, camera, 240.0, x, y, z, column));
+  REQUIRE(sim::lit_point_for_row(scene, pose, camera, 240.0, x, y, z, column));
   CHECK(z == Approx(0.0).margin(1e-9));
   CHECK(x == Approx(60.0).margin(0.01));
   CHECK(column == Approx(camera.cx_px).margin(0.1));  // 80 / tan(65 deg) = 37.305, not quite 37.3
@@ -116,19 +116,19 @@ TEST_CASE("a lit wall hidden from the camera is unmeasured, not a height", "[sce
 TEST_CASE("the lit point does not depend on the tallest thing elsewhere on the bed", "[scene]") {
   // A fin 0.02 mm wide and 3 mm tall: the sheet runs through it over 0.02 mm of height only. A pillar far
   // off the sheet's path sets the scene's tallest point; whatever its height, the fin's top is lit.
-  const printer::LaserCamera camera;
+  const sim::LaserCamera camera;
   const double cot = 1.0 / std::tan(camera.sheet_angle_deg * 3.14159265358979323846 / 180.0);
-  printer::CameraPose pose;
+  sim::CameraPose pose;
   pose.x_mm = 2.01 + 3.0 * cot;  // the sheet meets z = 3 at x = 2.01
   for (const double pillar : {3.0, 3.013, 3.027, 3.041, 4.0, 5.5}) {
     INFO("pillar " << pillar << " mm");
-    const printer::HeightField scene{[pillar](double x, double) {
-                                       if (x >= 2.0 && x <= 2.02) return 3.0;
-                                       return (x >= 40.0 && x <= 41.0) ? pillar : 0.0;
-                                     },
-                                     pillar};
+    const sim::HeightField scene{[pillar](double x, double) {
+                                   if (x >= 2.0 && x <= 2.02) return 3.0;
+                                   return (x >= 40.0 && x <= 41.0) ? pillar : 0.0;
+                                 },
+                                 pillar};
     double x, y, z, column;
-    REQUIRE(printer::lit_point_for_row(scene, pose, camera, 240.0, x, y, z, column));
+    REQUIRE(sim::lit_point_for_row(scene, pose, camera, 240.0, x, y, z, column));
     CHECK(z == Approx(3.0).margin(1e-9));
     CHECK(x == Approx(2.01).margin(0.02));
   }

@@ -49,10 +49,10 @@
 #include <vector>
 
 #include "layerscan/common/config.h"
-#include "layerscan/printer/laser_scene.h"
-#include "layerscan/printer/virtual_printer.h"
+#include "layerscan/sim/laser_scene.h"
+#include "layerscan/sim/virtual_printer.h"
 
-namespace layerscan::printer {
+namespace layerscan::sim {
 
 struct DepositionOptions {
   std::array<double, 2> bed_size_mm{220.0, 220.0};
@@ -170,4 +170,4 @@ class FanoutObserver : public FirmwareObserver {
   std::vector<FirmwareObserver*> observers_;
 };
 
-}  // namespace layerscan::printer
+}  // namespace layerscan::sim

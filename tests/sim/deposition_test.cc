@@ -9,13 +9,14 @@
 #include <sstream>
 
 #include "layerscan/common/error.h"
-#include "layerscan/printer/deposition.h"
 #include "layerscan/printer/marlin_line.h"
 #include "layerscan/printer/marlin_reply.h"
-#include "layerscan/printer/virtual_printer.h"
+#include "layerscan/sim/deposition.h"
+#include "layerscan/sim/virtual_printer.h"
 #include "temp_folder.h"
 
 using namespace layerscan::printer;
+using namespace layerscan::sim;
 
 namespace {
 

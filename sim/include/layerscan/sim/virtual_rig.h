@@ -11,24 +11,24 @@
 
 #include "layerscan/common/config.h"
 #include "layerscan/printer/camera.h"
-#include "layerscan/printer/deposition.h"
 #include "layerscan/printer/marlin_client.h"
 #include "layerscan/printer/serial_port.h"
-#include "layerscan/printer/snapshot_server.h"
-#include "layerscan/printer/virtual_printer.h"
-#include "layerscan/printer/virtual_scanner.h"
+#include "layerscan/sim/deposition.h"
+#include "layerscan/sim/snapshot_server.h"
+#include "layerscan/sim/virtual_printer.h"
+#include "layerscan/sim/virtual_scanner.h"
 
-namespace layerscan::daemon {
+namespace layerscan::sim {
 
 struct VirtualRigOptions {
-  std::vector<printer::PrintDefect> defects;
-  std::string faults;               // protocol fault spec (printer/virtual_printer.h); empty: the profile's
+  std::vector<PrintDefect> defects;
+  std::string faults;  // protocol fault spec (virtual_printer.h); empty: the profile's
   std::optional<std::uint64_t> seed;
-  std::optional<double> speedup;    // empty: the profile's virtual_printer.speedup
-  bool clean_twin = false;          // also deposit without defects (ground truth for benchmarks)
-  bool serve_snapshots = false;     // the camera is the HTTP snapshot URL of the scanner (exercises that path)
+  std::optional<double> speedup;  // empty: the profile's virtual_printer.speedup
+  bool clean_twin = false;        // also deposit without defects (ground truth for benchmarks)
+  bool serve_snapshots = false;   // the camera is the HTTP snapshot URL of the scanner (exercises that path)
   std::filesystem::path executed_log;
-  std::filesystem::path capture_log;  // one JSON line per frame (printer::CaptureLog); empty: none
+  std::filesystem::path capture_log;  // one JSON line per frame (CaptureLog); empty: none
 };
 
 // Link settings for the virtual printer at a high speed-up with protocol faults on (the printer-link soak's):
@@ -44,24 +44,24 @@ class VirtualRig {
 
   printer::SerialPort& port() { return *port_; }
   printer::Camera& camera() { return camera_ ? *camera_ : *virtual_camera_; }
-  const printer::DepositionModel& deposition() const { return *deposition_; }
-  const printer::DepositionModel* clean_deposition() const { return clean_.get(); }
-  printer::VirtualPrinterRunner& printer() { return *runner_; }
+  const DepositionModel& deposition() const { return *deposition_; }
+  const DepositionModel* clean_deposition() const { return clean_.get(); }
+  VirtualPrinterRunner& printer() { return *runner_; }
   double speedup() const { return speedup_; }
   std::string describe() const;  // "virtual printer on /dev/pts/3 (speed-up 300x)"
 
  private:
   double speedup_ = 1.0;
-  std::unique_ptr<printer::DepositionModel> deposition_;
-  std::unique_ptr<printer::DepositionModel> clean_;
-  printer::FanoutObserver fanout_;
-  std::unique_ptr<printer::VirtualScanner> scanner_;
-  std::unique_ptr<printer::CaptureLog> capture_log_;
-  std::unique_ptr<printer::VirtualPrinterRunner> runner_;
+  std::unique_ptr<DepositionModel> deposition_;
+  std::unique_ptr<DepositionModel> clean_;
+  FanoutObserver fanout_;
+  std::unique_ptr<VirtualScanner> scanner_;
+  std::unique_ptr<CaptureLog> capture_log_;
+  std::unique_ptr<VirtualPrinterRunner> runner_;
   std::unique_ptr<printer::SerialPort> port_;
   std::unique_ptr<printer::Camera> virtual_camera_;
-  std::unique_ptr<printer::SnapshotServer> server_;
+  std::unique_ptr<SnapshotServer> server_;
   std::unique_ptr<printer::Camera> camera_;
 };
 
-}  // namespace layerscan::daemon
+}  // namespace layerscan::sim

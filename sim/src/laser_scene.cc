@@ -1,4 +1,4 @@
-#include "layerscan/printer/laser_scene.h"
+#include "layerscan/sim/laser_scene.h"
 
 #include <algorithm>
 #include <cmath>
@@ -9,7 +9,7 @@
 
 #include "layerscan/common/error.h"
 
-namespace layerscan::printer {
+namespace layerscan::sim {
 
 std::string LaserCamera::check() const {
   if (width_px < 8 || height_px < 8) return "camera: width_px and height_px must be >= 8";
@@ -155,4 +155,4 @@ cv::Mat render_laser_frame(const HeightField& surface, const CameraPose& pose, c
   return frame;
 }
 
-}  // namespace layerscan::printer
+}  // namespace layerscan::sim

@@ -9,13 +9,13 @@
 
 #include <array>
 #include <atomic>
-#include <opencv2/core.hpp>
 #include <cstdint>
 #include <deque>
 #include <filesystem>
 #include <fstream>
 #include <memory>
 #include <mutex>
+#include <opencv2/core.hpp>
 #include <optional>
 #include <random>
 #include <string>
@@ -26,7 +26,7 @@
 #include "layerscan/common/config.h"
 #include "layerscan/printer/serial_port.h"
 
-namespace layerscan::printer {
+namespace layerscan::sim {
 
 // Seeded, reproducible protocol faults. Rates are probabilities per line (received or sent) or per command.
 struct FaultOptions {
@@ -304,7 +304,7 @@ class VirtualPrinterRunner {
   void run();
 
   Options options_;
-  Pty pty_;
+  printer::Pty pty_;
   std::ofstream executed_log_;
   mutable std::mutex mutex_;
   VirtualFirmware firmware_;
@@ -322,4 +322,4 @@ class VirtualScanner;
 cv::Mat render_frame(VirtualScanner& scanner, const DepositionModel& deposition, const VirtualPrinterRunner& runner,
                      CaptureLog* log);
 
-}  // namespace layerscan::printer
+}  // namespace layerscan::sim

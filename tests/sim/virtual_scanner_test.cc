@@ -11,12 +11,13 @@
 #include "layerscan/inspect/laser_line.h"
 #include "layerscan/inspect/triangulation.h"
 #include "layerscan/printer/camera.h"
-#include "layerscan/printer/deposition.h"
-#include "layerscan/printer/snapshot_server.h"
-#include "layerscan/printer/virtual_scanner.h"
+#include "layerscan/sim/deposition.h"
+#include "layerscan/sim/snapshot_server.h"
+#include "layerscan/sim/virtual_scanner.h"
 
 using namespace layerscan;
 using namespace layerscan::printer;
+using namespace layerscan::sim;
 
 namespace {
 

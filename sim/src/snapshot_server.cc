@@ -1,4 +1,4 @@
-#include "layerscan/printer/snapshot_server.h"
+#include "layerscan/sim/snapshot_server.h"
 
 #include <httplib.h>
 
@@ -6,9 +6,9 @@
 
 #include "layerscan/common/error.h"
 
-namespace layerscan::printer {
+namespace layerscan::sim {
 
-SnapshotServer::SnapshotServer(Camera& camera, const std::string& host, int port, int jpeg_quality)
+SnapshotServer::SnapshotServer(printer::Camera& camera, const std::string& host, int port, int jpeg_quality)
     : camera_(camera), host_(host), jpeg_quality_(jpeg_quality), server_(std::make_unique<httplib::Server>()) {
   const auto serve_snapshot = [this](const httplib::Request& request, httplib::Response& response) {
     if (request.path == "/" && request.get_param_value("action") != "snapshot") {
@@ -19,7 +19,7 @@ SnapshotServer::SnapshotServer(Camera& camera, const std::string& host, int port
     std::vector<std::uint8_t> jpeg;
     try {
       std::lock_guard lock(mutex_);
-      const Snapshot snapshot = camera_.capture();
+      const printer::Snapshot snapshot = camera_.capture();
       cv::imencode(".jpg", snapshot.image, jpeg, {cv::IMWRITE_JPEG_QUALITY, jpeg_quality_});
       ++served_;
     } catch (const std::exception& error) {
@@ -51,4 +51,4 @@ std::uint64_t SnapshotServer::served() const {
   return served_;
 }
 
-}  // namespace layerscan::printer
+}  // namespace layerscan::sim

@@ -1,4 +1,4 @@
-#include "layerscan/printer/virtual_scanner.h"
+#include "layerscan/sim/virtual_scanner.h"
 
 #include <cmath>
 #include <limits>
@@ -6,7 +6,7 @@
 
 #include "layerscan/common/error.h"
 
-namespace layerscan::printer {
+namespace layerscan::sim {
 
 std::string VirtualScannerOptions::check() const {
   if (std::string problem = camera.check(); !problem.empty()) return problem;
@@ -126,4 +126,4 @@ void CaptureLog::record(const AxesPosition& head, bool moving, std::size_t after
   out_ << entry.dump() << '\n' << std::flush;
 }
 
-}  // namespace layerscan::printer
+}  // namespace layerscan::sim

@@ -1,6 +1,6 @@
-#include "layerscan/daemon/virtual_rig.h"
+#include "layerscan/sim/virtual_rig.h"
 
-namespace layerscan::daemon {
+namespace layerscan::sim {
 
 printer::MarlinClient::Options fast_faulty_link_options() {
   printer::MarlinClient::Options options;
@@ -15,34 +15,33 @@ printer::MarlinClient::Options fast_faulty_link_options() {
 VirtualRig::VirtualRig(const ConfigNode& profile, const VirtualRigOptions& options) {
   const ConfigNode section = profile["virtual_printer"];
   speedup_ = options.speedup.value_or(section.number_in_or("speedup", 0.001, 1e7, 1.0));
-  const printer::DepositionOptions deposition = printer::DepositionOptions::from_config(profile);
-  deposition_ = std::make_unique<printer::DepositionModel>(deposition, options.defects);
+  const DepositionOptions deposition = DepositionOptions::from_config(profile);
+  deposition_ = std::make_unique<DepositionModel>(deposition, options.defects);
   fanout_.add(deposition_.get());
   if (options.clean_twin) {
-    clean_ = std::make_unique<printer::DepositionModel>(deposition);
+    clean_ = std::make_unique<DepositionModel>(deposition);
     fanout_.add(clean_.get());
   }
-  scanner_ = std::make_unique<printer::VirtualScanner>(*deposition_, printer::VirtualScannerOptions::from_config(profile));
+  scanner_ = std::make_unique<VirtualScanner>(*deposition_, VirtualScannerOptions::from_config(profile));
 
-  printer::VirtualPrinterRunner::Options runner;
-  runner.firmware = printer::virtual_firmware_options_from_config(profile);
-  if (!options.faults.empty()) runner.firmware.faults = printer::parse_fault_spec(options.faults, runner.firmware.faults);
+  VirtualPrinterRunner::Options runner;
+  runner.firmware = virtual_firmware_options_from_config(profile);
+  if (!options.faults.empty()) runner.firmware.faults = parse_fault_spec(options.faults, runner.firmware.faults);
   if (options.seed) runner.firmware.faults.seed = *options.seed;
   runner.speedup = speedup_;
   runner.executed_log_path = options.executed_log;
-  runner_ = std::make_unique<printer::VirtualPrinterRunner>(runner, &fanout_);
+  runner_ = std::make_unique<VirtualPrinterRunner>(runner, &fanout_);
   const long long baud = profile["serial"].integer_or("baud", 115200);
   port_ = printer::open_serial_port(runner_->slave_path(), static_cast<int>(baud));
 
   printer::CameraOptions camera;
   camera.width_px = scanner_->options().camera.width_px;
   camera.height_px = scanner_->options().camera.height_px;
-  if (!options.capture_log.empty()) capture_log_ = std::make_unique<printer::CaptureLog>(options.capture_log);
-  virtual_camera_ = printer::open_camera("virtual", camera, [this] {
-    return printer::render_frame(*scanner_, *deposition_, *runner_, capture_log_.get());
-  });
+  if (!options.capture_log.empty()) capture_log_ = std::make_unique<CaptureLog>(options.capture_log);
+  virtual_camera_ = printer::open_camera(
+      "virtual", camera, [this] { return render_frame(*scanner_, *deposition_, *runner_, capture_log_.get()); });
   if (options.serve_snapshots) {
-    server_ = std::make_unique<printer::SnapshotServer>(*virtual_camera_);
+    server_ = std::make_unique<SnapshotServer>(*virtual_camera_);
     camera_ = printer::open_camera(server_->snapshot_url(), camera);
   }
 }
@@ -61,4 +60,4 @@ std::string VirtualRig::describe() const {
   return text;
 }
 
-}  // namespace layerscan::daemon
+}  // namespace layerscan::sim

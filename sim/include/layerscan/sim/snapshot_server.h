@@ -13,13 +13,13 @@ namespace httplib {
 class Server;
 }
 
-namespace layerscan::printer {
+namespace layerscan::sim {
 
 class SnapshotServer {
  public:
   // Binds to `host`:`port` (port 0 picks a free one) and serves in a background thread. Throws CameraError when
   // it cannot bind.
-  SnapshotServer(Camera& camera, const std::string& host = "127.0.0.1", int port = 0, int jpeg_quality = 90);
+  SnapshotServer(printer::Camera& camera, const std::string& host = "127.0.0.1", int port = 0, int jpeg_quality = 90);
   ~SnapshotServer();
   SnapshotServer(const SnapshotServer&) = delete;
   SnapshotServer& operator=(const SnapshotServer&) = delete;
@@ -29,7 +29,7 @@ class SnapshotServer {
   std::uint64_t served() const;
 
  private:
-  Camera& camera_;
+  printer::Camera& camera_;
   std::string host_;
   int port_ = 0;
   int jpeg_quality_;
@@ -39,4 +39,4 @@ class SnapshotServer {
   std::uint64_t served_ = 0;
 };
 
-}  // namespace layerscan::printer
+}  // namespace layerscan::sim
