@@ -13,9 +13,9 @@
 #include "layerscan/daemon/job_setup.h"
 #include "layerscan/daemon/proxy.h"
 #include "layerscan/daemon/stop_signals.h"
-#include "layerscan/daemon/virtual_rig.h"
 #include "layerscan/printer/camera.h"
 #include "layerscan/printer/serial_port.h"
+#include "layerscan/sim/virtual_rig.h"
 
 namespace layerscan::daemon {
 namespace {
@@ -48,17 +48,17 @@ int run_proxy(const ProxyArguments& arguments) {
   check_and_log_profile(profile);
 
   StopSignals signals;  // before any thread starts
-  std::unique_ptr<VirtualRig> rig;
+  std::unique_ptr<sim::VirtualRig> rig;
   std::unique_ptr<printer::SerialPort> port;
   std::unique_ptr<printer::Camera> camera;
   if (arguments.virtual_printer) {
-    VirtualRigOptions rig_options;
+    sim::VirtualRigOptions rig_options;
     rig_options.faults = arguments.faults;
     rig_options.seed = arguments.seed;
     rig_options.speedup = arguments.speedup;
     rig_options.executed_log = arguments.executed_log;
     rig_options.capture_log = arguments.capture_log;
-    rig = std::make_unique<VirtualRig>(profile, rig_options);
+    rig = std::make_unique<sim::VirtualRig>(profile, rig_options);
   } else {
     const long long baud = arguments.baud > 0 ? arguments.baud : profile["serial"].integer_or("baud", 115200);
     port = printer::open_serial_port(arguments.printer, static_cast<int>(baud));

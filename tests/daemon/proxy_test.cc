@@ -13,7 +13,7 @@
 #include <thread>
 
 #include "layerscan/common/atomic_file.h"
-#include "layerscan/daemon/virtual_rig.h"
+#include "layerscan/sim/virtual_rig.h"
 #include "temp_folder.h"
 
 using namespace layerscan;
@@ -98,10 +98,10 @@ TEST_CASE("proxy: a host's print reaches the printer whole and in order, with sc
           "[proxy]") {
   testing::TempFolder work;
   const ConfigNode profile = load_config(std::filesystem::path(LAYERSCAN_SOURCE_DIR) / "configs/ender3-virtual.json");
-  VirtualRigOptions rig_options;
+  sim::VirtualRigOptions rig_options;
   rig_options.speedup = 2000;
   rig_options.executed_log = work / "executed.jsonl";
-  VirtualRig rig(profile, rig_options);
+  sim::VirtualRig rig(profile, rig_options);
 
   printer::Pty host_pty;
   const std::unique_ptr<printer::SerialPort> host_end = host_pty.master_port();
