@@ -55,6 +55,7 @@ InSituScanner InSituScanner::from_profile(const ScannerProfile& profile) {
       triangulator_from_reverse_geometry(profile.geometry, profile.camera.width_px, profile.camera.height_px,
                                          profile.camera.cx_px, profile.camera.cy_px, profile.camera.cx_px);
   scanner.triangulator.camera.distortion = profile.camera.distortion;
+  scanner.mount = profile.mount;
   scanner.extraction = profile.extraction;
   scanner.median_rows = profile.filter.scan_median_rows;
   return scanner;
@@ -70,6 +71,8 @@ FramePoints frame_points(const cv::Mat& frame, const ScanPose& pose, const InSit
   }
   const LaserLine line = extract_laser_line(frame, scanner.extraction);
   const Profile columns = smooth_median(to_profile(line), scanner.median_rows);
+  if (const std::string problem = scanner.mount.check(); !problem.empty()) throw ConfigError(problem);
+  const Eigen::Isometry3d bed_from_camera = scanner.mount.bed_from_camera(pose.camera_in_bed_mm());
   FramePoints result;
   result.rows = frame.rows;
   result.points_mm.reserve(static_cast<std::size_t>(frame.rows));
@@ -77,13 +80,13 @@ FramePoints frame_points(const cv::Mat& frame, const ScanPose& pose, const InSit
     const auto& column = columns[static_cast<std::size_t>(row)];
     if (!column) continue;
     ++result.rows_with_line;
-    const auto point = scanner.triangulator.point_in_camera(*column, row);
+    const double column_px = scanner.mount.unmirrored_column_px(*column, frame.cols);
+    const auto point = scanner.triangulator.point_in_camera(column_px, row);
     if (!point || point->z() <= 0.0) {
       ++result.rows_rejected;
       continue;
     }
-    const Eigen::Vector3d bed(pose.camera_x_mm + point->x(), pose.camera_y_mm + point->y(),
-                              pose.camera_height_mm - point->z());
+    const Eigen::Vector3d bed = bed_from_camera * *point;
     if (!(bed.z() >= scanner.min_height_mm && bed.z() <= scanner.max_height_mm)) {
       ++result.rows_rejected;
       continue;

@@ -108,6 +108,11 @@ void parallel_for_each(std::size_t count, int threads, const std::function<void(
 
 ReplayResult run_replay(const ReplayOptions& options) {
   if (const auto problem = options.check(); !problem.empty()) throw ConfigError("replay options: " + problem);
+  const CameraMount& mount = options.profile.mount;
+  if (mount.rotation_deg != 0) {
+    throw ConfigError(options.profile.source + ": camera.mount.rotation_deg: replay reads folders whose laser line " +
+                      "runs along the image rows; only rotation 0 is supported here");
+  }
   const auto wall_start = Clock::now();
   ReplayResult result;
 
@@ -129,6 +134,11 @@ ReplayResult run_replay(const ReplayOptions& options) {
                                           : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
   parallel_for_each(count, threads, [&](std::size_t i) {
     lines[i] = process_pair(reference_files[i], scan_files[i], result.frame_size, options);
+    if (mount.mirrored) {  // the columns an unflipped camera would have seen (camera_frame.h)
+      for (auto* line : {&lines[i].reference, &lines[i].scan}) {
+        for (auto& row : line->rows) row.column_px = mount.unmirrored_column_px(row.column_px, result.frame_size.width);
+      }
+    }
     std::lock_guard lock(progress_mutex);
     ++done;
     if (options.progress) options.progress(done, count);
@@ -217,7 +227,7 @@ ReplayResult run_replay(const ReplayOptions& options) {
       // Perspective: at height h a pixel spans (D - h) / (k D) mm.
       const double mm_per_px = (geometry.camera_to_bed_mm - height) / focal_mm_scale;
       const double along_scan = static_cast<double>(i) * options.profile.step_mm + (scan.column_px - cx) * mm_per_px;
-      const double along_rows = (row - cy) * mm_per_px;
+      const double along_rows = -(row - cy) * mm_per_px;  // rows run along -Y (camera_frame.h)
       result.points_mm.emplace_back(along_scan, along_rows, height);
       level_samples.push_back({height, options.profile.step_mm * mm_per_px});
     }

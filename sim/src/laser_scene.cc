@@ -1,5 +1,6 @@
 #include "layerscan/sim/laser_scene.h"
 
+#include <Eigen/Geometry>
 #include <algorithm>
 #include <cmath>
 #include <opencv2/imgcodecs.hpp>
@@ -16,6 +17,7 @@ std::string LaserCamera::check() const {
   if (!(focal_length_px > 0)) return "camera: focal_length_px must be > 0";
   if (!(sheet_angle_deg > 1 && sheet_angle_deg < 89)) return "camera: sheet_angle_deg must be in (1, 89)";
   if (!(baseline_mm > 0)) return "camera: baseline_mm must be > 0";
+  if (const std::string problem = mount.check(); !problem.empty()) return problem;
   return {};
 }
 
@@ -33,10 +35,16 @@ bool lit_point_for_row(const HeightField& surface, const CameraPose& pose, const
                        double& x_mm, double& y_mm, double& z_mm, double& column_px) {
   const double cot = 1.0 / std::tan(camera.sheet_angle_deg * kPi / 180.0);
   const double f = camera.focal_length_px;
-  // Points of the sheet that image onto this row, parameterised by their height z.
+  const Eigen::Isometry3d bed_from_camera =
+      camera.mount.bed_from_camera(Eigen::Vector3d(pose.x_mm, pose.y_mm, pose.height_mm));
+  // Points of the sheet that image onto this row, parameterised by their height z: in the camera frame at depth
+  // height - z, then on the bed.
   const auto point_at = [&](double z) {
-    return Ray{pose.x_mm - camera.baseline_mm + (pose.height_mm - z) * cot + camera.sheet_offset_mm,
-               pose.y_mm + (row_px - camera.cy_px) * (pose.height_mm - z) / f, z};
+    const double depth = pose.height_mm - z;
+    const Eigen::Vector3d in_camera(-camera.baseline_mm + depth * cot + camera.sheet_offset_mm,
+                                    (row_px - camera.cy_px) * depth / f, depth);
+    const Eigen::Vector3d on_bed = bed_from_camera * in_camera;
+    return Ray{on_bed.x(), on_bed.y(), z};
   };
   const auto under_surface = [&](double z) {
     const Ray p = point_at(z);
@@ -82,7 +90,9 @@ bool lit_point_for_row(const HeightField& surface, const CameraPose& pose, const
   x_mm = lit.x_mm;
   y_mm = lit.y_mm;
   z_mm = lit.z_mm;
-  column_px = camera.cx_px + f * (lit.x_mm - pose.x_mm) / (pose.height_mm - lit.z_mm);
+  const Eigen::Vector3d lit_in_camera = bed_from_camera.inverse() * Eigen::Vector3d(lit.x_mm, lit.y_mm, lit.z_mm);
+  column_px = camera.cx_px + f * lit_in_camera.x() / lit_in_camera.z();
+  if (camera.mount.mirrored) column_px = (camera.width_px - 1) - column_px;  // as the flipped image shows it
   return column_px >= 0 && column_px < camera.width_px;
 }
 

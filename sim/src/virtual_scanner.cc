@@ -5,6 +5,7 @@
 #include <nlohmann/json.hpp>
 
 #include "layerscan/common/error.h"
+#include "layerscan/inspect/scanner_profile.h"
 
 namespace layerscan::sim {
 
@@ -26,22 +27,22 @@ std::string VirtualScannerOptions::check() const {
 
 VirtualScannerOptions VirtualScannerOptions::from_config(const ConfigNode& root) {
   VirtualScannerOptions options;
+  // The camera and the laser as the measurement reads them (one reader: inspect's scanner profile), plus the
+  // sheet's mount error, which only the simulation has.
+  const inspect::ScannerProfile profile = inspect::scanner_profile_from_config(root);
   LaserCamera& camera = options.camera;
-  const ConfigNode camera_node = root["camera"];
-  camera.width_px = static_cast<int>(camera_node.integer_in_or("width_px", 8, 20000, camera.width_px));
-  camera.height_px = static_cast<int>(camera_node.integer_in_or("height_px", 8, 20000, camera.height_px));
-  camera.cx_px = (camera.width_px - 1) / 2.0;
-  camera.cy_px = (camera.height_px - 1) / 2.0;
-  camera.focal_length_px = camera_node.number_in_or("focal_length_px", 1.0, 1e6, camera.focal_length_px);
-  if (const auto principal = camera_node.numbers_if("principal_point_px")) {
-    if (principal->size() != 2) camera_node.fail("principal_point_px", "expected [column, row]");
-    camera.cx_px = (*principal)[0];
-    camera.cy_px = (*principal)[1];
+  camera.width_px = profile.camera.width_px;
+  camera.height_px = profile.camera.height_px;
+  camera.cx_px = profile.camera.cx_px;
+  camera.cy_px = profile.camera.cy_px;
+  if (profile.camera.fx_px != profile.camera.fy_px) {
+    root["camera"].fail("fy_px", "the virtual scanner renders with one focal length: fx_px and fy_px must agree");
   }
-  const ConfigNode scanner = root["scanner"];
-  camera.baseline_mm = scanner.number_in_or("baseline_mm", 0.1, 2000.0, camera.baseline_mm);
-  camera.sheet_angle_deg = scanner.number_in_or("laser_angle_deg", 1.0, 89.0, camera.sheet_angle_deg);
-  camera.sheet_offset_mm = scanner.number_in_or("sheet_offset_mm", -100.0, 100.0, camera.sheet_offset_mm);
+  camera.focal_length_px = profile.camera.fx_px;
+  camera.mount = profile.mount;
+  camera.baseline_mm = profile.geometry.baseline_mm;
+  camera.sheet_angle_deg = profile.laser_angle_deg;
+  camera.sheet_offset_mm = root["scanner"].number_in_or("sheet_offset_mm", -100.0, 100.0, camera.sheet_offset_mm);
 
   const ConfigNode plan = root["scan_plan"];
   if (const auto offset = plan.numbers_if("camera_offset_mm")) {

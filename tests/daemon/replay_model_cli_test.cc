@@ -81,6 +81,7 @@ const std::filesystem::path& rendered_scans() {
   camera.focal_length_px = profile.geometry.pixels_per_mm * profile.geometry.camera_to_bed_mm;
   camera.cx_px = profile.camera.cx_px;
   camera.cy_px = profile.camera.cy_px;
+  camera.mount = profile.mount;
   camera.baseline_mm = profile.geometry.baseline_mm;
   camera.sheet_angle_deg = std::atan(profile.geometry.camera_to_bed_mm / profile.geometry.baseline_mm) * 180.0 / M_PI;
   layerscan::sim::LaserAppearance appearance;

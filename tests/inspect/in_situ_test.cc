@@ -96,8 +96,10 @@ TEST_CASE("in-situ: frame_points refuses frames of the wrong size and places row
     CHECK(p.x() == Approx(150.0).margin(0.02));
     CHECK(p.z() == Approx(0.0).margin(0.03));
   }
-  // Rows run along +Y: the first row is at y = 100 - cy / f * 80.
-  CHECK(points.points_mm.front().y() == Approx(100.0 - 239.5 * 80.0 / 850.216).margin(0.05));
+  // Rows run along -Y (camera_frame.h; they ran along +Y before, a mirror image): the first row, at the top of the
+  // image, is at y = 100 + cy / f * 80.
+  CHECK(points.points_mm.front().y() == Approx(100.0 + 239.5 * 80.0 / 850.216).margin(0.05));
+  CHECK(points.points_mm.back().y() < points.points_mm.front().y());
 }
 
 TEST_CASE("in-situ: cells take the nearest profile along the scan, never an interpolation", "[in_situ]") {

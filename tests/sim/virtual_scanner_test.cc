@@ -120,7 +120,8 @@ TEST_CASE("a deposited 10 mm block, scanned from the head at the default profile
   double worst_mm = 0.0;
   for (int row = 0; row < 480; ++row) {
     const auto& measured = line.rows[static_cast<std::size_t>(row)];
-    const double y_at_top = nozzle.y_mm + (row - camera.cy_px) * (camera_height - 10.0) / camera.focal_length_px;
+    // Rows run along -Y (camera_frame.h).
+    const double y_at_top = nozzle.y_mm - (row - camera.cy_px) * (camera_height - 10.0) / camera.focal_length_px;
     if (!measured.valid) continue;
     const auto height = triangulator.height_mm(measured.column_px, row, camera_height);
     REQUIRE(height);

@@ -8,9 +8,9 @@
 //   cv::Mat1f measured = sampler.heights(bed);                     // height above the bed, NaN unmeasured
 //   ExpectedLayer expected = expected_for_layer(model, toolpaths, sampler, z_printed, layer_height);
 //
-// Frames: bed X, Y (mm) and Z up from the bed; the camera looks straight down with image columns along +X and
-// image rows along +Y (the scanner head's mount; see sim/laser_scene.h). The laser sheet is a plane fixed in
-// the camera frame, so triangulation is valid at any camera height: the camera rides with the head.
+// Frames: camera_frame.h defines them (bed X, Y, Z up; the camera looking straight down, at rotation 0 its
+// columns along +X and its rows along -Y). The laser sheet is a plane fixed in the camera frame, so triangulation
+// is valid at any camera height: the camera rides with the head.
 //
 // Sampling: a snapshot gives one profile across the scan axis; profiles are `step_mm` apart along it. A grid
 // cell takes the profile sample nearest to it along the scan axis (within half a step) and the mean of that
@@ -26,6 +26,7 @@
 #include <string>
 #include <vector>
 
+#include "layerscan/inspect/camera_frame.h"
 #include "layerscan/inspect/deviation.h"
 #include "layerscan/inspect/laser_line.h"
 #include "layerscan/inspect/scanner_profile.h"
@@ -37,6 +38,7 @@ class Model;
 
 struct InSituScanner {
   LaserTriangulator triangulator;  // camera intrinsics + laser plane in the camera frame
+  CameraMount mount;               // how the camera sits over the bed (bed_from_camera)
   LineExtractionOptions extraction;
   int median_rows = 9;           // median of the line position over this many rows (odd; 1 = off)
   double min_height_mm = -5.0;   // points outside [min, max] above the bed are implausible and dropped
@@ -51,6 +53,8 @@ struct ScanPose {
   double camera_x_mm = 0.0;  // optical axis on the bed
   double camera_y_mm = 0.0;
   double camera_height_mm = 80.0;  // above the bed
+
+  Eigen::Vector3d camera_in_bed_mm() const { return {camera_x_mm, camera_y_mm, camera_height_mm}; }
 };
 
 struct FramePoints {

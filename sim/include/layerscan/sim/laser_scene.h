@@ -2,17 +2,21 @@
 // pinhole camera looking straight down. This is the core of the virtual scanner; it also makes the bundled
 // sample scans (`layerscan sample`) and test scenes with known geometry.
 //
-// Frames: bed coordinates X, Y (mm), Z up from the bed. The camera sits at (camera_x, camera_y, camera_height)
-// looking down; image columns run along +X, image rows along +Y. The laser emitter rides with the camera,
-// `baseline_mm` towards -X at the camera's height; its sheet contains the Y direction and falls at the sheet
-// angle towards +X: X(z) = camera_x - baseline + (camera_height - z) / tan(angle) (+ sheet_offset_mm, a mount
-// error). A surface at height h is lit nearer the emitter, which the camera sees at smaller columns: the
-// study's reverse geometry (at 80 mm with 37.3 mm and 65 degrees the sheet meets the bed under the camera).
+// Frames: inspect/camera_frame.h, the same as the measurement's. The camera sits at (camera_x, camera_y,
+// camera_height) looking down, mounted as `mount` says (rotation 0: image columns along +X, rows along -Y). The
+// laser emitter rides with the camera, `baseline_mm` towards the camera's -x (smaller columns) at the camera's
+// height; its sheet contains the camera's y direction (the rows) and falls at the sheet angle towards +x: in the
+// camera frame x(depth) = -baseline + depth / tan(angle) (+ sheet_offset_mm, a mount error). A surface at height
+// h is lit nearer the emitter, which the camera sees at smaller columns: the study's reverse geometry (at 80 mm
+// with 37.3 mm and 65 degrees the sheet meets the bed under the camera). A mirrored mount renders the frame
+// flipped left to right, as such a camera delivers it.
 #pragma once
 
 #include <functional>
 #include <opencv2/core.hpp>
 #include <string>
+
+#include "layerscan/inspect/camera_frame.h"
 
 namespace layerscan::sim {
 
@@ -31,7 +35,8 @@ struct LaserCamera {
   double cy_px = 239.5;
   double baseline_mm = 37.3;      // emitter beside the camera, towards -X
   double sheet_angle_deg = 65.0;  // to the bed
-  double sheet_offset_mm = 0.0;   // extra shift of the sheet along X (a mount error); 0 for an ideal mount
+  double sheet_offset_mm = 0.0;   // extra shift of the sheet along the camera's x (a mount error); 0: ideal
+  inspect::CameraMount mount;     // rotation about the optical axis, mirrored image
   // Red, green and blue response of the sensor to the laser (a bright red line clips to a white core).
   double red_response = 1.0;
   double green_response = 0.8;
