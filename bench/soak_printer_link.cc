@@ -18,6 +18,7 @@
 #include <nlohmann/json.hpp>
 #include <thread>
 
+#include "expected_position.h"
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
@@ -60,7 +61,7 @@ struct Injection {
 
 bool near(double a, double b) { return std::abs(a - b) <= 0.006; }  // M114 prints two decimals
 
-bool same_position(const PositionReport& reported, const AxesPosition& expected) {
+bool same_position(const PositionReport& reported, const layerscan::testing::ExpectedPosition& expected) {
   return near(reported.x_mm, expected.x_mm) && near(reported.y_mm, expected.y_mm) &&
          near(reported.z_mm, expected.z_mm) && near(reported.e_mm, expected.e_mm);
 }
@@ -121,7 +122,7 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
   MarlinClient client(*port, client_options);
   const auto started = std::chrono::steady_clock::now();
   std::optional<PositionReport> final_position;
-  MotionState expected_at_sync;
+  layerscan::testing::ExpectedPosition expected_at_sync;  // a model of its own, not the firmware's
   try {
     client.connect();
     for (std::size_t i = 0; i < segments.size(); ++i) {
@@ -132,10 +133,10 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
       }
       if (i + 1 < segments.size()) {
         ++report.snapshots;
-        if (final_position && same_position(*final_position, expected_at_sync.logical())) {
+        if (final_position && same_position(*final_position, expected_at_sync)) {
           ++report.snapshots_matched;
         } else if (report.first_mismatch.empty()) {
-          const AxesPosition& want = expected_at_sync.logical();
+          const layerscan::testing::ExpectedPosition& want = expected_at_sync;
           char text[256];
           std::snprintf(text, sizeof text, "snapshot %zu: M114 X%.3f Y%.3f Z%.3f E%.3f, G-code X%.3f Y%.3f Z%.3f E%.3f",
                         report.snapshots, final_position ? final_position->x_mm : NAN,
@@ -197,13 +198,13 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
                                 " of " + std::to_string(intended.size()) + ")";
   }
 
-  MotionState expected;
+  layerscan::testing::ExpectedPosition expected;
   for (const auto& command : intended) expected.apply(command);
   const AxesPosition firmware_position = printer.logical_position();
-  report.position_matches = final_position && same_position(*final_position, expected.logical()) &&
+  report.position_matches = final_position && same_position(*final_position, expected) &&
                             report.snapshots_matched == report.snapshots &&
-                            std::abs(firmware_position.x_mm - expected.logical().x_mm) < 1e-9 &&
-                            std::abs(firmware_position.e_mm - expected.logical().e_mm) < 1e-6;
+                            std::abs(firmware_position.x_mm - expected.x_mm) < 1e-9 &&
+                            std::abs(firmware_position.e_mm - expected.e_mm) < 1e-6;
   return report;
 }
 

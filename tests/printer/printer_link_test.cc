@@ -47,6 +47,13 @@ std::vector<std::string> synthetic_print(int layers) {
   return lines;
 }
 
+// Where synthetic_print(layers) leaves the head, worked out from the G-code above: the last perimeter ends at
+// X 100, the last layer at Z 0.2 * layers lifted 5 mm, E at 4 x 0.8 mm per layer (the retraction is undone).
+struct EndPosition {
+  double x_mm, z_mm, e_mm;
+};
+EndPosition synthetic_print_end(int layers) { return {100.0, 0.2 * layers + 5.0, 3.2 * layers}; }
+
 std::vector<std::string> intended_commands(const std::vector<std::string>& lines) {
   std::vector<std::string> commands;
   for (const auto& line : lines) {
@@ -153,12 +160,11 @@ TEST_CASE("a clean link executes the stream exactly and ends at the expected pos
   INFO(outcome.error);
   REQUIRE(outcome.error.empty());
   check_exactly_once(outcome, intended_commands(lines));
-  MotionState expected;
-  for (const auto& command : intended_commands(lines)) expected.apply(command);
+  const EndPosition expected = synthetic_print_end(5);
   REQUIRE(outcome.final_position);
-  CHECK(outcome.final_position->x_mm == Approx(expected.logical().x_mm).margin(0.005));
-  CHECK(outcome.final_position->z_mm == Approx(expected.logical().z_mm).margin(0.005));
-  CHECK(outcome.final_position->e_mm == Approx(expected.logical().e_mm).margin(0.005));
+  CHECK(outcome.final_position->x_mm == Approx(expected.x_mm).margin(0.005));
+  CHECK(outcome.final_position->z_mm == Approx(expected.z_mm).margin(0.005));
+  CHECK(outcome.final_position->e_mm == Approx(expected.e_mm).margin(0.005));
   CHECK(outcome.client.resends_honoured == 0);
 }
 
@@ -179,11 +185,10 @@ TEST_CASE("faults in both directions: still exactly once, in order", "[printer][
   CHECK(outcome.firmware.oks_dropped > 0);
   CHECK(outcome.client.resends_honoured > 0);
   CHECK(outcome.client.stalls > 0);
-  MotionState expected;
-  for (const auto& command : intended_commands(lines)) expected.apply(command);
+  const EndPosition expected = synthetic_print_end(40);
   REQUIRE(outcome.final_position);
-  CHECK(outcome.final_position->z_mm == Approx(expected.logical().z_mm).margin(0.005));
-  CHECK(outcome.final_position->e_mm == Approx(expected.logical().e_mm).margin(0.005));
+  CHECK(outcome.final_position->z_mm == Approx(expected.z_mm).margin(0.005));
+  CHECK(outcome.final_position->e_mm == Approx(expected.e_mm).margin(0.005));
 }
 
 TEST_CASE("a reset or halt mid-print ends the job with a clear error and no further motion", "[printer][link]") {

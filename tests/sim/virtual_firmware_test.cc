@@ -267,22 +267,43 @@ TEST_CASE("fault specs are validated", "[printer][firmware]") {
   CHECK_THROWS_AS(parse_fault_spec("reset_at=1.5"), layerscan::ConfigError);
 }
 
-TEST_CASE("motion state tracks modal G-code like firmware", "[printer][firmware]") {
-  MotionState state;
-  state.apply("G28");
-  state.apply("G1 X10 Y10 E1 F1200");
-  state.apply("G91");
-  state.apply("G1 X5 E0.5");
-  CHECK(state.logical().x_mm == 15.0);
-  CHECK(state.logical().e_mm == 1.5);
-  state.apply("G90");
-  state.apply("M83");
-  state.apply("G1 E2");
-  CHECK(state.logical().e_mm == 3.5);
-  state.apply("G92 E0");
-  CHECK(state.logical().e_mm == 0.0);
-  CHECK(state.machine().e_mm == 3.5);
-  CHECK(state.feedrate_mm_s() == Approx(20.0));
+TEST_CASE("the firmware tracks modal G-code as Marlin does: M114 reports it", "[printer][firmware]") {
+  // Expected values worked out by hand from the commands (Marlin 2: G92 shifts the logical position against the
+  // machine's, the Count values are machine steps at 80 steps/mm X/Y and 400 Z; G90/G91 also set E's mode).
+  Bench bench;
+  long long n = 0;
+  auto position = [&](const std::string& command) {
+    bench.send(++n, command, 30.0);
+    const auto report = bench.send(++n, "M114");
+    REQUIRE(report.size() == 2);
+    return report[0];
+  };
+  auto starts = [](const std::string& report, const std::string& head) { return report.rfind(head, 0) == 0; };
+  bench.send(0, "M110 N0");
+  CHECK(starts(position("G28"), "X:0.00 Y:0.00 Z:0.00 E:0.00 Count X:0 Y:0 Z:0"));
+  CHECK(starts(position("G1 X10 Y10 E1 F1200"), "X:10.00 Y:10.00 Z:0.00 E:1.00 Count X:800 Y:800 Z:0"));
+  bench.send(++n, "G91");
+  CHECK(starts(position("G1 X5 E0.5"), "X:15.00 Y:10.00 Z:0.00 E:1.50 Count X:1200 Y:800 Z:0"));
+  bench.send(++n, "G90");  // E absolute too
+  CHECK(starts(position("G1 E2"), "X:15.00 Y:10.00 Z:0.00 E:2.00"));
+  bench.send(++n, "M83");  // E relative, X/Y/Z stay absolute
+  CHECK(starts(position("G1 X20 E2"), "X:20.00 Y:10.00 Z:0.00 E:4.00 Count X:1600 Y:800 Z:0"));
+  CHECK(starts(position("G92 E0"), "X:20.00 Y:10.00 Z:0.00 E:0.00 Count X:1600 Y:800 Z:0"));
+  // G92 X0: the head stays at machine X 20; logical X 0 is there from now on.
+  CHECK(starts(position("G92 X0 Y5"), "X:0.00 Y:5.00 Z:0.00 E:0.00 Count X:1600 Y:800 Z:0"));
+  CHECK(starts(position("G1 X10 Y10 Z2"), "X:10.00 Y:10.00 Z:2.00 E:0.00 Count X:2400 Y:1200 Z:800"));
+  CHECK(starts(position("G92"), "X:10.00 Y:10.00 Z:2.00 E:0.00 Count X:2400 Y:1200 Z:800"));  // no effect
+  // G28 X homes X (machine 0) and drops its G92 offset; Y keeps its offset.
+  CHECK(starts(position("G28 X"), "X:0.00 Y:10.00 Z:2.00 E:0.00 Count X:0 Y:1200 Z:800"));
+  bench.send(++n, "G20");  // inches
+  CHECK(starts(position("G1 X1 E0.1"), "X:25.40 Y:10.00 Z:2.00 E:2.54 Count X:2032 Y:1200 Z:800"));
+  bench.send(++n, "G21");
+  bench.send(++n, "M82");
+  CHECK(starts(position("G1 X30 E3"), "X:30.00 Y:10.00 Z:2.00 E:3.00 Count X:2400 Y:1200 Z:800"));
+  // A quarter circle: the arc ends at its end point, like a G1 would (its path is chords).
+  CHECK(starts(position("G2 X40 Y0 I0 J-10"), "X:40.00 Y:0.00 Z:2.00 E:3.00 Count X:3200 Y:400 Z:800"));
+  // Software endstops: the head stops at machine X 220; the logical position is where it stopped.
+  CHECK(starts(position("G1 X300"), "X:220.00 Y:0.00 Z:2.00 E:3.00 Count X:17600 Y:400 Z:800"));
 }
 
 TEST_CASE("virtual printer options come from the profile", "[printer][firmware][config]") {

@@ -1,7 +1,7 @@
 file(GLOB support_sources CONFIGURE_DEPENDS *.cc)
 add_library(layerscan_test_support STATIC ${support_sources})
 target_include_directories(layerscan_test_support PUBLIC .)
-target_link_libraries(layerscan_test_support PUBLIC layerscan::inspect layerscan::common)
+target_link_libraries(layerscan_test_support PUBLIC layerscan::inspect layerscan::common PRIVATE layerscan::gcode)
 target_compile_definitions(layerscan_test_support PUBLIC
   LAYERSCAN_SHARED_DATA_DIR="${LAYERSCAN_SHARED_DATA_DIR}"
   LAYERSCAN_SOURCE_DIR="${CMAKE_SOURCE_DIR}"
