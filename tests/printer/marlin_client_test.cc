@@ -1,40 +1,25 @@
-// The protocol client against a scripted printer on the other end of a real pty: the test reads exactly what
-// the client put on the wire and answers like (mis)behaving firmware would.
+// The protocol client against a scripted printer: the test reads exactly what the client put on the wire and
+// answers like (mis)behaving firmware would. Printer and client run in the test's thread on a manual clock, so
+// every timeout the client decides on follows the script, whatever the machine's load.
 #include "layerscan/printer/marlin_client.h"
 
+#include <algorithm>
 #include <atomic>
 #include <catch2/catch.hpp>
+#include <functional>
 #include <random>
-#include <thread>
+#include <utility>
 
 #include "layerscan/common/error.h"
 #include "layerscan/printer/marlin_line.h"
+#include "layerscan/printer/marlin_reply.h"
 
 using namespace layerscan::printer;
 using namespace std::chrono_literals;
 
 namespace {
 
-struct Link {
-  Pty pty;
-  std::unique_ptr<SerialPort> printer = pty.master_port();
-  std::unique_ptr<SerialPort> host = pty.open_slave_port();
-  LineSplitter splitter;
-
-  // Lines the client wrote, collected until the wire is quiet for `quiet`.
-  std::vector<std::string> sent(std::chrono::milliseconds quiet = 50ms) {
-    std::vector<std::string> lines;
-    for (;;) {
-      const std::string bytes = printer->read(4096, quiet);
-      if (bytes.empty()) return lines;
-      for (auto& line : splitter.feed(bytes)) lines.push_back(std::move(line));
-    }
-  }
-  void reply(const std::string& text) { printer->write(text); }
-};
-
-// Time that moves only when the test says so: the client's timeout decisions then follow the script, whatever
-// the machine's load.
+// Time that moves only when the test, or a simulated wait (below), says so.
 class ManualClock : public SteadyClock {
  public:
   time_point now() const override { return now_; }
@@ -45,6 +30,48 @@ class ManualClock : public SteadyClock {
 
  private:
   time_point now_{};
+};
+
+// The link with the printer's end in memory. What the client writes is collected line by line and shown to
+// `firmware` (when set), which may answer at once; what the printer writes is readable at once.
+struct Link : SerialPort {
+  enum class Time {
+    passes_while_waiting,  // a read that finds nothing waits its whole timeout, i.e. advances the clock by it
+    moves_when_told,       // reads never move the clock; only the test does
+  };
+  explicit Link(Time time = Time::passes_while_waiting) : time(time) {}
+
+  // Lines the client wrote since the last call.
+  std::vector<std::string> sent() { return std::exchange(written, {}); }
+  void reply(const std::string& text) { incoming += text; }
+
+  std::string read(std::size_t max_bytes, std::chrono::milliseconds timeout) override {
+    if (incoming.empty()) {
+      if (time == Time::passes_while_waiting) clock.advance(std::max(timeout, 1ms));  // even a 0 ms read takes time
+      return {};
+    }
+    std::string bytes = incoming.substr(0, max_bytes);
+    incoming.erase(0, bytes.size());
+    return bytes;
+  }
+  void write(std::string_view bytes) override {
+    for (const std::string& line : splitter.feed(bytes)) {
+      written.push_back(line);
+      if (firmware) firmware(line);
+    }
+  }
+  void close() override {}
+  const std::string& name() const override { return port_name; }
+
+  const Time time;
+  ManualClock clock;
+  std::function<void(const std::string& line)> firmware;
+
+ private:
+  std::string port_name = "scripted";
+  LineSplitter splitter;
+  std::vector<std::string> written;
+  std::string incoming;
 };
 
 MarlinClient::Options fast_options() {
@@ -58,27 +85,26 @@ MarlinClient::Options fast_options() {
   return options;
 }
 
-// A client past its M110 handshake.
+// A client on the link's clock, past its M110 handshake.
 std::unique_ptr<MarlinClient> connect(Link& link, MarlinClient::Options options = fast_options()) {
-  auto client = std::make_unique<MarlinClient>(*link.host, options);
-  std::thread printer([&] {
-    for (int i = 0; i < 100; ++i) {
-      for (const auto& line : link.sent(10ms)) {
-        if (line == frame_marlin_line(0, "M110 N0")) {
-          link.reply("ok\n");
-          return;
-        }
-      }
-    }
-  });
+  options.clock = &link.clock;
+  auto client = std::make_unique<MarlinClient>(link, options);
+  link.firmware = [&link](const std::string& line) {
+    if (line == frame_marlin_line(0, "M110 N0")) link.reply("ok\n");
+  };
   client->connect();
-  printer.join();
+  link.firmware = nullptr;
+  link.sent();
   return client;
 }
 
-void pump(MarlinClient& client, std::chrono::milliseconds duration) {
-  const auto end = std::chrono::steady_clock::now() + duration;
-  while (std::chrono::steady_clock::now() < end) client.poll(5ms);
+// Polls until `duration` has passed on the link's clock (which the client's waits advance).
+void pump(Link& link, MarlinClient& client, std::chrono::milliseconds duration) {
+  REQUIRE(link.time == Link::Time::passes_while_waiting);
+  const auto end = link.clock.now() + duration;
+  while (link.clock.now() < end) {
+    client.poll(std::min(5ms, std::chrono::duration_cast<std::chrono::milliseconds>(end - link.clock.now())));
+  }
 }
 
 std::string framed(long long number, const std::string& command) { return frame_marlin_line(number, command); }
@@ -102,15 +128,15 @@ TEST_CASE("client frames lines, skips blanks and keeps one command in flight", "
   CHECK(client->enqueue("   ") == 0);
   CHECK(client->enqueue("; comment only") == 0);
   client->enqueue("G1 X10 Y10 F3000");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   CHECK(link.sent() == std::vector<std::string>{framed(1, "G28")});
-  pump(*client, 50ms);
+  pump(link, *client, 50ms);
   CHECK(link.sent().empty());  // nothing more until the ok
   link.reply("ok\n");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   CHECK(link.sent() == std::vector<std::string>{framed(2, "G1 X10 Y10 F3000")});
   link.reply("ok\n");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   CHECK(client->idle());
   REQUIRE(client->log().size() == 2);
   CHECK(client->log()[0].state == CommandRecord::State::acknowledged);
@@ -124,7 +150,7 @@ TEST_CASE("client refuses lines beyond Marlin's 96-byte buffer before sending an
   CHECK_THROWS_AS(client->enqueue(long_line), layerscan::GcodeError);
   CHECK_THROWS_WITH(client->stream({"G28", "G1 X1", long_line}),
                     Catch::Contains("line 3") && Catch::Contains("nothing was sent"));
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   CHECK(link.sent().empty());
   // 95 bytes on the wire with "N1 " and "*cs" is still fine.
   const std::string fitting = "M117 " + std::string(95 - 5 - 7 - 4, 'y');
@@ -137,15 +163,15 @@ TEST_CASE("client honours Resend with and without the following ok", "[printer][
   auto client = connect(link);
   client->enqueue("G1 X1");
   client->enqueue("G1 X2");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   REQUIRE(link.sent() == std::vector<std::string>{framed(1, "G1 X1")});
   SECTION("Marlin: error, Resend, ok") { link.reply("Error:checksum mismatch, Last Line: 0\nResend: 1\nok\n"); }
   SECTION("Resend without ok") { link.reply("Resend:1\n"); }
   SECTION("Teacup/RepRap style rs") { link.reply("rs N1\nok\n"); }
-  pump(*client, 80ms);
+  pump(link, *client, 80ms);
   CHECK(link.sent() == std::vector<std::string>{framed(1, "G1 X1")});  // exactly once more, not twice
   link.reply("ok\n");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   CHECK(link.sent() == std::vector<std::string>{framed(2, "G1 X2")});
   CHECK(client->statistics().resends_honoured == 1);
   CHECK(client->log()[0].times_sent == 2);
@@ -157,19 +183,19 @@ TEST_CASE("client ignores the repeated requests that follow Marlin's buffer flus
   options.window = 3;
   auto client = connect(link, options);
   for (int i = 1; i <= 3; ++i) client->enqueue("G1 X" + std::to_string(i));
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   REQUIRE(link.sent().size() == 3);
   // Line 1 was damaged; lines 2 and 3 arrive afterwards and draw the same request again.
   link.reply(
       "Error:checksum mismatch, Last Line: 0\nResend: 1\nok\n"
       "Error:Line Number is not Last Line Number+1, Last Line: 0\nResend: 1\nok\n"
       "Error:Line Number is not Last Line Number+1, Last Line: 0\nResend: 1\nok\n");
-  pump(*client, 100ms);
+  pump(link, *client, 100ms);
   CHECK(link.sent() == std::vector<std::string>{framed(1, "G1 X1"), framed(2, "G1 X2"), framed(3, "G1 X3")});
   CHECK(client->statistics().resends_honoured == 1);
   CHECK(client->statistics().duplicate_resends_ignored == 2);
   link.reply("ok\nok\nok\n");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   CHECK(client->idle());
 }
 
@@ -181,29 +207,29 @@ TEST_CASE("client stops on resend requests it cannot honour safely", "[printer][
   SECTION("older than the history") {
     for (int i = 1; i <= 20; ++i) {
       client->enqueue("G1 X" + std::to_string(i));
-      pump(*client, 5ms);
+      pump(link, *client, 5ms);
       link.reply("ok\n");
-      pump(*client, 5ms);
+      pump(link, *client, 5ms);
     }
-    pump(*client, 20ms);
+    pump(link, *client, 20ms);
     link.sent();
     link.reply("Resend: 2\nok\n");
-    CHECK_THROWS_WITH(pump(*client, 50ms), Catch::Contains("older than the 10 lines kept"));
+    CHECK_THROWS_WITH(pump(link, *client, 50ms), Catch::Contains("older than the 10 lines kept"));
   }
   SECTION("a line never sent") {
     client->enqueue("G1 X1");
-    pump(*client, 20ms);
+    pump(link, *client, 20ms);
     CHECK(link.sent().size() == 1);
     link.reply("Resend: 99\nok\n");
-    CHECK_THROWS_WITH(pump(*client, 50ms), Catch::Contains("implausible"));
+    CHECK_THROWS_WITH(pump(link, *client, 50ms), Catch::Contains("implausible"));
   }
   SECTION("the same line over and over") {
     client->enqueue("G1 X1");
     CHECK_THROWS_WITH(
         [&] {
           for (int i = 0; i < 50; ++i) {
-            pump(*client, 10ms);
-            if (!link.sent(5ms).empty()) link.reply("Error:checksum mismatch, Last Line: 0\nResend: 1\nok\n");
+            pump(link, *client, 10ms);
+            if (!link.sent().empty()) link.reply("Error:checksum mismatch, Last Line: 0\nResend: 1\nok\n");
           }
         }(),
         Catch::Contains("times in a row"));
@@ -219,10 +245,10 @@ TEST_CASE("client ignores a Resend number contradicted by the error before it", 
   auto client = connect(link);
   client->enqueue("G1 X1");
   client->enqueue("G1 X2");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   link.sent();
   link.reply("Error:checksum mismatch, Last Line: 0\nResend: 9\nok\n");  // "1" damaged into "9" on the way back
-  pump(*client, 60ms);
+  pump(link, *client, 60ms);
   CHECK(client->failure().empty());
   CHECK(client->statistics().corrupted_resends_ignored == 1);
   // The swallowed ok leaves line 1 in flight; a stall probe sorts it out through the firmware's own checks.
@@ -232,19 +258,19 @@ TEST_CASE("client probes a stalled printer with M105 and then gives up clearly",
   Link link;
   auto client = connect(link);
   client->enqueue("G1 X1");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   link.sent();
   SECTION("a lost ok is recovered by the probe") {
-    pump(*client, 200ms);
+    pump(link, *client, 200ms);
     CHECK(link.sent() == std::vector<std::string>{framed(2, "M105")});
     link.reply("ok T:20.00 /0.00 B:20.00 /0.00 @:0 B@:0\n");
-    pump(*client, 20ms);
+    pump(link, *client, 20ms);
     CHECK(client->idle());
     CHECK(client->statistics().stalls == 1);
     CHECK(client->temperatures().size() == 2);
   }
   SECTION("silence ends in a clear error") {
-    CHECK_THROWS_WITH(pump(*client, 1000ms), Catch::Contains("not responding") && Catch::Contains("G1 X1"));
+    CHECK_THROWS_WITH(pump(link, *client, 1000ms), Catch::Contains("not responding") && Catch::Contains("G1 X1"));
   }
 }
 
@@ -257,17 +283,17 @@ TEST_CASE("a probe after a Resend whose ok was lost retransmits the rewound line
   client->enqueue("G1 X1");
   client->enqueue("G1 X2");
   client->enqueue("G1 X3");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   REQUIRE(link.sent() == std::vector<std::string>{framed(1, "G1 X1")});
   link.reply("ok\n");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   REQUIRE(link.sent() == std::vector<std::string>{framed(2, "G1 X2")});
-  pump(*client, 200ms);  // silence: the first probe
+  pump(link, *client, 200ms);  // silence: the first probe
   REQUIRE(link.sent() == std::vector<std::string>{framed(3, "M105")});
   link.reply("Error:Line Number is not Last Line Number+1, Last Line: 1\nResend: 2\nok\n");
-  pump(*client, 80ms);
+  pump(link, *client, 80ms);
   REQUIRE(link.sent() == std::vector<std::string>{framed(2, "G1 X2")});  // the resend; its ok never comes
-  pump(*client, 200ms);
+  pump(link, *client, 200ms);
   const std::vector<std::string> probes = link.sent();
   REQUIRE(probes.size() >= 2);  // another probe may follow if the wire stays quiet long enough
   CHECK(probes[0] == framed(3, "M105"));
@@ -275,12 +301,12 @@ TEST_CASE("a probe after a Resend whose ok was lost retransmits the rewound line
   std::string oks;
   for (std::size_t i = 0; i < probes.size(); ++i) oks += "ok T:20.00 /0.00 B:20.00 /0.00 @:0 B@:0\n";
   link.reply("ok\n" + oks);  // line 2's ok after all, then every probe's
-  pump(*client, 30ms);
+  pump(link, *client, 30ms);
   const std::vector<std::string> last = link.sent();
   REQUIRE(last.size() == 1);
   CHECK(parse_received_line(last[0]).command == "G1 X3");
   link.reply("ok\n");
-  pump(*client, 30ms);
+  pump(link, *client, 30ms);
   CHECK(client->idle());
 }
 
@@ -288,21 +314,21 @@ TEST_CASE("long commands may take long; busy keepalives extend the wait", "[prin
   Link link;
   auto client = connect(link);
   client->enqueue("M190 S60");
-  pump(*client, 400ms);  // far beyond reply_timeout, within long_command_timeout
+  pump(link, *client, 400ms);  // far beyond reply_timeout, within long_command_timeout
   CHECK(link.sent() == std::vector<std::string>{framed(1, "M190 S60")});
   CHECK(client->statistics().stalls == 0);
   link.reply("ok\n");
   client->enqueue("G4 S1");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   link.sent();
   // An ordinary command kept alive by busy lines is not a stall either.
   client->enqueue("G1 X1");
   for (int i = 0; i < 6; ++i) {
     link.reply("echo:busy: processing\n");
-    pump(*client, 100ms);
+    pump(link, *client, 100ms);
   }
   link.reply("ok\n");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   CHECK(link.sent() == std::vector<std::string>{framed(3, "G1 X1")});
   CHECK(client->statistics().stalls == 0);
   CHECK(client->statistics().busy_lines == 6);
@@ -314,22 +340,22 @@ TEST_CASE("a reset or a halt stops the job with a clear error", "[printer][clien
   client->enqueue("G28");
   client->enqueue("G1 X10");
   client->enqueue("G1 X20");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   link.reply("ok\n");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   link.sent();
   SECTION("start") {
     link.reply("start\necho:Marlin 2.1.2\n");
-    CHECK_THROWS_WITH(pump(*client, 50ms), Catch::Contains("reset") && Catch::Contains("homed again"));
+    CHECK_THROWS_WITH(pump(link, *client, 50ms), Catch::Contains("reset") && Catch::Contains("homed again"));
     CHECK(client->needs_homing());
   }
   SECTION("halt") {
     link.reply("Error:Printer halted. kill() called!\n");
-    CHECK_THROWS_WITH(pump(*client, 50ms), Catch::Contains("halted"));
+    CHECK_THROWS_WITH(pump(link, *client, 50ms), Catch::Contains("halted"));
   }
   SECTION("host action cancel") {
     link.reply("//action:cancel\n");
-    CHECK_THROWS_WITH(pump(*client, 50ms), Catch::Contains("cancel"));
+    CHECK_THROWS_WITH(pump(link, *client, 50ms), Catch::Contains("cancel"));
   }
   CHECK(link.sent().empty());
   CHECK(client->log()[2].state == CommandRecord::State::dropped);
@@ -339,12 +365,12 @@ TEST_CASE("a duplicated ok does not acknowledge a line that was not sent", "[pri
   Link link;
   auto client = connect(link);
   client->enqueue("G1 X1");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   link.reply("ok\nok\n");
-  pump(*client, 30ms);
+  pump(link, *client, 30ms);
   CHECK(client->statistics().unexpected_oks == 1);
   client->enqueue("G1 X2");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   CHECK(link.sent() == std::vector<std::string>{framed(1, "G1 X1"), framed(2, "G1 X2")});
   CHECK_FALSE(client->idle());
 }
@@ -354,7 +380,7 @@ TEST_CASE("M112 bypasses the queue and flow control", "[printer][client]") {
   auto client = connect(link);
   client->enqueue("G1 X1");
   client->enqueue("G1 X2");
-  pump(*client, 20ms);
+  pump(link, *client, 20ms);
   link.sent();
   client->emergency_stop();
   CHECK(link.sent() == std::vector<std::string>{"M112"});
@@ -364,31 +390,23 @@ TEST_CASE("M112 bypasses the queue and flow control", "[printer][client]") {
 TEST_CASE("motion sync waits for M400 and reads M114", "[printer][client]") {
   Link link;
   auto client = connect(link);
-  std::thread printer([&] {
-    std::vector<std::string> lines;
-    while (lines.size() < 4) {
-      for (auto& line : link.sent(10ms)) {
-        lines.push_back(line);
-        if (line == framed(1, "M400")) link.reply("echo:busy: processing\nok\n");
-        // The first report is damaged in a way that still parses; only agreeing reports count.
-        if (line == framed(2, "M114")) link.reply("X:12.50 Y:30900 Z:0.20 E:3.10 Count X:1000 Y:2400 Z:80\nok\n");
-        if (line == framed(3, "M114")) link.reply("X:12.50 Y:30.00 Z:0.20 E:3.10 Count X:1000 Y:2400 Z:80\nok\n");
-        if (line == framed(4, "M114")) link.reply("X:12.50 Y:30.00 Z:0.20 E:3.10 Count X:1000 Y:2400 Z:80\nok\n");
-      }
-    }
-  });
+  link.firmware = [&link](const std::string& line) {
+    if (line == framed(1, "M400")) link.reply("echo:busy: processing\nok\n");
+    // The first report is damaged in a way that still parses; only agreeing reports count.
+    if (line == framed(2, "M114")) link.reply("X:12.50 Y:30900 Z:0.20 E:3.10 Count X:1000 Y:2400 Z:80\nok\n");
+    if (line == framed(3, "M114")) link.reply("X:12.50 Y:30.00 Z:0.20 E:3.10 Count X:1000 Y:2400 Z:80\nok\n");
+    if (line == framed(4, "M114")) link.reply("X:12.50 Y:30.00 Z:0.20 E:3.10 Count X:1000 Y:2400 Z:80\nok\n");
+  };
   const PositionReport position = client->synchronize_motion();
-  printer.join();
+  CHECK(link.sent().size() == 4);
   CHECK(position.x_mm == Approx(12.5));
   CHECK(position.y_mm == Approx(30.0));
   CHECK(position.z_mm == Approx(0.2));
 }
 
 TEST_CASE("a printer flooding random bytes ends the link: it sends no valid replies", "[printer][client][garbage]") {
-  ManualClock clock;  // stands still: only the flood itself can end the link
-  Link link;
+  Link link(Link::Time::moves_when_told);  // the clock stands still: only the flood itself can end the link
   MarlinClient::Options options = fast_options();
-  options.clock = &clock;
   auto client = connect(link, options);
   client->enqueue("G1 X1");
   poll_once(*client);
@@ -409,10 +427,9 @@ TEST_CASE("a printer flooding random bytes ends the link: it sends no valid repl
 
 TEST_CASE("unreadable lines are no sign of life: a trickle of them ends the link in bounded time",
           "[printer][client][garbage]") {
-  ManualClock clock;
-  Link link;
+  Link link(Link::Time::moves_when_told);
+  ManualClock& clock = link.clock;
   MarlinClient::Options options = fast_options();
-  options.clock = &clock;
   options.reply_timeout = 1000ms;
   options.probe_timeout = 500ms;
   options.probe_attempts = 2;
@@ -438,19 +455,18 @@ TEST_CASE("connecting to a printer that answers only with noise says so", "[prin
   Link link;
   MarlinClient::Options options = fast_options();
   options.connect_timeout = 300ms;
-  MarlinClient client(*link.host, options);
-  std::thread printer([&] {  // every M110 is answered, but at the wrong baud rate
-    for (int answered = 0, i = 0; answered < 3 && i < 200; ++i) {
-      for (const auto& line : link.sent(10ms)) {
-        if (line == frame_marlin_line(0, "M110 N0")) {
-          link.reply("\xf8\x80\xfe\x1c\x8f\n");
-          ++answered;
-        }
-      }
+  options.clock = &link.clock;
+  MarlinClient client(link, options);
+  int answered = 0;
+  link.firmware = [&](const std::string& line) {  // every M110 is answered, but at the wrong baud rate
+    if (line == frame_marlin_line(0, "M110 N0")) {
+      link.reply("\xf8\x80\xfe\x1c\x8f\n");
+      ++answered;
     }
-  });
+  };
   CHECK_THROWS_WITH(client.connect(), Catch::Contains("sends no valid replies") && Catch::Contains("M110"));
-  printer.join();
+  CHECK(answered == 3);
+  CHECK(link.clock.elapsed() >= 300ms);
 }
 
 namespace {
@@ -490,7 +506,7 @@ std::chrono::milliseconds time_to_next_line(Link& link, MarlinClient& client, Ma
     clock.advance(50ms);
     waited += 50ms;
     poll_once(client);
-    written = link.sent(10ms);
+    written = link.sent();
   }
   return waited;
 }
@@ -501,8 +517,8 @@ const char* const kProbeAnswer = "ok T:20.00 /0.00 B:20.00 /0.00 @:0 B@:0\n";
 
 TEST_CASE("a lost ok is probed after a few of the link's round trips, not after reply_timeout",
           "[printer][client][timeout][adaptive]") {
-  ManualClock clock;
-  Link link;
+  Link link(Link::Time::moves_when_told);
+  ManualClock& clock = link.clock;
   auto client = connect(link, production_options(clock));
   exchange(link, *client, clock, 40, 100ms);  // this link answers in 100 ms
   client->enqueue("G1 X100");
@@ -520,8 +536,8 @@ TEST_CASE("a lost ok is probed after a few of the link's round trips, not after 
 }
 
 TEST_CASE("stalls one after another do not stretch the stall timeout", "[printer][client][timeout][adaptive]") {
-  ManualClock clock;
-  Link link;
+  Link link(Link::Time::moves_when_told);
+  ManualClock& clock = link.clock;
   auto client = connect(link, production_options(clock));
   exchange(link, *client, clock, 40, 30ms);  // 4 x 30 ms is under the floor: 200 ms
   long long line = 41;
@@ -544,8 +560,8 @@ TEST_CASE("stalls one after another do not stretch the stall timeout", "[printer
 
 TEST_CASE("a lost ok of a long command is probed after a few of the firmware's keepalive intervals",
           "[printer][client][timeout][adaptive]") {
-  ManualClock clock;
-  Link link;
+  Link link(Link::Time::moves_when_told);
+  ManualClock& clock = link.clock;
   auto client = connect(link, production_options(clock));
   exchange(link, *client, clock, 40, 20ms);
   // Homing, with the firmware saying it is busy every 250 ms: the link learns how long a working firmware is quiet.
@@ -572,8 +588,8 @@ TEST_CASE("a lost ok of a long command is probed after a few of the firmware's k
 
 TEST_CASE("long commands keep their long rule while the stall timeout is short",
           "[printer][client][timeout][adaptive]") {
-  ManualClock clock;
-  Link link;
+  Link link(Link::Time::moves_when_told);
+  ManualClock& clock = link.clock;
   MarlinClient::Options options = production_options(clock);
   options.long_command_timeout = 60000ms;
   auto client = connect(link, options);
@@ -587,7 +603,7 @@ TEST_CASE("long commands keep their long rule while the stall timeout is short",
     clock.advance(1000ms);
     poll_once(*client, 1ms);
   }
-  CHECK(link.sent(10ms).empty());
+  CHECK(link.sent().empty());
   link.reply("ok\n");
   settle(*client);
   // Homing with a busy line every 2 s (Marlin's HOST_KEEPALIVE): quiet for 2 s at a time is normal while working.
@@ -603,7 +619,7 @@ TEST_CASE("long commands keep their long rule while the stall timeout is short",
   }
   link.reply("ok\n");
   settle(*client);
-  CHECK(link.sent(10ms).empty());
+  CHECK(link.sent().empty());
   CHECK(client->statistics().stalls == 0);
   // Ordinary commands still get the short timeout.
   CHECK(client->stall_timeout() == 200ms);
@@ -611,8 +627,8 @@ TEST_CASE("long commands keep their long rule while the stall timeout is short",
 
 TEST_CASE("with a short stall timeout a silent printer still gets the full time before the link gives up",
           "[printer][client][timeout][adaptive]") {
-  ManualClock clock;
-  Link link;
+  Link link(Link::Time::moves_when_told);
+  ManualClock& clock = link.clock;
   auto client = connect(link, production_options(clock));
   exchange(link, *client, clock, 40, 20ms);
   client->enqueue("G1 X100");
@@ -635,8 +651,8 @@ TEST_CASE("with a short stall timeout a silent printer still gets the full time 
 }
 
 TEST_CASE("a false alarm during a long wait costs a few probes, not a flood", "[printer][client][timeout][adaptive]") {
-  ManualClock clock;
-  Link link;
+  Link link(Link::Time::moves_when_told);
+  ManualClock& clock = link.clock;
   auto client = connect(link, production_options(clock));
   exchange(link, *client, clock, 40, 20ms);
   // The firmware's keepalives have been seen, and its long commands so far were quick (M400s ending at once).
@@ -659,7 +675,7 @@ TEST_CASE("a false alarm during a long wait costs a few probes, not a flood", "[
       clock.advance(50ms);
       REQUIRE(poll_once(*client, 1ms).empty());
     }
-    probes += link.sent(1ms).size();
+    probes += link.sent().size();
     if (second % 2 == 1) link.reply("echo:busy: processing\n");
   }
   CHECK(probes >= 1);  // the silence was longer than this link's stall timeout: probed, once or a few times
@@ -674,17 +690,12 @@ TEST_CASE("motion sync: unreadable reports between readable ones do not count ag
   auto client = connect(link);
   const std::string report = "X:12.50 Y:30.00 Z:0.20 E:3.10 Count X:1000 Y:2400 Z:80\n";
   const std::string damaged = "X:12.50 Y:30.00 Z:0.20 E:3.10 Co\x9ant X:1000 Y:2400 Z:80\n";
-  std::atomic<int> m114s{0};
-  std::atomic<bool> done{false};
-  std::thread printer([&] {
-    while (!done) {
-      for (const auto& line : link.sent(10ms)) {
-        const ReceivedLine received = parse_received_line(line);
-        if (received.command == "M400") link.reply("ok\n");
-        if (received.command == "M114") link.reply((m114s++ % 2 == 0 ? report : damaged) + "ok\n");
-      }
-    }
-  });
+  int m114s = 0;
+  link.firmware = [&](const std::string& line) {
+    const ReceivedLine received = parse_received_line(line);
+    if (received.command == "M400") link.reply("ok\n");
+    if (received.command == "M114") link.reply((m114s++ % 2 == 0 ? report : damaged) + "ok\n");
+  };
   std::optional<PositionReport> position;
   std::string error;
   try {
@@ -692,8 +703,6 @@ TEST_CASE("motion sync: unreadable reports between readable ones do not count ag
   } catch (const layerscan::SerialError& e) {
     error = e.what();
   }
-  done = true;
-  printer.join();
   INFO(error);
   REQUIRE(position.has_value());
   CHECK(position->y_mm == Approx(30.0));
@@ -705,27 +714,22 @@ TEST_CASE("a cancel during a heating wait sends M108 at once, out of band, and k
   Link link;
   auto client = connect(link);
   std::atomic<bool> cancel{false};
-  std::atomic<bool> m108_seen{false};
-  std::vector<std::string> wire;  // what the printer received, in order
-  std::atomic<bool> done{false};
-  std::thread printer([&] {
-    bool heating = false;
-    while (!done) {
-      for (const auto& line : link.sent(10ms)) {
-        wire.push_back(line);
-        const ReceivedLine received = parse_received_line(line);
-        if (received.command == "M109 S200") heating = true;
-        if (line == "M108" && heating) {  // Marlin's emergency parser: the wait ends, M109's ok follows
-          m108_seen = true;
-          heating = false;
-          link.reply("ok\n");
-        }
-        // The M108 line itself is read after the wait, as a no-op: its ok comes before the next line's.
-        if (received.line_number && received.command == "M104 S0") link.reply("ok\n");
-      }
-      if (heating) link.reply(" T:25.0 /200.0 B:20.0 /0.0 @:127 B@:0 W:?\n");  // M109's wait output, no ok
+  bool m108_seen = false;
+  bool heating = false;
+  link.firmware = [&](const std::string& line) {
+    const ReceivedLine received = parse_received_line(line);
+    if (received.command == "M109 S200") {
+      heating = true;
+      link.reply(" T:25.0 /200.0 B:20.0 /0.0 @:127 B@:0 W:?\n");  // M109's wait output, no ok
     }
-  });
+    if (line == "M108" && heating) {  // Marlin's emergency parser: the wait ends, M109's ok follows
+      m108_seen = true;
+      heating = false;
+      link.reply("ok\n");
+    }
+    // The M108 line itself is read after the wait, as a no-op: its ok comes before the next line's.
+    if (received.line_number && received.command == "M104 S0") link.reply("ok\n");
+  };
   StreamCallbacks callbacks;
   callbacks.cancel = &cancel;
   callbacks.synchronize = false;
@@ -742,11 +746,9 @@ TEST_CASE("a cancel during a heating wait sends M108 at once, out of band, and k
   CHECK(result.commands_sent == 1);
   // After the cancel, the safe stop's first line gets its own ok, not the M108's.
   client->enqueue("M104 S0");
-  pump(*client, 100ms);
-  done = true;
-  printer.join();
+  pump(link, *client, 100ms);
   const std::vector<std::string> expected{framed(1, "M109 S200"), "M108", framed(2, "M104 S0")};
-  CHECK(wire == expected);
+  CHECK(link.sent() == expected);  // what the printer received, in order
   CHECK(client->log().back().command == "M104 S0");
   CHECK(client->log().back().state == CommandRecord::State::sent);  // the printer did not acknowledge it
   CHECK(client->statistics().unexpected_oks == 0);
