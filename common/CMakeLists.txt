@@ -3,3 +3,6 @@ add_library(layerscan_common STATIC ${common_sources})
 add_library(layerscan::common ALIAS layerscan_common)
 target_include_directories(layerscan_common PUBLIC include PRIVATE src)
 target_link_libraries(layerscan_common PUBLIC nlohmann_json::nlohmann_json PRIVATE JPEG::JPEG)
+# layerscan/common/version.h: kVersion, the version in project(layerscan VERSION ...).
+configure_file(version.h.in ${CMAKE_CURRENT_BINARY_DIR}/include/layerscan/common/version.h @ONLY)
+target_include_directories(layerscan_common PUBLIC ${CMAKE_CURRENT_BINARY_DIR}/include)

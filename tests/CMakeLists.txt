@@ -13,6 +13,8 @@ foreach(lib common gcode printer inspect daemon)
     catch_discover_tests(${lib}_tests TEST_PREFIX "${lib}: " PROPERTIES TIMEOUT 300)
   endif()
 endforeach()
+# What layerscan/common/version.h must say.
+target_compile_definitions(common_tests PRIVATE LAYERSCAN_PROJECT_VERSION="${PROJECT_VERSION}")
 
 # Interop with a real printer host: Printrun's printcore prints a shared file on `layerscan virtual-printer`
 # (exit 77: skipped because ../shared or printrun is absent).

@@ -7,6 +7,7 @@
 #include <iostream>
 
 #include "layerscan/common/error.h"
+#include "layerscan/common/version.h"
 #include "layerscan/daemon/commands.h"
 #include "layerscan/daemon/inject_command.h"
 #include "layerscan/daemon/printer_commands.h"
@@ -17,7 +18,7 @@ int main(int argc, char** argv) {
 
   CLI::App app{"layerscan - in-situ laser-line inspection of FDM prints"};
   app.require_subcommand(1);
-  app.set_version_flag("--version", "layerscan 0.1.0");
+  app.set_version_flag("--version", std::string("layerscan ") + layerscan::kVersion);
   bool verbose = false;
   app.add_flag("-v,--verbose", verbose, "Log debug detail to stderr");
   app.parse_complete_callback([&] { spdlog::set_level(verbose ? spdlog::level::debug : spdlog::level::info); });

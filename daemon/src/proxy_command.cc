@@ -60,14 +60,7 @@ struct ProxyArguments {
   double position_tolerance_mm = 0.05;
 };
 
-std::string command_word(std::string_view command) {
-  std::string word;
-  for (const char c : command) {
-    if (c == ' ' || c == '\t') break;
-    word += static_cast<char>(std::toupper(static_cast<unsigned char>(c)));
-  }
-  return word;
-}
+using gcode::command_word;
 
 // M104 S0 / M109 S0: the hotend turned off (the slicers' end code).
 bool turns_hotend_off(const std::string& command) {

@@ -17,6 +17,7 @@
 #include <random>
 
 #include "layerscan/common/atomic_file.h"
+#include "layerscan/common/text.h"
 #include "layerscan/daemon/job_setup.h"
 #include "layerscan/daemon/scan_setup.h"
 #include "layerscan/inspect/job_report.h"
@@ -38,13 +39,6 @@ std::string random_hex(std::size_t bytes) {
     text += kDigits[value & 0xfu];
   }
   return text;
-}
-
-std::string trimmed(std::string text) {
-  while (!text.empty() && std::isspace(static_cast<unsigned char>(text.back()))) text.pop_back();
-  std::size_t start = 0;
-  while (start < text.size() && std::isspace(static_cast<unsigned char>(text[start]))) ++start;
-  return text.substr(start);
 }
 
 std::string layer_folder_name(int index) {
@@ -145,7 +139,7 @@ void Service::Impl::lock_data_folder() {
     ::close(data_lock);
     data_lock = -1;
     throw FileError(options.data_folder.string() + ": in use by another layerscan serve" +
-                    (count > 0 ? " (pid " + trimmed(std::string(holder, count)) + ")" : std::string()) +
+                    (count > 0 ? " (pid " + std::string(trim(std::string_view(holder, count))) + ")" : std::string()) +
                     "; give each printer its own --data folder");
   }
   const std::string pid = std::to_string(::getpid()) + "\n";
@@ -212,7 +206,7 @@ void Service::Impl::load_api_key() {
   }
   ::close(existing);
   if (!S_ISREG(info.st_mode)) throw FileError(key_file.string() + ": is not a regular file");
-  api_key = trimmed(content);
+  api_key = trim(content);
   if (api_key.size() < 8) throw FileError(key_file.string() + ": the API key in it is shorter than 8 characters");
 }
 

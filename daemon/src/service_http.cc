@@ -11,6 +11,7 @@
 #include <random>
 
 #include "layerscan/common/atomic_file.h"
+#include "layerscan/common/version.h"
 #include "service_impl.h"
 // After service_impl.h, which orders httplib after Eigen.
 #include "connection_threads.h"
@@ -23,7 +24,6 @@ using httplib::Request;
 using httplib::Response;
 
 constexpr const char* kOctoPrintVersion = "1.10.0";
-constexpr const char* kLayerscanVersion = "0.1.0";
 constexpr std::size_t kMaxFormFieldBytes = 4096;
 constexpr std::size_t kMultipartOverheadBytes = 64 * 1024;  // part headers and the small fields around the file
 
@@ -292,7 +292,7 @@ void Service::Impl::setup_routes() {
     reply(response, 200,
           {{"api", "0.1"},
            {"server", kOctoPrintVersion},
-           {"text", std::string("OctoPrint ") + kOctoPrintVersion + " (layerscan " + kLayerscanVersion + ")"}});
+           {"text", std::string("OctoPrint ") + kOctoPrintVersion + " (layerscan " + kVersion + ")"}});
   });
   add_route("GET", "/api/server", [](const Request&, Response& response) {
     reply(response, 200, {{"version", kOctoPrintVersion}, {"safemode", nullptr}});

@@ -6,6 +6,8 @@
 #include <cstring>
 #include <istream>
 
+#include "layerscan/common/text.h"
+
 namespace layerscan::gcode {
 namespace {
 
@@ -85,12 +87,6 @@ bool is_non_finite_number(std::string_view text) {
   std::string word(text.substr(0, end));
   for (char& c : word) c = to_upper(c);
   return word == "NAN" || word == "INF" || word == "INFINITY";
-}
-
-std::string_view trim(std::string_view text) {
-  while (!text.empty() && is_space(text.front())) text.remove_prefix(1);
-  while (!text.empty() && (is_space(text.back()) || text.back() == '\r')) text.remove_suffix(1);
-  return text;
 }
 
 void reset(Line& out) {
@@ -535,6 +531,18 @@ std::string strip_comments(std::string_view text) {
   }
   while (!result.empty() && is_space(result.back())) result.pop_back();
   return result;
+}
+
+std::string command_word(std::string_view command) {
+  std::size_t end = 0;
+  while (end < command.size() && !is_space(command[end])) ++end;
+  std::string word(command.substr(0, end));
+  for (char& c : word) c = to_upper(c);
+  if (word.size() > 2 && (word[0] == 'G' || word[0] == 'M') && word[1] == '0') {
+    const std::size_t first_digit = word.find_first_not_of('0', 1);
+    word = word.substr(0, 1) + (first_digit == std::string::npos ? "0" : word.substr(first_digit));
+  }
+  return word;
 }
 
 bool uses_cr_line_endings(std::string_view text) {

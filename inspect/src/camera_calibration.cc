@@ -11,18 +11,13 @@
 
 #include "layerscan/common/error.h"
 #include "layerscan/common/natural_sort.h"
+#include "layerscan/common/text.h"
 
 namespace layerscan::inspect {
 namespace {
 
 constexpr double kPi = 3.14159265358979323846;
 constexpr double kDegreesPerRadian = 180.0 / kPi;
-
-std::string format_number(double value, int precision) {
-  std::ostringstream text;
-  text << std::fixed << std::setprecision(precision) << value;
-  return text.str();
-}
 
 std::string board_size_text(const CameraCalibrationOptions& options) {
   return std::to_string(options.board_columns) + "x" + std::to_string(options.board_rows);

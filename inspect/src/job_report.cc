@@ -12,6 +12,7 @@
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
+#include "layerscan/common/text.h"
 #include "layerscan/inspect/height_map.h"
 
 namespace layerscan::inspect {
@@ -73,12 +74,6 @@ void create_folder(const std::filesystem::path& folder, const char* what) {
 int magnification(const cv::Size& cells) {
   const int longer = std::max({cells.width, cells.height, 1});
   return std::clamp(480 / longer, 1, 40);
-}
-
-std::string format_number(double value, int decimals) {
-  char text[64];
-  std::snprintf(text, sizeof(text), "%.*f", decimals, value);
-  return text;
 }
 
 // Blue (low) through white (0) to red (high), BGR; t in [-1, 1].

@@ -14,6 +14,7 @@
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
+#include "layerscan/common/text.h"
 #include "layerscan/inspect/laser_line.h"
 
 namespace layerscan::inspect {
@@ -275,12 +276,6 @@ ReplayResult run_replay(const ReplayOptions& options) {
 }
 
 namespace {
-
-std::string format_number(double value, int decimals) {
-  char buffer[64];
-  std::snprintf(buffer, sizeof(buffer), "%.*f", decimals, value);
-  return buffer;
-}
 
 std::string heights_csv(const StepHeightMap& heights) {
   std::string csv;

@@ -5,20 +5,13 @@
 #include <cstdio>
 #include <cstdlib>
 
+#include "layerscan/gcode/parser.h"
 #include "layerscan/printer/marlin_line.h"
 
 namespace layerscan::printer {
 namespace {
 
-// The command word ("G1", "M110") of a trimmed command, upper-cased.
-std::string command_word(std::string_view command) {
-  std::string word;
-  for (const char c : command) {
-    if (c == ' ' || c == '\t') break;
-    word += static_cast<char>(c >= 'a' && c <= 'z' ? c - 'a' + 'A' : c);
-  }
-  return word;
-}
+using gcode::command_word;
 
 // M110's own N parameter ("M110 N0"), if given.
 std::optional<long long> m110_number(std::string_view command) {

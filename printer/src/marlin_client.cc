@@ -6,23 +6,13 @@
 #include <nlohmann/json.hpp>
 
 #include "layerscan/common/error.h"
+#include "layerscan/gcode/parser.h"
 #include "layerscan/printer/marlin_line.h"
 
 namespace layerscan::printer {
 namespace {
 
-std::string command_word(std::string_view command) {
-  std::size_t end = 0;
-  while (end < command.size() && command[end] != ' ' && command[end] != '\t') ++end;
-  std::string word(command.substr(0, end));
-  std::transform(word.begin(), word.end(), word.begin(), [](unsigned char c) { return std::toupper(c); });
-  // "G01" is G1.
-  if (word.size() > 2 && (word[0] == 'G' || word[0] == 'M') && word[1] == '0') {
-    const std::size_t first_digit = word.find_first_not_of('0', 1);
-    word = word.substr(0, 1) + (first_digit == std::string::npos ? "0" : word.substr(first_digit));
-  }
-  return word;
-}
+using gcode::command_word;
 
 bool is_motion(std::string_view command) {
   const std::string word = command_word(command);

@@ -2,18 +2,10 @@
 
 #include <charconv>
 
+#include "layerscan/common/text.h"
 #include "layerscan/gcode/parser.h"
 
 namespace layerscan::printer {
-namespace {
-
-std::string_view trim(std::string_view text) {
-  while (!text.empty() && (text.front() == ' ' || text.front() == '\t' || text.front() == '\r')) text.remove_prefix(1);
-  while (!text.empty() && (text.back() == ' ' || text.back() == '\t' || text.back() == '\r')) text.remove_suffix(1);
-  return text;
-}
-
-}  // namespace
 
 std::string strip_gcode_comment(std::string_view line) { return std::string(trim(gcode::strip_comments(line))); }
 

@@ -4,6 +4,8 @@
 #include <cctype>
 #include <charconv>
 
+#include "layerscan/common/text.h"
+
 namespace layerscan::printer {
 namespace {
 
@@ -15,12 +17,6 @@ bool starts_with_nocase(std::string_view text, std::string_view prefix) {
     }
   }
   return true;
-}
-
-std::string_view trim(std::string_view text) {
-  while (!text.empty() && (text.front() == ' ' || text.front() == '\t')) text.remove_prefix(1);
-  while (!text.empty() && (text.back() == ' ' || text.back() == '\t')) text.remove_suffix(1);
-  return text;
 }
 
 std::vector<std::string_view> split_words(std::string_view text) {

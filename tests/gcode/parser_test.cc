@@ -16,6 +16,18 @@ Line parsed(std::string_view text) {
 }
 }  // namespace
 
+TEST_CASE("command_word: the command as the firmware reads it", "[gcode][parser]") {
+  using layerscan::gcode::command_word;
+  CHECK(command_word("G1 X10 Y2") == "G1");
+  CHECK(command_word("g01\tX1") == "G1");
+  CHECK(command_word("M0110 N0") == "M110");
+  CHECK(command_word("G00") == "G0");
+  CHECK(command_word("m862.3 P\"MK3S\"") == "M862.3");
+  CHECK(command_word("T0") == "T0");
+  CHECK(command_word("SET_PRINT_STATS_INFO CURRENT_LAYER=3") == "SET_PRINT_STATS_INFO");
+  CHECK(command_word("") == "");
+}
+
 TEST_CASE("parser: words without spaces, comments kept", "[gcode][parser]") {
   const Line line = parsed("G1X10Y-2.5E.3F1800 ; perimeter  ");
   REQUIRE(line.kind == LineKind::kCommand);

@@ -110,6 +110,10 @@ std::string format_numbered_line(long long line_number, std::string_view command
 // The line without `;` comments and `( )` comments (a `( )` comment between words becomes one space), trailing
 // spaces trimmed. Quoted strings are kept intact.
 std::string strip_comments(std::string_view text);
+// The command word of a command without its comment and leading spaces ("G1" of "g01 X10"): what stands before
+// the first space or tab, upper-cased, leading zeros of a G or M number dropped as the firmware reads them
+// ("G01" is G1, "M0110" M110). Empty for an empty command.
+std::string command_word(std::string_view command);
 
 // --- Streaming over text ---
 
