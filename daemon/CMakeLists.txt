@@ -6,6 +6,8 @@ add_library(layerscan::daemon ALIAS layerscan_daemon)
 target_include_directories(layerscan_daemon PUBLIC include PRIVATE src)
 target_link_libraries(layerscan_daemon PUBLIC layerscan::inspect layerscan::printer layerscan::gcode layerscan::common
                       CLI11::CLI11 spdlog::spdlog Threads::Threads)
+# The HTTP service (service_impl.h, connection_threads.h); the printer library keeps its own use private.
+target_link_libraries(layerscan_daemon PRIVATE PkgConfig::HTTPLIB)
 # Profiles and the demo's model and G-code are read from the checkout (LAYERSCAN_DATA_DIR overrides at run time).
 target_compile_definitions(layerscan_daemon PRIVATE LAYERSCAN_DATA_DIR="${CMAKE_SOURCE_DIR}")
 

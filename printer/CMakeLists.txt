@@ -8,4 +8,4 @@ target_include_directories(layerscan_printer PUBLIC ${OpenCV_INCLUDE_DIRS})
 # The protocol client logs resends, stalls and firmware errors with the line they concern.
 target_link_libraries(layerscan_printer PRIVATE spdlog::spdlog)
 # Cameras: HTTP snapshot sources and the virtual printer's snapshot endpoint.
-target_link_libraries(layerscan_printer PUBLIC PkgConfig::HTTPLIB)
+target_link_libraries(layerscan_printer PRIVATE PkgConfig::HTTPLIB)

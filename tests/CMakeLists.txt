@@ -13,6 +13,9 @@ foreach(lib common gcode printer inspect daemon)
     catch_discover_tests(${lib}_tests TEST_PREFIX "${lib}: " PROPERTIES TIMEOUT 300)
   endif()
 endforeach()
+# The camera and service tests talk HTTP themselves.
+target_link_libraries(printer_tests PRIVATE PkgConfig::HTTPLIB)
+target_link_libraries(daemon_tests PRIVATE PkgConfig::HTTPLIB)
 # What layerscan/common/version.h must say.
 target_compile_definitions(common_tests PRIVATE LAYERSCAN_PROJECT_VERSION="${PROJECT_VERSION}")
 
