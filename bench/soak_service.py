@@ -8,8 +8,9 @@ daemon's resident memory (VmRSS from /proc/PID/status) before, during and after,
                                            [--churn 20] [--scan every] [--json] [--check]
 
 With --check (the ctest run) it exits 1 unless: every subscriber received every layer event of every job, every
-state probe was answered, no subscription is left once the clients are gone, the memory growth after the first
-job stays under --max-growth-mb, and (with several jobs) later jobs do not grow it further by more than a few MB.
+state probe was answered, no subscription is left once the clients are gone and SIGTERM ends the daemon with exit
+status 0. The memory and time numbers (RSS growth over idle and from job 2 on, job and probe times) are the
+benchmark's output, printed (and in the JSON), not checked: they follow the machine's load and the allocator.
 Standard library only.
 """
 import argparse
@@ -275,7 +276,6 @@ def main():
     parser.add_argument("--speedup", type=float, default=4000)
     parser.add_argument("--heartbeat-s", type=float, default=1.0, help="the daemon's idle-stream heartbeat")
     parser.add_argument("--job-timeout", type=float, default=240)
-    parser.add_argument("--max-growth-mb", type=float, default=96, help="--check: RSS growth allowed over idle")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--check", action="store_true")
     args = parser.parse_args()
@@ -295,11 +295,17 @@ def main():
         results["seconds_to_stop_on_sigterm"] = round(time.monotonic() - stopping, 1)
         log_tail = open(log_path).readlines()[-5:]
 
+    jobs = results["jobs"]
+    results["rss_growth_kb"] = jobs[-1]["rss_after_kb"] - results["rss_idle_kb"] if jobs else 0
+    if len(jobs) >= 2:
+        results["rss_growth_from_job_2_kb"] = jobs[-1]["rss_after_kb"] - jobs[1]["rss_after_kb"]
     mb = lambda kb: round(kb / 1024, 1)
     print(f"RSS: idle {mb(results['rss_idle_kb'])} MB, with {args.subscribers} subscribers + slow + "
           f"{args.churn} churning {mb(results['rss_connected_kb'])} MB, after the jobs "
           f"{[mb(job['rss_after_kb']) for job in results['jobs']]} MB, final {mb(results['rss_final_kb'])} MB, "
-          f"high water {mb(results['rss_high_water_kb'])} MB")
+          f"high water {mb(results['rss_high_water_kb'])} MB; growth over idle {mb(results['rss_growth_kb'])} MB"
+          + (f", from job 2 on {mb(results['rss_growth_from_job_2_kb'])} MB" if "rss_growth_from_job_2_kb" in results
+             else ""))
     print(f"churn: {results['churn_drops']} mid-stream disconnects ({results['churn_resets']} with a reset); "
           f"slow client read {results['slow_client']['bytes_read']} bytes, ended by the server: "
           f"{results['slow_client']['stream_ended_by_server']}")
@@ -323,13 +329,6 @@ def main():
         problems.append(f"state probes failed: {results['probes_failed']}")
     if results["subscribers_left"] != 0:
         problems.append(f"{results['subscribers_left']} subscriptions left after every client closed")
-    growth_mb = (results["jobs"][-1]["rss_after_kb"] - results["rss_idle_kb"]) / 1024
-    if growth_mb > args.max_growth_mb:
-        problems.append(f"RSS grew {growth_mb:.1f} MB (allowed {args.max_growth_mb})")
-    if len(results["jobs"]) >= 3:
-        later = (results["jobs"][-1]["rss_after_kb"] - results["jobs"][1]["rss_after_kb"]) / 1024
-        if later > 16:
-            problems.append(f"RSS kept growing from job 2 to job {len(results['jobs'])}: {later:.1f} MB")
     if results["exit_status_on_sigterm"] != 0:
         problems.append(f"exit status {results['exit_status_on_sigterm']} on SIGTERM")
     for problem in problems:

@@ -37,7 +37,7 @@ add_test(NAME "daemon: serve web page in headless Chromium"
                  --source ${CMAKE_SOURCE_DIR} --screenshot-dir ${CMAKE_BINARY_DIR})
 add_test(NAME "daemon: serve 100 event subscribers, slow and dropping clients"
          COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/bench/soak_service.py --layerscan $<TARGET_FILE:layerscan>
-                 --source ${CMAKE_SOURCE_DIR} --subscribers 100 --churn 20 --jobs 3 --scan 4 --check)
+                 --source ${CMAKE_SOURCE_DIR} --subscribers 100 --churn 20 --jobs 3 --scan 4 --check --json)
 set_tests_properties("daemon: serve OctoPrint-compatible API (curl)" "daemon: serve web page in headless Chromium"
                      "daemon: serve 100 event subscribers, slow and dropping clients"
                      PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 300)
