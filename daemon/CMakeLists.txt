@@ -8,6 +8,8 @@ target_link_libraries(layerscan_daemon PUBLIC layerscan::inspect layerscan::prin
                       CLI11::CLI11 spdlog::spdlog Threads::Threads)
 # The virtual printer behind `demo`, `virtual-printer`, `--virtual` and `sample`; no daemon header exposes it.
 target_link_libraries(layerscan_daemon PRIVATE layerscan::sim)
+# The HTTP service (service_impl.h, connection_threads.h); the printer library keeps its own use private.
+target_link_libraries(layerscan_daemon PRIVATE PkgConfig::HTTPLIB)
 # Profiles and the demo's model and G-code are read from the checkout (LAYERSCAN_DATA_DIR overrides at run time).
 target_compile_definitions(layerscan_daemon PRIVATE LAYERSCAN_DATA_DIR="${CMAKE_SOURCE_DIR}")
 

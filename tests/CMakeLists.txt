@@ -17,6 +17,11 @@ foreach(lib common gcode printer inspect sim daemon)
     catch_discover_tests(${lib}_tests TEST_PREFIX "${lib}: " PROPERTIES TIMEOUT 300)
   endif()
 endforeach()
+# The camera and service tests talk HTTP themselves.
+target_link_libraries(printer_tests PRIVATE PkgConfig::HTTPLIB)
+target_link_libraries(daemon_tests PRIVATE PkgConfig::HTTPLIB)
+# What layerscan/common/version.h must say.
+target_compile_definitions(common_tests PRIVATE LAYERSCAN_PROJECT_VERSION="${PROJECT_VERSION}")
 
 # Interop with a real printer host: Printrun's printcore prints a shared file on `layerscan virtual-printer`
 # (exit 77: skipped because ../shared or printrun is absent).
@@ -36,7 +41,7 @@ add_test(NAME "daemon: serve web page in headless Chromium"
                  --source ${CMAKE_SOURCE_DIR} --screenshot-dir ${CMAKE_BINARY_DIR})
 add_test(NAME "daemon: serve 100 event subscribers, slow and dropping clients"
          COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/bench/soak_service.py --layerscan $<TARGET_FILE:layerscan>
-                 --source ${CMAKE_SOURCE_DIR} --subscribers 100 --churn 20 --jobs 3 --scan 4 --check)
+                 --source ${CMAKE_SOURCE_DIR} --subscribers 100 --churn 20 --jobs 3 --scan 4 --check --json)
 set_tests_properties("daemon: serve OctoPrint-compatible API (curl)" "daemon: serve web page in headless Chromium"
                      "daemon: serve 100 event subscribers, slow and dropping clients"
                      PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 300)
