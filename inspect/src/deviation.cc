@@ -7,6 +7,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "layerscan/common/error.h"
+#include "layerscan/inspect/comparison_stages.h"
 #include "layerscan/inspect/levels.h"
 
 namespace layerscan::inspect {
@@ -68,12 +69,6 @@ float expected_or_bed(const cv::Mat1f& expected, int row, int column) {
   const float value = expected(row, column);
   return std::isfinite(value) ? value : 0.0f;
 }
-
-// What the camera sees of the part if its layers are shifted by (dx, dy) cells. Whole: the expected surface moved
-// (on a cone or a pyramid the layers below the top are its slopes, and they are what shows). Ledge: only the layers
-// below are moved, and the new ones stand where they belong (the camera lost the steps with the nozzle), so on a
-// prismatic part the old layers stick out as a ledge along the walls facing away from the shift.
-enum class ShiftModel { Whole, Ledge };
 
 float shifted_expected(const cv::Mat1f& expected, int row, int column, int dx, int dy, ShiftModel model) {
   const float moved = expected_or_bed(expected, row - dy, column - dx);
@@ -283,13 +278,8 @@ std::optional<Defect> whole_surface_dip(const cv::Mat1f& deviation, const cv::Ma
   defect.mean_deviation_mm = median;
   return defect;
 }
+}  // namespace
 
-// A layer shift along `axis` (0: X, 1: Y), seen by the ledge the layers below leave along the walls facing that
-// axis (see DefectOptions::min_ledge_mm); `beyond_wall_mm` holds the samples' distances off those walls along it.
-// Its lines: those across the part (rows for X) that hold a sample off the model by at least min_ledge_mm, at
-// least min_excess_mm above what is expected there (the bed, or a brim the toolpaths laid). Returns the offset
-// along the axis, signed towards the ledge (the median over those lines of the widest ledge seen on each: the
-// shift is at least that), or 0 when there is no such ledge.
 double ledge_off_walls(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv::Mat1b& part,
                        const cv::Mat1b& checked, const cv::Mat1f& beyond_wall_mm, int axis,
                        const DefectOptions& options) {
@@ -327,16 +317,6 @@ double ledge_off_walls(const cv::Mat1f& measured, const cv::Mat1f& expected, con
   return (side == 1 ? 1.0 : -1.0) * found[seen / 2];
 }
 
-// A shift s along the scan axis fitted on slopes, where the measured surface reads expected - slope * s: least
-// squares over `cells` that are measured and slope by at least min_fit_slope (deviations clipped at 2 mm), with
-// the mean |deviation| before and after it.
-struct SlopeFit {
-  double shift_mm = 0.0;
-  double cost_before = 0.0;
-  double cost_after = 0.0;
-  int cells = 0;
-};
-
 SlopeFit fit_shift_on_slopes(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv::Mat1b& cells,
                              const cv::Mat1f& model_slope, const DefectOptions& options) {
   std::vector<std::pair<double, double>> samples;  // (deviation, slope)
@@ -367,50 +347,41 @@ SlopeFit fit_shift_on_slopes(const cv::Mat1f& measured, const cv::Mat1f& expecte
   return fit;
 }
 
-}  // namespace
+std::string ComparisonMaps::check() const {
+  if (measured_mm.size() != expected_mm.size() || measured_mm.empty()) {
+    return "compare_layer: measured and expected maps must have the same, non-empty size";
+  }
+  const auto fits = [&](const cv::Mat& map) { return map.empty() || map.size() == expected_mm.size(); };
+  if (!fits(footprint)) return "compare_layer: the footprint must have the size of the maps";
+  if (!fits(not_judged) || !fits(excess_only)) {
+    return "compare_layer: the not-judged and excess-only masks must have the size of the maps";
+  }
+  if (!fits(beyond_wall_mm) || !fits(model_slope) || !fits(beyond_wall_across_mm)) {
+    return "compare_layer: the beyond-wall and slope maps must have the size of the maps";
+  }
+  return {};
+}
 
-LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
-                              const DefectOptions& options, const cv::Mat1b& expected_footprint,
-                              const cv::Mat1b& not_judged, const cv::Mat1b& excess_only,
-                              const cv::Mat1f& beyond_wall_mm, const cv::Mat1f& model_slope,
-                              const cv::Mat1f& beyond_wall_across_mm) {
-  if (const auto problem = options.check(); !problem.empty()) throw DataError(problem);
-  if (measured.size() != expected.size() || measured.empty()) {
-    throw DataError("compare_layer: measured and expected maps must have the same, non-empty size");
-  }
-  if (!expected_footprint.empty() && expected_footprint.size() != expected.size()) {
-    throw DataError("compare_layer: the footprint must have the size of the maps");
-  }
-  if ((!not_judged.empty() && not_judged.size() != expected.size()) ||
-      (!excess_only.empty() && excess_only.size() != expected.size())) {
-    throw DataError("compare_layer: the not-judged and excess-only masks must have the size of the maps");
-  }
-  if ((!beyond_wall_mm.empty() && beyond_wall_mm.size() != expected.size()) ||
-      (!model_slope.empty() && model_slope.size() != expected.size()) ||
-      (!beyond_wall_across_mm.empty() && beyond_wall_across_mm.size() != expected.size())) {
-    throw DataError("compare_layer: the beyond-wall and slope maps must have the size of the maps");
-  }
-  if (!(grid.cell_mm > 0)) throw DataError("compare_layer: cell_mm must be > 0");
-  const double cell_area = grid.cell_mm * grid.cell_mm;
-
-  cv::Mat1b part = expected_footprint.clone();
-  if (part.empty()) {
-    part = cv::Mat1b(expected.size(), static_cast<std::uint8_t>(0));
+JudgementMasks judgement_masks(const ComparisonMaps& maps, const GridGeometry& grid, const DefectOptions& options) {
+  const cv::Mat1f& expected = maps.expected_mm;
+  JudgementMasks masks;
+  masks.part = maps.footprint.clone();
+  if (masks.part.empty()) {
+    masks.part = cv::Mat1b(expected.size(), static_cast<std::uint8_t>(0));
     for (int row = 0; row < expected.rows; ++row) {
       for (int column = 0; column < expected.cols; ++column) {
         const float value = expected(row, column);
-        if (std::isfinite(value) && value > 0.05f) part(row, column) = 255;
+        if (std::isfinite(value) && value > 0.05f) masks.part(row, column) = 255;
       }
     }
   }
-  LayerComparison comparison;
-  cv::dilate(part, comparison.checked, disc(static_cast<int>(std::lround(options.outside_margin_mm / grid.cell_mm))));
-  const cv::Mat1b checked_or_not = comparison.checked.clone();  // the part and its margin, not-judged cells too
-  if (!not_judged.empty()) comparison.checked.setTo(0, not_judged);
+  cv::dilate(masks.part, masks.checked, disc(static_cast<int>(std::lround(options.outside_margin_mm / grid.cell_mm))));
+  masks.checked_or_not = masks.checked.clone();  // the part and its margin, not-judged cells too
+  if (!maps.not_judged.empty()) masks.checked.setTo(0, maps.not_judged);
   // Excess-only cells are checked for excess (a blob over sparse infill is a blob), never for missing material,
   // and they take no part in the registration or the part's statistics.
-  cv::Mat1b judged = comparison.checked.clone();
-  if (!excess_only.empty()) judged.setTo(0, excess_only);
+  masks.judged = masks.checked.clone();
+  if (!maps.excess_only.empty()) masks.judged.setTo(0, maps.excess_only);
 
   // Registration: a layer shift moves what the camera sees of the part against the expected surface, found by
   // trying both shift models over the cells that can tell. Whole: cells not judged on a slope take part (on a cone
@@ -419,110 +390,128 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
   // of sparse infill (their expected height is unknown). Ledge: the ledge lies along the walls, so cells near a
   // wall across the scan axis take part from one cell away (the scan places those walls to within a cell); near
   // a wall along it they do not, out to half a scan step more than for the whole model.
-  cv::Mat1b registered = comparison.checked.clone();
-  cv::Mat1b ledge_registered(expected.size(), static_cast<std::uint8_t>(0));
-  {
-    cv::Mat1f surface = expected.clone();
-    cv::patchNaNs(surface, 0.0);
-    cv::Mat1f jump_x(surface.size(), 0.0f);  // steps between neighbouring columns: walls facing along X
-    cv::Mat1f jump_y(surface.size(), 0.0f);  // steps between neighbouring rows: walls facing along Y
-    for (int row = 0; row < surface.rows; ++row) {
-      for (int column = 0; column < surface.cols; ++column) {
-        const float here = surface(row, column);
-        if (column + 1 < surface.cols) {
-          const float step = std::abs(surface(row, column + 1) - here);
-          jump_x(row, column) = std::max(jump_x(row, column), step);
-          jump_x(row, column + 1) = std::max(jump_x(row, column + 1), step);
-        }
-        if (row + 1 < surface.rows) {
-          const float step = std::abs(surface(row + 1, column) - here);
-          jump_y(row, column) = std::max(jump_y(row, column), step);
-          jump_y(row + 1, column) = std::max(jump_y(row + 1, column), step);
-        }
+  masks.registered = masks.checked.clone();
+  masks.ledge_registered = cv::Mat1b(expected.size(), static_cast<std::uint8_t>(0));
+  cv::Mat1f surface = expected.clone();
+  cv::patchNaNs(surface, 0.0);
+  cv::Mat1f jump_x(surface.size(), 0.0f);  // steps between neighbouring columns: walls facing along X
+  cv::Mat1f jump_y(surface.size(), 0.0f);  // steps between neighbouring rows: walls facing along Y
+  for (int row = 0; row < surface.rows; ++row) {
+    for (int column = 0; column < surface.cols; ++column) {
+      const float here = surface(row, column);
+      if (column + 1 < surface.cols) {
+        const float step = std::abs(surface(row, column + 1) - here);
+        jump_x(row, column) = std::max(jump_x(row, column), step);
+        jump_x(row, column + 1) = std::max(jump_x(row, column + 1), step);
       }
-    }
-    const int reach = std::max(1, static_cast<int>(std::lround(options.step_clearance_mm / grid.cell_mm)));
-    cv::Mat1f jump = cv::max(jump_x, jump_y);
-    cv::dilate(jump, jump, cv::Mat::ones(2 * reach + 1, 2 * reach + 1, CV_8U));
-    cv::Mat1f& along = options.scan_axis == 0 ? jump_x : jump_y;
-    const cv::Mat1f& across = options.scan_axis == 0 ? jump_y : jump_x;
-    // Along the scan axis a wall is placed to within half a step: the clearance grows by that much.
-    const int reach_along =
-        std::max(reach, static_cast<int>(std::lround((options.step_clearance_mm + options.scan_step_mm / 2) / grid.cell_mm)));
-    cv::dilate(along, along,
-               options.scan_axis == 0 ? cv::Mat::ones(1, 2 * reach_along + 1, CV_8U)
-                                      : cv::Mat::ones(2 * reach_along + 1, 1, CV_8U));
-    for (int row = 0; row < surface.rows; ++row) {
-      for (int column = 0; column < surface.cols; ++column) {
-        if (checked_or_not(row, column) == 0) continue;
-        if (jump(row, column) <= options.max_slope_step_mm) registered(row, column) = 255;
-        if (std::max(along(row, column), across(row, column)) <= options.max_slope_step_mm)
-          ledge_registered(row, column) = 255;
+      if (row + 1 < surface.rows) {
+        const float step = std::abs(surface(row + 1, column) - here);
+        jump_y(row, column) = std::max(jump_y(row, column), step);
+        jump_y(row + 1, column) = std::max(jump_y(row + 1, column), step);
       }
     }
   }
-  if (!excess_only.empty()) {
-    registered.setTo(0, excess_only);
-    ledge_registered.setTo(0, excess_only);
+  const int reach = std::max(1, static_cast<int>(std::lround(options.step_clearance_mm / grid.cell_mm)));
+  cv::Mat1f jump = cv::max(jump_x, jump_y);
+  cv::dilate(jump, jump, cv::Mat::ones(2 * reach + 1, 2 * reach + 1, CV_8U));
+  cv::Mat1f& along = options.scan_axis == 0 ? jump_x : jump_y;
+  const cv::Mat1f& across = options.scan_axis == 0 ? jump_y : jump_x;
+  // Along the scan axis a wall is placed to within half a step: the clearance grows by that much.
+  const int reach_along = std::max(
+      reach, static_cast<int>(std::lround((options.step_clearance_mm + options.scan_step_mm / 2) / grid.cell_mm)));
+  cv::dilate(along, along,
+             options.scan_axis == 0 ? cv::Mat::ones(1, 2 * reach_along + 1, CV_8U)
+                                    : cv::Mat::ones(2 * reach_along + 1, 1, CV_8U));
+  for (int row = 0; row < surface.rows; ++row) {
+    for (int column = 0; column < surface.cols; ++column) {
+      if (masks.checked_or_not(row, column) == 0) continue;
+      if (jump(row, column) <= options.max_slope_step_mm) masks.registered(row, column) = 255;
+      if (std::max(along(row, column), across(row, column)) <= options.max_slope_step_mm)
+        masks.ledge_registered(row, column) = 255;
+    }
   }
+  if (!maps.excess_only.empty()) {
+    masks.registered.setTo(0, maps.excess_only);
+    masks.ledge_registered.setTo(0, maps.excess_only);
+  }
+  return masks;
+}
+
+namespace {
+
+// The ledge adds material and takes none away, so it can explain any excess along a wall unless the cells it
+// adds are seen: most of them measured (not in the shadow of the wall), and most of those nearer the ledge than
+// the bed.
+bool ledge_is_seen(const ComparisonMaps& maps, const cv::Mat1b& cells, const Registration& registration,
+                   const DefectOptions& options) {
+  const cv::Mat1f& measured = maps.measured_mm;
+  const cv::Mat1f& expected = maps.expected_mm;
+  int ledge_cells = 0, seen = 0, fitting = 0;
+  for (int row = 0; row < measured.rows; ++row) {
+    for (int column = 0; column < measured.cols; ++column) {
+      if (cells(row, column) == 0) continue;
+      const float here = expected_or_bed(expected, row, column);
+      const float ledge =
+          shifted_expected(expected, row, column, registration.dx_cells, registration.dy_cells, registration.model);
+      if (ledge - here < options.min_depth_mm) continue;
+      ++ledge_cells;
+      const float value = measured(row, column);
+      if (!std::isfinite(value)) continue;
+      ++seen;
+      if (std::abs(value - ledge) < std::abs(value - here)) ++fitting;
+    }
+  }
+  return seen >= 0.5 * ledge_cells && fitting >= 0.5 * seen;
+}
+
+}  // namespace
+
+Registration register_shift(const ComparisonMaps& maps, const cv::Mat1b& cells, ShiftModel model,
+                            const GridGeometry& grid, const DefectOptions& options) {
+  const cv::Mat1f& measured = maps.measured_mm;
+  const cv::Mat1f& expected = maps.expected_mm;
   const int range = static_cast<int>(std::lround(options.max_shift_mm / grid.cell_mm));
-  struct Registration {
-    ShiftModel model = ShiftModel::Whole;
-    Shift shift;
-    double explained_mm3 = 0.0;
-    bool accepted = false;
-  };
-  const auto register_with = [&](const cv::Mat1b& cells, ShiftModel model) {
-    Registration registration;
-    registration.model = model;
-    int registered_cells = 0;
-    const Shift unshifted{0, 0, registration_cost(measured, expected, cells, 0, 0, model, &registered_cells)};
-    registration.shift = range > 0 ? best_shift(measured, expected, cells, range, model) : unshifted;
-    // A shift must explain a misfit at least the size of the smallest defect (min_area_mm2 at min_depth_mm), not
-    // just a share of the noise of a layer that already fits. It need not explain most of the misfit: after a
-    // shift the new layers are where they should be in the camera's view and only the layers below are off.
-    registration.explained_mm3 = (unshifted.cost - registration.shift.cost) * registered_cells * cell_area;
-    const Eigen::Vector2d offset = Eigen::Vector2d(registration.shift.dx, registration.shift.dy) * grid.cell_mm;
-    // Along the scan axis the map holds one profile per step: an offset under a step is where the samples fell.
-    const double along = std::abs(options.scan_axis == 0 ? offset.x() : offset.y());
-    const double across = std::abs(options.scan_axis == 0 ? offset.y() : offset.x());
-    const bool large_enough =
-        offset.norm() >= options.min_shift_mm &&
-        (across >= options.min_shift_mm || along >= std::max(options.min_shift_mm, options.scan_step_mm) - 1e-6);
-    registration.accepted = large_enough && registration.shift.cost < 0.9 * unshifted.cost &&
-                            registration.explained_mm3 >= options.min_area_mm2 * options.min_depth_mm;
-    if (registration.accepted && model == ShiftModel::Ledge) {
-      // The ledge adds material and takes none away, so it can explain any excess along a wall unless the cells
-      // it adds are seen: most of them measured (not in the shadow of the wall), and most of those nearer the
-      // ledge than the bed.
-      int ledge_cells = 0, seen = 0, fitting = 0;
-      for (int row = 0; row < measured.rows; ++row) {
-        for (int column = 0; column < measured.cols; ++column) {
-          if (cells(row, column) == 0) continue;
-          const float here = expected_or_bed(expected, row, column);
-          const float ledge =
-              shifted_expected(expected, row, column, registration.shift.dx, registration.shift.dy, model);
-          if (ledge - here < options.min_depth_mm) continue;
-          ++ledge_cells;
-          const float value = measured(row, column);
-          if (!std::isfinite(value)) continue;
-          ++seen;
-          if (std::abs(value - ledge) < std::abs(value - here)) ++fitting;
-        }
-      }
-      registration.accepted = seen >= 0.5 * ledge_cells && fitting >= 0.5 * seen;
-    }
-    return registration;
-  };
-  const Registration whole = register_with(registered, ShiftModel::Whole);
-  const Registration ledge = register_with(ledge_registered, ShiftModel::Ledge);
+  Registration registration;
+  registration.model = model;
+  int registered_cells = 0;
+  const Shift unshifted{0, 0, registration_cost(measured, expected, cells, 0, 0, model, &registered_cells)};
+  const Shift shift = range > 0 ? best_shift(measured, expected, cells, range, model) : unshifted;
+  registration.dx_cells = shift.dx;
+  registration.dy_cells = shift.dy;
+  registration.cost_mm = shift.cost;
+  // A shift must explain a misfit at least the size of the smallest defect (min_area_mm2 at min_depth_mm), not
+  // just a share of the noise of a layer that already fits. It need not explain most of the misfit: after a
+  // shift the new layers are where they should be in the camera's view and only the layers below are off.
+  registration.explained_mm3 = (unshifted.cost - shift.cost) * registered_cells * (grid.cell_mm * grid.cell_mm);
+  const Eigen::Vector2d offset = Eigen::Vector2d(shift.dx, shift.dy) * grid.cell_mm;
+  // Along the scan axis the map holds one profile per step: an offset under a step is where the samples fell.
+  const double along = std::abs(options.scan_axis == 0 ? offset.x() : offset.y());
+  const double across = std::abs(options.scan_axis == 0 ? offset.y() : offset.x());
+  const bool large_enough =
+      offset.norm() >= options.min_shift_mm &&
+      (across >= options.min_shift_mm || along >= std::max(options.min_shift_mm, options.scan_step_mm) - 1e-6);
+  registration.accepted = large_enough && shift.cost < 0.9 * unshifted.cost &&
+                          registration.explained_mm3 >= options.min_area_mm2 * options.min_depth_mm;
+  if (registration.accepted && model == ShiftModel::Ledge)
+    registration.accepted = ledge_is_seen(maps, cells, registration, options);
+  return registration;
+}
+
+const cv::Mat1f& LayerShift::ledge_beyond(const ComparisonMaps& maps, const DefectOptions& options) const {
+  static const cv::Mat1f none;
+  if (ledge_axis < 0) return none;
+  return ledge_axis == options.scan_axis ? maps.beyond_wall_mm : maps.beyond_wall_across_mm;
+}
+
+LayerShift find_layer_shift(const ComparisonMaps& maps, const JudgementMasks& masks, const GridGeometry& grid,
+                            const DefectOptions& options) {
+  const Registration whole = register_shift(maps, masks.registered, ShiftModel::Whole, grid, options);
+  const Registration ledge = register_shift(maps, masks.ledge_registered, ShiftModel::Ledge, grid, options);
   const bool by_ledge = ledge.accepted && (!whole.accepted || ledge.explained_mm3 > whole.explained_mm3);
-  const Registration& registration = by_ledge ? ledge : whole;
-  comparison.shift_mm = Eigen::Vector2d(registration.shift.dx, registration.shift.dy) * grid.cell_mm;
-  bool shifted = registration.accepted;
-  // A shift seen by its ledge: the offset, signed towards the ledge, and the distances off the walls it was seen on.
-  double ledge_offset = 0.0;
-  const cv::Mat1f* ledge_beyond = nullptr;
+  LayerShift shift;
+  shift.registration = by_ledge ? ledge : whole;
+  shift.shift_mm = Eigen::Vector2d(shift.registration.dx_cells, shift.registration.dy_cells) * grid.cell_mm;
+  shift.shifted = shift.registration.accepted;
   // Registration moves whole cells, and along the scan axis a cell is placed only to within a step: a shift along
   // it by less than a step shows instead as the ledge just off the walls facing the axis, or on slopes as the
   // model's slope times the shift. The deviation stays unshifted: neither the ledge nor such slopes are judged.
@@ -530,87 +519,98 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
     return axis == 0 ? Eigen::Vector2d(offset, 0.0) : Eigen::Vector2d(0.0, offset);
   };
   const auto try_ledge = [&](const cv::Mat1f& beyond, int axis) {
-    if (shifted || beyond.empty()) return;
-    ledge_offset = ledge_off_walls(measured, expected, part, checked_or_not, beyond, axis, options);
-    if (ledge_offset == 0.0) return;
-    shifted = true;
-    ledge_beyond = &beyond;
-    comparison.shift_mm = on_axis(axis, ledge_offset);
+    if (shift.shifted || beyond.empty()) return;
+    shift.ledge_offset_mm =
+        ledge_off_walls(maps.measured_mm, maps.expected_mm, masks.part, masks.checked_or_not, beyond, axis, options);
+    if (shift.ledge_offset_mm == 0.0) return;
+    shift.shifted = true;
+    shift.ledge_axis = axis;
+    shift.shift_mm = on_axis(axis, shift.ledge_offset_mm);
   };
-  try_ledge(beyond_wall_mm, options.scan_axis);
-  if (!shifted && !model_slope.empty()) {
-    cv::Mat1b on_part = part.clone();  // judged or not
-    if (!excess_only.empty()) on_part.setTo(0, excess_only);
-    const SlopeFit fit = fit_shift_on_slopes(measured, expected, on_part, model_slope, options);
+  try_ledge(maps.beyond_wall_mm, options.scan_axis);
+  if (!shift.shifted && !maps.model_slope.empty()) {
+    const double cell_area = grid.cell_mm * grid.cell_mm;
+    cv::Mat1b on_part = masks.part.clone();  // judged or not
+    if (!maps.excess_only.empty()) on_part.setTo(0, maps.excess_only);
+    const SlopeFit fit = fit_shift_on_slopes(maps.measured_mm, maps.expected_mm, on_part, maps.model_slope, options);
     // It must explain the slopes: most of their misfit, to within half the depth threshold, over at least five
     // times the smallest defect's area (a few cells on the flanks of an outline misfit by anything).
     const double explained_mm3 = (fit.cost_before - fit.cost_after) * fit.cells * cell_area;
     if (std::abs(fit.shift_mm) >= options.min_shift_mm && std::abs(fit.shift_mm) <= options.max_shift_mm &&
         fit.cells * cell_area >= 5 * options.min_area_mm2 && fit.cost_after < 0.5 * fit.cost_before &&
         fit.cost_after <= 0.5 * options.min_depth_mm && explained_mm3 >= options.min_area_mm2 * options.min_depth_mm) {
-      shifted = true;
-      comparison.shift_mm = on_axis(options.scan_axis, fit.shift_mm);
+      shift.shifted = true;
+      shift.shift_mm = on_axis(options.scan_axis, fit.shift_mm);
     }
   }
   // Across the scan axis registration places a shift to within a cell, but on a small part the cells near its walls,
   // which it leaves out, are most of what changed: the ledge off the walls facing that axis is then the shift.
-  try_ledge(beyond_wall_across_mm, 1 - options.scan_axis);
-  const int use_dx = registration.accepted ? registration.shift.dx : 0;
-  const int use_dy = registration.accepted ? registration.shift.dy : 0;
+  try_ledge(maps.beyond_wall_across_mm, 1 - options.scan_axis);
+  return shift;
+}
 
-  // Deviation (after the shift, so a shifted layer is not also reported as missing + excess crescents).
-  comparison.deviation_mm = cv::Mat1f(measured.size(), std::numeric_limits<float>::quiet_NaN());
+DeviationStatistics deviation_statistics(const ComparisonMaps& maps, const JudgementMasks& masks,
+                                         const Registration& registration, const GridGeometry& grid) {
+  const cv::Mat1f& measured = maps.measured_mm;
+  const double cell_area = grid.cell_mm * grid.cell_mm;
+  const int use_dx = registration.accepted ? registration.dx_cells : 0;
+  const int use_dy = registration.accepted ? registration.dy_cells : 0;
+  DeviationStatistics statistics;
+  statistics.deviation_mm = cv::Mat1f(measured.size(), std::numeric_limits<float>::quiet_NaN());
   int checked_cells = 0;
   int measured_cells = 0;
   std::vector<double> part_deviations;
   for (int row = 0; row < measured.rows; ++row) {
     for (int column = 0; column < measured.cols; ++column) {
-      if (comparison.checked(row, column) == 0) continue;
+      if (masks.checked(row, column) == 0) continue;
       ++checked_cells;
       if (!std::isfinite(measured(row, column))) continue;
       ++measured_cells;
       const float deviation =
-          measured(row, column) - shifted_expected(expected, row, column, use_dx, use_dy, registration.model);
-      comparison.deviation_mm(row, column) = deviation;
-      if (part(row, column) != 0 && judged(row, column) != 0) part_deviations.push_back(deviation);
+          measured(row, column) - shifted_expected(maps.expected_mm, row, column, use_dx, use_dy, registration.model);
+      statistics.deviation_mm(row, column) = deviation;
+      if (masks.part(row, column) != 0 && masks.judged(row, column) != 0) part_deviations.push_back(deviation);
     }
   }
-  comparison.coverage = checked_cells > 0 ? static_cast<double>(measured_cells) / checked_cells : 0.0;
-  const RobustStats stats = robust_stats(part_deviations);
-  comparison.median_deviation_mm = stats.count > 0 ? stats.median : 0.0;
+  statistics.coverage = checked_cells > 0 ? static_cast<double>(measured_cells) / checked_cells : 0.0;
+  statistics.part = robust_stats(part_deviations);
   std::vector<double> absolute = part_deviations;
   for (auto& value : absolute) value = std::abs(value);
-  comparison.median_abs_deviation_mm = absolute.empty() ? 0.0 : robust_stats(absolute).median;
-  cv::Mat1b surface = part & judged;  // the solid surface: judged part cells at least 1 mm inside
-  cv::erode(surface, surface, disc(static_cast<int>(std::lround(1.0 / grid.cell_mm))));
-  {
-    std::vector<double> on_surface = finite_values(comparison.deviation_mm, surface);
-    comparison.surface_area_mm2 = static_cast<double>(on_surface.size()) * cell_area;
-    if (!on_surface.empty()) {
-      comparison.surface_median_deviation_mm = robust_stats(on_surface).median;
-      for (double& value : on_surface) value = std::abs(value);
-      comparison.surface_median_abs_deviation_mm = robust_stats(on_surface).median;
-    }
+  statistics.median_abs_deviation_mm = absolute.empty() ? 0.0 : robust_stats(absolute).median;
+  statistics.measured_part_area_mm2 = static_cast<double>(part_deviations.size()) * cell_area;
+  statistics.surface = masks.part & masks.judged;  // the solid surface: judged part cells at least 1 mm inside
+  cv::erode(statistics.surface, statistics.surface, disc(static_cast<int>(std::lround(1.0 / grid.cell_mm))));
+  std::vector<double> on_surface = finite_values(statistics.deviation_mm, statistics.surface);
+  statistics.surface_area_mm2 = static_cast<double>(on_surface.size()) * cell_area;
+  if (!on_surface.empty()) {
+    statistics.surface_median_deviation_mm = robust_stats(on_surface).median;
+    for (double& value : on_surface) value = std::abs(value);
+    statistics.surface_median_abs_deviation_mm = robust_stats(on_surface).median;
   }
+  return statistics;
+}
 
-  if (shifted) {
-    Defect defect = over_box_of(part, DefectType::LayerShift, grid);
-    defect.shift_mm = comparison.shift_mm;
-    defect.area_mm2 = cv::countNonZero(part) * cell_area;
-    defect.max_deviation_mm = comparison.shift_mm.norm();
-    defect.mean_deviation_mm = comparison.shift_mm.norm();
-    defect.centroid_mm += comparison.shift_mm;
-    comparison.defects.push_back(defect);
-  }
+Defect layer_shift_defect(const cv::Mat1b& part, const Eigen::Vector2d& shift_mm, const GridGeometry& grid) {
+  Defect defect = over_box_of(part, DefectType::LayerShift, grid);
+  defect.shift_mm = shift_mm;
+  defect.area_mm2 = cv::countNonZero(part) * (grid.cell_mm * grid.cell_mm);
+  defect.max_deviation_mm = shift_mm.norm();
+  defect.mean_deviation_mm = shift_mm.norm();
+  defect.centroid_mm += shift_mm;
+  return defect;
+}
 
-  // A detached part: the bare bed shows through most of the part's measured footprint, the cells of sparse
-  // infill included (a gap in it never reaches the bed). Then the missing regions are that one defect.
+std::optional<Defect> detached_part(const ComparisonMaps& maps, const JudgementMasks& masks,
+                                    const cv::Mat1f& deviation_mm, const GridGeometry& grid,
+                                    const DefectOptions& options) {
+  const cv::Mat1f& measured = maps.measured_mm;
+  const double cell_area = grid.cell_mm * grid.cell_mm;
   cv::Mat1b on_bed(measured.size(), static_cast<std::uint8_t>(0));
   int footprint_measured = 0;
   for (int row = 0; row < measured.rows; ++row) {
     for (int column = 0; column < measured.cols; ++column) {
-      if (part(row, column) == 0 || comparison.checked(row, column) == 0) continue;
-      const float deviation = comparison.deviation_mm(row, column);
+      if (masks.part(row, column) == 0 || masks.checked(row, column) == 0) continue;
+      const float deviation = deviation_mm(row, column);
       if (!std::isfinite(deviation)) continue;
       ++footprint_measured;
       if (measured(row, column) <= options.bed_level_mm && deviation <= -options.min_depth_mm)
@@ -618,124 +618,195 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
     }
   }
   const int on_bed_cells = cv::countNonZero(on_bed);
-  const bool detached = on_bed_cells * cell_area >= options.min_area_mm2 &&
-                        on_bed_cells >= options.detached_fraction * footprint_measured;
-  if (detached) {
-    Defect defect;
-    defect.type = DefectType::DetachedPart;
-    const cv::Rect box = cv::boundingRect(on_bed);
-    defect.bbox_mm = bbox_of(box, grid);
-    defect.area_mm2 = on_bed_cells * cell_area;
-    const cv::Moments moments = cv::moments(on_bed, true);
-    defect.centroid_mm =
-        grid.origin_mm + Eigen::Vector2d(moments.m10 / moments.m00, moments.m01 / moments.m00) * grid.cell_mm;
-    double sum = 0.0;
-    for (int row = box.y; row < box.y + box.height; ++row) {
-      for (int column = box.x; column < box.x + box.width; ++column) {
-        if (on_bed(row, column) == 0) continue;
-        const float deviation = comparison.deviation_mm(row, column);
-        sum += deviation;
-        if (deviation < defect.max_deviation_mm) defect.max_deviation_mm = deviation;
-      }
+  if (!(on_bed_cells * cell_area >= options.min_area_mm2 &&
+        on_bed_cells >= options.detached_fraction * footprint_measured))
+    return std::nullopt;
+  Defect defect;
+  defect.type = DefectType::DetachedPart;
+  const cv::Rect box = cv::boundingRect(on_bed);
+  defect.bbox_mm = bbox_of(box, grid);
+  defect.area_mm2 = on_bed_cells * cell_area;
+  const cv::Moments moments = cv::moments(on_bed, true);
+  defect.centroid_mm =
+      grid.origin_mm + Eigen::Vector2d(moments.m10 / moments.m00, moments.m01 / moments.m00) * grid.cell_mm;
+  double sum = 0.0;
+  for (int row = box.y; row < box.y + box.height; ++row) {
+    for (int column = box.x; column < box.x + box.width; ++column) {
+      if (on_bed(row, column) == 0) continue;
+      const float deviation = deviation_mm(row, column);
+      sum += deviation;
+      if (deviation < defect.max_deviation_mm) defect.max_deviation_mm = deviation;
     }
-    defect.mean_deviation_mm = sum / on_bed_cells;
-    comparison.defects.push_back(defect);
   }
+  defect.mean_deviation_mm = sum / on_bed_cells;
+  return defect;
+}
 
-  // Connected regions beyond the thresholds.
-  cv::Mat1b low(measured.size(), static_cast<std::uint8_t>(0));
-  cv::Mat1b high(measured.size(), static_cast<std::uint8_t>(0));
-  for (int row = 0; row < measured.rows; ++row) {
-    for (int column = 0; column < measured.cols; ++column) {
-      const float deviation = comparison.deviation_mm(row, column);
+namespace {
+
+// One region beyond a threshold as a defect of its kind; nullopt for the ledge of a shift (`ledge_beyond`, signed
+// towards the ledge by `ledge_offset_mm`), which is reported as that shift.
+std::optional<Defect> classified(Region& region, bool missing, const ComparisonMaps& maps, const cv::Mat1b& part,
+                                 const cv::Mat1b& inner, const cv::Mat1f& deviation_mm, const cv::Mat1f& ledge_beyond,
+                                 double ledge_offset_mm, double measured_part_area_mm2, const DefectOptions& options) {
+  Defect& defect = region.defect;
+  double sum = 0.0;
+  double measured_sum = 0.0;
+  const int cells = static_cast<int>(region.cells.size());
+  int on_edge = 0;
+  int inside = 0;
+  int ledge_cells = 0;  // off the model on the side of a shift's ledge
+  const bool by_ledge = !ledge_beyond.empty();
+  for (const cv::Point& cell : region.cells) {
+    const float deviation = deviation_mm(cell.y, cell.x);
+    sum += deviation;
+    measured_sum += maps.measured_mm(cell.y, cell.x);
+    if (std::abs(deviation) > std::abs(defect.max_deviation_mm)) defect.max_deviation_mm = deviation;
+    if (part(cell.y, cell.x) != 0) {
+      ++inside;
+      if (inner(cell.y, cell.x) == 0) ++on_edge;
+    } else if (by_ledge) {
+      const float beyond = ledge_beyond(cell.y, cell.x);
+      if (std::isfinite(beyond) && beyond * ledge_offset_mm > 0 && std::abs(beyond) <= options.max_shift_mm)
+        ++ledge_cells;
+    }
+  }
+  defect.mean_deviation_mm = sum / std::max(cells, 1);
+  if (missing && defect.area_mm2 >= options.detached_fraction * measured_part_area_mm2) {
+    // Most of the part is low: gone (the bed shows through) or uniformly too low.
+    defect.type = measured_sum / std::max(cells, 1) <= 0.5 ? DefectType::DetachedPart : DefectType::HeightDrift;
+  } else if (missing) {
+    defect.type = DefectType::MissingMaterial;
+  } else if (by_ledge && ledge_cells >= 0.8 * cells) {
+    return std::nullopt;  // the ledge of the shift, reported as that
+  } else {
+    // Lifted edges: excess that lies inside the part, along its outline.
+    const bool along_edge = inside >= 0.8 * cells && on_edge >= 0.6 * cells;
+    defect.type = along_edge ? DefectType::Warping : DefectType::Excess;
+  }
+  return defect;
+}
+
+}  // namespace
+
+ThresholdRegions classify_regions(const ComparisonMaps& maps, const JudgementMasks& masks,
+                                  const DeviationStatistics& statistics, const LayerShift& shift, bool detached,
+                                  const GridGeometry& grid, const DefectOptions& options) {
+  const cv::Mat1f& deviation_mm = statistics.deviation_mm;
+  ThresholdRegions regions;
+  regions.low = cv::Mat1b(deviation_mm.size(), static_cast<std::uint8_t>(0));
+  regions.high = cv::Mat1b(deviation_mm.size(), static_cast<std::uint8_t>(0));
+  for (int row = 0; row < deviation_mm.rows; ++row) {
+    for (int column = 0; column < deviation_mm.cols; ++column) {
+      const float deviation = deviation_mm(row, column);
       if (!std::isfinite(deviation)) continue;
-      if (deviation <= -options.min_depth_mm && part(row, column) != 0 && judged(row, column) != 0) low(row, column) = 255;
-      if (deviation >= options.min_excess_mm) high(row, column) = 255;
+      if (deviation <= -options.min_depth_mm && masks.part(row, column) != 0 && masks.judged(row, column) != 0)
+        regions.low(row, column) = 255;
+      if (deviation >= options.min_excess_mm) regions.high(row, column) = 255;
     }
   }
   cv::Mat1b inner;
-  cv::erode(part, inner, disc(static_cast<int>(std::lround(1.5 / grid.cell_mm))));
-  const double measured_part_area = static_cast<double>(part_deviations.size()) * cell_area;
+  cv::erode(masks.part, inner, disc(static_cast<int>(std::lround(1.5 / grid.cell_mm))));
+  const cv::Mat1f& ledge_beyond = shift.ledge_beyond(maps, options);
   const auto add_regions = [&](const cv::Mat1b& mask, bool missing) {
     for (Region& region : regions_of(mask, options.min_area_mm2, DefectType::MissingMaterial, grid)) {
-      Defect& defect = region.defect;
-      double sum = 0.0;
-      double measured_sum = 0.0;
-      const int cells = static_cast<int>(region.cells.size());
-      int on_edge = 0;
-      int inside = 0;
-      int ledge_cells = 0;  // off the model on the side of a shift's ledge
-      for (const cv::Point& cell : region.cells) {
-        const float deviation = comparison.deviation_mm(cell.y, cell.x);
-        sum += deviation;
-        measured_sum += measured(cell.y, cell.x);
-        if (std::abs(deviation) > std::abs(defect.max_deviation_mm)) defect.max_deviation_mm = deviation;
-        if (part(cell.y, cell.x) != 0) {
-          ++inside;
-          if (inner(cell.y, cell.x) == 0) ++on_edge;
-        } else if (ledge_beyond != nullptr) {
-          const float beyond = (*ledge_beyond)(cell.y, cell.x);
-          if (std::isfinite(beyond) && beyond * ledge_offset > 0 && std::abs(beyond) <= options.max_shift_mm)
-            ++ledge_cells;
-        }
-      }
-      defect.mean_deviation_mm = sum / std::max(cells, 1);
-      if (missing && defect.area_mm2 >= options.detached_fraction * measured_part_area) {
-        // Most of the part is low: gone (the bed shows through) or uniformly too low.
-        defect.type = measured_sum / std::max(cells, 1) <= 0.5 ? DefectType::DetachedPart : DefectType::HeightDrift;
-      } else if (missing) {
-        defect.type = DefectType::MissingMaterial;
-      } else if (ledge_beyond != nullptr && ledge_cells >= 0.8 * cells) {
-        continue;  // the ledge of the shift, reported as that
-      } else {
-        // Lifted edges: excess that lies inside the part, along its outline.
-        const bool along_edge = inside >= 0.8 * cells && on_edge >= 0.6 * cells;
-        defect.type = along_edge ? DefectType::Warping : DefectType::Excess;
-      }
-      comparison.defects.push_back(defect);
+      if (auto defect = classified(region, missing, maps, masks.part, inner, deviation_mm, ledge_beyond,
+                                   shift.ledge_offset_mm, statistics.measured_part_area_mm2, options))
+        regions.defects.push_back(*defect);
     }
   };
-  if (!detached) add_regions(low, true);
-  add_regions(high, false);
+  if (!detached) add_regions(regions.low, true);
+  add_regions(regions.high, false);
+  return regions;
+}
 
-  // Under-extrusion: a wide, shallow dip of the judged part, taken against the part's median (a uniform offset is
-  // a height drift), away from holes (reported or too small: a dip around them is theirs, e.g. the gaps a bridge
-  // leaves over sparse infill) and from excess (a blob's foot is not under-extruded).
-  if (!detached && stats.count > 0) {
-    cv::Mat1b eligible(measured.size(), static_cast<std::uint8_t>(0));
-    for (int row = 0; row < measured.rows; ++row) {
-      for (int column = 0; column < measured.cols; ++column) {
-        if (part(row, column) != 0 && judged(row, column) != 0 && std::isfinite(comparison.deviation_mm(row, column)))
-          eligible(row, column) = 255;
-      }
+std::vector<Defect> under_extrusion(const cv::Mat1f& deviation_mm, const JudgementMasks& masks, const cv::Mat1b& away,
+                                    const DeviationStatistics& statistics, const GridGeometry& grid,
+                                    const DefectOptions& options) {
+  cv::Mat1b eligible(deviation_mm.size(), static_cast<std::uint8_t>(0));
+  for (int row = 0; row < deviation_mm.rows; ++row) {
+    for (int column = 0; column < deviation_mm.cols; ++column) {
+      if (masks.part(row, column) != 0 && masks.judged(row, column) != 0 && std::isfinite(deviation_mm(row, column)))
+        eligible(row, column) = 255;
     }
-    cv::Mat1b away = low | high;
-    cv::dilate(away, away, disc(static_cast<int>(std::lround(options.under_extrusion_window_mm / grid.cell_mm))));
-    eligible.setTo(0, away);
-    std::vector<Defect> dips = under_extrusion_regions(comparison.deviation_mm, eligible, stats.median, grid, options);
-    // A part whose whole top is thin has no dip against its own median; its solid surface reads low against the
-    // earlier layers' instead (short of a height drift, which the whole part's median reaches).
-    if (dips.empty() && std::abs(stats.median) < options.drift_threshold_mm) {
-      if (auto whole = whole_surface_dip(comparison.deviation_mm, surface & eligible, grid, options))
-        dips.push_back(*whole);
-    }
-    comparison.defects.insert(comparison.defects.end(), dips.begin(), dips.end());
   }
+  cv::Mat1b near_away;
+  cv::dilate(away, near_away, disc(static_cast<int>(std::lround(options.under_extrusion_window_mm / grid.cell_mm))));
+  eligible.setTo(0, near_away);
+  std::vector<Defect> dips = under_extrusion_regions(deviation_mm, eligible, statistics.part.median, grid, options);
+  // A part whose whole top is thin has no dip against its own median; its solid surface reads low against the
+  // earlier layers' instead (short of a height drift, which the whole part's median reaches).
+  if (dips.empty() && std::abs(statistics.part.median) < options.drift_threshold_mm) {
+    if (auto whole = whole_surface_dip(deviation_mm, statistics.surface & eligible, grid, options))
+      dips.push_back(*whole);
+  }
+  return dips;
+}
 
-  // A uniform offset over the whole part that no region explains: the part grows too low or too high.
-  const bool region_explains = std::any_of(comparison.defects.begin(), comparison.defects.end(), [&](const Defect& d) {
-    return d.type == DefectType::DetachedPart || d.type == DefectType::HeightDrift || d.area_mm2 >= 0.5 * measured_part_area;
+std::optional<Defect> height_drift(const std::vector<Defect>& found, const DeviationStatistics& statistics,
+                                   const cv::Mat1b& part, const GridGeometry& grid, const DefectOptions& options) {
+  const double measured_part_area = statistics.measured_part_area_mm2;
+  const double median = statistics.part.median;
+  const bool region_explains = std::any_of(found.begin(), found.end(), [&](const Defect& d) {
+    return d.type == DefectType::DetachedPart || d.type == DefectType::HeightDrift ||
+           d.area_mm2 >= 0.5 * measured_part_area;
   });
   // Judged over at least min_area_mm2, like any region: the median of a few cells is no drift of the part.
-  if (stats.count > 0 && measured_part_area >= options.min_area_mm2 &&
-      std::abs(stats.median) >= options.drift_threshold_mm && !region_explains) {
-    Defect defect = over_box_of(part, DefectType::HeightDrift, grid);
-    defect.area_mm2 = measured_part_area;
-    defect.max_deviation_mm = stats.median;
-    defect.mean_deviation_mm = stats.median;
-    comparison.defects.push_back(defect);
+  if (!(statistics.part.count > 0 && measured_part_area >= options.min_area_mm2 &&
+        std::abs(median) >= options.drift_threshold_mm && !region_explains))
+    return std::nullopt;
+  Defect defect = over_box_of(part, DefectType::HeightDrift, grid);
+  defect.area_mm2 = measured_part_area;
+  defect.max_deviation_mm = median;
+  defect.mean_deviation_mm = median;
+  return defect;
+}
+
+LayerComparison compare_layer(const ComparisonMaps& maps, const GridGeometry& grid, const DefectOptions& options) {
+  if (const auto problem = options.check(); !problem.empty()) throw DataError(problem);
+  if (const auto problem = maps.check(); !problem.empty()) throw DataError(problem);
+  if (!(grid.cell_mm > 0)) throw DataError("compare_layer: cell_mm must be > 0");
+
+  const JudgementMasks masks = judgement_masks(maps, grid, options);
+  const LayerShift shift = find_layer_shift(maps, masks, grid, options);
+  const DeviationStatistics statistics = deviation_statistics(maps, masks, shift.registration, grid);
+  LayerComparison comparison;
+  comparison.deviation_mm = statistics.deviation_mm;
+  comparison.checked = masks.checked;
+  comparison.coverage = statistics.coverage;
+  comparison.median_deviation_mm = statistics.part.count > 0 ? statistics.part.median : 0.0;
+  comparison.median_abs_deviation_mm = statistics.median_abs_deviation_mm;
+  comparison.surface_median_abs_deviation_mm = statistics.surface_median_abs_deviation_mm;
+  comparison.surface_median_deviation_mm = statistics.surface_median_deviation_mm;
+  comparison.surface_area_mm2 = statistics.surface_area_mm2;
+  comparison.shift_mm = shift.shift_mm;
+
+  std::vector<Defect>& defects = comparison.defects;
+  if (shift.shifted) defects.push_back(layer_shift_defect(masks.part, shift.shift_mm, grid));
+  // A detached part: then the missing regions are that one defect.
+  const std::optional<Defect> detached = detached_part(maps, masks, statistics.deviation_mm, grid, options);
+  if (detached) defects.push_back(*detached);
+  const ThresholdRegions regions =
+      classify_regions(maps, masks, statistics, shift, detached.has_value(), grid, options);
+  defects.insert(defects.end(), regions.defects.begin(), regions.defects.end());
+  if (!detached && statistics.part.count > 0) {
+    const std::vector<Defect> dips =
+        under_extrusion(statistics.deviation_mm, masks, regions.low | regions.high, statistics, grid, options);
+    defects.insert(defects.end(), dips.begin(), dips.end());
   }
+  // A uniform offset over the whole part that no region explains: the part grows too low or too high.
+  if (auto drift = height_drift(defects, statistics, masks.part, grid, options)) defects.push_back(*drift);
   return comparison;
+}
+
+LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
+                              const DefectOptions& options, const cv::Mat1b& expected_footprint,
+                              const cv::Mat1b& not_judged, const cv::Mat1b& excess_only,
+                              const cv::Mat1f& beyond_wall_mm, const cv::Mat1f& model_slope,
+                              const cv::Mat1f& beyond_wall_across_mm) {
+  return compare_layer(ComparisonMaps{measured, expected, expected_footprint, not_judged, excess_only, beyond_wall_mm,
+                                      model_slope, beyond_wall_across_mm},
+                       grid, options);
 }
 
 double surface_baseline_of(const LayerComparison& comparison, const DefectOptions& options) {

@@ -13,6 +13,8 @@
 #include <string>
 #include <vector>
 
+#include "layerscan/inspect/grid.h"
+
 namespace layerscan::inspect {
 
 enum class DefectType { MissingMaterial, UnderExtrusion, Excess, LayerShift, Warping, DetachedPart, HeightDrift };
@@ -82,15 +84,6 @@ struct Defect {
   Eigen::Vector2d shift_mm{0, 0};  // LayerShift: the offset of the measured footprint
 };
 
-// A grid in bed millimetres shared by the measured and expected maps: cell (row, column) has its centre at
-// origin + (column, row) * cell_mm.
-struct GridGeometry {
-  Eigen::Vector2d origin_mm{0, 0};
-  double cell_mm = 0.2;
-
-  Eigen::Vector2d centre_of(int row, int column) const { return origin_mm + Eigen::Vector2d(column, row) * cell_mm; }
-};
-
 struct LayerComparison {
   cv::Mat1f deviation_mm;   // measured - expected; NaN where unmeasured or outside part + margin
   cv::Mat1b checked;        // 255 where the cell belongs to the part or its margin (judged, or checked for excess)
@@ -107,21 +100,39 @@ struct LayerComparison {
   std::vector<Defect> defects;
 };
 
-// `measured` and `expected` share `grid` and size; NaN marks unmeasured (measured) / no material (expected).
-// `expected_footprint` (optional, same size, 255 = part) defaults to the cells where expected is finite and
-// above zero. `not_judged` (optional, 255 = skip) removes cells from the check altogether (e.g. cells on a wall
-// the scan cannot place): they count neither for coverage nor for defects (those on a slope, away from any
-// step of `expected`, still take part in the layer-shift registration). `excess_only` (optional) marks cells
-// whose expected height is uncertain, e.g. the gaps a slicer leaves in sparse infill: they are checked for excess
-// (a blob is a blob) but never for missing material, and take no part in the registration or the statistics.
-// `beyond_wall_mm` (optional, NaN elsewhere): for measured cells whose sample lies off the model near a wall facing
-// the scan axis, the sample's signed distance from that wall along the axis (> 0: on the wall's + side;
-// ExpectedLayer::beyond_wall_mm). `model_slope` (optional, NaN elsewhere): for measured cells on the model, its
-// slope along the scan axis at the sample (ExpectedLayer::model_slope). They find the shifts along that axis that
-// registration, which moves whole cells, cannot place to within a step. `beyond_wall_across_mm` (optional): the
-// same distances across the scan axis (ExpectedLayer::beyond_wall_across_mm), for a shift of a part too small for
+// The maps of one layer that compare_layer judges, all of one size on one grid (the optional ones may be empty).
+// `measured_mm` and `expected_mm`: NaN marks unmeasured (measured) / no material (expected). `footprint` (255 =
+// part) defaults to the cells where expected is finite and above zero. `not_judged` (255 = skip) removes cells from
+// the check altogether (e.g. cells on a wall the scan cannot place): they count neither for coverage nor for defects
+// (those on a slope, away from any step of `expected`, still take part in the layer-shift registration).
+// `excess_only` marks cells whose expected height is uncertain, e.g. the gaps a slicer leaves in sparse infill:
+// they are checked for excess (a blob is a blob) but never for missing material, and take no part in the
+// registration or the statistics. `beyond_wall_mm` (NaN elsewhere): for measured cells whose sample lies off the
+// model near a wall facing the scan axis, the sample's signed distance from that wall along the axis (> 0: on the
+// wall's + side; ExpectedLayer::beyond_wall_mm). `model_slope` (NaN elsewhere): for measured cells on the model,
+// its slope along the scan axis at the sample (ExpectedLayer::model_slope). They find the shifts along that axis
+// that registration, which moves whole cells, cannot place to within a step. `beyond_wall_across_mm`: the same
+// distances across the scan axis (ExpectedLayer::beyond_wall_across_mm), for a shift of a part too small for
 // registration to see.
+struct ComparisonMaps {
+  cv::Mat1f measured_mm;
+  cv::Mat1f expected_mm;
+  cv::Mat1b footprint;
+  cv::Mat1b not_judged;
+  cv::Mat1b excess_only;
+  cv::Mat1f beyond_wall_mm;
+  cv::Mat1f model_slope;
+  cv::Mat1f beyond_wall_across_mm;
+
+  std::string check() const;  // "" or what does not fit
+};
+
+// The comparison of one layer, in named stages (comparison_stages.h): judgement masks, registration, deviation
+// statistics, detached part, region classification, under-extrusion, height drift.
 // Throws DataError on size mismatch or bad options.
+LayerComparison compare_layer(const ComparisonMaps& maps, const GridGeometry& grid, const DefectOptions& options);
+
+// The same with the maps as positional arguments (ComparisonMaps in that order).
 LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
                               const DefectOptions& options, const cv::Mat1b& expected_footprint = cv::Mat1b(),
                               const cv::Mat1b& not_judged = cv::Mat1b(), const cv::Mat1b& excess_only = cv::Mat1b(),
