@@ -193,15 +193,13 @@ struct PrintJob::Impl {
   int frames_unreadable_in_layer = 0;
   std::optional<inspect::ToolpathRaster> raster;
   int raster_layers = 0;  // layers 0..raster_layers-1 are in the raster
-  // The part's solid surface against the model on the first layer that had one and no defect, its bottom layers
-  // as a rule (NaN: none yet): a whole top that reads lower than that is under-extruded. Kept, not followed: an
-  // under-extrusion grows a few hundredths of a mm a layer (DefectOptions::surface_baseline_mm).
-  double surface_baseline_mm = std::numeric_limits<double>::quiet_NaN();
+  // The layer pipeline, made on the first scanned layer; it keeps the part's solid-surface baseline and the defect
+  // tracks across layers.
+  std::optional<inspect::LayerInspector> inspector;
   std::atomic<bool> defect_found{false};
   std::atomic<int> layers_scanned{0};
   std::atomic<int> layers_unscanned{0};
   std::vector<std::string> defect_lines;  // worker writes, read after join
-  std::vector<PrintJobResult::DefectTrack> defect_tracks;
   int defect_count = 0;
   double scan_seconds_total = 0.0;
   std::string worker_failure;
@@ -230,6 +228,7 @@ struct PrintJob::Impl {
   void process(FrameItem& item);
   void finish_scan(const ScanEndItem& item);
   inspect::GridGeometry grid_for_layer(int layer, int& rows, int& columns) const;
+  inspect::LayerInspectorOptions inspector_options() const;
   void push(WorkItem item) {
     {
       std::lock_guard lock(mutex);
@@ -341,6 +340,21 @@ inspect::GridGeometry PrintJob::Impl::grid_for_layer(int layer, int& rows, int& 
                           columns);
 }
 
+inspect::LayerInspectorOptions PrintJob::Impl::inspector_options() const {
+  inspect::LayerInspectorOptions options;
+  options.expected.scan_axis = settings.injection.plan.scan_axis == gcode::kX ? 0 : 1;
+  options.expected.edge_tolerance_mm = std::max(0.4, settings.injection.plan.step_mm * 0.4);
+  options.defects = settings.defects;
+  options.defects.scan_step_mm = settings.injection.plan.step_mm;
+  options.defects.scan_axis = options.expected.scan_axis;
+  // The part's solid surface against the model on the first layer that had one and no defect, its bottom layers
+  // as a rule: a whole top that reads lower than that is under-extruded. Kept, not followed: an under-extrusion
+  // grows a few hundredths of a mm a layer (DefectOptions::surface_baseline_mm).
+  options.defects.surface_baseline_mm = std::numeric_limits<double>::quiet_NaN();
+  options.bed_drift_limit_mm = settings.reference_drift_limit_mm;
+  return options;
+}
+
 void PrintJob::Impl::work() {
   for (;;) {
     WorkItem item;
@@ -419,8 +433,8 @@ void PrintJob::Impl::finish_scan(const ScanEndItem& item) {
     return;
   }
   result.scanned = true;
-  result.grid = sampler->grid();
-  result.measured_mm = sampler->heights(bed ? &*bed : nullptr);
+  const inspect::MeasuredSurface measured{sampler->grid(), sampler->heights(bed ? &*bed : nullptr),
+                                          sampler->sample_positions()};
   if (!bed) result.notes.push_back("no bed reference: heights are relative to the nominal bed plane");
 
   // What should be there: the model up to this layer, and where the G-code laid material.
@@ -442,74 +456,23 @@ void PrintJob::Impl::finish_scan(const ScanEndItem& item) {
                           std::max(0.1, width - 2.0 * settings.bead_flank_mm));
     }
   }
-  inspect::ExpectedLayerOptions expected_options;
-  expected_options.scan_axis = settings.injection.plan.scan_axis == gcode::kX ? 0 : 1;
-  expected_options.edge_tolerance_mm = std::max(0.4, settings.injection.plan.step_mm * 0.4);
-  const inspect::ExpectedLayer expected =
-      model ? inspect::expected_for_layer(*model, *raster, result.grid, sampler->sample_positions(), result.z_mm,
-                                          std::max(layer.height_mm, 0.05), expected_options)
-            : inspect::expected_from_toolpaths(*raster, result.grid, sampler->sample_positions());
-  result.expected_mm = expected.expected_mm;
-  result.not_judged = expected.not_judged | expected.excess_only;  // hatched in the pictures: not judged for missing
-  inspect::DefectOptions defect_options = settings.defects;
-  defect_options.scan_step_mm = settings.injection.plan.step_mm;
-  defect_options.scan_axis = expected_options.scan_axis;
-  defect_options.surface_baseline_mm = surface_baseline_mm;
-  result.comparison = inspect::compare_layer(result.measured_mm, expected.expected_mm, result.grid, defect_options,
-                                             expected.footprint, expected.not_judged, expected.excess_only,
-                                             expected.beyond_wall_mm, expected.model_slope,
-                                             expected.beyond_wall_across_mm);
-  if (!std::isfinite(surface_baseline_mm))
-    surface_baseline_mm = inspect::surface_baseline_of(result.comparison, defect_options);
-
-  // The bare bed around the part should read 0: a reused reference that drifted shows here first.
-  std::vector<double> bed_cells;
-  for (int row = 0; row < result.measured_mm.rows; ++row) {
-    for (int column = 0; column < result.measured_mm.cols; ++column) {
-      if (std::isfinite(result.measured_mm(row, column)) && !std::isfinite(expected.expected_mm(row, column)) &&
-          expected.footprint(row, column) == 0) {
-        bed_cells.push_back(result.measured_mm(row, column));
-      }
-    }
-  }
-  if (bed_cells.size() > 50) {
-    std::nth_element(bed_cells.begin(), bed_cells.begin() + static_cast<std::ptrdiff_t>(bed_cells.size() / 2),
-                     bed_cells.end());
-    const double bed_offset = bed_cells[bed_cells.size() / 2];
-    if (std::abs(bed_offset) > settings.reference_drift_limit_mm) {
-      result.notes.push_back("the bare bed around the part reads " + gcode::format_fixed(bed_offset, 3) +
-                             " mm: the bed reference may have drifted (re-scan it)");
-    }
-  }
+  if (!inspector) inspector.emplace(inspector_options());
+  const inspect::ExpectedLayer expected = inspector->expected_surface(model ? &*model : nullptr, *raster, measured,
+                                                                      result.z_mm, std::max(layer.height_mm, 0.05));
+  const std::vector<bool> fresh = inspector->inspect(measured, expected, result);
   ++layers_scanned;
-  for (const auto& defect : result.comparison.defects) {
+  for (std::size_t i = 0; i < result.comparison.defects.size(); ++i) {
+    const inspect::Defect& defect = result.comparison.defects[i];
     ++defect_count;
     char line[256];
     std::snprintf(line, sizeof line, "layer %d (z %.2f): %s at (%.1f, %.1f) %.1f mm2 %+.2f mm", result.index,
                   result.z_mm, inspect::to_string(defect.type).c_str(), defect.centroid_mm.x(), defect.centroid_mm.y(),
                   defect.area_mm2, defect.max_deviation_mm);
     defect_lines.emplace_back(line);
-    const std::string type = inspect::to_string(defect.type);
-    auto track = std::find_if(defect_tracks.begin(), defect_tracks.end(), [&](const PrintJobResult::DefectTrack& t) {
-      return t.type == type && (t.centroid_mm - defect.centroid_mm).norm() <= 3.0;
-    });
-    if (track == defect_tracks.end()) {
+    if (fresh[i]) {
       spdlog::warn("defect: {}", line);
-      PrintJobResult::DefectTrack fresh;
-      fresh.type = type;
-      fresh.first_layer = result.index;
-      fresh.first_z_mm = result.z_mm;
-      defect_tracks.push_back(fresh);
-      track = defect_tracks.end() - 1;
     } else {
       spdlog::debug("defect still there: {}", line);
-    }
-    if (track->last_layer != result.index || track->layers == 0) ++track->layers;
-    track->last_layer = result.index;
-    track->centroid_mm = defect.centroid_mm;
-    track->max_area_mm2 = std::max(track->max_area_mm2, defect.area_mm2);
-    if (std::abs(defect.max_deviation_mm) > std::abs(track->worst_deviation_mm)) {
-      track->worst_deviation_mm = defect.max_deviation_mm;
     }
   }
   if (!result.comparison.defects.empty()) defect_found = true;
@@ -604,7 +567,7 @@ PrintJobResult PrintJob::Impl::conclude(double print_seconds, int layers_printed
   result.layers_unscanned = layers_unscanned;
   result.defects = defect_count;
   result.defect_lines = defect_lines;
-  result.defect_tracks = defect_tracks;
+  if (inspector) result.defect_tracks = inspector->tracker().tracks();
   result.estimated_print_s = estimate.print_s;
   result.estimated_scan_s = estimate.scan_s;
   return result;

@@ -18,6 +18,7 @@
 #include "layerscan/daemon/scan_setup.h"
 #include "layerscan/inspect/deviation.h"
 #include "layerscan/inspect/job_report.h"
+#include "layerscan/inspect/layer_inspector.h"
 #include "layerscan/inspect/model.h"
 #include "layerscan/inspect/model_registration.h"
 #include "layerscan/inspect/replay.h"
@@ -80,18 +81,6 @@ std::string local_time_iso() {
   char text[32];
   std::strftime(text, sizeof(text), "%Y-%m-%dT%H:%M:%S", &local);
   return text;
-}
-
-// Cells whose 3 x 3 neighbourhood in the expected map (bed where there is no material) spans more than `step_mm`:
-// a vertical wall runs through them, and a measured cell there mixes top and bed, so it cannot be judged.
-cv::Mat1b wall_cells(const cv::Mat1f& expected, double step_mm) {
-  cv::Mat1f surface = expected.clone();
-  cv::patchNaNs(surface, 0.0);
-  cv::Mat1f highest, lowest;
-  const cv::Mat kernel = cv::getStructuringElement(cv::MORPH_RECT, cv::Size(3, 3));
-  cv::dilate(surface, highest, kernel, cv::Point(-1, -1), 1, cv::BORDER_REPLICATE);
-  cv::erode(surface, lowest, kernel, cv::Point(-1, -1), 1, cv::BORDER_REPLICATE);
-  return (highest - lowest) > step_mm;
 }
 
 // The scan against the model, computed but not yet written: the job report's one layer and its header.
@@ -164,14 +153,15 @@ ModelCheck check_against_model(const inspect::ReplayResult& result, const inspec
   layer.z_mm = top_mm;
   layer.scanned = true;
   layer.frames = static_cast<int>(result.pairing.count);
-  layer.grid.origin_mm = grid_map.origin_mm;
-  layer.grid.cell_mm = grid_map.cell_mm;
-  layer.measured_mm = grid_map.height_mm;
-  layer.expected_mm = model.expected_heights(grid_map.origin_mm, grid_map.cell_mm, grid_map.height_mm.cols,
-                                             grid_map.height_mm.rows, top_mm + 1.0);
-  layer.not_judged = wall_cells(layer.expected_mm, defect_options.min_depth_mm);
-  layer.comparison = inspect::compare_layer(layer.measured_mm, layer.expected_mm, layer.grid, defect_options,
-                                            cv::Mat1b(), layer.not_judged);
+  const inspect::MeasuredSurface measured{{grid_map.origin_mm, grid_map.cell_mm}, grid_map.height_mm, {}};
+  // The cells along the part's vertical walls are not judged.
+  const inspect::ExpectedLayer expected = inspect::expected_from_heights(
+      model.expected_heights(grid_map.origin_mm, grid_map.cell_mm, grid_map.height_mm.cols, grid_map.height_mm.rows,
+                             top_mm + 1.0),
+      defect_options.min_depth_mm);
+  inspect::LayerInspectorOptions inspector_options;
+  inspector_options.defects = defect_options;
+  inspect::LayerInspector(inspector_options).inspect(measured, expected, layer);
   {
     std::string note = std::to_string(cv::countNonZero(layer.not_judged));
     note += " cells along vertical walls are not judged (a ";

@@ -27,6 +27,7 @@
 #include "layerscan/gcode/machine_state.h"
 #include "layerscan/inspect/deviation.h"
 #include "layerscan/inspect/job_report.h"
+#include "layerscan/inspect/layer_inspector.h"
 #include "layerscan/inspect/model.h"
 #include "layerscan/inspect/scanner_profile.h"
 #include "layerscan/printer/camera.h"
@@ -152,16 +153,7 @@ struct PrintJobResult {
   int defects = 0;
   std::vector<std::string> defect_lines;  // "layer 7 (z 2.40): missing_material at (104.2, 98.7) 4.1 mm2 -0.92 mm"
   // The same defect seen on consecutive scans (same type, centroid within 3 mm) as one entry.
-  struct DefectTrack {
-    std::string type;
-    int first_layer = 0;
-    int last_layer = 0;
-    int layers = 0;  // scanned layers it was seen on
-    double first_z_mm = 0.0;
-    Eigen::Vector2d centroid_mm{0, 0};  // where it was last seen
-    double max_area_mm2 = 0.0;
-    double worst_deviation_mm = 0.0;  // signed, largest magnitude
-  };
+  using DefectTrack = inspect::DefectTrack;
   std::vector<DefectTrack> defect_tracks;
   double estimated_print_s = 0.0;  // the kinematic estimate for the real machine
   double estimated_scan_s = 0.0;

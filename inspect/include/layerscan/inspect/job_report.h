@@ -19,6 +19,7 @@
 #include <vector>
 
 #include "layerscan/inspect/deviation.h"
+#include "layerscan/inspect/layer_inspector.h"
 
 namespace layerscan::inspect {
 
@@ -37,27 +38,7 @@ struct JobInfo {
   int layer_count = 0;           // layers in the G-code (0 unknown)
 };
 
-// One inspected (or skipped) layer.
-struct LayerResult {
-  int index = 0;      // 0-based layer index of the print (-1: the reference bed scan)
-  double z_mm = 0.0;  // the layer's Z (top of the material printed so far)
-  bool scanned = false;
-  std::string unscanned_reason;  // why not, when !scanned (camera failed, not scheduled, ...)
-  int frames = 0;                // snapshots taken
-  int frames_failed = 0;         // snapshots that could not be taken or read
-  double scan_seconds = 0.0;     // wall time the scan added to the print
-  GridGeometry grid;
-  cv::Mat1f measured_mm;  // NaN where unmeasured
-  cv::Mat1f expected_mm;  // NaN where no material expected
-  cv::Mat1b not_judged;   // optional: 255 where the cell is not judged (sparse infill gaps)
-  LayerComparison comparison;
-  std::vector<std::string> notes;  // what the user should know about this layer
-  // Rows x columns of the maps; filled in by the writer when it releases the maps (0 x 0: the layer had none).
-  cv::Size grid_size;
-
-  // The maps' size: of measured_mm while it is held, else grid_size.
-  cv::Size map_size() const { return measured_mm.empty() ? grid_size : measured_mm.size(); }
-};
+// LayerResult, the record of one inspected (or skipped) layer, is the layer pipeline's (layer_inspector.h).
 
 struct JobSummary {
   std::string state = "running";  // running, finished, stopped, failed, paused

@@ -1,0 +1,131 @@
+// The per-layer pipeline of an inspection job, one for every caller (a monitored print, the host bridge, a replay
+// checked against its model, the defect benchmark through the print job):
+//
+//   LayerInspector inspector(options);
+//   MeasuredSurface measured{sampler.grid(), sampler.heights(&bed), sampler.sample_positions()};
+//   ExpectedLayer expected = inspector.expected_surface(model, toolpaths, measured, z_mm, layer_height_mm);
+//   LayerResult layer;                                  // index, z, frames, notes: what the caller knows
+//   std::vector<bool> fresh = inspector.inspect(measured, expected, layer);   // comparison, notes, tracks
+//
+// Across layers the inspector keeps the solid surface's baseline (DefectOptions::surface_baseline_mm) and a
+// DefectTracker that joins the same defect seen on consecutive scans into one track.
+#pragma once
+
+#include <Eigen/Core>
+#include <limits>
+#include <opencv2/core.hpp>
+#include <string>
+#include <vector>
+
+#include "layerscan/inspect/deviation.h"
+#include "layerscan/inspect/grid.h"
+#include "layerscan/inspect/in_situ.h"
+
+namespace layerscan::inspect {
+
+class Model;
+
+// One inspected (or skipped) layer: the record the job report writes (job_report.h).
+struct LayerResult {
+  int index = 0;      // 0-based layer index of the print (-1: the reference bed scan)
+  double z_mm = 0.0;  // the layer's Z (top of the material printed so far)
+  bool scanned = false;
+  std::string unscanned_reason;  // why not, when !scanned (camera failed, not scheduled, ...)
+  int frames = 0;                // snapshots taken
+  int frames_failed = 0;         // snapshots that could not be taken or read
+  double scan_seconds = 0.0;     // wall time the scan added to the print
+  GridGeometry grid;
+  cv::Mat1f measured_mm;  // NaN where unmeasured
+  cv::Mat1f expected_mm;  // NaN where no material expected
+  cv::Mat1b not_judged;   // optional: 255 where the cell is not judged (sparse infill gaps)
+  LayerComparison comparison;
+  std::vector<std::string> notes;  // what the user should know about this layer
+  // Rows x columns of the maps; filled in by the writer when it releases the maps (0 x 0: the layer had none).
+  cv::Size grid_size;
+
+  // The maps' size: of measured_mm while it is held, else grid_size.
+  cv::Size map_size() const { return measured_mm.empty() ? grid_size : measured_mm.size(); }
+};
+
+// What the scan of a layer measured, on its grid.
+struct MeasuredSurface {
+  GridGeometry grid;
+  cv::Mat1f height_mm;            // above the bed; NaN where unmeasured
+  cv::Mat2f sample_positions_mm;  // bed (x, y) of each measured cell's sample, NaN unmeasured; empty: cell centres
+};
+
+// Cells whose 3 x 3 neighbourhood in the expected map (bed where there is no material) spans more than `step_mm`:
+// a vertical wall runs through them, and a measured cell there mixes top and bed, so it cannot be judged.
+cv::Mat1b wall_cells(const cv::Mat1f& expected_mm, double step_mm);
+
+// A finished part's expected surface from the heights the model gives on the scan's grid (Model::expected_heights):
+// the cells along its vertical walls (wall_cells at wall_step_mm) are not judged; the footprint is where it is above
+// the bed.
+ExpectedLayer expected_from_heights(const cv::Mat1f& expected_mm, double wall_step_mm);
+
+// The same defect seen on consecutive scans (same type, centroid within DefectTracker's radius) as one entry.
+struct DefectTrack {
+  std::string type;
+  int first_layer = 0;
+  int last_layer = 0;
+  int layers = 0;  // scanned layers it was seen on
+  double first_z_mm = 0.0;
+  Eigen::Vector2d centroid_mm{0, 0};  // where it was last seen
+  double max_area_mm2 = 0.0;
+  double worst_deviation_mm = 0.0;  // signed, largest magnitude
+};
+
+class DefectTracker {
+ public:
+  explicit DefectTracker(double radius_mm = 3.0) : radius_mm_(radius_mm) {}
+  // Joins the defects of `layer` to the tracks they continue (same type, last seen within the radius), or starts
+  // new ones; per defect of the layer, whether it started a track.
+  std::vector<bool> add(const LayerResult& layer);
+  const std::vector<DefectTrack>& tracks() const { return tracks_; }
+
+ private:
+  double radius_mm_;
+  std::vector<DefectTrack> tracks_;
+};
+
+struct LayerInspectorOptions {
+  // Thresholds; scan_step_mm and scan_axis say how the layer was scanned. surface_baseline_mm is where the baseline
+  // starts (NaN: taken from the first layer that gives one, surface_baseline_of).
+  DefectOptions defects;
+  ExpectedLayerOptions expected;  // for expected_surface
+  // The bare bed around the part should read 0: when its median (over more than 50 cells) is further off than
+  // this, the layer gets a note that the bed reference may have drifted. Infinite: not checked.
+  double bed_drift_limit_mm = std::numeric_limits<double>::infinity();
+  double track_radius_mm = 3.0;  // DefectTracker
+
+  std::string check() const;  // "" or the problem
+};
+
+class LayerInspector {
+ public:
+  // Throws DataError when options.check() fails (as compare_layer does).
+  explicit LayerInspector(LayerInspectorOptions options);
+
+  // The expected surface of an in-situ layer at the positions the scan sampled: the model up to z_printed_mm where
+  // there is one (expected_for_layer), else the toolpaths' own surface (expected_from_toolpaths).
+  ExpectedLayer expected_surface(const Model* model, const ToolpathRaster& toolpaths, const MeasuredSurface& measured,
+                                 double z_printed_mm, double layer_height_mm) const;
+
+  // The layer's record: `layer` (index, z, frames, notes as the caller knows them) receives the grid, the measured
+  // and expected maps, what is not judged, the comparison and its notes (the bed's drift); the baseline and the
+  // tracks follow it. Returns, per defect of the layer, whether it started a new track. Throws DataError on maps
+  // that do not fit.
+  std::vector<bool> inspect(const MeasuredSurface& measured, const ExpectedLayer& expected, LayerResult& layer);
+
+  // The solid surface's baseline the next layer is judged by (NaN: none yet).
+  double surface_baseline_mm() const { return surface_baseline_mm_; }
+  const DefectTracker& tracker() const { return tracker_; }
+  const LayerInspectorOptions& options() const { return options_; }
+
+ private:
+  LayerInspectorOptions options_;
+  double surface_baseline_mm_;
+  DefectTracker tracker_;
+};
+
+}  // namespace layerscan::inspect

@@ -1,0 +1,143 @@
+#include "layerscan/inspect/layer_inspector.h"
+
+#include <algorithm>
+#include <charconv>
+#include <cmath>
+#include <opencv2/imgproc.hpp>
+#include <optional>
+#include <utility>
+
+#include "layerscan/common/error.h"
+#include "layerscan/inspect/model.h"
+
+namespace layerscan::inspect {
+
+cv::Mat1b wall_cells(const cv::Mat1f& expected_mm, double step_mm) {
+  cv::Mat1f surface = expected_mm.clone();
+  cv::patchNaNs(surface, 0.0);
+  cv::Mat1f highest, lowest;
+  const cv::Mat kernel = cv::getStructuringElement(cv::MORPH_RECT, cv::Size(3, 3));
+  cv::dilate(surface, highest, kernel, cv::Point(-1, -1), 1, cv::BORDER_REPLICATE);
+  cv::erode(surface, lowest, kernel, cv::Point(-1, -1), 1, cv::BORDER_REPLICATE);
+  return (highest - lowest) > step_mm;
+}
+
+ExpectedLayer expected_from_heights(const cv::Mat1f& expected_mm, double wall_step_mm) {
+  ExpectedLayer expected;
+  expected.expected_mm = expected_mm;
+  expected.not_judged = wall_cells(expected_mm, wall_step_mm);
+  return expected;
+}
+
+std::vector<bool> DefectTracker::add(const LayerResult& layer) {
+  std::vector<bool> started;
+  for (const Defect& defect : layer.comparison.defects) {
+    const std::string type = to_string(defect.type);
+    auto track = std::find_if(tracks_.begin(), tracks_.end(), [&](const DefectTrack& t) {
+      return t.type == type && (t.centroid_mm - defect.centroid_mm).norm() <= radius_mm_;
+    });
+    started.push_back(track == tracks_.end());
+    if (track == tracks_.end()) {
+      DefectTrack fresh;
+      fresh.type = type;
+      fresh.first_layer = layer.index;
+      fresh.first_z_mm = layer.z_mm;
+      tracks_.push_back(fresh);
+      track = tracks_.end() - 1;
+    }
+    if (track->last_layer != layer.index || track->layers == 0) ++track->layers;
+    track->last_layer = layer.index;
+    track->centroid_mm = defect.centroid_mm;
+    track->max_area_mm2 = std::max(track->max_area_mm2, defect.area_mm2);
+    if (std::abs(defect.max_deviation_mm) > std::abs(track->worst_deviation_mm)) {
+      track->worst_deviation_mm = defect.max_deviation_mm;
+    }
+  }
+  return started;
+}
+
+std::string LayerInspectorOptions::check() const {
+  if (auto problem = defects.check(); !problem.empty()) return problem;
+  if (expected.scan_axis != 0 && expected.scan_axis != 1) return "inspection: the scan axis must be 0 (X) or 1 (Y)";
+  if (std::isnan(bed_drift_limit_mm)) return "inspection: bed_drift_limit_mm must be a number";
+  if (!(track_radius_mm >= 0)) return "inspection: track_radius_mm must be >= 0";
+  return {};
+}
+
+LayerInspector::LayerInspector(LayerInspectorOptions options)
+    : options_(std::move(options)),
+      surface_baseline_mm_(options_.defects.surface_baseline_mm),
+      tracker_(options_.track_radius_mm) {
+  if (auto problem = options_.check(); !problem.empty()) throw DataError(problem);
+}
+
+ExpectedLayer LayerInspector::expected_surface(const Model* model, const ToolpathRaster& toolpaths,
+                                               const MeasuredSurface& measured, double z_printed_mm,
+                                               double layer_height_mm) const {
+  if (model == nullptr) return expected_from_toolpaths(toolpaths, measured.grid, measured.sample_positions_mm);
+  return expected_for_layer(*model, toolpaths, measured.grid, measured.sample_positions_mm, z_printed_mm,
+                            layer_height_mm, options_.expected);
+}
+
+namespace {
+
+// `value` with `decimals` decimals, trailing zeros dropped ("0.125", "-0.2").
+std::string fixed_trimmed(double value, int decimals) {
+  char buffer[64];
+  const auto result = std::to_chars(buffer, buffer + sizeof buffer, value, std::chars_format::fixed, decimals);
+  std::string text(buffer, result.ptr);
+  if (text.find('.') != std::string::npos) {
+    while (!text.empty() && text.back() == '0') text.pop_back();
+    if (!text.empty() && text.back() == '.') text.pop_back();
+  }
+  if (text == "-0") text = "0";
+  return text;
+}
+
+// The median of the measured cells of the bare bed around the part (no material expected, off the footprint),
+// when there are more than 50 of them.
+std::optional<double> bare_bed_median_mm(const cv::Mat1f& measured_mm, const ExpectedLayer& expected) {
+  std::vector<double> bed_cells;
+  for (int row = 0; row < measured_mm.rows; ++row) {
+    for (int column = 0; column < measured_mm.cols; ++column) {
+      if (std::isfinite(measured_mm(row, column)) && !std::isfinite(expected.expected_mm(row, column)) &&
+          (expected.footprint.empty() || expected.footprint(row, column) == 0)) {
+        bed_cells.push_back(measured_mm(row, column));
+      }
+    }
+  }
+  if (bed_cells.size() <= 50) return std::nullopt;
+  std::nth_element(bed_cells.begin(), bed_cells.begin() + static_cast<std::ptrdiff_t>(bed_cells.size() / 2),
+                   bed_cells.end());
+  return bed_cells[bed_cells.size() / 2];
+}
+
+}  // namespace
+
+std::vector<bool> LayerInspector::inspect(const MeasuredSurface& measured, const ExpectedLayer& expected,
+                                          LayerResult& layer) {
+  layer.grid = measured.grid;
+  layer.measured_mm = measured.height_mm;
+  layer.expected_mm = expected.expected_mm;
+  // Hatched in the pictures: not judged for missing material.
+  layer.not_judged = expected.excess_only.empty() ? expected.not_judged : (expected.not_judged | expected.excess_only);
+  DefectOptions defect_options = options_.defects;
+  defect_options.surface_baseline_mm = surface_baseline_mm_;
+  layer.comparison = compare_layer(ComparisonMaps{measured.height_mm, expected.expected_mm, expected.footprint,
+                                                  expected.not_judged, expected.excess_only, expected.beyond_wall_mm,
+                                                  expected.model_slope, expected.beyond_wall_across_mm},
+                                   measured.grid, defect_options);
+  if (!std::isfinite(surface_baseline_mm_))
+    surface_baseline_mm_ = surface_baseline_of(layer.comparison, defect_options);
+
+  if (std::isfinite(options_.bed_drift_limit_mm)) {
+    const std::optional<double> bed_offset = bare_bed_median_mm(measured.height_mm, expected);
+    if (bed_offset && std::abs(*bed_offset) > options_.bed_drift_limit_mm) {
+      layer.notes.push_back("the bare bed around the part reads " + fixed_trimmed(*bed_offset, 3) +
+                            " mm: the bed reference may have drifted (re-scan it)");
+    }
+  }
+  return tracker_.add(layer);
+}
+
+}  // namespace layerscan::inspect
