@@ -10,7 +10,8 @@ add_library(layerscan_sim STATIC
   src/virtual_scanner.cc)
 add_library(layerscan::sim ALIAS layerscan_sim)
 target_include_directories(layerscan_sim PUBLIC include PRIVATE src)
-# The headers expose the profile (common), the pty, camera and link options (printer) and frames (OpenCV).
-target_link_libraries(layerscan_sim PUBLIC layerscan::common layerscan::printer ${OpenCV_LIBS}
-                      PRIVATE layerscan::gcode PkgConfig::HTTPLIB Threads::Threads)
+# The headers expose the profile (common), the firmware's gcode::Machine (gcode), the pty, camera and link options
+# (printer) and frames (OpenCV).
+target_link_libraries(layerscan_sim PUBLIC layerscan::common layerscan::gcode layerscan::printer ${OpenCV_LIBS}
+                      PRIVATE PkgConfig::HTTPLIB Threads::Threads)
 target_include_directories(layerscan_sim PUBLIC ${OpenCV_INCLUDE_DIRS})

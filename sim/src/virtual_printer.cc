@@ -148,80 +148,47 @@ FaultOptions parse_fault_spec(std::string_view spec, FaultOptions faults) {
 // ---------------------------------------------------------------------------------------------------------------
 // Modal state
 
-std::optional<MotionState::Target> MotionState::motion_target(std::string_view command) const {
-  const gcode::Line line = parse_command(command);
-  if (line.kind != gcode::LineKind::kCommand || line.letter != 'G' || line.number < 0 || line.number > 3) {
-    return std::nullopt;
-  }
-  Target target{logical_, feedrate_mm_s_};
-  for (int axis = 0; axis < 4; ++axis) {
-    const std::optional<double> value = line.number_of(kAxisLetters[axis]);
-    if (!value) continue;
-    const bool relative = axis == 3 ? relative_e_ : relative_xyz_;
-    double& coordinate = axis_value(target.logical, axis);
-    coordinate = relative ? coordinate + *value * units_mm_ : *value * units_mm_;
-  }
-  if (const std::optional<double> feedrate = line.number_of('F'); feedrate && *feedrate > 0.0) {
-    target.feedrate_mm_s = *feedrate * units_mm_ / 60.0;
-  }
-  return target;
+namespace {
+
+// The machine as gcode::Machine models it: Marlin's rules for the extruder mode and G92, the axes' travel.
+gcode::MachineProfile motion_profile(const VirtualFirmware::Options& options) {
+  gcode::MachineProfile profile;
+  profile.name = "virtual printer";
+  profile.bed_max_mm = {options.axis_length_mm[0], options.axis_length_mm[1]};
+  profile.max_z_mm = options.axis_length_mm[2];
+  profile.travel_min_mm = {0.0, 0.0, 0.0};
+  profile.travel_max_mm = options.axis_length_mm;
+  profile.e_mode_rule = gcode::ExtruderModeRule::kMarlin;
+  profile.bare_g92_zeroes_all_axes = false;
+  return profile;
 }
 
-void MotionState::apply(std::string_view command) {
-  if (const std::optional<Target> target = motion_target(command)) {
-    logical_ = target->logical;
-    feedrate_mm_s_ = target->feedrate_mm_s;
-    return;
-  }
-  const gcode::Line line = parse_command(command);
-  if (line.kind != gcode::LineKind::kCommand) return;
-  if (line.letter == 'G') {
-    switch (line.number) {
-      case 20:
-        units_mm_ = 25.4;
-        break;
-      case 21:
-        units_mm_ = 1.0;
-        break;
-      case 90:
-        relative_xyz_ = relative_e_ = false;
-        break;  // Marlin: G90 makes E absolute too
-      case 91:
-        relative_xyz_ = relative_e_ = true;
-        break;
-      case 28: {
-        const bool all = !line.has('X') && !line.has('Y') && !line.has('Z');
-        for (int axis = 0; axis < 3; ++axis) {
-          if (all || line.has(kAxisLetters[axis])) {
-            axis_value(logical_, axis) = 0.0;
-            axis_value(offset_, axis) = 0.0;
-          }
-        }
-        break;
-      }
-      case 92: {
-        // Marlin sets only the axes given; a bare G92 changes nothing.
-        for (int axis = 0; axis < 4; ++axis) {
-          const std::optional<double> value = line.number_of(kAxisLetters[axis]);
-          if (!value) continue;
-          const double new_logical = *value * units_mm_;
-          axis_value(offset_, axis) += new_logical - axis_value(logical_, axis);
-          axis_value(logical_, axis) = new_logical;
-        }
-        break;
-      }
-      default:
-        break;
-    }
-  } else if (line.letter == 'M') {
-    if (line.number == 82) relative_e_ = false;
-    if (line.number == 83) relative_e_ = true;
-  }
+}  // namespace
+
+void VirtualFirmware::reset_motion() {
+  motion_ = gcode::Machine(motion_profile(options_));
+  // Firmware knows where it is from power-on (every axis at 0, not homed) and starts at 50 mm/s.
+  gcode::MachineState& state = motion_.mutable_state();
+  state.position_known = {true, true, true, true};
+  state.feedrate_mm_min = 50.0 * 60.0;
 }
 
-AxesPosition MotionState::machine() const {
-  return AxesPosition{logical_.x_mm - offset_.x_mm, logical_.y_mm - offset_.y_mm, logical_.z_mm - offset_.z_mm,
-                      logical_.e_mm - offset_.e_mm};
+void VirtualFirmware::apply_motion(const gcode::Line& line, bool as_line) {
+  gcode::Line command = line;
+  command.subcode = -1;  // the firmware acts on the command number (G92.1 is a G92 here)
+  if (as_line) command.number = 1;
+  motion_.execute(command, executed_.size());
+}
+
+AxesPosition VirtualFirmware::logical_position() const {
+  const std::array<double, 4>& position = motion_.state().position;
+  return AxesPosition{position[gcode::kX], position[gcode::kY], position[gcode::kZ], position[gcode::kE]};
+}
+
+AxesPosition VirtualFirmware::machine_position() const {
+  const gcode::MachineState& state = motion_.state();
+  return AxesPosition{state.machine(gcode::kX), state.machine(gcode::kY), state.machine(gcode::kZ),
+                      state.position[gcode::kE]};
 }
 
 // ---------------------------------------------------------------------------------------------------------------
@@ -252,9 +219,11 @@ void VirtualFirmware::Options::check() const {
   faults.check();
 }
 
-VirtualFirmware::VirtualFirmware(Options options) : options_(std::move(options)), random_(options_.faults.seed) {
+VirtualFirmware::VirtualFirmware(Options options)
+    : options_(std::move(options)), random_(options_.faults.seed), motion_(motion_profile(options_)) {
   options_.check();
   hotend_c_ = bed_c_ = options_.ambient_c;
+  reset_motion();
 }
 
 void VirtualFirmware::boot() {
@@ -478,11 +447,13 @@ void VirtualFirmware::plan_move(const AxesPosition& from, const AxesPosition& to
 }
 
 void VirtualFirmware::execute_move(const std::string& command, bool homing) {
-  const AxesPosition from = motion_.machine();
-  const std::optional<MotionState::Target> target = motion_.motion_target(command);
-  const bool travel = !target || std::abs(target->logical.e_mm - motion_.logical().e_mm) < 1e-12;
-  motion_.apply(command);
-  AxesPosition to = motion_.machine();
+  const gcode::Line line = parse_command(command);
+  const bool arc = line.letter == 'G' && (line.number == 2 || line.number == 3);
+  const AxesPosition from = machine_position();
+  const double e_before = motion_.state().position[gcode::kE];
+  apply_motion(line, arc);  // an arc's end point, E and F as a G1's; its path is planned below
+  const bool travel = std::abs(motion_.state().position[gcode::kE] - e_before) < 1e-12;
+  AxesPosition to = machine_position();
   // Software endstops, as Marlin's min/max_software_endstops: the head stays on the machine.
   auto clamp_to_machine = [&](AxesPosition& position) {
     bool clamped = false;
@@ -495,19 +466,18 @@ void VirtualFirmware::execute_move(const std::string& command, bool homing) {
     return clamped;
   };
   if (clamp_to_machine(to)) {
-    AxesPosition logical = motion_.logical();
-    const AxesPosition machine = motion_.machine();
-    for (int axis = 0; axis < 3; ++axis) axis_value(logical, axis) += axis_value(to, axis) - axis_value(machine, axis);
-    motion_.set_logical(logical);
+    gcode::MachineState& state = motion_.mutable_state();
+    for (int axis = 0; axis < 3; ++axis) {
+      state.position[axis] += axis_value(to, axis) - state.machine(static_cast<gcode::Axis>(axis));
+    }
   }
-  const double speed = homing ? options_.homing_feedrate_mm_s : motion_.feedrate_mm_s();
+  const double speed = homing ? options_.homing_feedrate_mm_s : motion_.state().feedrate_mm_min / 60.0;
 
   // G2/G3 in the XY plane (Marlin's plan_arc): centre from I/J (relative to the start) or R, chords of at most
   // arc_segment_mm, Z and E interpolated linearly; every chord is its own planner block and observer move.
-  const gcode::Line line = parse_command(command);
-  if (!homing && line.letter == 'G' && (line.number == 2 || line.number == 3)) {
+  if (!homing && arc) {
     const bool clockwise = line.number == 2;
-    const double units = motion_.units_mm();
+    const double units = motion_.state().inches ? 25.4 : 1.0;
     const double dx = to.x_mm - from.x_mm;
     const double dy = to.y_mm - from.y_mm;
     double centre_x = from.x_mm;
@@ -566,8 +536,8 @@ std::string VirtualFirmware::temperature_report() const {
 }
 
 std::string VirtualFirmware::position_report() const {
-  const AxesPosition position = motion_.logical();
-  const AxesPosition machine = motion_.machine();
+  const AxesPosition position = logical_position();
+  const AxesPosition machine = machine_position();
   return "X:" + format_2(position.x_mm) + " Y:" + format_2(position.y_mm) + " Z:" + format_2(position.z_mm) +
          " E:" + format_2(position.e_mm) + " Count X:" + std::to_string(std::lround(machine.x_mm * 80.0)) +
          " Y:" + std::to_string(std::lround(machine.y_mm * 80.0)) +
@@ -643,7 +613,7 @@ bool VirtualFirmware::start_command(const QueuedCommand& queued) {
       case 10:
       case 11: {  // firmware retraction: an E move that leaves the logical E unchanged
         const double sign = line.number == 10 ? -1.0 : 1.0;
-        AxesPosition from = motion_.machine();
+        AxesPosition from = machine_position();
         AxesPosition to = from;
         to.e_mm += sign * options_.firmware_retract_mm;
         const double duration = move_duration_s(from, to, options_.max_feedrate_mm_s[3], true);
@@ -662,7 +632,7 @@ bool VirtualFirmware::start_command(const QueuedCommand& queued) {
       }
       case 28: {
         // Home after the queued moves: travel at the homing feedrate back to the endstops.
-        const AxesPosition from = motion_.machine();
+        const AxesPosition from = machine_position();
         AxesPosition to = from;
         const bool all = !line.has('X') && !line.has('Y') && !line.has('Z');
         double distance = 0.0;
@@ -677,7 +647,7 @@ bool VirtualFirmware::start_command(const QueuedCommand& queued) {
             from, to, options_.homing_feedrate_mm_s, dwell_before, dwell_before + duration, true, executed_.size()};
         planner_.push_back(move);
         if (observer_ != nullptr) observer_->on_move(move);
-        motion_.apply(queued.command);
+        apply_motion(line);
         return block(Wait::homing, move.end_s);
       }
       case 29:
@@ -687,7 +657,7 @@ bool VirtualFirmware::start_command(const QueuedCommand& queued) {
       case 90:
       case 91:
       case 92:
-        motion_.apply(queued.command);
+        apply_motion(line);
         return true;
       case 80:
         return true;
@@ -698,7 +668,7 @@ bool VirtualFirmware::start_command(const QueuedCommand& queued) {
     switch (line.number) {
       case 82:
       case 83:
-        motion_.apply(queued.command);
+        apply_motion(line);
         return true;
       case 104:
       case 109: {
@@ -955,7 +925,7 @@ void VirtualFirmware::do_reset() {
   heating_wait_broken_ = false;
   current_started_ = false;
   last_line_number_ = 0;
-  motion_.reset();
+  reset_motion();
   homed_ = false;
   feedrate_percent_ = 100.0;
   hotend_target_c_ = bed_target_c_ = 0.0;

@@ -24,6 +24,7 @@
 #include <vector>
 
 #include "layerscan/common/config.h"
+#include "layerscan/gcode/machine_state.h"
 #include "layerscan/printer/serial_port.h"
 
 namespace layerscan::sim {
@@ -59,8 +60,9 @@ struct AxesPosition {
   double e_mm = 0.0;
 };
 
-// A move as the planner executes it, in machine coordinates (logical position minus G92 offsets). G2/G3 arcs
-// are executed (and reported) as chords of at most Options::arc_segment_mm, as Marlin does.
+// A move as the planner executes it, in machine coordinates (the logical position with the G92 offsets applied;
+// E as logical, which G92 E sets, as in Marlin). G2/G3 arcs are executed (and reported) as chords of at most
+// Options::arc_segment_mm, as Marlin does.
 struct PlannedMove {
   AxesPosition from;
   AxesPosition to;
@@ -84,34 +86,6 @@ class FirmwareObserver {
   virtual void on_command_executed(const ExecutedCommand& /*command*/) {}
   virtual void on_move(const PlannedMove& /*move*/) {}
   virtual void on_reset() {}
-};
-
-// Modal G-code state as firmware keeps it: G90/G91, M82/M83, G92 offsets, feedrate, G20/G21.
-// Also used by hosts to predict where a stream of commands leaves the head.
-class MotionState {
- public:
-  struct Target {
-    AxesPosition logical;
-    double feedrate_mm_s = 0.0;
-  };
-  // The target of a G0/G1/G2/G3 (arcs are taken to their end point); nullopt for other commands.
-  std::optional<Target> motion_target(std::string_view command) const;
-  // Applies a command's effect on the modal state and logical position (moves, G28, G90/91, M82/83, G92 ...).
-  void apply(std::string_view command);
-  const AxesPosition& logical() const { return logical_; }
-  AxesPosition machine() const;
-  void set_logical(const AxesPosition& position) { logical_ = position; }
-  void reset() { *this = MotionState(); }
-  double feedrate_mm_s() const { return feedrate_mm_s_; }
-  double units_mm() const { return units_mm_; }  // 1 (G21) or 25.4 (G20)
-
- private:
-  AxesPosition logical_;
-  AxesPosition offset_;  // logical = machine + offset (G92)
-  bool relative_xyz_ = false;
-  bool relative_e_ = false;
-  double units_mm_ = 1.0;
-  double feedrate_mm_s_ = 50.0;
 };
 
 class VirtualFirmware {
@@ -166,7 +140,7 @@ class VirtualFirmware {
   const std::vector<ExecutedCommand>& emergency_commands() const { return emergency_commands_; }
   // True while a planned move is still running at the current simulated time (the head is moving).
   bool in_motion() const { return planner_end_s() > now_s_; }
-  AxesPosition logical_position() const { return motion_.logical(); }
+  AxesPosition logical_position() const;
   double hotend_c() const { return hotend_c_; }
   double bed_c() const { return bed_c_; }
   bool halted() const { return halted_; }
@@ -224,6 +198,9 @@ class VirtualFirmware {
   double move_duration_s(const AxesPosition& from, const AxesPosition& to, double feedrate_mm_s, bool travel) const;
   bool chance(double rate) { return rate > 0.0 && uniform_(random_) < rate; }
   std::string corrupt(std::string line);
+  void apply_motion(const gcode::Line& line, bool as_line = false);  // as_line: an arc taken to its end point
+  AxesPosition machine_position() const;  // the head on the machine (logical + G92 offset); E as logical
+  void reset_motion();
 
   Options options_;
   FirmwareObserver* observer_ = nullptr;
@@ -238,7 +215,9 @@ class VirtualFirmware {
   long long last_line_number_ = 0;
   std::optional<double> read_pause_ms_;
 
-  MotionState motion_;
+  // The modal G-code state (G90/G91, M82/M83, G92, G20/G21, feedrate) and the logical position: a gcode::Machine
+  // fed the commands that change them, as Marlin's parser does. Software endstops are applied here.
+  gcode::Machine motion_;
   std::deque<PlannedMove> planner_;
   bool homed_ = false;
   double feedrate_percent_ = 100.0;
