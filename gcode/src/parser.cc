@@ -640,16 +640,8 @@ std::string format_exact(double value) {
 }
 
 std::string format_fixed(double value, int decimals) {
-  char buffer[64];
   if (!std::isfinite(value)) return "0";
-  const auto result = std::to_chars(buffer, buffer + sizeof buffer, value, std::chars_format::fixed, decimals);
-  std::string text(buffer, result.ptr);
-  if (text.find('.') != std::string::npos) {
-    while (!text.empty() && text.back() == '0') text.pop_back();
-    if (!text.empty() && text.back() == '.') text.pop_back();
-  }
-  if (text == "-0") text = "0";
-  return text;
+  return format_trimmed(value, decimals);
 }
 
 }  // namespace layerscan::gcode

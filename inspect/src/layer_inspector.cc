@@ -1,13 +1,13 @@
 #include "layerscan/inspect/layer_inspector.h"
 
 #include <algorithm>
-#include <charconv>
 #include <cmath>
 #include <opencv2/imgproc.hpp>
 #include <optional>
 #include <utility>
 
 #include "layerscan/common/error.h"
+#include "layerscan/common/text.h"
 #include "layerscan/inspect/model.h"
 
 namespace layerscan::inspect {
@@ -81,19 +81,6 @@ ExpectedLayer LayerInspector::expected_surface(const Model* model, const Toolpat
 
 namespace {
 
-// `value` with `decimals` decimals, trailing zeros dropped ("0.125", "-0.2").
-std::string fixed_trimmed(double value, int decimals) {
-  char buffer[64];
-  const auto result = std::to_chars(buffer, buffer + sizeof buffer, value, std::chars_format::fixed, decimals);
-  std::string text(buffer, result.ptr);
-  if (text.find('.') != std::string::npos) {
-    while (!text.empty() && text.back() == '0') text.pop_back();
-    if (!text.empty() && text.back() == '.') text.pop_back();
-  }
-  if (text == "-0") text = "0";
-  return text;
-}
-
 // The median of the measured cells of the bare bed around the part (no material expected, off the footprint),
 // when there are more than 50 of them.
 std::optional<double> bare_bed_median_mm(const cv::Mat1f& measured_mm, const ExpectedLayer& expected) {
@@ -133,7 +120,7 @@ std::vector<bool> LayerInspector::inspect(const MeasuredSurface& measured, const
   if (std::isfinite(options_.bed_drift_limit_mm)) {
     const std::optional<double> bed_offset = bare_bed_median_mm(measured.height_mm, expected);
     if (bed_offset && std::abs(*bed_offset) > options_.bed_drift_limit_mm) {
-      layer.notes.push_back("the bare bed around the part reads " + fixed_trimmed(*bed_offset, 3) +
+      layer.notes.push_back("the bare bed around the part reads " + format_trimmed(*bed_offset, 3) +
                             " mm: the bed reference may have drifted (re-scan it)");
     }
   }

@@ -34,3 +34,11 @@ TEST_CASE("format_number writes fixed notation with the given decimals", "[text]
 TEST_CASE("the version is the project's, from CMake", "[text][version]") {
   CHECK(std::string(layerscan::kVersion) == LAYERSCAN_PROJECT_VERSION);
 }
+
+TEST_CASE("format_trimmed drops trailing zeros and a negative zero", "[text]") {
+  CHECK(layerscan::format_trimmed(0.125, 3) == "0.125");
+  CHECK(layerscan::format_trimmed(-0.2, 3) == "-0.2");
+  CHECK(layerscan::format_trimmed(10.0, 1) == "10");
+  CHECK(layerscan::format_trimmed(-0.0001, 3) == "0");
+  CHECK(layerscan::format_trimmed(2.34567, 2) == "2.35");
+}

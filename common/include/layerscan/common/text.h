@@ -18,4 +18,8 @@ constexpr std::string_view trim(std::string_view text) {
 // format_number(2.5, 2) is "2.50", format_number(0.126, 2) "0.13" (rounded, not truncated).
 std::string format_number(double value, int decimals);
 
+// `value` with at most `decimals` digits after the point, trailing zeros and a bare "-0" dropped: "0.125", "-0.2",
+// "10" (G-code words, messages). Locale-independent (std::to_chars).
+std::string format_trimmed(double value, int decimals);
+
 }  // namespace layerscan
