@@ -24,10 +24,10 @@
 #include <iostream>
 #include <map>
 #include <mutex>
-#include <set>
-#include <tuple>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgproc.hpp>
+#include <set>
+#include <tuple>
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/config.h"
@@ -59,10 +59,10 @@ struct Case {
 bool is_shift(const std::string& kind) { return kind.rfind("shift", 0) == 0; }
 
 struct Truth {
-  bool present = false;      // at least as large as the targets' smallest defect
+  bool present = false;  // at least as large as the targets' smallest defect
   Eigen::Vector2d centre{0, 0};
   double area_mm2 = 0;
-  bool any = false;          // some true deviation, maybe smaller: a report there is not a false alarm
+  bool any = false;  // some true deviation, maybe smaller: a report there is not a false alarm
   Eigen::Vector2d any_centre{0, 0};
 };
 
@@ -355,12 +355,13 @@ int main(int argc, char** argv) {
   const std::filesystem::path shared(data_dir);
   if (std::filesystem::is_directory(shared / "gcode")) {
     const std::vector<std::array<std::string, 2>> shared_parts{
-        {"box_prusa_relE_zhop.gcode", "box.stl"},         {"cylinder_prusa_fwretract.gcode", "cylinder.stl"},
-        {"pyramid_prusa_absE.gcode", "pyramid.stl"},      {"hexnut_prusa_absE.gcode", "M3_hex_nut.stl"},
-        {"torus_prusa_absE.gcode", "torus.stl"},          {"cone_cura.gcode", "cone.stl"},
-        {"cylinder_cura.gcode", "cylinder.stl"},          {"sphere_cura_zhop.gcode", "sphere.stl"}};
+        {"box_prusa_relE_zhop.gcode", "box.stl"},    {"cylinder_prusa_fwretract.gcode", "cylinder.stl"},
+        {"pyramid_prusa_absE.gcode", "pyramid.stl"}, {"hexnut_prusa_absE.gcode", "M3_hex_nut.stl"},
+        {"torus_prusa_absE.gcode", "torus.stl"},     {"cone_cura.gcode", "cone.stl"},
+        {"cylinder_cura.gcode", "cylinder.stl"},     {"sphere_cura_zhop.gcode", "sphere.stl"}};
     for (const auto& [gcode, stl] : shared_parts) {
-      parts.push_back({std::filesystem::path(gcode).stem().string(), shared / "gcode" / gcode, shared / "models" / stl});
+      parts.push_back(
+          {std::filesystem::path(gcode).stem().string(), shared / "gcode" / gcode, shared / "models" / stl});
     }
   } else {
     std::fprintf(stderr, "note: %s is absent; only the bundled demo part is used\n", (shared / "gcode").c_str());
@@ -431,7 +432,8 @@ int main(int argc, char** argv) {
     // The steps are lost when the head comes down to the mid layer: a range, so that the reference scan or a
     // scan block above the print (of a part lower than the scan clearance) does not shift the whole print.
     // Across the scan axis (Y) and along it (X, where the profiles are one 1 mm step apart).
-    for (const auto& [kind, dx, dy] : {std::tuple{"shift05", 0.0, 0.5}, {"shift05x", 0.5, 0.0}, {"shift10x", 1.0, 0.0}}) {
+    for (const auto& [kind, dx, dy] :
+         {std::tuple{"shift05", 0.0, 0.5}, {"shift05x", 0.5, 0.0}, {"shift10x", 1.0, 0.0}}) {
       if (!wanted(kind)) continue;
       char spec[96];
       std::snprintf(spec, sizeof spec, "shift:z=%.3f-%.3f,dx=%.1f,dy=%.1f", z - 0.01, z + 0.01, dx, dy);
@@ -445,8 +447,8 @@ int main(int argc, char** argv) {
     if (wanted("detach"))
       cases.push_back({part, "detach",
                        "detach:z=" + gcode::format_fixed(z - 0.01, 3) + "," +
-                           box_spec(layer.bbox_so_far.min_x - 1, layer.bbox_so_far.min_y - 1, layer.bbox_so_far.max_x + 1,
-                                    layer.bbox_so_far.max_y + 1),
+                           box_spec(layer.bbox_so_far.min_x - 1, layer.bbox_so_far.min_y - 1,
+                                    layer.bbox_so_far.max_x + 1, layer.bbox_so_far.max_y + 1),
                        window(mid - 1, mid + 1, count), mid});
     for (const Case& c : cases) {
       results.push_back(run_case(profile, c, speedup, work / (part.name + "_" + c.kind)));
@@ -518,11 +520,20 @@ int main(int argc, char** argv) {
   if (json_output) {
     nlohmann::json out{{"cases", nlohmann::json::array()}, {"clean", clean_results}};
     for (const auto& r : results) {
-      out["cases"].push_back({{"part", r.c.part.name}, {"kind", r.c.kind}, {"spec", r.c.spec}, {"found", r.found},
-                              {"first_present", r.first_present}, {"first_found", r.first_found},
-                              {"largest_mm2", r.largest_mm2}, {"target_size", r.target_size},
-                              {"localisation_mm", std::isfinite(r.localisation_mm) ? nlohmann::json(r.localisation_mm) : nlohmann::json()},
-                              {"reported", r.reported}, {"matched", r.matched_reports}, {"error", r.error}, {"seconds", r.seconds}});
+      out["cases"].push_back(
+          {{"part", r.c.part.name},
+           {"kind", r.c.kind},
+           {"spec", r.c.spec},
+           {"found", r.found},
+           {"first_present", r.first_present},
+           {"first_found", r.first_found},
+           {"largest_mm2", r.largest_mm2},
+           {"target_size", r.target_size},
+           {"localisation_mm", std::isfinite(r.localisation_mm) ? nlohmann::json(r.localisation_mm) : nlohmann::json()},
+           {"reported", r.reported},
+           {"matched", r.matched_reports},
+           {"error", r.error},
+           {"seconds", r.seconds}});
     }
     std::cout << out.dump(2) << "\n";
     return 0;
@@ -556,26 +567,28 @@ int main(int argc, char** argv) {
                   targets > 0 ? static_cast<double>(targets_found) / targets : 0.0, targets);
     std::printf("%-8s %5zu %7d %7.2f %13s %9.2f %10.2f %9.0f\n", kind.c_str(), list.size(), present,
                 present > 0 ? static_cast<double>(found) / present : 0.0, target_recall,
-                reported > 0 ? static_cast<double>(matched) / reported : 1.0, localised ? localisation / localised : NAN,
-                delays ? delay : NAN);
+                reported > 0 ? static_cast<double>(matched) / reported : 1.0,
+                localised ? localisation / localised : NAN, delays ? delay : NAN);
   }
   int scanned = 0, alarms = 0;
   for (const auto& entry : clean_results) {
     scanned += entry["layers_scanned"].get<int>();
     alarms += entry["layers_with_alarm"].get<int>();
     const auto signed_range = entry.value("surface_median_deviation_range_mm", std::vector<double>{0.0, 0.0});
-    std::printf("clean %-28s %3d/%3d scanned layers with a false alarm; worst layer median |dev| %.3f mm, on solid "
-                "surfaces %.3f mm (%d layers, signed median %+.3f..%+.3f mm); coverage %.2f%s\n",
-                entry["part"].get<std::string>().c_str(), entry["layers_with_alarm"].get<int>(),
-                entry["layers_scanned"].get<int>(), entry.value("worst_median_abs_deviation_mm", 0.0),
-                entry.value("worst_surface_median_abs_deviation_mm", 0.0), entry.value("surface_layers", 0),
-                signed_range[0], signed_range[1],
-                entry.value("mean_coverage", 0.0),
-                entry.contains("error") ? (" (" + entry["error"].get<std::string>() + ")").c_str() : "");
+    std::printf(
+        "clean %-28s %3d/%3d scanned layers with a false alarm; worst layer median |dev| %.3f mm, on solid "
+        "surfaces %.3f mm (%d layers, signed median %+.3f..%+.3f mm); coverage %.2f%s\n",
+        entry["part"].get<std::string>().c_str(), entry["layers_with_alarm"].get<int>(),
+        entry["layers_scanned"].get<int>(), entry.value("worst_median_abs_deviation_mm", 0.0),
+        entry.value("worst_surface_median_abs_deviation_mm", 0.0), entry.value("surface_layers", 0), signed_range[0],
+        signed_range[1], entry.value("mean_coverage", 0.0),
+        entry.contains("error") ? (" (" + entry["error"].get<std::string>() + ")").c_str() : "");
   }
-  if (scanned > 0) std::printf("false alarms: %.1f %% of %d scanned layers of clean prints\n", 100.0 * alarms / scanned, scanned);
-  std::printf("recall: present cases found; target_recall: of those at least 2 x 2 mm (0.4 mm off over 4 mm2) at some "
-              "scanned layer, and their count; precision: reports that match a true deviation; loc: reported centroid "
-              "to true centre; delay: worst first-found minus first-present layer\n");
+  if (scanned > 0)
+    std::printf("false alarms: %.1f %% of %d scanned layers of clean prints\n", 100.0 * alarms / scanned, scanned);
+  std::printf(
+      "recall: present cases found; target_recall: of those at least 2 x 2 mm (0.4 mm off over 4 mm2) at some "
+      "scanned layer, and their count; precision: reports that match a true deviation; loc: reported centroid "
+      "to true centre; delay: worst first-found minus first-present layer\n");
   return 0;
 }

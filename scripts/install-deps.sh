@@ -11,6 +11,8 @@ packages=(
   python3 printrun socat
   # `layerscan serve` tests: curl as the slicers' uploaders, a real browser for the web page
   curl chromium chromium-driver
+  # house rules: every source file is clang-format clean (scripts/check-format.sh, run by CI)
+  clang-format
 )
 
 missing=()

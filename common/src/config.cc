@@ -13,7 +13,7 @@
 namespace layerscan {
 
 struct ConfigNode::ReadLog {
-  std::mutex mutex;  // a profile is read by the threads of the jobs it configures
+  std::mutex mutex;                // a profile is read by the threads of the jobs it configures
   std::set<std::string> read;      // field paths a reader asked for, present or not
   std::set<std::string> reported;  // unread field paths take_unread_keys() already named
 

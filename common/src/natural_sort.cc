@@ -63,9 +63,8 @@ std::vector<std::filesystem::path> list_files_naturally(const std::filesystem::p
     }
     if (entry.is_regular_file(error)) files.push_back(entry.path());
   }
-  std::sort(files.begin(), files.end(), [](const auto& a, const auto& b) {
-    return natural_less(a.filename().string(), b.filename().string());
-  });
+  std::sort(files.begin(), files.end(),
+            [](const auto& a, const auto& b) { return natural_less(a.filename().string(), b.filename().string()); });
   return files;
 }
 

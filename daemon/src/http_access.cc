@@ -35,8 +35,8 @@ bool is_ip_literal(std::string_view host) {
 bool keys_equal(std::string_view presented, std::string_view expected) {
   unsigned difference = presented.size() == expected.size() ? 0u : 1u;
   for (std::size_t i = 0; i < expected.size(); ++i) {
-    difference |= static_cast<unsigned char>(expected[i]) ^
-                  static_cast<unsigned char>(i < presented.size() ? presented[i] : 0);
+    difference |=
+        static_cast<unsigned char>(expected[i]) ^ static_cast<unsigned char>(i < presented.size() ? presented[i] : 0);
   }
   return difference == 0;
 }

@@ -83,8 +83,8 @@ std::vector<std::string> check_profile(const ConfigNode& root) {
 
 std::vector<std::string> safe_stop_commands(double max_z_mm) {
   const double lift = std::max(0.0, std::min(10.0, max_z_mm - 1.0));
-  return {"M83", "G1 E-2 F2400", "G91", "G1 Z" + gcode::format_fixed(lift, 1) + " F600", "G90", "M104 S0", "M140 S0",
-          "M107"};
+  return {"M83", "G1 E-2 F2400", "G91",     "G1 Z" + gcode::format_fixed(lift, 1) + " F600",
+          "G90", "M104 S0",      "M140 S0", "M107"};
 }
 
 void check_and_log_profile(const ConfigNode& root) {

@@ -51,7 +51,8 @@ Eigen::Vector3d parse_placement(const std::string& text) {
   } catch (const std::logic_error&) {
     values.clear();
   }
-  if (values.size() != 2 && values.size() != 3) throw ConfigError("--placement " + text + ": expected X,Y[,ROTATION_DEG]");
+  if (values.size() != 2 && values.size() != 3)
+    throw ConfigError("--placement " + text + ": expected X,Y[,ROTATION_DEG]");
   return {values[0], values[1], values.size() == 3 ? values[2] : 0.0};
 }
 
@@ -69,8 +70,8 @@ void print_summary(const PrintJobResult& result, const PrintJob& job, double spe
               result.defect_tracks.size() == 1 ? "" : "s");
   if (!summary.message.empty()) std::printf("  %s\n", summary.message.c_str());
   for (const auto& track : result.defect_tracks) {
-    std::printf("  %s at (%.1f, %.1f) mm: first seen on layer %d (z %.2f mm)", track.type.c_str(), track.centroid_mm.x(),
-                track.centroid_mm.y(), track.first_layer, track.first_z_mm);
+    std::printf("  %s at (%.1f, %.1f) mm: first seen on layer %d (z %.2f mm)", track.type.c_str(),
+                track.centroid_mm.x(), track.centroid_mm.y(), track.first_layer, track.first_z_mm);
     if (track.layers > 1) std::printf(", on %d scans up to layer %d", track.layers, track.last_layer);
     std::printf("; up to %.1f mm2, %+.2f mm\n", track.max_area_mm2, track.worst_deviation_mm);
   }
@@ -81,9 +82,10 @@ void print_summary(const PrintJobResult& result, const PrintJob& job, double spe
                 job.placement().z(), job.placement_source().c_str());
   }
   if (speedup > 1.0) {
-    std::printf("wall time %.1f s, scanning %.1f s of it (the virtual printer moves %.0fx faster than real time; "
-                "its frames are rendered)\n",
-                summary.print_time_s, summary.scan_overhead_s, speedup);
+    std::printf(
+        "wall time %.1f s, scanning %.1f s of it (the virtual printer moves %.0fx faster than real time; "
+        "its frames are rendered)\n",
+        summary.print_time_s, summary.scan_overhead_s, speedup);
   } else {
     const double printing = summary.print_time_s - summary.scan_overhead_s;
     std::printf("time %.0f s, of which the scans added %.0f s (%.0f %% of the printing time)\n", summary.print_time_s,
@@ -141,8 +143,8 @@ int run_print(const PrintArguments& arguments, bool demo) {
     printer::CameraOptions camera_options;
     camera_options.width_px = settings.scanner.camera.width_px;
     camera_options.height_px = settings.scanner.camera.height_px;
-    const std::string spec = arguments.camera.empty() ? profile["camera"].string_or("source", "v4l2:/dev/video0")
-                                                      : arguments.camera;
+    const std::string spec =
+        arguments.camera.empty() ? profile["camera"].string_or("source", "v4l2:/dev/video0") : arguments.camera;
     camera = printer::open_camera(spec, camera_options);
   }
   printer::SerialPort& link = rig ? rig->port() : *port;
@@ -206,15 +208,17 @@ void add_print_options(CLI::App& command, PrintArguments& arguments) {
 
 void add_print_commands(CLI::App& app) {
   auto arguments = std::make_shared<PrintArguments>();
-  CLI::App* print = app.add_subcommand("print", "Print a G-code file, scanning between layers and checking each "
-                                                "scanned layer against the model");
+  CLI::App* print = app.add_subcommand("print",
+                                       "Print a G-code file, scanning between layers and checking each "
+                                       "scanned layer against the model");
   print->add_option("gcode", arguments->gcode, "G-code file")->required()->check(CLI::ExistingFile);
   print->add_option("--model", arguments->model,
                     "The part's STL (binary or ASCII); without it layers are judged against the G-code's toolpaths");
   print->add_option("--port", arguments->port, "Serial port of the printer");
   print->add_flag("--virtual", arguments->virtual_printer, "Print on the virtual printer and its scanner");
-  print->add_option("--camera", arguments->camera,
-                    "v4l2:/dev/video0, http://HOST:PORT/?action=snapshot, folder:DIR or virtual (overrides the profile)");
+  print->add_option(
+      "--camera", arguments->camera,
+      "v4l2:/dev/video0, http://HOST:PORT/?action=snapshot, folder:DIR or virtual (overrides the profile)");
   print->add_option("--baud", arguments->baud, "Baud rate (default: the profile's serial.baud)");
   add_print_options(*print, *arguments);
   print->callback([arguments] {
@@ -224,8 +228,9 @@ void add_print_commands(CLI::App& app) {
 
   auto demo = std::make_shared<PrintArguments>();
   CLI::App* demo_command = app.add_subcommand(
-      "demo", "No hardware: print the bundled part on the virtual printer with a defect injected part-way, scan, "
-              "compare, report");
+      "demo",
+      "No hardware: print the bundled part on the virtual printer with a defect injected part-way, scan, "
+      "compare, report");
   demo_command->add_option("--out,-o", demo->out, "Job folder (default: demo-job)");
   demo_command->add_option("--defects", demo->defects, "Print defects to inject instead of the demo's");
   demo_command->add_option("--speedup", demo->speedup, "Virtual printer speed-up (default 400)");

@@ -55,8 +55,8 @@ std::optional<Marker> parse_marker(const std::string& text) {
   const std::size_t verb_start = view.find_first_not_of(" \t", start + 10);
   if (verb_start == std::string_view::npos) return std::nullopt;
   const std::size_t verb_end = view.find_first_of(" \t;", verb_start);
-  marker.verb = std::string(view.substr(verb_start, verb_end == std::string_view::npos ? std::string_view::npos
-                                                                                        : verb_end - verb_start));
+  marker.verb = std::string(
+      view.substr(verb_start, verb_end == std::string_view::npos ? std::string_view::npos : verb_end - verb_start));
   marker.line = std::move(line);
   return marker;
 }
@@ -93,13 +93,14 @@ std::vector<HostScanBlock> host_blocks_from(const std::vector<std::string>& line
   HostScanBlock* block = nullptr;
   std::vector<std::string> pending;
   for (const std::string& line : lines) {
-    const std::optional<Marker> marker = line.find("@layerscan") != std::string::npos ? parse_marker(line) : std::nullopt;
+    const std::optional<Marker> marker =
+        line.find("@layerscan") != std::string::npos ? parse_marker(line) : std::nullopt;
     if (marker && marker->verb == "begin") {
       blocks.emplace_back();
       block = &blocks.back();
       block->layer = marker_layer(*marker);
-      const auto planned = std::find_if(scans.begin(), scans.end(),
-                                        [&](const gcode::PlannedScan& scan) { return scan.layer_index == block->layer; });
+      const auto planned = std::find_if(
+          scans.begin(), scans.end(), [&](const gcode::PlannedScan& scan) { return scan.layer_index == block->layer; });
       if (planned != scans.end()) {
         block->before_line = planned->before_line;
         block->z_mm = planned->layer_z_mm;
@@ -293,9 +294,11 @@ void PrintJob::Impl::place_model() {
       for (std::size_t i = layer.segment_begin; i < layer.segment_end && i < analysis.segments.size(); ++i) {
         const gcode::Segment& segment = analysis.segments[i];
         std::string feature = analysis.feature_names[segment.feature];
-        std::transform(feature.begin(), feature.end(), feature.begin(), [](unsigned char c) { return std::tolower(c); });
+        std::transform(feature.begin(), feature.end(), feature.begin(),
+                       [](unsigned char c) { return std::tolower(c); });
         if (feature.find("skirt") != std::string::npos || feature.find("brim") != std::string::npos) continue;
-        segments.push_back({Eigen::Vector2d(segment.from[0], segment.from[1]), Eigen::Vector2d(segment.to[0], segment.to[1])});
+        segments.push_back(
+            {Eigen::Vector2d(segment.from[0], segment.from[1]), Eigen::Vector2d(segment.to[0], segment.to[1])});
       }
     }
     inspect::ToolpathRegistrationOptions options;
@@ -303,8 +306,8 @@ void PrintJob::Impl::place_model() {
     options.toolpath_top_mm = analysis.layers[layers - 1].z_mm;
     const inspect::ToolpathRegistration fit = inspect::register_model_to_toolpaths(*model, segments, options);
     if (!fit.valid || fit.model_mismatch) {
-      throw DataError("model does not match the G-code: " + fit.brief() + " (" + settings.model_file.string() +
-                      " vs " + settings.gcode_file.string() + "); give --placement X,Y[,ROT] if it is placed on purpose");
+      throw DataError("model does not match the G-code: " + fit.brief() + " (" + settings.model_file.string() + " vs " +
+                      settings.gcode_file.string() + "); give --placement X,Y[,ROT] if it is placed on purpose");
     }
     placement = Eigen::Vector3d(fit.centre_mm.x(), fit.centre_mm.y(), fit.rotation_deg);
     placement_source = "registered to the first layers' toolpaths (score " + gcode::format_fixed(fit.score, 2) + ")";
@@ -333,7 +336,8 @@ void PrintJob::Impl::place_model() {
 }
 
 inspect::GridGeometry PrintJob::Impl::grid_for_layer(int layer, int& rows, int& columns) const {
-  const gcode::BedBox& box = layer < 0 ? analysis.print_bbox : analysis.layers[static_cast<std::size_t>(layer)].bbox_so_far;
+  const gcode::BedBox& box =
+      layer < 0 ? analysis.print_bbox : analysis.layers[static_cast<std::size_t>(layer)].bbox_so_far;
   const double margin = settings.defects.outside_margin_mm + 2.0;
   inspect::GridLattice lattice{settings.cell_mm};
   return lattice.grid_for({box.min_x - margin, box.min_y - margin}, {box.max_x + margin, box.max_y + margin}, rows,
@@ -406,8 +410,9 @@ void PrintJob::Impl::finish_scan(const ScanEndItem& item) {
   scan_seconds_total += item.scan_seconds;
   const bool have_frames = sampler && sampler_layer == item.layer && frames_processed_in_layer > 0;
   if (item.layer < 0) {
-    if (!have_frames) throw DataError("reference scan: no frame could be processed" +
-                                      (item.failure.empty() ? std::string() : " (" + item.failure + ")"));
+    if (!have_frames)
+      throw DataError("reference scan: no frame could be processed" +
+                      (item.failure.empty() ? std::string() : " (" + item.failure + ")"));
     bed = inspect::BedReference::fit(reference_points);
     write_file_atomically(writer->folder() / "reference.json", bed->to_json().dump(1) + "\n");
     spdlog::info("reference bed scan: {}", bed->brief());
@@ -637,7 +642,8 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
     };
     for (std::size_t i = 0; i < job.lines.size() && !control.stop; ++i) {
       const std::string& line = job.lines[i];
-      const std::optional<Marker> marker = line.find("@layerscan") != std::string::npos ? parse_marker(line) : std::nullopt;
+      const std::optional<Marker> marker =
+          line.find("@layerscan") != std::string::npos ? parse_marker(line) : std::nullopt;
       if (!marker) {
         batch.push_back(line);
         continue;
@@ -650,7 +656,8 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
         block_started = Clock::now();
         if (block_layer >= 0) {
           layers_printed = block_layer + 1;
-          if (job.hooks.progress) job.hooks.progress(static_cast<std::size_t>(block_layer), job.injected.analysis.layers.size());
+          if (job.hooks.progress)
+            job.hooks.progress(static_cast<std::size_t>(block_layer), job.injected.analysis.layers.size());
         }
       } else if (marker->verb == "snapshot") {
         const printer::StreamResult synced = flush(true);  // ends with M400 + M114
@@ -664,7 +671,8 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
             reported ? std::optional<Eigen::Vector3d>(Eigen::Vector3d(reported->x_mm, reported->y_mm, reported->z_mm))
                      : std::nullopt;
         std::string problem = position_problem(head, Eigen::Vector3d(x, y, z), settings.position_tolerance_mm);
-        if (problem.empty()) problem = job.capture(camera, block_layer, static_cast<int>(marker_number(*marker, "step")), *head);
+        if (problem.empty())
+          problem = job.capture(camera, block_layer, static_cast<int>(marker_number(*marker, "step")), *head);
         if (!problem.empty()) {
           ++block_failed;
           if (block_failure.empty()) block_failure = problem;
@@ -716,7 +724,6 @@ PrintJobResult PrintJob::run(printer::SerialPort& port, printer::Camera& camera,
   return job.conclude(seconds_since(started), layers_printed);
 }
 
-
 HostReply HostChannel::call(HostEvent event, std::chrono::milliseconds timeout) {
   auto reply = std::make_shared<std::promise<HostReply>>();
   std::future<HostReply> answer = reply->get_future();
@@ -727,7 +734,8 @@ HostReply HostChannel::call(HostEvent event, std::chrono::milliseconds timeout) 
   }
   ready_.notify_one();
   if (answer.wait_for(timeout) != std::future_status::ready) {
-    return HostReply{409, "the job did not answer within " + std::to_string(timeout.count() / 1000) + " s", "continue", ""};
+    return HostReply{409, "the job did not answer within " + std::to_string(timeout.count() / 1000) + " s", "continue",
+                     ""};
   }
   return answer.get();
 }
@@ -798,11 +806,13 @@ PrintJobResult PrintJob::run_for_host(HostChannel& channel, printer::Camera& cam
     std::optional<HostChannel::Pending> pending = channel.next(std::chrono::milliseconds(200));
     if (!pending) {
       if (channel.closed()) {
-        summary.message = "ended before the host finished the print (the service stopped, or the host started another print)";
+        summary.message =
+            "ended before the host finished the print (the service stopped, or the host started another print)";
         control.stop = true;
         break;
       }
-      if (control.stop && !stop_told && summary.state != "stopping") job.set_state("stopping", "cancel asked: the host stops at its next scan");
+      if (control.stop && !stop_told && summary.state != "stopping")
+        job.set_state("stopping", "cancel asked: the host stops at its next scan");
       continue;
     }
     const HostEvent& event = pending->event;
@@ -822,8 +832,10 @@ PrintJobResult PrintJob::run_for_host(HostChannel& channel, printer::Camera& cam
                                                    [&](const HostScanBlock::Step& s) { return s.step == event.step; })
                                     : std::vector<HostScanBlock::Step>::const_iterator{};
           if (!planned || step == planned->steps.end()) {
-            reply = {404, "no snapshot " + std::to_string(event.step) + " is planned for layer " + std::to_string(event.layer),
-                     "continue", ""};
+            reply = {
+                404,
+                "no snapshot " + std::to_string(event.step) + " is planned for layer " + std::to_string(event.layer),
+                "continue", ""};
             break;
           }
           begin_block(event.layer);

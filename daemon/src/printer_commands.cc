@@ -102,10 +102,9 @@ void run_send(const SendArguments& arguments) {
     std::printf("cancelled after %llu commands (queued lines were not sent)\n",
                 static_cast<unsigned long long>(result.commands_sent));
     if (arguments.safe_stop && client.failure().empty()) {
-      const double max_z_mm =
-          arguments.config.empty()
-              ? gcode::MachineProfile{}.max_z_mm
-              : load_config(arguments.config)["machine"].number_in_or("max_z_mm", 1, 2000, gcode::MachineProfile{}.max_z_mm);
+      const double max_z_mm = arguments.config.empty() ? gcode::MachineProfile{}.max_z_mm
+                                                       : load_config(arguments.config)["machine"].number_in_or(
+                                                             "max_z_mm", 1, 2000, gcode::MachineProfile{}.max_z_mm);
       client.stream(safe_stop_commands(max_z_mm));
       std::printf("printer left safe: nozzle lifted, heaters and fan off (--no-safe-stop to skip)\n");
     }

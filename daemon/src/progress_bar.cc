@@ -17,8 +17,8 @@ void ProgressBar::update(std::size_t done, std::size_t total) {
   last_permille_ = permille;
   constexpr int kWidth = 30;
   const int filled = kWidth * permille / 1000;
-  std::fprintf(stderr, "\r%s [%.*s%*s] %zu/%zu", label_.c_str(), filled, "==============================",
-               kWidth - filled, "", done, total);
+  std::fprintf(stderr, "\r%s [%.*s%*s] %zu/%zu", label_.c_str(), filled,
+               "==============================", kWidth - filled, "", done, total);
   std::fflush(stderr);
   drawn_ = true;
 }

@@ -98,7 +98,7 @@ class Proxy::Impl {
       const printer::CommandRecord& record = *pointer;
       nlohmann::json entry;
       entry["command"] = record.command;
-      entry["source"] = host_ids_.count(record.id) > 0                      ? "host"
+      entry["source"] = host_ids_.count(record.id) > 0                 ? "host"
                         : record.origin == printer::CommandOrigin::job ? "scan"
                                                                        : "layerscan";
       entry["acknowledged"] = record.state == printer::CommandRecord::State::acknowledged;
@@ -111,14 +111,13 @@ class Proxy::Impl {
   std::string summary() const {
     const auto& host = host_.statistics();
     const auto& link = client_.statistics();
-    std::string text = std::to_string(host_ids_.size()) + " host lines forwarded, " + std::to_string(scans_) +
-                       " layers scanned (" + std::to_string(snapshots_) + " snapshots, " +
-                       std::to_string(snapshot_failures_) + " failed), " + std::to_string(skipped_) +
-                       " skipped; host link: " + std::to_string(host.resends_requested) +
-                       " resends requested; printer link: " + std::to_string(link.resends_honoured) +
-                       " resends honoured, " + std::to_string(link.garbage_lines) + " garbled replies, " +
-                       std::to_string(link.unexpected_oks) + " stray oks, " + std::to_string(link.busy_lines) +
-                       " busy lines";
+    std::string text =
+        std::to_string(host_ids_.size()) + " host lines forwarded, " + std::to_string(scans_) + " layers scanned (" +
+        std::to_string(snapshots_) + " snapshots, " + std::to_string(snapshot_failures_) + " failed), " +
+        std::to_string(skipped_) + " skipped; host link: " + std::to_string(host.resends_requested) +
+        " resends requested; printer link: " + std::to_string(link.resends_honoured) + " resends honoured, " +
+        std::to_string(link.garbage_lines) + " garbled replies, " + std::to_string(link.unexpected_oks) +
+        " stray oks, " + std::to_string(link.busy_lines) + " busy lines";
     return text;
   }
 
@@ -185,7 +184,8 @@ class Proxy::Impl {
     // A stream has no end to wait for: the slicers' end code turning the hotend off is where the last layer is
     // known to be complete. The finished part is scanned before that line goes on.
     if (!host_has_blocks_ && !finished_part_scanned_ && turns_hotend_off(command.command)) {
-      if (const std::optional<gcode::CompletedLayer> last = detector_.finish(); last && last->index != last_scanned_index_) {
+      if (const std::optional<gcode::CompletedLayer> last = detector_.finish();
+          last && last->index != last_scanned_index_) {
         finished_part_scanned_ = true;
         spdlog::info("the host turns the hotend off after layer {}: scanning the finished part", last->index);
         scan_if_due(*last, detector_.state(), true);

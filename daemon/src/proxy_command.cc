@@ -63,8 +63,8 @@ int run_proxy(const ProxyArguments& arguments) {
     const long long baud = arguments.baud > 0 ? arguments.baud : profile["serial"].integer_or("baud", 115200);
     port = printer::open_serial_port(arguments.printer, static_cast<int>(baud));
     printer::CameraOptions camera_options;
-    const std::string spec = arguments.camera.empty() ? profile["camera"].string_or("source", "v4l2:/dev/video0")
-                                                      : arguments.camera;
+    const std::string spec =
+        arguments.camera.empty() ? profile["camera"].string_or("source", "v4l2:/dev/video0") : arguments.camera;
     camera = printer::open_camera(spec, camera_options);
   }
   printer::Pty pty;
@@ -100,15 +100,17 @@ int run_proxy(const ProxyArguments& arguments) {
 
 void add_proxy_command(CLI::App& app) {
   auto arguments = std::make_shared<ProxyArguments>();
-  CLI::App* command = app.add_subcommand(
-      "proxy", "Serve a printer host (OctoPrint, Printrun) on a pty and scan at its layer changes");
+  CLI::App* command =
+      app.add_subcommand("proxy", "Serve a printer host (OctoPrint, Printrun) on a pty and scan at its layer changes");
   command->add_option("--printer", arguments->printer, "The printer's serial device");
   command->add_flag("--virtual", arguments->virtual_printer, "Use the virtual printer and camera instead");
   command->add_option("--listen", arguments->listen, "Path of the pty (a symlink) the host connects to")->required();
   command->add_option("--config", arguments->config, "Printer profile (default for --virtual: ender3-virtual)");
   command->add_option("--camera", arguments->camera, "Camera spec (default: the profile's camera.source)");
   command->add_option("--out", arguments->out, "Folder for the snapshots and scans.json")->capture_default_str();
-  command->add_option("--scan", arguments->scan, "Layers to scan: profile, every, N (every N-th layer), Hmm (every H mm) or 0,5,9")
+  command
+      ->add_option("--scan", arguments->scan,
+                   "Layers to scan: profile, every, N (every N-th layer), Hmm (every H mm) or 0,5,9")
       ->capture_default_str();
   command->add_option("--baud", arguments->baud, "Printer baud rate (default: the profile's)");
   command->add_option("--faults", arguments->faults, "Virtual printer: link faults, e.g. corrupt=0.01,drop_ok=0.01");
@@ -117,8 +119,9 @@ void add_proxy_command(CLI::App& app) {
   command->add_option("--executed-log", arguments->executed_log, "Virtual printer: executed commands (JSON lines)");
   command->add_option("--capture-log", arguments->capture_log,
                       "Virtual printer: one JSON line per camera frame (the head's true position, moving or not)");
-  command->add_option("--position-tolerance", arguments->position_tolerance_mm,
-                      "Largest M114 distance from a planned snapshot position, mm")
+  command
+      ->add_option("--position-tolerance", arguments->position_tolerance_mm,
+                   "Largest M114 distance from a planned snapshot position, mm")
       ->capture_default_str();
   command->callback([arguments] {
     const int status = run_proxy(*arguments);

@@ -94,19 +94,18 @@ void run(const SampleArguments& arguments) {
     progress.update(static_cast<std::size_t>(step + 1), kSteps);
   }
   progress.finish();
-  const nlohmann::json truth = {
-      {"object", "three-level staircase"},
-      {"levels_mm", {kLevels[0], kLevels[1], kLevels[2]}},
-      {"tread_mm", kTread_mm},
-      {"width_mm", 2 * kHalfWidth_mm},
-      {"start_mm", kStairStart_mm},
-      {"steps", kSteps},
-      {"step_mm", profile.step_mm},
-      {"drift_px", arguments.drift_px},
-      {"drift_per_step_px", arguments.drift_per_step_px},
-      {"noise", arguments.noise},
-      {"jpeg_quality", arguments.jpeg_quality},
-      {"seed", arguments.seed}};
+  const nlohmann::json truth = {{"object", "three-level staircase"},
+                                {"levels_mm", {kLevels[0], kLevels[1], kLevels[2]}},
+                                {"tread_mm", kTread_mm},
+                                {"width_mm", 2 * kHalfWidth_mm},
+                                {"start_mm", kStairStart_mm},
+                                {"steps", kSteps},
+                                {"step_mm", profile.step_mm},
+                                {"drift_px", arguments.drift_px},
+                                {"drift_per_step_px", arguments.drift_per_step_px},
+                                {"noise", arguments.noise},
+                                {"jpeg_quality", arguments.jpeg_quality},
+                                {"seed", arguments.seed}};
   write_file_atomically(out / "truth.json", truth.dump(2) + "\n");
   std::printf("sample scan written to %s (reference/, scan/, truth.json): staircase of %.2f / %.2f / %.2f mm\n",
               out.c_str(), kLevels[0], kLevels[1], kLevels[2]);
@@ -121,7 +120,8 @@ void add_sample_command(CLI::App& app) {
   command->add_option("--out,-o", arguments->out, "Output folder")->required();
   command->add_option("--config", arguments->config, "Scanner profile whose geometry the frames follow");
   command->add_option("--seed", arguments->seed, "Noise seed");
-  command->add_option("--drift-px", arguments->drift_px, "Image shift of the scan against the reference at the first step (px)");
+  command->add_option("--drift-px", arguments->drift_px,
+                      "Image shift of the scan against the reference at the first step (px)");
   command->add_option("--drift-per-step-px", arguments->drift_per_step_px, "Growth of that shift per step (px)");
   command->add_option("--noise", arguments->noise, "Sensor noise (grey levels)")->check(CLI::Range(0.0, 50.0));
   command->add_option("--jpeg-quality", arguments->jpeg_quality, "JPEG quality")->check(CLI::Range(10, 100));

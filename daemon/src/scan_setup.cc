@@ -34,13 +34,14 @@ inspect::ReplayOptions make_replay_options(const ScanSetupArguments& arguments) 
   if (!arguments.config.empty()) options.profile = inspect::load_scanner_profile(arguments.config);
   log_profile_warnings(options.profile);
   options.geometry = options.profile.geometry;
-  options.geometry_source = arguments.config.empty() ? "built-in defaults (the study's nominal geometry)"
-                                                      : "profile " + arguments.config;
+  options.geometry_source =
+      arguments.config.empty() ? "built-in defaults (the study's nominal geometry)" : "profile " + arguments.config;
   if (!arguments.calibration.empty()) {
     const inspect::Calibration calibration = inspect::load_calibration(arguments.calibration);
     if (!calibration.reverse_geometry) {
-      throw ConfigError(arguments.calibration + ": reverse_geometry: missing (this calibration has no triangulation "
-                                                "parameters; make one with `layerscan calibrate phantom`)");
+      throw ConfigError(arguments.calibration +
+                        ": reverse_geometry: missing (this calibration has no triangulation "
+                        "parameters; make one with `layerscan calibrate phantom`)");
     }
     options.geometry = *calibration.reverse_geometry;
     options.geometry_source = "calibration " + arguments.calibration;

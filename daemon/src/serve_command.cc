@@ -93,8 +93,8 @@ PrinterAccess printer_access(const ServeArguments& arguments, const ConfigNode& 
     access.is_virtual = true;
     access.long_link_timeouts = true;
     if (speedup > 1.0) {
-      access.time_scale_note = "virtual printer at " + std::to_string(static_cast<int>(speedup)) +
-                               "x speed-up: wall times are compressed";
+      access.time_scale_note =
+          "virtual printer at " + std::to_string(static_cast<int>(speedup)) + "x speed-up: wall times are compressed";
     }
     return access;
   }
@@ -116,12 +116,15 @@ PrinterAccess printer_access(const ServeArguments& arguments, const ConfigNode& 
 }
 
 void run_serve(const ServeArguments& arguments) {
-  if (arguments.virtual_printer && !arguments.port.empty()) throw ConfigError("serve: give either --port DEVICE or --virtual");
+  if (arguments.virtual_printer && !arguments.port.empty())
+    throw ConfigError("serve: give either --port DEVICE or --virtual");
   const bool host_mode = !arguments.virtual_printer && arguments.port.empty();
   if (host_mode && arguments.camera.empty()) {
-    throw ConfigError("serve: give --port DEVICE, --virtual, or (for a host that prints through the bridge) --camera SPEC");
+    throw ConfigError(
+        "serve: give --port DEVICE, --virtual, or (for a host that prints through the bridge) --camera SPEC");
   }
-  if (!arguments.virtual_printer && (!arguments.virtual_defects.empty() || arguments.speedup || !arguments.faults.empty())) {
+  if (!arguments.virtual_printer &&
+      (!arguments.virtual_defects.empty() || arguments.speedup || !arguments.faults.empty())) {
     throw ConfigError("serve: --speedup, --virtual-defects and --faults apply to --virtual only");
   }
   if (!(arguments.max_upload_mb >= 0.001 && arguments.max_upload_mb <= 1 << 20)) {
@@ -156,7 +159,9 @@ void run_serve(const ServeArguments& arguments) {
     spdlog::warn("listening on {}: reads need the API key from other machines", arguments.bind);
   }
   spdlog::info("layerscan serve: http://{}:{}/ ({}, profile {})", arguments.bind, service.port(),
-               arguments.virtual_printer ? "virtual printer" : host_mode ? "host mode: " + arguments.camera : arguments.port,
+               arguments.virtual_printer ? "virtual printer"
+               : host_mode               ? "host mode: " + arguments.camera
+                                         : arguments.port,
                config);
   if (service.api_key_file().empty()) {
     spdlog::info("API key: the one given with --api-key");
@@ -190,14 +195,18 @@ void add_serve_command(CLI::App& app) {
       ->capture_default_str();
   serve->add_option("--api-key", arguments->api_key, "API key (default: DATA/api_key, generated on first start)");
   serve->add_option("--data", arguments->data, "Folder for uploads, jobs and the API key")->capture_default_str();
-  serve->add_option("--max-upload-mb", arguments->max_upload_mb, "Largest accepted upload in MB")->capture_default_str();
+  serve->add_option("--max-upload-mb", arguments->max_upload_mb, "Largest accepted upload in MB")
+      ->capture_default_str();
   serve->add_option("--max-subscribers", arguments->max_subscribers, "Most concurrent event-stream clients")
       ->capture_default_str();
-  serve->add_option("--heartbeat-s", arguments->heartbeat_s, "Comment line on idle event streams every this many seconds")
+  serve
+      ->add_option("--heartbeat-s", arguments->heartbeat_s,
+                   "Comment line on idle event streams every this many seconds")
       ->capture_default_str()
       ->check(CLI::Range(0.1, 3600.0));
-  serve->add_option("--scan", arguments->scan,
-                    "Layers to scan in jobs that do not say (uploads): every, N, Hmm, 0,5,9 or profile")
+  serve
+      ->add_option("--scan", arguments->scan,
+                   "Layers to scan in jobs that do not say (uploads): every, N, Hmm, 0,5,9 or profile")
       ->capture_default_str();
   serve->add_option("--speedup", arguments->speedup, "Virtual printer: simulated seconds per real second");
   serve->add_option("--virtual-defects", arguments->virtual_defects,

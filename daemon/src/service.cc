@@ -28,7 +28,6 @@ namespace {
 
 namespace fs = std::filesystem;
 
-
 std::string random_hex(std::size_t bytes) {
   std::random_device device;  // /dev/urandom
   static constexpr char kDigits[] = "0123456789abcdef";
@@ -68,14 +67,14 @@ nlohmann::json host_block_to_json(const HostScanBlock& block) {
   for (const HostScanBlock::Step& step : block.steps) {
     steps.push_back({{"commands", step.commands},
                      {"snapshot",
-                      {{"step", step.step}, {"x", step.position_mm.x()}, {"y", step.position_mm.y()}, {"z", step.position_mm.z()}}}});
+                      {{"step", step.step},
+                       {"x", step.position_mm.x()},
+                       {"y", step.position_mm.y()},
+                       {"z", step.position_mm.z()}}}});
   }
-  return {{"layer", block.layer},
-          {"before_line", block.before_line},
-          {"z_mm", block.z_mm},
-          {"tolerance_mm", PrintJobSettings{}.position_tolerance_mm},
-          {"steps", steps},
-          {"finish", block.finish}};
+  return {{"layer", block.layer}, {"before_line", block.before_line},
+          {"z_mm", block.z_mm},   {"tolerance_mm", PrintJobSettings{}.position_tolerance_mm},
+          {"steps", steps},       {"finish", block.finish}};
 }
 
 }  // namespace
@@ -189,7 +188,8 @@ void Service::Impl::load_api_key() {
   const int existing = ::open(key_file.c_str(), O_RDONLY | O_NOFOLLOW | O_CLOEXEC);
   if (existing < 0) {
     if (errno == ELOOP) {
-      throw FileError(key_file.string() + ": is a symbolic link; refusing to follow it (put the key file itself there)");
+      throw FileError(key_file.string() +
+                      ": is a symbolic link; refusing to follow it (put the key file itself there)");
     }
     throw FileError(key_file.string() + ": cannot read: " + std::strerror(errno));
   }
@@ -202,7 +202,8 @@ void Service::Impl::load_api_key() {
     }
     char buffer[256];
     ssize_t count = 0;
-    while (content.size() < 4096 && (count = ::read(existing, buffer, sizeof buffer)) > 0) content.append(buffer, count);
+    while (content.size() < 4096 && (count = ::read(existing, buffer, sizeof buffer)) > 0)
+      content.append(buffer, count);
   }
   ::close(existing);
   if (!S_ISREG(info.st_mode)) throw FileError(key_file.string() + ": is not a regular file");
@@ -284,8 +285,9 @@ nlohmann::json Service::Impl::start_job(const StartRequest& request) {
     throw HttpError(400, error.what());
   }
   settings.on_defect = *on_defect;
-  settings.printer_name = request.for_host ? "printed by the host" + (request.host.empty() ? std::string() : " (" + request.host + ")")
-                                           : printer.description;
+  settings.printer_name =
+      request.for_host ? "printed by the host" + (request.host.empty() ? std::string() : " (" + request.host + ")")
+                       : printer.description;
   if (!request.for_host) settings.time_scale_note = printer.time_scale_note;
   if (printer.long_link_timeouts) settings.client.long_command_timeout = std::chrono::milliseconds(600000);
 
@@ -358,8 +360,8 @@ nlohmann::json Service::Impl::start_job(const StartRequest& request) {
     for (const auto& reading : readings) {
       // Marlin's T (or T0) is OctoPrint's tool0, B its bed.
       const std::string name = reading.sensor == "T" || reading.sensor == "T0" ? "tool0"
-                               : reading.sensor == "B"                       ? "bed"
-                                                                             : "";
+                               : reading.sensor == "B"                         ? "bed"
+                                                                               : "";
       if (name.empty()) continue;
       heaters[name] = {{"actual", reading.current_c}, {"target", reading.target_c.value_or(0.0)}, {"offset", 0}};
     }
@@ -460,7 +462,8 @@ void Service::Impl::end_job(const std::string& id, const std::string& state, con
   malloc_trim(0);
   const struct mallinfo2 heap = mallinfo2();
   spdlog::info("job {}: after it, malloc holds {:.1f} MB in use, {:.1f} MB free in its arenas", id,
-               static_cast<double>(heap.uordblks + heap.hblkhd) / 1048576.0, static_cast<double>(heap.fordblks) / 1048576.0);
+               static_cast<double>(heap.uordblks + heap.hblkhd) / 1048576.0,
+               static_cast<double>(heap.fordblks) / 1048576.0);
   {
     std::lock_guard lock(mutex);
     if (job && job->id == id) {
@@ -598,7 +601,8 @@ nlohmann::json Service::Impl::job_json_locked() const {
       {"latest_layer", job->latest_layer},
       {"defects", nlohmann::json(std::vector<nlohmann::json>(job->defects.begin(), job->defects.end()))},
       {"report", "/api/layerscan/jobs/" + job->id + "/report.html"},
-      {"printed_by", job->host_driven ? (job->host.empty() ? std::string("host") : job->host) : std::string("layerscan")},
+      {"printed_by",
+       job->host_driven ? (job->host.empty() ? std::string("host") : job->host) : std::string("layerscan")},
   };
 }
 
@@ -692,7 +696,8 @@ nlohmann::json Service::Impl::file_json(const std::string& name, const std::stri
       {"type", gcode ? "machinecode" : "model"},
       {"typePath", gcode ? nlohmann::json{"machinecode", "gcode"} : nlohmann::json{"model", "stl"}},
       {"refs",
-       {{"resource", base_url + "/api/files/local/" + name}, {"download", base_url + "/downloads/files/local/" + name}}},
+       {{"resource", base_url + "/api/files/local/" + name},
+        {"download", base_url + "/downloads/files/local/" + name}}},
   };
   std::error_code error;
   const auto size = fs::file_size(path, error);
@@ -745,10 +750,10 @@ Service::Service(ServiceOptions options, ConfigNode profile, PrinterAccess print
     httplib::default_socket_options(socket);
     listening_socket = socket;
   });
-  impl.port = impl.options.http_port == 0 ? impl.server.bind_to_any_port(impl.options.bind_address)
-                                         : (impl.server.bind_to_port(impl.options.bind_address, impl.options.http_port)
-                                                ? impl.options.http_port
-                                                : -1);
+  impl.port =
+      impl.options.http_port == 0
+          ? impl.server.bind_to_any_port(impl.options.bind_address)
+          : (impl.server.bind_to_port(impl.options.bind_address, impl.options.http_port) ? impl.options.http_port : -1);
   if (impl.port <= 0) {
     throw ConfigError("serve: cannot listen on " + impl.options.bind_address + ":" +
                       std::to_string(impl.options.http_port) + " (in use, or not an address of this machine)");

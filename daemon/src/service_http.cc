@@ -42,17 +42,28 @@ void reply_error(Response& response, int status, const std::string& message) {
 
 std::string status_text(int status) {
   switch (status) {
-    case 400: return "bad request";
-    case 401: return "an API key is required (X-Api-Key header)";
-    case 403: return "the API key is not valid";
-    case 404: return "not found";
-    case 405: return "method not allowed";
-    case 409: return "conflict";
-    case 413: return "the request is larger than the upload limit";
-    case 414: return "the request URI is too long";
-    case 415: return "unsupported media type";
-    case 503: return "service unavailable";
-    default: return status >= 500 ? "internal error" : "error";
+    case 400:
+      return "bad request";
+    case 401:
+      return "an API key is required (X-Api-Key header)";
+    case 403:
+      return "the API key is not valid";
+    case 404:
+      return "not found";
+    case 405:
+      return "method not allowed";
+    case 409:
+      return "conflict";
+    case 413:
+      return "the request is larger than the upload limit";
+    case 414:
+      return "the request URI is too long";
+    case 415:
+      return "unsupported media type";
+    case 503:
+      return "service unavailable";
+    default:
+      return status >= 500 ? "internal error" : "error";
   }
 }
 
@@ -136,7 +147,8 @@ void reply_file(Response& response, const fs::path& path) {
 
 std::string base_url(const Request& request, const std::string& bind_address, int port) {
   std::string host = request.get_header_value("Host");
-  if (host.empty() || host.find_first_of("/\\ \r\n") != std::string::npos) host = bind_address + ":" + std::to_string(port);
+  if (host.empty() || host.find_first_of("/\\ \r\n") != std::string::npos)
+    host = bind_address + ":" + std::to_string(port);
   return "http://" + host;
 }
 
@@ -172,7 +184,8 @@ int int_field(const nlohmann::json& body, const char* key) {
 }
 
 double number_field(const nlohmann::json& body, const char* key) {
-  if (!body.contains(key) || !body[key].is_number()) throw HttpError(400, std::string("\"") + key + "\" (mm) is required");
+  if (!body.contains(key) || !body[key].is_number())
+    throw HttpError(400, std::string("\"") + key + "\" (mm) is required");
   return body[key].get<double>();
 }
 
@@ -234,7 +247,7 @@ void Service::Impl::configure_server() {
   server.set_keep_alive_max_count(100);
   server.set_keep_alive_timeout(5);  // an idle keep-alive connection is closed after 5 s
   server.set_read_timeout(5, 0);     // a request whose next bytes do not come within 5 s is dropped
-  server.set_write_timeout(5, 0);  // a reader this slow loses its event stream
+  server.set_write_timeout(5, 0);    // a reader this slow loses its event stream
 
   // One access rule for every route (http_access.h): anything that changes something needs the key; reads are
   // open to loopback clients; a wrong key is refused everywhere, so a slicer's connection test tells its user.
@@ -249,27 +262,29 @@ void Service::Impl::configure_server() {
     return httplib::Server::HandlerResponse::Unhandled;
   });
   // No framing by other sites, no scripts but our own, no sniffing, no Referer carrying paths elsewhere.
-  server.set_default_headers({{"X-Frame-Options", "DENY"},
-                              {"Content-Security-Policy",
-                               "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' "
-                               "data: blob:; frame-ancestors 'none'; base-uri 'none'; form-action 'self'"},
-                              {"X-Content-Type-Options", "nosniff"},
-                              {"Referrer-Policy", "no-referrer"}});
+  server.set_default_headers(
+      {{"X-Frame-Options", "DENY"},
+       {"Content-Security-Policy",
+        "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' "
+        "data: blob:; frame-ancestors 'none'; base-uri 'none'; form-action 'self'"},
+       {"X-Content-Type-Options", "nosniff"},
+       {"Referrer-Policy", "no-referrer"}});
   // Before the client sends a large body: refuse it early when it could not be accepted anyway.
   const std::size_t payload_limit = options.max_upload_bytes + kMultipartOverheadBytes;
   const std::size_t upload_mb = options.max_upload_bytes >> 20;
-  server.set_expect_100_continue_handler([access_status, payload_limit, upload_mb](const Request& request, Response& response) {
-    if (const HttpAccessDecision decision = access_status(request); !decision.allowed()) {
-      reply_error(response, decision.status, decision.reason);
-      return decision.status;
-    }
-    if (request.has_header("Content-Length") &&
-        std::strtoull(request.get_header_value("Content-Length").c_str(), nullptr, 10) > payload_limit) {
-      reply_error(response, 413, status_text(413) + " (" + std::to_string(upload_mb) + " MB)");
-      return 413;
-    }
-    return 100;
-  });
+  server.set_expect_100_continue_handler(
+      [access_status, payload_limit, upload_mb](const Request& request, Response& response) {
+        if (const HttpAccessDecision decision = access_status(request); !decision.allowed()) {
+          reply_error(response, decision.status, decision.reason);
+          return decision.status;
+        }
+        if (request.has_header("Content-Length") &&
+            std::strtoull(request.get_header_value("Content-Length").c_str(), nullptr, 10) > payload_limit) {
+          reply_error(response, 413, status_text(413) + " (" + std::to_string(upload_mb) + " MB)");
+          return 413;
+        }
+        return 100;
+      });
   server.set_error_handler([upload_mb](const Request& request, Response& response) {
     if (!response.body.empty()) return;
     std::string message = status_text(response.status);
@@ -329,10 +344,12 @@ void Service::Impl::add_octoprint_routes() {
 
 // layerscan's own API, and the live events.
 void Service::Impl::add_layerscan_routes() {
-  add_route("GET", "/api/layerscan/state", [this](const Request&, Response& response) { reply(response, 200, state_json()); });
+  add_route("GET", "/api/layerscan/state",
+            [this](const Request&, Response& response) { reply(response, 200, state_json()); });
   add_route("GET", "/api/layerscan/calibration",
             [this](const Request&, Response& response) { reply(response, 200, calibration_json()); });
-  add_route("GET", "/api/layerscan/jobs", [this](const Request&, Response& response) { reply(response, 200, history_json()); });
+  add_route("GET", "/api/layerscan/jobs",
+            [this](const Request&, Response& response) { reply(response, 200, history_json()); });
   add_route("POST", "/api/layerscan/jobs", bind(&Impl::post_layerscan_job));
   add_route("POST", R"(/api/layerscan/job/(pause|resume|cancel))", [this](const Request& request, Response& response) {
     command_job(request.matches[1]);
@@ -364,8 +381,8 @@ void Service::Impl::get_page_file(const char* file, Response& response) {
 void Service::Impl::post_session(const Request&, Response& response) {
   const std::string token = new_session();
   const long long seconds = std::chrono::duration_cast<std::chrono::seconds>(kSessionLifetime).count();
-  response.set_header("Set-Cookie", "layerscan_session=" + token + "; Path=/; HttpOnly; SameSite=Strict; Max-Age=" +
-                                        std::to_string(seconds));
+  response.set_header("Set-Cookie", "layerscan_session=" + token +
+                                        "; Path=/; HttpOnly; SameSite=Strict; Max-Age=" + std::to_string(seconds));
   reply(response, 200, {{"expires_in_s", seconds}});
 }
 
@@ -411,8 +428,8 @@ void Service::Impl::download_file(const Request& request, Response& response) {
 
 // Upload (multipart "file", optional "select" / "print" / "path"), streamed to disk: memory stays small.
 void Service::Impl::post_upload(const Request& request, Response& response, const httplib::ContentReader& reader) {
-  UploadReceiver upload(uploads, {options.max_upload_bytes, options.max_upload_bytes + kMultipartOverheadBytes,
-                                  kMaxFormFieldBytes});
+  UploadReceiver upload(
+      uploads, {options.max_upload_bytes, options.max_upload_bytes + kMultipartOverheadBytes, kMaxFormFieldBytes});
   try {
     upload.receive(request, reader);
   } catch (const HttpError& error) {
@@ -497,17 +514,21 @@ void Service::Impl::get_job(const Request&, Response& response) {
   std::lock_guard lock(mutex);
   const std::string state = octoprint_state_locked();
   const std::string name = job ? job->file : selected_file;
-  nlohmann::json file = {{"name", nullptr}, {"path", nullptr}, {"display", nullptr}, {"origin", nullptr},
-                         {"size", nullptr}, {"date", nullptr}};
+  nlohmann::json file = {{"name", nullptr},   {"path", nullptr}, {"display", nullptr},
+                         {"origin", nullptr}, {"size", nullptr}, {"date", nullptr}};
   if (!name.empty()) {
-    file = {{"name", name}, {"path", name}, {"display", name}, {"origin", "local"}, {"size", nullptr}, {"date", nullptr}};
+    file = {{"name", name},      {"path", name},    {"display", name},
+            {"origin", "local"}, {"size", nullptr}, {"date", nullptr}};
     std::error_code error;
     const auto size = fs::file_size(uploads / name, error);
     if (!error) file["size"] = size;
     if (job && job->file == name) file["date"] = job->file_date;
   }
-  nlohmann::json progress = {{"completion", nullptr}, {"filepos", nullptr}, {"printTime", nullptr},
-                             {"printTimeLeft", nullptr}, {"printTimeLeftOrigin", nullptr}};
+  nlohmann::json progress = {{"completion", nullptr},
+                             {"filepos", nullptr},
+                             {"printTime", nullptr},
+                             {"printTimeLeft", nullptr},
+                             {"printTimeLeftOrigin", nullptr}};
   if (job) {
     const nlohmann::json current = job_json_locked();
     progress["completion"] = current["completion"];
@@ -515,15 +536,22 @@ void Service::Impl::get_job(const Request&, Response& response) {
   }
   nlohmann::json answer = {
       {"job",
-       {{"file", file}, {"estimatedPrintTime", nullptr}, {"lastPrintTime", nullptr}, {"filament", nullptr},
+       {{"file", file},
+        {"estimatedPrintTime", nullptr},
+        {"lastPrintTime", nullptr},
+        {"filament", nullptr},
         {"user", nullptr}}},
       {"progress", progress},
       {"state", state},
   };
   if (job && job->state == "failed") answer["error"] = job->message;
-  if (job) answer["layerscan"] = {{"id", job->id}, {"state", job->state}, {"layer", job->layer},
-                                  {"layer_count", job->layer_count}, {"layers_scanned", job->layers_scanned},
-                                  {"defect_count", job->defect_count}};
+  if (job)
+    answer["layerscan"] = {{"id", job->id},
+                           {"state", job->state},
+                           {"layer", job->layer},
+                           {"layer_count", job->layer_count},
+                           {"layers_scanned", job->layers_scanned},
+                           {"defect_count", job->defect_count}};
   reply(response, 200, answer);
 }
 
@@ -596,8 +624,8 @@ void Service::Impl::get_connection(const Request&, Response& response) {
   }
   const nlohmann::json profiles = nlohmann::json::array({{{"id", "_default"}, {"name", profile.file()}}});
   reply(response, 200,
-        {{"current", {{"state", state}, {"port", printer.port_name}, {"baudrate", printer.baud},
-                      {"printerProfile", "_default"}}},
+        {{"current",
+          {{"state", state}, {"port", printer.port_name}, {"baudrate", printer.baud}, {"printerProfile", "_default"}}},
          {"options",
           {{"ports", {printer.port_name}},
            {"baudrates", {printer.baud}},
@@ -738,7 +766,9 @@ void Service::Impl::post_bridge_job(const Request& request, Response& response) 
     std::lock_guard lock(mutex);
     if (host_blocks) {
       for (const HostScanBlock& block : *host_blocks) {
-        scans.push_back({{"layer", block.layer}, {"before_line", block.before_line}, {"z_mm", block.z_mm},
+        scans.push_back({{"layer", block.layer},
+                         {"before_line", block.before_line},
+                         {"z_mm", block.z_mm},
                          {"steps", block.steps.size()}});
       }
     }

@@ -16,9 +16,9 @@
 namespace layerscan::daemon {
 
 struct StartRequest {
-  std::string file;                   // an uploaded G-code file
-  std::string model;                  // an uploaded STL; empty: see resolve_model()
-  std::string scan;                   // schedule, as `layerscan print --scan`; empty: the service's default
+  std::string file;   // an uploaded G-code file
+  std::string model;  // an uploaded STL; empty: see resolve_model()
+  std::string scan;   // schedule, as `layerscan print --scan`; empty: the service's default
   std::string on_defect = "continue";
   bool for_host = false;  // the host prints the file and runs the scan blocks (the OctoPrint bridge)
   std::string host;       // "OctoPrint 1.10.2", for the record
@@ -44,8 +44,8 @@ struct JobRecord {
   double elapsed_s = 0.0;  // when finished
   double estimated_print_s = 0.0;
   std::uintmax_t file_size = 0;
-  std::int64_t file_date = 0;  // unix seconds
-  nlohmann::json latest_layer;  // the last layer event's data (null before the first)
+  std::int64_t file_date = 0;          // unix seconds
+  nlohmann::json latest_layer;         // the last layer event's data (null before the first)
   std::deque<nlohmann::json> defects;  // the most recent ones (kMaxDefectsKept)
   nlohmann::json temperatures;  // OctoPrint's {"tool0": {"actual", "target", "offset"}, "bed": ...}, as last reported
 };
@@ -134,10 +134,14 @@ struct Service::Impl {
   void add_route(const std::string& method, const std::string& pattern, Handler handler) {
     routes.push_back({method, pattern});
     if constexpr (std::is_invocable_v<Handler&, const httplib::Request&, httplib::Response&>) {
-      if (method == "GET") server.Get(pattern, std::move(handler));
-      else if (method == "POST") server.Post(pattern, std::move(handler));
-      else if (method == "DELETE") server.Delete(pattern, std::move(handler));
-      else throw std::logic_error("add_route: no such method " + method);
+      if (method == "GET")
+        server.Get(pattern, std::move(handler));
+      else if (method == "POST")
+        server.Post(pattern, std::move(handler));
+      else if (method == "DELETE")
+        server.Delete(pattern, std::move(handler));
+      else
+        throw std::logic_error("add_route: no such method " + method);
     } else {  // reads its body itself (uploads)
       if (method != "POST") throw std::logic_error("add_route: a content reader for " + method);
       server.Post(pattern, httplib::Server::HandlerWithContentReader(std::move(handler)));

@@ -55,8 +55,7 @@ ScanPlanOptions ScanPlanOptions::from_config(const ConfigNode& node) {
   options.clearance_mm = node.number_in_or("clearance_mm", 0.1, 200, options.clearance_mm);
   options.min_clearance_mm = node.number_in_or("min_clearance_mm", 0.1, 200, std::min(1.0, options.clearance_mm));
   options.step_mm = node.number_in_or("step_mm", 0.01, 50, options.step_mm);
-  options.camera_above_nozzle_mm =
-      node.number_in_or("camera_above_nozzle_mm", 0, 500, options.camera_above_nozzle_mm);
+  options.camera_above_nozzle_mm = node.number_in_or("camera_above_nozzle_mm", 0, 500, options.camera_above_nozzle_mm);
   options.fixed_camera_height_mm = node.number_in_or("fixed_camera_height_mm", 0, 1000, options.fixed_camera_height_mm);
   options.stagger_steps = node.boolean_or("stagger_steps", options.stagger_steps);
   options.scan_axis = node.choice_or("scan_axis", {"x", "y"}, "x") == "x" ? kX : kY;
@@ -155,8 +154,8 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
   const double bed_max[2] = {profile.bed_max_mm[0], profile.bed_max_mm[1]};
   // Passes side by side across the scan axis, each centred on its share of the region; alternate directions.
   const double across = region_max[c] - region_min[c];
-  const int passes = options.pass_width_mm > 0 ? std::max(1, static_cast<int>(std::ceil(across / options.pass_width_mm - 1e-9)))
-                                               : 1;
+  const int passes =
+      options.pass_width_mm > 0 ? std::max(1, static_cast<int>(std::ceil(across / options.pass_width_mm - 1e-9))) : 1;
   for (int pass = 0; pass < passes; ++pass) {
     const double cross_centre = region_min[c] + across * (pass + 0.5) / passes;
     double nozzle_cross = cross_centre - options.laser_offset_mm[c];
@@ -222,7 +221,8 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
   }
   for (const ScanStep& step : block.steps) {
     // The first step of a pass is a travel move (to the start, or across to the next pass).
-    const bool starts_pass = step.index == 0 || step.nozzle_mm[c] != block.steps[static_cast<std::size_t>(step.index) - 1].nozzle_mm[c];
+    const bool starts_pass =
+        step.index == 0 || step.nozzle_mm[c] != block.steps[static_cast<std::size_t>(step.index) - 1].nozzle_mm[c];
     out.push_back("G1 X" + mm(logical(kX, step.nozzle_mm[0])) + " Y" + mm(logical(kY, step.nozzle_mm[1])) + " " +
                   feed(starts_pass ? travel : step_feed));
     if (options.settle_ms > 0) out.push_back("G4 P" + format_fixed(options.settle_ms, 0));
@@ -230,10 +230,9 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
     out.push_back("@layerscan snapshot layer=" + layer_name + " step=" + std::to_string(step.index) +
                   " x=" + mm(step.nozzle_mm[0]) + " y=" + mm(step.nozzle_mm[1]) + " z=" + scan_z_text +
                   " laser_x=" + mm(step.laser_mm[0]) + " laser_y=" + mm(step.laser_mm[1]) +
-                  " camera_x=" + mm(step.nozzle_mm[0] + options.camera_offset_mm[0]) + " camera_y=" +
-                  mm(step.nozzle_mm[1] + options.camera_offset_mm[1]) +
-                  " camera_height=" + mm(block.scan_z_mm + options.camera_above_nozzle_mm) +
-                  " layer_z=" + mm(request.layer_z_mm));
+                  " camera_x=" + mm(step.nozzle_mm[0] + options.camera_offset_mm[0]) +
+                  " camera_y=" + mm(step.nozzle_mm[1] + options.camera_offset_mm[1]) + " camera_height=" +
+                  mm(block.scan_z_mm + options.camera_above_nozzle_mm) + " layer_z=" + mm(request.layer_z_mm));
   }
   // Return at the scan height, then straight down to where the print left off.
   out.push_back("G1 X" + format_exact(state.position[kX]) + " Y" + format_exact(state.position[kY]) + " " +

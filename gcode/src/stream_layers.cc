@@ -70,7 +70,7 @@ void StreamLayerDetector::on_extrusion(const std::array<double, 4>& from, const 
 }
 
 void StreamLayerDetector::start_layer(std::size_t boundary_line, double z, bool completes_previous, Fed& fed) {
-  if (completes_previous) {  // (only ever with a layer started)
+  if (completes_previous) {                      // (only ever with a layer started)
     const CompletedLayer completed = *finish();  // the layer so far is the layer done
     so_far_.add(layer_bbox_);
     previous_layer_z_ = layer_z_;

@@ -92,8 +92,9 @@ BedRegistration register_frame_on_bed(const std::vector<std::optional<double>>& 
   if (!start) return result;
 
   std::vector<double> cluster(sorted.begin(), sorted.end());
-  cluster.erase(std::remove_if(cluster.begin(), cluster.end(), [&](double d) { return d < *start || d > *start + window; }),
-                cluster.end());
+  cluster.erase(
+      std::remove_if(cluster.begin(), cluster.end(), [&](double d) { return d < *start || d > *start + window; }),
+      cluster.end());
   double offset = median_of(cluster);
   double tilt = 0.0;
 

@@ -3,8 +3,8 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
-#include <optional>
 #include <opencv2/imgproc.hpp>
+#include <optional>
 
 #include "layerscan/common/error.h"
 #include "layerscan/inspect/comparison_stages.h"
@@ -85,7 +85,8 @@ double registration_cost(const cv::Mat1f& measured, const cv::Mat1f& expected, c
     const std::uint8_t* c = checked.ptr<std::uint8_t>(row);
     for (int column = 0; column < measured.cols; ++column) {
       if (c[column] == 0 || !std::isfinite(m[column])) continue;
-      sum += std::min(2.0, static_cast<double>(std::abs(m[column] - shifted_expected(expected, row, column, dx, dy, model))));
+      sum += std::min(
+          2.0, static_cast<double>(std::abs(m[column] - shifted_expected(expected, row, column, dx, dy, model))));
       ++count;
     }
   }
@@ -138,8 +139,8 @@ cv::Rect region_box(const cv::Mat& region_stats, int label) {
 
 std::array<double, 4> bbox_of(const cv::Rect& cells, const GridGeometry& grid) {
   const Eigen::Vector2d low = grid.centre_of(cells.y, cells.x) - Eigen::Vector2d::Constant(grid.cell_mm / 2);
-  const Eigen::Vector2d high =
-      grid.centre_of(cells.y + cells.height - 1, cells.x + cells.width - 1) + Eigen::Vector2d::Constant(grid.cell_mm / 2);
+  const Eigen::Vector2d high = grid.centre_of(cells.y + cells.height - 1, cells.x + cells.width - 1) +
+                               Eigen::Vector2d::Constant(grid.cell_mm / 2);
   return {low.x(), low.y(), high.x(), high.y()};
 }
 
@@ -163,7 +164,6 @@ std::vector<double> finite_values(const cv::Mat1f& map, const cv::Mat1b& mask) {
   }
   return values;
 }
-
 
 // A defect for connected region `label` of connectedComponentsWithStats: its box, area and centroid.
 // The 8-connected regions of `mask` of at least `min_area_mm2`, each as a defect of `type` with its box, area and

@@ -29,7 +29,8 @@ FramePairing pair_frames(const std::filesystem::path& reference_folder, std::siz
     if (!allow_mismatch) {
       throw DataError(pairing.mismatch +
                       ": frames pair by step, so the counts must agree (use --allow-count-mismatch to use the "
-                      "first " + std::to_string(pairing.count) + ")");
+                      "first " +
+                      std::to_string(pairing.count) + ")");
     }
     pairing.mismatch += "; used the first " + std::to_string(pairing.count) + " of each";
   }
@@ -104,8 +105,8 @@ cv::Mat load_frame(const std::filesystem::path& file, cv::Size expected_size) {
   }
   if (!expected_size.empty() && frame.size() != expected_size) {
     throw ImageError(file.string() + ": frame is " + std::to_string(frame.cols) + "x" + std::to_string(frame.rows) +
-                     ", expected " + std::to_string(expected_size.width) + "x" +
-                     std::to_string(expected_size.height) + " like the other frames");
+                     ", expected " + std::to_string(expected_size.width) + "x" + std::to_string(expected_size.height) +
+                     " like the other frames");
   }
   return frame;
 }

@@ -221,11 +221,12 @@ nlohmann::json BedReference::to_json() const {
           {"plane", {plane_[0], plane_[1], plane_[2]}},
           {"spread_mm", spread_mm_},
           {"points", point_count_},
-          {"map", {{"origin_mm", {map_origin_mm_.x(), map_origin_mm_.y()}},
-                   {"cell_mm", map_cell_mm_},
-                   {"rows", correction_mm_.rows},
-                   {"columns", correction_mm_.cols},
-                   {"correction_mm", values}}}};
+          {"map",
+           {{"origin_mm", {map_origin_mm_.x(), map_origin_mm_.y()}},
+            {"cell_mm", map_cell_mm_},
+            {"rows", correction_mm_.rows},
+            {"columns", correction_mm_.cols},
+            {"correction_mm", values}}}};
 }
 
 BedReference BedReference::from_json(const nlohmann::json& json, const std::string& origin) {
@@ -239,7 +240,8 @@ BedReference BedReference::from_json(const nlohmann::json& json, const std::stri
     reference.spread_mm_ = json.at("spread_mm").get<double>();
     reference.point_count_ = json.at("points").get<std::size_t>();
     const auto& map = json.at("map");
-    reference.map_origin_mm_ = Eigen::Vector2d(map.at("origin_mm").at(0).get<double>(), map.at("origin_mm").at(1).get<double>());
+    reference.map_origin_mm_ =
+        Eigen::Vector2d(map.at("origin_mm").at(0).get<double>(), map.at("origin_mm").at(1).get<double>());
     reference.map_cell_mm_ = map.at("cell_mm").get<double>();
     const int rows = map.at("rows").get<int>();
     const int columns = map.at("columns").get<int>();
@@ -278,8 +280,8 @@ void SurfaceSampler::add(const std::vector<Eigen::Vector3d>& points_mm) {
   for (const auto& p : points_mm) {
     const int index = static_cast<int>(std::lround((p[across] - grid_.origin_mm[across]) / grid_.cell_mm));
     if (index < 0 || index >= static_cast<int>(lines_.size())) continue;
-    lines_[static_cast<std::size_t>(index)].push_back(
-        {static_cast<float>(p[scan_axis_]), static_cast<float>(p.x()), static_cast<float>(p.y()), static_cast<float>(p.z())});
+    lines_[static_cast<std::size_t>(index)].push_back({static_cast<float>(p[scan_axis_]), static_cast<float>(p.x()),
+                                                       static_cast<float>(p.y()), static_cast<float>(p.z())});
     ++point_count_;
   }
   resolved_ = false;
@@ -303,7 +305,8 @@ void SurfaceSampler::resolve() const {
     groups.clear();
     for (std::size_t first = 0; first < samples.size();) {
       std::size_t last = first;
-      while (last + 1 < samples.size() && samples[last + 1].along_mm - samples[first].along_mm <= kSameProfileMm) ++last;
+      while (last + 1 < samples.size() && samples[last + 1].along_mm - samples[first].along_mm <= kSameProfileMm)
+        ++last;
       Group group;
       group.min_z_mm = std::numeric_limits<double>::infinity();
       group.max_z_mm = -group.min_z_mm;
@@ -526,7 +529,8 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
   for (int row = 0; row < rows; ++row) {
     for (int column = 0; column < columns; ++column) {
       const cv::Vec2f sample = sample_positions(row, column);
-      const Eigen::Vector2d at = std::isfinite(sample[0]) ? Eigen::Vector2d(sample[0], sample[1]) : grid.centre_of(row, column);
+      const Eigen::Vector2d at =
+          std::isfinite(sample[0]) ? Eigen::Vector2d(sample[0], sample[1]) : grid.centre_of(row, column);
       const bool near_edge = highest(row, column) - lowest(row, column) > gap;
       const std::optional<double> model_top = model.top_at(at.x(), at.y(), z_printed_mm + 1e-6);
       const double laid = toolpaths.top_at(at.x(), at.y());
@@ -578,7 +582,8 @@ ExpectedLayer expected_from_toolpaths(const ToolpathRaster& toolpaths, const Gri
   for (int row = 0; row < rows; ++row) {
     for (int column = 0; column < columns; ++column) {
       const cv::Vec2f sample = sample_positions(row, column);
-      const Eigen::Vector2d at = std::isfinite(sample[0]) ? Eigen::Vector2d(sample[0], sample[1]) : grid.centre_of(row, column);
+      const Eigen::Vector2d at =
+          std::isfinite(sample[0]) ? Eigen::Vector2d(sample[0], sample[1]) : grid.centre_of(row, column);
       const double top = toolpaths.top_at(at.x(), at.y());
       if (!std::isfinite(top)) continue;
       expected.expected_mm(row, column) = static_cast<float>(top);

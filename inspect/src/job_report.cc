@@ -585,9 +585,9 @@ nlohmann::json layer_json(const LayerResult& layer) {
 nlohmann::json report_json(const JobInfo& info, const std::vector<LayerResult>& layers, const JobSummary& summary) {
   nlohmann::json layer_entries = nlohmann::json::array();
   std::map<std::string, int> by_type;
-  for (const DefectType type : {DefectType::MissingMaterial, DefectType::UnderExtrusion, DefectType::Excess,
-                                DefectType::LayerShift, DefectType::Warping, DefectType::DetachedPart,
-                                DefectType::HeightDrift}) {
+  for (const DefectType type :
+       {DefectType::MissingMaterial, DefectType::UnderExtrusion, DefectType::Excess, DefectType::LayerShift,
+        DefectType::Warping, DefectType::DetachedPart, DefectType::HeightDrift}) {
     by_type[to_string(type)] = 0;
   }
   int defect_count = 0;

@@ -144,7 +144,8 @@ std::vector<Triangle> read_ascii(const std::string& bytes, const std::string& or
       }
       ++vertices;
     } else if (keyword == "endfacet") {
-      if (vertices != 3) fail("a facet needs exactly three vertices, this one has " + std::to_string(std::max(vertices, 0)));
+      if (vertices != 3)
+        fail("a facet needs exactly three vertices, this one has " + std::to_string(std::max(vertices, 0)));
       if (triangles.size() == max_triangles) {
         fail("more than " + std::to_string(max_triangles) + " triangles (raise the limit, or simplify the model)");
       }
@@ -317,8 +318,9 @@ Model Model::parse_stl(const std::string& bytes, const std::string& origin, cons
   if (!report.closed) {
     report.warnings.push_back("the surface is open (has holes): it has no inside");
     if (options.require_closed) {
-      throw FileError(origin + ": the model's surface is open (has holes); layerscan needs a closed solid to know "
-                               "where material belongs. Repair it (e.g. in PrusaSlicer) and try again");
+      throw FileError(origin +
+                      ": the model's surface is open (has holes); layerscan needs a closed solid to know "
+                      "where material belongs. Repair it (e.g. in PrusaSlicer) and try again");
     }
   } else {
     if (!PMP::is_outward_oriented(mesh)) {
@@ -392,7 +394,9 @@ std::optional<double> Model::top_at(double x_mm, double y_mm, double z_printed_m
   std::sort(crossings.begin(), crossings.end());
   // A ray through a shared edge or vertex crosses several faces at one point: count that crossing once.
   crossings.erase(std::unique(crossings.begin(), crossings.end(),
-                              [](const auto& a, const auto& b) { return a.second == b.second && std::abs(a.first - b.first) < 1e-7; }),
+                              [](const auto& a, const auto& b) {
+                                return a.second == b.second && std::abs(a.first - b.first) < 1e-7;
+                              }),
                   crossings.end());
   std::optional<double> top;
   int depth = 0;

@@ -42,9 +42,7 @@ namespace {
 
 using Clock = std::chrono::steady_clock;
 
-double seconds_since(Clock::time_point start) {
-  return std::chrono::duration<double>(Clock::now() - start).count();
-}
+double seconds_since(Clock::time_point start) { return std::chrono::duration<double>(Clock::now() - start).count(); }
 
 struct FrameLines {
   LaserLine reference;
@@ -71,8 +69,9 @@ FrameLines process_pair(const std::filesystem::path& reference_file, const std::
     for (std::size_t row = 0; row < lines.reference.rows.size(); ++row) {
       const auto& measurement = lines.reference.rows[row];
       if (measurement.valid) {
-        cv::circle(lines.overlay, cv::Point(static_cast<int>(std::lround(measurement.column_px)), static_cast<int>(row)),
-                   0, cv::Scalar(255, 160, 0), cv::FILLED);
+        cv::circle(lines.overlay,
+                   cv::Point(static_cast<int>(std::lround(measurement.column_px)), static_cast<int>(row)), 0,
+                   cv::Scalar(255, 160, 0), cv::FILLED);
       }
     }
   }
@@ -119,8 +118,8 @@ ReplayResult run_replay(const ReplayOptions& options) {
 
   const auto reference_files = list_scan_frames(options.reference_folder);
   const auto scan_files = list_scan_frames(options.scan_folder);
-  result.pairing = pair_frames(options.reference_folder, reference_files.size(), options.scan_folder,
-                               scan_files.size(), options.allow_count_mismatch);
+  result.pairing = pair_frames(options.reference_folder, reference_files.size(), options.scan_folder, scan_files.size(),
+                               options.allow_count_mismatch);
   if (!result.pairing.mismatch.empty()) result.warnings.push_back(result.pairing.mismatch);
   const std::size_t count = result.pairing.count;
 
@@ -131,8 +130,8 @@ ReplayResult run_replay(const ReplayOptions& options) {
   std::vector<FrameLines> lines(count);
   std::mutex progress_mutex;
   std::size_t done = 0;
-  const int threads = options.threads > 0 ? options.threads
-                                          : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
+  const int threads =
+      options.threads > 0 ? options.threads : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
   parallel_for_each(count, threads, [&](std::size_t i) {
     lines[i] = process_pair(reference_files[i], scan_files[i], result.frame_size, options);
     if (mount.mirrored) {  // the columns an unflipped camera would have seen (camera_frame.h)
@@ -178,7 +177,8 @@ ReplayResult run_replay(const ReplayOptions& options) {
   }
   if (frames_without_line * 2 > static_cast<int>(count)) {
     throw DataError(options.scan_folder.string() + ": no laser line in " + std::to_string(frames_without_line) +
-                    " of " + std::to_string(count) + " frames: not a laser scan, or the extraction settings do not fit");
+                    " of " + std::to_string(count) +
+                    " frames: not a laser scan, or the extraction settings do not fit");
   }
 
   // Stage 3: drift registration on the bare bed, then heights.
@@ -215,8 +215,8 @@ ReplayResult run_replay(const ReplayOptions& options) {
         state = static_cast<std::uint8_t>(CellState::Occluded);
         continue;
       }
-      const double corrected = *displacements[i][static_cast<std::size_t>(row)] -
-                               drift[i].bed_displacement_px(row, rows / 2);
+      const double corrected =
+          *displacements[i][static_cast<std::size_t>(row)] - drift[i].bed_displacement_px(row, rows / 2);
       const double height = geometry.height_mm(corrected);
       if (!std::isfinite(height) || height < options.min_height_mm || height > max_height) {
         state = static_cast<std::uint8_t>(CellState::Rejected);
@@ -348,9 +348,10 @@ nlohmann::json replay_summary(const ReplayResult& result, const ReplayOptions& o
       {"scan_folder", options.scan_folder.string()},
       {"frames", result.pairing.count},
       {"frame_size_px", {result.frame_size.width, result.frame_size.height}},
-      {"pairing", {{"reference_frames", result.pairing.reference_total},
-                   {"scan_frames", result.pairing.scan_total},
-                   {"mismatch", result.pairing.mismatch}}},
+      {"pairing",
+       {{"reference_frames", result.pairing.reference_total},
+        {"scan_frames", result.pairing.scan_total},
+        {"mismatch", result.pairing.mismatch}}},
       {"method", to_string(options.profile.extraction.method)},
       {"channel", to_string(options.profile.extraction.channel)},
       {"filter",
@@ -412,8 +413,7 @@ void write_replay_outputs(const ReplayResult& result, const ReplayOptions& optio
   const double row_mm = 1.0 / options.geometry.pixels_per_mm;
   const double pixels_per_mm = 8.0;
   const cv::Mat picture = render_height_image(
-      steps_across, options.profile.step_mm * pixels_per_mm, row_mm * pixels_per_mm,
-      robust_colour_scale(steps_across),
+      steps_across, options.profile.step_mm * pixels_per_mm, row_mm * pixels_per_mm, robust_colour_scale(steps_across),
       "height (mm): " + std::to_string(result.heights.steps()) + " steps x " +
           std::to_string(result.heights.image_rows()) + " rows, " + to_string(options.profile.extraction.method));
   write_image(out_folder / "heightmap.png", picture);

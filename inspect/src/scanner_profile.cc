@@ -37,14 +37,16 @@ void read_camera(const ConfigNode& node, CameraIntrinsics& camera) {
   }
   if (auto distortion = node.numbers_if("distortion")) {
     if (distortion->size() != 5) node.fail("distortion", "expected 5 numbers [k1, k2, p1, p2, k3]");
-    for (int i = 0; i < 5; ++i) camera.distortion[static_cast<std::size_t>(i)] = (*distortion)[static_cast<std::size_t>(i)];
+    for (int i = 0; i < 5; ++i)
+      camera.distortion[static_cast<std::size_t>(i)] = (*distortion)[static_cast<std::size_t>(i)];
   }
 }
 
 void read_mount(const ConfigNode& node, CameraMount& mount) {
   mount.rotation_deg = static_cast<int>(node.integer_in_or("rotation_deg", 0, 270, mount.rotation_deg));
   mount.mirrored = node.boolean_or("mirrored", mount.mirrored);
-  if (const std::string problem = mount.check(); !problem.empty()) node.fail("rotation_deg", "must be 0, 90, 180 or 270");
+  if (const std::string problem = mount.check(); !problem.empty())
+    node.fail("rotation_deg", "must be 0, 90, 180 or 270");
 }
 
 void read_scanner(const ConfigNode& node, ScannerProfile& profile) {
@@ -75,7 +77,8 @@ void read_extraction(const ConfigNode& node, LineExtractionOptions& options) {
     options.channel = *channel;
   }
   options.min_gradient = node.number_in_or("min_gradient", 0.0, 1e6, options.min_gradient);
-  options.max_edge_separation_px = node.number_in_or("max_edge_separation_px", 0.5, 1e4, options.max_edge_separation_px);
+  options.max_edge_separation_px =
+      node.number_in_or("max_edge_separation_px", 0.5, 1e4, options.max_edge_separation_px);
   options.min_peak_contrast = node.number_in_or("min_peak_contrast", 0.0, 255.0, options.min_peak_contrast);
   options.centroid_threshold_fraction =
       node.number_in_or("centroid_threshold_fraction", 0.0, 1.0, options.centroid_threshold_fraction);

@@ -68,7 +68,8 @@ cv::Mat decode_snapshot(const std::string& bytes, const CameraOptions& options, 
 
 class FolderCamera final : public Camera {
  public:
-  FolderCamera(std::filesystem::path folder, const CameraOptions& options) : folder_(std::move(folder)), options_(options) {
+  FolderCamera(std::filesystem::path folder, const CameraOptions& options)
+      : folder_(std::move(folder)), options_(options) {
     try {
       files_ = list_files_naturally(folder_, {".jpg", ".jpeg", ".png", ".bmp"});
     } catch (const Error& error) {

@@ -11,7 +11,8 @@ using layerscan::parse_config;
 
 TEST_CASE("config reads typed fields and defaults", "[config]") {
   const auto root = parse_config(R"({"scanner": {"baseline_mm": 37.3, "steps": 65, "axis": "x", "on": true,
-                                     "pair": [1, 2]}})", "profile.json");
+                                     "pair": [1, 2]}})",
+                                 "profile.json");
   CHECK(root["scanner"].number("baseline_mm") == Approx(37.3));
   CHECK(root["scanner"].integer("steps") == 65);
   CHECK(root["scanner"].string("axis") == "x");
@@ -35,12 +36,12 @@ TEST_CASE("config errors name the file and the field", "[config]") {
 TEST_CASE("config rejects files that are not JSON objects", "[config]") {
   CHECK_THROWS_WITH(parse_config("{\"a\": ", "broken.json"), Catch::Contains("broken.json: not valid JSON"));
   CHECK_THROWS_WITH(parse_config("[1, 2]", "list.json"), Catch::Contains("list.json: expected a JSON object"));
-  CHECK_THROWS_WITH(layerscan::load_config("/nonexistent/profile.json"),
-                    Catch::Contains("/nonexistent/profile.json"));
+  CHECK_THROWS_WITH(layerscan::load_config("/nonexistent/profile.json"), Catch::Contains("/nonexistent/profile.json"));
 }
 
 TEST_CASE("every shipped profile parses", "[config]") {
-  for (const auto& entry : std::filesystem::directory_iterator(std::filesystem::path(LAYERSCAN_SOURCE_DIR) / "configs")) {
+  for (const auto& entry :
+       std::filesystem::directory_iterator(std::filesystem::path(LAYERSCAN_SOURCE_DIR) / "configs")) {
     if (entry.path().extension() != ".json") continue;
     INFO(entry.path());
     CHECK_NOTHROW(layerscan::load_config(entry.path()));

@@ -38,10 +38,11 @@ TEST_CASE("atomic writes replace whole files and leave no temp files", "[files]"
   CHECK(layerscan::read_file(path) == "second version");
 
   // A writer that fails leaves the previous content and no temp file.
-  CHECK_THROWS_AS(layerscan::write_file_atomically_via(path, [](const std::filesystem::path& temp) {
-                    std::ofstream(temp) << "partial";
-                    return false;
-                  }),
+  CHECK_THROWS_AS(layerscan::write_file_atomically_via(path,
+                                                       [](const std::filesystem::path& temp) {
+                                                         std::ofstream(temp) << "partial";
+                                                         return false;
+                                                       }),
                   layerscan::FileError);
   CHECK(layerscan::read_file(path) == "second version");
   int entries = 0;

@@ -4,8 +4,8 @@
 // step's moves, M400 + M114, capture at the reported position, the return to the print, scan_done; finish.
 // The plugin's own test (integrations/octoprint-layerscan/tests) drives the same API from Python and printcore.
 #include <catch2/catch.hpp>
-#include <nlohmann/json.hpp>
 #include <map>
+#include <nlohmann/json.hpp>
 #include <thread>
 
 #include "layerscan/common/atomic_file.h"
@@ -76,7 +76,8 @@ struct BridgeRig {
   }
 
   void upload(const std::filesystem::path& file) {
-    httplib::MultipartFormDataItems items{{"file", read_file(file), file.filename().string(), "application/octet-stream"}};
+    httplib::MultipartFormDataItems items{
+        {"file", read_file(file), file.filename().string(), "application/octet-stream"}};
     const auto response = http->Post("/api/files/local", items);
     REQUIRE(response);
     REQUIRE(response->status == 201);
@@ -97,7 +98,7 @@ struct BridgeRig {
 struct HostRun {
   int captures_refused = 0;
   std::map<int, std::string> actions;  // layer -> what scan_done told the host
-  std::vector<std::string> sent;  // every command the host sent, in order
+  std::vector<std::string> sent;       // every command the host sent, in order
 };
 
 // The host: prints `gcode` line by line through its own link, with the daemon's scan blocks at their lines.
@@ -191,9 +192,11 @@ TEST_CASE("bridge: a host prints the part, runs the daemon's scan blocks, and th
 
   const HostRun run = print_as_host(bridge, kSource / "daemon/demo/demo_step.gcode", id, scans, {9, 3});
   CHECK(run.captures_refused == 1);  // the misreported position, and only it
-  CHECK(run.actions == std::map<int, std::string>{{-1, "continue"}, {0, "continue"}, {9, "continue"}, {19, "continue"}});
+  CHECK(run.actions ==
+        std::map<int, std::string>{{-1, "continue"}, {0, "continue"}, {9, "continue"}, {19, "continue"}});
 
-  const auto [finish_status, finished] = bridge.post("/api/layerscan/bridge/jobs/" + id + "/finish", {{"state", "finished"}});
+  const auto [finish_status, finished] =
+      bridge.post("/api/layerscan/bridge/jobs/" + id + "/finish", {{"state", "finished"}});
   REQUIRE(finish_status == 200);
   CHECK(finished["state"] == "finished");
   CHECK_FALSE(finished["running"].get<bool>());
@@ -218,18 +221,21 @@ TEST_CASE("bridge: a defect is found in the host's print, and pause/cancel reach
   BridgeRig bridge("skip:z=2.35-3.05,box=100/106/104/110");
   bridge.upload(kSource / "daemon/demo/demo_step.gcode");
   bridge.upload(kSource / "daemon/demo/demo_step.stl");
-  const auto [status, job] = bridge.post("/api/layerscan/bridge/jobs", {{"file", "demo_step.gcode"}, {"scan", "4,8,12,16"}});
+  const auto [status, job] =
+      bridge.post("/api/layerscan/bridge/jobs", {{"file", "demo_step.gcode"}, {"scan", "4,8,12,16"}});
   REQUIRE(status == 201);
   const std::string id = job["id"];
   // The user pauses in layerscan's page before the host's scan of layer 12, and cancels before the last one.
-  const HostRun run = print_as_host(bridge, kSource / "daemon/demo/demo_step.gcode", id, job["scans"], {-9, -9}, [&](int layer) {
-    if (layer == 12) CHECK(bridge.post("/api/layerscan/job/pause", nlohmann::json::object()).first == 200);
-    if (layer == 16) CHECK(bridge.post("/api/layerscan/job/cancel", nlohmann::json::object()).first == 200);
-  });
+  const HostRun run =
+      print_as_host(bridge, kSource / "daemon/demo/demo_step.gcode", id, job["scans"], {-9, -9}, [&](int layer) {
+        if (layer == 12) CHECK(bridge.post("/api/layerscan/job/pause", nlohmann::json::object()).first == 200);
+        if (layer == 16) CHECK(bridge.post("/api/layerscan/job/cancel", nlohmann::json::object()).first == 200);
+      });
   CHECK(run.actions.at(8) == "continue");  // a defect, but on_defect is continue
   CHECK(run.actions.at(12) == "pause");
   CHECK(run.actions.at(16) == "stop");
-  const auto [finish_status, finished] = bridge.post("/api/layerscan/bridge/jobs/" + id + "/finish", {{"state", "cancelled"}});
+  const auto [finish_status, finished] =
+      bridge.post("/api/layerscan/bridge/jobs/" + id + "/finish", {{"state", "cancelled"}});
   REQUIRE(finish_status == 200);
   CHECK(finished["state"] == "stopped");
   const auto [report_status, report] = bridge.get("/api/layerscan/jobs/" + id);

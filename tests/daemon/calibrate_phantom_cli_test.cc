@@ -57,13 +57,15 @@ TEST_CASE("phantom calibration refuses level lists the scan cannot support", "[c
   TempFolder work;
   std::string output;
   REQUIRE(run_command(kLayerscan + " sample --out " + shell_quoted(work / "sample"), output) == 0);
-  const std::string folders =
-      " --reference " + shell_quoted(work / "sample" / "reference") + " --scan " + shell_quoted(work / "sample" / "scan");
-  CHECK(run_command(kLayerscan + " calibrate phantom" + folders + " --levels 1,2,3,4 -o " + shell_quoted(work / "c.json"),
-                    output) == 1);
+  const std::string folders = " --reference " + shell_quoted(work / "sample" / "reference") + " --scan " +
+                              shell_quoted(work / "sample" / "scan");
+  CHECK(
+      run_command(kLayerscan + " calibrate phantom" + folders + " --levels 1,2,3,4 -o " + shell_quoted(work / "c.json"),
+                  output) == 1);
   CHECK_THAT(output, Catch::Contains("shows 3 flat level(s)") && Catch::Contains("--levels names 4"));
-  CHECK(run_command(kLayerscan + " calibrate phantom" + folders + " --levels 4.69,abc -o " + shell_quoted(work / "c.json"),
-                    output) == 1);
+  CHECK(run_command(
+            kLayerscan + " calibrate phantom" + folders + " --levels 4.69,abc -o " + shell_quoted(work / "c.json"),
+            output) == 1);
   CHECK_THAT(output, Catch::Contains("--levels: \"abc\""));
   CHECK_FALSE(std::filesystem::exists(work / "c.json"));
 

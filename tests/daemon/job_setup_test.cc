@@ -5,8 +5,8 @@
 
 #include <cstring>
 
-#include "layerscan/common/error.h"
 #include "layerscan/common/atomic_file.h"
+#include "layerscan/common/error.h"
 
 using namespace layerscan;
 using namespace layerscan::daemon;
@@ -49,8 +49,7 @@ TEST_CASE("defect thresholds: every field is read, the rest keep their defaults"
 TEST_CASE("defect thresholds: bad fields are named", "[job_setup][badarg]") {
   CHECK_THROWS_WITH(read(R"({"defects": {"min_aera_mm2": 3}})"),
                     Catch::Contains("profile.json: defects.min_aera_mm2: unknown field"));
-  CHECK_THROWS_WITH(read(R"({"defects": {"under_extrusion_mm": -1}})"),
-                    Catch::Contains("defects.under_extrusion_mm"));
+  CHECK_THROWS_WITH(read(R"({"defects": {"under_extrusion_mm": -1}})"), Catch::Contains("defects.under_extrusion_mm"));
   CHECK_THROWS_WITH(read(R"({"defects": {"min_depth_mm": "deep"}})"), Catch::Contains("defects.min_depth_mm"));
   CHECK_THROWS_AS(read(R"({"defects": {"detached_fraction": 2}})"), ConfigError);
 }
@@ -96,8 +95,8 @@ TEST_CASE("profile check: a misspelt key in any section is named, with its file 
   CHECK(warnings.size() == 9);  // each once
 }
 
-TEST_CASE("profile check: a bad value in a section only the virtual printer reads fails at once", "[job_setup][badarg]") {
-  const ConfigNode root =
-      parse_config(R"({"virtual_printer": {"deposition": {"bead_width_mm": -1}}})", "bad.json");
+TEST_CASE("profile check: a bad value in a section only the virtual printer reads fails at once",
+          "[job_setup][badarg]") {
+  const ConfigNode root = parse_config(R"({"virtual_printer": {"deposition": {"bead_width_mm": -1}}})", "bad.json");
   CHECK_THROWS_WITH(check_profile(root), Catch::Contains("bad.json: virtual_printer.deposition.bead_width_mm"));
 }

@@ -26,16 +26,18 @@ TEST_CASE("send streams a file to the virtual printer with the profile's baud ra
   // A short print: home, heat nothing, move; the virtual printer runs 1000x faster than real time.
   layerscan::write_file_atomically(work / "part.gcode", "G28\nG90\nG1 X10 Y20 Z0.3 F3000 ; first move\nG1 X30\nM400\n");
   std::string output;
-  const std::string start = kLayerscan + " virtual-printer --pty " + shell_quoted(pty) + " --speedup 1000 --executed-log " +
-                            shell_quoted(executed) + " > /dev/null 2>&1 & echo $!";
+  const std::string start = kLayerscan + " virtual-printer --pty " + shell_quoted(pty) +
+                            " --speedup 1000 --executed-log " + shell_quoted(executed) + " > /dev/null 2>&1 & echo $!";
   REQUIRE(run_command(start, output) == 0);
   const int pid = std::stoi(output);
-  for (int i = 0; i < 100 && !std::filesystem::exists(pty); ++i) std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  for (int i = 0; i < 100 && !std::filesystem::exists(pty); ++i)
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
   REQUIRE(std::filesystem::exists(pty));
 
-  const int status = run_command(kLayerscan + " send " + shell_quoted(work / "part.gcode") + " --port " +
-                                     shell_quoted(pty) + " --config " + LAYERSCAN_SOURCE_DIR + "/configs/ender3-virtual.json",
-                                 output);
+  const int status =
+      run_command(kLayerscan + " send " + shell_quoted(work / "part.gcode") + " --port " + shell_quoted(pty) +
+                      " --config " + LAYERSCAN_SOURCE_DIR + "/configs/ender3-virtual.json",
+                  output);
   ::kill(pid, SIGTERM);
   INFO(output);
   CHECK(status == 0);
@@ -62,12 +64,14 @@ TEST_CASE("send: a cancel leaves the printer safe, unless --no-safe-stop", "[cli
                           shell_quoted(executed) + " > /dev/null 2>&1 & echo $!",
                       output) == 0);
   const int pid = std::stoi(output);
-  for (int i = 0; i < 100 && !std::filesystem::exists(pty); ++i) std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  for (int i = 0; i < 100 && !std::filesystem::exists(pty); ++i)
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
   REQUIRE(std::filesystem::exists(pty));
 
   auto send_and_cancel = [&](const std::string& extra) {
-    const std::string command = kLayerscan + " send " + shell_quoted(work / "long.gcode") + " --port " + shell_quoted(pty) +
-                                extra + " & sender=$!; sleep 1.5; kill -INT $sender; wait $sender; echo \"status=$?\"";
+    const std::string command = kLayerscan + " send " + shell_quoted(work / "long.gcode") + " --port " +
+                                shell_quoted(pty) + extra +
+                                " & sender=$!; sleep 1.5; kill -INT $sender; wait $sender; echo \"status=$?\"";
     REQUIRE(run_command(command, output) == 0);
     INFO(output);
     CHECK_THAT(output, Catch::Contains("cancelled after") && Catch::Contains("status=0"));

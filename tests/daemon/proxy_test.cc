@@ -114,7 +114,8 @@ TEST_CASE("proxy: a host's print reaches the printer whole and in order, with sc
   proxy.connect();
   std::thread serving([&] { proxy.run(); });
 
-  const std::vector<std::string> file = host_commands(std::filesystem::path(LAYERSCAN_SOURCE_DIR) / "daemon/demo/demo_step.gcode");
+  const std::vector<std::string> file =
+      host_commands(std::filesystem::path(LAYERSCAN_SOURCE_DIR) / "daemon/demo/demo_step.gcode");
   REQUIRE(file.size() > 1000);
   {
     Host host(host_pty.open_slave_port());

@@ -16,7 +16,9 @@ namespace {
 
 const std::string kLayerscan = LAYERSCAN_BINARY_PATH;
 
-nlohmann::json read_json(const std::filesystem::path& path) { return nlohmann::json::parse(layerscan::read_file(path)); }
+nlohmann::json read_json(const std::filesystem::path& path) {
+  return nlohmann::json::parse(layerscan::read_file(path));
+}
 
 // One rendered sample per test run (rendering 130 frames takes a few seconds).
 const std::filesystem::path& sample_folder() {
@@ -35,10 +37,11 @@ const std::filesystem::path& sample_folder() {
 TEST_CASE("replay of the rendered sample recovers the staircase through drift", "[cli][replay]") {
   TempFolder out;
   std::string output;
-  const int status = run_command(kLayerscan + " replay --config " + LAYERSCAN_SOURCE_DIR +
-                                     "/configs/seed-report.json --reference " + shell_quoted(sample_folder() / "reference") +
-                                     " --scan " + shell_quoted(sample_folder() / "scan") + " --out " + shell_quoted(out.path()),
-                                 output);
+  const int status =
+      run_command(kLayerscan + " replay --config " + LAYERSCAN_SOURCE_DIR + "/configs/seed-report.json --reference " +
+                      shell_quoted(sample_folder() / "reference") + " --scan " +
+                      shell_quoted(sample_folder() / "scan") + " --out " + shell_quoted(out.path()),
+                  output);
   INFO(output);
   REQUIRE(status == 0);
   for (const char* file : {"heights.csv", "heightmap.png", "heightmap_bed.tiff", "points.ply", "summary.json"}) {
@@ -78,8 +81,8 @@ TEST_CASE("replay refuses bad folders with the file's name and writes nothing", 
   std::filesystem::copy(sample_folder() / "reference", work / "reference");
   std::filesystem::copy(sample_folder() / "scan", work / "scan");
   const auto replay = [&](const std::string& scan, std::string& output) {
-    return run_command(kLayerscan + " replay --reference " + shell_quoted(work / "reference") + " --scan " + shell_quoted(scan) +
-                           " --out " + shell_quoted(work / "out"),
+    return run_command(kLayerscan + " replay --reference " + shell_quoted(work / "reference") + " --scan " +
+                           shell_quoted(scan) + " --out " + shell_quoted(work / "out"),
                        output);
   };
   std::string output;
@@ -112,7 +115,8 @@ TEST_CASE("replay refuses bad folders with the file's name and writes nothing", 
     for (int i = 0; i < 65; ++i) {
       char name[32];
       std::snprintf(name, sizeof(name), "frame%04d.png", i);
-      std::filesystem::copy(std::filesystem::path(LAYERSCAN_SOURCE_DIR) / "tests/data/dark640x480.png", work / "dark" / name);
+      std::filesystem::copy(std::filesystem::path(LAYERSCAN_SOURCE_DIR) / "tests/data/dark640x480.png",
+                            work / "dark" / name);
     }
     CHECK(replay((work / "dark").string(), output) == 1);
     CHECK_THAT(output, Catch::Contains("no laser line"));
@@ -127,8 +131,8 @@ TEST_CASE("a bad profile is reported with file and field", "[cli][badarg]") {
   layerscan::write_file_atomically(work / "bad.json", R"({"scanner": {"baseline_mm": "long"}})");
   std::string output;
   CHECK(run_command(kLayerscan + " replay --config " + shell_quoted(work / "bad.json") + " --reference " +
-                        shell_quoted(sample_folder() / "reference") + " --scan " + shell_quoted(sample_folder() / "scan") +
-                        " --out " + shell_quoted(work / "out"),
+                        shell_quoted(sample_folder() / "reference") + " --scan " +
+                        shell_quoted(sample_folder() / "scan") + " --out " + shell_quoted(work / "out"),
                     output) == 1);
   CHECK_THAT(output, Catch::Contains("bad.json: scanner.baseline_mm: expected a number"));
 }

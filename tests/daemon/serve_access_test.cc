@@ -129,8 +129,10 @@ TEST_CASE("serve access: every route, for a client on another machine", "[serve]
     request.remote_address = "192.168.1.7";
     request.host_header = "octopi.local:8080";
     const HttpAccessDecision anonymous = policy.decide(request);
-    if (anonymous.allowed()) public_routes.push_back(route.method + " " + path);
-    else CHECK(anonymous.status == 401);
+    if (anonymous.allowed())
+      public_routes.push_back(route.method + " " + path);
+    else
+      CHECK(anonymous.status == 401);
     request.valid_session = true;  // the page's cookie: reads only
     CHECK(policy.decide(request).allowed() == HttpAccessPolicy::is_read(route.method));
     request.valid_session = false;

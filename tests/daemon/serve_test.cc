@@ -9,8 +9,9 @@ using namespace layerscan::daemon;
 using Status = EventBus::Subscription::Status;
 
 TEST_CASE("serve: file names that could leave the upload folder or hide in it are refused", "[serve]") {
-  for (const char* bad : {"", ".", "..", "../evil.gcode", "a/../b.gcode", "sub/part.gcode", "sub\\part.gcode",
-                          "/etc/passwd", ".hidden.gcode", ".upload-123", "-rf.gcode", "part.gcode ", "tab\tname.gcode"}) {
+  for (const char* bad :
+       {"", ".", "..", "../evil.gcode", "a/../b.gcode", "sub/part.gcode", "sub\\part.gcode", "/etc/passwd",
+        ".hidden.gcode", ".upload-123", "-rf.gcode", "part.gcode ", "tab\tname.gcode"}) {
     INFO(bad);
     CHECK_FALSE(file_name_problem(bad).empty());
   }
@@ -60,7 +61,8 @@ TEST_CASE("serve: a subscriber that stops reading is closed, never holding up th
     bus.publish("progress", {{"layer", i}});
     // Rounds of 8 (half a queue): the reader catches up after each, the stalled one never does.
     if (i % 8 == 7) {
-      for (int wait = 0; received < i + 1 && wait < 20000; ++wait) std::this_thread::sleep_for(std::chrono::microseconds(100));
+      for (int wait = 0; received < i + 1 && wait < 20000; ++wait)
+        std::this_thread::sleep_for(std::chrono::microseconds(100));
     }
   }
   // The stalled subscriber was dropped once its queue was full; the reader is still subscribed.

@@ -7,9 +7,9 @@
 #include <string>
 #include <string_view>
 
+#include "fuzz_checks.h"
 #include "layerscan/common/error.h"
 #include "layerscan/gcode/injector.h"
-#include "fuzz_checks.h"
 #include "layerscan/gcode/parser.h"
 #include "layerscan/gcode/toolpath.h"
 

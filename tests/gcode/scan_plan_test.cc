@@ -100,13 +100,16 @@ TEST_CASE("scan plan: a region wider than one pass is scanned in passes side by 
   for (std::size_t i = 0; i < block.steps.size(); ++i) CHECK(block.steps[i].index == static_cast<int>(i));
   // A pass's first step is a travel move, the others step at the step feedrate.
   int travel_moves = 0;
-  for (const std::string& line : block.lines) travel_moves += line.rfind("G1 X", 0) == 0 && line.find(" F9000") != std::string::npos;
+  for (const std::string& line : block.lines)
+    travel_moves += line.rfind("G1 X", 0) == 0 && line.find(" F9000") != std::string::npos;
   CHECK(travel_moves == 3 + 1);  // three pass starts and the return
 
   // One pass when the region fits, or when passes are off.
-  CHECK(plan_scan_block(homed_at(50, 50, 1.2), request_for(box(100, 90, 120, 130), 1.0), profile, options, false).steps.size() == 31);
+  CHECK(plan_scan_block(homed_at(50, 50, 1.2), request_for(box(100, 90, 120, 130), 1.0), profile, options, false)
+            .steps.size() == 31);
   options.pass_width_mm = 0.0;
-  CHECK(plan_scan_block(homed_at(50, 50, 1.2), request_for(box(100, 30, 120, 120), 1.0), profile, options, false).steps.size() == 31);
+  CHECK(plan_scan_block(homed_at(50, 50, 1.2), request_for(box(100, 30, 120, 120), 1.0), profile, options, false)
+            .steps.size() == 31);
 }
 
 TEST_CASE("scan plan: a fixed camera height above the bed, while the nozzle clears the print", "[gcode][scan]") {

@@ -87,10 +87,10 @@ void compare_with_analysis(const std::string& text) {
 TEST_CASE("stream layers: a hand-made print with a prime line above the first layer", "[gcode][stream_layers]") {
   const std::string text =
       "G28\nG90\nM82\nG92 E0\n"
-      "G1 Z0.28 F600\nG1 X5 Y5 E1 F1200\nG1 X60 Y5 E3\n"  // prime line at 0.28
-      "G1 Z0.2\nG1 X10 Y10\nG1 X20 Y10 E4\nG1 X20 Y20 E5\n"  // layer 0 at 0.2
+      "G1 Z0.28 F600\nG1 X5 Y5 E1 F1200\nG1 X60 Y5 E3\n"          // prime line at 0.28
+      "G1 Z0.2\nG1 X10 Y10\nG1 X20 Y10 E4\nG1 X20 Y20 E5\n"       // layer 0 at 0.2
       "G1 E3 F2400\nG1 Z0.4\nG1 X10 Y10\nG1 E5\nG1 X21 Y10 E6\n"  // layer 1 at 0.4
-      "G1 Z0.6\nG1 X12 Y12 E7\n"                               // layer 2 at 0.6
+      "G1 Z0.6\nG1 X12 Y12 E7\n"                                  // layer 2 at 0.6
       "M104 S0\n";
   const Streamed streamed = stream(text);
   REQUIRE(streamed.changes.size() == 2);
@@ -98,10 +98,10 @@ TEST_CASE("stream layers: a hand-made print with a prime line above the first la
   CHECK(first.completed.index == 0);
   CHECK(first.completed.z_mm == 0.2);
   CHECK(first.completed.bbox_so_far == BedBox{10, 10, 20, 20});  // the prime line is not part of the print
-  CHECK(first.completed.top_z_so_far_mm == 0.28);               // but it is material on the bed
+  CHECK(first.completed.top_z_so_far_mm == 0.28);                // but it is material on the bed
   CHECK(first.next_z_mm == 0.4);
-  CHECK(first.next_start_line == 12);   // right after layer 0's last extrusion (line 11)
-  CHECK(streamed.detected_at[0] == 16); // the first extrusion at 0.4
+  CHECK(first.next_start_line == 12);    // right after layer 0's last extrusion (line 11)
+  CHECK(streamed.detected_at[0] == 16);  // the first extrusion at 0.4
   CHECK(streamed.changes[1].completed.bbox_so_far == BedBox{10, 10, 21, 20});
   REQUIRE(streamed.last);
   CHECK(streamed.last->index == 2);
@@ -134,7 +134,8 @@ TEST_CASE("stream layers: every shared file, comments stripped, gives analyze_pr
 }
 
 TEST_CASE("stream layers: the demo print, comments stripped", "[gcode][stream_layers]") {
-  const std::filesystem::path demo = std::filesystem::path(LAYERSCAN_SOURCE_DIR) / "daemon" / "demo" / "demo_step.gcode";
+  const std::filesystem::path demo =
+      std::filesystem::path(LAYERSCAN_SOURCE_DIR) / "daemon" / "demo" / "demo_step.gcode";
   if (!std::filesystem::exists(demo)) {
     WARN(demo << " not found: skipped");
     return;

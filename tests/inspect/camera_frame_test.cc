@@ -34,8 +34,9 @@ CameraIntrinsics study_camera() {
 }
 
 // OpenCV's projection of bed points through the look-at camera.
-std::vector<cv::Point2d> opencv_project(const std::vector<Eigen::Vector3d>& bed_points, const Eigen::Matrix3d& camera_from_bed,
-                                        const Eigen::Vector3d& centre, const CameraIntrinsics& camera) {
+std::vector<cv::Point2d> opencv_project(const std::vector<Eigen::Vector3d>& bed_points,
+                                        const Eigen::Matrix3d& camera_from_bed, const Eigen::Vector3d& centre,
+                                        const CameraIntrinsics& camera) {
   cv::Mat rotation, rvec;
   cv::eigen2cv(camera_from_bed, rotation);
   cv::Rodrigues(rotation, rvec);
@@ -99,7 +100,8 @@ TEST_CASE("camera frame: bed points projected by an independent camera are recov
   }
 }
 
-TEST_CASE("camera frame: a mirrored camera's column is unflipped; bad rotations are refused", "[camera_frame][badarg]") {
+TEST_CASE("camera frame: a mirrored camera's column is unflipped; bad rotations are refused",
+          "[camera_frame][badarg]") {
   CameraMount mount;
   mount.mirrored = true;
   CHECK(mount.unmirrored_column_px(0.0, 640) == 639.0);

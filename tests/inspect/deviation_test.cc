@@ -173,7 +173,7 @@ TEST_CASE("under-extrusion is a wide, shallow, grooved dip", "[deviation]") {
 TEST_CASE("a blob beside the part is excess; lifted edges are warping", "[deviation]") {
   const auto expected = expected_block(5.0);
   auto truth = expected.clone();
-  truth(cv::Rect(152, 95, 8, 8)).setTo(1.0f);  // a 1.6 x 1.6 mm, 1 mm high blob on the bed just outside the part
+  truth(cv::Rect(152, 95, 8, 8)).setTo(1.0f);   // a 1.6 x 1.6 mm, 1 mm high blob on the bed just outside the part
   truth(cv::Rect(50, 50, 100, 5)).setTo(6.0f);  // the front edge lifted by 1 mm over its 1 mm band
   const auto comparison = compare_layer(measure(truth), expected, kGrid, DefectOptions{});
   const auto excess = of_type(comparison, DefectType::Excess);
@@ -426,8 +426,8 @@ TEST_CASE("a small part's shift across the scan axis shows as a ledge off the wa
   const auto shifts = of_type(comparison, DefectType::LayerShift);
   REQUIRE(shifts.size() == 1);
   CHECK(shifts[0].shift_mm.x() == 0.0);
-  CHECK(shifts[0].shift_mm.y() == Approx(-0.3).margin(0.01));  // at least: the widest ledge seen
-  CHECK(comparison.defects.size() == 1);  // the ledge is the shift's, not excess
+  CHECK(shifts[0].shift_mm.y() == Approx(-0.3).margin(0.01));                   // at least: the widest ledge seen
+  CHECK(comparison.defects.size() == 1);                                        // the ledge is the shift's, not excess
   CHECK(of_type(compare(truth, cv::Mat1f()), DefectType::LayerShift).empty());  // registration alone: none
   // The same bead on both sides is a wide wall, not a shift; nor is the clean part.
   truth(cv::Rect(85, 115, 30, 2)).setTo(0.8f);

@@ -84,8 +84,8 @@ TEST_CASE("in-situ: frame_points refuses frames of the wrong size and places row
   for (int row = 0; row < 480; ++row) {
     for (int column = 314; column <= 325; ++column) {
       const double value = 6 + 220 * std::exp(-0.5 * std::pow((column - 319.5) / 1.6, 2));
-      frame.at<cv::Vec3b>(row, column) = cv::Vec3b(static_cast<uchar>(value * 0.8), static_cast<uchar>(value * 0.8),
-                                                    static_cast<uchar>(value));
+      frame.at<cv::Vec3b>(row, column) =
+          cv::Vec3b(static_cast<uchar>(value * 0.8), static_cast<uchar>(value * 0.8), static_cast<uchar>(value));
     }
   }
   const ScanPose pose{150.0, 100.0, 80.0};
@@ -148,10 +148,10 @@ TEST_CASE("in-situ: cells on an edge between profiles, or on a wall seen side-on
   const cv::Mat1f heights = sampler.heights();
   const auto column_of = [&](double x) { return static_cast<int>(std::lround((x - grid.origin_mm.x()) / 0.2)); };
   const int row = rows / 2;
-  CHECK(heights(row, column_of(99.4)) == Approx(0.0));   // both neighbours on the bed
-  CHECK(std::isnan(heights(row, column_of(100.2))));     // between the bed and the top: unknowable
+  CHECK(heights(row, column_of(99.4)) == Approx(0.0));  // both neighbours on the bed
+  CHECK(std::isnan(heights(row, column_of(100.2))));    // between the bed and the top: unknowable
   CHECK(std::isnan(heights(row, column_of(100.8))));
-  CHECK(std::isnan(heights(row, column_of(103.0))));     // the wall
+  CHECK(std::isnan(heights(row, column_of(103.0))));  // the wall
   CHECK(sampler.edge_cells() > 0);
 }
 
@@ -206,7 +206,7 @@ TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gap
   CHECK(expected.excess_only(cell(104, 101.5)) == 0);  // the solid band: judged against the layer's top
   CHECK(expected.not_judged(cell(104, 101.5)) == 0);
   CHECK(expected.expected_mm(cell(104, 101.5)) == Approx(1.0));
-  CHECK(expected.not_judged(cell(100.1, 105)) == 255);  // on the outline: either side would be a false defect
+  CHECK(expected.not_judged(cell(100.1, 105)) == 255);       // on the outline: either side would be a false defect
   CHECK(expected.expected_mm(cell(98, 98)) == Approx(0.2));  // brim: material outside the model
   CHECK(expected.footprint(cell(98, 98)) == 0);
   CHECK(std::isnan(expected.expected_mm(cell(96, 112))));  // bare bed
@@ -216,8 +216,10 @@ TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gap
   cv::Mat1f measured(rows, columns, 0.0f);
   for (int r = 0; r < rows; ++r) {
     for (int c = 0; c < columns; ++c) {
-      if (expected.footprint(r, c)) measured(r, c) = expected.excess_only(r, c) || expected.not_judged(r, c) ? 0.2f : 1.0f;
-      else if (std::isfinite(expected.expected_mm(r, c))) measured(r, c) = expected.expected_mm(r, c);
+      if (expected.footprint(r, c))
+        measured(r, c) = expected.excess_only(r, c) || expected.not_judged(r, c) ? 0.2f : 1.0f;
+      else if (std::isfinite(expected.expected_mm(r, c)))
+        measured(r, c) = expected.expected_mm(r, c);
     }
   }
   const LayerComparison clean = compare_layer(measured, expected.expected_mm, grid, DefectOptions{}, expected.footprint,
@@ -235,7 +237,8 @@ TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gap
   CHECK(blobbed.defects[0].type == DefectType::Excess);
   CHECK(blobbed.defects[0].centroid_mm.x() == Approx(103.0).margin(0.3));
   // The same low gaps judged against the model would be a defect.
-  const LayerComparison strict = compare_layer(measured, expected.expected_mm, grid, DefectOptions{}, expected.footprint);
+  const LayerComparison strict =
+      compare_layer(measured, expected.expected_mm, grid, DefectOptions{}, expected.footprint);
   CHECK_FALSE(strict.defects.empty());
 }
 
@@ -243,10 +246,10 @@ TEST_CASE("in-situ: samples on the model know its slope along the scan axis", "[
   // A wedge over (100..110, 100..110): a ramp rising 0.5 mm per mm along X to 5 mm at x = 110.
   using layerscan::testing::StlVertex;
   const StlVertex a{0, 0, 0}, b{10, 0, 0}, c{10, 10, 0}, d{0, 10, 0}, e{10, 0, 5}, f{10, 10, 5};
-  Model wedge = Model::parse_stl(
-      layerscan::testing::ascii_stl(
-          {{a, d, c}, {a, c, b}, {b, c, f}, {b, f, e}, {a, e, f}, {a, f, d}, {a, b, e}, {d, f, c}}),
-      "wedge.stl");
+  Model wedge =
+      Model::parse_stl(layerscan::testing::ascii_stl(
+                           {{a, d, c}, {a, c, b}, {b, c, f}, {b, f, e}, {a, e, f}, {a, f, d}, {a, b, e}, {d, f, c}}),
+                       "wedge.stl");
   wedge.place(Eigen::Vector3d(105, 105, 0), 0.0);
   BoxScene scene = box_scene();
   cv::Mat2f samples = scene.centred_samples();
@@ -255,7 +258,7 @@ TEST_CASE("in-situ: samples on the model know its slope along the scan axis", "[
   CHECK(full.model_slope(scene.cell(103, 105)) == Approx(0.5).margin(0.01));
   CHECK(full.model_slope(scene.cell(109.6, 105)) == Approx(0.5).margin(0.01));
   CHECK(std::isnan(full.model_slope(scene.cell(109.8, 105))));  // the model ends within 0.1 mm
-  CHECK(std::isnan(full.model_slope(scene.cell(98, 105))));      // off the model
+  CHECK(std::isnan(full.model_slope(scene.cell(98, 105))));     // off the model
   // Printed up to 2 mm: flat where the ramp is higher.
   const ExpectedLayer low = expected_for_layer(wedge, scene.raster, scene.grid, samples, 2.0, 0.2);
   CHECK(low.model_slope(scene.cell(102, 105)) == Approx(0.5).margin(0.01));

@@ -88,7 +88,8 @@ TEST_CASE("bad STL files are refused with the file and line", "[model][badarg]")
 
   auto open = box({0, 0, 0}, {1, 1, 1});
   open.pop_back();
-  CHECK_THROWS_WITH(Model::parse_stl(binary_stl(open), "open.stl"), Catch::Contains("open.stl: the model's surface is open"));
+  CHECK_THROWS_WITH(Model::parse_stl(binary_stl(open), "open.stl"),
+                    Catch::Contains("open.stl: the model's surface is open"));
   layerscan::inspect::ModelLoadOptions lenient;
   lenient.require_closed = false;
   CHECK_FALSE(Model::parse_stl(binary_stl(open), "open.stl", lenient).report().closed);
@@ -112,7 +113,8 @@ TEST_CASE("the shared models load and answer top heights", "[model][real]") {
     WARN("skipped: ../shared/data is absent, the shared STL models were not loaded");
     return;
   }
-  for (const char* name : {"pyramid.stl", "box.stl", "cylinder.stl", "cone.stl", "sphere.stl", "torus.stl", "M3_hex_nut.stl"}) {
+  for (const char* name :
+       {"pyramid.stl", "box.stl", "cylinder.stl", "cone.stl", "sphere.stl", "torus.stl", "M3_hex_nut.stl"}) {
     INFO(name);
     Model model = Model::load_stl(shared_model(name));
     INFO(model.report().brief());

@@ -84,7 +84,7 @@ TEST_CASE("profile: the camera's mount (rotation, mirror) is read from camera.mo
   CHECK(profile.mount.mirrored);
   CHECK(profile.warnings.empty());
   CHECK(scanner_profile_from_config(layerscan::parse_config("{}", "d.json")).mount.rotation_deg == 0);
-  CHECK_THROWS_WITH(scanner_profile_from_config(layerscan::parse_config(
-                        R"({"camera": {"mount": {"rotation_deg": 45}}})", "bad.json")),
+  CHECK_THROWS_WITH(scanner_profile_from_config(
+                        layerscan::parse_config(R"({"camera": {"mount": {"rotation_deg": 45}}})", "bad.json")),
                     Catch::Contains("bad.json: camera.mount.rotation_deg: must be 0, 90, 180 or 270"));
 }

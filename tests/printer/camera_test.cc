@@ -77,7 +77,8 @@ TEST_CASE("HTTP camera errors name the URL", "[camera][http][badarg]") {
   const int port = not_a_camera.bind_to_any_port("127.0.0.1");
   std::thread thread([&] { not_a_camera.listen_after_bind(); });
   const std::string url = "http://127.0.0.1:" + std::to_string(port) + "/?action=snapshot";
-  CHECK_THROWS_WITH(open_camera(url, CameraOptions{})->capture(), Catch::Contains(url) && Catch::Contains("not an image"));
+  CHECK_THROWS_WITH(open_camera(url, CameraOptions{})->capture(),
+                    Catch::Contains(url) && Catch::Contains("not an image"));
   not_a_camera.stop();
   thread.join();
 
@@ -96,7 +97,8 @@ TEST_CASE("a V4L2 device that is absent gives a clear error", "[camera][v4l2][ba
 
 TEST_CASE("camera specs are checked", "[camera][badarg]") {
   CHECK_THROWS_WITH(open_camera("webcam", CameraOptions{}), Catch::Contains("unknown camera \"webcam\""));
-  CHECK_THROWS_WITH(open_camera("virtual", CameraOptions{}), Catch::Contains("only available with the virtual printer"));
+  CHECK_THROWS_WITH(open_camera("virtual", CameraOptions{}),
+                    Catch::Contains("only available with the virtual printer"));
   CameraOptions bad;
   bad.width_px = 0;
   CHECK_THROWS_AS(open_camera("virtual", bad, [] { return cv::Mat(); }), CameraError);

@@ -274,7 +274,8 @@ TEST_CASE("client probes a stalled printer with M105 and then gives up clearly",
   }
 }
 
-TEST_CASE("a probe after a Resend whose ok was lost retransmits the rewound lines first", "[printer][client][timeout]") {
+TEST_CASE("a probe after a Resend whose ok was lost retransmits the rewound lines first",
+          "[printer][client][timeout]") {
   // Found by the soak: line 2 arrives damaged and the Resend that answers it is lost; the client probes (3),
   // Marlin asks for 2 again, the client resends 2 (window 1) and keeps 3 back; 2's ok is lost. The next probe
   // (4) must not wait behind 3, or nothing ever moves again.

@@ -20,7 +20,7 @@ class InternalError : public std::logic_error {
 
 }  // namespace layerscan
 
-#define LAYERSCAN_CHECK(condition, message)                                            \
-  do {                                                                                 \
+#define LAYERSCAN_CHECK(condition, message)                                               \
+  do {                                                                                    \
     if (!(condition)) ::layerscan::fail_check(#condition, (message), __FILE__, __LINE__); \
   } while (false)

@@ -61,11 +61,11 @@ struct PrintJobSettings {
   gcode::InjectionOptions injection;  // scan plan and schedule
   inspect::ScannerProfile scanner;
   inspect::DefectOptions defects;
-  double cell_mm = 0.2;  // height-map grid
+  double cell_mm = 0.2;                     // height-map grid
   inspect::ModelLoadOptions model_options;  // inspection.max_model_triangles: the STL's triangle cap
-  double bead_flank_mm = 0.0;  // each side of a bead taken as its rounded flank, not its top (not judged)
+  double bead_flank_mm = 0.0;               // each side of a bead taken as its rounded flank, not its top (not judged)
   OnDefect on_defect = OnDefect::Continue;
-  std::filesystem::path reference_file;  // reuse this stored bed reference instead of scanning the bare bed
+  std::filesystem::path reference_file;   // reuse this stored bed reference instead of scanning the bare bed
   double reference_drift_limit_mm = 0.1;  // a reused reference whose bed reads further off than this is refused
   double position_tolerance_mm = 0.05;    // M114 against the planned snapshot position
   printer::MarlinClient::Options client;

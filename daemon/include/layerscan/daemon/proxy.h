@@ -24,9 +24,9 @@ namespace layerscan::daemon {
 
 struct ProxyOptions {
   std::filesystem::path out = "proxy-scans";
-  std::string scan = "profile";        // which layers, as `print --scan` (profile: the profile's schedule)
+  std::string scan = "profile";         // which layers, as `print --scan` (profile: the profile's schedule)
   double position_tolerance_mm = 0.05;  // largest M114 distance from a planned snapshot position
-  bool fast_link = false;  // a simulated printer: a lost ok is noticed after 0.3 s of real time, not ten
+  bool fast_link = false;               // a simulated printer: a lost ok is noticed after 0.3 s of real time, not ten
 };
 
 class Proxy {

@@ -36,7 +36,7 @@ struct ScanSchedule {
 };
 
 struct ScanPlanOptions {
-  double clearance_mm = 5.0;      // scan height above the highest material
+  double clearance_mm = 5.0;  // scan height above the highest material
   // The camera rides this far above the nozzle tip. With clearance + camera_above_nozzle equal to the scanner's
   // design distance (80 mm for the study's mount) the laser sheet crosses the optical axis on the print's top.
   double camera_above_nozzle_mm = 75.0;

@@ -29,21 +29,21 @@ namespace layerscan::gcode {
 
 // A finished layer, with what has been printed up to and including it.
 struct CompletedLayer {
-  int index = 0;                // 0-based, in print order (priming is not a layer)
-  double z_mm = 0.0;            // Z of its first extrusion
-  double height_mm = 0.0;       // above the previous layer (the first: above the bed)
-  std::size_t start_line = 0;   // 1-based line (counted over the lines fed) where analyze_print starts it
+  int index = 0;               // 0-based, in print order (priming is not a layer)
+  double z_mm = 0.0;           // Z of its first extrusion
+  double height_mm = 0.0;      // above the previous layer (the first: above the bed)
+  std::size_t start_line = 0;  // 1-based line (counted over the lines fed) where analyze_print starts it
   std::size_t segment_count = 0;
-  BedBox bbox;                  // this layer's extrusion
-  BedBox bbox_so_far;           // layers 0..index, priming excluded
-  double top_z_so_far_mm = 0.0; // highest extrusion so far, priming included
+  BedBox bbox;                   // this layer's extrusion
+  BedBox bbox_so_far;            // layers 0..index, priming excluded
+  double top_z_so_far_mm = 0.0;  // highest extrusion so far, priming included
 };
 
 struct LayerChange {
-  CompletedLayer completed;        // the layer that has just ended
-  int next_index = 0;              // the layer starting at the line just fed
+  CompletedLayer completed;  // the layer that has just ended
+  int next_index = 0;        // the layer starting at the line just fed
   double next_z_mm = 0.0;
-  std::size_t next_start_line = 0; // analyze_print's start_line of the next layer (after the last extrusion)
+  std::size_t next_start_line = 0;  // analyze_print's start_line of the next layer (after the last extrusion)
 };
 
 class StreamLayerDetector {
@@ -92,7 +92,7 @@ class StreamLayerDetector {
   // What has been printed.
   BedBox layer_bbox_;
   std::size_t layer_segments_ = 0;
-  BedBox so_far_;  // completed layers, priming excluded
+  BedBox so_far_;       // completed layers, priming excluded
   double top_z_ = 0.0;  // every extrusion fed before the current line, priming included
 };
 

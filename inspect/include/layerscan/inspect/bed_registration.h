@@ -22,10 +22,10 @@ struct BedRegistration {
     Unavailable    // no frame of the scan saw enough bed: offset 0, reported as a warning
   };
   Source source = Source::Disabled;
-  double offset_px = 0.0;          // displacement of the bare bed in this frame
-  double tilt_px_per_row = 0.0;    // with DriftOptions::fit_tilt
-  int bed_rows = 0;                // rows used for the estimate
-  double residual_px = 0.0;        // robust spread of the bed rows about the fit
+  double offset_px = 0.0;        // displacement of the bare bed in this frame
+  double tilt_px_per_row = 0.0;  // with DriftOptions::fit_tilt
+  int bed_rows = 0;              // rows used for the estimate
+  double residual_px = 0.0;      // robust spread of the bed rows about the fit
 
   // Displacement of the bed at `row` (offset + tilt * (row - centre_row)).
   double bed_displacement_px(int row, int centre_row) const { return offset_px + tilt_px_per_row * (row - centre_row); }

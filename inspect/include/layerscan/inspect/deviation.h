@@ -22,12 +22,12 @@ enum class DefectType { MissingMaterial, UnderExtrusion, Excess, LayerShift, War
 std::string to_string(DefectType type);
 
 struct DefectOptions {
-  double min_depth_mm = 0.4;         // missing material: measured lower than expected by at least this
-  double min_excess_mm = 0.4;        // excess: higher by at least this
-  double min_area_mm2 = 2.0;         // smaller regions are noise
-  double outside_margin_mm = 3.0;    // cells this close outside the part are checked for excess
-  double max_shift_mm = 3.0;         // layer-shift search range
-  double min_shift_mm = 0.3;         // a registration offset at least this large is a layer shift
+  double min_depth_mm = 0.4;       // missing material: measured lower than expected by at least this
+  double min_excess_mm = 0.4;      // excess: higher by at least this
+  double min_area_mm2 = 2.0;       // smaller regions are noise
+  double outside_margin_mm = 3.0;  // cells this close outside the part are checked for excess
+  double max_shift_mm = 3.0;       // layer-shift search range
+  double min_shift_mm = 0.3;       // a registration offset at least this large is a layer shift
   // A shift along the scan axis leaves the layers below sticking out of the walls facing it by less than a step,
   // where registration cannot place them. It shows instead as samples off the model (beyond_wall_mm) by at least
   // min_ledge_mm, min_excess_mm above the bed (or brim), on at least min_ledge_share of the lines across the part along
@@ -85,9 +85,9 @@ struct Defect {
 };
 
 struct LayerComparison {
-  cv::Mat1f deviation_mm;   // measured - expected; NaN where unmeasured or outside part + margin
-  cv::Mat1b checked;        // 255 where the cell belongs to the part or its margin (judged, or checked for excess)
-  double coverage = 0.0;    // measured share of the checked cells
+  cv::Mat1f deviation_mm;  // measured - expected; NaN where unmeasured or outside part + margin
+  cv::Mat1b checked;       // 255 where the cell belongs to the part or its margin (judged, or checked for excess)
+  double coverage = 0.0;   // measured share of the checked cells
   double median_deviation_mm = 0.0;
   double median_abs_deviation_mm = 0.0;
   // Height accuracy on solid surfaces: the median |deviation| over the judged part cells at least 1 mm inside the
@@ -136,8 +136,7 @@ LayerComparison compare_layer(const ComparisonMaps& maps, const GridGeometry& gr
 LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expected, const GridGeometry& grid,
                               const DefectOptions& options, const cv::Mat1b& expected_footprint = cv::Mat1b(),
                               const cv::Mat1b& not_judged = cv::Mat1b(), const cv::Mat1b& excess_only = cv::Mat1b(),
-                              const cv::Mat1f& beyond_wall_mm = cv::Mat1f(),
-                              const cv::Mat1f& model_slope = cv::Mat1f(),
+                              const cv::Mat1f& beyond_wall_mm = cv::Mat1f(), const cv::Mat1f& model_slope = cv::Mat1f(),
                               const cv::Mat1f& beyond_wall_across_mm = cv::Mat1f());
 
 // What a compared layer gives as DefectOptions::surface_baseline_mm for the layers after it: its solid surface's

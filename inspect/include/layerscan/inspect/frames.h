@@ -15,10 +15,10 @@ namespace layerscan::inspect {
 std::vector<std::filesystem::path> list_scan_frames(const std::filesystem::path& folder);
 
 struct FramePairing {
-  std::size_t count = 0;           // frames used from each folder
+  std::size_t count = 0;  // frames used from each folder
   std::size_t reference_total = 0;
   std::size_t scan_total = 0;
-  std::string mismatch;            // empty when the counts agree; otherwise what was cut
+  std::string mismatch;  // empty when the counts agree; otherwise what was cut
 };
 
 // Pairs frames by step. A count mismatch throws DataError naming both folders and counts, unless

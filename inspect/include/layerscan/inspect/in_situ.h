@@ -40,8 +40,8 @@ struct InSituScanner {
   LaserTriangulator triangulator;  // camera intrinsics + laser plane in the camera frame
   CameraMount mount;               // how the camera sits over the bed (bed_from_camera)
   LineExtractionOptions extraction;
-  int median_rows = 9;           // median of the line position over this many rows (odd; 1 = off)
-  double min_height_mm = -5.0;   // points outside [min, max] above the bed are implausible and dropped
+  int median_rows = 9;          // median of the line position over this many rows (odd; 1 = off)
+  double min_height_mm = -5.0;  // points outside [min, max] above the bed are implausible and dropped
   double max_height_mm = 300.0;
 
   std::string check() const;
@@ -59,9 +59,9 @@ struct ScanPose {
 
 struct FramePoints {
   std::vector<Eigen::Vector3d> points_mm;  // bed coordinates
-  int rows = 0;             // image rows
-  int rows_with_line = 0;   // rows where the laser line was found
-  int rows_rejected = 0;    // found but implausible (behind the camera, outside the height range)
+  int rows = 0;                            // image rows
+  int rows_with_line = 0;                  // rows where the laser line was found
+  int rows_rejected = 0;                   // found but implausible (behind the camera, outside the height range)
 };
 
 // Line extraction + triangulation of one snapshot. Throws DataError for an empty or wrongly sized frame.
@@ -109,8 +109,7 @@ class BedReference {
 // unmeasured rather than taking a height that belongs to neither side.
 class SurfaceSampler {
  public:
-  SurfaceSampler(const GridGeometry& grid, int rows, int columns, double step_mm, int scan_axis,
-                 double edge_mm = 1.0);
+  SurfaceSampler(const GridGeometry& grid, int rows, int columns, double step_mm, int scan_axis, double edge_mm = 1.0);
   void add(const std::vector<Eigen::Vector3d>& points_mm);
 
   const GridGeometry& grid() const { return grid_; }

@@ -27,11 +27,11 @@ struct ModelReport {
   std::size_t non_manifold_points = 0;  // vertices duplicated to make the surface manifold
   bool closed = false;                  // watertight: needed for inside/outside questions
   bool self_intersecting = false;
-  bool orientation_fixed = false;       // the faces were re-oriented so normals point outwards
-  Eigen::Vector3d min_mm{0, 0, 0};      // bounding box in model coordinates (before placement)
+  bool orientation_fixed = false;   // the faces were re-oriented so normals point outwards
+  Eigen::Vector3d min_mm{0, 0, 0};  // bounding box in model coordinates (before placement)
   Eigen::Vector3d max_mm{0, 0, 0};
-  double volume_mm3 = 0.0;              // of the closed surface
-  std::vector<std::string> warnings;    // what a user should know (non-manifold, open, self-intersecting)
+  double volume_mm3 = 0.0;            // of the closed surface
+  std::vector<std::string> warnings;  // what a user should know (non-manifold, open, self-intersecting)
 
   std::string brief() const;
 };

@@ -72,8 +72,8 @@ struct ReplayResult {
   StepHeightMap heights;
   std::vector<Eigen::Vector3d> points_mm;  // x along the scan, y along the image rows, z height
   BedHeightMap bed_grid;
-  std::vector<HeightLevel> levels;         // all flat levels found, bed included, by height
-  int bed_level_index = -1;                // index into levels of the bare bed, -1 if none
+  std::vector<HeightLevel> levels;  // all flat levels found, bed included, by height
+  int bed_level_index = -1;         // index into levels of the bare bed, -1 if none
   BedFlatness bed;
   ReplayTimings timings;
   std::vector<std::string> warnings;

@@ -16,8 +16,8 @@
 namespace layerscan::inspect {
 
 struct DriftOptions {
-  bool enabled = true;    // re-register each frame's reference line on the rows that see the bare bed
-  bool fit_tilt = true;   // also fit a slope along the rows (the line rotated slightly; seen in the real data)
+  bool enabled = true;   // re-register each frame's reference line on the rows that see the bare bed
+  bool fit_tilt = true;  // also fit a slope along the rows (the line rotated slightly; seen in the real data)
   // Rows whose displacement from the bed cluster is within this band are treated as bed (px).
   double bed_band_px = 1.5;
   // A frame needs at least this fraction of its valid rows on the bed to estimate its own offset; otherwise
@@ -39,9 +39,9 @@ struct ScannerProfile {
   CameraIntrinsics camera;
   CameraMount mount;  // how the camera sits on the head (camera_frame.h): "camera": {"mount": {...}}
   ReverseGeometry geometry;
-  double laser_angle_deg = 65.0;  // sheet angle to the bed; d = D / tan(angle) for the study's mount
-  double step_mm = 1.0;           // head step between snapshots
-  char scan_axis = 'x';           // bed axis the head steps along
+  double laser_angle_deg = 65.0;     // sheet angle to the bed; d = D / tan(angle) for the study's mount
+  double step_mm = 1.0;              // head step between snapshots
+  char scan_axis = 'x';              // bed axis the head steps along
   std::string laser_colour = "red";  // one of kLaserColours; the red extraction channels need "red"
   LineExtractionOptions extraction;
   LineFilterOptions filter;

@@ -48,7 +48,6 @@ using FrameRenderer = std::function<cv::Mat()>;
 
 // Opens a camera from its spec (see the top of this file). `renderer` is required for "virtual".
 // Throws CameraError (unknown spec, device absent, folder empty, ...).
-std::unique_ptr<Camera> open_camera(const std::string& spec, const CameraOptions& options,
-                                    FrameRenderer renderer = {});
+std::unique_ptr<Camera> open_camera(const std::string& spec, const CameraOptions& options, FrameRenderer renderer = {});
 
 }  // namespace layerscan::printer
