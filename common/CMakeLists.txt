@@ -1,4 +1,10 @@
-file(GLOB_RECURSE common_sources CONFIGURE_DEPENDS src/*.cc)
+set(common_sources
+  src/atomic_file.cc
+  src/check.cc
+  src/config.cc
+  src/image_file.cc
+  src/natural_sort.cc
+  src/text.cc)
 add_library(layerscan_common STATIC ${common_sources})
 add_library(layerscan::common ALIAS layerscan_common)
 target_include_directories(layerscan_common PUBLIC include PRIVATE src)

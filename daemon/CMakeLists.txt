@@ -1,6 +1,27 @@
 # The service pieces live in a library so tests can drive them; main.cc only parses the command line.
-file(GLOB_RECURSE daemon_sources CONFIGURE_DEPENDS src/*.cc)
-list(REMOVE_ITEM daemon_sources ${CMAKE_CURRENT_SOURCE_DIR}/src/main.cc)
+set(daemon_sources
+  src/calibrate_command.cc
+  src/calibrate_phantom_command.cc
+  src/connection_threads.cc
+  src/extract_command.cc
+  src/http_access.cc
+  src/inject_command.cc
+  src/job_setup.cc
+  src/print_command.cc
+  src/print_job.cc
+  src/printer_commands.cc
+  src/progress_bar.cc
+  src/proxy.cc
+  src/proxy_command.cc
+  src/replay_command.cc
+  src/sample_command.cc
+  src/scan_setup.cc
+  src/serve_command.cc
+  src/service.cc
+  src/service_events.cc
+  src/service_http.cc
+  src/stop_signals.cc
+  src/upload_receiver.cc)
 add_library(layerscan_daemon STATIC ${daemon_sources})
 add_library(layerscan::daemon ALIAS layerscan_daemon)
 target_include_directories(layerscan_daemon PUBLIC include PRIVATE src)

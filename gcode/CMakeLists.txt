@@ -1,4 +1,12 @@
-file(GLOB_RECURSE gcode_sources CONFIGURE_DEPENDS src/*.cc)
+set(gcode_sources
+  src/injector.cc
+  src/layers.cc
+  src/machine_state.cc
+  src/parser.cc
+  src/scan_plan.cc
+  src/stream_layers.cc
+  src/time_estimate.cc
+  src/toolpath.cc)
 add_library(layerscan_gcode STATIC ${gcode_sources})
 add_library(layerscan::gcode ALIAS layerscan_gcode)
 target_include_directories(layerscan_gcode PUBLIC include PRIVATE src)
