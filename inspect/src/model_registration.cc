@@ -238,42 +238,59 @@ std::string ToolpathRegistration::brief() const {
   return text;
 }
 
-ToolpathRegistration register_model_to_toolpaths(const Model& model,
-                                                 const std::vector<std::array<Eigen::Vector2d, 2>>& segments,
-                                                 const ToolpathRegistrationOptions& options) {
-  if (const auto problem = options.check(); !problem.empty()) throw DataError(problem);
-  ToolpathRegistration result;
-  const Eigen::Vector2d pivot = unrotated_pivot(model, "register_model_to_toolpaths");
-  const double cell = options.cell_mm;
+namespace {
 
-  // Segment samples, evenly spaced along their length (so a sample stands for its length).
-  double total_length = 0.0;
+constexpr int kShift = 8;  // sub-pixel vertex positions for the rasterisers
+
+cv::Point fixed_point(const Field& field, const Eigen::Vector2d& point) {
+  const cv::Point2d pixel = field.pixel_of(point);
+  return cv::Point(static_cast<int>(std::lround(pixel.x * (1 << kShift))),
+                   static_cast<int>(std::lround(pixel.y * (1 << kShift))));
+}
+
+using Segments = std::vector<std::array<Eigen::Vector2d, 2>>;
+
+// The extrusion as samples evenly spaced along its length (so a sample stands for its length), and its bounds.
+struct SegmentSamples {
+  std::vector<WeightedPoint> points;
   Eigen::Vector2d low = Eigen::Vector2d::Constant(std::numeric_limits<double>::infinity());
   Eigen::Vector2d high = -low;
+  double total_length = 0.0;
+};
+
+SegmentSamples sample_segments(const Segments& segments, double cell) {
+  SegmentSamples samples;
   for (const auto& [from, to] : segments) {
     if (!from.allFinite() || !to.allFinite()) throw DataError("register_model_to_toolpaths: a segment is not finite");
-    total_length += (to - from).norm();
-    low = low.cwiseMin(from).cwiseMin(to);
-    high = high.cwiseMax(from).cwiseMax(to);
+    samples.total_length += (to - from).norm();
+    samples.low = samples.low.cwiseMin(from).cwiseMin(to);
+    samples.high = samples.high.cwiseMax(from).cwiseMax(to);
   }
-  if (segments.empty() || total_length <= 0.0) {
-    result.message = "no extrusion segments to register to";
-    return result;
-  }
-  const double spacing = std::max(2.0 * cell, total_length / 40000.0);
-  std::vector<WeightedPoint> segment_points;
+  if (segments.empty() || samples.total_length <= 0.0) return samples;
+  const double spacing = std::max(2.0 * cell, samples.total_length / 40000.0);
   for (const auto& [from, to] : segments) {
     const double length = (to - from).norm();
     if (length <= 0.0) continue;
     const int count = std::max(1, static_cast<int>(std::ceil(length / spacing)));
     for (int i = 0; i < count; ++i) {
-      segment_points.push_back({from + (to - from) * ((i + 0.5) / count), length / count});
+      samples.points.push_back({from + (to - from) * ((i + 0.5) / count), length / count});
     }
   }
+  return samples;
+}
 
-  // The footprint in the model's frame (pivot at the origin): slices from the first layer's mid-height up to the
-  // top of the toolpaths, at most 0.1 mm apart, united. (The layers above the first can be thinner: a sphere's
-  // second 0.1 mm layer, over a 0.3 mm first one, is already far wider than the first.)
+// The model's outlines in its own frame (pivot at the origin), per slice height, and their bounds.
+struct FootprintSlices {
+  std::vector<std::vector<std::vector<Eigen::Vector2d>>> slices;
+  Eigen::Vector2d low = Eigen::Vector2d::Constant(std::numeric_limits<double>::infinity());
+  Eigen::Vector2d high = -low;
+};
+
+// Slices from the first layer's mid-height up to the top of the toolpaths, at most 0.1 mm apart. (The layers above
+// the first can be thinner: a sphere's second 0.1 mm layer, over a 0.3 mm first one, is already far wider than the
+// first.)
+FootprintSlices slice_footprint(const Model& model, const Eigen::Vector2d& pivot,
+                                const ToolpathRegistrationOptions& options) {
   const double bottom = model.placed_min_mm().z();
   const double top = model.placed_max_mm().z();
   std::vector<double> heights{bottom + options.first_layer_height_mm / 2.0};
@@ -281,66 +298,70 @@ ToolpathRegistration register_model_to_toolpaths(const Model& model,
   for (double z = heights.front() + slice_spacing; z < bottom + options.toolpath_top_mm - 1e-6; z += slice_spacing) {
     heights.push_back(z);
   }
-  std::vector<std::vector<std::vector<Eigen::Vector2d>>> slices;
-  Eigen::Vector2d model_low = Eigen::Vector2d::Constant(std::numeric_limits<double>::infinity());
-  Eigen::Vector2d model_high = -model_low;
+  FootprintSlices footprint;
   for (const double z : heights) {
     if (z >= top) break;
     auto outlines = model.slice(z);
     for (auto& outline : outlines) {
       for (auto& point : outline) {
         point -= pivot;
-        model_low = model_low.cwiseMin(point);
-        model_high = model_high.cwiseMax(point);
+        footprint.low = footprint.low.cwiseMin(point);
+        footprint.high = footprint.high.cwiseMax(point);
       }
     }
-    if (!outlines.empty()) slices.push_back(std::move(outlines));
+    if (!outlines.empty()) footprint.slices.push_back(std::move(outlines));
   }
-  if (slices.empty()) {
-    result.message = "the model has no cross-section at the first layer's height";
-    return result;
-  }
+  return footprint;
+}
+
+// The union of the slices as a raster: `distance` outside it to its edge (mm, clipped beyond the raster), `depth`
+// inside it to its edge (pixels). Empty `footprint_pixels` when nothing was filled.
+struct FootprintRaster {
+  Field distance;
+  cv::Mat1f depth;
+  int footprint_pixels = 0;
+};
+
+FootprintRaster rasterise_footprint(const FootprintSlices& footprint, const ToolpathRegistrationOptions& options) {
+  const double cell = options.cell_mm;
   const double margin = options.clip_mm + 4.0 * cell;
-  Field footprint_distance;
-  footprint_distance.cell_mm = cell;
-  footprint_distance.origin_mm = model_low - Eigen::Vector2d::Constant(margin);
-  footprint_distance.outside = static_cast<float>(options.clip_mm);
-  const double footprint_columns = std::ceil((model_high.x() - model_low.x() + 2 * margin) / cell) + 1;
-  const double footprint_rows = std::ceil((model_high.y() - model_low.y() + 2 * margin) / cell) + 1;
-  check_grid_size(footprint_columns, footprint_rows, "register_model_to_toolpaths: the model's footprint at cell_mm");
-  const cv::Size model_size(static_cast<int>(footprint_columns), static_cast<int>(footprint_rows));
-  cv::Mat1b footprint(model_size, static_cast<std::uint8_t>(0));
-  constexpr int kShift = 8;  // sub-pixel vertex positions for the rasterisers
-  const auto fixed_point = [&](const Field& field, const Eigen::Vector2d& point) {
-    const cv::Point2d pixel = field.pixel_of(point);
-    return cv::Point(static_cast<int>(std::lround(pixel.x * (1 << kShift))),
-                     static_cast<int>(std::lround(pixel.y * (1 << kShift))));
-  };
-  for (const auto& outlines : slices) {
+  FootprintRaster raster;
+  raster.distance.cell_mm = cell;
+  raster.distance.origin_mm = footprint.low - Eigen::Vector2d::Constant(margin);
+  raster.distance.outside = static_cast<float>(options.clip_mm);
+  const double columns = std::ceil((footprint.high.x() - footprint.low.x() + 2 * margin) / cell) + 1;
+  const double rows = std::ceil((footprint.high.y() - footprint.low.y() + 2 * margin) / cell) + 1;
+  check_grid_size(columns, rows, "register_model_to_toolpaths: the model's footprint at cell_mm");
+  const cv::Size size(static_cast<int>(columns), static_cast<int>(rows));
+  cv::Mat1b filled(size, static_cast<std::uint8_t>(0));
+  for (const auto& outlines : footprint.slices) {
     std::vector<std::vector<cv::Point>> polygons;
     for (const auto& outline : outlines) {
       std::vector<cv::Point> polygon;
-      for (const auto& point : outline) polygon.push_back(fixed_point(footprint_distance, point));
+      for (const auto& point : outline) polygon.push_back(fixed_point(raster.distance, point));
       if (polygon.size() >= 3) polygons.push_back(std::move(polygon));
     }
-    cv::Mat1b layer(model_size, static_cast<std::uint8_t>(0));
+    cv::Mat1b layer(size, static_cast<std::uint8_t>(0));
     if (!polygons.empty())
       cv::fillPoly(layer, polygons, cv::Scalar(255), cv::LINE_8, kShift);  // even-odd: holes stay open
-    footprint |= layer;
+    filled |= layer;
   }
-  if (cv::countNonZero(footprint) == 0) {
-    result.message = "the model's first-layer footprint is empty";
-    return result;
-  }
+  raster.footprint_pixels = cv::countNonZero(filled);
+  if (raster.footprint_pixels == 0) return raster;
   cv::Mat1f distance;
-  cv::distanceTransform(~footprint, distance, cv::DIST_L2, cv::DIST_MASK_PRECISE);
-  footprint_distance.values = cv::Mat1f(distance * cell);
-  cv::Mat1f
-      depth;  // inside the union, distance to its edge: outline points deeper than this are covered by another slice
-  cv::distanceTransform(footprint, depth, cv::DIST_L2, cv::DIST_MASK_PRECISE);
+  cv::distanceTransform(~filled, distance, cv::DIST_L2, cv::DIST_MASK_PRECISE);
+  raster.distance.values = cv::Mat1f(distance * cell);
+  // Inside the union, distance to its edge: outline points deeper than this are covered by another slice.
+  cv::distanceTransform(filled, raster.depth, cv::DIST_L2, cv::DIST_MASK_PRECISE);
+  return raster;
+}
 
-  std::vector<Eigen::Vector2d> outline_points;
-  for (const auto& outlines : slices) {
+// Points along the slices' outlines, 2 cells apart, leaving out those deep inside the union (another slice's
+// material covers them).
+std::vector<Eigen::Vector2d> outline_samples(const FootprintSlices& footprint, const FootprintRaster& raster,
+                                             double cell) {
+  std::vector<Eigen::Vector2d> points;
+  for (const auto& outlines : footprint.slices) {
     for (const auto& outline : outlines) {
       const bool closed = outline.size() > 1 && (outline.front() - outline.back()).norm() < 1e-9;
       const std::size_t edges = outline.size() < 2 ? 0 : (closed ? outline.size() - 1 : outline.size());
@@ -350,79 +371,83 @@ ToolpathRegistration register_model_to_toolpaths(const Model& model,
         const int count = std::max(1, static_cast<int>(std::ceil((to - from).norm() / (2.0 * cell))));
         for (int k = 0; k < count; ++k) {
           const Eigen::Vector2d point = from + (to - from) * ((k + 0.5) / count);
-          const cv::Point2d pixel = footprint_distance.pixel_of(point);
-          const int u = std::clamp(static_cast<int>(std::lround(pixel.x)), 0, depth.cols - 1);
-          const int v = std::clamp(static_cast<int>(std::lround(pixel.y)), 0, depth.rows - 1);
-          if (depth(v, u) <= 2.0f) outline_points.push_back(point);
+          const cv::Point2d pixel = raster.distance.pixel_of(point);
+          const int u = std::clamp(static_cast<int>(std::lround(pixel.x)), 0, raster.depth.cols - 1);
+          const int v = std::clamp(static_cast<int>(std::lround(pixel.y)), 0, raster.depth.rows - 1);
+          if (raster.depth(v, u) <= 2.0f) points.push_back(point);
         }
       }
     }
   }
+  return points;
+}
 
-  // Distance to the nearest extrusion, in bed coordinates.
-  Field segment_distance;
-  segment_distance.cell_mm = cell;
-  segment_distance.origin_mm = low - Eigen::Vector2d::Constant(margin);
-  segment_distance.outside = static_cast<float>(options.clip_mm);
-  const double bed_columns = std::ceil((high.x() - low.x() + 2 * margin) / cell) + 1;
-  const double bed_rows = std::ceil((high.y() - low.y() + 2 * margin) / cell) + 1;
-  if (!(bed_columns * bed_rows <= 60e6)) {  // checked before the narrowing to int
+// Distance to the nearest extrusion, in bed coordinates.
+Field segment_distance_field(const Segments& segments, const SegmentSamples& samples,
+                             const ToolpathRegistrationOptions& options) {
+  const double cell = options.cell_mm;
+  const double margin = options.clip_mm + 4.0 * cell;
+  Field field;
+  field.cell_mm = cell;
+  field.origin_mm = samples.low - Eigen::Vector2d::Constant(margin);
+  field.outside = static_cast<float>(options.clip_mm);
+  const double columns = std::ceil((samples.high.x() - samples.low.x() + 2 * margin) / cell) + 1;
+  const double rows = std::ceil((samples.high.y() - samples.low.y() + 2 * margin) / cell) + 1;
+  if (!(columns * rows <= 60e6)) {  // checked before the narrowing to int
     std::string message = "register_model_to_toolpaths: the segments span too large an area for cell_mm ";
     message += mm(cell);
     throw DataError(message);
   }
-  const cv::Size bed_size(static_cast<int>(bed_columns), static_cast<int>(bed_rows));
-  cv::Mat1b lines(bed_size, static_cast<std::uint8_t>(255));
+  const cv::Size size(static_cast<int>(columns), static_cast<int>(rows));
+  cv::Mat1b lines(size, static_cast<std::uint8_t>(255));
   for (const auto& [from, to] : segments) {
-    cv::line(lines, fixed_point(segment_distance, from), fixed_point(segment_distance, to), cv::Scalar(0), 1,
-             cv::LINE_8, kShift);
+    cv::line(lines, fixed_point(field, from), fixed_point(field, to), cv::Scalar(0), 1, cv::LINE_8, kShift);
   }
   cv::Mat1f line_distance;
   cv::distanceTransform(lines, line_distance, cv::DIST_L2, cv::DIST_MASK_PRECISE);
-  segment_distance.values = cv::Mat1f(line_distance * cell);
+  field.values = cv::Mat1f(line_distance * cell);
+  return field;
+}
 
-  const float clip = static_cast<float>(options.clip_mm);
-  const auto cost_with = [&](const std::vector<Eigen::Vector2d>& outline, const std::vector<WeightedPoint>& points) {
-    return [&, outline, points](const Eigen::Vector2d& centre, double angle) {
-      const Eigen::Matrix2d r = rotation(angle);
-      double outline_sum = 0.0;
-      for (const auto& point : outline) outline_sum += std::min(clip, segment_distance.at(centre + r * point));
-      double segment_sum = 0.0;
-      double weight = 0.0;
-      for (const auto& sample : points) {
-        segment_sum += sample.weight * std::min(clip, footprint_distance.at(r.transpose() * (sample.point - centre)));
-        weight += sample.weight;
-      }
-      return outline_sum / std::max<std::size_t>(outline.size(), 1) + segment_sum / std::max(weight, 1e-12);
-    };
-  };
-  const auto coarse_cost = cost_with(subsample(outline_points, 1500), subsample(segment_points, 3000));
-  const auto fine_cost = cost_with(outline_points, segment_points);
+// The cost of a placement: the mean clipped distance of the outline points to the extrusion plus that of the
+// extrusion samples (weighted by length) to the footprint.
+struct ToolpathCost {
+  const Field& footprint_distance;
+  const Field& segment_distance;
+  std::vector<Eigen::Vector2d> outline;
+  std::vector<WeightedPoint> points;
+  float clip;
 
-  const Eigen::Vector2d footprint_centre = 0.5 * (model_low + model_high);
-  const Eigen::Vector2d segments_centre = 0.5 * (low + high);
-  const auto initial_for_angle = [&](double angle) -> Eigen::Vector2d {
-    return segments_centre - rotation(angle) * footprint_centre;
-  };
-  result.initial_centre_mm = initial_for_angle(0.0);
-  const Pose pose = search_pose(result.initial_centre_mm, initial_for_angle, options.search_mm, options.search_rotation,
-                                options.coarse_rotation_step_deg, coarse_cost, fine_cost, result.evaluations);
+  double operator()(const Eigen::Vector2d& centre, double angle) const {
+    const Eigen::Matrix2d r = rotation(angle);
+    double outline_sum = 0.0;
+    for (const auto& point : outline) outline_sum += std::min(clip, segment_distance.at(centre + r * point));
+    double segment_sum = 0.0;
+    double weight = 0.0;
+    for (const auto& sample : points) {
+      segment_sum += sample.weight * std::min(clip, footprint_distance.at(r.transpose() * (sample.point - centre)));
+      weight += sample.weight;
+    }
+    return outline_sum / std::max<std::size_t>(outline.size(), 1) + segment_sum / std::max(weight, 1e-12);
+  }
+};
 
-  result.valid = true;
-  result.centre_mm = pose.centre;
-  result.rotation_deg = pose.rotation_deg;
-  result.mean_distance_mm = pose.cost;
-  const Eigen::Matrix2d r = rotation(pose.rotation_deg);
+// Fills in how well the placement in `result` fits: the shares inside and covered, the score and its verdict.
+void score_toolpath_fit(const std::vector<WeightedPoint>& segment_points,
+                        const std::vector<Eigen::Vector2d>& outline_points, const Field& footprint_distance,
+                        const Field& segment_distance, const ToolpathRegistrationOptions& options,
+                        ToolpathRegistration& result) {
+  const Eigen::Matrix2d r = rotation(result.rotation_deg);
   double inside = 0.0;
   double weight = 0.0;
   for (const auto& sample : segment_points) {
-    if (footprint_distance.at(r.transpose() * (sample.point - pose.centre)) <= options.inside_tolerance_mm)
+    if (footprint_distance.at(r.transpose() * (sample.point - result.centre_mm)) <= options.inside_tolerance_mm)
       inside += sample.weight;
     weight += sample.weight;
   }
   int covered = 0;
   for (const auto& point : outline_points) {
-    if (segment_distance.at(pose.centre + r * point) <= options.covered_tolerance_mm) ++covered;
+    if (segment_distance.at(result.centre_mm + r * point) <= options.covered_tolerance_mm) ++covered;
   }
   result.inside_fraction = weight > 0 ? inside / weight : 0.0;
   result.covered_fraction = outline_points.empty() ? 0.0 : static_cast<double>(covered) / outline_points.size();
@@ -437,6 +462,51 @@ ToolpathRegistration register_model_to_toolpaths(const Model& model,
     result.message += percent(options.min_score);
     result.message += " expected)";
   }
+}
+
+}  // namespace
+
+ToolpathRegistration register_model_to_toolpaths(const Model& model, const Segments& segments,
+                                                 const ToolpathRegistrationOptions& options) {
+  if (const auto problem = options.check(); !problem.empty()) throw DataError(problem);
+  ToolpathRegistration result;
+  const Eigen::Vector2d pivot = unrotated_pivot(model, "register_model_to_toolpaths");
+  const SegmentSamples samples = sample_segments(segments, options.cell_mm);
+  if (segments.empty() || samples.total_length <= 0.0) {
+    result.message = "no extrusion segments to register to";
+    return result;
+  }
+  const FootprintSlices footprint = slice_footprint(model, pivot, options);
+  if (footprint.slices.empty()) {
+    result.message = "the model has no cross-section at the first layer's height";
+    return result;
+  }
+  const FootprintRaster raster = rasterise_footprint(footprint, options);
+  if (raster.footprint_pixels == 0) {
+    result.message = "the model's first-layer footprint is empty";
+    return result;
+  }
+  const std::vector<Eigen::Vector2d> outline_points = outline_samples(footprint, raster, options.cell_mm);
+  const Field segment_distance = segment_distance_field(segments, samples, options);
+
+  const float clip = static_cast<float>(options.clip_mm);
+  const ToolpathCost coarse_cost{raster.distance, segment_distance, subsample(outline_points, 1500),
+                                 subsample(samples.points, 3000), clip};
+  const ToolpathCost fine_cost{raster.distance, segment_distance, outline_points, samples.points, clip};
+  const Eigen::Vector2d footprint_centre = 0.5 * (footprint.low + footprint.high);
+  const Eigen::Vector2d segments_centre = 0.5 * (samples.low + samples.high);
+  const auto initial_for_angle = [&](double angle) -> Eigen::Vector2d {
+    return segments_centre - rotation(angle) * footprint_centre;
+  };
+  result.initial_centre_mm = initial_for_angle(0.0);
+  const Pose pose = search_pose(result.initial_centre_mm, initial_for_angle, options.search_mm, options.search_rotation,
+                                options.coarse_rotation_step_deg, coarse_cost, fine_cost, result.evaluations);
+
+  result.valid = true;
+  result.centre_mm = pose.centre;
+  result.rotation_deg = pose.rotation_deg;
+  result.mean_distance_mm = pose.cost;
+  score_toolpath_fit(samples.points, outline_points, raster.distance, segment_distance, options, result);
   return result;
 }
 
@@ -469,22 +539,23 @@ std::string HeightRegistration::brief() const {
   return text;
 }
 
-HeightRegistration register_model_to_heights(const Model& model, const BedHeightMap& measured,
-                                             const HeightRegistrationOptions& options) {
-  if (const auto problem = options.check(); !problem.empty()) throw DataError(problem);
-  HeightRegistration result;
-  const Eigen::Vector2d pivot = unrotated_pivot(model, "register_model_to_heights");
-  if (measured.height_mm.empty() || !(measured.cell_mm > 0)) {
-    result.message = "the measured height map is empty";
-    return result;
-  }
+namespace {
 
-  // The model's expected heights in its own frame (pivot at the origin), bed (0) where it has no material, with a
-  // border of bed so the interpolation ramps down at the edges.
+// The model's expected heights in its own frame (pivot at the origin), bed (0) where it has no material, with a
+// border of bed so the interpolation ramps down at the edges; and the distance to its material.
+struct ModelHeights {
+  Field heights;
+  Field material_distance;
+  double model_height_mm = 0.0;
+  bool has_material = false;
+};
+
+ModelHeights model_heights(const Model& model, const Eigen::Vector2d& pivot, const HeightRegistrationOptions& options) {
   const double cell = options.model_cell_mm;
   const Eigen::Vector3d placed_low = model.placed_min_mm();
   const Eigen::Vector3d placed_high = model.placed_max_mm();
-  const double model_height = placed_high.z() - placed_low.z();
+  ModelHeights result;
+  result.model_height_mm = placed_high.z() - placed_low.z();
   // Samples half a cell off the bounding box: none falls exactly on a vertical wall of the model, where the
   // inside/outside answer of a ray depends on rounding (a bias of half a cell on one side only).
   const int border = 2;
@@ -507,103 +578,101 @@ HeightRegistration register_model_to_heights(const Model& model, const BedHeight
       }
     }
   }
-  if (cv::countNonZero(material) == 0) {
-    result.message = "the model has no material on the grid";
-    return result;
-  }
-  Field heights;
-  heights.values = expected;
-  heights.origin_mm = bed_origin - pivot;
-  heights.cell_mm = cell;
-  heights.outside = 0.0f;
-  Field material_distance;
-  material_distance.origin_mm = heights.origin_mm;
-  material_distance.cell_mm = cell;
+  result.has_material = cv::countNonZero(material) > 0;
+  if (!result.has_material) return result;
+  result.heights.values = expected;
+  result.heights.origin_mm = bed_origin - pivot;
+  result.heights.cell_mm = cell;
+  result.heights.outside = 0.0f;
+  result.material_distance.origin_mm = result.heights.origin_mm;
+  result.material_distance.cell_mm = cell;
   cv::Mat1f distance;
   cv::distanceTransform(~material, distance, cv::DIST_L2, cv::DIST_MASK_PRECISE);
-  material_distance.values = cv::Mat1f(distance * cell);
-  material_distance.outside = std::numeric_limits<float>::infinity();
+  result.material_distance.values = cv::Mat1f(distance * cell);
+  result.material_distance.outside = std::numeric_limits<float>::infinity();
+  return result;
+}
 
-  // Measured cells, and where the part stands out of the bed.
-  const double stand_out = std::min(1.0, 0.5 * model_height);
+// The measured cells (x, y, height), and the centroid of those standing out of the bed by `stand_out` (count 0:
+// none does).
+struct MeasuredCells {
   std::vector<Eigen::Vector3d> cells;
-  Eigen::Vector2d measured_sum(0, 0);
-  int measured_count = 0;
+  Eigen::Vector2d standing_centroid{0, 0};
+  int standing_count = 0;
+};
+
+MeasuredCells measured_cells(const BedHeightMap& measured, double stand_out) {
+  MeasuredCells result;
+  Eigen::Vector2d sum(0, 0);
   for (int row = 0; row < measured.height_mm.rows; ++row) {
     for (int column = 0; column < measured.height_mm.cols; ++column) {
       const float value = measured.height_mm(row, column);
       if (!std::isfinite(value)) continue;
       const Eigen::Vector2d at = measured.origin_mm + Eigen::Vector2d(column, row) * measured.cell_mm;
-      cells.emplace_back(at.x(), at.y(), value);
+      result.cells.emplace_back(at.x(), at.y(), value);
       if (value > stand_out) {
-        measured_sum += at;
-        ++measured_count;
+        sum += at;
+        ++result.standing_count;
       }
     }
   }
-  if (measured_count == 0) {
-    result.message = "nothing in the measured map stands out of the bed by ";
-    result.message += mm(stand_out);
-    result.message += " mm";
-    return result;
-  }
-  Eigen::Vector2d model_sum(0, 0);
-  int model_count = 0;
-  for (int row = 0; row < rows; ++row) {
-    for (int column = 0; column < columns; ++column) {
-      if (expected(row, column) > stand_out) {
-        model_sum += heights.origin_mm + Eigen::Vector2d(column, row) * cell;
-        ++model_count;
+  if (result.standing_count > 0) result.standing_centroid = sum / result.standing_count;
+  return result;
+}
+
+// The centroid of the model's cells above `stand_out`, in its own frame (the origin when there are none).
+Eigen::Vector2d model_centroid(const Field& heights, double stand_out) {
+  Eigen::Vector2d sum(0, 0);
+  int count = 0;
+  for (int row = 0; row < heights.values.rows; ++row) {
+    for (int column = 0; column < heights.values.cols; ++column) {
+      if (heights.values(row, column) > stand_out) {
+        sum += heights.origin_mm + Eigen::Vector2d(column, row) * heights.cell_mm;
+        ++count;
       }
     }
   }
-  const Eigen::Vector2d measured_centroid = measured_sum / measured_count;
-  const Eigen::Vector2d model_centroid =
-      model_count > 0 ? Eigen::Vector2d(model_sum / model_count) : Eigen::Vector2d(0, 0);
+  return count > 0 ? Eigen::Vector2d(sum / count) : Eigen::Vector2d(0, 0);
+}
 
-  const double clip = options.clip_mm;
-  const auto cost_with = [&](const std::vector<Eigen::Vector3d>& used) {
-    return [&, used](const Eigen::Vector2d& centre, double angle) {
-      const Eigen::Matrix2d r_t = rotation(angle).transpose();
-      double sum = 0.0;
-      for (const auto& sample : used) {
-        const double e = heights.at(r_t * (sample.head<2>() - centre));
-        sum += std::min(clip, std::abs(sample.z() - e));
-      }
-      return sum / std::max<std::size_t>(used.size(), 1);
-    };
-  };
-  const auto coarse_cost = cost_with(subsample(cells, 6000));
-  const auto fine_cost = cost_with(subsample(cells, static_cast<std::size_t>(options.max_cells)));
-  const auto initial_for_angle = [&](double angle) -> Eigen::Vector2d {
-    return measured_centroid - rotation(angle) * model_centroid;
-  };
-  result.initial_centre_mm = initial_for_angle(0.0);
-  const Pose pose = search_pose(result.initial_centre_mm, initial_for_angle, options.search_mm, options.search_rotation,
-                                options.coarse_rotation_step_deg, coarse_cost, fine_cost, result.evaluations);
-  result.valid = true;
-  result.centre_mm = pose.centre;
-  result.rotation_deg = pose.rotation_deg;
-  result.mean_abs_difference_mm = pose.cost;
+// The cost of a placement: the mean clipped |measured - expected| over the cells used.
+struct HeightCost {
+  const Field& heights;
+  std::vector<Eigen::Vector3d> used;
+  double clip;
 
-  // Agreement, leaving out cells on steep edges (a measured cell there mixes the top and the bed).
-  const Eigen::Matrix2d r_t = rotation(pose.rotation_deg).transpose();
-  const double half = measured.cell_mm / 2.0;
+  double operator()(const Eigen::Vector2d& centre, double angle) const {
+    const Eigen::Matrix2d r_t = rotation(angle).transpose();
+    double sum = 0.0;
+    for (const auto& sample : used) {
+      const double e = heights.at(r_t * (sample.head<2>() - centre));
+      sum += std::min(clip, std::abs(sample.z() - e));
+    }
+    return sum / std::max<std::size_t>(used.size(), 1);
+  }
+};
+
+// Fills in how well the placement in `result` agrees, leaving out cells on steep edges (a measured cell there mixes
+// the top and the bed): the agreements, the score and its verdict.
+void score_height_fit(const std::vector<Eigen::Vector3d>& cells, const ModelHeights& model, double measured_cell_mm,
+                      const HeightRegistrationOptions& options, HeightRegistration& result) {
+  const Eigen::Matrix2d r_t = rotation(result.rotation_deg).transpose();
+  const double half = measured_cell_mm / 2.0;
   int near = 0, near_agree = 0, on_part = 0, on_part_agree = 0;
   for (const auto& sample : cells) {
-    const Eigen::Vector2d at = r_t * (sample.head<2>() - pose.centre);
-    const double to_material = material_distance.at(at);
+    const Eigen::Vector2d at = r_t * (sample.head<2>() - result.centre_mm);
+    const double to_material = model.material_distance.at(at);
     if (!(to_material <= 3.0)) continue;
     double lowest = std::numeric_limits<double>::infinity();
     double highest = -lowest;
     for (const auto& offset : {Eigen::Vector2d(-half, -half), Eigen::Vector2d(half, -half),
                                Eigen::Vector2d(-half, half), Eigen::Vector2d(half, half), Eigen::Vector2d(0, 0)}) {
-      const double e = heights.at(r_t * (sample.head<2>() + offset - pose.centre));
+      const double e = model.heights.at(r_t * (sample.head<2>() + offset - result.centre_mm));
       lowest = std::min(lowest, e);
       highest = std::max(highest, e);
     }
     if (highest - lowest > options.agreement_tolerance_mm) continue;
-    const bool agrees = std::abs(sample.z() - heights.at(at)) <= options.agreement_tolerance_mm;
+    const bool agrees = std::abs(sample.z() - model.heights.at(at)) <= options.agreement_tolerance_mm;
     ++near;
     near_agree += agrees ? 1 : 0;
     if (to_material < 1e-3) {
@@ -624,6 +693,48 @@ HeightRegistration register_model_to_heights(const Model& model, const BedHeight
     result.message += percent(options.min_score);
     result.message += " expected)";
   }
+}
+
+}  // namespace
+
+HeightRegistration register_model_to_heights(const Model& model, const BedHeightMap& measured,
+                                             const HeightRegistrationOptions& options) {
+  if (const auto problem = options.check(); !problem.empty()) throw DataError(problem);
+  HeightRegistration result;
+  const Eigen::Vector2d pivot = unrotated_pivot(model, "register_model_to_heights");
+  if (measured.height_mm.empty() || !(measured.cell_mm > 0)) {
+    result.message = "the measured height map is empty";
+    return result;
+  }
+  const ModelHeights expected = model_heights(model, pivot, options);
+  if (!expected.has_material) {
+    result.message = "the model has no material on the grid";
+    return result;
+  }
+  const double stand_out = std::min(1.0, 0.5 * expected.model_height_mm);
+  const MeasuredCells cells = measured_cells(measured, stand_out);
+  if (cells.standing_count == 0) {
+    result.message = "nothing in the measured map stands out of the bed by ";
+    result.message += mm(stand_out);
+    result.message += " mm";
+    return result;
+  }
+  const Eigen::Vector2d centroid = model_centroid(expected.heights, stand_out);
+
+  const HeightCost coarse_cost{expected.heights, subsample(cells.cells, 6000), options.clip_mm};
+  const HeightCost fine_cost{expected.heights, subsample(cells.cells, static_cast<std::size_t>(options.max_cells)),
+                             options.clip_mm};
+  const auto initial_for_angle = [&](double angle) -> Eigen::Vector2d {
+    return cells.standing_centroid - rotation(angle) * centroid;
+  };
+  result.initial_centre_mm = initial_for_angle(0.0);
+  const Pose pose = search_pose(result.initial_centre_mm, initial_for_angle, options.search_mm, options.search_rotation,
+                                options.coarse_rotation_step_deg, coarse_cost, fine_cost, result.evaluations);
+  result.valid = true;
+  result.centre_mm = pose.centre;
+  result.rotation_deg = pose.rotation_deg;
+  result.mean_abs_difference_mm = pose.cost;
+  score_height_fit(cells.cells, expected, measured.cell_mm, options, result);
   return result;
 }
 

@@ -104,49 +104,41 @@ void parallel_for_each(std::size_t count, int threads, const std::function<void(
   if (first_error) std::rethrow_exception(first_error);
 }
 
-}  // namespace
-
-ReplayResult run_replay(const ReplayOptions& options) {
-  if (const auto problem = options.check(); !problem.empty()) throw ConfigError("replay options: " + problem);
+// Stage 1: lines of every frame pair (parallel; the slow part), in the columns an unflipped camera would have seen.
+std::vector<FrameLines> extract_frame_lines(const std::vector<std::filesystem::path>& reference_files,
+                                            const std::vector<std::filesystem::path>& scan_files, std::size_t count,
+                                            cv::Size frame_size, const ReplayOptions& options) {
   const CameraMount& mount = options.profile.mount;
-  if (mount.rotation_deg != 0) {
-    throw ConfigError(options.profile.source + ": camera.mount.rotation_deg: replay reads folders whose laser line " +
-                      "runs along the image rows; only rotation 0 is supported here");
-  }
-  const auto wall_start = Clock::now();
-  ReplayResult result;
-
-  const auto reference_files = list_scan_frames(options.reference_folder);
-  const auto scan_files = list_scan_frames(options.scan_folder);
-  result.pairing = pair_frames(options.reference_folder, reference_files.size(), options.scan_folder, scan_files.size(),
-                               options.allow_count_mismatch);
-  if (!result.pairing.mismatch.empty()) result.warnings.push_back(result.pairing.mismatch);
-  const std::size_t count = result.pairing.count;
-
-  result.frame_size = load_frame(reference_files.front()).size();
-  const int rows = result.frame_size.height;
-
-  // Stage 1: lines of every frame pair (parallel; the slow part).
   std::vector<FrameLines> lines(count);
   std::mutex progress_mutex;
   std::size_t done = 0;
   const int threads =
       options.threads > 0 ? options.threads : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
   parallel_for_each(count, threads, [&](std::size_t i) {
-    lines[i] = process_pair(reference_files[i], scan_files[i], result.frame_size, options);
+    lines[i] = process_pair(reference_files[i], scan_files[i], frame_size, options);
     if (mount.mirrored) {  // the columns an unflipped camera would have seen (camera_frame.h)
       for (auto* line : {&lines[i].reference, &lines[i].scan}) {
-        for (auto& row : line->rows) row.column_px = mount.unmirrored_column_px(row.column_px, result.frame_size.width);
+        for (auto& row : line->rows) row.column_px = mount.unmirrored_column_px(row.column_px, frame_size.width);
       }
     }
     std::lock_guard lock(progress_mutex);
     ++done;
     if (options.progress) options.progress(done, count);
   });
+  return lines;
+}
 
-  // Stage 2: displacements, checked per frame.
-  const auto triangulate_start = Clock::now();
-  std::vector<std::vector<std::optional<double>>> displacements(count, std::vector<std::optional<double>>(rows));
+using Displacements = std::vector<std::vector<std::optional<double>>>;
+
+// Stage 2: displacements, checked per frame; fills in the frames' files and line counts, the decode and extraction
+// timings and the warnings. Throws DataError on a reference frame without a line, or a scan mostly without one.
+Displacements frame_displacements(const std::vector<FrameLines>& lines,
+                                  const std::vector<std::filesystem::path>& reference_files,
+                                  const std::vector<std::filesystem::path>& scan_files, const ReplayOptions& options,
+                                  ReplayResult& result) {
+  const std::size_t count = lines.size();
+  const int rows = result.frame_size.height;
+  Displacements displacements(count, std::vector<std::optional<double>>(rows));
   result.frames.resize(count);
   int frames_without_line = 0;
   for (std::size_t i = 0; i < count; ++i) {
@@ -180,11 +172,15 @@ ReplayResult run_replay(const ReplayOptions& options) {
                     " of " + std::to_string(count) +
                     " frames: not a laser scan, or the extraction settings do not fit");
   }
+  return displacements;
+}
 
-  // Stage 3: drift registration on the bare bed, then heights.
+// Stage 3a: drift registration on the bare bed; the frames' drift and the warnings about it.
+std::vector<BedRegistration> register_drift(const Displacements& displacements, const ReplayOptions& options,
+                                            ReplayResult& result) {
   const auto drift = register_scan_on_bed(displacements, options.profile.drift);
   int interpolated = 0;
-  for (std::size_t i = 0; i < count; ++i) {
+  for (std::size_t i = 0; i < displacements.size(); ++i) {
     result.frames[i].drift = drift[i];
     if (drift[i].source == BedRegistration::Source::Interpolated) ++interpolated;
   }
@@ -194,7 +190,15 @@ ReplayResult run_replay(const ReplayOptions& options) {
     result.warnings.push_back("drift compensation: " + std::to_string(interpolated) +
                               " frame(s) saw too little bare bed; their offset is interpolated from neighbours");
   }
+  return drift;
+}
 
+// Stage 3b: drift-compensated heights per cell, the point cloud, and the samples the levels are found from.
+std::vector<HeightSample> triangulate_heights(const std::vector<FrameLines>& lines, const Displacements& displacements,
+                                              const std::vector<BedRegistration>& drift, const ReplayOptions& options,
+                                              ReplayResult& result) {
+  const std::size_t count = lines.size();
+  const int rows = result.frame_size.height;
   const auto& geometry = options.geometry;
   const double max_height = options.max_height_fraction_of_camera_distance * geometry.camera_to_bed_mm;
   const double cx = options.profile.camera.cx_px;
@@ -233,14 +237,12 @@ ReplayResult run_replay(const ReplayOptions& options) {
       level_samples.push_back({height, options.profile.step_mm * mm_per_px});
     }
   }
-  try {
-    result.bed_grid = BedHeightMap::from_points(result.points_mm, options.profile.heightmap.cell_mm);
-  } catch (const DataError& error) {
-    throw DataError(std::string(error.what()) + " (choose a larger heightmap.cell_mm" +
-                    (options.profile.source.empty() ? std::string() : " in " + options.profile.source) + ")");
-  }
+  return level_samples;
+}
 
-  // Levels, and which one is the bare bed (the lowest level within 1 mm of zero).
+// Levels, and which one is the bare bed (the lowest level within 1 mm of zero).
+void find_bed_level(const std::vector<HeightSample>& level_samples, const ReplayOptions& options,
+                    ReplayResult& result) {
   result.levels = find_levels(level_samples, options.levels);
   for (std::size_t i = 0; i < result.levels.size(); ++i) {
     if (std::abs(result.levels[i].height_mm) <= 1.0) {
@@ -248,13 +250,16 @@ ReplayResult run_replay(const ReplayOptions& options) {
       break;
     }
   }
+}
 
-  // Flatness of the bare bed away from the object: exclude cells near anything that is not bed.
-  cv::Mat1b object_mask(result.heights.state.size(), static_cast<std::uint8_t>(0));
-  for (int i = 0; i < result.heights.steps(); ++i) {
+// Flatness of the bare bed away from the object: exclude cells near anything that is not bed.
+BedFlatness bed_flatness(const StepHeightMap& heights) {
+  const int rows = heights.image_rows();
+  cv::Mat1b object_mask(heights.state.size(), static_cast<std::uint8_t>(0));
+  for (int i = 0; i < heights.steps(); ++i) {
     for (int row = 0; row < rows; ++row) {
-      const auto state = static_cast<CellState>(result.heights.state(i, row));
-      const float height = result.heights.height_mm(i, row);
+      const auto state = static_cast<CellState>(heights.state(i, row));
+      const float height = heights.height_mm(i, row);
       const bool bed_like = state == CellState::NoReference || (state == CellState::Valid && std::abs(height) < 1.0f);
       if (!bed_like) object_mask(i, row) = 255;
     }
@@ -262,20 +267,56 @@ ReplayResult run_replay(const ReplayOptions& options) {
   cv::Mat1b near_object;
   cv::dilate(object_mask, near_object, cv::getStructuringElement(cv::MORPH_RECT, cv::Size(41, 5)));
   std::vector<double> bed_heights;
-  for (int i = 0; i < result.heights.steps(); ++i) {
+  for (int i = 0; i < heights.steps(); ++i) {
     for (int row = 0; row < rows; ++row) {
-      if (near_object(i, row) == 0 && result.heights.state(i, row) == static_cast<std::uint8_t>(CellState::Valid)) {
-        bed_heights.push_back(result.heights.height_mm(i, row));
+      if (near_object(i, row) == 0 && heights.state(i, row) == static_cast<std::uint8_t>(CellState::Valid)) {
+        bed_heights.push_back(heights.height_mm(i, row));
       }
     }
   }
-  result.bed.stats = robust_stats(bed_heights);
+  BedFlatness flatness;
+  flatness.stats = robust_stats(bed_heights);
   if (!bed_heights.empty()) {
     for (auto& value : bed_heights) value = std::abs(value);
     const auto p95 = bed_heights.begin() + static_cast<std::ptrdiff_t>(0.95 * (bed_heights.size() - 1));
     std::nth_element(bed_heights.begin(), p95, bed_heights.end());
-    result.bed.abs_p95_mm = *p95;
+    flatness.abs_p95_mm = *p95;
   }
+  return flatness;
+}
+
+}  // namespace
+
+ReplayResult run_replay(const ReplayOptions& options) {
+  if (const auto problem = options.check(); !problem.empty()) throw ConfigError("replay options: " + problem);
+  if (options.profile.mount.rotation_deg != 0) {
+    throw ConfigError(options.profile.source + ": camera.mount.rotation_deg: replay reads folders whose laser line " +
+                      "runs along the image rows; only rotation 0 is supported here");
+  }
+  const auto wall_start = Clock::now();
+  ReplayResult result;
+
+  const auto reference_files = list_scan_frames(options.reference_folder);
+  const auto scan_files = list_scan_frames(options.scan_folder);
+  result.pairing = pair_frames(options.reference_folder, reference_files.size(), options.scan_folder, scan_files.size(),
+                               options.allow_count_mismatch);
+  if (!result.pairing.mismatch.empty()) result.warnings.push_back(result.pairing.mismatch);
+  const std::size_t count = result.pairing.count;
+  result.frame_size = load_frame(reference_files.front()).size();
+
+  std::vector<FrameLines> lines = extract_frame_lines(reference_files, scan_files, count, result.frame_size, options);
+  const auto triangulate_start = Clock::now();
+  const Displacements displacements = frame_displacements(lines, reference_files, scan_files, options, result);
+  const std::vector<BedRegistration> drift = register_drift(displacements, options, result);
+  const std::vector<HeightSample> level_samples = triangulate_heights(lines, displacements, drift, options, result);
+  try {
+    result.bed_grid = BedHeightMap::from_points(result.points_mm, options.profile.heightmap.cell_mm);
+  } catch (const DataError& error) {
+    throw DataError(std::string(error.what()) + " (choose a larger heightmap.cell_mm" +
+                    (options.profile.source.empty() ? std::string() : " in " + options.profile.source) + ")");
+  }
+  find_bed_level(level_samples, options, result);
+  result.bed = bed_flatness(result.heights);
   result.timings.triangulate_s = seconds_since(triangulate_start);
 
   if (options.keep_overlays) {
