@@ -473,6 +473,8 @@ std::string html_report(const JobInfo& info, const std::vector<LayerResult>& lay
            << format_number(layer.comparison.median_abs_deviation_mm, 3) << " mm, " << layer.comparison.defects.size()
            << " defect(s)</p>\n";
     }
+    if (!layer.setup_error.empty())
+      html << "<p class=\"note\">setup error: " << html_escape(layer.setup_error) << "</p>\n";
     if (!layer.notes.empty()) {
       html << "<ul class=\"note\">\n";
       for (const auto& note : layer.notes) html << "<li>" << html_escape(note) << "</li>\n";
@@ -571,6 +573,7 @@ nlohmann::json layer_json(const LayerResult& layer) {
       {"notes", layer.notes},
       {"folder", relative_layer_folder(layer.index)},
   };
+  if (!layer.setup_error.empty()) json["setup_error"] = layer.setup_error;
   if (!layer.not_judged.empty()) json["not_judged_cells"] = not_judged;
   if (has_maps(layer)) {
     json["images"] = {{"measured", kMeasuredPng},      {"expected", kExpectedPng},

@@ -99,7 +99,64 @@ std::optional<double> bare_bed_median_mm(const cv::Mat1f& measured_mm, const Exp
   return bed_cells[bed_cells.size() / 2];
 }
 
+double median_in_place(std::vector<double>& values) {
+  const auto middle = values.begin() + static_cast<std::ptrdiff_t>(values.size() / 2);
+  std::nth_element(values.begin(), middle, values.end());
+  return *middle;
+}
+
+constexpr int kFlipMinCells = 100;
+constexpr double kFlipMinExpectedMm = 0.15;    // a first layer is 0.2 mm or more; below, noise could decide
+constexpr double kFlipResidualRatio = 0.5;     // flipped residual below half the direct one ...
+constexpr double kFlipMarginOfExpected = 0.5;  // ... and lower by at least half the expected height
+
 }  // namespace
+
+ImageFlipCheck check_image_flip(const cv::Mat1f& measured_mm, const ExpectedLayer& expected) {
+  ImageFlipCheck check;
+  const cv::Mat1f& expected_mm = expected.expected_mm;
+  if (measured_mm.empty() || measured_mm.size() != expected_mm.size()) return check;
+  const auto marked = [](const cv::Mat1b& mask, int row, int column) {
+    return !mask.empty() && mask(row, column) != 0;
+  };
+  if (const std::optional<double> bed = bare_bed_median_mm(measured_mm, expected)) check.bed_mm = *bed;
+  std::vector<double> heights, readings, direct, flipped;
+  for (int row = 0; row < measured_mm.rows; ++row) {
+    for (int column = 0; column < measured_mm.cols; ++column) {
+      const float e = expected_mm(row, column);
+      const float m = measured_mm(row, column);
+      if (!std::isfinite(e) || !(e > 0.0f) || !std::isfinite(m)) continue;
+      if (marked(expected.not_judged, row, column) || marked(expected.excess_only, row, column)) continue;
+      const double height = m - check.bed_mm;
+      heights.push_back(e);
+      readings.push_back(height);
+      direct.push_back(std::abs(height - e));
+      flipped.push_back(std::abs(-height - e));
+    }
+  }
+  check.cells = static_cast<int>(heights.size());
+  if (check.cells == 0) return check;
+  check.expected_mm = median_in_place(heights);
+  check.measured_mm = median_in_place(readings);
+  check.direct_residual_mm = median_in_place(direct);
+  check.flipped_residual_mm = median_in_place(flipped);
+  check.conclusive = check.cells >= kFlipMinCells && check.expected_mm >= kFlipMinExpectedMm;
+  check.flipped = check.conclusive && check.flipped_residual_mm < kFlipResidualRatio * check.direct_residual_mm &&
+                  check.direct_residual_mm - check.flipped_residual_mm >= kFlipMarginOfExpected * check.expected_mm;
+  return check;
+}
+
+void LayerInspector::check_image_flip_once(const MeasuredSurface& measured, const ExpectedLayer& expected) {
+  if (!options_.detect_image_flip || image_flip_checked_) return;
+  const ImageFlipCheck flip = check_image_flip(measured.height_mm, expected);
+  image_flip_checked_ = flip.conclusive;
+  if (!flip.flipped) return;
+  setup_error_ = "the camera image looks mirrored (flipped left to right): where the part should stand " +
+                 format_trimmed(flip.expected_mm, 2) + " mm above the bed it reads " +
+                 format_trimmed(flip.measured_mm, 2) + " mm (median residual " +
+                 format_trimmed(flip.direct_residual_mm, 3) + " mm, " + format_trimmed(flip.flipped_residual_mm, 3) +
+                 " mm sign-reversed); set camera.mount.mirrored the other way in the scanner profile";
+}
 
 std::vector<bool> LayerInspector::inspect(const MeasuredSurface& measured, const ExpectedLayer& expected,
                                           LayerResult& layer) {
@@ -114,8 +171,13 @@ std::vector<bool> LayerInspector::inspect(const MeasuredSurface& measured, const
                                                   expected.not_judged, expected.excess_only, expected.beyond_wall_mm,
                                                   expected.model_slope, expected.beyond_wall_across_mm},
                                    measured.grid, defect_options);
-  if (!std::isfinite(surface_baseline_mm_))
+  check_image_flip_once(measured, expected);
+  if (!setup_error_.empty()) {  // the measurement is known wrong: no defects, no baseline from it
+    layer.setup_error = setup_error_;
+    layer.comparison.defects.clear();
+  } else if (!std::isfinite(surface_baseline_mm_)) {
     surface_baseline_mm_ = surface_baseline_of(layer.comparison, defect_options);
+  }
 
   if (std::isfinite(options_.bed_drift_limit_mm)) {
     const std::optional<double> bed_offset = bare_bed_median_mm(measured.height_mm, expected);

@@ -599,6 +599,7 @@ struct MeasuredCells {
   std::vector<Eigen::Vector3d> cells;
   Eigen::Vector2d standing_centroid{0, 0};
   int standing_count = 0;
+  int sunken_count = 0;  // cells as far below the bed: what a camera image flipped left to right reads
 };
 
 MeasuredCells measured_cells(const BedHeightMap& measured, double stand_out) {
@@ -614,6 +615,7 @@ MeasuredCells measured_cells(const BedHeightMap& measured, double stand_out) {
         sum += at;
         ++result.standing_count;
       }
+      if (value < -stand_out) ++result.sunken_count;
     }
   }
   if (result.standing_count > 0) result.standing_centroid = sum / result.standing_count;
@@ -717,6 +719,14 @@ HeightRegistration register_model_to_heights(const Model& model, const BedHeight
     result.message = "nothing in the measured map stands out of the bed by ";
     result.message += mm(stand_out);
     result.message += " mm";
+    // Enough cells to be no noise: the line moved the wrong way as the surface rose.
+    if (static_cast<std::size_t>(cells.sunken_count) >= std::max<std::size_t>(25, cells.cells.size() / 100)) {
+      result.message += ", but ";
+      result.message += std::to_string(cells.sunken_count);
+      result.message +=
+          " cells read as far below it: is the camera image flipped left to right (set "
+          "camera.mount.mirrored the other way in the scanner profile)?";
+    }
     return result;
   }
   const Eigen::Vector2d centroid = model_centroid(expected.heights, stand_out);

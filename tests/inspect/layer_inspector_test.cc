@@ -2,9 +2,13 @@
 
 #include <catch2/catch.hpp>
 
+#include <cmath>
 #include <limits>
+#include <map>
 
 #include "layerscan/common/error.h"
+#include "layerscan/inspect/job_report.h"
+#include "layerscan/inspect/scanner_profile.h"
 
 using namespace layerscan;
 using namespace layerscan::inspect;
@@ -27,6 +31,54 @@ MeasuredSurface measured_of(const cv::Mat1f& truth, double bed_offset_mm = 0.0) 
   cv::Mat1f heights = truth.clone();
   cv::patchNaNs(heights, 0.0);
   heights += bed_offset_mm;
+  return {kGrid, heights, {}};
+}
+
+// An L-shaped first layer of `height` (asymmetric under every mirror): a 20 x 6 mm bar along X at y 110-116 and a
+// 6 x 20 mm bar along Y at x 110-116; NaN (no material) around it.
+cv::Mat1f l_shape(double height) {
+  cv::Mat1f map(200, 200, kNaN);
+  map(cv::Rect(50, 50, 100, 30)).setTo(static_cast<float>(height));
+  map(cv::Rect(50, 50, 30, 100)).setTo(static_cast<float>(height));
+  return map;
+}
+
+// The column where the study's scanner sees the laser on a surface `height_mm` above the bed, in image row `row`.
+double column_for_height(const InSituScanner& scanner, double height_mm, double row) {
+  const double depth = ScannerProfile{}.geometry.camera_to_bed_mm - height_mm;
+  double low = 0.0;  // the surface rises towards smaller columns: depth grows with the column
+  double high = scanner.triangulator.camera.width_px - 1.0;
+  for (int i = 0; i < 60; ++i) {
+    const double middle = 0.5 * (low + high);
+    (scanner.triangulator.point_in_camera(middle, row)->z() < depth ? low : high) = middle;
+  }
+  return 0.5 * (low + high);
+}
+
+// What the scanner, its profile saying the camera does not flip, reads for a surface `height_mm` above the bed when
+// the camera does flip its image left to right: the line's column mirrored (camera_frame.h), triangulated as is,
+// taken from the bed as the same camera reads it (BedReference).
+double flipped_reading_mm(double height_mm) {
+  const InSituScanner scanner = InSituScanner::from_profile(ScannerProfile{});
+  const double last_column = scanner.triangulator.camera.width_px - 1.0;
+  const double distance = ScannerProfile{}.geometry.camera_to_bed_mm;
+  const auto read = [&](double height) {
+    const double seen = last_column - column_for_height(scanner, height, 240.0);
+    return distance - scanner.triangulator.point_in_camera(seen, 240.0)->z();
+  };
+  return read(height_mm) - read(0.0);
+}
+
+// The scan of `truth` through a flipped camera (flipped_reading_mm for each height), the bed 0 where no material.
+MeasuredSurface flipped_measured_of(const cv::Mat1f& truth) {
+  cv::Mat1f heights = truth.clone();
+  cv::patchNaNs(heights, 0.0);
+  std::map<float, float> readings;
+  for (auto& value : heights) {
+    if (value == 0.0f) continue;
+    if (!readings.count(value)) readings[value] = static_cast<float>(flipped_reading_mm(value));
+    value = readings[value];
+  }
   return {kGrid, heights, {}};
 }
 
@@ -155,4 +207,118 @@ TEST_CASE("layer inspector options are checked", "[layer_inspector][badarg]") {
   options = {};
   options.bed_drift_limit_mm = std::numeric_limits<double>::quiet_NaN();
   CHECK_FALSE(options.check().empty());
+}
+
+TEST_CASE("a camera image flipped left to right reads the part as a pit, not as a mirror image", "[layer_inspector]") {
+  // The laser line runs along the image rows and its column gives the height: a flip moves it the wrong way.
+  InSituScanner scanner = InSituScanner::from_profile(ScannerProfile{});
+  const double last_column = scanner.triangulator.camera.width_px - 1.0;
+  const double flipped_column = last_column - column_for_height(scanner, 0.3, 240.0);
+  cv::Mat frame(480, 640, CV_8UC3, cv::Scalar(4, 4, 6));
+  for (int row = 0; row < 480; ++row) {
+    for (int column = 0; column < 640; ++column) {
+      const double value = 6 + 220 * std::exp(-0.5 * std::pow((column - flipped_column) / 1.6, 2));
+      frame.at<cv::Vec3b>(row, column) =
+          cv::Vec3b(static_cast<uchar>(value * 0.8), static_cast<uchar>(value * 0.8), static_cast<uchar>(value));
+    }
+  }
+  const ScanPose pose{150.0, 100.0, 80.0};
+  const FramePoints as_is = frame_points(frame, pose, scanner);  // the profile does not say mirrored
+  REQUIRE(as_is.points_mm.size() >= 470);
+  for (const auto& point : as_is.points_mm) {
+    CHECK(point.z() == Approx(flipped_reading_mm(0.3)).margin(0.01));
+    CHECK(point.z() == Approx(-0.3).margin(0.03));
+    CHECK(point.x() == Approx(150.0).margin(0.2));  // where the profile is: the map is not mirrored
+  }
+  scanner.mount.mirrored = true;  // the profile set right
+  for (const auto& point : frame_points(frame, pose, scanner).points_mm) CHECK(point.z() == Approx(0.3).margin(0.01));
+}
+
+TEST_CASE("the layer inspector reports a flipped camera image as a setup error, not as defects", "[layer_inspector]") {
+  const ExpectedLayer expected = expected_from_heights(l_shape(0.3), 0.4);
+  const MeasuredSurface flipped = flipped_measured_of(l_shape(0.3));
+  const ImageFlipCheck flip = check_image_flip(flipped.height_mm, expected);
+  CHECK(flip.conclusive);
+  CHECK(flip.flipped);
+  CHECK(flip.expected_mm == Approx(0.3));
+  CHECK(flip.measured_mm == Approx(-0.3).margin(0.03));
+  CHECK(flip.direct_residual_mm == Approx(0.6).margin(0.03));
+  CHECK(flip.flipped_residual_mm < 0.03);
+  // Through sensor noise (0.05 mm) as well, either way.
+  cv::Mat1f noise(200, 200);
+  cv::randn(noise, 0.0, 0.05);
+  CHECK(check_image_flip(flipped.height_mm + noise, expected).flipped);
+  CHECK_FALSE(check_image_flip(measured_of(l_shape(0.3)).height_mm + noise, expected).flipped);
+
+  // Without the check the flipped first layer is missing material.
+  LayerInspectorOptions unchecked;
+  unchecked.detect_image_flip = false;
+  LayerResult plain = layer_at(0);
+  LayerInspector(unchecked).inspect(flipped, expected, plain);
+  CHECK(plain.setup_error.empty());
+  CHECK_FALSE(plain.comparison.defects.empty());
+
+  LayerInspector inspector(LayerInspectorOptions{});
+  LayerResult first = layer_at(0);
+  CHECK(inspector.inspect(flipped, expected, first).empty());
+  CHECK_THAT(first.setup_error, Catch::Contains("mirrored") && Catch::Contains("camera.mount.mirrored"));
+  CHECK(first.comparison.defects.empty());
+  CHECK(inspector.setup_error() == first.setup_error);
+  CHECK(inspector.tracker().tracks().empty());
+  CHECK(std::isnan(inspector.surface_baseline_mm()));
+  CHECK(layer_json(first)["setup_error"] == first.setup_error);  // the job report's layer.json carries it
+  CHECK_FALSE(layer_json(plain).contains("setup_error"));
+  // Every later layer carries it: its measurement is as wrong.
+  LayerResult second = layer_at(1);
+  inspector.inspect(flipped_measured_of(l_shape(0.5)), expected_from_heights(l_shape(0.5), 0.4), second);
+  CHECK(second.setup_error == first.setup_error);
+  CHECK(second.comparison.defects.empty());
+}
+
+TEST_CASE("the image flip check claims nothing for a camera set right, a missing layer or a thin one",
+          "[layer_inspector]") {
+  const ExpectedLayer expected = expected_from_heights(l_shape(0.3), 0.4);
+  const ImageFlipCheck right = check_image_flip(measured_of(l_shape(0.3)).height_mm, expected);
+  CHECK(right.conclusive);
+  CHECK_FALSE(right.flipped);
+  CHECK(right.direct_residual_mm < 1e-6);
+  CHECK(right.flipped_residual_mm == Approx(0.6));
+
+  // Nothing printed reads as the bed: as far from either reading, and reported as the defect it is.
+  const cv::Mat1f bare(200, 200, 0.0f);
+  const ImageFlipCheck missing = check_image_flip(bare, expected);
+  CHECK(missing.conclusive);
+  CHECK_FALSE(missing.flipped);
+  LayerInspector missing_inspector(LayerInspectorOptions{});
+  LayerResult missing_layer = layer_at(0);
+  missing_inspector.inspect({kGrid, bare, {}}, expected, missing_layer);
+  CHECK(missing_layer.setup_error.empty());
+  CHECK_FALSE(missing_layer.comparison.defects.empty());
+
+  // A 0.1 mm layer cannot tell; the job's first layer that can is checked, once.
+  const ImageFlipCheck thin =
+      check_image_flip(flipped_measured_of(l_shape(0.1)).height_mm, expected_from_heights(l_shape(0.1), 0.4));
+  CHECK_FALSE(thin.conclusive);
+  CHECK_FALSE(thin.flipped);
+  LayerInspector inspector(LayerInspectorOptions{});
+  LayerResult good = layer_at(0);
+  inspector.inspect(measured_of(l_shape(0.3)), expected, good);
+  CHECK(good.setup_error.empty());
+  CHECK(good.comparison.defects.empty());
+  LayerResult later = layer_at(1);  // not checked again
+  inspector.inspect(flipped_measured_of(l_shape(0.3)), expected, later);
+  CHECK(later.setup_error.empty());
+  CHECK(inspector.setup_error().empty());
+}
+
+TEST_CASE("the image flip check does not depend on the part's shape: a symmetric block tells as well",
+          "[layer_inspector]") {
+  // A flip reverses the heights, not the footprint: a square reads as a pit as plainly as an L.
+  const ExpectedLayer expected = expected_from_heights(block(0.3), 0.4);
+  CHECK(check_image_flip(flipped_measured_of(block(0.3)).height_mm, expected).flipped);
+  CHECK_FALSE(check_image_flip(measured_of(block(0.3)).height_mm, expected).flipped);
+  LayerInspector inspector(LayerInspectorOptions{});
+  LayerResult layer = layer_at(0);
+  inspector.inspect(measured_of(block(0.3)), expected, layer);
+  CHECK(layer.setup_error.empty());
 }

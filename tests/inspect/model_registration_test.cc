@@ -258,5 +258,15 @@ TEST_CASE("the model is found in a measured height map", "[registration]") {
     const HeightRegistration fit = register_model_to_heights(model, bare);
     CHECK_FALSE(fit.valid);
     CHECK_THAT(fit.message, Catch::Contains("stands out"));
+    CHECK_THAT(fit.message, !Catch::Contains("flipped"));
+  }
+  SECTION("a part that reads as a pit hints at a flipped camera image") {
+    Model truth = Model::load_stl(box_file);
+    truth.place({31.7, -2.4, 0.0}, 0.0);
+    BedHeightMap pit = scanned(truth, 0.5, 4);
+    pit.height_mm = -pit.height_mm;  // a flipped image reverses the heights (layer_inspector.h, ImageFlipCheck)
+    const HeightRegistration fit = register_model_to_heights(model, pit);
+    CHECK_FALSE(fit.valid);
+    CHECK_THAT(fit.message, Catch::Contains("stands out") && Catch::Contains("camera.mount.mirrored"));
   }
 }

@@ -6,6 +6,7 @@
 //   ExpectedLayer expected = inspector.expected_surface(model, toolpaths, measured, z_mm, layer_height_mm);
 //   LayerResult layer;                                  // index, z, frames, notes: what the caller knows
 //   std::vector<bool> fresh = inspector.inspect(measured, expected, layer);   // comparison, notes, tracks
+//   if (!layer.setup_error.empty()) stop_or_warn(layer.setup_error);          // e.g. a flipped camera image
 //
 // Across layers the inspector keeps the solid surface's baseline (DefectOptions::surface_baseline_mm) and a
 // DefectTracker that joins the same defect seen on consecutive scans into one track.
@@ -40,6 +41,9 @@ struct LayerResult {
   cv::Mat1b not_judged;   // optional: 255 where the cell is not judged (sparse infill gaps)
   LayerComparison comparison;
   std::vector<std::string> notes;  // what the user should know about this layer
+  // A setup problem that makes the comparison meaningless, naming the profile field to fix (LayerInspector's image
+  // flip check); empty: none. While it is set the layer reports no defects.
+  std::string setup_error;
   // Rows x columns of the maps; filled in by the writer when it releases the maps (0 x 0: the layer had none).
   cv::Size grid_size;
 
@@ -97,9 +101,30 @@ struct LayerInspectorOptions {
   // this, the layer gets a note that the bed reference may have drifted. Infinite: not checked.
   double bed_drift_limit_mm = std::numeric_limits<double>::infinity();
   double track_radius_mm = 3.0;  // DefectTracker
+  // Check once per job, at the first layer that can tell (check_image_flip), that the camera image is not flipped
+  // left to right against what the profile's camera.mount.mirrored says.
+  bool detect_image_flip = true;
 
   std::string check() const;  // "" or the problem
 };
+
+// Whether a layer reads as a camera image flipped left to right would make it read. The laser line runs along the
+// image rows and its column gives the height (camera_frame.h, triangulation.h): a flipped image, or a `mirrored`
+// set for a camera that does not flip, moves the line the wrong way as the surface rises, and the part reads as a
+// pit about as deep as it is high (the bed, scanned with the same camera, still reads 0). So the measured heights
+// of the cells where material is expected, taken from the bare bed's median, are compared with the expected heights
+// as they are (direct) and sign-reversed (flipped). Missing material reads as the bed, as far from either.
+struct ImageFlipCheck {
+  int cells = 0;                     // compared: material expected, measured, judged
+  double expected_mm = 0.0;          // median expected height over them
+  double measured_mm = 0.0;          // median measured height over them, from the bed's median
+  double bed_mm = 0.0;               // the bare bed's median they are taken from (0 with 50 or fewer bed cells)
+  double direct_residual_mm = 0.0;   // median |measured - expected|
+  double flipped_residual_mm = 0.0;  // median |-measured - expected|
+  bool conclusive = false;           // at least 100 cells and a median expected height of at least 0.15 mm
+  bool flipped = false;              // conclusive, and flipped below half of direct by half the expected height
+};
+ImageFlipCheck check_image_flip(const cv::Mat1f& measured_mm, const ExpectedLayer& expected);
 
 class LayerInspector {
  public:
@@ -117,6 +142,9 @@ class LayerInspector {
   // that do not fit.
   std::vector<bool> inspect(const MeasuredSurface& measured, const ExpectedLayer& expected, LayerResult& layer);
 
+  // The setup error the image flip check found (empty: none, or not conclusive yet); every layer from the one it was
+  // found on carries it (LayerResult::setup_error) and reports no defects.
+  const std::string& setup_error() const { return setup_error_; }
   // The solid surface's baseline the next layer is judged by (NaN: none yet).
   double surface_baseline_mm() const { return surface_baseline_mm_; }
   const DefectTracker& tracker() const { return tracker_; }
@@ -126,6 +154,10 @@ class LayerInspector {
   LayerInspectorOptions options_;
   double surface_baseline_mm_;
   DefectTracker tracker_;
+  void check_image_flip_once(const MeasuredSurface& measured, const ExpectedLayer& expected);
+
+  bool image_flip_checked_ = false;  // a conclusive layer was checked (once per job)
+  std::string setup_error_;
 };
 
 }  // namespace layerscan::inspect
