@@ -3,6 +3,7 @@ set(gcode_sources
   src/layers.cc
   src/machine_state.cc
   src/parser.cc
+  src/scan_budget.cc
   src/scan_plan.cc
   src/stream_layers.cc
   src/time_estimate.cc

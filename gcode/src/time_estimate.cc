@@ -19,6 +19,7 @@ struct Block {
   std::array<double, 3> unit{};
   bool xyz = false;
   bool scan = false;
+  int scan_block = -1;  // index of the @layerscan block it belongs to
 };
 
 double trapezoid_time(double entry, double exit, double nominal, double acceleration, double length) {
@@ -36,6 +37,10 @@ double trapezoid_time(double entry, double exit, double nominal, double accelera
 
 class Planner {
  public:
+  // The @layerscan block the following motion belongs to (-1: none).
+  void set_scan_block(int index) { scan_block_ = index; }
+  std::size_t size() const { return blocks_.size(); }
+
   void add_motion(const std::array<double, 4>& from, const std::array<double, 4>& to, double e_mm,
                   const MachineState& state, bool scan) {
     const double dx = to[kX] - from[kX], dy = to[kY] - from[kY], dz = to[kZ] - from[kZ];
@@ -43,6 +48,7 @@ class Planner {
     const MotionLimits& limits = state.limits;
     Block block;
     block.scan = scan;
+    block.scan_block = scan_block_;
     const double requested = state.feedrate_mm_min / 60.0 * state.feedrate_percent / 100.0;
     if (xyz > 1e-9) {
       block.xyz = true;
@@ -89,10 +95,12 @@ class Planner {
     Block block;
     block.fixed_s = seconds;
     block.scan = scan;
+    block.scan_block = scan_block_;
     blocks_.push_back(block);
   }
 
-  void finish(TimeEstimate& estimate) {
+  // `mark_blocks[k]`: the number of blocks planned when mark k was reached.
+  void finish(TimeEstimate& estimate, const std::vector<std::size_t>& mark_blocks) {
     const std::size_t n = blocks_.size();
     std::vector<double> speed(n + 1, 0.0);  // speed[i]: at the start of block i
     for (std::size_t i = 0; i < n; ++i) speed[i] = blocks_[i].max_entry_mm_s;
@@ -106,24 +114,34 @@ class Planner {
       const Block& b = blocks_[i];
       speed[i + 1] = std::min(speed[i + 1], std::sqrt(speed[i] * speed[i] + 2 * b.acceleration_mm_s2 * b.length_mm));
     }
+    std::size_t mark = 0;
     for (std::size_t i = 0; i < n; ++i) {
+      for (; mark < mark_blocks.size() && mark_blocks[mark] <= i; ++mark)
+        estimate.elapsed_at_mark_s[mark] = estimate.total_s;
       const Block& b = blocks_[i];
       const double t =
           b.fixed_s + trapezoid_time(speed[i], speed[i + 1], b.nominal_mm_s, b.acceleration_mm_s2, b.length_mm);
       estimate.total_s += t;
       if (b.scan) estimate.scan_s += t;
+      if (b.scan_block >= 0) estimate.scan_block_s[static_cast<std::size_t>(b.scan_block)] += t;
     }
+    for (; mark < mark_blocks.size(); ++mark) estimate.elapsed_at_mark_s[mark] = estimate.total_s;
     estimate.move_count = n;
   }
 
  private:
   std::vector<Block> blocks_;
+  int scan_block_ = -1;
 };
 
 }  // namespace
 
-TimeEstimate estimate_print_time(std::string_view text, const MachineProfile& profile, double snapshot_time_s) {
+TimeEstimate estimate_print_time(std::string_view text, const MachineProfile& profile, double snapshot_time_s,
+                                 const std::vector<std::size_t>& mark_lines) {
   TimeEstimate estimate;
+  estimate.elapsed_at_mark_s.assign(mark_lines.size(), 0.0);
+  std::vector<std::size_t> mark_blocks;  // planner blocks before each mark line
+  mark_blocks.reserve(mark_lines.size());
   Machine machine(profile);
   Planner planner;
   Line line;
@@ -132,10 +150,20 @@ TimeEstimate estimate_print_time(std::string_view text, const MachineProfile& pr
   std::size_t number = 0;
   bool in_scan = false;
   while (splitter.next(view, number)) {
+    while (mark_blocks.size() < mark_lines.size() && mark_lines[mark_blocks.size()] <= number) {
+      mark_blocks.push_back(planner.size());
+    }
     parse_line(view, line);
     if (line.kind == LineKind::kHostCommand && line.name == kMarkerCommand) {
-      if (line.arguments.rfind("begin", 0) == 0) in_scan = true;
-      if (line.arguments.rfind("end", 0) == 0) in_scan = false;
+      if (line.arguments.rfind("begin", 0) == 0) {
+        in_scan = true;
+        planner.set_scan_block(static_cast<int>(estimate.scan_block_s.size()));
+        estimate.scan_block_s.push_back(0.0);
+      }
+      if (line.arguments.rfind("end", 0) == 0) {
+        in_scan = false;
+        planner.set_scan_block(-1);
+      }
       if (line.arguments.rfind("snapshot", 0) == 0) {
         planner.add_fixed(snapshot_time_s, in_scan);
         ++estimate.snapshot_count;
@@ -171,7 +199,8 @@ TimeEstimate estimate_print_time(std::string_view text, const MachineProfile& pr
         break;
     }
   }
-  planner.finish(estimate);
+  while (mark_blocks.size() < mark_lines.size()) mark_blocks.push_back(planner.size());
+  planner.finish(estimate, mark_blocks);
   estimate.print_s = estimate.total_s - estimate.scan_s;
   return estimate;
 }

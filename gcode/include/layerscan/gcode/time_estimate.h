@@ -7,6 +7,7 @@
 #include <cstddef>
 #include <string>
 #include <string_view>
+#include <vector>
 
 #include "layerscan/gcode/machine_state.h"
 
@@ -18,11 +19,16 @@ struct TimeEstimate {
   double print_s = 0.0;  // total - scan
   std::size_t move_count = 0;
   std::size_t snapshot_count = 0;
+  std::vector<double> scan_block_s;       // each `@layerscan begin` .. `end` block, in file order
+  std::vector<double> elapsed_at_mark_s;  // from the start to each of the mark lines asked for
   // Scan time relative to the print time, in percent.
   double overhead_percent() const { return print_s > 0 ? 100.0 * scan_s / print_s : 0.0; }
 };
 
-TimeEstimate estimate_print_time(std::string_view text, const MachineProfile& profile, double snapshot_time_s);
+// `mark_lines` (1-based, ascending; e.g. each layer's first line): the elapsed time when each is reached, so a
+// layer's print time is the difference of two marks. A mark past the end gets the total.
+TimeEstimate estimate_print_time(std::string_view text, const MachineProfile& profile, double snapshot_time_s,
+                                 const std::vector<std::size_t>& mark_lines = {});
 
 // "1h 02m 03s"
 std::string format_duration(double seconds);
