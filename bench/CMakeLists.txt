@@ -6,3 +6,8 @@ foreach(src ${bench_sources})
   target_link_libraries(${name} PRIVATE layerscan::daemon layerscan::sim layerscan_test_support)
   target_include_directories(${name} PRIVATE ${CMAKE_SOURCE_DIR}/tests/support)
 endforeach()
+
+# bench_frame_path times TurboJPEG's grey decode beside the product's decoders, and `layerscan --help`'s start-up.
+pkg_check_modules(TURBOJPEG REQUIRED IMPORTED_TARGET libturbojpeg)
+target_link_libraries(bench_frame_path PRIVATE PkgConfig::TURBOJPEG)
+target_compile_definitions(bench_frame_path PRIVATE LAYERSCAN_BINARY="$<TARGET_FILE:layerscan>")

@@ -6,6 +6,7 @@ packages=(
   build-essential cmake ninja-build pkg-config git
   libopencv-dev libeigen3-dev libcgal-dev libserialport-dev nlohmann-json3-dev
   libjpeg-dev  # libjpeg-turbo directly: corrupt-data warnings name the frame (common/image_file.h)
+  libturbojpeg0-dev  # bench_frame_path: TurboJPEG decoding straight to the grey the line extractor reads
   catch2 libcli11-dev libspdlog-dev libcpp-httplib-dev
   # test peers: a real printer host (Printrun) and pty tools
   python3 printrun socat
