@@ -21,6 +21,7 @@ struct InjectArguments {
   std::string input;
   std::string output;
   std::string config;
+  std::string scan = "profile";
   bool estimate = false;
 };
 
@@ -33,6 +34,7 @@ void run(const InjectArguments& arguments) {
     profile = gcode::MachineProfile::from_config(root["machine"]);
     options.plan = gcode::ScanPlanOptions::from_config(root["scan_plan"]);
   }
+  apply_scan_schedule(arguments.scan, options.plan.schedule);
   const std::string text = read_file(arguments.input);
   gcode::InjectionResult result;
   try {
@@ -66,6 +68,14 @@ void run(const InjectArguments& arguments) {
                 result.analysis.layers.size(), result.scans.size(), gcode::format_duration(before.total_s).c_str(),
                 gcode::format_duration(after.scan_s).c_str(),
                 before.total_s > 0 ? 100.0 * after.scan_s / before.total_s : 0.0);
+    if (result.budget) {
+      std::printf("%s\n", result.budget->summary().c_str());
+      std::printf("scanned layers:");
+      for (const gcode::BudgetedLayer& layer : result.budget->layers) {
+        std::printf(" %d (%s)", layer.layer_index, std::string(gcode::to_string(layer.reason)).c_str());
+      }
+      std::printf("\n");
+    }
   }
   if (write) {
     write_file_atomically(destination, result.output);
@@ -89,6 +99,9 @@ void add_inject_command(CLI::App& app) {
                    "Profile with \"machine\" and \"scan_plan\" sections (default: built-in Ender-3-like, "
                    "the values of configs/ender3-virtual.json)")
       ->check(CLI::ExistingFile);
+  command->add_option("--scan", arguments->scan,
+                      "Which layers to scan: every, N (every N layers), Hmm (every H mm), 0,5,9, budget[:P%] (the "
+                      "scans add at most P % of the print time; 5 by default), or profile");
   command->add_flag("--estimate", arguments->estimate,
                     "Print layers, scans, print time, scan time and overhead; writes nothing unless -o is given");
   command->callback([arguments] { run(*arguments); });

@@ -113,6 +113,15 @@ void apply_scan_schedule(const std::string& spec, gcode::ScanSchedule& schedule,
   try {
     if (spec == "every") {
       chosen.every_n_layers = 1;
+    } else if (spec == "budget" || spec.rfind("budget:", 0) == 0) {
+      // "budget" (5 % of the print time) or "budget:8%".
+      std::string percent = spec == "budget" ? "5" : spec.substr(7);
+      if (!percent.empty() && percent.back() == '%') percent.pop_back();
+      std::size_t used = 0;
+      chosen.overhead_budget = std::stod(percent, &used) / 100.0;
+      if (used != percent.size() || !(chosen.overhead_budget > 0 && chosen.overhead_budget <= 10)) {
+        throw std::invalid_argument("budget");
+      }
     } else if (spec.size() > 2 && spec.compare(spec.size() - 2, 2, "mm") == 0) {
       chosen.every_mm = std::stod(spec.substr(0, spec.size() - 2));
       if (!(chosen.every_mm > 0)) throw std::invalid_argument("height");
@@ -128,7 +137,9 @@ void apply_scan_schedule(const std::string& spec, gcode::ScanSchedule& schedule,
     std::string message = option;
     message += " ";
     message += spec;
-    message += ": expected every, N (every N layers), Hmm (every H mm) or a list 0,5,9";
+    message +=
+        ": expected every, N (every N layers), Hmm (every H mm), a list 0,5,9 or budget[:P%] (the scans add at "
+        "most P % of the print time, 5 by default)";
     throw ConfigError(message);
   }
   schedule = chosen;

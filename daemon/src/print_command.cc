@@ -190,7 +190,8 @@ void add_print_options(CLI::App& command, PrintArguments& arguments) {
                      "Printer and scanner profile (default with --virtual: configs/ender3-virtual.json)");
   command.add_option("--out,-o", arguments.out, "Job folder for the reports (default: jobs/<file>-<time>)");
   command.add_option("--scan", arguments.scan,
-                     "Which layers to scan: every, N (every N layers), Hmm (every H mm), 0,5,9, or profile");
+                     "Which layers to scan: every, N (every N layers), Hmm (every H mm), 0,5,9, budget[:P%] (the "
+                     "scans add at most P % of the print time; 5 by default), or profile");
   command.add_option("--on-defect", arguments.on_defect, "continue, pause (park and wait for resume) or stop");
   command.add_option("--placement", arguments.placement,
                      "X,Y[,ROT]: the model's bounding-box centre on the bed (default: from the G-code)");

@@ -64,6 +64,11 @@ class Proxy::Impl {
         stop_(stop),
         out_(options.out) {
     apply_scan_schedule(options.scan, plan_.schedule);
+    if (plan_.schedule.overhead_budget > 0) {
+      throw ConfigError(
+          "scan_plan.schedule.overhead_budget (--scan budget): the proxy sees the print as it streams "
+          "and cannot cost its layers in advance; use --scan every, N or Hmm");
+    }
     plan_.reference_scan = false;  // the print's extent is unknown before it is printed
     if (const auto problem = plan_.check(); !problem.empty()) throw ConfigError("scan_plan: " + problem);
     std::filesystem::create_directories(out_ / "layers");

@@ -29,12 +29,22 @@ std::string InjectionResult::summary() const {
       << "), " << scans.size() << " scans" << (references > 0 ? " incl. reference" : "") << ", " << step_count
       << " steps";
   if (!skipped.empty()) out << ", " << skipped.size() << " layers skipped";
+  if (budget) out << "; " << budget->summary();
   return out.str();
 }
 
 InjectionResult inject_scans(std::string_view text, const MachineProfile& profile, const InjectionOptions& options) {
   if (const std::string problems = options.plan.check(); !problems.empty()) {
     throw ConfigError("scan_plan: " + problems);
+  }
+  if (options.plan.schedule.overhead_budget > 0) {
+    // The layers are chosen from the whole file's costs first; then exactly those are injected.
+    BudgetPlan plan = plan_scan_budget(text, profile, options, options.plan.schedule.overhead_budget);
+    InjectionOptions chosen = options;
+    chosen.plan.schedule = plan.schedule();
+    InjectionResult result = inject_scans(text, profile, chosen);
+    result.budget = std::move(plan);
+    return result;
   }
   InjectionResult result;
   AnalysisOptions analysis_options = options.analysis;

@@ -9,6 +9,7 @@
 
 #include "layerscan/common/check.h"
 #include "layerscan/common/text.h"
+#include "layerscan/gcode/injector.h"
 #include "layerscan/gcode/time_estimate.h"
 
 namespace layerscan::gcode {

@@ -44,7 +44,8 @@ std::string ScanPlanOptions::check() const {
     problems << "feedrates must be positive; ";
   }
   if (settle_ms < 0 || snapshot_time_s < 0) problems << "settle_ms and snapshot_time_s must not be negative; ";
-  if (schedule.every_n_layers < 0 || schedule.every_mm < 0 || schedule.first_layers < 0) {
+  if (schedule.every_n_layers < 0 || schedule.every_mm < 0 || schedule.first_layers < 0 ||
+      !(schedule.overhead_budget >= 0)) {
     problems << "schedule values must not be negative; ";
   }
   return problems.str();
@@ -90,6 +91,7 @@ ScanPlanOptions ScanPlanOptions::from_config(const ConfigNode& node) {
   }
   options.schedule.include_last = schedule.boolean_or("include_last", true);
   options.schedule.skip_unchanged = schedule.boolean_or("skip_unchanged", true);
+  options.schedule.overhead_budget = schedule.number_in_or("overhead_budget", 0, 10, 0.0);
   const std::string problems = options.check();
   if (!problems.empty()) node.fail("", problems);
   return options;

@@ -100,3 +100,36 @@ TEST_CASE("profile check: a bad value in a section only the virtual printer read
   const ConfigNode root = parse_config(R"({"virtual_printer": {"deposition": {"bead_width_mm": -1}}})", "bad.json");
   CHECK_THROWS_WITH(check_profile(root), Catch::Contains("bad.json: virtual_printer.deposition.bead_width_mm"));
 }
+
+TEST_CASE("--scan: the schedules, the time budget among them, and bad specs named", "[job_setup][budget]") {
+  gcode::ScanSchedule schedule;
+  apply_scan_schedule("budget", schedule);
+  CHECK(schedule.overhead_budget == Approx(0.05));
+  apply_scan_schedule("budget:8%", schedule);
+  CHECK(schedule.overhead_budget == Approx(0.08));
+  apply_scan_schedule("budget:12.5", schedule);
+  CHECK(schedule.overhead_budget == Approx(0.125));
+  apply_scan_schedule("every", schedule);
+  CHECK(schedule.overhead_budget == 0.0);
+  CHECK(schedule.every_n_layers == 1);
+  apply_scan_schedule("2mm", schedule);
+  CHECK(schedule.every_mm == Approx(2.0));
+  apply_scan_schedule("0,5,9", schedule);
+  CHECK(schedule.layers == std::vector<int>{0, 5, 9});
+  gcode::ScanSchedule kept;
+  kept.every_n_layers = 3;
+  apply_scan_schedule("profile", kept);
+  CHECK(kept.every_n_layers == 3);
+  for (const char* bad : {"budget:0", "budget:x%", "budget:5%%", "budget:2000"}) {
+    INFO(bad);
+    CHECK_THROWS_WITH(apply_scan_schedule(bad, schedule, "--scan"),
+                      Catch::Contains(std::string("--scan ") + bad) && Catch::Contains("budget[:P%]"));
+  }
+  // The profile's key, read with the rest of the scan plan.
+  const gcode::ScanPlanOptions plan = gcode::ScanPlanOptions::from_config(
+      parse_config(R"({"scan_plan": {"schedule": {"overhead_budget": 0.05}}})", "p.json")["scan_plan"]);
+  CHECK(plan.schedule.overhead_budget == Approx(0.05));
+  CHECK_THROWS_WITH(gcode::ScanPlanOptions::from_config(
+                        parse_config(R"({"scan_plan": {"schedule": {"overhead_budget": -1}}})", "p.json")["scan_plan"]),
+                    Catch::Contains("p.json: scan_plan.schedule.overhead_budget"));
+}

@@ -5,6 +5,7 @@
 #include <string>
 
 #include "layerscan/common/atomic_file.h"
+#include "layerscan/gcode/injector.h"
 #include "layerscan/gcode/time_estimate.h"
 #include "shared_corpus.h"
 

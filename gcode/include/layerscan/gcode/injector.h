@@ -9,11 +9,13 @@
 #pragma once
 
 #include <cstddef>
+#include <optional>
 #include <string>
 #include <string_view>
 #include <vector>
 
 #include "layerscan/gcode/machine_state.h"
+#include "layerscan/gcode/scan_budget.h"
 #include "layerscan/gcode/scan_plan.h"
 #include "layerscan/gcode/toolpath.h"
 
@@ -39,6 +41,7 @@ struct InjectionResult {
   std::vector<PlannedScan> scans;
   std::vector<std::string> skipped;  // "layer 7: nothing printed to scan", ...
   std::size_t step_count = 0;
+  std::optional<BudgetPlan> budget;  // the layers chosen within schedule.overhead_budget, when it is set
   // One line: "125 layers (PrusaSlicer markers), 126 scans incl. reference, 6912 steps".
   std::string summary() const;
 };

@@ -8,6 +8,7 @@
 //
 //   BudgetPlan plan = plan_scan_budget(text, profile, options, 0.05);
 //   options.plan.schedule = plan.schedule();        // explicit layers: inject_scans scans exactly these
+// (inject_scans does this itself when the schedule's overhead_budget is set, and keeps the plan in its result)
 //   std::puts(plan.summary().c_str());
 //   // "budget 5 %: 12 of 125 layers scanned, 4.8 % of 37m 10s; gaps 11 layers at most, 10.4 on average"
 #pragma once
@@ -17,12 +18,13 @@
 #include <string_view>
 #include <vector>
 
-#include "layerscan/gcode/injector.h"
 #include "layerscan/gcode/machine_state.h"
 #include "layerscan/gcode/scan_plan.h"
 #include "layerscan/gcode/toolpath.h"
 
 namespace layerscan::gcode {
+
+struct InjectionOptions;
 
 // Why a layer is scanned, in the order the budget serves them.
 enum class ScanReason : std::uint8_t { kFirstLayer, kLastLayer, kFinishesSurface, kOverBridge, kOverhang, kSpacing };

@@ -32,6 +32,9 @@ struct ScanSchedule {
   std::vector<int> layers;     // explicit 0-based layer indices
   bool include_last = true;    // the finished part
   bool skip_unchanged = true;  // a layer that deposited nothing (empty layer) leaves the region unchanged
+  // > 0: the layers are chosen so that the scans add at most this fraction of the print time (scan_budget.h,
+  // applied by inject_scans, which needs the whole file); the rules above are then not used.
+  double overhead_budget = 0.0;
   bool selects(int layer_index, int layer_count, double z_mm, double last_scanned_z_mm) const;
 };
 
