@@ -138,6 +138,39 @@ TEST_CASE("heating follows the thermal model and M109/M190 block until reached",
   CHECK(*reply.temperatures[1].target_c == 60.0);
 }
 
+TEST_CASE("firmware command families: targets, M109 S and R, dwells, accepted and unknown commands",
+          "[printer][firmware]") {
+  Bench bench;
+  bench.send(0, "M110 N0");
+  CHECK(bench.send(1, "M104 S200") == std::vector<std::string>{"ok"});
+  CHECK(bench.send(2, "M140 S50") == std::vector<std::string>{"ok"});
+  const auto report = bench.send(3, "M105");
+  REQUIRE(report.size() == 1);
+  const MarlinReply reply = parse_marlin_reply(report[0]);
+  REQUIRE(reply.temperatures.size() == 2);
+  CHECK(*reply.temperatures[0].target_c == 200.0);
+  CHECK(*reply.temperatures[1].target_c == 50.0);
+
+  CHECK(bench.send(4, "M106 S255") == std::vector<std::string>{"ok"});  // accepted, not modelled
+  CHECK(bench.send(5, "T0") == std::vector<std::string>{"ok"});
+  CHECK(bench.send(6, "T1") == std::vector<std::string>{"echo:Unknown command: \"T1\"", "ok"});
+  CHECK(bench.send(7, "M42 P4 S1") == std::vector<std::string>{"echo:Unknown command: \"M42 P4 S1\"", "ok"});
+  CHECK(bench.firmware.statistics().unknown_commands == 2);
+
+  // G4: S seconds plus P milliseconds.
+  CHECK(count(bench.send(8, "G4 S1 P500", 1.4), "ok") == 0);
+  CHECK(count(bench.run(0.2), "ok") == 1);
+
+  // The hotend is at about 20 + 3 C/s * 1.6 s by now; heat it to about 50 C.
+  bench.run(8.4);
+  CHECK(bench.firmware.hotend_c() > 45.0);
+  // M109 S waits only while heating: already above 40 C, done at once. M109 R waits for cooling to 40 C too.
+  CHECK(count(bench.send(9, "M109 S40", 0.1), "ok") == 1);
+  CHECK(count(bench.send(10, "M109 R40", 5.0), "ok") == 0);
+  CHECK(count(bench.run(200.0), "ok") == 1);
+  CHECK(bench.firmware.hotend_c() == Approx(40.0).margin(1.0));
+}
+
 TEST_CASE("a wait longer than the keepalive interval prints its keepalive, however coarse the steps",
           "[printer][firmware]") {
   // At a high speed-up the runner advances the firmware by many simulated seconds at a time; Marlin would have
