@@ -296,187 +296,170 @@ std::optional<std::string_view> Line::argument(std::string_view key) const {
   return std::nullopt;
 }
 
-void parse_line(std::string_view text, Line& out, const ParseOptions& options) {
-  reset(out);
-  while (!text.empty() && (text.back() == '\n' || text.back() == '\r')) text.remove_suffix(1);
-  out.raw = text;
-  if (text.size() > options.max_line_bytes) {
-    fail(out, "over-long line", options.max_line_bytes);
-    return;
-  }
+namespace {
 
-  // Comment start: the first ';' outside a quoted string.
-  std::size_t comment_start = text.size();
-  {
-    const char* semicolon = static_cast<const char*>(std::memchr(text.data(), ';', text.size()));
-    if (semicolon != nullptr) {
-      const std::size_t first = static_cast<std::size_t>(semicolon - text.data());
-      const void* quote = std::memchr(text.data(), '"', first);
-      if (quote == nullptr) {
-        comment_start = first;
-      } else {
-        bool in_string = false;
-        for (std::size_t i = 0; i < text.size(); ++i) {
-          if (text[i] == '"') in_string = !in_string;
-          if (text[i] == ';' && !in_string) {
-            comment_start = i;
-            break;
-          }
-        }
+// parse_line's steps, in the order it takes them. They run once per line of every file (the parser's hot loop),
+// so they are small inline functions the compiler folds back into parse_line. Each one that can reject the line
+// marks `out` invalid and returns false.
+
+// Where the comment starts: the first ';' outside a quoted string (text.size() when there is none).
+inline std::size_t find_comment_start(std::string_view text) {
+  const char* semicolon = static_cast<const char*>(std::memchr(text.data(), ';', text.size()));
+  if (semicolon == nullptr) return text.size();
+  const std::size_t first = static_cast<std::size_t>(semicolon - text.data());
+  if (std::memchr(text.data(), '"', first) == nullptr) return first;
+  bool in_string = false;
+  for (std::size_t i = 0; i < text.size(); ++i) {
+    if (text[i] == '"') in_string = !in_string;
+    if (text[i] == ';' && !in_string) return i;
+  }
+  return text.size();
+}
+
+// The comment after text[comment_start] (a ';'): rejects control bytes, notes whether non-ASCII text is UTF-8.
+inline bool read_comment(std::string_view text, std::size_t comment_start, Line& out) {
+  const std::string_view comment = text.substr(comment_start + 1);
+  bool plain = true;
+  for (const char c : comment) {
+    const unsigned char byte = static_cast<unsigned char>(c);
+    if (!is_printable_ascii(byte) && byte != '\t') {
+      plain = false;
+      if (byte < 0x20 || byte == 0x7F) {
+        fail(out, "binary junk (control byte)", comment_start + 1 + static_cast<std::size_t>(&c - comment.data()));
+        return false;
       }
     }
   }
-  if (comment_start < text.size()) {
-    const std::string_view comment = text.substr(comment_start + 1);
-    bool plain = true;
-    for (const char c : comment) {
-      const unsigned char byte = static_cast<unsigned char>(c);
-      if (!is_printable_ascii(byte) && byte != '\t') {
-        plain = false;
-        if (byte < 0x20 || byte == 0x7F) {
-          fail(out, "binary junk (control byte)", comment_start + 1 + static_cast<std::size_t>(&c - comment.data()));
-          return;
-        }
-      }
-    }
-    if (!plain) out.comment_is_valid_utf8 = is_valid_utf8(comment);
-    out.comment = trim(comment);
-  }
+  if (!plain) out.comment_is_valid_utf8 = is_valid_utf8(comment);
+  out.comment = trim(comment);
+  return true;
+}
 
-  std::size_t i = 0;
-  while (i < comment_start && is_space(text[i])) ++i;
-  std::size_t code_end = comment_start;
-  while (code_end > i && (is_space(text[code_end - 1]) || text[code_end - 1] == '\r')) --code_end;
-  if (i == code_end) return;  // blank or comment only
-  if (code_end - i > options.max_command_bytes) {
-    fail(out, "over-long command", i + options.max_command_bytes);
-    return;
-  }
-  for (std::size_t k = i; k < code_end; ++k) {
+// The command text[begin..end) may hold printable ASCII and tabs only.
+inline bool check_command_bytes(std::string_view text, std::size_t begin, std::size_t end, Line& out) {
+  for (std::size_t k = begin; k < end; ++k) {
     const unsigned char byte = static_cast<unsigned char>(text[k]);
     if (!is_printable_ascii(byte) && byte != '\t') {
       fail(out, byte >= 0x80 ? "non-ASCII byte in the command" : "binary junk (control byte)", k);
+      return false;
+    }
+  }
+  return true;
+}
+
+// Checksum: everything from the first '*' on, which must be a number 0..255 alone. Records and checks it, and
+// moves code_end back to the end of the command before it.
+inline bool strip_checksum(std::string_view text, std::size_t begin, std::size_t& code_end, Line& out,
+                           const ParseOptions& options) {
+  const void* star = std::memchr(text.data() + begin, '*', code_end - begin);
+  if (star == nullptr) return true;
+  const std::size_t star_index = static_cast<std::size_t>(static_cast<const char*>(star) - text.data());
+  std::size_t k = star_index + 1;
+  unsigned value = 0;
+  std::size_t digits = 0;
+  while (k < code_end && is_digit(text[k]) && digits < 4) {
+    value = value * 10 + static_cast<unsigned>(text[k] - '0');
+    ++digits;
+    ++k;
+  }
+  if (digits == 0 || k != code_end || value > 255) {
+    fail(out, "malformed checksum", star_index);
+    return false;
+  }
+  out.checksum = value;
+  out.computed_checksum = compute_checksum(text.substr(0, star_index));
+  if (options.verify_checksums && value != out.computed_checksum) {
+    fail(out, "checksum mismatch", star_index);
+    return false;
+  }
+  code_end = star_index;
+  while (code_end > begin && is_space(text[code_end - 1])) --code_end;
+  return true;
+}
+
+// `@name arguments` at text[i]: a command for the host, not the firmware.
+inline void read_host_command(std::string_view text, std::size_t i, std::size_t code_end, Line& out) {
+  out.kind = LineKind::kHostCommand;
+  std::size_t k = i + 1;
+  while (k < code_end && !is_space(text[k])) ++k;
+  out.name = text.substr(i + 1, k - i - 1);
+  out.code = text.substr(i, code_end - i);
+  out.arguments = trim(text.substr(k, code_end - k));
+}
+
+// A leading line number `N<digits>`, if there is one: records it and moves i to the command after it.
+inline bool read_line_number(std::string_view text, std::size_t& i, std::size_t code_end, Line& out) {
+  if (!((text[i] == 'N' || text[i] == 'n') && i + 1 < code_end && is_digit(text[i + 1]))) return true;
+  std::size_t k = i + 1;
+  long long number = 0;
+  while (k < code_end && is_digit(text[k])) {
+    if (number > 100000000000000LL) {
+      fail(out, "line number too large", k);
+      return false;
+    }
+    number = number * 10 + (text[k] - '0');
+    ++k;
+  }
+  if (k < code_end && !is_space(text[k])) {
+    fail(out, "malformed line number", k);
+    return false;
+  }
+  out.line_number = number;
+  while (k < code_end && is_space(text[k])) ++k;
+  i = k;
+  if (i == code_end) {
+    fail(out, "line number without a command", i);
+    return false;
+  }
+  return true;
+}
+
+// A G, M, T or D command at text[i] (its letter upper-cased), a digit after the letter: the number, an optional
+// `.subcode`, then either one free-form string argument or the words.
+inline void read_numbered_command(std::string_view text, std::size_t i, std::size_t code_end, char letter, Line& out) {
+  std::size_t k = i + 1;
+  int number = 0;
+  while (k < code_end && is_digit(text[k])) {
+    if (number > 99999) {
+      fail(out, "command number too large", k);
       return;
     }
+    number = number * 10 + (text[k] - '0');
+    ++k;
   }
-  if (text[i] == '%' && code_end == i + 1) return;  // RS274 program delimiter
-
-  // Checksum: everything from the first '*' on, which must be a number 0..255 alone.
-  {
-    const void* star = std::memchr(text.data() + i, '*', code_end - i);
-    if (star != nullptr) {
-      const std::size_t star_index = static_cast<std::size_t>(static_cast<const char*>(star) - text.data());
-      std::size_t k = star_index + 1;
-      unsigned value = 0;
-      std::size_t digits = 0;
-      while (k < code_end && is_digit(text[k]) && digits < 4) {
-        value = value * 10 + static_cast<unsigned>(text[k] - '0');
-        ++digits;
-        ++k;
-      }
-      if (digits == 0 || k != code_end || value > 255) {
-        fail(out, "malformed checksum", star_index);
-        return;
-      }
-      out.checksum = value;
-      out.computed_checksum = compute_checksum(text.substr(0, star_index));
-      if (options.verify_checksums && value != out.computed_checksum) {
-        fail(out, "checksum mismatch", star_index);
-        return;
-      }
-      code_end = star_index;
-      while (code_end > i && is_space(text[code_end - 1])) --code_end;
+  if (k < code_end && text[k] == '.') {
+    ++k;
+    if (k >= code_end || !is_digit(text[k])) {
+      fail(out, "malformed command number", k);
+      return;
     }
+    int subcode = 0;
+    while (k < code_end && is_digit(text[k]) && subcode < 1000) {
+      subcode = subcode * 10 + (text[k] - '0');
+      ++k;
+    }
+    if (k < code_end && (is_digit(text[k]) || text[k] == '.')) {
+      fail(out, "malformed command number", k);
+      return;
+    }
+    out.subcode = subcode;
   }
-
-  if (text[i] == '@') {
-    out.kind = LineKind::kHostCommand;
-    std::size_t k = i + 1;
-    while (k < code_end && !is_space(text[k])) ++k;
-    out.name = text.substr(i + 1, k - i - 1);
-    out.code = text.substr(i, code_end - i);
+  out.kind = LineKind::kCommand;
+  out.letter = letter;
+  out.number = number;
+  if (takes_string_argument(letter, number)) {
     out.arguments = trim(text.substr(k, code_end - k));
     return;
   }
+  if (k < code_end && !is_space(text[k]) && !is_letter(text[k]) && text[k] != '(') {
+    fail(out, "unexpected character after the command", k);
+    return;
+  }
+  parse_words(text, code_end, k, out);
+}
 
-  // Line number.
-  if ((text[i] == 'N' || text[i] == 'n') && i + 1 < code_end && is_digit(text[i + 1])) {
-    std::size_t k = i + 1;
-    long long number = 0;
-    while (k < code_end && is_digit(text[k])) {
-      if (number > 100000000000000LL) {
-        fail(out, "line number too large", k);
-        return;
-      }
-      number = number * 10 + (text[k] - '0');
-      ++k;
-    }
-    if (k < code_end && !is_space(text[k])) {
-      fail(out, "malformed line number", k);
-      return;
-    }
-    out.line_number = number;
-    while (k < code_end && is_space(text[k])) ++k;
-    i = k;
-    if (i == code_end) {
-      fail(out, "line number without a command", i);
-      return;
-    }
-  }
-  out.code = text.substr(i, code_end - i);
-
-  if (!is_letter(text[i])) {
-    fail(out, "line does not start with a command", i);
-    return;
-  }
-  const char letter = to_upper(text[i]);
-  if (i + 1 < code_end && is_digit(text[i + 1]) && (letter == 'G' || letter == 'M' || letter == 'T' || letter == 'D')) {
-    std::size_t k = i + 1;
-    int number = 0;
-    while (k < code_end && is_digit(text[k])) {
-      if (number > 99999) {
-        fail(out, "command number too large", k);
-        return;
-      }
-      number = number * 10 + (text[k] - '0');
-      ++k;
-    }
-    if (k < code_end && text[k] == '.') {
-      ++k;
-      if (k >= code_end || !is_digit(text[k])) {
-        fail(out, "malformed command number", k);
-        return;
-      }
-      int subcode = 0;
-      while (k < code_end && is_digit(text[k]) && subcode < 1000) {
-        subcode = subcode * 10 + (text[k] - '0');
-        ++k;
-      }
-      if (k < code_end && (is_digit(text[k]) || text[k] == '.')) {
-        fail(out, "malformed command number", k);
-        return;
-      }
-      out.subcode = subcode;
-    }
-    out.kind = LineKind::kCommand;
-    out.letter = letter;
-    out.number = number;
-    if (takes_string_argument(letter, number)) {
-      out.arguments = trim(text.substr(k, code_end - k));
-      return;
-    }
-    if (k < code_end && !is_space(text[k]) && !is_letter(text[k]) && text[k] != '(') {
-      fail(out, "unexpected character after the command", k);
-      return;
-    }
-    parse_words(text, code_end, k, out);
-    return;
-  }
-  if (i + 1 < code_end && (is_digit(text[i + 1]) || text[i + 1] == '.' || text[i + 1] == '-')) {
-    fail(out, "no command (a parameter without G/M/T)", i);
-    return;
-  }
-  // Extended command (Klipper, RepRapFirmware meta commands, macros): NAME args...
+// Extended command (Klipper, RepRapFirmware meta commands, macros) at text[i]: NAME args...
+inline void read_extended_command(std::string_view text, std::size_t i, std::size_t code_end, Line& out) {
   std::size_t k = i;
   while (k < code_end && (is_letter(text[k]) || is_digit(text[k]) || text[k] == '_')) ++k;
   if (k < code_end && !is_space(text[k])) {
@@ -487,6 +470,54 @@ void parse_line(std::string_view text, Line& out, const ParseOptions& options) {
   out.letter = 0;
   out.name = text.substr(i, k - i);
   out.arguments = trim(text.substr(k, code_end - k));
+}
+
+}  // namespace
+
+void parse_line(std::string_view text, Line& out, const ParseOptions& options) {
+  reset(out);
+  while (!text.empty() && (text.back() == '\n' || text.back() == '\r')) text.remove_suffix(1);
+  out.raw = text;
+  if (text.size() > options.max_line_bytes) {
+    fail(out, "over-long line", options.max_line_bytes);
+    return;
+  }
+  const std::size_t comment_start = find_comment_start(text);
+  if (comment_start < text.size() && !read_comment(text, comment_start, out)) return;
+
+  std::size_t i = 0;
+  while (i < comment_start && is_space(text[i])) ++i;
+  std::size_t code_end = comment_start;
+  while (code_end > i && (is_space(text[code_end - 1]) || text[code_end - 1] == '\r')) --code_end;
+  if (i == code_end) return;  // blank or comment only
+  if (code_end - i > options.max_command_bytes) {
+    fail(out, "over-long command", i + options.max_command_bytes);
+    return;
+  }
+  if (!check_command_bytes(text, i, code_end, out)) return;
+  if (text[i] == '%' && code_end == i + 1) return;  // RS274 program delimiter
+  if (!strip_checksum(text, i, code_end, out, options)) return;
+  if (text[i] == '@') {
+    read_host_command(text, i, code_end, out);
+    return;
+  }
+  if (!read_line_number(text, i, code_end, out)) return;
+  out.code = text.substr(i, code_end - i);
+
+  if (!is_letter(text[i])) {
+    fail(out, "line does not start with a command", i);
+    return;
+  }
+  const char letter = to_upper(text[i]);
+  if (i + 1 < code_end && is_digit(text[i + 1]) && (letter == 'G' || letter == 'M' || letter == 'T' || letter == 'D')) {
+    read_numbered_command(text, i, code_end, letter, out);
+    return;
+  }
+  if (i + 1 < code_end && (is_digit(text[i + 1]) || text[i + 1] == '.' || text[i + 1] == '-')) {
+    fail(out, "no command (a parameter without G/M/T)", i);
+    return;
+  }
+  read_extended_command(text, i, code_end, out);
 }
 
 unsigned compute_checksum(std::string_view text) {
