@@ -560,6 +560,259 @@ void VirtualFirmware::update_thermal(double now_s) {
   step(bed_c_, bed_target_c_, options_.bed_heating_c_per_s);
 }
 
+// Logs the front command as executed (the record, the JSON log line, the observer): once, when it first starts.
+void VirtualFirmware::log_started_command(const QueuedCommand& queued) {
+  ExecutedCommand executed;
+  executed.index = executed_.size() + 1;
+  executed.line_number = queued.line_number;
+  executed.command = queued.command;
+  executed.time_s = now_s_;
+  executed_.push_back(executed);
+  if (executed_log_ != nullptr) {
+    nlohmann::json entry{{"index", executed.index}, {"command", executed.command}, {"time_s", executed.time_s}};
+    entry["line"] = executed.line_number ? nlohmann::json(*executed.line_number) : nlohmann::json(nullptr);
+    *executed_log_ << entry.dump() << '\n' << std::flush;
+  }
+  if (observer_ != nullptr) observer_->on_command_executed(executed);
+}
+
+// Marlin's answer to a command it does not know; the command is done (true).
+bool VirtualFirmware::reject_unknown_command(const std::string& command) {
+  ++statistics_.unknown_commands;
+  emit("echo:Unknown command: \"" + command + "\"");
+  return true;
+}
+
+// Leaves the current command blocked on `wait` (until until_s, for the timed waits); always false.
+bool VirtualFirmware::block_command(Wait wait, double until_s) {
+  wait_ = wait;
+  wait_until_s_ = until_s;
+  next_busy_s_ = now_s_ + options_.busy_interval_s;
+  next_temperature_report_s_ = now_s_ + 1.0;
+  return false;
+}
+
+// G10/G11 firmware retraction: an E move that leaves the logical E unchanged.
+void VirtualFirmware::plan_firmware_retraction(const gcode::Line& line) {
+  const double sign = line.number == 10 ? -1.0 : 1.0;
+  AxesPosition from = machine_position();
+  AxesPosition to = from;
+  to.e_mm += sign * options_.firmware_retract_mm;
+  const double duration = move_duration_s(from, to, options_.max_feedrate_mm_s[3], true);
+  PlannedMove move{
+      from, to, options_.max_feedrate_mm_s[3], planner_end_s(), planner_end_s() + duration, false, executed_.size()};
+  if (planner_free() > 0) {
+    planner_.push_back(move);
+    if (observer_ != nullptr) observer_->on_move(move);
+  }
+}
+
+// G28: home after the queued moves, travelling at the homing feedrate back to the endstops; blocks until home.
+bool VirtualFirmware::start_homing(const gcode::Line& line, double dwell_before) {
+  const AxesPosition from = machine_position();
+  AxesPosition to = from;
+  const bool all = !line.has('X') && !line.has('Y') && !line.has('Z');
+  double distance = 0.0;
+  for (int axis = 0; axis < 3; ++axis) {
+    if (all || line.has(kAxisLetters[axis])) {
+      distance += std::abs(axis_value(from, axis)) + 5.0;  // plus the bump
+      axis_value(to, axis) = 0.0;
+    }
+  }
+  const double duration = distance / options_.homing_feedrate_mm_s;
+  PlannedMove move{
+      from, to, options_.homing_feedrate_mm_s, dwell_before, dwell_before + duration, true, executed_.size()};
+  planner_.push_back(move);
+  if (observer_ != nullptr) observer_->on_move(move);
+  apply_motion(line);
+  return block_command(Wait::homing, move.end_s);
+}
+
+// G commands: moves, dwell, firmware retraction, homing and probing, units and modes.
+bool VirtualFirmware::start_g_command(const gcode::Line& line, const std::string& command, double dwell_before) {
+  switch (line.number) {
+    case 0:
+    case 1:
+    case 2:
+    case 3:
+      execute_move(command, false);
+      return true;
+    case 4: {
+      const double dwell_s = line.number_of('S').value_or(0.0) + line.number_of('P').value_or(0.0) / 1000.0;
+      return block_command(Wait::dwell, dwell_before + std::max(dwell_s, 0.0));
+    }
+    case 10:
+    case 11:
+      plan_firmware_retraction(line);
+      return true;
+    case 28:
+      return start_homing(line, dwell_before);
+    case 29:
+      return block_command(Wait::dwell, dwell_before + 20.0);  // probing a mesh takes a while
+    case 20:
+    case 21:
+    case 90:
+    case 91:
+    case 92:
+      apply_motion(line);
+      return true;
+    case 80:
+      return true;
+    default:
+      return reject_unknown_command(command);
+  }
+}
+
+// M104/M109 (hotend) and M140/M190 (bed): set the target; M109 and M190 then block until it is reached.
+bool VirtualFirmware::start_temperature_command(const gcode::Line& line) {
+  const bool hotend = line.number == 104 || line.number == 109;
+  if (const std::optional<double> target = line.number_of('S') ? line.number_of('S') : line.number_of('R')) {
+    (hotend ? hotend_target_c_ : bed_target_c_) = std::max(0.0, *target);
+  }
+  if (line.number == 104 || line.number == 140) return true;
+  // Marlin: M109 S waits only while heating, M109 R waits for heating or cooling.
+  wait_for_cooling_ = !line.has('S') && line.has('R');
+  return block_command(hotend ? Wait::heating_hotend : Wait::heating_bed, 0.0);
+}
+
+// M105, M114, M115 and M155: the reports a host asks for (M105's report goes with its ok).
+void VirtualFirmware::answer_query(const gcode::Line& line) {
+  switch (line.number) {
+    case 105:
+      send_ok(temperature_report());
+      break;
+    case 114:
+      emit(position_report());
+      break;
+    case 115:
+      emit(
+          "FIRMWARE_NAME:Marlin 2.1.2 (layerscan virtual printer) SOURCE_CODE_URL:github.com/MarlinFirmware/Marlin "
+          "PROTOCOL_VERSION:1.0 MACHINE_TYPE:Ender-3 virtual EXTRUDER_COUNT:1");
+      emit("Cap:AUTOREPORT_TEMP:1");
+      emit(std::string("Cap:ADVANCED_OK:") + (options_.advanced_ok ? "1" : "0"));
+      emit("Cap:EMERGENCY_PARSER:1");
+      emit("Cap:HOST_ACTION_COMMANDS:1");
+      break;
+    case 155:
+      autoreport_interval_s_ = std::max(0.0, line.number_of('S').value_or(0.0));
+      next_autoreport_s_ = now_s_ + autoreport_interval_s_;
+      break;
+    default:
+      break;
+  }
+}
+
+// M201 (max accelerations), M203 (max feedrates), M204 (print/travel acceleration), M220 (feedrate percentage).
+void VirtualFirmware::apply_motion_setting(const gcode::Line& line) {
+  switch (line.number) {
+    case 201:
+      for (int axis = 0; axis < 4; ++axis) {
+        if (const auto value = line.number_of(kAxisLetters[axis]); value && *value > 0) {
+          options_.max_acceleration_mm_s2[axis] = *value;
+        }
+      }
+      break;
+    case 203:
+      for (int axis = 0; axis < 4; ++axis) {
+        if (const auto value = line.number_of(kAxisLetters[axis]); value && *value > 0) {
+          options_.max_feedrate_mm_s[axis] = *value;
+        }
+      }
+      break;
+    case 204:
+      if (const auto value = line.number_of('S'); value && *value > 0) {
+        options_.print_acceleration_mm_s2 = options_.travel_acceleration_mm_s2 = *value;
+      }
+      if (const auto value = line.number_of('P'); value && *value > 0) options_.print_acceleration_mm_s2 = *value;
+      if (const auto value = line.number_of('T'); value && *value > 0) options_.travel_acceleration_mm_s2 = *value;
+      break;
+    case 220:
+      if (const auto value = line.number_of('S'); value && *value > 0) feedrate_percent_ = *value;
+      break;
+    default:
+      break;
+  }
+}
+
+// M commands: E mode, temperatures, queries, the host protocol, motion settings, waits; the rest is accepted.
+bool VirtualFirmware::start_m_command(const gcode::Line& line, const std::string& command, double dwell_before) {
+  switch (line.number) {
+    case 82:
+    case 83:
+      apply_motion(line);
+      return true;
+    case 104:
+    case 109:
+    case 140:
+    case 190:
+      return start_temperature_command(line);
+    case 105:
+    case 114:
+    case 115:
+    case 155:
+      answer_query(line);
+      return true;
+    case 110:
+      if (const std::optional<double> number = line.number_of('N')) last_line_number_ = static_cast<long long>(*number);
+      return true;
+    case 112:
+      do_halt("M112");
+      return true;
+    case 201:
+    case 203:
+    case 204:
+    case 220:
+      apply_motion_setting(line);
+      return true;
+    case 400:
+      return block_command(Wait::planner_empty, 0.0);
+    case 600:
+      return block_command(Wait::dwell, dwell_before + 10.0);  // a filament change the user confirms
+    // Accepted and not modelled: fans, steppers off, messages, progress, tuning, EEPROM, leveling state.
+    case 17:
+    case 18:
+    case 84:
+    case 106:
+    case 107:
+    case 117:
+    case 118:
+    case 73:
+    case 75:
+    case 76:
+    case 77:
+    case 205:
+    case 206:
+    case 207:
+    case 208:
+    case 209:
+    case 211:
+    case 221:
+    case 300:
+    case 420:
+    case 500:
+    case 501:
+    case 502:
+    case 503:
+    case 851:
+    case 900:
+    case 907:
+    case 92:
+    case 80:
+    case 81:
+    case 108:
+    case 119:
+    case 149:
+    case 302:
+    case 413:
+    case 31:
+    case 999:
+    case 862:
+      return true;
+    default:
+      return reject_unknown_command(command);
+  }
+}
+
 // Starts the front command: logs it, and either completes it (true) or leaves it blocked (false).
 bool VirtualFirmware::start_command(const QueuedCommand& queued) {
   const gcode::Line line = parse_command(queued.command);
@@ -572,226 +825,14 @@ bool VirtualFirmware::start_command(const QueuedCommand& queued) {
   }
   if (!current_started_) {
     current_started_ = true;
-    ExecutedCommand executed;
-    executed.index = executed_.size() + 1;
-    executed.line_number = queued.line_number;
-    executed.command = queued.command;
-    executed.time_s = now_s_;
-    executed_.push_back(executed);
-    if (executed_log_ != nullptr) {
-      nlohmann::json entry{{"index", executed.index}, {"command", executed.command}, {"time_s", executed.time_s}};
-      entry["line"] = executed.line_number ? nlohmann::json(*executed.line_number) : nlohmann::json(nullptr);
-      *executed_log_ << entry.dump() << '\n' << std::flush;
-    }
-    if (observer_ != nullptr) observer_->on_command_executed(executed);
+    log_started_command(queued);
   }
-  if (line.kind != gcode::LineKind::kCommand || line.letter == 0) {
-    ++statistics_.unknown_commands;
-    emit("echo:Unknown command: \"" + queued.command + "\"");
-    return true;
-  }
+  if (line.kind != gcode::LineKind::kCommand || line.letter == 0) return reject_unknown_command(queued.command);
   const double dwell_before = planner_end_s();
-  auto block = [&](Wait wait, double until_s) {
-    wait_ = wait;
-    wait_until_s_ = until_s;
-    next_busy_s_ = now_s_ + options_.busy_interval_s;
-    next_temperature_report_s_ = now_s_ + 1.0;
-    return false;
-  };
-  if (line.letter == 'G') {
-    switch (line.number) {
-      case 0:
-      case 1:
-      case 2:
-      case 3:
-        execute_move(queued.command, false);
-        return true;
-      case 4: {
-        const double dwell_s = line.number_of('S').value_or(0.0) + line.number_of('P').value_or(0.0) / 1000.0;
-        return block(Wait::dwell, dwell_before + std::max(dwell_s, 0.0));
-      }
-      case 10:
-      case 11: {  // firmware retraction: an E move that leaves the logical E unchanged
-        const double sign = line.number == 10 ? -1.0 : 1.0;
-        AxesPosition from = machine_position();
-        AxesPosition to = from;
-        to.e_mm += sign * options_.firmware_retract_mm;
-        const double duration = move_duration_s(from, to, options_.max_feedrate_mm_s[3], true);
-        PlannedMove move{from,
-                         to,
-                         options_.max_feedrate_mm_s[3],
-                         planner_end_s(),
-                         planner_end_s() + duration,
-                         false,
-                         executed_.size()};
-        if (planner_free() > 0) {
-          planner_.push_back(move);
-          if (observer_ != nullptr) observer_->on_move(move);
-        }
-        return true;
-      }
-      case 28: {
-        // Home after the queued moves: travel at the homing feedrate back to the endstops.
-        const AxesPosition from = machine_position();
-        AxesPosition to = from;
-        const bool all = !line.has('X') && !line.has('Y') && !line.has('Z');
-        double distance = 0.0;
-        for (int axis = 0; axis < 3; ++axis) {
-          if (all || line.has(kAxisLetters[axis])) {
-            distance += std::abs(axis_value(from, axis)) + 5.0;  // plus the bump
-            axis_value(to, axis) = 0.0;
-          }
-        }
-        const double duration = distance / options_.homing_feedrate_mm_s;
-        PlannedMove move{
-            from, to, options_.homing_feedrate_mm_s, dwell_before, dwell_before + duration, true, executed_.size()};
-        planner_.push_back(move);
-        if (observer_ != nullptr) observer_->on_move(move);
-        apply_motion(line);
-        return block(Wait::homing, move.end_s);
-      }
-      case 29:
-        return block(Wait::dwell, dwell_before + 20.0);  // probing a mesh takes a while
-      case 20:
-      case 21:
-      case 90:
-      case 91:
-      case 92:
-        apply_motion(line);
-        return true;
-      case 80:
-        return true;
-      default:
-        break;
-    }
-  } else if (line.letter == 'M') {
-    switch (line.number) {
-      case 82:
-      case 83:
-        apply_motion(line);
-        return true;
-      case 104:
-      case 109: {
-        if (const std::optional<double> target = line.number_of('S') ? line.number_of('S') : line.number_of('R')) {
-          hotend_target_c_ = std::max(0.0, *target);
-        }
-        if (line.number == 104) return true;
-        // Marlin: M109 S waits only while heating, M109 R waits for heating or cooling.
-        wait_for_cooling_ = !line.has('S') && line.has('R');
-        return block(Wait::heating_hotend, 0.0);
-      }
-      case 140:
-      case 190: {
-        if (const std::optional<double> target = line.number_of('S') ? line.number_of('S') : line.number_of('R')) {
-          bed_target_c_ = std::max(0.0, *target);
-        }
-        if (line.number == 140) return true;
-        wait_for_cooling_ = !line.has('S') && line.has('R');
-        return block(Wait::heating_bed, 0.0);
-      }
-      case 105:
-        send_ok(temperature_report());
-        return true;  // the ok is sent with the report
-      case 110:
-        if (const std::optional<double> number = line.number_of('N'))
-          last_line_number_ = static_cast<long long>(*number);
-        return true;
-      case 112:
-        do_halt("M112");
-        return true;
-      case 114:
-        emit(position_report());
-        return true;
-      case 115:
-        emit(
-            "FIRMWARE_NAME:Marlin 2.1.2 (layerscan virtual printer) SOURCE_CODE_URL:github.com/MarlinFirmware/Marlin "
-            "PROTOCOL_VERSION:1.0 MACHINE_TYPE:Ender-3 virtual EXTRUDER_COUNT:1");
-        emit("Cap:AUTOREPORT_TEMP:1");
-        emit(std::string("Cap:ADVANCED_OK:") + (options_.advanced_ok ? "1" : "0"));
-        emit("Cap:EMERGENCY_PARSER:1");
-        emit("Cap:HOST_ACTION_COMMANDS:1");
-        return true;
-      case 155:
-        autoreport_interval_s_ = std::max(0.0, line.number_of('S').value_or(0.0));
-        next_autoreport_s_ = now_s_ + autoreport_interval_s_;
-        return true;
-      case 201:
-        for (int axis = 0; axis < 4; ++axis) {
-          if (const auto value = line.number_of(kAxisLetters[axis]); value && *value > 0) {
-            options_.max_acceleration_mm_s2[axis] = *value;
-          }
-        }
-        return true;
-      case 203:
-        for (int axis = 0; axis < 4; ++axis) {
-          if (const auto value = line.number_of(kAxisLetters[axis]); value && *value > 0) {
-            options_.max_feedrate_mm_s[axis] = *value;
-          }
-        }
-        return true;
-      case 204:
-        if (const auto value = line.number_of('S'); value && *value > 0) {
-          options_.print_acceleration_mm_s2 = options_.travel_acceleration_mm_s2 = *value;
-        }
-        if (const auto value = line.number_of('P'); value && *value > 0) options_.print_acceleration_mm_s2 = *value;
-        if (const auto value = line.number_of('T'); value && *value > 0) options_.travel_acceleration_mm_s2 = *value;
-        return true;
-      case 220:
-        if (const auto value = line.number_of('S'); value && *value > 0) feedrate_percent_ = *value;
-        return true;
-      case 400:
-        return block(Wait::planner_empty, 0.0);
-      case 600:
-        return block(Wait::dwell, dwell_before + 10.0);  // a filament change the user confirms
-      // Accepted and not modelled: fans, steppers off, messages, progress, tuning, EEPROM, leveling state.
-      case 17:
-      case 18:
-      case 84:
-      case 106:
-      case 107:
-      case 117:
-      case 118:
-      case 73:
-      case 75:
-      case 76:
-      case 77:
-      case 205:
-      case 206:
-      case 207:
-      case 208:
-      case 209:
-      case 211:
-      case 221:
-      case 300:
-      case 420:
-      case 500:
-      case 501:
-      case 502:
-      case 503:
-      case 851:
-      case 900:
-      case 907:
-      case 92:
-      case 80:
-      case 81:
-      case 108:
-      case 119:
-      case 149:
-      case 302:
-      case 413:
-      case 31:
-      case 999:
-      case 862:
-        return true;
-      default:
-        break;
-    }
-  } else if (line.letter == 'T' && line.number == 0) {
-    return true;
-  }
-  ++statistics_.unknown_commands;
-  emit("echo:Unknown command: \"" + queued.command + "\"");
-  return true;
+  if (line.letter == 'G') return start_g_command(line, queued.command, dwell_before);
+  if (line.letter == 'M') return start_m_command(line, queued.command, dwell_before);
+  if (line.letter == 'T' && line.number == 0) return true;
+  return reject_unknown_command(queued.command);
 }
 
 bool VirtualFirmware::continue_blocked() {

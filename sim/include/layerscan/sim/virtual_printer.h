@@ -182,6 +182,16 @@ class VirtualFirmware {
   void line_error(const std::string& message);
   void process_queue();
   bool start_command(const QueuedCommand& queued);  // false while blocked
+  void log_started_command(const QueuedCommand& queued);
+  bool reject_unknown_command(const std::string& command);  // true: done
+  bool block_command(Wait wait, double until_s);            // false: blocked
+  bool start_g_command(const gcode::Line& line, const std::string& command, double dwell_before);
+  bool start_m_command(const gcode::Line& line, const std::string& command, double dwell_before);
+  void plan_firmware_retraction(const gcode::Line& line);
+  bool start_homing(const gcode::Line& line, double dwell_before);
+  bool start_temperature_command(const gcode::Line& line);
+  void answer_query(const gcode::Line& line);
+  void apply_motion_setting(const gcode::Line& line);
   bool continue_blocked();
   void finish_command();
   void execute_move(const std::string& command, bool homing);
