@@ -101,6 +101,245 @@ std::optional<double> comment_number(std::string_view text) {
   return value;
 }
 
+// analyze_print's streaming pass over the file: what it collects line by line before the layers are built.
+class PrintScanner {
+ public:
+  PrintScanner(std::string_view text, const MachineProfile& profile, const AnalysisOptions& options,
+               PrintAnalysis& result)
+      : profile_(profile), options_(options), result_(result), machine_(profile), geometric_(options.layers) {
+    segments_.reserve(text.size() / 40);
+  }
+
+  void on_line(std::string_view view, const Line& line, std::size_t number) {
+    note_problems(view, line, number);
+    note_comment_or_host_command(line, number);
+    if (options_.layers.use_markers &&
+        (line.kind == LineKind::kEmpty ? !line.comment.empty()
+                                       : (line.kind == LineKind::kCommand && line.letter == 0))) {
+      if (const auto marker = recognize_layer_marker(line)) note_layer_marker(*marker, number);
+    }
+    const Move& move = machine_.execute(line, number);
+    if (move.kind == Move::Kind::kHome && result_.first_home_line == 0) result_.first_home_line = number;
+    if (move.kind != Move::Kind::kLinear && move.kind != Move::Kind::kArc) return;
+    const bool xy_motion =
+        move.from[kX] != move.to[kX] || move.from[kY] != move.to[kY] || move.kind == Move::Kind::kArc;
+    if (move.e_filament_mm > 0 && xy_motion) {
+      add_extrusion(move, number);
+    } else if (move.has_xyz_motion()) {
+      geometric_.on_travel(move);
+    }
+  }
+
+  // After the last line (number = the line count): the file-wide results, and the layers from the detector chosen.
+  void finish(std::size_t number) {
+    result_.line_count = number;
+    result_.end_line = last_extrusion_line_ > 0 ? last_extrusion_line_ + 1 : number + 1;
+    result_.uses_firmware_retraction = machine_.used_firmware_retraction();
+    result_.out_of_bounds_count = machine_.out_of_bounds_count();
+    result_.first_out_of_bounds_line = machine_.first_out_of_bounds_line();
+    result_.warnings = machine_.warnings();
+    result_.warnings.insert(result_.warnings.end(), detector_warnings_.begin(), detector_warnings_.end());
+    result_.warning_count = machine_.warning_count() + detector_warnings_.size();
+    build_layers();
+  }
+
+  std::vector<Segment>& segments() { return segments_; }
+
+ private:
+  // The first non-finite number and the first over-long line, for the file's diagnostics.
+  void note_problems(std::string_view view, const Line& line, std::size_t number) {
+    if (line.kind == LineKind::kInvalid && line.problem == kNonFiniteNumber && result_.first_non_finite_line == 0) {
+      result_.first_non_finite_line = number;
+      const std::size_t word_start = line.problem_column - 1;
+      const std::size_t word_end = std::min(line.raw.find_first_of(" \t;(", word_start + 2), line.raw.size());
+      result_.non_finite_word = std::string(line.raw.substr(word_start, word_end - word_start));
+    }
+    if (view.size() > options_.parse.max_line_bytes && result_.first_over_long_line == 0) {
+      result_.first_over_long_line = number;
+      result_.over_long_bytes = view.size();
+    }
+  }
+
+  // Slicer comments naming the feature (TYPE:, FEATURE:, feature) or the bead width (WIDTH:); the first
+  // @layerscan line (a file injected already).
+  void note_comment_or_host_command(const Line& line, std::size_t number) {
+    if (line.kind == LineKind::kEmpty && !line.comment.empty() && line.comment_is_valid_utf8) {
+      const std::string_view c = line.comment;
+      if (starts_with(c, "TYPE:")) {
+        feature_ = intern_feature(c.substr(5));
+      } else if (starts_with(c, "FEATURE: ")) {
+        feature_ = intern_feature(c.substr(9));
+      } else if (starts_with(c, "feature ")) {
+        feature_ = intern_feature(c.substr(8));
+      } else if (starts_with(c, "WIDTH:")) {
+        marker_width_ = comment_number(c.substr(6)).value_or(std::numeric_limits<double>::quiet_NaN());
+      }
+    } else if (line.kind == LineKind::kHostCommand && line.name == "layerscan" && result_.first_layerscan_line == 0) {
+      result_.first_layerscan_line = number;
+    }
+  }
+
+  std::uint16_t intern_feature(std::string_view name) {
+    for (std::size_t i = 0; i < result_.feature_names.size(); ++i) {
+      if (result_.feature_names[i] == name) return static_cast<std::uint16_t>(i);
+    }
+    if (result_.feature_names.size() >= 65535) return 0;
+    result_.feature_names.emplace_back(name);
+    return static_cast<std::uint16_t>(result_.feature_names.size() - 1);
+  }
+
+  // A layer start (of the first dialect seen), the declared layer count, or a layer's Z or height.
+  void note_layer_marker(const LayerMarker& marker, std::size_t number) {
+    using Kind = LayerMarker::Kind;
+    if (marker.kind == Kind::kLayerStart) {
+      if (result_.dialect == MarkerDialect::kNone) result_.dialect = marker.dialect;
+      if (marker.dialect == result_.dialect) {
+        MarkerLayer layer;
+        layer.start_line = number;
+        if (marker.value && marker.dialect != MarkerDialect::kPrusaSlicer) {
+          layer.number = static_cast<long long>(std::llround(*marker.value));
+        }
+        layer.z_mm = marker.z_mm;
+        marker_layers_.push_back(layer);
+      }
+    } else if (marker.kind == Kind::kLayerCount) {
+      if (marker.value) result_.declared_layer_count = static_cast<long long>(std::llround(*marker.value));
+    } else if (marker.dialect == result_.dialect && !marker_layers_.empty()) {
+      MarkerLayer& layer = marker_layers_.back();
+      if (marker.kind == Kind::kZ && !layer.z_mm) layer.z_mm = marker.value;
+      if (marker.kind == Kind::kHeight && !layer.height_mm) layer.height_mm = marker.value;
+    }
+  }
+
+  // An extruding move in XY: its segments (an arc split into chords, E shared by length) for the layers.
+  void add_extrusion(const Move& move, std::size_t number) {
+    const double total_length = move.kind == Move::Kind::kArc ? move.xyz_length_mm() : 0.0;
+    std::array<double, 4> previous = move.from;
+    for_each_move_point(move, profile_.arc_segment_mm, [&](const std::array<double, 4>& point) {
+      Segment segment;
+      segment.from = {previous[kX], previous[kY], previous[kZ]};
+      segment.to = {point[kX], point[kY], point[kZ]};
+      const double length = std::hypot(point[kX] - previous[kX], point[kY] - previous[kY]);
+      segment.e_mm = move.kind == Move::Kind::kArc && total_length > 0 ? move.e_filament_mm * length / total_length
+                                                                       : move.e_filament_mm;
+      segment.width_mm = marker_width_;  // NaN: computed once the layer height is known
+      segment.line = static_cast<std::uint32_t>(number);
+      segment.feature = feature_;
+      previous = point;
+      if (length <= 0) return;
+      geometric_.on_extrusion(segment, number, detector_warnings_);
+      segments_.push_back(segment);
+    });
+    last_extrusion_line_ = number;
+  }
+
+  // The layers from the slicer's markers when there are any, else from the geometry; numbered from 0.
+  void build_layers() {
+    if (!marker_layers_.empty()) {
+      result_.source = LayerSource::kMarkers;
+      for (const MarkerLayer& marker : marker_layers_) {
+        Layer layer;
+        layer.start_line = marker.start_line;
+        layer.slicer_number = marker.number;
+        if (marker.z_mm) layer.z_mm = *marker.z_mm;
+        if (marker.height_mm) layer.height_mm = *marker.height_mm;
+        result_.layers.push_back(layer);
+      }
+    } else {
+      result_.source = LayerSource::kGeometry;
+      result_.dialect = MarkerDialect::kNone;
+      for (const GeometricLayer& geometric_layer : geometric_.layers()) {
+        Layer layer;
+        layer.start_line = geometric_layer.start_line;
+        layer.z_mm = geometric_layer.z_mm;
+        result_.layers.push_back(layer);
+      }
+    }
+    for (std::size_t i = 0; i < result_.layers.size(); ++i) result_.layers[i].index = static_cast<int>(i);
+  }
+
+  const MachineProfile& profile_;
+  const AnalysisOptions& options_;
+  PrintAnalysis& result_;
+  Machine machine_;
+  std::vector<MarkerLayer> marker_layers_;
+  std::vector<Warning> detector_warnings_;
+  GeometricDetector geometric_;
+  std::vector<Segment> segments_;
+  std::uint16_t feature_ = 0;
+  double marker_width_ = std::numeric_limits<double>::quiet_NaN();
+  std::size_t last_extrusion_line_ = 0;
+};
+
+// The segments before the first layer are priming: their box and top; returns the index of the first one after.
+std::size_t add_prime_segments(std::vector<Segment>& segments, PrintAnalysis& result) {
+  std::size_t s = 0;
+  for (; s < segments.size() && (result.layers.empty() || segments[s].line < result.layers[0].start_line); ++s) {
+    const Segment& segment = segments[s];
+    result.prime_bbox.add(segment.from[kX], segment.from[kY]);
+    result.prime_bbox.add(segment.to[kX], segment.to[kY]);
+    result.prime_top_z_mm = std::max({result.prime_top_z_mm, segment.from[kZ], segment.to[kZ]});
+    if (std::isnan(segments[s].width_mm)) segments[s].width_mm = 0.0;
+    ++result.prime_segment_count;
+  }
+  return s;
+}
+
+// Widths still unknown (from E, length and the layer height), and the fingerprint of the layer's segments.
+std::uint64_t finish_layer_segments(std::vector<Segment>& segments, const Layer& layer, double filament_diameter_mm) {
+  std::uint64_t hash = 1469598103934665603ULL;
+  const double height_for_width = layer.height_mm > 0 ? layer.height_mm : 0.2;
+  for (std::size_t k = layer.segment_begin; k < layer.segment_end; ++k) {
+    Segment& segment = segments[k];
+    if (std::isnan(segment.width_mm)) {
+      const double length = std::hypot(segment.to[kX] - segment.from[kX], segment.to[kY] - segment.from[kY]);
+      segment.width_mm = bead_width_mm(segment.e_mm, length, height_for_width, filament_diameter_mm);
+    }
+    for (double v : segment.from) hash = fnv_mix(hash, v);
+    for (double v : segment.to) hash = fnv_mix(hash, v);
+    hash = fnv_mix(hash, segment.e_mm);
+    hash = fnv_mix(hash, segment.width_mm);
+    hash = fnv_mix(hash, static_cast<double>(segment.feature));
+  }
+  return hash;
+}
+
+// Assigns the segments (from index s on) to the layers by line, then fills in each layer's Z, height, widths,
+// boxes and fingerprint, and the print's box and top.
+void fill_layers(std::vector<Segment>& segments, std::size_t s, double filament_diameter_mm, PrintAnalysis& result) {
+  double top_z = result.prime_top_z_mm;
+  BedBox so_far;
+  double previous_z = 0.0;
+  for (std::size_t i = 0; i < result.layers.size(); ++i) {
+    Layer& layer = result.layers[i];
+    const std::size_t next_start = i + 1 < result.layers.size() ? result.layers[i + 1].start_line : SIZE_MAX;
+    layer.segment_begin = s;
+    for (; s < segments.size() && segments[s].line < next_start; ++s) {
+      Segment& segment = segments[s];
+      if (std::isnan(layer.extrusion_z_mm)) layer.extrusion_z_mm = segment.to[kZ];
+      layer.bbox.add(segment.from[kX], segment.from[kY]);
+      layer.bbox.add(segment.to[kX], segment.to[kY]);
+      layer.extruded_mm += segment.e_mm;
+      layer.last_extrusion_line = segment.line;
+      top_z = std::max({top_z, segment.from[kZ], segment.to[kZ]});
+    }
+    layer.segment_end = s;
+    layer.segment_count = layer.segment_end - layer.segment_begin;
+    if (std::isnan(layer.z_mm)) layer.z_mm = layer.extrusion_z_mm;
+    if (!(layer.height_mm > 0)) {
+      layer.height_mm = std::isnan(layer.z_mm) ? 0.0 : layer.z_mm - previous_z;
+    }
+    if (!std::isnan(layer.z_mm)) previous_z = layer.z_mm;
+    layer.fingerprint = finish_layer_segments(segments, layer, filament_diameter_mm);
+    so_far.add(layer.bbox);
+    layer.bbox_so_far = so_far;
+    layer.top_z_so_far_mm = top_z;
+    result.total_extruded_mm += layer.extruded_mm;
+  }
+  result.print_bbox = so_far;
+  result.top_z_mm = top_z;
+}
+
 }  // namespace
 
 void BedBox::add(double x, double y) {
@@ -147,197 +386,20 @@ PrintAnalysis analyze_print(std::string_view text, const MachineProfile& profile
         "line endings (e.g. tr '\\r' '\\n')");
   }
   PrintAnalysis result;
-  Machine machine(profile);
+  PrintScanner scanner(text, profile, options, result);
   Line line;
   LineSplitter splitter(text);
   std::string_view view;
   std::size_t number = 0;
-
-  std::vector<MarkerLayer> marker_layers;
-  std::vector<Warning> detector_warnings;
-  GeometricDetector geometric(options.layers);
-  std::vector<Segment> segments;
-  segments.reserve(text.size() / 40);
-  std::uint16_t feature = 0;
-  double marker_width = std::numeric_limits<double>::quiet_NaN();
-  std::size_t last_extrusion_line = 0;
-
-  auto intern_feature = [&](std::string_view name) -> std::uint16_t {
-    for (std::size_t i = 0; i < result.feature_names.size(); ++i) {
-      if (result.feature_names[i] == name) return static_cast<std::uint16_t>(i);
-    }
-    if (result.feature_names.size() >= 65535) return 0;
-    result.feature_names.emplace_back(name);
-    return static_cast<std::uint16_t>(result.feature_names.size() - 1);
-  };
-
   while (splitter.next(view, number)) {
     parse_line(view, line, options.parse);
-    if (line.kind == LineKind::kInvalid && line.problem == kNonFiniteNumber && result.first_non_finite_line == 0) {
-      result.first_non_finite_line = number;
-      const std::size_t word_start = line.problem_column - 1;
-      const std::size_t word_end = std::min(line.raw.find_first_of(" \t;(", word_start + 2), line.raw.size());
-      result.non_finite_word = std::string(line.raw.substr(word_start, word_end - word_start));
-    }
-    if (view.size() > options.parse.max_line_bytes && result.first_over_long_line == 0) {
-      result.first_over_long_line = number;
-      result.over_long_bytes = view.size();
-    }
-    if (line.kind == LineKind::kEmpty && !line.comment.empty() && line.comment_is_valid_utf8) {
-      const std::string_view c = line.comment;
-      if (starts_with(c, "TYPE:")) {
-        feature = intern_feature(c.substr(5));
-      } else if (starts_with(c, "FEATURE: ")) {
-        feature = intern_feature(c.substr(9));
-      } else if (starts_with(c, "feature ")) {
-        feature = intern_feature(c.substr(8));
-      } else if (starts_with(c, "WIDTH:")) {
-        marker_width = comment_number(c.substr(6)).value_or(std::numeric_limits<double>::quiet_NaN());
-      }
-    } else if (line.kind == LineKind::kHostCommand && line.name == "layerscan" && result.first_layerscan_line == 0) {
-      result.first_layerscan_line = number;
-    }
-    if (options.layers.use_markers &&
-        (line.kind == LineKind::kEmpty ? !line.comment.empty()
-                                       : (line.kind == LineKind::kCommand && line.letter == 0))) {
-      if (const auto marker = recognize_layer_marker(line)) {
-        using Kind = LayerMarker::Kind;
-        if (marker->kind == Kind::kLayerStart) {
-          if (result.dialect == MarkerDialect::kNone) result.dialect = marker->dialect;
-          if (marker->dialect == result.dialect) {
-            MarkerLayer layer;
-            layer.start_line = number;
-            if (marker->value && marker->dialect != MarkerDialect::kPrusaSlicer) {
-              layer.number = static_cast<long long>(std::llround(*marker->value));
-            }
-            layer.z_mm = marker->z_mm;
-            marker_layers.push_back(layer);
-          }
-        } else if (marker->kind == Kind::kLayerCount) {
-          if (marker->value) result.declared_layer_count = static_cast<long long>(std::llround(*marker->value));
-        } else if (marker->dialect == result.dialect && !marker_layers.empty()) {
-          MarkerLayer& layer = marker_layers.back();
-          if (marker->kind == Kind::kZ && !layer.z_mm) layer.z_mm = marker->value;
-          if (marker->kind == Kind::kHeight && !layer.height_mm) layer.height_mm = marker->value;
-        }
-      }
-    }
+    scanner.on_line(view, line, number);
+  }
+  scanner.finish(number);
 
-    const Move& move = machine.execute(line, number);
-    if (move.kind == Move::Kind::kHome && result.first_home_line == 0) result.first_home_line = number;
-    if (move.kind != Move::Kind::kLinear && move.kind != Move::Kind::kArc) continue;
-    const bool xy_motion =
-        move.from[kX] != move.to[kX] || move.from[kY] != move.to[kY] || move.kind == Move::Kind::kArc;
-    if (move.e_filament_mm > 0 && xy_motion) {
-      const double total_length = move.kind == Move::Kind::kArc ? move.xyz_length_mm() : 0.0;
-      std::array<double, 4> previous = move.from;
-      for_each_move_point(move, profile.arc_segment_mm, [&](const std::array<double, 4>& point) {
-        Segment segment;
-        segment.from = {previous[kX], previous[kY], previous[kZ]};
-        segment.to = {point[kX], point[kY], point[kZ]};
-        const double length = std::hypot(point[kX] - previous[kX], point[kY] - previous[kY]);
-        segment.e_mm = move.kind == Move::Kind::kArc && total_length > 0 ? move.e_filament_mm * length / total_length
-                                                                         : move.e_filament_mm;
-        segment.width_mm = marker_width;  // NaN: computed once the layer height is known
-        segment.line = static_cast<std::uint32_t>(number);
-        segment.feature = feature;
-        previous = point;
-        if (length <= 0) return;
-        geometric.on_extrusion(segment, number, detector_warnings);
-        segments.push_back(segment);
-      });
-      last_extrusion_line = number;
-    } else if (move.has_xyz_motion()) {
-      geometric.on_travel(move);
-    }
-  }
-  result.line_count = number;
-  result.end_line = last_extrusion_line > 0 ? last_extrusion_line + 1 : number + 1;
-  result.uses_firmware_retraction = machine.used_firmware_retraction();
-  result.out_of_bounds_count = machine.out_of_bounds_count();
-  result.first_out_of_bounds_line = machine.first_out_of_bounds_line();
-  result.warnings = machine.warnings();
-  result.warnings.insert(result.warnings.end(), detector_warnings.begin(), detector_warnings.end());
-  result.warning_count = machine.warning_count() + detector_warnings.size();
-
-  // Layers from the chosen detector.
-  if (!marker_layers.empty()) {
-    result.source = LayerSource::kMarkers;
-    for (const MarkerLayer& marker : marker_layers) {
-      Layer layer;
-      layer.start_line = marker.start_line;
-      layer.slicer_number = marker.number;
-      if (marker.z_mm) layer.z_mm = *marker.z_mm;
-      if (marker.height_mm) layer.height_mm = *marker.height_mm;
-      result.layers.push_back(layer);
-    }
-  } else {
-    result.source = LayerSource::kGeometry;
-    result.dialect = MarkerDialect::kNone;
-    for (const GeometricLayer& geometric_layer : geometric.layers()) {
-      Layer layer;
-      layer.start_line = geometric_layer.start_line;
-      layer.z_mm = geometric_layer.z_mm;
-      result.layers.push_back(layer);
-    }
-  }
-  for (std::size_t i = 0; i < result.layers.size(); ++i) result.layers[i].index = static_cast<int>(i);
-
-  // Assign segments to layers by line, then fill in Z, height, widths, boxes and fingerprints.
-  std::size_t s = 0;
-  for (; s < segments.size() && (result.layers.empty() || segments[s].line < result.layers[0].start_line); ++s) {
-    const Segment& segment = segments[s];
-    result.prime_bbox.add(segment.from[kX], segment.from[kY]);
-    result.prime_bbox.add(segment.to[kX], segment.to[kY]);
-    result.prime_top_z_mm = std::max({result.prime_top_z_mm, segment.from[kZ], segment.to[kZ]});
-    if (std::isnan(segments[s].width_mm)) segments[s].width_mm = 0.0;
-    ++result.prime_segment_count;
-  }
-  double top_z = result.prime_top_z_mm;
-  BedBox so_far;
-  double previous_z = 0.0;
-  for (std::size_t i = 0; i < result.layers.size(); ++i) {
-    Layer& layer = result.layers[i];
-    const std::size_t next_start = i + 1 < result.layers.size() ? result.layers[i + 1].start_line : SIZE_MAX;
-    layer.segment_begin = s;
-    std::uint64_t hash = 1469598103934665603ULL;
-    for (; s < segments.size() && segments[s].line < next_start; ++s) {
-      Segment& segment = segments[s];
-      if (std::isnan(layer.extrusion_z_mm)) layer.extrusion_z_mm = segment.to[kZ];
-      layer.bbox.add(segment.from[kX], segment.from[kY]);
-      layer.bbox.add(segment.to[kX], segment.to[kY]);
-      layer.extruded_mm += segment.e_mm;
-      layer.last_extrusion_line = segment.line;
-      top_z = std::max({top_z, segment.from[kZ], segment.to[kZ]});
-    }
-    layer.segment_end = s;
-    layer.segment_count = layer.segment_end - layer.segment_begin;
-    if (std::isnan(layer.z_mm)) layer.z_mm = layer.extrusion_z_mm;
-    if (!(layer.height_mm > 0)) {
-      layer.height_mm = std::isnan(layer.z_mm) ? 0.0 : layer.z_mm - previous_z;
-    }
-    if (!std::isnan(layer.z_mm)) previous_z = layer.z_mm;
-    const double height_for_width = layer.height_mm > 0 ? layer.height_mm : 0.2;
-    for (std::size_t k = layer.segment_begin; k < layer.segment_end; ++k) {
-      Segment& segment = segments[k];
-      if (std::isnan(segment.width_mm)) {
-        const double length = std::hypot(segment.to[kX] - segment.from[kX], segment.to[kY] - segment.from[kY]);
-        segment.width_mm = bead_width_mm(segment.e_mm, length, height_for_width, profile.filament_diameter_mm);
-      }
-      for (double v : segment.from) hash = fnv_mix(hash, v);
-      for (double v : segment.to) hash = fnv_mix(hash, v);
-      hash = fnv_mix(hash, segment.e_mm);
-      hash = fnv_mix(hash, segment.width_mm);
-      hash = fnv_mix(hash, static_cast<double>(segment.feature));
-    }
-    layer.fingerprint = hash;
-    so_far.add(layer.bbox);
-    layer.bbox_so_far = so_far;
-    layer.top_z_so_far_mm = top_z;
-    result.total_extruded_mm += layer.extruded_mm;
-  }
-  result.print_bbox = so_far;
-  result.top_z_mm = top_z;
+  std::vector<Segment>& segments = scanner.segments();
+  const std::size_t first_layer_segment = add_prime_segments(segments, result);
+  fill_layers(segments, first_layer_segment, profile.filament_diameter_mm, result);
   if (options.keep_segments) result.segments = std::move(segments);
   return result;
 }
