@@ -169,159 +169,205 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
   return result;
 }
 
-NeutralityReport verify_injection(std::string_view original, std::string_view injected, const MachineProfile& profile,
-                                  const ScanPlanOptions& plan) {
-  NeutralityReport report;
-  auto problem = [&](std::string text) {
-    if (report.problems.size() < 50) report.problems.push_back(std::move(text));
-  };
-  std::vector<std::string_view> injected_lines;
-  {
+namespace {
+
+// verify_injection's walk: the original and the injected file side by side, each run through its own Machine.
+// Between two original lines the injected file may hold @layerscan blocks; each must be a self-contained scan
+// that leaves the machine state as it found it.
+class NeutralityWalk {
+ public:
+  static constexpr double kTolerance = 1e-6;
+
+  NeutralityWalk(std::string_view injected, const MachineProfile& profile, const ScanPlanOptions& plan,
+                 NeutralityReport& report)
+      : profile_(profile), plan_(plan), report_(report), reference_(profile), candidate_(profile) {
     LineSplitter splitter(injected);
     std::string_view view;
     std::size_t number = 0;
-    while (splitter.next(view, number)) injected_lines.push_back(view);
+    while (splitter.next(view, number)) injected_lines_.push_back(view);
+    report_.lowest_clearance_mm = std::numeric_limits<double>::infinity();
   }
-  Machine reference(profile);  // runs the original
-  Machine candidate(profile);  // runs the injected file
-  Line line;
-  Line other;
-  std::size_t j = 0;   // index into injected_lines
-  double top_z = 0.0;  // highest extrusion so far (priming included)
-  bool have_top = false;
-  report.lowest_clearance_mm = std::numeric_limits<double>::infinity();
-  std::set<std::string> scanned_layers;
-  constexpr double kTolerance = 1e-6;
 
-  auto run_blocks = [&](std::size_t before_line) {
-    while (j < injected_lines.size()) {
-      parse_line(injected_lines[j], other);
-      const auto begin = marker_field(other, "layer");
-      if (!(other.kind == LineKind::kHostCommand && other.name == kMarkerCommand &&
-            other.arguments.rfind("begin", 0) == 0 && begin)) {
+  void problem(std::string text) {
+    if (report_.problems.size() < 50) report_.problems.push_back(std::move(text));
+  }
+
+  // Every original line must come through unchanged, and run the same in both machines.
+  void walk(std::string_view original) {
+    LineSplitter splitter(original);
+    std::string_view view;
+    std::size_t number = 0;
+    while (splitter.next(view, number)) {
+      run_blocks(number);
+      if (j_ >= injected_lines_.size() || injected_lines_[j_] != view) {
+        problem("original line " + std::to_string(number) + " is missing or changed in the injected file");
+        break;
+      }
+      ++j_;
+      parse_line(view, line_);
+      const Move& move = reference_.execute(line_, number);
+      if ((move.kind == Move::Kind::kLinear || move.kind == Move::Kind::kArc) && move.e_filament_mm > 0 &&
+          (move.from[kX] != move.to[kX] || move.from[kY] != move.to[kY] || move.kind == Move::Kind::kArc)) {
+        top_z_ = have_top_ ? std::max({top_z_, move.from[kZ], move.to[kZ]}) : std::max(move.from[kZ], move.to[kZ]);
+        have_top_ = true;
+      }
+      candidate_.execute(line_, number);
+    }
+    run_blocks(number + 1);
+    if (j_ < injected_lines_.size()) problem("injected file has extra lines after the original's end");
+    const std::string final_differences = describe_differences(reference_.state(), candidate_.state());
+    if (!final_differences.empty()) problem("end of file: state differs: " + final_differences);
+  }
+
+  std::size_t scanned_layer_count() const { return scanned_layers_.size(); }
+
+ private:
+  // The blocks at the injected file's current line, before the original's line before_line.
+  void run_blocks(std::size_t before_line) {
+    while (j_ < injected_lines_.size()) {
+      parse_line(injected_lines_[j_], other_);
+      const auto begin = marker_field(other_, "layer");
+      if (!(other_.kind == LineKind::kHostCommand && other_.name == kMarkerCommand &&
+            other_.arguments.rfind("begin", 0) == 0 && begin)) {
         return;
       }
-      ++report.block_count;
-      const std::string layer(*begin);
-      const std::size_t declared_steps =
-          static_cast<std::size_t>(std::atoll(std::string(marker_field(other, "steps").value_or("0")).c_str()));
-      std::size_t snapshots = 0;
-      const std::size_t block_start = j + 1;
-      ++j;
-      bool closed = false;
-      const MachineState& resume = reference.state();
-      while (j < injected_lines.size()) {
-        parse_line(injected_lines[j], other);
-        const std::size_t injected_number = j + 1;
-        ++j;
-        if (other.kind == LineKind::kHostCommand && other.name == kMarkerCommand) {
-          if (other.arguments.rfind("end", 0) == 0) {
-            closed = true;
-            break;
-          }
-          if (other.arguments.rfind("snapshot", 0) == 0) {
-            ++snapshots;
-            if (marker_field(other, "layer") != std::string_view(layer)) {
-              problem("injected line " + std::to_string(injected_number) + ": snapshot marker of another layer");
-            }
-            if (!marker_field(other, "step") || !marker_field(other, "x") || !marker_field(other, "z")) {
-              problem("injected line " + std::to_string(injected_number) + ": snapshot marker without step/position");
-            }
-          }
-          continue;
-        }
-        if (other.kind == LineKind::kInvalid) {
-          problem("injected line " + std::to_string(injected_number) + ": block line is not valid G-code");
-        }
-        const Move& move = candidate.execute(other, injected_number);
-        if (move.kind == Move::Kind::kNone) continue;
-        const bool xy = move.from[kX] != move.to[kX] || move.from[kY] != move.to[kY];
-        for (int axis = 0; axis < 2; ++axis) {
-          const double where = move.to[axis];
-          if (where < profile.bed_min_mm[axis] - kTolerance || where > profile.bed_max_mm[axis] + kTolerance) {
-            problem("injected line " + std::to_string(injected_number) + ": scan move leaves the bed");
-          }
-        }
-        if (move.to[kZ] > profile.max_z_mm + kTolerance) {
-          problem("injected line " + std::to_string(injected_number) + ": scan move above max Z");
-        }
-        if (move.e_filament_mm > 0 && xy) {
-          problem("injected line " + std::to_string(injected_number) + ": the block extrudes while moving");
-        }
-        if (xy) {
-          const double lowest = std::min(move.from[kZ], move.to[kZ]);
-          const double clearance = have_top ? lowest - top_z : lowest;
-          report.lowest_clearance_mm = std::min(report.lowest_clearance_mm, clearance);
-          if (have_top && clearance < plan.min_clearance_mm - 1e-3) {
-            problem("injected line " + std::to_string(injected_number) + ": XY move only " +
-                    format_fixed(clearance, 3) + " mm above the print");
-          }
-        } else if (move.to[kZ] < move.from[kZ]) {
-          // The only way down is straight down onto where the print left the head.
-          const double resume_x = resume.machine(kX);
-          const double resume_y = resume.machine(kY);
-          if (std::abs(move.to[kX] - resume_x) > kTolerance || std::abs(move.to[kY] - resume_y) > kTolerance ||
-              move.to[kZ] < resume.machine(kZ) - kTolerance) {
-            problem("injected line " + std::to_string(injected_number) + ": lowers Z away from the resume point");
-          }
-        }
-      }
-      if (!closed) problem("injected line " + std::to_string(block_start) + ": block without @layerscan end");
-      if (snapshots == 0 || snapshots != declared_steps) {
-        problem("injected line " + std::to_string(block_start) + ": " + std::to_string(snapshots) +
-                " snapshot markers for " + std::to_string(declared_steps) + " steps");
-      }
-      report.snapshot_count += snapshots;
-      if (layer != "reference" && snapshots > 0) scanned_layers.insert(layer);
-      const std::string differences = describe_differences(reference.state(), candidate.state());
-      if (!differences.empty()) {
-        problem("original line " + std::to_string(before_line) + ": state differs after the block: " + differences);
-      }
+      run_block(std::string(*begin), before_line);
     }
-  };
-
-  LineSplitter splitter(original);
-  std::string_view view;
-  std::size_t number = 0;
-  while (splitter.next(view, number)) {
-    run_blocks(number);
-    if (j >= injected_lines.size() || injected_lines[j] != view) {
-      problem("original line " + std::to_string(number) + " is missing or changed in the injected file");
-      break;
-    }
-    ++j;
-    parse_line(view, line);
-    const Move& move = reference.execute(line, number);
-    if ((move.kind == Move::Kind::kLinear || move.kind == Move::Kind::kArc) && move.e_filament_mm > 0 &&
-        (move.from[kX] != move.to[kX] || move.from[kY] != move.to[kY] || move.kind == Move::Kind::kArc)) {
-      top_z = have_top ? std::max({top_z, move.from[kZ], move.to[kZ]}) : std::max(move.from[kZ], move.to[kZ]);
-      have_top = true;
-    }
-    candidate.execute(line, number);
   }
-  run_blocks(number + 1);
-  if (j < injected_lines.size()) problem("injected file has extra lines after the original's end");
-  const std::string final_differences = describe_differences(reference.state(), candidate.state());
-  if (!final_differences.empty()) problem("end of file: state differs: " + final_differences);
 
-  // The layers themselves: same count, Z, segments and E.
+  // One block, from its begin marker (the current line) to its end marker.
+  void run_block(const std::string& layer, std::size_t before_line) {
+    ++report_.block_count;
+    const std::size_t declared_steps =
+        static_cast<std::size_t>(std::atoll(std::string(marker_field(other_, "steps").value_or("0")).c_str()));
+    std::size_t snapshots = 0;
+    const std::size_t block_start = j_ + 1;
+    ++j_;
+    bool closed = false;
+    const MachineState& resume = reference_.state();
+    while (j_ < injected_lines_.size()) {
+      parse_line(injected_lines_[j_], other_);
+      const std::size_t injected_number = j_ + 1;
+      ++j_;
+      if (other_.kind == LineKind::kHostCommand && other_.name == kMarkerCommand) {
+        if (other_.arguments.rfind("end", 0) == 0) {
+          closed = true;
+          break;
+        }
+        if (other_.arguments.rfind("snapshot", 0) == 0) {
+          ++snapshots;
+          check_snapshot_marker(layer, injected_number);
+        }
+        continue;
+      }
+      if (other_.kind == LineKind::kInvalid) {
+        problem("injected line " + std::to_string(injected_number) + ": block line is not valid G-code");
+      }
+      const Move& move = candidate_.execute(other_, injected_number);
+      if (move.kind != Move::Kind::kNone) check_block_move(move, injected_number, resume);
+    }
+    if (!closed) problem("injected line " + std::to_string(block_start) + ": block without @layerscan end");
+    if (snapshots == 0 || snapshots != declared_steps) {
+      problem("injected line " + std::to_string(block_start) + ": " + std::to_string(snapshots) +
+              " snapshot markers for " + std::to_string(declared_steps) + " steps");
+    }
+    report_.snapshot_count += snapshots;
+    if (layer != "reference" && snapshots > 0) scanned_layers_.insert(layer);
+    const std::string differences = describe_differences(reference_.state(), candidate_.state());
+    if (!differences.empty()) {
+      problem("original line " + std::to_string(before_line) + ": state differs after the block: " + differences);
+    }
+  }
+
+  // A snapshot marker (in other_) names its block's layer, its step and the position.
+  void check_snapshot_marker(const std::string& layer, std::size_t injected_number) {
+    if (marker_field(other_, "layer") != std::string_view(layer)) {
+      problem("injected line " + std::to_string(injected_number) + ": snapshot marker of another layer");
+    }
+    if (!marker_field(other_, "step") || !marker_field(other_, "x") || !marker_field(other_, "z")) {
+      problem("injected line " + std::to_string(injected_number) + ": snapshot marker without step/position");
+    }
+  }
+
+  // A block's move stays on the bed and below max Z, does not extrude, keeps its clearance above the print in
+  // XY, and goes down only straight onto the resume point.
+  void check_block_move(const Move& move, std::size_t injected_number, const MachineState& resume) {
+    const bool xy = move.from[kX] != move.to[kX] || move.from[kY] != move.to[kY];
+    for (int axis = 0; axis < 2; ++axis) {
+      const double where = move.to[axis];
+      if (where < profile_.bed_min_mm[axis] - kTolerance || where > profile_.bed_max_mm[axis] + kTolerance) {
+        problem("injected line " + std::to_string(injected_number) + ": scan move leaves the bed");
+      }
+    }
+    if (move.to[kZ] > profile_.max_z_mm + kTolerance) {
+      problem("injected line " + std::to_string(injected_number) + ": scan move above max Z");
+    }
+    if (move.e_filament_mm > 0 && xy) {
+      problem("injected line " + std::to_string(injected_number) + ": the block extrudes while moving");
+    }
+    if (xy) {
+      const double lowest = std::min(move.from[kZ], move.to[kZ]);
+      const double clearance = have_top_ ? lowest - top_z_ : lowest;
+      report_.lowest_clearance_mm = std::min(report_.lowest_clearance_mm, clearance);
+      if (have_top_ && clearance < plan_.min_clearance_mm - 1e-3) {
+        problem("injected line " + std::to_string(injected_number) + ": XY move only " + format_fixed(clearance, 3) +
+                " mm above the print");
+      }
+    } else if (move.to[kZ] < move.from[kZ]) {
+      // The only way down is straight down onto where the print left the head.
+      const double resume_x = resume.machine(kX);
+      const double resume_y = resume.machine(kY);
+      if (std::abs(move.to[kX] - resume_x) > kTolerance || std::abs(move.to[kY] - resume_y) > kTolerance ||
+          move.to[kZ] < resume.machine(kZ) - kTolerance) {
+        problem("injected line " + std::to_string(injected_number) + ": lowers Z away from the resume point");
+      }
+    }
+  }
+
+  const MachineProfile& profile_;
+  const ScanPlanOptions& plan_;
+  NeutralityReport& report_;
+  std::vector<std::string_view> injected_lines_;
+  Machine reference_;  // runs the original
+  Machine candidate_;  // runs the injected file
+  Line line_;
+  Line other_;
+  std::size_t j_ = 0;   // index into injected_lines_
+  double top_z_ = 0.0;  // highest extrusion so far (priming included)
+  bool have_top_ = false;
+  std::set<std::string> scanned_layers_;
+};
+
+// The layers themselves, original against injected: same count, Z, segments and E, and the same priming.
+void compare_layers(std::string_view original, std::string_view injected, const MachineProfile& profile,
+                    NeutralityReport& report, NeutralityWalk& walk) {
   const PrintAnalysis a = analyze_print(original, profile, AnalysisOptions{{}, {}, false});
   const PrintAnalysis b = analyze_print(injected, profile, AnalysisOptions{{}, {}, false});
   report.layer_count = a.layers.size();
   if (a.layers.size() != b.layers.size()) {
-    problem("layer count differs: " + std::to_string(a.layers.size()) + " vs " + std::to_string(b.layers.size()));
+    walk.problem("layer count differs: " + std::to_string(a.layers.size()) + " vs " + std::to_string(b.layers.size()));
   } else {
     for (std::size_t i = 0; i < a.layers.size(); ++i) {
       const Layer& x = a.layers[i];
       const Layer& y = b.layers[i];
       if (x.segment_count != y.segment_count || x.fingerprint != y.fingerprint || x.extruded_mm != y.extruded_mm ||
           !(x.z_mm == y.z_mm || (std::isnan(x.z_mm) && std::isnan(y.z_mm)))) {
-        problem("layer " + std::to_string(i) + ": extrusion differs after injection");
+        walk.problem("layer " + std::to_string(i) + ": extrusion differs after injection");
       }
     }
   }
-  if (a.prime_segment_count != b.prime_segment_count) problem("priming differs after injection");
-  report.scanned_layer_count = scanned_layers.size();
+  if (a.prime_segment_count != b.prime_segment_count) walk.problem("priming differs after injection");
+}
+
+}  // namespace
+
+NeutralityReport verify_injection(std::string_view original, std::string_view injected, const MachineProfile& profile,
+                                  const ScanPlanOptions& plan) {
+  NeutralityReport report;
+  NeutralityWalk walk(injected, profile, plan, report);
+  walk.walk(original);
+  compare_layers(original, injected, profile, report, walk);
+  report.scanned_layer_count = walk.scanned_layer_count();
   if (!std::isfinite(report.lowest_clearance_mm)) report.lowest_clearance_mm = 0.0;
   report.neutral = report.problems.empty();
   return report;
