@@ -17,6 +17,160 @@ std::string feed(double mm_s) {
 }
 std::string mm(double value) { return format_fixed(value, 3); }
 
+// Why no block can be planned from this state for this request; nullptr when one can.
+const char* scan_precondition_problem(const MachineState& state, const ScanRequest& request) {
+  if (!state.all_homed()) return "axes not homed";
+  if (!state.xyz_known() || !state.position_known[kE] || !state.offset_known[kX] || !state.offset_known[kY] ||
+      !state.offset_known[kZ]) {
+    return "head position unknown";
+  }
+  if (request.region.empty()) return "nothing printed to scan";
+  return nullptr;
+}
+
+// Scan height: above everything printed, never below where the head already is, never above max Z. Sets
+// block.scan_z_mm (rounded to the micrometre, neither lower than wanted nor above max Z), or block.problem.
+bool choose_scan_height(const MachineState& state, const ScanRequest& request, const MachineProfile& profile,
+                        const ScanPlanOptions& options, ScanBlock& block) {
+  const double current_z = state.machine(kZ);
+  const double max_z = std::min(profile.max_z_mm, profile.travel_max_mm[kZ]);
+  double wanted_z = request.top_z_mm + options.clearance_mm;
+  if (options.fixed_camera_height_mm > 0) {
+    const double fixed_z = options.fixed_camera_height_mm - options.camera_above_nozzle_mm;
+    if (fixed_z >= request.top_z_mm + options.min_clearance_mm) wanted_z = fixed_z;
+  }
+  double scan_z = std::max(wanted_z, current_z);
+  if (scan_z > max_z) {
+    if (max_z >= request.top_z_mm + options.min_clearance_mm && max_z >= current_z) {
+      scan_z = max_z;
+    } else {
+      block.problem = "not enough room below max Z to scan above the print";
+      return false;
+    }
+  }
+  block.scan_z_mm = std::round(scan_z * 1000.0) / 1000.0;
+  if (block.scan_z_mm < scan_z) block.scan_z_mm += 0.001;                              // rounding must not go lower...
+  if (block.scan_z_mm > max_z) block.scan_z_mm = std::floor(max_z * 1000.0) / 1000.0;  // ...nor above max Z
+  return true;
+}
+
+// Steps on a global grid: multiples of step_mm, or for every other layer scan (staggered) the points halfway
+// between them, so that successive scans sample the scan axis at step_mm / 2 between them. Passes side by side
+// across the scan axis, each centred on its share of the region; alternate directions. Steps the nozzle cannot
+// reach on the bed are left out (block.clipped).
+void plan_scan_steps(const ScanRequest& request, const MachineProfile& profile, const ScanPlanOptions& options,
+                     ScanBlock& block) {
+  const int a = options.scan_axis;
+  const double phase = options.stagger_steps && request.layer_index >= 0 && request.scan_number % 2 != 0 ? 0.5 : 0.0;
+  const int c = a == kX ? kY : kX;
+  const double region_min[2] = {request.region.min_x, request.region.min_y};
+  const double region_max[2] = {request.region.max_x, request.region.max_y};
+  const double low = region_min[a] - options.margin_mm;
+  const double high = region_max[a] + options.margin_mm;
+  const long long first = static_cast<long long>(std::floor(low / options.step_mm - phase + 1e-9));
+  const long long last = static_cast<long long>(std::ceil(high / options.step_mm - phase - 1e-9));
+  const double bed_min[2] = {profile.bed_min_mm[0], profile.bed_min_mm[1]};
+  const double bed_max[2] = {profile.bed_max_mm[0], profile.bed_max_mm[1]};
+  const double across = region_max[c] - region_min[c];
+  const int passes =
+      options.pass_width_mm > 0 ? std::max(1, static_cast<int>(std::ceil(across / options.pass_width_mm - 1e-9))) : 1;
+  for (int pass = 0; pass < passes; ++pass) {
+    const double cross_centre = region_min[c] + across * (pass + 0.5) / passes;
+    double nozzle_cross = cross_centre - options.laser_offset_mm[c];
+    if (nozzle_cross < bed_min[c] || nozzle_cross > bed_max[c]) {
+      nozzle_cross = std::clamp(nozzle_cross, bed_min[c], bed_max[c]);
+      block.clipped = true;
+    }
+    for (long long n = 0; n <= last - first && n < 100000; ++n) {
+      const long long k = pass % 2 == 0 ? first + n : last - n;
+      const double laser = (static_cast<double>(k) + phase) * options.step_mm;
+      const double nozzle = laser - options.laser_offset_mm[a];
+      if (nozzle < bed_min[a] - 1e-9 || nozzle > bed_max[a] + 1e-9) {
+        block.clipped = true;
+        continue;
+      }
+      ScanStep step;
+      step.index = static_cast<int>(block.steps.size());
+      step.nozzle_mm[a] = nozzle;
+      step.nozzle_mm[c] = nozzle_cross;
+      step.laser_mm[a] = laser;
+      step.laser_mm[c] = nozzle_cross + options.laser_offset_mm[c];
+      block.steps.push_back(step);
+    }
+  }
+}
+
+// The retraction the block adds (and undoes at its end): what is not retracted already.
+struct BlockRetraction {
+  bool firmware = false;  // G10 ... G11
+  double mm = 0.0;        // G1 E-mm ... G1 E+mm
+};
+
+BlockRetraction write_retraction(const MachineState& state, const MachineProfile& profile,
+                                 bool uses_firmware_retraction, std::vector<std::string>& out) {
+  BlockRetraction retraction;
+  if (uses_firmware_retraction) {
+    if (!state.firmware_retracted) {
+      out.push_back("G10");
+      retraction.firmware = true;
+    }
+  } else {
+    retraction.mm = std::max(0.0, profile.retract_length_mm - state.retracted_mm);
+    const std::string retract_text = format_fixed(retraction.mm, 5);
+    if (retract_text != "0") {
+      retraction.mm = std::stod(retract_text);  // exactly what the firmware (and the model) will read
+      out.push_back("G1 E-" + retract_text + " " + feed(profile.retract_feedrate_mm_s));
+    } else {
+      retraction.mm = 0.0;
+    }
+  }
+  return retraction;
+}
+
+// Per step: the move there (the first step of a pass is a travel move, to the start or across to the next
+// pass), the settle time, M400 and the snapshot marker.
+void write_scan_steps(const MachineState& state, const ScanRequest& request, const ScanPlanOptions& options,
+                      const std::string& layer_name, double travel, double step_feed, ScanBlock& block) {
+  const int c = options.scan_axis == kX ? kY : kX;
+  auto logical = [&](int axis, double machine) { return machine - state.offset[axis]; };
+  std::vector<std::string>& out = block.lines;
+  const std::string scan_z_text = mm(block.scan_z_mm);
+  for (const ScanStep& step : block.steps) {
+    const bool starts_pass =
+        step.index == 0 || step.nozzle_mm[c] != block.steps[static_cast<std::size_t>(step.index) - 1].nozzle_mm[c];
+    out.push_back("G1 X" + mm(logical(kX, step.nozzle_mm[0])) + " Y" + mm(logical(kY, step.nozzle_mm[1])) + " " +
+                  feed(starts_pass ? travel : step_feed));
+    if (options.settle_ms > 0) out.push_back("G4 P" + format_fixed(options.settle_ms, 0));
+    out.push_back("M400");
+    out.push_back("@layerscan snapshot layer=" + layer_name + " step=" + std::to_string(step.index) +
+                  " x=" + mm(step.nozzle_mm[0]) + " y=" + mm(step.nozzle_mm[1]) + " z=" + scan_z_text +
+                  " laser_x=" + mm(step.laser_mm[0]) + " laser_y=" + mm(step.laser_mm[1]) +
+                  " camera_x=" + mm(step.nozzle_mm[0] + options.camera_offset_mm[0]) +
+                  " camera_y=" + mm(step.nozzle_mm[1] + options.camera_offset_mm[1]) + " camera_height=" +
+                  mm(block.scan_z_mm + options.camera_above_nozzle_mm) + " layer_z=" + mm(request.layer_z_mm));
+  }
+}
+
+// Back to where the print left off and as it left it: E exactly, then the modes and the feedrate.
+void write_unretract_and_modes(const MachineState& state, const MachineProfile& profile,
+                               const BlockRetraction& retraction, std::vector<std::string>& out) {
+  if (retraction.firmware) out.push_back("G11");
+  if (retraction.mm > 0) {
+    out.push_back("G1 E" + format_fixed(retraction.mm, 5) + " " + feed(profile.unretract_feedrate_mm_s));
+    // (e - r) + r can differ from e in the last bit: set E back exactly where the file expects it.
+    if ((state.position[kE] - retraction.mm) + retraction.mm != state.position[kE]) {
+      out.push_back("G92 E" + format_exact(state.position[kE]));
+    }
+  }
+  // Restore the modes exactly (under Marlin's rule G90/G91 also clears our M83 unless the file had its own).
+  out.push_back(state.absolute_xyz ? "G90" : "G91");
+  const bool restore_e_flag = profile.e_mode_rule != ExtruderModeRule::kMarlin || state.e_override;
+  if (restore_e_flag) out.push_back(state.e_relative_flag ? "M83" : "M82");
+  if (state.inches) out.push_back("G20");
+  const double feedrate_in_units = state.inches ? state.feedrate_mm_min / 25.4 : state.feedrate_mm_min;
+  out.push_back("G1 F" + format_exact(feedrate_in_units));
+}
+
 }  // namespace
 
 bool ScanSchedule::selects(int layer_index, int layer_count, double z_mm, double last_scanned_z_mm) const {
@@ -104,155 +258,40 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
                           const ScanPlanOptions& options, bool uses_firmware_retraction) {
   ScanBlock block;
   const std::string layer_name = request.layer_index < 0 ? "reference" : std::to_string(request.layer_index);
-  if (!state.all_homed()) {
-    block.problem = "axes not homed";
+  if (const char* problem = scan_precondition_problem(state, request)) {
+    block.problem = problem;
     return block;
   }
-  if (!state.xyz_known() || !state.position_known[kE] || !state.offset_known[kX] || !state.offset_known[kY] ||
-      !state.offset_known[kZ]) {
-    block.problem = "head position unknown";
-    return block;
-  }
-  if (request.region.empty()) {
-    block.problem = "nothing printed to scan";
-    return block;
-  }
-
-  // Scan height: above everything printed, never below where the head already is, never above max Z.
-  const double current_z = state.machine(kZ);
-  const double max_z = std::min(profile.max_z_mm, profile.travel_max_mm[kZ]);
-  double wanted_z = request.top_z_mm + options.clearance_mm;
-  if (options.fixed_camera_height_mm > 0) {
-    const double fixed_z = options.fixed_camera_height_mm - options.camera_above_nozzle_mm;
-    if (fixed_z >= request.top_z_mm + options.min_clearance_mm) wanted_z = fixed_z;
-  }
-  double scan_z = std::max(wanted_z, current_z);
-  if (scan_z > max_z) {
-    if (max_z >= request.top_z_mm + options.min_clearance_mm && max_z >= current_z) {
-      scan_z = max_z;
-    } else {
-      block.problem = "not enough room below max Z to scan above the print";
-      return block;
-    }
-  }
-  block.scan_z_mm = std::round(scan_z * 1000.0) / 1000.0;
-  if (block.scan_z_mm < scan_z) block.scan_z_mm += 0.001;                              // rounding must not go lower...
-  if (block.scan_z_mm > max_z) block.scan_z_mm = std::floor(max_z * 1000.0) / 1000.0;  // ...nor above max Z
-
-  // Steps on a global grid: multiples of step_mm, or for every other layer scan (staggered) the points halfway
-  // between them, so that successive scans sample the scan axis at step_mm / 2 between them.
-  const int a = options.scan_axis;
-  const double phase = options.stagger_steps && request.layer_index >= 0 && request.scan_number % 2 != 0 ? 0.5 : 0.0;
-  const int c = a == kX ? kY : kX;
-  const double region_min[2] = {request.region.min_x, request.region.min_y};
-  const double region_max[2] = {request.region.max_x, request.region.max_y};
-  const double low = region_min[a] - options.margin_mm;
-  const double high = region_max[a] + options.margin_mm;
-  const long long first = static_cast<long long>(std::floor(low / options.step_mm - phase + 1e-9));
-  const long long last = static_cast<long long>(std::ceil(high / options.step_mm - phase - 1e-9));
-  const double bed_min[2] = {profile.bed_min_mm[0], profile.bed_min_mm[1]};
-  const double bed_max[2] = {profile.bed_max_mm[0], profile.bed_max_mm[1]};
-  // Passes side by side across the scan axis, each centred on its share of the region; alternate directions.
-  const double across = region_max[c] - region_min[c];
-  const int passes =
-      options.pass_width_mm > 0 ? std::max(1, static_cast<int>(std::ceil(across / options.pass_width_mm - 1e-9))) : 1;
-  for (int pass = 0; pass < passes; ++pass) {
-    const double cross_centre = region_min[c] + across * (pass + 0.5) / passes;
-    double nozzle_cross = cross_centre - options.laser_offset_mm[c];
-    if (nozzle_cross < bed_min[c] || nozzle_cross > bed_max[c]) {
-      nozzle_cross = std::clamp(nozzle_cross, bed_min[c], bed_max[c]);
-      block.clipped = true;
-    }
-    for (long long n = 0; n <= last - first && n < 100000; ++n) {
-      const long long k = pass % 2 == 0 ? first + n : last - n;
-      const double laser = (static_cast<double>(k) + phase) * options.step_mm;
-      const double nozzle = laser - options.laser_offset_mm[a];
-      if (nozzle < bed_min[a] - 1e-9 || nozzle > bed_max[a] + 1e-9) {
-        block.clipped = true;
-        continue;
-      }
-      ScanStep step;
-      step.index = static_cast<int>(block.steps.size());
-      step.nozzle_mm[a] = nozzle;
-      step.nozzle_mm[c] = nozzle_cross;
-      step.laser_mm[a] = laser;
-      step.laser_mm[c] = nozzle_cross + options.laser_offset_mm[c];
-      block.steps.push_back(step);
-    }
-  }
+  if (!choose_scan_height(state, request, profile, options, block)) return block;
+  plan_scan_steps(request, profile, options, block);
   if (block.steps.empty()) {
     block.problem = "the laser cannot reach the printed region from inside the bed";
     return block;
   }
 
+  const double current_z = state.machine(kZ);
   const double travel = std::min(options.travel_feedrate_mm_s,
                                  std::min(profile.limits.max_feedrate_mm_s[kX], profile.limits.max_feedrate_mm_s[kY]));
   const double step_feed = std::min(options.step_feedrate_mm_s, travel);
   const double z_feed = std::min(options.z_feedrate_mm_s, profile.limits.max_feedrate_mm_s[kZ]);
   auto logical = [&](int axis, double machine) { return machine - state.offset[axis]; };
   std::vector<std::string>& out = block.lines;
-  const std::string scan_z_text = mm(block.scan_z_mm);
 
   out.push_back("@layerscan begin layer=" + layer_name + " z=" + mm(request.layer_z_mm) +
-                " steps=" + std::to_string(block.steps.size()) + " scan_z=" + scan_z_text);
+                " steps=" + std::to_string(block.steps.size()) + " scan_z=" + mm(block.scan_z_mm));
   if (state.inches) out.push_back("G21");
   out.push_back("G90");
   out.push_back("M83");  // relative E: the retraction is exact whatever the firmware's float E position is
-  // Retract only what is not retracted already.
-  bool firmware_retract = false;
-  double retract_mm = 0.0;
-  if (uses_firmware_retraction) {
-    if (!state.firmware_retracted) {
-      out.push_back("G10");
-      firmware_retract = true;
-    }
-  } else {
-    retract_mm = std::max(0.0, profile.retract_length_mm - state.retracted_mm);
-    const std::string retract_text = format_fixed(retract_mm, 5);
-    if (retract_text != "0") {
-      retract_mm = std::stod(retract_text);  // exactly what the firmware (and the model) will read
-      out.push_back("G1 E-" + retract_text + " " + feed(profile.retract_feedrate_mm_s));
-    } else {
-      retract_mm = 0.0;
-    }
-  }
+  const BlockRetraction retraction = write_retraction(state, profile, uses_firmware_retraction, out);
   if (block.scan_z_mm > current_z) {
     out.push_back("G1 Z" + mm(logical(kZ, block.scan_z_mm)) + " " + feed(z_feed));
   }
-  for (const ScanStep& step : block.steps) {
-    // The first step of a pass is a travel move (to the start, or across to the next pass).
-    const bool starts_pass =
-        step.index == 0 || step.nozzle_mm[c] != block.steps[static_cast<std::size_t>(step.index) - 1].nozzle_mm[c];
-    out.push_back("G1 X" + mm(logical(kX, step.nozzle_mm[0])) + " Y" + mm(logical(kY, step.nozzle_mm[1])) + " " +
-                  feed(starts_pass ? travel : step_feed));
-    if (options.settle_ms > 0) out.push_back("G4 P" + format_fixed(options.settle_ms, 0));
-    out.push_back("M400");
-    out.push_back("@layerscan snapshot layer=" + layer_name + " step=" + std::to_string(step.index) +
-                  " x=" + mm(step.nozzle_mm[0]) + " y=" + mm(step.nozzle_mm[1]) + " z=" + scan_z_text +
-                  " laser_x=" + mm(step.laser_mm[0]) + " laser_y=" + mm(step.laser_mm[1]) +
-                  " camera_x=" + mm(step.nozzle_mm[0] + options.camera_offset_mm[0]) +
-                  " camera_y=" + mm(step.nozzle_mm[1] + options.camera_offset_mm[1]) + " camera_height=" +
-                  mm(block.scan_z_mm + options.camera_above_nozzle_mm) + " layer_z=" + mm(request.layer_z_mm));
-  }
+  write_scan_steps(state, request, options, layer_name, travel, step_feed, block);
   // Return at the scan height, then straight down to where the print left off.
   out.push_back("G1 X" + format_exact(state.position[kX]) + " Y" + format_exact(state.position[kY]) + " " +
                 feed(travel));
   if (block.scan_z_mm > current_z) out.push_back("G1 Z" + format_exact(state.position[kZ]) + " " + feed(z_feed));
-  if (firmware_retract) out.push_back("G11");
-  if (retract_mm > 0) {
-    out.push_back("G1 E" + format_fixed(retract_mm, 5) + " " + feed(profile.unretract_feedrate_mm_s));
-    // (e - r) + r can differ from e in the last bit: set E back exactly where the file expects it.
-    if ((state.position[kE] - retract_mm) + retract_mm != state.position[kE]) {
-      out.push_back("G92 E" + format_exact(state.position[kE]));
-    }
-  }
-  // Restore the modes exactly (under Marlin's rule G90/G91 also clears our M83 unless the file had its own).
-  out.push_back(state.absolute_xyz ? "G90" : "G91");
-  const bool restore_e_flag = profile.e_mode_rule != ExtruderModeRule::kMarlin || state.e_override;
-  if (restore_e_flag) out.push_back(state.e_relative_flag ? "M83" : "M82");
-  if (state.inches) out.push_back("G20");
-  const double feedrate_in_units = state.inches ? state.feedrate_mm_min / 25.4 : state.feedrate_mm_min;
-  out.push_back("G1 F" + format_exact(feedrate_in_units));
+  write_unretract_and_modes(state, profile, retraction, out);
   out.push_back("@layerscan end layer=" + layer_name);
   block.valid = true;
   return block;
