@@ -323,3 +323,25 @@ TEST_CASE("machine: an arc needing more chords than the cap is refused, not sile
   REQUIRE_FALSE(run.machine.warnings().empty());
   CHECK_THAT(run.machine.warnings().back().message, Catch::Contains("chords"));
 }
+
+TEST_CASE("machine: a malformed G line forgets the axes it names, after a line number and before a comment",
+          "[gcode][machine]") {
+  Run run;
+  run("G28");
+  run("G92 E0");
+  run("G1 X10 Y10 Z1 E1");
+  run("N7 g1 y1.2.3 ; X Z E in the comment");
+  CHECK(run.state().position_known[kX]);
+  CHECK_FALSE(run.state().position_known[kY]);
+  CHECK(run.state().position_known[kZ]);
+  CHECK(run.state().position_known[kE]);
+  CHECK(run.machine.warnings().back().message.find("; the axes it names are now unknown") != std::string::npos);
+  run("M104 X1.2.3 Z");  // not a G command: nothing is forgotten
+  CHECK(run.state().position_known[kX]);
+  CHECK(run.state().position_known[kZ]);
+  CHECK(run.machine.warnings().back().message.find("now unknown") == std::string::npos);
+  run("G1 Z1.2.3 e1");
+  CHECK(run.state().position_known[kX]);
+  CHECK_FALSE(run.state().position_known[kZ]);
+  CHECK_FALSE(run.state().position_known[kE]);
+}
