@@ -22,6 +22,29 @@ std::array<double, 4> axis_values(const ConfigNode& node, const std::string& key
   return fallback;
 }
 
+// The axes (X, Y, Z, E, either case) a malformed line names after its G, its ';' comment and a leading line
+// number left out; none when it is not a G command. The first 4096 bytes are looked at.
+std::array<bool, 4> axes_named_by_malformed_move(std::string_view raw) {
+  std::array<bool, 4> named{};
+  std::string_view code = raw.substr(0, std::min<std::size_t>(raw.size(), 4096));
+  if (const std::size_t semicolon = code.find(';'); semicolon != std::string_view::npos) {
+    code = code.substr(0, semicolon);
+  }
+  std::size_t start = code.find_first_not_of(" \t");
+  if (start != std::string_view::npos && (code[start] == 'N' || code[start] == 'n')) {
+    start = code.find_first_of(" \t", start);
+    if (start != std::string_view::npos) start = code.find_first_not_of(" \t", start);
+  }
+  if (start == std::string_view::npos || (code[start] != 'G' && code[start] != 'g')) return named;
+  for (int axis = 0; axis < 4; ++axis) {
+    const char upper = kAxisLetters[axis];
+    const char lower = static_cast<char>(upper - 'A' + 'a');
+    named[axis] =
+        code.find(upper, start + 1) != std::string_view::npos || code.find(lower, start + 1) != std::string_view::npos;
+  }
+  return named;
+}
+
 }  // namespace
 
 bool MachineState::e_relative(ExtruderModeRule rule) const {
@@ -613,28 +636,15 @@ const Move& Machine::execute(const Line& line, std::size_t line_number) {
     std::string message =
         std::string(line.problem) + " at column " + std::to_string(line.problem_column) + ": line not executed";
     // A malformed motion line may have moved a real firmware somewhere: forget the axes it names.
-    std::string_view code = line.raw.substr(0, std::min<std::size_t>(line.raw.size(), 4096));
-    if (const std::size_t semicolon = code.find(';'); semicolon != std::string_view::npos) {
-      code = code.substr(0, semicolon);
-    }
-    std::size_t start = code.find_first_not_of(" \t");
-    if (start != std::string_view::npos && (code[start] == 'N' || code[start] == 'n')) {
-      start = code.find_first_of(" \t", start);
-      if (start != std::string_view::npos) start = code.find_first_not_of(" \t", start);
-    }
-    if (start != std::string_view::npos && (code[start] == 'G' || code[start] == 'g')) {
-      bool lost = false;
-      for (int axis = 0; axis < 4; ++axis) {
-        const char upper = kAxisLetters[axis];
-        const char lower = static_cast<char>(upper - 'A' + 'a');
-        if (code.find(upper, start + 1) != std::string_view::npos ||
-            code.find(lower, start + 1) != std::string_view::npos) {
-          lose_position(axis, line_number);
-          lost = true;
-        }
+    const std::array<bool, 4> named = axes_named_by_malformed_move(line.raw);
+    bool lost = false;
+    for (int axis = 0; axis < 4; ++axis) {
+      if (named[axis]) {
+        lose_position(axis, line_number);
+        lost = true;
       }
-      if (lost) message += "; the axes it names are now unknown";
     }
+    if (lost) message += "; the axes it names are now unknown";
     warn(line_number, Warning::Kind::kMalformed, std::move(message));
     return move_;
   }
