@@ -320,12 +320,12 @@ inline std::size_t find_comment_start(std::string_view text) {
 inline bool read_comment(std::string_view text, std::size_t comment_start, Line& out) {
   const std::string_view comment = text.substr(comment_start + 1);
   bool plain = true;
-  for (const char c : comment) {
-    const unsigned char byte = static_cast<unsigned char>(c);
+  for (std::size_t i = 0; i < comment.size(); ++i) {
+    const unsigned char byte = static_cast<unsigned char>(comment[i]);
     if (!is_printable_ascii(byte) && byte != '\t') {
       plain = false;
       if (byte < 0x20 || byte == 0x7F) {
-        fail(out, "binary junk (control byte)", comment_start + 1 + static_cast<std::size_t>(&c - comment.data()));
+        fail(out, "binary junk (control byte)", comment_start + 1 + i);
         return false;
       }
     }

@@ -226,9 +226,9 @@ TEST_CASE("parser: quoted semicolons, checksums after spaces, line numbers and c
     CHECK(line.problem == c.problem);
     CHECK(line.problem_column == c.column);
   }
-  // A control byte in the comment. (Its column is wrong today, whatever the byte's place: the check takes the
-  // address of a copy of the byte. Pinned here only by its problem.)
+  // A control byte in the comment, named at its own column.
   line = parsed("G1 X1 ; bad \x01");
   CHECK(line.kind == LineKind::kInvalid);
   CHECK(line.problem == "binary junk (control byte)");
+  CHECK(line.problem_column == 13);
 }
