@@ -346,7 +346,7 @@ inspect::GridGeometry PrintJob::Impl::grid_for_layer(int layer, int& rows, int& 
 
 inspect::LayerInspectorOptions PrintJob::Impl::inspector_options() const {
   inspect::LayerInspectorOptions options;
-  options.expected.scan_axis = settings.injection.plan.scan_axis == gcode::kX ? 0 : 1;
+  options.expected.scan_axis = settings.injection.plan.scan_axis;
   options.expected.edge_tolerance_mm = std::max(0.4, settings.injection.plan.step_mm * 0.4);
   options.defects = settings.defects;
   options.defects.scan_step_mm = settings.injection.plan.step_mm;

@@ -676,7 +676,7 @@ nlohmann::json Service::Impl::calibration_json() const {
         {"laser_angle_deg", scanner.laser_angle_deg}}},
       {"scan",
        {{"step_mm", plan.step_mm},
-        {"scan_axis", std::string(1, scanner.scan_axis)},
+        {"scan_axis", std::string(to_string(scanner.scan_axis))},
         {"camera_offset_mm", {plan.camera_offset_mm[0], plan.camera_offset_mm[1]}},
         {"laser_offset_mm", {plan.laser_offset_mm[0], plan.laser_offset_mm[1]}},
         {"camera_above_nozzle_mm", plan.camera_above_nozzle_mm},

@@ -60,7 +60,7 @@ bool choose_scan_height(const MachineState& state, const ScanRequest& request, c
 // reach on the bed are left out (block.clipped).
 void plan_scan_steps(const ScanRequest& request, const MachineProfile& profile, const ScanPlanOptions& options,
                      ScanBlock& block) {
-  const int a = options.scan_axis;
+  const int a = index_of(options.scan_axis);
   const double phase = options.stagger_steps && request.layer_index >= 0 && request.scan_number % 2 != 0 ? 0.5 : 0.0;
   const int c = a == kX ? kY : kX;
   const double region_min[2] = {request.region.min_x, request.region.min_y};
@@ -131,7 +131,7 @@ BlockRetraction write_retraction(const MachineState& state, const MachineProfile
 // pass), the settle time, M400 and the snapshot marker.
 void write_scan_steps(const MachineState& state, const ScanRequest& request, const ScanPlanOptions& options,
                       const std::string& layer_name, double travel, double step_feed, ScanBlock& block) {
-  const int c = options.scan_axis == kX ? kY : kX;
+  const int c = index_of(across(options.scan_axis));
   auto logical = [&](int axis, double machine) { return machine - state.offset[axis]; };
   std::vector<std::string>& out = block.lines;
   const std::string scan_z_text = mm(block.scan_z_mm);
@@ -191,7 +191,6 @@ std::string ScanPlanOptions::check() const {
   if (!(step_mm >= 0.01)) problems << "step_mm must be at least 0.01; ";
   if (!(camera_above_nozzle_mm >= 0)) problems << "camera_above_nozzle_mm must not be negative; ";
   if (!(fixed_camera_height_mm >= 0)) problems << "fixed_camera_height_mm must not be negative (0 = off); ";
-  if (scan_axis != kX && scan_axis != kY) problems << "scan_axis must be x or y; ";
   if (!(margin_mm >= 0)) problems << "margin_mm must not be negative; ";
   if (!(pass_width_mm == 0 || pass_width_mm >= 1)) problems << "pass_width_mm must be 0 (one pass) or at least 1; ";
   if (!(travel_feedrate_mm_s > 0 && step_feedrate_mm_s > 0 && z_feedrate_mm_s > 0)) {
@@ -213,7 +212,7 @@ ScanPlanOptions ScanPlanOptions::from_config(const ConfigNode& node) {
   options.camera_above_nozzle_mm = node.number_in_or("camera_above_nozzle_mm", 0, 500, options.camera_above_nozzle_mm);
   options.fixed_camera_height_mm = node.number_in_or("fixed_camera_height_mm", 0, 1000, options.fixed_camera_height_mm);
   options.stagger_steps = node.boolean_or("stagger_steps", options.stagger_steps);
-  options.scan_axis = node.choice_or("scan_axis", {"x", "y"}, "x") == "x" ? kX : kY;
+  options.scan_axis = *parse_bed_axis(node.choice_or("scan_axis", {"x", "y"}, "x"));
   auto pair = [&](const std::string& key, std::array<double, 2> fallback) {
     if (auto values = node.numbers_if(key)) {
       if (values->size() != 2) node.fail(key, "expected [x, y]");

@@ -46,8 +46,8 @@ std::string DefectOptions::check() const {
   if (!(drift_threshold_mm > 0)) return "defects: drift_threshold_mm must be > 0";
   if (!(detached_fraction > 0 && detached_fraction <= 1)) return "defects: detached_fraction must be in (0, 1]";
   if (!(bed_level_mm >= 0)) return "defects: bed_level_mm must be >= 0";
-  if (!(scan_step_mm >= 0) || (scan_axis != 0 && scan_axis != 1)) {
-    return "defects: scan_step_mm must be >= 0 and scan_axis 0 (X) or 1 (Y)";
+  if (!(scan_step_mm >= 0)) {
+    return "defects: scan_step_mm must be >= 0";
   }
   if (!(under_extrusion_mm > 0) || !(under_extrusion_window_mm > 0) || !(min_under_extrusion_area_mm2 >= 0)) {
     return "defects: under_extrusion_mm > 0, under_extrusion_window_mm > 0 and min_under_extrusion_area_mm2 >= 0 "
@@ -248,8 +248,8 @@ std::vector<Defect> under_extrusion_regions(const cv::Mat1f& deviation, const cv
       }
     }
     const cv::Point span = low_to - low_from + cv::Point(1, 1);
-    const int along = options.scan_axis == 0 ? span.x : span.y;
-    const int across = options.scan_axis == 0 ? span.y : span.x;
+    const int along = options.scan_axis == BedAxis::kX ? span.x : span.y;
+    const int across = options.scan_axis == BedAxis::kX ? span.y : span.x;
     if (along < least_along || across < least_across) continue;
     defect.mean_deviation_mm = total / std::max<std::size_t>(region.cells.size(), 1);
     defects.push_back(defect);
@@ -281,9 +281,9 @@ std::optional<Defect> whole_surface_dip(const cv::Mat1f& deviation, const cv::Ma
 }  // namespace
 
 double ledge_off_walls(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv::Mat1b& part,
-                       const cv::Mat1b& checked, const cv::Mat1f& beyond_wall_mm, int axis,
+                       const cv::Mat1b& checked, const cv::Mat1f& beyond_wall_mm, BedAxis axis,
                        const DefectOptions& options) {
-  const bool rows_are_lines = axis == 0;
+  const bool rows_are_lines = axis == BedAxis::kX;
   const int lines = rows_are_lines ? measured.rows : measured.cols;
   const int length = rows_are_lines ? measured.cols : measured.rows;
   int part_lines = 0;
@@ -414,14 +414,14 @@ JudgementMasks judgement_masks(const ComparisonMaps& maps, const GridGeometry& g
   const int reach = std::max(1, static_cast<int>(std::lround(options.step_clearance_mm / grid.cell_mm)));
   cv::Mat1f jump = cv::max(jump_x, jump_y);
   cv::dilate(jump, jump, cv::Mat::ones(2 * reach + 1, 2 * reach + 1, CV_8U));
-  cv::Mat1f& along = options.scan_axis == 0 ? jump_x : jump_y;
-  const cv::Mat1f& across = options.scan_axis == 0 ? jump_y : jump_x;
+  cv::Mat1f& along = options.scan_axis == BedAxis::kX ? jump_x : jump_y;
+  const cv::Mat1f& across = options.scan_axis == BedAxis::kX ? jump_y : jump_x;
   // Along the scan axis a wall is placed to within half a step: the clearance grows by that much.
   const int reach_along = std::max(
       reach, static_cast<int>(std::lround((options.step_clearance_mm + options.scan_step_mm / 2) / grid.cell_mm)));
   cv::dilate(along, along,
-             options.scan_axis == 0 ? cv::Mat::ones(1, 2 * reach_along + 1, CV_8U)
-                                    : cv::Mat::ones(2 * reach_along + 1, 1, CV_8U));
+             options.scan_axis == BedAxis::kX ? cv::Mat::ones(1, 2 * reach_along + 1, CV_8U)
+                                              : cv::Mat::ones(2 * reach_along + 1, 1, CV_8U));
   for (int row = 0; row < surface.rows; ++row) {
     for (int column = 0; column < surface.cols; ++column) {
       if (masks.checked_or_not(row, column) == 0) continue;
@@ -485,8 +485,8 @@ Registration register_shift(const ComparisonMaps& maps, const cv::Mat1b& cells, 
   registration.explained_mm3 = (unshifted.cost - shift.cost) * registered_cells * (grid.cell_mm * grid.cell_mm);
   const Eigen::Vector2d offset = Eigen::Vector2d(shift.dx, shift.dy) * grid.cell_mm;
   // Along the scan axis the map holds one profile per step: an offset under a step is where the samples fell.
-  const double along = std::abs(options.scan_axis == 0 ? offset.x() : offset.y());
-  const double across = std::abs(options.scan_axis == 0 ? offset.y() : offset.x());
+  const double along = std::abs(options.scan_axis == BedAxis::kX ? offset.x() : offset.y());
+  const double across = std::abs(options.scan_axis == BedAxis::kX ? offset.y() : offset.x());
   const bool large_enough =
       offset.norm() >= options.min_shift_mm &&
       (across >= options.min_shift_mm || along >= std::max(options.min_shift_mm, options.scan_step_mm) - 1e-6);
@@ -499,8 +499,8 @@ Registration register_shift(const ComparisonMaps& maps, const cv::Mat1b& cells, 
 
 const cv::Mat1f& LayerShift::ledge_beyond(const ComparisonMaps& maps, const DefectOptions& options) const {
   static const cv::Mat1f none;
-  if (ledge_axis < 0) return none;
-  return ledge_axis == options.scan_axis ? maps.beyond_wall_mm : maps.beyond_wall_across_mm;
+  if (!ledge_axis) return none;
+  return *ledge_axis == options.scan_axis ? maps.beyond_wall_mm : maps.beyond_wall_across_mm;
 }
 
 LayerShift find_layer_shift(const ComparisonMaps& maps, const JudgementMasks& masks, const GridGeometry& grid,
@@ -515,10 +515,10 @@ LayerShift find_layer_shift(const ComparisonMaps& maps, const JudgementMasks& ma
   // Registration moves whole cells, and along the scan axis a cell is placed only to within a step: a shift along
   // it by less than a step shows instead as the ledge just off the walls facing the axis, or on slopes as the
   // model's slope times the shift. The deviation stays unshifted: neither the ledge nor such slopes are judged.
-  const auto on_axis = [](int axis, double offset) {
-    return axis == 0 ? Eigen::Vector2d(offset, 0.0) : Eigen::Vector2d(0.0, offset);
+  const auto on_axis = [](BedAxis axis, double offset) {
+    return axis == BedAxis::kX ? Eigen::Vector2d(offset, 0.0) : Eigen::Vector2d(0.0, offset);
   };
-  const auto try_ledge = [&](const cv::Mat1f& beyond, int axis) {
+  const auto try_ledge = [&](const cv::Mat1f& beyond, BedAxis axis) {
     if (shift.shifted || beyond.empty()) return;
     shift.ledge_offset_mm =
         ledge_off_walls(maps.measured_mm, maps.expected_mm, masks.part, masks.checked_or_not, beyond, axis, options);
@@ -545,7 +545,7 @@ LayerShift find_layer_shift(const ComparisonMaps& maps, const JudgementMasks& ma
   }
   // Across the scan axis registration places a shift to within a cell, but on a small part the cells near its walls,
   // which it leaves out, are most of what changed: the ledge off the walls facing that axis is then the shift.
-  try_ledge(maps.beyond_wall_across_mm, 1 - options.scan_axis);
+  try_ledge(maps.beyond_wall_across_mm, across(options.scan_axis));
   return shift;
 }
 

@@ -265,23 +265,23 @@ BedReference BedReference::from_json(const nlohmann::json& json, const std::stri
 
 // ---------------------------------------------------------------------------------------------------------------
 
-SurfaceSampler::SurfaceSampler(const GridGeometry& grid, int rows, int columns, double step_mm, int scan_axis,
+SurfaceSampler::SurfaceSampler(const GridGeometry& grid, int rows, int columns, double step_mm, BedAxis scan_axis,
                                double edge_mm)
     : grid_(grid), rows_(rows), columns_(columns), step_mm_(step_mm), scan_axis_(scan_axis), edge_mm_(edge_mm) {
-  if (rows <= 0 || columns <= 0 || !(grid.cell_mm > 0) || !(step_mm > 0) || (scan_axis != 0 && scan_axis != 1) ||
-      !(edge_mm > 0)) {
-    throw DataError("surface sampler: bad grid, step, scan axis or edge height");
+  if (rows <= 0 || columns <= 0 || !(grid.cell_mm > 0) || !(step_mm > 0) || !(edge_mm > 0)) {
+    throw DataError("surface sampler: bad grid, step or edge height");
   }
-  lines_.resize(static_cast<std::size_t>(scan_axis == 0 ? rows : columns));
+  lines_.resize(static_cast<std::size_t>(scan_axis == BedAxis::kX ? rows : columns));
 }
 
 void SurfaceSampler::add(const std::vector<Eigen::Vector3d>& points_mm) {
-  const int across = 1 - scan_axis_;
+  const int across = index_of(layerscan::across(scan_axis_));
   for (const auto& p : points_mm) {
     const int index = static_cast<int>(std::lround((p[across] - grid_.origin_mm[across]) / grid_.cell_mm));
     if (index < 0 || index >= static_cast<int>(lines_.size())) continue;
-    lines_[static_cast<std::size_t>(index)].push_back({static_cast<float>(p[scan_axis_]), static_cast<float>(p.x()),
-                                                       static_cast<float>(p.y()), static_cast<float>(p.z())});
+    lines_[static_cast<std::size_t>(index)].push_back({static_cast<float>(p[index_of(scan_axis_)]),
+                                                       static_cast<float>(p.x()), static_cast<float>(p.y()),
+                                                       static_cast<float>(p.z())});
     ++point_count_;
   }
   resolved_ = false;
@@ -295,8 +295,8 @@ void SurfaceSampler::resolve() const {
   x_mm_ = cv::Mat1f(rows_, columns_, kNaN);
   y_mm_ = cv::Mat1f(rows_, columns_, kNaN);
   edge_cells_ = 0;
-  const int along_cells = scan_axis_ == 0 ? columns_ : rows_;
-  const double origin = grid_.origin_mm[scan_axis_];
+  const int along_cells = scan_axis_ == BedAxis::kX ? columns_ : rows_;
+  const double origin = grid_.origin_mm[index_of(scan_axis_)];
   std::vector<Group> groups;
   for (std::size_t line = 0; line < lines_.size(); ++line) {
     std::vector<Sample> samples = lines_[line];
@@ -339,8 +339,8 @@ void SurfaceSampler::resolve() const {
       const bool wall = nearest->max_z_mm - nearest->min_z_mm > edge_mm_;
       const bool edge = other && std::abs(other->along_mm - centre) <= step_mm_ + 1e-6 &&
                         std::abs(other->z_mm - nearest->z_mm) > edge_mm_;
-      const int row = scan_axis_ == 0 ? static_cast<int>(line) : cell;
-      const int column = scan_axis_ == 0 ? cell : static_cast<int>(line);
+      const int row = scan_axis_ == BedAxis::kX ? static_cast<int>(line) : cell;
+      const int column = scan_axis_ == BedAxis::kX ? cell : static_cast<int>(line);
       if (wall || edge) {
         ++edge_cells_;
         continue;
@@ -503,8 +503,8 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
   cv::patchNaNs(top_or_bed = centre_top.clone(), 0.0);
   // Along the scan axis a sample is placed only to within half a step; across it, to within a cell.
   const int along = std::max(1, static_cast<int>(std::lround(options.edge_tolerance_mm / grid.cell_mm)));
-  const int rx = options.scan_axis == 0 ? along : 1;
-  const int ry = options.scan_axis == 0 ? 1 : along;
+  const int rx = options.scan_axis == BedAxis::kX ? along : 1;
+  const int ry = options.scan_axis == BedAxis::kX ? 1 : along;
   const cv::Mat kernel = cv::Mat::ones(2 * ry + 1, 2 * rx + 1, CV_8U);
   cv::Mat1f highest, lowest;
   cv::dilate(top_or_bed, highest, kernel);
@@ -536,10 +536,10 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
       const double laid = toolpaths.top_at(at.x(), at.y());
       if (!model_top) {
         if (std::isfinite(sample[0]) && options.beyond_wall_mm > 0) {
-          expected.beyond_wall_mm(row, column) = static_cast<float>(
-              distance_beyond_wall(model, centre_top, grid, row, column, at, z_printed_mm, options, options.scan_axis));
+          expected.beyond_wall_mm(row, column) = static_cast<float>(distance_beyond_wall(
+              model, centre_top, grid, row, column, at, z_printed_mm, options, index_of(options.scan_axis)));
           expected.beyond_wall_across_mm(row, column) = static_cast<float>(distance_beyond_wall(
-              model, centre_top, grid, row, column, at, z_printed_mm, options, 1 - options.scan_axis));
+              model, centre_top, grid, row, column, at, z_printed_mm, options, index_of(across(options.scan_axis))));
         }
         if (std::isfinite(laid)) {
           expected.expected_mm(row, column) = static_cast<float>(laid);
@@ -552,7 +552,7 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
       expected.footprint(row, column) = 255;
       if (std::isfinite(sample[0])) {
         expected.model_slope(row, column) =
-            static_cast<float>(slope_along_scan_axis(model, at, z_printed_mm, options.scan_axis));
+            static_cast<float>(slope_along_scan_axis(model, at, z_printed_mm, index_of(options.scan_axis)));
       }
       if (near_edge) {
         expected.expected_mm(row, column) = static_cast<float>(*model_top);

@@ -58,7 +58,6 @@ std::vector<bool> DefectTracker::add(const LayerResult& layer) {
 
 std::string LayerInspectorOptions::check() const {
   if (auto problem = defects.check(); !problem.empty()) return problem;
-  if (expected.scan_axis != 0 && expected.scan_axis != 1) return "inspection: the scan axis must be 0 (X) or 1 (Y)";
   if (std::isnan(bed_drift_limit_mm)) return "inspection: bed_drift_limit_mm must be a number";
   if (!(track_radius_mm >= 0)) return "inspection: track_radius_mm must be >= 0";
   return {};

@@ -59,7 +59,7 @@ void read_scanner(const ConfigNode& node, ScannerProfile& profile) {
   geometry.pixels_per_mm = node.number_in_or("pixels_per_mm", 0.01, 10000.0, geometry.pixels_per_mm);
   profile.step_mm = node.number_in_or("step_mm", 0.001, 100.0, profile.step_mm);
   const std::string axis = node.choice_or("scan_axis", {"x", "y"}, "x");
-  profile.scan_axis = axis[0];
+  profile.scan_axis = *parse_bed_axis(axis);
   profile.laser_colour = node.choice_or("laser_colour", kLaserColours, profile.laser_colour);
 }
 

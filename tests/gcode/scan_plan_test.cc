@@ -291,7 +291,7 @@ TEST_CASE("scan plan: options from the profile, with field-naming errors", "[gco
           "schedule": {"every_n_layers": 0, "every_mm": 2, "layers": [0, 4]}}})",
       "profile.json");
   const ScanPlanOptions options = ScanPlanOptions::from_config(root["scan_plan"]);
-  CHECK(options.scan_axis == kY);
+  CHECK(options.scan_axis == layerscan::BedAxis::kY);
   CHECK(options.step_mm == 0.5);
   CHECK(options.laser_offset_mm[1] == 35.0);
   CHECK(options.schedule.every_mm == 2.0);

@@ -108,7 +108,7 @@ TEST_CASE("registration strategies: a moved block by the whole model, a ledge by
     CHECK(shift.registration.model == ShiftModel::Whole);
     CHECK(shift.shift_mm.x() == Approx(1.0).margin(1e-9));
     CHECK(shift.shift_mm.y() == Approx(-0.6).margin(1e-9));
-    CHECK(shift.ledge_axis == -1);
+    CHECK_FALSE(shift.ledge_axis.has_value());
   }
   SECTION("the layers below moved by -0.6 mm in Y: a ledge along the -Y wall") {
     options.scan_step_mm = 1.0;
@@ -145,17 +145,17 @@ TEST_CASE("registration strategies: the ledge off the walls and the fit on slope
     maps.beyond_wall_mm = cv::Mat1f(200, 200, kNaN);
     maps.beyond_wall_mm(cv::Rect(150, 50, 1, 100)).setTo(0.3f);
     const JudgementMasks masks = judgement_masks(maps, kGrid, options);
-    CHECK(ledge_off_walls(maps.measured_mm, expected, masks.part, masks.checked_or_not, maps.beyond_wall_mm, 0,
-                          options) == Approx(0.3).margin(1e-6));
+    CHECK(ledge_off_walls(maps.measured_mm, expected, masks.part, masks.checked_or_not, maps.beyond_wall_mm,
+                          layerscan::BedAxis::kX, options) == Approx(0.3).margin(1e-6));
     const LayerShift shift = find_layer_shift(maps, masks, kGrid, options);
     CHECK(shift.shifted);
-    CHECK(shift.ledge_axis == 0);
+    CHECK(shift.ledge_axis == layerscan::BedAxis::kX);
     CHECK(shift.shift_mm.x() == Approx(0.3).margin(1e-6));
     CHECK(shift.ledge_beyond(maps, options).data == maps.beyond_wall_mm.data);
     // On a fifth of the lines or fewer it is a seam or a blob, not a ledge.
     maps.beyond_wall_mm(cv::Rect(150, 65, 1, 85)).setTo(kNaN);
-    CHECK(ledge_off_walls(maps.measured_mm, expected, masks.part, masks.checked_or_not, maps.beyond_wall_mm, 0,
-                          options) == 0.0);
+    CHECK(ledge_off_walls(maps.measured_mm, expected, masks.part, masks.checked_or_not, maps.beyond_wall_mm,
+                          layerscan::BedAxis::kX, options) == 0.0);
   }
   SECTION("a ramp of slope 0.5 read as moved by 0.6 mm along X") {
     cv::Mat1f expected(200, 200, kNaN), truth(200, 200, kNaN), slope(200, 200, kNaN);

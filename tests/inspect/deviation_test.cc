@@ -202,7 +202,7 @@ TEST_CASE("a shift along the scan axis counts from one scan step on", "[deviatio
   const auto expected = expected_block(5.0);
   DefectOptions options;
   options.scan_step_mm = 1.0;
-  options.scan_axis = 0;  // profiles 1 mm apart along X
+  options.scan_axis = layerscan::BedAxis::kX;  // profiles 1 mm apart along X
   cv::Mat1f along(expected.size(), std::numeric_limits<float>::quiet_NaN());
   along(cv::Rect(50 + 3, 50, 100, 100)).setTo(5.0f);  // 0.6 mm along X: where the samples fell
   auto comparison = compare_layer(measure(along), expected, kGrid, options);
@@ -218,9 +218,6 @@ TEST_CASE("a shift along the scan axis counts from one scan step on", "[deviatio
   const auto shifts = of_type(compare_layer(measure(far), expected, kGrid, options), DefectType::LayerShift);
   REQUIRE(shifts.size() == 1);
   CHECK(shifts[0].shift_mm.x() == Approx(1.0).margin(0.01));
-
-  options.scan_axis = 2;
-  CHECK_THROWS_WITH(compare_layer(measure(far), expected, kGrid, options), Catch::Contains("scan_axis"));
 }
 
 TEST_CASE("a detached part and a uniformly low part are told apart", "[deviation]") {

@@ -107,7 +107,7 @@ TEST_CASE("in-situ: cells take the nearest profile along the scan, never an inte
   int rows = 0, columns = 0;
   const GridGeometry grid = lattice.grid_for({95.0, 90.0}, {105.0, 110.0}, rows, columns);
   CHECK(grid.origin_mm.x() == Approx(95.0));
-  SurfaceSampler sampler(grid, rows, columns, 1.0, 0);
+  SurfaceSampler sampler(grid, rows, columns, 1.0, layerscan::BedAxis::kX);
   sampler.add(profile_at(100.0, 1.0, 1.0, 0));
   sampler.add(profile_at(101.0, 1.6, 1.6, 0));
   const cv::Mat1f heights = sampler.heights();
@@ -122,7 +122,7 @@ TEST_CASE("in-situ: cells take the nearest profile along the scan, never an inte
   CHECK(std::isnan(heights(row, column_of(101.8))));  // more than half a step from any profile
   CHECK(std::isnan(heights(row, column_of(99.2))));
   // A step inside a profile keeps its edge: no sample mixes the two sides.
-  SurfaceSampler step(grid, rows, columns, 1.0, 0);
+  SurfaceSampler step(grid, rows, columns, 1.0, layerscan::BedAxis::kX);
   step.add(profile_at(100.0, 0.0, 5.0, 100.0));
   const cv::Mat1f stepped = step.heights();
   int mixed = 0;
@@ -137,7 +137,7 @@ TEST_CASE("in-situ: cells on an edge between profiles, or on a wall seen side-on
   GridLattice lattice{0.2};
   int rows = 0, columns = 0;
   const GridGeometry grid = lattice.grid_for({95.0, 90.0}, {108.0, 110.0}, rows, columns);
-  SurfaceSampler sampler(grid, rows, columns, 1.0, 0);
+  SurfaceSampler sampler(grid, rows, columns, 1.0, layerscan::BedAxis::kX);
   sampler.add(profile_at(99.0, 0.0, 0.0, 0));
   sampler.add(profile_at(100.0, 0.0, 0.0, 0));
   sampler.add(profile_at(101.0, 5.0, 5.0, 0));  // the top of a 5 mm step begins somewhere in 100..101
@@ -264,7 +264,7 @@ TEST_CASE("in-situ: samples on the model know its slope along the scan axis", "[
   CHECK(low.model_slope(scene.cell(102, 105)) == Approx(0.5).margin(0.01));
   CHECK(low.model_slope(scene.cell(108, 105)) == Approx(0.0).margin(0.01));
   ExpectedLayerOptions along_y;
-  along_y.scan_axis = 1;
+  along_y.scan_axis = layerscan::BedAxis::kY;
   const ExpectedLayer by_y = expected_for_layer(wedge, scene.raster, scene.grid, samples, 5.0, 0.2, along_y);
   CHECK(by_y.model_slope(scene.cell(103, 105)) == Approx(0.0).margin(0.01));
 }
@@ -317,7 +317,7 @@ TEST_CASE("in-situ: samples just off a wall along the scan axis know how far off
 
   // When the head steps along Y the two swap.
   ExpectedLayerOptions along_y;
-  along_y.scan_axis = 1;
+  along_y.scan_axis = layerscan::BedAxis::kY;
   const ExpectedLayer by_y = expected_for_layer(placed, raster, grid, samples, 1.0, 0.2, along_y);
   CHECK(by_y.beyond_wall_mm(cell(105, 99.0)) == Approx(-1.0).margin(0.01));
   CHECK(std::isnan(by_y.beyond_wall_mm(cell(99.6, 105))));

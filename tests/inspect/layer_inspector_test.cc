@@ -202,9 +202,6 @@ TEST_CASE("layer inspector options are checked", "[layer_inspector][badarg]") {
   options.defects.min_depth_mm = 0.0;
   CHECK_THROWS_AS(LayerInspector(options), DataError);
   options = {};
-  options.expected.scan_axis = 2;
-  CHECK_FALSE(options.check().empty());
-  options = {};
   options.bed_drift_limit_mm = std::numeric_limits<double>::quiet_NaN();
   CHECK_FALSE(options.check().empty());
 }

@@ -15,6 +15,7 @@
 #include <string>
 #include <vector>
 
+#include "layerscan/common/bed_axis.h"
 #include "layerscan/gcode/machine_state.h"
 #include "layerscan/gcode/toolpath.h"
 
@@ -54,7 +55,7 @@ struct ScanPlanOptions {
   // thresholds were measured on the unstaggered sampling, and the staggered one meets other aliasing of the
   // beads (bench/README.md, "Staggered steps").
   bool stagger_steps = false;
-  int scan_axis = kX;                                 // kX or kY: the laser line lies across it
+  BedAxis scan_axis = BedAxis::kX;                    // the head steps along it; the laser line lies across it
   std::array<double, 2> laser_offset_mm{40.0, 0.0};   // laser line on the bed relative to the nozzle
   std::array<double, 2> camera_offset_mm{40.0, 0.0};  // camera axis relative to the nozzle (for the markers)
   double margin_mm = 5.0;                             // beyond the printed region along the scan axis

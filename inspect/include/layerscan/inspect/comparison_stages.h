@@ -51,14 +51,14 @@ struct Registration {
 Registration register_shift(const ComparisonMaps& maps, const cv::Mat1b& cells, ShiftModel model,
                             const GridGeometry& grid, const DefectOptions& options);
 
-// A layer shift along `axis` (0: X, 1: Y), seen by the ledge the layers below leave along the walls facing that
+// A layer shift along `axis`, seen by the ledge the layers below leave along the walls facing that
 // axis (see DefectOptions::min_ledge_mm); `beyond_wall_mm` holds the samples' distances off those walls along it.
 // Its lines: those across the part (rows for X) that hold a sample off the model by at least min_ledge_mm, at
 // least min_excess_mm above what is expected there (the bed, or a brim the toolpaths laid). Returns the offset
 // along the axis, signed towards the ledge (the median over those lines of the widest ledge seen on each: the
 // shift is at least that), or 0 when there is no such ledge.
 double ledge_off_walls(const cv::Mat1f& measured, const cv::Mat1f& expected, const cv::Mat1b& part,
-                       const cv::Mat1b& checked, const cv::Mat1f& beyond_wall_mm, int axis,
+                       const cv::Mat1b& checked, const cv::Mat1f& beyond_wall_mm, BedAxis axis,
                        const DefectOptions& options);
 
 // A shift s along the scan axis fitted on slopes, where the measured surface reads expected - slope * s: least
@@ -76,11 +76,11 @@ SlopeFit fit_shift_on_slopes(const cv::Mat1f& measured, const cv::Mat1f& expecte
 // The layer's shift: a registration if one is accepted (the ledge model's when it explains more), else the ledge
 // off the walls facing the scan axis, else the slope fit, else the ledge off the walls across it.
 struct LayerShift {
-  Registration registration;       // the registration chosen (accepted or not): the deviation is taken after it
-  bool shifted = false;            // a layer shift is reported
-  Eigen::Vector2d shift_mm{0, 0};  // LayerComparison::shift_mm (the registration's offset when not shifted)
-  int ledge_axis = -1;             // seen by its ledge off the walls facing this axis (-1: not by a ledge)
-  double ledge_offset_mm = 0.0;    // that ledge's offset along ledge_axis, signed towards the ledge
+  Registration registration;          // the registration chosen (accepted or not): the deviation is taken after it
+  bool shifted = false;               // a layer shift is reported
+  Eigen::Vector2d shift_mm{0, 0};     // LayerComparison::shift_mm (the registration's offset when not shifted)
+  std::optional<BedAxis> ledge_axis;  // seen by its ledge off the walls facing this axis (none: not by a ledge)
+  double ledge_offset_mm = 0.0;       // that ledge's offset along ledge_axis, signed towards the ledge
   // The distances off the walls the ledge was seen on (ComparisonMaps::beyond_wall_mm or beyond_wall_across_mm);
   // empty unless seen by a ledge.
   const cv::Mat1f& ledge_beyond(const ComparisonMaps& maps, const DefectOptions& options) const;

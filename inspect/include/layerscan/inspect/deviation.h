@@ -13,6 +13,7 @@
 #include <string>
 #include <vector>
 
+#include "layerscan/common/bed_axis.h"
 #include "layerscan/inspect/grid.h"
 
 namespace layerscan::inspect {
@@ -43,7 +44,7 @@ struct DefectOptions {
   // The profiles are scan_step_mm apart along scan_axis (0: X, 1: Y); 0 means one cell. Along that axis an edge is
   // placed only to within a step, so an offset along it counts as a shift only from one step on.
   double scan_step_mm = 0.0;
-  int scan_axis = 0;
+  BedAxis scan_axis = BedAxis::kX;
   // Cells not judged take part in the registration where the expected surface is a slope: no two neighbouring
   // cells within step_clearance_mm differ by more than max_slope_step_mm (nearer a step, the scan cannot say
   // which side of it a sample is on).

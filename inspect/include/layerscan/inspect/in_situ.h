@@ -26,6 +26,7 @@
 #include <string>
 #include <vector>
 
+#include "layerscan/common/bed_axis.h"
 #include "layerscan/inspect/camera_frame.h"
 #include "layerscan/inspect/deviation.h"
 #include "layerscan/inspect/laser_line.h"
@@ -109,7 +110,8 @@ class BedReference {
 // unmeasured rather than taking a height that belongs to neither side.
 class SurfaceSampler {
  public:
-  SurfaceSampler(const GridGeometry& grid, int rows, int columns, double step_mm, int scan_axis, double edge_mm = 1.0);
+  SurfaceSampler(const GridGeometry& grid, int rows, int columns, double step_mm, BedAxis scan_axis,
+                 double edge_mm = 1.0);
   void add(const std::vector<Eigen::Vector3d>& points_mm);
 
   const GridGeometry& grid() const { return grid_; }
@@ -135,7 +137,7 @@ class SurfaceSampler {
   int rows_ = 0;
   int columns_ = 0;
   double step_mm_ = 1.0;
-  int scan_axis_ = 0;
+  BedAxis scan_axis_ = BedAxis::kX;
   double edge_mm_ = 1.0;
   std::size_t point_count_ = 0;
   std::vector<std::vector<Sample>> lines_;  // per cell index across the scan axis
@@ -188,7 +190,7 @@ struct ExpectedLayerOptions {
   // top) are not judged: the scan places them only to within about half a step there (across it, to within
   // a cell), and either side would be a false defect.
   double edge_tolerance_mm = 0.4;
-  int scan_axis = 0;  // 0: the head steps along X, 1: along Y
+  BedAxis scan_axis = BedAxis::kX;  // the head steps along it
   // A cell is judged only where the toolpaths lay the top as a surface at least this wide: solid layers and
   // bands of perimeters, not the lone lines of sparse infill.
   double solid_width_mm = 1.0;

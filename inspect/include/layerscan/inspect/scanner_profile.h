@@ -7,6 +7,7 @@
 #include <string>
 #include <vector>
 
+#include "layerscan/common/bed_axis.h"
 #include "layerscan/common/config.h"
 #include "layerscan/inspect/camera_frame.h"
 #include "layerscan/inspect/laser_line.h"
@@ -41,7 +42,7 @@ struct ScannerProfile {
   ReverseGeometry geometry;
   double laser_angle_deg = 65.0;     // sheet angle to the bed; d = D / tan(angle) for the study's mount
   double step_mm = 1.0;              // head step between snapshots
-  char scan_axis = 'x';              // bed axis the head steps along
+  BedAxis scan_axis = BedAxis::kX;   // bed axis the head steps along
   std::string laser_colour = "red";  // one of kLaserColours; the red extraction channels need "red"
   LineExtractionOptions extraction;
   LineFilterOptions filter;
