@@ -33,7 +33,7 @@ std::string ReplayOptions::check() const {
 std::vector<HeightLevel> ReplayResult::object_levels() const {
   std::vector<HeightLevel> above;
   for (std::size_t i = 0; i < levels.size(); ++i) {
-    if (static_cast<int>(i) > bed_level_index) above.push_back(levels[i]);
+    if (!bed_level_index || i > *bed_level_index) above.push_back(levels[i]);
   }
   return above;
 }
@@ -246,7 +246,7 @@ void find_bed_level(const std::vector<HeightSample>& level_samples, const Replay
   result.levels = find_levels(level_samples, options.levels);
   for (std::size_t i = 0; i < result.levels.size(); ++i) {
     if (std::abs(result.levels[i].height_mm) <= 1.0) {
-      result.bed_level_index = static_cast<int>(i);
+      result.bed_level_index = i;
       break;
     }
   }

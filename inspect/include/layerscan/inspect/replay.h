@@ -11,6 +11,7 @@
 #include <functional>
 #include <nlohmann/json.hpp>
 #include <opencv2/core.hpp>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -72,8 +73,8 @@ struct ReplayResult {
   StepHeightMap heights;
   std::vector<Eigen::Vector3d> points_mm;  // x along the scan, y along the image rows, z height
   BedHeightMap bed_grid;
-  std::vector<HeightLevel> levels;  // all flat levels found, bed included, by height
-  int bed_level_index = -1;         // index into levels of the bare bed, -1 if none
+  std::vector<HeightLevel> levels;             // all flat levels found, bed included, by height
+  std::optional<std::size_t> bed_level_index;  // index into levels of the bare bed, if one was found
   BedFlatness bed;
   ReplayTimings timings;
   std::vector<std::string> warnings;
