@@ -5,6 +5,7 @@
 #include <map>
 #include <set>
 #include <sstream>
+#include <utility>
 
 #include "layerscan/common/error.h"
 
@@ -136,7 +137,7 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
                        (lost > 0 ? " (since line " + std::to_string(lost) + ")" : std::string()) +
                        "; refusing to move the head");
     }
-    const ScanBlock block = plan_scan_block(state, request, profile, options.plan, print.uses_firmware_retraction);
+    ScanBlock block = plan_scan_block(state, request, profile, options.plan, print.uses_firmware_retraction);
     if (!block.valid) {
       result.skipped.push_back(layer_label(request.layer_index) + ": " + block.problem + ", not scanned");
       return;
@@ -152,8 +153,9 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
     planned.scan_z_mm = block.scan_z_mm;
     planned.step_count = block.steps.size();
     planned.clipped = block.clipped;
-    result.step_count += block.steps.size();
-    result.scans.push_back(planned);
+    planned.block = std::move(block);
+    result.step_count += planned.step_count;
+    result.scans.push_back(std::move(planned));
   };
   while (splitter.next(view, number)) {
     emit_block_if_due(number);

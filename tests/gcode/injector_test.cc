@@ -2,7 +2,9 @@
 
 #include <algorithm>
 #include <catch2/catch.hpp>
+#include <sstream>
 #include <string>
+#include <vector>
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
@@ -81,6 +83,37 @@ TEST_CASE("injector: a small print gets neutral blocks with markers", "[gcode][i
     CHECK(staggered.scans[3].step_count == 31);
     CHECK(verify_injection(text, staggered.output, profile, options.plan).neutral);
   }
+}
+
+TEST_CASE("injector: each planned scan carries its block, as inserted before its line", "[gcode][injector]") {
+  const std::string text = small_print("M83");
+  const MachineProfile profile;
+  const InjectionResult result = inject_scans(text, profile, InjectionOptions{});
+  REQUIRE(result.scans.size() == 4);
+  // The original file's lines, and the output's: each block's lines come right before its before_line.
+  const auto split = [](const std::string& all) {
+    std::vector<std::string> lines;
+    std::istringstream in(all);
+    for (std::string line; std::getline(in, line);) lines.push_back(line);
+    return lines;
+  };
+  const std::vector<std::string> original = split(text);
+  const std::vector<std::string> output = split(result.output);
+  std::size_t inserted = 0;  // block lines before the current scan's
+  for (const PlannedScan& scan : result.scans) {
+    INFO("layer " << scan.layer_index);
+    REQUIRE(scan.block.valid);
+    CHECK(scan.block.steps.size() == scan.step_count);
+    CHECK(scan.block.scan_z_mm == scan.scan_z_mm);
+    const std::size_t first = scan.before_line - 1 + inserted;  // 0-based index of the block's first line
+    REQUIRE(first + scan.block.lines.size() <= output.size());
+    for (std::size_t i = 0; i < scan.block.lines.size(); ++i) CHECK(output[first + i] == scan.block.lines[i]);
+    if (scan.before_line <= original.size()) {
+      CHECK(output[first + scan.block.lines.size()] == original[scan.before_line - 1]);
+    }
+    inserted += scan.block.lines.size();
+  }
+  CHECK(output.size() == original.size() + inserted);
 }
 
 TEST_CASE("injector: a tampered block is caught by the neutrality check", "[gcode][injector]") {

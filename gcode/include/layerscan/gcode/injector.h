@@ -31,12 +31,15 @@ struct PlannedScan {
   double scan_z_mm = 0.0;
   std::size_t step_count = 0;
   bool clipped = false;
+  // The block itself, as plan_scan_block returned it: its G-code lines (in `output` before `before_line`) and
+  // its steps. A host that runs the blocks through its own link takes them from here, not from `output`.
+  ScanBlock block;
 };
 
 struct InjectionResult {
   std::string output;
   PrintAnalysis analysis;
-  std::vector<PlannedScan> scans;
+  std::vector<PlannedScan> scans;    // in file order, the reference first
   std::vector<std::string> skipped;  // "layer 7: nothing printed to scan", ...
   std::size_t step_count = 0;
   // One line: "125 layers (PrusaSlicer markers), 126 scans incl. reference, 6912 steps".
