@@ -4,11 +4,18 @@ set(daemon_sources
   src/calibrate_phantom_command.cc
   src/connection_threads.cc
   src/extract_command.cc
+  src/host_channel.cc
   src/http_access.cc
   src/inject_command.cc
+  src/inspection_worker.cc
+  src/job_recorder.cc
   src/job_setup.cc
+  src/job_state.cc
+  src/model_placement.cc
   src/print_command.cc
   src/print_job.cc
+  src/print_job_host.cc
+  src/print_job_run.cc
   src/printer_commands.cc
   src/progress_bar.cc
   src/proxy.cc

@@ -65,9 +65,9 @@ std::string default_job_folder(const std::string& gcode) {
 
 void print_summary(const PrintJobResult& result, const PrintJob& job, double speedup) {
   const auto& summary = result.summary;
-  std::printf("%s: %d layers printed, %d scanned, %d unscanned; %zu defect%s\n", summary.state.c_str(),
-              summary.layers_printed, result.layers_scanned, result.layers_unscanned, result.defect_tracks.size(),
-              result.defect_tracks.size() == 1 ? "" : "s");
+  std::printf("%s: %d layers printed, %d scanned, %d unscanned; %zu defect%s\n",
+              std::string(to_string(result.state)).c_str(), summary.layers_printed, result.layers_scanned,
+              result.layers_unscanned, result.defect_tracks.size(), result.defect_tracks.size() == 1 ? "" : "s");
   if (!summary.message.empty()) std::printf("  %s\n", summary.message.c_str());
   for (const auto& track : result.defect_tracks) {
     std::printf("  %s at (%.1f, %.1f) mm: first seen on layer %d (z %.2f mm)", track.type.c_str(),
@@ -154,13 +154,13 @@ int run_print(const PrintArguments& arguments, bool demo) {
   ProgressBar progress(demo ? "demo" : "print");
   PrintJobHooks hooks;
   hooks.progress = [&](std::size_t layer, std::size_t count) { progress.update(layer, count); };
-  hooks.state_changed = [&](const std::string& state, const std::string& message) {
-    if (state == "paused") {
+  hooks.state_changed = [&](JobState state, const std::string& message) {
+    if (state == JobState::kPaused) {
       progress.finish();
       std::fprintf(stderr, "%s: type 'resume' and Enter to continue, 'stop' to end the print safely\n",
                    message.c_str());
-    } else if (state != "printing" && state != "connecting") {
-      spdlog::info("job {}{}{}", state, message.empty() ? "" : ": ", message);
+    } else if (state != JobState::kPrinting && state != JobState::kConnecting) {
+      spdlog::info("job {}{}{}", to_string(state), message.empty() ? "" : ": ", message);
     }
   };
   PrintJob job(settings, hooks);
@@ -182,7 +182,7 @@ int run_print(const PrintArguments& arguments, bool demo) {
   const PrintJobResult result = job.run(link, frames, control);
   progress.finish();
   print_summary(result, job, rig ? rig->speedup() : 1.0);
-  return result.summary.state == "finished" ? 0 : 1;
+  return result.state == JobState::kFinished ? 0 : 1;
 }
 
 void add_print_options(CLI::App& command, PrintArguments& arguments) {

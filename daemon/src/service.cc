@@ -231,25 +231,37 @@ fs::path Service::Impl::resolve_model(const std::string& gcode_name, const std::
 
 bool Service::Impl::busy() const { return starting || (job && job->running); }
 
-nlohmann::json Service::Impl::start_job(const StartRequest& request) {
+// A job's files, checked before anything is claimed.
+struct Service::Impl::StartFiles {
+  fs::path gcode;
+  fs::path model;  // empty: none
+  OnDefect on_defect = OnDefect::kContinue;
+};
+
+Service::Impl::StartFiles Service::Impl::check_start(const StartRequest& request) const {
   if (const auto problem = file_name_problem(request.file); !problem.empty()) {
     throw HttpError(400, "file " + request.file + ": " + problem);
   }
   if (!has_extension(request.file, {".gcode", ".gco", ".g"})) {
     throw HttpError(415, request.file + ": only G-code files (.gcode, .gco, .g) can be printed");
   }
-  const fs::path gcode = uploads / request.file;
-  if (!fs::is_regular_file(gcode)) throw HttpError(404, "file " + request.file + " has not been uploaded");
-  const fs::path model = resolve_model(request.file, request.model);
+  StartFiles files;
+  files.gcode = uploads / request.file;
+  if (!fs::is_regular_file(files.gcode)) throw HttpError(404, "file " + request.file + " has not been uploaded");
+  files.model = resolve_model(request.file, request.model);
   const auto on_defect = parse_on_defect(request.on_defect);
   if (!on_defect) throw HttpError(400, "on_defect " + request.on_defect + ": expected continue, pause or stop");
-
+  files.on_defect = *on_defect;
   if (request.for_host && !printer.open_camera) {
     throw HttpError(409, "this service has no camera for a host's print: start it with --camera SPEC");
   }
   if (!request.for_host && !printer.open) {
     throw HttpError(409, "this service has no printer (host mode): prints come from the host through the bridge");
   }
+  return files;
+}
+
+void Service::Impl::claim_printer(const StartRequest& request) {
   std::shared_ptr<HostChannel> stale;
   {
     std::lock_guard lock(mutex);
@@ -266,6 +278,153 @@ nlohmann::json Service::Impl::start_job(const StartRequest& request) {
     spdlog::warn("job {}: the host started another print without finishing this one; ending it", job->id);
     stale->close();
   }
+}
+
+PrintJobSettings Service::Impl::job_settings(const StartRequest& request, const StartFiles& files,
+                                             const std::string& id) const {
+  PrintJobSettings settings = PrintJobSettings::from_config(profile);
+  settings.gcode_file = files.gcode;
+  settings.model_file = files.model;
+  try {
+    apply_scan_schedule(request.scan.empty() ? options.default_scan : request.scan, settings.injection.plan.schedule,
+                        "scan");
+  } catch (const ConfigError& error) {
+    throw HttpError(400, error.what());
+  }
+  settings.on_defect = files.on_defect;
+  settings.printer_name =
+      request.for_host ? "printed by the host" + (request.host.empty() ? std::string() : " (" + request.host + ")")
+                       : printer.description;
+  if (!request.for_host) settings.time_scale_note = printer.time_scale_note;
+  if (printer.long_link_timeouts) settings.client.long_command_timeout = std::chrono::milliseconds(600000);
+  settings.out_folder = jobs / id;
+  return settings;
+}
+
+// The upload's stem and the start time, unique under DATA/jobs.
+std::string Service::Impl::new_job_id(const std::string& file) const {
+  std::string id = fs::path(file).stem().string() + local_time("-%Y%m%d-%H%M%S");
+  const std::string base = id;
+  for (int n = 2; fs::exists(jobs / id); ++n) id = base + "-" + std::to_string(n);
+  return id;
+}
+
+PrintJobHooks Service::Impl::job_hooks(const std::string& id) {
+  PrintJobHooks hooks;
+  hooks.state_changed = [this, id](JobState state, const std::string& message) {
+    job_state_changed(id, state, message);
+  };
+  hooks.progress = [this, id](std::size_t layer, std::size_t count) { job_progress(id, layer, count); };
+  hooks.layer_done = [this, id](const inspect::LayerResult& layer) { job_layer_done(id, layer); };
+  hooks.temperatures = [this, id](const std::vector<printer::TemperatureReading>& readings) {
+    job_temperatures(id, readings);
+  };
+  return hooks;
+}
+
+void Service::Impl::job_state_changed(const std::string& id, JobState state, const std::string& message) {
+  {
+    std::lock_guard lock(mutex);
+    if (!job || job->id != id) return;
+    job->state = state;
+    job->message = message;
+  }
+  spdlog::info("job {}: {}{}{}", id, to_string(state), message.empty() ? "" : ": ", message);
+  publish_state();
+}
+
+void Service::Impl::job_progress(const std::string& id, std::size_t layer, std::size_t count) {
+  nlohmann::json event;
+  {
+    std::lock_guard lock(mutex);
+    if (!job || job->id != id) return;
+    job->layer = static_cast<int>(layer);
+    job->layer_count = static_cast<int>(count);
+    event = {{"job", id},
+             {"layer", layer},
+             {"layer_count", count},
+             {"completion", count > 0 ? 100.0 * static_cast<double>(layer + 1) / static_cast<double>(count) : 0.0}};
+  }
+  bus.publish("progress", event);
+}
+
+void Service::Impl::job_layer_done(const std::string& id, const inspect::LayerResult& layer) {
+  nlohmann::json event = inspect::layer_json(layer);
+  event["job"] = id;
+  const std::string base = "/api/layerscan/jobs/" + id + "/layers/" + layer_folder_name(layer.index) + "/";
+  nlohmann::json urls = nlohmann::json::object();
+  for (const auto& [kind, file] : event["images"].items()) urls[kind] = base + file.get<std::string>();
+  event["urls"] = urls;
+  std::vector<nlohmann::json> defects;
+  for (const auto& defect : event["defects"]) {
+    nlohmann::json entry = defect;
+    entry["job"] = id;
+    entry["layer"] = layer.index;
+    entry["z_mm"] = layer.z_mm;
+    if (urls.contains("deviation")) entry["thumbnail"] = urls["deviation"];
+    defects.push_back(std::move(entry));
+  }
+  {
+    std::lock_guard lock(mutex);
+    if (!job || job->id != id) return;
+    job->latest_layer = event;
+    if (layer.scanned) ++job->layers_scanned;
+    job->defect_count += static_cast<int>(defects.size());
+    for (const auto& defect : defects) {
+      job->defects.push_back(defect);
+      if (job->defects.size() > kMaxDefectsKept) job->defects.pop_front();
+    }
+  }
+  bus.publish("layer", event);
+  for (const auto& defect : defects) bus.publish("defect", defect);
+}
+
+void Service::Impl::job_temperatures(const std::string& id, const std::vector<printer::TemperatureReading>& readings) {
+  nlohmann::json heaters = nlohmann::json::object();
+  for (const auto& reading : readings) {
+    // Marlin's T (or T0) is OctoPrint's tool0, B its bed.
+    const std::string name = reading.sensor == "T" || reading.sensor == "T0" ? "tool0"
+                             : reading.sensor == "B"                         ? "bed"
+                                                                             : "";
+    if (name.empty()) continue;
+    heaters[name] = {{"actual", reading.current_c}, {"target", reading.target_c.value_or(0.0)}, {"offset", 0}};
+  }
+  std::lock_guard lock(mutex);
+  if (job && job->id == id) job->temperatures = heaters;
+}
+
+JobRecord Service::Impl::job_record(const StartRequest& request, const StartFiles& files, const std::string& id,
+                                    const PrintJob& print_job) const {
+  JobRecord record;
+  record.id = id;
+  record.file = request.file;
+  record.model = files.model.filename().string();
+  record.host_driven = request.for_host;
+  record.host = request.host;
+  record.folder = jobs / id;
+  record.started_at = local_time();
+  record.started = std::chrono::steady_clock::now();
+  record.layer_count = static_cast<int>(print_job.injection().analysis.layers.size());
+  record.file_size = fs::file_size(files.gcode);
+  record.file_date = unix_seconds(fs::last_write_time(files.gcode));
+  return record;
+}
+
+void Service::Impl::launch_host_job(std::unique_ptr<PrintJob> print_job, const std::string& id) {
+  host_channel = std::make_shared<HostChannel>();
+  host_blocks = std::make_shared<const std::vector<HostScanBlock>>(print_job->host_blocks());
+  // The whole plan in the job folder: what the host was asked to run, for checks after the print.
+  nlohmann::json plan{{"blocks", nlohmann::json::array()}};
+  for (const HostScanBlock& block : *host_blocks) plan["blocks"].push_back(host_block_to_json(block));
+  std::error_code ignored;  // a folder that cannot be made fails the write below, with its path
+  fs::create_directories(job->folder, ignored);
+  write_file_atomically(job->folder / "scan_blocks.json", plan.dump(1));
+  job_thread = std::thread(&Impl::run_host_job, this, std::move(print_job), control.get(), host_channel, id);
+}
+
+nlohmann::json Service::Impl::start_job(const StartRequest& request) {
+  const StartFiles files = check_start(request);
+  claim_printer(request);
   struct StartingGuard {
     Impl& impl;
     ~StartingGuard() {
@@ -275,121 +434,17 @@ nlohmann::json Service::Impl::start_job(const StartRequest& request) {
   } guard{*this};
   if (job_thread.joinable()) job_thread.join();  // the previous job has ended (not busy)
 
-  PrintJobSettings settings = PrintJobSettings::from_config(profile);
-  settings.gcode_file = gcode;
-  settings.model_file = model;
-  try {
-    apply_scan_schedule(request.scan.empty() ? options.default_scan : request.scan, settings.injection.plan.schedule,
-                        "scan");
-  } catch (const ConfigError& error) {
-    throw HttpError(400, error.what());
-  }
-  settings.on_defect = *on_defect;
-  settings.printer_name =
-      request.for_host ? "printed by the host" + (request.host.empty() ? std::string() : " (" + request.host + ")")
-                       : printer.description;
-  if (!request.for_host) settings.time_scale_note = printer.time_scale_note;
-  if (printer.long_link_timeouts) settings.client.long_command_timeout = std::chrono::milliseconds(600000);
-
-  std::string id = fs::path(request.file).stem().string();
-  {
-    id += local_time("-%Y%m%d-%H%M%S");
-    const std::string base = id;
-    for (int n = 2; fs::exists(jobs / id); ++n) id = base + "-" + std::to_string(n);
-  }
-  settings.out_folder = jobs / id;
-
-  PrintJobHooks hooks;
-  hooks.state_changed = [this, id](const std::string& state, const std::string& message) {
-    {
-      std::lock_guard lock(mutex);
-      if (!job || job->id != id) return;
-      job->state = state;
-      job->message = message;
-    }
-    spdlog::info("job {}: {}{}{}", id, state, message.empty() ? "" : ": ", message);
-    publish_state();
-  };
-  hooks.progress = [this, id](std::size_t layer, std::size_t count) {
-    nlohmann::json event;
-    {
-      std::lock_guard lock(mutex);
-      if (!job || job->id != id) return;
-      job->layer = static_cast<int>(layer);
-      job->layer_count = static_cast<int>(count);
-      event = {{"job", id},
-               {"layer", layer},
-               {"layer_count", count},
-               {"completion", count > 0 ? 100.0 * static_cast<double>(layer + 1) / static_cast<double>(count) : 0.0}};
-    }
-    bus.publish("progress", event);
-  };
-  hooks.layer_done = [this, id](const inspect::LayerResult& layer) {
-    nlohmann::json event = inspect::layer_json(layer);
-    event["job"] = id;
-    const std::string base = "/api/layerscan/jobs/" + id + "/layers/" + layer_folder_name(layer.index) + "/";
-    nlohmann::json urls = nlohmann::json::object();
-    for (const auto& [kind, file] : event["images"].items()) urls[kind] = base + file.get<std::string>();
-    event["urls"] = urls;
-    std::vector<nlohmann::json> defects;
-    for (const auto& defect : event["defects"]) {
-      nlohmann::json entry = defect;
-      entry["job"] = id;
-      entry["layer"] = layer.index;
-      entry["z_mm"] = layer.z_mm;
-      if (urls.contains("deviation")) entry["thumbnail"] = urls["deviation"];
-      defects.push_back(std::move(entry));
-    }
-    {
-      std::lock_guard lock(mutex);
-      if (!job || job->id != id) return;
-      job->latest_layer = event;
-      if (layer.scanned) ++job->layers_scanned;
-      job->defect_count += static_cast<int>(defects.size());
-      for (const auto& defect : defects) {
-        job->defects.push_back(defect);
-        if (job->defects.size() > kMaxDefectsKept) job->defects.pop_front();
-      }
-    }
-    bus.publish("layer", event);
-    for (const auto& defect : defects) bus.publish("defect", defect);
-  };
-
-  hooks.temperatures = [this, id](const std::vector<printer::TemperatureReading>& readings) {
-    nlohmann::json heaters = nlohmann::json::object();
-    for (const auto& reading : readings) {
-      // Marlin's T (or T0) is OctoPrint's tool0, B its bed.
-      const std::string name = reading.sensor == "T" || reading.sensor == "T0" ? "tool0"
-                               : reading.sensor == "B"                         ? "bed"
-                                                                               : "";
-      if (name.empty()) continue;
-      heaters[name] = {{"actual", reading.current_c}, {"target", reading.target_c.value_or(0.0)}, {"offset", 0}};
-    }
-    std::lock_guard lock(mutex);
-    if (job && job->id == id) job->temperatures = heaters;
-  };
-
+  const std::string id = new_job_id(request.file);
+  PrintJobSettings settings = job_settings(request, files, id);
   std::unique_ptr<PrintJob> print_job;
   try {
-    print_job = std::make_unique<PrintJob>(settings, hooks);
+    print_job = std::make_unique<PrintJob>(std::move(settings), job_hooks(id));
   } catch (const HttpError&) {
     throw;
   } catch (const Error& error) {
     throw HttpError(400, error.what());
   }
-
-  JobRecord record;
-  record.id = id;
-  record.file = request.file;
-  record.model = model.filename().string();
-  record.host_driven = request.for_host;
-  record.host = request.host;
-  record.folder = settings.out_folder;
-  record.started_at = local_time();
-  record.started = std::chrono::steady_clock::now();
-  record.layer_count = static_cast<int>(print_job->injection().analysis.layers.size());
-  record.file_size = fs::file_size(gcode);
-  record.file_date = unix_seconds(fs::last_write_time(gcode));
+  JobRecord record = job_record(request, files, id, *print_job);
   spdlog::info("job {}: {} with {}{}: {}", id, request.file,
                record.model.empty() ? "no model (judged against its toolpaths)" : "model " + record.model,
                request.for_host ? ", printed by the host" : "", print_job->injection().summary());
@@ -400,15 +455,7 @@ nlohmann::json Service::Impl::start_job(const StartRequest& request) {
     selected_file = request.file;
     control = std::make_unique<JobControl>();
     if (request.for_host) {
-      host_channel = std::make_shared<HostChannel>();
-      host_blocks = std::make_shared<const std::vector<HostScanBlock>>(print_job->host_blocks());
-      // The whole plan in the job folder: what the host was asked to run, for checks after the print.
-      nlohmann::json plan{{"blocks", nlohmann::json::array()}};
-      for (const HostScanBlock& block : *host_blocks) plan["blocks"].push_back(host_block_to_json(block));
-      std::error_code ignored;  // a folder that cannot be made fails the write below, with its path
-      fs::create_directories(settings.out_folder, ignored);
-      write_file_atomically(settings.out_folder / "scan_blocks.json", plan.dump(1));
-      job_thread = std::thread(&Impl::run_host_job, this, std::move(print_job), control.get(), host_channel, id);
+      launch_host_job(std::move(print_job), id);
     } else {
       host_channel.reset();
       host_blocks.reset();
@@ -438,17 +485,17 @@ void Service::Impl::run_host_job(std::unique_ptr<PrintJob> print_job, JobControl
 
 void Service::Impl::run_to_end(std::unique_ptr<PrintJob> print_job, const std::string& id, const char* printed_by,
                                const std::function<PrintJobResult(PrintJob&)>& run) {
-  std::string state;
+  JobState state = JobState::kFailed;
   std::string message;
   try {
     const PrintJobResult result = run(*print_job);
-    state = result.summary.state;
+    state = result.state;
     message = result.summary.message;
-    spdlog::info("job {}: {}: {} layers printed{}, {} scanned, {} defect{}; report {}", id, state,
+    spdlog::info("job {}: {}: {} layers printed{}, {} scanned, {} defect{}; report {}", id, to_string(state),
                  result.summary.layers_printed, printed_by, result.layers_scanned, result.defects,
                  result.defects == 1 ? "" : "s", (result.folder / "report.html").string());
   } catch (const std::exception& error) {
-    state = "failed";
+    state = JobState::kFailed;
     message = error.what();
     spdlog::error("job {}: {}", id, message);
   }
@@ -456,7 +503,7 @@ void Service::Impl::run_to_end(std::unique_ptr<PrintJob> print_job, const std::s
   end_job(id, state, message);
 }
 
-void Service::Impl::end_job(const std::string& id, const std::string& state, const std::string& message) {
+void Service::Impl::end_job(const std::string& id, JobState state, const std::string& message) {
   // A job frees hundreds of MB of frames and maps across its threads' malloc arenas; hand them back to the system
   // so that an idle service stays small between prints.
   malloc_trim(0);
@@ -487,15 +534,15 @@ void Service::Impl::wait_until_ended(const std::string& id, std::chrono::millise
   }
 }
 
+std::shared_ptr<HostChannel> Service::Impl::host_channel_for(const std::string& id) const {
+  std::lock_guard lock(mutex);
+  if (!job || job->id != id || !job->host_driven || !host_channel) throw HttpError(404, "no host job " + id);
+  if (!job->running) throw HttpError(409, "job " + id + " has ended (" + std::string(to_string(job->state)) + ")");
+  return host_channel;
+}
+
 HostReply Service::Impl::host_call(const std::string& id, HostEvent event, std::chrono::milliseconds timeout) {
-  std::shared_ptr<HostChannel> channel;
-  {
-    std::lock_guard lock(mutex);
-    if (!job || job->id != id || !job->host_driven || !host_channel) throw HttpError(404, "no host job " + id);
-    if (!job->running) throw HttpError(409, "job " + id + " has ended (" + job->state + ")");
-    channel = host_channel;
-  }
-  return channel->call(std::move(event), timeout);
+  return host_channel_for(id)->call(std::move(event), timeout);
 }
 
 nlohmann::json Service::Impl::host_block_json(const std::string& id, int layer) {
@@ -514,7 +561,7 @@ nlohmann::json Service::Impl::host_block_json(const std::string& id, int layer) 
 void Service::Impl::command_job(const std::string& command) {
   std::lock_guard lock(mutex);
   if (!job || !job->running || !control) throw HttpError(409, "no job is printing");
-  const bool paused = control->paused || job->state == "paused";
+  const bool paused = control->paused || job->state == JobState::kPaused;
   if (job->host_driven) {
     // The host prints: a pause or cancel is passed on at its next scan; resuming is the host's.
     if (command == "cancel") {
@@ -571,24 +618,24 @@ std::string Service::Impl::octoprint_state_locked() const {
   if (starting) return "Starting";
   if (!job || !job->running) return "Operational";
   if (control && control->stop) return "Cancelling";
-  if (job->state == "paused") return "Paused";
+  if (job->state == JobState::kPaused) return "Paused";
   if (control && control->pause) return "Pausing";
-  if (job->state == "starting" || job->state == "connecting") return "Starting";
-  if (job->state == "stopping") return "Cancelling";
+  if (job->state == JobState::kStarting || job->state == JobState::kConnecting) return "Starting";
+  if (job->state == JobState::kStopping) return "Cancelling";
   return "Printing";
 }
 
 nlohmann::json Service::Impl::job_json_locked() const {
   if (!job) return nullptr;
   const double elapsed = job->running ? seconds_since(job->started) : job->elapsed_s;
-  std::string state = job->state;
-  if (job->running && control && control->pause && state == "printing") state = "pausing";
-  if (job->running && control && control->stop && state != "stopping") state = "stopping";
+  JobState state = job->state;
+  if (job->running && control && control->pause && state == JobState::kPrinting) state = JobState::kPausing;
+  if (job->running && control && control->stop && state != JobState::kStopping) state = JobState::kStopping;
   return {
       {"id", job->id},
       {"file", job->file},
       {"model", job->model},
-      {"state", state},
+      {"state", to_string(state)},
       {"message", job->message},
       {"running", job->running},
       {"layer", job->layer},

@@ -109,11 +109,11 @@ EventBus::Counters EventBus::counters() const {
 EventBus::Subscription::Status EventBus::Subscription::next(std::chrono::milliseconds timeout,
                                                             std::shared_ptr<const std::string>& event) {
   std::unique_lock lock(mutex_);
-  if (!ready_.wait_for(lock, timeout, [&] { return closed_ || !queue_.empty(); })) return Status::Timeout;
-  if (queue_.empty()) return Status::Closed;  // events published before a shutdown are still delivered
+  if (!ready_.wait_for(lock, timeout, [&] { return closed_ || !queue_.empty(); })) return Status::kTimeout;
+  if (queue_.empty()) return Status::kClosed;  // events published before a shutdown are still delivered
   event = std::move(queue_.front());
   queue_.pop_front();
-  return Status::Event;
+  return Status::kEvent;
 }
 
 bool EventBus::Subscription::overflowed() const {

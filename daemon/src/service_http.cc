@@ -544,10 +544,10 @@ void Service::Impl::get_job(const Request&, Response& response) {
       {"progress", progress},
       {"state", state},
   };
-  if (job && job->state == "failed") answer["error"] = job->message;
+  if (job && job->state == JobState::kFailed) answer["error"] = job->message;
   if (job)
     answer["layerscan"] = {{"id", job->id},
-                           {"state", job->state},
+                           {"state", to_string(job->state)},
                            {"layer", job->layer},
                            {"layer_count", job->layer_count},
                            {"layers_scanned", job->layers_scanned},
@@ -732,13 +732,13 @@ void Service::Impl::get_events(const Request& request, Response& response) {
         }
         std::shared_ptr<const std::string> event;
         switch (subscription->next(heartbeat, event)) {
-          case EventBus::Subscription::Status::Event:
+          case EventBus::Subscription::Status::kEvent:
             return sink.write(event->data(), event->size());
-          case EventBus::Subscription::Status::Timeout: {
+          case EventBus::Subscription::Status::kTimeout: {
             static constexpr char kHeartbeat[] = ": heartbeat\n\n";
             return sink.write(kHeartbeat, sizeof kHeartbeat - 1);
           }
-          case EventBus::Subscription::Status::Closed:
+          case EventBus::Subscription::Status::kClosed:
             sink.done();
             return true;
         }
@@ -783,7 +783,7 @@ void Service::Impl::get_bridge_scan(const Request& request, Response& response) 
   const int layer = layer_number(request.matches[2]);
   nlohmann::json block = host_block_json(id, layer);
   HostEvent begin;
-  begin.kind = HostEvent::Kind::Begin;
+  begin.kind = HostEvent::Kind::kBegin;
   begin.layer = layer;
   host_call(id, begin, kHostCallTimeout);  // the scan starts now (progress, timing)
   reply(response, 200, block);
@@ -792,7 +792,7 @@ void Service::Impl::get_bridge_scan(const Request& request, Response& response) 
 void Service::Impl::post_bridge_capture(const Request& request, Response& response) {
   const nlohmann::json body = json_body(request);
   HostEvent event;
-  event.kind = HostEvent::Kind::Capture;
+  event.kind = HostEvent::Kind::kCapture;
   event.layer = int_field(body, "layer");
   event.step = int_field(body, "step");
   event.position_mm = {number_field(body, "x"), number_field(body, "y"), number_field(body, "z")};
@@ -805,10 +805,10 @@ void Service::Impl::post_bridge_capture(const Request& request, Response& respon
 void Service::Impl::post_bridge_scan_done(const Request& request, Response& response) {
   const nlohmann::json body = json_body(request);
   HostEvent event;
-  event.kind = HostEvent::Kind::ScanDone;
+  event.kind = HostEvent::Kind::kScanDone;
   event.layer = int_field(body, "layer");
   const HostReply answer = host_call(request.matches[1], event, kHostCallTimeout);
-  nlohmann::json out = {{"action", answer.action}, {"message", answer.message}};
+  nlohmann::json out = {{"action", to_string(answer.action)}, {"message", answer.message}};
   if (!answer.error.empty()) out["error"] = answer.error;
   reply(response, answer.status, out);
 }
@@ -817,9 +817,15 @@ void Service::Impl::post_bridge_finish(const Request& request, Response& respons
   const nlohmann::json body = json_body(request);
   const std::string id = request.matches[1];
   HostEvent event;
-  event.kind = HostEvent::Kind::Finish;
-  event.state = string_field(body, "state", "finished");
+  event.kind = HostEvent::Kind::kFinish;
+  const std::string state = string_field(body, "state", "finished");
   event.message = string_field(body, "message");
+  const std::optional<HostState> host_state = parse_host_state(state);
+  if (!host_state) {
+    host_channel_for(id);  // no such job, or ended: that answer first, as for any other call
+    throw HttpError(400, "state " + state + ": expected finished, cancelled or failed");
+  }
+  event.state = *host_state;
   const HostReply answer = host_call(id, event, kHostCallTimeout);
   if (answer.status != 200) throw HttpError(answer.status, answer.error);
   wait_until_ended(id, std::chrono::milliseconds(120000));  // the worker's last layers and the report

@@ -30,7 +30,7 @@ struct JobRecord {
   std::string file;  // upload name
   std::string model;
   std::filesystem::path folder;
-  std::string state = "starting";  // starting, connecting, printing, paused, stopping, finished, stopped, failed
+  JobState state = JobState::kStarting;
   std::string message;
   int layer = -1;  // the layer being scanned or last scanned (0-based)
   int layer_count = 0;
@@ -94,6 +94,22 @@ struct Service::Impl {
   void load_api_key();
   std::filesystem::path resolve_model(const std::string& gcode_name, const std::string& model_name) const;
   nlohmann::json start_job(const StartRequest& request);
+  // start_job's steps: the request checked, the printer claimed (starting), the job's settings, id, hooks and
+  // record, and (lock held) a host job's channel, plan and thread.
+  struct StartFiles;
+  StartFiles check_start(const StartRequest& request) const;
+  void claim_printer(const StartRequest& request);
+  PrintJobSettings job_settings(const StartRequest& request, const StartFiles& files, const std::string& id) const;
+  std::string new_job_id(const std::string& file) const;
+  PrintJobHooks job_hooks(const std::string& id);
+  JobRecord job_record(const StartRequest& request, const StartFiles& files, const std::string& id,
+                       const PrintJob& print_job) const;
+  void launch_host_job(std::unique_ptr<PrintJob> print_job, const std::string& id);
+  // The job's hooks: its record and events (job `id`, if it is still the current one).
+  void job_state_changed(const std::string& id, JobState state, const std::string& message);
+  void job_progress(const std::string& id, std::size_t layer, std::size_t count);
+  void job_layer_done(const std::string& id, const inspect::LayerResult& layer);
+  void job_temperatures(const std::string& id, const std::vector<printer::TemperatureReading>& readings);
   void run_job(std::unique_ptr<PrintJob> print_job, JobControl* job_control, std::string id);
   void run_host_job(std::unique_ptr<PrintJob> print_job, JobControl* job_control, std::shared_ptr<HostChannel> channel,
                     std::string id);
@@ -102,10 +118,12 @@ struct Service::Impl {
                   const std::function<PrintJobResult(PrintJob&)>& run);
   // The bridge: hands an event to the running host job `id` (HttpError 404 when there is none).
   HostReply host_call(const std::string& id, HostEvent event, std::chrono::milliseconds timeout);
+  // The running host job `id`'s channel (HttpError 404 when there is none, 409 when it has ended).
+  std::shared_ptr<HostChannel> host_channel_for(const std::string& id) const;
   nlohmann::json host_block_json(const std::string& id, int layer);
   // Waits (up to `timeout`) until job `id` has ended and written its report.
   void wait_until_ended(const std::string& id, std::chrono::milliseconds timeout);
-  void end_job(const std::string& id, const std::string& state, const std::string& message);
+  void end_job(const std::string& id, JobState state, const std::string& message);
   // "pause", "resume", "toggle", "cancel"; HttpError 409 when there is no job to apply it to.
   void command_job(const std::string& command);
   // Refuses new jobs, stops the running one safely and waits for it (called by the thread that owns the service).

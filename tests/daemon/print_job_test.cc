@@ -5,6 +5,7 @@
 #include <catch2/catch.hpp>
 #include <fstream>
 #include <nlohmann/json.hpp>
+#include <sstream>
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/config.h"
@@ -120,6 +121,54 @@ TEST_CASE("print job: a clean print is scanned, matches its model and reports ev
     }
   }
   CHECK(frame == frames.size());
+}
+
+TEST_CASE("print job: the host's scan blocks are the injected file's, to the marker's numbers", "[job][host]") {
+  TempFolder work;
+  PrintJob job(demo_settings(work / "job", {0, 9, 19}), {});
+  // Read back from the injected output: between each block's markers, its commands and snapshot positions.
+  std::vector<HostScanBlock> from_text;
+  std::vector<std::string> pending;
+  std::istringstream output(job.injection().output);
+  const auto field = [](const std::string& line, const std::string& key) {
+    const std::size_t at = line.find(" " + key + "=");
+    REQUIRE(at != std::string::npos);
+    return std::stod(line.substr(at + key.size() + 2));
+  };
+  for (std::string line; std::getline(output, line);) {
+    if (line.rfind("@layerscan begin", 0) == 0) {
+      from_text.emplace_back();
+      pending.clear();
+    } else if (line.rfind("@layerscan snapshot", 0) == 0) {
+      HostScanBlock::Step step;
+      step.commands = std::move(pending);
+      pending.clear();
+      step.step = static_cast<int>(field(line, "step"));
+      step.position_mm = {field(line, "x"), field(line, "y"), field(line, "z")};
+      from_text.back().steps.push_back(std::move(step));
+    } else if (line.rfind("@layerscan end", 0) == 0) {
+      from_text.back().finish = std::move(pending);
+      pending.clear();
+    } else if (!from_text.empty() && from_text.back().finish.empty()) {
+      pending.push_back(line);
+    }
+  }
+  const std::vector<HostScanBlock>& blocks = job.host_blocks();
+  REQUIRE(blocks.size() == 4);  // the reference and layers 0, 9, 19
+  REQUIRE(from_text.size() == blocks.size());
+  for (std::size_t b = 0; b < blocks.size(); ++b) {
+    INFO("block " << b << ", layer " << blocks[b].layer);
+    CHECK(blocks[b].layer == job.injection().scans[b].layer_index);
+    CHECK(blocks[b].before_line == job.injection().scans[b].before_line);
+    CHECK(blocks[b].finish == from_text[b].finish);
+    REQUIRE(blocks[b].steps.size() == from_text[b].steps.size());
+    for (std::size_t i = 0; i < blocks[b].steps.size(); ++i) {
+      const HostScanBlock::Step& step = blocks[b].steps[i];
+      CHECK(step.step == from_text[b].steps[i].step);
+      CHECK(step.commands == from_text[b].steps[i].commands);
+      CHECK(step.position_mm == from_text[b].steps[i].position_mm);  // the same doubles, not just close
+    }
+  }
 }
 
 TEST_CASE("print job: missing material is flagged where and when it happens", "[job]") {

@@ -33,11 +33,11 @@ TEST_CASE("serve: event subscribers get every event in order, as SSE text", "[se
   bus.publish("defect", {{"type", "missing_material"}});
   for (auto* subscription : {&first, &second}) {
     std::shared_ptr<const std::string> event;
-    REQUIRE((*subscription)->next(std::chrono::milliseconds(100), event) == Status::Event);
+    REQUIRE((*subscription)->next(std::chrono::milliseconds(100), event) == Status::kEvent);
     CHECK(*event == "id: 1\nevent: layer\ndata: {\"index\":3}\n\n");
-    REQUIRE((*subscription)->next(std::chrono::milliseconds(100), event) == Status::Event);
+    REQUIRE((*subscription)->next(std::chrono::milliseconds(100), event) == Status::kEvent);
     CHECK(*event == "id: 2\nevent: defect\ndata: {\"type\":\"missing_material\"}\n\n");
-    CHECK((*subscription)->next(std::chrono::milliseconds(10), event) == Status::Timeout);
+    CHECK((*subscription)->next(std::chrono::milliseconds(10), event) == Status::kTimeout);
   }
 }
 
@@ -52,7 +52,7 @@ TEST_CASE("serve: a subscriber that stops reading is closed, never holding up th
     std::shared_ptr<const std::string> event;
     for (;;) {
       const Status status = reader->next(std::chrono::milliseconds(2000), event);
-      if (status != Status::Event) break;
+      if (status != Status::kEvent) break;
       ++received;
     }
   });
@@ -70,7 +70,7 @@ TEST_CASE("serve: a subscriber that stops reading is closed, never holding up th
   CHECK(bus.subscribers() == 1);
   CHECK(bus.counters().closed_when_full == 1);
   std::shared_ptr<const std::string> event;
-  CHECK(stalled->next(std::chrono::milliseconds(10), event) == Status::Closed);
+  CHECK(stalled->next(std::chrono::milliseconds(10), event) == Status::kClosed);
   bus.close();
   reading.join();
   CHECK(received == kEvents);  // (publish() never waits on a reader: with the stalled one it would hang here)
@@ -90,8 +90,8 @@ TEST_CASE("serve: the subscriber limit is enforced and closing the bus ends ever
   bus.close();
   for (const auto& subscription : subscriptions) {
     std::shared_ptr<const std::string> event;
-    CHECK(subscription->next(std::chrono::milliseconds(100), event) == Status::Event);  // published before close
-    CHECK(subscription->next(std::chrono::milliseconds(100), event) == Status::Closed);
+    CHECK(subscription->next(std::chrono::milliseconds(100), event) == Status::kEvent);  // published before close
+    CHECK(subscription->next(std::chrono::milliseconds(100), event) == Status::kClosed);
   }
   CHECK(bus.subscribe() == nullptr);
 }

@@ -23,6 +23,7 @@
 #include <string>
 #include <vector>
 
+#include "layerscan/daemon/job_state.h"
 #include "layerscan/gcode/injector.h"
 #include "layerscan/gcode/machine_state.h"
 #include "layerscan/inspect/deviation.h"
@@ -39,9 +40,6 @@ class ConfigNode;
 }
 
 namespace layerscan::daemon {
-
-enum class OnDefect { Continue, Pause, Stop };
-std::optional<OnDefect> parse_on_defect(const std::string& text);
 
 // Requests from outside the job thread (signals, the command line, the service API).
 struct JobControl {
@@ -64,7 +62,7 @@ struct PrintJobSettings {
   double cell_mm = 0.2;                     // height-map grid
   inspect::ModelLoadOptions model_options;  // inspection.max_model_triangles: the STL's triangle cap
   double bead_flank_mm = 0.0;               // each side of a bead taken as its rounded flank, not its top (not judged)
-  OnDefect on_defect = OnDefect::Continue;
+  OnDefect on_defect = OnDefect::kContinue;
   std::filesystem::path reference_file;   // reuse this stored bed reference instead of scanning the bare bed
   double reference_drift_limit_mm = 0.1;  // a reused reference whose bed reads further off than this is refused
   double position_tolerance_mm = 0.05;    // M114 against the planned snapshot position
@@ -96,18 +94,18 @@ struct HostScanBlock {
 
 // What the host reports, handed from the HTTP threads to the job thread (HostChannel below).
 struct HostEvent {
-  enum class Kind { Begin, Capture, ScanDone, Finish };
-  Kind kind = Kind::Capture;
+  enum class Kind { kBegin, kCapture, kScanDone, kFinish };
+  Kind kind = Kind::kCapture;
   int layer = 0;
   int step = 0;
-  Eigen::Vector3d position_mm{0, 0, 0};  // Capture: what M114 reported
-  std::string state;                     // Finish: finished, cancelled, failed
+  Eigen::Vector3d position_mm{0, 0, 0};    // Capture: what M114 reported
+  HostState state = HostState::kFinished;  // Finish: how the host's print ended
   std::string message;
 };
 struct HostReply {
   int status = 200;  // HTTP meaning: 200, 404 unknown layer/step, 409 wrong position or no job, 503 camera failed
   std::string error;
-  std::string action = "continue";  // ScanDone: continue, pause, stop
+  HostAction action = HostAction::kContinue;  // ScanDone: what the host does next
   std::string message;
 };
 
@@ -137,7 +135,7 @@ class HostChannel {
 // Called on the worker thread as layers finish, and on the job thread for state changes.
 struct PrintJobHooks {
   std::function<void(const inspect::LayerResult&)> layer_done;
-  std::function<void(const std::string& state, const std::string& message)> state_changed;
+  std::function<void(JobState state, const std::string& message)> state_changed;
   std::function<void(std::size_t layer, std::size_t layer_count)> progress;
   // On the job thread, right after a scan block's last snapshot, before the print resumes (-1: the reference).
   std::function<void(int layer)> scan_taken;
@@ -146,6 +144,7 @@ struct PrintJobHooks {
 };
 
 struct PrintJobResult {
+  JobState state = JobState::kFinished;  // kFinished, kStopped or kFailed (summary.state: its name)
   inspect::JobSummary summary;
   std::filesystem::path folder;
   int layers_scanned = 0;
@@ -168,14 +167,14 @@ class PrintJob {
   PrintJob(const PrintJob&) = delete;
   PrintJob& operator=(const PrintJob&) = delete;
 
-  // Connects and prints. Printer errors end the job with state "failed" (the results so far are kept);
+  // Connects and prints. Printer errors end the job with state kFailed (the results so far are kept);
   // camera errors only leave layers unscanned.
   PrintJobResult run(printer::SerialPort& port, printer::Camera& camera, JobControl& control);
 
   // The scan blocks for a host that prints the file itself (in file order; the reference first).
   const std::vector<HostScanBlock>& host_blocks() const;
   // Follows a host's print through `channel` until the host finishes it, or the channel is closed (the service
-  // stops: state "stopped"). A cancel or pause in `control` is answered to the host at its next scan_done; a
+  // stops: state kStopped). A cancel or pause in `control` is answered to the host at its next scan_done; a
   // second cancel while the host has not finished ends the job at once.
   PrintJobResult run_for_host(HostChannel& channel, printer::Camera& camera, JobControl& control);
 
@@ -183,8 +182,10 @@ class PrintJob {
   Eigen::Vector3d placement() const;  // x, y, rotation in degrees
   const gcode::InjectionResult& injection() const;
 
- private:
+  // Opaque: defined in daemon/src/print_job_impl.h, for the files the job is made of (its two runs are there).
   struct Impl;
+
+ private:
   std::unique_ptr<Impl> impl_;
 };
 

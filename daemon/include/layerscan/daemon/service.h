@@ -59,7 +59,7 @@ class EventBus {
 
   class Subscription {
    public:
-    enum class Status { Event, Timeout, Closed };
+    enum class Status { kEvent, kTimeout, kClosed };
     // The next event ("id: N\nevent: TYPE\ndata: JSON\n\n"), or Timeout after `timeout`, or Closed (the bus
     // closed, or this subscriber fell behind by a whole queue).
     Status next(std::chrono::milliseconds timeout, std::shared_ptr<const std::string>& event);

@@ -1,0 +1,85 @@
+// PrintJob's inside, shared by its files:
+//   print_job.cc         settings, preparing the job (injection, checks, model placement), what both runs share
+//   print_job_run.cc     PrintJob::run: the job streams the file to the printer itself
+//   print_job_host.cc    PrintJob::run_for_host: a host streams it; the job answers its bridge calls
+//   host_channel.cc      the rendezvous between the HTTP threads and the job thread
+//   model_placement.cc   where the model stands on the bed
+//   inspection_worker.cc the image-processing thread
+//   job_recorder.cc      the job folder
+#pragma once
+
+#include <chrono>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "inspection_worker.h"
+#include "job_recorder.h"
+#include "layerscan/daemon/print_job.h"
+#include "layerscan/gcode/time_estimate.h"
+#include "model_placement.h"
+
+namespace layerscan::daemon {
+
+using Clock = std::chrono::steady_clock;
+
+inline double seconds_since(Clock::time_point start) {
+  return std::chrono::duration<double>(Clock::now() - start).count();
+}
+
+// Why the head is not where a snapshot was planned ("" when it is).
+std::string position_problem(const std::optional<Eigen::Vector3d>& reported, const Eigen::Vector3d& planned,
+                             double tolerance_mm);
+
+// The blocks as a host runs them (print_job_host.cc): each step's moves, then the return to the print.
+std::vector<HostScanBlock> host_blocks_for(const std::vector<gcode::PlannedScan>& scans);
+
+// What one scan block saw so far, on the job thread.
+struct BlockTally {
+  int layer = -2;  // -1: the reference scan; -2: none under way
+  int frames = 0;
+  int failed = 0;
+  std::string failure;  // the first camera or position problem
+  Clock::time_point started;
+
+  void note(const std::string& problem) {
+    if (problem.empty()) return;
+    ++failed;
+    if (failure.empty()) failure = problem;
+  }
+  ScanEndItem end() const { return {layer, seconds_since(started), frames, failed, failure}; }
+};
+
+struct PrintJob::Impl {
+  PrintJobSettings settings;
+  PrintJobHooks hooks;
+  gcode::InjectionResult injected;
+  gcode::PrintAnalysis analysis;   // of the original file, with its extrusion segments
+  std::vector<std::string> lines;  // the injected file, as run() streams it
+  std::optional<inspect::Model> model;
+  ModelPlacement placed;
+  gcode::TimeEstimate estimate;
+  inspect::InSituScanner scanner;
+  std::optional<inspect::BedReference> stored_bed;  // settings.reference_file's
+  std::vector<HostScanBlock> host_blocks;
+
+  // The run under way (job thread). The worker uses the recorder: it is declared after it, and so ends first.
+  JobState state = JobState::kStarting;
+  std::string message;  // why the job stopped or failed, or what it is doing
+  std::optional<JobRecorder> recorder;
+  std::optional<InspectionWorker> worker;
+
+  void prepare();
+  // The start of either run: the job folder's report, and the worker.
+  void start(printer::Camera& camera);
+  void set_state(JobState new_state, std::string new_message);
+  // The print reached `layer` (-1: the reference scan): the progress hook.
+  void reached_layer(int layer) const;
+  // Takes one frame at the head's reported position for (layer, step) and hands it to the worker; "" when it
+  // did, else why not (the camera's error starts with "camera failed").
+  std::string capture(printer::Camera& camera, int layer, int step, const Eigen::Vector3d& head_mm);
+  // Waits for the worker, writes the job's report and makes the result; state is where the run ended.
+  PrintJobResult conclude(double print_seconds, int layers_printed);
+};
+
+}  // namespace layerscan::daemon
