@@ -176,12 +176,16 @@ void InspectionWorker::finish_scan(const ScanEndItem& item) {
   const inspect::ExpectedLayer expected =
       inspector_->expected_surface(in_.model, *raster_, measured, result.z_mm, std::max(layer.height_mm, 0.05));
   const std::vector<bool> fresh = inspector_->inspect(measured, expected, result);
+  if (!result.setup_error.empty() && setup_error_.empty()) {
+    setup_error_ = result.setup_error;
+    spdlog::error("layer {}: {}; its layers are not judged", item.layer, setup_error_);
+  }
   recorder_.record_defects(result, fresh);
   if (!result.comparison.defects.empty()) defect_found_ = true;
   recorder_.record_layer(result);
   if (in_.layer_done) in_.layer_done(result);
   sampler_.reset();
-  sampler_layer_ = -2;
+  sampler_layer_.reset();
 }
 
 }  // namespace layerscan::daemon

@@ -67,6 +67,9 @@ class InspectionWorker {
   bool defect_found() const { return defect_found_; }
   double scan_seconds() const { return scan_seconds_total_; }
   const std::string& failure() const { return failure_; }  // the first inspection error ("" none)
+  // A setup problem the layers showed (a flipped camera image: LayerResult::setup_error), "" none. Read after
+  // finish().
+  const std::string& setup_error() const { return setup_error_; }
   const inspect::LayerInspector* inspector() const { return inspector_ ? &*inspector_ : nullptr; }
 
  private:
@@ -92,7 +95,7 @@ class InspectionWorker {
   std::optional<inspect::BedReference> bed_;
   std::vector<Eigen::Vector3d> reference_points_;
   std::optional<inspect::SurfaceSampler> sampler_;
-  int sampler_layer_ = -2;
+  std::optional<int> sampler_layer_;  // the layer the sampler holds (-1: the reference scan)
   int frames_processed_in_layer_ = 0;
   int frames_unreadable_in_layer_ = 0;
   std::optional<inspect::ToolpathRaster> raster_;
@@ -103,6 +106,7 @@ class InspectionWorker {
   std::atomic<bool> defect_found_{false};
   double scan_seconds_total_ = 0.0;
   std::string failure_;
+  std::string setup_error_;
 
   std::thread thread_;  // last: started once everything above is ready
 };

@@ -159,6 +159,7 @@ std::string PrintJob::Impl::capture(printer::Camera& camera, int layer, int step
 PrintJobResult PrintJob::Impl::conclude(double print_seconds, int layers_printed) {
   worker->finish();
   if (!worker->failure().empty() && message.empty()) message = "inspection: " + worker->failure();
+  if (!worker->setup_error().empty() && message.empty()) message = "setup: " + worker->setup_error();
   inspect::JobSummary summary;
   summary.message = message;
   summary.print_time_s = print_seconds;

@@ -15,6 +15,7 @@
 
 #include "inspection_worker.h"
 #include "job_recorder.h"
+#include "layerscan/common/check.h"
 #include "layerscan/daemon/print_job.h"
 #include "layerscan/gcode/time_estimate.h"
 #include "model_placement.h"
@@ -36,7 +37,7 @@ std::vector<HostScanBlock> host_blocks_for(const std::vector<gcode::PlannedScan>
 
 // What one scan block saw so far, on the job thread.
 struct BlockTally {
-  int layer = -2;  // -1: the reference scan; -2: none under way
+  std::optional<int> layer;  // the block under way (-1: the reference scan); none between blocks
   int frames = 0;
   int failed = 0;
   std::string failure;  // the first camera or position problem
@@ -47,7 +48,10 @@ struct BlockTally {
     ++failed;
     if (failure.empty()) failure = problem;
   }
-  ScanEndItem end() const { return {layer, seconds_since(started), frames, failed, failure}; }
+  ScanEndItem end() const {
+    LAYERSCAN_CHECK(layer.has_value(), "a scan block ends only after it began");
+    return {*layer, seconds_since(started), frames, failed, failure};
+  }
 };
 
 struct PrintJob::Impl {

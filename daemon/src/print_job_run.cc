@@ -112,11 +112,12 @@ class StreamRun {
 
   void begin_block(const Marker& marker) {
     flush(false);  // the layer so far: buffered by the firmware, the head keeps moving
+    const int layer = marker_layer(marker);
     block_ = BlockTally{};
-    block_.layer = marker_layer(marker);
+    block_.layer = layer;
     block_.started = Clock::now();
-    if (block_.layer >= 0) layers_printed_ = block_.layer + 1;
-    job_.reached_layer(block_.layer);
+    if (layer >= 0) layers_printed_ = layer + 1;
+    job_.reached_layer(layer);
   }
 
   void snapshot(const Marker& marker) {
@@ -129,14 +130,15 @@ class StreamRun {
         reported ? std::optional<Eigen::Vector3d>(Eigen::Vector3d(reported->x_mm, reported->y_mm, reported->z_mm))
                  : std::nullopt;
     std::string problem = position_problem(head, planned, settings_.position_tolerance_mm);
+    LAYERSCAN_CHECK(block_.layer.has_value(), "a snapshot marker is inside a scan block");
     if (problem.empty())
-      problem = job_.capture(camera_, block_.layer, static_cast<int>(marker_number(marker, "step")), *head);
+      problem = job_.capture(camera_, *block_.layer, static_cast<int>(marker_number(marker, "step")), *head);
     block_.note(problem);
     park_point();
   }
 
   void end_block() {
-    if (job_.hooks.scan_taken) job_.hooks.scan_taken(block_.layer);
+    if (job_.hooks.scan_taken && block_.layer) job_.hooks.scan_taken(*block_.layer);
     flush(false);  // the return to the print
     job_.worker->push(block_.end());
     block_ = BlockTally{};
