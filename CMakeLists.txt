@@ -26,6 +26,8 @@ find_package(nlohmann_json 3 REQUIRED)
 find_package(CLI11 REQUIRED)
 find_package(spdlog REQUIRED)
 find_package(JPEG REQUIRED)  # libjpeg-turbo, which OpenCV decodes with: for its corrupt-data warnings
+find_package(PNG REQUIRED)   # libpng and libtiff: common/image_codec.h, instead of OpenCV's imgcodecs
+find_package(TIFF REQUIRED)
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(SERIALPORT REQUIRED IMPORTED_TARGET libserialport)
 pkg_check_modules(HTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)

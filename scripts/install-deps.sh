@@ -6,6 +6,9 @@ packages=(
   build-essential cmake ninja-build pkg-config git
   libopencv-dev libeigen3-dev libcgal-dev libserialport-dev nlohmann-json3-dev
   libjpeg-dev  # libjpeg-turbo directly: corrupt-data warnings name the frame (common/image_file.h)
+  # PNG and TIFF images without OpenCV's imgcodecs, which links ~220 libraries and slows every start (issue 17;
+  # common/image_codec.h); V4L2 cameras use the kernel's videodev2.h (linux-libc-dev, part of build-essential)
+  libpng-dev libtiff-dev
   catch2 libcli11-dev libspdlog-dev libcpp-httplib-dev
   # test peers: a real printer host (Printrun) and pty tools
   python3 printrun socat

@@ -10,6 +10,7 @@
 
 #include <csetjmp>
 #include <memory>
+#include <vector>
 
 #include "layerscan/common/error.h"
 
@@ -113,7 +114,18 @@ struct JpegState {
   std::jmp_buf jump{};
   char message[JMSG_LENGTH_MAX] = {};
   bool corrupt = false;  // a warning about the data, not an error
+  std::vector<unsigned char> cmyk_row;
 };
+
+// OpenCV's CMYK to BGR (icvCvt_CMYK2BGR_8u_C4C3R), so that CMYK JPEGs give the pixels cv::imdecode gives.
+void cmyk_to_bgr(const unsigned char* cmyk, unsigned char* bgr, std::size_t width_px) {
+  for (std::size_t i = 0; i < width_px; ++i, cmyk += 4, bgr += 3) {
+    const int k = cmyk[3];
+    bgr[2] = static_cast<unsigned char>(k - (((255 - cmyk[0]) * k) >> 8));
+    bgr[1] = static_cast<unsigned char>(k - (((255 - cmyk[1]) * k) >> 8));
+    bgr[0] = static_cast<unsigned char>(k - (((255 - cmyk[2]) * k) >> 8));
+  }
+}
 
 JpegState& state_of(j_common_ptr info) {
   // `manager` is not the first member: find the state through the decompress struct, which is.
@@ -159,8 +171,9 @@ void check_image_size(const ImageHeader& header, const std::string& origin, std:
   }
 }
 
-bool decode_jpeg(std::string_view bytes, const std::string& origin,
-                 const std::function<unsigned char*(int width_px, int height_px, int channels)>& allocate) {
+void decode_jpeg(std::string_view bytes, const std::string& origin,
+                 const std::function<unsigned char*(int width_px, int height_px, int channels)>& allocate,
+                 int channels) {
   // On the heap, and not changed by this frame after setjmp: nothing here is left indeterminate by a longjmp.
   const auto state = std::make_unique<JpegState>();
   jpeg_decompress_struct& info = state->info;
@@ -179,28 +192,28 @@ bool decode_jpeg(std::string_view bytes, const std::string& origin,
   jpeg_create_decompress(&info);
   jpeg_mem_src(&info, reinterpret_cast<const unsigned char*>(bytes.data()), static_cast<unsigned long>(bytes.size()));
   jpeg_read_header(&info, TRUE);
-  if (info.jpeg_color_space == JCS_CMYK || info.jpeg_color_space == JCS_YCCK) {
-    jpeg_destroy_decompress(&info);
-    return false;
-  }
-  info.out_color_space = info.num_components == 1 ? JCS_GRAYSCALE : JCS_EXT_BGR;  // as OpenCV asks
+  const bool cmyk = info.jpeg_color_space == JCS_CMYK || info.jpeg_color_space == JCS_YCCK;
+  const bool grey = !cmyk && (channels == 1 || (channels == 0 && info.num_components == 1));
+  info.out_color_space = cmyk ? JCS_CMYK : grey ? JCS_GRAYSCALE : JCS_EXT_BGR;  // as OpenCV asks
   jpeg_start_decompress(&info);
+  const int out_channels = cmyk ? 3 : info.output_components;
   unsigned char* pixels = nullptr;
   try {
-    pixels =
-        allocate(static_cast<int>(info.output_width), static_cast<int>(info.output_height), info.output_components);
+    pixels = allocate(static_cast<int>(info.output_width), static_cast<int>(info.output_height), out_channels);
+    if (cmyk) state->cmyk_row.resize(static_cast<std::size_t>(info.output_width) * 4);
   } catch (...) {
     jpeg_destroy_decompress(&info);
     throw;
   }
-  const std::size_t row_bytes = static_cast<std::size_t>(info.output_width) * info.output_components;
+  const std::size_t row_bytes = static_cast<std::size_t>(info.output_width) * out_channels;
   while (info.output_scanline < info.output_height) {
-    JSAMPROW row = pixels + row_bytes * info.output_scanline;
+    unsigned char* out = pixels + row_bytes * info.output_scanline;
+    JSAMPROW row = cmyk ? state->cmyk_row.data() : out;
     jpeg_read_scanlines(&info, &row, 1);
+    if (cmyk) cmyk_to_bgr(row, out, info.output_width);
   }
   jpeg_finish_decompress(&info);  // reads on to the end marker: junk before it is reported here
   jpeg_destroy_decompress(&info);
-  return true;
 }
 
 }  // namespace layerscan

@@ -9,7 +9,6 @@
 #include <memory>
 #include <nlohmann/json.hpp>
 #include <opencv2/core.hpp>
-#include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <optional>
 #include <string>
@@ -17,6 +16,7 @@
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
+#include "layerscan/common/image_codec.h"
 #include "layerscan/daemon/commands.h"
 #include "layerscan/daemon/scan_setup.h"
 #include "layerscan/inspect/frames.h"
@@ -140,8 +140,7 @@ void run(const ExtractArguments& arguments) {
     if (!arguments.overlay.empty()) {
       const std::filesystem::path out = overlay_path(arguments.overlay, i, arguments.images.size());
       const cv::Mat overlay = inspect::draw_line_overlay(frame, line);
-      write_file_atomically_via(out,
-                                [&](const std::filesystem::path& temp) { return cv::imwrite(temp.string(), overlay); });
+      write_image_file(out, overlay);
       spdlog::info("{}: overlay written to {}", image, out.string());
     }
   }

@@ -12,12 +12,12 @@
 #include <fstream>
 #include <limits>
 #include <nlohmann/json.hpp>
-#include <opencv2/imgcodecs.hpp>
 #include <set>
 #include <string>
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
+#include "layerscan/common/image_codec.h"
 #include "layerscan/daemon/job_setup.h"
 #include "layerscan/gcode/parser.h"
 #include "layerscan/gcode/scan_plan.h"
@@ -317,7 +317,7 @@ class Proxy::Impl {
         name += zero_padded(step, 3);
         name += ".png";
         const std::filesystem::path file = folder / name;
-        if (!cv::imwrite(file.string(), frame.image)) throw FileError(file.string() + ": cannot write");
+        write_image_file(file, frame.image);
         entry["image"] = std::filesystem::relative(file, out_).string();
         ++snapshots_;
       } catch (const Error& error) {

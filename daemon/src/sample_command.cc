@@ -5,10 +5,10 @@
 
 #include <cmath>
 #include <nlohmann/json.hpp>
-#include <opencv2/imgcodecs.hpp>
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
+#include "layerscan/common/image_codec.h"
 #include "layerscan/daemon/commands.h"
 #include "layerscan/daemon/progress_bar.h"
 #include "layerscan/daemon/scan_setup.h"
@@ -42,9 +42,7 @@ double staircase_height(double x_mm, double y_mm) {
 }
 
 void write_frame(const std::filesystem::path& path, const cv::Mat& frame, int quality) {
-  write_file_atomically_via(path, [&](const std::filesystem::path& temp) {
-    return cv::imwrite(temp.string(), frame, {cv::IMWRITE_JPEG_QUALITY, quality});
-  });
+  write_image_file(path, frame, quality);
 }
 
 void run(const SampleArguments& arguments) {

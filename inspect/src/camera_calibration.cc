@@ -5,11 +5,11 @@
 #include <iomanip>
 #include <numeric>
 #include <opencv2/calib3d.hpp>
-#include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <sstream>
 
 #include "layerscan/common/error.h"
+#include "layerscan/common/image_codec.h"
 #include "layerscan/common/natural_sort.h"
 #include "layerscan/common/text.h"
 
@@ -387,9 +387,8 @@ CameraCalibrationResult calibrate_camera_from_folder(const std::filesystem::path
   if (files.empty()) throw FileError(folder.string() + ": no images (.jpg, .png, .bmp, .tif) in this folder");
   std::vector<CalibrationImage> images;
   for (const std::filesystem::path& file : files) {
-    cv::Mat image = cv::imread(file.string(), cv::IMREAD_GRAYSCALE);
-    if (image.empty()) throw ImageError(file.string() + ": cannot read the image (missing, truncated or not an image)");
-    images.push_back({file.filename().string(), std::move(image)});
+    // ImageError naming the file when it is missing, truncated or not an image.
+    images.push_back({file.filename().string(), read_image_file(file, ImageRead::kGrey)});
   }
   try {
     return calibrate_camera(images, options);

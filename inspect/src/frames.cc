@@ -1,11 +1,11 @@
 #include "layerscan/inspect/frames.h"
 
 #include <algorithm>
-#include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
+#include "layerscan/common/image_codec.h"
 #include "layerscan/common/image_file.h"
 #include "layerscan/common/natural_sort.h"
 
@@ -78,21 +78,8 @@ cv::Mat load_frame(const std::filesystem::path& file, cv::Size expected_size) {
     throw ImageError(file.string() + ": truncated PNG (no IEND)");
   }
 
-  cv::Mat frame;
-  try {
-    // JPEGs through libjpeg directly, so that corrupt data is an error naming the file, not a warning on stderr.
-    const bool decoded = is_jpeg && decode_jpeg(bytes, file.string(), [&](int width, int height, int channels) {
-                           frame.create(height, width, CV_8UC(channels));
-                           return frame.data;
-                         });
-    if (!decoded) {
-      const cv::Mat buffer(1, static_cast<int>(bytes.size()), CV_8UC1, bytes.data());
-      frame = cv::imdecode(buffer, cv::IMREAD_UNCHANGED);
-    }
-  } catch (const cv::Exception& error) {
-    throw ImageError(file.string() + ": cannot decode image: " + error.what());
-  }
-  if (frame.empty()) throw ImageError(file.string() + ": not a readable image");
+  // Corrupt data is an error naming the file (OpenCV's imgcodecs only warned on stderr).
+  cv::Mat frame = decode_image(bytes, file.string(), ImageRead::kUnchanged);
   if (frame.depth() != CV_8U) {
     throw ImageError(file.string() + ": unsupported pixel depth (8-bit grey or colour images are expected)");
   }

@@ -6,12 +6,12 @@
 #include <cstring>
 #include <limits>
 #include <map>
-#include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <sstream>
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
+#include "layerscan/common/image_codec.h"
 #include "layerscan/common/text.h"
 #include "layerscan/inspect/height_map.h"
 
@@ -53,9 +53,7 @@ nlohmann::json defect_json(const Defect& defect) {
 
 bool has_maps(const LayerResult& layer) { return layer.scanned && !layer.map_size().empty(); }
 
-void write_image(const std::filesystem::path& path, const cv::Mat& image) {
-  write_file_atomically_via(path, [&](const std::filesystem::path& temp) { return cv::imwrite(temp.string(), image); });
-}
+void write_image(const std::filesystem::path& path, const cv::Mat& image) { write_image_file(path, image); }
 
 void create_folder(const std::filesystem::path& folder, const char* what) {
   std::error_code error;

@@ -7,13 +7,13 @@
 #include <cstdio>
 #include <exception>
 #include <mutex>
-#include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <sstream>
 #include <thread>
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
+#include "layerscan/common/image_codec.h"
 #include "layerscan/common/text.h"
 #include "layerscan/inspect/laser_line.h"
 
@@ -311,9 +311,7 @@ std::string points_ply(const std::vector<Eigen::Vector3d>& points) {
   return ply;
 }
 
-void write_image(const std::filesystem::path& path, const cv::Mat& image) {
-  write_file_atomically_via(path, [&](const std::filesystem::path& temp) { return cv::imwrite(temp.string(), image); });
-}
+void write_image(const std::filesystem::path& path, const cv::Mat& image) { write_image_file(path, image); }
 
 nlohmann::json level_json(const HeightLevel& level) {
   return {{"height_mm", level.height_mm},

@@ -2,7 +2,6 @@
 
 #include <httplib.h>
 
-#include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <opencv2/videoio.hpp>
 #include <sstream>
@@ -10,6 +9,7 @@
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
+#include "layerscan/common/image_codec.h"
 #include "layerscan/common/image_file.h"
 #include "layerscan/common/natural_sort.h"
 
@@ -50,19 +50,12 @@ cv::Mat decode_snapshot(const std::string& bytes, const CameraOptions& options, 
                         std::to_string(header->height_px) + ", the profile expects " +
                         std::to_string(options.width_px) + "x" + std::to_string(options.height_px));
     }
-    const bool decoded = header->format == ImageFormat::kJpeg && decode_jpeg(bytes, origin, [&](int w, int h, int c) {
-                           image.create(h, w, CV_8UC(c));
-                           return image.data;
-                         });
-    if (!decoded) image = cv::imdecode(std::vector<std::uint8_t>(bytes.begin(), bytes.end()), cv::IMREAD_COLOR);
+    image = decode_image(bytes, origin, ImageRead::kColour);
   } catch (const CameraError&) {
     throw;
   } catch (const Error& error) {
     throw CameraError(error.what());
-  } catch (const cv::Exception& error) {
-    throw CameraError(origin + ": cannot decode the image: " + error.what());
   }
-  if (image.channels() == 1) cv::cvtColor(image, image, cv::COLOR_GRAY2BGR);
   return image;
 }
 

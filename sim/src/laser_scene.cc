@@ -3,12 +3,12 @@
 #include <Eigen/Geometry>
 #include <algorithm>
 #include <cmath>
-#include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <random>
 #include <vector>
 
 #include "layerscan/common/error.h"
+#include "layerscan/common/image_codec.h"
 
 namespace layerscan::sim {
 
@@ -158,9 +158,7 @@ cv::Mat render_laser_frame(const HeightField& surface, const CameraPose& pose, c
     }
   }
   if (appearance.jpeg_quality > 0) {
-    std::vector<std::uint8_t> encoded;
-    cv::imencode(".jpg", frame, encoded, {cv::IMWRITE_JPEG_QUALITY, appearance.jpeg_quality});
-    frame = cv::imdecode(encoded, cv::IMREAD_COLOR);
+    frame = decode_image(encode_jpeg(frame, appearance.jpeg_quality, "laser scene"), "laser scene", ImageRead::kColour);
   }
   return frame;
 }

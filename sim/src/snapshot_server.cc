@@ -2,9 +2,8 @@
 
 #include <httplib.h>
 
-#include <opencv2/imgcodecs.hpp>
-
 #include "layerscan/common/error.h"
+#include "layerscan/common/image_codec.h"
 
 namespace layerscan::sim {
 
@@ -16,11 +15,11 @@ SnapshotServer::SnapshotServer(printer::Camera& camera, const std::string& host,
       response.set_content("only ?action=snapshot is served here\n", "text/plain");
       return;
     }
-    std::vector<std::uint8_t> jpeg;
+    std::string jpeg;
     try {
       std::lock_guard lock(mutex_);
       const printer::Snapshot snapshot = camera_.capture();
-      cv::imencode(".jpg", snapshot.image, jpeg, {cv::IMWRITE_JPEG_QUALITY, jpeg_quality_});
+      jpeg = encode_jpeg(snapshot.image, jpeg_quality_, "snapshot server");
       ++served_;
     } catch (const std::exception& error) {
       response.status = 503;
@@ -28,7 +27,7 @@ SnapshotServer::SnapshotServer(printer::Camera& camera, const std::string& host,
       return;
     }
     response.set_header("Cache-Control", "no-store");
-    response.set_content(std::string(jpeg.begin(), jpeg.end()), "image/jpeg");
+    response.set_content(jpeg, "image/jpeg");
   };
   server_->Get("/", serve_snapshot);
   server_->Get("/snapshot.jpg", serve_snapshot);

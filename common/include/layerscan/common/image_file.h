@@ -5,6 +5,7 @@
 //   const auto header = read_image_header(bytes);          // nullopt: not a JPEG, PNG, BMP or TIFF header
 //   check_image_size(*header, origin);                      // ImageError naming `origin` for an absurd size
 //   decode_jpeg(bytes, origin, [&](int w, int h, int channels) { return buffer_for(w, h, channels); });
+// image_codec.h decodes and encodes whole images with these.
 #pragma once
 
 #include <cstdint>
@@ -38,11 +39,12 @@ void check_image_size(const ImageHeader& header, const std::string& origin, std:
 
 // Decodes a JPEG with libjpeg into memory from `allocate(width, height, channels)`, which is called once the
 // header is read and returns where the rows go (width * channels bytes each, contiguous; it may throw to refuse
-// the size). Grey JPEGs give 1 channel, colour ones 3 in BGR order: the pixels cv::imdecode gives. Throws
-// ImageError naming `origin` for errors and for corrupt data (libjpeg's warnings: missing or extraneous data, bad
-// codes; metadata-only warnings are tolerated). Returns false, without calling `allocate`, for a colour space
-// it does not convert (CMYK, YCCK): decode those another way.
-bool decode_jpeg(std::string_view bytes, const std::string& origin,
-                 const std::function<unsigned char*(int width_px, int height_px, int channels)>& allocate);
+// the size). `channels` 0 keeps the file's: grey JPEGs give 1 channel, colour ones 3 in BGR order; 1 asks for grey
+// and 3 for BGR (as cv::IMREAD_GRAYSCALE and IMREAD_COLOR). CMYK and YCCK JPEGs always give BGR, converted as
+// OpenCV does. The pixels are those cv::imdecode gives. Throws ImageError naming `origin` for errors and for
+// corrupt data (libjpeg's warnings: missing or extraneous data, bad codes; metadata-only warnings are tolerated).
+void decode_jpeg(std::string_view bytes, const std::string& origin,
+                 const std::function<unsigned char*(int width_px, int height_px, int channels)>& allocate,
+                 int channels = 0);
 
 }  // namespace layerscan
