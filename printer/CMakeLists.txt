@@ -5,7 +5,8 @@ add_library(layerscan_printer STATIC
   src/marlin_client.cc
   src/marlin_line.cc
   src/marlin_reply.cc
-  src/serial_port.cc)
+  src/serial_port.cc
+  src/v4l2_camera.cc)
 add_library(layerscan::printer ALIAS layerscan_printer)
 target_include_directories(layerscan_printer PUBLIC include PRIVATE src)
 target_link_libraries(layerscan_printer PUBLIC layerscan::common layerscan::gcode ${OpenCV_LIBS} Eigen3::Eigen

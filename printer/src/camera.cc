@@ -3,7 +3,6 @@
 #include <httplib.h>
 
 #include <opencv2/imgproc.hpp>
-#include <opencv2/videoio.hpp>
 #include <sstream>
 #include <vector>
 
@@ -12,6 +11,7 @@
 #include "layerscan/common/image_codec.h"
 #include "layerscan/common/image_file.h"
 #include "layerscan/common/natural_sort.h"
+#include "layerscan/printer/v4l2.h"
 
 namespace layerscan::printer {
 
@@ -165,57 +165,6 @@ class HttpSnapshotCamera final : public Camera {
   std::uint64_t sequence_ = 0;
 };
 
-class V4l2Camera final : public Camera {
- public:
-  V4l2Camera(std::string device, const CameraOptions& options) : device_(std::move(device)), options_(options) {
-    std::error_code error;
-    if (!std::filesystem::exists(device_, error)) {
-      throw CameraError("v4l2:" + device_ + ": no such device (is the camera plugged in? `ls /dev/video*`)");
-    }
-    if (!capture_.open(device_, cv::CAP_V4L2)) {
-      throw CameraError("v4l2:" + device_ + ": cannot open the device with V4L2 (busy, or not a capture device)");
-    }
-    capture_.set(cv::CAP_PROP_FRAME_WIDTH, options_.width_px);
-    capture_.set(cv::CAP_PROP_FRAME_HEIGHT, options_.height_px);
-    capture_.set(cv::CAP_PROP_BUFFERSIZE, 1);  // honoured by some drivers; draining covers the others
-    if (options_.exposure >= 0) {
-      capture_.set(cv::CAP_PROP_AUTO_EXPOSURE, 1);  // V4L2: 1 = manual
-      capture_.set(cv::CAP_PROP_EXPOSURE, options_.exposure);
-    }
-    const double fps = capture_.get(cv::CAP_PROP_FPS);
-    frame_interval_ = std::chrono::duration<double>(fps > 1 ? 1.0 / fps : 1.0 / 30);
-  }
-
-  Snapshot capture() override {
-    // Frames queued by the driver were exposed before the call (perhaps while moving). Grab until a grab has to
-    // wait for the sensor (about half a frame interval or more): that frame was exposed after the call began.
-    const auto requested_at = Clock::now();
-    for (int i = 0; i <= options_.drain_frames; ++i) {
-      const auto before = Clock::now();
-      if (!capture_.grab()) throw CameraError("v4l2:" + device_ + ": the device stopped delivering frames");
-      if (Clock::now() - before >= frame_interval_ / 2) break;
-    }
-    Snapshot snapshot;
-    if (!capture_.retrieve(snapshot.image) || snapshot.image.empty()) {
-      throw CameraError("v4l2:" + device_ + ": could not decode the frame");
-    }
-    check_frame_size(snapshot.image, options_, "v4l2:" + device_);
-    snapshot.captured_at = requested_at;
-    snapshot.sequence = ++sequence_;
-    snapshot.origin = "v4l2:" + device_;
-    return snapshot;
-  }
-
-  std::string describe() const override { return "v4l2:" + device_; }
-
- private:
-  std::string device_;
-  CameraOptions options_;
-  cv::VideoCapture capture_;
-  std::chrono::duration<double> frame_interval_{1.0 / 30};
-  std::uint64_t sequence_ = 0;
-};
-
 class VirtualCamera final : public Camera {
  public:
   explicit VirtualCamera(FrameRenderer renderer) : renderer_(std::move(renderer)) {}
@@ -241,7 +190,7 @@ class VirtualCamera final : public Camera {
 
 std::unique_ptr<Camera> open_camera(const std::string& spec, const CameraOptions& options, FrameRenderer renderer) {
   if (const auto problem = options.check(); !problem.empty()) throw CameraError(problem);
-  if (spec.rfind("v4l2:", 0) == 0) return std::make_unique<V4l2Camera>(spec.substr(5), options);
+  if (spec.rfind("v4l2:", 0) == 0) return open_v4l2_camera(spec.substr(5), options);
   if (spec.rfind("http://", 0) == 0) return std::make_unique<HttpSnapshotCamera>(spec, options);
   if (spec.rfind("https://", 0) == 0) {
     throw CameraError(spec + ": HTTPS snapshot URLs are not supported; use the camera's http:// address");

@@ -1,5 +1,5 @@
 // Cameras: one interface, four sources.
-//   v4l2:/dev/video0            a USB camera through OpenCV's V4L2 back end
+//   v4l2:/dev/video0            a USB camera, through V4L2 directly (MJPEG or YUYV; v4l2.h)
 //   http://host:port/...        an HTTP snapshot URL (mjpg-streamer / ustreamer `?action=snapshot`)
 //   folder:DIR                  the frames of a folder, in natural order (replaying a capture)
 //   virtual                     a renderer supplied by the caller (sim/'s virtual scanner head)
@@ -21,6 +21,9 @@ struct Snapshot {
   std::chrono::steady_clock::time_point captured_at;
   std::uint64_t sequence = 0;  // counts captures of this camera from 1
   std::string origin;          // file name, URL or device the frame came from
+  // V4L2: when the sensor began exposing the frame, from the driver's timestamp (same clock as captured_at);
+  // the clock's epoch (time_point{}) when the source does not say.
+  std::chrono::steady_clock::time_point exposed_at{};
 };
 
 class Camera {
@@ -37,8 +40,8 @@ struct CameraOptions {
   int height_px = 480;
   bool check_size = true;
   double exposure = -1.0;  // V4L2: fixed exposure in the driver's units where it allows; < 0 keeps auto
-  int drain_frames = 8;    // V4L2: frames grabbed at most to get past the driver's buffer
-  std::chrono::milliseconds timeout{3000};  // HTTP request timeout
+  int drain_frames = 8;    // V4L2: frames dropped at most to get past the driver's buffer
+  std::chrono::milliseconds timeout{3000};  // HTTP request timeout; V4L2: the longest wait for a frame
 
   std::string check() const;
 };
