@@ -19,7 +19,12 @@ if(LAYERSCAN_WERROR)
 endif()
 
 # Debian 12 packages only (see README.md for the apt-get line).
-find_package(OpenCV 4 REQUIRED COMPONENTS core imgproc imgcodecs calib3d videoio)
+# OpenCV: the product links core, imgproc and calib3d only (LAYERSCAN_OPENCV_LIBS). Debian's imgcodecs and videoio
+# pull in some 220 libraries (GDAL, poppler, HDF5, GStreamer, FFmpeg) and made every start of `layerscan` take
+# 0.2 s of CPU (issue 17): images go through common/image_codec.h, cameras through V4L2 directly. Tests and
+# benchmarks link imgcodecs themselves, to check against OpenCV's codecs.
+find_package(OpenCV 4 REQUIRED COMPONENTS core imgproc calib3d)
+set(LAYERSCAN_OPENCV_LIBS opencv_core opencv_imgproc opencv_calib3d)
 find_package(Eigen3 3.3 REQUIRED NO_MODULE)
 find_package(CGAL REQUIRED)
 find_package(nlohmann_json 3 REQUIRED)

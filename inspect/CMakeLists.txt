@@ -21,7 +21,7 @@ set(inspect_sources
 add_library(layerscan_inspect STATIC ${inspect_sources})
 add_library(layerscan::inspect ALIAS layerscan_inspect)
 target_include_directories(layerscan_inspect PUBLIC include PRIVATE src)
-target_link_libraries(layerscan_inspect PUBLIC layerscan::common ${OpenCV_LIBS} Eigen3::Eigen
+target_link_libraries(layerscan_inspect PUBLIC layerscan::common ${LAYERSCAN_OPENCV_LIBS} Eigen3::Eigen
                       PRIVATE CGAL::CGAL Threads::Threads spdlog::spdlog)
 target_include_directories(layerscan_inspect PUBLIC ${OpenCV_INCLUDE_DIRS})
 # Boost.Graph inside CGAL's mesh slicer trips GCC 12's -Wmaybe-uninitialized (a false positive in library code).

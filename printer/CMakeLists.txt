@@ -9,7 +9,7 @@ add_library(layerscan_printer STATIC
   src/v4l2_camera.cc)
 add_library(layerscan::printer ALIAS layerscan_printer)
 target_include_directories(layerscan_printer PUBLIC include PRIVATE src)
-target_link_libraries(layerscan_printer PUBLIC layerscan::common layerscan::gcode ${OpenCV_LIBS} Eigen3::Eigen
+target_link_libraries(layerscan_printer PUBLIC layerscan::common layerscan::gcode ${LAYERSCAN_OPENCV_LIBS} Eigen3::Eigen
                       PRIVATE PkgConfig::SERIALPORT Threads::Threads)
 target_include_directories(layerscan_printer PUBLIC ${OpenCV_INCLUDE_DIRS})
 # The protocol client logs resends, stalls and firmware errors with the line they concern.

@@ -14,5 +14,5 @@ target_include_directories(layerscan_sim PUBLIC include PRIVATE src)
 # (printer), the camera frame (inspect's optics: the simulation renders with the measurement's model) and frames
 # (OpenCV).
 target_link_libraries(layerscan_sim PUBLIC layerscan::common layerscan::gcode layerscan::printer layerscan::inspect
-                      ${OpenCV_LIBS} PRIVATE PkgConfig::HTTPLIB Threads::Threads)
+                      ${LAYERSCAN_OPENCV_LIBS} PRIVATE PkgConfig::HTTPLIB Threads::Threads)
 target_include_directories(layerscan_sim PUBLIC ${OpenCV_INCLUDE_DIRS})

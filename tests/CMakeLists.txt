@@ -1,4 +1,6 @@
 find_package(Catch2 2 REQUIRED)
+# The tests compare with OpenCV's own image codecs; the product does not link them (see the top CMakeLists.txt).
+find_package(OpenCV 4 REQUIRED COMPONENTS imgcodecs)
 include(Catch)
 
 # One test program per library: tests/<lib>/*_test.cc.
@@ -6,7 +8,8 @@ foreach(lib common gcode printer inspect sim daemon)
   file(GLOB ${lib}_tests CONFIGURE_DEPENDS ${lib}/*_test.cc)
   if(${lib}_tests)
     add_executable(${lib}_tests main_test.cc ${${lib}_tests})
-    target_link_libraries(${lib}_tests PRIVATE layerscan::${lib} layerscan_test_support Catch2::Catch2 spdlog::spdlog)
+    target_link_libraries(${lib}_tests PRIVATE layerscan::${lib} layerscan_test_support Catch2::Catch2 spdlog::spdlog
+                                               opencv_imgcodecs)
     if(lib STREQUAL "daemon")
       add_dependencies(${lib}_tests layerscan)
     endif()
