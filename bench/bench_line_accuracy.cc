@@ -81,7 +81,7 @@ int main(int argc, char** argv) {
   bool json = false;
   bool with_plain_seed = false;
   int frames = 3;
-  std::vector<LineMethod> methods = {LineMethod::Seed, LineMethod::Centroid, LineMethod::Gauss};
+  std::vector<LineMethod> methods = {LineMethod::kSeed, LineMethod::kCentroid, LineMethod::kGauss};
   for (int i = 1; i < argc; ++i) {
     if (std::strcmp(argv[i], "--json") == 0) {
       json = true;
@@ -114,7 +114,7 @@ int main(int argc, char** argv) {
   std::vector<Variant> variants;
   for (LineMethod method : methods) {
     variants.push_back({method, true});
-    if (method == LineMethod::Seed && with_plain_seed) variants.push_back({method, false});
+    if (method == LineMethod::kSeed && with_plain_seed) variants.push_back({method, false});
   }
   for (const Variant& variant : variants) {
     const LineMethod method = variant.method;

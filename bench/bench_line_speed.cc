@@ -34,9 +34,9 @@ int main(int argc, char** argv) {
   bool json = false;
   double budget_s = 2.0;
   std::vector<std::filesystem::path> directories;
-  std::vector<layerscan::inspect::LineMethod> method_list = {layerscan::inspect::LineMethod::Seed,
-                                                             layerscan::inspect::LineMethod::Centroid,
-                                                             layerscan::inspect::LineMethod::Gauss};
+  std::vector<layerscan::inspect::LineMethod> method_list = {layerscan::inspect::LineMethod::kSeed,
+                                                             layerscan::inspect::LineMethod::kCentroid,
+                                                             layerscan::inspect::LineMethod::kGauss};
   for (int i = 1; i < argc; ++i) {
     if (std::strcmp(argv[i], "--method") == 0 && i + 1 < argc) {
       const auto method = layerscan::inspect::parse_line_method(argv[++i]);
@@ -125,7 +125,7 @@ int main(int argc, char** argv) {
 
   // The intensity conversion alone, for reference.
   const Rate intensity_rate = measure([](const cv::Mat& frame) {
-    volatile int sink = layerscan::inspect::laser_intensity(frame, layerscan::inspect::LaserChannel::Luminosity).rows;
+    volatile int sink = layerscan::inspect::laser_intensity(frame, layerscan::inspect::LaserChannel::kLuminosity).rows;
     (void)sink;
   });
   report["intensity_only_frames_per_s"] = intensity_rate.wall;
@@ -139,7 +139,7 @@ int main(int argc, char** argv) {
   std::vector<Variant> variants;
   for (auto method : method_list) {
     variants.push_back({method, true});
-    if (method == layerscan::inspect::LineMethod::Seed) variants.push_back({method, false});
+    if (method == layerscan::inspect::LineMethod::kSeed) variants.push_back({method, false});
   }
   nlohmann::json methods = nlohmann::json::array();
   for (const Variant& variant : variants) {

@@ -176,7 +176,7 @@ RunReport soak_file(const std::filesystem::path& file, const FaultOptions& fault
   std::vector<std::string> job;
   for (const auto& record : client.log()) {
     if (record.line_number) sent.emplace_back(*record.line_number, record.command);
-    if (record.origin == CommandOrigin::job && record.state == CommandRecord::State::acknowledged) {
+    if (record.origin == CommandOrigin::kJob && record.state == CommandRecord::State::kAcknowledged) {
       job.push_back(record.command);
     }
   }

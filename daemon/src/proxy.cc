@@ -103,10 +103,10 @@ class Proxy::Impl {
       const printer::CommandRecord& record = *pointer;
       nlohmann::json entry;
       entry["command"] = record.command;
-      entry["source"] = host_ids_.count(record.id) > 0                 ? "host"
-                        : record.origin == printer::CommandOrigin::job ? "scan"
-                                                                       : "layerscan";
-      entry["acknowledged"] = record.state == printer::CommandRecord::State::acknowledged;
+      entry["source"] = host_ids_.count(record.id) > 0                  ? "host"
+                        : record.origin == printer::CommandOrigin::kJob ? "scan"
+                                                                        : "layerscan";
+      entry["acknowledged"] = record.state == printer::CommandRecord::State::kAcknowledged;
       text += entry.dump();
       text += '\n';
     }
@@ -152,7 +152,7 @@ class Proxy::Impl {
       const Pending& front = pending_.front();
       if (front.id != 0) {
         const auto state = client_.log()[front.id - 1].state;
-        if (state == printer::CommandRecord::State::queued || state == printer::CommandRecord::State::sent) return;
+        if (state == printer::CommandRecord::State::kQueued || state == printer::CommandRecord::State::kSent) return;
       }
       if (!front.report.empty()) host_.send(front.report);
       host_.acknowledge(front.temperatures ? printer::format_temperatures(client_.temperatures()) : std::string());
@@ -199,7 +199,7 @@ class Proxy::Impl {
     const gcode::StreamLayerDetector::Fed fed = detector_.feed(command.command);
     if (fed.change && !host_has_blocks_) scan_if_due(fed.change->completed, detector_.state_before_last_line(), false);
     try {
-      pending.id = client_.enqueue(command.command, printer::CommandOrigin::job);
+      pending.id = client_.enqueue(command.command, printer::CommandOrigin::kJob);
     } catch (const GcodeError& error) {
       // Longer than the printer can take with our line numbers: refused here rather than half-executed there.
       spdlog::error("host line {} not forwarded: {}", command.line_number.value_or(0), error.what());

@@ -247,7 +247,7 @@ void run(const ReplayArguments& arguments) {
   }
   std::printf("%zu frames, %.1f %% of cells measured, %.1f %% occluded (method %s, geometry: %s)\n",
               result.pairing.count, 100.0 * result.heights.valid_fraction(),
-              100.0 * result.heights.count(inspect::CellState::Occluded) / result.heights.state.total(),
+              100.0 * result.heights.count(inspect::CellState::kOccluded) / result.heights.state.total(),
               inspect::to_string(options.profile.extraction.method).c_str(), options.geometry_source.c_str());
   std::printf("bare bed: median %+.3f mm, robust spread %.3f mm over %d cells away from the object\n",
               result.bed.stats.median, result.bed.stats.spread, result.bed.stats.count);

@@ -7,13 +7,13 @@ namespace layerscan::inspect {
 
 std::string to_string(BedRegistration::Source source) {
   switch (source) {
-    case BedRegistration::Source::Measured:
+    case BedRegistration::Source::kMeasured:
       return "measured";
-    case BedRegistration::Source::Interpolated:
+    case BedRegistration::Source::kInterpolated:
       return "interpolated";
-    case BedRegistration::Source::Disabled:
+    case BedRegistration::Source::kDisabled:
       return "disabled";
-    case BedRegistration::Source::Unavailable:
+    case BedRegistration::Source::kUnavailable:
       return "unavailable";
   }
   return "unknown";
@@ -63,7 +63,7 @@ BedRegistration register_frame_on_bed(const std::vector<std::optional<double>>& 
                                       const DriftOptions& options) {
   BedRegistration result;
   if (!options.enabled) return result;
-  result.source = BedRegistration::Source::Unavailable;
+  result.source = BedRegistration::Source::kUnavailable;
 
   std::vector<RowSample> samples;
   for (std::size_t row = 0; row < displacement_px.size(); ++row) {
@@ -121,7 +121,7 @@ BedRegistration register_frame_on_bed(const std::vector<std::optional<double>>& 
   for (const auto& sample : bed) {
     deviations.push_back(std::abs(sample.displacement_px - (offset + tilt * (sample.row - centre_row))));
   }
-  result.source = BedRegistration::Source::Measured;
+  result.source = BedRegistration::Source::kMeasured;
   result.offset_px = offset;
   result.tilt_px_per_row = tilt;
   result.bed_rows = static_cast<int>(bed.size());
@@ -144,10 +144,10 @@ std::vector<BedRegistration> register_scan_on_bed(
   constexpr int kNeighbourhood = 4;
   std::vector<bool> trusted(frames.size(), false);
   for (int i = 0; i < count; ++i) {
-    if (frames[static_cast<std::size_t>(i)].source != BedRegistration::Source::Measured) continue;
+    if (frames[static_cast<std::size_t>(i)].source != BedRegistration::Source::kMeasured) continue;
     std::vector<double> neighbours;
     for (int j = std::max(0, i - kNeighbourhood); j <= std::min(count - 1, i + kNeighbourhood); ++j) {
-      if (frames[static_cast<std::size_t>(j)].source == BedRegistration::Source::Measured) {
+      if (frames[static_cast<std::size_t>(j)].source == BedRegistration::Source::kMeasured) {
         neighbours.push_back(frames[static_cast<std::size_t>(j)].offset_px);
       }
     }
@@ -161,14 +161,14 @@ std::vector<BedRegistration> register_scan_on_bed(
     if (trusted[static_cast<std::size_t>(i)]) trusted_indices.push_back(i);
   }
   if (trusted_indices.empty()) {
-    for (auto& frame : frames) frame = BedRegistration{BedRegistration::Source::Unavailable};
+    for (auto& frame : frames) frame = BedRegistration{BedRegistration::Source::kUnavailable};
     return frames;
   }
   for (int i = 0; i < count; ++i) {
     if (trusted[static_cast<std::size_t>(i)]) continue;
     const auto after = std::lower_bound(trusted_indices.begin(), trusted_indices.end(), i);
     BedRegistration filled;
-    filled.source = BedRegistration::Source::Interpolated;
+    filled.source = BedRegistration::Source::kInterpolated;
     if (after == trusted_indices.begin()) {
       filled.offset_px = frames[static_cast<std::size_t>(*after)].offset_px;
       filled.tilt_px_per_row = frames[static_cast<std::size_t>(*after)].tilt_px_per_row;

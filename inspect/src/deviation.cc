@@ -14,19 +14,19 @@ namespace layerscan::inspect {
 
 std::string to_string(DefectType type) {
   switch (type) {
-    case DefectType::MissingMaterial:
+    case DefectType::kMissingMaterial:
       return "missing_material";
-    case DefectType::UnderExtrusion:
+    case DefectType::kUnderExtrusion:
       return "under_extrusion";
-    case DefectType::Excess:
+    case DefectType::kExcess:
       return "excess";
-    case DefectType::LayerShift:
+    case DefectType::kLayerShift:
       return "layer_shift";
-    case DefectType::Warping:
+    case DefectType::kWarping:
       return "warping";
-    case DefectType::DetachedPart:
+    case DefectType::kDetachedPart:
       return "detached_part";
-    case DefectType::HeightDrift:
+    case DefectType::kHeightDrift:
       return "height_drift";
   }
   return "unknown";
@@ -72,7 +72,7 @@ float expected_or_bed(const cv::Mat1f& expected, int row, int column) {
 
 float shifted_expected(const cv::Mat1f& expected, int row, int column, int dx, int dy, ShiftModel model) {
   const float moved = expected_or_bed(expected, row - dy, column - dx);
-  return model == ShiftModel::Whole ? moved : std::max(moved, expected_or_bed(expected, row, column));
+  return model == ShiftModel::kWhole ? moved : std::max(moved, expected_or_bed(expected, row, column));
 }
 
 // Mean of |measured - shifted expected|, clipped at 2 mm, over checked measured cells.
@@ -233,7 +233,7 @@ std::vector<Defect> under_extrusion_regions(const cv::Mat1f& deviation, const cv
   const int least_along = std::max(2, static_cast<int>(std::ceil(1.5 * step_mm / grid.cell_mm - 1e-9)));
   const int least_across = std::max(2, static_cast<int>(std::lround(options.under_extrusion_window_mm / grid.cell_mm)));
   std::vector<Defect> defects;
-  for (Region& region : regions_of(dip, options.min_under_extrusion_area_mm2, DefectType::UnderExtrusion, grid)) {
+  for (Region& region : regions_of(dip, options.min_under_extrusion_area_mm2, DefectType::kUnderExtrusion, grid)) {
     Defect& defect = region.defect;
     double total = 0.0;
     cv::Point low_from(std::numeric_limits<int>::max(), std::numeric_limits<int>::max());
@@ -272,7 +272,7 @@ std::optional<Defect> whole_surface_dip(const cv::Mat1f& deviation, const cv::Ma
   if (values.empty() || area < least_whole_surface_mm2(options)) return std::nullopt;
   const double median = robust_stats(values).median;
   if (median - options.surface_baseline_mm > -options.under_extrusion_mm) return std::nullopt;
-  Defect defect = over_box_of(surface, DefectType::UnderExtrusion, grid);
+  Defect defect = over_box_of(surface, DefectType::kUnderExtrusion, grid);
   defect.area_mm2 = area;
   defect.max_deviation_mm = *std::min_element(values.begin(), values.end());
   defect.mean_deviation_mm = median;
@@ -492,7 +492,7 @@ Registration register_shift(const ComparisonMaps& maps, const cv::Mat1b& cells, 
       (across >= options.min_shift_mm || along >= std::max(options.min_shift_mm, options.scan_step_mm) - 1e-6);
   registration.accepted = large_enough && shift.cost < 0.9 * unshifted.cost &&
                           registration.explained_mm3 >= options.min_area_mm2 * options.min_depth_mm;
-  if (registration.accepted && model == ShiftModel::Ledge)
+  if (registration.accepted && model == ShiftModel::kLedge)
     registration.accepted = ledge_is_seen(maps, cells, registration, options);
   return registration;
 }
@@ -505,8 +505,8 @@ const cv::Mat1f& LayerShift::ledge_beyond(const ComparisonMaps& maps, const Defe
 
 LayerShift find_layer_shift(const ComparisonMaps& maps, const JudgementMasks& masks, const GridGeometry& grid,
                             const DefectOptions& options) {
-  const Registration whole = register_shift(maps, masks.registered, ShiftModel::Whole, grid, options);
-  const Registration ledge = register_shift(maps, masks.ledge_registered, ShiftModel::Ledge, grid, options);
+  const Registration whole = register_shift(maps, masks.registered, ShiftModel::kWhole, grid, options);
+  const Registration ledge = register_shift(maps, masks.ledge_registered, ShiftModel::kLedge, grid, options);
   const bool by_ledge = ledge.accepted && (!whole.accepted || ledge.explained_mm3 > whole.explained_mm3);
   LayerShift shift;
   shift.registration = by_ledge ? ledge : whole;
@@ -591,7 +591,7 @@ DeviationStatistics deviation_statistics(const ComparisonMaps& maps, const Judge
 }
 
 Defect layer_shift_defect(const cv::Mat1b& part, const Eigen::Vector2d& shift_mm, const GridGeometry& grid) {
-  Defect defect = over_box_of(part, DefectType::LayerShift, grid);
+  Defect defect = over_box_of(part, DefectType::kLayerShift, grid);
   defect.shift_mm = shift_mm;
   defect.area_mm2 = cv::countNonZero(part) * (grid.cell_mm * grid.cell_mm);
   defect.max_deviation_mm = shift_mm.norm();
@@ -622,7 +622,7 @@ std::optional<Defect> detached_part(const ComparisonMaps& maps, const JudgementM
         on_bed_cells >= options.detached_fraction * footprint_measured))
     return std::nullopt;
   Defect defect;
-  defect.type = DefectType::DetachedPart;
+  defect.type = DefectType::kDetachedPart;
   const cv::Rect box = cv::boundingRect(on_bed);
   defect.bbox_mm = bbox_of(box, grid);
   defect.area_mm2 = on_bed_cells * cell_area;
@@ -674,15 +674,15 @@ std::optional<Defect> classified(Region& region, bool missing, const ComparisonM
   defect.mean_deviation_mm = sum / std::max(cells, 1);
   if (missing && defect.area_mm2 >= options.detached_fraction * measured_part_area_mm2) {
     // Most of the part is low: gone (the bed shows through) or uniformly too low.
-    defect.type = measured_sum / std::max(cells, 1) <= 0.5 ? DefectType::DetachedPart : DefectType::HeightDrift;
+    defect.type = measured_sum / std::max(cells, 1) <= 0.5 ? DefectType::kDetachedPart : DefectType::kHeightDrift;
   } else if (missing) {
-    defect.type = DefectType::MissingMaterial;
+    defect.type = DefectType::kMissingMaterial;
   } else if (by_ledge && ledge_cells >= 0.8 * cells) {
     return std::nullopt;  // the ledge of the shift, reported as that
   } else {
     // Lifted edges: excess that lies inside the part, along its outline.
     const bool along_edge = inside >= 0.8 * cells && on_edge >= 0.6 * cells;
-    defect.type = along_edge ? DefectType::Warping : DefectType::Excess;
+    defect.type = along_edge ? DefectType::kWarping : DefectType::kExcess;
   }
   return defect;
 }
@@ -709,7 +709,7 @@ ThresholdRegions classify_regions(const ComparisonMaps& maps, const JudgementMas
   cv::erode(masks.part, inner, disc(static_cast<int>(std::lround(1.5 / grid.cell_mm))));
   const cv::Mat1f& ledge_beyond = shift.ledge_beyond(maps, options);
   const auto add_regions = [&](const cv::Mat1b& mask, bool missing) {
-    for (Region& region : regions_of(mask, options.min_area_mm2, DefectType::MissingMaterial, grid)) {
+    for (Region& region : regions_of(mask, options.min_area_mm2, DefectType::kMissingMaterial, grid)) {
       if (auto defect = classified(region, missing, maps, masks.part, inner, deviation_mm, ledge_beyond,
                                    shift.ledge_offset_mm, statistics.measured_part_area_mm2, options))
         regions.defects.push_back(*defect);
@@ -748,14 +748,14 @@ std::optional<Defect> height_drift(const std::vector<Defect>& found, const Devia
   const double measured_part_area = statistics.measured_part_area_mm2;
   const double median = statistics.part.median;
   const bool region_explains = std::any_of(found.begin(), found.end(), [&](const Defect& d) {
-    return d.type == DefectType::DetachedPart || d.type == DefectType::HeightDrift ||
+    return d.type == DefectType::kDetachedPart || d.type == DefectType::kHeightDrift ||
            d.area_mm2 >= 0.5 * measured_part_area;
   });
   // Judged over at least min_area_mm2, like any region: the median of a few cells is no drift of the part.
   if (!(statistics.part.count > 0 && measured_part_area >= options.min_area_mm2 &&
         std::abs(median) >= options.drift_threshold_mm && !region_explains))
     return std::nullopt;
-  Defect defect = over_box_of(part, DefectType::HeightDrift, grid);
+  Defect defect = over_box_of(part, DefectType::kHeightDrift, grid);
   defect.area_mm2 = measured_part_area;
   defect.max_deviation_mm = median;
   defect.mean_deviation_mm = median;

@@ -21,13 +21,13 @@ void check_grid_size(double columns, double rows, const std::string& what) {
 
 std::string to_string(CellState state) {
   switch (state) {
-    case CellState::Valid:
+    case CellState::kValid:
       return "valid";
-    case CellState::Occluded:
+    case CellState::kOccluded:
       return "occluded";
-    case CellState::NoReference:
+    case CellState::kNoReference:
       return "no-reference";
-    case CellState::Rejected:
+    case CellState::kRejected:
       return "rejected";
   }
   return "unknown";
@@ -37,7 +37,7 @@ StepHeightMap::StepHeightMap(int steps, int rows, double step)
     : step_mm(step),
       height_mm(steps, rows, std::numeric_limits<float>::quiet_NaN()),
       displacement_px(steps, rows, std::numeric_limits<float>::quiet_NaN()),
-      state(steps, rows, static_cast<std::uint8_t>(CellState::NoReference)) {}
+      state(steps, rows, static_cast<std::uint8_t>(CellState::kNoReference)) {}
 
 int StepHeightMap::count(CellState cell_state) const {
   return static_cast<int>(std::count(state.begin(), state.end(), static_cast<std::uint8_t>(cell_state)));
@@ -45,7 +45,7 @@ int StepHeightMap::count(CellState cell_state) const {
 
 double StepHeightMap::valid_fraction() const {
   const double total = static_cast<double>(state.total());
-  return total > 0 ? count(CellState::Valid) / total : 0.0;
+  return total > 0 ? count(CellState::kValid) / total : 0.0;
 }
 
 BedHeightMap BedHeightMap::from_points(const std::vector<Eigen::Vector3d>& points_mm, double cell_mm) {

@@ -47,7 +47,7 @@ nlohmann::json defect_json(const Defect& defect) {
                          {"max_deviation_mm", defect.max_deviation_mm},
                          {"mean_deviation_mm", defect.mean_deviation_mm},
                          {"centroid_mm", vector_json(defect.centroid_mm)}};
-  if (defect.type == DefectType::LayerShift) json["shift_mm"] = vector_json(defect.shift_mm);
+  if (defect.type == DefectType::kLayerShift) json["shift_mm"] = vector_json(defect.shift_mm);
   return json;
 }
 
@@ -587,8 +587,8 @@ nlohmann::json report_json(const JobInfo& info, const std::vector<LayerResult>& 
   nlohmann::json layer_entries = nlohmann::json::array();
   std::map<std::string, int> by_type;
   for (const DefectType type :
-       {DefectType::MissingMaterial, DefectType::UnderExtrusion, DefectType::Excess, DefectType::LayerShift,
-        DefectType::Warping, DefectType::DetachedPart, DefectType::HeightDrift}) {
+       {DefectType::kMissingMaterial, DefectType::kUnderExtrusion, DefectType::kExcess, DefectType::kLayerShift,
+        DefectType::kWarping, DefectType::kDetachedPart, DefectType::kHeightDrift}) {
     by_type[to_string(type)] = 0;
   }
   int defect_count = 0;

@@ -15,11 +15,11 @@ namespace layerscan::inspect {
 
 std::string to_string(LineMethod method) {
   switch (method) {
-    case LineMethod::Seed:
+    case LineMethod::kSeed:
       return "seed";
-    case LineMethod::Centroid:
+    case LineMethod::kCentroid:
       return "centroid";
-    case LineMethod::Gauss:
+    case LineMethod::kGauss:
       return "gauss";
   }
   return "unknown";
@@ -27,25 +27,25 @@ std::string to_string(LineMethod method) {
 
 std::string to_string(LaserChannel channel) {
   switch (channel) {
-    case LaserChannel::Luminosity:
+    case LaserChannel::kLuminosity:
       return "luminosity";
-    case LaserChannel::Red:
+    case LaserChannel::kRed:
       return "red";
-    case LaserChannel::RedMinusOther:
+    case LaserChannel::kRedMinusOther:
       return "red-minus-other";
   }
   return "unknown";
 }
 
 std::optional<LineMethod> parse_line_method(const std::string& name) {
-  for (LineMethod method : {LineMethod::Seed, LineMethod::Centroid, LineMethod::Gauss}) {
+  for (LineMethod method : {LineMethod::kSeed, LineMethod::kCentroid, LineMethod::kGauss}) {
     if (name == to_string(method)) return method;
   }
   return std::nullopt;
 }
 
 std::optional<LaserChannel> parse_laser_channel(const std::string& name) {
-  for (LaserChannel channel : {LaserChannel::Luminosity, LaserChannel::Red, LaserChannel::RedMinusOther}) {
+  for (LaserChannel channel : {LaserChannel::kLuminosity, LaserChannel::kRed, LaserChannel::kRedMinusOther}) {
     if (name == to_string(channel)) return channel;
   }
   return std::nullopt;
@@ -128,13 +128,13 @@ cv::Mat intensity_view(const cv::Mat& frame, LaserChannel channel) {
   if (frame.type() == CV_8UC1) return frame;
   cv::Mat out;
   switch (channel) {
-    case LaserChannel::Luminosity:
+    case LaserChannel::kLuminosity:
       cv::cvtColor(frame, out, cv::COLOR_BGR2GRAY);  // 0.299 R + 0.587 G + 0.114 B
       break;
-    case LaserChannel::Red:
+    case LaserChannel::kRed:
       cv::extractChannel(frame, out, 2);
       break;
-    case LaserChannel::RedMinusOther:
+    case LaserChannel::kRedMinusOther:
       out = red_minus_other(frame);
       break;
   }
@@ -611,17 +611,17 @@ class RowExtractor {
     RowMeasurement out;
     out.saturated = peak.value >= options_.saturation_level;
     if (peak.value - background < min_contrast_) {
-      out.amplitude = options_.method == LineMethod::Seed ? 0.0 : peak.value - background;
+      out.amplitude = options_.method == LineMethod::kSeed ? 0.0 : peak.value - background;
       return out;
     }
     switch (options_.method) {
-      case LineMethod::Seed:
+      case LineMethod::kSeed:
         seed(y, peak, background, out);
         break;
-      case LineMethod::Centroid:
+      case LineMethod::kCentroid:
         centroid(row, peak, background, out);
         break;
-      case LineMethod::Gauss:
+      case LineMethod::kGauss:
         gauss(row, peak, background, out);
         break;
     }

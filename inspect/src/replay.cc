@@ -182,9 +182,10 @@ std::vector<BedRegistration> register_drift(const Displacements& displacements, 
   int interpolated = 0;
   for (std::size_t i = 0; i < displacements.size(); ++i) {
     result.frames[i].drift = drift[i];
-    if (drift[i].source == BedRegistration::Source::Interpolated) ++interpolated;
+    if (drift[i].source == BedRegistration::Source::kInterpolated) ++interpolated;
   }
-  if (options.profile.drift.enabled && !drift.empty() && drift.front().source == BedRegistration::Source::Unavailable) {
+  if (options.profile.drift.enabled && !drift.empty() &&
+      drift.front().source == BedRegistration::Source::kUnavailable) {
     result.warnings.push_back("drift compensation: no frame saw enough bare bed; heights are not re-registered");
   } else if (interpolated > 0) {
     result.warnings.push_back("drift compensation: " + std::to_string(interpolated) +
@@ -212,21 +213,21 @@ std::vector<HeightSample> triangulate_heights(const std::vector<FrameLines>& lin
       const auto& scan = lines[i].scan.rows[static_cast<std::size_t>(row)];
       auto& state = result.heights.state(static_cast<int>(i), row);
       if (!reference.valid) {
-        state = static_cast<std::uint8_t>(CellState::NoReference);
+        state = static_cast<std::uint8_t>(CellState::kNoReference);
         continue;
       }
       if (!scan.valid) {
-        state = static_cast<std::uint8_t>(CellState::Occluded);
+        state = static_cast<std::uint8_t>(CellState::kOccluded);
         continue;
       }
       const double corrected =
           *displacements[i][static_cast<std::size_t>(row)] - drift[i].bed_displacement_px(row, rows / 2);
       const double height = geometry.height_mm(corrected);
       if (!std::isfinite(height) || height < options.min_height_mm || height > max_height) {
-        state = static_cast<std::uint8_t>(CellState::Rejected);
+        state = static_cast<std::uint8_t>(CellState::kRejected);
         continue;
       }
-      state = static_cast<std::uint8_t>(CellState::Valid);
+      state = static_cast<std::uint8_t>(CellState::kValid);
       result.heights.height_mm(static_cast<int>(i), row) = static_cast<float>(height);
       result.heights.displacement_px(static_cast<int>(i), row) = static_cast<float>(corrected);
       // Perspective: at height h a pixel spans (D - h) / (k D) mm.
@@ -260,7 +261,7 @@ BedFlatness bed_flatness(const StepHeightMap& heights) {
     for (int row = 0; row < rows; ++row) {
       const auto state = static_cast<CellState>(heights.state(i, row));
       const float height = heights.height_mm(i, row);
-      const bool bed_like = state == CellState::NoReference || (state == CellState::Valid && std::abs(height) < 1.0f);
+      const bool bed_like = state == CellState::kNoReference || (state == CellState::kValid && std::abs(height) < 1.0f);
       if (!bed_like) object_mask(i, row) = 255;
     }
   }
@@ -269,7 +270,7 @@ BedFlatness bed_flatness(const StepHeightMap& heights) {
   std::vector<double> bed_heights;
   for (int i = 0; i < heights.steps(); ++i) {
     for (int row = 0; row < rows; ++row) {
-      if (near_object(i, row) == 0 && heights.state(i, row) == static_cast<std::uint8_t>(CellState::Valid)) {
+      if (near_object(i, row) == 0 && heights.state(i, row) == static_cast<std::uint8_t>(CellState::kValid)) {
         bed_heights.push_back(heights.height_mm(i, row));
       }
     }
@@ -406,12 +407,12 @@ nlohmann::json replay_summary(const ReplayResult& result, const ReplayOptions& o
       {"step_mm", options.profile.step_mm},
       {"cells",
        {{"total", heights.state.total()},
-        {"valid", heights.count(CellState::Valid)},
-        {"occluded", heights.count(CellState::Occluded)},
-        {"no_reference", heights.count(CellState::NoReference)},
-        {"rejected", heights.count(CellState::Rejected)}}},
+        {"valid", heights.count(CellState::kValid)},
+        {"occluded", heights.count(CellState::kOccluded)},
+        {"no_reference", heights.count(CellState::kNoReference)},
+        {"rejected", heights.count(CellState::kRejected)}}},
       {"valid_fraction", heights.valid_fraction()},
-      {"occluded_fraction", total > 0 ? heights.count(CellState::Occluded) / total : 0.0},
+      {"occluded_fraction", total > 0 ? heights.count(CellState::kOccluded) / total : 0.0},
       {"bed",
        {{"median_mm", result.bed.stats.median},
         {"robust_spread_mm", result.bed.stats.spread},

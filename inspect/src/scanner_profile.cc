@@ -100,7 +100,7 @@ ScannerProfile scanner_profile_from_config(const ConfigNode& root) {
   read_scanner(root["scanner"], profile);
   read_extraction(root["extraction"], profile.extraction);
   const bool red_channel =
-      profile.extraction.channel == LaserChannel::Red || profile.extraction.channel == LaserChannel::RedMinusOther;
+      profile.extraction.channel == LaserChannel::kRed || profile.extraction.channel == LaserChannel::kRedMinusOther;
   if (red_channel && profile.laser_colour != "red") {
     root["extraction"].fail("channel", "\"" + to_string(profile.extraction.channel) +
                                            "\" reads the red channel, but scanner.laser_colour is \"" +

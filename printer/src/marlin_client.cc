@@ -23,11 +23,11 @@ bool is_motion(std::string_view command) {
 
 const char* to_string(CommandOrigin origin) {
   switch (origin) {
-    case CommandOrigin::job:
+    case CommandOrigin::kJob:
       return "job";
-    case CommandOrigin::host:
+    case CommandOrigin::kHost:
       return "host";
-    case CommandOrigin::probe:
+    case CommandOrigin::kProbe:
       return "probe";
   }
   return "?";
@@ -71,7 +71,7 @@ void MarlinClient::fail(const std::string& message) {
   if (failure_.empty()) {
     failure_ = port_.name() + ": " + message;
     spdlog::error("printer link stopped: {}", failure_);
-    for (const std::size_t index : pending_) records_[index].state = CommandRecord::State::dropped;
+    for (const std::size_t index : pending_) records_[index].state = CommandRecord::State::kDropped;
     pending_.clear();
   }
   throw SerialError(failure_);
@@ -188,7 +188,7 @@ void MarlinClient::transmit(long long line_number) {
   if (line_number == acknowledged_through_ + 1) silence_started_ = now();  // the wait for a reply starts here
   if (record->times_sent == 0) record->first_sent_s = seconds_since_start();
   ++record->times_sent;
-  if (record->state == CommandRecord::State::queued) record->state = CommandRecord::State::sent;
+  if (record->state == CommandRecord::State::kQueued) record->state = CommandRecord::State::kSent;
   ++statistics_.lines_transmitted;
   ++sent_since_buffer_report_;
   spdlog::trace("send: {}", framed);
@@ -225,7 +225,7 @@ void MarlinClient::acknowledge_through(long long line_number) {
   while (acknowledged_through_ < line_number) {
     ++acknowledged_through_;
     if (CommandRecord* record = record_for_line(acknowledged_through_)) {
-      record->state = CommandRecord::State::acknowledged;
+      record->state = CommandRecord::State::kAcknowledged;
       record->acknowledged_s = seconds_since_start();
     }
   }
@@ -339,32 +339,32 @@ void MarlinClient::handle_line(const std::string& line) {
   using Kind = MarlinReply::Kind;
   // Only a reply the firmware could have meant is a sign of life: noise (or unrecognised text) must not keep a
   // link open whose printer never answers.
-  if (reply.kind == Kind::garbage) {
+  if (reply.kind == Kind::kGarbage) {
     ++statistics_.garbage_lines;
     spdlog::debug("unreadable reply (corrupted?): {}", line);
     if (++unreadable_lines_ >= options_.max_unreadable_lines) {
       fail("the printer sends no valid replies: " + std::to_string(unreadable_lines_) + " unreadable lines in a row " +
            describe_wait() + "; is the baud rate right, the cable sound?");
     }
-  } else if (reply.kind != Kind::other) {
+  } else if (reply.kind != Kind::kOther) {
     note_valid_reply(now());
   }
   std::optional<long long> error_last_line;
   switch (reply.kind) {
-    case Kind::ok:
+    case Kind::kOk:
       handle_ok(reply);
       break;
-    case Kind::resend:
+    case Kind::kResend:
       handle_resend(reply);
       break;
-    case Kind::busy:
+    case Kind::kBusy:
       ++statistics_.busy_lines;
       keepalive_seen_ = true;
       busy_since_ok_ = true;
       break;
-    case Kind::wait:
+    case Kind::kWait:
       break;
-    case Kind::start:
+    case Kind::kStart:
       needs_homing_ = true;
       if (connected_) {
         const long long at = acknowledged_through_ + 1;
@@ -373,34 +373,34 @@ void MarlinClient::handle_line(const std::string& line) {
              "; job aborted, the printer must be homed again before printing");
       }
       break;
-    case Kind::error:
+    case Kind::kError:
       if (reply.halted) fail("printer halted: \"" + reply.text + "\"");
       error_last_line = reply.last_line;
       spdlog::warn("printer error: {}", reply.text);
       break;
-    case Kind::echo:
+    case Kind::kEcho:
       if (reply.unknown_command) {
         ++statistics_.unknown_command_echoes;
         spdlog::warn("printer: {}", reply.text);
       }
       break;
-    case Kind::action:
+    case Kind::kAction:
       host_actions_.push_back(reply.action);
       spdlog::info("printer host action: {}", reply.action);
       if (reply.action == "cancel") fail("printer requested cancel (//action:cancel)");
       break;
-    case Kind::temperature:
+    case Kind::kTemperature:
       keepalive_seen_ = true;  // heating waits and M155 report while the firmware works
       temperatures_ = reply.temperatures;
       ++statistics_.temperature_reports;
       break;
-    case Kind::position:
+    case Kind::kPosition:
       last_position_ = *reply.position;
       ++position_report_count_;
       ++statistics_.position_reports;
       break;
-    case Kind::garbage:  // counted above
-    case Kind::other:
+    case Kind::kGarbage:  // counted above
+    case Kind::kOther:
       break;
   }
   preceding_error_last_line_ = error_last_line;
@@ -410,7 +410,7 @@ void MarlinClient::send_probe() {
   CommandRecord record;
   record.id = records_.size() + 1;
   record.command = "M105";
-  record.origin = CommandOrigin::probe;
+  record.origin = CommandOrigin::kProbe;
   records_.push_back(record);
   const long long line_number = next_line_number_++;
   records_.back().line_number = line_number;
@@ -483,8 +483,8 @@ void MarlinClient::poll(std::chrono::milliseconds max_wait) {
 void MarlinClient::wait_for(std::uint64_t id) {
   if (id == 0) return;
   if (id > records_.size()) throw std::logic_error("MarlinClient::wait_for: unknown command id");
-  while (records_[id - 1].state != CommandRecord::State::acknowledged) {
-    if (records_[id - 1].state == CommandRecord::State::dropped) {
+  while (records_[id - 1].state != CommandRecord::State::kAcknowledged) {
+    if (records_[id - 1].state == CommandRecord::State::kDropped) {
       throw_if_failed();
       throw SerialError(port_.name() + ": command " + records_[id - 1].command + " was dropped (job cancelled)");
     }
@@ -514,11 +514,11 @@ void MarlinClient::connect() {
     while (now() < attempt_deadline && !rejected) {
       for (const std::string& line : splitter_.feed(port_.read(4096, remaining(attempt_deadline)))) {
         const MarlinReply reply = parse_marlin_reply(line);
-        if (reply.kind == MarlinReply::Kind::garbage) ++unreadable_lines;
-        if (reply.kind != MarlinReply::Kind::garbage && reply.kind != MarlinReply::Kind::other) ++valid_lines;
-        if (reply.kind == MarlinReply::Kind::error && reply.halted) fail("printer halted: \"" + reply.text + "\"");
-        if (reply.kind == MarlinReply::Kind::error || reply.kind == MarlinReply::Kind::resend) rejected = true;
-        if (reply.kind == MarlinReply::Kind::ok && !rejected) {
+        if (reply.kind == MarlinReply::Kind::kGarbage) ++unreadable_lines;
+        if (reply.kind != MarlinReply::Kind::kGarbage && reply.kind != MarlinReply::Kind::kOther) ++valid_lines;
+        if (reply.kind == MarlinReply::Kind::kError && reply.halted) fail("printer halted: \"" + reply.text + "\"");
+        if (reply.kind == MarlinReply::Kind::kError || reply.kind == MarlinReply::Kind::kResend) rejected = true;
+        if (reply.kind == MarlinReply::Kind::kOk && !rejected) {
           history_.clear();
           next_line_number_ = send_cursor_ = 1;
           acknowledged_through_ = 0;
@@ -559,7 +559,7 @@ StreamResult MarlinClient::stream(const std::vector<std::string>& lines, const S
   }
   std::vector<std::uint64_t> ids;
   ids.reserve(commands.size());
-  for (const std::string& command : commands) ids.push_back(enqueue(command, CommandOrigin::job));
+  for (const std::string& command : commands) ids.push_back(enqueue(command, CommandOrigin::kJob));
   result.commands_sent = ids.size();
 
   std::size_t acknowledged = 0;
@@ -572,7 +572,7 @@ StreamResult MarlinClient::stream(const std::vector<std::string>& lines, const S
   };
   while (acknowledged < ids.size()) {
     if (callbacks.cancel != nullptr && callbacks.cancel->load()) {
-      for (const std::size_t index : pending_) records_[index].state = CommandRecord::State::dropped;
+      for (const std::size_t index : pending_) records_[index].state = CommandRecord::State::kDropped;
       pending_.clear();
       // Cancel means now: a heating wait in flight would otherwise run its course.
       std::optional<TimePoint> next_break;
@@ -585,14 +585,14 @@ StreamResult MarlinClient::stream(const std::vector<std::string>& lines, const S
         report_temperatures();
       }
       result.commands_sent = static_cast<std::uint64_t>(std::count_if(ids.begin(), ids.end(), [&](std::uint64_t id) {
-        return records_[id - 1].state == CommandRecord::State::acknowledged;
+        return records_[id - 1].state == CommandRecord::State::kAcknowledged;
       }));
       result.duration_s = std::chrono::duration<double>(now() - started).count();
       return result;
     }
     poll(std::chrono::milliseconds(50));
     report_temperatures();
-    while (acknowledged < ids.size() && records_[ids[acknowledged] - 1].state == CommandRecord::State::acknowledged) {
+    while (acknowledged < ids.size() && records_[ids[acknowledged] - 1].state == CommandRecord::State::kAcknowledged) {
       ++acknowledged;
     }
     if (callbacks.progress && now() - last_progress > std::chrono::milliseconds(200)) {
@@ -607,7 +607,7 @@ StreamResult MarlinClient::stream(const std::vector<std::string>& lines, const S
 }
 
 PositionReport MarlinClient::synchronize_motion() {
-  wait_for(enqueue("M400", CommandOrigin::host));
+  wait_for(enqueue("M400", CommandOrigin::kHost));
   // Replies carry no checksum and a damaged digit still parses, so the position counts only when two readable
   // reports in a row agree (after M400 the head stands still, so they must; an unreadable one between them
   // proves nothing, and on a noisy link is common).
@@ -619,7 +619,7 @@ PositionReport MarlinClient::synchronize_motion() {
   for (; asked < kAttempts && readable < kReadableReports; ++asked) {
     // Only a report that arrives after this M114 was queued counts (an older one may predate the moves).
     const std::uint64_t reports_before = position_report_count_;
-    wait_for(enqueue("M114", CommandOrigin::host));
+    wait_for(enqueue("M114", CommandOrigin::kHost));
     // A stray ok (duplicated, or owed to an earlier line) can acknowledge the M114 before its report arrives;
     // the report then follows shortly, ahead of the M114's own ok: within a round trip, i.e. before the link
     // would count a reply as lost.
@@ -672,7 +672,7 @@ std::string MarlinClient::log_as_json_lines() const {
                          {"times_sent", record.times_sent}};
     if (record.line_number) entry["line"] = *record.line_number;
     if (record.times_sent > 0) entry["sent_s"] = record.first_sent_s;
-    if (record.state == CommandRecord::State::acknowledged) entry["acknowledged_s"] = record.acknowledged_s;
+    if (record.state == CommandRecord::State::kAcknowledged) entry["acknowledged_s"] = record.acknowledged_s;
     text += entry.dump() + "\n";
   }
   return text;

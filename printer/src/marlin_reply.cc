@@ -148,7 +148,7 @@ MarlinReply parse_marlin_reply(std::string_view raw) {
   MarlinReply reply;
   reply.text = std::string(raw);
   if (is_garbage(raw)) {
-    reply.kind = MarlinReply::Kind::garbage;
+    reply.kind = MarlinReply::Kind::kGarbage;
     return reply;
   }
   const std::string_view line = trim(raw);
@@ -157,12 +157,12 @@ MarlinReply parse_marlin_reply(std::string_view raw) {
   if (line == "ok" || line.substr(0, 3) == "ok ") {
     const std::string_view rest = trim(line.substr(2));
     if (rest.empty()) {
-      reply.kind = Kind::ok;
+      reply.kind = Kind::kOk;
       return reply;
     }
     if (rest.find(':') != std::string_view::npos) {
       reply.temperatures = parse_temperatures(rest);
-      reply.kind = reply.temperatures.empty() ? Kind::other : Kind::ok;
+      reply.kind = reply.temperatures.empty() ? Kind::kOther : Kind::kOk;
       return reply;
     }
     // ADVANCED_OK: "ok N12 P15 B3"; every word must be one of these or the line is not trusted as an ok.
@@ -179,37 +179,37 @@ MarlinReply parse_marlin_reply(std::string_view raw) {
         return reply;
       }
     }
-    reply.kind = Kind::ok;
+    reply.kind = Kind::kOk;
     return reply;
   }
   if (const std::optional<long long> line_number = parse_resend(line)) {
-    reply.kind = Kind::resend;
+    reply.kind = Kind::kResend;
     reply.resend_line = *line_number;
     return reply;
   }
   if (starts_with_nocase(line, "resend") || line.substr(0, 3) == "rs ") return reply;  // a damaged request
   if (line == "start") {
-    reply.kind = Kind::start;
+    reply.kind = Kind::kStart;
     return reply;
   }
   if (line == "wait") {
-    reply.kind = Kind::wait;
+    reply.kind = Kind::kWait;
     return reply;
   }
   std::string_view echo = line;
   const bool is_echo = echo.substr(0, 5) == "echo:";
   if (is_echo) echo = trim(echo.substr(5));
   if (echo.substr(0, 5) == "busy:") {
-    reply.kind = Kind::busy;
+    reply.kind = Kind::kBusy;
     return reply;
   }
   if (is_echo) {
-    reply.kind = Kind::echo;
+    reply.kind = Kind::kEcho;
     reply.unknown_command = starts_with_nocase(echo, "unknown command");
     return reply;
   }
   if (starts_with_nocase(line, "error:") || line.substr(0, 2) == "!!") {
-    reply.kind = Kind::error;
+    reply.kind = Kind::kError;
     std::string lower(line);
     std::transform(lower.begin(), lower.end(), lower.begin(), [](unsigned char c) { return std::tolower(c); });
     reply.halted = lower.find("halted") != std::string::npos || lower.find("kill()") != std::string::npos ||
@@ -220,20 +220,20 @@ MarlinReply parse_marlin_reply(std::string_view raw) {
     return reply;
   }
   if (line.substr(0, 9) == "//action:") {
-    reply.kind = Kind::action;
+    reply.kind = Kind::kAction;
     reply.action = std::string(trim(line.substr(9)));
     return reply;
   }
   if (line.substr(0, 2) == "X:") {
     reply.position = parse_position(line);
-    if (reply.position) reply.kind = Kind::position;
+    if (reply.position) reply.kind = Kind::kPosition;
     return reply;
   }
   if (line.size() > 2 && (line[0] == 'T' || line[0] == 'B') && line.find(':') != std::string_view::npos) {
     const std::string_view first_word = split_words(line).front();
     if (is_sensor_name(first_word.substr(0, first_word.find(':')))) {
       reply.temperatures = parse_temperatures(line);
-      if (!reply.temperatures.empty()) reply.kind = Kind::temperature;
+      if (!reply.temperatures.empty()) reply.kind = Kind::kTemperature;
     }
     return reply;
   }

@@ -93,15 +93,15 @@ DepositionOptions DepositionOptions::from_config(const ConfigNode& root) {
 
 std::string to_string(PrintDefectType type) {
   switch (type) {
-    case PrintDefectType::SkippedExtrusion:
+    case PrintDefectType::kSkippedExtrusion:
       return "skip";
-    case PrintDefectType::ExtrusionFactor:
+    case PrintDefectType::kExtrusionFactor:
       return "factor";
-    case PrintDefectType::LayerShift:
+    case PrintDefectType::kLayerShift:
       return "shift";
-    case PrintDefectType::Blob:
+    case PrintDefectType::kBlob:
       return "blob";
-    case PrintDefectType::DetachedPart:
+    case PrintDefectType::kDetachedPart:
       return "detach";
   }
   return "unknown";
@@ -187,15 +187,15 @@ std::vector<PrintDefect> parse_print_defects(std::string_view spec) {
     const std::string_view type_name = trimmed(entry.substr(0, colon));
     PrintDefect defect;
     if (type_name == "skip") {
-      defect.type = PrintDefectType::SkippedExtrusion;
+      defect.type = PrintDefectType::kSkippedExtrusion;
     } else if (type_name == "factor") {
-      defect.type = PrintDefectType::ExtrusionFactor;
+      defect.type = PrintDefectType::kExtrusionFactor;
     } else if (type_name == "shift") {
-      defect.type = PrintDefectType::LayerShift;
+      defect.type = PrintDefectType::kLayerShift;
     } else if (type_name == "blob") {
-      defect.type = PrintDefectType::Blob;
+      defect.type = PrintDefectType::kBlob;
     } else if (type_name == "detach") {
-      defect.type = PrintDefectType::DetachedPart;
+      defect.type = PrintDefectType::kDetachedPart;
     } else {
       std::string problem = "unknown defect \"";
       problem += type_name;
@@ -227,11 +227,11 @@ std::vector<PrintDefect> parse_print_defects(std::string_view spec) {
         problem += ")";
         parser.fail(problem);
       };
-      const char* known = type == PrintDefectType::SkippedExtrusion  ? "z, box"
-                          : type == PrintDefectType::ExtrusionFactor ? "z, box, factor"
-                          : type == PrintDefectType::LayerShift      ? "z, dx, dy"
-                          : type == PrintDefectType::Blob            ? "z, at, d, h"
-                                                                     : "z, box";
+      const char* known = type == PrintDefectType::kSkippedExtrusion  ? "z, box"
+                          : type == PrintDefectType::kExtrusionFactor ? "z, box, factor"
+                          : type == PrintDefectType::kLayerShift      ? "z, dx, dy"
+                          : type == PrintDefectType::kBlob            ? "z, at, d, h"
+                                                                      : "z, box";
       if (key == "z") {
         // "A" (from A on) or "A-B"; the dash after the first character separates.
         const std::size_t dash = value.find('-', 1);
@@ -243,30 +243,30 @@ std::vector<PrintDefect> parse_print_defects(std::string_view spec) {
         if (defect.from_z_mm < 0) parser.fail("z: must be >= 0");
         has_z = true;
       } else if (key == "box") {
-        allowed({PrintDefectType::SkippedExtrusion, PrintDefectType::ExtrusionFactor, PrintDefectType::DetachedPart},
+        allowed({PrintDefectType::kSkippedExtrusion, PrintDefectType::kExtrusionFactor, PrintDefectType::kDetachedPart},
                 known);
         const auto box = parser.numbers("box", value, 4);
         if (!(box[0] < box[2] && box[1] < box[3])) parser.fail("box: expected xmin/ymin/xmax/ymax with min < max");
         defect.region_mm = {box[0], box[1], box[2], box[3]};
         has_box = true;
       } else if (key == "factor") {
-        allowed({PrintDefectType::ExtrusionFactor}, known);
+        allowed({PrintDefectType::kExtrusionFactor}, known);
         defect.factor = parser.number("factor", value);
         if (!(defect.factor >= 0.0 && defect.factor <= 10.0)) parser.fail("factor: must be in [0, 10]");
         has_factor = true;
       } else if (key == "dx" || key == "dy") {
-        allowed({PrintDefectType::LayerShift}, known);
+        allowed({PrintDefectType::kLayerShift}, known);
         const double shift = parser.number(key, value);
         if (std::abs(shift) > 100.0) parser.fail(std::string(key) + ": must be within +-100 mm");
         defect.shift_mm[key == "dx" ? 0 : 1] = shift;
         has_shift = true;
       } else if (key == "at") {
-        allowed({PrintDefectType::Blob}, known);
+        allowed({PrintDefectType::kBlob}, known);
         const auto at = parser.numbers("at", value, 2);
         defect.centre_mm = {at[0], at[1]};
         has_at = true;
       } else if (key == "d" || key == "h") {
-        allowed({PrintDefectType::Blob}, known);
+        allowed({PrintDefectType::kBlob}, known);
         const double size = parser.number(key, value);
         if (!(size > 0.0 && size <= 100.0)) parser.fail(std::string(key) + ": must be in (0, 100] mm");
         (key == "d" ? defect.diameter_mm : defect.height_mm) = size;
@@ -282,19 +282,19 @@ std::vector<PrintDefect> parse_print_defects(std::string_view spec) {
       }
     }
     switch (defect.type) {
-      case PrintDefectType::SkippedExtrusion:
+      case PrintDefectType::kSkippedExtrusion:
         if (!has_z && !has_box) parser.fail("skip needs z=A-B and/or box=xmin/ymin/xmax/ymax");
         break;
-      case PrintDefectType::ExtrusionFactor:
+      case PrintDefectType::kExtrusionFactor:
         if (!has_factor) parser.fail("factor needs factor=F");
         break;
-      case PrintDefectType::LayerShift:
+      case PrintDefectType::kLayerShift:
         if (!has_z || !has_shift) parser.fail("shift needs z=A and dx= and/or dy=");
         break;
-      case PrintDefectType::Blob:
+      case PrintDefectType::kBlob:
         if (!has_z || !has_at) parser.fail("blob needs z=A and at=x/y");
         break;
-      case PrintDefectType::DetachedPart:
+      case PrintDefectType::kDetachedPart:
         if (!has_z || !has_box) parser.fail("detach needs z=A and box=xmin/ymin/xmax/ymax");
         break;
     }
@@ -403,14 +403,14 @@ void DepositionModel::fire_one_shot_locked(double z_mm, bool extruding) {
   for (std::size_t i = 0; i < defects_.size(); ++i) {
     const PrintDefect& defect = defects_[i];
     if (fired_[i] || z_mm < defect.from_z_mm - 1e-6) continue;
-    if (defect.type == PrintDefectType::LayerShift) {
+    if (defect.type == PrintDefectType::kLayerShift) {
       // With z=A-B the steps are lost at a move in that range only (not on a scan or travel above it).
       if (z_mm > defect.to_z_mm + 1e-6) continue;
       offset_mm_[0] += defect.shift_mm[0];
       offset_mm_[1] += defect.shift_mm[1];
-    } else if (extruding && defect.type == PrintDefectType::Blob) {
+    } else if (extruding && defect.type == PrintDefectType::kBlob) {
       add_blob_locked(defect);
-    } else if (extruding && defect.type == PrintDefectType::DetachedPart) {
+    } else if (extruding && defect.type == PrintDefectType::kDetachedPart) {
       detach_locked(defect);
     } else {
       continue;
@@ -486,7 +486,7 @@ void DepositionModel::on_move(const PlannedMove& move) {
   // Split the path where skip/factor regions begin and end, then give each piece its flow factor.
   std::vector<double> cuts{0.0, 1.0};
   for (const PrintDefect& defect : defects_) {
-    if (defect.type != PrintDefectType::SkippedExtrusion && defect.type != PrintDefectType::ExtrusionFactor) continue;
+    if (defect.type != PrintDefectType::kSkippedExtrusion && defect.type != PrintDefectType::kExtrusionFactor) continue;
     if (!z_in(defect, z)) continue;
     double t0 = 0.0, t1 = 1.0;
     if (clip_to_box(ax, ay, bx, by, defect.region_mm, t0, t1)) {
@@ -503,8 +503,8 @@ void DepositionModel::on_move(const PlannedMove& move) {
     double factor = 1.0;
     for (const PrintDefect& defect : defects_) {
       if (!z_in(defect, z) || !defect.in_region(mx, my)) continue;
-      if (defect.type == PrintDefectType::SkippedExtrusion) factor = 0.0;
-      if (defect.type == PrintDefectType::ExtrusionFactor) factor *= defect.factor;
+      if (defect.type == PrintDefectType::kSkippedExtrusion) factor = 0.0;
+      if (defect.type == PrintDefectType::kExtrusionFactor) factor *= defect.factor;
     }
     const double x0 = ax + (bx - ax) * t0, y0 = ay + (by - ay) * t0;
     const double x1 = ax + (bx - ax) * t1, y1 = ay + (by - ay) * t1;

@@ -310,7 +310,7 @@ void VirtualFirmware::receive(std::string_view bytes) {
       // Marlin: wait_for_heatup = false (and wait_for_user), so an M109/M190 wait ends at its next check.
       emergency_commands_.push_back(
           ExecutedCommand{emergency_commands_.size() + 1, parsed.line_number, "M108", now_s_});
-      if (wait_ == Wait::heating_hotend || wait_ == Wait::heating_bed) heating_wait_broken_ = true;
+      if (wait_ == Wait::kHeatingHotend || wait_ == Wait::kHeatingBed) heating_wait_broken_ = true;
     }
     line_start = end + 1;
   }
@@ -625,7 +625,7 @@ bool VirtualFirmware::start_homing(const gcode::Line& line, double dwell_before)
   planner_.push_back(move);
   if (observer_ != nullptr) observer_->on_move(move);
   apply_motion(line);
-  return block_command(Wait::homing, move.end_s);
+  return block_command(Wait::kHoming, move.end_s);
 }
 
 // G commands: moves, dwell, firmware retraction, homing and probing, units and modes.
@@ -639,7 +639,7 @@ bool VirtualFirmware::start_g_command(const gcode::Line& line, const std::string
       return true;
     case 4: {
       const double dwell_s = line.number_of('S').value_or(0.0) + line.number_of('P').value_or(0.0) / 1000.0;
-      return block_command(Wait::dwell, dwell_before + std::max(dwell_s, 0.0));
+      return block_command(Wait::kDwell, dwell_before + std::max(dwell_s, 0.0));
     }
     case 10:
     case 11:
@@ -648,7 +648,7 @@ bool VirtualFirmware::start_g_command(const gcode::Line& line, const std::string
     case 28:
       return start_homing(line, dwell_before);
     case 29:
-      return block_command(Wait::dwell, dwell_before + 20.0);  // probing a mesh takes a while
+      return block_command(Wait::kDwell, dwell_before + 20.0);  // probing a mesh takes a while
     case 20:
     case 21:
     case 90:
@@ -672,7 +672,7 @@ bool VirtualFirmware::start_temperature_command(const gcode::Line& line) {
   if (line.number == 104 || line.number == 140) return true;
   // Marlin: M109 S waits only while heating, M109 R waits for heating or cooling.
   wait_for_cooling_ = !line.has('S') && line.has('R');
-  return block_command(hotend ? Wait::heating_hotend : Wait::heating_bed, 0.0);
+  return block_command(hotend ? Wait::kHeatingHotend : Wait::kHeatingBed, 0.0);
 }
 
 // M105, M114, M115 and M155: the reports a host asks for (M105's report goes with its ok).
@@ -765,9 +765,9 @@ bool VirtualFirmware::start_m_command(const gcode::Line& line, const std::string
       apply_motion_setting(line);
       return true;
     case 400:
-      return block_command(Wait::planner_empty, 0.0);
+      return block_command(Wait::kPlannerEmpty, 0.0);
     case 600:
-      return block_command(Wait::dwell, dwell_before + 10.0);  // a filament change the user confirms
+      return block_command(Wait::kDwell, dwell_before + 10.0);  // a filament change the user confirms
     // Accepted and not modelled: fans, steppers off, messages, progress, tuning, EEPROM, leveling state.
     case 17:
     case 18:
@@ -819,7 +819,7 @@ bool VirtualFirmware::start_command(const QueuedCommand& queued) {
   const bool is_motion =
       line.kind == gcode::LineKind::kCommand && line.letter == 'G' && line.number >= 0 && line.number <= 3;
   if (is_motion && planner_free() <= 0) {
-    wait_ = Wait::planner_slot;  // Marlin blocks in the planner until a block frees up
+    wait_ = Wait::kPlannerSlot;  // Marlin blocks in the planner until a block frees up
     next_busy_s_ = now_s_ + options_.busy_interval_s;
     return false;
   }
@@ -838,21 +838,21 @@ bool VirtualFirmware::start_command(const QueuedCommand& queued) {
 bool VirtualFirmware::continue_blocked() {
   bool done = false;
   switch (wait_) {
-    case Wait::none:
+    case Wait::kNone:
       return true;
-    case Wait::planner_slot:
+    case Wait::kPlannerSlot:
       done = planner_free() > 0;
       break;
-    case Wait::planner_empty:
+    case Wait::kPlannerEmpty:
       done = planner_.empty();
       break;
-    case Wait::dwell:
-    case Wait::homing:
-      done = now_s_ >= wait_until_s_ && (wait_ == Wait::homing || planner_.empty());
+    case Wait::kDwell:
+    case Wait::kHoming:
+      done = now_s_ >= wait_until_s_ && (wait_ == Wait::kHoming || planner_.empty());
       break;
-    case Wait::heating_hotend:
-    case Wait::heating_bed: {
-      const bool hotend = wait_ == Wait::heating_hotend;
+    case Wait::kHeatingHotend:
+    case Wait::kHeatingBed: {
+      const bool hotend = wait_ == Wait::kHeatingHotend;
       const double current = hotend ? hotend_c_ : bed_c_;
       const double target = hotend ? hotend_target_c_ : bed_target_c_;
       const bool reached = wait_for_cooling_ ? std::abs(current - target) <= options_.temperature_window_c
@@ -866,7 +866,7 @@ bool VirtualFirmware::continue_blocked() {
   // Heating waits report temperatures every second; everything else keeps the host alive with busy. Before the
   // wait ends: one that lasted beyond the interval printed its keepalive, however coarse the simulation's steps
   // (at a high speed-up one step can span the whole wait).
-  if (wait_ == Wait::heating_hotend || wait_ == Wait::heating_bed) {
+  if (wait_ == Wait::kHeatingHotend || wait_ == Wait::kHeatingBed) {
     if (now_s_ >= next_temperature_report_s_) {
       emit(temperature_report() + " W:?");
       next_temperature_report_s_ = now_s_ + 1.0;
@@ -876,8 +876,8 @@ bool VirtualFirmware::continue_blocked() {
     next_busy_s_ = now_s_ + options_.busy_interval_s;
   }
   if (done) {
-    const bool was_homing = wait_ == Wait::homing;
-    wait_ = Wait::none;
+    const bool was_homing = wait_ == Wait::kHoming;
+    wait_ = Wait::kNone;
     if (was_homing) homed_ = true;
     return true;
   }
@@ -900,8 +900,8 @@ void VirtualFirmware::finish_command() {
 void VirtualFirmware::process_queue() {
   for (int guard = 0; guard < 100000 && !halted_; ++guard) {
     while (!planner_.empty() && planner_.front().end_s <= now_s_) planner_.pop_front();
-    if (wait_ != Wait::none) {
-      const bool waited_for_slot = wait_ == Wait::planner_slot;
+    if (wait_ != Wait::kNone) {
+      const bool waited_for_slot = wait_ == Wait::kPlannerSlot;
       if (!continue_blocked()) return;
       if (!waited_for_slot) {
         finish_command();
@@ -913,7 +913,7 @@ void VirtualFirmware::process_queue() {
     }
     if (halted_ || queue_.empty()) return;
     if (!start_command(queue_.front())) {
-      if (wait_ == Wait::planner_slot) continue_blocked();
+      if (wait_ == Wait::kPlannerSlot) continue_blocked();
       return;
     }
     if (halted_) return;
@@ -937,19 +937,19 @@ double VirtualFirmware::next_event_s() const {
   double next = kInfinity;
   if (autoreport_interval_s_ > 0.0) next = std::min(next, next_autoreport_s_);
   switch (wait_) {
-    case Wait::none:
+    case Wait::kNone:
       if (!queue_.empty() || input_.find('\n') != std::string::npos) next = now_s_;
       break;
-    case Wait::planner_slot:
-    case Wait::planner_empty:
+    case Wait::kPlannerSlot:
+    case Wait::kPlannerEmpty:
       next = std::min({next, next_busy_s_, planner_.empty() ? now_s_ : planner_.front().end_s});
       break;
-    case Wait::dwell:
-    case Wait::homing:
+    case Wait::kDwell:
+    case Wait::kHoming:
       next = std::min({next, next_busy_s_, wait_until_s_, planner_.empty() ? now_s_ : planner_.front().end_s});
       break;
-    case Wait::heating_hotend:
-    case Wait::heating_bed:
+    case Wait::kHeatingHotend:
+    case Wait::kHeatingBed:
       next = std::min(next, now_s_ + 0.1);
       break;
   }
@@ -962,7 +962,7 @@ void VirtualFirmware::do_reset() {
   input_.clear();
   queue_.clear();
   planner_.clear();  // the steppers stop with the processor
-  wait_ = Wait::none;
+  wait_ = Wait::kNone;
   heating_wait_broken_ = false;
   current_started_ = false;
   last_line_number_ = 0;
@@ -983,7 +983,7 @@ void VirtualFirmware::do_halt(const std::string& reason) {
   input_.clear();
   queue_.clear();
   planner_.clear();
-  wait_ = Wait::none;
+  wait_ = Wait::kNone;
   hotend_target_c_ = bed_target_c_ = 0.0;
   emit("Error:Printer halted. kill() called!");
   (void)reason;

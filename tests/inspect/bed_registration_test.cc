@@ -31,7 +31,7 @@ TEST_CASE("the bed offset is found under an object and noise", "[drift]") {
   for (const int object_rows : {0, 100, 300}) {
     const auto result = register_frame_on_bed(frame(-12.5, 0.0, object_rows, 7), options);
     INFO("object rows " << object_rows);
-    REQUIRE(result.source == BedRegistration::Source::Measured);
+    REQUIRE(result.source == BedRegistration::Source::kMeasured);
     CHECK(result.offset_px == Approx(-12.5).margin(0.05));
     CHECK(result.bed_rows == Approx(460 - object_rows).margin(10));
     CHECK(result.residual_px == Approx(0.2).margin(0.06));
@@ -42,7 +42,7 @@ TEST_CASE("a tilted bed line is fitted when asked", "[drift]") {
   DriftOptions options;
   options.fit_tilt = true;
   const auto result = register_frame_on_bed(frame(3.0, 0.004, 120, 3), options);
-  REQUIRE(result.source == BedRegistration::Source::Measured);
+  REQUIRE(result.source == BedRegistration::Source::kMeasured);
   CHECK(result.offset_px == Approx(3.0).margin(0.05));
   CHECK(result.tilt_px_per_row == Approx(0.004).margin(0.0005));
 }
@@ -54,10 +54,10 @@ TEST_CASE("a frame with too little bed is not guessed", "[drift]") {
   // from the bed on its own; register_scan_on_bed catches that from the neighbours, tested below.)
   std::vector<std::optional<double>> displacement(480);
   for (int row = 0; row < 10; ++row) displacement[static_cast<std::size_t>(row)] = 0.0;
-  CHECK(register_frame_on_bed(displacement, options).source == BedRegistration::Source::Unavailable);
-  CHECK(register_frame_on_bed({}, options).source == BedRegistration::Source::Unavailable);
+  CHECK(register_frame_on_bed(displacement, options).source == BedRegistration::Source::kUnavailable);
+  CHECK(register_frame_on_bed({}, options).source == BedRegistration::Source::kUnavailable);
   options.enabled = false;
-  CHECK(register_frame_on_bed(frame(5.0, 0, 0, 1), options).source == BedRegistration::Source::Disabled);
+  CHECK(register_frame_on_bed(frame(5.0, 0, 0, 1), options).source == BedRegistration::Source::kDisabled);
 }
 
 TEST_CASE("a scan follows growing drift and interpolates frames without bed", "[drift]") {
@@ -78,7 +78,7 @@ TEST_CASE("a scan follows growing drift and interpolates frames without bed", "[
     INFO("frame " << i);
     CHECK(result[static_cast<std::size_t>(i)].offset_px == Approx(-10.0 - 0.3 * i).margin(0.1));
   }
-  CHECK(result[8].source == BedRegistration::Source::Interpolated);
-  CHECK(result[9].source == BedRegistration::Source::Interpolated);
-  CHECK(result[7].source == BedRegistration::Source::Measured);
+  CHECK(result[8].source == BedRegistration::Source::kInterpolated);
+  CHECK(result[9].source == BedRegistration::Source::kInterpolated);
+  CHECK(result[7].source == BedRegistration::Source::kMeasured);
 }

@@ -98,14 +98,14 @@ TEST_CASE("registration strategies: a moved block by the whole model, a ledge by
     truth(cv::Rect(55, 47, 100, 100)).setTo(5.0f);
     const ComparisonMaps maps = maps_of(truth, expected);
     const JudgementMasks masks = judgement_masks(maps, kGrid, options);
-    const Registration whole = register_shift(maps, masks.registered, ShiftModel::Whole, kGrid, options);
+    const Registration whole = register_shift(maps, masks.registered, ShiftModel::kWhole, kGrid, options);
     CHECK(whole.accepted);
     CHECK(whole.dx_cells == 5);
     CHECK(whole.dy_cells == -3);
     CHECK(whole.cost_mm == Approx(0.0).margin(1e-6));
     const LayerShift shift = find_layer_shift(maps, masks, kGrid, options);
     CHECK(shift.shifted);
-    CHECK(shift.registration.model == ShiftModel::Whole);
+    CHECK(shift.registration.model == ShiftModel::kWhole);
     CHECK(shift.shift_mm.x() == Approx(1.0).margin(1e-9));
     CHECK(shift.shift_mm.y() == Approx(-0.6).margin(1e-9));
     CHECK_FALSE(shift.ledge_axis.has_value());
@@ -117,14 +117,14 @@ TEST_CASE("registration strategies: a moved block by the whole model, a ledge by
     truth(cv::Rect(50, 50, 100, 100)).setTo(5.0f);
     const ComparisonMaps maps = maps_of(truth, expected);
     const JudgementMasks masks = judgement_masks(maps, kGrid, options);
-    const Registration ledge = register_shift(maps, masks.ledge_registered, ShiftModel::Ledge, kGrid, options);
+    const Registration ledge = register_shift(maps, masks.ledge_registered, ShiftModel::kLedge, kGrid, options);
     CHECK(ledge.accepted);
     CHECK(ledge.dx_cells == 0);
     CHECK(ledge.dy_cells == -3);
-    CHECK_FALSE(register_shift(maps, masks.registered, ShiftModel::Whole, kGrid, options).accepted);
+    CHECK_FALSE(register_shift(maps, masks.registered, ShiftModel::kWhole, kGrid, options).accepted);
     const LayerShift shift = find_layer_shift(maps, masks, kGrid, options);
     CHECK(shift.shifted);
-    CHECK(shift.registration.model == ShiftModel::Ledge);
+    CHECK(shift.registration.model == ShiftModel::kLedge);
     CHECK(shift.shift_mm.y() == Approx(-0.6).margin(1e-9));
   }
   SECTION("a clean layer is not shifted") {
@@ -213,7 +213,7 @@ TEST_CASE("detached part: the bed shows through most of the footprint", "[compar
   const std::optional<Defect> detached =
       detached_part(maps, staged.masks, staged.statistics.deviation_mm, kGrid, options);
   REQUIRE(detached);
-  CHECK(detached->type == DefectType::DetachedPart);
+  CHECK(detached->type == DefectType::kDetachedPart);
   CHECK(detached->area_mm2 == Approx(400.0).margin(0.01));
   CHECK(detached->centroid_mm.x() == Approx(119.9).margin(0.01));  // cell centres 110 .. 129.8
   CHECK(detached->centroid_mm.y() == Approx(119.9).margin(0.01));
@@ -241,16 +241,16 @@ TEST_CASE("region classification: missing material, excess and warping where the
   CHECK(cv::countNonZero(regions.low) == 150);
   REQUIRE(regions.defects.size() == 3);
   const Defect& missing = regions.defects[0];
-  CHECK(missing.type == DefectType::MissingMaterial);
+  CHECK(missing.type == DefectType::kMissingMaterial);
   CHECK(missing.area_mm2 == Approx(6.0).margin(0.01));
   CHECK(missing.centroid_mm.x() == Approx(100 + 87 * kCell).margin(1e-6));
   CHECK(missing.centroid_mm.y() == Approx(100 + 64.5 * kCell).margin(1e-6));
   CHECK(missing.max_deviation_mm == Approx(-0.8).margin(1e-5));
   // The high regions in label order: the blob (first met scanning rows) and the lifted edge.
-  CHECK(regions.defects[1].type == DefectType::Excess);
+  CHECK(regions.defects[1].type == DefectType::kExcess);
   CHECK(regions.defects[1].centroid_mm.x() == Approx(100 + 155.5 * kCell).margin(1e-6));
   CHECK(regions.defects[1].area_mm2 == Approx(1.6 * 1.6).margin(0.01));
-  CHECK(regions.defects[2].type == DefectType::Warping);
+  CHECK(regions.defects[2].type == DefectType::kWarping);
   CHECK(regions.defects[2].area_mm2 == Approx(20.0).margin(0.01));
   // A detached part reports no missing regions.
   CHECK(classify_regions(maps, staged.masks, staged.statistics, staged.shift, true, kGrid, options).defects.size() ==
@@ -269,7 +269,7 @@ TEST_CASE("under-extrusion: a wide shallow dip, or a whole top below the baselin
     const std::vector<Defect> dips =
         under_extrusion(staged.statistics.deviation_mm, staged.masks, nothing_away, staged.statistics, kGrid, options);
     REQUIRE(dips.size() == 1);
-    CHECK(dips[0].type == DefectType::UnderExtrusion);
+    CHECK(dips[0].type == DefectType::kUnderExtrusion);
     CHECK(dips[0].centroid_mm.x() == Approx(116.9).margin(0.2));
     CHECK(dips[0].centroid_mm.y() == Approx(122.9).margin(0.2));
     // The dip's 36 mm2, widened where the 2 mm window still holds enough of it.
@@ -309,12 +309,12 @@ TEST_CASE("height drift: a uniform offset no region explains", "[comparison_stag
   const Staged staged = run_to_statistics(maps, options);
   const std::optional<Defect> drift = height_drift({}, staged.statistics, staged.masks.part, kGrid, options);
   REQUIRE(drift);
-  CHECK(drift->type == DefectType::HeightDrift);
+  CHECK(drift->type == DefectType::kHeightDrift);
   CHECK(drift->mean_deviation_mm == Approx(0.3).margin(1e-5));
   CHECK(drift->area_mm2 == Approx(400.0).margin(0.01));
   CHECK(drift->centroid_mm.x() == Approx(120.0).margin(0.3));
   Defect detached;
-  detached.type = DefectType::DetachedPart;
+  detached.type = DefectType::kDetachedPart;
   CHECK_FALSE(height_drift({detached}, staged.statistics, staged.masks.part, kGrid, options));
   options.drift_threshold_mm = 0.35;
   CHECK_FALSE(height_drift({}, staged.statistics, staged.masks.part, kGrid, options));
@@ -327,7 +327,7 @@ TEST_CASE("the stages in order are compare_layer", "[comparison_stages]") {
   const ComparisonMaps maps = maps_of(truth, expected);
   const LayerComparison comparison = compare_layer(maps, kGrid, DefectOptions{});
   REQUIRE(comparison.defects.size() == 1);
-  CHECK(comparison.defects[0].type == DefectType::MissingMaterial);
+  CHECK(comparison.defects[0].type == DefectType::kMissingMaterial);
   CHECK(comparison.defects[0].area_mm2 == Approx(6.0).margin(0.01));
   CHECK(compare_layer(maps.measured_mm, maps.expected_mm, kGrid, DefectOptions{}).defects.size() == 1);
   ComparisonMaps bad = maps;

@@ -79,7 +79,7 @@ TEST_CASE("missing material is found where it is, at its size", "[deviation]") {
   auto truth = expected.clone();
   truth(cv::Rect(80, 60, 15, 10)).setTo(4.2f);  // 3 x 2 mm, 0.8 mm deep, at x 116-119, y 112-114
   const auto comparison = compare_layer(measure(truth), expected, kGrid, DefectOptions{});
-  const auto missing = of_type(comparison, DefectType::MissingMaterial);
+  const auto missing = of_type(comparison, DefectType::kMissingMaterial);
   REQUIRE(missing.size() == 1);
   CHECK(comparison.defects.size() == 1);
   CHECK(missing[0].area_mm2 == Approx(6.0).epsilon(0.1));
@@ -101,7 +101,7 @@ TEST_CASE("under-extrusion is a wide, shallow, grooved dip", "[deviation]") {
   auto comparison = compare_layer(measure(truth, 0.02), expected, kGrid, DefectOptions{});
   REQUIRE(comparison.defects.size() == 1);
   const Defect& dip = comparison.defects[0];
-  CHECK(dip.type == DefectType::UnderExtrusion);
+  CHECK(dip.type == DefectType::kUnderExtrusion);
   CHECK(dip.centroid_mm.x() == Approx(116.9).margin(0.5));
   CHECK(dip.centroid_mm.y() == Approx(122.9).margin(0.5));
   CHECK(dip.area_mm2 > 9.0);
@@ -122,7 +122,7 @@ TEST_CASE("under-extrusion is a wide, shallow, grooved dip", "[deviation]") {
     comparison = compare_layer(measure(low, 0.03), expected, kGrid, options);
     REQUIRE(comparison.defects.size() == 1);
     const Defect& whole = comparison.defects[0];
-    CHECK(whole.type == DefectType::UnderExtrusion);
+    CHECK(whole.type == DefectType::kUnderExtrusion);
     CHECK(whole.mean_deviation_mm == Approx(-0.1).margin(0.01));
     CHECK(whole.area_mm2 == Approx(18.0 * 18.0).margin(1.0));  // the solid surface, 1 mm in from the outline
     CHECK(whole.centroid_mm.x() == Approx(120.0).margin(0.3));
@@ -138,7 +138,7 @@ TEST_CASE("under-extrusion is a wide, shallow, grooved dip", "[deviation]") {
     hole(cv::Rect(95, 95, 10, 10)).setTo(4.0f);   // ... around a 2 x 2 mm, 1 mm deep hole
     comparison = compare_layer(measure(hole, 0.02), expected, kGrid, DefectOptions{});
     REQUIRE(comparison.defects.size() == 1);
-    CHECK(comparison.defects[0].type == DefectType::MissingMaterial);
+    CHECK(comparison.defects[0].type == DefectType::kMissingMaterial);
   }
   SECTION("one profile running along the groove between two beads is no dip; two profiles are") {
     DefectOptions options;
@@ -148,7 +148,7 @@ TEST_CASE("under-extrusion is a wide, shallow, grooved dip", "[deviation]") {
     CHECK(compare_layer(measure(groove, 0.01), expected, kGrid, options).defects.empty());
     groove(cv::Rect(60, 60, 10, 60)).setTo(4.82f);
     const auto two =
-        of_type(compare_layer(measure(groove, 0.01), expected, kGrid, options), DefectType::UnderExtrusion);
+        of_type(compare_layer(measure(groove, 0.01), expected, kGrid, options), DefectType::kUnderExtrusion);
     CHECK(two.size() == 1);
   }
   SECTION("a row of pits across the profiles, 0.8 mm wide, is a line, not a thin layer") {
@@ -157,7 +157,7 @@ TEST_CASE("under-extrusion is a wide, shallow, grooved dip", "[deviation]") {
     cv::Mat1f pits = expected.clone();
     pits(cv::Rect(60, 80, 50, 4)).setTo(4.65f);  // 10 mm along X, on every profile
     const auto dips = [&]() {
-      return of_type(compare_layer(measure(pits, 0.01), expected, kGrid, options), DefectType::UnderExtrusion).size();
+      return of_type(compare_layer(measure(pits, 0.01), expected, kGrid, options), DefectType::kUnderExtrusion).size();
     };
     CHECK(dips() == 0);
     pits(cv::Rect(60, 80, 50, 12)).setTo(4.8f);  // 2.4 mm across: a dip
@@ -176,8 +176,8 @@ TEST_CASE("a blob beside the part is excess; lifted edges are warping", "[deviat
   truth(cv::Rect(152, 95, 8, 8)).setTo(1.0f);   // a 1.6 x 1.6 mm, 1 mm high blob on the bed just outside the part
   truth(cv::Rect(50, 50, 100, 5)).setTo(6.0f);  // the front edge lifted by 1 mm over its 1 mm band
   const auto comparison = compare_layer(measure(truth), expected, kGrid, DefectOptions{});
-  const auto excess = of_type(comparison, DefectType::Excess);
-  const auto warping = of_type(comparison, DefectType::Warping);
+  const auto excess = of_type(comparison, DefectType::kExcess);
+  const auto warping = of_type(comparison, DefectType::kWarping);
   REQUIRE(excess.size() == 1);
   CHECK(excess[0].centroid_mm.x() == Approx(100 + 155.5 * kCell).margin(0.05));
   CHECK(excess[0].centroid_mm.y() == Approx(100 + 98.5 * kCell).margin(0.05));
@@ -191,7 +191,7 @@ TEST_CASE("a layer shift is registered, not reported as crescents", "[deviation]
   cv::Mat1f truth(expected.size(), std::numeric_limits<float>::quiet_NaN());
   truth(cv::Rect(50 + 4, 50 - 2, 100, 100)).setTo(5.0f);  // shifted by (+0.8, -0.4) mm
   const auto comparison = compare_layer(measure(truth), expected, kGrid, DefectOptions{});
-  const auto shifts = of_type(comparison, DefectType::LayerShift);
+  const auto shifts = of_type(comparison, DefectType::kLayerShift);
   REQUIRE(shifts.size() == 1);
   CHECK(shifts[0].shift_mm.x() == Approx(0.8).margin(0.01));
   CHECK(shifts[0].shift_mm.y() == Approx(-0.4).margin(0.01));
@@ -206,16 +206,16 @@ TEST_CASE("a shift along the scan axis counts from one scan step on", "[deviatio
   cv::Mat1f along(expected.size(), std::numeric_limits<float>::quiet_NaN());
   along(cv::Rect(50 + 3, 50, 100, 100)).setTo(5.0f);  // 0.6 mm along X: where the samples fell
   auto comparison = compare_layer(measure(along), expected, kGrid, options);
-  CHECK(of_type(comparison, DefectType::LayerShift).empty());
+  CHECK(of_type(comparison, DefectType::kLayerShift).empty());
   CHECK(comparison.shift_mm.x() == Approx(0.6).margin(0.01));  // still registered, and reported as the offset
 
   cv::Mat1f across(expected.size(), std::numeric_limits<float>::quiet_NaN());
   across(cv::Rect(50, 50 + 3, 100, 100)).setTo(5.0f);  // 0.6 mm across the scan axis (Y)
-  REQUIRE(of_type(compare_layer(measure(across), expected, kGrid, options), DefectType::LayerShift).size() == 1);
+  REQUIRE(of_type(compare_layer(measure(across), expected, kGrid, options), DefectType::kLayerShift).size() == 1);
 
   cv::Mat1f far(expected.size(), std::numeric_limits<float>::quiet_NaN());
   far(cv::Rect(50 + 5, 50, 100, 100)).setTo(5.0f);  // one step along X
-  const auto shifts = of_type(compare_layer(measure(far), expected, kGrid, options), DefectType::LayerShift);
+  const auto shifts = of_type(compare_layer(measure(far), expected, kGrid, options), DefectType::kLayerShift);
   REQUIRE(shifts.size() == 1);
   CHECK(shifts[0].shift_mm.x() == Approx(1.0).margin(0.01));
 }
@@ -225,7 +225,7 @@ TEST_CASE("a detached part and a uniformly low part are told apart", "[deviation
   cv::Mat1f gone(expected.size(), std::numeric_limits<float>::quiet_NaN());
   auto comparison = compare_layer(measure(gone), expected, kGrid, DefectOptions{});
   REQUIRE(comparison.defects.size() == 1);
-  CHECK(comparison.defects[0].type == DefectType::DetachedPart);
+  CHECK(comparison.defects[0].type == DefectType::kDetachedPart);
 
   cv::Mat1f low = expected.clone();
   low(cv::Rect(50, 50, 100, 100)).setTo(4.4f);
@@ -233,14 +233,14 @@ TEST_CASE("a detached part and a uniformly low part are told apart", "[deviation
   with_baseline.surface_baseline_mm = 0.0;  // a drift, not also an under-extrusion of the whole top
   comparison = compare_layer(measure(low), expected, kGrid, with_baseline);
   REQUIRE(comparison.defects.size() == 1);
-  CHECK(comparison.defects[0].type == DefectType::HeightDrift);
+  CHECK(comparison.defects[0].type == DefectType::kHeightDrift);
   CHECK(comparison.defects[0].mean_deviation_mm == Approx(-0.6).margin(0.02));
 
   cv::Mat1f slightly = expected.clone();
   slightly(cv::Rect(50, 50, 100, 100)).setTo(5.3f);  // too small for a region, large enough for drift
   comparison = compare_layer(measure(slightly), expected, kGrid, DefectOptions{});
   REQUIRE(comparison.defects.size() == 1);
-  CHECK(comparison.defects[0].type == DefectType::HeightDrift);
+  CHECK(comparison.defects[0].type == DefectType::kHeightDrift);
 }
 
 TEST_CASE("a detached part is found where only excess is judged (sparse infill)", "[deviation]") {
@@ -251,7 +251,7 @@ TEST_CASE("a detached part is found where only excess is judged (sparse infill)"
   auto comparison =
       compare_layer(measure(gone, 0.02), expected, kGrid, DefectOptions{}, cv::Mat1b(), cv::Mat1b(), infill);
   REQUIRE(comparison.defects.size() == 1);
-  CHECK(comparison.defects[0].type == DefectType::DetachedPart);
+  CHECK(comparison.defects[0].type == DefectType::kDetachedPart);
   CHECK(comparison.defects[0].area_mm2 == Approx(400.0).epsilon(0.05));
   CHECK(comparison.defects[0].centroid_mm.x() == Approx(100 + 99.5 * kCell).margin(0.2));
 
@@ -278,7 +278,7 @@ TEST_CASE("a layer shift is registered on slopes that are not judged", "[deviati
   not_judged(cv::Rect(45, 45, 110, 110)).setTo(255);
   const auto comparison =
       compare_layer(measure(truth, 0.02), expected, kGrid, DefectOptions{}, cv::Mat1b(), not_judged);
-  const auto shifts = of_type(comparison, DefectType::LayerShift);
+  const auto shifts = of_type(comparison, DefectType::kLayerShift);
   REQUIRE(shifts.size() == 1);
   CHECK(shifts[0].shift_mm.x() == Approx(0.0).margin(0.01));
   CHECK(shifts[0].shift_mm.y() == Approx(0.6).margin(0.01));
@@ -293,7 +293,7 @@ TEST_CASE("a layer shift is registered on slopes that are not judged", "[deviati
   outline(cv::Rect(48, 50, 5, 100)).setTo(255);
   outline(cv::Rect(148, 50, 5, 100)).setTo(255);
   const auto clean = compare_layer(measure(walls, 0.02), block, kGrid, DefectOptions{}, cv::Mat1b(), outline);
-  CHECK(of_type(clean, DefectType::LayerShift).empty());
+  CHECK(of_type(clean, DefectType::kLayerShift).empty());
 }
 
 TEST_CASE("a shift of a prismatic part shows as a ledge of the layers below", "[deviation]") {
@@ -307,7 +307,7 @@ TEST_CASE("a shift of a prismatic part shows as a ledge of the layers below", "[
   truth(cv::Rect(50, 50 - 3, 100, 100)).setTo(4.4f);
   truth(cv::Rect(50, 50, 100, 100)).setTo(5.0f);
   const auto comparison = compare_layer(measure(truth, 0.02), expected, kGrid, options);
-  const auto shifts = of_type(comparison, DefectType::LayerShift);
+  const auto shifts = of_type(comparison, DefectType::kLayerShift);
   REQUIRE(shifts.size() == 1);
   CHECK(shifts[0].shift_mm.x() == Approx(0.0).margin(0.01));
   CHECK(shifts[0].shift_mm.y() == Approx(-0.6).margin(0.01));
@@ -317,7 +317,7 @@ TEST_CASE("a shift of a prismatic part shows as a ledge of the layers below", "[
   // along one wall, are no shift.
   cv::Mat1f wide(expected.size(), std::numeric_limits<float>::quiet_NaN());
   wide(cv::Rect(49, 49, 102, 102)).setTo(5.0f);
-  CHECK(of_type(compare_layer(measure(wide, 0.02), expected, kGrid, options), DefectType::LayerShift).empty());
+  CHECK(of_type(compare_layer(measure(wide, 0.02), expected, kGrid, options), DefectType::kLayerShift).empty());
   // A round part whose +X outline reads up to 0.6 mm wide where the scan sees it, with the wall's shadow
   // beyond: a ledge there would lie mostly in the shadow, unseen, so it explains nothing.
   cv::Mat1f round(expected.size(), std::numeric_limits<float>::quiet_NaN());
@@ -332,12 +332,12 @@ TEST_CASE("a shift of a prismatic part shows as a ledge of the layers below", "[
   }
   cv::Mat1f seen = measure(smeared, 0.02);
   seen.setTo(std::numeric_limits<float>::quiet_NaN(), smeared == -1.0f);
-  CHECK(of_type(compare_layer(seen, round, kGrid, options), DefectType::LayerShift).empty());
+  CHECK(of_type(compare_layer(seen, round, kGrid, options), DefectType::kLayerShift).empty());
 
   cv::Mat1f foot(expected.size(), std::numeric_limits<float>::quiet_NaN());
   foot(cv::Rect(50, 50 - 2, 100, 100)).setTo(0.2f);
   foot(cv::Rect(50, 50, 100, 100)).setTo(5.0f);
-  CHECK(of_type(compare_layer(measure(foot, 0.02), expected, kGrid, options), DefectType::LayerShift).empty());
+  CHECK(of_type(compare_layer(measure(foot, 0.02), expected, kGrid, options), DefectType::kLayerShift).empty());
 }
 
 // For the block of expected_block: the along-X distance of each cell off the block's -X / +X walls, within 3 mm
@@ -368,14 +368,14 @@ TEST_CASE("a shift along the scan axis shows as a ledge just off the walls facin
   beyond(cv::Rect(46, 50, 4, 100)).setTo(-0.3f);
   const auto comparison =
       compare_layer(measure(truth, 0.02), expected, kGrid, options, cv::Mat1b(), not_judged, cv::Mat1b(), beyond);
-  const auto shifts = of_type(comparison, DefectType::LayerShift);
+  const auto shifts = of_type(comparison, DefectType::kLayerShift);
   REQUIRE(shifts.size() == 1);
   CHECK(shifts[0].shift_mm.x() == Approx(-0.3).margin(0.01));  // at least: the ledge seen
   CHECK(shifts[0].shift_mm.y() == 0.0);
   CHECK(comparison.defects.size() == 1);
   // Without the samples' positions nothing tells the ledge from a wall placed within half a step.
   CHECK(of_type(compare_layer(measure(truth, 0.02), expected, kGrid, options, cv::Mat1b(), not_judged),
-                DefectType::LayerShift)
+                DefectType::kLayerShift)
             .empty());
 
   // A shift found with `cells` (left, top, width, height) reading `height`, their samples `off_wall` mm off the
@@ -390,7 +390,7 @@ TEST_CASE("a shift along the scan axis shows as a ledge just off the walls facin
     }
     const auto compared =
         compare_layer(measure(seen, 0.02), expected, kGrid, options, cv::Mat1b(), not_judged, cv::Mat1b(), off);
-    return !of_type(compared, DefectType::LayerShift).empty();
+    return !of_type(compared, DefectType::kLayerShift).empty();
   };
   CHECK(shift_with(cv::Rect(46, 50, 4, 100), 4.4f, -0.3f));
   // A seam's blob on a few lines is no ledge; nor are walls wider than the model on both sides, a bead's rounded
@@ -420,15 +420,15 @@ TEST_CASE("a small part's shift across the scan axis shows as a ledge off the wa
                          cv::Mat1f(), cv::Mat1f(), off);
   };
   const auto comparison = compare(truth, across);
-  const auto shifts = of_type(comparison, DefectType::LayerShift);
+  const auto shifts = of_type(comparison, DefectType::kLayerShift);
   REQUIRE(shifts.size() == 1);
   CHECK(shifts[0].shift_mm.x() == 0.0);
-  CHECK(shifts[0].shift_mm.y() == Approx(-0.3).margin(0.01));                   // at least: the widest ledge seen
-  CHECK(comparison.defects.size() == 1);                                        // the ledge is the shift's, not excess
-  CHECK(of_type(compare(truth, cv::Mat1f()), DefectType::LayerShift).empty());  // registration alone: none
+  CHECK(shifts[0].shift_mm.y() == Approx(-0.3).margin(0.01));                    // at least: the widest ledge seen
+  CHECK(comparison.defects.size() == 1);                                         // the ledge is the shift's, not excess
+  CHECK(of_type(compare(truth, cv::Mat1f()), DefectType::kLayerShift).empty());  // registration alone: none
   // The same bead on both sides is a wide wall, not a shift; nor is the clean part.
   truth(cv::Rect(85, 115, 30, 2)).setTo(0.8f);
-  CHECK(of_type(compare(truth, across), DefectType::LayerShift).empty());
+  CHECK(of_type(compare(truth, across), DefectType::kLayerShift).empty());
   CHECK(compare(expected, across).defects.empty());
 }
 
@@ -460,19 +460,19 @@ TEST_CASE("a shift along the scan axis under a step is fitted on the slopes of a
     return compare_layer(seen, expected, kGrid, options, cv::Mat1b(), cv::Mat1b(), cv::Mat1b(), cv::Mat1f(), slopes);
   };
   const cv::Mat1f shifted = measure(cone(0.5, 0.0), 0.02);
-  const auto shifts = of_type(compare(shifted, slope), DefectType::LayerShift);
+  const auto shifts = of_type(compare(shifted, slope), DefectType::kLayerShift);
   REQUIRE(shifts.size() == 1);
   CHECK(shifts[0].shift_mm.x() == Approx(0.5).margin(0.05));
   CHECK(shifts[0].shift_mm.y() == 0.0);
   // Registration alone finds an offset under a step along the scan axis, which it cannot tell from sampling.
-  CHECK(of_type(compare(shifted, cv::Mat1f()), DefectType::LayerShift).empty());
+  CHECK(of_type(compare(shifted, cv::Mat1f()), DefectType::kLayerShift).empty());
   // A clean cone, and one whose +X half reads 0.05 mm high (its layers' staircase), are not shifted.
-  CHECK(of_type(compare(measure(expected, 0.02), slope), DefectType::LayerShift).empty());
-  CHECK(of_type(compare(measure(cone(0.0, 0.05), 0.02), slope), DefectType::LayerShift).empty());
+  CHECK(of_type(compare(measure(expected, 0.02), slope), DefectType::kLayerShift).empty());
+  CHECK(of_type(compare(measure(cone(0.0, 0.05), 0.02), slope), DefectType::kLayerShift).empty());
   // Nor is a cone whose slopes are seen on a few cells only (5 mm2), however well they fit.
   cv::Mat1f few = cv::Mat1f(slope.size(), std::numeric_limits<float>::quiet_NaN());
   slope(cv::Rect(60, 95, 25, 5)).copyTo(few(cv::Rect(60, 95, 25, 5)));
-  CHECK(of_type(compare(shifted, few), DefectType::LayerShift).empty());
+  CHECK(of_type(compare(shifted, few), DefectType::kLayerShift).empty());
 }
 
 TEST_CASE("a height drift is judged over at least the smallest defect's area", "[deviation]") {
@@ -487,7 +487,7 @@ TEST_CASE("a height drift is judged over at least the smallest defect's area", "
   low(cv::Rect(50, 50, 100, 100)).setTo(19.7f);
   const auto comparison = compare_layer(measure(low, 0.01), top, kGrid, DefectOptions{});
   REQUIRE(comparison.defects.size() == 1);
-  CHECK(comparison.defects[0].type == DefectType::HeightDrift);
+  CHECK(comparison.defects[0].type == DefectType::kHeightDrift);
 }
 
 TEST_CASE("unmeasured cells are neither good nor bad", "[deviation]") {

@@ -234,7 +234,7 @@ TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gap
   const LayerComparison blobbed = compare_layer(blob, expected.expected_mm, grid, DefectOptions{}, expected.footprint,
                                                 expected.not_judged, expected.excess_only);
   REQUIRE(blobbed.defects.size() == 1);
-  CHECK(blobbed.defects[0].type == DefectType::Excess);
+  CHECK(blobbed.defects[0].type == DefectType::kExcess);
   CHECK(blobbed.defects[0].centroid_mm.x() == Approx(103.0).margin(0.3));
   // The same low gaps judged against the model would be a defect.
   const LayerComparison strict =

@@ -71,14 +71,14 @@ std::filesystem::path shared_scans() {
 }  // namespace
 
 TEST_CASE("line method and channel names round-trip", "[laser_line]") {
-  for (LineMethod method : {LineMethod::Seed, LineMethod::Centroid, LineMethod::Gauss}) {
+  for (LineMethod method : {LineMethod::kSeed, LineMethod::kCentroid, LineMethod::kGauss}) {
     CHECK(layerscan::inspect::parse_line_method(layerscan::inspect::to_string(method)) == method);
   }
-  for (LaserChannel channel : {LaserChannel::Luminosity, LaserChannel::Red, LaserChannel::RedMinusOther}) {
+  for (LaserChannel channel : {LaserChannel::kLuminosity, LaserChannel::kRed, LaserChannel::kRedMinusOther}) {
     CHECK(layerscan::inspect::parse_laser_channel(layerscan::inspect::to_string(channel)) == channel);
   }
-  CHECK(layerscan::inspect::to_string(LineMethod::Seed) == "seed");
-  CHECK(layerscan::inspect::to_string(LaserChannel::RedMinusOther) == "red-minus-other");
+  CHECK(layerscan::inspect::to_string(LineMethod::kSeed) == "seed");
+  CHECK(layerscan::inspect::to_string(LaserChannel::kRedMinusOther) == "red-minus-other");
   CHECK_FALSE(layerscan::inspect::parse_line_method("sobel").has_value());
   CHECK_FALSE(layerscan::inspect::parse_line_method("Seed").has_value());
   CHECK_FALSE(layerscan::inspect::parse_laser_channel("green").has_value());
@@ -122,7 +122,7 @@ TEST_CASE("bad images are rejected with DataError", "[laser_line][badarg]") {
   const LineExtractionOptions options;
   SECTION("empty") {
     CHECK_THROWS_AS(extract_laser_line(cv::Mat(), options), layerscan::DataError);
-    CHECK_THROWS_AS(layerscan::inspect::laser_intensity(cv::Mat(), LaserChannel::Luminosity), layerscan::DataError);
+    CHECK_THROWS_AS(layerscan::inspect::laser_intensity(cv::Mat(), LaserChannel::kLuminosity), layerscan::DataError);
     CHECK_THROWS_AS(layerscan::inspect::extract_laser_line_from_intensity(cv::Mat(), options), layerscan::DataError);
   }
   SECTION("wrong type") {
@@ -142,7 +142,7 @@ TEST_CASE("bad images are rejected with DataError", "[laser_line][badarg]") {
   SECTION("tiny images are handled, not crashed on") {
     for (const cv::Size size : {cv::Size(1, 1), cv::Size(3, 1), cv::Size(1, 5), cv::Size(6, 2)}) {
       const cv::Mat frame(size, CV_8UC1, cv::Scalar(200));
-      for (LineMethod method : {LineMethod::Seed, LineMethod::Centroid, LineMethod::Gauss}) {
+      for (LineMethod method : {LineMethod::kSeed, LineMethod::kCentroid, LineMethod::kGauss}) {
         const LaserLine line = extract_laser_line(frame, with_method(method));
         CHECK(line.rows.size() == static_cast<std::size_t>(size.height));
         CHECK(line.valid_count() == 0);  // flat: no stripe
@@ -187,7 +187,7 @@ TEST_CASE("seed follows a sinusoidal drift and a red stripe in a colour frame", 
   spec.colour = StripeColour::Red;
   spec.amplitude = 230.0;
   const RenderedStripe truth = render_stripe(spec);
-  for (LaserChannel channel : {LaserChannel::Luminosity, LaserChannel::Red, LaserChannel::RedMinusOther}) {
+  for (LaserChannel channel : {LaserChannel::kLuminosity, LaserChannel::kRed, LaserChannel::kRedMinusOther}) {
     LineExtractionOptions options;
     options.channel = channel;
     const Errors errors = compare(extract_laser_line(truth.frame, options), truth);
@@ -199,7 +199,7 @@ TEST_CASE("seed follows a sinusoidal drift and a red stripe in a colour frame", 
 }
 
 TEST_CASE("centroid and gauss estimators on synthetic stripes", "[laser_line][accuracy]") {
-  const LineMethod method = GENERATE(LineMethod::Centroid, LineMethod::Gauss);
+  const LineMethod method = GENERATE(LineMethod::kCentroid, LineMethod::kGauss);
   const double sigma = GENERATE(1.0, 2.0, 3.0);
   const double noise = GENERATE(0.0, 2.0, 5.0);
   const bool saturated = GENERATE(false, true);
@@ -216,7 +216,7 @@ TEST_CASE("centroid and gauss estimators on synthetic stripes", "[laser_line][ac
   CHECK(errors.compared == errors.with_laser);
   // Measured (bench_line_accuracy): the centroid's threshold makes it phase-biased at sigma 1 (~0.1 px);
   // gauss is within 0.03 px up to noise 2 and 0.07 px at noise 5.
-  if (method == LineMethod::Centroid) {
+  if (method == LineMethod::kCentroid) {
     CHECK(errors.rms_px <= 0.13);
   } else {
     CHECK(errors.rms_px <= (noise <= 2.0 ? 0.04 : 0.09));
@@ -224,7 +224,7 @@ TEST_CASE("centroid and gauss estimators on synthetic stripes", "[laser_line][ac
 }
 
 TEST_CASE("rows without laser are invalid, never filled from neighbours", "[laser_line]") {
-  const LineMethod method = GENERATE(LineMethod::Seed, LineMethod::Centroid, LineMethod::Gauss);
+  const LineMethod method = GENERATE(LineMethod::kSeed, LineMethod::kCentroid, LineMethod::kGauss);
   const double noise = GENERATE(0.0, 2.0, 5.0);
   StripeSpec spec = narrow_spec();
   spec.laser_row_begin = 100;
@@ -252,7 +252,7 @@ TEST_CASE("rows without laser are invalid, never filled from neighbours", "[lase
 }
 
 TEST_CASE("a dark frame and a flat bright frame give no line", "[laser_line]") {
-  const LineMethod method = GENERATE(LineMethod::Seed, LineMethod::Centroid, LineMethod::Gauss);
+  const LineMethod method = GENERATE(LineMethod::kSeed, LineMethod::kCentroid, LineMethod::kGauss);
   for (int level : {0, 128, 255}) {
     const cv::Mat frame(120, 160, CV_8UC1, cv::Scalar(level));
     CHECK(extract_laser_line(frame, with_method(method)).valid_count() == 0);
@@ -260,7 +260,7 @@ TEST_CASE("a dark frame and a flat bright frame give no line", "[laser_line]") {
 }
 
 TEST_CASE("double peaks: the strongest stripe is measured and the row flagged ambiguous", "[laser_line]") {
-  const LineMethod method = GENERATE(LineMethod::Seed, LineMethod::Centroid, LineMethod::Gauss);
+  const LineMethod method = GENERATE(LineMethod::kSeed, LineMethod::kCentroid, LineMethod::kGauss);
   INFO(layerscan::inspect::to_string(method));
   StripeSpec spec = narrow_spec();
   spec.noise_sigma = 1.0;
@@ -317,21 +317,21 @@ TEST_CASE("channel options: luminosity weights, red and red-minus-other", "[lase
     frame.at<cv::Vec3b>(0, 1) = {0, 200, 0};  // G
     frame.at<cv::Vec3b>(0, 2) = {0, 0, 200};  // R
     frame.at<cv::Vec3b>(0, 3) = {100, 150, 200};
-    const cv::Mat luminosity = layerscan::inspect::laser_intensity(frame, LaserChannel::Luminosity);
+    const cv::Mat luminosity = layerscan::inspect::laser_intensity(frame, LaserChannel::kLuminosity);
     REQUIRE(luminosity.type() == CV_8UC1);
     CHECK(std::abs(luminosity.at<unsigned char>(0, 0) - 0.114 * 200) <= 1.0);
     CHECK(std::abs(luminosity.at<unsigned char>(0, 1) - 0.587 * 200) <= 1.0);
     CHECK(std::abs(luminosity.at<unsigned char>(0, 2) - 0.299 * 200) <= 1.0);
     CHECK(std::abs(luminosity.at<unsigned char>(0, 3) - (0.114 * 100 + 0.587 * 150 + 0.299 * 200)) <= 1.0);
-    const cv::Mat red = layerscan::inspect::laser_intensity(frame, LaserChannel::Red);
+    const cv::Mat red = layerscan::inspect::laser_intensity(frame, LaserChannel::kRed);
     CHECK(red.at<unsigned char>(0, 3) == 200);
-    const cv::Mat red_minus = layerscan::inspect::laser_intensity(frame, LaserChannel::RedMinusOther);
+    const cv::Mat red_minus = layerscan::inspect::laser_intensity(frame, LaserChannel::kRedMinusOther);
     CHECK(red_minus.at<unsigned char>(0, 3) == 200 - 125);
     CHECK(red_minus.at<unsigned char>(0, 1) == 0);  // clamped, not wrapped
   }
   SECTION("a grey frame is its own intensity, whatever the channel") {
     const cv::Mat grey(3, 3, CV_8UC1, cv::Scalar(77));
-    const cv::Mat intensity = layerscan::inspect::laser_intensity(grey, LaserChannel::RedMinusOther);
+    const cv::Mat intensity = layerscan::inspect::laser_intensity(grey, LaserChannel::kRedMinusOther);
     CHECK(cv::countNonZero(intensity != 77) == 0);
     CHECK(intensity.data != grey.data);  // a copy the caller may modify
   }
@@ -344,17 +344,17 @@ TEST_CASE("channel options: luminosity weights, red and red-minus-other", "[lase
     spec.white_distractor_amplitude = 120.0;
     const RenderedStripe truth = render_stripe(spec);
     LineExtractionOptions options;
-    options.channel = LaserChannel::Luminosity;
+    options.channel = LaserChannel::kLuminosity;
     const Errors luminosity = compare(extract_laser_line(truth.frame, options), truth);
     CHECK(luminosity.max_px > 30.0);  // it locks onto the white stripe
-    for (LaserChannel channel : {LaserChannel::Red, LaserChannel::RedMinusOther}) {
+    for (LaserChannel channel : {LaserChannel::kRed, LaserChannel::kRedMinusOther}) {
       options.channel = channel;
       const LaserLine line = extract_laser_line(truth.frame, options);
       const Errors errors = compare(line, truth);
       INFO(layerscan::inspect::to_string(channel));
       CHECK(errors.compared == 480);
       CHECK(errors.rms_px < 0.05);
-      if (channel == LaserChannel::RedMinusOther) CHECK_FALSE(line.rows[240].ambiguous);
+      if (channel == LaserChannel::kRedMinusOther) CHECK_FALSE(line.rows[240].ambiguous);
     }
   }
 }

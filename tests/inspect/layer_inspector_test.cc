@@ -117,7 +117,7 @@ TEST_CASE("the layer inspector records the layer: maps, comparison, what is not 
   CHECK(cv::countNonZero(layer.not_judged) == cv::countNonZero(wall_cells(block(5.0), 0.4)));
   REQUIRE(layer.comparison.defects.size() == 1);
   const Defect& missing = layer.comparison.defects[0];
-  CHECK(missing.type == DefectType::MissingMaterial);
+  CHECK(missing.type == DefectType::kMissingMaterial);
   CHECK(missing.area_mm2 == Approx(6.0).margin(0.01));
   CHECK(missing.centroid_mm.x() == Approx(117.4).margin(1e-6));
   CHECK(missing.centroid_mm.y() == Approx(112.9).margin(1e-6));
@@ -139,7 +139,7 @@ TEST_CASE("the layer inspector keeps the first clean solid surface as the baseli
   LayerResult second = layer_at(1);
   inspector.inspect(measured_of(block(4.92)), expected, second);
   REQUIRE(second.comparison.defects.size() == 1);
-  CHECK(second.comparison.defects[0].type == DefectType::UnderExtrusion);
+  CHECK(second.comparison.defects[0].type == DefectType::kUnderExtrusion);
   CHECK(inspector.surface_baseline_mm() == Approx(0.02).margin(1e-5));
 }
 
@@ -177,12 +177,12 @@ TEST_CASE("the defect tracker joins a defect seen again within its radius", "[la
     }
     return layer;
   };
-  CHECK(tracker.add(layer_with(4, {{DefectType::MissingMaterial, {100, 100}}}, 4.0)) == std::vector<bool>{true});
+  CHECK(tracker.add(layer_with(4, {{DefectType::kMissingMaterial, {100, 100}}}, 4.0)) == std::vector<bool>{true});
   // Seen again 2 mm on, and an excess at the same place (another type): one continued, one new track.
-  CHECK(tracker.add(layer_with(6, {{DefectType::MissingMaterial, {102, 100}}, {DefectType::Excess, {102, 100}}},
+  CHECK(tracker.add(layer_with(6, {{DefectType::kMissingMaterial, {102, 100}}, {DefectType::kExcess, {102, 100}}},
                                6.0)) == std::vector<bool>{false, true});
   // 3.5 mm from where it was last seen: a new one.
-  CHECK(tracker.add(layer_with(8, {{DefectType::MissingMaterial, {105.5, 100}}}, 1.0)) == std::vector<bool>{true});
+  CHECK(tracker.add(layer_with(8, {{DefectType::kMissingMaterial, {105.5, 100}}}, 1.0)) == std::vector<bool>{true});
   const std::vector<DefectTrack>& tracks = tracker.tracks();
   REQUIRE(tracks.size() == 3);
   CHECK(tracks[0].type == "missing_material");

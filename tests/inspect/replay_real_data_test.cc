@@ -47,7 +47,7 @@ TEST_CASE("real staircase: bare bed reads 0 and the three levels are near the ca
     CHECK(levels[static_cast<std::size_t>(i)].area_mm2 > 20.0);
   }
   // The laser shadow behind the steps is real: occluded cells exist and are not zero heights.
-  CHECK(result.heights.count(CellState::Occluded) > 100);
+  CHECK(result.heights.count(CellState::kOccluded) > 100);
 }
 
 TEST_CASE("real drift: the earlier bare-bed scan reads 0 mm after compensation, -2 to -3 mm before",

@@ -18,7 +18,7 @@ TEST_CASE("the seed-report profile holds the study's geometry", "[profile]") {
   CHECK(profile.geometry.pixels_per_mm == 10.6277);
   CHECK(profile.laser_angle_deg == 65.0);
   CHECK(profile.step_mm == 1.0);
-  CHECK(profile.extraction.method == layerscan::inspect::LineMethod::Seed);
+  CHECK(profile.extraction.method == layerscan::inspect::LineMethod::kSeed);
   CHECK(profile.extraction.min_gradient == 30.0);
   CHECK(profile.extraction.max_edge_separation_px == 30.0);
 }

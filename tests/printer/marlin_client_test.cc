@@ -139,7 +139,7 @@ TEST_CASE("client frames lines, skips blanks and keeps one command in flight", "
   pump(link, *client, 20ms);
   CHECK(client->idle());
   REQUIRE(client->log().size() == 2);
-  CHECK(client->log()[0].state == CommandRecord::State::acknowledged);
+  CHECK(client->log()[0].state == CommandRecord::State::kAcknowledged);
   CHECK(client->log()[1].times_sent == 1);
 }
 
@@ -359,7 +359,7 @@ TEST_CASE("a reset or a halt stops the job with a clear error", "[printer][clien
     CHECK_THROWS_WITH(pump(link, *client, 50ms), Catch::Contains("cancel"));
   }
   CHECK(link.sent().empty());
-  CHECK(client->log()[2].state == CommandRecord::State::dropped);
+  CHECK(client->log()[2].state == CommandRecord::State::kDropped);
 }
 
 TEST_CASE("a duplicated ok does not acknowledge a line that was not sent", "[printer][client]") {
@@ -751,7 +751,7 @@ TEST_CASE("a cancel during a heating wait sends M108 at once, out of band, and k
   const std::vector<std::string> expected{framed(1, "M109 S200"), "M108", framed(2, "M104 S0")};
   CHECK(link.sent() == expected);  // what the printer received, in order
   CHECK(client->log().back().command == "M104 S0");
-  CHECK(client->log().back().state == CommandRecord::State::sent);  // the printer did not acknowledge it
+  CHECK(client->log().back().state == CommandRecord::State::kSent);  // the printer did not acknowledge it
   CHECK(client->statistics().unexpected_oks == 0);
   CHECK(client->statistics().heating_wait_breaks_sent == 1);
 }

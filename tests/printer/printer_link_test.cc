@@ -145,7 +145,7 @@ void check_exactly_once(const Outcome& outcome, const std::vector<std::string>& 
   std::vector<std::string> job;
   for (const auto& record : outcome.log) {
     if (record.line_number) sent.emplace_back(*record.line_number, record.command);
-    if (record.origin == CommandOrigin::job) job.push_back(record.command);
+    if (record.origin == CommandOrigin::kJob) job.push_back(record.command);
   }
   std::sort(sent.begin(), sent.end());  // probes get their numbers when sent, after queued job lines
   CHECK(first_difference(executed, sent) == "");
@@ -201,7 +201,7 @@ TEST_CASE("a reset or halt mid-print ends the job with a clear error and no furt
   REQUIRE_FALSE(outcome.executed.empty());
   CHECK(*outcome.executed.back().line_number == 29);  // line 30 itself never ran, nothing after it
   CHECK(outcome.firmware.lines_received_after_stop == 0);
-  CHECK(outcome.log.back().state == CommandRecord::State::dropped);
+  CHECK(outcome.log.back().state == CommandRecord::State::kDropped);
 }
 
 TEST_CASE("ADVANCED_OK with a window streams exactly too", "[printer][link]") {

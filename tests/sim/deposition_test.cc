@@ -304,7 +304,7 @@ TEST_CASE("a layer shift moves the layers above it and the head with them", "[pr
   const AxesPosition shifted_head = twins.faulty.head_position();
   CHECK(shifted_head.x_mm == Approx(clean_head.x_mm + 0.5));
   CHECK(shifted_head.y_mm == Approx(clean_head.y_mm));
-  CHECK(twins.faulty.statistics().defects_fired == std::vector<PrintDefectType>{PrintDefectType::LayerShift});
+  CHECK(twins.faulty.statistics().defects_fired == std::vector<PrintDefectType>{PrintDefectType::kLayerShift});
   // Layers 1.0 .. 2.0 stand 0.5 mm further along +X: a ledge of the lower 0.8 mm on the left, an overhang on the
   // right; the middle is unchanged.
   CHECK(twins.faulty.height_at(100.25, 110.0) == Approx(0.8).margin(0.01));
@@ -343,7 +343,7 @@ TEST_CASE("a detached part is gone and what is printed after it falls to the bed
   Twins twins("detach:z=1.6,box=95/95/125/125");
   print(twins.fanout, square_gcode(10));
   const auto statistics = twins.faulty.statistics();
-  CHECK(statistics.defects_fired == std::vector<PrintDefectType>{PrintDefectType::DetachedPart});
+  CHECK(statistics.defects_fired == std::vector<PrintDefectType>{PrintDefectType::kDetachedPart});
   // Three layers (1.6, 1.8, 2.0) of spaghetti: all of their plastic fell.
   CHECK(statistics.fallen_volume_mm3 == Approx(3 * 20.0 * 20.0 * 0.2).epsilon(1e-3));
   // It lies on the bed in a tangle about 0.6 mm deep on average (3 x 0.2 mm of volume), nowhere near 2 mm.
@@ -405,7 +405,7 @@ TEST_CASE("print defect specs are parsed and checked", "[printer][deposition][ba
       "skip:z=2.0-2.6,box=100/100/104/104; factor:factor=0.7,z=1-3 ;shift:z=3,dx=0.5,dy=0;blob:z=2.4,at=110/110,d=1,"
       "h=1;detach:z=4,box=90/90/130/130");
   REQUIRE(defects.size() == 5);
-  CHECK(defects[0].type == PrintDefectType::SkippedExtrusion);
+  CHECK(defects[0].type == PrintDefectType::kSkippedExtrusion);
   CHECK(defects[0].from_z_mm == 2.0);
   CHECK(defects[0].to_z_mm == 2.6);
   CHECK(defects[0].region_mm == std::array<double, 4>{100, 100, 104, 104});
@@ -414,7 +414,7 @@ TEST_CASE("print defect specs are parsed and checked", "[printer][deposition][ba
   CHECK(defects[2].shift_mm == std::array<double, 2>{0.5, 0.0});
   CHECK(defects[2].to_z_mm == 1e9);
   CHECK(defects[3].centre_mm == std::array<double, 2>{110, 110});
-  CHECK(defects[4].type == PrintDefectType::DetachedPart);
+  CHECK(defects[4].type == PrintDefectType::kDetachedPart);
   CHECK(parse_print_defects("").empty());
   using Catch::Contains;
   CHECK_THROWS_WITH(parse_print_defects("skip:z=1;melt:z=2"),

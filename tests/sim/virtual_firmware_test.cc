@@ -125,14 +125,14 @@ TEST_CASE("heating follows the thermal model and M109/M190 block until reached",
   const auto waiting = bench.send(2, "M190 S60", 30.0);  // 40 C at 1 C/s: not yet
   CHECK(count(waiting, "ok") == 0);
   CHECK(std::count_if(waiting.begin(), waiting.end(), [](const std::string& line) {
-          return parse_marlin_reply(line).kind == MarlinReply::Kind::temperature;
+          return parse_marlin_reply(line).kind == MarlinReply::Kind::kTemperature;
         }) >= 25);
   CHECK(count(bench.run(12.0), "ok") == 1);
   CHECK(bench.firmware.bed_c() == Approx(60.0).margin(1.0));
   const auto report = bench.send(3, "M105");
   REQUIRE(report.size() == 1);
   const MarlinReply reply = parse_marlin_reply(report[0]);
-  REQUIRE(reply.kind == MarlinReply::Kind::ok);
+  REQUIRE(reply.kind == MarlinReply::Kind::kOk);
   REQUIRE(reply.temperatures.size() == 2);
   CHECK(reply.temperatures[1].current_c == Approx(60.0).margin(1.0));
   CHECK(*reply.temperatures[1].target_c == 60.0);
@@ -183,7 +183,7 @@ TEST_CASE("a wait longer than the keepalive interval prints its keepalive, howev
   bench.firmware.advance(100.0);  // one step across the whole 40 s wait
   const auto heating = bench.splitter.feed(bench.firmware.take_output());
   REQUIRE_FALSE(heating.empty());
-  CHECK(parse_marlin_reply(heating.front()).kind == MarlinReply::Kind::temperature);
+  CHECK(parse_marlin_reply(heating.front()).kind == MarlinReply::Kind::kTemperature);
   CHECK(heating.back() == "ok");
   bench.firmware.receive(frame_marlin_line(3, "G1 X200 Y200 F6000") + "\n" + frame_marlin_line(4, "G28") + "\n");
   bench.firmware.advance(100.001);
@@ -230,7 +230,7 @@ TEST_CASE("M155 auto-reports temperatures", "[printer][firmware]") {
   bench.send(1, "M155 S1");
   const auto lines = bench.run(3.05);
   CHECK(std::count_if(lines.begin(), lines.end(), [](const std::string& line) {
-          return parse_marlin_reply(line).kind == MarlinReply::Kind::temperature;
+          return parse_marlin_reply(line).kind == MarlinReply::Kind::kTemperature;
         }) == 3);
 }
 

@@ -16,12 +16,12 @@ namespace layerscan::inspect {
 
 struct BedRegistration {
   enum class Source {
-    Measured,      // from this frame's own bed rows
-    Interpolated,  // the frame saw too little bed (or an implausible jump): from neighbouring frames
-    Disabled,      // drift compensation is off: offset 0
-    Unavailable    // no frame of the scan saw enough bed: offset 0, reported as a warning
+    kMeasured,      // from this frame's own bed rows
+    kInterpolated,  // the frame saw too little bed (or an implausible jump): from neighbouring frames
+    kDisabled,      // drift compensation is off: offset 0
+    kUnavailable    // no frame of the scan saw enough bed: offset 0, reported as a warning
   };
-  Source source = Source::Disabled;
+  Source source = Source::kDisabled;
   double offset_px = 0.0;        // displacement of the bare bed in this frame
   double tilt_px_per_row = 0.0;  // with DriftOptions::fit_tilt
   int bed_rows = 0;              // rows used for the estimate
@@ -34,7 +34,7 @@ struct BedRegistration {
 std::string to_string(BedRegistration::Source source);
 
 // One frame: `displacement_px` has one entry per image row (nullopt where either line is missing).
-// Returns Source::Measured when enough bed rows were found, else Source::Unavailable (the caller interpolates).
+// Returns Source::kMeasured when enough bed rows were found, else Source::kUnavailable (the caller interpolates).
 BedRegistration register_frame_on_bed(const std::vector<std::optional<double>>& displacement_px,
                                       const DriftOptions& options);
 

@@ -37,10 +37,10 @@ JudgementMasks judgement_masks(const ComparisonMaps& maps, const GridGeometry& g
 // (on a cone or a pyramid the layers below the top are its slopes, and they are what shows). Ledge: only the layers
 // below are moved, and the new ones stand where they belong (the camera lost the steps with the nozzle), so on a
 // prismatic part the old layers stick out as a ledge along the walls facing away from the shift.
-enum class ShiftModel { Whole, Ledge };
+enum class ShiftModel { kWhole, kLedge };
 
 struct Registration {
-  ShiftModel model = ShiftModel::Whole;
+  ShiftModel model = ShiftModel::kWhole;
   int dx_cells = 0;  // the best integer cell shift of the expected surface onto the measured one
   int dy_cells = 0;
   double cost_mm = 0.0;        // mean |measured - shifted expected| (clipped at 2 mm) at that shift

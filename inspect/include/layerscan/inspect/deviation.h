@@ -18,7 +18,15 @@
 
 namespace layerscan::inspect {
 
-enum class DefectType { MissingMaterial, UnderExtrusion, Excess, LayerShift, Warping, DetachedPart, HeightDrift };
+enum class DefectType {
+  kMissingMaterial,
+  kUnderExtrusion,
+  kExcess,
+  kLayerShift,
+  kWarping,
+  kDetachedPart,
+  kHeightDrift
+};
 
 std::string to_string(DefectType type);
 
@@ -76,7 +84,7 @@ struct DefectOptions {
 };
 
 struct Defect {
-  DefectType type = DefectType::MissingMaterial;
+  DefectType type = DefectType::kMissingMaterial;
   std::array<double, 4> bbox_mm{0, 0, 0, 0};  // xmin, ymin, xmax, ymax in bed coordinates
   double area_mm2 = 0.0;
   double max_deviation_mm = 0.0;  // signed, largest magnitude in the region

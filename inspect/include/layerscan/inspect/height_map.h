@@ -21,10 +21,10 @@ inline constexpr double kMaxGridCells = 20e6;
 void check_grid_size(double columns, double rows, const std::string& what);
 
 enum class CellState : std::uint8_t {
-  Valid = 0,
-  Occluded = 1,     // the reference saw the laser on this row but the scan did not (laser shadow, camera occlusion)
-  NoReference = 2,  // the reference itself had no line on this row: nothing to measure against
-  Rejected = 3,     // a line was found but failed a plausibility check (ambiguous peak, height out of range)
+  kValid = 0,
+  kOccluded = 1,     // the reference saw the laser on this row but the scan did not (laser shadow, camera occlusion)
+  kNoReference = 2,  // the reference itself had no line on this row: nothing to measure against
+  kRejected = 3,     // a line was found but failed a plausibility check (ambiguous peak, height out of range)
 };
 
 std::string to_string(CellState state);

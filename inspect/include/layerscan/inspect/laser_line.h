@@ -16,13 +16,13 @@
 
 namespace layerscan::inspect {
 
-enum class LineMethod { Seed, Centroid, Gauss };
+enum class LineMethod { kSeed, kCentroid, kGauss };
 
 // How a colour frame becomes the single-channel intensity the estimators see.
 enum class LaserChannel {
-  Luminosity,    // 0.299 R + 0.587 G + 0.114 B, as the study
-  Red,           // red channel only
-  RedMinusOther  // R - (G + B) / 2, clamped at 0: suppresses white/grey light
+  kLuminosity,    // 0.299 R + 0.587 G + 0.114 B, as the study
+  kRed,           // red channel only
+  kRedMinusOther  // R - (G + B) / 2, clamped at 0: suppresses white/grey light
 };
 
 std::string to_string(LineMethod method);
@@ -33,8 +33,8 @@ std::optional<LineMethod> parse_line_method(const std::string& name);
 std::optional<LaserChannel> parse_laser_channel(const std::string& name);
 
 struct LineExtractionOptions {
-  LineMethod method = LineMethod::Seed;
-  LaserChannel channel = LaserChannel::Luminosity;
+  LineMethod method = LineMethod::kSeed;
+  LaserChannel channel = LaserChannel::kLuminosity;
   // seed: a row is rejected when its strongest gradient is below this (Sobel-X units on 8-bit intensity).
   double min_gradient = 30.0;
   // seed: a row is rejected when the outer and inner edges are further apart than this.
@@ -79,7 +79,7 @@ struct RowMeasurement {
 struct LaserLine {
   std::vector<RowMeasurement> rows;  // one per image row, top to bottom
   int image_width_px = 0;
-  LineMethod method = LineMethod::Seed;
+  LineMethod method = LineMethod::kSeed;
 
   int valid_count() const;
   double valid_fraction() const;

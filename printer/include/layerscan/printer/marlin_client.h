@@ -31,21 +31,21 @@
 namespace layerscan::printer {
 
 enum class CommandOrigin {
-  job,    // a line of the G-code being printed
-  host,   // sent by layerscan itself (M110 reset, motion sync, user commands)
-  probe,  // M105 sent after a stall to find out whether the printer is alive
+  kJob,    // a line of the G-code being printed
+  kHost,   // sent by layerscan itself (M110 reset, motion sync, user commands)
+  kProbe,  // M105 sent after a stall to find out whether the printer is alive
 };
 const char* to_string(CommandOrigin origin);
 
 // One entry of the command log: what was queued, sent (how often) and acknowledged, in order.
 struct CommandRecord {
-  enum class State { queued, sent, acknowledged, dropped };
+  enum class State { kQueued, kSent, kAcknowledged, kDropped };
   std::uint64_t id = 0;  // 1-based, in enqueue order
   std::string command;   // the command as sent (comment stripped)
-  CommandOrigin origin = CommandOrigin::host;
+  CommandOrigin origin = CommandOrigin::kHost;
   std::optional<long long> line_number;  // assigned at the first transmission
   int times_sent = 0;                    // > 1 after resends
-  State state = State::queued;
+  State state = State::kQueued;
   double first_sent_s = 0.0;  // seconds since the client was created
   double acknowledged_s = 0.0;
 };
@@ -145,7 +145,7 @@ class MarlinClient {
   // Queues one G-code line; returns its id, or 0 when the line is blank/comment-only (never sent).
   // Throws GcodeError when the framed line would exceed Marlin's 96-byte buffer, SerialError after a
   // failure, and SerialError for motion after a firmware reset until G28 was queued.
-  std::uint64_t enqueue(std::string_view gcode_line, CommandOrigin origin = CommandOrigin::host);
+  std::uint64_t enqueue(std::string_view gcode_line, CommandOrigin origin = CommandOrigin::kHost);
 
   // One step of the loop: transmit, wait up to max_wait for replies, handle them and timeouts.
   // Throws SerialError once the link is in a state that stops the job (and on every later call).

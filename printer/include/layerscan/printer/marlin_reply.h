@@ -1,6 +1,6 @@
 // What Marlin-like firmware says, parsed defensively. Nothing from the printer carries a checksum, so every
 // reply is treated as possibly corrupted: a line is classified only when it matches a known form exactly
-// enough; anything else is Kind::other (printable) or Kind::garbage (control bytes or bad encoding).
+// enough; anything else is Kind::kOther (printable) or Kind::kGarbage (control bytes or bad encoding).
 #pragma once
 
 #include <optional>
@@ -25,20 +25,20 @@ struct PositionReport {  // M114: "X:10.00 Y:20.00 Z:0.30 E:1.00 Count X:800 Y:1
 
 struct MarlinReply {
   enum class Kind {
-    ok,           // "ok", "ok T:..", "ok N12 P15 B3" (ADVANCED_OK)
-    resend,       // "Resend: 12", "Resend:12", "rs 12", "rs N12"
-    busy,         // "echo:busy: processing" / "busy: paused for user" (HOST_KEEPALIVE)
-    wait,         // "wait": idle firmware with nothing to do (some forks)
-    start,        // "start": the firmware (re)booted
-    error,        // "Error:..." (halted says whether the firmware stopped for good)
-    echo,         // "echo:..." (unknown_command is set for "echo:Unknown command: ...")
-    action,       // "//action:pause" host action commands
-    temperature,  // an unsolicited report (M105 reply without ok, M155 auto-report, M109 wait output)
-    position,     // an M114 report
-    other,        // printable but unrecognised ("FIRMWARE_NAME:...", "Marlin 2.1", ...)
-    garbage,      // control characters or invalid bytes: a corrupted line
+    kOk,           // "ok", "ok T:..", "ok N12 P15 B3" (ADVANCED_OK)
+    kResend,       // "Resend: 12", "Resend:12", "rs 12", "rs N12"
+    kBusy,         // "echo:busy: processing" / "busy: paused for user" (HOST_KEEPALIVE)
+    kWait,         // "wait": idle firmware with nothing to do (some forks)
+    kStart,        // "start": the firmware (re)booted
+    kError,        // "Error:..." (halted says whether the firmware stopped for good)
+    kEcho,         // "echo:..." (unknown_command is set for "echo:Unknown command: ...")
+    kAction,       // "//action:pause" host action commands
+    kTemperature,  // an unsolicited report (M105 reply without kOk, M155 auto-report, M109 wait output)
+    kPosition,     // an M114 report
+    kOther,        // printable but unrecognised ("FIRMWARE_NAME:...", "Marlin 2.1", ...)
+    kGarbage,      // control characters or invalid bytes: a corrupted line
   };
-  Kind kind = Kind::other;
+  Kind kind = Kind::kOther;
   std::string text;  // the line as received, without CR/LF
 
   // ok with ADVANCED_OK fields; and temperatures when the ok carries an M105 answer.

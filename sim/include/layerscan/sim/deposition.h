@@ -74,11 +74,11 @@ struct DepositionOptions {
   static DepositionOptions from_config(const ConfigNode& root);
 };
 
-enum class PrintDefectType { SkippedExtrusion, ExtrusionFactor, LayerShift, Blob, DetachedPart };
+enum class PrintDefectType { kSkippedExtrusion, kExtrusionFactor, kLayerShift, kBlob, kDetachedPart };
 std::string to_string(PrintDefectType type);  // "skip", "factor", "shift", "blob", "detach"
 
 struct PrintDefect {
-  PrintDefectType type = PrintDefectType::SkippedExtrusion;
+  PrintDefectType type = PrintDefectType::kSkippedExtrusion;
   double from_z_mm = 0.0;  // active for extrusion at nozzle Z in [from_z_mm, to_z_mm]
   double to_z_mm = 1e9;
   std::array<double, 4> region_mm{-1e9, -1e9, 1e9, 1e9};  // xmin, ymin, xmax, ymax (bed mm) where it applies

@@ -175,7 +175,7 @@ class VirtualFirmware {
     std::optional<long long> line_number;
     std::string command;
   };
-  enum class Wait { none, planner_slot, planner_empty, dwell, heating_hotend, heating_bed, homing };
+  enum class Wait { kNone, kPlannerSlot, kPlannerEmpty, kDwell, kHeatingHotend, kHeatingBed, kHoming };
 
   void read_lines();
   void accept_line(std::string line);
@@ -232,7 +232,7 @@ class VirtualFirmware {
   bool homed_ = false;
   double feedrate_percent_ = 100.0;
 
-  Wait wait_ = Wait::none;
+  Wait wait_ = Wait::kNone;
   double wait_until_s_ = 0.0;
   double next_busy_s_ = 0.0;
   double next_temperature_report_s_ = 0.0;
