@@ -8,12 +8,23 @@
 #include <sstream>
 
 #include "layerscan/common/check.h"
+#include "layerscan/common/enum_names.h"
 #include "layerscan/common/text.h"
 #include "layerscan/gcode/injector.h"
 #include "layerscan/gcode/time_estimate.h"
 
 namespace layerscan::gcode {
 namespace {
+
+constexpr EnumNames<ScanReason, 6> kScanReasonNames{{{
+    {ScanReason::kFirstLayer, "first layer"},
+    {ScanReason::kLastLayer, "last layer"},
+    {ScanReason::kFinishesSurface, "finishes a surface"},
+    {ScanReason::kOverBridge, "over a bridge"},
+    {ScanReason::kOverhang, "overhang"},
+    {ScanReason::kSpacing, "spacing"},
+}}};
+static_assert(kScanReasonNames.one_to_one());
 
 bool contains_word(std::string_view name, std::string_view word) {
   std::string lower(name);
@@ -81,23 +92,7 @@ std::string percent_of(double part_s, double whole_s) {
 
 }  // namespace
 
-std::string_view to_string(ScanReason reason) {
-  switch (reason) {
-    case ScanReason::kFirstLayer:
-      return "first layer";
-    case ScanReason::kLastLayer:
-      return "last layer";
-    case ScanReason::kFinishesSurface:
-      return "finishes a surface";
-    case ScanReason::kOverBridge:
-      return "over a bridge";
-    case ScanReason::kOverhang:
-      return "overhang";
-    case ScanReason::kSpacing:
-      return "spacing";
-  }
-  return "spacing";
-}
+std::string_view to_string(ScanReason reason) { return kScanReasonNames.name(reason); }
 
 std::vector<LayerInterest> classify_layers(const PrintAnalysis& analysis) {
   const std::size_t n = analysis.layers.size();

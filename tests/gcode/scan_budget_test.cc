@@ -27,6 +27,12 @@ double chosen_cost(const BudgetPlan& plan) {
 
 }  // namespace
 
+TEST_CASE("scan budget: every reason has its own name", "[gcode][budget]") {
+  CHECK(to_string(ScanReason::kFirstLayer) == "first layer");
+  CHECK(to_string(ScanReason::kFinishesSurface) == "finishes a surface");
+  CHECK(to_string(ScanReason::kSpacing) == "spacing");
+}
+
 TEST_CASE("scan budget: first, last and the closest even spacing the budget affords", "[gcode][budget]") {
   const std::vector<double> cost(100, 1.0);
   const std::vector<LayerInterest> interest(100);
@@ -110,12 +116,11 @@ TEST_CASE("scan budget: on every shared file the injected scans add what the bud
     const TimeEstimate with = estimate_print_time(injected.output, profile, options.plan.snapshot_time_s);
     CHECK(with.overhead_percent() == Approx(plan.overhead_percent()).epsilon(0.02));
     if (plan.left_out.empty()) CHECK(with.overhead_percent() <= 5.0 + 1e-6);
-    // The first layer and the last are scanned; the top of every solid run the budget served is named.
-    const std::set<int> layers = chosen_layers(plan);
-    CHECK(layers.count(plan.layers.front().layer_index) == 1);
+    // The first layer and the last are scanned, with those reasons.
+    CHECK(plan.layers.front().layer_index == 0);
     CHECK(plan.layers.front().reason == ScanReason::kFirstLayer);
+    CHECK(plan.layers.back().layer_index == plan.layer_count - 1);
     CHECK(plan.layers.back().reason == ScanReason::kLastLayer);
-    // Where the budget reaches beyond first, last and spacing, it serves a layer the slicer marked.
   }
 }
 
