@@ -174,8 +174,9 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, co
     std::mutex mutex;
     PrintJobHooks hooks_for_case;
     std::array<double, 4> search = region;  // set once the job has analysed the file; read by the hooks
-    hooks_for_case.scan_taken = [&](int layer) {
-      if (layer < 0) return;
+    hooks_for_case.scan_taken = [&](const ScanLayer& scanned) {
+      if (scanned.is_reference()) return;
+      const int layer = scanned.index();
       Truth truth = c.kind == "under30" ? true_dip(rig.deposition(), *rig.clean_deposition(), region)
                                         : true_deviation(rig.deposition(), *rig.clean_deposition(), search);
       if (c.kind == "skip2" || c.kind == "skip4") {
@@ -195,7 +196,7 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, co
     };
     hooks_for_case.layer_done = [&](const inspect::LayerResult& layer) {
       std::lock_guard lock(mutex);
-      reports[layer.index] = layer.comparison.defects;
+      reports[layer.id.index()] = layer.comparison.defects;
     };
     PrintJob hooked(settings_for(profile, c.part, out, c.layers), hooks_for_case);
     if (is_shift(c.kind) || c.kind == "detach") {

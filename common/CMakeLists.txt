@@ -5,6 +5,7 @@ set(common_sources
   src/image_codec.cc
   src/image_file.cc
   src/natural_sort.cc
+  src/scan_layer.cc
   src/text.cc)
 add_library(layerscan_common STATIC ${common_sources})
 add_library(layerscan::common ALIAS layerscan_common)

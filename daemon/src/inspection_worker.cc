@@ -59,9 +59,10 @@ void InspectionWorker::work() {
   }
 }
 
-inspect::GridGeometry InspectionWorker::grid_for_layer(int layer, int& rows, int& columns) const {
-  const gcode::BedBox& box =
-      layer < 0 ? in_.analysis.print_bbox : in_.analysis.layers[static_cast<std::size_t>(layer)].bbox_so_far;
+inspect::GridGeometry InspectionWorker::grid_for_layer(const ScanLayer& layer, int& rows, int& columns) const {
+  const gcode::BedBox& box = layer.is_reference()
+                                 ? in_.analysis.print_bbox
+                                 : in_.analysis.layers[static_cast<std::size_t>(layer.index())].bbox_so_far;
   const double margin = in_.settings.defects.outside_margin_mm + 2.0;
   inspect::GridLattice lattice{in_.settings.cell_mm};
   return lattice.grid_for({box.min_x - margin, box.min_y - margin}, {box.max_x + margin, box.max_y + margin}, rows,
@@ -98,11 +99,11 @@ void InspectionWorker::process(FrameItem& item) {
     points = inspect::frame_points(item.image, item.pose, in_.scanner);
   } catch (const DataError& error) {
     ++frames_unreadable_in_layer_;
-    spdlog::warn("layer {} step {}: {}", item.layer, item.step, error.what());
+    spdlog::warn("{} step {}: {}", item.layer.label(), item.step, error.what());
     return;
   }
   ++frames_processed_in_layer_;
-  if (item.layer < 0) {
+  if (item.layer.is_reference()) {
     reference_points_.insert(reference_points_.end(), points.points_mm.begin(), points.points_mm.end());
   }
   sampler_->add(points.points_mm);
@@ -126,7 +127,7 @@ void InspectionWorker::rasterize_up_to(int layer) {
   if (!raster_) {
     int rows = 0, columns = 0;
     inspect::GridLattice fine{std::min(0.1, in_.settings.cell_mm / 2.0)};
-    const inspect::GridGeometry grid = grid_for_layer(-1, rows, columns);
+    const inspect::GridGeometry grid = grid_for_layer(ScanLayer::reference(), rows, columns);
     const Eigen::Vector2d high = grid.centre_of(rows - 1, columns - 1);
     const inspect::GridGeometry raster_grid = fine.grid_for(grid.origin_mm, high, rows, columns);
     raster_.emplace(raster_grid, rows, columns);
@@ -146,13 +147,13 @@ void InspectionWorker::rasterize_up_to(int layer) {
 void InspectionWorker::finish_scan(const ScanEndItem& item) {
   scan_seconds_total_ += item.scan_seconds;
   const bool have_frames = sampler_ && sampler_layer_ == item.layer && frames_processed_in_layer_ > 0;
-  if (item.layer < 0) {
+  if (item.layer.is_reference()) {
     finish_reference(item, have_frames);
     return;
   }
   inspect::LayerResult result;
-  result.index = item.layer;
-  const gcode::Layer& layer = in_.analysis.layers[static_cast<std::size_t>(item.layer)];
+  result.id = item.layer;
+  const gcode::Layer& layer = in_.analysis.layers[static_cast<std::size_t>(item.layer.index())];
   result.z_mm = layer.top_z_so_far_mm;
   result.frames = item.frames;
   result.frames_failed = item.frames_failed + (have_frames ? frames_unreadable_in_layer_ : 0);
@@ -171,14 +172,14 @@ void InspectionWorker::finish_scan(const ScanEndItem& item) {
   if (!bed_) result.notes.push_back("no bed reference: heights are relative to the nominal bed plane");
 
   // What should be there: the model up to this layer, and where the G-code laid material.
-  rasterize_up_to(item.layer);
+  rasterize_up_to(item.layer.index());
   if (!inspector_) inspector_.emplace(inspector_options());
   const inspect::ExpectedLayer expected =
       inspector_->expected_surface(in_.model, *raster_, measured, result.z_mm, std::max(layer.height_mm, 0.05));
   const std::vector<bool> fresh = inspector_->inspect(measured, expected, result);
   if (!result.setup_error.empty() && setup_error_.empty()) {
     setup_error_ = result.setup_error;
-    spdlog::error("layer {}: {}; its layers are not judged", item.layer, setup_error_);
+    spdlog::error("{}: {}; its layers are not judged", item.layer.label(), setup_error_);
   }
   recorder_.record_defects(result, fresh);
   if (!result.comparison.defects.empty()) defect_found_ = true;

@@ -27,14 +27,14 @@ struct PrintJobSettings;
 
 // One frame of a scan block, at the camera's pose when it was taken.
 struct FrameItem {
-  int layer = 0;
+  ScanLayer layer = ScanLayer::reference();
   int step = 0;
   cv::Mat image;
   inspect::ScanPose pose;
 };
 // The end of a scan block, with what the job thread saw of it.
 struct ScanEndItem {
-  int layer = 0;
+  ScanLayer layer = ScanLayer::reference();
   double scan_seconds = 0.0;
   int frames = 0;
   int frames_failed = 0;
@@ -80,7 +80,7 @@ class InspectionWorker {
   void finish_scan(const ScanEndItem& item);
   void finish_reference(const ScanEndItem& item, bool have_frames);
   void rasterize_up_to(int layer);
-  inspect::GridGeometry grid_for_layer(int layer, int& rows, int& columns) const;
+  inspect::GridGeometry grid_for_layer(const ScanLayer& layer, int& rows, int& columns) const;
   inspect::LayerInspectorOptions inspector_options() const;
 
   Inputs in_;
@@ -95,7 +95,7 @@ class InspectionWorker {
   std::optional<inspect::BedReference> bed_;
   std::vector<Eigen::Vector3d> reference_points_;
   std::optional<inspect::SurfaceSampler> sampler_;
-  std::optional<int> sampler_layer_;  // the layer the sampler holds (-1: the reference scan)
+  std::optional<ScanLayer> sampler_layer_;  // the layer the sampler holds
   int frames_processed_in_layer_ = 0;
   int frames_unreadable_in_layer_ = 0;
   std::optional<inspect::ToolpathRaster> raster_;

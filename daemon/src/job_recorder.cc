@@ -42,8 +42,8 @@ void JobRecorder::record_defects(const inspect::LayerResult& layer, const std::v
   for (std::size_t i = 0; i < layer.comparison.defects.size(); ++i) {
     const inspect::Defect& defect = layer.comparison.defects[i];
     char line[256];
-    std::snprintf(line, sizeof line, "layer %d (z %.2f): %s at (%.1f, %.1f) %.1f mm2 %+.2f mm", layer.index, layer.z_mm,
-                  inspect::to_string(defect.type).c_str(), defect.centroid_mm.x(), defect.centroid_mm.y(),
+    std::snprintf(line, sizeof line, "%s (z %.2f): %s at (%.1f, %.1f) %.1f mm2 %+.2f mm", layer.id.label().c_str(),
+                  layer.z_mm, inspect::to_string(defect.type).c_str(), defect.centroid_mm.x(), defect.centroid_mm.y(),
                   defect.area_mm2, defect.max_deviation_mm);
     defect_lines_.emplace_back(line);
     if (i < fresh.size() && fresh[i]) {

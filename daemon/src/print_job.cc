@@ -133,11 +133,13 @@ void PrintJob::Impl::set_state(JobState new_state, std::string new_message) {
   if (hooks.state_changed) hooks.state_changed(state, message);
 }
 
-void PrintJob::Impl::reached_layer(int layer) const {
-  if (layer >= 0 && hooks.progress) hooks.progress(static_cast<std::size_t>(layer), injected.analysis.layers.size());
+void PrintJob::Impl::reached_layer(const ScanLayer& layer) const {
+  if (!layer.is_reference() && hooks.progress)
+    hooks.progress(static_cast<std::size_t>(layer.index()), injected.analysis.layers.size());
 }
 
-std::string PrintJob::Impl::capture(printer::Camera& camera, int layer, int step, const Eigen::Vector3d& head_mm) {
+std::string PrintJob::Impl::capture(printer::Camera& camera, const ScanLayer& layer, int step,
+                                    const Eigen::Vector3d& head_mm) {
   const gcode::ScanPlanOptions& plan = settings.injection.plan;
   try {
     printer::Snapshot snapshot = camera.capture();
@@ -151,7 +153,7 @@ std::string PrintJob::Impl::capture(printer::Camera& camera, int layer, int step
     worker->push(std::move(frame));
     return "";
   } catch (const CameraError& error) {
-    spdlog::warn("layer {}: {}", layer, error.what());
+    spdlog::warn("{}: {}", layer.label(), error.what());
     return std::string("camera failed: ") + error.what();
   }
 }

@@ -22,7 +22,7 @@ Eigen::Vector3d marker_position(const gcode::ScanStep& step, double scan_z_mm) {
 // step (the block's steps, in order), the "@layerscan end" marker the return to the print.
 HostScanBlock host_block_for(const gcode::PlannedScan& scan) {
   HostScanBlock block;
-  block.layer = scan.layer_index;
+  block.layer = scan.layer;
   block.before_line = scan.before_line;
   block.z_mm = scan.layer_z_mm;
   std::vector<std::string> pending;
@@ -114,24 +114,24 @@ class HostRun {
     return {};
   }
 
-  const HostScanBlock* find_block(int layer) const {
+  const HostScanBlock* find_block(const ScanLayer& layer) const {
     for (const HostScanBlock& candidate : job_.host_blocks) {
       if (candidate.layer == layer) return &candidate;
     }
     return nullptr;
   }
 
-  static HostReply no_block(int layer) {
-    return {404, "no scan block is planned for layer " + std::to_string(layer), HostAction::kContinue, ""};
+  static HostReply no_block(const ScanLayer& layer) {
+    return {404, "no scan block is planned for the " + layer.label(), HostAction::kContinue, ""};
   }
 
   // The block for `layer` is under way (from its first call on).
-  void begin_block(int layer) {
+  void begin_block(const ScanLayer& layer) {
     if (block_.layer == layer) return;
     block_ = BlockTally{};
     block_.layer = layer;
     block_.started = Clock::now();
-    if (layer >= 0) layers_printed_ = layer + 1;
+    if (!layer.is_reference()) layers_printed_ = layer.index() + 1;
     job_.reached_layer(layer);
     if (job_.state == JobState::kPaused) job_.set_state(JobState::kPrinting, "resumed by the host");
   }
@@ -148,7 +148,7 @@ class HostRun {
                                              [&](const HostScanBlock::Step& s) { return s.step == event.step; })
                               : std::vector<HostScanBlock::Step>::const_iterator{};
     if (!planned || step == planned->steps.end()) {
-      return {404, "no snapshot " + std::to_string(event.step) + " is planned for layer " + std::to_string(event.layer),
+      return {404, "no snapshot " + std::to_string(event.step) + " is planned for the " + event.layer.label(),
               HostAction::kContinue, ""};
     }
     begin_block(event.layer);

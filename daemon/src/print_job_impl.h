@@ -37,7 +37,7 @@ std::vector<HostScanBlock> host_blocks_for(const std::vector<gcode::PlannedScan>
 
 // What one scan block saw so far, on the job thread.
 struct BlockTally {
-  std::optional<int> layer;  // the block under way (-1: the reference scan); none between blocks
+  std::optional<ScanLayer> layer;  // the block under way; none between blocks
   int frames = 0;
   int failed = 0;
   std::string failure;  // the first camera or position problem
@@ -78,10 +78,10 @@ struct PrintJob::Impl {
   void start(printer::Camera& camera);
   void set_state(JobState new_state, std::string new_message);
   // The print reached `layer` (-1: the reference scan): the progress hook.
-  void reached_layer(int layer) const;
+  void reached_layer(const ScanLayer& layer) const;
   // Takes one frame at the head's reported position for (layer, step) and hands it to the worker; "" when it
   // did, else why not (the camera's error starts with "camera failed").
-  std::string capture(printer::Camera& camera, int layer, int step, const Eigen::Vector3d& head_mm);
+  std::string capture(printer::Camera& camera, const ScanLayer& layer, int step, const Eigen::Vector3d& head_mm);
   // Waits for the worker, writes the job's report and makes the result; state is where the run ended.
   PrintJobResult conclude(double print_seconds, int layers_printed);
 };

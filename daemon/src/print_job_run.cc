@@ -43,10 +43,14 @@ double marker_number(const Marker& marker, std::string_view key) {
   return std::stod(std::string(*value));
 }
 
-int marker_layer(const Marker& marker) {
+ScanLayer marker_layer(const Marker& marker) {
   const auto value = gcode::marker_field(marker.line, "layer");
   if (!value) throw GcodeError("@layerscan " + marker.verb + " marker without layer=");
-  return *value == "reference" ? -1 : std::stoi(std::string(*value));
+  const std::optional<ScanLayer> layer = ScanLayer::parse(*value);
+  if (!layer)
+    throw GcodeError("@layerscan " + marker.verb + " marker: layer=" + std::string(*value) +
+                     " is neither a layer index nor \"reference\"");
+  return *layer;
 }
 
 // One run of the file over the printer link.
@@ -112,11 +116,11 @@ class StreamRun {
 
   void begin_block(const Marker& marker) {
     flush(false);  // the layer so far: buffered by the firmware, the head keeps moving
-    const int layer = marker_layer(marker);
+    const ScanLayer layer = marker_layer(marker);
     block_ = BlockTally{};
     block_.layer = layer;
     block_.started = Clock::now();
-    if (layer >= 0) layers_printed_ = layer + 1;
+    if (!layer.is_reference()) layers_printed_ = layer.index() + 1;
     job_.reached_layer(layer);
   }
 

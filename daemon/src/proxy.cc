@@ -22,6 +22,7 @@
 #include "layerscan/gcode/parser.h"
 #include "layerscan/gcode/scan_plan.h"
 #include "layerscan/gcode/stream_layers.h"
+#include "layerscan/inspect/job_report.h"
 #include "layerscan/printer/host_link.h"
 #include "layerscan/printer/marlin_client.h"
 
@@ -225,11 +226,12 @@ class Proxy::Impl {
     if (line.kind != gcode::LineKind::kHostCommand || line.name != gcode::kMarkerCommand) return;
     if (line.arguments.rfind("begin", 0) == 0) {
       host_has_blocks_ = true;
-      const std::string layer(gcode::marker_field(line, "layer").value_or("-1"));
-      block_layer_ = layer == "reference" ? -1 : std::atoi(layer.c_str());
+      const std::string_view layer = gcode::marker_field(line, "layer").value_or("");
+      block_layer_ = ScanLayer::parse(layer);
+      if (!block_layer_) spdlog::warn("@layerscan begin marker with layer={}: not a scan layer", layer);
     } else if (line.arguments.rfind("snapshot", 0) == 0) {
       client_.wait_until_idle();
-      snapshot(line, block_layer_);
+      if (block_layer_) snapshot(line, *block_layer_);
     } else if (line.arguments.rfind("end", 0) == 0) {
       ++scans_;
       write_manifest();
@@ -247,7 +249,7 @@ class Proxy::Impl {
       return;
     }
     gcode::ScanRequest request;
-    request.layer_index = layer.index;
+    request.layer = ScanLayer::layer(layer.index);
     request.layer_z_mm = layer.z_mm;
     request.region = layer.bbox_so_far;
     request.top_z_mm = layer.top_z_so_far_mm;
@@ -283,7 +285,7 @@ class Proxy::Impl {
       const printer::StreamResult synced = client_.stream(batch, callbacks);
       batch.clear();
       if (stop_) break;
-      snapshot(line, layer.index, synced.final_position);
+      snapshot(line, ScanLayer::layer(layer.index), synced.final_position);
     }
     callbacks.synchronize = false;
     if (!stop_) client_.stream(batch, callbacks);
@@ -293,7 +295,8 @@ class Proxy::Impl {
   }
 
   // One frame at a snapshot marker; `position` is the synchronised M114 (absent: synchronise here).
-  void snapshot(const gcode::Line& marker, int layer, std::optional<printer::PositionReport> position = std::nullopt) {
+  void snapshot(const gcode::Line& marker, const ScanLayer& layer,
+                std::optional<printer::PositionReport> position = std::nullopt) {
     if (!position) position = client_.synchronize_motion();
     const auto number = [&](std::string_view key) {
       const auto value = gcode::marker_field(marker, key);
@@ -301,7 +304,7 @@ class Proxy::Impl {
     };
     const int step = static_cast<int>(number("step"));
     nlohmann::json entry;
-    entry["layer"] = layer;
+    entry["layer"] = layer.json_index();
     entry["step"] = step;
     entry["z_mm"] = number("z");
     entry["planned_mm"] = {number("x"), number("y"), number("z")};
@@ -316,7 +319,7 @@ class Proxy::Impl {
     } else {
       try {
         const printer::Snapshot frame = camera_.capture();
-        const std::filesystem::path folder = out_ / "layers" / zero_padded(layer, 4);
+        const std::filesystem::path folder = out_ / "layers" / inspect::layer_folder_name(layer);
         std::filesystem::create_directories(folder);
         std::string name = "step_";
         name += zero_padded(step, 3);
@@ -329,7 +332,7 @@ class Proxy::Impl {
         // A bad frame never stops the print: it is recorded and the scan goes on.
         entry["problem"] = error.what();
         ++snapshot_failures_;
-        spdlog::warn("layer {} step {}: {}", layer, step, error.what());
+        spdlog::warn("{} step {}: {}", layer.label(), step, error.what());
       }
     }
     manifest_.push_back(std::move(entry));
@@ -358,9 +361,9 @@ class Proxy::Impl {
   Clock::time_point last_busy_ = Clock::now();
   bool scanning_ = false;
   bool host_has_blocks_ = false;
-  int block_layer_ = -1;
+  std::optional<ScanLayer> block_layer_;  // the host-forwarded block under way
   double last_scanned_z_ = 0.0;
-  int last_scanned_index_ = -1;
+  std::optional<int> last_scanned_index_;
   int scans_planned_ = 0;  // layer scans injected so far (successive ones are staggered)
   bool finished_part_scanned_ = false;
   int scans_ = 0;

@@ -149,7 +149,7 @@ ModelCheck check_against_model(const inspect::ReplayResult& result, const inspec
   model.place({placement.x(), placement.y(), 0.0}, placement.z());
   const double top_mm = model.placed_max_mm().z();
 
-  layer.index = 0;
+  layer.id = ScanLayer::layer(0);
   layer.z_mm = top_mm;
   layer.scanned = true;
   layer.frames = static_cast<int>(result.pairing.count);

@@ -40,12 +40,6 @@ std::string random_hex(std::size_t bytes) {
   return text;
 }
 
-std::string layer_folder_name(int index) {
-  char name[16];
-  std::snprintf(name, sizeof name, "%04d", index);
-  return name;
-}
-
 std::int64_t unix_seconds(const fs::file_time_type& time) {
   const auto system = std::chrono::file_clock::to_sys(time);
   return std::chrono::duration_cast<std::chrono::seconds>(system.time_since_epoch()).count();
@@ -72,9 +66,12 @@ nlohmann::json host_block_to_json(const HostScanBlock& block) {
                        {"y", step.position_mm.y()},
                        {"z", step.position_mm.z()}}}});
   }
-  return {{"layer", block.layer}, {"before_line", block.before_line},
-          {"z_mm", block.z_mm},   {"tolerance_mm", PrintJobSettings{}.position_tolerance_mm},
-          {"steps", steps},       {"finish", block.finish}};
+  return {{"layer", block.layer.json_index()},
+          {"before_line", block.before_line},
+          {"z_mm", block.z_mm},
+          {"tolerance_mm", PrintJobSettings{}.position_tolerance_mm},
+          {"steps", steps},
+          {"finish", block.finish}};
 }
 
 }  // namespace
@@ -351,7 +348,7 @@ void Service::Impl::job_progress(const std::string& id, std::size_t layer, std::
 void Service::Impl::job_layer_done(const std::string& id, const inspect::LayerResult& layer) {
   nlohmann::json event = inspect::layer_json(layer);
   event["job"] = id;
-  const std::string base = "/api/layerscan/jobs/" + id + "/layers/" + layer_folder_name(layer.index) + "/";
+  const std::string base = "/api/layerscan/jobs/" + id + "/layers/" + inspect::layer_folder_name(layer.id) + "/";
   nlohmann::json urls = nlohmann::json::object();
   for (const auto& [kind, file] : event["images"].items()) urls[kind] = base + file.get<std::string>();
   event["urls"] = urls;
@@ -359,7 +356,7 @@ void Service::Impl::job_layer_done(const std::string& id, const inspect::LayerRe
   for (const auto& defect : event["defects"]) {
     nlohmann::json entry = defect;
     entry["job"] = id;
-    entry["layer"] = layer.index;
+    entry["layer"] = layer.id.json_index();
     entry["z_mm"] = layer.z_mm;
     if (urls.contains("deviation")) entry["thumbnail"] = urls["deviation"];
     defects.push_back(std::move(entry));
@@ -545,7 +542,7 @@ HostReply Service::Impl::host_call(const std::string& id, HostEvent event, std::
   return host_channel_for(id)->call(std::move(event), timeout);
 }
 
-nlohmann::json Service::Impl::host_block_json(const std::string& id, int layer) {
+nlohmann::json Service::Impl::host_block_json(const std::string& id, const ScanLayer& layer) {
   std::shared_ptr<const std::vector<HostScanBlock>> blocks;
   {
     std::lock_guard lock(mutex);
@@ -555,7 +552,7 @@ nlohmann::json Service::Impl::host_block_json(const std::string& id, int layer) 
   for (const HostScanBlock& block : *blocks) {
     if (block.layer == layer) return host_block_to_json(block);
   }
-  throw HttpError(404, "job " + id + " has no scan planned for layer " + std::to_string(layer));
+  throw HttpError(404, "job " + id + " has no scan planned for the " + layer.label());
 }
 
 void Service::Impl::command_job(const std::string& command) {
@@ -638,9 +635,9 @@ nlohmann::json Service::Impl::job_json_locked() const {
       {"state", to_string(state)},
       {"message", job->message},
       {"running", job->running},
-      {"layer", job->layer},
+      {"layer", job->layer.value_or(-1)},
       {"layer_count", job->layer_count},
-      {"completion", job->layer_count > 0 && job->layer >= 0 ? 100.0 * (job->layer + 1) / job->layer_count : 0.0},
+      {"completion", job->layer_count > 0 && job->layer ? 100.0 * (*job->layer + 1) / job->layer_count : 0.0},
       {"layers_scanned", job->layers_scanned},
       {"defect_count", job->defect_count},
       {"started_at", job->started_at},

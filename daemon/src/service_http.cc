@@ -164,15 +164,10 @@ bool has_model_extension(const std::string& name) {
   return lower == ".stl";
 }
 
-// "7", "-1" or "reference" (the bed's reference scan) as a layer index.
-int layer_number(const std::string& text) {
-  if (text == "reference") return -1;
-  try {
-    std::size_t used = 0;
-    const int layer = std::stoi(text, &used);
-    if (used == text.size()) return layer;
-  } catch (const std::exception&) {
-  }
+// "7", "-1" or "reference" (the bed's reference scan) as a scan layer.
+ScanLayer layer_number(const std::string& text) {
+  if (text == "-1") return ScanLayer::reference();
+  if (const std::optional<ScanLayer> layer = ScanLayer::parse(text)) return *layer;
   throw HttpError(400, "layer " + text + ": expected a layer index, -1 or \"reference\"");
 }
 
@@ -181,6 +176,13 @@ int int_field(const nlohmann::json& body, const char* key) {
     throw HttpError(400, std::string("\"") + key + "\" (an integer) is required");
   }
   return body[key].get<int>();
+}
+
+// The bridge's "layer": a layer index, or -1 for the reference bed scan.
+ScanLayer layer_field(const nlohmann::json& body) {
+  const int index = int_field(body, "layer");
+  if (const std::optional<ScanLayer> layer = ScanLayer::from_json_index(index)) return *layer;
+  throw HttpError(400, "\"layer\": " + std::to_string(index) + " is neither a layer index nor -1 (the reference scan)");
 }
 
 double number_field(const nlohmann::json& body, const char* key) {
@@ -548,7 +550,7 @@ void Service::Impl::get_job(const Request&, Response& response) {
   if (job)
     answer["layerscan"] = {{"id", job->id},
                            {"state", to_string(job->state)},
-                           {"layer", job->layer},
+                           {"layer", job->layer.value_or(-1)},
                            {"layer_count", job->layer_count},
                            {"layers_scanned", job->layers_scanned},
                            {"defect_count", job->defect_count}};
@@ -766,7 +768,7 @@ void Service::Impl::post_bridge_job(const Request& request, Response& response) 
     std::lock_guard lock(mutex);
     if (host_blocks) {
       for (const HostScanBlock& block : *host_blocks) {
-        scans.push_back({{"layer", block.layer},
+        scans.push_back({{"layer", block.layer.json_index()},
                          {"before_line", block.before_line},
                          {"z_mm", block.z_mm},
                          {"steps", block.steps.size()}});
@@ -780,7 +782,7 @@ void Service::Impl::post_bridge_job(const Request& request, Response& response) 
 
 void Service::Impl::get_bridge_scan(const Request& request, Response& response) {
   const std::string id = request.matches[1];
-  const int layer = layer_number(request.matches[2]);
+  const ScanLayer layer = layer_number(request.matches[2]);
   nlohmann::json block = host_block_json(id, layer);
   HostEvent begin;
   begin.kind = HostEvent::Kind::kBegin;
@@ -793,7 +795,7 @@ void Service::Impl::post_bridge_capture(const Request& request, Response& respon
   const nlohmann::json body = json_body(request);
   HostEvent event;
   event.kind = HostEvent::Kind::kCapture;
-  event.layer = int_field(body, "layer");
+  event.layer = layer_field(body);
   event.step = int_field(body, "step");
   event.position_mm = {number_field(body, "x"), number_field(body, "y"), number_field(body, "z")};
   const HostReply answer = host_call(request.matches[1], event, kHostCallTimeout);
@@ -806,7 +808,7 @@ void Service::Impl::post_bridge_scan_done(const Request& request, Response& resp
   const nlohmann::json body = json_body(request);
   HostEvent event;
   event.kind = HostEvent::Kind::kScanDone;
-  event.layer = int_field(body, "layer");
+  event.layer = layer_field(body);
   const HostReply answer = host_call(request.matches[1], event, kHostCallTimeout);
   nlohmann::json out = {{"action", to_string(answer.action)}, {"message", answer.message}};
   if (!answer.error.empty()) out["error"] = answer.error;

@@ -32,7 +32,7 @@ struct JobRecord {
   std::filesystem::path folder;
   JobState state = JobState::kStarting;
   std::string message;
-  int layer = -1;  // the layer being scanned or last scanned (0-based)
+  std::optional<int> layer;  // the print's layer being scanned or last scanned (0-based); none before the first
   int layer_count = 0;
   int layers_scanned = 0;
   int defect_count = 0;
@@ -120,7 +120,7 @@ struct Service::Impl {
   HostReply host_call(const std::string& id, HostEvent event, std::chrono::milliseconds timeout);
   // The running host job `id`'s channel (HttpError 404 when there is none, 409 when it has ended).
   std::shared_ptr<HostChannel> host_channel_for(const std::string& id) const;
-  nlohmann::json host_block_json(const std::string& id, int layer);
+  nlohmann::json host_block_json(const std::string& id, const ScanLayer& layer);
   // Waits (up to `timeout`) until job `id` has ended and written its report.
   void wait_until_ended(const std::string& id, std::chrono::milliseconds timeout);
   void end_job(const std::string& id, JobState state, const std::string& message);

@@ -14,16 +14,12 @@ namespace {
 
 std::string at_line(std::size_t line) { return "line " + std::to_string(line) + ": "; }
 
-std::string layer_label(int layer_index) {
-  return layer_index < 0 ? std::string("reference scan") : "layer " + std::to_string(layer_index);
-}
-
 }  // namespace
 
 std::string InjectionResult::summary() const {
   std::ostringstream out;
   std::size_t references = 0;
-  for (const PlannedScan& scan : scans) references += scan.layer_index < 0 ? 1 : 0;
+  for (const PlannedScan& scan : scans) references += scan.layer.is_reference() ? 1 : 0;
   out << analysis.layers.size() << " layers ("
       << (analysis.source == LayerSource::kMarkers ? std::string(to_string(analysis.dialect)) + " markers"
                                                    : std::string("geometry"))
@@ -88,7 +84,7 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
   const int layer_count = static_cast<int>(print.layers.size());
   if (options.plan.reference_scan) {
     ScanRequest reference;
-    reference.layer_index = -1;
+    reference.layer = ScanLayer::reference();
     reference.layer_z_mm = 0.0;
     reference.region = print.print_bbox;
     reference.top_z_mm = print.prime_top_z_mm;
@@ -99,17 +95,19 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
   for (const Layer& layer : print.layers) {
     if (!options.plan.schedule.selects(layer.index, layer_count, layer.z_mm, last_scanned_z)) continue;
     if (options.plan.schedule.skip_unchanged && layer.segment_count == 0) {
-      result.skipped.push_back(layer_label(layer.index) + ": deposited nothing (region unchanged), not scanned");
+      result.skipped.push_back(ScanLayer::layer(layer.index).label() +
+                               ": deposited nothing (region unchanged), not scanned");
       continue;
     }
     std::size_t before = layer.index + 1 < layer_count ? print.layers[layer.index + 1].start_line : print.end_line;
     before = std::max(before, layer.last_extrusion_line + 1);
     if (requests.count(before) > 0) {
-      result.skipped.push_back(layer_label(layer.index) + ": shares its boundary with another scan, not scanned");
+      result.skipped.push_back(ScanLayer::layer(layer.index).label() +
+                               ": shares its boundary with another scan, not scanned");
       continue;
     }
     ScanRequest request;
-    request.layer_index = layer.index;
+    request.layer = ScanLayer::layer(layer.index);
     request.layer_z_mm = layer.z_mm;
     request.region = layer.bbox_so_far;
     request.top_z_mm = layer.top_z_so_far_mm;
@@ -138,18 +136,18 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
     const ScanRequest& request = it->second.scan;
     const MachineState& state = machine.state();
     if (!state.all_homed()) {
-      throw GcodeError(at_line(line_number) + layer_label(request.layer_index) +
+      throw GcodeError(at_line(line_number) + request.layer.label() +
                        ": the axes are not homed here (no G28 before it); refusing to move the head");
     }
     if (!state.xyz_known() || !state.position_known[kE]) {
       const std::size_t lost = machine.position_lost_line();
-      throw GcodeError(at_line(line_number) + layer_label(request.layer_index) + ": the head position is unknown" +
+      throw GcodeError(at_line(line_number) + request.layer.label() + ": the head position is unknown" +
                        (lost > 0 ? " (since line " + std::to_string(lost) + ")" : std::string()) +
                        "; refusing to move the head");
     }
     ScanBlock block = plan_scan_block(state, request, profile, options.plan, print.uses_firmware_retraction);
     if (!block.valid) {
-      result.skipped.push_back(layer_label(request.layer_index) + ": " + block.problem + ", not scanned");
+      result.skipped.push_back(request.layer.label() + ": " + block.problem + ", not scanned");
       return;
     }
     for (const std::string& block_line : block.lines) {
@@ -157,7 +155,7 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
       out += eol;
     }
     PlannedScan planned;
-    planned.layer_index = request.layer_index;
+    planned.layer = request.layer;
     planned.before_line = line_number;
     planned.layer_z_mm = request.layer_z_mm;
     planned.scan_z_mm = block.scan_z_mm;

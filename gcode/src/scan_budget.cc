@@ -235,11 +235,11 @@ BudgetPlan plan_scan_budget(std::string_view text, const MachineProfile& profile
   plan.budget_s = fraction * plan.print_s;
   std::vector<double> scan_s(injected.analysis.layers.size(), -1.0);
   for (std::size_t k = 0; k < injected.scans.size(); ++k) {
-    const int layer = injected.scans[k].layer_index;
-    if (layer < 0) {
+    const ScanLayer& layer = injected.scans[k].layer;
+    if (layer.is_reference()) {
       plan.reference_s = scanned.scan_block_s[k];
-    } else if (static_cast<std::size_t>(layer) < scan_s.size()) {
-      scan_s[static_cast<std::size_t>(layer)] = scanned.scan_block_s[k];
+    } else if (static_cast<std::size_t>(layer.index()) < scan_s.size()) {
+      scan_s[static_cast<std::size_t>(layer.index())] = scanned.scan_block_s[k];
     }
   }
   if (plan.reference_s > plan.budget_s) {

@@ -61,7 +61,8 @@ bool choose_scan_height(const MachineState& state, const ScanRequest& request, c
 void plan_scan_steps(const ScanRequest& request, const MachineProfile& profile, const ScanPlanOptions& options,
                      ScanBlock& block) {
   const int a = index_of(options.scan_axis);
-  const double phase = options.stagger_steps && request.layer_index >= 0 && request.scan_number % 2 != 0 ? 0.5 : 0.0;
+  const double phase =
+      options.stagger_steps && !request.layer.is_reference() && request.scan_number % 2 != 0 ? 0.5 : 0.0;
   const int c = a == kX ? kY : kX;
   const double region_min[2] = {request.region.min_x, request.region.min_y};
   const double region_max[2] = {request.region.max_x, request.region.max_y};
@@ -258,7 +259,7 @@ std::optional<std::string_view> marker_field(const Line& line, std::string_view 
 ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request, const MachineProfile& profile,
                           const ScanPlanOptions& options, bool uses_firmware_retraction) {
   ScanBlock block;
-  const std::string layer_name = request.layer_index < 0 ? "reference" : std::to_string(request.layer_index);
+  const std::string layer_name = request.layer.marker_value();
   if (const char* problem = scan_precondition_problem(state, request)) {
     block.problem = problem;
     return block;

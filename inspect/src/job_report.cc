@@ -16,6 +16,14 @@
 #include "layerscan/inspect/height_map.h"
 
 namespace layerscan::inspect {
+
+std::string layer_folder_name(const ScanLayer& layer) {
+  if (layer.is_reference()) return "reference";
+  char name[32];
+  std::snprintf(name, sizeof(name), "%04d", layer.index());
+  return name;
+}
+
 namespace {
 
 constexpr const char* kMeasuredPng = "measured.png";
@@ -25,16 +33,9 @@ constexpr const char* kMeasuredTiff = "measured.tiff";
 constexpr const char* kExpectedTiff = "expected.tiff";
 constexpr const char* kDeviationTiff = "deviation.tiff";
 
-std::string layer_folder_name(int index) {
-  if (index < 0) return "reference";
-  char name[32];
-  std::snprintf(name, sizeof(name), "%04d", index);
-  return name;
-}
-
-std::string relative_layer_folder(int index) {
+std::string relative_layer_folder(const ScanLayer& layer) {
   std::string path = "layers/";
-  path += layer_folder_name(index);
+  path += layer_folder_name(layer);
   return path;
 }
 
@@ -150,8 +151,8 @@ cv::Mat render_deviation_image(const LayerResult& layer, int zoom) {
   cv::Mat canvas(canvas_height, canvas_width, CV_8UC3, cv::Scalar(255, 255, 255));
   body.copyTo(canvas(cv::Rect(kMargin, kTitleHeight, width, height)));
 
-  std::string title = "deviation (mm), layer ";
-  title += std::to_string(layer.index);
+  std::string title = "deviation (mm), ";
+  title += layer.id.label();
   title += ", z ";
   title += format_number(layer.z_mm, 2);
   title += " mm; x right, y down";
@@ -232,8 +233,8 @@ ColourScale shared_scale(const cv::Mat1f& measured, const cv::Mat1f& expected) {
 
 std::string title_of(const char* what, const LayerResult& layer) {
   std::string title = what;
-  title += ", layer ";
-  title += std::to_string(layer.index);
+  title += ", ";
+  title += layer.id.label();
   title += ", z ";
   title += format_number(layer.z_mm, 2);
   title += " mm";
@@ -271,7 +272,7 @@ std::string html_escape(const std::string& text) {
 std::string svg_plot(const std::vector<LayerResult>& layers) {
   std::vector<const LayerResult*> scanned;
   for (const auto& layer : layers) {
-    if (has_maps(layer) && layer.index >= 0) scanned.push_back(&layer);
+    if (has_maps(layer) && !layer.id.is_reference()) scanned.push_back(&layer);
   }
   std::ostringstream svg;
   constexpr double kWidth = 760, kHeight = 280, kLeft = 60, kRight = 60, kTop = 20, kBottom = 40;
@@ -287,8 +288,8 @@ std::string svg_plot(const std::vector<LayerResult>& layers) {
         << "</text>\n</svg>\n";
     return svg.str();
   }
-  const int first = scanned.front()->index;
-  const int last = std::max(scanned.back()->index, first + 1);
+  const int first = scanned.front()->id.index();
+  const int last = std::max(scanned.back()->id.index(), first + 1);
   double max_deviation = 0.2;
   for (const auto* layer : scanned) max_deviation = std::max(max_deviation, layer->comparison.median_abs_deviation_mm);
   max_deviation = std::ceil(max_deviation * 1.1 * 10.0) / 10.0;
@@ -322,27 +323,27 @@ std::string svg_plot(const std::vector<LayerResult>& layers) {
   // Defect layers: a red band and a marker on top.
   for (const auto* layer : scanned) {
     if (layer->comparison.defects.empty()) continue;
-    const double x = x_of(layer->index);
+    const double x = x_of(layer->id.index());
     svg << "<line class=\"defect-layer\" x1=\"" << x << "\" y1=\"" << kTop << "\" x2=\"" << x << "\" y2=\""
         << kTop + plot_height << "\" stroke=\"#e33\" stroke-opacity=\"0.35\" stroke-width=\"3\"><title>layer "
-        << layer->index << ": " << layer->comparison.defects.size() << " defect(s)</title></line>\n";
+        << layer->id.index() << ": " << layer->comparison.defects.size() << " defect(s)</title></line>\n";
     svg << "<path d=\"M " << x - 5 << " " << kTop - 10 << " L " << x + 5 << " " << kTop - 10 << " L " << x << " "
         << kTop - 2 << " Z\" fill=\"#e33\"/>\n";
   }
   std::ostringstream deviation_points, coverage_points;
   for (const auto* layer : scanned) {
-    deviation_points << x_of(layer->index) << "," << y_deviation(layer->comparison.median_abs_deviation_mm) << " ";
-    coverage_points << x_of(layer->index) << "," << y_coverage(layer->comparison.coverage) << " ";
+    deviation_points << x_of(layer->id.index()) << "," << y_deviation(layer->comparison.median_abs_deviation_mm) << " ";
+    coverage_points << x_of(layer->id.index()) << "," << y_coverage(layer->comparison.coverage) << " ";
   }
   svg << "<polyline points=\"" << deviation_points.str()
       << "\" fill=\"none\" stroke=\"#1f5fbf\" stroke-width=\"2\"/>\n";
   svg << "<polyline points=\"" << coverage_points.str()
       << "\" fill=\"none\" stroke=\"#2a8a2a\" stroke-width=\"2\" stroke-dasharray=\"5 3\"/>\n";
   for (const auto* layer : scanned) {
-    svg << "<circle cx=\"" << x_of(layer->index) << "\" cy=\"" << y_deviation(layer->comparison.median_abs_deviation_mm)
-        << "\" r=\"3\" fill=\"#1f5fbf\"><title>layer " << layer->index << ": median |deviation| "
-        << format_number(layer->comparison.median_abs_deviation_mm, 3) << " mm, coverage "
-        << format_number(100.0 * layer->comparison.coverage, 1) << " %</title></circle>\n";
+    svg << "<circle cx=\"" << x_of(layer->id.index()) << "\" cy=\""
+        << y_deviation(layer->comparison.median_abs_deviation_mm) << "\" r=\"3\" fill=\"#1f5fbf\"><title>layer "
+        << layer->id.index() << ": median |deviation| " << format_number(layer->comparison.median_abs_deviation_mm, 3)
+        << " mm, coverage " << format_number(100.0 * layer->comparison.coverage, 1) << " %</title></circle>\n";
   }
   svg << "</svg>\n";
   return svg.str();
@@ -434,16 +435,16 @@ std::string html_report(const JobInfo& info, const std::vector<LayerResult>& lay
     for (const auto& layer : layers) {
       for (std::size_t i = 0; i < layer.comparison.defects.size(); ++i) {
         const Defect& defect = layer.comparison.defects[i];
-        const std::string folder = relative_layer_folder(layer.index);
-        html << "<tr class=\"defect\"><td class=\"num\"><a href=\"#layer-" << layer.index << "\">" << layer.index
-             << "</a></td><td class=\"num\">" << i + 1 << "</td><td>" << html_escape(to_string(defect.type))
-             << "</td><td class=\"num\">" << format_number(defect.centroid_mm.x(), 1) << ", "
-             << format_number(defect.centroid_mm.y(), 1) << "</td><td class=\"num\">"
-             << format_number(defect.area_mm2, 1) << "</td><td class=\"num\">"
+        const std::string folder = relative_layer_folder(layer.id);
+        html << "<tr class=\"defect\"><td class=\"num\"><a href=\"#layer-" << layer.id.marker_value() << "\">"
+             << layer.id.marker_value() << "</a></td><td class=\"num\">" << i + 1 << "</td><td>"
+             << html_escape(to_string(defect.type)) << "</td><td class=\"num\">"
+             << format_number(defect.centroid_mm.x(), 1) << ", " << format_number(defect.centroid_mm.y(), 1)
+             << "</td><td class=\"num\">" << format_number(defect.area_mm2, 1) << "</td><td class=\"num\">"
              << (defect.max_deviation_mm > 0 ? "+" : "") << format_number(defect.max_deviation_mm, 2) << "</td><td>";
         if (has_maps(layer)) {
           html << "<a href=\"" << folder << "/" << kDeviationPng << "\"><img class=\"thumb\" src=\"" << folder << "/"
-               << kDeviationPng << "\" alt=\"deviation map of layer " << layer.index << "\"></a>";
+               << kDeviationPng << "\" alt=\"deviation map of " << layer.id.label() << "\"></a>";
         }
         html << "</td></tr>\n";
       }
@@ -453,12 +454,12 @@ std::string html_report(const JobInfo& info, const std::vector<LayerResult>& lay
 
   html << "<h2>Layers</h2>\n";
   for (const auto& layer : layers) {
-    const std::string folder = relative_layer_folder(layer.index);
-    html << "<section class=\"layer\" id=\"layer-" << layer.index << "\">\n<h3>";
-    if (layer.index < 0) {
+    const std::string folder = relative_layer_folder(layer.id);
+    html << "<section class=\"layer\" id=\"layer-" << layer.id.marker_value() << "\">\n<h3>";
+    if (layer.id.is_reference()) {
       html << "reference";
     } else {
-      html << "layer " << layer.index;
+      html << "layer " << layer.id.index();
     }
     html << ", z " << format_number(layer.z_mm, 2) << " mm</h3>\n";
     if (!layer.scanned) {
@@ -482,7 +483,7 @@ std::string html_report(const JobInfo& info, const std::vector<LayerResult>& lay
       html << "<div class=\"images\">";
       for (const char* image : {kMeasuredPng, kExpectedPng, kDeviationPng}) {
         html << "<a href=\"" << folder << "/" << image << "\"><img src=\"" << folder << "/" << image << "\" alt=\""
-             << image << " of layer " << layer.index << "\" loading=\"lazy\"></a>";
+             << image << " of " << layer.id.label() << "\" loading=\"lazy\"></a>";
       }
       html << "</div>\n";
     }
@@ -548,7 +549,7 @@ nlohmann::json layer_json(const LayerResult& layer) {
   int not_judged = 0;
   if (!layer.not_judged.empty()) not_judged = cv::countNonZero(layer.not_judged);
   nlohmann::json json = {
-      {"index", layer.index},
+      {"index", layer.id.json_index()},
       {"z_mm", layer.z_mm},
       {"scanned", layer.scanned},
       {"unscanned_reason", layer.unscanned_reason},
@@ -569,7 +570,7 @@ nlohmann::json layer_json(const LayerResult& layer) {
       {"shift_mm", vector_json(layer.comparison.shift_mm)},
       {"defects", defects},
       {"notes", layer.notes},
-      {"folder", relative_layer_folder(layer.index)},
+      {"folder", relative_layer_folder(layer.id)},
   };
   if (!layer.setup_error.empty()) json["setup_error"] = layer.setup_error;
   if (!layer.not_judged.empty()) json["not_judged_cells"] = not_judged;
@@ -641,19 +642,18 @@ JobReportWriter::JobReportWriter(std::filesystem::path job_folder, JobInfo info,
   create_folder(folder_ / "layers", "job folder");
 }
 
-std::filesystem::path JobReportWriter::layer_folder(int index) const {
-  return folder_ / "layers" / layer_folder_name(index);
+std::filesystem::path JobReportWriter::layer_folder(const ScanLayer& layer) const {
+  return folder_ / "layers" / layer_folder_name(layer);
 }
 
 void JobReportWriter::add_layer(const LayerResult& layer) {
-  const std::filesystem::path folder = layer_folder(layer.index);
+  const std::filesystem::path folder = layer_folder(layer.id);
   create_folder(folder, "layer folder");
   if (has_maps(layer)) {
     const cv::Size size = layer.measured_mm.size();
     const auto same_size = [&](const cv::Mat& map, const char* name) {
       if (!map.empty() && map.size() != size) {
-        std::string message = "layer ";
-        message += std::to_string(layer.index);
+        std::string message = layer.id.label();
         message += ": ";
         message += name;
         message += " does not have the measured map's size";
@@ -665,8 +665,7 @@ void JobReportWriter::add_layer(const LayerResult& layer) {
     same_size(layer.comparison.deviation_mm, "comparison.deviation_mm");
     same_size(layer.comparison.checked, "comparison.checked");
     if (!(layer.grid.cell_mm > 0)) {
-      std::string message = "layer ";
-      message += std::to_string(layer.index);
+      std::string message = layer.id.label();
       message += ": grid.cell_mm must be > 0";
       throw DataError(message);
     }
@@ -693,7 +692,7 @@ void JobReportWriter::add_layer(const LayerResult& layer) {
     write_image(folder / kDeviationPng, render_deviation_image(*source, zoom));
   }
   write_file_atomically(folder / "layer.json", layer_json(layer).dump(2) + "\n");
-  if (has_maps(layer) && layer.index >= 0) update_surface(layer.grid, layer.measured_mm);
+  if (has_maps(layer) && !layer.id.is_reference()) update_surface(layer.grid, layer.measured_mm);
 
   // Keep the numbers only; a layer scanned again replaces its earlier entry.
   LayerResult numbers = layer;
@@ -704,13 +703,13 @@ void JobReportWriter::add_layer(const LayerResult& layer) {
   numbers.comparison.deviation_mm.release();
   numbers.comparison.checked.release();
   const auto same_index =
-      std::find_if(layers_.begin(), layers_.end(), [&](const LayerResult& kept) { return kept.index == layer.index; });
+      std::find_if(layers_.begin(), layers_.end(), [&](const LayerResult& kept) { return kept.id == layer.id; });
   if (same_index != layers_.end()) {
     *same_index = std::move(numbers);
   } else {
     layers_.push_back(std::move(numbers));
     std::stable_sort(layers_.begin(), layers_.end(),
-                     [](const LayerResult& a, const LayerResult& b) { return a.index < b.index; });
+                     [](const LayerResult& a, const LayerResult& b) { return a.id < b.id; });
   }
   write_reports();
 }

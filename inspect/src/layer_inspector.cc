@@ -31,6 +31,7 @@ ExpectedLayer expected_from_heights(const cv::Mat1f& expected_mm, double wall_st
 
 std::vector<bool> DefectTracker::add(const LayerResult& layer) {
   std::vector<bool> started;
+  if (layer.id.is_reference()) return started;  // the bare bed is not judged
   for (const Defect& defect : layer.comparison.defects) {
     const std::string type = to_string(defect.type);
     auto track = std::find_if(tracks_.begin(), tracks_.end(), [&](const DefectTrack& t) {
@@ -40,13 +41,13 @@ std::vector<bool> DefectTracker::add(const LayerResult& layer) {
     if (track == tracks_.end()) {
       DefectTrack fresh;
       fresh.type = type;
-      fresh.first_layer = layer.index;
+      fresh.first_layer = layer.id.index();
       fresh.first_z_mm = layer.z_mm;
       tracks_.push_back(fresh);
       track = tracks_.end() - 1;
     }
-    if (track->last_layer != layer.index || track->layers == 0) ++track->layers;
-    track->last_layer = layer.index;
+    if (track->last_layer != layer.id.index() || track->layers == 0) ++track->layers;
+    track->last_layer = layer.id.index();
     track->centroid_mm = defect.centroid_mm;
     track->max_area_mm2 = std::max(track->max_area_mm2, defect.area_mm2);
     if (std::abs(defect.max_deviation_mm) > std::abs(track->worst_deviation_mm)) {

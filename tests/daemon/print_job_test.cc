@@ -158,7 +158,7 @@ TEST_CASE("print job: the host's scan blocks are the injected file's, to the mar
   REQUIRE(from_text.size() == blocks.size());
   for (std::size_t b = 0; b < blocks.size(); ++b) {
     INFO("block " << b << ", layer " << blocks[b].layer);
-    CHECK(blocks[b].layer == job.injection().scans[b].layer_index);
+    CHECK(blocks[b].layer == job.injection().scans[b].layer);
     CHECK(blocks[b].before_line == job.injection().scans[b].before_line);
     CHECK(blocks[b].finish == from_text[b].finish);
     REQUIRE(blocks[b].steps.size() == from_text[b].steps.size());
@@ -255,7 +255,7 @@ TEST_CASE("print job: a stop request ends the print safely and keeps the layers 
   JobControl control;
   PrintJobHooks hooks;
   hooks.layer_done = [&](const inspect::LayerResult& layer) {
-    if (layer.index == 1) control.stop = true;  // as Ctrl-C would, from another thread
+    if (layer.id == ScanLayer::layer(1)) control.stop = true;  // as Ctrl-C would, from another thread
   };
   PrintJob job(demo_settings(work / "job", {0, 1, 2, 3, 4, 5, 6, 7}), hooks);
   const PrintJobResult result = job.run(rig.port(), rig.camera(), control);

@@ -61,7 +61,7 @@ TEST_CASE("injector: a small print gets neutral blocks with markers", "[gcode][i
     InjectionOptions options;
     const InjectionResult result = inject_scans(text, profile, options);
     REQUIRE(result.scans.size() == 4);  // reference + 3 layers
-    CHECK(result.scans[0].layer_index == -1);
+    CHECK(result.scans[0].layer.is_reference());
     const NeutralityReport report = verify_injection(text, result.output, profile, options.plan);
     for (const std::string& problem : report.problems) UNSCOPED_INFO(problem);
     CHECK(report.neutral);
@@ -101,7 +101,7 @@ TEST_CASE("injector: each planned scan carries its block, as inserted before its
   const std::vector<std::string> output = split(result.output);
   std::size_t inserted = 0;  // block lines before the current scan's
   for (const PlannedScan& scan : result.scans) {
-    INFO("layer " << scan.layer_index);
+    INFO(scan.layer.label());
     REQUIRE(scan.block.valid);
     CHECK(scan.block.steps.size() == scan.step_count);
     CHECK(scan.block.scan_z_mm == scan.scan_z_mm);

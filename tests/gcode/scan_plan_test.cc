@@ -7,6 +7,7 @@
 #include "layerscan/gcode/injector.h"
 
 using namespace layerscan::gcode;
+using layerscan::ScanLayer;
 
 namespace {
 
@@ -20,7 +21,7 @@ MachineState homed_at(double x, double y, double z) {
 
 ScanRequest request_for(BedBox region, double top_z) {
   ScanRequest request;
-  request.layer_index = 4;
+  request.layer = ScanLayer::layer(4);
   request.layer_z_mm = top_z;
   request.region = region;
   request.top_z_mm = top_z;
@@ -261,7 +262,7 @@ TEST_CASE("scan plan: successive layer scans step halfway between each other's s
   options.stagger_steps = true;  // off by default
   const auto lasers = [&](int layer_index, int scan_number) {
     ScanRequest request = request_for(box(100, 90, 120, 130), 1.0);
-    request.layer_index = layer_index;
+    request.layer = layer_index < 0 ? ScanLayer::reference() : ScanLayer::layer(layer_index);
     request.scan_number = scan_number;
     const ScanBlock block = plan_scan_block(homed_at(50, 50, 1.2), request, profile, options, false);
     REQUIRE(block.valid);

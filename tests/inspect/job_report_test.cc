@@ -13,6 +13,7 @@
 #include "temp_folder.h"
 
 using namespace layerscan::inspect;
+using layerscan::ScanLayer;
 using layerscan::testing::TempFolder;
 
 namespace {
@@ -42,7 +43,7 @@ cv::Mat1f block_heights(const GridGeometry& grid, double z_mm) {
 // The block with a 4 x 4 mm hole 1 mm deep at x 120..124, y 114..118, and a band of unmeasured cells.
 LayerResult layer_with_hole(int index) {
   LayerResult layer;
-  layer.index = index;
+  layer.id = ScanLayer::layer(index);
   layer.z_mm = 2.0;
   layer.scanned = true;
   layer.frames = 51;
@@ -109,7 +110,8 @@ TEST_CASE("a layer with a known defect: files, numbers, pictures, report", "[rep
   writer.finish(summary);
 
   const auto layer_folder = folder / "job" / "layers" / "0003";
-  CHECK(writer.layer_folder(3) == layer_folder);
+  CHECK(writer.layer_folder(ScanLayer::layer(3)) == layer_folder);
+  CHECK(writer.layer_folder(ScanLayer::reference()) == folder / "job" / "layers" / "reference");
   for (const char* name : {"measured.png", "expected.png", "deviation.png", "measured.tiff", "expected.tiff",
                            "deviation.tiff", "layer.json"}) {
     INFO(name);
@@ -237,7 +239,7 @@ TEST_CASE("layers added later keep the earlier ones; a rescan replaces its layer
   const std::string first_picture = layerscan::read_file(folder / "layers/0000/deviation.png");
 
   LayerResult skipped;
-  skipped.index = 1;
+  skipped.id = ScanLayer::layer(1);
   skipped.z_mm = 2.2;
   skipped.unscanned_reason = "camera <failed>";
   writer.add_layer(skipped);
@@ -329,7 +331,7 @@ TEST_CASE("the cumulative surface unites the layers' grids, later layers on top"
   grid.origin_mm = {50.0, 60.0};
   grid.cell_mm = 0.5;
   LayerResult first;
-  first.index = 0;
+  first.id = ScanLayer::layer(0);
   first.scanned = true;
   first.z_mm = 0.2;
   first.grid = grid;
@@ -341,7 +343,7 @@ TEST_CASE("the cumulative surface unites the layers' grids, later layers on top"
   CHECK(ply_vertices(layerscan::read_file(folder / "points.ply")) == 100);
 
   LayerResult second = first;
-  second.index = 1;
+  second.id = ScanLayer::layer(1);
   second.z_mm = 0.4;
   second.grid.origin_mm = {52.5, 58.0};  // 5 cells right, 4 cells up
   second.measured_mm = cv::Mat1f(10, 10, 0.4f);

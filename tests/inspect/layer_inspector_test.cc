@@ -84,7 +84,7 @@ MeasuredSurface flipped_measured_of(const cv::Mat1f& truth) {
 
 LayerResult layer_at(int index) {
   LayerResult layer;
-  layer.index = index;
+  layer.id = ScanLayer::layer(index);
   layer.z_mm = 5.0;
   layer.scanned = true;
   return layer;

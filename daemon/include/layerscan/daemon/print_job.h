@@ -23,6 +23,7 @@
 #include <string>
 #include <vector>
 
+#include "layerscan/common/scan_layer.h"
 #include "layerscan/daemon/job_state.h"
 #include "layerscan/gcode/injector.h"
 #include "layerscan/gcode/machine_state.h"
@@ -85,7 +86,7 @@ struct HostScanBlock {
     int step = 0;
     Eigen::Vector3d position_mm{0, 0, 0};  // where M114 must report the head before the capture
   };
-  int layer = 0;                // -1: the reference bed scan
+  ScanLayer layer = ScanLayer::reference();
   std::size_t before_line = 0;  // 1-based line of the original file the block goes before
   double z_mm = 0.0;            // the layer's top
   std::vector<Step> steps;
@@ -96,7 +97,7 @@ struct HostScanBlock {
 struct HostEvent {
   enum class Kind { kBegin, kCapture, kScanDone, kFinish };
   Kind kind = Kind::kCapture;
-  int layer = 0;
+  ScanLayer layer = ScanLayer::reference();
   int step = 0;
   Eigen::Vector3d position_mm{0, 0, 0};    // Capture: what M114 reported
   HostState state = HostState::kFinished;  // Finish: how the host's print ended
@@ -138,7 +139,7 @@ struct PrintJobHooks {
   std::function<void(JobState state, const std::string& message)> state_changed;
   std::function<void(std::size_t layer, std::size_t layer_count)> progress;
   // On the job thread, right after a scan block's last snapshot, before the print resumes (-1: the reference).
-  std::function<void(int layer)> scan_taken;
+  std::function<void(const ScanLayer& layer)> scan_taken;
   // On the job thread, when the firmware has reported new temperatures (heating waits, M105 answers).
   std::function<void(const std::vector<printer::TemperatureReading>&)> temperatures;
 };

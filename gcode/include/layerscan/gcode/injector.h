@@ -27,7 +27,7 @@ struct InjectionOptions {
 };
 
 struct PlannedScan {
-  int layer_index = 0;          // -1: reference bed scan
+  ScanLayer layer = ScanLayer::reference();
   std::size_t before_line = 0;  // 1-based line of the original file the block precedes (line_count + 1: at the end)
   double layer_z_mm = 0.0;
   double scan_z_mm = 0.0;

@@ -16,6 +16,7 @@
 #include <vector>
 
 #include "layerscan/common/bed_axis.h"
+#include "layerscan/common/scan_layer.h"
 #include "layerscan/gcode/machine_state.h"
 #include "layerscan/gcode/toolpath.h"
 
@@ -76,7 +77,7 @@ struct ScanPlanOptions {
 };
 
 struct ScanRequest {
-  int layer_index = 0;  // -1: the reference bed scan
+  ScanLayer layer = ScanLayer::reference();
   double layer_z_mm = 0.0;
   BedBox region;          // what the laser must cover (machine XY)
   double top_z_mm = 0.0;  // highest material on the bed

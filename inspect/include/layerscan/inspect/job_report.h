@@ -50,6 +50,8 @@ struct JobSummary {
 
 // The layer.json content, and its entry in report.json's "layers".
 nlohmann::json layer_json(const LayerResult& layer);
+// A layer's folder under the job's layers/: "0007", "reference".
+std::string layer_folder_name(const ScanLayer& layer);
 // report.json: {"job":..., "model":..., "layers":[{"index","z_mm","coverage","defects":[{"type","bbox_mm",
 // "area_mm2","max_deviation_mm"}...]}...], "scan_overhead_s":..., "print_time_s":..., ...}
 nlohmann::json report_json(const JobInfo& info, const std::vector<LayerResult>& layers, const JobSummary& summary);
@@ -81,7 +83,7 @@ class JobReportWriter {
   void update(const JobSummary& summary);
 
   const std::filesystem::path& folder() const { return folder_; }
-  std::filesystem::path layer_folder(int index) const;  // layers/0007 (reference: layers/reference)
+  std::filesystem::path layer_folder(const ScanLayer& layer) const;  // layers/0007 (reference: layers/reference)
   const JobInfo& info() const { return info_; }
   // The layers added so far (numbers only).
   const std::vector<LayerResult>& layers() const { return layers_; }

@@ -18,6 +18,7 @@
 #include <string>
 #include <vector>
 
+#include "layerscan/common/scan_layer.h"
 #include "layerscan/inspect/deviation.h"
 #include "layerscan/inspect/grid.h"
 #include "layerscan/inspect/in_situ.h"
@@ -28,8 +29,8 @@ class Model;
 
 // One inspected (or skipped) layer: the record the job report writes (job_report.h).
 struct LayerResult {
-  int index = 0;      // 0-based layer index of the print (-1: the reference bed scan)
-  double z_mm = 0.0;  // the layer's Z (top of the material printed so far)
+  ScanLayer id = ScanLayer::layer(0);  // the print's layer, or the reference bed scan
+  double z_mm = 0.0;                   // the layer's Z (top of the material printed so far)
   bool scanned = false;
   std::string unscanned_reason;  // why not, when !scanned (camera failed, not scheduled, ...)
   int frames = 0;                // snapshots taken
