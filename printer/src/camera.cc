@@ -15,6 +15,12 @@
 
 namespace layerscan::printer {
 
+void Camera::start_stream() {
+  throw CameraError(describe() + ": this camera does not stream (snapshots only); sweeps need a streaming camera");
+}
+
+std::vector<Snapshot> Camera::stop_stream() { return {}; }
+
 std::string CameraOptions::check() const {
   if (width_px < 8 || height_px < 8) return "camera: width_px and height_px must be >= 8";
   if (drain_frames < 0 || drain_frames > 64) return "camera: drain_frames must be in [0, 64]";

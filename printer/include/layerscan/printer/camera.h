@@ -13,6 +13,7 @@
 #include <memory>
 #include <opencv2/core.hpp>
 #include <string>
+#include <vector>
 
 namespace layerscan::printer {
 
@@ -33,6 +34,18 @@ class Camera {
   virtual Snapshot capture() = 0;
   // The spec this camera was opened from, for messages and reports.
   virtual std::string describe() const = 0;
+
+  // Streaming, for continuous sweeps: every frame the camera exposes between start_stream() and stop_stream(),
+  // at its native rate, each with exposed_at (start of exposure) on the host's steady clock. Cameras that cannot
+  // (HTTP snapshots, folders) say so with streams() == false, and the scan falls back to stepped snapshots.
+  virtual bool streams() const { return false; }
+  virtual double frame_rate_hz() const { return 0.0; }
+  // How long one frame's exposure lasts (seconds; 0 when unknown): the motion blur of a sweep is speed x this.
+  virtual double exposure_s() const { return 0.0; }
+  // Throws CameraError when the camera does not stream or the stream cannot start.
+  virtual void start_stream();
+  // Stops the stream; the frames exposed since start_stream(), oldest first (dropped frames are simply absent).
+  virtual std::vector<Snapshot> stop_stream();
 };
 
 struct CameraOptions {
