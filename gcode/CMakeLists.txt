@@ -6,6 +6,7 @@ set(gcode_sources
   src/scan_budget.cc
   src/scan_plan.cc
   src/stream_layers.cc
+  src/sweep.cc
   src/time_estimate.cc
   src/toolpath.cc)
 add_library(layerscan_gcode STATIC ${gcode_sources})

@@ -22,6 +22,7 @@ struct InjectArguments {
   std::string output;
   std::string config;
   std::string scan = "profile";
+  std::string method = "profile";
   bool estimate = false;
 };
 
@@ -35,6 +36,7 @@ void run(const InjectArguments& arguments) {
     options.plan = gcode::ScanPlanOptions::from_config(root["scan_plan"]);
   }
   apply_scan_schedule(arguments.scan, options.plan.schedule);
+  apply_scan_method(arguments.method, options.plan);
   const std::string text = read_file(arguments.input);
   gcode::InjectionResult result;
   try {
@@ -79,8 +81,8 @@ void run(const InjectArguments& arguments) {
   }
   if (write) {
     write_file_atomically(destination, result.output);
-    spdlog::info("{}: {}; neutral ({} blocks, {} snapshots); wrote {}", arguments.input, result.summary(),
-                 report.block_count, report.snapshot_count, destination);
+    spdlog::info("{}: {}; neutral ({} blocks, {} snapshots, {} passes); wrote {}", arguments.input, result.summary(),
+                 report.block_count, report.snapshot_count, report.pass_count, destination);
   }
 }
 
@@ -102,6 +104,8 @@ void add_inject_command(CLI::App& app) {
   command->add_option("--scan", arguments->scan,
                       "Which layers to scan: every, N (every N layers), Hmm (every H mm), 0,5,9, budget[:P%] (the "
                       "scans add at most P % of the print time; 5 by default), or profile");
+  command->add_option("--method", arguments->method,
+                      "stepped (a snapshot per step), sweep (continuous passes, a streaming camera) or profile");
   command->add_flag("--estimate", arguments->estimate,
                     "Print layers, scans, print time, scan time and overhead; writes nothing unless -o is given");
   command->callback([arguments] { run(*arguments); });

@@ -145,4 +145,15 @@ void apply_scan_schedule(const std::string& spec, gcode::ScanSchedule& schedule,
   schedule = chosen;
 }
 
+void apply_scan_method(const std::string& spec, gcode::ScanPlanOptions& plan, const std::string& option) {
+  if (spec == "profile") return;
+  if (spec == "stepped") {
+    plan.method = gcode::ScanMethod::kStepped;
+  } else if (spec == "sweep") {
+    plan.method = gcode::ScanMethod::kSweep;
+  } else {
+    throw ConfigError(option + " " + spec + ": expected stepped, sweep or profile");
+  }
+}
+
 }  // namespace layerscan::daemon

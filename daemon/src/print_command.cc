@@ -30,6 +30,7 @@ struct PrintArguments {
   std::string config;
   std::string out;
   std::string scan = "profile";
+  std::string method = "profile";
   std::string on_defect = "continue";
   std::string camera;
   std::string placement;
@@ -112,6 +113,7 @@ int run_print(const PrintArguments& arguments, bool demo) {
   settings.model_file = arguments.model;
   settings.out_folder = arguments.out.empty() ? default_job_folder(arguments.gcode) : arguments.out;
   apply_scan_schedule(arguments.scan, settings.injection.plan.schedule);
+  apply_scan_method(arguments.method, settings.injection.plan);
   const auto on_defect = parse_on_defect(arguments.on_defect);
   if (!on_defect) throw ConfigError("--on-defect " + arguments.on_defect + ": expected continue, pause or stop");
   settings.on_defect = *on_defect;
@@ -192,6 +194,8 @@ void add_print_options(CLI::App& command, PrintArguments& arguments) {
   command.add_option("--scan", arguments.scan,
                      "Which layers to scan: every, N (every N layers), Hmm (every H mm), 0,5,9, budget[:P%] (the "
                      "scans add at most P % of the print time; 5 by default), or profile");
+  command.add_option("--method", arguments.method,
+                     "stepped (a snapshot per step), sweep (continuous passes; needs a streaming camera) or profile");
   command.add_option("--on-defect", arguments.on_defect, "continue, pause (park and wait for resume) or stop");
   command.add_option("--placement", arguments.placement,
                      "X,Y[,ROT]: the model's bounding-box centre on the bed (default: from the G-code)");

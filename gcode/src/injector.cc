@@ -8,6 +8,7 @@
 #include <utility>
 
 #include "layerscan/common/error.h"
+#include "layerscan/common/text.h"
 
 namespace layerscan::gcode {
 namespace {
@@ -23,8 +24,15 @@ std::string InjectionResult::summary() const {
   out << analysis.layers.size() << " layers ("
       << (analysis.source == LayerSource::kMarkers ? std::string(to_string(analysis.dialect)) + " markers"
                                                    : std::string("geometry"))
-      << "), " << scans.size() << " scans" << (references > 0 ? " incl. reference" : "") << ", " << step_count
-      << " steps";
+      << "), " << scans.size() << " scans" << (references > 0 ? " incl. reference" : "") << ", ";
+  if (pass_count > 0) {
+    const SweepSpeed& speed = scans.front().block.sweep_speed;
+    out << pass_count << " passes at " << format_trimmed(speed.speed_mm_s, 1) << " mm/s, "
+        << format_trimmed(speed.spacing_mm, 2) << " mm apart";
+    if (step_count > 0) out << ", " << step_count << " steps";
+  } else {
+    out << step_count << " steps";
+  }
   if (!skipped.empty()) out << ", " << skipped.size() << " layers skipped";
   if (budget) out << "; " << budget->summary();
   return out.str();
@@ -109,7 +117,9 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
     ScanRequest request;
     request.layer = ScanLayer::layer(layer.index);
     request.layer_z_mm = layer.z_mm;
-    request.region = layer.bbox_so_far;
+    // A stepped scan covers everything printed so far (the study's method); a sweep only what this layer printed
+    // (the rest is as the earlier scans saw it), which is what makes it cheap on tall, narrowing parts.
+    request.region = options.plan.method == ScanMethod::kSweep && !layer.bbox.empty() ? layer.bbox : layer.bbox_so_far;
     request.top_z_mm = layer.top_z_so_far_mm;
     request.scan_number = scan_number++;
     requests[before] = {request, before};
@@ -163,6 +173,7 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
     planned.clipped = block.clipped;
     planned.block = std::move(block);
     result.step_count += planned.step_count;
+    result.pass_count += planned.block.passes.size();
     result.scans.push_back(std::move(planned));
   };
   while (splitter.next(view, number)) {
@@ -250,7 +261,10 @@ class NeutralityWalk {
     ++report_.block_count;
     const std::size_t declared_steps =
         static_cast<std::size_t>(std::atoll(std::string(marker_field(other_, "steps").value_or("0")).c_str()));
+    const std::size_t declared_passes =
+        static_cast<std::size_t>(std::atoll(std::string(marker_field(other_, "passes").value_or("0")).c_str()));
     std::size_t snapshots = 0;
+    std::size_t sweeps = 0;
     const std::size_t block_start = j_ + 1;
     ++j_;
     bool closed = false;
@@ -268,6 +282,10 @@ class NeutralityWalk {
           ++snapshots;
           check_snapshot_marker(layer, injected_number);
         }
+        if (other_.arguments.rfind("sweep ", 0) == 0) {
+          ++sweeps;
+          check_sweep_marker(layer, injected_number);
+        }
         continue;
       }
       if (other_.kind == LineKind::kInvalid) {
@@ -277,12 +295,14 @@ class NeutralityWalk {
       if (move.kind != Move::Kind::kNone) check_block_move(move, injected_number, resume);
     }
     if (!closed) problem("injected line " + std::to_string(block_start) + ": block without @layerscan end");
-    if (snapshots == 0 || snapshots != declared_steps) {
+    if (snapshots + sweeps == 0 || snapshots != declared_steps || sweeps != declared_passes) {
       problem("injected line " + std::to_string(block_start) + ": " + std::to_string(snapshots) +
-              " snapshot markers for " + std::to_string(declared_steps) + " steps");
+              " snapshot markers for " + std::to_string(declared_steps) + " steps, " + std::to_string(sweeps) +
+              " sweep markers for " + std::to_string(declared_passes) + " passes");
     }
     report_.snapshot_count += snapshots;
-    if (layer != "reference" && snapshots > 0) scanned_layers_.insert(layer);
+    report_.pass_count += sweeps;
+    if (layer != "reference" && snapshots + sweeps > 0) scanned_layers_.insert(layer);
     const std::string differences = describe_differences(reference_.state(), candidate_.state());
     if (!differences.empty()) {
       problem("original line " + std::to_string(before_line) + ": state differs after the block: " + differences);
@@ -296,6 +316,18 @@ class NeutralityWalk {
     }
     if (!marker_field(other_, "step") || !marker_field(other_, "x") || !marker_field(other_, "z")) {
       problem("injected line " + std::to_string(injected_number) + ": snapshot marker without step/position");
+    }
+  }
+
+  // A sweep marker (in other_) names its block's layer, its pass, where it starts and where it goes.
+  void check_sweep_marker(const std::string& layer, std::size_t injected_number) {
+    if (marker_field(other_, "layer") != std::string_view(layer)) {
+      problem("injected line " + std::to_string(injected_number) + ": sweep marker of another layer");
+    }
+    for (const char* key : {"pass", "x", "y", "z", "to_x", "to_y", "speed", "accel"}) {
+      if (!marker_field(other_, key)) {
+        problem("injected line " + std::to_string(injected_number) + ": sweep marker without " + key + "=");
+      }
     }
   }
 

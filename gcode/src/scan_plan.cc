@@ -5,9 +5,15 @@
 #include <sstream>
 
 #include "layerscan/common/config.h"
+#include "layerscan/common/enum_names.h"
 
 namespace layerscan::gcode {
 namespace {
+
+constexpr EnumNames<ScanMethod, 2> kScanMethodNames{{{
+    {ScanMethod::kStepped, "stepped"},
+    {ScanMethod::kSweep, "sweep"},
+}}};
 
 // Appending (rather than "F" + string) sidesteps a GCC 12 -Wrestrict false positive.
 std::string feed(double mm_s) {
@@ -34,7 +40,8 @@ bool choose_scan_height(const MachineState& state, const ScanRequest& request, c
                         const ScanPlanOptions& options, ScanBlock& block) {
   const double current_z = state.machine(kZ);
   const double max_z = std::min(profile.max_z_mm, profile.travel_max_mm[kZ]);
-  double wanted_z = request.top_z_mm + options.clearance_mm;
+  const double clearance = options.method == ScanMethod::kSweep ? options.sweep.clearance_mm : options.clearance_mm;
+  double wanted_z = request.top_z_mm + clearance;
   if (options.fixed_camera_height_mm > 0) {
     const double fixed_z = options.fixed_camera_height_mm - options.camera_above_nozzle_mm;
     if (fixed_z >= request.top_z_mm + options.min_clearance_mm) wanted_z = fixed_z;
@@ -101,6 +108,57 @@ void plan_scan_steps(const ScanRequest& request, const MachineProfile& profile, 
   }
 }
 
+// Passes side by side across the scan axis as for steps, each one straight move along it: the laser over
+// [region - margin, region + margin] at constant speed, the ramps (plus lead) outside that where the bed allows
+// (a ramp cut short by the bed edge still places its frames: the motion is a known trapezoid). Alternate
+// directions. A laser range the nozzle cannot reach is cut to what it can (block.clipped).
+void plan_scan_passes(const ScanRequest& request, const MachineProfile& profile, const ScanPlanOptions& options,
+                      double max_speed_mm_s, ScanBlock& block) {
+  const int a = index_of(options.scan_axis);
+  const int c = a == kX ? kY : kX;
+  const double region_min[2] = {request.region.min_x, request.region.min_y};
+  const double region_max[2] = {request.region.max_x, request.region.max_y};
+  const double bed_min[2] = {profile.bed_min_mm[0], profile.bed_min_mm[1]};
+  const double bed_max[2] = {profile.bed_max_mm[0], profile.bed_max_mm[1]};
+  block.sweep_speed = choose_sweep_speed(options.sweep, options.step_mm, max_speed_mm_s);
+  const double speed = block.sweep_speed.speed_mm_s;
+  const double acceleration =
+      std::min(profile.limits.travel_acceleration_mm_s2, profile.limits.max_acceleration_mm_s2[a]);
+  const double lead = speed * speed / (2.0 * acceleration) + options.sweep.lead_mm;
+  double laser_low = region_min[a] - options.margin_mm;
+  double laser_high = region_max[a] + options.margin_mm;
+  const double offset = options.laser_offset_mm[a];
+  if (laser_low - offset < bed_min[a] || laser_high - offset > bed_max[a]) {
+    laser_low = std::max(laser_low, bed_min[a] + offset);
+    laser_high = std::min(laser_high, bed_max[a] + offset);
+    block.clipped = true;
+  }
+  if (laser_high - laser_low < options.step_mm) return;  // nothing left to sweep
+  const double start = std::max(bed_min[a], laser_low - offset - lead);
+  const double end = std::min(bed_max[a], laser_high - offset + lead);
+  const double across = region_max[c] - region_min[c];
+  const int passes =
+      options.pass_width_mm > 0 ? std::max(1, static_cast<int>(std::ceil(across / options.pass_width_mm - 1e-9))) : 1;
+  for (int k = 0; k < passes; ++k) {
+    const double cross_centre = region_min[c] + across * (k + 0.5) / passes;
+    double nozzle_cross = cross_centre - options.laser_offset_mm[c];
+    if (nozzle_cross < bed_min[c] || nozzle_cross > bed_max[c]) {
+      nozzle_cross = std::clamp(nozzle_cross, bed_min[c], bed_max[c]);
+      block.clipped = true;
+    }
+    ScanPass pass;
+    pass.index = k;
+    pass.from_mm[a] = k % 2 == 0 ? start : end;
+    pass.to_mm[a] = k % 2 == 0 ? end : start;
+    pass.from_mm[c] = pass.to_mm[c] = nozzle_cross;
+    pass.speed_mm_s = speed;
+    pass.acceleration_mm_s2 = acceleration;
+    pass.laser_low_mm = laser_low;
+    pass.laser_high_mm = laser_high;
+    block.passes.push_back(pass);
+  }
+}
+
 // The retraction the block adds (and undoes at its end): what is not retracted already.
 struct BlockRetraction {
   bool firmware = false;  // G10 ... G11
@@ -152,6 +210,32 @@ void write_scan_steps(const MachineState& state, const ScanRequest& request, con
   }
 }
 
+// Per pass: the travel to its start, M400 and the sweep marker (the host synchronises, checks the position and
+// starts the stream there), the pass itself at its speed, and the sweep_end marker (the host synchronises again:
+// the M400's answer marks the end of the motion).
+void write_scan_passes(const MachineState& state, const ScanRequest& request, const ScanPlanOptions& options,
+                       const std::string& layer_name, double travel, ScanBlock& block) {
+  auto logical = [&](int axis, double machine) { return machine - state.offset[axis]; };
+  std::vector<std::string>& out = block.lines;
+  const std::string scan_z_text = mm(block.scan_z_mm);
+  const std::string head = " layer=" + layer_name + " pass=";
+  for (const ScanPass& pass : block.passes) {
+    out.push_back("G1 X" + mm(logical(kX, pass.from_mm[0])) + " Y" + mm(logical(kY, pass.from_mm[1])) + " " +
+                  feed(travel));
+    out.push_back("M400");
+    out.push_back("@layerscan sweep" + head + std::to_string(pass.index) + " x=" + mm(pass.from_mm[0]) +
+                  " y=" + mm(pass.from_mm[1]) + " z=" + scan_z_text + " to_x=" + mm(pass.to_mm[0]) +
+                  " to_y=" + mm(pass.to_mm[1]) + " speed=" + mm(pass.speed_mm_s) +
+                  " accel=" + mm(pass.acceleration_mm_s2) + " spacing=" + mm(block.sweep_speed.spacing_mm) +
+                  " laser_low=" + mm(pass.laser_low_mm) + " laser_high=" + mm(pass.laser_high_mm) + " camera_height=" +
+                  mm(block.scan_z_mm + options.camera_above_nozzle_mm) + " layer_z=" + mm(request.layer_z_mm));
+    out.push_back("G1 X" + mm(logical(kX, pass.to_mm[0])) + " Y" + mm(logical(kY, pass.to_mm[1])) + " " +
+                  feed(pass.speed_mm_s));
+    out.push_back("@layerscan sweep_end" + head + std::to_string(pass.index) + " x=" + mm(pass.to_mm[0]) +
+                  " y=" + mm(pass.to_mm[1]) + " z=" + scan_z_text);
+  }
+}
+
 // Back to where the print left off and as it left it: E exactly, then the modes and the feedrate.
 void write_unretract_and_modes(const MachineState& state, const MachineProfile& profile,
                                const BlockRetraction& retraction, std::vector<std::string>& out) {
@@ -185,10 +269,18 @@ bool ScanSchedule::selects(int layer_index, int layer_count, double z_mm, double
   return include_last && layer_index == layer_count - 1;
 }
 
+std::string_view to_string(ScanMethod method) { return kScanMethodNames.name(method); }
+
+PassMotion ScanPass::motion() const {
+  return {std::hypot(to_mm[0] - from_mm[0], to_mm[1] - from_mm[1]), speed_mm_s, acceleration_mm_s2};
+}
+
 std::string ScanPlanOptions::check() const {
   std::ostringstream problems;
   if (!(clearance_mm > 0)) problems << "clearance_mm must be positive; ";
-  if (!(min_clearance_mm > 0 && min_clearance_mm <= clearance_mm)) problems << "min_clearance_mm in (0, clearance]; ";
+  if (!(min_clearance_mm > 0 && min_clearance_mm <= clearance_mm && min_clearance_mm <= sweep.clearance_mm)) {
+    problems << "min_clearance_mm in (0, clearance] and at most sweep.clearance_mm; ";
+  }
   if (!(step_mm >= 0.01)) problems << "step_mm must be at least 0.01; ";
   if (!(camera_above_nozzle_mm >= 0)) problems << "camera_above_nozzle_mm must not be negative; ";
   if (!(fixed_camera_height_mm >= 0)) problems << "fixed_camera_height_mm must not be negative (0 = off); ";
@@ -198,6 +290,7 @@ std::string ScanPlanOptions::check() const {
     problems << "feedrates must be positive; ";
   }
   if (settle_ms < 0 || snapshot_time_s < 0) problems << "settle_ms and snapshot_time_s must not be negative; ";
+  problems << sweep.check();
   if (schedule.every_n_layers < 0 || schedule.every_mm < 0 || schedule.first_layers < 0 ||
       !(schedule.overhead_budget >= 0)) {
     problems << "schedule values must not be negative; ";
@@ -231,6 +324,18 @@ ScanPlanOptions ScanPlanOptions::from_config(const ConfigNode& node) {
   options.settle_ms = node.number_in_or("settle_ms", 0, 10000, options.settle_ms);
   options.snapshot_time_s = node.number_in_or("snapshot_time_s", 0, 60, options.snapshot_time_s);
   options.reference_scan = node.boolean_or("reference_scan", options.reference_scan);
+  options.method = *kScanMethodNames.value(node.choice_or("method", {"stepped", "sweep"}, "stepped"));
+  const ConfigNode sweep = node["sweep"];
+  options.sweep.frame_rate_hz = sweep.number_in_or("frame_rate_hz", 1, 1000, options.sweep.frame_rate_hz);
+  options.sweep.exposure_ms = sweep.number_in_or("exposure_ms", 0, 1000, options.sweep.exposure_ms);
+  options.sweep.spacing_mm = sweep.number_in_or("spacing_mm", 0, 50, options.sweep.spacing_mm);
+  options.sweep.max_blur_fraction = sweep.number_in_or("max_blur_fraction", 0.01, 1, options.sweep.max_blur_fraction);
+  options.sweep.lead_mm = sweep.number_in_or("lead_mm", 0, 50, options.sweep.lead_mm);
+  options.sweep.clearance_mm = sweep.number_in_or("clearance_mm", 0.1, 200, options.sweep.clearance_mm);
+  options.sweep.max_motion_delay_s =
+      sweep.number_in_or("max_motion_delay_ms", 1, 10000, options.sweep.max_motion_delay_s * 1000.0) / 1000.0;
+  options.sweep.delay_tolerance_s =
+      sweep.number_in_or("delay_tolerance_ms", 0.1, 1000, options.sweep.delay_tolerance_s * 1000.0) / 1000.0;
   const ConfigNode schedule = node["schedule"];
   options.schedule.every_n_layers = static_cast<int>(schedule.integer_in_or("every_n_layers", 0, 1000000, 1));
   options.schedule.every_mm = schedule.number_in_or("every_mm", 0, 1000, 0.0);
@@ -265,22 +370,29 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
     return block;
   }
   if (!choose_scan_height(state, request, profile, options, block)) return block;
-  plan_scan_steps(request, profile, options, block);
-  if (block.steps.empty()) {
+  const double travel = std::min(options.travel_feedrate_mm_s,
+                                 std::min(profile.limits.max_feedrate_mm_s[kX], profile.limits.max_feedrate_mm_s[kY]));
+  block.method = options.method;
+  if (options.method == ScanMethod::kSweep) {
+    plan_scan_passes(request, profile, options, travel, block);
+  } else {
+    plan_scan_steps(request, profile, options, block);
+  }
+  if (block.steps.empty() && block.passes.empty()) {
     block.problem = "the laser cannot reach the printed region from inside the bed";
     return block;
   }
 
   const double current_z = state.machine(kZ);
-  const double travel = std::min(options.travel_feedrate_mm_s,
-                                 std::min(profile.limits.max_feedrate_mm_s[kX], profile.limits.max_feedrate_mm_s[kY]));
   const double step_feed = std::min(options.step_feedrate_mm_s, travel);
   const double z_feed = std::min(options.z_feedrate_mm_s, profile.limits.max_feedrate_mm_s[kZ]);
   auto logical = [&](int axis, double machine) { return machine - state.offset[axis]; };
   std::vector<std::string>& out = block.lines;
 
-  out.push_back("@layerscan begin layer=" + layer_name + " z=" + mm(request.layer_z_mm) +
-                " steps=" + std::to_string(block.steps.size()) + " scan_z=" + mm(block.scan_z_mm));
+  std::string begin = "@layerscan begin layer=" + layer_name + " z=" + mm(request.layer_z_mm) +
+                      " steps=" + std::to_string(block.steps.size()) + " scan_z=" + mm(block.scan_z_mm);
+  if (block.method == ScanMethod::kSweep) begin += " passes=" + std::to_string(block.passes.size()) + " method=sweep";
+  out.push_back(std::move(begin));
   if (state.inches) out.push_back("G21");
   out.push_back("G90");
   out.push_back("M83");  // relative E: the retraction is exact whatever the firmware's float E position is
@@ -288,7 +400,11 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
   if (block.scan_z_mm > current_z) {
     out.push_back("G1 Z" + mm(logical(kZ, block.scan_z_mm)) + " " + feed(z_feed));
   }
-  write_scan_steps(state, request, options, layer_name, travel, step_feed, block);
+  if (block.method == ScanMethod::kSweep) {
+    write_scan_passes(state, request, options, layer_name, travel, block);
+  } else {
+    write_scan_steps(state, request, options, layer_name, travel, step_feed, block);
+  }
   // Return at the scan height, then straight down to where the print left off.
   out.push_back("G1 X" + format_exact(state.position[kX]) + " Y" + format_exact(state.position[kY]) + " " +
                 feed(travel));

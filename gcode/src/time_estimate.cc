@@ -6,6 +6,7 @@
 #include <vector>
 
 #include "layerscan/gcode/scan_plan.h"
+#include "layerscan/gcode/sweep.h"
 
 namespace layerscan::gcode {
 namespace {
@@ -168,6 +169,7 @@ TimeEstimate estimate_print_time(std::string_view text, const MachineProfile& pr
         planner.add_fixed(snapshot_time_s, in_scan);
         ++estimate.snapshot_count;
       }
+      if (line.arguments.rfind("sweep", 0) == 0) planner.add_fixed(kPassSyncS, in_scan);  // sweep, sweep_end
       continue;
     }
     const Move& move = machine.execute(line, number);

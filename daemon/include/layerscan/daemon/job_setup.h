@@ -19,6 +19,9 @@ std::filesystem::path data_dir();
 // "profile" (leave the profile's schedule). Throws ConfigError naming `option` for anything else.
 void apply_scan_schedule(const std::string& spec, gcode::ScanSchedule& schedule, const std::string& option = "--scan");
 
+// How to scan: "stepped", "sweep", or "profile" (the profile's scan_plan.method). Throws ConfigError naming `option`.
+void apply_scan_method(const std::string& spec, gcode::ScanPlanOptions& plan, const std::string& option = "--method");
+
 // Defect thresholds from a profile's "defects" section (or a --defects-config file): every DefectOptions field
 // is optional and range-checked; an unknown field is refused (a typo would silently keep the default).
 // Throws ConfigError naming the file and field.

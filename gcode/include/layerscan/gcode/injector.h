@@ -43,9 +43,11 @@ struct InjectionResult {
   PrintAnalysis analysis;
   std::vector<PlannedScan> scans;    // in file order, the reference first
   std::vector<std::string> skipped;  // "layer 7: nothing printed to scan", ...
-  std::size_t step_count = 0;
+  std::size_t step_count = 0;        // stepped snapshots
+  std::size_t pass_count = 0;        // sweep passes
   std::optional<BudgetPlan> budget;  // the layers chosen within schedule.overhead_budget, when it is set
-  // One line: "125 layers (PrusaSlicer markers), 126 scans incl. reference, 6912 steps".
+  // One line: "125 layers (PrusaSlicer markers), 126 scans incl. reference, 6912 steps" (sweeps: "..., 130
+  // passes at 30 mm/s, 1 mm apart").
   std::string summary() const;
 };
 
@@ -56,6 +58,7 @@ struct NeutralityReport {
   std::vector<std::string> problems;  // each names the line it concerns
   std::size_t block_count = 0;
   std::size_t snapshot_count = 0;
+  std::size_t pass_count = 0;           // sweep passes
   std::size_t scanned_layer_count = 0;  // distinct layers (reference excluded) with snapshot markers
   double lowest_clearance_mm = 0.0;     // smallest (Z - highest material) over every XY move inside blocks
   std::size_t layer_count = 0;

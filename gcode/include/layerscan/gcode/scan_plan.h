@@ -9,15 +9,24 @@
 //   G90 / M83 / G1 E-r F2700 (or G10) / G1 Z7.6 / G1 X.. Y.. / { G1 X.. ; M400 ; @layerscan snapshot ... }
 //   G1 X<saved> Y<saved> / G1 Z<saved> / G1 E<r> (or G11) / G92 E<saved> if inexact / G91? / M82? / G20? /
 //   G1 F<saved> / @layerscan end
+// A sweep block (method sweep) has the same frame; instead of steps, per pass:
+//   G1 X<from> Y<from> F<travel> / M400 /
+//   @layerscan sweep layer=12 pass=0 x=.. y=.. z=7.6 to_x=.. to_y=.. speed=30 accel=500 spacing=1 ... /
+//   G1 X<to> Y<to> F<speed> / @layerscan sweep_end layer=12 pass=0 x=<to> y=<to> z=7.6
+// and its begin marker says `passes=N method=sweep` (steps=0). A host that does not know the markers just runs
+// the moves; one that does streams the camera between `sweep` and `sweep_end` (print_job_run.cc).
 #pragma once
 
 #include <array>
+#include <cstdint>
 #include <string>
+#include <string_view>
 #include <vector>
 
 #include "layerscan/common/bed_axis.h"
 #include "layerscan/common/scan_layer.h"
 #include "layerscan/gcode/machine_state.h"
+#include "layerscan/gcode/sweep.h"
 #include "layerscan/gcode/toolpath.h"
 
 namespace layerscan {
@@ -40,7 +49,14 @@ struct ScanSchedule {
   bool selects(int layer_index, int layer_count, double z_mm, double last_scanned_z_mm) const;
 };
 
+// How the laser line crosses the part: stop-and-go snapshots (the study's method: every snapshot after a full stop,
+// M400 and M114), or continuous sweeps (sweep.h: one constant-velocity pass per strip while the camera streams).
+enum class ScanMethod : std::uint8_t { kStepped, kSweep };
+std::string_view to_string(ScanMethod method);
+
 struct ScanPlanOptions {
+  ScanMethod method = ScanMethod::kStepped;
+  SweepSettings sweep;        // "scan_plan.sweep": the camera's stream and the pass timing checks
   double clearance_mm = 5.0;  // scan height above the highest material
   // The camera rides this far above the nozzle tip. With clearance + camera_above_nozzle equal to the scanner's
   // design distance (80 mm for the study's mount) the laser sheet crosses the optical axis on the print's top.
@@ -90,11 +106,27 @@ struct ScanStep {
   std::array<double, 2> laser_mm{};   // where the laser line falls on the bed
 };
 
+// One pass of a sweep: a straight move along the scan axis from rest to rest, at constant speed over the laser
+// range [laser_low_mm, laser_high_mm] (the region plus margin), with the ramps outside it where the bed allows.
+struct ScanPass {
+  int index = 0;
+  std::array<double, 2> from_mm{};  // nozzle, machine XY: the start of the move (lead-in included)
+  std::array<double, 2> to_mm{};    // its end
+  double speed_mm_s = 0.0;
+  double acceleration_mm_s2 = 0.0;  // the firmware's travel acceleration along the pass (the profile's)
+  double laser_low_mm = 0.0;        // along the scan axis, where the laser line must sweep
+  double laser_high_mm = 0.0;
+  PassMotion motion() const;
+};
+
 struct ScanBlock {
   bool valid = false;
+  ScanMethod method = ScanMethod::kStepped;
   std::string problem;             // why not valid
   std::vector<std::string> lines;  // G-code to insert, without line endings
-  std::vector<ScanStep> steps;
+  std::vector<ScanStep> steps;     // stepped: one snapshot each
+  std::vector<ScanPass> passes;    // sweep: one streamed pass each
+  SweepSpeed sweep_speed;          // sweep: the speed and what it gives (spacing, blur)
   double scan_z_mm = 0.0;
   bool clipped = false;  // part of the region is out of reach of the laser (bed edges)
 };
