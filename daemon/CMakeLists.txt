@@ -28,6 +28,7 @@ set(daemon_sources
   src/service_events.cc
   src/service_http.cc
   src/stop_signals.cc
+  src/sweep_timing.cc
   src/upload_receiver.cc)
 add_library(layerscan_daemon STATIC ${daemon_sources})
 add_library(layerscan::daemon ALIAS layerscan_daemon)

@@ -92,7 +92,7 @@ void InspectionWorker::process(FrameItem& item) {
     int rows = 0, columns = 0;
     const inspect::GridGeometry grid = grid_for_layer(item.layer, rows, columns);
     const gcode::ScanPlanOptions& plan = in_.settings.injection.plan;
-    sampler_.emplace(grid, rows, columns, plan.step_mm, plan.scan_axis);
+    sampler_.emplace(grid, rows, columns, item.spacing_mm > 0 ? item.spacing_mm : plan.step_mm, plan.scan_axis);
   }
   inspect::FramePoints points;
   try {

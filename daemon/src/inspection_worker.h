@@ -31,6 +31,7 @@ struct FrameItem {
   int step = 0;
   cv::Mat image;
   inspect::ScanPose pose;
+  double spacing_mm = 0.0;  // between the block's profiles along the scan axis; 0: the plan's step_mm
 };
 // The end of a scan block, with what the job thread saw of it.
 struct ScanEndItem {

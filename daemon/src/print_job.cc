@@ -138,19 +138,24 @@ void PrintJob::Impl::reached_layer(const ScanLayer& layer) const {
     hooks.progress(static_cast<std::size_t>(layer.index()), injected.analysis.layers.size());
 }
 
+FrameItem PrintJob::Impl::frame_at(const ScanLayer& layer, int step, cv::Mat image,
+                                   const Eigen::Vector3d& head_mm) const {
+  const gcode::ScanPlanOptions& plan = settings.injection.plan;
+  FrameItem frame;
+  frame.layer = layer;
+  frame.step = step;
+  frame.image = std::move(image);
+  frame.pose.camera_x_mm = head_mm.x() + plan.camera_offset_mm[0];
+  frame.pose.camera_y_mm = head_mm.y() + plan.camera_offset_mm[1];
+  frame.pose.camera_height_mm = head_mm.z() + plan.camera_above_nozzle_mm;
+  return frame;
+}
+
 std::string PrintJob::Impl::capture(printer::Camera& camera, const ScanLayer& layer, int step,
                                     const Eigen::Vector3d& head_mm) {
-  const gcode::ScanPlanOptions& plan = settings.injection.plan;
   try {
     printer::Snapshot snapshot = camera.capture();
-    FrameItem frame;
-    frame.layer = layer;
-    frame.step = step;
-    frame.image = std::move(snapshot.image);
-    frame.pose.camera_x_mm = head_mm.x() + plan.camera_offset_mm[0];
-    frame.pose.camera_y_mm = head_mm.y() + plan.camera_offset_mm[1];
-    frame.pose.camera_height_mm = head_mm.z() + plan.camera_above_nozzle_mm;
-    worker->push(std::move(frame));
+    worker->push(frame_at(layer, step, std::move(snapshot.image), head_mm));
     return "";
   } catch (const CameraError& error) {
     spdlog::warn("{}: {}", layer.label(), error.what());

@@ -42,6 +42,10 @@ struct BlockTally {
   int failed = 0;
   std::string failure;  // the first camera or position problem
   Clock::time_point started;
+  // A sweep block: its frames wait here until every pass's timing held (else the block is re-run stepped).
+  bool sweep = false;
+  bool sweep_failed = false;
+  std::vector<FrameItem> sweep_frames;
 
   void note(const std::string& problem) {
     if (problem.empty()) return;
@@ -82,6 +86,8 @@ struct PrintJob::Impl {
   // Takes one frame at the head's reported position for (layer, step) and hands it to the worker; "" when it
   // did, else why not (the camera's error starts with "camera failed").
   std::string capture(printer::Camera& camera, const ScanLayer& layer, int step, const Eigen::Vector3d& head_mm);
+  // A frame of `layer` taken with the nozzle at head_mm (machine mm), posed for the worker.
+  FrameItem frame_at(const ScanLayer& layer, int step, cv::Mat image, const Eigen::Vector3d& head_mm) const;
   // Waits for the worker, writes the job's report and makes the result; state is where the run ended.
   PrintJobResult conclude(double print_seconds, int layers_printed);
 };

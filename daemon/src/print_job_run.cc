@@ -4,10 +4,12 @@
 // is where a pause or a stop takes effect (parked above the print).
 #include <spdlog/spdlog.h>
 
+#include <algorithm>
 #include <string_view>
 
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/job_setup.h"
+#include "layerscan/daemon/sweep_timing.h"
 #include "layerscan/gcode/parser.h"
 #include "print_job_impl.h"
 
@@ -95,22 +97,27 @@ class StreamRun {
     client_.connect();
     printer_usable_ = true;
     job_.set_state(JobState::kPrinting, "");
-    for (std::size_t i = 0; i < job_.lines.size() && !control_.stop; ++i) {
-      const std::string& line = job_.lines[i];
-      const std::optional<Marker> marker = parse_marker(line);
-      if (!marker) {
-        batch_.push_back(line);
-      } else if (marker->verb == "begin") {
-        begin_block(*marker);
-      } else if (marker->verb == "snapshot") {
-        snapshot(*marker);
-      } else if (marker->verb == "end") {
-        end_block();
-      }
-    }
+    for (std::size_t i = 0; i < job_.lines.size() && !control_.stop; ++i) run_line(job_.lines[i]);
     if (!control_.stop) flush(true);
     if (control_.stop) {
       job_.set_state(JobState::kStopping, job_.message.empty() ? "stop requested" : job_.message);
+    }
+  }
+
+  void run_line(const std::string& line) {
+    const std::optional<Marker> marker = parse_marker(line);
+    if (!marker) {
+      batch_.push_back(line);
+    } else if (marker->verb == "begin") {
+      begin_block(*marker);
+    } else if (marker->verb == "snapshot") {
+      snapshot(*marker);
+    } else if (marker->verb == "sweep") {
+      begin_pass(*marker);
+    } else if (marker->verb == "sweep_end") {
+      end_pass(*marker);
+    } else if (marker->verb == "end") {
+      end_block();
     }
   }
 
@@ -120,6 +127,7 @@ class StreamRun {
     block_ = BlockTally{};
     block_.layer = layer;
     block_.started = Clock::now();
+    block_.sweep = gcode::marker_field(marker.line, "method") == std::string_view("sweep");
     if (!layer.is_reference()) layers_printed_ = layer.index() + 1;
     job_.reached_layer(layer);
   }
@@ -141,11 +149,132 @@ class StreamRun {
     park_point();
   }
 
+  // A sweep's pass starts here: the head stands at the pass's start (checked), the camera streams.
+  void begin_pass(const Marker& marker) {
+    const printer::StreamResult synced = flush(true);
+    if (control_.stop || block_.sweep_failed) return;
+    const auto& reported = synced.final_position;
+    const Eigen::Vector3d planned(marker_number(marker, "x"), marker_number(marker, "y"), marker_number(marker, "z"));
+    std::string problem = position_problem(
+        reported ? std::optional<Eigen::Vector3d>({reported->x_mm, reported->y_mm, reported->z_mm}) : std::nullopt,
+        planned, settings_.position_tolerance_mm);
+    if (problem.empty() && !camera_.streams()) problem = camera_.describe() + " does not stream";
+    if (problem.empty()) {
+      try {
+        camera_.start_stream();
+      } catch (const CameraError& error) {
+        problem = std::string("camera failed: ") + error.what();
+      }
+    }
+    if (!problem.empty()) return fail_sweep(problem);
+    pending_pass_ = marker;
+  }
+
+  // The pass has ended (the M400 behind it is acknowledged): its frames, placed on its motion, or the reason
+  // they cannot be.
+  void end_pass(const Marker& marker) {
+    const printer::StreamResult synced = flush(true);
+    if (control_.stop || block_.sweep_failed) return;
+    std::vector<printer::Snapshot> frames;
+    try {
+      frames = camera_.stop_stream();
+    } catch (const CameraError& error) {
+      return fail_sweep(std::string("camera failed: ") + error.what());
+    }
+    const std::optional<PassMarker> pass = pass_marker(pending_pass_);
+    pending_pass_.reset();
+    if (!pass) return fail_sweep("sweep_end without its sweep marker");
+    if (!synced.first_sent_at || !synced.settled_at) return fail_sweep("the pass's timing was not recorded");
+    const auto& reported = synced.final_position;
+    const Eigen::Vector3d planned(marker_number(marker, "x"), marker_number(marker, "y"), marker_number(marker, "z"));
+    const std::string problem = position_problem(
+        reported ? std::optional<Eigen::Vector3d>({reported->x_mm, reported->y_mm, reported->z_mm}) : std::nullopt,
+        planned, settings_.position_tolerance_mm);
+    if (!problem.empty()) return fail_sweep("at the end of pass " + std::to_string(pass->index) + ": " + problem);
+    std::vector<Clock::time_point> exposures;
+    for (const printer::Snapshot& frame : frames) {
+      exposures.push_back(frame.exposed_at != Clock::time_point{} ? frame.exposed_at : frame.captured_at);
+    }
+    const PassPlacement placed =
+        timer_.place(pass->motion, {*synced.first_sent_at, *synced.settled_at}, exposures, camera_.exposure_s());
+    if (!placed.ok) return fail_sweep("pass " + std::to_string(pass->index) + ": " + placed.problem);
+    spdlog::debug("{} pass {}: {} frames, {:.2f} mm apart, delay {:.1f} ms, blur {:.3f} mm", block_.layer->label(),
+                  pass->index, placed.frames.size(), placed.median_spacing_mm, placed.delay_s * 1000.0, placed.blur_mm);
+    for (const PlacedFrame& at : placed.frames) {
+      const Eigen::Vector3d head = pass->from + pass->unit * at.distance_mm;
+      FrameItem item = job_.frame_at(*block_.layer, static_cast<int>(block_.sweep_frames.size()),
+                                     std::move(frames[at.frame].image), head);
+      item.spacing_mm = pass->spacing_mm;
+      block_.sweep_frames.push_back(std::move(item));
+    }
+    block_.frames += static_cast<int>(placed.frames.size());
+  }
+
+  void fail_sweep(const std::string& problem) {
+    if (camera_.streams()) {
+      try {
+        camera_.stop_stream();
+      } catch (const CameraError&) {
+      }
+    }
+    spdlog::warn("{}: sweep not usable ({}); the layer is scanned stepped instead", block_.layer->label(), problem);
+    block_.sweep_failed = true;
+    block_.failure = problem;
+  }
+
   void end_block() {
     if (job_.hooks.scan_taken && block_.layer) job_.hooks.scan_taken(*block_.layer);
     flush(false);  // the return to the print
+    if (block_.sweep && block_.sweep_failed) {
+      rerun_stepped();
+      return;
+    }
+    for (FrameItem& frame : block_.sweep_frames) job_.worker->push(std::move(frame));
     job_.worker->push(block_.end());
     block_ = BlockTally{};
+  }
+
+  // A sweep whose timing failed: its frames are dropped and its stepped twin runs now (the sweep block has put
+  // the head and the modes back where the print left them, which is where the twin starts from).
+  void rerun_stepped() {
+    const ScanLayer layer = *block_.layer;
+    const std::string why = block_.failure;
+    block_ = BlockTally{};
+    const auto planned = std::find_if(job_.injected.scans.begin(), job_.injected.scans.end(),
+                                      [&](const gcode::PlannedScan& scan) { return scan.layer == layer; });
+    if (planned == job_.injected.scans.end() || !planned->fallback) {
+      ScanEndItem nothing;
+      nothing.layer = layer;
+      nothing.failure = "sweep failed (" + why + ") and no stepped scan is planned";
+      job_.worker->push(std::move(nothing));
+      return;
+    }
+    ++sweeps_rerun_;
+    for (const std::string& line : planned->fallback->lines) {
+      if (control_.stop) break;
+      run_line(line);
+    }
+  }
+
+  // The fields of the pending "@layerscan sweep" marker.
+  struct PassMarker {
+    int index = 0;
+    Eigen::Vector3d from{0, 0, 0};
+    Eigen::Vector3d unit{1, 0, 0};
+    double spacing_mm = 0.0;
+    gcode::PassMotion motion;
+  };
+  std::optional<PassMarker> pass_marker(const std::optional<Marker>& marker) const {
+    if (!marker) return std::nullopt;
+    PassMarker pass;
+    pass.index = static_cast<int>(marker_number(*marker, "pass"));
+    pass.from = {marker_number(*marker, "x"), marker_number(*marker, "y"), marker_number(*marker, "z")};
+    const Eigen::Vector3d to(marker_number(*marker, "to_x"), marker_number(*marker, "to_y"), pass.from.z());
+    const double length = (to - pass.from).norm();
+    if (length > 0) pass.unit = (to - pass.from) / length;
+    pass.spacing_mm = marker_number(*marker, "spacing");
+    pass.motion = {length, marker_number(*marker, "speed"), marker_number(*marker, "accel")};
+    return pass;
   }
 
   printer::StreamResult flush(bool synchronize) {
@@ -213,6 +342,9 @@ class StreamRun {
   int layers_printed_ = 0;
   std::vector<std::string> batch_;
   BlockTally block_;
+  std::optional<Marker> pending_pass_;  // the sweep marker of the pass under way
+  SweepTimer timer_{settings_.injection.plan.sweep, settings_.printer_time_scale};
+  int sweeps_rerun_ = 0;
 };
 
 }  // namespace

@@ -292,7 +292,10 @@ PrintJobSettings Service::Impl::job_settings(const StartRequest& request, const 
   settings.printer_name =
       request.for_host ? "printed by the host" + (request.host.empty() ? std::string() : " (" + request.host + ")")
                        : printer.description;
-  if (!request.for_host) settings.time_scale_note = printer.time_scale_note;
+  if (!request.for_host) {
+    settings.time_scale_note = printer.time_scale_note;
+    settings.printer_time_scale = printer.time_scale;
+  }
   if (printer.long_link_timeouts) settings.client.long_command_timeout = std::chrono::milliseconds(600000);
   settings.out_folder = jobs / id;
   return settings;

@@ -165,6 +165,12 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
       out += eol;
     }
     PlannedScan planned;
+    if (block.method == ScanMethod::kSweep) {
+      ScanPlanOptions stepped = options.plan;
+      stepped.method = ScanMethod::kStepped;
+      ScanBlock twin = plan_scan_block(state, request, profile, stepped, print.uses_firmware_retraction);
+      if (twin.valid) planned.fallback = std::move(twin);
+    }
     planned.layer = request.layer;
     planned.before_line = line_number;
     planned.layer_z_mm = request.layer_z_mm;

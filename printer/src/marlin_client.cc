@@ -600,14 +600,24 @@ StreamResult MarlinClient::stream(const std::vector<std::string>& lines, const S
       last_progress = now();
     }
   }
-  if (callbacks.synchronize) result.final_position = synchronize_motion();
+  if (!ids.empty()) {
+    result.first_sent_at = started_ + std::chrono::duration_cast<SteadyClock::time_point::duration>(
+                                          std::chrono::duration<double>(records_[ids.front() - 1].first_sent_s));
+  }
+  if (callbacks.synchronize) {
+    result.final_position = synchronize_motion();
+    result.settled_at = last_settled_at_;
+  }
   if (callbacks.progress) callbacks.progress(acknowledged, ids.size());
   result.duration_s = std::chrono::duration<double>(now() - started).count();
   return result;
 }
 
 PositionReport MarlinClient::synchronize_motion() {
-  wait_for(enqueue("M400", CommandOrigin::kHost));
+  const std::uint64_t m400 = enqueue("M400", CommandOrigin::kHost);
+  wait_for(m400);
+  last_settled_at_ = started_ + std::chrono::duration_cast<SteadyClock::time_point::duration>(
+                                    std::chrono::duration<double>(records_[m400 - 1].acknowledged_s));
   // Replies carry no checksum and a damaged digit still parses, so the position counts only when two readable
   // reports in a row agree (after M400 the head stands still, so they must; an unreadable one between them
   // proves nothing, and on a noisy link is common).

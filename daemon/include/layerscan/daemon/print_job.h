@@ -72,6 +72,9 @@ struct PrintJobSettings {
   std::string camera_name;
   std::string printer_name;
   std::string time_scale_note;  // e.g. "virtual printer at 200x speed-up: wall times are compressed"
+  // Printer seconds per host second: 1 on a real printer, the virtual printer's speed-up. A sweep's frames are
+  // placed on the printer's motion, so their host times are scaled by it.
+  double printer_time_scale = 1.0;
 
   // Reads "machine", "scan_plan", the scanner sections and "defects"/"heightmap" of a profile.
   static PrintJobSettings from_config(const ConfigNode& root);

@@ -123,6 +123,7 @@ struct PrinterAccess {
   // At a speed-up the printer's seconds pass quickly: the link's timeouts must not be shorter than its work.
   bool long_link_timeouts = false;
   std::string time_scale_note;
+  double time_scale = 1.0;  // printer seconds per host second (PrintJobSettings::printer_time_scale)
 };
 
 struct ServiceOptions {

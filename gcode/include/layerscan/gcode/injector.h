@@ -36,6 +36,8 @@ struct PlannedScan {
   // The block itself, as plan_scan_block returned it: its G-code lines (in `output` before `before_line`) and
   // its steps. A host that runs the blocks through its own link takes them from here, not from `output`.
   ScanBlock block;
+  // A sweep's stepped twin over the same region: what the host runs instead when a pass's timing fails.
+  std::optional<ScanBlock> fallback;
 };
 
 struct InjectionResult {

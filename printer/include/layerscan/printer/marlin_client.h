@@ -74,6 +74,11 @@ struct StreamResult {
   std::uint64_t lines_skipped = 0;               // blank and comment-only lines of the input
   std::optional<PositionReport> final_position;  // from the closing M400 + M114
   double duration_s = 0.0;
+  // On the client's clock (SteadyClock below): when the batch's first command first went out, and, with
+  // synchronize, when the closing M400 was acknowledged, i.e. when the firmware's motion had ended. A sweep
+  // places its frames between the two.
+  std::optional<std::chrono::steady_clock::time_point> first_sent_at;
+  std::optional<std::chrono::steady_clock::time_point> settled_at;
 };
 
 struct StreamCallbacks {
@@ -161,6 +166,8 @@ class MarlinClient {
   // M400 then M114 (until two reports agree): the position once every queued move has finished, i.e. the true
   // position for a snapshot.
   PositionReport synchronize_motion();
+  // When the last synchronize_motion()'s M400 was acknowledged (the client's clock); nullopt before the first.
+  std::optional<SteadyClock::time_point> last_settled_at() const { return last_settled_at_; }
 
   // M112 now, bypassing the queue and flow control. Safe to call from any thread.
   void emergency_stop();
@@ -230,6 +237,7 @@ class MarlinClient {
   SerialPort& port_;
   Options options_;
   TimePoint started_;
+  std::optional<TimePoint> last_settled_at_;
   LineSplitter splitter_;
 
   std::vector<CommandRecord> records_;
