@@ -40,6 +40,7 @@ struct ScanEndItem {
   int frames = 0;
   int frames_failed = 0;
   std::string failure;  // the first camera or position problem of the block
+  std::vector<std::string> notes;  // how it was scanned (a sweep's spacing, blur and timing; a stepped re-run)
 };
 
 class InspectionWorker {

@@ -163,10 +163,14 @@ std::string PrintJob::Impl::capture(printer::Camera& camera, const ScanLayer& la
   }
 }
 
-PrintJobResult PrintJob::Impl::conclude(double print_seconds, int layers_printed) {
+PrintJobResult PrintJob::Impl::conclude(double print_seconds, int layers_printed, int rerun,
+                                        const std::string& rerun_why) {
   worker->finish();
   if (!worker->failure().empty() && message.empty()) message = "inspection: " + worker->failure();
   if (!worker->setup_error().empty() && message.empty()) message = "setup: " + worker->setup_error();
+  if (rerun > 0 && message.empty()) {
+    message = std::to_string(rerun) + " sweep" + (rerun == 1 ? " was" : "s were") + " re-run stepped (" + rerun_why + ")";
+  }
   inspect::JobSummary summary;
   summary.message = message;
   summary.print_time_s = print_seconds;
@@ -187,6 +191,7 @@ PrintJobResult PrintJob::Impl::conclude(double print_seconds, int layers_printed
   if (worker->inspector()) result.defect_tracks = worker->inspector()->tracker().tracks();
   result.estimated_print_s = estimate.print_s;
   result.estimated_scan_s = estimate.scan_s;
+  result.sweeps_rerun_stepped = rerun;
   return result;
 }
 

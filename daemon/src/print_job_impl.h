@@ -46,6 +46,7 @@ struct BlockTally {
   bool sweep = false;
   bool sweep_failed = false;
   std::vector<FrameItem> sweep_frames;
+  std::vector<std::string> notes;
 
   void note(const std::string& problem) {
     if (problem.empty()) return;
@@ -54,7 +55,7 @@ struct BlockTally {
   }
   ScanEndItem end() const {
     LAYERSCAN_CHECK(layer.has_value(), "a scan block ends only after it began");
-    return {*layer, seconds_since(started), frames, failed, failure};
+    return {*layer, seconds_since(started), frames, failed, failure, notes};
   }
 };
 
@@ -89,7 +90,8 @@ struct PrintJob::Impl {
   // A frame of `layer` taken with the nozzle at head_mm (machine mm), posed for the worker.
   FrameItem frame_at(const ScanLayer& layer, int step, cv::Mat image, const Eigen::Vector3d& head_mm) const;
   // Waits for the worker, writes the job's report and makes the result; state is where the run ended.
-  PrintJobResult conclude(double print_seconds, int layers_printed);
+  // `rerun`: sweep blocks re-run stepped, and the first one's reason.
+  PrintJobResult conclude(double print_seconds, int layers_printed, int rerun = 0, const std::string& rerun_why = "");
 };
 
 }  // namespace layerscan::daemon

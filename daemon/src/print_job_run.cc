@@ -6,8 +6,10 @@
 
 #include <algorithm>
 #include <string_view>
+#include <utility>
 
 #include "layerscan/common/error.h"
+#include "layerscan/common/text.h"
 #include "layerscan/daemon/job_setup.h"
 #include "layerscan/daemon/sweep_timing.h"
 #include "layerscan/gcode/parser.h"
@@ -87,7 +89,7 @@ class StreamRun {
         job_.state = JobState::kFinished;
       }
     }
-    return job_.conclude(seconds_since(started_), layers_printed_);
+    return job_.conclude(seconds_since(started_), layers_printed_, sweeps_rerun_, first_rerun_why_);
   }
 
  private:
@@ -128,6 +130,7 @@ class StreamRun {
     block_.layer = layer;
     block_.started = Clock::now();
     block_.sweep = gcode::marker_field(marker.line, "method") == std::string_view("sweep");
+    if (rerun_note_) block_.notes.push_back(*std::exchange(rerun_note_, std::nullopt));
     if (!layer.is_reference()) layers_printed_ = layer.index() + 1;
     job_.reached_layer(layer);
   }
@@ -198,8 +201,10 @@ class StreamRun {
     const PassPlacement placed =
         timer_.place(pass->motion, {*synced.first_sent_at, *synced.settled_at}, exposures, camera_.exposure_s());
     if (!placed.ok) return fail_sweep("pass " + std::to_string(pass->index) + ": " + placed.problem);
-    spdlog::debug("{} pass {}: {} frames, {:.2f} mm apart, delay {:.1f} ms, blur {:.3f} mm", block_.layer->label(),
-                  pass->index, placed.frames.size(), placed.median_spacing_mm, placed.delay_s * 1000.0, placed.blur_mm);
+    block_.notes.push_back("sweep pass " + std::to_string(pass->index) + ": " + std::to_string(placed.frames.size()) +
+                           " frames " + format_number(placed.median_spacing_mm, 2) + " mm apart, blur " +
+                           format_number(placed.blur_mm, 3) + " mm, motion " + format_number(placed.delay_s * 1000.0, 0) +
+                           " ms after the command");
     for (const PlacedFrame& at : placed.frames) {
       const Eigen::Vector3d head = pass->from + pass->unit * at.distance_mm;
       FrameItem item = job_.frame_at(*block_.layer, static_cast<int>(block_.sweep_frames.size()),
@@ -249,7 +254,8 @@ class StreamRun {
       job_.worker->push(std::move(nothing));
       return;
     }
-    ++sweeps_rerun_;
+    if (sweeps_rerun_++ == 0) first_rerun_why_ = why;
+    rerun_note_ = "scanned stepped: the sweep was not usable (" + why + ")";
     for (const std::string& line : planned->fallback->lines) {
       if (control_.stop) break;
       run_line(line);
@@ -345,6 +351,8 @@ class StreamRun {
   std::optional<Marker> pending_pass_;  // the sweep marker of the pass under way
   SweepTimer timer_{settings_.injection.plan.sweep, settings_.printer_time_scale};
   int sweeps_rerun_ = 0;
+  std::string first_rerun_why_;
+  std::optional<std::string> rerun_note_;  // for the stepped block that replaces a failed sweep
 };
 
 }  // namespace

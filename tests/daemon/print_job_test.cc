@@ -171,6 +171,40 @@ TEST_CASE("print job: the host's scan blocks are the injected file's, to the mar
   }
 }
 
+TEST_CASE("print job: a sweep without a streaming camera is scanned stepped, and the job says so", "[job][sweep]") {
+  TempFolder work;
+  VirtualRigOptions rig_options = fast_rig("skip:z=2.35-3.05,box=100/106/104/110");
+  rig_options.serve_snapshots = true;  // an HTTP snapshot camera: it cannot stream
+  VirtualRig rig(virtual_profile(), rig_options);
+  REQUIRE_FALSE(rig.camera().streams());
+  PrintJobSettings settings = demo_settings(work / "job", {6, 8});
+  settings.injection.plan.method = gcode::ScanMethod::kSweep;
+  PrintJob job(settings, {});
+  for (const gcode::PlannedScan& scan : job.injection().scans) {
+    INFO(scan.layer.label());
+    CHECK(scan.block.method == gcode::ScanMethod::kSweep);
+    REQUIRE(scan.fallback);
+    CHECK(scan.fallback->method == gcode::ScanMethod::kStepped);
+    CHECK_FALSE(scan.fallback->steps.empty());
+  }
+  JobControl control;
+  const PrintJobResult result = job.run(rig.port(), rig.camera(), control);
+  REQUIRE(result.summary.state == "finished");
+  CHECK(result.sweeps_rerun_stepped == 3);  // the reference and both layers
+  CHECK_THAT(result.summary.message, Catch::Contains("re-run stepped") && Catch::Contains("does not stream"));
+  CHECK(result.layers_scanned == 2);
+  // Scanned stepped, the layers are judged as ever: the missing corner is found on layer 8.
+  const nlohmann::json report = read_json(work / "job/report.json");
+  REQUIRE(report["layers"].size() == 2);
+  for (const auto& layer : report["layers"]) {
+    CHECK_THAT(layer["notes"].dump(), Catch::Contains("scanned stepped"));
+    CHECK(layer["coverage"].get<double>() > 0.5);
+  }
+  CHECK(report["layers"][0]["defects"].empty());
+  REQUIRE(report["layers"][1]["defects"].size() == 1);
+  CHECK(report["layers"][1]["defects"][0]["type"] == "missing_material");
+}
+
 TEST_CASE("print job: missing material is flagged where and when it happens", "[job]") {
   TempFolder work;
   // The base's three top solid layers (z 2.4 .. 3.0) are left out over 4 x 4 mm at x 100..104, y 106..110.

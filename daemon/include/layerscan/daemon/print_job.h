@@ -160,6 +160,7 @@ struct PrintJobResult {
   std::vector<DefectTrack> defect_tracks;
   double estimated_print_s = 0.0;  // the kinematic estimate for the real machine
   double estimated_scan_s = 0.0;
+  int sweeps_rerun_stepped = 0;  // sweep blocks whose timing or camera failed, scanned stepped instead
 };
 
 class PrintJob {
