@@ -145,6 +145,12 @@ void apply_scan_schedule(const std::string& spec, gcode::ScanSchedule& schedule,
   schedule = chosen;
 }
 
+std::string settle_scan_method(gcode::ScanPlanOptions& plan, const printer::Camera& camera) {
+  if (plan.method != gcode::ScanMethod::kSweep || camera.streams()) return "";
+  plan.method = gcode::ScanMethod::kStepped;
+  return camera.describe() + " takes snapshots and does not stream: scanning stepped instead of sweeping";
+}
+
 void apply_scan_method(const std::string& spec, gcode::ScanPlanOptions& plan, const std::string& option) {
   if (spec == "profile") return;
   if (spec == "stepped") {

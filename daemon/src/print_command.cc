@@ -153,6 +153,9 @@ int run_print(const PrintArguments& arguments, bool demo) {
   printer::SerialPort& link = rig ? rig->port() : *port;
   printer::Camera& frames = rig ? rig->camera() : *camera;
   settings.camera_name = frames.describe();
+  if (const std::string decided = settle_scan_method(settings.injection.plan, frames); !decided.empty()) {
+    spdlog::warn("{}", decided);
+  }
 
   ProgressBar progress(demo ? "demo" : "print");
   PrintJobHooks hooks;

@@ -169,7 +169,8 @@ PrintJobResult PrintJob::Impl::conclude(double print_seconds, int layers_printed
   if (!worker->failure().empty() && message.empty()) message = "inspection: " + worker->failure();
   if (!worker->setup_error().empty() && message.empty()) message = "setup: " + worker->setup_error();
   if (rerun > 0 && message.empty()) {
-    message = std::to_string(rerun) + " sweep" + (rerun == 1 ? " was" : "s were") + " re-run stepped (" + rerun_why + ")";
+    message =
+        std::to_string(rerun) + " sweep" + (rerun == 1 ? " was" : "s were") + " re-run stepped (" + rerun_why + ")";
   }
   inspect::JobSummary summary;
   summary.message = message;

@@ -203,8 +203,8 @@ class StreamRun {
     if (!placed.ok) return fail_sweep("pass " + std::to_string(pass->index) + ": " + placed.problem);
     block_.notes.push_back("sweep pass " + std::to_string(pass->index) + ": " + std::to_string(placed.frames.size()) +
                            " frames " + format_number(placed.median_spacing_mm, 2) + " mm apart, blur " +
-                           format_number(placed.blur_mm, 3) + " mm, motion " + format_number(placed.delay_s * 1000.0, 0) +
-                           " ms after the command");
+                           format_number(placed.blur_mm, 3) + " mm, motion " +
+                           format_number(placed.delay_s * 1000.0, 0) + " ms after the command");
     for (const PlacedFrame& at : placed.frames) {
       const Eigen::Vector3d head = pass->from + pass->unit * at.distance_mm;
       FrameItem item = job_.frame_at(*block_.layer, static_cast<int>(block_.sweep_frames.size()),

@@ -65,6 +65,11 @@ class Proxy::Impl {
         stop_(stop),
         out_(options.out) {
     apply_scan_schedule(options.scan, plan_.schedule);
+    if (plan_.method == gcode::ScanMethod::kSweep) {
+      // The proxy takes a snapshot per step as the stream passes; it does not stream the camera.
+      spdlog::warn("proxy: scan_plan.method sweep is not supported between a host and its printer; scanning stepped");
+      plan_.method = gcode::ScanMethod::kStepped;
+    }
     if (plan_.schedule.overhead_budget > 0) {
       throw ConfigError(
           "scan_plan.schedule.overhead_budget (--scan budget): the proxy sees the print as it streams "

@@ -295,6 +295,11 @@ PrintJobSettings Service::Impl::job_settings(const StartRequest& request, const 
   if (!request.for_host) {
     settings.time_scale_note = printer.time_scale_note;
     settings.printer_time_scale = printer.time_scale;
+  } else if (settings.injection.plan.method == gcode::ScanMethod::kSweep) {
+    // The bridge hands the host stepped blocks (moves, M400, M114, a capture per step); passes are not in its API.
+    settings.injection.plan.method = gcode::ScanMethod::kStepped;
+    spdlog::warn(
+        "job {}: the host bridge runs stepped scans; scan_plan.method sweep applies to the daemon's own prints", id);
   }
   if (printer.long_link_timeouts) settings.client.long_command_timeout = std::chrono::milliseconds(600000);
   settings.out_folder = jobs / id;

@@ -8,6 +8,7 @@
 #include "layerscan/common/config.h"
 #include "layerscan/gcode/scan_plan.h"
 #include "layerscan/inspect/deviation.h"
+#include "layerscan/printer/camera.h"
 
 namespace layerscan::daemon {
 
@@ -21,6 +22,10 @@ void apply_scan_schedule(const std::string& spec, gcode::ScanSchedule& schedule,
 
 // How to scan: "stepped", "sweep", or "profile" (the profile's scan_plan.method). Throws ConfigError naming `option`.
 void apply_scan_method(const std::string& spec, gcode::ScanPlanOptions& plan, const std::string& option = "--method");
+
+// Sweeps need a camera that streams: with one that does not (HTTP snapshots, folders) the plan is stepped from
+// the start, rather than every block swept and re-run. Returns what was decided ("" when nothing changed).
+std::string settle_scan_method(gcode::ScanPlanOptions& plan, const printer::Camera& camera);
 
 // Defect thresholds from a profile's "defects" section (or a --defects-config file): every DefectOptions field
 // is optional and range-checked; an unknown field is refused (a typo would silently keep the default).
