@@ -146,6 +146,42 @@ FaultOptions parse_fault_spec(std::string_view spec, FaultOptions faults) {
 }
 
 // ---------------------------------------------------------------------------------------------------------------
+// Motion
+
+AxesPosition position_at(const PlannedMove& move, double t_s) {
+  const double t = std::clamp(t_s, move.start_s, std::max(move.start_s, move.end_s)) - move.start_s;
+  double length = 0.0;
+  for (int axis = 0; axis < 3; ++axis) length += std::pow(axis_value(move.to, axis) - axis_value(move.from, axis), 2);
+  length = std::sqrt(length);
+  if (length < 1e-9) length = std::abs(move.to.e_mm - move.from.e_mm);
+  const double v = move.cruise_speed_mm_s;
+  const double a = move.acceleration_mm_s2;
+  if (!(length > 1e-9) || !(v > 0.0)) return t > 0.0 || move.end_s <= move.start_s ? move.to : move.from;
+  double travelled = 0.0;  // along the path
+  if (a <= 0.0) {
+    travelled = v * t;
+  } else {
+    const double ramp_s = v / a;
+    const double total_s = length / v + ramp_s;
+    if (t < ramp_s) {
+      travelled = 0.5 * a * t * t;
+    } else if (t < total_s - ramp_s) {
+      travelled = 0.5 * v * ramp_s + v * (t - ramp_s);
+    } else {
+      const double left_s = std::max(0.0, total_s - t);
+      travelled = length - 0.5 * a * left_s * left_s;
+    }
+  }
+  const double fraction = std::clamp(travelled / length, 0.0, 1.0);
+  AxesPosition position;
+  for (int axis = 0; axis < 4; ++axis) {
+    axis_value(position, axis) =
+        axis_value(move.from, axis) + (axis_value(move.to, axis) - axis_value(move.from, axis)) * fraction;
+  }
+  return position;
+}
+
+// ---------------------------------------------------------------------------------------------------------------
 // Modal state
 
 namespace {
@@ -207,6 +243,10 @@ void VirtualFirmware::Options::check() const {
   positive("travel_acceleration_mm_s2", travel_acceleration_mm_s2);
   positive("homing_feedrate_mm_s", homing_feedrate_mm_s);
   positive("arc_segment_mm", arc_segment_mm);
+  if (!(first_move_delay_s >= 0.0 && first_move_delay_s <= 1.0)) {
+    throw ConfigError("virtual printer: first_move_delay_ms: must be in [0, 1000]");
+  }
+  if (move_history_size < 1) throw ConfigError("virtual printer: move_history_size: must be >= 1");
   if (command_buffer_size < 1 || command_buffer_size > 64)
     throw ConfigError("virtual printer: command_buffer_size: [1, 64]");
   if (planner_buffer_size < 1 || planner_buffer_size > 256)
@@ -410,14 +450,18 @@ double VirtualFirmware::planner_end_s() const {
 
 int VirtualFirmware::planner_free() const { return options_.planner_buffer_size - static_cast<int>(planner_.size()); }
 
-double VirtualFirmware::move_duration_s(const AxesPosition& from, const AxesPosition& to, double feedrate_mm_s,
-                                        bool travel) const {
+double VirtualFirmware::next_move_start_s() const {
+  const bool idle = planner_end_s() <= now_s_;
+  return idle ? now_s_ + options_.first_move_delay_s : planner_end_s();
+}
+
+bool VirtualFirmware::profile_move(PlannedMove& move, bool travel) const {
   std::array<double, 4> delta{};
-  for (int axis = 0; axis < 4; ++axis) delta[axis] = axis_value(to, axis) - axis_value(from, axis);
+  for (int axis = 0; axis < 4; ++axis) delta[axis] = axis_value(move.to, axis) - axis_value(move.from, axis);
   double length = std::sqrt(delta[0] * delta[0] + delta[1] * delta[1] + delta[2] * delta[2]);
   if (length < 1e-9) length = std::abs(delta[3]);  // an extruder-only move
-  if (length < 1e-9) return 0.0;
-  double speed = feedrate_mm_s * feedrate_percent_ / 100.0;
+  if (length < 1e-9) return false;
+  double speed = move.feedrate_mm_s * feedrate_percent_ / 100.0;
   double acceleration = travel ? options_.travel_acceleration_mm_s2 : options_.print_acceleration_mm_s2;
   for (int axis = 0; axis < 4; ++axis) {
     const double share = std::abs(delta[axis]) / length;
@@ -425,25 +469,63 @@ double VirtualFirmware::move_duration_s(const AxesPosition& from, const AxesPosi
     speed = std::min(speed, options_.max_feedrate_mm_s[axis] / share);
     acceleration = std::min(acceleration, options_.max_acceleration_mm_s2[axis] / share);
   }
-  // Trapezoid from rest to rest (no junction speed carried over: conservative, and simple to reason about).
-  if (length >= speed * speed / acceleration) return length / speed + speed / acceleration;
-  return 2.0 * std::sqrt(length / acceleration);
+  // Trapezoid from rest to rest (no junction speed carried over: conservative, and simple to reason about); a move
+  // too short to reach `speed` peaks at sqrt(length * acceleration). Either way it lasts length / v + v / a.
+  move.cruise_speed_mm_s = std::min(speed, std::sqrt(length * acceleration));
+  move.acceleration_mm_s2 = acceleration;
+  move.end_s = move.start_s + length / move.cruise_speed_mm_s + move.cruise_speed_mm_s / acceleration;
+  return true;
+}
+
+void VirtualFirmware::queue_planned(const PlannedMove& move) {
+  while (!planner_.empty() && planner_.front().end_s <= now_s_) planner_.pop_front();
+  planner_.push_back(move);
+  history_.push_back(move);
+  while (history_.size() > std::max(options_.move_history_size, planner_.size())) history_.pop_front();
+  if (observer_ != nullptr) observer_->on_move(move);
+  // Marlin's get_current_block() stops holding the first block back once 3 moves are queued: the held moves start
+  // now (the observer saw their planned times; only start and end change).
+  const PlannedMove& first = planner_.front();
+  if (planner_.size() >= 3 && first.start_s > now_s_) {
+    const double early_s = first.start_s - now_s_;
+    for (auto moves : {&planner_, &history_}) {
+      for (auto it = moves->end() - static_cast<std::ptrdiff_t>(planner_.size()); it != moves->end(); ++it) {
+        it->start_s -= early_s;
+        it->end_s -= early_s;
+      }
+    }
+  }
+}
+
+void VirtualFirmware::stop_planned_moves() {
+  // The steppers stop with the processor: the running move ends now (where position_at() puts the head), the
+  // ones behind it never run.
+  while (!history_.empty() && history_.back().start_s >= now_s_ && history_.back().end_s > now_s_) {
+    history_.pop_back();
+  }
+  if (!history_.empty() && history_.back().end_s > now_s_) history_.back().end_s = now_s_;
+  planner_.clear();
+}
+
+std::vector<PlannedMove> VirtualFirmware::moves_between(double from_s, double to_s) const {
+  std::vector<PlannedMove> moves;
+  for (const PlannedMove& move : history_) {
+    if (move.end_s >= from_s && move.start_s <= to_s) moves.push_back(move);
+  }
+  return moves;
 }
 
 void VirtualFirmware::plan_move(const AxesPosition& from, const AxesPosition& to, double speed, bool travel,
                                 bool homing) {
-  const double duration = move_duration_s(from, to, speed, travel || homing);
-  if (duration <= 0.0) return;
   PlannedMove move;
   move.from = from;
   move.to = to;
   move.feedrate_mm_s = speed;
-  move.start_s = planner_end_s();
-  move.end_s = move.start_s + duration;
+  move.start_s = next_move_start_s();
   move.homing = homing;
   move.command_index = executed_.size();
-  planner_.push_back(move);
-  if (observer_ != nullptr) observer_->on_move(move);
+  if (!profile_move(move, travel || homing)) return;
+  queue_planned(move);
 }
 
 void VirtualFirmware::execute_move(const std::string& command, bool homing) {
@@ -598,17 +680,17 @@ void VirtualFirmware::plan_firmware_retraction(const gcode::Line& line) {
   AxesPosition from = machine_position();
   AxesPosition to = from;
   to.e_mm += sign * options_.firmware_retract_mm;
-  const double duration = move_duration_s(from, to, options_.max_feedrate_mm_s[3], true);
-  PlannedMove move{
-      from, to, options_.max_feedrate_mm_s[3], planner_end_s(), planner_end_s() + duration, false, executed_.size()};
-  if (planner_free() > 0) {
-    planner_.push_back(move);
-    if (observer_ != nullptr) observer_->on_move(move);
-  }
+  PlannedMove move;
+  move.from = from;
+  move.to = to;
+  move.feedrate_mm_s = options_.max_feedrate_mm_s[3];
+  move.start_s = next_move_start_s();
+  move.command_index = executed_.size();
+  if (profile_move(move, true) && planner_free() > 0) queue_planned(move);
 }
 
 // G28: home after the queued moves, travelling at the homing feedrate back to the endstops; blocks until home.
-bool VirtualFirmware::start_homing(const gcode::Line& line, double dwell_before) {
+bool VirtualFirmware::start_homing(const gcode::Line& line) {
   const AxesPosition from = machine_position();
   AxesPosition to = from;
   const bool all = !line.has('X') && !line.has('Y') && !line.has('Z');
@@ -619,11 +701,19 @@ bool VirtualFirmware::start_homing(const gcode::Line& line, double dwell_before)
       axis_value(to, axis) = 0.0;
     }
   }
-  const double duration = distance / options_.homing_feedrate_mm_s;
-  PlannedMove move{
-      from, to, options_.homing_feedrate_mm_s, dwell_before, dwell_before + duration, true, executed_.size()};
-  planner_.push_back(move);
-  if (observer_ != nullptr) observer_->on_move(move);
+  PlannedMove move;
+  move.from = from;
+  move.to = to;
+  move.feedrate_mm_s = options_.homing_feedrate_mm_s;
+  move.start_s = next_move_start_s();
+  move.end_s = move.start_s + distance / options_.homing_feedrate_mm_s;
+  // The bumps make the path longer than the straight line: position_at() runs the line in the homing time.
+  double length = 0.0;
+  for (int axis = 0; axis < 3; ++axis) length += std::pow(axis_value(to, axis) - axis_value(from, axis), 2);
+  move.cruise_speed_mm_s = std::sqrt(length) / (move.end_s - move.start_s);
+  move.homing = true;
+  move.command_index = executed_.size();
+  queue_planned(move);
   apply_motion(line);
   return block_command(Wait::kHoming, move.end_s);
 }
@@ -646,7 +736,7 @@ bool VirtualFirmware::start_g_command(const gcode::Line& line, const std::string
       plan_firmware_retraction(line);
       return true;
     case 28:
-      return start_homing(line, dwell_before);
+      return start_homing(line);
     case 29:
       return block_command(Wait::kDwell, dwell_before + 20.0);  // probing a mesh takes a while
     case 20:
@@ -961,7 +1051,7 @@ void VirtualFirmware::do_reset() {
   stopped_by_fault_ = true;
   input_.clear();
   queue_.clear();
-  planner_.clear();  // the steppers stop with the processor
+  stop_planned_moves();
   wait_ = Wait::kNone;
   heating_wait_broken_ = false;
   current_started_ = false;
@@ -982,7 +1072,7 @@ void VirtualFirmware::do_halt(const std::string& reason) {
   halted_ = true;
   input_.clear();
   queue_.clear();
-  planner_.clear();
+  stop_planned_moves();
   wait_ = Wait::kNone;
   hotend_target_c_ = bed_target_c_ = 0.0;
   emit("Error:Printer halted. kill() called!");
@@ -1028,6 +1118,8 @@ VirtualFirmware::Options virtual_firmware_options_from_config(const ConfigNode& 
         static_cast<int>(section.integer_in_or("planner_buffer_size", 1, 256, options.planner_buffer_size));
     options.advanced_ok = section.boolean_or("advanced_ok", options.advanced_ok);
     options.busy_interval_s = section.number_in_or("busy_interval_s", 0.01, 60.0, options.busy_interval_s);
+    options.first_move_delay_s =
+        section.number_in_or("first_move_delay_ms", 0.0, 1000.0, options.first_move_delay_s * 1000.0) / 1000.0;
     options.homing_feedrate_mm_s =
         section.number_in_or("homing_feedrate_mm_s", 0.1, 1000.0, options.homing_feedrate_mm_s);
     options.ambient_c = section.number_in_or("ambient_c", -20.0, 60.0, options.ambient_c);
@@ -1138,6 +1230,20 @@ std::string VirtualPrinterRunner::describe_state() const {
   return firmware_.describe_state();
 }
 
+std::chrono::steady_clock::time_point VirtualPrinterRunner::host_time_of(double sim_s) const {
+  return started_ + std::chrono::duration_cast<std::chrono::steady_clock::duration>(
+                        std::chrono::duration<double>(sim_s / options_.speedup));
+}
+
+double VirtualPrinterRunner::sim_time_of(std::chrono::steady_clock::time_point host_time) const {
+  return std::chrono::duration<double>(host_time - started_).count() * options_.speedup;
+}
+
+std::vector<PlannedMove> VirtualPrinterRunner::moves_between(double from_s, double to_s) const {
+  std::lock_guard lock(mutex_);
+  return firmware_.moves_between(from_s, to_s);
+}
+
 std::string VirtualPrinterRunner::failure() const {
   std::lock_guard lock(mutex_);
   return failure_;
@@ -1148,9 +1254,7 @@ void VirtualPrinterRunner::run() {
   // blocking the firmware.
   const int fd = pty_.master_fd();
   ::fcntl(fd, F_SETFL, ::fcntl(fd, F_GETFL) | O_NONBLOCK);
-  using Clock = std::chrono::steady_clock;
-  const auto started = Clock::now();
-  auto simulated_now = [&] { return std::chrono::duration<double>(Clock::now() - started).count() * options_.speedup; };
+  auto simulated_now = [&] { return sim_time_of(std::chrono::steady_clock::now()); };
   std::string pending_output;
   {
     std::lock_guard lock(mutex_);

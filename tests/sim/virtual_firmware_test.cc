@@ -105,7 +105,9 @@ TEST_CASE("firmware stays silent for blank lines and echoes unknown commands", "
 }
 
 TEST_CASE("M400 waits for the simulated motion; feedrate and acceleration limit it", "[printer][firmware]") {
-  Bench bench;
+  VirtualFirmware::Options options;
+  options.first_move_delay_s = 0.0;  // the trapezoid alone (motion_history_test.cc times the first-move delay)
+  Bench bench(options);
   bench.send(0, "M110 N0");
   bench.send(1, "G28", 20.0);
   // 100 mm at 100 mm/s with 500 mm/s^2: 1 s cruise + 0.2 s for the ramps.

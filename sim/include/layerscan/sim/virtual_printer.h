@@ -9,6 +9,7 @@
 
 #include <array>
 #include <atomic>
+#include <chrono>
 #include <cstdint>
 #include <deque>
 #include <filesystem>
@@ -63,15 +64,26 @@ struct AxesPosition {
 // A move as the planner executes it, in machine coordinates (the logical position with the G92 offsets applied;
 // E as logical, which G92 E sets, as in Marlin). G2/G3 arcs are executed (and reported) as chords of at most
 // Options::arc_segment_mm, as Marlin does.
+//
+// Motion: a trapezoid from rest to rest along the straight line from `from` to `to` (the XYZ length; E alone for
+// an extruder-only move): accelerating at acceleration_mm_s2 up to cruise_speed_mm_s, cruising, braking; a move
+// too short to reach its feedrate is a triangle whose peak is cruise_speed_mm_s. Homing runs at constant speed
+// (acceleration_mm_s2 == 0). position_at() reads it.
 struct PlannedMove {
   AxesPosition from;
   AxesPosition to;
-  double feedrate_mm_s = 0.0;  // the cruise speed actually reached
-  double start_s = 0.0;        // simulated time
-  double end_s = 0.0;
+  double feedrate_mm_s = 0.0;       // as commanded (F, or the homing/retraction feedrate)
+  double cruise_speed_mm_s = 0.0;   // the top speed actually reached (feedrate %, axis limits, triangle peak)
+  double acceleration_mm_s2 = 0.0;  // along the path; 0: constant speed from start to end
+  double start_s = 0.0;             // simulated time
+  double end_s = 0.0;               // earlier than the profile's end when a reset or halt stopped the steppers
   bool homing = false;
   std::uint64_t command_index = 0;  // the executed command that caused it
 };
+
+// Where the head is at simulated time t_s during `move` (the trapezoid above); `from` before start_s, and the
+// position reached at end_s after it.
+AxesPosition position_at(const PlannedMove& move, double t_s);
 
 struct ExecutedCommand {
   std::uint64_t index = 0;               // 1-based, in execution order
@@ -100,6 +112,11 @@ class VirtualFirmware {
     double homing_feedrate_mm_s = 50.0;
     double firmware_retract_mm = 5.0;  // G10/G11
     double arc_segment_mm = 1.0;       // G2/G3 run as chords this long at most (Marlin's MM_PER_ARC_SEGMENT)
+    // A move planned while the planner is idle starts this much later (simulated seconds), as in Marlin: its
+    // planner holds the first block of an empty queue for BLOCK_DELAY_FOR_1ST_MOVE (100 ms) so that more moves can
+    // join it, and delivers it at once when 3 moves are queued (planner.cpp, delay_before_delivering).
+    double first_move_delay_s = 0.1;
+    std::size_t move_history_size = 4096;  // planned moves kept for moves_between() (the oldest are dropped)
     // Protocol (Marlin defaults).
     int command_buffer_size = 4;   // BUFSIZE
     int planner_buffer_size = 16;  // BLOCK_BUFFER_SIZE
@@ -136,6 +153,9 @@ class VirtualFirmware {
   void set_executed_log(std::ostream* stream) { executed_log_ = stream; }
 
   const std::vector<ExecutedCommand>& executed() const { return executed_; }
+  // The planned moves (the last move_history_size) that run at some time in [from_s, to_s], oldest first; with
+  // position_at() they give the head's position at any simulated time they cover.
+  std::vector<PlannedMove> moves_between(double from_s, double to_s) const;
   // What the emergency parser acted on as it arrived (M108, M112), ahead of the queue; time_s is when.
   const std::vector<ExecutedCommand>& emergency_commands() const { return emergency_commands_; }
   // True while a planned move is still running at the current simulated time (the head is moving).
@@ -188,7 +208,7 @@ class VirtualFirmware {
   bool start_g_command(const gcode::Line& line, const std::string& command, double dwell_before);
   bool start_m_command(const gcode::Line& line, const std::string& command, double dwell_before);
   void plan_firmware_retraction(const gcode::Line& line);
-  bool start_homing(const gcode::Line& line, double dwell_before);
+  bool start_homing(const gcode::Line& line);
   bool start_temperature_command(const gcode::Line& line);
   void answer_query(const gcode::Line& line);
   void apply_motion_setting(const gcode::Line& line);
@@ -205,7 +225,11 @@ class VirtualFirmware {
   std::string position_report() const;
   double planner_end_s() const;
   int planner_free() const;
-  double move_duration_s(const AxesPosition& from, const AxesPosition& to, double feedrate_mm_s, bool travel) const;
+  // The move's trapezoid (cruise speed, acceleration) and end time, timed from start_s; false for a null move.
+  bool profile_move(PlannedMove& move, bool travel) const;
+  double next_move_start_s() const;             // planner_end_s(), plus the first-move delay when the planner is idle
+  void queue_planned(const PlannedMove& move);  // into the planner and the history; tells the observer
+  void stop_planned_moves();                    // a reset or halt: the moves end now, where the head is
   bool chance(double rate) { return rate > 0.0 && uniform_(random_) < rate; }
   std::string corrupt(std::string line);
   void apply_motion(const gcode::Line& line, bool as_line = false);  // as_line: an arc taken to its end point
@@ -229,6 +253,7 @@ class VirtualFirmware {
   // fed the commands that change them, as Marlin's parser does. Software endstops are applied here.
   gcode::Machine motion_;
   std::deque<PlannedMove> planner_;
+  std::deque<PlannedMove> history_;  // the last move_history_size planned moves, the planner's at its end
   bool homed_ = false;
   double feedrate_percent_ = 100.0;
 
@@ -276,6 +301,13 @@ class VirtualPrinterRunner {
 
   const std::string& slave_path() const { return pty_.slave_path(); }
   void stop();
+  double speedup() const { return options_.speedup; }
+  // Simulated time runs from the runner's start at `speedup` times the host's steady clock: the two clocks
+  // mapped onto each other (exact inverses of each other).
+  std::chrono::steady_clock::time_point host_time_of(double sim_s) const;
+  double sim_time_of(std::chrono::steady_clock::time_point host_time) const;
+  // VirtualFirmware::moves_between() under the lock.
+  std::vector<PlannedMove> moves_between(double from_s, double to_s) const;
   // A consistent copy taken under the runner's lock.
   std::vector<ExecutedCommand> executed() const;
   VirtualFirmware::Statistics statistics() const;
@@ -293,6 +325,7 @@ class VirtualPrinterRunner {
   void run();
 
   Options options_;
+  const std::chrono::steady_clock::time_point started_ = std::chrono::steady_clock::now();  // simulated time 0
   printer::Pty pty_;
   std::ofstream executed_log_;
   mutable std::mutex mutex_;
