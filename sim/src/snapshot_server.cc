@@ -2,6 +2,9 @@
 
 #include <httplib.h>
 
+#include <chrono>
+#include <thread>
+
 #include "layerscan/common/error.h"
 #include "layerscan/common/image_codec.h"
 
@@ -34,6 +37,8 @@ SnapshotServer::SnapshotServer(printer::Camera& camera, const std::string& host,
   port_ = port == 0 ? server_->bind_to_any_port(host_) : (server_->bind_to_port(host_, port) ? port : -1);
   if (port_ <= 0) throw CameraError("snapshot server: cannot bind " + host_ + ":" + std::to_string(port));
   thread_ = std::thread([this] { server_->listen_after_bind(); });
+  // httplib's stop() is a no-op before the listen loop runs: a server destroyed at once would never stop.
+  for (int i = 0; i < 5000 && !server_->is_running(); ++i) std::this_thread::sleep_for(std::chrono::milliseconds(1));
 }
 
 SnapshotServer::~SnapshotServer() {
