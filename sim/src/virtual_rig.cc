@@ -26,6 +26,10 @@ VirtualRig::VirtualRig(const ConfigNode& profile, const VirtualRigOptions& optio
 
   VirtualPrinterRunner::Options runner;
   runner.firmware = virtual_firmware_options_from_config(profile);
+  if (options.first_move_delay_ms) {
+    runner.firmware.first_move_delay_s = *options.first_move_delay_ms / 1000.0;
+    runner.firmware.check();
+  }
   if (!options.faults.empty()) runner.firmware.faults = parse_fault_spec(options.faults, runner.firmware.faults);
   if (options.seed) runner.firmware.faults.seed = *options.seed;
   runner.speedup = speedup_;
@@ -38,8 +42,9 @@ VirtualRig::VirtualRig(const ConfigNode& profile, const VirtualRigOptions& optio
   camera.width_px = scanner_->options().camera.width_px;
   camera.height_px = scanner_->options().camera.height_px;
   if (!options.capture_log.empty()) capture_log_ = std::make_unique<CaptureLog>(options.capture_log);
-  virtual_camera_ = printer::open_camera(
-      "virtual", camera, [this] { return render_frame(*scanner_, *deposition_, *runner_, capture_log_.get()); });
+  virtual_camera_ = std::make_unique<VirtualStreamCamera>(
+      *scanner_, *deposition_, *runner_, options.stream.value_or(VirtualStreamOptions::from_config(profile)),
+      capture_log_.get());
   if (options.serve_snapshots) {
     server_ = std::make_unique<SnapshotServer>(*virtual_camera_);
     camera_ = printer::open_camera(server_->snapshot_url(), camera);

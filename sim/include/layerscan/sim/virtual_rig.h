@@ -17,6 +17,7 @@
 #include "layerscan/sim/snapshot_server.h"
 #include "layerscan/sim/virtual_printer.h"
 #include "layerscan/sim/virtual_scanner.h"
+#include "layerscan/sim/virtual_stream_camera.h"
 
 namespace layerscan::sim {
 
@@ -29,6 +30,9 @@ struct VirtualRigOptions {
   bool serve_snapshots = false;   // the camera is the HTTP snapshot URL of the scanner (exercises that path)
   std::filesystem::path executed_log;
   std::filesystem::path capture_log;  // one JSON line per frame (CaptureLog); empty: none
+  // Over the profile's virtual_printer.first_move_delay_ms and virtual_printer.scanner's stream fields.
+  std::optional<double> first_move_delay_ms;
+  std::optional<VirtualStreamOptions> stream;
 };
 
 // Link settings for the virtual printer at a high speed-up with protocol faults on (the printer-link soak's):
@@ -43,10 +47,12 @@ class VirtualRig {
   VirtualRig& operator=(const VirtualRig&) = delete;
 
   printer::SerialPort& port() { return *port_; }
+  // The streaming virtual camera, or with serve_snapshots the HTTP snapshot camera in front of it (no stream).
   printer::Camera& camera() { return camera_ ? *camera_ : *virtual_camera_; }
+  VirtualStreamCamera& stream_camera() { return *virtual_camera_; }  // the one behind camera(), whatever serves it
   const DepositionModel& deposition() const { return *deposition_; }
   const DepositionModel* clean_deposition() const { return clean_.get(); }
-  VirtualPrinterRunner& printer() { return *runner_; }
+  VirtualPrinterRunner& printer() { return *runner_; }  // also the sim/host clock mapping (host_time_of)
   double speedup() const { return speedup_; }
   std::string describe() const;  // "virtual printer on /dev/pts/3 (speed-up 300x)"
 
@@ -59,7 +65,7 @@ class VirtualRig {
   std::unique_ptr<CaptureLog> capture_log_;
   std::unique_ptr<VirtualPrinterRunner> runner_;
   std::unique_ptr<printer::SerialPort> port_;
-  std::unique_ptr<printer::Camera> virtual_camera_;
+  std::unique_ptr<VirtualStreamCamera> virtual_camera_;
   std::unique_ptr<SnapshotServer> server_;
   std::unique_ptr<printer::Camera> camera_;
 };
