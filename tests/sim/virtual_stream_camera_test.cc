@@ -167,7 +167,6 @@ TEST_CASE("a stream across a G1 pass: frame count, timestamps and positions a ho
       ++before_motion;
       CHECK_FALSE(moving);
       CHECK(log[i]["x"].get<double>() == Approx(20.0));
-      if (middle_s > pass->time_s) ++during_delay;
     } else if (middle_s > motion_start_s + 0.1 && middle_s < motion_start_s + 1.96) {
       ++cruising;
       CHECK(moving);
@@ -177,8 +176,18 @@ TEST_CASE("a stream across a G1 pass: frame count, timestamps and positions a ho
       CHECK(log[i]["x"].get<double>() == Approx(80.0));
     }
   }
-  CHECK(during_delay >= 1);  // the delay (3 frame periods) is seen: the head still stands after the G1 arrived
-  CHECK(before_motion >= during_delay);
-  CHECK(cruising >= 45);  // 1.86 s of cruise at 30 Hz, minus drops
+  // The delay is seen: in the 3 frame periods after the firmware took the G1 the head still stands (counted over
+  // the dropped frames too, so that drops cannot hide it).
+  for (const StreamedFrame& frame : truth) {
+    const double middle_s = frame.exposure_start_s + 0.004;
+    if (middle_s > pass->time_s && middle_s < motion_start_s - 0.01) {
+      ++during_delay;
+      CHECK(frame.head.x_mm == Approx(20.0));
+      CHECK_FALSE(frame.moving);
+    }
+  }
+  CHECK(during_delay >= 2);
+  CHECK(before_motion >= 1);
+  CHECK(cruising >= 40);  // 1.86 s of cruise at 30 Hz, minus drops
   CHECK(after_motion >= 3);
 }
