@@ -15,6 +15,7 @@
 #include "layerscan/sim/deposition.h"
 #include "layerscan/sim/virtual_printer.h"
 #include "layerscan/sim/virtual_scanner.h"
+#include "layerscan/sim/virtual_stream_camera.h"
 
 namespace layerscan::daemon {
 
@@ -76,6 +77,7 @@ std::vector<std::string> check_profile(const ConfigNode& root) {
     sim::virtual_firmware_options_from_config(root);
     sim::DepositionOptions::from_config(root);
     sim::VirtualScannerOptions::from_config(root);
+    sim::VirtualStreamOptions::from_config(root);
   }
   for (std::string& warning : root.take_unread_keys()) warnings.push_back(std::move(warning));
   return warnings;
