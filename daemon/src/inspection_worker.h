@@ -39,7 +39,7 @@ struct ScanEndItem {
   double scan_seconds = 0.0;
   int frames = 0;
   int frames_failed = 0;
-  std::string failure;  // the first camera or position problem of the block
+  std::string failure;             // the first camera or position problem of the block
   std::vector<std::string> notes;  // how it was scanned (a sweep's spacing, blur and timing; a stepped re-run)
 };
 

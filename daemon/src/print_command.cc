@@ -136,7 +136,7 @@ int run_print(const PrintArguments& arguments, bool demo) {
     options.serve_snapshots = arguments.serve_snapshots || arguments.camera.rfind("http", 0) == 0;
     rig = std::make_unique<sim::VirtualRig>(profile, options);
     settings.printer_name = rig->describe();
-    settings.printer_time_scale = rig->speedup();
+    settings.printer_time_scale = rig->sweep_speedup();
     // At a speed-up the printer's seconds pass quickly: the link's timeouts must not be shorter than its work.
     settings.client.long_command_timeout = std::chrono::milliseconds(600000);
   } else {

@@ -92,7 +92,8 @@ PrinterAccess printer_access(const ServeArguments& arguments, const ConfigNode& 
     access.port_name = "VIRTUAL";
     access.is_virtual = true;
     access.long_link_timeouts = true;
-    access.time_scale = speedup;
+    const double streaming = profile["virtual_printer"]["scanner"].number_or("stream_speedup", 0.0);
+    access.time_scale = streaming > 0.0 ? streaming : speedup;
     if (speedup > 1.0) {
       access.time_scale_note =
           "virtual printer at " + std::to_string(static_cast<int>(speedup)) + "x speed-up: wall times are compressed";

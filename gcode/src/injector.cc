@@ -15,6 +15,37 @@ namespace {
 
 std::string at_line(std::size_t line) { return "line " + std::to_string(line) + ": "; }
 
+// What no block may be injected into: a file already injected, lines a firmware would misread, moves off the
+// machine, no layers. Throws GcodeError naming the first such line.
+void refuse_unsafe(const PrintAnalysis& print, const InjectionOptions& options) {
+  if (print.first_layerscan_line > 0) {
+    throw GcodeError(at_line(print.first_layerscan_line) +
+                     "the file already contains @layerscan blocks; refusing to inject twice");
+  }
+  if (print.first_over_long_line > 0) {
+    throw GcodeError(at_line(print.first_over_long_line) + "over-long line (" + std::to_string(print.over_long_bytes) +
+                     " bytes, at most " + std::to_string(options.analysis.parse.max_line_bytes) +
+                     "): not G-code a firmware reads; refusing to inject");
+  }
+  if (print.first_non_finite_line > 0) {
+    throw GcodeError(at_line(print.first_non_finite_line) + "\"" + print.non_finite_word +
+                     "\" is not a finite number (NaN or Inf), which a firmware would execute; refusing to inject");
+  }
+  if (print.out_of_bounds_count > 0) {
+    std::string message = "moves outside the machine";
+    for (const Warning& warning : print.warnings) {
+      if (warning.kind == Warning::Kind::kOutOfBounds) {
+        message = warning.message;
+        break;
+      }
+    }
+    throw GcodeError(at_line(print.first_out_of_bounds_line) + message + " (" +
+                     std::to_string(print.out_of_bounds_count) + " such moves); refusing to inject");
+  }
+  // After the bounds check: a refused arc extrudes nothing, and its line is the better message.
+  if (print.layers.empty()) throw GcodeError("no layers found (no slicer markers and no extrusion)");
+}
+
 }  // namespace
 
 std::string InjectionResult::summary() const {
@@ -56,32 +87,7 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
   analysis_options.keep_segments = false;
   result.analysis = analyze_print(text, profile, analysis_options);
   const PrintAnalysis& print = result.analysis;
-  if (print.first_layerscan_line > 0) {
-    throw GcodeError(at_line(print.first_layerscan_line) +
-                     "the file already contains @layerscan blocks; refusing to inject twice");
-  }
-  if (print.first_over_long_line > 0) {
-    throw GcodeError(at_line(print.first_over_long_line) + "over-long line (" + std::to_string(print.over_long_bytes) +
-                     " bytes, at most " + std::to_string(options.analysis.parse.max_line_bytes) +
-                     "): not G-code a firmware reads; refusing to inject");
-  }
-  if (print.first_non_finite_line > 0) {
-    throw GcodeError(at_line(print.first_non_finite_line) + "\"" + print.non_finite_word +
-                     "\" is not a finite number (NaN or Inf), which a firmware would execute; refusing to inject");
-  }
-  if (print.out_of_bounds_count > 0) {
-    std::string message = "moves outside the machine";
-    for (const Warning& warning : print.warnings) {
-      if (warning.kind == Warning::Kind::kOutOfBounds) {
-        message = warning.message;
-        break;
-      }
-    }
-    throw GcodeError(at_line(print.first_out_of_bounds_line) + message + " (" +
-                     std::to_string(print.out_of_bounds_count) + " such moves); refusing to inject");
-  }
-  // After the bounds check: a refused arc extrudes nothing, and its line is the better message.
-  if (print.layers.empty()) throw GcodeError("no layers found (no slicer markers and no extrusion)");
+  refuse_unsafe(print, options);
 
   // Which layers, and where their blocks go: a layer's scan precedes the next layer's first line.
   struct Request {

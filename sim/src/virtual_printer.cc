@@ -1158,6 +1158,7 @@ VirtualPrinterRunner::VirtualPrinterRunner(Options options, FirmwareObserver* ob
   if (!(options_.speedup > 0.0) || !std::isfinite(options_.speedup)) {
     throw ConfigError("virtual printer: speedup must be a positive number");
   }
+  speedup_ = options_.speedup;
   if (!options_.executed_log_path.empty()) {
     executed_log_.open(options_.executed_log_path, std::ios::out | std::ios::trunc);
     if (!executed_log_) throw FileError(options_.executed_log_path.string() + ": cannot write the executed log");
@@ -1231,12 +1232,28 @@ std::string VirtualPrinterRunner::describe_state() const {
 }
 
 std::chrono::steady_clock::time_point VirtualPrinterRunner::host_time_of(double sim_s) const {
-  return started_ + std::chrono::duration_cast<std::chrono::steady_clock::duration>(
-                        std::chrono::duration<double>(sim_s / options_.speedup));
+  std::lock_guard lock(clock_mutex_);
+  return anchor_host_ + std::chrono::duration_cast<std::chrono::steady_clock::duration>(
+                            std::chrono::duration<double>((sim_s - anchor_sim_) / speedup_));
 }
 
 double VirtualPrinterRunner::sim_time_of(std::chrono::steady_clock::time_point host_time) const {
-  return std::chrono::duration<double>(host_time - started_).count() * options_.speedup;
+  std::lock_guard lock(clock_mutex_);
+  return anchor_sim_ + std::chrono::duration<double>(host_time - anchor_host_).count() * speedup_;
+}
+
+double VirtualPrinterRunner::speedup() const {
+  std::lock_guard lock(clock_mutex_);
+  return speedup_;
+}
+
+void VirtualPrinterRunner::set_speedup(double speedup) {
+  if (!(speedup > 0.0) || !std::isfinite(speedup)) throw ConfigError("virtual printer: speedup must be positive");
+  const auto now = std::chrono::steady_clock::now();
+  std::lock_guard lock(clock_mutex_);
+  anchor_sim_ += std::chrono::duration<double>(now - anchor_host_).count() * speedup_;
+  anchor_host_ = now;
+  speedup_ = speedup;
 }
 
 std::vector<PlannedMove> VirtualPrinterRunner::moves_between(double from_s, double to_s) const {
@@ -1268,10 +1285,15 @@ void VirtualPrinterRunner::run() {
       {
         std::lock_guard lock(mutex_);
         const double next = firmware_.next_event_s();
-        if (std::isfinite(next)) wait_ms = std::clamp((next - simulated_now()) / options_.speedup * 1000.0, 0.0, 20.0);
+        if (std::isfinite(next)) wait_ms = std::clamp((next - simulated_now()) / speedup() * 1000.0, 0.0, 20.0);
       }
       pollfd descriptor{fd, static_cast<short>(POLLIN | (pending_output.empty() ? 0 : POLLOUT)), 0};
-      const int ready = ::poll(&descriptor, 1, static_cast<int>(std::ceil(wait_ms)));
+      // ppoll, not poll: poll's whole milliseconds would make the firmware's next event (a move's end, the ok
+      // of an M400 after it) up to 1 ms of wall time late, i.e. speed-up ms of simulated time, and a sweep's frames
+      // are placed on the motion by that ok.
+      const long long wait_ns = static_cast<long long>(wait_ms * 1e6);
+      const timespec timeout{static_cast<time_t>(wait_ns / 1000000000LL), static_cast<long>(wait_ns % 1000000000LL)};
+      const int ready = ::ppoll(&descriptor, 1, &timeout, nullptr);
       std::string received;
       if (ready > 0 && (descriptor.revents & POLLIN)) {
         const ssize_t count = ::read(fd, buffer, sizeof buffer);

@@ -34,6 +34,7 @@ std::string VirtualStreamOptions::check() const {
   if (!(timestamp_jitter_ms >= 0.0 && timestamp_jitter_ms <= 1000.0)) return "timestamp_jitter_ms must be in [0, 1000]";
   if (!(drop_rate >= 0.0 && drop_rate < 1.0)) return "drop_rate must be in [0, 1)";
   if (blur_samples < 1 || blur_samples > 32) return "blur_samples must be in [1, 32]";
+  if (!(speedup >= 0.0 && std::isfinite(speedup))) return "stream_speedup must not be negative (0: unchanged)";
   return {};
 }
 
@@ -45,6 +46,7 @@ VirtualStreamOptions VirtualStreamOptions::from_config(const ConfigNode& root) {
   options.timestamp_jitter_ms = section.number_in_or("timestamp_jitter_ms", 0.0, 1000.0, options.timestamp_jitter_ms);
   options.drop_rate = section.number_in_or("drop_rate", 0.0, 0.99, options.drop_rate);
   options.blur_samples = static_cast<int>(section.integer_in_or("blur_samples", 1, 32, options.blur_samples));
+  options.speedup = section.number_in_or("stream_speedup", 0.0, 100000.0, options.speedup);
   options.seed = static_cast<std::uint64_t>(
       section.integer_in_or("seed", 0, std::numeric_limits<long long>::max(), static_cast<long long>(options.seed)));
   if (const std::string problem = options.check(); !problem.empty()) {
@@ -54,8 +56,7 @@ VirtualStreamOptions VirtualStreamOptions::from_config(const ConfigNode& root) {
 }
 
 VirtualStreamCamera::VirtualStreamCamera(VirtualScanner& scanner, const DepositionModel& deposition,
-                                         const VirtualPrinterRunner& runner, VirtualStreamOptions options,
-                                         CaptureLog* log)
+                                         VirtualPrinterRunner& runner, VirtualStreamOptions options, CaptureLog* log)
     : scanner_(scanner), deposition_(deposition), runner_(runner), options_(options), log_(log) {
   if (const std::string problem = options_.check(); !problem.empty()) {
     throw ConfigError("virtual stream camera: " + problem);
@@ -77,7 +78,11 @@ printer::Snapshot VirtualStreamCamera::capture() {
 
 void VirtualStreamCamera::start_stream() {
   std::lock_guard lock(mutex_);
-  stream_started_ = Clock::now();
+  if (options_.speedup > 0.0) {
+    print_speedup_ = runner_.speedup();
+    runner_.set_speedup(options_.speedup);
+  }
+  stream_started_s_ = runner_.sim_time_of(Clock::now());
 }
 
 std::vector<StreamedFrame> VirtualStreamCamera::last_stream() const {
@@ -131,15 +136,14 @@ cv::Mat VirtualStreamCamera::render_exposure(const std::vector<PlannedMove>& mov
 }
 
 std::vector<printer::Snapshot> VirtualStreamCamera::stop_stream() {
-  const Clock::time_point stopped = Clock::now();
-  std::optional<Clock::time_point> started;
+  const double to_s = runner_.sim_time_of(Clock::now());
+  std::optional<double> started_s;
   {
     std::lock_guard lock(mutex_);
-    started = std::exchange(stream_started_, std::nullopt);
+    started_s = std::exchange(stream_started_s_, std::nullopt);
   }
-  if (!started) throw CameraError("virtual stream camera: stop_stream() without start_stream()");
-  const double from_s = runner_.sim_time_of(*started);
-  const double to_s = runner_.sim_time_of(stopped);
+  if (!started_s) throw CameraError("virtual stream camera: stop_stream() without start_stream()");
+  const double from_s = *started_s;
   // Every move up to the end of the last exposure, the ones before the stream included (the head may stand still
   // at the end of one), oldest first.
   const std::vector<PlannedMove> moves =
@@ -148,12 +152,24 @@ std::vector<printer::Snapshot> VirtualStreamCamera::stop_stream() {
   const auto first_frame = static_cast<long long>(std::ceil((from_s - phase_s_) / period_s));
   const auto last_frame = static_cast<long long>(std::floor((to_s - phase_s_) / period_s));
 
+  // The frames' host times map at the streaming speed-up; the print goes on at its own while they are rendered.
+  std::vector<std::pair<Clock::time_point, Clock::time_point>> host_times;  // exposed, captured (jitter included)
+  for (long long k = first_frame; k <= last_frame; ++k) {
+    std::mt19937_64 random = frame_random(options_.seed, k);
+    std::uniform_real_distribution<double> uniform(0.0, 1.0);
+    const double jitter_s = (2.0 * uniform(random) - 1.0) * options_.timestamp_jitter_ms / 1000.0;
+    const double start_s = phase_s_ + static_cast<double>(k) * period_s + jitter_s;
+    host_times.emplace_back(runner_.host_time_of(start_s),
+                            runner_.host_time_of(start_s + options_.exposure_ms / 1000.0));
+  }
+  if (options_.speedup > 0.0) runner_.set_speedup(print_speedup_);
+
   std::vector<printer::Snapshot> snapshots;
   std::vector<StreamedFrame> frames;
   for (long long k = first_frame; k <= last_frame; ++k) {
     std::mt19937_64 random = frame_random(options_.seed, k);
     std::uniform_real_distribution<double> uniform(0.0, 1.0);
-    const double jitter_s = (2.0 * uniform(random) - 1.0) * options_.timestamp_jitter_ms / 1000.0;
+    uniform(random);  // the jitter, drawn above: the frame's draws stay in their order
     StreamedFrame frame;
     frame.exposure_start_s = phase_s_ + static_cast<double>(k) * period_s;
     frame.dropped = uniform(random) < options_.drop_rate;
@@ -170,8 +186,8 @@ std::vector<printer::Snapshot> VirtualStreamCamera::stop_stream() {
     printer::Snapshot snapshot;
     snapshot.image = render_exposure(moves, frame.exposure_start_s, frame, command);
     if (snapshot.image.empty()) throw CameraError("virtual stream camera: the renderer produced no frame");
-    snapshot.exposed_at = runner_.host_time_of(frame.exposure_start_s + jitter_s);
-    snapshot.captured_at = runner_.host_time_of(frame.exposure_start_s + jitter_s + options_.exposure_ms / 1000.0);
+    snapshot.exposed_at = host_times[static_cast<std::size_t>(k - first_frame)].first;
+    snapshot.captured_at = host_times[static_cast<std::size_t>(k - first_frame)].second;
     snapshot.sequence = frame.sequence;
     snapshot.origin = "virtual stream";
     if (log_ != nullptr) log_->record(frame.head, frame.moving, static_cast<std::size_t>(command));

@@ -5,12 +5,14 @@
 #include <catch2/catch.hpp>
 #include <fstream>
 #include <nlohmann/json.hpp>
+#include <opencv2/imgcodecs.hpp>
 #include <sstream>
 
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
 #include "layerscan/sim/virtual_rig.h"
+#include "layerscan/sim/virtual_stream_camera.h"
 #include "stl_builder.h"
 #include "temp_folder.h"
 
@@ -203,6 +205,92 @@ TEST_CASE("print job: a sweep without a streaming camera is scanned stepped, and
   CHECK(report["layers"][0]["defects"].empty());
   REQUIRE(report["layers"][1]["defects"].size() == 1);
   CHECK(report["layers"][1]["defects"][0]["type"] == "missing_material");
+}
+
+// The acceptance of issue 17's sweep geometry: with a first-move delay the scanner does not know (Marlin's is
+// 100 ms; here 20 and 120 ms) and +-2 ms of timestamp jitter, the swept surface of the demo part reads what the
+// stepped scan reads on its solid surfaces. The print runs at 2000x, the passes at 2x: the virtual printer's
+// timing is only as fine as its thread's wake-ups, and on a loaded machine (the suite runs two tests at once) a
+// few milliseconds late is, at the profile's stream_speedup of 10, enough to fail a pass's timing check.
+TEST_CASE("print job: a swept layer reads the stepped scan's heights on solid surfaces", "[job][sweep]") {
+  TempFolder work;
+  const std::vector<int> layers{9, 19};  // the base's top (z 3.0) and the tower's (z 6.0)
+  VirtualRig stepped_rig(virtual_profile(), fast_rig());
+  PrintJob stepped(demo_settings(work / "stepped", layers), {});
+  JobControl control;
+  REQUIRE(stepped.run(stepped_rig.port(), stepped_rig.camera(), control).summary.state == "finished");
+  for (double delay_ms : {20.0, 120.0}) {
+    INFO("first-move delay " << delay_ms << " ms");
+    VirtualRigOptions options = fast_rig();
+    options.first_move_delay_ms = delay_ms;
+    VirtualStreamOptions stream = VirtualStreamOptions::from_config(virtual_profile());
+    stream.timestamp_jitter_ms = 2.0;
+    stream.speedup = 2.0;
+    options.stream = stream;
+    VirtualRig rig(virtual_profile(), options);
+    const std::string name = "sweep" + std::to_string(static_cast<int>(delay_ms));
+    PrintJobSettings settings = demo_settings(work / name, layers);
+    settings.injection.plan.method = gcode::ScanMethod::kSweep;
+    settings.printer_time_scale = rig.sweep_speedup();
+    PrintJob job(settings, {});
+    const PrintJobResult result = job.run(rig.port(), rig.camera(), control);
+    INFO(result.summary.message);
+    REQUIRE(result.summary.state == "finished");
+    CHECK(result.sweeps_rerun_stepped == 0);
+    // Not asserted: no defect. At 1 mm spacing the profiles fall at another phase against the part's edges on
+    // every layer, and the edge checks, tuned on the stepped scan's fixed grid, sometimes flag them (issue 17's
+    // note, bench/README.md "Continuous sweeps").
+    for (const char* layer : {"0009", "0019"}) {
+      INFO("layer " << layer);
+      const nlohmann::json record = read_json(work / name / "layers" / layer / "layer.json");
+      CHECK_THAT(record["notes"].dump(), Catch::Contains("sweep pass 0"));
+      const cv::Mat1f swept =
+          cv::imread((work / name / "layers" / layer / "measured.tiff").string(), cv::IMREAD_UNCHANGED);
+      const cv::Mat1f steps =
+          cv::imread((work / "stepped/layers" / layer / "measured.tiff").string(), cv::IMREAD_UNCHANGED);
+      REQUIRE(swept.size() == steps.size());
+      // Solid surfaces: cells whose 5 x 5 neighbourhood in the stepped map is measured and flat (edges excluded).
+      std::vector<float> differences;
+      for (int row = 2; row + 2 < steps.rows; ++row) {
+        for (int column = 2; column + 2 < steps.cols; ++column) {
+          float low = 1e9f, high = -1e9f;
+          for (int dr = -2; dr <= 2; ++dr) {
+            for (int dc = -2; dc <= 2; ++dc) {
+              const float h = steps(row + dr, column + dc);
+              low = std::isfinite(h) ? std::min(low, h) : -1e9f;  // an unmeasured neighbour: not a solid surface
+              high = std::max(high, h);
+            }
+          }
+          if (!(high - low < 0.05f) || low < 1.0f || !std::isfinite(swept(row, column))) continue;
+          differences.push_back(std::abs(swept(row, column) - steps(row, column)));
+        }
+      }
+      REQUIRE(differences.size() > 100);
+      std::sort(differences.begin(), differences.end());
+      CHECK(differences[differences.size() / 2] <= 0.01);
+      CHECK(differences[differences.size() * 9 / 10] <=
+            0.05);  // bead ridges sampled at other places: 95 % are within 0.06
+    }
+  }
+}
+
+TEST_CASE("print job: a sweep whose timing check fails is scanned stepped instead", "[job][sweep]") {
+  TempFolder work;
+  VirtualRig rig(virtual_profile(), fast_rig());  // Marlin's 100 ms first-move delay
+  PrintJobSettings settings = demo_settings(work / "job", {9});
+  settings.injection.plan.method = gcode::ScanMethod::kSweep;
+  settings.injection.plan.sweep.max_motion_delay_s = 0.01;  // shorter than the firmware's delay: every pass fails
+  settings.printer_time_scale = rig.sweep_speedup();
+  PrintJob job(settings, {});
+  JobControl control;
+  const PrintJobResult result = job.run(rig.port(), rig.camera(), control);
+  REQUIRE(result.summary.state == "finished");
+  CHECK(result.sweeps_rerun_stepped == 2);  // the reference and layer 9
+  CHECK(result.layers_scanned == 1);
+  CHECK(result.defects == 0);
+  const nlohmann::json record = read_json(work / "job/layers/0009/layer.json");
+  CHECK_THAT(record["notes"].dump(), Catch::Contains("scanned stepped") && Catch::Contains("longer than its motion"));
+  CHECK(record["coverage"].get<double>() > 0.8);
 }
 
 TEST_CASE("print job: missing material is flagged where and when it happens", "[job]") {

@@ -1,8 +1,16 @@
 #include "layerscan/daemon/sweep_timing.h"
 
+#include <algorithm>
 #include <catch2/catch.hpp>
 #include <chrono>
+#include <cmath>
+#include <string>
 #include <vector>
+
+#include "layerscan/common/config.h"
+#include "layerscan/printer/marlin_client.h"
+#include "layerscan/sim/virtual_rig.h"
+#include "layerscan/sim/virtual_stream_camera.h"
 
 using namespace layerscan::daemon;
 using layerscan::gcode::PassMotion;
@@ -93,4 +101,60 @@ TEST_CASE("sweep timing: with no calibration yet only the bounds apply", "[daemo
   const Run slow = run(motion, 0.3, 0.0, 30.0, 0.0, 0.003);
   CHECK_THAT(timer.place(motion, slow.timing, slow.exposures, 0.003).problem, Catch::Contains("longer"));
   CHECK_FALSE(timer.calibrated_delay_s());
+}
+
+// The whole chain on the virtual printer: Marlin's first-move delay (unknown to the timer), timestamp jitter, the
+// client's own clock. Each frame the timer places is compared with where the virtual camera truly had the head.
+TEST_CASE("sweep timing: on the virtual printer, frames land where the head was", "[daemon][sweep][rig]") {
+  const auto profile = layerscan::load_config(std::string(LAYERSCAN_SOURCE_DIR) + "/configs/ender3-virtual.json");
+  for (double delay_ms : {20.0, 120.0}) {
+    INFO("first-move delay " << delay_ms << " ms");
+    layerscan::sim::VirtualRigOptions options;
+    // In real time, as on a printer: a late wake-up of the host's thread (a few milliseconds on a loaded 2-core
+    // machine running the suite) is that much printer time, not ten times it as at the profile's stream_speedup.
+    options.speedup = 1.0;
+    options.first_move_delay_ms = delay_ms;
+    layerscan::sim::VirtualStreamOptions stream = layerscan::sim::VirtualStreamOptions::from_config(profile);
+    stream.speedup = 0.0;
+    stream.timestamp_jitter_ms = 2.0;
+    options.stream = stream;
+    layerscan::sim::VirtualRig rig(profile, options);
+    layerscan::printer::MarlinClient client(rig.port(), layerscan::printer::MarlinClient::Options{});
+    client.connect();
+    client.wait_for(client.enqueue("G28"));
+    SweepTimer timer(SweepSettings{}, rig.speedup());
+    const PassMotion motion{60.0, 30.0, 500.0};
+    for (int pass = 0; pass < 3; ++pass) {
+      INFO("pass " << pass);
+      const double from = pass % 2 == 0 ? 20.0 : 80.0;
+      const double to = pass % 2 == 0 ? 80.0 : 20.0;
+      client.stream({"G1 X" + std::to_string(from) + " Y100 Z5 F6000"});
+      rig.camera().start_stream();
+      const layerscan::printer::StreamResult synced = client.stream({"G1 X" + std::to_string(to) + " F1800"});
+      REQUIRE(synced.first_sent_at);
+      REQUIRE(synced.settled_at);
+      const std::vector<layerscan::printer::Snapshot> frames = rig.camera().stop_stream();
+      const std::vector<layerscan::sim::StreamedFrame> truth = rig.stream_camera().last_stream();
+      std::vector<Clock::time_point> exposures;
+      for (const auto& frame : frames) exposures.push_back(frame.exposed_at);
+      const PassPlacement placed =
+          timer.place(motion, {*synced.first_sent_at, *synced.settled_at}, exposures, rig.camera().exposure_s());
+      INFO(placed.problem);
+      REQUIRE(placed.ok);
+      CHECK(placed.delay_s == Approx(delay_ms / 1000.0).margin(0.01));
+      double worst_mm = 0.0;
+      for (const PlacedFrame& at : placed.frames) {
+        const auto actual = std::find_if(truth.begin(), truth.end(), [&](const layerscan::sim::StreamedFrame& frame) {
+          return frame.sequence == frames[at.frame].sequence;
+        });
+        REQUIRE(actual != truth.end());
+        const double placed_x = from + (to > from ? 1.0 : -1.0) * at.distance_mm;
+        worst_mm = std::max(worst_mm, std::abs(placed_x - actual->head.x_mm));
+      }
+      // 30 mm/s x (2 ms of timestamp jitter + up to 4 ms of the host's own latency on a loaded machine).
+      INFO("worst frame " << worst_mm << " mm off");
+      CHECK(worst_mm <= 0.2);
+      CHECK(placed.frames.size() >= 55);
+    }
+  }
 }

@@ -48,7 +48,7 @@ std::vector<nlohmann::json> read_lines(const std::filesystem::path& path) {
 TEST_CASE("stream camera options come from the profile's virtual_printer.scanner", "[sim][stream][config]") {
   const VirtualStreamOptions defaults = VirtualStreamOptions::from_config(virtual_profile());
   CHECK(defaults.frame_rate_hz == 30.0);
-  CHECK(defaults.exposure_ms == 8.0);
+  CHECK(defaults.exposure_ms == 3.0);  // configs/ender3-virtual.json: as the scan plan's sweep.exposure_ms
   CHECK(defaults.timestamp_jitter_ms == 0.0);
   CHECK(defaults.drop_rate == 0.0);
   const auto profile = parse_config(

@@ -301,9 +301,14 @@ class VirtualPrinterRunner {
 
   const std::string& slave_path() const { return pty_.slave_path(); }
   void stop();
-  double speedup() const { return options_.speedup; }
+  double speedup() const;
+  // From now on simulated time runs at this speed-up; the clocks stay continuous. A sweep runs slower than the
+  // print around it (VirtualStreamOptions::speedup): at 2000x the thread's wake-ups alone would be 100 ms of
+  // printer time, at 10x 1 ms.
+  void set_speedup(double speedup);
   // Simulated time runs from the runner's start at `speedup` times the host's steady clock: the two clocks
-  // mapped onto each other (exact inverses of each other).
+  // mapped onto each other (exact inverses of each other) as the speed-up is now, so a time before the last
+  // set_speedup() maps with the speed-up since.
   std::chrono::steady_clock::time_point host_time_of(double sim_s) const;
   double sim_time_of(std::chrono::steady_clock::time_point host_time) const;
   // VirtualFirmware::moves_between() under the lock.
@@ -326,6 +331,11 @@ class VirtualPrinterRunner {
 
   Options options_;
   const std::chrono::steady_clock::time_point started_ = std::chrono::steady_clock::now();  // simulated time 0
+  // The clock mapping: simulated anchor_sim_ s at anchor_host_, speedup_ from there.
+  mutable std::mutex clock_mutex_;
+  std::chrono::steady_clock::time_point anchor_host_ = started_;
+  double anchor_sim_ = 0.0;
+  double speedup_ = 1.0;
   printer::Pty pty_;
   std::ofstream executed_log_;
   mutable std::mutex mutex_;

@@ -54,6 +54,11 @@ class VirtualRig {
   const DepositionModel* clean_deposition() const { return clean_.get(); }
   VirtualPrinterRunner& printer() { return *runner_; }  // also the sim/host clock mapping (host_time_of)
   double speedup() const { return speedup_; }
+  // The speed-up while the camera streams (a sweep's pass): the time scale a host places its frames with.
+  double sweep_speedup() const {
+    const double streaming = virtual_camera_->options().speedup;
+    return streaming > 0.0 ? streaming : speedup_;
+  }
   std::string describe() const;  // "virtual printer on /dev/pts/3 (speed-up 300x)"
 
  private:

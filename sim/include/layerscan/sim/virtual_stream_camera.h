@@ -36,9 +36,14 @@ struct VirtualStreamOptions {
   double drop_rate = 0.0;            // probability that a frame is never delivered
   int blur_samples = 3;              // renders averaged across the exposure of a moving head
   std::uint64_t seed = 1;            // frame phase, jitter and drops
+  // The virtual printer's speed-up while the camera streams (0: unchanged): a sweep timed by the host's clock
+  // needs the host's wake-ups to be short in printer time, which they are not at the thousandfold speed-ups that
+  // make the printing in between quick (VirtualPrinterRunner::set_speedup).
+  double speedup = 0.0;
 
   std::string check() const;
-  // virtual_printer.scanner.{frame_rate_hz, exposure_ms, timestamp_jitter_ms, drop_rate, blur_samples, seed};
+  // virtual_printer.scanner.{frame_rate_hz, exposure_ms, timestamp_jitter_ms, drop_rate, blur_samples, seed,
+  // stream_speedup};
   // errors name file and field.
   static VirtualStreamOptions from_config(const ConfigNode& root);
 };
@@ -56,7 +61,7 @@ struct StreamedFrame {
 class VirtualStreamCamera final : public printer::Camera {
  public:
   // All must outlive the camera; `log` may be null.
-  VirtualStreamCamera(VirtualScanner& scanner, const DepositionModel& deposition, const VirtualPrinterRunner& runner,
+  VirtualStreamCamera(VirtualScanner& scanner, const DepositionModel& deposition, VirtualPrinterRunner& runner,
                       VirtualStreamOptions options, CaptureLog* log = nullptr);
 
   // As the snapshot virtual camera: a frame at the head's current true position, origin "virtual".
@@ -82,14 +87,15 @@ class VirtualStreamCamera final : public printer::Camera {
 
   VirtualScanner& scanner_;
   const DepositionModel& deposition_;
-  const VirtualPrinterRunner& runner_;
+  VirtualPrinterRunner& runner_;
   VirtualStreamOptions options_;
   CaptureLog* log_;
   double phase_s_ = 0.0;  // when frame 0's exposure starts
 
   mutable std::mutex mutex_;
   std::uint64_t sequence_ = 0;
-  std::optional<std::chrono::steady_clock::time_point> stream_started_;
+  std::optional<double> stream_started_s_;  // simulated
+  double print_speedup_ = 0.0;              // to restore at stop_stream() (options_.speedup > 0)
   std::vector<StreamedFrame> last_stream_;
 };
 
