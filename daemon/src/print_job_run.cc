@@ -1,7 +1,10 @@
 // PrintJob::run: the job streams the injected file to the printer itself. Between scan blocks the lines go out
 // in batches the firmware buffers (the head keeps moving); at each "@layerscan snapshot" marker the batch ends
 // with M400 + M114, the head's reported position is checked against the marker's, a frame is taken, and the head
-// is where a pause or a stop takes effect (parked above the print).
+// is where a pause or a stop takes effect (parked above the print). A sweep block ("@layerscan sweep" ..
+// "sweep_end" per pass) streams the camera across each pass instead, places the frames on the pass's motion
+// (sweep_timing.h) and hands them over at the block's end, or, when a pass's timing fails, runs the block's
+// stepped twin.
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
@@ -55,6 +58,12 @@ ScanLayer marker_layer(const Marker& marker) {
     throw GcodeError("@layerscan " + marker.verb + " marker: layer=" + std::string(*value) +
                      " is neither a layer index nor \"reference\"");
   return *layer;
+}
+
+// Where the closing M114 of a synchronised batch put the head (none when it gave no position).
+std::optional<Eigen::Vector3d> reported_head(const printer::StreamResult& synced) {
+  if (!synced.final_position) return std::nullopt;
+  return Eigen::Vector3d(synced.final_position->x_mm, synced.final_position->y_mm, synced.final_position->z_mm);
 }
 
 // One run of the file over the printer link.
@@ -140,10 +149,7 @@ class StreamRun {
     if (control_.stop) return;
     ++block_.frames;
     const Eigen::Vector3d planned(marker_number(marker, "x"), marker_number(marker, "y"), marker_number(marker, "z"));
-    const auto& reported = synced.final_position;
-    const std::optional<Eigen::Vector3d> head =
-        reported ? std::optional<Eigen::Vector3d>(Eigen::Vector3d(reported->x_mm, reported->y_mm, reported->z_mm))
-                 : std::nullopt;
+    const std::optional<Eigen::Vector3d> head = reported_head(synced);
     std::string problem = position_problem(head, planned, settings_.position_tolerance_mm);
     LAYERSCAN_CHECK(block_.layer.has_value(), "a snapshot marker is inside a scan block");
     if (problem.empty())
@@ -156,15 +162,13 @@ class StreamRun {
   void begin_pass(const Marker& marker) {
     const printer::StreamResult synced = flush(true);
     if (control_.stop || block_.sweep_failed) return;
-    const auto& reported = synced.final_position;
     const Eigen::Vector3d planned(marker_number(marker, "x"), marker_number(marker, "y"), marker_number(marker, "z"));
-    std::string problem = position_problem(
-        reported ? std::optional<Eigen::Vector3d>({reported->x_mm, reported->y_mm, reported->z_mm}) : std::nullopt,
-        planned, settings_.position_tolerance_mm);
+    std::string problem = position_problem(reported_head(synced), planned, settings_.position_tolerance_mm);
     if (problem.empty() && !camera_.streams()) problem = camera_.describe() + " does not stream";
     if (problem.empty()) {
       try {
         camera_.start_stream();
+        streaming_ = true;
       } catch (const CameraError& error) {
         problem = std::string("camera failed: ") + error.what();
       }
@@ -180,6 +184,7 @@ class StreamRun {
     if (control_.stop || block_.sweep_failed) return;
     std::vector<printer::Snapshot> frames;
     try {
+      streaming_ = false;
       frames = camera_.stop_stream();
     } catch (const CameraError& error) {
       return fail_sweep(std::string("camera failed: ") + error.what());
@@ -188,11 +193,8 @@ class StreamRun {
     pending_pass_.reset();
     if (!pass) return fail_sweep("sweep_end without its sweep marker");
     if (!synced.first_sent_at || !synced.settled_at) return fail_sweep("the pass's timing was not recorded");
-    const auto& reported = synced.final_position;
     const Eigen::Vector3d planned(marker_number(marker, "x"), marker_number(marker, "y"), marker_number(marker, "z"));
-    const std::string problem = position_problem(
-        reported ? std::optional<Eigen::Vector3d>({reported->x_mm, reported->y_mm, reported->z_mm}) : std::nullopt,
-        planned, settings_.position_tolerance_mm);
+    const std::string problem = position_problem(reported_head(synced), planned, settings_.position_tolerance_mm);
     if (!problem.empty()) return fail_sweep("at the end of pass " + std::to_string(pass->index) + ": " + problem);
     std::vector<Clock::time_point> exposures;
     for (const printer::Snapshot& frame : frames) {
@@ -216,9 +218,10 @@ class StreamRun {
   }
 
   void fail_sweep(const std::string& problem) {
-    if (camera_.streams()) {
+    if (streaming_) {
+      streaming_ = false;
       try {
-        camera_.stop_stream();
+        camera_.stop_stream();  // its frames are of no use now
       } catch (const CameraError&) {
       }
     }
@@ -349,6 +352,7 @@ class StreamRun {
   std::vector<std::string> batch_;
   BlockTally block_;
   std::optional<Marker> pending_pass_;  // the sweep marker of the pass under way
+  bool streaming_ = false;              // the camera streams (between a pass's start and its end)
   SweepTimer timer_{settings_.injection.plan.sweep, settings_.printer_time_scale};
   int sweeps_rerun_ = 0;
   std::string first_rerun_why_;
