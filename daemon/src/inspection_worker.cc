@@ -158,6 +158,7 @@ void InspectionWorker::finish_scan(const ScanEndItem& item) {
   result.frames = item.frames;
   result.frames_failed = item.frames_failed + (have_frames ? frames_unreadable_in_layer_ : 0);
   result.scan_seconds = item.scan_seconds;
+  result.estimated_scan_seconds = item.estimated_s;
   result.notes.insert(result.notes.end(), item.notes.begin(), item.notes.end());
   if (!item.failure.empty()) result.notes.push_back(item.failure);
   if (!have_frames) {

@@ -37,6 +37,7 @@ struct FrameItem {
 struct ScanEndItem {
   ScanLayer layer = ScanLayer::reference();
   double scan_seconds = 0.0;
+  double estimated_s = 0.0;  // the block's kinematic estimate (LayerResult::estimated_scan_seconds)
   int frames = 0;
   int frames_failed = 0;
   std::string failure;             // the first camera or position problem of the block

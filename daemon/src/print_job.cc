@@ -151,6 +151,13 @@ FrameItem PrintJob::Impl::frame_at(const ScanLayer& layer, int step, cv::Mat ima
   return frame;
 }
 
+double PrintJob::Impl::estimated_scan_s(const ScanLayer& layer) const {
+  for (std::size_t k = 0; k < injected.scans.size() && k < estimate.scan_block_s.size(); ++k) {
+    if (injected.scans[k].layer == layer) return estimate.scan_block_s[k];
+  }
+  return 0.0;
+}
+
 std::string PrintJob::Impl::capture(printer::Camera& camera, const ScanLayer& layer, int step,
                                     const Eigen::Vector3d& head_mm) {
   try {

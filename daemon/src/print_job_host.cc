@@ -131,6 +131,7 @@ class HostRun {
     block_ = BlockTally{};
     block_.layer = layer;
     block_.started = Clock::now();
+    block_.estimated_s = job_.estimated_scan_s(layer);
     if (!layer.is_reference()) layers_printed_ = layer.index() + 1;
     job_.reached_layer(layer);
     if (job_.state == JobState::kPaused) job_.set_state(JobState::kPrinting, "resumed by the host");

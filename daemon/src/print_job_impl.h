@@ -42,6 +42,7 @@ struct BlockTally {
   int failed = 0;
   std::string failure;  // the first camera or position problem
   Clock::time_point started;
+  double estimated_s = 0.0;  // the block's kinematic estimate
   // A sweep block: its frames wait here until every pass's timing held (else the block is re-run stepped).
   bool sweep = false;
   bool sweep_failed = false;
@@ -55,7 +56,7 @@ struct BlockTally {
   }
   ScanEndItem end() const {
     LAYERSCAN_CHECK(layer.has_value(), "a scan block ends only after it began");
-    return {*layer, seconds_since(started), frames, failed, failure, notes};
+    return {*layer, seconds_since(started), estimated_s, frames, failed, failure, notes};
   }
 };
 
@@ -84,6 +85,8 @@ struct PrintJob::Impl {
   void set_state(JobState new_state, std::string new_message);
   // The print reached `layer` (-1: the reference scan): the progress hook.
   void reached_layer(const ScanLayer& layer) const;
+  // The kinematic estimate of `layer`'s scan block (0 when none is planned for it).
+  double estimated_scan_s(const ScanLayer& layer) const;
   // Takes one frame at the head's reported position for (layer, step) and hands it to the worker; "" when it
   // did, else why not (the camera's error starts with "camera failed").
   std::string capture(printer::Camera& camera, const ScanLayer& layer, int step, const Eigen::Vector3d& head_mm);

@@ -138,6 +138,7 @@ class StreamRun {
     block_ = BlockTally{};
     block_.layer = layer;
     block_.started = Clock::now();
+    block_.estimated_s = job_.estimated_scan_s(layer);
     block_.sweep = gcode::marker_field(marker.line, "method") == std::string_view("sweep");
     if (rerun_note_) block_.notes.push_back(*std::exchange(rerun_note_, std::nullopt));
     if (!layer.is_reference()) layers_printed_ = layer.index() + 1;

@@ -466,8 +466,11 @@ std::string html_report(const JobInfo& info, const std::vector<LayerResult>& lay
       html << "<p>not scanned: " << html_escape(layer.unscanned_reason) << "</p>\n";
     } else {
       html << "<p>" << layer.frames << " frames (" << layer.frames_failed << " failed), scan "
-           << format_number(layer.scan_seconds, 1) << " s, coverage "
-           << format_number(100.0 * layer.comparison.coverage, 1) << " %, median deviation "
+           << format_number(layer.scan_seconds, 1) << " s"
+           << (layer.estimated_scan_seconds > 0
+                   ? " (estimated " + format_number(layer.estimated_scan_seconds, 1) + " s on the real machine)"
+                   : std::string())
+           << ", coverage " << format_number(100.0 * layer.comparison.coverage, 1) << " %, median deviation "
            << format_number(layer.comparison.median_deviation_mm, 3) << " mm, median |deviation| "
            << format_number(layer.comparison.median_abs_deviation_mm, 3) << " mm, " << layer.comparison.defects.size()
            << " defect(s)</p>\n";
@@ -556,6 +559,7 @@ nlohmann::json layer_json(const LayerResult& layer) {
       {"frames", layer.frames},
       {"frames_failed", layer.frames_failed},
       {"scan_seconds", layer.scan_seconds},
+      {"estimated_scan_seconds", layer.estimated_scan_seconds},
       {"grid",
        {{"origin_mm", vector_json(layer.grid.origin_mm)},
         {"cell_mm", layer.grid.cell_mm},
@@ -595,7 +599,9 @@ nlohmann::json report_json(const JobInfo& info, const std::vector<LayerResult>& 
   int defect_count = 0;
   int scanned = 0;
   double layer_scan_seconds = 0.0;
+  double estimated_scan_seconds = 0.0;
   for (const auto& layer : layers) {
+    estimated_scan_seconds += layer.estimated_scan_seconds;
     layer_entries.push_back(layer_json(layer));
     for (const auto& defect : layer.comparison.defects) ++by_type[to_string(defect.type)];
     defect_count += static_cast<int>(layer.comparison.defects.size());
@@ -624,6 +630,7 @@ nlohmann::json report_json(const JobInfo& info, const std::vector<LayerResult>& 
       {"layers_inspected", layers.size()},
       {"layers_scanned", scanned},
       {"layer_scan_seconds", layer_scan_seconds},
+      {"layer_estimated_scan_seconds", estimated_scan_seconds},
       {"defect_count", defect_count},
       {"defects_by_type", by_type},
       {"layers", layer_entries},

@@ -89,10 +89,15 @@ TEST_CASE("print job: a clean print is scanned, matches its model and reports ev
 
   const nlohmann::json report = read_json(work / "job/report.json");
   REQUIRE(report["layers"].size() == 3);
+  double estimated_s = 0.0;
   for (const auto& layer : report["layers"]) {
     CHECK(layer["coverage"].get<double>() > 0.8);
     CHECK(layer["defects"].empty());
+    // What the block costs a real Ender (the kinematic estimate): tens of seconds for 1 mm stop-and-go steps.
+    CHECK(layer["estimated_scan_seconds"].get<double>() > 5.0);
+    estimated_s += layer["estimated_scan_seconds"].get<double>();
   }
+  CHECK(report["layer_estimated_scan_seconds"].get<double>() == Approx(estimated_s));
   CHECK(report["scan_overhead_s"].get<double>() > 0.0);
   CHECK(report["print_time_s"].get<double>() > report["scan_overhead_s"].get<double>());
   // Solid top surfaces (the finished base at 3.0 mm, the tower's top at 6.0 mm) read their height.

@@ -36,6 +36,9 @@ struct LayerResult {
   int frames = 0;                // snapshots taken
   int frames_failed = 0;         // snapshots that could not be taken or read
   double scan_seconds = 0.0;     // wall time the scan added to the print
+  // What the scan block costs a real machine by the kinematic estimate (0: not known): beside scan_seconds, what
+  // the plan promised and what the scan took (at a virtual printer's speed-up, the wall time is compressed).
+  double estimated_scan_seconds = 0.0;
   GridGeometry grid;
   cv::Mat1f measured_mm;  // NaN where unmeasured
   cv::Mat1f expected_mm;  // NaN where no material expected
