@@ -61,6 +61,27 @@ bool choose_scan_height(const MachineState& state, const ScanRequest& request, c
   return true;
 }
 
+// The strips side by side across the scan axis, one pass each: as many as the region's width needs at
+// pass_width_mm each, each centred on its share, as the nozzle's cross-axis position (clamped to the bed, which
+// sets block.clipped).
+std::vector<double> strip_nozzle_positions(const ScanRequest& request, const MachineProfile& profile,
+                                           const ScanPlanOptions& options, ScanBlock& block) {
+  const int c = index_of(across(options.scan_axis));
+  const double region_min = c == kX ? request.region.min_x : request.region.min_y;
+  const double region_max = c == kX ? request.region.max_x : request.region.max_y;
+  const double width = region_max - region_min;
+  const int passes =
+      options.pass_width_mm > 0 ? std::max(1, static_cast<int>(std::ceil(width / options.pass_width_mm - 1e-9))) : 1;
+  std::vector<double> positions;
+  for (int pass = 0; pass < passes; ++pass) {
+    const double nozzle = region_min + width * (pass + 0.5) / passes - options.laser_offset_mm[c];
+    const double clamped = std::clamp(nozzle, profile.bed_min_mm[c], profile.bed_max_mm[c]);
+    if (clamped != nozzle) block.clipped = true;
+    positions.push_back(clamped);
+  }
+  return positions;
+}
+
 // Steps on a global grid: multiples of step_mm, or for every other layer scan (staggered) the points halfway
 // between them, so that successive scans sample the scan axis at step_mm / 2 between them. Passes side by side
 // across the scan axis, each centred on its share of the region; alternate directions. Steps the nozzle cannot
@@ -79,16 +100,9 @@ void plan_scan_steps(const ScanRequest& request, const MachineProfile& profile, 
   const long long last = static_cast<long long>(std::ceil(high / options.step_mm - phase - 1e-9));
   const double bed_min[2] = {profile.bed_min_mm[0], profile.bed_min_mm[1]};
   const double bed_max[2] = {profile.bed_max_mm[0], profile.bed_max_mm[1]};
-  const double across = region_max[c] - region_min[c];
-  const int passes =
-      options.pass_width_mm > 0 ? std::max(1, static_cast<int>(std::ceil(across / options.pass_width_mm - 1e-9))) : 1;
-  for (int pass = 0; pass < passes; ++pass) {
-    const double cross_centre = region_min[c] + across * (pass + 0.5) / passes;
-    double nozzle_cross = cross_centre - options.laser_offset_mm[c];
-    if (nozzle_cross < bed_min[c] || nozzle_cross > bed_max[c]) {
-      nozzle_cross = std::clamp(nozzle_cross, bed_min[c], bed_max[c]);
-      block.clipped = true;
-    }
+  const std::vector<double> strips = strip_nozzle_positions(request, profile, options, block);
+  for (std::size_t pass = 0; pass < strips.size(); ++pass) {
+    const double nozzle_cross = strips[pass];
     for (long long n = 0; n <= last - first && n < 100000; ++n) {
       const long long k = pass % 2 == 0 ? first + n : last - n;
       const double laser = (static_cast<double>(k) + phase) * options.step_mm;
@@ -136,18 +150,11 @@ void plan_scan_passes(const ScanRequest& request, const MachineProfile& profile,
   if (laser_high - laser_low < options.step_mm) return;  // nothing left to sweep
   const double start = std::max(bed_min[a], laser_low - offset - lead);
   const double end = std::min(bed_max[a], laser_high - offset + lead);
-  const double across = region_max[c] - region_min[c];
-  const int passes =
-      options.pass_width_mm > 0 ? std::max(1, static_cast<int>(std::ceil(across / options.pass_width_mm - 1e-9))) : 1;
-  for (int k = 0; k < passes; ++k) {
-    const double cross_centre = region_min[c] + across * (k + 0.5) / passes;
-    double nozzle_cross = cross_centre - options.laser_offset_mm[c];
-    if (nozzle_cross < bed_min[c] || nozzle_cross > bed_max[c]) {
-      nozzle_cross = std::clamp(nozzle_cross, bed_min[c], bed_max[c]);
-      block.clipped = true;
-    }
+  const std::vector<double> strips = strip_nozzle_positions(request, profile, options, block);
+  for (std::size_t k = 0; k < strips.size(); ++k) {
+    const double nozzle_cross = strips[k];
     ScanPass pass;
-    pass.index = k;
+    pass.index = static_cast<int>(k);
     pass.from_mm[a] = k % 2 == 0 ? start : end;
     pass.to_mm[a] = k % 2 == 0 ? end : start;
     pass.from_mm[c] = pass.to_mm[c] = nozzle_cross;

@@ -3,21 +3,15 @@
 #include <catch2/catch.hpp>
 #include <string>
 
+#include "homed_state.h"
 #include "layerscan/common/config.h"
 #include "layerscan/gcode/injector.h"
 
 using namespace layerscan::gcode;
 using layerscan::ScanLayer;
+using layerscan::gcode::testing::homed_at;
 
 namespace {
-
-MachineState homed_at(double x, double y, double z) {
-  MachineState state;
-  state.homed = {true, true, true};
-  state.position_known = {true, true, true, true};
-  state.position = {x, y, z, 12.5};
-  return state;
-}
 
 ScanRequest request_for(BedBox region, double top_z) {
   ScanRequest request;

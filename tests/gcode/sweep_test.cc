@@ -4,6 +4,7 @@
 #include <cmath>
 #include <string>
 
+#include "homed_state.h"
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/gcode/injector.h"
 #include "layerscan/gcode/scan_plan.h"
@@ -12,6 +13,7 @@
 
 using namespace layerscan::gcode;
 using layerscan::ScanLayer;
+using layerscan::gcode::testing::homed_at;
 
 TEST_CASE("sweep: a pass runs a trapezoid from rest to rest, a triangle when short", "[gcode][sweep]") {
   const PassMotion pass{60.0, 30.0, 500.0};
@@ -55,18 +57,6 @@ TEST_CASE("sweep: the speed gives one profile per frame at the spacing, without 
   wrong.frame_rate_hz = 0;
   CHECK_THAT(wrong.check(), Catch::Contains("frame_rate_hz"));
 }
-
-namespace {
-
-MachineState homed_at(double x, double y, double z) {
-  MachineState state;
-  state.homed = {true, true, true};
-  state.position_known = {true, true, true, true};
-  state.position = {x, y, z, 12.5};
-  return state;
-}
-
-}  // namespace
 
 TEST_CASE("sweep: a block is one pass per strip, at constant speed over the region plus margin", "[gcode][sweep]") {
   const MachineProfile profile;
