@@ -199,10 +199,36 @@ std::vector<Region> regions_of(const cv::Mat1b& mask, double min_area_mm2, Defec
   return large;
 }
 
+// For under_extrusion_regions: where the profiles read low along themselves. At each cell, whether more than one
+// profile's width of the window along the scan axis (more than step_mm) holds cells whose mean over the window's
+// length along their profile (over their eligible cells, at least 40 % of it) is at most `low`.
+cv::Mat1b low_on_two_profiles(const cv::Mat1f& sum, const cv::Mat1f& weight, int window, double low, double step_mm,
+                              const GridGeometry& grid, BedAxis scan_axis) {
+  const cv::Size along_profile = scan_axis == BedAxis::kX ? cv::Size(1, window) : cv::Size(window, 1);
+  const cv::Size along_scan = scan_axis == BedAxis::kX ? cv::Size(window, 1) : cv::Size(1, window);
+  cv::Mat1f line_sum, line_weight;
+  cv::boxFilter(sum, line_sum, -1, along_profile, cv::Point(-1, -1), false, cv::BORDER_CONSTANT);
+  cv::boxFilter(weight, line_weight, -1, along_profile, cv::Point(-1, -1), false, cv::BORDER_CONSTANT);
+  cv::Mat1f low_line(sum.size(), 0.0f);
+  for (int row = 0; row < sum.rows; ++row) {
+    for (int column = 0; column < sum.cols; ++column) {
+      const float w = line_weight(row, column);
+      if (w >= 0.4f * static_cast<float>(window) && line_sum(row, column) / w <= low) low_line(row, column) = 1.0f;
+    }
+  }
+  cv::Mat1f low_cells;
+  cv::boxFilter(low_line, low_cells, -1, along_scan, cv::Point(-1, -1), false, cv::BORDER_CONSTANT);
+  const float more_than_one = static_cast<float>(std::floor(step_mm / grid.cell_mm + 1e-9) + 1.0);
+  cv::Mat1b two = low_cells >= std::min(more_than_one, static_cast<float>(window));
+  return two;
+}
+
 // The under-extrusion regions: cells of `eligible` where the mean of (deviation - median) over a square window of
 // under_extrusion_window_mm (over the eligible cells in it, at least 40 % of the window) is at most
-// -under_extrusion_mm, in connected regions of at least min_under_extrusion_area_mm2 whose cells at least half
-// that low span 1.5 scan steps along the scan axis and a window across it.
+// -under_extrusion_mm and more than one profile reads at least half that low along the window's length, in
+// connected regions of at least min_under_extrusion_area_mm2 whose cells at least half that low span 1.5 scan
+// steps along the scan axis and a window across it. (One profile that falls into a groove, the seam between the
+// perimeters and the infill, say, drags a window's mean down with it; a thin layer lowers every profile.)
 std::vector<Defect> under_extrusion_regions(const cv::Mat1f& deviation, const cv::Mat1b& eligible, double median,
                                             const GridGeometry& grid, const DefectOptions& options) {
   cv::Mat1f sum(deviation.size(), 0.0f);
@@ -215,6 +241,9 @@ std::vector<Defect> under_extrusion_regions(const cv::Mat1f& deviation, const cv
     }
   }
   const int window = std::max(1, static_cast<int>(std::lround(options.under_extrusion_window_mm / grid.cell_mm))) | 1;
+  const double step_mm = options.scan_step_mm > 0 ? options.scan_step_mm : grid.cell_mm;
+  const cv::Mat1b profiles_low =
+      low_on_two_profiles(sum, weight, window, -options.under_extrusion_mm / 2, step_mm, grid, options.scan_axis);
   cv::boxFilter(sum, sum, -1, cv::Size(window, window), cv::Point(-1, -1), false, cv::BORDER_CONSTANT);
   cv::boxFilter(weight, weight, -1, cv::Size(window, window), cv::Point(-1, -1), false, cv::BORDER_CONSTANT);
   const float least_weight = 0.4f * static_cast<float>(window * window);
@@ -222,14 +251,13 @@ std::vector<Defect> under_extrusion_regions(const cv::Mat1f& deviation, const cv
   for (int row = 0; row < deviation.rows; ++row) {
     for (int column = 0; column < deviation.cols; ++column) {
       if (eligible(row, column) != 0 && weight(row, column) >= least_weight &&
-          sum(row, column) / weight(row, column) <= -options.under_extrusion_mm)
+          sum(row, column) / weight(row, column) <= -options.under_extrusion_mm && profiles_low(row, column) != 0)
         dip(row, column) = 255;
     }
   }
   // The cells at least half that low must span two profiles along the scan axis (a profile that happens to run
   // along the groove between two beads of a wall parallel to it reads low all along) and a window across it (a
   // row of pits along one bead, or a seam, is narrower): a thin layer lowers a surface, not a line.
-  const double step_mm = options.scan_step_mm > 0 ? options.scan_step_mm : grid.cell_mm;
   const int least_along = std::max(2, static_cast<int>(std::ceil(1.5 * step_mm / grid.cell_mm - 1e-9)));
   const int least_across = std::max(2, static_cast<int>(std::lround(options.under_extrusion_window_mm / grid.cell_mm)));
   std::vector<Defect> defects;
@@ -522,6 +550,8 @@ LayerShift find_layer_shift(const ComparisonMaps& maps, const JudgementMasks& ma
     if (shift.shifted || beyond.empty()) return;
     shift.ledge_offset_mm =
         ledge_off_walls(maps.measured_mm, maps.expected_mm, masks.part, masks.checked_or_not, beyond, axis, options);
+    // A ledge narrower than the least shift is the scan's placement or the line's width at a wall, not a shift.
+    if (std::abs(shift.ledge_offset_mm) < options.min_shift_mm) shift.ledge_offset_mm = 0.0;
     if (shift.ledge_offset_mm == 0.0) return;
     shift.shifted = true;
     shift.ledge_axis = axis;

@@ -151,6 +151,17 @@ TEST_CASE("under-extrusion is a wide, shallow, grooved dip", "[deviation]") {
         of_type(compare_layer(measure(groove, 0.01), expected, kGrid, options), DefectType::kUnderExtrusion);
     CHECK(two.size() == 1);
   }
+  SECTION("one profile deep in a groove beside a barely low surface is no dip") {
+    DefectOptions options;
+    options.scan_step_mm = 1.0;  // along X
+    cv::Mat1f groove = expected.clone();
+    groove(cv::Rect(50, 60, 40, 40)).setTo(4.98f);  // 8 x 8 mm, 0.02 mm low: a third of the threshold
+    groove(cv::Rect(70, 60, 5, 40)).setTo(4.75f);   // one profile's cells in it, 0.25 mm low over 8 mm
+    CHECK(of_type(compare_layer(measure(groove, 0.01), expected, kGrid, options), DefectType::kUnderExtrusion).empty());
+    groove(cv::Rect(75, 60, 5, 40)).setTo(4.75f);  // its neighbour as well: two profiles
+    CHECK(of_type(compare_layer(measure(groove, 0.01), expected, kGrid, options), DefectType::kUnderExtrusion).size() ==
+          1);
+  }
   SECTION("a row of pits across the profiles, 0.8 mm wide, is a line, not a thin layer") {
     DefectOptions options;
     options.scan_step_mm = 1.0;
