@@ -46,6 +46,25 @@ void refuse_unsafe(const PrintAnalysis& print, const InjectionOptions& options) 
   if (print.layers.empty()) throw GcodeError("no layers found (no slicer markers and no extrusion)");
 }
 
+// What a layer's scan covers. A stepped scan: everything printed so far (the study's method). A sweep: across its
+// passes, only what this layer printed (the rest is as the earlier scans saw it), which is what makes it cheap on
+// tall, narrowing parts; along them, everything printed so far, since a pass is cheap to lengthen (a mm costs
+// 1 / speed) and the old material's edges at its ends are what shows a layer shift along the scan axis: the
+// layers printed after the head lost its steps are scanned by the same head and look right to it; only what was
+// printed before the shift looks moved.
+BedBox scan_region(const Layer& layer, const ScanPlanOptions& plan) {
+  if (plan.method != ScanMethod::kSweep || layer.bbox.empty()) return layer.bbox_so_far;
+  BedBox region = layer.bbox;
+  if (plan.scan_axis == BedAxis::kX) {
+    region.min_x = std::min(region.min_x, layer.bbox_so_far.min_x);
+    region.max_x = std::max(region.max_x, layer.bbox_so_far.max_x);
+  } else {
+    region.min_y = std::min(region.min_y, layer.bbox_so_far.min_y);
+    region.max_y = std::max(region.max_y, layer.bbox_so_far.max_y);
+  }
+  return region;
+}
+
 }  // namespace
 
 std::string InjectionResult::summary() const {
@@ -123,9 +142,7 @@ InjectionResult inject_scans(std::string_view text, const MachineProfile& profil
     ScanRequest request;
     request.layer = ScanLayer::layer(layer.index);
     request.layer_z_mm = layer.z_mm;
-    // A stepped scan covers everything printed so far (the study's method); a sweep only what this layer printed
-    // (the rest is as the earlier scans saw it), which is what makes it cheap on tall, narrowing parts.
-    request.region = options.plan.method == ScanMethod::kSweep && !layer.bbox.empty() ? layer.bbox : layer.bbox_so_far;
+    request.region = scan_region(layer, options.plan);
     request.top_z_mm = layer.top_z_so_far_mm;
     request.scan_number = scan_number++;
     requests[before] = {request, before};
@@ -344,7 +361,7 @@ class NeutralityWalk {
   }
 
   // A block's move stays on the bed and below max Z, does not extrude, keeps its clearance above the print in
-  // XY, and goes down only straight onto the resume point.
+  // XY (a ramp from or onto the resume point at its high end), and goes down only onto the resume point.
   void check_block_move(const Move& move, std::size_t injected_number, const MachineState& resume) {
     const bool xy = move.from[kX] != move.to[kX] || move.from[kY] != move.to[kY];
     for (int axis = 0; axis < 2; ++axis) {
@@ -360,7 +377,10 @@ class NeutralityWalk {
       problem("injected line " + std::to_string(injected_number) + ": the block extrudes while moving");
     }
     if (xy) {
-      const double lowest = std::min(move.from[kZ], move.to[kZ]);
+      // A ramp (the lift on the way out, the descent on the way back) has its low end where the print left the
+      // head, as slicers' own ramping z-hops do; the clearance counts from its high end.
+      const bool ramp = at_resume(move.from, resume) != at_resume(move.to, resume);
+      const double lowest = ramp ? std::max(move.from[kZ], move.to[kZ]) : std::min(move.from[kZ], move.to[kZ]);
       const double clearance = have_top_ ? lowest - top_z_ : lowest;
       report_.lowest_clearance_mm = std::min(report_.lowest_clearance_mm, clearance);
       if (have_top_ && clearance < plan_.min_clearance_mm - 1e-3) {
@@ -376,6 +396,11 @@ class NeutralityWalk {
         problem("injected line " + std::to_string(injected_number) + ": lowers Z away from the resume point");
       }
     }
+  }
+
+  static bool at_resume(const std::array<double, 4>& at, const MachineState& resume) {
+    return std::abs(at[kX] - resume.machine(kX)) <= kTolerance && std::abs(at[kY] - resume.machine(kY)) <= kTolerance &&
+           std::abs(at[kZ] - resume.machine(kZ)) <= kTolerance;
   }
 
   const MachineProfile& profile_;

@@ -217,18 +217,26 @@ void write_scan_steps(const MachineState& state, const ScanRequest& request, con
   }
 }
 
-// Per pass: the travel to its start, M400 and the sweep marker (the host synchronises, checks the position and
-// starts the stream there), the pass itself at its speed, and the sweep_end marker (the host synchronises again:
-// the M400's answer marks the end of the motion).
+// The first pass's travel also lifts the head to the scan height (z_word: " Z...", empty when it need not rise),
+// at feed_mm_s.
+struct Lift {
+  std::string z_word;
+  double feed_mm_s = 0.0;
+};
+
+// Per pass: the travel to its start (the first one with the lift), M400 and the sweep marker (the host synchronises,
+// checks the position and starts the stream there), the pass itself at its speed, and the sweep_end marker (the host
+// synchronises again: the M400's answer marks the end of the motion).
 void write_scan_passes(const MachineState& state, const ScanRequest& request, const ScanPlanOptions& options,
-                       const std::string& layer_name, double travel, ScanBlock& block) {
+                       const std::string& layer_name, double travel, const Lift& lift, ScanBlock& block) {
   auto logical = [&](int axis, double machine) { return machine - state.offset[axis]; };
   std::vector<std::string>& out = block.lines;
   const std::string scan_z_text = mm(block.scan_z_mm);
   const std::string head = " layer=" + layer_name + " pass=";
   for (const ScanPass& pass : block.passes) {
-    out.push_back("G1 X" + mm(logical(kX, pass.from_mm[0])) + " Y" + mm(logical(kY, pass.from_mm[1])) + " " +
-                  feed(travel));
+    const bool first = pass.index == 0;
+    out.push_back("G1 X" + mm(logical(kX, pass.from_mm[0])) + " Y" + mm(logical(kY, pass.from_mm[1])) +
+                  (first ? lift.z_word : "") + " " + feed(first ? lift.feed_mm_s : travel));
     out.push_back("M400");
     out.push_back("@layerscan sweep" + head + std::to_string(pass.index) + " x=" + mm(pass.from_mm[0]) +
                   " y=" + mm(pass.from_mm[1]) + " z=" + scan_z_text + " to_x=" + mm(pass.to_mm[0]) +
@@ -404,18 +412,32 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
   out.push_back("G90");
   out.push_back("M83");  // relative E: the retraction is exact whatever the firmware's float E position is
   const BlockRetraction retraction = write_retraction(state, profile, uses_firmware_retraction, out);
-  if (block.scan_z_mm > current_z) {
-    out.push_back("G1 Z" + mm(logical(kZ, block.scan_z_mm)) + " " + feed(z_feed));
-  }
+  const bool lifts = block.scan_z_mm > current_z;
   if (block.method == ScanMethod::kSweep) {
-    write_scan_passes(state, request, options, layer_name, travel, block);
+    // The lift rides on the travel to the first pass and the descent on the return (a ramping z-hop, as slicers
+    // travel): the firmware slows such a move to the Z axis's limit, so the lift costs no time of its own while
+    // the travel takes longer than it (at an Ender's 5 mm/s, 2 mm take 0.4 s: 60 mm of travel).
+    // (Where the profile's z_feedrate_mm_s is lower than the firmware's limit, the move is slowed to it.)
+    const auto ramp_feed = [&](double x0, double y0, double x1, double y1) {
+      const double length = std::hypot(std::hypot(x1 - x0, y1 - y0), block.scan_z_mm - current_z);
+      return lifts ? std::min(travel, z_feed * length / (block.scan_z_mm - current_z)) : travel;
+    };
+    const ScanPass& first = block.passes.front();
+    const ScanPass& last = block.passes.back();
+    const Lift lift{lifts ? " Z" + mm(logical(kZ, block.scan_z_mm)) : "",
+                    ramp_feed(state.machine(kX), state.machine(kY), first.from_mm[0], first.from_mm[1])};
+    write_scan_passes(state, request, options, layer_name, travel, lift, block);
+    out.push_back("G1 X" + format_exact(state.position[kX]) + " Y" + format_exact(state.position[kY]) +
+                  (lifts ? " Z" + format_exact(state.position[kZ]) : "") + " " +
+                  feed(ramp_feed(last.to_mm[0], last.to_mm[1], state.machine(kX), state.machine(kY))));
   } else {
+    if (lifts) out.push_back("G1 Z" + mm(logical(kZ, block.scan_z_mm)) + " " + feed(z_feed));
     write_scan_steps(state, request, options, layer_name, travel, step_feed, block);
+    // Return at the scan height, then straight down to where the print left off.
+    out.push_back("G1 X" + format_exact(state.position[kX]) + " Y" + format_exact(state.position[kY]) + " " +
+                  feed(travel));
+    if (lifts) out.push_back("G1 Z" + format_exact(state.position[kZ]) + " " + feed(z_feed));
   }
-  // Return at the scan height, then straight down to where the print left off.
-  out.push_back("G1 X" + format_exact(state.position[kX]) + " Y" + format_exact(state.position[kY]) + " " +
-                feed(travel));
-  if (block.scan_z_mm > current_z) out.push_back("G1 Z" + format_exact(state.position[kZ]) + " " + feed(z_feed));
   write_unretract_and_modes(state, profile, retraction, out);
   out.push_back("@layerscan end layer=" + layer_name);
   block.valid = true;

@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <catch2/catch.hpp>
+#include <cmath>
 #include <sstream>
 #include <string>
 #include <vector>
@@ -133,6 +134,79 @@ TEST_CASE("injector: a tampered block is caught by the neutrality check", "[gcod
   REQUIRE(lift != std::string::npos);
   low.replace(lift, 7, "G1 Z0.5");
   CHECK_FALSE(verify_injection(text, low, profile, options.plan).neutral);
+}
+
+TEST_CASE("injector: a sweep lifts on its way out and descends on its way back, ramps the check accepts",
+          "[gcode][injector][sweep]") {
+  const std::string text = small_print("M83");
+  const MachineProfile profile;
+  InjectionOptions options;
+  options.plan.method = ScanMethod::kSweep;
+  const InjectionResult result = inject_scans(text, profile, options);
+  REQUIRE(!result.scans.empty());
+  const PlannedScan& scan = result.scans.back();  // layer 2, printed at Z 0.6 from (100, 100)
+  REQUIRE(scan.layer == layerscan::ScanLayer::layer(2));
+  // No move of Z alone: the first travel carries the lift, the return the descent onto the resume point.
+  std::vector<std::string> moves;
+  for (const std::string& line : scan.block.lines) {
+    if (line.rfind("G1 ", 0) == 0 && line.find(" E") == std::string::npos && line.find('X') != std::string::npos)
+      moves.push_back(line);
+    CHECK(line.rfind("G1 Z", 0) == std::string::npos);
+  }
+  REQUIRE(moves.size() >= 3);
+  CHECK_THAT(moves.front(), Catch::Contains(" Z2.6 "));  // the scan height: 2 mm above the top
+  CHECK_THAT(moves.back(), Catch::StartsWith("G1 X100 Y100 Z0.6 "));
+  // At most the profile's Z speed: the feed leaves 2 mm of Z at least 2 / z_feedrate_mm_s seconds.
+  const double feed = std::stod(moves.front().substr(moves.front().find(" F") + 2)) / 60.0;
+  const double x = std::stod(moves.front().substr(moves.front().find('X') + 1));
+  const double y = std::stod(moves.front().substr(moves.front().find('Y') + 1));
+  const double length = std::sqrt((x - 100) * (x - 100) + (y - 100) * (y - 100) + 4.0);
+  CHECK(length / feed >= 2.0 / options.plan.z_feedrate_mm_s - 1e-6);
+  const NeutralityReport report = verify_injection(text, result.output, profile, options.plan);
+  for (const std::string& problem : report.problems) UNSCOPED_INFO(problem);
+  CHECK(report.neutral);
+  CHECK(report.lowest_clearance_mm >= options.plan.min_clearance_mm);
+  // A ramp that does not start where the print left the head drags the nozzle low over the part: refused.
+  std::string off = result.output;
+  const std::size_t first = off.rfind(moves.front());
+  REQUIRE(first != std::string::npos);
+  off.insert(first, "G1 X101 Y101 F6000\n");
+  const NeutralityReport refused = verify_injection(text, off, profile, options.plan);
+  CHECK_FALSE(refused.neutral);
+  bool named = false;
+  for (const std::string& problem : refused.problems) named |= problem.find("above the print") != std::string::npos;
+  CHECK(named);
+}
+
+TEST_CASE("injector: a sweep covers its layer across the passes and the whole print so far along them",
+          "[gcode][injector][sweep]") {
+  // Layer 0 is 20 mm square at X 100..120; layers 1 and 2 are 10 x 8 mm at X 110..120, Y 110..118.
+  std::string text = "G28\nG90\nM83\nG1 Z0.3 F600\nG92 E0\n";
+  for (int layer = 0; layer < 3; ++layer) {
+    const std::string z = layer_z(layer);
+    const bool base = layer == 0;
+    text += ";LAYER_CHANGE\n;Z:" + z + "\n;HEIGHT:0.2\nG1 Z" + z + " F600\n";
+    text += base ? "G1 X100 Y100 F6000\nG1 X120 Y100 E1 F1200\nG1 X120 Y120 E1\nG1 X100 Y120 E1\nG1 X100 Y100 E1\n"
+                 : "G1 X110 Y110 F6000\nG1 X120 Y110 E1 F1200\nG1 X120 Y118 E1\nG1 X110 Y118 E1\nG1 X110 Y110 E1\n";
+  }
+  const MachineProfile profile;
+  InjectionOptions options;
+  options.plan.method = ScanMethod::kSweep;
+  const InjectionResult result = inject_scans(text, profile, options);
+  const auto scan = std::find_if(result.scans.begin(), result.scans.end(),
+                                 [](const PlannedScan& s) { return s.layer == layerscan::ScanLayer::layer(2); });
+  REQUIRE(scan != result.scans.end());
+  REQUIRE(scan->block.passes.size() == 1);
+  const ScanPass& pass = scan->block.passes.front();
+  // Along X (the passes): the base's walls at 100 and 120, where a shift of the head shows against old material.
+  CHECK(pass.laser_low_mm == Approx(100.0 - options.plan.margin_mm));
+  CHECK(pass.laser_high_mm == Approx(120.0 + options.plan.margin_mm));
+  // Across: the layer's own strip, centred on its 110..118 (the print so far spans 100..120).
+  CHECK(pass.from_mm[1] == Approx(114.0));
+  // A stepped scan covers the whole print so far, across as well.
+  InjectionOptions stepped;
+  const InjectionResult steps = inject_scans(text, profile, stepped);
+  CHECK(steps.scans.back().block.steps.size() > scan->block.passes.size());
 }
 
 TEST_CASE("injector: refuses files it cannot reason about", "[gcode][injector]") {
