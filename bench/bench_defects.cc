@@ -32,6 +32,7 @@
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
+#include "layerscan/daemon/job_setup.h"
 #include "layerscan/daemon/print_job.h"
 #include "layerscan/sim/virtual_rig.h"
 #include "temp_folder.h"
@@ -138,21 +139,36 @@ Truth true_dip(const sim::DepositionModel& faulty, const sim::DepositionModel& c
   return truth;
 }
 
+// How the cases are scanned: `scan` "window" scans each case's own layers around its defect (and the clean prints
+// every clean_every-th layer); any other value is a `--scan` schedule of the whole print (job_setup.h:
+// "profile", "every", "budget:5%", ...), the same for the clean prints. `method`: stepped, sweep or profile.
+struct ScanMode {
+  std::string scan = "window";
+  std::string method = "profile";
+  bool windowed() const { return scan == "window"; }
+};
+
 PrintJobSettings settings_for(const ConfigNode& profile, const Part& part, const std::filesystem::path& out,
-                              const std::vector<int>& layers) {
+                              const std::vector<int>& layers, const ScanMode& mode) {
   PrintJobSettings settings = PrintJobSettings::from_config(profile);
   settings.gcode_file = part.gcode;
   settings.model_file = part.model;
   settings.out_folder = out;
-  gcode::ScanSchedule schedule;
-  schedule.every_n_layers = 0;
-  schedule.include_last = false;
-  schedule.layers = layers;
-  settings.injection.plan.schedule = schedule;
+  apply_scan_method(mode.method, settings.injection.plan);
+  if (mode.windowed()) {
+    gcode::ScanSchedule schedule;
+    schedule.every_n_layers = 0;
+    schedule.include_last = false;
+    schedule.layers = layers;
+    settings.injection.plan.schedule = schedule;
+  } else {
+    apply_scan_schedule(mode.scan, settings.injection.plan.schedule);
+  }
   return settings;
 }
 
-CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, const std::filesystem::path& out) {
+CaseResult run_case(const ConfigNode& profile, const Case& c, const ScanMode& mode, double speedup,
+                    const std::filesystem::path& out) {
   CaseResult result;
   result.c = c;
   const auto started = std::chrono::steady_clock::now();
@@ -198,7 +214,9 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, double speedup, co
       std::lock_guard lock(mutex);
       reports[layer.id.index()] = layer.comparison.defects;
     };
-    PrintJob hooked(settings_for(profile, c.part, out, c.layers), hooks_for_case);
+    PrintJobSettings settings = settings_for(profile, c.part, out, c.layers, mode);
+    settings.printer_time_scale = rig.sweep_speedup();  // the sweeps' timing runs on the printer's clock
+    PrintJob hooked(settings, hooks_for_case);
     if (is_shift(c.kind) || c.kind == "detach") {
       const auto& layer = hooked.injection().analysis.layers[static_cast<std::size_t>(c.defect_layer)];
       search = {layer.bbox.min_x - 3, layer.bbox.min_y - 3, layer.bbox.max_x + 3, layer.bbox.max_y + 3};
@@ -326,6 +344,7 @@ int main(int argc, char** argv) {
   std::string clean_faults;
   std::string keep;
   bool verbose = false;
+  ScanMode mode;
   std::string config_file = std::string(LAYERSCAN_SOURCE_DIR) + "/configs/ender3-virtual.json";
   app.add_option("--config", config_file, "Printer and scanner profile (its \"defects\" section sets the thresholds)");
   app.add_option("--keep", keep, "Keep the job folders (layer reports) in this folder instead of a temporary one");
@@ -334,7 +353,13 @@ int main(int argc, char** argv) {
   app.add_option("--speedup", speedup, "Virtual printer speed-up");
   app.add_option("--only", only, "Only parts whose name contains this");
   app.add_option("--kinds", kinds, "Defect kinds to run");
-  app.add_option("--clean-every", clean_every, "Clean prints: scan every N-th layer (0: no clean runs)");
+  app.add_option("--clean-every", clean_every,
+                 "Clean prints: scan every N-th layer (0: no clean runs; with --scan other than window: any N > 0 "
+                 "runs them on that schedule)");
+  app.add_option("--scan", mode.scan,
+                 "window: each case's layers around its defect; or a schedule of the whole print for the cases "
+                 "and the clean prints: profile, every, every:N, budget[:P%], ...");
+  app.add_option("--method", mode.method, "stepped, sweep or profile (the profile's scan_plan.method)");
   app.add_flag("--json", json_output, "Print the results as JSON");
   app.add_option("--clean-faults", clean_faults,
                  "Protocol faults for the clean prints, e.g. the printer-link soak's "
@@ -379,8 +404,10 @@ int main(int argc, char** argv) {
     // detachment at mid-height.
     gcode::PrintAnalysis analysis;
     try {
-      PrintJob probe(settings_for(profile, part, work / "probe", {0}), {});
-      gcode::AnalysisOptions with_segments = settings_for(profile, part, work / "probe", {0}).injection.analysis;
+      const ScanMode probe_mode;  // the analysis does not depend on the schedule
+      PrintJob probe(settings_for(profile, part, work / "probe", {0}, probe_mode), {});
+      gcode::AnalysisOptions with_segments =
+          settings_for(profile, part, work / "probe", {0}, probe_mode).injection.analysis;
       with_segments.keep_segments = true;
       analysis = gcode::analyze_print(read_file(part.gcode), gcode::MachineProfile::from_config(profile["machine"]),
                                       with_segments);
@@ -452,7 +479,7 @@ int main(int argc, char** argv) {
                                     layer.bbox_so_far.max_x + 1, layer.bbox_so_far.max_y + 1),
                        window(mid - 1, mid + 1, count), mid});
     for (const Case& c : cases) {
-      results.push_back(run_case(profile, c, speedup, work / (part.name + "_" + c.kind)));
+      results.push_back(run_case(profile, c, mode, speedup, work / (part.name + "_" + c.kind)));
       const CaseResult& r = results.back();
       std::fprintf(stderr, "%-28s %-8s %s%s (%.0f s)\n", part.name.c_str(), c.kind.c_str(),
                    r.error.empty() ? (r.found ? "found" : "MISSED") : "error: ", r.error.c_str(), r.seconds);
@@ -471,7 +498,8 @@ int main(int argc, char** argv) {
         options.speedup = speedup;
         options.faults = clean_faults;
         VirtualRig rig(profile, options);
-        PrintJobSettings settings = settings_for(profile, part, work / (part.name + "_clean"), layers);
+        PrintJobSettings settings = settings_for(profile, part, work / (part.name + "_clean"), layers, mode);
+        settings.printer_time_scale = rig.sweep_speedup();
         if (!clean_faults.empty()) {
           settings.client = fast_faulty_link_options();
         }
@@ -528,6 +556,7 @@ int main(int argc, char** argv) {
            {"found", r.found},
            {"first_present", r.first_present},
            {"first_found", r.first_found},
+           {"defect_layer", r.c.defect_layer},
            {"largest_mm2", r.largest_mm2},
            {"target_size", r.target_size},
            {"localisation_mm", std::isfinite(r.localisation_mm) ? nlohmann::json(r.localisation_mm) : nlohmann::json()},
@@ -539,11 +568,12 @@ int main(int argc, char** argv) {
     std::cout << out.dump(2) << "\n";
     return 0;
   }
-  std::printf("%-8s %5s %7s %7s %13s %9s %10s %9s\n", "kind", "cases", "present", "recall", "target_recall",
-              "precision", "loc_mm", "delay");
+  std::printf("%-8s %5s %7s %7s %13s %9s %10s %9s %14s\n", "kind", "cases", "present", "recall", "target_recall",
+              "precision", "loc_mm", "delay", "late max/mean");
   for (const auto& [kind, list] : by_kind) {
     int found = 0, present = 0, reported = 0, matched = 0, delays = 0, targets = 0, targets_found = 0;
     double localisation = 0, delay = 0;
+    int late_max = 0, late_sum = 0, lates = 0;  // first found minus the defect's first layer
     int localised = 0;
     for (const CaseResult* r : list) {
       if (r->first_present >= 0) ++present;
@@ -558,6 +588,11 @@ int main(int argc, char** argv) {
         localisation += r->localisation_mm;
         ++localised;
       }
+      if (r->found) {
+        late_max = std::max(late_max, r->first_found - r->c.defect_layer);
+        late_sum += r->first_found - r->c.defect_layer;
+        ++lates;
+      }
       if (r->found && r->first_present >= 0) {
         delay = std::max(delay, static_cast<double>(r->first_found - r->first_present));
         ++delays;
@@ -566,10 +601,12 @@ int main(int argc, char** argv) {
     char target_recall[32];
     std::snprintf(target_recall, sizeof target_recall, "%.2f (%d)",
                   targets > 0 ? static_cast<double>(targets_found) / targets : 0.0, targets);
-    std::printf("%-8s %5zu %7d %7.2f %13s %9.2f %10.2f %9.0f\n", kind.c_str(), list.size(), present,
+    char late[32] = "-";
+    if (lates > 0) std::snprintf(late, sizeof late, "%d / %.1f", late_max, static_cast<double>(late_sum) / lates);
+    std::printf("%-8s %5zu %7d %7.2f %13s %9.2f %10.2f %9.0f %14s\n", kind.c_str(), list.size(), present,
                 present > 0 ? static_cast<double>(found) / present : 0.0, target_recall,
                 reported > 0 ? static_cast<double>(matched) / reported : 1.0,
-                localised ? localisation / localised : NAN, delays ? delay : NAN);
+                localised ? localisation / localised : NAN, delays ? delay : NAN, late);
   }
   int scanned = 0, alarms = 0;
   for (const auto& entry : clean_results) {
@@ -590,6 +627,7 @@ int main(int argc, char** argv) {
   std::printf(
       "recall: present cases found; target_recall: of those at least 2 x 2 mm (0.4 mm off over 4 mm2) at some "
       "scanned layer, and their count; precision: reports that match a true deviation; loc: reported centroid "
-      "to true centre; delay: worst first-found minus first-present layer\n");
+      "to true centre; delay: worst first-found minus first-present layer (of the scanned ones); late: first-found "
+      "minus the defect's first layer, worst and mean\n");
   return 0;
 }
