@@ -5,6 +5,7 @@ add_library(layerscan_printer STATIC
   src/marlin_client.cc
   src/marlin_line.cc
   src/marlin_reply.cc
+  src/mjpeg_stream_camera.cc
   src/serial_port.cc
   src/v4l2_camera.cc)
 add_library(layerscan::printer ALIAS layerscan_printer)
@@ -14,5 +15,5 @@ target_link_libraries(layerscan_printer PUBLIC layerscan::common layerscan::gcod
 target_include_directories(layerscan_printer PUBLIC ${OpenCV_INCLUDE_DIRS})
 # The protocol client logs resends, stalls and firmware errors with the line they concern.
 target_link_libraries(layerscan_printer PRIVATE spdlog::spdlog)
-# Cameras: HTTP snapshot sources.
+# Cameras: HTTP snapshot and MJPEG stream sources.
 target_link_libraries(layerscan_printer PRIVATE PkgConfig::HTTPLIB)

@@ -6,11 +6,13 @@
 #include <sstream>
 #include <vector>
 
+#include "camera_support.h"
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
 #include "layerscan/common/image_codec.h"
 #include "layerscan/common/image_file.h"
 #include "layerscan/common/natural_sort.h"
+#include "layerscan/printer/mjpeg_stream.h"
 #include "layerscan/printer/v4l2.h"
 
 namespace layerscan::printer {
@@ -25,12 +27,13 @@ std::string CameraOptions::check() const {
   if (width_px < 8 || height_px < 8) return "camera: width_px and height_px must be >= 8";
   if (drain_frames < 0 || drain_frames > 64) return "camera: drain_frames must be in [0, 64]";
   if (timeout.count() <= 0) return "camera: timeout must be > 0";
+  if (!(frame_rate_hz >= 0.0 && frame_rate_hz <= 1000.0)) return "camera: frame_rate_hz must be in [0, 1000]";
+  if (!(exposure_ms >= 0.0 && exposure_ms <= 10000.0)) return "camera: exposure_ms must be in [0, 10000]";
+  if (stream_latency.count() < 0 || stream_latency.count() > 10000) {
+    return "camera: stream_latency_ms must be in [0, 10000]";
+  }
   return {};
 }
-
-namespace {
-
-using Clock = std::chrono::steady_clock;
 
 void check_frame_size(const cv::Mat& image, const CameraOptions& options, const std::string& origin) {
   if (options.check_size && (image.cols != options.width_px || image.rows != options.height_px)) {
@@ -40,10 +43,6 @@ void check_frame_size(const cv::Mat& image, const CameraOptions& options, const 
   }
 }
 
-// A snapshot file or HTTP body as a BGR frame. The size is checked from the header before decoding (a huge frame
-// is refused without allocating it), and a JPEG with corrupt data is refused (OpenCV only warns on stderr).
-// Returns an empty Mat for bytes that are no JPEG, PNG, BMP or TIFF (other formats are not sized first, so they are
-// not decoded at all); throws CameraError naming `origin` for a bad size or damaged data.
 cv::Mat decode_snapshot(const std::string& bytes, const CameraOptions& options, const std::string& origin) {
   const auto header = read_image_header(bytes);
   if (!header) return {};
@@ -64,6 +63,28 @@ cv::Mat decode_snapshot(const std::string& bytes, const CameraOptions& options, 
   }
   return image;
 }
+
+ParsedUrl parse_url(const std::string& url) {
+  const auto scheme_end = url.find("://");
+  if (scheme_end == std::string::npos) throw CameraError(url + ": not an http:// URL");
+  const auto path_start = url.find('/', scheme_end + 3);
+  ParsedUrl parsed;
+  parsed.scheme_host_port = url.substr(0, path_start);
+  parsed.path = path_start == std::string::npos ? "/" : url.substr(path_start);
+  if (parsed.scheme_host_port.size() <= scheme_end + 3) throw CameraError(url + ": the URL names no host");
+  return parsed;
+}
+
+void set_timeouts(httplib::Client& client, std::chrono::milliseconds timeout) {
+  const auto seconds = std::chrono::duration_cast<std::chrono::seconds>(timeout);
+  const auto microseconds = std::chrono::duration_cast<std::chrono::microseconds>(timeout - seconds);
+  client.set_connection_timeout(seconds.count(), static_cast<time_t>(microseconds.count()));
+  client.set_read_timeout(seconds.count(), static_cast<time_t>(microseconds.count()));
+}
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
 
 class FolderCamera final : public Camera {
  public:
@@ -110,31 +131,11 @@ class FolderCamera final : public Camera {
   std::size_t next_ = 0;
 };
 
-// http://host[:port][/path?query]
-struct ParsedUrl {
-  std::string scheme_host_port;
-  std::string path;
-};
-
-ParsedUrl parse_url(const std::string& url) {
-  const auto scheme_end = url.find("://");
-  if (scheme_end == std::string::npos) throw CameraError(url + ": not an http:// URL");
-  const auto path_start = url.find('/', scheme_end + 3);
-  ParsedUrl parsed;
-  parsed.scheme_host_port = url.substr(0, path_start);
-  parsed.path = path_start == std::string::npos ? "/" : url.substr(path_start);
-  if (parsed.scheme_host_port.size() <= scheme_end + 3) throw CameraError(url + ": the URL names no host");
-  return parsed;
-}
-
 class HttpSnapshotCamera final : public Camera {
  public:
   HttpSnapshotCamera(std::string url, const CameraOptions& options)
       : url_(std::move(url)), parsed_(parse_url(url_)), options_(options), client_(parsed_.scheme_host_port) {
-    const auto seconds = std::chrono::duration_cast<std::chrono::seconds>(options_.timeout);
-    const auto microseconds = std::chrono::duration_cast<std::chrono::microseconds>(options_.timeout - seconds);
-    client_.set_connection_timeout(seconds.count(), static_cast<time_t>(microseconds.count()));
-    client_.set_read_timeout(seconds.count(), static_cast<time_t>(microseconds.count()));
+    set_timeouts(client_, options_.timeout);
   }
 
   Snapshot capture() override {
@@ -197,7 +198,10 @@ class VirtualCamera final : public Camera {
 std::unique_ptr<Camera> open_camera(const std::string& spec, const CameraOptions& options, FrameRenderer renderer) {
   if (const auto problem = options.check(); !problem.empty()) throw CameraError(problem);
   if (spec.rfind("v4l2:", 0) == 0) return open_v4l2_camera(spec.substr(5), options);
-  if (spec.rfind("http://", 0) == 0) return std::make_unique<HttpSnapshotCamera>(spec, options);
+  if (spec.rfind("http://", 0) == 0) {
+    if (is_mjpeg_stream_url(spec)) return open_mjpeg_stream_camera(spec, options);
+    return std::make_unique<HttpSnapshotCamera>(spec, options);
+  }
   if (spec.rfind("https://", 0) == 0) {
     throw CameraError(spec + ": HTTPS snapshot URLs are not supported; use the camera's http:// address");
   }
@@ -207,7 +211,8 @@ std::unique_ptr<Camera> open_camera(const std::string& spec, const CameraOptions
     return std::make_unique<VirtualCamera>(std::move(renderer));
   }
   throw CameraError("unknown camera \"" + spec +
-                    "\": use v4l2:/dev/videoN, http://HOST:PORT/?action=snapshot, folder:DIR or virtual");
+                    "\": use v4l2:/dev/videoN, http://HOST:PORT/?action=snapshot, http://HOST:PORT/?action=stream, "
+                    "folder:DIR or virtual");
 }
 
 }  // namespace layerscan::printer

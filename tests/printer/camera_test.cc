@@ -65,8 +65,11 @@ TEST_CASE("an HTTP snapshot camera fetches fresh frames from a snapshot server",
   CHECK(rendered == 3);  // one render per request: no cached frame is served
 
   const std::string base = "http://127.0.0.1:" + std::to_string(server.port());
-  CHECK_THROWS_WITH(open_camera(base + "/?action=stream", CameraOptions{})->capture(),
+  CHECK_THROWS_WITH(open_camera(base + "/?action=other", CameraOptions{})->capture(),
                     Catch::Contains("HTTP 404 instead of a snapshot"));
+  // A stream URL opens the stream camera (mjpeg_stream_test.cc), which this server does not serve.
+  CHECK_THROWS_WITH(open_camera(base + "/?action=stream", CameraOptions{})->capture(),
+                    Catch::Contains("HTTP 404 instead of an MJPEG stream"));
 }
 
 TEST_CASE("HTTP camera errors name the URL", "[camera][http][badarg]") {

@@ -1,6 +1,9 @@
-// Cameras: one interface, four sources.
-//   v4l2:/dev/video0            a USB camera, through V4L2 directly (MJPEG or YUYV; v4l2.h)
-//   http://host:port/...        an HTTP snapshot URL (mjpg-streamer / ustreamer `?action=snapshot`)
+// Cameras: one interface, five sources.
+//   v4l2:/dev/video0            a USB camera, through V4L2 directly (MJPEG or YUYV; v4l2.h); streams
+//   http://host:port/?action=stream, http://host:port/stream
+//                               an MJPEG stream (mjpg-streamer / ustreamer; mjpeg_stream.h); streams
+//   http://host:port/...        any other HTTP URL: a snapshot URL (mjpg-streamer `?action=snapshot`, ustreamer
+//                               `/snapshot`); snapshots only
 //   folder:DIR                  the frames of a folder, in natural order (replaying a capture)
 //   virtual                     a renderer supplied by the caller (sim/'s virtual scanner head)
 // A snapshot must show the scene after the motion that preceded the call: capture() is only called once the
@@ -14,6 +17,8 @@
 #include <opencv2/core.hpp>
 #include <string>
 #include <vector>
+
+#include "layerscan/common/error.h"
 
 namespace layerscan::printer {
 
@@ -48,13 +53,35 @@ class Camera {
   virtual std::vector<Snapshot> stop_stream();
 };
 
+// A stream that broke off (the server closed or stalled, sent what cannot be framed or decoded): what() names the
+// camera and why; the frames received before it are kept.
+class StreamInterrupted : public CameraError {
+ public:
+  StreamInterrupted(const std::string& what, std::vector<Snapshot> frames)
+      : CameraError(what), frames_(std::move(frames)) {}
+  const std::vector<Snapshot>& frames() const { return frames_; }
+
+ private:
+  std::vector<Snapshot> frames_;
+};
+
 struct CameraOptions {
   int width_px = 640;  // requested (V4L2); HTTP and folder frames must have this size when check_size
   int height_px = 480;
   bool check_size = true;
   double exposure = -1.0;  // V4L2: fixed exposure in the driver's units where it allows; < 0 keeps auto
   int drain_frames = 8;    // V4L2: frames dropped at most to get past the driver's buffer
-  std::chrono::milliseconds timeout{3000};  // HTTP request timeout; V4L2: the longest wait for a frame
+  std::chrono::milliseconds timeout{
+      3000};  // HTTP request timeout and longest stall; V4L2: the longest wait for a frame
+  // Streams whose source does not say: the frame rate (0: measured from the stream) and how long one frame's
+  // exposure lasts (0: unknown). V4L2 reads both from the driver.
+  double frame_rate_hz = 0.0;
+  double exposure_ms = 0.0;
+  // HTTP streams: the least delay from the end of a frame's exposure to its arrival here. About one frame time at
+  // 30 fps for the sensor's readout and the USB transfer of the JPEG, plus a few ms for the server and the LAN
+  // (argued, not measured: no camera here). A wrong constant shifts every frame alike; the sweep's motion-delay
+  // check (daemon/sweep_timing) absorbs that only partly, so measure it for a camera that sweeps.
+  std::chrono::milliseconds stream_latency{40};
 
   std::string check() const;
 };
