@@ -1,18 +1,22 @@
 // The V4L2 camera of v4l2.h: the device through its ioctls and mmap buffers, frames decoded through
 // common/image_codec.h (MJPEG) or cv::cvtColor (YUYV), fresh frames told from queued ones by the driver's
-// timestamps.
+// timestamps; streams through a capture thread that owns the queue while it runs.
 #include "layerscan/printer/v4l2.h"
 
 #include <fcntl.h>
 #include <poll.h>
+#include <spdlog/spdlog.h>
 #include <sys/ioctl.h>
 #include <sys/mman.h>
 #include <unistd.h>
 
+#include <atomic>
 #include <cerrno>
 #include <cstring>
 #include <filesystem>
+#include <mutex>
 #include <opencv2/imgproc.hpp>
+#include <thread>
 
 #include "layerscan/common/error.h"
 #include "layerscan/common/image_codec.h"
@@ -88,6 +92,44 @@ bool exposed_after_request(std::optional<Clock::time_point> exposed, Clock::time
   return waited >= frame_interval / 2;
 }
 
+V4l2StreamResult v4l2_stream_snapshots(std::vector<V4l2StreamFrame> frames, const V4l2Format& format,
+                                       Clock::time_point started_at, std::chrono::nanoseconds frame_interval,
+                                       const std::string& origin, std::uint64_t& sequence) {
+  V4l2StreamResult result;
+  for (std::size_t i = 0; i < frames.size(); ++i) {
+    if (i > 0 && frames[i].driver_sequence > frames[i - 1].driver_sequence + 1) {
+      result.driver_dropped += frames[i].driver_sequence - frames[i - 1].driver_sequence - 1;
+    }
+    V4l2StreamFrame& frame = frames[i];
+    const Clock::time_point exposed =
+        frame.exposed.value_or(frame.dequeued_at - std::chrono::duration_cast<Clock::duration>(frame_interval));
+    if (exposed < started_at) {
+      ++result.before_start;
+      continue;
+    }
+    Snapshot snapshot;
+    try {
+      snapshot.image = decode_v4l2_frame(format, frame.bytes, origin);
+    } catch (const CameraError&) {
+      ++result.damaged;
+      continue;
+    }
+    std::string().swap(frame.bytes);  // the raw copy is no longer needed
+    snapshot.exposed_at = exposed;
+    snapshot.captured_at = frame.dequeued_at;
+    snapshot.sequence = ++sequence;
+    snapshot.origin = origin;
+    result.frames.push_back(std::move(snapshot));
+  }
+  return result;
+}
+
+double v4l2_exposure_s(std::optional<std::int32_t> auto_mode, std::optional<std::int32_t> absolute_100us) {
+  if (!auto_mode || !absolute_100us || *absolute_100us <= 0) return 0.0;
+  const bool fixed = *auto_mode == V4L2_EXPOSURE_MANUAL || *auto_mode == V4L2_EXPOSURE_SHUTTER_PRIORITY;
+  return fixed ? *absolute_100us * 100e-6 : 0.0;
+}
+
 namespace {
 
 // ioctl, retried when a signal interrupts it.
@@ -118,6 +160,7 @@ class V4l2Camera final : public Camera {
       query_capabilities();
       set_format();
       set_exposure();
+      exposure_s_ = v4l2_exposure_s(control(V4L2_CID_EXPOSURE_AUTO), control(V4L2_CID_EXPOSURE_ABSOLUTE));
       read_frame_interval();
       start_streaming();
     } catch (...) {
@@ -126,7 +169,10 @@ class V4l2Camera final : public Camera {
     }
   }
 
-  ~V4l2Camera() override { release(); }
+  ~V4l2Camera() override {
+    stop_capture_thread();
+    release();
+  }
   V4l2Camera(const V4l2Camera&) = delete;
   V4l2Camera& operator=(const V4l2Camera&) = delete;
 
@@ -134,10 +180,11 @@ class V4l2Camera final : public Camera {
     // Frames queued by the driver were exposed before the call (perhaps while the head moved): dequeue and
     // requeue them until one was exposed after the call began, by the driver's timestamp (or, where the driver
     // has none, until a dequeue had to wait for the sensor). At most drain_frames are dropped.
+    if (capture_thread_.joinable()) throw CameraError(origin_ + ": capture() while streaming");
     const auto requested_at = Clock::now();
     for (int i = 0;; ++i) {
       const auto before = Clock::now();
-      v4l2_buffer buffer = dequeue();
+      v4l2_buffer buffer = *dequeue();
       const auto exposed = exposure_start(buffer, frame_interval_);
       const bool last = i >= options_.drain_frames;
       if (!last && !exposed_after_request(exposed, requested_at, Clock::now() - before, frame_interval_)) {
@@ -168,7 +215,72 @@ class V4l2Camera final : public Camera {
 
   std::string describe() const override { return origin_; }
 
+  bool streams() const override { return true; }
+  double frame_rate_hz() const override { return 1e9 / static_cast<double>(frame_interval_.count()); }
+  // The driver's fixed exposure where it has one, else the profile's.
+  double exposure_s() const override { return exposure_s_ > 0.0 ? exposure_s_ : options_.exposure_ms / 1000.0; }
+
+  void start_stream() override {
+    if (capture_thread_.joinable()) throw CameraError(origin_ + ": start_stream() while streaming");
+    check_size(cv::Mat(format_.height_px, format_.width_px, CV_8UC1));  // once, not per frame
+    stream_started_at_ = Clock::now();
+    stream_frames_.clear();
+    stream_error_.clear();
+    stop_capture_ = false;
+    capture_thread_ = std::thread([this] { capture_loop(); });
+  }
+
+  std::vector<Snapshot> stop_stream() override {
+    if (!capture_thread_.joinable()) throw CameraError(origin_ + ": stop_stream() without start_stream()");
+    stop_capture_thread();
+    V4l2StreamResult result = v4l2_stream_snapshots(std::move(stream_frames_), format_, stream_started_at_,
+                                                    frame_interval_, origin_, sequence_);
+    stream_frames_.clear();
+    if (result.damaged > 0 || result.driver_dropped > 0) {
+      spdlog::warn("{}: {} damaged frames dropped, {} dropped by the driver", origin_, result.damaged,
+                   result.driver_dropped);
+    }
+    if (!stream_error_.empty()) {
+      const std::string message = stream_error_ + " after " + std::to_string(result.frames.size()) + " frames";
+      throw StreamInterrupted(message, std::move(result.frames));
+    }
+    return std::move(result.frames);
+  }
+
  private:
+  // The stream's thread: every buffer dequeued, copied, requeued at once (the driver keeps filling the others).
+  void capture_loop() {
+    try {
+      while (const std::optional<v4l2_buffer> buffer = dequeue(&stop_capture_)) {
+        V4l2StreamFrame frame;
+        frame.dequeued_at = Clock::now();
+        frame.exposed = exposure_start(*buffer, frame_interval_);
+        frame.driver_sequence = buffer->sequence;
+        const MappedBuffer& mapped = buffers_.at(buffer->index);
+        frame.bytes.assign(static_cast<const char*>(mapped.start),
+                           std::min<std::size_t>(buffer->bytesused, mapped.length));
+        v4l2_buffer done = *buffer;
+        requeue(done);
+        std::lock_guard lock(stream_mutex_);
+        stream_frames_.push_back(std::move(frame));
+      }
+    } catch (const CameraError& error) {
+      std::lock_guard lock(stream_mutex_);
+      stream_error_ = error.what();
+    }
+  }
+
+  void stop_capture_thread() {
+    stop_capture_ = true;
+    if (capture_thread_.joinable()) capture_thread_.join();
+  }
+
+  std::optional<std::int32_t> control(std::uint32_t id) const {
+    v4l2_control value{id, 0};
+    if (xioctl(fd_, VIDIOC_G_CTRL, &value) < 0) return std::nullopt;
+    return value.value;
+  }
+
   [[noreturn]] void fail_to_open(const std::string& why) {
     throw CameraError(origin_ + ": cannot open the device with V4L2 (busy, or not a capture device: " + why + ")");
   }
@@ -242,9 +354,10 @@ class V4l2Camera final : public Camera {
   }
 
   void start_streaming() {
-    // Few buffers: fewer frames from before the call to get past.
+    // Few buffers: fewer frames from before a capture() to get past (at most drain_frames); enough that a stream
+    // survives its capture thread being late by a frame or two.
     v4l2_requestbuffers request{};
-    request.count = 2;
+    request.count = 4;
     request.type = V4L2_BUF_TYPE_VIDEO_CAPTURE;
     request.memory = V4L2_MEMORY_MMAP;
     if (xioctl(fd_, VIDIOC_REQBUFS, &request) < 0) fail("VIDIOC_REQBUFS");
@@ -267,10 +380,11 @@ class V4l2Camera final : public Camera {
     streaming_ = true;
   }
 
-  // The next filled buffer, waiting at most the options' timeout.
-  v4l2_buffer dequeue() {
+  // The next filled buffer, waiting at most the options' timeout; nullopt once `stop` is set (checked every 50 ms).
+  std::optional<v4l2_buffer> dequeue(const std::atomic<bool>* stop = nullptr) {
     const auto deadline = Clock::now() + options_.timeout;
     for (;;) {
+      if (stop && *stop) return std::nullopt;
       v4l2_buffer buffer{};
       buffer.type = V4L2_BUF_TYPE_VIDEO_CAPTURE;
       buffer.memory = V4L2_MEMORY_MMAP;
@@ -286,7 +400,7 @@ class V4l2Camera final : public Camera {
         throw CameraError(origin_ + ": no frame within " + std::to_string(options_.timeout.count()) + " ms");
       }
       pollfd wait{fd_, POLLIN, 0};
-      const int ready = ::poll(&wait, 1, static_cast<int>(left.count()));
+      const int ready = ::poll(&wait, 1, static_cast<int>(std::min<long long>(left.count(), stop ? 50 : left.count())));
       if (ready < 0 && errno != EINTR) fail("poll");
       if (ready > 0 && (wait.revents & (POLLERR | POLLHUP | POLLNVAL))) {
         throw CameraError(origin_ + ": the device stopped delivering frames (unplugged?)");
@@ -326,7 +440,15 @@ class V4l2Camera final : public Camera {
   V4l2Format format_;
   std::vector<MappedBuffer> buffers_;
   std::chrono::nanoseconds frame_interval_{33'333'333};  // 30 fps until the driver says otherwise
+  double exposure_s_ = 0.0;                              // the driver's fixed exposure; 0: automatic or unknown
   std::uint64_t sequence_ = 0;
+  // The stream: its thread owns the buffer queue while it runs; capture() refuses meanwhile.
+  std::thread capture_thread_;
+  std::atomic<bool> stop_capture_{false};
+  std::mutex stream_mutex_;
+  std::vector<V4l2StreamFrame> stream_frames_;
+  std::string stream_error_;
+  Clock::time_point stream_started_at_;
 };
 
 }  // namespace

@@ -1,6 +1,6 @@
 // The V4L2 camera's device-free parts (printer/v4l2.h): format choice, MJPEG and YUYV buffers to BGR frames,
-// exposure times from driver timestamps, and the open errors. No camera exists here: streaming from a real
-// device is not exercised.
+// exposure times from driver timestamps, a stream's buffers as snapshots, the exposure from the driver's controls,
+// and the open errors. No camera exists here: the ioctl path (capture, the capture thread) is not exercised.
 #include "layerscan/printer/v4l2.h"
 
 #include <catch2/catch.hpp>
@@ -141,4 +141,52 @@ TEST_CASE("V4L2 devices that are not cameras give a clear error", "[camera][v4l2
   CHECK_THROWS_WITH(open_v4l2_camera("/dev/null", CameraOptions{}), Catch::StartsWith("v4l2:/dev/null: cannot open"));
   CHECK_THROWS_WITH(open_v4l2_camera(folder.path().string(), CameraOptions{}),
                     Catch::StartsWith("v4l2:" + folder.path().string() + ": cannot open"));
+}
+
+TEST_CASE("a V4L2 stream's buffers become snapshots with the driver's exposure times", "[camera][v4l2][stream]") {
+  const V4l2Format format{kV4l2Mjpeg, 64, 48, 0};
+  const auto jpeg = [](int grey) {
+    std::vector<std::uint8_t> encoded;
+    REQUIRE(cv::imencode(".jpg", cv::Mat(48, 64, CV_8UC3, cv::Scalar::all(grey)), encoded));
+    return std::string(encoded.begin(), encoded.end());
+  };
+  const steady_clock::time_point started{std::chrono::seconds(500)};
+  const std::chrono::nanoseconds interval(33'333'333);
+  const auto ms = [](int n) { return std::chrono::milliseconds(n); };
+  std::vector<V4l2StreamFrame> frames;
+  frames.push_back({jpeg(10), started - ms(20), started + ms(5), 7});  // queued before the stream: dropped
+  frames.push_back({jpeg(40), started + ms(13), started + ms(40), 8});
+  frames.push_back({jpeg(80).substr(0, 300), started + ms(46), started + ms(75), 9});  // damaged: dropped
+  frames.push_back({jpeg(120), std::nullopt, started + ms(110), 10});       // no driver time: a frame interval before
+  frames.push_back({jpeg(160), started + ms(146), started + ms(170), 13});  // the driver dropped 11 and 12
+  std::uint64_t sequence = 4;
+  const V4l2StreamResult result =
+      v4l2_stream_snapshots(frames, format, started, interval, "v4l2:/dev/video9", sequence);
+  REQUIRE(result.frames.size() == 3);
+  CHECK(result.before_start == 1);
+  CHECK(result.damaged == 1);
+  CHECK(result.driver_dropped == 2);
+  CHECK(result.frames[0].exposed_at == started + ms(13));
+  CHECK(result.frames[1].exposed_at ==
+        started + ms(110) - std::chrono::duration_cast<steady_clock::duration>(interval));
+  CHECK(result.frames[2].exposed_at == started + ms(146));
+  int grey = 40;
+  for (const Snapshot& frame : result.frames) {
+    CHECK(std::abs(frame.image.at<cv::Vec3b>(10, 10)[0] - grey) <= 2);
+    CHECK(frame.origin == "v4l2:/dev/video9");
+    grey += grey == 40 ? 80 : 40;
+  }
+  CHECK(result.frames[0].captured_at == started + ms(40));
+  CHECK(result.frames[0].sequence == 5);
+  CHECK(result.frames[2].sequence == 7);
+  CHECK(sequence == 7);
+}
+
+TEST_CASE("a V4L2 exposure is known only when the driver's is fixed", "[camera][v4l2]") {
+  CHECK(v4l2_exposure_s(V4L2_EXPOSURE_MANUAL, 333) == Approx(0.0333));
+  CHECK(v4l2_exposure_s(V4L2_EXPOSURE_SHUTTER_PRIORITY, 100) == Approx(0.010));
+  CHECK(v4l2_exposure_s(V4L2_EXPOSURE_AUTO, 333) == 0.0);
+  CHECK(v4l2_exposure_s(V4L2_EXPOSURE_APERTURE_PRIORITY, 333) == 0.0);
+  CHECK(v4l2_exposure_s(std::nullopt, 333) == 0.0);
+  CHECK(v4l2_exposure_s(V4L2_EXPOSURE_MANUAL, std::nullopt) == 0.0);
 }

@@ -1,6 +1,8 @@
 // V4L2 cameras without OpenCV's videoio: the device is driven directly (QUERYCAP, S_FMT, mmap buffers, STREAMON,
-// DQBUF/QBUF with poll). The pieces that need no device are here so they can be tested: which pixel format to ask
-// for, how a dequeued buffer becomes a BGR frame, and when a buffer's sensor exposure began.
+// DQBUF/QBUF with poll). They stream (Camera::start_stream): a capture thread dequeues every buffer, copies it and
+// requeues it; stop_stream() decodes. The pieces that need no device are here so they can be tested: which pixel
+// format to ask for, how a dequeued buffer becomes a BGR frame, when a buffer's sensor exposure began, a stream's
+// frames as snapshots, and the exposure time from the driver's controls.
 #pragma once
 
 #include <linux/videodev2.h>
@@ -55,6 +57,34 @@ std::optional<std::chrono::steady_clock::time_point> exposure_start(const v4l2_b
 bool exposed_after_request(std::optional<std::chrono::steady_clock::time_point> exposed,
                            std::chrono::steady_clock::time_point requested_at,
                            std::chrono::steady_clock::duration waited, std::chrono::nanoseconds frame_interval);
+
+// A buffer as the stream's capture thread dequeued it, its bytes copied before it was requeued.
+struct V4l2StreamFrame {
+  std::string bytes;                                             // `bytesused` of the buffer
+  std::optional<std::chrono::steady_clock::time_point> exposed;  // exposure_start() of the buffer
+  std::chrono::steady_clock::time_point dequeued_at;
+  std::uint32_t driver_sequence = 0;  // v4l2_buffer.sequence: a gap is frames the driver dropped
+};
+
+struct V4l2StreamResult {
+  std::vector<Snapshot> frames;  // oldest first
+  int damaged = 0;               // not decodable (a USB hiccup): dropped
+  int before_start = 0;          // exposed before the stream began (queued already): dropped
+  std::uint32_t driver_dropped = 0;
+};
+
+// A stream's frames as snapshots: decoded (decode_v4l2_frame), exposed_at from the driver's timestamp or, where it
+// has none, the dequeue time less one frame interval (the frame was complete by then); captured_at the dequeue
+// time. Frames exposed before `started_at` are dropped; `sequence` (the camera's count) numbers the rest.
+V4l2StreamResult v4l2_stream_snapshots(std::vector<V4l2StreamFrame> frames, const V4l2Format& format,
+                                       std::chrono::steady_clock::time_point started_at,
+                                       std::chrono::nanoseconds frame_interval, const std::string& origin,
+                                       std::uint64_t& sequence);
+
+// One frame's exposure in seconds from the driver's controls: V4L2_CID_EXPOSURE_ABSOLUTE (100 us units) when
+// V4L2_CID_EXPOSURE_AUTO is manual or shutter priority (the exposure time fixed); 0 (unknown) when the exposure is
+// automatic or a control could not be read (nullopt).
+double v4l2_exposure_s(std::optional<std::int32_t> auto_mode, std::optional<std::int32_t> absolute_100us);
 
 // Opens `device` (e.g. /dev/video0) as a camera. Throws CameraError ("v4l2:DEVICE: no such device ...",
 // "v4l2:DEVICE: cannot open ...", or a format the device cannot deliver).
