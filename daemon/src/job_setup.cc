@@ -59,6 +59,19 @@ inspect::DefectOptions defect_options_from_config(const ConfigNode& node) {
   return options;
 }
 
+printer::CameraOptions camera_options_from_profile(const ConfigNode& root) {
+  const ConfigNode camera = root["camera"];
+  printer::CameraOptions options;
+  options.width_px = static_cast<int>(camera.integer_in_or("width_px", 8, 20000, options.width_px));
+  options.height_px = static_cast<int>(camera.integer_in_or("height_px", 8, 20000, options.height_px));
+  options.frame_rate_hz = camera.number_in_or("frame_rate_hz", 0.0, 1000.0, options.frame_rate_hz);
+  options.exposure_ms = camera.number_in_or("exposure_ms", 0.0, 10000.0, options.exposure_ms);
+  options.stream_latency =
+      std::chrono::milliseconds(camera.integer_in_or("stream_latency_ms", 0, 10000, options.stream_latency.count()));
+  if (const std::string problem = options.check(); !problem.empty()) camera.fail("", problem);
+  return options;
+}
+
 std::vector<std::string> check_profile(const ConfigNode& root) {
   root.mark_read("name");
   root.mark_read("description");
@@ -72,6 +85,7 @@ std::vector<std::string> check_profile(const ConfigNode& root) {
     if (root.has("defects")) defect_options_from_config(root["defects"]);
   }
   root["serial"].integer_in_or("baud", 300, 4000000, 115200);
+  camera_options_from_profile(root);
   if (root.has("virtual_printer")) {
     root["virtual_printer"].number_in_or("speedup", 0.001, 1e7, 1.0);
     sim::virtual_firmware_options_from_config(root);

@@ -62,7 +62,7 @@ int run_proxy(const ProxyArguments& arguments) {
   } else {
     const long long baud = arguments.baud > 0 ? arguments.baud : profile["serial"].integer_or("baud", 115200);
     port = printer::open_serial_port(arguments.printer, static_cast<int>(baud));
-    printer::CameraOptions camera_options;
+    const printer::CameraOptions camera_options = camera_options_from_profile(profile);
     const std::string spec =
         arguments.camera.empty() ? profile["camera"].string_or("source", "v4l2:/dev/video0") : arguments.camera;
     camera = printer::open_camera(spec, camera_options);

@@ -62,9 +62,7 @@ class HardwareSession : public PrinterSession {
 };
 
 std::function<std::unique_ptr<printer::Camera>()> camera_opener(const std::string& spec, const ConfigNode& profile) {
-  printer::CameraOptions camera_options;
-  camera_options.width_px = static_cast<int>(profile["camera"].integer_in_or("width_px", 8, 20000, 640));
-  camera_options.height_px = static_cast<int>(profile["camera"].integer_in_or("height_px", 8, 20000, 480));
+  const printer::CameraOptions camera_options = camera_options_from_profile(profile);
   return [spec, camera_options] { return printer::open_camera(spec, camera_options); };
 }
 
@@ -102,9 +100,7 @@ PrinterAccess printer_access(const ServeArguments& arguments, const ConfigNode& 
   }
   const int baud = arguments.baud > 0 ? arguments.baud : static_cast<int>(profile["serial"].integer_or("baud", 115200));
   access.open_camera = camera_opener(camera_spec, profile);
-  printer::CameraOptions camera_options;
-  camera_options.width_px = static_cast<int>(profile["camera"].integer_in_or("width_px", 8, 20000, 640));
-  camera_options.height_px = static_cast<int>(profile["camera"].integer_in_or("height_px", 8, 20000, 480));
+  const printer::CameraOptions camera_options = camera_options_from_profile(profile);
   const std::string device = arguments.port;
   access.open = [device, baud, camera_spec, camera_options] {
     auto port = printer::open_serial_port(device, baud);

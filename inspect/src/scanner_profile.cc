@@ -128,8 +128,9 @@ ScannerProfile scanner_profile_from_config(const ConfigNode& root) {
   if (const std::string problem = profile.geometry.check(); !problem.empty()) root["scanner"].fail("", problem);
   if (const std::string problem = profile.camera.check(); !problem.empty()) root["camera"].fail("", problem);
 
-  // Keys of these sections that other readers own: the camera to open, the virtual scanner's sheet offset.
-  root["camera"].mark_read("source");
+  // Keys of these sections that other readers own: the camera to open and its stream timing (daemon's
+  // camera_options_from_profile), the virtual scanner's sheet offset.
+  for (const char* key : {"source", "frame_rate_hz", "exposure_ms", "stream_latency_ms"}) root["camera"].mark_read(key);
   root["scanner"].mark_read("sheet_offset_mm");
   for (const char* section : {"camera", "scanner", "extraction", "filter", "drift", "heightmap"}) {
     for (std::string& message : root[section].take_unread_keys()) profile.warnings.push_back(std::move(message));

@@ -1,4 +1,5 @@
-// The readers shared by the job commands: defect thresholds from a profile or a --defects-config file.
+// The readers shared by the job commands: defect thresholds from a profile or a --defects-config file, camera
+// options, the profile check and the scan method a camera allows.
 #include "layerscan/daemon/job_setup.h"
 
 #include <catch2/catch.hpp>
@@ -132,4 +133,48 @@ TEST_CASE("scan schedules: every, N, Hmm, a list and the time budget; bad specs 
   CHECK_THROWS_WITH(gcode::ScanPlanOptions::from_config(
                         parse_config(R"({"scan_plan": {"schedule": {"overhead_budget": -1}}})", "p.json")["scan_plan"]),
                     Catch::Contains("p.json: scan_plan.schedule.overhead_budget"));
+}
+
+TEST_CASE("camera options: size and stream timing from the profile's camera section, bad values named",
+          "[job_setup][camera]") {
+  const printer::CameraOptions defaults = camera_options_from_profile(parse_config(R"({})", "empty.json"));
+  CHECK(defaults.stream_latency == std::chrono::milliseconds(40));
+  CHECK(defaults.exposure_ms == 0.0);
+  CHECK(defaults.frame_rate_hz == 0.0);
+  const ConfigNode root = parse_config(R"({"camera": {"width_px": 1280, "height_px": 720, "frame_rate_hz": 25,
+      "exposure_ms": 8, "stream_latency_ms": 55, "source": "http://cam:8080/?action=stream"}})",
+                                       "stream.json");
+  const printer::CameraOptions options = camera_options_from_profile(root);
+  CHECK(options.width_px == 1280);
+  CHECK(options.height_px == 720);
+  CHECK(options.frame_rate_hz == 25.0);
+  CHECK(options.exposure_ms == 8.0);
+  CHECK(options.stream_latency == std::chrono::milliseconds(55));
+  for (const auto& [text, field] : std::vector<std::pair<std::string, std::string>>{
+           {R"({"camera": {"stream_latency_ms": -5}})", "camera.stream_latency_ms"},
+           {R"({"camera": {"exposure_ms": "long"}})", "camera.exposure_ms"},
+           {R"({"camera": {"frame_rate_hz": 5000}})", "camera.frame_rate_hz"}}) {
+    INFO(text);
+    CHECK_THROWS_WITH(camera_options_from_profile(parse_config(text, "bad.json")),
+                      Catch::Contains("bad.json: " + field));
+  }
+  // The stream keys belong to the camera section: check_profile knows them.
+  std::string text = read_file(data_dir() / "configs" / "ender3-virtual.json");
+  text.insert(text.find("\"width_px\""), "\"stream_latency_ms\": 30, \"exposure_ms\": 5, \"frame_rate_hz\": 30, ");
+  CHECK(check_profile(parse_config(text, "stream.json")).empty());
+}
+
+TEST_CASE("sweeps: an HTTP snapshot camera falls back to stepped, a stream URL keeps the sweep",
+          "[job_setup][camera]") {
+  gcode::ScanPlanOptions plan;
+  plan.method = gcode::ScanMethod::kSweep;
+  const auto snapshots = printer::open_camera("http://127.0.0.1:9/?action=snapshot", printer::CameraOptions{});
+  CHECK_THAT(settle_scan_method(plan, *snapshots),
+             Catch::Contains("takes snapshots and does not stream: scanning stepped instead of sweeping"));
+  CHECK(plan.method == gcode::ScanMethod::kStepped);
+
+  plan.method = gcode::ScanMethod::kSweep;
+  const auto stream = printer::open_camera("http://127.0.0.1:9/?action=stream", printer::CameraOptions{});
+  CHECK(settle_scan_method(plan, *stream).empty());
+  CHECK(plan.method == gcode::ScanMethod::kSweep);
 }

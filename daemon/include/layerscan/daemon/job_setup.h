@@ -27,6 +27,11 @@ void apply_scan_method(const std::string& spec, gcode::ScanPlanOptions& plan, co
 // the start, rather than every block swept and re-run. Returns what was decided ("" when nothing changed).
 std::string settle_scan_method(gcode::ScanPlanOptions& plan, const printer::Camera& camera);
 
+// The camera's options from a profile's "camera" section: width_px, height_px and, for streaming cameras,
+// frame_rate_hz (0: measured), exposure_ms (0: unknown) and stream_latency_ms (HTTP streams; see CameraOptions).
+// Throws ConfigError naming the file, the field and its range.
+printer::CameraOptions camera_options_from_profile(const ConfigNode& root);
+
 // Defect thresholds from a profile's "defects" section (or a --defects-config file): every DefectOptions field
 // is optional and range-checked; an unknown field is refused (a typo would silently keep the default).
 // Throws ConfigError naming the file and field.
