@@ -453,6 +453,9 @@ class MjpegStreamCamera final : public Camera {
     StreamConnection::Outcome outcome = connection_->stop();
     connection_.reset();
     std::string problem = outcome.error;
+    if (problem.empty() && outcome.parts.size() >= kMaxStreamParts) {
+      problem = url_ + ": the stream reached its cap of " + std::to_string(kMaxStreamParts) + " frames";
+    }
     std::vector<Snapshot> frames = decode_stream(outcome, problem);
     if (!problem.empty()) {
       const std::string message = problem + " after " + std::to_string(frames.size()) + " frames";
@@ -462,8 +465,9 @@ class MjpegStreamCamera final : public Camera {
   }
 
  private:
-  // A bound on one stream's memory (the parts stay JPEG until stop_stream()): 20 minutes at 30 fps.
-  static constexpr std::size_t kMaxStreamParts = 36000;
+  // A bound on one stream's memory (the parts stay JPEG until stop_stream()): 5 minutes at 30 fps, far longer than
+  // a pass; reaching it is an error, not a silent end.
+  static constexpr std::size_t kMaxStreamParts = 9000;
 
   Clock::duration exposure() const {
     return std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double, std::milli>(options_.exposure_ms));

@@ -74,7 +74,7 @@ struct CameraOptions {
   std::chrono::milliseconds timeout{
       3000};  // HTTP request timeout and longest stall; V4L2: the longest wait for a frame
   // Streams whose source does not say: the frame rate (0: measured from the stream) and how long one frame's
-  // exposure lasts (0: unknown). V4L2 reads both from the driver.
+  // exposure lasts (0: unknown). V4L2 takes the driver's frame interval, and its exposure where fixed.
   double frame_rate_hz = 0.0;
   double exposure_ms = 0.0;
   // HTTP streams: the least delay from the end of a frame's exposure to its arrival here. About one frame time at
