@@ -76,14 +76,12 @@ inspect::LayerInspectorOptions InspectionWorker::inspector_options() const {
   const gcode::ScanPlanOptions& plan = settings.injection.plan;
   options.expected.scan_axis = plan.scan_axis;
   // A sample within this of a step in the model cannot say which side it belongs to: a stepped scan places its
-  // profiles to within a fraction of the step; a sweep's may also stray with its pass's timing, which the timing
-  // check bounds by delay_tolerance_s (speed x half of it: the passes it accepts stray less than its bound as a
-  // rule, and a wider band leaves a thin top, a nut's ring, nothing to judge; the speed is the fastest the plan
-  // may choose).
+  // profiles to within a fraction of the step; a sweep's may also stray with its pass's timing, as far as the
+  // timing check lets it (speed x delay_tolerance_s; the speed is the fastest the plan may choose).
   const double sweep_placement_mm =
       plan.method == gcode::ScanMethod::kSweep
           ? gcode::choose_sweep_speed(plan.sweep, plan.step_mm, std::numeric_limits<double>::infinity()).speed_mm_s *
-                plan.sweep.delay_tolerance_s / 2
+                plan.sweep.delay_tolerance_s
           : 0.0;
   options.expected.edge_tolerance_mm = std::max(0.4, plan.step_mm * 0.4) + sweep_placement_mm;
   options.defects = settings.defects;

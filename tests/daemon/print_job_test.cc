@@ -39,6 +39,8 @@ PrintJobSettings demo_settings(const std::filesystem::path& out, std::vector<int
   schedule.include_last = false;
   schedule.layers = std::move(layers);
   settings.injection.plan.schedule = schedule;
+  // The study's stop-and-go steps (what the host paths run); the "[sweep]" tests ask for sweeps.
+  settings.injection.plan.method = gcode::ScanMethod::kStepped;
   return settings;
 }
 

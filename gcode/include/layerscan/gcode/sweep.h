@@ -48,8 +48,10 @@ struct SweepSettings {
   double clearance_mm = 2.0;
   double max_motion_delay_s = 0.5;  // a pass whose motion starts later than this after the command failed
   // How far the host-to-motion delay of a pass may stray from the delay measured on the earlier passes before
-  // the pass's timing counts as failed (and its block is re-run stepped).
-  double delay_tolerance_s = 0.02;
+  // the pass's timing counts as failed (and its block is re-run stepped). A pass accepted at the bound places its
+  // frames speed x this off (0.15 mm at 30 mm/s): well under the least layer shift reported (0.3 mm), which a
+  // 20 ms bound let a late acknowledgement fake (the box on the virtual printer, a pass 18 ms late: 0.33 mm).
+  double delay_tolerance_s = 0.005;
 
   std::string check() const;  // "" or the problems
 };
