@@ -9,12 +9,15 @@
 namespace layerscan::daemon {
 namespace {
 
-double median(std::vector<double> values) {
+// The value a `share` of `values` lie below (0.5: the median).
+double quantile(std::vector<double> values, double share) {
   if (values.empty()) return 0.0;
-  const auto middle = values.begin() + static_cast<std::ptrdiff_t>(values.size() / 2);
-  std::nth_element(values.begin(), middle, values.end());
-  return *middle;
+  const auto at = values.begin() + static_cast<std::ptrdiff_t>(share * static_cast<double>(values.size() - 1) + 0.5);
+  std::nth_element(values.begin(), at, values.end());
+  return *at;
 }
+
+double median(std::vector<double> values) { return quantile(std::move(values), 0.5); }
 
 std::string milliseconds(double seconds) { return format_number(seconds * 1000.0, 1) + " ms"; }
 
@@ -31,7 +34,7 @@ double SweepTimer::printer_seconds(std::chrono::steady_clock::duration host) con
 
 std::optional<double> SweepTimer::calibrated_delay_s() const {
   if (delays_s_.size() < kCalibrationPasses) return std::nullopt;
-  return median(delays_s_);
+  return quantile(delays_s_, 0.25);
 }
 
 PassPlacement SweepTimer::place(const gcode::PassMotion& motion, const PassTiming& timing,
@@ -54,8 +57,9 @@ PassPlacement SweepTimer::place(const gcode::PassMotion& motion, const PassTimin
         "the pass took " + milliseconds(placed.delay_s) + " longer than its motion: the head stopped or started late";
     return placed;
   }
-  if (const std::optional<double> calibrated = calibrated_delay_s();
-      calibrated && std::abs(placed.delay_s - *calibrated) > tolerance) {
+  const std::optional<double> calibrated = calibrated_delay_s();
+  delays_s_.push_back(placed.delay_s);
+  if (calibrated && std::abs(placed.delay_s - *calibrated) > tolerance) {
     placed.problem = "the motion started " + milliseconds(placed.delay_s) + " after the command, the earlier passes " +
                      milliseconds(*calibrated) + ": the timing is not what it was";
     return placed;
@@ -80,7 +84,6 @@ PassPlacement SweepTimer::place(const gcode::PassMotion& motion, const PassTimin
   }
   placed.median_spacing_mm = median(spacings);
   placed.ok = true;
-  delays_s_.push_back(placed.delay_s);
   return placed;
 }
 

@@ -550,8 +550,6 @@ LayerShift find_layer_shift(const ComparisonMaps& maps, const JudgementMasks& ma
     if (shift.shifted || beyond.empty()) return;
     shift.ledge_offset_mm =
         ledge_off_walls(maps.measured_mm, maps.expected_mm, masks.part, masks.checked_or_not, beyond, axis, options);
-    // A ledge narrower than the least shift is the scan's placement or the line's width at a wall, not a shift.
-    if (std::abs(shift.ledge_offset_mm) < options.min_shift_mm) shift.ledge_offset_mm = 0.0;
     if (shift.ledge_offset_mm == 0.0) return;
     shift.shifted = true;
     shift.ledge_axis = axis;

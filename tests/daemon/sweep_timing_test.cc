@@ -93,6 +93,28 @@ TEST_CASE("sweep timing: a pass whose motion does not match its delay fails the 
   CHECK_THAT(timer.place(motion, sparse.timing, every_third, 0.003).problem, Catch::Contains("dropped"));
 }
 
+TEST_CASE("sweep timing: passes acknowledged late at the start do not fail every later one", "[daemon][sweep]") {
+  const PassMotion motion{60.0, 30.0, 500.0};
+  SweepTimer timer(SweepSettings{}, 1.0);  // 5 ms of tolerance
+  // The host was busy: the first two passes' M400 answers were read 22 ms late.
+  for (int k = 0; k < 2; ++k) {
+    const Run late = run(motion, 0.122, 0.0, 30.0, 0.0, 0.003);
+    timer.place(motion, late.timing, late.exposures, 0.003);
+  }
+  // The firmware's own 100 ms: refused while the late passes are most of what was measured, then the rule.
+  int accepted = 0;
+  for (int k = 0; k < 6; ++k) {
+    const Run pass = run(motion, 0.100, 0.0, 30.0, 0.0, 0.003);
+    accepted += timer.place(motion, pass.timing, pass.exposures, 0.003).ok ? 1 : 0;
+  }
+  CHECK(accepted >= 4);
+  REQUIRE(timer.calibrated_delay_s());
+  CHECK(*timer.calibrated_delay_s() == Approx(0.100).margin(1e-6));
+  // And a late one now fails.
+  const Run late = run(motion, 0.122, 0.0, 30.0, 0.0, 0.003);
+  CHECK_FALSE(timer.place(motion, late.timing, late.exposures, 0.003).ok);
+}
+
 TEST_CASE("sweep timing: with no calibration yet only the bounds apply", "[daemon][sweep]") {
   const PassMotion motion{40.0, 30.0, 500.0};
   SweepSettings settings;

@@ -152,11 +152,11 @@ TEST_CASE("registration strategies: the ledge off the walls and the fit on slope
     CHECK(shift.ledge_axis == layerscan::BedAxis::kX);
     CHECK(shift.shift_mm.x() == Approx(0.3).margin(1e-6));
     CHECK(shift.ledge_beyond(maps, options).data == maps.beyond_wall_mm.data);
-    // Narrower than the least shift it is the scan's placement or the line's width at the wall (a sweep's profiles
-    // fall anywhere along the pass), not a shift.
-    maps.beyond_wall_mm(cv::Rect(150, 50, 1, 100)).setTo(0.2f);
-    CHECK_FALSE(find_layer_shift(maps, masks, kGrid, options).shifted);
-    maps.beyond_wall_mm(cv::Rect(150, 50, 1, 100)).setTo(0.3f);
+    // Narrower than min_ledge_mm it is the scan's placement or the line's width at the wall, not a shift (a
+    // sweep's job raises it by what its timing lets a profile stray).
+    DefectOptions sweep = options;
+    sweep.min_ledge_mm = 0.35;
+    CHECK_FALSE(find_layer_shift(maps, masks, kGrid, sweep).shifted);
     // On a fifth of the lines or fewer it is a seam or a blob, not a ledge.
     maps.beyond_wall_mm(cv::Rect(150, 65, 1, 85)).setTo(kNaN);
     CHECK(ledge_off_walls(maps.measured_mm, expected, masks.part, masks.checked_or_not, maps.beyond_wall_mm,

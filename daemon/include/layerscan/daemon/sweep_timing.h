@@ -5,7 +5,7 @@
 // its time on the wire. The end is known better: the M400 behind the pass is acknowledged when the motion has
 // ended. So the motion is anchored at its end, start = settled - T, and the delay (start - sent) is what the
 // check watches: never negative, never above a bound, and once a few passes have measured it, within a tolerance
-// of their median. A pass that fails the check is not placed at all; its block is re-run stepped.
+// of their lower quartile. A pass that fails the check is not placed at all; its block is re-run stepped.
 //
 //   SweepTimer timer(settings.sweep, time_scale);
 //   PassPlacement placed = timer.place(pass.motion(), {sent_at, settled_at}, exposures, camera.exposure_s());
@@ -53,7 +53,9 @@ class SweepTimer {
   PassPlacement place(const gcode::PassMotion& motion, const PassTiming& timing,
                       const std::vector<std::chrono::steady_clock::time_point>& exposed_at, double exposure_s);
 
-  // The median delay of the passes accepted so far (nullopt before kCalibrationPasses of them).
+  // The delay of the passes measured so far, accepted or not: their lower quartile (the host's latency only ever
+  // makes an acknowledgement late, and a few late passes at the start must not make every later one look early);
+  // nullopt before kCalibrationPasses of them.
   std::optional<double> calibrated_delay_s() const;
   static constexpr std::size_t kCalibrationPasses = 2;
 
@@ -62,7 +64,7 @@ class SweepTimer {
 
   gcode::SweepSettings settings_;
   double time_scale_ = 1.0;
-  std::vector<double> delays_s_;  // of the accepted passes
+  std::vector<double> delays_s_;  // of the passes measured (within the bounds)
 };
 
 }  // namespace layerscan::daemon
