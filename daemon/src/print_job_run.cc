@@ -4,7 +4,7 @@
 // is where a pause or a stop takes effect (parked above the print). A sweep block ("@layerscan sweep" ..
 // "sweep_end" per pass) streams the camera across each pass instead, places the frames on the pass's motion
 // (sweep_timing.h) and hands them over at the block's end, or, when a pass's timing fails, runs the block's
-// stepped twin.
+// stepped twin; the end of each pass is where a pause or a stop takes effect.
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
@@ -216,6 +216,7 @@ class StreamRun {
       block_.sweep_frames.push_back(std::move(item));
     }
     block_.frames += static_cast<int>(placed.frames.size());
+    park_point();  // the pass has ended at the scan height, the camera stopped
   }
 
   void fail_sweep(const std::string& problem) {
@@ -301,7 +302,7 @@ class StreamRun {
     job_.hooks.temperatures(client_.temperatures());
   }
 
-  // Where the head is parked above the print (at a scan step): the one place to pause or stop.
+  // Where the head is parked above the print (at a scan step or the end of a pass): the one place to pause or stop.
   void park_point() {
     const bool defect = settings_.on_defect != OnDefect::kContinue && job_.worker->defect_found();
     if (control_.stop || !(control_.pause || defect)) return;

@@ -300,6 +300,25 @@ TEST_CASE("print job: a sweep whose timing check fails is scanned stepped instea
   CHECK(record["coverage"].get<double>() > 0.8);
 }
 
+TEST_CASE("print job: with sweeps a defect stops the print at the end of a later pass", "[job][sweep]") {
+  TempFolder work;
+  VirtualRig rig(virtual_profile(), fast_rig("skip:z=2.35-3.05,box=100/106/104/110"));
+  PrintJobSettings settings = demo_settings(work / "job", {6, 7, 8, 9, 10, 11, 12, 13, 14});
+  settings.injection.plan.method = gcode::ScanMethod::kSweep;
+  settings.printer_time_scale = rig.sweep_speedup();
+  settings.on_defect = OnDefect::kStop;
+  PrintJob job(settings, {});
+  JobControl control;
+  const PrintJobResult result = job.run(rig.port(), rig.camera(), control);
+  INFO(result.summary.message);
+  // Found on layer 8 at the latest; the layer's result arrives while the print goes on, so the stop takes
+  // effect at the end of a pass a scan or two later, never at the end of the print.
+  CHECK(result.summary.state == "stopped");
+  CHECK_THAT(result.summary.message, Catch::Contains("stopped on a defect"));
+  CHECK(result.defects >= 1);
+  CHECK(result.layers_scanned <= 6);
+}
+
 TEST_CASE("print job: missing material is flagged where and when it happens", "[job]") {
   TempFolder work;
   // The base's three top solid layers (z 2.4 .. 3.0) are left out over 4 x 4 mm at x 100..104, y 106..110.
