@@ -164,6 +164,17 @@ void plan_scan_passes(const ScanRequest& request, const MachineProfile& profile,
     pass.laser_high_mm = laser_high;
     block.passes.push_back(pass);
   }
+  // The reference, a bare bed whose frames hardly depend on where they are placed, runs its passes back as well:
+  // they are what the sweep timing check measures the firmware's delay on before a layer depends on it (the
+  // first passes are taken unchecked; sweep_timing.h).
+  if (request.layer.is_reference()) {
+    for (std::size_t k = strips.size(); k-- > 0;) {
+      ScanPass back = block.passes[k];
+      back.index = static_cast<int>(block.passes.size());
+      std::swap(back.from_mm, back.to_mm);
+      block.passes.push_back(back);
+    }
+  }
 }
 
 // The retraction the block adds (and undoes at its end): what is not retracted already.

@@ -102,6 +102,30 @@ TEST_CASE("sweep: a block is one pass per strip, at constant speed over the regi
   CHECK_THAT(block.lines.front(), Catch::Contains("passes=2 method=sweep"));
 }
 
+TEST_CASE("sweep: the reference runs its passes there and back, for the timing check", "[gcode][sweep]") {
+  const MachineProfile profile;
+  ScanPlanOptions options;
+  options.method = ScanMethod::kSweep;
+  ScanRequest request;
+  request.layer = ScanLayer::reference();
+  request.region.add(100, 90);
+  request.region.add(120, 150);  // two strips
+  const ScanBlock block = plan_scan_block(homed_at(50, 50, 0.0), request, profile, options, false);
+  REQUIRE(block.valid);
+  REQUIRE(block.passes.size() == 4);
+  for (std::size_t k = 0; k < 2; ++k) {
+    const ScanPass& out = block.passes[k];
+    const ScanPass& back = block.passes[3 - k];
+    CHECK(back.index == static_cast<int>(3 - k));
+    CHECK(back.from_mm == out.to_mm);
+    CHECK(back.to_mm == out.from_mm);
+  }
+  CHECK(block.passes[2].from_mm == block.passes[1].to_mm);  // back from where the last strip ended
+  CHECK_THAT(block.lines.front(), Catch::Contains("passes=4 method=sweep"));
+  request.layer = ScanLayer::layer(0);  // a layer: once over
+  CHECK(plan_scan_block(homed_at(50, 50, 0.2), request, profile, options, false).passes.size() == 2);
+}
+
 TEST_CASE("sweep: every shared file injects neutrally and costs a fraction of the stepped scan",
           "[gcode][sweep][corpus]") {
   const auto files = testing::corpus_files();
