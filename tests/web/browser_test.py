@@ -132,7 +132,7 @@ def run(args, work):
         with open(log_path, "w") as log:
             server = subprocess.Popen(
                 [args.layerscan, "serve", "--virtual", "--http-port", "0", "--data", data, "--api-key", API_KEY,
-                 "--speedup", str(args.speedup), "--virtual-defects", DEFECT, "--scan", "every"],
+                 "--speedup", str(args.speedup), "--virtual-defects", DEFECT, "--scan", "2"],
                 stdout=log, stderr=log)
         processes.append(server)
 
