@@ -88,7 +88,7 @@ inspect::LayerInspectorOptions InspectionWorker::inspector_options() const {
   // Likewise the ledge a shift along the scan axis leaves off the walls: samples just beyond a wall that a sweep
   // placed that far off read the part's height too.
   options.defects.min_ledge_mm += sweep_placement_mm;
-  options.defects.scan_step_mm = settings.injection.plan.step_mm;
+  options.defects.scan_step_mm = plan.step_mm;
   options.defects.scan_axis = options.expected.scan_axis;
   // The part's solid surface against the model on the first layer that had one and no defect, its bottom layers
   // as a rule: a whole top that reads lower than that is under-extruded. Kept, not followed: an under-extrusion

@@ -219,8 +219,7 @@ cv::Mat1b low_on_two_profiles(const cv::Mat1f& sum, const cv::Mat1f& weight, int
   cv::Mat1f low_cells;
   cv::boxFilter(low_line, low_cells, -1, along_scan, cv::Point(-1, -1), false, cv::BORDER_CONSTANT);
   const float more_than_one = static_cast<float>(std::floor(step_mm / grid.cell_mm + 1e-9) + 1.0);
-  cv::Mat1b two = low_cells >= std::min(more_than_one, static_cast<float>(window));
-  return two;
+  return low_cells >= std::min(more_than_one, static_cast<float>(window));
 }
 
 // The under-extrusion regions: cells of `eligible` where the mean of (deviation - median) over a square window of
