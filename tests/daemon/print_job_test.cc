@@ -239,6 +239,9 @@ TEST_CASE("print job: a swept layer reads the stepped scan's heights on solid su
     PrintJobSettings settings = demo_settings(work / name, layers);
     settings.injection.plan.method = gcode::ScanMethod::kSweep;
     settings.printer_time_scale = rig.sweep_speedup();
+    // The geometry is the question here, not the check: at this 2x stream clock the default 5 ms would refuse a
+    // pass for 2.5 ms of the test machine's own latency (a loaded CI host has more), and re-run it stepped.
+    settings.injection.plan.sweep.delay_tolerance_s = 0.02;
     PrintJob job(settings, {});
     const PrintJobResult result = job.run(rig.port(), rig.camera(), control);
     INFO(result.summary.message);
