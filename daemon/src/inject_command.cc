@@ -27,14 +27,14 @@ struct InjectArguments {
 };
 
 void run(const InjectArguments& arguments) {
-  gcode::MachineProfile profile;
+  // Without --config, the shipped profile: what a slicer's post-processing script gets must be the tuned default
+  // (sweeps within the time budget), not the parser's fallbacks for a profile that leaves keys out.
+  const std::string config = arguments.config.empty() ? shipped_profile_path() : arguments.config;
+  const ConfigNode root = load_config(config);
+  check_and_log_profile(root);
+  const gcode::MachineProfile profile = gcode::MachineProfile::from_config(root["machine"]);
   gcode::InjectionOptions options;
-  if (!arguments.config.empty()) {
-    const ConfigNode root = load_config(arguments.config);
-    check_and_log_profile(root);
-    profile = gcode::MachineProfile::from_config(root["machine"]);
-    options.plan = gcode::ScanPlanOptions::from_config(root["scan_plan"]);
-  }
+  options.plan = gcode::ScanPlanOptions::from_config(root["scan_plan"]);
   apply_scan_schedule(arguments.scan, options.plan.schedule);
   apply_scan_method(arguments.method, options.plan);
   const std::string text = read_file(arguments.input);
@@ -98,8 +98,8 @@ void add_inject_command(CLI::App& app) {
   command->add_option("-o,--output", arguments->output, "Write here instead of editing the input in place");
   command
       ->add_option("--config", arguments->config,
-                   "Profile with \"machine\" and \"scan_plan\" sections (default: built-in Ender-3-like, "
-                   "the values of configs/ender3-virtual.json)")
+                   "Profile with \"machine\" and \"scan_plan\" sections (default: the shipped "
+                   "configs/ender3-virtual.json, an Ender-3 with sweeps within a 5 % time budget)")
       ->check(CLI::ExistingFile);
   command->add_option("--scan", arguments->scan,
                       "Which layers to scan: every, N (every N layers), Hmm (every H mm), 0,5,9, budget[:P%] (the "

@@ -121,6 +121,8 @@ std::filesystem::path data_dir() {
   return LAYERSCAN_DATA_DIR;
 }
 
+std::string shipped_profile_path() { return (data_dir() / "configs" / "ender3-virtual.json").string(); }
+
 void apply_scan_schedule(const std::string& spec, gcode::ScanSchedule& schedule, const std::string& option) {
   if (spec == "profile") return;
   gcode::ScanSchedule chosen;

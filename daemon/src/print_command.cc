@@ -104,7 +104,7 @@ int run_print(const PrintArguments& arguments, bool demo) {
     throw ConfigError("print: give either --port DEVICE or --virtual");
   }
   std::string config = arguments.config;
-  if (config.empty() && arguments.virtual_printer) config = (data_dir() / "configs" / "ender3-virtual.json").string();
+  if (config.empty() && arguments.virtual_printer) config = shipped_profile_path();
   if (config.empty()) throw ConfigError("print: --config PROFILE is required with a real printer");
   const ConfigNode profile = load_config(config);
   check_and_log_profile(profile);

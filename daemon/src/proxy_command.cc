@@ -42,7 +42,7 @@ int run_proxy(const ProxyArguments& arguments) {
     throw ConfigError("proxy: give either --printer DEVICE or --virtual");
   }
   std::string config = arguments.config;
-  if (config.empty() && arguments.virtual_printer) config = (data_dir() / "configs" / "ender3-virtual.json").string();
+  if (config.empty() && arguments.virtual_printer) config = shipped_profile_path();
   if (config.empty()) throw ConfigError("proxy: --config PROFILE is required with a real printer");
   const ConfigNode profile = load_config(config);
   check_and_log_profile(profile);

@@ -129,7 +129,7 @@ void run_serve(const ServeArguments& arguments) {
     throw ConfigError("serve: --max-upload-mb must be within 0.001..1048576");
   }
   std::string config = arguments.config;
-  if (config.empty() && arguments.virtual_printer) config = (data_dir() / "configs" / "ender3-virtual.json").string();
+  if (config.empty() && arguments.virtual_printer) config = shipped_profile_path();
   if (config.empty()) throw ConfigError("serve: --config PROFILE is required with a real printer or a host");
   const ConfigNode profile = load_config(config);
 

@@ -15,6 +15,9 @@ namespace layerscan::daemon {
 // The checkout's folder with configs/, daemon/demo/ and daemon/web/ (the LAYERSCAN_DATA_DIR environment
 // variable overrides the one compiled in).
 std::filesystem::path data_dir();
+// The shipped profile, configs/ender3-virtual.json under data_dir(): the virtual printer's, and what `inject` uses
+// when no profile is given.
+std::string shipped_profile_path();
 
 // Which layers to scan: "every", "N" (every N layers), "Hmm" (every H mm of height), "0,5,9" (these layers), or
 // "profile" (leave the profile's schedule). Throws ConfigError naming `option` for anything else.
