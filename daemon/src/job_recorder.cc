@@ -56,6 +56,12 @@ void JobRecorder::record_defects(const inspect::LayerResult& layer, const std::v
 
 void JobRecorder::record_layer(const inspect::LayerResult& layer) {
   ++(layer.scanned ? layers_scanned_ : layers_unscanned_);
+  if (!layer.scanned) {
+    inspect::LayerResult record;
+    record.id = layer.id;
+    record.unscanned_reason = layer.unscanned_reason;
+    unscanned_.push_back(std::move(record));
+  }
   writer_.add_layer(layer);
 }
 

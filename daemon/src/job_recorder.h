@@ -43,6 +43,8 @@ class JobRecorder {
 
   int layers_scanned() const { return layers_scanned_; }
   int layers_unscanned() const { return layers_unscanned_; }
+  // The layers due a scan that did not get one, grouped by why.
+  std::vector<inspect::UnscannedGroup> unscanned() const { return inspect::unscanned_by_reason(unscanned_); }
   int defect_count() const { return static_cast<int>(defect_lines_.size()); }
   // "layer 7 (z 2.40): missing_material at (104.2, 98.7) 4.1 mm2 -0.92 mm", in the order found.
   const std::vector<std::string>& defect_lines() const { return defect_lines_; }
@@ -51,6 +53,7 @@ class JobRecorder {
   inspect::JobReportWriter writer_;
   int layers_scanned_ = 0;
   int layers_unscanned_ = 0;
+  std::vector<inspect::LayerResult> unscanned_;  // their records without maps
   std::vector<std::string> defect_lines_;
 };
 

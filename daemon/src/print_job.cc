@@ -194,6 +194,7 @@ PrintJobResult PrintJob::Impl::conclude(double print_seconds, int layers_printed
   result.folder = recorder->folder();
   result.layers_scanned = recorder->layers_scanned();
   result.layers_unscanned = recorder->layers_unscanned();
+  result.unscanned = recorder->unscanned();
   result.defects = recorder->defect_count();
   result.defect_lines = recorder->defect_lines();
   if (worker->inspector()) result.defect_tracks = worker->inspector()->tracker().tracks();

@@ -11,11 +11,13 @@
 namespace layerscan::daemon {
 namespace {
 
-// The planned snapshot position as the block's marker states it (to the marker's 0.001 mm), which is what the
-// host is asked to reach and the job checks M114 against.
-Eigen::Vector3d marker_position(const gcode::ScanStep& step, double scan_z_mm) {
+// The planned snapshot position as M114 will report it (logical: the bed position less the file's G92 offset),
+// to the block's 0.001 mm: what the host is asked to reach and the job checks M114 against.
+Eigen::Vector3d marker_position(const gcode::ScanStep& step, const gcode::ScanBlock& block) {
   const auto written = [](double mm) { return std::stod(gcode::format_fixed(mm, 3)); };
-  return {written(step.nozzle_mm[0]), written(step.nozzle_mm[1]), written(scan_z_mm)};
+  const std::array<double, 3>& offset = block.coordinate_offset_mm;
+  return {written(step.nozzle_mm[0] - offset[0]), written(step.nozzle_mm[1] - offset[1]),
+          written(block.scan_z_mm - offset[2])};
 }
 
 // A block as the host sends it: the planner's lines between its markers; each "@layerscan snapshot" marker ends a
@@ -25,6 +27,8 @@ HostScanBlock host_block_for(const gcode::PlannedScan& scan) {
   block.layer = scan.layer;
   block.before_line = scan.before_line;
   block.z_mm = scan.layer_z_mm;
+  const std::array<double, 3>& offset = scan.block.coordinate_offset_mm;
+  block.coordinate_offset_mm = {offset[0], offset[1], offset[2]};
   std::vector<std::string> pending;
   for (const std::string& line : scan.block.lines) {
     if (line.rfind("@layerscan snapshot", 0) == 0 && block.steps.size() < scan.block.steps.size()) {
@@ -32,7 +36,7 @@ HostScanBlock host_block_for(const gcode::PlannedScan& scan) {
       HostScanBlock::Step step;
       step.commands = std::move(pending);
       step.step = planned.index;
-      step.position_mm = marker_position(planned, scan.block.scan_z_mm);
+      step.position_mm = marker_position(planned, scan.block);
       block.steps.push_back(std::move(step));
       pending.clear();
     } else if (line.rfind("@layerscan end", 0) == 0) {
@@ -156,7 +160,9 @@ class HostRun {
     ++block_.frames;
     std::string problem = position_problem(event.position_mm, step->position_mm, job_.settings.position_tolerance_mm);
     const bool position_wrong = !problem.empty();
-    if (problem.empty()) problem = job_.capture(camera_, event.layer, event.step, event.position_mm);
+    if (problem.empty()) {
+      problem = job_.capture(camera_, event.layer, event.step, event.position_mm + planned->coordinate_offset_mm);
+    }
     block_.note(problem);
     if (problem.empty()) return {};
     return {position_wrong ? 409 : 503, problem, HostAction::kContinue, ""};

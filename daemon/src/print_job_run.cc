@@ -60,10 +60,21 @@ ScanLayer marker_layer(const Marker& marker) {
   return *layer;
 }
 
-// Where the closing M114 of a synchronised batch put the head (none when it gave no position).
-std::optional<Eigen::Vector3d> reported_head(const printer::StreamResult& synced) {
+// The file's G92 offsets where the block runs, as its begin marker states them (none: zero).
+Eigen::Vector3d marker_offset(const Marker& marker) {
+  const auto field = [&](std::string_view key) {
+    const auto value = gcode::marker_field(marker.line, key);
+    return value ? std::stod(std::string(*value)) : 0.0;
+  };
+  return {field("offset_x"), field("offset_y"), field("offset_z")};
+}
+
+// Where the closing M114 of a synchronised batch put the head on the bed (none when it gave no position): M114 reports
+// logical positions, the markers machine ones (machine = logical + the file's G92 offset).
+std::optional<Eigen::Vector3d> reported_head(const printer::StreamResult& synced, const Eigen::Vector3d& offset) {
   if (!synced.final_position) return std::nullopt;
-  return Eigen::Vector3d(synced.final_position->x_mm, synced.final_position->y_mm, synced.final_position->z_mm);
+  return Eigen::Vector3d(synced.final_position->x_mm, synced.final_position->y_mm, synced.final_position->z_mm) +
+         offset;
 }
 
 // One run of the file over the printer link.
@@ -140,6 +151,7 @@ class StreamRun {
     block_.started = Clock::now();
     block_.estimated_s = job_.estimated_scan_s(layer);
     block_.sweep = gcode::marker_field(marker.line, "method") == std::string_view("sweep");
+    offset_ = marker_offset(marker);
     if (rerun_note_) block_.notes.push_back(*std::exchange(rerun_note_, std::nullopt));
     if (!layer.is_reference()) layers_printed_ = layer.index() + 1;
     job_.reached_layer(layer);
@@ -150,7 +162,7 @@ class StreamRun {
     if (control_.stop) return;
     ++block_.frames;
     const Eigen::Vector3d planned(marker_number(marker, "x"), marker_number(marker, "y"), marker_number(marker, "z"));
-    const std::optional<Eigen::Vector3d> head = reported_head(synced);
+    const std::optional<Eigen::Vector3d> head = reported_head(synced, offset_);
     std::string problem = position_problem(head, planned, settings_.position_tolerance_mm);
     LAYERSCAN_CHECK(block_.layer.has_value(), "a snapshot marker is inside a scan block");
     if (problem.empty())
@@ -164,7 +176,7 @@ class StreamRun {
     const printer::StreamResult synced = flush(true);
     if (control_.stop || block_.sweep_failed) return;
     const Eigen::Vector3d planned(marker_number(marker, "x"), marker_number(marker, "y"), marker_number(marker, "z"));
-    std::string problem = position_problem(reported_head(synced), planned, settings_.position_tolerance_mm);
+    std::string problem = position_problem(reported_head(synced, offset_), planned, settings_.position_tolerance_mm);
     if (problem.empty() && !camera_.streams()) problem = camera_.describe() + " does not stream";
     if (problem.empty()) {
       try {
@@ -195,7 +207,8 @@ class StreamRun {
     if (!pass) return fail_sweep("sweep_end without its sweep marker");
     if (!synced.first_sent_at || !synced.settled_at) return fail_sweep("the pass's timing was not recorded");
     const Eigen::Vector3d planned(marker_number(marker, "x"), marker_number(marker, "y"), marker_number(marker, "z"));
-    const std::string problem = position_problem(reported_head(synced), planned, settings_.position_tolerance_mm);
+    const std::string problem =
+        position_problem(reported_head(synced, offset_), planned, settings_.position_tolerance_mm);
     if (!problem.empty()) return fail_sweep("at the end of pass " + std::to_string(pass->index) + ": " + problem);
     std::vector<Clock::time_point> exposures;
     for (const printer::Snapshot& frame : frames) {
@@ -353,6 +366,7 @@ class StreamRun {
   int layers_printed_ = 0;
   std::vector<std::string> batch_;
   BlockTally block_;
+  Eigen::Vector3d offset_{0, 0, 0};     // the running block's G92 offsets (marker_offset)
   std::optional<Marker> pending_pass_;  // the sweep marker of the pass under way
   bool streaming_ = false;              // the camera streams (between a pass's start and its end)
   SweepTimer timer_{settings_.injection.plan.sweep, settings_.printer_time_scale};

@@ -234,6 +234,11 @@ class Proxy::Impl {
       const std::string_view layer = gcode::marker_field(line, "layer").value_or("");
       block_layer_ = ScanLayer::parse(layer);
       if (!block_layer_) spdlog::warn("@layerscan begin marker with layer={}: not a scan layer", layer);
+      int axis = 0;
+      for (const char* key : {"offset_x", "offset_y", "offset_z"}) {
+        const auto value = gcode::marker_field(line, key);
+        block_offset_[axis++] = value ? std::stod(std::string(*value)) : 0.0;
+      }
     } else if (line.arguments.rfind("snapshot", 0) == 0) {
       client_.wait_until_idle();
       if (block_layer_) snapshot(line, *block_layer_);
@@ -268,6 +273,7 @@ class Proxy::Impl {
     }
     last_scanned_z_ = layer.z_mm;
     last_scanned_index_ = layer.index;
+    block_offset_ = block.coordinate_offset_mm;
     ++scans_planned_;
     for (const std::string& line : block.lines) injected_ << line << '\n';
     injected_.flush();
@@ -299,10 +305,14 @@ class Proxy::Impl {
     write_manifest();
   }
 
-  // One frame at a snapshot marker; `position` is the synchronised M114 (absent: synchronise here).
+  // One frame at a snapshot marker; `position` is the synchronised M114 (absent: synchronise here), logical: the
+  // marker's positions are on the bed (M114 + the block's G92 offset).
   void snapshot(const gcode::Line& marker, const ScanLayer& layer,
                 std::optional<printer::PositionReport> position = std::nullopt) {
     if (!position) position = client_.synchronize_motion();
+    position->x_mm += block_offset_[0];
+    position->y_mm += block_offset_[1];
+    position->z_mm += block_offset_[2];
     const auto number = [&](std::string_view key) {
       const auto value = gcode::marker_field(marker, key);
       return value ? std::stod(std::string(*value)) : std::numeric_limits<double>::quiet_NaN();
@@ -366,7 +376,8 @@ class Proxy::Impl {
   Clock::time_point last_busy_ = Clock::now();
   bool scanning_ = false;
   bool host_has_blocks_ = false;
-  std::optional<ScanLayer> block_layer_;  // the host-forwarded block under way
+  std::optional<ScanLayer> block_layer_;         // the host-forwarded block under way
+  std::array<double, 3> block_offset_{0, 0, 0};  // the G92 offsets where the block under way runs
   double last_scanned_z_ = 0.0;
   std::optional<int> last_scanned_index_;
   int scans_planned_ = 0;  // layer scans injected so far (successive ones are staggered)

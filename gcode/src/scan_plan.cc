@@ -418,6 +418,11 @@ ScanBlock plan_scan_block(const MachineState& state, const ScanRequest& request,
   std::string begin = "@layerscan begin layer=" + layer_name + " z=" + mm(request.layer_z_mm) +
                       " steps=" + std::to_string(block.steps.size()) + " scan_z=" + mm(block.scan_z_mm);
   if (block.method == ScanMethod::kSweep) begin += " passes=" + std::to_string(block.passes.size()) + " method=sweep";
+  block.coordinate_offset_mm = state.offset;
+  if (state.offset != std::array<double, 3>{0, 0, 0}) {
+    begin +=
+        " offset_x=" + mm(state.offset[kX]) + " offset_y=" + mm(state.offset[kY]) + " offset_z=" + mm(state.offset[kZ]);
+  }
   out.push_back(std::move(begin));
   if (state.inches) out.push_back("G21");
   out.push_back("G90");

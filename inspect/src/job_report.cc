@@ -408,6 +408,7 @@ std::string html_report(const JobInfo& info, const std::vector<LayerResult>& lay
     layer_text += std::to_string(info.layer_count);
   }
   row("layers", layer_text);
+  for (const UnscannedGroup& group : unscanned_by_reason(layers)) row("not scanned", group.describe());
   std::string print_time = format_number(summary.print_time_s, 1);
   print_time += " s";
   row("print time", print_time);
@@ -608,6 +609,12 @@ nlohmann::json report_json(const JobInfo& info, const std::vector<LayerResult>& 
     if (layer.scanned) ++scanned;
     layer_scan_seconds += layer.scan_seconds;
   }
+  nlohmann::json unscanned = nlohmann::json::array();
+  for (const UnscannedGroup& group : unscanned_by_reason(layers)) {
+    nlohmann::json indices = nlohmann::json::array();
+    for (const ScanLayer& layer : group.layers) indices.push_back(layer.json_index());
+    unscanned.push_back({{"reason", group.reason}, {"example", group.example}, {"layers", indices}});
+  }
   return {
       {"job", info.job},
       {"gcode_file", info.gcode_file},
@@ -633,8 +640,32 @@ nlohmann::json report_json(const JobInfo& info, const std::vector<LayerResult>& 
       {"layer_estimated_scan_seconds", estimated_scan_seconds},
       {"defect_count", defect_count},
       {"defects_by_type", by_type},
+      {"unscanned", unscanned},
       {"layers", layer_entries},
   };
+}
+
+std::string UnscannedGroup::describe() const {
+  std::string text = layers.size() == 1 ? "layer " : "layers ";
+  for (std::size_t i = 0; i < layers.size(); ++i) {
+    if (i > 0) text += ", ";
+    text += layers[i].is_reference() ? "reference" : std::to_string(layers[i].index());
+  }
+  return text + ": " + example;
+}
+
+std::vector<UnscannedGroup> unscanned_by_reason(const std::vector<LayerResult>& layers) {
+  std::vector<UnscannedGroup> groups;
+  for (const LayerResult& layer : layers) {
+    if (layer.scanned) continue;
+    const std::string full = layer.unscanned_reason.empty() ? "no reason recorded" : layer.unscanned_reason;
+    const std::string reason = full.substr(0, full.find(" ("));
+    auto group =
+        std::find_if(groups.begin(), groups.end(), [&](const UnscannedGroup& g) { return g.reason == reason; });
+    if (group == groups.end()) group = groups.insert(groups.end(), UnscannedGroup{reason, full, {}});
+    group->layers.push_back(layer.id);
+  }
+  return groups;
 }
 
 JobReportWriter::JobReportWriter(std::filesystem::path job_folder, JobInfo info)

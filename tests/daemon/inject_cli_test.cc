@@ -42,9 +42,9 @@ TEST_CASE("inject without --config plans the shipped profile's sweeps within the
   CHECK(snapshots == 0);
 
   // A profile that is not there is named, and the file is left as it was.
-  CHECK(run_command(kLayerscan + " inject " + shell_quoted(file) + " --config " + shell_quoted(work / "none.json") +
-                        " 2>&1",
-                    output) != 0);
+  CHECK(run_command(
+            kLayerscan + " inject " + shell_quoted(file) + " --config " + shell_quoted(work / "none.json") + " 2>&1",
+            output) != 0);
   CHECK_THAT(output, Catch::Contains("none.json"));
   CHECK(layerscan::read_file(file) == injected);
 }

@@ -322,6 +322,84 @@ TEST_CASE("print job: with sweeps a defect stops the print at the end of a later
   CHECK(result.layers_scanned <= 6);
 }
 
+// Issue 18: a file that moves its origin with G92 X.. Y.. part-way (some start and layer scripts do) had every
+// later scan refused, M114's logical position compared with the plan's bed position, and ended "0 defects".
+// The demo part with its origin moved by (10, 5) mm from layer 7 on, its later coordinates rewritten so that the
+// part is printed where it was: every scheduled layer is scanned, at the right place on the bed.
+TEST_CASE("print job: a file that moves its origin with G92 mid-print is scanned on every scheduled layer",
+          "[job][g92]") {
+  TempFolder work;
+  std::istringstream demo(read_file(kDemoGcode));
+  std::ostringstream moved;
+  int layer_changes = 0;
+  double x = 0.0, y = 0.0;  // the last logical X and Y
+  const auto shift = [](const std::string& line, char axis, double by, double& last) {
+    const std::size_t at = line.find(std::string(" ") + axis);
+    if (at == std::string::npos) return line;
+    std::size_t end = at + 2;
+    while (end < line.size() && line[end] != ' ' && line[end] != ';') ++end;
+    last = std::stod(line.substr(at + 2, end - at - 2));
+    return line.substr(0, at + 2) + gcode::format_fixed(last - by, 3) + line.substr(end);
+  };
+  for (std::string line; std::getline(demo, line);) {
+    if (line == ";LAYER_CHANGE" && ++layer_changes == 8) {
+      moved << line << "\nG92 X" << gcode::format_fixed(x - 10.0, 3) << " Y" << gcode::format_fixed(y - 5.0, 3)
+            << " ; the origin moves: logical = machine - (10, 5)\n";
+      continue;
+    }
+    const bool move = line.rfind("G1 ", 0) == 0 || line.rfind("G0 ", 0) == 0;
+    if (move && layer_changes >= 8) {
+      double ignored = 0.0;
+      line = shift(shift(line, 'X', 10.0, ignored), 'Y', 5.0, ignored);
+    } else if (move) {
+      line = shift(shift(line, 'X', 0.0, x), 'Y', 0.0, y);
+    }
+    moved << line << "\n";
+  }
+  REQUIRE(layer_changes == 20);
+  write_file_atomically(work / "moved.gcode", moved.str());
+  {
+    // What a host (the OctoPrint bridge) is asked to reach is what its M114 will say: the bed position less the
+    // offset; the marker keeps the bed position and states the offset.
+    PrintJobSettings settings = demo_settings(work / "host", {9});
+    settings.gcode_file = work / "moved.gcode";
+    PrintJob job(settings, {});
+    const HostScanBlock& block = job.host_blocks().back();
+    CHECK(block.coordinate_offset_mm.x() == Approx(10.0).margin(0.001));
+    CHECK(block.coordinate_offset_mm.y() == Approx(5.0).margin(0.001));
+    const gcode::PlannedScan& planned = job.injection().scans.back();
+    CHECK(block.steps.front().position_mm.x() == Approx(planned.block.steps.front().nozzle_mm[0] - 10.0).margin(0.002));
+    CHECK(block.steps.front().position_mm.y() == Approx(planned.block.steps.front().nozzle_mm[1] - 5.0).margin(0.002));
+    CHECK_THAT(job.injection().output, Catch::Contains(" offset_x=10"));
+  }
+
+  for (const gcode::ScanMethod method : {gcode::ScanMethod::kStepped, gcode::ScanMethod::kSweep}) {
+    const bool sweep = method == gcode::ScanMethod::kSweep;
+    INFO((sweep ? "sweep" : "stepped"));
+    VirtualRig rig(virtual_profile(), fast_rig());
+    PrintJobSettings settings = demo_settings(work / (sweep ? "sweep" : "stepped"), {4, 9, 14});
+    settings.gcode_file = work / "moved.gcode";
+    settings.injection.plan.method = method;
+    settings.printer_time_scale = rig.sweep_speedup();
+    settings.injection.plan.sweep.delay_tolerance_s = 0.02;  // the position is the question, not the timing
+    PrintJob job(settings, {});
+    JobControl control;
+    const PrintJobResult result = job.run(rig.port(), rig.camera(), control);
+    INFO(result.summary.message);
+    REQUIRE(result.summary.state == "finished");
+    CHECK(result.layers_scanned == 3);
+    CHECK(result.defects == 0);
+    for (const char* layer : {"0009", "0014"}) {
+      INFO("layer " << layer);
+      const nlohmann::json record = read_json(work / (sweep ? "sweep" : "stepped") / "layers" / layer / "layer.json");
+      CHECK_THAT(record["notes"].dump(), !Catch::Contains("not at the planned"));
+      // Triangulated at the head's bed position: the part's surfaces read their heights where the model has them.
+      CHECK(record["coverage"].get<double>() > 0.8);
+      CHECK(std::abs(record["median_deviation_mm"].get<double>()) <= 0.05);
+    }
+  }
+}
+
 TEST_CASE("print job: missing material is flagged where and when it happens", "[job]") {
   TempFolder work;
   // The base's three top solid layers (z 2.4 .. 3.0) are left out over 4 x 4 mm at x 100..104, y 106..110.
@@ -395,6 +473,14 @@ TEST_CASE("print job: a camera failing mid-print leaves layers unscanned and the
   const nlohmann::json layer = read_json(work / "job/layers/0000/layer.json");
   CHECK_FALSE(layer["scanned"].get<bool>());
   CHECK_THAT(layer["unscanned_reason"].get<std::string>(), Catch::Contains("camera failed"));
+  // Counted with its reason where people look: the job's result (the CLI summary), report.json and report.html.
+  REQUIRE(result.unscanned.size() == 1);
+  CHECK_THAT(result.unscanned.front().describe(), Catch::StartsWith("layer 0: ") && Catch::Contains("camera failed"));
+  const nlohmann::json report = read_json(work / "job/report.json");
+  REQUIRE(report["unscanned"].size() == 1);
+  CHECK(report["unscanned"][0]["layers"] == nlohmann::json::array({0}));
+  CHECK_THAT(report["unscanned"][0]["reason"].get<std::string>(), Catch::Contains("camera failed"));
+  CHECK_THAT(read_file(work / "job/report.html"), Catch::Contains("<th>not scanned</th><td>layer 0: "));
   // The print itself went on to the end: the firmware executed the end code.
   const auto executed = rig.printer().executed();
   CHECK(std::any_of(executed.begin(), executed.end(), [](const auto& command) { return command.command == "M84"; }));

@@ -376,3 +376,23 @@ TEST_CASE("the cumulative surface unites the layers' grids, later layers on top"
   CHECK(min_y == Approx(58.0));
   CHECK(max_y == Approx(64.5));
 }
+
+TEST_CASE("unscanned layers are grouped by their reason, whatever numbers it carries", "[report]") {
+  std::vector<LayerResult> layers(4);
+  layers[0].id = ScanLayer::layer(3);
+  layers[0].scanned = true;
+  layers[1].id = ScanLayer::layer(9);
+  layers[1].unscanned_reason =
+      "the head was not at the planned snapshot position (M114 45.20, 110.00, 4.40, planned 46)";
+  layers[2].id = ScanLayer::layer(12);
+  layers[2].unscanned_reason = "camera failed: select() timeout";
+  layers[3].id = ScanLayer::layer(14);
+  layers[3].unscanned_reason =
+      "the head was not at the planned snapshot position (M114 45.30, 110.00, 5.40, planned 46)";
+  const std::vector<UnscannedGroup> groups = unscanned_by_reason(layers);
+  REQUIRE(groups.size() == 2);
+  CHECK(groups[0].reason == "the head was not at the planned snapshot position");
+  CHECK(groups[0].layers == std::vector<ScanLayer>{ScanLayer::layer(9), ScanLayer::layer(14)});
+  CHECK(groups[0].describe() == "layers 9, 14: " + layers[1].unscanned_reason);
+  CHECK(groups[1].describe() == "layer 12: camera failed: select() timeout");
+}

@@ -87,11 +87,13 @@ struct HostScanBlock {
   struct Step {
     std::vector<std::string> commands;  // plain G-code, no line numbers or comments
     int step = 0;
-    Eigen::Vector3d position_mm{0, 0, 0};  // where M114 must report the head before the capture
+    Eigen::Vector3d position_mm{0, 0, 0};  // where M114 must report the head before the capture (logical)
   };
   ScanLayer layer = ScanLayer::reference();
   std::size_t before_line = 0;  // 1-based line of the original file the block goes before
   double z_mm = 0.0;            // the layer's top
+  // The file's G92 offsets there: a step's bed position is its M114 position plus this.
+  Eigen::Vector3d coordinate_offset_mm{0, 0, 0};
   std::vector<Step> steps;
   std::vector<std::string> finish;
 };
@@ -153,6 +155,7 @@ struct PrintJobResult {
   std::filesystem::path folder;
   int layers_scanned = 0;
   int layers_unscanned = 0;
+  std::vector<inspect::UnscannedGroup> unscanned;  // those layers, grouped by why
   int defects = 0;
   std::vector<std::string> defect_lines;  // "layer 7 (z 2.40): missing_material at (104.2, 98.7) 4.1 mm2 -0.92 mm"
   // The same defect seen on consecutive scans (same type, centroid within 3 mm) as one entry.

@@ -129,6 +129,10 @@ struct ScanBlock {
   SweepSpeed sweep_speed;          // sweep: the speed and what it gives (spacing, blur)
   double scan_z_mm = 0.0;
   bool clipped = false;  // part of the region is out of reach of the laser (bed edges)
+  // The file's G92 offsets where the block runs (machine = logical + offset): positions in the block's markers and
+  // steps are machine (bed) positions, its moves and the firmware's M114 logical ones. The begin marker states a
+  // non-zero offset as offset_x= offset_y= offset_z=.
+  std::array<double, 3> coordinate_offset_mm{0, 0, 0};
 };
 
 // `uses_firmware_retraction`: the file retracts with G10/G11, so the block does too.

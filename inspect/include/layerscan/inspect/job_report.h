@@ -40,6 +40,16 @@ struct JobInfo {
 
 // LayerResult, the record of one inspected (or skipped) layer, is the layer pipeline's (layer_inspector.h).
 
+// Layers that were due a scan and did not get one, grouped by why: the reason's text up to its first " (" (its
+// numbers differ per layer), with the first layer's full text as the example.
+struct UnscannedGroup {
+  std::string reason;   // "the head was not at the planned snapshot position"
+  std::string example;  // the first such layer's full reason
+  std::vector<ScanLayer> layers;
+  std::string describe() const;  // "layers 9, 14: the head was not ... (M114 45.20, ...)"
+};
+std::vector<UnscannedGroup> unscanned_by_reason(const std::vector<LayerResult>& layers);
+
 struct JobSummary {
   std::string state = "running";  // running, finished, stopped, failed, paused
   std::string message;            // why it stopped / failed
