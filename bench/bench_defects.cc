@@ -142,9 +142,11 @@ Truth true_dip(const sim::DepositionModel& faulty, const sim::DepositionModel& c
 // How the cases are scanned: `scan` "window" scans each case's own layers around its defect (and the clean prints
 // every clean_every-th layer); any other value is a `--scan` schedule of the whole print (job_setup.h:
 // "profile", "every", "budget:5%", ...), the same for the clean prints. `method`: stepped, sweep or profile.
+// `with_model` false: every print is judged against its G-code's toolpaths, as an upload without an STL is.
 struct ScanMode {
   std::string scan = "window";
   std::string method = "profile";
+  bool with_model = true;
   bool windowed() const { return scan == "window"; }
 };
 
@@ -152,7 +154,7 @@ PrintJobSettings settings_for(const ConfigNode& profile, const Part& part, const
                               const std::vector<int>& layers, const ScanMode& mode) {
   PrintJobSettings settings = PrintJobSettings::from_config(profile);
   settings.gcode_file = part.gcode;
-  settings.model_file = part.model;
+  if (mode.with_model) settings.model_file = part.model;
   settings.out_folder = out;
   apply_scan_method(mode.method, settings.injection.plan);
   if (mode.windowed()) {
@@ -361,6 +363,8 @@ int main(int argc, char** argv) {
                  "and the clean prints: profile, every, every:N, budget[:P%], ...");
   app.add_option("--method", mode.method, "stepped, sweep or profile (the profile's scan_plan.method)");
   app.add_flag("--json", json_output, "Print the results as JSON");
+  bool no_model = false;
+  app.add_flag("--no-model", no_model, "Judge every print against its G-code's toolpaths (an upload without its STL)");
   app.add_option("--clean-faults", clean_faults,
                  "Protocol faults for the clean prints, e.g. the printer-link soak's "
                  "corrupt_in=0.01,corrupt_out=0.01,drop_ok=0.01,dup_ok=0.005,resend_without_ok=0.5,busy_storm=0.002");
@@ -374,6 +378,7 @@ int main(int argc, char** argv) {
   const auto wanted = [&](const std::string& kind) { return wanted_kinds.count(kind) > 0; };
   spdlog::set_level(spdlog::level::err);
   clean = clean_every > 0;
+  mode.with_model = !no_model;
 
   const ConfigNode profile = load_config(config_file);
   std::vector<Part> parts{{"demo_step", std::filesystem::path(source_dir) / "daemon/demo/demo_step.gcode",

@@ -570,7 +570,8 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
 }
 
 ExpectedLayer expected_from_toolpaths(const ToolpathRaster& toolpaths, const GridGeometry& grid,
-                                      const cv::Mat2f& sample_positions, double gap_close_mm) {
+                                      const cv::Mat2f& sample_positions, double layer_height_mm,
+                                      const ExpectedLayerOptions& options, double gap_close_mm) {
   LAYERSCAN_CHECK(!sample_positions.empty(), "expected layer: empty grid");
   const int rows = sample_positions.rows;
   const int columns = sample_positions.cols;
@@ -579,14 +580,17 @@ ExpectedLayer expected_from_toolpaths(const ToolpathRaster& toolpaths, const Gri
   expected.not_judged = cv::Mat1b::zeros(rows, columns);
   expected.excess_only = cv::Mat1b::zeros(rows, columns);
   cv::Mat1b laid = cv::Mat1b::zeros(rows, columns);
+  cv::Mat1f centre_top(rows, columns, 0.0f);  // the toolpaths' top at the cell centres, 0 (the bed) where none
   for (int row = 0; row < rows; ++row) {
     for (int column = 0; column < columns; ++column) {
+      const Eigen::Vector2d centre = grid.centre_of(row, column);
+      const double top = toolpaths.top_at(centre.x(), centre.y());
+      if (std::isfinite(top)) centre_top(row, column) = static_cast<float>(top);
       const cv::Vec2f sample = sample_positions(row, column);
-      const Eigen::Vector2d at =
-          std::isfinite(sample[0]) ? Eigen::Vector2d(sample[0], sample[1]) : grid.centre_of(row, column);
-      const double top = toolpaths.top_at(at.x(), at.y());
-      if (!std::isfinite(top)) continue;
-      expected.expected_mm(row, column) = static_cast<float>(top);
+      const Eigen::Vector2d at = std::isfinite(sample[0]) ? Eigen::Vector2d(sample[0], sample[1]) : centre;
+      const double sampled = toolpaths.top_at(at.x(), at.y());
+      if (!std::isfinite(sampled)) continue;
+      expected.expected_mm(row, column) = static_cast<float>(sampled);
       laid(row, column) = 255;
       ++expected.toolpath_only_cells;
     }
@@ -595,9 +599,37 @@ ExpectedLayer expected_from_toolpaths(const ToolpathRaster& toolpaths, const Gri
   const int radius = std::max(1, static_cast<int>(std::lround(gap_close_mm / 2.0 / grid.cell_mm)));
   const cv::Mat kernel = cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(2 * radius + 1, 2 * radius + 1));
   cv::morphologyEx(laid, expected.footprint, cv::MORPH_CLOSE, kernel);
+
+  // The same two rules as against a model (expected_for_layer), with the toolpaths' own top as the surface:
+  // a sample within edge_tolerance_mm along the scan axis of a step (an outline, a hole, the edge of a lower top)
+  // cannot say which side it belongs to; and only a top laid at least solid_width_mm wide is judged for missing
+  // material (a lone infill line, or two meeting, the sheet finds as often by its flanks as by its top).
+  const double gap = std::max(options.gap_tolerance_mm, 1.5 * layer_height_mm);
+  const int along = std::max(1, static_cast<int>(std::lround(options.edge_tolerance_mm / grid.cell_mm)));
+  const int rx = options.scan_axis == BedAxis::kX ? along : 1;
+  const int ry = options.scan_axis == BedAxis::kX ? 1 : along;
+  cv::Mat1f highest, lowest;
+  cv::dilate(centre_top, highest, cv::Mat::ones(2 * ry + 1, 2 * rx + 1, CV_8U));
+  cv::erode(centre_top, lowest, cv::Mat::ones(2 * ry + 1, 2 * rx + 1, CV_8U));
+  const int solid_radius = std::max(1, static_cast<int>(std::lround(options.solid_width_mm / 2.0 / grid.cell_mm)));
+  const cv::Mat disk =
+      cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(2 * solid_radius + 1, 2 * solid_radius + 1));
+  cv::Mat1f local_top;
+  cv::dilate(centre_top, local_top, disk);
+  cv::Mat1b upper = cv::Mat1b::zeros(rows, columns), wide;  // cells at the top of their neighbourhood
   for (int row = 0; row < rows; ++row) {
     for (int column = 0; column < columns; ++column) {
-      if (expected.footprint(row, column) != 0 && laid(row, column) == 0) expected.excess_only(row, column) = 255;
+      if (laid(row, column) != 0 && local_top(row, column) - centre_top(row, column) <= gap) upper(row, column) = 255;
+    }
+  }
+  cv::morphologyEx(upper, wide, cv::MORPH_OPEN, disk);
+  for (int row = 0; row < rows; ++row) {
+    for (int column = 0; column < columns; ++column) {
+      if (highest(row, column) - lowest(row, column) > gap) {
+        expected.not_judged(row, column) = 255;
+      } else if (expected.footprint(row, column) != 0 && (laid(row, column) == 0 || wide(row, column) == 0)) {
+        expected.excess_only(row, column) = 255;
+      }
     }
   }
   return expected;

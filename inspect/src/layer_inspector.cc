@@ -74,7 +74,10 @@ LayerInspector::LayerInspector(LayerInspectorOptions options)
 ExpectedLayer LayerInspector::expected_surface(const Model* model, const ToolpathRaster& toolpaths,
                                                const MeasuredSurface& measured, double z_printed_mm,
                                                double layer_height_mm) const {
-  if (model == nullptr) return expected_from_toolpaths(toolpaths, measured.grid, measured.sample_positions_mm);
+  if (model == nullptr) {
+    return expected_from_toolpaths(toolpaths, measured.grid, measured.sample_positions_mm, layer_height_mm,
+                                   options_.expected);
+  }
   return expected_for_layer(*model, toolpaths, measured.grid, measured.sample_positions_mm, z_printed_mm,
                             layer_height_mm, options_.expected);
 }

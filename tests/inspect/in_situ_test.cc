@@ -242,6 +242,65 @@ TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gap
   CHECK_FALSE(strict.defects.empty());
 }
 
+// Issue 18: without a model (an upload with no STL) every laid cell was judged against the toolpaths' top, edges
+// and lone infill lines included, and a clean hex nut read "missing material" at its hole's edge.
+TEST_CASE("in-situ: without a model, the toolpaths' own top is judged by the same edge and width rules",
+          "[in_situ][no_model]") {
+  BoxScene scene = box_scene();
+  const GridGeometry& grid = scene.grid;
+  const int rows = scene.rows, columns = scene.columns;
+  ToolpathRaster& raster = scene.raster;
+  const double z = 1.0;
+  raster.add_segment({100.2, 100.2}, {109.8, 100.2}, z, 0.45);
+  raster.add_segment({109.8, 100.2}, {109.8, 109.8}, z, 0.45);
+  raster.add_segment({109.8, 109.8}, {100.2, 109.8}, z, 0.45);
+  raster.add_segment({100.2, 109.8}, {100.2, 100.2}, z, 0.45);
+  raster.add_segment({105, 100.2}, {105, 109.8}, z, 0.45);
+  for (double y = 100.65; y <= 102.5; y += 0.45) raster.add_segment({100.2, y}, {109.8, y}, z, 0.45);  // solid band
+  raster.add_segment({98, 98}, {112, 98}, 0.2, 0.45);
+
+  const ExpectedLayer expected = expected_from_toolpaths(raster, grid, scene.centred_samples(), 0.2);
+  const auto cell = [&](double x, double y) { return scene.cell(x, y); };
+  CHECK(expected.footprint(cell(105, 105)) == 255);
+  // A lone infill line is not judged for missing material: across the scan axis too thin, along it all edge.
+  CHECK((expected.excess_only(cell(105, 105)) == 255 || expected.not_judged(cell(105, 105)) == 255));
+  CHECK((expected.excess_only(cell(105, 106)) == 255 || expected.not_judged(cell(105, 106)) == 255));
+  CHECK(expected.excess_only(cell(104, 101.5)) == 0);  // the solid band is judged, against its top
+  CHECK(expected.not_judged(cell(104, 101.5)) == 0);
+  CHECK(expected.expected_mm(cell(104, 101.5)) == Approx(1.0));
+  CHECK(expected.not_judged(cell(100.1, 105)) == 255);       // on the outline, along the scan axis
+  CHECK(expected.not_judged(cell(99.8, 105)) == 255);        // and just off it
+  CHECK(expected.not_judged(cell(104, 100.4)) == 0);         // across the scan axis a sample is placed to a cell
+  CHECK(expected.expected_mm(cell(98, 98)) == Approx(0.2));  // the brim is expected where it was laid
+  CHECK(std::isnan(expected.expected_mm(cell(96, 112))));    // bare bed
+
+  // The clean layer as a scan sees it: its tops where wide, anything between line tops and the layer below
+  // elsewhere, and the bed; nothing is flagged. A missing patch in the solid band is.
+  cv::Mat1f measured(rows, columns, 0.0f);
+  for (int r = 0; r < rows; ++r) {
+    for (int c = 0; c < columns; ++c) {
+      const float top = expected.expected_mm(r, c);
+      if (expected.footprint(r, c) != 0 && (expected.excess_only(r, c) || expected.not_judged(r, c))) {
+        measured(r, c) = 0.2f;
+      } else if (std::isfinite(top)) {
+        measured(r, c) = top;
+      }
+    }
+  }
+  const LayerComparison clean = compare_layer(measured, expected.expected_mm, grid, DefectOptions{}, expected.footprint,
+                                              expected.not_judged, expected.excess_only);
+  CHECK(clean.defects.empty());
+  cv::Mat1f missing = measured.clone();
+  for (double y = 100.8; y <= 102.4; y += 0.2) {
+    for (double x = 103.0; x <= 106.0; x += 0.2) missing(cell(x, y)) = 0.0f;
+  }
+  const LayerComparison found = compare_layer(missing, expected.expected_mm, grid, DefectOptions{}, expected.footprint,
+                                              expected.not_judged, expected.excess_only);
+  REQUIRE(found.defects.size() == 1);
+  CHECK(found.defects[0].type == DefectType::kMissingMaterial);
+  CHECK(found.defects[0].centroid_mm.x() == Approx(104.5).margin(0.5));
+}
+
 TEST_CASE("in-situ: samples on the model know its slope along the scan axis", "[in_situ]") {
   // A wedge over (100..110, 100..110): a ramp rising 0.5 mm per mm along X to 5 mm at x = 110.
   using layerscan::testing::StlVertex;

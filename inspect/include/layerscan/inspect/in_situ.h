@@ -207,8 +207,11 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
 
 // Without a model: the surface the G-code's own toolpaths describe. Cells the toolpaths never covered inside
 // the printed region (closed gaps of up to `gap_close_mm`) are checked for excess only; outside it the bare bed
-// is expected.
+// is expected. The options' edge and solid-width rules apply to the toolpaths' top as they do to the model's:
+// near a step along the scan axis nothing is judged, and where the top is not laid wide (sparse infill) only
+// excess is.
 ExpectedLayer expected_from_toolpaths(const ToolpathRaster& toolpaths, const GridGeometry& grid,
-                                      const cv::Mat2f& sample_positions, double gap_close_mm = 3.0);
+                                      const cv::Mat2f& sample_positions, double layer_height_mm,
+                                      const ExpectedLayerOptions& options = {}, double gap_close_mm = 3.0);
 
 }  // namespace layerscan::inspect
