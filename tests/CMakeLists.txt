@@ -17,7 +17,8 @@ foreach(lib common gcode printer inspect sim daemon)
     if(lib STREQUAL "printer" OR lib STREQUAL "daemon")
       target_link_libraries(${lib}_tests PRIVATE layerscan::sim)
     endif()
-    catch_discover_tests(${lib}_tests TEST_PREFIX "${lib}: " PROPERTIES TIMEOUT 300)
+    # --warn NoTests: a name ctest cannot pass whole (a ";" splits it) matches no test and fails, instead of passing empty.
+    catch_discover_tests(${lib}_tests TEST_PREFIX "${lib}: " EXTRA_ARGS --warn NoTests PROPERTIES TIMEOUT 300)
   endif()
 endforeach()
 # The camera and service tests talk HTTP themselves.

@@ -102,7 +102,7 @@ TEST_CASE("profile check: a bad value in a section only the virtual printer read
   CHECK_THROWS_WITH(check_profile(root), Catch::Contains("bad.json: virtual_printer.deposition.bead_width_mm"));
 }
 
-TEST_CASE("scan schedules: every, N, Hmm, a list and the time budget; bad specs named", "[job_setup][budget]") {
+TEST_CASE("scan schedules: every, N, Hmm, a list and the time budget, bad specs named", "[job_setup][budget]") {
   gcode::ScanSchedule schedule;
   apply_scan_schedule("budget", schedule);
   CHECK(schedule.overhead_budget == Approx(0.05));

@@ -558,7 +558,7 @@ TEST_CASE("print job: prints complete under the link faults of the printer-link 
   CHECK(statistics.oks_dropped > 0);
 }
 
-TEST_CASE("print job: a cancel during heat-up ends the wait at once (M108); temperatures are reported meanwhile",
+TEST_CASE("print job: a cancel during heat-up ends the wait at once (M108), temperatures are reported meanwhile",
           "[job][cancel]") {
   TempFolder work;
   VirtualRigOptions options = fast_rig();

@@ -197,7 +197,7 @@ TEST_CASE("layers: geometry ignores z-hops and travel lifts, handles spiral mode
   CHECK(primed.print_bbox.min_x == 100.0);
 }
 
-TEST_CASE("toolpath: widths from ;WIDTH: or from E, features from ;TYPE:", "[gcode][layers]") {
+TEST_CASE("toolpath: widths from WIDTH: or from E, features from TYPE:", "[gcode][layers]") {
   const PrintAnalysis print = analyse(
       "G28\nM83\n;LAYER_CHANGE\n;Z:0.2\n;HEIGHT:0.2\nG1 Z0.2\n;TYPE:Perimeter\n;WIDTH:0.45\nG1 X10 E0.5\n"
       ";LAYER:1\n");

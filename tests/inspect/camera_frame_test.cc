@@ -100,7 +100,7 @@ TEST_CASE("camera frame: bed points projected by an independent camera are recov
   }
 }
 
-TEST_CASE("camera frame: a mirrored camera's column is unflipped; bad rotations are refused",
+TEST_CASE("camera frame: a mirrored camera's column is unflipped, bad rotations are refused",
           "[camera_frame][badarg]") {
   CameraMount mount;
   mount.mirrored = true;

@@ -181,7 +181,7 @@ TEST_CASE("under-extrusion is a wide, shallow, grooved dip", "[deviation]") {
   }
 }
 
-TEST_CASE("a blob beside the part is excess; lifted edges are warping", "[deviation]") {
+TEST_CASE("a blob beside the part is excess, lifted edges are warping", "[deviation]") {
   const auto expected = expected_block(5.0);
   auto truth = expected.clone();
   truth(cv::Rect(152, 95, 8, 8)).setTo(1.0f);   // a 1.6 x 1.6 mm, 1 mm high blob on the bed just outside the part

@@ -178,7 +178,7 @@ TEST_CASE("in-situ: the bed reference fits a tilted bed robustly and survives a 
   CHECK_THROWS_WITH(BedReference::fit(rough), Catch::Contains("do not lie on a plane"));
 }
 
-TEST_CASE("in-situ: expected surface from model and toolpaths; sparse-infill gaps are not judged", "[in_situ]") {
+TEST_CASE("in-situ: expected surface from model and toolpaths, sparse-infill gaps are not judged", "[in_situ]") {
   // The box printed up to z = 1.0.
   BoxScene scene = box_scene();
   const Model& placed = scene.model;

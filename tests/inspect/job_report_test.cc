@@ -231,7 +231,7 @@ TEST_CASE("a layer with a known defect: files, numbers, pictures, report", "[rep
   CHECK(ply.size() - header_end == static_cast<std::size_t>(measured_cells) * 15);
 }
 
-TEST_CASE("layers added later keep the earlier ones; a rescan replaces its layer", "[report]") {
+TEST_CASE("layers added later keep the earlier ones, a rescan replaces its layer", "[report]") {
   TempFolder folder;
   JobReportWriter writer(folder.path(), test_info());
   writer.add_layer(layer_with_hole(0));

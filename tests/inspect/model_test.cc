@@ -48,7 +48,7 @@ TEST_CASE("a box in ASCII (CRLF) and binary STL gives the same solid", "[model]"
   }
 }
 
-TEST_CASE("inside-out faces are re-oriented; rotation places the footprint", "[model]") {
+TEST_CASE("inside-out faces are re-oriented, rotation places the footprint", "[model]") {
   auto facets = box({0, 0, 0}, {20, 10, 5});
   for (auto& facet : facets) std::swap(facet[1], facet[2]);
   Model model = Model::parse_stl(binary_stl(facets), "flipped.stl");
@@ -175,7 +175,7 @@ TEST_CASE("a truncated binary STL is reported as truncated, with the sizes", "[m
 }
 
 // Issue 15, case 7: a 5 M-triangle STL took minutes and 3 GB without a word.
-TEST_CASE("a model over the triangle cap is refused; a large one logs its loading stages", "[model][badarg]") {
+TEST_CASE("a model over the triangle cap is refused, a large one logs its loading stages", "[model][badarg]") {
   const auto facets = box({0, 0, 0}, {20, 10, 5});
   layerscan::inspect::ModelLoadOptions capped;
   capped.max_triangles = 11;

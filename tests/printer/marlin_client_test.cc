@@ -311,7 +311,7 @@ TEST_CASE("a probe after a Resend whose ok was lost retransmits the rewound line
   CHECK(client->idle());
 }
 
-TEST_CASE("long commands may take long; busy keepalives extend the wait", "[printer][client][timeout]") {
+TEST_CASE("long commands may take long, busy keepalives extend the wait", "[printer][client][timeout]") {
   Link link;
   auto client = connect(link);
   client->enqueue("M190 S60");

@@ -46,7 +46,7 @@ TEST_CASE("V4L2 format choice prefers MJPEG, then YUYV", "[camera][v4l2]") {
   CHECK(fourcc_name(kV4l2Yuyv) == "YUYV");
 }
 
-TEST_CASE("MJPEG buffers decode to the frame cv::imdecode gives; damaged ones are refused by device",
+TEST_CASE("MJPEG buffers decode to the frame cv::imdecode gives, damaged ones are refused by device",
           "[camera][v4l2]") {
   const cv::Mat frame = noise(CV_8UC3, 64, 48);
   std::vector<std::uint8_t> encoded;

@@ -104,7 +104,7 @@ TEST_CASE("firmware stays silent for blank lines and echoes unknown commands", "
   CHECK(bench.firmware.statistics().unknown_commands == 1);
 }
 
-TEST_CASE("M400 waits for the simulated motion; feedrate and acceleration limit it", "[printer][firmware]") {
+TEST_CASE("M400 waits for the simulated motion, feedrate and acceleration limit it", "[printer][firmware]") {
   VirtualFirmware::Options options;
   options.first_move_delay_s = 0.0;  // the trapezoid alone (motion_history_test.cc times the first-move delay)
   Bench bench(options);

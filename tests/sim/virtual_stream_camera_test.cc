@@ -68,13 +68,13 @@ TEST_CASE("stream camera options come from the profile's virtual_printer.scanner
                     Catch::Contains("b.json: virtual_printer.scanner: exposure_ms"));
 }
 
-TEST_CASE("the rig's virtual camera streams; its HTTP snapshot front does not", "[sim][stream]") {
+TEST_CASE("the rig's virtual camera streams, its HTTP snapshot front does not", "[sim][stream]") {
   VirtualRigOptions options;
   options.speedup = 200.0;
   VirtualRig rig(virtual_profile(), options);
   CHECK(rig.camera().streams());
   CHECK(rig.camera().frame_rate_hz() == 30.0);
-  CHECK(rig.camera().exposure_s() == Approx(0.008));
+  CHECK(rig.camera().exposure_s() == Approx(0.003));  // the profile's virtual_printer.scanner.exposure_ms
   const printer::Snapshot snapshot = rig.camera().capture();
   CHECK(snapshot.origin == "virtual");
   CHECK(snapshot.image.cols == 640);
