@@ -161,15 +161,17 @@ AxesPosition position_at(const PlannedMove& move, double t_s) {
   if (a <= 0.0) {
     travelled = v * t;
   } else {
-    const double ramp_s = v / a;
-    const double total_s = length / v + ramp_s;
-    if (t < ramp_s) {
-      travelled = 0.5 * a * t * t;
-    } else if (t < total_s - ramp_s) {
-      travelled = 0.5 * v * ramp_s + v * (t - ramp_s);
+    const double v0 = std::min(move.entry_speed_mm_s, v), v1 = std::min(move.exit_speed_mm_s, v);
+    const double up_s = (v - v0) / a, down_s = (v - v1) / a;
+    const double up_mm = (v * v - v0 * v0) / (2 * a), down_mm = (v * v - v1 * v1) / (2 * a);
+    const double cruise_s = std::max(0.0, length - up_mm - down_mm) / v;
+    if (t < up_s) {
+      travelled = v0 * t + 0.5 * a * t * t;
+    } else if (t < up_s + cruise_s) {
+      travelled = up_mm + v * (t - up_s);
     } else {
-      const double left_s = std::max(0.0, total_s - t);
-      travelled = length - 0.5 * a * left_s * left_s;
+      const double left_s = std::max(0.0, up_s + cruise_s + down_s - t);
+      travelled = length - (v1 * left_s + 0.5 * a * left_s * left_s);
     }
   }
   const double fraction = std::clamp(travelled / length, 0.0, 1.0);
@@ -469,20 +471,115 @@ bool VirtualFirmware::profile_move(PlannedMove& move, bool travel) const {
     speed = std::min(speed, options_.max_feedrate_mm_s[axis] / share);
     acceleration = std::min(acceleration, options_.max_acceleration_mm_s2[axis] / share);
   }
-  // Trapezoid from rest to rest (no junction speed carried over: conservative, and simple to reason about); a move
-  // too short to reach `speed` peaks at sqrt(length * acceleration). Either way it lasts length / v + v / a.
+  // From rest to rest until replan_corners() knows the moves around it; a move too short to reach `speed` peaks at
+  // sqrt(length * acceleration). Either way it lasts length / v + v / a.
+  move.nominal_speed_mm_s = speed;
   move.cruise_speed_mm_s = std::min(speed, std::sqrt(length * acceleration));
   move.acceleration_mm_s2 = acceleration;
+  move.entry_speed_mm_s = move.exit_speed_mm_s = 0.0;
   move.end_s = move.start_s + length / move.cruise_speed_mm_s + move.cruise_speed_mm_s / acceleration;
   return true;
 }
 
-void VirtualFirmware::queue_planned(const PlannedMove& move) {
+namespace {
+
+double path_length(const PlannedMove& move) {
+  double length = 0.0;
+  for (int axis = 0; axis < 3; ++axis) length += std::pow(axis_value(move.to, axis) - axis_value(move.from, axis), 2);
+  length = std::sqrt(length);
+  return length > 1e-9 ? length : std::abs(move.to.e_mm - move.from.e_mm);
+}
+
+// The move's direction over X, Y, Z and E, normalised (Marlin's junction unit vector).
+std::array<double, 4> junction_unit(const PlannedMove& move) {
+  std::array<double, 4> unit{};
+  double norm = 0.0;
+  for (int axis = 0; axis < 4; ++axis) {
+    unit[axis] = axis_value(move.to, axis) - axis_value(move.from, axis);
+    norm += unit[axis] * unit[axis];
+  }
+  norm = std::sqrt(norm);
+  for (double& component : unit) component /= std::max(norm, 1e-12);
+  return unit;
+}
+
+// Marlin's junction speed between `before` and `after` (planner.cpp, JUNCTION_DEVIATION): the speed at which the
+// corner's centripetal acceleration over a circle `deviation_mm` inside it equals the move's acceleration.
+double junction_speed(const PlannedMove& before, const PlannedMove& after, double deviation_mm) {
+  if (before.homing || after.homing || before.acceleration_mm_s2 <= 0.0 || after.acceleration_mm_s2 <= 0.0) return 0.0;
+  const std::array<double, 4> a = junction_unit(before), b = junction_unit(after);
+  const double cos_theta = -(a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]);
+  const double limit = std::min(before.nominal_speed_mm_s, after.nominal_speed_mm_s);
+  if (cos_theta > 0.999999) return 0.0;     // a reversal
+  if (cos_theta < -0.999999) return limit;  // straight on
+  const double sin_half = std::sqrt(0.5 * (1.0 - cos_theta));
+  return std::min(limit, std::sqrt(after.acceleration_mm_s2 * deviation_mm * sin_half / (1.0 - sin_half)));
+}
+
+// Times `move` from its start_s with its entry and exit speeds (a trapezoid, or a peak where they cannot meet the
+// nominal speed).
+void time_move(PlannedMove& move) {
+  const double length = path_length(move);
+  const double a = move.acceleration_mm_s2;
+  const double v0 = move.entry_speed_mm_s, v1 = move.exit_speed_mm_s;
+  const double peak = std::sqrt(std::max(0.0, (2 * a * length + v0 * v0 + v1 * v1) / 2));
+  const double v = std::max({std::min(move.nominal_speed_mm_s, peak), v0, v1, 1e-6});
+  const double up_mm = (v * v - v0 * v0) / (2 * a), down_mm = (v * v - v1 * v1) / (2 * a);
+  move.cruise_speed_mm_s = v;
+  move.end_s = move.start_s + (v - v0) / a + (v - v1) / a + std::max(0.0, length - up_mm - down_mm) / v;
+}
+
+}  // namespace
+
+void VirtualFirmware::replan_corners() {
+  // The moves not started yet; the one running before them keeps the exit speed it was planned with.
+  std::size_t first = 0;
+  while (first < planner_.size() && planner_[first].start_s <= now_s_) ++first;
+  if (first == planner_.size()) return;
+  const std::size_t n = planner_.size();
+  std::vector<double> entry(n + 1, 0.0);  // entry[i]: the speed at the start of move i; entry[n]: 0 (the planner's end)
+  const bool follows_running = first > 0 && planner_[first - 1].end_s > now_s_;
+  entry[first] = follows_running ? planner_[first - 1].exit_speed_mm_s : 0.0;
+  for (std::size_t i = first + 1; i < n; ++i) entry[i] = planner_[i].junction_limit_mm_s;
+  // Backward: each move must be able to brake to the next one's entry; forward: to accelerate to its exit.
+  for (std::size_t i = n; i-- > first + 1;) {
+    const PlannedMove& move = planner_[i];
+    entry[i] =
+        std::min(entry[i], std::sqrt(entry[i + 1] * entry[i + 1] + 2 * move.acceleration_mm_s2 * path_length(move)));
+  }
+  for (std::size_t i = first; i < n; ++i) {
+    const PlannedMove& move = planner_[i];
+    if (move.acceleration_mm_s2 <= 0.0) {
+      entry[i + 1] = 0.0;  // homing runs at its own constant speed
+      continue;
+    }
+    const double reachable = std::sqrt(entry[i] * entry[i] + 2 * move.acceleration_mm_s2 * path_length(move));
+    entry[i + 1] = std::min(entry[i + 1], reachable);
+  }
+  const std::size_t history_first = history_.size() - n;
+  for (std::size_t i = first; i < n; ++i) {
+    PlannedMove& move = planner_[i];
+    if (move.acceleration_mm_s2 <= 0.0) continue;
+    if (i > first) move.start_s = planner_[i - 1].end_s;
+    move.entry_speed_mm_s = entry[i];
+    move.exit_speed_mm_s = entry[i + 1];
+    time_move(move);
+    history_[history_first + i] = move;
+  }
+}
+
+void VirtualFirmware::queue_planned(const PlannedMove& planned) {
   while (!planner_.empty() && planner_.front().end_s <= now_s_) planner_.pop_front();
+  PlannedMove move = planned;
+  const bool follows = !planner_.empty() && planner_.back().end_s > now_s_;
+  if (options_.junction_deviation_mm > 0.0 && follows) {
+    move.junction_limit_mm_s = junction_speed(planner_.back(), move, options_.junction_deviation_mm);
+  }
   planner_.push_back(move);
   history_.push_back(move);
   while (history_.size() > std::max(options_.move_history_size, planner_.size())) history_.pop_front();
-  if (observer_ != nullptr) observer_->on_move(move);
+  if (options_.junction_deviation_mm > 0.0 && move.junction_limit_mm_s > 0.0) replan_corners();
+  if (observer_ != nullptr) observer_->on_move(planner_.back());
   // Marlin's get_current_block() stops holding the first block back once 3 moves are queued: the held moves start
   // now (the observer saw their planned times; only start and end change).
   const PlannedMove& first = planner_.front();
@@ -1109,6 +1206,8 @@ VirtualFirmware::Options virtual_firmware_options_from_config(const ConfigNode& 
     options.firmware_retract_mm =
         machine["firmware"]["firmware_retraction"].number_in_or("length_mm", 0.0, 50.0, options.firmware_retract_mm);
     options.arc_segment_mm = machine.number_in_or("arc_segment_mm", 0.01, 10.0, options.arc_segment_mm);
+    options.junction_deviation_mm =
+        machine.number_in_or("junction_deviation_mm", 0.0, 10.0, options.junction_deviation_mm);
   }
   const ConfigNode section = root["virtual_printer"];
   if (section.is_object()) {

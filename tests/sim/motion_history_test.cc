@@ -111,7 +111,7 @@ TEST_CASE("the firmware's planned moves carry their trapezoid", "[sim][stream]")
   CHECK(position_at(move, move.end_s).x_mm == Approx(102.0));
 }
 
-TEST_CASE("a move into an idle planner starts Marlin's first-move delay later; one queued behind does not",
+TEST_CASE("a move into an idle planner starts Marlin's first-move delay later, one queued behind does not",
           "[sim][stream]") {
   VirtualFirmware::Options options;
   options.first_move_delay_s = 0.1;
@@ -200,4 +200,48 @@ TEST_CASE("the runner maps simulated time onto the host's clock and back", "[sim
   CHECK(std::abs(std::chrono::duration<double>(host - before).count()) < 1e-6);
   CHECK(std::chrono::duration<double>(runner.host_time_of(now_s + 1.0) - host).count() == Approx(0.05).margin(1e-6));
   CHECK(runner.speedup() == 20.0);
+}
+
+// With Marlin's junction deviation the queued moves pass their corners at speed (what makes the virtual printer's
+// print times a real printer's); where the planner runs dry each move still runs from rest to rest.
+TEST_CASE("with a junction deviation, queued moves keep their speed through corners, not reversals",
+          "[sim][motion][junction]") {
+  VirtualFirmware::Options options;
+  options.junction_deviation_mm = 0.05;
+  Firmware f(options);
+  f.send("G90");
+  f.send("G1 X10 Y10 Z1 F6000", 1.0);
+  f.send("M400", 2.0);
+  // Straight on, a right angle, then straight back: queued together.
+  for (const char* move : {"G1 X30 F6000", "G1 X50", "G1 Y30", "G1 Y10"}) f.send(move);
+  f.run(3.0);
+  const std::vector<PlannedMove> moves = f.firmware.moves_between(3.0, 1e9);
+  REQUIRE(moves.size() == 4);
+  // No gap and no stop at a straight junction: the first runs at 100 mm/s into the second.
+  CHECK(moves[1].start_s == Approx(moves[0].end_s));
+  CHECK(moves[0].exit_speed_mm_s == Approx(moves[1].entry_speed_mm_s));
+  CHECK(moves[0].exit_speed_mm_s == Approx(100.0));
+  CHECK(speed_at(moves[0], moves[0].end_s - 1e-4) == Approx(100.0).epsilon(0.01));
+  // A right angle: sqrt(a * d * sin(45) / (1 - sin(45))) = sqrt(500 * 0.05 * 2.414) = 7.8 mm/s.
+  CHECK(moves[1].exit_speed_mm_s == Approx(std::sqrt(500.0 * 0.05 * std::sqrt(0.5) / (1.0 - std::sqrt(0.5)))));
+  // A reversal stops; so does the last move queued (nothing behind it).
+  CHECK(moves[2].exit_speed_mm_s == 0.0);
+  CHECK(moves[3].exit_speed_mm_s == 0.0);
+  // The path is continuous and the head ends where it was sent.
+  for (std::size_t i = 0; i + 1 < moves.size(); ++i) {
+    CHECK(position_at(moves[i], moves[i].end_s).x_mm == Approx(position_at(moves[i + 1], moves[i + 1].start_s).x_mm));
+  }
+  CHECK(position_at(moves[3], moves[3].end_s).y_mm == Approx(10.0));
+  // Faster than the same moves from rest to rest: the first two alone save a stop and a start (0.4 s).
+  const double rest_to_rest = 2 * (20.0 / 100.0 + 100.0 / 500.0);
+  CHECK(moves[1].end_s - moves[0].start_s < rest_to_rest - 0.15);
+
+  // M400 between two moves: the planner drains, so the second starts from rest (as a sweep's pass does).
+  f.send("G1 X60 F6000");
+  f.send("M400", 1.0);
+  f.send("G1 X70 F6000", 1.0);
+  const std::vector<PlannedMove> isolated = f.firmware.moves_between(f.now - 1.5, 1e9);
+  REQUIRE(isolated.size() >= 1);
+  CHECK(isolated.back().entry_speed_mm_s == 0.0);
+  CHECK(isolated.back().exit_speed_mm_s == 0.0);
 }

@@ -65,18 +65,24 @@ struct AxesPosition {
 // E as logical, which G92 E sets, as in Marlin). G2/G3 arcs are executed (and reported) as chords of at most
 // Options::arc_segment_mm, as Marlin does.
 //
-// Motion: a trapezoid from rest to rest along the straight line from `from` to `to` (the XYZ length; E alone for
-// an extruder-only move): accelerating at acceleration_mm_s2 up to cruise_speed_mm_s, cruising, braking; a move
-// too short to reach its feedrate is a triangle whose peak is cruise_speed_mm_s. Homing runs at constant speed
-// (acceleration_mm_s2 == 0). position_at() reads it.
+// Motion: a trapezoid along the straight line from `from` to `to` (the XYZ length; E alone for an extruder-only
+// move): from entry_speed_mm_s accelerating at acceleration_mm_s2 up to cruise_speed_mm_s, cruising, braking to
+// exit_speed_mm_s; a move too short to reach its feedrate peaks at cruise_speed_mm_s. With a junction deviation
+// (Options::junction_deviation_mm) consecutive queued moves pass their corners at speed, as Marlin's planner
+// does; without, and wherever the planner runs dry (M400, a pause), each move runs from rest to rest. Homing runs
+// at constant speed (acceleration_mm_s2 == 0). position_at() reads it.
 struct PlannedMove {
   AxesPosition from;
   AxesPosition to;
-  double feedrate_mm_s = 0.0;       // as commanded (F, or the homing/retraction feedrate)
-  double cruise_speed_mm_s = 0.0;   // the top speed actually reached (feedrate %, axis limits, triangle peak)
-  double acceleration_mm_s2 = 0.0;  // along the path; 0: constant speed from start to end
-  double start_s = 0.0;             // simulated time
-  double end_s = 0.0;               // earlier than the profile's end when a reset or halt stopped the steppers
+  double feedrate_mm_s = 0.0;        // as commanded (F, or the homing/retraction feedrate)
+  double cruise_speed_mm_s = 0.0;    // the top speed actually reached (feedrate %, axis limits, triangle peak)
+  double acceleration_mm_s2 = 0.0;   // along the path; 0: constant speed from start to end
+  double entry_speed_mm_s = 0.0;     // at start_s (the corner with the move before)
+  double exit_speed_mm_s = 0.0;      // at end_s
+  double nominal_speed_mm_s = 0.0;   // the fastest it may cruise (feedrate %, axis limits)
+  double junction_limit_mm_s = 0.0;  // the fastest its entry corner may be passed (junction deviation)
+  double start_s = 0.0;              // simulated time
+  double end_s = 0.0;                // earlier than the profile's end when a reset or halt stopped the steppers
   bool homing = false;
   std::uint64_t command_index = 0;  // the executed command that caused it
 };
@@ -112,6 +118,9 @@ class VirtualFirmware {
     double homing_feedrate_mm_s = 50.0;
     double firmware_retract_mm = 5.0;  // G10/G11
     double arc_segment_mm = 1.0;       // G2/G3 run as chords this long at most (Marlin's MM_PER_ARC_SEGMENT)
+    // Marlin's JUNCTION_DEVIATION_MM: how fast queued moves pass their corners (planner.cpp, the junction speed
+    // from the angle between the moves' unit vectors and the acceleration). 0: every move from rest to rest.
+    double junction_deviation_mm = 0.0;
     // A move planned while the planner is idle starts this much later (simulated seconds), as in Marlin: its
     // planner holds the first block of an empty queue for BLOCK_DELAY_FOR_1ST_MOVE (100 ms) so that more moves can
     // join it, and delivers it at once when 3 moves are queued (planner.cpp, delay_before_delivering).
@@ -225,8 +234,11 @@ class VirtualFirmware {
   std::string position_report() const;
   double planner_end_s() const;
   int planner_free() const;
-  // The move's trapezoid (cruise speed, acceleration) and end time, timed from start_s; false for a null move.
+  // The move's nominal speed and acceleration, and its trapezoid from rest to rest timed from start_s; false for a
+  // null move.
   bool profile_move(PlannedMove& move, bool travel) const;
+  // The planner's moves not started yet, re-planned with their corner speeds (junction_deviation_mm > 0).
+  void replan_corners();
   double next_move_start_s() const;             // planner_end_s(), plus the first-move delay when the planner is idle
   void queue_planned(const PlannedMove& move);  // into the planner and the history; tells the observer
   void stop_planned_moves();                    // a reset or halt: the moves end now, where the head is
