@@ -7,7 +7,11 @@ const KEY_STORAGE = 'layerscan.apiKey';
 let apiKey = localStorage.getItem(KEY_STORAGE) || '';
 let currentJob = null;   // id of the job whose layers are shown
 const shownLayers = new Set();
-const shownDefects = new Set();
+const shownDefects = new Set();  // the sightings shown (layer, place, type), each once
+// Each physical defect once, as the report lists it (inspect's DefectTracker): a sighting of the same type within
+// TRACK_RADIUS_MM of where it was last seen continues it.
+const TRACK_RADIUS_MM = 3.0;
+let defectGroups = [];
 
 function pad4(n) { return String(n).padStart(4, '0'); }
 function fixed(x, digits) { return typeof x === 'number' ? x.toFixed(digits) : '—'; }
@@ -81,6 +85,7 @@ function renderState(state) {
   if (job.id !== currentJob) showJob(job);
   if (job.latest_layer) showLatest(job.latest_layer);
   for (const defect of job.defects) addDefect(defect);
+  if (defectGroups.length) $('job-defects').textContent = defectGroups.length;  // physical defects, not sightings
   if (!job.running) loadHistory();
 }
 
@@ -89,6 +94,7 @@ async function showJob(job) {
   currentJob = job.id;
   shownLayers.clear();
   shownDefects.clear();
+  defectGroups = [];
   $('layers').replaceChildren();
   $('defects').replaceChildren();
   $('no-defects').hidden = false;
@@ -141,17 +147,34 @@ function addDefect(defect) {
   if (shownDefects.has(key)) return;
   shownDefects.add(key);
   $('no-defects').hidden = true;
-  const item = element('li', null, { 'data-layer': defect.layer });
-  const thumbnail = element('img', null, { alt: `layer ${defect.layer} deviation` });
-  thumbnail.src = layerUrl(defect.job, defect.layer, 'deviation.png');
-  const link = element('a', null, { href: thumbnail.src, target: '_blank' });
-  link.append(thumbnail);
-  const text = element('span',
-    `layer ${defect.layer} (z ${fixed(defect.z_mm, 2)} mm): ${defect.type.replace(/_/g, ' ')} at ` +
-    `(${fixed(defect.centroid_mm[0], 1)}, ${fixed(defect.centroid_mm[1], 1)}) mm, ${fixed(defect.area_mm2, 1)} mm², ` +
-    `${defect.max_deviation_mm > 0 ? '+' : ''}${fixed(defect.max_deviation_mm, 2)} mm`);
-  item.append(link, text);
-  $('defects').prepend(item);
+  let group = defectGroups.find((g) => g.type === defect.type &&
+    Math.hypot(g.centroid_mm[0] - defect.centroid_mm[0], g.centroid_mm[1] - defect.centroid_mm[1]) <= TRACK_RADIUS_MM);
+  if (!group) {
+    group = { type: defect.type, first: defect.layer, first_z_mm: defect.z_mm, layers: new Set(), area_mm2: 0,
+              worst_mm: 0, item: element('li'), thumbnail: element('img'), text: element('span') };
+    const link = element('a', null, { target: '_blank' });
+    link.append(group.thumbnail);
+    group.item.append(link, group.text);
+    defectGroups.push(group);
+    $('defects').prepend(group.item);
+  }
+  group.layers.add(defect.layer);
+  group.last = Math.max(group.last ?? defect.layer, defect.layer);
+  group.centroid_mm = defect.centroid_mm;
+  if (Math.abs(defect.max_deviation_mm) > Math.abs(group.worst_mm)) group.worst_mm = defect.max_deviation_mm;
+  if (defect.area_mm2 >= group.area_mm2) {  // the picture of the layer where it is largest
+    group.area_mm2 = defect.area_mm2;
+    group.thumbnail.src = layerUrl(defect.job, defect.layer, 'deviation.png');
+    group.thumbnail.alt = `layer ${defect.layer} deviation`;
+    group.thumbnail.parentElement.href = group.thumbnail.src;
+  }
+  group.item.setAttribute('data-layer', group.first);
+  const seen = group.layers.size > 1 ? `, seen on ${group.layers.size} scans up to layer ${group.last}` : '';
+  group.text.textContent =
+    `layer ${group.first} (z ${fixed(group.first_z_mm, 2)} mm): ${group.type.replace(/_/g, ' ')} at ` +
+    `(${fixed(group.centroid_mm[0], 1)}, ${fixed(group.centroid_mm[1], 1)}) mm${seen}, up to ` +
+    `${fixed(group.area_mm2, 1)} mm², ${group.worst_mm > 0 ? '+' : ''}${fixed(group.worst_mm, 2)} mm`;
+  $('job-defects').textContent = defectGroups.length;
 }
 
 async function loadHistory() {
@@ -237,7 +260,6 @@ function connect() {
   });
   events.addEventListener('defect', (event) => {
     addDefect(JSON.parse(event.data));
-    $('job-defects').textContent = shownDefects.size;
   });
 }
 

@@ -349,7 +349,46 @@ std::string svg_plot(const std::vector<LayerResult>& layers) {
   return svg.str();
 }
 
-std::string html_report(const JobInfo& info, const std::vector<LayerResult>& layers, const JobSummary& summary) {
+// The defects section: each physical defect once (its layers, largest area and extent, worst deviation), with
+// the deviation map of the layer where it was largest.
+void html_defects(std::ostringstream& html, const std::vector<LayerResult>& layers,
+                  const std::vector<DefectTrack>& tracks) {
+  html << "<h2>Defects</h2>\n";
+  if (tracks.empty()) {
+    html << "<p class=\"none\">No defects found.</p>\n";
+    return;
+  }
+  html << "<table class=\"defects\">\n<tr><th>#</th><th>type</th><th>layers</th><th>seen on</th>"
+       << "<th>position (mm)</th><th>extent (mm)</th><th>largest area (mm&sup2;)</th><th>worst deviation (mm)</th>"
+       << "<th>deviation map</th></tr>\n";
+  for (const DefectTrack& track : tracks) {
+    std::string seen;
+    for (const int layer : track.seen_on) seen += (seen.empty() ? "" : ", ") + std::to_string(layer);
+    const auto largest = std::find_if(layers.begin(), layers.end(), [&](const LayerResult& layer) {
+      return !layer.id.is_reference() && layer.id.index() == track.largest_on;
+    });
+    html << "<tr class=\"defect\"><td class=\"num\">" << track.id << "</td><td>" << html_escape(track.type)
+         << "</td><td class=\"num\"><a href=\"#layer-" << track.first_layer << "\">" << track.first_layer << "</a>"
+         << (track.last_layer != track.first_layer ? "&ndash;" + std::to_string(track.last_layer) : std::string())
+         << " (z " << format_number(track.first_z_mm, 2) << ")</td><td class=\"num\">" << seen
+         << "</td><td class=\"num\">" << format_number(track.centroid_mm.x(), 1) << ", "
+         << format_number(track.centroid_mm.y(), 1) << "</td><td class=\"num\">"
+         << format_number(track.extent_mm[2] - track.extent_mm[0], 1) << " x "
+         << format_number(track.extent_mm[3] - track.extent_mm[1], 1) << "</td><td class=\"num\">"
+         << format_number(track.max_area_mm2, 1) << "</td><td class=\"num\">"
+         << (track.worst_deviation_mm > 0 ? "+" : "") << format_number(track.worst_deviation_mm, 2) << "</td><td>";
+    if (largest != layers.end() && has_maps(*largest)) {
+      const std::string folder = relative_layer_folder(largest->id);
+      html << "<a href=\"" << folder << "/" << kDeviationPng << "\"><img class=\"thumb\" src=\"" << folder << "/"
+           << kDeviationPng << "\" alt=\"deviation map of " << largest->id.label() << "\"></a>";
+    }
+    html << "</td></tr>\n";
+  }
+  html << "</table>\n";
+}
+
+std::string html_report(const JobInfo& info, const std::vector<LayerResult>& layers, const JobSummary& summary,
+                        double track_radius_mm) {
   std::ostringstream html;
   html << "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>layerscan: "
        << html_escape(info.job) << "</title>\n<style>\n"
@@ -420,38 +459,18 @@ std::string html_report(const JobInfo& info, const std::vector<LayerResult>& lay
     overhead += " % of the print time)";
   }
   row("scan overhead", overhead);
-  row("defects", std::to_string(defect_count));
+  const std::vector<DefectTrack> tracks = defect_tracks(layers, track_radius_mm);
+  row("defects",
+      std::to_string(tracks.size()) + (defect_count > static_cast<int>(tracks.size())
+                                           ? " (" + std::to_string(defect_count) + " sightings over the layers)"
+                                           : std::string()));
   html << "</table>\n";
 
   html << "<h2>Deviation and coverage per layer</h2>\n" << svg_plot(layers);
   html << "<p class=\"note\">Blue: median |measured - expected| on the part (left axis); green, dashed: share of the "
           "checked cells that were measured (right axis); red: layers with defects.</p>\n";
 
-  html << "<h2>Defects</h2>\n";
-  if (defect_count == 0) {
-    html << "<p class=\"none\">No defects found.</p>\n";
-  } else {
-    html << "<table class=\"defects\">\n<tr><th>layer</th><th>#</th><th>type</th><th>position (mm)</th>"
-         << "<th>area (mm&sup2;)</th><th>max deviation (mm)</th><th>deviation map</th></tr>\n";
-    for (const auto& layer : layers) {
-      for (std::size_t i = 0; i < layer.comparison.defects.size(); ++i) {
-        const Defect& defect = layer.comparison.defects[i];
-        const std::string folder = relative_layer_folder(layer.id);
-        html << "<tr class=\"defect\"><td class=\"num\"><a href=\"#layer-" << layer.id.marker_value() << "\">"
-             << layer.id.marker_value() << "</a></td><td class=\"num\">" << i + 1 << "</td><td>"
-             << html_escape(to_string(defect.type)) << "</td><td class=\"num\">"
-             << format_number(defect.centroid_mm.x(), 1) << ", " << format_number(defect.centroid_mm.y(), 1)
-             << "</td><td class=\"num\">" << format_number(defect.area_mm2, 1) << "</td><td class=\"num\">"
-             << (defect.max_deviation_mm > 0 ? "+" : "") << format_number(defect.max_deviation_mm, 2) << "</td><td>";
-        if (has_maps(layer)) {
-          html << "<a href=\"" << folder << "/" << kDeviationPng << "\"><img class=\"thumb\" src=\"" << folder << "/"
-               << kDeviationPng << "\" alt=\"deviation map of " << layer.id.label() << "\"></a>";
-        }
-        html << "</td></tr>\n";
-      }
-    }
-    html << "</table>\n";
-  }
+  html_defects(html, layers, tracks);
 
   html << "<h2>Layers</h2>\n";
   for (const auto& layer : layers) {
@@ -540,6 +559,7 @@ std::string surface_ply(const GridGeometry& grid, const cv::Mat1f& surface) {
 
 std::string JobReportOptions::check() const {
   if (flush_every < 1) return "job report: flush_every must be >= 1";
+  if (!(track_radius_mm >= 0)) return "job report: track_radius_mm must be >= 0";
   if (surface_file.empty() || surface_file.find('/') != std::string::npos) {
     return "job report: surface_file must be a plain file name";
   }
@@ -589,7 +609,20 @@ nlohmann::json layer_json(const LayerResult& layer) {
   return json;
 }
 
-nlohmann::json report_json(const JobInfo& info, const std::vector<LayerResult>& layers, const JobSummary& summary) {
+std::vector<DefectTrack> defect_tracks(const std::vector<LayerResult>& layers, double track_radius_mm) {
+  std::vector<const LayerResult*> ordered;
+  for (const LayerResult& layer : layers) {
+    if (!layer.id.is_reference()) ordered.push_back(&layer);
+  }
+  std::stable_sort(ordered.begin(), ordered.end(),
+                   [](const LayerResult* a, const LayerResult* b) { return a->id.index() < b->id.index(); });
+  DefectTracker tracker(track_radius_mm);
+  for (const LayerResult* layer : ordered) tracker.add(*layer);
+  return tracker.tracks();
+}
+
+nlohmann::json report_json(const JobInfo& info, const std::vector<LayerResult>& layers, const JobSummary& summary,
+                           double track_radius_mm) {
   nlohmann::json layer_entries = nlohmann::json::array();
   std::map<std::string, int> by_type;
   for (const DefectType type :
@@ -608,6 +641,20 @@ nlohmann::json report_json(const JobInfo& info, const std::vector<LayerResult>& 
     defect_count += static_cast<int>(layer.comparison.defects.size());
     if (layer.scanned) ++scanned;
     layer_scan_seconds += layer.scan_seconds;
+  }
+  nlohmann::json tracks = nlohmann::json::array();
+  for (const DefectTrack& track : defect_tracks(layers, track_radius_mm)) {
+    tracks.push_back({{"id", track.id},
+                      {"type", track.type},
+                      {"first_layer", track.first_layer},
+                      {"last_layer", track.last_layer},
+                      {"first_z_mm", track.first_z_mm},
+                      {"seen_on", track.seen_on},
+                      {"centroid_mm", {track.centroid_mm.x(), track.centroid_mm.y()}},
+                      {"extent_mm", track.extent_mm},
+                      {"max_area_mm2", track.max_area_mm2},
+                      {"largest_on", track.largest_on},
+                      {"worst_deviation_mm", track.worst_deviation_mm}});
   }
   nlohmann::json unscanned = nlohmann::json::array();
   for (const UnscannedGroup& group : unscanned_by_reason(layers)) {
@@ -641,6 +688,7 @@ nlohmann::json report_json(const JobInfo& info, const std::vector<LayerResult>& 
       {"defect_count", defect_count},
       {"defects_by_type", by_type},
       {"unscanned", unscanned},
+      {"defect_tracks", tracks},
       {"layers", layer_entries},
   };
 }
@@ -676,6 +724,7 @@ JobReportWriter::JobReportWriter(std::filesystem::path job_folder, JobInfo info,
   if (const auto problem = options.check(); !problem.empty()) throw ConfigError(problem);
   flush_every_ = options.flush_every;
   surface_file_ = options.surface_file;
+  track_radius_mm_ = options.track_radius_mm;
   create_folder(folder_, "job folder");
   create_folder(folder_ / "layers", "job folder");
 }
@@ -812,8 +861,9 @@ void JobReportWriter::update(const JobSummary& summary) {
 }
 
 void JobReportWriter::write_reports() {
-  write_file_atomically(folder_ / "report.json", report_json(info_, layers_, summary_).dump(2) + "\n");
-  write_file_atomically(folder_ / "report.html", html_report(info_, layers_, summary_));
+  write_file_atomically(folder_ / "report.json",
+                        report_json(info_, layers_, summary_, track_radius_mm_).dump(2) + "\n");
+  write_file_atomically(folder_ / "report.html", html_report(info_, layers_, summary_, track_radius_mm_));
 }
 
 }  // namespace layerscan::inspect

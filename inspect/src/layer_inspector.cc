@@ -40,16 +40,28 @@ std::vector<bool> DefectTracker::add(const LayerResult& layer) {
     started.push_back(track == tracks_.end());
     if (track == tracks_.end()) {
       DefectTrack fresh;
+      fresh.id = static_cast<int>(tracks_.size()) + 1;
       fresh.type = type;
       fresh.first_layer = layer.id.index();
       fresh.first_z_mm = layer.z_mm;
+      fresh.extent_mm = defect.bbox_mm;
       tracks_.push_back(fresh);
       track = tracks_.end() - 1;
     }
-    if (track->last_layer != layer.id.index() || track->layers == 0) ++track->layers;
+    if (track->last_layer != layer.id.index() || track->layers == 0) {
+      ++track->layers;
+      track->seen_on.push_back(layer.id.index());
+    }
     track->last_layer = layer.id.index();
     track->centroid_mm = defect.centroid_mm;
-    track->max_area_mm2 = std::max(track->max_area_mm2, defect.area_mm2);
+    if (defect.area_mm2 > track->max_area_mm2) {
+      track->max_area_mm2 = defect.area_mm2;
+      track->largest_on = layer.id.index();
+    }
+    for (int i = 0; i < 2; ++i) {
+      track->extent_mm[i] = std::min(track->extent_mm[i], defect.bbox_mm[i]);
+      track->extent_mm[i + 2] = std::max(track->extent_mm[i + 2], defect.bbox_mm[i + 2]);
+    }
     if (std::abs(defect.max_deviation_mm) > std::abs(track->worst_deviation_mm)) {
       track->worst_deviation_mm = defect.max_deviation_mm;
     }

@@ -93,6 +93,12 @@ long long ply_vertices(const std::string& ply) {
   return std::stoll(ply.substr(at + 15));
 }
 
+std::size_t count_of(const std::string& text, const std::string& part) {
+  std::size_t count = 0;
+  for (std::size_t at = text.find(part); at != std::string::npos; at = text.find(part, at + 1)) ++count;
+  return count;
+}
+
 }  // namespace
 
 TEST_CASE("a layer with a known defect: files, numbers, pictures, report", "[report]") {
@@ -212,8 +218,10 @@ TEST_CASE("a layer with a known defect: files, numbers, pictures, report", "[rep
   CHECK_THAT(html, Catch::Contains("id=\"layer-3\""));
   CHECK_THAT(html, Catch::Contains("src=\"layers/0003/measured.png\""));
   CHECK_THAT(html, Catch::Contains("src=\"layers/0003/expected.png\""));
-  CHECK_THAT(html, Catch::Contains("<tr class=\"defect\"><td class=\"num\"><a href=\"#layer-3\">3</a>"));
-  CHECK_THAT(html, Catch::Contains("<td>missing_material</td><td class=\"num\">122.0, 116.0</td>"));
+  // The defect once, as a physical object: its number, type, layers and where.
+  CHECK_THAT(html, Catch::Contains("<tr class=\"defect\"><td class=\"num\">1</td><td>missing_material</td>"
+                                   "<td class=\"num\"><a href=\"#layer-3\">3</a> (z "));
+  CHECK_THAT(html, Catch::Contains("<td class=\"num\">122.0, 116.0</td>"));
   CHECK_THAT(html, Catch::Contains("<img class=\"thumb\" src=\"layers/0003/deviation.png\""));
   CHECK_THAT(html, Catch::Contains("<svg"));
   CHECK_THAT(html, Catch::Contains("class=\"defect-layer\""));
@@ -254,12 +262,21 @@ TEST_CASE("layers added later keep the earlier ones, a rescan replaces its layer
   CHECK(report["layers"][2]["index"] == 2);
   CHECK(report["state"] == "running");
   CHECK(report["defect_count"] == 2);
+  // The same hole on layers 0 and 2 is one physical defect: listed once, with the layers it was seen on.
+  REQUIRE(report["defect_tracks"].size() == 1);
+  CHECK(report["defect_tracks"][0]["id"] == 1);
+  CHECK(report["defect_tracks"][0]["seen_on"] == nlohmann::json::array({0, 2}));
+  CHECK(report["defect_tracks"][0]["first_layer"] == 0);
+  CHECK(report["defect_tracks"][0]["last_layer"] == 2);
+  CHECK(report["defect_tracks"][0]["extent_mm"].size() == 4);
   CHECK(layerscan::read_file(folder / "layers/0000/layer.json") == first_layer_json);
   CHECK(layerscan::read_file(folder / "layers/0000/deviation.png") == first_picture);
   CHECK_FALSE(std::filesystem::exists(folder / "layers/0001/deviation.png"));
   const std::string html = layerscan::read_file(folder / "report.html");
   CHECK_THAT(html, Catch::Contains("id=\"layer-0\"") && Catch::Contains("id=\"layer-2\""));
   CHECK_THAT(html, Catch::Contains("not scanned: camera &lt;failed&gt;"));
+  CHECK_THAT(html, Catch::Contains("<th>defects</th><td>1 (2 sightings over the layers)</td>"));
+  CHECK(count_of(html, "<tr class=\"defect\">") == 1);
   // Only the numbers are kept in memory.
   REQUIRE(writer.layers().size() == 3);
   CHECK(writer.layers()[0].measured_mm.empty());
@@ -271,6 +288,8 @@ TEST_CASE("layers added later keep the earlier ones, a rescan replaces its layer
   REQUIRE(report["layers"].size() == 3);
   CHECK(report["layers"][1]["scanned"] == true);
   CHECK(report["defect_count"] == 3);
+  REQUIRE(report["defect_tracks"].size() == 1);
+  CHECK(report["defect_tracks"][0]["seen_on"] == nlohmann::json::array({0, 1, 2}));
 
   JobSummary paused;
   paused.state = "paused";

@@ -221,6 +221,14 @@ def drive(browser, base, work, args):
         raise Failure(f"deviation picture {page['deviation_src']}")
     if not all(re.match(r"layer \d+ \(z [\d.]+ mm\): missing material at \(", text) for text in page["defects"]):
         raise Failure(f"defect list {page['defects']}")
+    # Each physical defect once (issue 18): no two entries of one type within 3 mm of each other.
+    places = [(text.split(": ")[1].split(" at ")[0], [float(v) for v in re.search(r"at \(([-\d.]+), ([-\d.]+)\)",
+                                                                                     text).groups()])
+              for text in page["defects"]]
+    for i, (kind, (x, y)) in enumerate(places):
+        for other_kind, (u, v) in places[i + 1:]:
+            if kind == other_kind and ((x - u) ** 2 + (y - v) ** 2) ** 0.5 <= 3.0:
+                raise Failure(f"one defect listed twice: {page['defects']}")
     if not state["job"]["running"]:
         print("note: the print had already finished when the page showed the defect")
 

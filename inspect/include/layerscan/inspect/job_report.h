@@ -64,10 +64,16 @@ nlohmann::json layer_json(const LayerResult& layer);
 std::string layer_folder_name(const ScanLayer& layer);
 // report.json: {"job":..., "model":..., "layers":[{"index","z_mm","coverage","defects":[{"type","bbox_mm",
 // "area_mm2","max_deviation_mm"}...]}...], "scan_overhead_s":..., "print_time_s":..., ...}
-nlohmann::json report_json(const JobInfo& info, const std::vector<LayerResult>& layers, const JobSummary& summary);
+// "defect_tracks": each physical defect once (DefectTracker over the layers in order, tracks_radius_mm), beside the
+// per-layer lists.
+nlohmann::json report_json(const JobInfo& info, const std::vector<LayerResult>& layers, const JobSummary& summary,
+                           double track_radius_mm = 3.0);
+// The layers' defects joined into physical ones, as the job's inspector joins them.
+std::vector<DefectTrack> defect_tracks(const std::vector<LayerResult>& layers, double track_radius_mm);
 
 struct JobReportOptions {
   int flush_every = 10;                     // rewrite the surface PLY every this many layers (and on finish)
+  double track_radius_mm = 3.0;             // defects seen again within this are one (DefectTracker)
   std::string surface_file = "points.ply";  // name of the cumulative surface in the job folder
 
   std::string check() const;
@@ -109,6 +115,7 @@ class JobReportWriter {
   GridGeometry surface_grid_;
   cv::Mat1f surface_mm_;  // grows to cover every layer's grid
   int flush_every_ = 10;
+  double track_radius_mm_ = 3.0;
   int since_flush_ = 0;
   std::string surface_file_ = "points.ply";
 };

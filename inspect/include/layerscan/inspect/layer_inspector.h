@@ -73,14 +73,18 @@ ExpectedLayer expected_from_heights(const cv::Mat1f& expected_mm, double wall_st
 
 // The same defect seen on consecutive scans (same type, centroid within DefectTracker's radius) as one entry.
 struct DefectTrack {
+  int id = 0;  // 1, 2, ... in the order found
   std::string type;
   int first_layer = 0;
   int last_layer = 0;
-  int layers = 0;  // scanned layers it was seen on
+  int layers = 0;            // scanned layers it was seen on
+  std::vector<int> seen_on;  // those layers, in order
   double first_z_mm = 0.0;
   Eigen::Vector2d centroid_mm{0, 0};  // where it was last seen
   double max_area_mm2 = 0.0;
-  double worst_deviation_mm = 0.0;  // signed, largest magnitude
+  int largest_on = 0;                           // the layer where its area was largest (its picture)
+  std::array<double, 4> extent_mm{0, 0, 0, 0};  // the union of its boxes: xmin, ymin, xmax, ymax
+  double worst_deviation_mm = 0.0;              // signed, largest magnitude
 };
 
 class DefectTracker {
