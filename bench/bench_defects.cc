@@ -22,6 +22,7 @@
 #include <cmath>
 #include <cstdio>
 #include <iostream>
+#include <limits>
 #include <map>
 #include <mutex>
 #include <nlohmann/json.hpp>
@@ -51,13 +52,19 @@ struct Part {
 
 struct Case {
   Part part;
-  std::string kind;  // skip2, skip4, under30, shift05 (Y), shift05x, shift10x (along the scan axis), blob1, detach
-  std::string spec;  // for parse_print_defects
+  // skip2, skip4, under30 (top solid layers); clog, clogall, under50 (mid-height, over walls and sparse infill);
+  // shift05 (Y), shift05x, shift10x (along the scan axis), blob1, detach
+  std::string kind;
+  std::string spec;         // for parse_print_defects
   std::vector<int> layers;  // scanned
   int defect_layer = 0;
 };
 
 bool is_shift(const std::string& kind) { return kind.rfind("shift", 0) == 0; }
+// Defects of the whole part: any report while they are present finds them.
+bool is_whole_part(const std::string& kind) { return is_shift(kind) || kind == "detach" || kind == "clogall"; }
+// Mid-height material defects: walls and sparse-infill lines, narrower than the targets' 2 x 2 mm one by one.
+bool is_mid_height(const std::string& kind) { return kind == "clog" || kind == "clogall"; }
 
 struct Truth {
   bool present = false;  // at least as large as the targets' smallest defect
@@ -85,9 +92,11 @@ struct CaseResult {
 // The true deviation near `region` from the two height fields, at the simulator's resolution. A defect is as
 // wide as the targets speak of (2 x 2 mm) only where it is wider than a scan step: the cells 0.4 mm off are opened
 // with a 1 mm disc before their area is taken, so the narrow gaps of sparse infill that a skipped layer uncovers
-// do not count. Any cell off (before the opening) makes a report there a true one.
+// do not count. Any cell off (before the opening) makes a report there a true one. `lines` (a clog in the middle of
+// a print): the cells of walls and infill lines count as they are, without the opening; a hole in a wall is what a
+// user sees there.
 Truth true_deviation(const sim::DepositionModel& faulty, const sim::DepositionModel& clean,
-                     const std::array<double, 4>& region) {
+                     const std::array<double, 4>& region, bool lines = false) {
   Truth truth;
   const double cell = faulty.options().cell_mm;
   const int columns = static_cast<int>((region[2] - region[0]) / cell) + 1;
@@ -107,9 +116,10 @@ Truth true_deviation(const sim::DepositionModel& faulty, const sim::DepositionMo
   truth.any = cv::countNonZero(off) > 0;
   if (truth.any) truth.any_centre = centre_of(off);
   const int radius = std::max(1, static_cast<int>(std::lround(0.5 / cell)));
-  cv::Mat1b wide;
-  cv::morphologyEx(off, wide, cv::MORPH_OPEN,
-                   cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(2 * radius + 1, 2 * radius + 1)));
+  cv::Mat1b wide = off;
+  if (!lines)
+    cv::morphologyEx(off, wide, cv::MORPH_OPEN,
+                     cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(2 * radius + 1, 2 * radius + 1)));
   const int count = cv::countNonZero(wide);
   truth.area_mm2 = count * cell * cell;
   truth.present = truth.area_mm2 >= 2.0;
@@ -195,8 +205,9 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, const ScanMode& mo
     hooks_for_case.scan_taken = [&](const ScanLayer& scanned) {
       if (scanned.is_reference()) return;
       const int layer = scanned.index();
-      Truth truth = c.kind == "under30" ? true_dip(rig.deposition(), *rig.clean_deposition(), region)
-                                        : true_deviation(rig.deposition(), *rig.clean_deposition(), search);
+      const bool dip = c.kind == "under30" || c.kind == "under50";
+      Truth truth = dip ? true_dip(rig.deposition(), *rig.clean_deposition(), region)
+                        : true_deviation(rig.deposition(), *rig.clean_deposition(), search, is_mid_height(c.kind));
       if (c.kind == "skip2" || c.kind == "skip4") {
         // A skip shallower than the depth threshold so far (its first layer) is still a real dip over its box.
         const Truth dip = true_dip(rig.deposition(), *rig.clean_deposition(), region);
@@ -219,7 +230,7 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, const ScanMode& mo
     PrintJobSettings settings = settings_for(profile, c.part, out, c.layers, mode);
     settings.printer_time_scale = rig.sweep_speedup();  // the sweeps' timing runs on the printer's clock
     PrintJob hooked(settings, hooks_for_case);
-    if (is_shift(c.kind) || c.kind == "detach") {
+    if (is_shift(c.kind) || c.kind == "detach" || c.kind == "clogall") {
       const auto& layer = hooked.injection().analysis.layers[static_cast<std::size_t>(c.defect_layer)];
       search = {layer.bbox.min_x - 3, layer.bbox.min_y - 3, layer.bbox.max_x + 3, layer.bbox.max_y + 3};
     } else {
@@ -250,7 +261,7 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, const ScanMode& mo
                at.y() <= defect.bbox_mm[3] + 2;
       };
       for (const auto& defect : found) {
-        const bool whole_part = is_shift(c.kind) || c.kind == "detach";
+        const bool whole_part = is_whole_part(c.kind);
         const bool finds = (truth.present && holds(truth.centre, defect)) || (whole_part && truth.present);
         // A report of a real deviation, if smaller than the targets' smallest, is no false alarm.
         const bool real = finds || (truth.any && (whole_part || holds(truth.any_centre, defect)));
@@ -265,8 +276,8 @@ CaseResult run_case(const ConfigNode& profile, const Case& c, const ScanMode& mo
       }
     }
     // Shifts and detachments are whole-part defects; under-extrusion is a dip over its 5 x 5 mm box.
-    result.target_size = result.first_present >= 0 &&
-                         (is_shift(c.kind) || c.kind == "detach" || c.kind == "under30" || result.largest_mm2 >= 4.0);
+    result.target_size = result.first_present >= 0 && (is_whole_part(c.kind) || c.kind == "under30" ||
+                                                       c.kind == "under50" || result.largest_mm2 >= 4.0);
   } catch (const Error& error) {
     result.error = error.what();
   }
@@ -319,6 +330,22 @@ Eigen::Vector2d interior_point(const gcode::PrintAnalysis& analysis, int layer_i
   return best;
 }
 
+// Where the line at `y` first meets the layer's extrusion coming from -X (the layer's left edge if it meets none):
+// the part's outer wall, for a defect that takes walls and infill together.
+double left_edge(const gcode::PrintAnalysis& analysis, int layer_index, double y) {
+  const gcode::Layer& layer = analysis.layers[static_cast<std::size_t>(layer_index)];
+  double edge = std::numeric_limits<double>::infinity();
+  for (std::size_t i = layer.segment_begin; i < layer.segment_end && i < analysis.segments.size(); ++i) {
+    const auto& from = analysis.segments[i].from;
+    const auto& to = analysis.segments[i].to;
+    if ((from[1] - y) * (to[1] - y) > 0) continue;  // both ends on one side
+    const double dy = to[1] - from[1];
+    const double x = std::abs(dy) < 1e-9 ? std::min(from[0], to[0]) : from[0] + (y - from[1]) / dy * (to[0] - from[0]);
+    edge = std::min(edge, x);
+  }
+  return std::isfinite(edge) ? edge : layer.bbox.min_x;
+}
+
 std::vector<int> window(int from, int to, int layer_count) {
   std::vector<int> layers;
   for (int l = std::max(0, from); l <= std::min(to, layer_count - 1); ++l) layers.push_back(l);
@@ -339,7 +366,7 @@ int main(int argc, char** argv) {
   std::string source_dir = LAYERSCAN_SOURCE_DIR;
   double speedup = 3000.0;
   std::string only;
-  std::string kinds = "skip2,skip4,under30,shift05,shift05x,shift10x,blob1,detach";
+  std::string kinds = "skip2,skip4,under30,clog,clogall,under50,shift05,shift05x,shift10x,blob1,detach";
   bool clean = true;
   int clean_every = 3;
   bool json_output = false;
@@ -405,7 +432,8 @@ int main(int argc, char** argv) {
   for (const Part& part : parts) {
     if (!only.empty() && part.name.find(only) == std::string::npos) continue;
     // Where to put defects: material defects in the part's top solid layers, at the centre of the cross-section
-    // (solid surfaces are what the job judges, and the centre is in the camera's view); a shift, a blob and a
+    // (solid surfaces, in the camera's view); mid-height material defects (a clog over a corner of walls and
+    // sparse infill, a clog of whole layers, 50 % under-extrusion over the corner), a shift, a blob and a
     // detachment at mid-height.
     gcode::PrintAnalysis analysis;
     try {
@@ -483,6 +511,25 @@ int main(int argc, char** argv) {
                            box_spec(layer.bbox_so_far.min_x - 1, layer.bbox_so_far.min_y - 1,
                                     layer.bbox_so_far.max_x + 1, layer.bbox_so_far.max_y + 1),
                        window(mid - 1, mid + 1, count), mid});
+    // Mid-height: as many layers as make 1.2 mm (a clog the user would see), from the mid layer on; the corner box
+    // is 6.5 x 6.5 mm, from 1 mm outside the part's left wall inwards.
+    const double h_mid = layer.height_mm > 0 ? layer.height_mm : 0.2;
+    const int clogged = std::max(2, static_cast<int>(std::ceil(1.2 / h_mid - 1e-9)));
+    char mid_range[64];
+    std::snprintf(mid_range, sizeof mid_range, "z=%.3f-%.3f", z - 0.01, z + (clogged - 1) * h_mid + 0.01);
+    const double edge = left_edge(analysis, mid, mid_centre.y());
+    const std::string corner = box_spec(edge - 1, mid_centre.y() - 3.25, edge + 5.5, mid_centre.y() + 3.25);
+    const std::vector<int> mid_window = window(mid - 1, mid + clogged + 1, count);
+    if (wanted("clog"))
+      cases.push_back({part, "clog", "skip:" + std::string(mid_range) + "," + corner, mid_window, mid});
+    if (wanted("clogall"))
+      cases.push_back({part, "clogall",
+                       "skip:" + std::string(mid_range) + "," +
+                           box_spec(layer.bbox_so_far.min_x - 1, layer.bbox_so_far.min_y - 1,
+                                    layer.bbox_so_far.max_x + 1, layer.bbox_so_far.max_y + 1),
+                       mid_window, mid});
+    if (wanted("under50"))
+      cases.push_back({part, "under50", "factor:factor=0.5," + std::string(mid_range) + "," + corner, mid_window, mid});
     for (const Case& c : cases) {
       results.push_back(run_case(profile, c, mode, speedup, work / (part.name + "_" + c.kind)));
       const CaseResult& r = results.back();
@@ -520,6 +567,9 @@ int main(int argc, char** argv) {
         double coverage = 0.0;
         for (const auto& l : report["layers"]) {
           if (!l["defects"].empty()) ++alarms;
+          for (const auto& defect : l["defects"]) {
+            if (verbose) std::fprintf(stderr, "    clean layer %d: %s\n", l.value("index", -1), defect.dump().c_str());
+          }
           worst_median_abs = std::max(worst_median_abs, l.value("median_abs_deviation_mm", 0.0));
           if (l.value("surface_area_mm2", 0.0) >= 4.0) {
             ++surface_layers;

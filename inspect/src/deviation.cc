@@ -49,6 +49,11 @@ std::string DefectOptions::check() const {
   if (!(scan_step_mm >= 0)) {
     return "defects: scan_step_mm must be >= 0";
   }
+  if (!(min_thin_depth_mm > 0) || !(min_thin_area_mm2 >= 0) || !(thin_window_mm >= 0) || !(thin_join_mm >= 0) ||
+      !(min_thin_laid_mm2 >= 0)) {
+    return "defects: min_thin_depth_mm > 0; min_thin_area_mm2, min_thin_laid_mm2, thin_window_mm and thin_join_mm "
+           ">= 0 required";
+  }
   if (!(under_extrusion_mm > 0) || !(under_extrusion_window_mm > 0) || !(min_under_extrusion_area_mm2 >= 0)) {
     return "defects: under_extrusion_mm > 0, under_extrusion_window_mm > 0 and min_under_extrusion_area_mm2 >= 0 "
            "required";
@@ -386,7 +391,58 @@ std::string ComparisonMaps::check() const {
   if (!fits(beyond_wall_mm) || !fits(model_slope) || !fits(beyond_wall_across_mm)) {
     return "compare_layer: the beyond-wall and slope maps must have the size of the maps";
   }
+  if (!fits(laid_top)) return "compare_layer: the laid-top mask must have the size of the maps";
   return {};
+}
+
+std::vector<Defect> missing_thin_material(const ComparisonMaps& maps, const cv::Mat1b& found, const GridGeometry& grid,
+                                          const DefectOptions& options) {
+  if (maps.laid_top.empty()) return {};
+  // The highest reading within the window around each cell (unmeasured cells do not count), at least one scan step
+  // each way: the profiles cross a diagonal infill line once per step, not at every cell of it, and the readings at
+  // a narrow bead's flanks are low.
+  const double reach_mm = std::max(options.thin_window_mm, options.scan_step_mm);
+  const int reach = std::max(1, static_cast<int>(std::lround(reach_mm / grid.cell_mm)));
+  cv::Mat1f readings = maps.measured_mm.clone();
+  cv::patchNaNs(readings, -1e6);
+  cv::Mat1f highest;
+  cv::dilate(readings, highest, cv::Mat::ones(2 * reach + 1, 2 * reach + 1, CV_8U));
+  cv::Mat1b low = cv::Mat1b::zeros(maps.measured_mm.size());
+  for (int row = 0; row < low.rows; ++row) {
+    for (int column = 0; column < low.cols; ++column) {
+      // Only where the cell itself was measured: an unmeasured one (a wall's shadow) says nothing.
+      if (maps.laid_top(row, column) == 0 || found(row, column) != 0 || !std::isfinite(maps.measured_mm(row, column)))
+        continue;
+      const bool judged = (maps.not_judged.empty() || maps.not_judged(row, column) == 0) &&
+                          (maps.excess_only.empty() || maps.excess_only(row, column) == 0);
+      const float expected = maps.expected_mm(row, column);
+      if (judged || !std::isfinite(expected)) continue;  // judged cells are classify_regions' to report
+      if (expected - highest(row, column) >= options.min_thin_depth_mm) low(row, column) = 255;
+    }
+  }
+  // Lines of sparse infill lie apart: the low lines of one patch are one region, closed over the gaps between
+  // them (thin_join_mm) within the part, and it is as large as the patch; at least min_thin_laid_mm2 of it must be
+  // low laid cells, so that a few scattered ones joined by the closing do not make a defect.
+  const int join = std::max(1, static_cast<int>(std::lround(options.thin_join_mm / grid.cell_mm)));
+  cv::Mat1b joined;
+  cv::morphologyEx(low, joined, cv::MORPH_CLOSE, cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(join, join)));
+  cv::Mat1b part = maps.expected_mm == maps.expected_mm;  // finite: where material is expected
+  joined &= part | low;
+  std::vector<Defect> defects;
+  const double cell_area = grid.cell_mm * grid.cell_mm;
+  for (Region& region : regions_of(joined, options.min_thin_area_mm2, DefectType::kMissingMaterial, grid)) {
+    double deepest = 0.0;
+    int laid = 0;
+    for (const cv::Point& cell : region.cells) {
+      if (low(cell) == 0) continue;
+      ++laid;
+      deepest = std::min(deepest, static_cast<double>(highest(cell) - maps.expected_mm(cell)));
+    }
+    if (laid * cell_area < options.min_thin_laid_mm2) continue;
+    region.defect.max_deviation_mm = region.defect.mean_deviation_mm = deepest;
+    defects.push_back(region.defect);
+  }
+  return defects;
 }
 
 JudgementMasks judgement_masks(const ComparisonMaps& maps, const GridGeometry& grid, const DefectOptions& options) {
@@ -816,6 +872,13 @@ LayerComparison compare_layer(const ComparisonMaps& maps, const GridGeometry& gr
   const ThresholdRegions regions =
       classify_regions(maps, masks, statistics, shift, detached.has_value(), grid, options);
   defects.insert(defects.end(), regions.defects.begin(), regions.defects.end());
+  if (!detached && !shift.shifted) {
+    cv::Mat1b found = cv::Mat1b::zeros(maps.measured_mm.size());
+    if (!regions.low.empty()) found |= regions.low;
+    if (!regions.high.empty()) found |= regions.high;
+    const std::vector<Defect> thin = missing_thin_material(maps, found, grid, options);
+    defects.insert(defects.end(), thin.begin(), thin.end());
+  }
   if (!detached && statistics.part.count > 0) {
     const std::vector<Defect> dips =
         under_extrusion(statistics.deviation_mm, masks, regions.low | regions.high, statistics, grid, options);
@@ -832,7 +895,7 @@ LayerComparison compare_layer(const cv::Mat1f& measured, const cv::Mat1f& expect
                               const cv::Mat1f& beyond_wall_mm, const cv::Mat1f& model_slope,
                               const cv::Mat1f& beyond_wall_across_mm) {
   return compare_layer(ComparisonMaps{measured, expected, expected_footprint, not_judged, excess_only, beyond_wall_mm,
-                                      model_slope, beyond_wall_across_mm},
+                                      model_slope, beyond_wall_across_mm, cv::Mat1b()},
                        grid, options);
 }
 

@@ -495,6 +495,7 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
   expected.beyond_wall_mm = cv::Mat1f(rows, columns, kNaN);
   expected.beyond_wall_across_mm = cv::Mat1f(rows, columns, kNaN);
   expected.model_slope = cv::Mat1f(rows, columns, kNaN);
+  expected.laid_top = cv::Mat1b::zeros(rows, columns);
   const double gap = std::max(options.gap_tolerance_mm, 1.5 * layer_height_mm);
   // The model's top at the cell centres (0 where there is no material), to find its outlines: a sample within
   // edge_tolerance_mm of a step in the model cannot say which side it belongs to.
@@ -550,6 +551,7 @@ ExpectedLayer expected_for_layer(const Model& model, const ToolpathRaster& toolp
       }
       ++expected.model_cells;
       expected.footprint(row, column) = 255;
+      if (std::isfinite(laid) && std::abs(laid - *model_top) <= gap) expected.laid_top(row, column) = 255;
       if (std::isfinite(sample[0])) {
         expected.model_slope(row, column) =
             static_cast<float>(slope_along_scan_axis(model, at, z_printed_mm, index_of(options.scan_axis)));
@@ -623,6 +625,7 @@ ExpectedLayer expected_from_toolpaths(const ToolpathRaster& toolpaths, const Gri
     }
   }
   cv::morphologyEx(upper, wide, cv::MORPH_OPEN, disk);
+  expected.laid_top = upper;
   for (int row = 0; row < rows; ++row) {
     for (int column = 0; column < columns; ++column) {
       if (highest(row, column) - lowest(row, column) > gap) {

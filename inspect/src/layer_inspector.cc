@@ -182,10 +182,11 @@ std::vector<bool> LayerInspector::inspect(const MeasuredSurface& measured, const
   layer.not_judged = expected.excess_only.empty() ? expected.not_judged : (expected.not_judged | expected.excess_only);
   DefectOptions defect_options = options_.defects;
   defect_options.surface_baseline_mm = surface_baseline_mm_;
-  layer.comparison = compare_layer(ComparisonMaps{measured.height_mm, expected.expected_mm, expected.footprint,
-                                                  expected.not_judged, expected.excess_only, expected.beyond_wall_mm,
-                                                  expected.model_slope, expected.beyond_wall_across_mm},
-                                   measured.grid, defect_options);
+  layer.comparison =
+      compare_layer(ComparisonMaps{measured.height_mm, expected.expected_mm, expected.footprint, expected.not_judged,
+                                   expected.excess_only, expected.beyond_wall_mm, expected.model_slope,
+                                   expected.beyond_wall_across_mm, expected.laid_top},
+                    measured.grid, defect_options);
   check_image_flip_once(measured, expected);
   if (!setup_error_.empty()) {  // the measurement is known wrong: no defects, no baseline from it
     layer.setup_error = setup_error_;

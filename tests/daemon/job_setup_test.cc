@@ -30,7 +30,8 @@ TEST_CASE("defect thresholds: every field is read, the rest keep their defaults"
       "min_depth_mm": 0.5, "min_excess_mm": 0.6, "min_area_mm2": 3, "outside_margin_mm": 2, "max_shift_mm": 4,
       "min_shift_mm": 0.4, "max_slope_step_mm": 0.7, "step_clearance_mm": 0.3, "drift_threshold_mm": 0.3,
       "detached_fraction": 0.5, "bed_level_mm": 0.2, "under_extrusion_mm": 0.08, "under_extrusion_window_mm": 3,
-      "min_under_extrusion_area_mm2": 12}})");
+      "min_under_extrusion_area_mm2": 12, "min_thin_depth_mm": 0.7, "min_thin_area_mm2": 5, "thin_window_mm": 0.6,
+      "thin_join_mm": 2.5, "min_thin_laid_mm2": 1.5}})");
   CHECK(options.min_depth_mm == 0.5);
   CHECK(options.min_excess_mm == 0.6);
   CHECK(options.min_area_mm2 == 3);
@@ -45,6 +46,11 @@ TEST_CASE("defect thresholds: every field is read, the rest keep their defaults"
   CHECK(options.under_extrusion_mm == 0.08);
   CHECK(options.under_extrusion_window_mm == 3);
   CHECK(options.min_under_extrusion_area_mm2 == 12);
+  CHECK(options.min_thin_depth_mm == 0.7);
+  CHECK(options.min_thin_area_mm2 == 5);
+  CHECK(options.thin_window_mm == 0.6);
+  CHECK(options.thin_join_mm == 2.5);
+  CHECK(options.min_thin_laid_mm2 == 1.5);
 }
 
 TEST_CASE("defect thresholds: bad fields are named", "[job_setup][badarg]") {

@@ -6,6 +6,7 @@
 #include <fstream>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
+#include <set>
 #include <sstream>
 
 #include "layerscan/common/atomic_file.h"
@@ -428,6 +429,70 @@ TEST_CASE("print job: missing material is flagged where and when it happens", "[
   // deep and must be flagged (a delay of at most one layer), and it stays flagged while it is open.
   CHECK(found.count(8) == 1);
   CHECK(found.count(9) == 1);
+}
+
+namespace {
+
+// The layers of a job's report on which a missing_material defect was reported; every defect must be missing
+// material within 3 mm of `at`.
+std::set<int> layers_with_missing_material(const std::filesystem::path& report_file, const Eigen::Vector2d& at) {
+  const nlohmann::json report = read_json(report_file);
+  std::set<int> found;
+  for (const auto& layer : report["layers"]) {
+    for (const auto& defect : layer["defects"]) {
+      INFO("layer " << layer["index"] << " " << defect.dump());
+      CHECK(defect["type"] == "missing_material");
+      CHECK(defect["centroid_mm"][0].get<double>() == Approx(at.x()).margin(3.0));
+      CHECK(defect["centroid_mm"][1].get<double>() == Approx(at.y()).margin(3.0));
+      found.insert(layer["index"].get<int>());
+    }
+  }
+  return found;
+}
+
+}  // namespace
+
+TEST_CASE("print job: a clog in the middle of a print (walls and sparse infill) is flagged, with or without the STL",
+          "[job][clog]") {
+  TempFolder work;
+  // Nothing laid over a 7 x 7 mm corner of the demo's tower, both walls and the sparse infill there, for layers
+  // 11..14 (z 3.6 .. 4.5): 0.3 mm deep after layer 11, 0.6 mm after layer 12.
+  for (const bool with_model : {true, false}) {
+    INFO((with_model ? "with the STL" : "against the toolpaths"));
+    VirtualRig rig(virtual_profile(), fast_rig("skip:z=3.35-4.55,box=118/113/125/120"));
+    PrintJobSettings settings = demo_settings(work / (with_model ? "model" : "toolpaths"), {10, 12, 13});
+    if (!with_model) settings.model_file.clear();
+    PrintJob job(settings, {});
+    JobControl control;
+    REQUIRE(job.run(rig.port(), rig.camera(), control).summary.state == "finished");
+    const std::set<int> found = layers_with_missing_material(settings.out_folder / "report.json", {121.5, 116.5});
+    CHECK(found == std::set<int>{12, 13});
+  }
+
+  // The case of the issue: the shared 25 mm box (PrusaSlicer, 0.15 mm layers, 2 walls and sparse infill at
+  // mid-height), nothing laid over a 6.5 x 6.5 mm patch across its left wall for 7 layers from z 12.6; the STL not
+  // uploaded. Only the thin-material judgement sees it: walls and infill lines are too narrow to judge cell by cell.
+  const std::filesystem::path box = layerscan::testing::shared_data_dir() / "gcode/box_prusa_relE_zhop.gcode";
+  if (!std::filesystem::is_regular_file(box)) {
+    WARN("skipped: the shared box_prusa_relE_zhop.gcode is absent");
+    return;
+  }
+  for (const bool judged_thin : {true, false}) {
+    INFO((judged_thin ? "thin material judged" : "thin material not judged"));
+    VirtualRig rig(virtual_profile(), fast_rig("skip:z=12.590-13.610,box=96.72/106.75/103.22/113.25"));
+    PrintJobSettings settings = demo_settings(work / (judged_thin ? "box" : "box-unjudged"), {61, 64, 65, 66});
+    settings.gcode_file = box;
+    settings.model_file.clear();
+    if (!judged_thin) settings.defects.min_thin_area_mm2 = 10000;
+    PrintJob job(settings, {});
+    JobControl control;
+    REQUIRE(job.run(rig.port(), rig.camera(), control).summary.state == "finished");
+    const std::set<int> found = layers_with_missing_material(settings.out_folder / "report.json", {99.6, 110.0});
+    CHECK(found.count(61) == 0);
+    // 0.45 mm deep from layer 63 on: flagged within 3 layers of that.
+    CHECK(found.count(65) == (judged_thin ? 1 : 0));
+    CHECK(found.count(66) == (judged_thin ? 1 : 0));
+  }
 }
 
 TEST_CASE("print job: a whole top under-extruded reads low against the part's first solid layers", "[job]") {

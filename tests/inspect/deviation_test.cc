@@ -524,3 +524,44 @@ TEST_CASE("comparison inputs are checked", "[deviation][badarg]") {
   bad.min_depth_mm = 0;
   CHECK_THROWS(compare_layer(expected, expected, kGrid, bad));
 }
+
+TEST_CASE("a clog over walls and sparse infill is missing material, a sagging line is not", "[deviation][thin]") {
+  // A 20 x 20 mm block of sparse infill (judged for excess only): lines 0.4 mm wide every 2 mm, across the scan
+  // axis, laid at the top (5 mm); the gaps between them read 1.5 mm lower, as infill gaps do.
+  const auto expected = expected_block(5.0);
+  cv::Mat1b infill(expected.size(), static_cast<std::uint8_t>(0));
+  infill(cv::Rect(50, 50, 100, 100)).setTo(255);
+  cv::Mat1b lines(expected.size(), static_cast<std::uint8_t>(0));
+  for (int column = 50; column < 150; column += 10) lines(cv::Rect(column, 50, 2, 100)).setTo(255);
+  cv::Mat1f truth = expected.clone();
+  truth(cv::Rect(50, 50, 100, 100)).setTo(3.5f);
+  expected.copyTo(truth, lines);
+  const auto compare = [&](const cv::Mat1f& surface) {
+    return compare_layer(ComparisonMaps{measure(surface, 0.02), expected, cv::Mat1b(), cv::Mat1b(), infill, cv::Mat1f(),
+                                        cv::Mat1f(), cv::Mat1f(), lines},
+                         kGrid, DefectOptions{});
+  };
+  CHECK(compare(truth).defects.empty());
+
+  // No material laid over a 6 x 6 mm patch for some layers: its lines read 1.2 mm low.
+  cv::Mat1f clogged = truth.clone();
+  cv::Mat1f patch = clogged(cv::Rect(70, 70, 30, 30));
+  for (float& value : patch) value = std::min(value, 3.8f);
+  const auto defects = of_type(compare(clogged), DefectType::kMissingMaterial);
+  REQUIRE(defects.size() == 1);
+  CHECK(defects[0].centroid_mm.x() == Approx(100 + 85 * kCell).margin(1.0));
+  CHECK(defects[0].centroid_mm.y() == Approx(100 + 85 * kCell).margin(1.0));
+  CHECK(defects[0].max_deviation_mm == Approx(-1.2).margin(0.1));
+
+  // Lines that sag 0.4 mm (less than min_thin_depth_mm), or a line that reads nothing (in a shadow): no defect.
+  cv::Mat1f sagging = truth.clone();
+  cv::Mat1f sag = sagging(cv::Rect(70, 70, 30, 30));
+  for (float& value : sag) value = value > 4.0f ? 4.6f : value;
+  CHECK(compare(sagging).defects.empty());
+  cv::Mat1f measured_shadow = measure(truth, 0.02);
+  measured_shadow(cv::Rect(70, 70, 30, 30)).setTo(std::numeric_limits<float>::quiet_NaN());
+  CHECK(compare_layer(ComparisonMaps{measured_shadow, expected, cv::Mat1b(), cv::Mat1b(), infill, cv::Mat1f(),
+                                     cv::Mat1f(), cv::Mat1f(), lines},
+                      kGrid, DefectOptions{})
+            .defects.empty());
+}

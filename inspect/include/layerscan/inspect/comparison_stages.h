@@ -123,6 +123,12 @@ struct ThresholdRegions {
   cv::Mat1b high;
   std::vector<Defect> defects;  // the low regions' first, then the high ones'
 };
+// Missing material where the toolpaths laid the top too thin to judge cell by cell (DefectOptions::
+// min_thin_depth_mm): regions of laid_top cells, neither judged nor in `found`, whose highest reading within the
+// window is that far below what is expected; max_deviation_mm is the deepest such shortfall.
+std::vector<Defect> missing_thin_material(const ComparisonMaps& maps, const cv::Mat1b& found, const GridGeometry& grid,
+                                          const DefectOptions& options);
+
 ThresholdRegions classify_regions(const ComparisonMaps& maps, const JudgementMasks& masks,
                                   const DeviationStatistics& statistics, const LayerShift& shift, bool detached,
                                   const GridGeometry& grid, const DefectOptions& options);

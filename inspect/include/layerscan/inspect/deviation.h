@@ -31,7 +31,20 @@ enum class DefectType {
 std::string to_string(DefectType type);
 
 struct DefectOptions {
-  double min_depth_mm = 0.4;       // missing material: measured lower than expected by at least this
+  double min_depth_mm = 0.4;  // missing material: measured lower than expected by at least this
+  // Missing material where the toolpaths laid the top too thin to judge cell by cell (walls, sparse infill: a
+  // clog in the middle of a print): measured cells of ComparisonMaps::laid_top whose highest reading within
+  // thin_window_mm (at least scan_step_mm) each way is at least min_thin_depth_mm below what is expected
+  // there, in regions of at least min_thin_area_mm2. Material anywhere in the window raises the highest reading,
+  // so where a sample lands cannot fake it; deeper and wider than a cell-by-cell defect, since a sagging infill
+  // line or a rounded wall edge reads a little low over a line's width.
+  // The low lines of a patch are joined over the gaps between them (up to thin_join_mm, sparse infill's spacing)
+  // into one region, of which at least min_thin_laid_mm2 are low laid cells.
+  double min_thin_depth_mm = 0.6;
+  double min_thin_area_mm2 = 4.0;
+  double thin_window_mm = 0.4;
+  double thin_join_mm = 3.0;
+  double min_thin_laid_mm2 = 1.0;
   double min_excess_mm = 0.4;      // excess: higher by at least this
   double min_area_mm2 = 2.0;       // smaller regions are noise
   double outside_margin_mm = 3.0;  // cells this close outside the part are checked for excess
@@ -132,6 +145,8 @@ struct ComparisonMaps {
   cv::Mat1f beyond_wall_mm;
   cv::Mat1f model_slope;
   cv::Mat1f beyond_wall_across_mm;
+  // ExpectedLayer::laid_top: where the toolpaths laid this layer's top however thin (empty: not judged there).
+  cv::Mat1b laid_top;
 
   std::string check() const;  // "" or what does not fit
 };

@@ -180,6 +180,10 @@ struct ExpectedLayer {
   cv::Mat1f model_slope;
   int model_cells = 0;
   int toolpath_only_cells = 0;  // material the G-code laid outside the model (brim, skirt, supports)
+  // Cells whose sample lies where the toolpaths laid the part's top at this layer, however thin: walls and
+  // sparse-infill lines included, which the cell-by-cell judgement leaves out (too thin to judge, or on an edge).
+  // compare_layer judges missing material there by depth against the highest reading nearby (ComparisonMaps).
+  cv::Mat1b laid_top;
 };
 
 struct ExpectedLayerOptions {
