@@ -374,13 +374,26 @@ void Service::Impl::job_layer_done(const std::string& id, const inspect::LayerRe
     if (!job || job->id != id) return;
     job->latest_layer = event;
     if (layer.scanned) ++job->layers_scanned;
-    job->defect_count += static_cast<int>(defects.size());
+    if (!layer.scanned && !layer.id.is_reference()) {
+      inspect::LayerResult record;
+      record.id = layer.id;
+      record.unscanned_reason = layer.unscanned_reason;
+      job->unscanned.push_back(std::move(record));
+    }
+    for (const inspect::Defect& defect : layer.comparison.defects) {
+      if (defect.track_id == 0 || job->defect_tracks.insert(defect.track_id).second) ++job->defect_count;
+    }
     for (const auto& defect : defects) {
       job->defects.push_back(defect);
       if (job->defects.size() > kMaxDefectsKept) job->defects.pop_front();
     }
   }
   bus.publish("layer", event);
+  if (!layer.scanned && !layer.id.is_reference()) {
+    bus.publish(
+        "unscanned",
+        {{"job", id}, {"layer", layer.id.json_index()}, {"z_mm", layer.z_mm}, {"reason", layer.unscanned_reason}});
+  }
   for (const auto& defect : defects) bus.publish("defect", defect);
 }
 
@@ -636,6 +649,12 @@ nlohmann::json Service::Impl::job_json_locked() const {
   JobState state = job->state;
   if (job->running && control && control->pause && state == JobState::kPrinting) state = JobState::kPausing;
   if (job->running && control && control->stop && state != JobState::kStopping) state = JobState::kStopping;
+  nlohmann::json unscanned = nlohmann::json::array();
+  for (const inspect::UnscannedGroup& group : inspect::unscanned_by_reason(job->unscanned)) {
+    nlohmann::json layers = nlohmann::json::array();
+    for (const ScanLayer& layer : group.layers) layers.push_back(layer.json_index());
+    unscanned.push_back({{"reason", group.reason}, {"example", group.example}, {"layers", layers}});
+  }
   return {
       {"id", job->id},
       {"file", job->file},
@@ -647,6 +666,8 @@ nlohmann::json Service::Impl::job_json_locked() const {
       {"layer_count", job->layer_count},
       {"completion", job->layer_count > 0 && job->layer ? 100.0 * (*job->layer + 1) / job->layer_count : 0.0},
       {"layers_scanned", job->layers_scanned},
+      {"layers_unscanned", job->unscanned.size()},
+      {"unscanned", unscanned},
       {"defect_count", job->defect_count},
       {"started_at", job->started_at},
       {"elapsed_s", elapsed},
@@ -697,7 +718,10 @@ nlohmann::json Service::Impl::history_json() const {
         {"started_at", json.value("started_at", "")},
         {"layer_count", json.value("layer_count", 0)},
         {"layers_scanned", json.value("layers_scanned", 0)},
-        {"defect_count", json.value("defect_count", 0)},
+        // Physical defects, as the live job counts them (reports before the tracks: their sightings).
+        {"defect_count", json.contains("defect_tracks") && json["defect_tracks"].is_array()
+                             ? static_cast<int>(json["defect_tracks"].size())
+                             : json.value("defect_count", 0)},
         {"print_time_s", json.value("print_time_s", 0.0)},
         {"report", "/api/layerscan/jobs/" + id + "/report.html"},
     });

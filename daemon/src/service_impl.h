@@ -3,6 +3,7 @@
 
 #include <map>
 #include <optional>
+#include <set>
 #include <stdexcept>
 #include <thread>
 #include <type_traits>
@@ -35,7 +36,10 @@ struct JobRecord {
   std::optional<int> layer;  // the print's layer being scanned or last scanned (0-based); none before the first
   int layer_count = 0;
   int layers_scanned = 0;
-  int defect_count = 0;
+  // The layers due a scan that did not get one (their records without maps), for "unscanned" by reason.
+  std::vector<inspect::LayerResult> unscanned;
+  int defect_count = 0;  // physical defects: the distinct tracks of the sightings (one untracked sighting, one)
+  std::set<int> defect_tracks;
   bool running = true;
   bool host_driven = false;  // printed by a host through the bridge
   std::string host;

@@ -8,8 +8,9 @@ let apiKey = localStorage.getItem(KEY_STORAGE) || '';
 let currentJob = null;   // id of the job whose layers are shown
 const shownLayers = new Set();
 const shownDefects = new Set();  // the sightings shown (layer, place, type), each once
-// Each physical defect once, as the report lists it (inspect's DefectTracker): a sighting of the same type within
-// TRACK_RADIUS_MM of where it was last seen continues it.
+// Each physical defect once, as the report lists it: a sighting carries the id of its track (inspect's
+// DefectTracker, "track"); one without (an older daemon) continues a group of its type within TRACK_RADIUS_MM of
+// where that was last seen.
 const TRACK_RADIUS_MM = 3.0;
 let defectGroups = [];
 
@@ -147,10 +148,12 @@ function addDefect(defect) {
   if (shownDefects.has(key)) return;
   shownDefects.add(key);
   $('no-defects').hidden = true;
-  let group = defectGroups.find((g) => g.type === defect.type &&
-    Math.hypot(g.centroid_mm[0] - defect.centroid_mm[0], g.centroid_mm[1] - defect.centroid_mm[1]) <= TRACK_RADIUS_MM);
+  let group = defect.track !== undefined
+    ? defectGroups.find((g) => g.job === defect.job && g.track === defect.track)
+    : defectGroups.find((g) => g.track === undefined && g.type === defect.type &&
+      Math.hypot(g.centroid_mm[0] - defect.centroid_mm[0], g.centroid_mm[1] - defect.centroid_mm[1]) <= TRACK_RADIUS_MM);
   if (!group) {
-    group = { type: defect.type, first: defect.layer, first_z_mm: defect.z_mm, layers: new Set(), area_mm2: 0,
+    group = { job: defect.job, track: defect.track, type: defect.type, first: defect.layer, first_z_mm: defect.z_mm, layers: new Set(), area_mm2: 0,
               worst_mm: 0, item: element('li'), thumbnail: element('img'), text: element('span') };
     const link = element('a', null, { target: '_blank' });
     link.append(group.thumbnail);

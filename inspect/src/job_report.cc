@@ -49,6 +49,7 @@ nlohmann::json defect_json(const Defect& defect) {
                          {"mean_deviation_mm", defect.mean_deviation_mm},
                          {"centroid_mm", vector_json(defect.centroid_mm)}};
   if (defect.type == DefectType::kLayerShift) json["shift_mm"] = vector_json(defect.shift_mm);
+  if (defect.track_id > 0) json["track"] = defect.track_id;  // the id of its entry in "defect_tracks"
   return json;
 }
 

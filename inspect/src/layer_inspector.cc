@@ -31,12 +31,21 @@ ExpectedLayer expected_from_heights(const cv::Mat1f& expected_mm, double wall_st
 
 std::vector<bool> DefectTracker::add(const LayerResult& layer) {
   std::vector<bool> started;
+  last_ids_.clear();
   if (layer.id.is_reference()) return started;  // the bare bed is not judged
+  const auto overlap = [](const std::array<double, 4>& a, const std::array<double, 4>& b) {
+    return a[0] <= b[2] && b[0] <= a[2] && a[1] <= b[3] && b[1] <= a[3];
+  };
   for (const Defect& defect : layer.comparison.defects) {
     const std::string type = to_string(defect.type);
     auto track = std::find_if(tracks_.begin(), tracks_.end(), [&](const DefectTrack& t) {
       return t.type == type && (t.centroid_mm - defect.centroid_mm).norm() <= radius_mm_;
     });
+    if (track == tracks_.end()) {
+      track = std::find_if(tracks_.begin(), tracks_.end(), [&](const DefectTrack& t) {
+        return t.type == type && overlap(t.last_bbox_mm, defect.bbox_mm);
+      });
+    }
     started.push_back(track == tracks_.end());
     if (track == tracks_.end()) {
       DefectTrack fresh;
@@ -54,6 +63,8 @@ std::vector<bool> DefectTracker::add(const LayerResult& layer) {
     }
     track->last_layer = layer.id.index();
     track->centroid_mm = defect.centroid_mm;
+    track->last_bbox_mm = defect.bbox_mm;
+    last_ids_.push_back(track->id);
     if (defect.area_mm2 > track->max_area_mm2) {
       track->max_area_mm2 = defect.area_mm2;
       track->largest_on = layer.id.index();
@@ -202,7 +213,11 @@ std::vector<bool> LayerInspector::inspect(const MeasuredSurface& measured, const
                             " mm: the bed reference may have drifted (re-scan it)");
     }
   }
-  return tracker_.add(layer);
+  std::vector<bool> started = tracker_.add(layer);
+  for (std::size_t i = 0; i < layer.comparison.defects.size() && i < tracker_.last_ids().size(); ++i) {
+    layer.comparison.defects[i].track_id = tracker_.last_ids()[i];
+  }
+  return started;
 }
 
 }  // namespace layerscan::inspect

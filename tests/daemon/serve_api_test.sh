@@ -188,6 +188,9 @@ report=$(ls "$work"/data/jobs/*/report.json)
 job_id=$(basename "$(dirname "$report")")
 expect 200 "job history" GET "$base/api/layerscan/jobs"
 [ "$(json "d['jobs'][0]['id'] == '$job_id' and d['jobs'][0]['layers_scanned'] >= 5")" = True ] || fail "history: $(cat "$work/body")"
+expect 200 "state after the job" GET "$base/api/layerscan/state"
+[ "$(json 'd["job"]["layers_unscanned"] == 0 and d["job"]["unscanned"] == [] and d["job"]["defect_count"] == 0')" = True ] \
+  || fail "the finished job's unscanned layers and defects: $(head -c 600 "$work/body")"
 expect 200 "job report.json" GET "$base/api/layerscan/jobs/$job_id"
 [ "$(json 'len([l for l in d["layers"] if l["scanned"]])')" -ge 5 ] || fail "report through the API: $(head -c 300 "$work/body")"
 expect 200 "deviation picture of layer 5" GET "$base/api/layerscan/jobs/$job_id/layers/5/deviation.png"

@@ -162,15 +162,19 @@ TEST_CASE("the layer inspector notes a bare bed that reads off 0", "[layer_inspe
   CHECK(off.notes.empty());
 }
 
-TEST_CASE("the defect tracker joins a defect seen again within its radius", "[layer_inspector]") {
+TEST_CASE("the defect tracker joins a defect seen again within its radius or where it was last seen",
+          "[layer_inspector]") {
   DefectTracker tracker(3.0);
-  const auto layer_with = [](int index, std::vector<std::pair<DefectType, Eigen::Vector2d>> defects, double area) {
+  // Defects of 1 x 1 mm (half = 0.5) unless told.
+  const auto layer_with = [](int index, std::vector<std::pair<DefectType, Eigen::Vector2d>> defects, double area,
+                             double half = 0.5) {
     LayerResult layer = layer_at(index);
     layer.z_mm = 0.2 * (index + 1);
     for (const auto& [type, at] : defects) {
       Defect defect;
       defect.type = type;
       defect.centroid_mm = at;
+      defect.bbox_mm = {at.x() - half, at.y() - half, at.x() + half, at.y() + half};
       defect.area_mm2 = area;
       defect.max_deviation_mm = -0.1 * index;
       layer.comparison.defects.push_back(defect);
@@ -195,6 +199,30 @@ TEST_CASE("the defect tracker joins a defect seen again within its radius", "[la
   CHECK(tracks[0].worst_deviation_mm == Approx(-0.6));
   CHECK(tracks[1].type == "excess");
   CHECK(tracks[2].first_layer == 8);
+  CHECK(tracker.last_ids() == std::vector<int>{3});
+
+  // A clog's low patch wanders as material is laid around it: 5 mm on, but overlapping the 6 x 6 mm box where it
+  // was last seen, it is the same defect.
+  CHECK(tracker.add(layer_with(10, {{DefectType::kMissingMaterial, {130, 100}}}, 30.0, 3.0)) ==
+        std::vector<bool>{true});
+  CHECK(tracker.add(layer_with(
+            11, {{DefectType::kMissingMaterial, {135, 100}}, {DefectType::kMissingMaterial, {100, 150}}}, 20.0, 3.0)) ==
+        std::vector<bool>{false, true});
+  CHECK(tracker.last_ids() == std::vector<int>{4, 5});
+  CHECK(tracker.tracks()[3].seen_on == std::vector<int>{10, 11});
+}
+
+TEST_CASE("the layer inspector marks each defect with its track", "[layer_inspector]") {
+  LayerInspector inspector{LayerInspectorOptions{}};
+  const ExpectedLayer expected = expected_from_heights(block(5.0), 0.4);
+  cv::Mat1f holed = block(5.0);
+  holed(cv::Rect(90, 90, 20, 20)).setTo(3.0f);  // 4 x 4 mm, 2 mm deep
+  for (int index = 3; index <= 4; ++index) {
+    LayerResult layer = layer_at(index);
+    inspector.inspect(measured_of(holed, 0.0), expected, layer);
+    REQUIRE(layer.comparison.defects.size() == 1);
+    CHECK(layer.comparison.defects[0].track_id == 1);
+  }
 }
 
 TEST_CASE("layer inspector options are checked", "[layer_inspector][badarg]") {

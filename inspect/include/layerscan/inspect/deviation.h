@@ -104,6 +104,7 @@ struct Defect {
   double mean_deviation_mm = 0.0;
   Eigen::Vector2d centroid_mm{0, 0};
   Eigen::Vector2d shift_mm{0, 0};  // LayerShift: the offset of the measured footprint
+  int track_id = 0;                // DefectTracker: the physical defect this sighting is of (0: not tracked)
 };
 
 struct LayerComparison {

@@ -82,22 +82,27 @@ struct DefectTrack {
   double first_z_mm = 0.0;
   Eigen::Vector2d centroid_mm{0, 0};  // where it was last seen
   double max_area_mm2 = 0.0;
-  int largest_on = 0;                           // the layer where its area was largest (its picture)
-  std::array<double, 4> extent_mm{0, 0, 0, 0};  // the union of its boxes: xmin, ymin, xmax, ymax
-  double worst_deviation_mm = 0.0;              // signed, largest magnitude
+  int largest_on = 0;                              // the layer where its area was largest (its picture)
+  std::array<double, 4> extent_mm{0, 0, 0, 0};     // the union of its boxes: xmin, ymin, xmax, ymax
+  double worst_deviation_mm = 0.0;                 // signed, largest magnitude
+  std::array<double, 4> last_bbox_mm{0, 0, 0, 0};  // the box where it was last seen
 };
 
 class DefectTracker {
  public:
   explicit DefectTracker(double radius_mm = 3.0) : radius_mm_(radius_mm) {}
-  // Joins the defects of `layer` to the tracks they continue (same type, last seen within the radius), or starts
-  // new ones; per defect of the layer, whether it started a track.
+  // Joins the defects of `layer` to the tracks they continue (same type, last seen within the radius or
+  // overlapping the box where it was last seen: a clog's low patch wanders over the layers as material is laid
+  // around it), or starts new ones; per defect of the layer, whether it started a track. last_ids(): per defect
+  // of that layer, the id of its track.
   std::vector<bool> add(const LayerResult& layer);
+  const std::vector<int>& last_ids() const { return last_ids_; }
   const std::vector<DefectTrack>& tracks() const { return tracks_; }
 
  private:
   double radius_mm_;
   std::vector<DefectTrack> tracks_;
+  std::vector<int> last_ids_;
 };
 
 struct LayerInspectorOptions {
