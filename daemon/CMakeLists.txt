@@ -9,6 +9,7 @@ set(daemon_sources
   src/inject_command.cc
   src/inspection_worker.cc
   src/job_recorder.cc
+  src/position_watch.cc
   src/job_setup.cc
   src/job_state.cc
   src/model_placement.cc

@@ -70,6 +70,7 @@ void print_summary(const PrintJobResult& result, const PrintJob& job, double spe
               std::string(to_string(result.state)).c_str(), summary.layers_printed, result.layers_scanned,
               result.layers_unscanned, result.defect_tracks.size(), result.defect_tracks.size() == 1 ? "" : "s");
   if (!summary.message.empty()) std::printf("  %s\n", summary.message.c_str());
+  for (const std::string& alert : summary.alerts) std::printf("  %s\n", alert.c_str());
   for (const inspect::UnscannedGroup& group : result.unscanned)
     std::printf("  not scanned: %s\n", group.describe().c_str());
   for (const auto& track : result.defect_tracks) {

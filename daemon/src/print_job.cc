@@ -122,6 +122,9 @@ void PrintJob::Impl::start(printer::Camera& camera) {
   recorder.emplace(settings, start);
   state = JobState::kStarting;
   message.clear();
+  position_watch = PositionWatch(settings.position_tolerance_mm);
+  alerts.clear();
+  alert_pending = false;
   // With a stored bed reference there is no reference scan: the worker starts with it.
   InspectionWorker::Inputs inputs{settings, analysis, model ? &*model : nullptr, scanner, hooks.layer_done};
   worker.emplace(std::move(inputs), *recorder, stored_bed);
@@ -131,6 +134,13 @@ void PrintJob::Impl::set_state(JobState new_state, std::string new_message) {
   state = new_state;
   message = std::move(new_message);
   if (hooks.state_changed) hooks.state_changed(state, message);
+}
+
+void PrintJob::Impl::raise_alert(const std::string& alert) {
+  spdlog::error("{}", alert);
+  alerts.push_back(alert);
+  alert_pending = true;
+  if (hooks.alert) hooks.alert(alert);
 }
 
 void PrintJob::Impl::reached_layer(const ScanLayer& layer) const {
@@ -184,6 +194,7 @@ PrintJobResult PrintJob::Impl::conclude(double print_seconds, int layers_printed
   summary.print_time_s = print_seconds;
   summary.scan_overhead_s = worker->scan_seconds();
   summary.layers_printed = layers_printed;
+  summary.alerts = alerts;
   recorder->finish(state, summary);
   set_state(state, message);
 

@@ -158,6 +158,7 @@ class HostRun {
     }
     begin_block(event.layer);
     ++block_.frames;
+    job_.position_watch.step(event.position_mm, step->position_mm);
     std::string problem = position_problem(event.position_mm, step->position_mm, job_.settings.position_tolerance_mm);
     const bool position_wrong = !problem.empty();
     if (problem.empty()) {
@@ -176,20 +177,25 @@ class HostRun {
     if (job_.hooks.scan_taken) job_.hooks.scan_taken(event.layer);
     job_.worker->push(block_.end());
     block_ = BlockTally{};
-    const bool defect = job_.worker->take_defect_found();
+    if (const auto alert = job_.position_watch.end_block(event.layer)) job_.raise_alert(*alert);
+    const bool position_error = std::exchange(job_.alert_pending, false);
+    const bool defect = job_.worker->take_defect_found() || position_error;
     const bool stop_for_defect = defect && job_.settings.on_defect == OnDefect::kStop;
     const bool pause_for_defect = defect && job_.settings.on_defect == OnDefect::kPause;
     HostReply reply;
     if (control_.stop || stop_for_defect) {
       reply.action = HostAction::kStop;
-      reply.message = control_.stop ? "cancelled in layerscan" : "stopped on a defect";
+      reply.message = control_.stop ? "cancelled in layerscan"
+                                    : (position_error ? "stopped on a position error" : "stopped on a defect");
       control_.stop = true;
       stop_told_ = true;
       job_.set_state(JobState::kStopping, reply.message);
     } else if (control_.pause.exchange(false) || pause_for_defect) {
       reply.action = HostAction::kPause;
-      reply.message = pause_for_defect ? "paused on a defect; resume in the host to continue"
-                                       : "paused in layerscan; resume in the host to continue";
+      reply.message = pause_for_defect
+                          ? std::string(position_error ? "paused on a position error" : "paused on a defect") +
+                                "; resume in the host to continue"
+                          : "paused in layerscan; resume in the host to continue";
       job_.set_state(JobState::kPaused, reply.message);
     }
     return reply;

@@ -19,6 +19,7 @@
 #include "layerscan/daemon/print_job.h"
 #include "layerscan/gcode/time_estimate.h"
 #include "model_placement.h"
+#include "position_watch.h"
 
 namespace layerscan::daemon {
 
@@ -78,11 +79,16 @@ struct PrintJob::Impl {
   std::string message;  // why the job stopped or failed, or what it is doing
   std::optional<JobRecorder> recorder;
   std::optional<InspectionWorker> worker;
+  PositionWatch position_watch{0.0};  // set up by start()
+  std::vector<std::string> alerts;    // position errors, in the order raised (JobSummary::alerts)
+  bool alert_pending = false;         // raised and not yet acted on by the defect policy
 
   void prepare();
   // The start of either run: the job folder's report, and the worker.
   void start(printer::Camera& camera);
   void set_state(JobState new_state, std::string new_message);
+  // A position error (PositionWatch): logged, kept for the summary, the hook told; the defect policy acts on it.
+  void raise_alert(const std::string& alert);
   // The print reached `layer` (-1: the reference scan): the progress hook.
   void reached_layer(const ScanLayer& layer) const;
   // The kinematic estimate of `layer`'s scan block (0 when none is planned for it).

@@ -163,6 +163,7 @@ class StreamRun {
     ++block_.frames;
     const Eigen::Vector3d planned(marker_number(marker, "x"), marker_number(marker, "y"), marker_number(marker, "z"));
     const std::optional<Eigen::Vector3d> head = reported_head(synced, offset_);
+    job_.position_watch.step(head, planned);
     std::string problem = position_problem(head, planned, settings_.position_tolerance_mm);
     LAYERSCAN_CHECK(block_.layer.has_value(), "a snapshot marker is inside a scan block");
     if (problem.empty())
@@ -247,6 +248,12 @@ class StreamRun {
 
   void end_block() {
     if (job_.hooks.scan_taken && block_.layer) job_.hooks.scan_taken(*block_.layer);
+    if (block_.layer) {
+      if (const auto alert = job_.position_watch.end_block(*block_.layer)) {
+        job_.raise_alert(*alert);
+        park_point();  // the head is still above the print, at the block's last step
+      }
+    }
     flush(false);  // the return to the print
     if (block_.sweep && block_.sweep_failed) {
       rerun_stepped();
@@ -317,15 +324,19 @@ class StreamRun {
 
   // Where the head is parked above the print (at a scan step or the end of a pass): the one place to pause or stop.
   void park_point() {
-    const bool defect = settings_.on_defect != OnDefect::kContinue && job_.worker->defect_found();
+    const bool position_error = job_.alert_pending;
+    const bool defect = settings_.on_defect != OnDefect::kContinue && (job_.worker->defect_found() || position_error);
+    job_.alert_pending = false;  // acted on (continue: reported only)
     if (control_.stop || !(control_.pause || defect)) return;
+    const std::string what = position_error ? "a position error" : "a defect";
     if (settings_.on_defect == OnDefect::kStop && defect && !control_.pause) {
       control_.stop = true;
-      job_.message = "stopped on a defect";
+      job_.message = "stopped on " + what;
       return;
     }
     control_.paused = true;
-    job_.set_state(JobState::kPaused, control_.pause ? "paused on request" : "paused on a defect; resume to continue");
+    job_.set_state(JobState::kPaused,
+                   control_.pause ? "paused on request" : "paused on " + what + "; resume to continue");
     while (!control_.stop && !control_.resume) {
       client_.poll(std::chrono::milliseconds(100));  // keeps reading temperatures and keepalives
       report_temperatures();

@@ -324,6 +324,14 @@ PrintJobHooks Service::Impl::job_hooks(const std::string& id) {
   hooks.temperatures = [this, id](const std::vector<printer::TemperatureReading>& readings) {
     job_temperatures(id, readings);
   };
+  hooks.alert = [this, id](const std::string& alert) {
+    {
+      std::lock_guard lock(mutex);
+      if (!job || job->id != id) return;
+      job->alerts.push_back(alert);
+    }
+    bus.publish("alert", {{"job", id}, {"alert", alert}});
+  };
   return hooks;
 }
 
@@ -668,6 +676,7 @@ nlohmann::json Service::Impl::job_json_locked() const {
       {"layers_scanned", job->layers_scanned},
       {"layers_unscanned", job->unscanned.size()},
       {"unscanned", unscanned},
+      {"alerts", job->alerts},
       {"defect_count", job->defect_count},
       {"started_at", job->started_at},
       {"elapsed_s", elapsed},

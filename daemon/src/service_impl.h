@@ -38,6 +38,7 @@ struct JobRecord {
   int layers_scanned = 0;
   // The layers due a scan that did not get one (their records without maps), for "unscanned" by reason.
   std::vector<inspect::LayerResult> unscanned;
+  std::vector<std::string> alerts;  // position errors (PrintJobHooks::alert), in the order raised
   int defect_count = 0;  // physical defects: the distinct tracks of the sightings (one untracked sighting, one)
   std::set<int> defect_tracks;
   bool running = true;

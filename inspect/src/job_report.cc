@@ -449,6 +449,7 @@ std::string html_report(const JobInfo& info, const std::vector<LayerResult>& lay
   }
   row("layers", layer_text);
   for (const UnscannedGroup& group : unscanned_by_reason(layers)) row("not scanned", group.describe());
+  for (const std::string& alert : summary.alerts) row("alert", alert);
   std::string print_time = format_number(summary.print_time_s, 1);
   print_time += " s";
   row("print time", print_time);
@@ -689,6 +690,7 @@ nlohmann::json report_json(const JobInfo& info, const std::vector<LayerResult>& 
       {"defect_count", defect_count},
       {"defects_by_type", by_type},
       {"unscanned", unscanned},
+      {"alerts", summary.alerts},
       {"defect_tracks", tracks},
       {"layers", layer_entries},
   };

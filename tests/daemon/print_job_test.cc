@@ -2,6 +2,7 @@
 // deposition, rendered scanner frames), scanned, compared with its STL, reported.
 #include "layerscan/daemon/print_job.h"
 
+#include <atomic>
 #include <catch2/catch.hpp>
 #include <fstream>
 #include <nlohmann/json.hpp>
@@ -70,6 +71,44 @@ class FlakyCamera : public printer::Camera {
 };
 
 nlohmann::json read_json(const std::filesystem::path& path) { return nlohmann::json::parse(read_file(path)); }
+
+// A printer whose coordinates moved where the job cannot see it (as G92 or M206 from a host macro would move
+// them): while `moved`, its M114 answers read X `by_mm` higher. The virtual firmware applies every offset the file
+// sets, as the job does, so only a port between them can make the two disagree.
+class MovedOriginPort : public printer::SerialPort {
+ public:
+  MovedOriginPort(printer::SerialPort& inner, double by_mm) : inner_(inner), by_mm_(by_mm) {}
+  std::string read(std::size_t max_bytes, std::chrono::milliseconds timeout) override {
+    pending_ += inner_.read(max_bytes, timeout);
+    const std::size_t end = pending_.rfind('\n');
+    if (end == std::string::npos) return {};
+    std::string lines = pending_.substr(0, end + 1);
+    pending_.erase(0, end + 1);
+    if (!moved) return lines;
+    std::string out;
+    for (std::size_t start = 0; start < lines.size();) {
+      const std::size_t stop = lines.find('\n', start);
+      std::string line = lines.substr(start, stop - start + 1);
+      if (line.rfind("X:", 0) == 0 && line.find(" Count ") != std::string::npos) {
+        const std::size_t value_end = line.find(' ');
+        line =
+            "X:" + gcode::format_fixed(std::stod(line.substr(2, value_end - 2)) + by_mm_, 2) + line.substr(value_end);
+      }
+      out += line;
+      start = stop + 1;
+    }
+    return out;
+  }
+  void write(std::string_view bytes) override { inner_.write(bytes); }
+  void close() override { inner_.close(); }
+  const std::string& name() const override { return inner_.name(); }
+  std::atomic<bool> moved{false};
+
+ private:
+  printer::SerialPort& inner_;
+  double by_mm_;
+  std::string pending_;
+};
 
 }  // namespace
 
@@ -399,6 +438,58 @@ TEST_CASE("print job: a file that moves its origin with G92 mid-print is scanned
       CHECK(std::abs(record["median_deviation_mm"].get<double>()) <= 0.05);
     }
   }
+}
+
+TEST_CASE("print job: scans refused twice in a row for one offset are a position error, acted on as a defect",
+          "[job][position]") {
+  TempFolder work;
+  struct Outcome {
+    PrintJobResult result;
+    nlohmann::json report;
+  };
+  // The origin moves by 3 mm in X after the scan of layer 4 and (when `back_at` >= 0) is right again after the
+  // scan of layer `back_at`.
+  const auto print = [&](const std::string& name, OnDefect on_defect, int back_at) {
+    VirtualRig rig(virtual_profile(), fast_rig());
+    MovedOriginPort port(rig.port(), 3.0);
+    PrintJobSettings settings = demo_settings(work / name, {4, 9, 14, 17});
+    settings.on_defect = on_defect;
+    PrintJobHooks hooks;
+    hooks.scan_taken = [&](const ScanLayer& layer) {
+      if (layer.is_reference()) return;
+      if (layer.index() == 4) port.moved = true;
+      if (layer.index() == back_at) port.moved = false;
+    };
+    PrintJob job(settings, hooks);
+    JobControl control;
+    Outcome outcome{job.run(port, rig.camera(), control), {}};
+    outcome.report = read_json(settings.out_folder / "report.json");
+    return outcome;
+  };
+
+  const Outcome reported = print("continue", OnDefect::kContinue, -1);
+  INFO(reported.result.summary.message);
+  CHECK(reported.result.state == JobState::kFinished);
+  CHECK(reported.result.layers_scanned == 1);
+  REQUIRE(reported.result.summary.alerts.size() == 1);  // once per offset, not per refused scan
+  const std::string& alert = reported.result.summary.alerts[0];
+  CHECK_THAT(alert, Catch::StartsWith("position error: at every step of the scans of layer 9 and layer 14"));
+  CHECK_THAT(alert, Catch::Contains("(+3.00, +0.00, +0.00) mm off the plan"));
+  CHECK(reported.report["alerts"] == nlohmann::json::array({alert}));
+  REQUIRE(reported.result.unscanned.size() == 1);
+  CHECK(reported.result.unscanned[0].layers.size() == 3);
+
+  // on_defect stop: the print stops at the block that confirmed it, before the next layer is printed.
+  const Outcome stopped = print("stop", OnDefect::kStop, -1);
+  CHECK(stopped.result.state == JobState::kStopped);
+  CHECK(stopped.result.summary.message == "stopped on a position error");
+  CHECK(stopped.result.summary.layers_printed == 15);
+
+  // Off for one scan only, then right again: refused, reported as unscanned, but no position error.
+  const Outcome once = print("once", OnDefect::kStop, 9);
+  CHECK(once.result.state == JobState::kFinished);
+  CHECK(once.result.summary.alerts.empty());
+  CHECK(once.result.layers_scanned == 3);
 }
 
 TEST_CASE("print job: missing material is flagged where and when it happens", "[job]") {

@@ -147,6 +147,8 @@ struct PrintJobHooks {
   std::function<void(const ScanLayer& layer)> scan_taken;
   // On the job thread, when the firmware has reported new temperatures (heating waits, M105 answers).
   std::function<void(const std::vector<printer::TemperatureReading>&)> temperatures;
+  // On the job thread, when a position error is raised (PositionWatch): its text, as JobSummary::alerts keeps it.
+  std::function<void(const std::string& alert)> alert;
 };
 
 struct PrintJobResult {

@@ -56,6 +56,9 @@ struct JobSummary {
   double print_time_s = 0.0;      // wall time of the whole job
   double scan_overhead_s = 0.0;   // sum of the layers' scan_seconds (+ reference scan)
   int layers_printed = 0;
+  // What needs the user's eye besides defects: position errors (the printer's coordinates stopped matching the
+  // file's), in the order raised.
+  std::vector<std::string> alerts;
 };
 
 // The layer.json content, and its entry in report.json's "layers".
