@@ -79,6 +79,8 @@ function renderState(state) {
   $('job-layer-count').textContent = job.layer_count;
   $('job-scanned').textContent = job.layers_scanned;
   $('job-defects').textContent = job.defect_count;
+  showUnscanned(job.layers_unscanned ?? 0, job.unscanned ?? []);
+  $('job-alerts').replaceChildren(...(job.alerts ?? []).map((alert) => element('li', alert)));
   $('job-progress').value = job.completion;
   $('job-message').textContent = job.message;
   $('job-report').href = job.report;
@@ -88,6 +90,12 @@ function renderState(state) {
   for (const defect of job.defects) addDefect(defect);
   if (defectGroups.length) $('job-defects').textContent = defectGroups.length;  // physical defects, not sightings
   if (!job.running) loadHistory();
+}
+
+// The layers due a scan that did not get one: their count, and why (grouped by reason) in its tooltip.
+function showUnscanned(count, groups) {
+  $('job-unscanned').textContent = count;
+  $('job-unscanned').title = groups.map((g) => `layers ${g.layers.join(', ')}: ${g.example}`).join('\n');
 }
 
 // A new job (or the page opened mid-job): start its lists from its report so far.
@@ -263,6 +271,15 @@ function connect() {
   });
   events.addEventListener('defect', (event) => {
     addDefect(JSON.parse(event.data));
+  });
+  events.addEventListener('unscanned', (event) => {
+    const unscanned = JSON.parse(event.data);
+    if (unscanned.job !== currentJob) return;
+    $('job-unscanned').textContent = Number($('job-unscanned').textContent) + 1;
+  });
+  events.addEventListener('alert', (event) => {
+    const alert = JSON.parse(event.data);
+    if (alert.job === currentJob) $('job-alerts').append(element('li', alert.alert));
   });
 }
 
