@@ -44,6 +44,7 @@ inspect::DefectOptions defect_options_from_config(const ConfigNode& node) {
       {"under_extrusion_mm", &options.under_extrusion_mm, 0.001, 100},
       {"under_extrusion_window_mm", &options.under_extrusion_window_mm, 0.01, 50},
       {"min_under_extrusion_area_mm2", &options.min_under_extrusion_area_mm2, 0, 10000},
+      {"under_extrusion_texture_factor", &options.under_extrusion_texture_factor, 0, 100},
       {"min_thin_depth_mm", &options.min_thin_depth_mm, 0.01, 100},
       {"min_thin_area_mm2", &options.min_thin_area_mm2, 0, 10000},
       {"thin_window_mm", &options.thin_window_mm, 0, 10},

@@ -54,6 +54,7 @@ std::string DefectOptions::check() const {
     return "defects: min_thin_depth_mm > 0; min_thin_area_mm2, min_thin_laid_mm2, thin_window_mm and thin_join_mm "
            ">= 0 required";
   }
+  if (!(under_extrusion_texture_factor >= 0)) return "defects: under_extrusion_texture_factor must be >= 0";
   if (!(under_extrusion_mm > 0) || !(under_extrusion_window_mm > 0) || !(min_under_extrusion_area_mm2 >= 0)) {
     return "defects: under_extrusion_mm > 0, under_extrusion_window_mm > 0 and min_under_extrusion_area_mm2 >= 0 "
            "required";
@@ -666,7 +667,9 @@ DeviationStatistics deviation_statistics(const ComparisonMaps& maps, const Judge
   std::vector<double> on_surface = finite_values(statistics.deviation_mm, statistics.surface);
   statistics.surface_area_mm2 = static_cast<double>(on_surface.size()) * cell_area;
   if (!on_surface.empty()) {
-    statistics.surface_median_deviation_mm = robust_stats(on_surface).median;
+    const RobustStats signed_stats = robust_stats(on_surface);
+    statistics.surface_median_deviation_mm = signed_stats.median;
+    statistics.surface_spread_mm = signed_stats.spread;
     for (double& value : on_surface) value = std::abs(value);
     statistics.surface_median_abs_deviation_mm = robust_stats(on_surface).median;
   }
@@ -816,7 +819,10 @@ std::vector<Defect> under_extrusion(const cv::Mat1f& deviation_mm, const Judgeme
   cv::Mat1b near_away;
   cv::dilate(away, near_away, disc(static_cast<int>(std::lround(options.under_extrusion_window_mm / grid.cell_mm))));
   eligible.setTo(0, near_away);
-  std::vector<Defect> dips = under_extrusion_regions(deviation_mm, eligible, statistics.part.median, grid, options);
+  DefectOptions textured = options;
+  textured.under_extrusion_mm =
+      std::max(options.under_extrusion_mm, options.under_extrusion_texture_factor * statistics.surface_spread_mm);
+  std::vector<Defect> dips = under_extrusion_regions(deviation_mm, eligible, statistics.part.median, grid, textured);
   // A part whose whole top is thin has no dip against its own median; its solid surface reads low against the
   // earlier layers' instead (short of a height drift, which the whole part's median reaches).
   if (dips.empty() && std::abs(statistics.part.median) < options.drift_threshold_mm) {

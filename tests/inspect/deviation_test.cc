@@ -1,5 +1,6 @@
 #include <catch2/catch.hpp>
 
+#include <opencv2/imgproc.hpp>
 #include <random>
 
 #include "layerscan/inspect/deviation.h"
@@ -564,4 +565,35 @@ TEST_CASE("a clog over walls and sparse infill is missing material, a sagging li
                                      cv::Mat1f(), cv::Mat1f(), lines},
                       kGrid, DefectOptions{})
             .defects.empty());
+}
+
+TEST_CASE("a real top's texture is not an under-extrusion; a dip deeper than the texture still is",
+          "[deviation][texture]") {
+  // Pillowing and bead ridges: a surface that wanders over millimetres with a robust spread of about 0.05 mm, as
+  // the study's real staircase tops read (0.046-0.061 mm), plus speckle.
+  const auto expected = expected_block(5.0);
+  std::mt19937 random(7);
+  std::normal_distribution<float> gaussian(0.0f, 1.0f);
+  cv::Mat1f wander(expected.size());
+  for (float& value : wander) value = gaussian(random);
+  cv::GaussianBlur(wander, wander, cv::Size(0, 0), 1.0 / kCell);  // correlated over about 1 mm
+  cv::Scalar mean, deviation;
+  cv::meanStdDev(wander(cv::Rect(50, 50, 100, 100)), mean, deviation);
+  wander = (wander - mean[0]) * (0.05 / deviation[0]);
+  cv::Mat1f textured = expected + wander;  // NaN stays NaN off the part
+  DefectOptions fixed_only;
+  fixed_only.under_extrusion_texture_factor = 0.0;
+  const auto dips = [&](const cv::Mat1f& surface, const DefectOptions& options) {
+    return of_type(compare_layer(measure(surface, 0.01), expected, kGrid, options), DefectType::kUnderExtrusion);
+  };
+  // With the fixed 0.06 mm threshold alone, the texture's own hollows read as thin layers.
+  CHECK_FALSE(dips(textured, fixed_only).empty());
+  CHECK(dips(textured, DefectOptions{}).empty());
+  // A 6 x 6 mm patch 0.25 mm thin on that surface is found.
+  cv::Mat1f thin = textured.clone();
+  thin(cv::Rect(70, 100, 30, 30)) -= 0.25f;
+  const auto found = dips(thin, DefectOptions{});
+  REQUIRE(found.size() == 1);
+  CHECK(found[0].centroid_mm.x() == Approx(117.0).margin(1.0));
+  CHECK(found[0].centroid_mm.y() == Approx(123.0).margin(1.0));
 }

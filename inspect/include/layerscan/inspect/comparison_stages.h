@@ -99,6 +99,7 @@ struct DeviationStatistics {
   cv::Mat1b surface;                    // the solid surface: judged part cells at least 1 mm inside
   double surface_median_abs_deviation_mm = 0.0;
   double surface_median_deviation_mm = 0.0;
+  double surface_spread_mm = 0.0;  // robust spread (1.4826 MAD about the median): the surface's own texture
   double surface_area_mm2 = 0.0;
 };
 DeviationStatistics deviation_statistics(const ComparisonMaps& maps, const JudgementMasks& masks,

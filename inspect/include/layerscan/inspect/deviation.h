@@ -82,7 +82,11 @@ struct DefectOptions {
   // min_under_extrusion_area_mm2 (larger than min_area_mm2: a shallow dip must be wide to be told from noise), seen
   // on two profiles at least and over a window across them (a profile that runs along the groove between two beads
   // reads low all along; a row of pits along one bead is a line, not a thin layer).
+  // A real printed top has texture of its own (bead ridges, pillowing, speckle: the study's real staircase reads a
+  // robust spread of 0.046-0.061 mm on its flat levels): a dip must also be under_extrusion_texture_factor times the
+  // robust spread of the layer's solid-surface deviations deep to be told from it (0: the fixed threshold only).
   double under_extrusion_mm = 0.06;
+  double under_extrusion_texture_factor = 2.5;
   double under_extrusion_window_mm = 2.0;
   double min_under_extrusion_area_mm2 = 9.0;
   // A part whose whole top is thin has no dip against its own median. Its solid surface reads low instead, against
