@@ -390,6 +390,11 @@ int main(int argc, char** argv) {
                  "and the clean prints: profile, every, every:N, budget[:P%], ...");
   app.add_option("--method", mode.method, "stepped, sweep or profile (the profile's scan_plan.method)");
   app.add_flag("--json", json_output, "Print the results as JSON");
+  double texture_mm = 0.0;
+  app.add_option("--texture", texture_mm,
+                 "Real-surface texture the virtual scanner sees: its robust spread in mm (the shared staircase: "
+                 "0.046-0.061), virtual_printer.deposition.surface_texture_mm; 0: the profile's")
+      ->check(CLI::Range(0.0, 1.0));
   bool no_model = false;
   app.add_flag("--no-model", no_model, "Judge every print against its G-code's toolpaths (an upload without its STL)");
   app.add_option("--clean-faults", clean_faults,
@@ -407,6 +412,13 @@ int main(int argc, char** argv) {
   clean = clean_every > 0;
   mode.with_model = !no_model;
 
+  testing::TempFolder temporary;
+  if (texture_mm > 0.0) {  // the profile with the texture set, as a user's would carry it
+    nlohmann::json textured = nlohmann::json::parse(read_file(config_file));
+    textured["virtual_printer"]["deposition"]["surface_texture_mm"] = texture_mm;
+    config_file = (temporary.path() / "profile-textured.json").string();
+    write_file_atomically(config_file, textured.dump(2));
+  }
   const ConfigNode profile = load_config(config_file);
   std::vector<Part> parts{{"demo_step", std::filesystem::path(source_dir) / "daemon/demo/demo_step.gcode",
                            std::filesystem::path(source_dir) / "daemon/demo/demo_step.stl"}};
@@ -424,7 +436,6 @@ int main(int argc, char** argv) {
   } else {
     std::fprintf(stderr, "note: %s is absent; only the bundled demo part is used\n", (shared / "gcode").c_str());
   }
-  testing::TempFolder temporary;
   const std::filesystem::path work = keep.empty() ? temporary.path() : std::filesystem::path(keep);
   if (!keep.empty()) std::filesystem::create_directories(work);
   std::vector<CaseResult> results;

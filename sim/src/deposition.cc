@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
 
 #include "layerscan/common/error.h"
 
@@ -58,6 +59,9 @@ std::string DepositionOptions::check() const {
   if (!(max_pile_mm >= 0 && max_pile_mm <= 10)) return "max_pile_mm must be in [0, 10]";
   if (!(std::abs(bed_tilt_mm[0]) <= 10 && std::abs(bed_tilt_mm[1]) <= 10)) return "bed_tilt_mm must be within +-10";
   if (!(std::abs(bed_warp_mm) <= 10)) return "bed_warp_mm must be within +-10";
+  if (!(surface_texture_mm >= 0 && surface_texture_mm <= 1)) return "surface_texture_mm must be in [0, 1]";
+  if (!(surface_texture_scale_mm >= 0.05 && surface_texture_scale_mm <= 20))
+    return "surface_texture_scale_mm must be in [0.05, 20]";
   return {};
 }
 
@@ -82,6 +86,9 @@ DepositionOptions DepositionOptions::from_config(const ConfigNode& root) {
     options.bed_tilt_mm = {(*tilt)[0], (*tilt)[1]};
   }
   options.bed_warp_mm = section.number_in_or("bed_warp_mm", -10.0, 10.0, options.bed_warp_mm);
+  options.surface_texture_mm = section.number_in_or("surface_texture_mm", 0.0, 1.0, options.surface_texture_mm);
+  options.surface_texture_scale_mm =
+      section.number_in_or("surface_texture_scale_mm", 0.05, 20.0, options.surface_texture_scale_mm);
   if (const std::string problem = options.check(); !problem.empty()) {
     throw ConfigError(root.file() + ": virtual_printer.deposition: " + problem);
   }
@@ -386,9 +393,42 @@ DepositionModel::Statistics DepositionModel::statistics() const {
   return statistics_;
 }
 
+// Value noise: standard normal values at the corners of a lattice surface_texture_scale_mm apart (a hash of the
+// corner, so the relief is the same on every layer, print and run), interpolated smoothly between them.
+double DepositionModel::texture_at(double x_mm, double y_mm) const {
+  const double scale = options_.surface_texture_scale_mm;
+  const double u = x_mm / scale, v = y_mm / scale;
+  const double iu = std::floor(u), iv = std::floor(v);
+  const auto corner = [](long long i, long long j) {
+    std::uint64_t h =
+        static_cast<std::uint64_t>(i) * 0x9E3779B97F4A7C15ull ^ static_cast<std::uint64_t>(j) * 0xC2B2AE3D27D4EB4Full;
+    h ^= h >> 31;
+    h *= 0xBF58476D1CE4E5B9ull;
+    h ^= h >> 29;
+    // Two uniform numbers to one standard normal (Box-Muller).
+    const double a = (static_cast<double>(h >> 40) + 0.5) / 16777216.0;
+    const double b = (static_cast<double>(h & 0xFFFFFF) + 0.5) / 16777216.0;
+    return std::sqrt(-2.0 * std::log(a)) * std::cos(2.0 * M_PI * b);
+  };
+  const auto smooth = [](double t) { return t * t * (3.0 - 2.0 * t); };
+  const double su = smooth(u - iu), sv = smooth(v - iv);
+  const long long i = static_cast<long long>(iu), j = static_cast<long long>(iv);
+  const double value = (corner(i, j) * (1 - su) + corner(i + 1, j) * su) * (1 - sv) +
+                       (corner(i, j + 1) * (1 - su) + corner(i + 1, j + 1) * su) * sv;
+  // Interpolation narrows the spread of the corner values (to about 0.7 of it): scaled back to the one asked for.
+  return options_.surface_texture_mm * value / 0.7;
+}
+
 void DepositionModel::with_surface(const std::function<void(const HeightField&)>& f) const {
   std::lock_guard lock(mutex_);
-  const HeightField surface{[this](double x_mm, double y_mm) { return sample_locked(x_mm, y_mm); }, max_height_mm_};
+  const bool textured = options_.surface_texture_mm > 0.0;
+  const HeightField surface{[this, textured](double x_mm, double y_mm) {
+                              const double height = sample_locked(x_mm, y_mm);
+                              // Over the plastic only: the bare bed is the reference's, smooth.
+                              if (!textured || height <= bed_height(x_mm, y_mm) + 0.05) return height;
+                              return height + texture_at(x_mm, y_mm);
+                            },
+                            max_height_mm_ + 4.0 * options_.surface_texture_mm};
   f(surface);
 }
 

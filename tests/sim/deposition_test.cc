@@ -454,3 +454,38 @@ TEST_CASE("a tilted bed starts the field at its own height", "[printer][depositi
   CHECK(model.height_at(219.9, 50.0) == Approx(0.1).margin(1e-3));
   CHECK(model.height_at(-1.0, 50.0) == 0.0);  // off the bed
 }
+
+TEST_CASE("surface texture: the scanner sees a relief of the asked spread on the plastic, the truth stays flat",
+          "[printer][deposition][texture]") {
+  DepositionOptions options;
+  options.surface_texture_mm = 0.05;
+  DepositionModel model(options);
+  print(model, square_gcode(10));
+  std::vector<double> seen, again, bed;
+  std::vector<double> truth;  // height_at locks the model: read before with_surface does
+  for (double y = 101.0; y <= 119.0; y += 0.25) {
+    for (double x = 101.0; x <= 119.0; x += 0.25) truth.push_back(model.height_at(x, y));
+  }
+  model.with_surface([&](const HeightField& surface) {
+    std::size_t i = 0;
+    for (double y = 101.0; y <= 119.0; y += 0.25) {
+      for (double x = 101.0; x <= 119.0; x += 0.25) seen.push_back(surface.height_mm(x, y) - truth[i++]);
+    }
+    for (double x = 60.0; x <= 90.0; x += 0.5) bed.push_back(surface.height_mm(x, 60.0));
+    for (double x = 101.0; x <= 119.0; x += 0.25) again.push_back(surface.height_mm(x, 110.0));
+  });
+  std::vector<double> sorted = seen;
+  std::sort(sorted.begin(), sorted.end());
+  const double median = sorted[sorted.size() / 2];
+  for (double& value : sorted) value = std::abs(value - median);
+  std::sort(sorted.begin(), sorted.end());
+  const double spread = 1.4826 * sorted[sorted.size() / 2];
+  CHECK(spread == Approx(0.05).margin(0.015));
+  CHECK(std::abs(median) < 0.02);
+  for (double height : bed) CHECK(height == 0.0);  // the bare bed is the reference's: smooth
+  // The same relief every time it is looked at (every layer, print and run).
+  model.with_surface([&](const HeightField& surface) {
+    for (std::size_t i = 0; i < again.size(); ++i) CHECK(surface.height_mm(101.0 + 0.25 * i, 110.0) == again[i]);
+  });
+  CHECK(model.height_at(110.0, 110.0) == Approx(2.0).margin(0.01));  // the truth the benchmarks compare with
+}

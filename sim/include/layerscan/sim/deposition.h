@@ -66,11 +66,16 @@ struct DepositionOptions {
   double max_pile_mm = 0.02;    // surplus plastic stands at most this far above the nozzle (which irons it)
   std::array<double, 2> bed_tilt_mm{0.0, 0.0};  // bed height rise across its full X and Y size
   double bed_warp_mm = 0.0;                     // bed centre above its corners (paraboloid)
+  // Texture of real printed surfaces (pillowing, bead ridges, speckle), as the scanner sees it, not the truth the
+  // benchmarks compare with: a smooth random relief of this robust spread over the plastic (0: none), varying over
+  // surface_texture_scale_mm. The shared real staircase's flat levels read a spread of 0.046-0.061 mm.
+  double surface_texture_mm = 0.0;
+  double surface_texture_scale_mm = 0.6;
 
   std::string check() const;
   // "machine.bed_size_mm", "machine.filament_diameter_mm", "virtual_printer.deposition.{cell_mm,bead_width_mm,
-  // contact_gap_mm,max_bridge_mm,spread_factor,station_mm,max_pile_mm,bed_tilt_mm,bed_warp_mm}"; errors name file and
-  // field.
+  // contact_gap_mm,max_bridge_mm,spread_factor,station_mm,max_pile_mm,bed_tilt_mm,bed_warp_mm,surface_texture_mm,
+  // surface_texture_scale_mm}"; errors name file and field.
   static DepositionOptions from_config(const ConfigNode& root);
 };
 
@@ -141,6 +146,7 @@ class DepositionModel : public FirmwareObserver {
   void detach_locked(const PrintDefect& detach);
   double bed_height(double x_mm, double y_mm) const;
   double sample_locked(double x_mm, double y_mm) const;  // bilinear
+  double texture_at(double x_mm, double y_mm) const;     // DepositionOptions::surface_texture_mm's relief
   void recompute_max_locked();
 
   DepositionOptions options_;
