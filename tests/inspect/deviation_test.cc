@@ -567,7 +567,7 @@ TEST_CASE("a clog over walls and sparse infill is missing material, a sagging li
             .defects.empty());
 }
 
-TEST_CASE("a real top's texture is not an under-extrusion; a dip deeper than the texture still is",
+TEST_CASE("a real top's texture is not an under-extrusion, a dip deeper than the texture still is",
           "[deviation][texture]") {
   // Pillowing and bead ridges: a surface that wanders over millimetres with a robust spread of about 0.05 mm, as
   // the study's real staircase tops read (0.046-0.061 mm), plus speckle.
