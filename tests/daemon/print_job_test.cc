@@ -73,8 +73,11 @@ class FlakyCamera : public printer::Camera {
 nlohmann::json read_json(const std::filesystem::path& path) { return nlohmann::json::parse(read_file(path)); }
 
 // A printer whose coordinates moved where the job cannot see it (as G92 or M206 from a host macro would move
-// them): while `moved`, its M114 answers read X `by_mm` higher. The virtual firmware applies every offset the file
-// sets, as the job does, so only a port between them can make the two disagree.
+// them): while `moved`, its M114 answers read X `by_mm` higher. In Marlin, M114 reports the logical position
+// (gcode/host/M114.cpp, report_current_position -> LOGICAL_X_POSITION, native position plus the workspace offset
+// that G92 and M206 set: gcode/geometry/G92.cpp, M206_M428.cpp), so such an offset shifts every reading by the same
+// amount. The virtual firmware applies every offset the file sets, as the job does, so only a port between them can
+// make the two disagree.
 class MovedOriginPort : public printer::SerialPort {
  public:
   MovedOriginPort(printer::SerialPort& inner, double by_mm) : inner_(inner), by_mm_(by_mm) {}

@@ -178,15 +178,11 @@ TEST_CASE("in-situ: the bed reference fits a tilted bed robustly and survives a 
   CHECK_THROWS_WITH(BedReference::fit(rough), Catch::Contains("do not lie on a plane"));
 }
 
-TEST_CASE("in-situ: expected surface from model and toolpaths, sparse-infill gaps are not judged", "[in_situ]") {
-  // The box printed up to z = 1.0.
-  BoxScene scene = box_scene();
-  const Model& placed = scene.model;
-  const GridGeometry& grid = scene.grid;
-  const int rows = scene.rows, columns = scene.columns;
-  ToolpathRaster& raster = scene.raster;
-  // Perimeter loop and a sparse infill line at x = 105; a brim line outside at y = 98.
-  const double z = 1.0;
+namespace {
+
+// The box's layer at z as the toolpaths lay it: a perimeter loop, a lone sparse-infill line at x = 105, a solid
+// band along y 100.65-102.5, and a brim line outside at y = 98 (z 0.2).
+void add_box_layer_toolpaths(ToolpathRaster& raster, double z) {
   raster.add_segment({100.2, 100.2}, {109.8, 100.2}, z, 0.45);
   raster.add_segment({109.8, 100.2}, {109.8, 109.8}, z, 0.45);
   raster.add_segment({109.8, 109.8}, {100.2, 109.8}, z, 0.45);
@@ -194,6 +190,19 @@ TEST_CASE("in-situ: expected surface from model and toolpaths, sparse-infill gap
   raster.add_segment({105, 100.2}, {105, 109.8}, z, 0.45);
   for (double y = 100.65; y <= 102.5; y += 0.45) raster.add_segment({100.2, y}, {109.8, y}, z, 0.45);  // solid band
   raster.add_segment({98, 98}, {112, 98}, 0.2, 0.45);
+}
+
+}  // namespace
+
+TEST_CASE("in-situ: expected surface from model and toolpaths, sparse-infill gaps are not judged", "[in_situ]") {
+  // The box printed up to z = 1.0.
+  BoxScene scene = box_scene();
+  const Model& placed = scene.model;
+  const GridGeometry& grid = scene.grid;
+  const int rows = scene.rows, columns = scene.columns;
+  ToolpathRaster& raster = scene.raster;
+  const double z = 1.0;
+  add_box_layer_toolpaths(raster, z);
   CHECK(raster.top_at(105, 105) == Approx(1.0));
   CHECK(std::isnan(raster.top_at(103, 105)));
 
@@ -251,13 +260,7 @@ TEST_CASE("in-situ: without a model, the toolpaths' own top is judged by the sam
   const int rows = scene.rows, columns = scene.columns;
   ToolpathRaster& raster = scene.raster;
   const double z = 1.0;
-  raster.add_segment({100.2, 100.2}, {109.8, 100.2}, z, 0.45);
-  raster.add_segment({109.8, 100.2}, {109.8, 109.8}, z, 0.45);
-  raster.add_segment({109.8, 109.8}, {100.2, 109.8}, z, 0.45);
-  raster.add_segment({100.2, 109.8}, {100.2, 100.2}, z, 0.45);
-  raster.add_segment({105, 100.2}, {105, 109.8}, z, 0.45);
-  for (double y = 100.65; y <= 102.5; y += 0.45) raster.add_segment({100.2, y}, {109.8, y}, z, 0.45);  // solid band
-  raster.add_segment({98, 98}, {112, 98}, 0.2, 0.45);
+  add_box_layer_toolpaths(raster, z);
 
   const ExpectedLayer expected = expected_from_toolpaths(raster, grid, scene.centred_samples(), 0.2);
   const auto cell = [&](double x, double y) { return scene.cell(x, y); };
