@@ -2,6 +2,7 @@
 set(daemon_sources
   src/calibrate_command.cc
   src/calibrate_phantom_command.cc
+  src/calibrate_z_steps_command.cc
   src/connection_threads.cc
   src/extract_command.cc
   src/host_channel.cc

@@ -15,6 +15,7 @@ set(inspect_sources
   src/model.cc
   src/model_registration.cc
   src/phantom_calibration.cc
+  src/z_step_calibration.cc
   src/replay.cc
   src/scanner_profile.cc
   src/triangulation.cc)

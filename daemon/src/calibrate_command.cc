@@ -11,6 +11,7 @@
 
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/calibrate_phantom.h"
+#include "layerscan/daemon/calibrate_z_steps.h"
 #include "layerscan/daemon/commands.h"
 #include "layerscan/daemon/scan_setup.h"
 #include "layerscan/inspect/calibration_file.h"
@@ -138,7 +139,8 @@ void run_camera(const CameraArguments& arguments) {
 }  // namespace
 
 void add_calibrate_command(CLI::App& app) {
-  CLI::App* calibrate = app.add_subcommand("calibrate", "Calibrate the camera (chessboard) or the geometry (phantom)");
+  CLI::App* calibrate =
+      app.add_subcommand("calibrate", "Calibrate the camera (chessboard) or the geometry (phantom, z-steps)");
   calibrate->require_subcommand(1);
 
   auto camera_arguments = std::make_shared<CameraArguments>();
@@ -160,6 +162,7 @@ void add_calibrate_command(CLI::App& app) {
   camera->callback([camera_arguments] { run_camera(*camera_arguments); });
 
   add_calibrate_phantom_subcommand(*calibrate);
+  add_calibrate_z_steps_subcommand(*calibrate);
 }
 
 }  // namespace layerscan::daemon

@@ -35,6 +35,7 @@ struct PrintArguments {
   std::string camera;
   std::string placement;
   std::string reference;
+  std::string calibration;
   int baud = 0;
   // Virtual printer only.
   std::string defects;
@@ -122,6 +123,7 @@ int run_print(const PrintArguments& arguments, bool demo) {
   settings.on_defect = *on_defect;
   if (!arguments.placement.empty()) settings.placement = parse_placement(arguments.placement);
   settings.reference_file = arguments.reference;
+  if (!arguments.calibration.empty()) settings.use_calibration(arguments.calibration);
 
   StopSignals signals;  // before any thread starts
   JobControl control;
@@ -207,6 +209,8 @@ void add_print_options(CLI::App& command, PrintArguments& arguments) {
   command.add_option("--placement", arguments.placement,
                      "X,Y[,ROT]: the model's bounding-box centre on the bed (default: from the G-code)");
   command.add_option("--reference", arguments.reference, "Reuse this stored bed reference (reference.json of a job)");
+  command.add_option("--calibration", arguments.calibration,
+                     "Triangulation from a calibration file (calibrate z-steps or phantom) over the profile's");
   command.add_option("--defects", arguments.defects,
                      "Virtual printer: print defects to inject, e.g. skip:z=2-2.6,box=100/100/104/104");
   command.add_option("--faults", arguments.faults, "Virtual printer: protocol faults, e.g. corrupt=0.01,drop_ok=0.01");

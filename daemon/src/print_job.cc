@@ -66,6 +66,19 @@ PrintJobSettings PrintJobSettings::from_config(const ConfigNode& root) {
   return settings;
 }
 
+void PrintJobSettings::use_calibration(const std::filesystem::path& file) {
+  inspect::Calibration loaded = inspect::load_calibration(file);
+  if (!loaded.laser_plane && !loaded.reverse_geometry) {
+    throw ConfigError(file.string() +
+                      ": neither laser_plane nor reverse_geometry: this calibration has no triangulation to use "
+                      "(make one with `layerscan calibrate z-steps` or `calibrate phantom`)");
+  }
+  if (!loaded.laser_plane && loaded.reverse_geometry) scanner.geometry = *loaded.reverse_geometry;
+  if (loaded.camera_above_nozzle_mm) injection.plan.camera_above_nozzle_mm = *loaded.camera_above_nozzle_mm;
+  calibration = std::move(loaded);
+  calibration_file = file;
+}
+
 void PrintJob::Impl::prepare() {
   const std::string text = read_file(settings.gcode_file);
   if (!settings.reference_file.empty()) settings.injection.plan.reference_scan = false;
@@ -85,6 +98,10 @@ void PrintJob::Impl::prepare() {
   check_line_lengths(lines, settings.gcode_file);
   estimate = gcode::estimate_print_time(injected.output, settings.machine, settings.injection.plan.snapshot_time_s);
   scanner = inspect::InSituScanner::from_profile(settings.scanner);
+  if (settings.calibration) {
+    scanner.apply(*settings.calibration);
+    spdlog::info("triangulation from calibration {}", settings.calibration_file.string());
+  }
   if (const auto problem = scanner.check(); !problem.empty()) throw ConfigError(problem);
   if (!settings.model_file.empty()) {
     model = inspect::Model::load_stl(settings.model_file, settings.model_options);

@@ -9,6 +9,7 @@
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/commands.h"
 #include "layerscan/daemon/job_setup.h"
+#include "layerscan/daemon/print_job.h"
 #include "layerscan/daemon/service.h"
 #include "layerscan/daemon/stop_signals.h"
 #include "layerscan/sim/virtual_rig.h"
@@ -31,6 +32,7 @@ struct ServeArguments {
   int max_subscribers = 200;
   double heartbeat_s = 15.0;
   std::string scan = "profile";
+  std::string calibration;
   // Virtual printer only.
   std::optional<double> speedup;
   std::string virtual_defects;
@@ -142,6 +144,10 @@ void run_serve(const ServeArguments& arguments) {
   options.max_upload_bytes = static_cast<std::size_t>(arguments.max_upload_mb * 1024.0 * 1024.0);
   options.web_folder = data_dir() / "daemon" / "web";
   options.default_scan = arguments.scan;
+  options.calibration_file = arguments.calibration;
+  if (!arguments.calibration.empty()) {  // a bad file fails now, not at the first job
+    PrintJobSettings::from_config(profile).use_calibration(arguments.calibration);
+  }
   options.heartbeat = std::chrono::milliseconds(static_cast<long long>(arguments.heartbeat_s * 1000.0));
   options.events.max_subscribers = static_cast<std::size_t>(std::max(1, arguments.max_subscribers));
 
@@ -206,6 +212,8 @@ void add_serve_command(CLI::App& app) {
       ->add_option("--scan", arguments->scan,
                    "Layers to scan in jobs that do not say (uploads): every, N, Hmm, 0,5,9 or profile")
       ->capture_default_str();
+  serve->add_option("--calibration", arguments->calibration,
+                    "Triangulation from a calibration file (calibrate z-steps or phantom) for every job");
   serve->add_option("--speedup", arguments->speedup, "Virtual printer: simulated seconds per real second");
   serve->add_option("--virtual-defects", arguments->virtual_defects,
                     "Virtual printer: print defects to inject in every job, e.g. skip:z=4.2-4.8,box=121/100/125/104");

@@ -282,6 +282,7 @@ PrintJobSettings Service::Impl::job_settings(const StartRequest& request, const 
   PrintJobSettings settings = PrintJobSettings::from_config(profile);
   settings.gcode_file = files.gcode;
   settings.model_file = files.model;
+  if (!options.calibration_file.empty()) settings.use_calibration(options.calibration_file);
   try {
     apply_scan_schedule(request.scan.empty() ? options.default_scan : request.scan, settings.injection.plan.schedule,
                         "scan");

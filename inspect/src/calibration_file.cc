@@ -71,6 +71,9 @@ Calibration calibration_from_config(const ConfigNode& root) {
   if (root.has("reverse_geometry")) calibration.reverse_geometry = read_reverse_geometry(root["reverse_geometry"]);
   if (root.has("camera")) calibration.camera = read_camera(root["camera"]);
   if (root.has("laser_plane")) calibration.laser_plane = read_laser_plane(root["laser_plane"]);
+  if (root.has("head")) {
+    calibration.camera_above_nozzle_mm = root["head"].number_in("camera_above_nozzle_mm", 1.0, 1000.0);
+  }
   if (root.has("provenance")) {
     const ConfigNode provenance = root["provenance"];  // throws unless an object
     calibration.provenance = *provenance.json();
@@ -99,6 +102,9 @@ nlohmann::json calibration_to_json(const Calibration& calibration) {
     root["laser_plane"] = {
         {"normal_in_camera", {plane.normal_in_camera.x(), plane.normal_in_camera.y(), plane.normal_in_camera.z()}},
         {"distance_mm", plane.distance_mm}};
+  }
+  if (calibration.camera_above_nozzle_mm) {
+    root["head"] = {{"camera_above_nozzle_mm", *calibration.camera_above_nozzle_mm}};
   }
   root["provenance"] = calibration.provenance.is_null() ? nlohmann::json::object() : calibration.provenance;
   return root;

@@ -61,7 +61,7 @@ InSituScanner InSituScanner::from_profile(const ScannerProfile& profile) {
   return scanner;
 }
 
-FramePoints frame_points(const cv::Mat& frame, const ScanPose& pose, const InSituScanner& scanner) {
+std::vector<Eigen::Vector2d> line_pixels(const cv::Mat& frame, const InSituScanner& scanner) {
   const CameraIntrinsics& camera = scanner.triangulator.camera;
   if (frame.empty()) throw DataError("in-situ scan: empty frame");
   if (frame.cols != camera.width_px || frame.rows != camera.height_px) {
@@ -69,19 +69,32 @@ FramePoints frame_points(const cv::Mat& frame, const ScanPose& pose, const InSit
                     ", the profile's camera is " + std::to_string(camera.width_px) + "x" +
                     std::to_string(camera.height_px));
   }
+  if (const std::string problem = scanner.mount.check(); !problem.empty()) throw ConfigError(problem);
   const LaserLine line = extract_laser_line(frame, scanner.extraction);
   const Profile columns = smooth_median(to_profile(line), scanner.median_rows);
-  if (const std::string problem = scanner.mount.check(); !problem.empty()) throw ConfigError(problem);
+  std::vector<Eigen::Vector2d> pixels;
+  pixels.reserve(static_cast<std::size_t>(frame.rows));
+  for (int row = 0; row < frame.rows; ++row) {
+    const auto& column = columns[static_cast<std::size_t>(row)];
+    if (column) pixels.emplace_back(scanner.mount.unmirrored_column_px(*column, frame.cols), row);
+  }
+  return pixels;
+}
+
+void InSituScanner::apply(const Calibration& calibration) {
+  if (calibration.camera) triangulator.camera = *calibration.camera;
+  if (calibration.laser_plane) triangulator.plane = *calibration.laser_plane;
+}
+
+FramePoints frame_points(const cv::Mat& frame, const ScanPose& pose, const InSituScanner& scanner) {
+  const std::vector<Eigen::Vector2d> pixels = line_pixels(frame, scanner);
   const Eigen::Isometry3d bed_from_camera = scanner.mount.bed_from_camera(pose.camera_in_bed_mm());
   FramePoints result;
   result.rows = frame.rows;
-  result.points_mm.reserve(static_cast<std::size_t>(frame.rows));
-  for (int row = 0; row < frame.rows; ++row) {
-    const auto& column = columns[static_cast<std::size_t>(row)];
-    if (!column) continue;
-    ++result.rows_with_line;
-    const double column_px = scanner.mount.unmirrored_column_px(*column, frame.cols);
-    const auto point = scanner.triangulator.point_in_camera(column_px, row);
+  result.rows_with_line = static_cast<int>(pixels.size());
+  result.points_mm.reserve(pixels.size());
+  for (const Eigen::Vector2d& pixel : pixels) {
+    const auto point = scanner.triangulator.point_in_camera(pixel.x(), pixel.y());
     if (!point || point->z() <= 0.0) {
       ++result.rows_rejected;
       continue;

@@ -53,6 +53,14 @@ VirtualScannerOptions VirtualScannerOptions::from_config(const ConfigNode& root)
       plan.number_in_or("camera_above_nozzle_mm", 1.0, 1000.0, options.camera_above_nozzle_mm);
 
   const ConfigNode looks = root["virtual_printer"]["scanner"];
+  // The head as built, which the measurement does not know: what a calibration has to find.
+  if (looks.has("as_built")) {
+    const ConfigNode built = looks["as_built"];
+    camera.baseline_mm = built.number_in_or("baseline_mm", 1.0, 500.0, camera.baseline_mm);
+    camera.sheet_angle_deg = built.number_in_or("laser_angle_deg", 5.0, 89.0, camera.sheet_angle_deg);
+    options.camera_above_nozzle_mm =
+        built.number_in_or("camera_above_nozzle_mm", 1.0, 1000.0, options.camera_above_nozzle_mm);
+  }
   LaserAppearance& appearance = options.appearance;
   appearance.stripe_sigma_px = looks.number_in_or("stripe_sigma_px", 0.05, 50.0, appearance.stripe_sigma_px);
   appearance.peak_intensity = looks.number_in_or("peak_intensity", 0.0, 10000.0, appearance.peak_intensity);

@@ -37,6 +37,7 @@ Calibration full_calibration() {
   plane.normal_in_camera = Eigen::Vector3d(0.9, 0.01, -0.42).normalized();
   plane.distance_mm = 33.3333333333;
   calibration.laser_plane = plane;
+  calibration.camera_above_nozzle_mm = 76.2912345678;
   calibration.provenance = {{"tool", "layerscan calibrate camera"}, {"images", "seed-report-chessboard"}};
   return calibration;
 }
@@ -71,6 +72,8 @@ TEST_CASE("Calibration files round-trip exactly", "[calibration_file]") {
   REQUIRE(loaded.laser_plane.has_value());
   CHECK((loaded.laser_plane->normal_in_camera - saved.laser_plane->normal_in_camera).norm() < 1e-15);
   CHECK(loaded.laser_plane->distance_mm == saved.laser_plane->distance_mm);
+  REQUIRE(loaded.camera_above_nozzle_mm.has_value());
+  CHECK(*loaded.camera_above_nozzle_mm == *saved.camera_above_nozzle_mm);
   CHECK(loaded.provenance == saved.provenance);
 
   SECTION("the file says what it is") {
@@ -86,6 +89,7 @@ TEST_CASE("Calibration files round-trip exactly", "[calibration_file]") {
     CHECK(reloaded.reverse_geometry.has_value());
     CHECK_FALSE(reloaded.camera.has_value());
     CHECK_FALSE(reloaded.laser_plane.has_value());
+    CHECK_FALSE(reloaded.camera_above_nozzle_mm.has_value());
     CHECK(reloaded.provenance.is_object());
     int files = 0;
     for ([[maybe_unused]] const auto& entry : fs::directory_iterator(path.parent_path())) ++files;
@@ -118,6 +122,8 @@ TEST_CASE("Bad calibration files are rejected naming the file and field", "[cali
              Contains("camera.cy_px"));
   CHECK_THAT(message_of_load(head + R"("laser_plane": {"normal_in_camera": [1, 1, 0], "distance_mm": 3}})"),
              Contains("laser_plane.normal_in_camera") && Contains("unit vector"));
+  CHECK_THAT(message_of_load(head + R"("head": {"camera_above_nozzle_mm": 0}})"),
+             Contains("head.camera_above_nozzle_mm"));
   CHECK_THAT(message_of_load(head + R"("provenance": 3})"), Contains("provenance"));
   CHECK_THAT(message_of_load(R"({"format": "something-else", "version": 1})"), Contains("cal.json: format"));
   CHECK_THAT(message_of_load(R"({"format": "layerscan-calibration", "version": 2})"),

@@ -27,6 +27,7 @@
 #include "layerscan/daemon/job_state.h"
 #include "layerscan/gcode/injector.h"
 #include "layerscan/gcode/machine_state.h"
+#include "layerscan/inspect/calibration_file.h"
 #include "layerscan/inspect/deviation.h"
 #include "layerscan/inspect/job_report.h"
 #include "layerscan/inspect/layer_inspector.h"
@@ -76,8 +77,16 @@ struct PrintJobSettings {
   // placed on the printer's motion, so their host times are scaled by it.
   double printer_time_scale = 1.0;
 
+  // A calibration file (calibration_file.h) over the profile's geometry: its laser sheet, camera and camera height
+  // (`calibrate z-steps`), or its reverse geometry (`calibrate phantom`). Empty: the profile's.
+  std::optional<inspect::Calibration> calibration;
+  std::filesystem::path calibration_file;
+
   // Reads "machine", "scan_plan", the scanner sections and "defects"/"heightmap" of a profile.
   static PrintJobSettings from_config(const ConfigNode& root);
+  // Loads `file` into `calibration` and applies what the job's plan needs of it now (the camera's height above the
+  // nozzle; a phantom's reverse geometry). Throws ConfigError naming the file when it has no triangulation.
+  void use_calibration(const std::filesystem::path& file);
 };
 
 // Another host (OctoPrint with the bridge plugin) streams the file and runs the scan blocks through its own link;

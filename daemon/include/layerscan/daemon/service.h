@@ -133,6 +133,7 @@ struct ServiceOptions {
   std::string api_key;   // empty: DATA/api_key, generated on first start
   std::size_t max_upload_bytes = std::size_t{256} << 20;
   std::string default_scan = "profile";        // scan schedule of jobs that name none (slicer uploads)
+  std::string calibration_file;                // calibration file every job's triangulation comes from ("": profile)
   std::filesystem::path web_folder;            // index.html, app.js, style.css
   std::chrono::milliseconds heartbeat{15000};  // comment line on idle event streams
   // Open HTTP connections at once, each on its own thread (event streams included); more wait in the backlog.

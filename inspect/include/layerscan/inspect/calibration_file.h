@@ -5,6 +5,7 @@
 //    "camera": {"width_px": 640, "height_px": 480, "fx_px": .., "fy_px": .., "cx_px": .., "cy_px": ..,
 //               "distortion": [k1, k2, p1, p2, k3]},
 //    "laser_plane": {"normal_in_camera": [x, y, z], "distance_mm": ..},
+//    "head": {"camera_above_nozzle_mm": ..},
 //    "provenance": {...free-form: tool, inputs, verdicts, date...}}
 //
 // Every section is optional: a calibration writes only what it determined (a fronto-parallel chessboard set gives
@@ -23,6 +24,7 @@ struct Calibration {
   std::optional<ReverseGeometry> reverse_geometry;
   std::optional<CameraIntrinsics> camera;
   std::optional<LaserPlane> laser_plane;
+  std::optional<double> camera_above_nozzle_mm;  // "head": the camera's optical centre above the nozzle tip
   nlohmann::json provenance = nlohmann::json::object();
 };
 

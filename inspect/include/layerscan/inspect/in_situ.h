@@ -27,6 +27,7 @@
 #include <vector>
 
 #include "layerscan/common/bed_axis.h"
+#include "layerscan/inspect/calibration_file.h"
 #include "layerscan/inspect/camera_frame.h"
 #include "layerscan/inspect/deviation.h"
 #include "layerscan/inspect/laser_line.h"
@@ -48,6 +49,9 @@ struct InSituScanner {
   std::string check() const;
   // The study's geometry as a camera + plane (the sheet meets the bed on the optical axis at distance D).
   static InSituScanner from_profile(const ScannerProfile& profile);
+  // The camera and the laser sheet a calibration determined (calibration_file.h) replace the profile's; sections
+  // the calibration does not have leave the scanner as it was.
+  void apply(const Calibration& calibration);
 };
 
 struct ScanPose {
@@ -67,6 +71,9 @@ struct FramePoints {
 
 // Line extraction + triangulation of one snapshot. Throws DataError for an empty or wrongly sized frame.
 FramePoints frame_points(const cv::Mat& frame, const ScanPose& pose, const InSituScanner& scanner);
+// The laser line of each row where it was found, as (column, row) with the column un-mirrored (CameraMount).
+// Throws DataError for an empty frame or one of another size than the scanner's camera.
+std::vector<Eigen::Vector2d> line_pixels(const cv::Mat& frame, const InSituScanner& scanner);
 
 // A lattice of cells shared by every layer of a job (cell centres at multiples of cell_mm), so maps of
 // different layers and the reference line up cell for cell.

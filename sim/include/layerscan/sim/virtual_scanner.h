@@ -37,7 +37,9 @@ struct VirtualScannerOptions {
   // camera.{width_px, height_px, focal_length_px, principal_point_px}, scanner.{baseline_mm, laser_angle_deg,
   // sheet_offset_mm}, scan_plan.{camera_offset_mm, camera_above_nozzle_mm}, virtual_printer.scanner.{
   // stripe_sigma_px, peak_intensity, part_albedo, background, ambient_other_channels, noise_sigma, jpeg_quality,
-  // speckle_contrast, speckle_length_px, blur_sigma_px, vibration_jitter_mm, seed}. Errors name file and field.
+  // speckle_contrast, speckle_length_px, blur_sigma_px, vibration_jitter_mm, seed, as_built}. "as_built":
+  // {baseline_mm, laser_angle_deg, camera_above_nozzle_mm} is the head as mounted, unknown to the measurement
+  // (which keeps the profile's nominal values): what `calibrate z-steps` has to find. Errors name file and field.
   static VirtualScannerOptions from_config(const ConfigNode& root);
 };
 

@@ -1,0 +1,188 @@
+// `layerscan calibrate z-steps` on the virtual printer whose head is built unlike its profile says
+// (virtual_printer.scanner.as_built), and what the calibration does for a tall object and for a print.
+#include <catch2/catch.hpp>
+
+#include <algorithm>
+#include <nlohmann/json.hpp>
+
+#include "layerscan/common/atomic_file.h"
+#include "layerscan/common/config.h"
+#include "layerscan/gcode/scan_plan.h"
+#include "layerscan/inspect/calibration_file.h"
+#include "layerscan/inspect/in_situ.h"
+#include "layerscan/inspect/scanner_profile.h"
+#include "layerscan/sim/laser_scene.h"
+#include "layerscan/sim/virtual_scanner.h"
+#include "temp_folder.h"
+
+using layerscan::testing::run_command;
+using layerscan::testing::shell_quoted;
+using layerscan::testing::TempFolder;
+namespace inspect = layerscan::inspect;
+namespace sim = layerscan::sim;
+
+namespace {
+
+const std::string kLayerscan = LAYERSCAN_BINARY_PATH;
+const std::string kSource = LAYERSCAN_SOURCE_DIR;
+
+// The shipped profile with the virtual head built as `as_built` says (null: as the profile says).
+std::filesystem::path profile_with_head(const TempFolder& work, const nlohmann::json& as_built) {
+  nlohmann::json profile = nlohmann::json::parse(layerscan::read_file(kSource + "/configs/ender3-virtual.json"));
+  if (!as_built.is_null()) profile["virtual_printer"]["scanner"]["as_built"] = as_built;
+  const auto path = work / (as_built.is_null() ? "nominal.json" : "as-built.json");
+  layerscan::write_file_atomically(path, profile.dump(1));
+  return path;
+}
+
+double median(std::vector<double> values) {
+  REQUIRE_FALSE(values.empty());
+  std::nth_element(values.begin(), values.begin() + values.size() / 2, values.end());
+  return values[values.size() / 2];
+}
+
+// The height of a 20 mm block as one frame shows it, the camera held at the highest calibrated level (nozzle
+// Z 17): the rows over the block against the rows over the bed beside it.
+double block_height(const std::filesystem::path& profile_path, inspect::InSituScanner scanner,
+                    double camera_above_nozzle_mm) {
+  scanner.min_height_mm = -50.0;  // the uncalibrated geometry reads the bed 8 mm low: keep what it reads
+  const layerscan::ConfigNode profile = layerscan::load_config(profile_path);
+  const sim::VirtualScannerOptions head = sim::VirtualScannerOptions::from_config(profile);  // as built
+  sim::HeightField block;
+  block.height_mm = [](double x, double y) {
+    return std::abs(x - 115.0) < 15.0 && std::abs(y - 110.0) < 6.0 ? 20.0 : 0.0;
+  };
+  block.max_height_mm = 20.0;
+  sim::CameraPose truth{110.0, 110.0, 17.0 + head.camera_above_nozzle_mm};
+  const cv::Mat frame = sim::render_laser_frame(block, truth, head.camera, head.appearance, 7);
+  inspect::ScanPose pose;
+  pose.camera_x_mm = 110.0;
+  pose.camera_y_mm = 110.0;
+  pose.camera_height_mm = 17.0 + camera_above_nozzle_mm;  // what the measurement believes
+  std::vector<double> top, bed;
+  for (const Eigen::Vector3d& point : inspect::frame_points(frame, pose, scanner).points_mm) {
+    const double off_centre = std::abs(point.y() - 110.0);
+    if (off_centre < 4.0) top.push_back(point.z());
+    if (off_centre > 9.0) bed.push_back(point.z());
+  }
+  INFO("block rows " << top.size() << ", bed rows " << bed.size());
+  return median(top) - median(bed);
+}
+
+struct Calibrated {
+  nlohmann::json file;
+  inspect::Calibration calibration;
+};
+
+Calibrated calibrate(const TempFolder& work, const std::filesystem::path& profile, const std::string& name) {
+  std::string output;
+  const auto path = work / name;
+  REQUIRE(run_command(kLayerscan + " calibrate z-steps --virtual --config " + shell_quoted(profile) +
+                          " --speedup 200 --from 2 --to 17 --levels 6 -o " + shell_quoted(path),
+                      output) == 0);
+  INFO(output);
+  CHECK_THAT(output, Catch::Contains("beyond the calibrated range"));  // 20 mm and more: extrapolated, and said
+  return {nlohmann::json::parse(layerscan::read_file(path)), inspect::load_calibration(path)};
+}
+
+double stated_two_sigma(const nlohmann::json& file, double height_mm) {
+  for (const auto& row : file["provenance"]["height_uncertainty"]) {
+    if (row["height_mm"].get<double>() == height_mm) return row["two_sigma_mm"].get<double>();
+  }
+  FAIL("no stated uncertainty at " << height_mm << " mm");
+  return 0.0;
+}
+
+}  // namespace
+
+TEST_CASE("calibrate z-steps finds a head built unlike its profile, and a 20 mm block outside its range reads true",
+          "[cli][zsteps][virtual]") {
+  TempFolder work;
+  const auto profile =
+      profile_with_head(work, {{"baseline_mm", 36.2}, {"laser_angle_deg", 64.2}, {"camera_above_nozzle_mm", 76.3}});
+  const Calibrated fitted = calibrate(work, profile, "z-steps.json");
+  const nlohmann::json& provenance = fitted.file["provenance"];
+  CHECK(provenance["tool"] == "layerscan calibrate z-steps");
+  REQUIRE(provenance["levels"].size() == 6);
+  double worst_profile = 0.0;
+  for (const auto& level : provenance["levels"]) {
+    INFO("nozzle Z " << level["nozzle_z_mm"]);
+    CHECK(level["fitted_height_mm"].get<double>() == Approx(level["known_height_mm"].get<double>()).margin(0.03));
+    worst_profile = std::max(
+        worst_profile, std::abs(level["profile_height_mm"].get<double>() - level["known_height_mm"].get<double>()));
+  }
+  CHECK(worst_profile > 0.5);  // the profile's geometry misreads this head by more than half a millimetre
+  REQUIRE(fitted.calibration.camera_above_nozzle_mm);
+  CHECK(*fitted.calibration.camera_above_nozzle_mm == Approx(76.3).margin(0.1));
+  REQUIRE(fitted.calibration.laser_plane);
+
+  inspect::InSituScanner nominal = inspect::InSituScanner::from_profile(inspect::load_scanner_profile(profile));
+  inspect::InSituScanner calibrated = nominal;
+  calibrated.apply(fitted.calibration);
+  const double nominal_error = std::abs(block_height(profile, nominal, 75.0) - 20.0);
+  const double fitted_error =
+      std::abs(block_height(profile, calibrated, *fitted.calibration.camera_above_nozzle_mm) - 20.0);
+  const double two_sigma = stated_two_sigma(fitted.file, 20.0);
+  INFO("20 mm block: nominal error " << nominal_error << " mm, calibrated " << fitted_error << " mm, stated 2 sigma "
+                                     << two_sigma << " mm");
+  CHECK(nominal_error > 1.0);
+  CHECK(fitted_error <= nominal_error);
+  CHECK(fitted_error <= two_sigma);
+}
+
+TEST_CASE("calibrate z-steps on a head built as its profile says leaves a 20 mm block no further from true",
+          "[cli][zsteps][virtual]") {
+  TempFolder work;
+  const auto profile = profile_with_head(work, nullptr);
+  const Calibrated fitted = calibrate(work, profile, "z-steps.json");
+  inspect::InSituScanner nominal = inspect::InSituScanner::from_profile(inspect::load_scanner_profile(profile));
+  inspect::InSituScanner calibrated = nominal;
+  calibrated.apply(fitted.calibration);
+  const double nominal_error = std::abs(block_height(profile, nominal, 75.0) - 20.0);
+  const double fitted_error =
+      std::abs(block_height(profile, calibrated, *fitted.calibration.camera_above_nozzle_mm) - 20.0);
+  INFO("nominal error " << nominal_error << " mm, calibrated " << fitted_error << " mm");
+  CHECK(fitted_error <= nominal_error + 0.005);
+  CHECK(fitted_error <= stated_two_sigma(fitted.file, 20.0));
+}
+
+TEST_CASE("a print on the mis-built head is clean with its z-step calibration", "[cli][zsteps][virtual]") {
+  TempFolder work;
+  const auto profile =
+      profile_with_head(work, {{"baseline_mm", 36.2}, {"laser_angle_deg", 64.2}, {"camera_above_nozzle_mm", 76.3}});
+  calibrate(work, profile, "z-steps.json");
+  std::string output;
+  REQUIRE(run_command(kLayerscan + " print " + kSource + "/daemon/demo/demo_step.gcode --model " + kSource +
+                          "/daemon/demo/demo_step.stl --virtual --speedup 400 --scan every --config " +
+                          shell_quoted(profile) + " --calibration " + shell_quoted(work / "z-steps.json") + " --out " +
+                          shell_quoted(work / "job"),
+                      output) == 0);
+  INFO(output);
+  CHECK_THAT(output, Catch::Contains("triangulation from calibration"));
+  const auto report = nlohmann::json::parse(layerscan::read_file(work / "job" / "report.json"));
+  CHECK(report["defect_count"] == 0);
+  int scanned = 0;
+  for (const auto& layer : report["layers"]) {
+    if (!layer["scanned"].get<bool>()) continue;
+    ++scanned;
+    CHECK(std::abs(layer["median_deviation_mm"].get<double>()) < 0.02);
+  }
+  CHECK(scanned == 20);
+}
+
+TEST_CASE("print and serve refuse a calibration file without a triangulation, naming it", "[cli][zsteps][badarg]") {
+  TempFolder work;
+  layerscan::write_file_atomically(work / "empty.json",
+                                   R"({"format": "layerscan-calibration", "version": 1, "provenance": {}})");
+  std::string output;
+  CHECK(run_command(kLayerscan + " print " + kSource + "/daemon/demo/demo_step.gcode --virtual --calibration " +
+                        shell_quoted(work / "empty.json") + " --out " + shell_quoted(work / "job"),
+                    output) != 0);
+  CHECK_THAT(output, Catch::Contains("empty.json: neither laser_plane nor reverse_geometry"));
+  CHECK(run_command(kLayerscan + " serve --virtual --http-port 0 --data " + shell_quoted(work / "data") +
+                        " --calibration " + shell_quoted(work / "empty.json"),
+                    output) != 0);
+  CHECK_THAT(output, Catch::Contains("empty.json: neither laser_plane nor reverse_geometry"));
+  CHECK(run_command(kLayerscan + " calibrate z-steps --virtual --from 5 --to 6", output) != 0);
+  CHECK_THAT(output, Catch::Contains("--to: the highest nozzle Z must be at least 2 mm above --from"));
+}
