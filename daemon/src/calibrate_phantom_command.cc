@@ -4,6 +4,7 @@
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
+#include <cmath>
 #include <iostream>
 #include <sstream>
 
@@ -59,6 +60,35 @@ std::vector<inspect::HeightLevel> pick_levels(std::vector<inspect::HeightLevel> 
   return found;
 }
 
+// Heights a calibration states the uncertainty for, in mm above the bed.
+constexpr double kStatedHeights_mm[] = {0.5, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0};
+
+// Two standard deviations of a height at each stated level (null with two levels: not determined).
+nlohmann::json uncertainty_json(const inspect::PhantomFit& fit) {
+  nlohmann::json stated = nlohmann::json::array();
+  for (const double height : kStatedHeights_mm) {
+    const double sigma = fit.height_sigma_mm(height);
+    stated.push_back({{"height_mm", height},
+                      {"within_range", fit.covers_height(height)},
+                      {"two_sigma_mm", std::isfinite(sigma) ? nlohmann::json(2.0 * sigma) : nlohmann::json()}});
+  }
+  return stated;
+}
+
+void print_uncertainty(const inspect::PhantomFit& fit) {
+  if (!fit.residual_checked) {
+    std::printf("height uncertainty: not determined with two levels (a third level shows the scatter)\n");
+    return;
+  }
+  std::printf("height uncertainty (2 sigma; each level counted once):\n");
+  for (const double height : kStatedHeights_mm) {
+    std::printf("  %5.1f mm: +- %.3f mm%s\n", height, 2.0 * fit.height_sigma_mm(height),
+                fit.covers_height(height) ? "" : "  (beyond the calibrated levels: extrapolated)");
+  }
+  spdlog::warn("the phantom calibrates up to {:.2f} mm; heights above it are extrapolated (see the uncertainty)",
+               fit.max_known_height_mm);
+}
+
 void run(const PhantomArguments& arguments) {
   const std::vector<double> known = parse_levels(arguments.levels);
   inspect::ReplayOptions options = make_replay_options(arguments.setup);
@@ -110,7 +140,8 @@ void run(const PhantomArguments& arguments) {
                             {"method", inspect::to_string(options.profile.extraction.method)},
                             {"levels", residuals},
                             {"rms_residual_mm", fit.rms_residual_mm},
-                            {"residual_checked", fit.residual_checked}};
+                            {"residual_checked", fit.residual_checked},
+                            {"height_uncertainty", uncertainty_json(fit)}};
   inspect::save_calibration(arguments.out, calibration);
 
   if (arguments.json) {
@@ -126,6 +157,7 @@ void run(const PhantomArguments& arguments) {
   }
   std::printf("rms residual %.3f mm%s\n", fit.rms_residual_mm,
               fit.residual_checked ? "" : " (two levels: the fit is exact, nothing is checked)");
+  print_uncertainty(fit);
   std::printf("calibration written to %s\n", arguments.out.c_str());
 }
 

@@ -3,6 +3,7 @@
 #include <Eigen/Dense>
 #include <cmath>
 #include <iomanip>
+#include <limits>
 #include <sstream>
 
 #include "layerscan/common/error.h"
@@ -20,6 +21,30 @@ std::string level_name(std::size_t index, const PhantomLevel& level) {
 // h = D * dp / (c + dp) with c = d * k.
 double model_height(double camera_to_bed_mm, double c_px, double displacement_px) {
   return camera_to_bed_mm * displacement_px / (c_px + displacement_px);
+}
+
+// Each level one observation: sigma^2 = sum r^2 / (n - 2), covariance sigma^2 (J^T J)^-1 at the fit.
+void estimate_uncertainty(PhantomFit& fit, double c_px) {
+  const std::size_t n = fit.levels.size();
+  fit.min_known_height_mm = INFINITY;
+  fit.max_known_height_mm = -INFINITY;
+  Eigen::Matrix2d normal = Eigen::Matrix2d::Zero();
+  double squares = 0.0;
+  for (const PhantomLevelResidual& level : fit.levels) {
+    fit.min_known_height_mm = std::min(fit.min_known_height_mm, level.known_height_mm);
+    fit.max_known_height_mm = std::max(fit.max_known_height_mm, level.known_height_mm);
+    const double dp = level.displacement_px;
+    const Eigen::Vector2d jacobian(dp / (c_px + dp), -fit.geometry.camera_to_bed_mm * dp / ((c_px + dp) * (c_px + dp)));
+    normal += jacobian * jacobian.transpose();
+    squares += level.residual_mm * level.residual_mm;
+  }
+  if (n <= 2) return;
+  const double variance = squares / static_cast<double>(n - 2);
+  fit.level_sigma_mm = std::sqrt(variance);
+  const Eigen::Matrix2d covariance = normal.inverse() * variance;
+  for (int i = 0; i < 2; ++i) {
+    for (int j = 0; j < 2; ++j) fit.covariance[i][j] = covariance(i, j);
+  }
 }
 
 }  // namespace
@@ -141,7 +166,21 @@ PhantomFit fit_phantom(const std::vector<PhantomLevel>& levels, const PhantomFit
     fit.levels.push_back(residual);
   }
   fit.rms_residual_mm = std::sqrt(weighted_squares / weights);
+  estimate_uncertainty(fit, c);
   return fit;
+}
+
+double PhantomFit::height_sigma_mm(double height_mm) const {
+  if (!residual_checked) return std::numeric_limits<double>::quiet_NaN();
+  const double dp = geometry.displacement_px(height_mm);
+  if (!std::isfinite(dp)) return std::numeric_limits<double>::quiet_NaN();
+  const double c = geometry.baseline_mm * geometry.pixels_per_mm;
+  const double g[2] = {dp / (c + dp), -geometry.camera_to_bed_mm * dp / ((c + dp) * (c + dp))};
+  double variance = level_sigma_mm * level_sigma_mm;
+  for (int i = 0; i < 2; ++i) {
+    for (int j = 0; j < 2; ++j) variance += g[i] * covariance[i][j] * g[j];
+  }
+  return std::sqrt(variance);
 }
 
 std::string PhantomFit::brief_report() const {

@@ -37,6 +37,21 @@ TEST_CASE("phantom calibration on the real staircase brings the levels within 0.
   CHECK(camera_to_bed > 60.0);  // a plausible geometry near the nominal 80 mm, not a degenerate fit
   CHECK(camera_to_bed < 100.0);
   CHECK(calibration["provenance"]["levels"].size() == 3);
+  // The uncertainty of a height at any level, growing where the three levels (up to 14.55 mm) are extrapolated.
+  double at_10 = 0.0, at_20 = 0.0;
+  for (const auto& row : calibration["provenance"]["height_uncertainty"]) {
+    if (row["height_mm"] == 10.0) {
+      CHECK(row["within_range"] == true);
+      at_10 = row["two_sigma_mm"].get<double>();
+    }
+    if (row["height_mm"] == 20.0) {
+      CHECK(row["within_range"] == false);
+      at_20 = row["two_sigma_mm"].get<double>();
+    }
+  }
+  CHECK(at_10 > 0.0);
+  CHECK(at_20 > 1.5 * at_10);
+  CHECK_THAT(output, Catch::Contains("beyond the calibrated levels: extrapolated"));
 
   REQUIRE(run_command(kLayerscan + " replay" + folders + " --calibration " + shell_quoted(work / "calibration.json") +
                           " --out " + shell_quoted(work / "replay"),

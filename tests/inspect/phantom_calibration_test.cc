@@ -1,6 +1,7 @@
 #include "layerscan/inspect/phantom_calibration.h"
 
 #include <catch2/catch.hpp>
+#include <cmath>
 #include <random>
 
 #include "layerscan/common/error.h"
@@ -38,6 +39,7 @@ TEST_CASE("Phantom fit recovers a known geometry from exact observations", "[pha
     CHECK(fit.geometry.baseline_mm == Approx(truth.baseline_mm).margin(1e-9));
     CHECK_FALSE(fit.residual_checked);
     CHECK_THAT(fit.brief_report(), Contains("not checked"));
+    CHECK(std::isnan(fit.height_sigma_mm(10.0)));  // two levels show no scatter: the uncertainty is not known
   }
   SECTION("all six of the study's heights") {
     const PhantomFit fit = fit_phantom(levels_from(truth, {2.35, 4.69, 9.63, 14.55, 20.10, 24.82}), options);
@@ -69,6 +71,14 @@ TEST_CASE("Phantom fit with noisy displacements stays close and reports the resi
         std::abs(fit.geometry.height_mm(truth.displacement_px(level.known_height_mm)) - level.known_height_mm));
   }
   CHECK(worst_height_error < 0.05);
+  // The stated uncertainty covers the true error within the levels' range, and grows beyond it.
+  for (const double height : {3.0, 12.0, 22.0}) {
+    const double error = std::abs(fit.geometry.height_mm(truth.displacement_px(height)) - height);
+    CHECK(error <= 3.0 * fit.height_sigma_mm(height));
+  }
+  CHECK(fit.covers_height(24.0));
+  CHECK_FALSE(fit.covers_height(40.0));
+  CHECK(fit.height_sigma_mm(40.0) > fit.height_sigma_mm(15.0));
 
   SECTION("the fit minimises the weighted height residual: nudging D or d only makes it worse") {
     const auto weighted_cost = [&](const ReverseGeometry& geometry) {

@@ -41,7 +41,18 @@ struct PhantomFit {
   bool residual_checked = false;  // false with two levels: the fit is exact, the residual is zero by construction
   int iterations = 0;
   bool converged = false;
+  // Uncertainty, with each level one observation (the cells of a level share its systematic error): the
+  // covariance of (D, d * k) from the levels' residuals, which only a third level can show; with two levels it is
+  // not determined and height_sigma_mm is NaN.
+  double covariance[2][2] = {{0, 0}, {0, 0}};
+  double level_sigma_mm = 0.0;  // residual standard deviation of one level (n - 2 degrees of freedom)
+  double min_known_height_mm = 0.0;
+  double max_known_height_mm = 0.0;
 
+  // One standard deviation of a height read with the fitted geometry (parameter uncertainty plus one level's
+  // scatter); it grows outside [min_known_height_mm, max_known_height_mm], where the fit extrapolates.
+  double height_sigma_mm(double height_mm) const;
+  bool covers_height(double height_mm) const { return height_mm >= 0.0 && height_mm <= max_known_height_mm + 0.5; }
   std::string brief_report() const;
 };
 
