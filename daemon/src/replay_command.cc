@@ -154,11 +154,13 @@ ModelCheck check_against_model(const inspect::ReplayResult& result, const inspec
   layer.scanned = true;
   layer.frames = static_cast<int>(result.pairing.count);
   const inspect::MeasuredSurface measured{{grid_map.origin_mm, grid_map.cell_mm}, grid_map.height_mm, {}};
-  // The cells along the part's vertical walls are not judged.
+  // The cells along the part's vertical walls are not judged, and along the scan (the frames step along X) those
+  // within a step of one either.
+  const int scan_band_cells = static_cast<int>(std::lround(options.profile.step_mm / grid_map.cell_mm));
   const inspect::ExpectedLayer expected = inspect::expected_from_heights(
       model.expected_heights(grid_map.origin_mm, grid_map.cell_mm, grid_map.height_mm.cols, grid_map.height_mm.rows,
                              top_mm + 1.0),
-      defect_options.min_depth_mm);
+      defect_options.min_depth_mm, scan_band_cells, BedAxis::kX);
   inspect::LayerInspectorOptions inspector_options;
   inspector_options.defects = defect_options;
   inspect::LayerInspector(inspector_options).inspect(measured, expected, layer);
@@ -168,7 +170,9 @@ ModelCheck check_against_model(const inspect::ReplayResult& result, const inspec
     std::ostringstream cell;
     cell << cell_mm;
     note += cell.str();
-    note += " mm cell there mixes the top and what lies below)";
+    note += " mm cell there mixes the top and what lies below";
+    if (scan_band_cells > 0) note += "; along the scan, a wall is placed only to within a step";
+    note += ")";
     layer.notes.push_back(note);
   }
   for (const auto& warning : result.warnings) layer.notes.push_back(warning);

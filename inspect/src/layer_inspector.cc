@@ -22,10 +22,16 @@ cv::Mat1b wall_cells(const cv::Mat1f& expected_mm, double step_mm) {
   return (highest - lowest) > step_mm;
 }
 
-ExpectedLayer expected_from_heights(const cv::Mat1f& expected_mm, double wall_step_mm) {
+ExpectedLayer expected_from_heights(const cv::Mat1f& expected_mm, double wall_step_mm, int scan_band_cells,
+                                    BedAxis scan_axis) {
   ExpectedLayer expected;
   expected.expected_mm = expected_mm;
   expected.not_judged = wall_cells(expected_mm, wall_step_mm);
+  if (scan_band_cells > 0) {
+    const int span = 2 * scan_band_cells + 1;
+    const cv::Size along = scan_axis == BedAxis::kX ? cv::Size(span, 1) : cv::Size(1, span);
+    cv::dilate(expected.not_judged, expected.not_judged, cv::getStructuringElement(cv::MORPH_RECT, along));
+  }
   return expected;
 }
 

@@ -270,3 +270,67 @@ TEST_CASE("replay --model that fails writes nothing, whatever stage fails", "[cl
     CHECK_FALSE(std::filesystem::exists(work / "out" / file));
   }
 }
+
+namespace {
+
+// The shared real staircase replayed against tests/data/stairs.stl (its treads from the scan's footprint, its
+// heights the caliper's); the report, or an empty object when the shared data is absent.
+nlohmann::json replay_real_stairs(const std::filesystem::path& model, const std::filesystem::path& out,
+                                  const std::string& extra = "") {
+  const auto shared = layerscan::testing::shared_data_dir();
+  if (shared.empty()) return {};
+  const auto scans = shared / "scans" / "seed-report-0508";
+  std::string output;
+  REQUIRE(run_command(kLayerscan + " replay --reference " + shell_quoted(scans / "05.08.24.Reference_Scan") +
+                          " --scan " + shell_quoted(scans / "1mmscan_stairs") + " --config " + LAYERSCAN_SOURCE_DIR +
+                          "/configs/seed-report.json --model " + shell_quoted(model) + " --out " + shell_quoted(out) +
+                          extra,
+                      output) == 0);
+  INFO(output);
+  return nlohmann::json::parse(layerscan::read_file(out / "report.json"));
+}
+
+const std::filesystem::path kStairsStl = std::filesystem::path(LAYERSCAN_SOURCE_DIR) / "tests" / "data" / "stairs.stl";
+
+}  // namespace
+
+TEST_CASE("replay --model: the real staircase against its model has no defect", "[cli][replay][model][real]") {
+  TempFolder work;
+  const nlohmann::json report = replay_real_stairs(kStairsStl, work / "replay");
+  if (report.empty()) {
+    WARN("skipped: ../shared/data is absent, the real staircase was not replayed against its model");
+    return;
+  }
+  INFO(report.dump(1));
+  CHECK(report["model"]["placement_source"] == "registered to the scan");
+  REQUIRE(report["layers"].size() == 1);
+  const auto& layer = report["layers"][0];
+  CHECK(layer["defects"].empty());
+  CHECK(report["defect_count"] == 0);
+  // The printed tops read their real texture (pillowing, bead ridges), within a few hundredths of the model.
+  CHECK(std::abs(layer["surface_median_deviation_mm"].get<double>()) < 0.06);
+  CHECK(layer["coverage"].get<double>() > 0.9);
+}
+
+TEST_CASE("replay --model: the real staircase against a model with its middle tread 1 mm higher shows it missing",
+          "[cli][replay][model][real]") {
+  TempFolder work;
+  std::string text = layerscan::read_file(kStairsStl);
+  for (std::size_t at = text.find(" 9.63"); at != std::string::npos; at = text.find(" 9.63", at + 1)) {
+    text.replace(at, 5, " 10.63");
+  }
+  layerscan::write_file_atomically(work / "taller.stl", text);
+  const nlohmann::json report = replay_real_stairs(work / "taller.stl", work / "replay", " --placement 31.15,-3.20");
+  if (report.empty()) {
+    WARN("skipped: ../shared/data is absent, the real staircase was not replayed against a wrong model");
+    return;
+  }
+  bool middle_missing = false;
+  for (const auto& defect : report["layers"][0]["defects"]) {
+    const double x = defect["centroid_mm"][0].get<double>();
+    if (defect["type"] == "missing_material" && x > 24.0 && x < 38.5 && defect["area_mm2"].get<double>() > 100.0)
+      middle_missing = true;
+  }
+  INFO(report["layers"][0]["defects"].dump(1));
+  CHECK(middle_missing);
+}

@@ -103,6 +103,20 @@ TEST_CASE("wall cells are those a vertical wall runs through", "[layer_inspector
   CHECK(cv::countNonZero(walls) == 102 * 102 - 98 * 98);
 }
 
+TEST_CASE("along the scan axis the cells within a step of a wall are not judged either", "[layer_inspector]") {
+  const ExpectedLayer along_x = expected_from_heights(block(5.0), 0.4, 1, BedAxis::kX);
+  CHECK(along_x.not_judged(100, 48) == 255);  // one more cell each side of the walls across X
+  CHECK(along_x.not_judged(100, 51) == 255);
+  CHECK(along_x.not_judged(100, 52) == 0);
+  CHECK(along_x.not_judged(48, 100) == 0);  // the walls across Y keep their ring of one cell
+  CHECK(along_x.not_judged(49, 100) == 255);
+  // The ring, widened by one cell on both sides of each wall across X and at the corners along X.
+  CHECK(cv::countNonZero(along_x.not_judged) == 104 * 102 - 96 * 98);
+  const ExpectedLayer along_y = expected_from_heights(block(5.0), 0.4, 1, BedAxis::kY);
+  CHECK(along_y.not_judged(48, 100) == 255);
+  CHECK(along_y.not_judged(100, 48) == 0);
+}
+
 TEST_CASE("the layer inspector records the layer: maps, comparison, what is not judged", "[layer_inspector]") {
   LayerInspectorOptions options;
   LayerInspector inspector(options);

@@ -18,6 +18,7 @@
 #include <string>
 #include <vector>
 
+#include "layerscan/common/bed_axis.h"
 #include "layerscan/common/scan_layer.h"
 #include "layerscan/inspect/deviation.h"
 #include "layerscan/inspect/grid.h"
@@ -68,8 +69,12 @@ cv::Mat1b wall_cells(const cv::Mat1f& expected_mm, double step_mm);
 
 // A finished part's expected surface from the heights the model gives on the scan's grid (Model::expected_heights):
 // the cells along its vertical walls (wall_cells at wall_step_mm) are not judged; the footprint is where it is above
-// the bed.
-ExpectedLayer expected_from_heights(const cv::Mat1f& expected_mm, double wall_step_mm);
+// the bed. Along the scan axis (grid columns for X, rows for Y) a wall is placed only to within a scan step (the
+// sheet climbs a wall face over the steps that straddle it, and a printed edge is rounded): `scan_band_cells` more
+// cells on each side of a wall are left out along that axis (the real staircase's step edges read between the
+// levels up to 0.9 mm past the model's wall on 1 mm cells).
+ExpectedLayer expected_from_heights(const cv::Mat1f& expected_mm, double wall_step_mm, int scan_band_cells = 0,
+                                    BedAxis scan_axis = BedAxis::kX);
 
 // The same defect seen on consecutive scans (same type, centroid within DefectTracker's radius) as one entry.
 struct DefectTrack {
