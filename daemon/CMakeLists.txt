@@ -27,6 +27,7 @@ set(daemon_sources
   src/scan_setup.cc
   src/serve_command.cc
   src/service.cc
+  src/service_calibration.cc
   src/service_events.cc
   src/service_http.cc
   src/stop_signals.cc

@@ -19,6 +19,7 @@
 #include "layerscan/daemon/job_setup.h"
 #include "layerscan/daemon/print_job.h"
 #include "layerscan/daemon/progress_bar.h"
+#include "layerscan/gcode/parser.h"
 #include "layerscan/inspect/calibration_file.h"
 #include "layerscan/inspect/in_situ.h"
 #include "layerscan/inspect/z_step_calibration.h"
@@ -35,11 +36,8 @@ struct ZStepArguments {
   long long baud = 0;
   std::string config;
   std::string camera;
-  std::string at;        // "X,Y" of the nozzle; default: the bed's centre less the camera offset
-  double from_mm = 2.0;  // lowest nozzle Z
-  double to_mm = 27.0;   // highest nozzle Z
-  int levels = 11;       // nozzle heights from to_mm down to from_mm
-  int positions = 6;     // head positions along the scan axis at each height, 1 mm apart
+  std::string at;  // "X,Y" of the nozzle; default: the bed's centre less the camera offset
+  ZStepPlan plan;
   std::string out;
   bool json = false;
   bool no_home = false;
@@ -59,20 +57,10 @@ Eigen::Vector2d parse_point(const std::string& text) {
   return {x, y};
 }
 
-void check_arguments(const ZStepArguments& arguments, double max_z_mm) {
+void check_arguments(const ZStepArguments& arguments) {
   if (arguments.virtual_printer == !arguments.port.empty()) {
     throw ConfigError("calibrate z-steps: give either --port DEVICE or --virtual");
   }
-  if (!(arguments.from_mm >= 0.5)) throw ConfigError("--from: the lowest nozzle Z must be >= 0.5 mm above the bed");
-  if (!(arguments.to_mm >= arguments.from_mm + 2.0)) {
-    throw ConfigError("--to: the highest nozzle Z must be at least 2 mm above --from");
-  }
-  if (arguments.to_mm > max_z_mm) {
-    throw ConfigError("--to " + std::to_string(arguments.to_mm) + ": above the machine's max_z_mm " +
-                      std::to_string(max_z_mm));
-  }
-  if (arguments.levels < 3 || arguments.levels > 200) throw ConfigError("--levels: expected 3..200");
-  if (arguments.positions < 1 || arguments.positions > 50) throw ConfigError("--positions: expected 1..50");
 }
 
 // The printer and its camera, virtual or real.
@@ -115,36 +103,35 @@ std::string move_to(const Eigen::Vector3d& nozzle, double feedrate_mm_s) {
 }
 
 // Every level from the highest down, every head position along the scan axis: one frame each, placed by M114.
-std::vector<inspect::ZStepFrame> capture_levels(const ZStepArguments& arguments, const PrintJobSettings& settings,
-                                                Rig& rig, const inspect::InSituScanner& scanner,
-                                                const Eigen::Vector2d& centre) {
+std::vector<inspect::ZStepFrame> capture_levels(const ZStepPlan& z_steps, const PrintJobSettings& settings,
+                                                printer::SerialPort& link, printer::Camera& camera,
+                                                const inspect::InSituScanner& scanner, const Eigen::Vector2d& centre,
+                                                const std::function<void(std::size_t, std::size_t)>& progress) {
   const gcode::ScanPlanOptions& plan = settings.injection.plan;
-  printer::MarlinClient client(rig.link(), settings.client);
+  printer::MarlinClient client(link, settings.client);
   client.connect();
-  if (!arguments.no_home) client.wait_for(client.enqueue("G28"));
+  if (z_steps.home) client.wait_for(client.enqueue("G28"));
   client.wait_for(client.enqueue("G90"));
   const int axis = index_of(plan.scan_axis);
   const double feedrate = std::min(plan.z_feedrate_mm_s, plan.travel_feedrate_mm_s);
   std::vector<inspect::ZStepFrame> frames;
-  ProgressBar progress("z-steps");
-  const int total = arguments.levels * arguments.positions;
-  for (int level = 0; level < arguments.levels; ++level) {
+  const std::size_t total = static_cast<std::size_t>(z_steps.levels * z_steps.positions);
+  for (int level = 0; level < z_steps.levels; ++level) {
     const double z =
-        arguments.to_mm - (arguments.to_mm - arguments.from_mm) * level / static_cast<double>(arguments.levels - 1);
-    for (int position = 0; position < arguments.positions; ++position) {
+        z_steps.to_mm - (z_steps.to_mm - z_steps.from_mm) * level / static_cast<double>(z_steps.levels - 1);
+    for (int position = 0; position < z_steps.positions; ++position) {
       Eigen::Vector3d nozzle(centre.x(), centre.y(), z);
-      nozzle(axis) += position - 0.5 * (arguments.positions - 1);
+      nozzle(axis) += position - 0.5 * (z_steps.positions - 1);
       client.wait_for(client.enqueue(move_to(nozzle, feedrate)));
       const printer::PositionReport at = client.synchronize_motion();
       inspect::ZStepFrame frame;
       frame.nozzle_mm = Eigen::Vector3d(at.x_mm, at.y_mm, at.z_mm);
-      frame.line_px = inspect::line_pixels(rig.frames().capture().image, scanner);
+      frame.line_px = inspect::line_pixels(camera.capture().image, scanner);
       frames.push_back(std::move(frame));
-      progress.update(static_cast<std::size_t>(frames.size()), static_cast<std::size_t>(total));
+      if (progress) progress(frames.size(), total);
     }
   }
-  progress.finish();
-  client.wait_for(client.enqueue(move_to(Eigen::Vector3d(centre.x(), centre.y(), arguments.to_mm), feedrate)));
+  client.wait_for(client.enqueue(move_to(Eigen::Vector3d(centre.x(), centre.y(), z_steps.to_mm), feedrate)));
   client.wait_until_idle();
   return frames;
 }
@@ -192,47 +179,88 @@ void print_result(const inspect::ZStepFit& fit, const nlohmann::json& stated) {
 }
 
 void run_z_steps(const ZStepArguments& arguments) {
+  check_arguments(arguments);
   std::string config = arguments.config;
   if (config.empty() && arguments.virtual_printer) config = shipped_profile_path();
   if (config.empty()) throw ConfigError("calibrate z-steps: --config PROFILE is required with a real printer");
   const ConfigNode profile = load_config(config);
   check_and_log_profile(profile);
   PrintJobSettings settings = PrintJobSettings::from_config(profile);
-  check_arguments(arguments, settings.machine.max_z_mm);
-  const gcode::ScanPlanOptions& plan = settings.injection.plan;
+  ZStepPlan plan = arguments.plan;
+  plan.home = !arguments.no_home;
+  if (!arguments.at.empty()) plan.at_mm = parse_point(arguments.at);
+  check_z_step_plan(plan, settings.machine.max_z_mm);
+  Rig rig = open_rig(arguments, profile, settings);
+  ProgressBar progress("z-steps");
+  const ZStepRun run =
+      run_z_step_calibration(rig.link(), rig.frames(), settings, plan,
+                             [&](std::size_t done, std::size_t total) { progress.update(done, total); });
+  progress.finish();
+  if (!arguments.out.empty()) inspect::save_calibration(arguments.out, run.calibration);
+  if (arguments.json) {
+    std::cout << inspect::calibration_to_json(run.calibration).dump(2) << "\n";
+  } else {
+    print_result(run.fit, run.calibration.provenance["height_uncertainty"]);
+    if (!arguments.out.empty()) std::printf("calibration written to %s\n", arguments.out.c_str());
+  }
+}
+
+}  // namespace
+
+void check_z_step_plan(const ZStepPlan& plan, double max_z_mm) {
+  const auto fail = [](const std::string& what) { throw ConfigError("z-step calibration: " + what); };
+  if (!(plan.from_mm >= 0.5)) fail("the lowest nozzle Z (from) must be at least 0.5 mm above the bed");
+  if (!(plan.to_mm >= plan.from_mm + 2.0)) {
+    fail("the highest nozzle Z (to, " + gcode::format_fixed(plan.to_mm, 2) +
+         " mm) must be at least 2 mm above the lowest (from, " + gcode::format_fixed(plan.from_mm, 2) + " mm)");
+  }
+  if (plan.to_mm > max_z_mm) {
+    fail("the highest nozzle Z (to, " + gcode::format_fixed(plan.to_mm, 2) + " mm) is above the machine's max_z_mm " +
+         gcode::format_fixed(max_z_mm, 2));
+  }
+  if (plan.levels < 3 || plan.levels > 200) fail("levels must be within 3..200, got " + std::to_string(plan.levels));
+  if (plan.positions < 1 || plan.positions > 50) {
+    fail("positions must be within 1..50, got " + std::to_string(plan.positions));
+  }
+}
+
+ZStepRun run_z_step_calibration(printer::SerialPort& link, printer::Camera& camera, const PrintJobSettings& settings,
+                                const ZStepPlan& plan, const std::function<void(std::size_t, std::size_t)>& progress) {
+  check_z_step_plan(plan, settings.machine.max_z_mm);
+  const gcode::ScanPlanOptions& scan = settings.injection.plan;
   const gcode::MachineProfile& machine = settings.machine;
   const Eigen::Vector2d bed_centre(0.5 * (machine.bed_min_mm[0] + machine.bed_max_mm[0]),
                                    0.5 * (machine.bed_min_mm[1] + machine.bed_max_mm[1]));
   const Eigen::Vector2d centre =
-      arguments.at.empty()
-          ? Eigen::Vector2d(bed_centre - Eigen::Vector2d(plan.camera_offset_mm[0], plan.camera_offset_mm[1]))
-          : parse_point(arguments.at);
-  const inspect::InSituScanner scanner = inspect::InSituScanner::from_profile(settings.scanner);
+      plan.at_mm ? *plan.at_mm
+                 : Eigen::Vector2d(bed_centre - Eigen::Vector2d(scan.camera_offset_mm[0], scan.camera_offset_mm[1]));
+  inspect::InSituScanner scanner = inspect::InSituScanner::from_profile(settings.scanner);
   spdlog::info(
       "z-step calibration: nozzle at ({:.1f}, {:.1f}), {} heights from {:.2f} to {:.2f} mm, {} positions "
       "each; the bed under the camera must be bare",
-      centre.x(), centre.y(), arguments.levels, arguments.to_mm, arguments.from_mm, arguments.positions);
-  Rig rig = open_rig(arguments, profile, settings);
-  const std::vector<inspect::ZStepFrame> frames = capture_levels(arguments, settings, rig, scanner, centre);
+      centre.x(), centre.y(), plan.levels, plan.to_mm, plan.from_mm, plan.positions);
+  const std::vector<inspect::ZStepFrame> frames =
+      capture_levels(plan, settings, link, camera, scanner, centre, progress);
 
   inspect::ZStepFitOptions options;
   options.camera = scanner.triangulator.camera;
   options.mount = scanner.mount;
-  options.camera_offset_mm = Eigen::Vector2d(plan.camera_offset_mm[0], plan.camera_offset_mm[1]);
-  options.scan_axis = plan.scan_axis;
+  options.camera_offset_mm = Eigen::Vector2d(scan.camera_offset_mm[0], scan.camera_offset_mm[1]);
+  options.scan_axis = scan.scan_axis;
   options.start_plane = scanner.triangulator.plane;
-  options.start_camera_above_nozzle_mm = plan.camera_above_nozzle_mm;
-  const inspect::ZStepFit fit = inspect::fit_z_steps(frames, options);
-  const nlohmann::json stated = uncertainty_json(fit, options.camera);
+  options.start_camera_above_nozzle_mm = scan.camera_above_nozzle_mm;
+  ZStepRun run{inspect::fit_z_steps(frames, options), {}};
+  const inspect::ZStepFit& fit = run.fit;
+  if (!fit.converged) spdlog::warn("z-step calibration: the fit did not converge; check the frames");
 
-  inspect::Calibration calibration;
+  inspect::Calibration& calibration = run.calibration;
   calibration.camera = options.camera;
   calibration.laser_plane = fit.plane;
   calibration.camera_above_nozzle_mm = fit.camera_above_nozzle_mm;
   calibration.provenance = {{"tool", "layerscan calibrate z-steps"},
                             {"created", local_time()},
                             {"printer", settings.printer_name},
-                            {"profile", config},
+                            {"profile", settings.profile_name},
                             {"nozzle_xy_mm", {centre.x(), centre.y()}},
                             {"camera_depth_range_mm", {fit.min_depth_mm, fit.max_depth_mm}},
                             {"camera_above_nozzle_sigma_mm", fit.camera_above_nozzle_sigma_mm},
@@ -243,18 +271,9 @@ void run_z_steps(const ZStepArguments& arguments) {
                             {"rows_rejected", fit.rows_rejected},
                             {"converged", fit.converged},
                             {"levels", levels_json(fit)},
-                            {"height_uncertainty", stated}};
-  if (!arguments.out.empty()) inspect::save_calibration(arguments.out, calibration);
-  if (arguments.json) {
-    std::cout << inspect::calibration_to_json(calibration).dump(2) << "\n";
-  } else {
-    print_result(fit, stated);
-    if (!arguments.out.empty()) std::printf("calibration written to %s\n", arguments.out.c_str());
-  }
-  if (!fit.converged) spdlog::warn("z-step calibration: the fit did not converge; check the frames");
+                            {"height_uncertainty", uncertainty_json(fit, options.camera)}};
+  return run;
 }
-
-}  // namespace
 
 void add_calibrate_z_steps_subcommand(CLI::App& calibrate) {
   auto arguments = std::make_shared<ZStepArguments>();
@@ -267,10 +286,11 @@ void add_calibrate_z_steps_subcommand(CLI::App& calibrate) {
                       "Printer and scanner profile (default with --virtual: configs/ender3-virtual.json)");
   command->add_option("--camera", arguments->camera, "Camera (overrides the profile's camera.source)");
   command->add_option("--at", arguments->at, "Nozzle X,Y to calibrate at (default: the camera over the bed's centre)");
-  command->add_option("--from", arguments->from_mm, "Lowest nozzle Z in mm")->capture_default_str();
-  command->add_option("--to", arguments->to_mm, "Highest nozzle Z in mm")->capture_default_str();
-  command->add_option("--levels", arguments->levels, "Nozzle heights between them")->capture_default_str();
-  command->add_option("--positions", arguments->positions, "Head positions 1 mm apart along the scan axis per height")
+  command->add_option("--from", arguments->plan.from_mm, "Lowest nozzle Z in mm")->capture_default_str();
+  command->add_option("--to", arguments->plan.to_mm, "Highest nozzle Z in mm")->capture_default_str();
+  command->add_option("--levels", arguments->plan.levels, "Nozzle heights between them")->capture_default_str();
+  command
+      ->add_option("--positions", arguments->plan.positions, "Head positions 1 mm apart along the scan axis per height")
       ->capture_default_str();
   command->add_flag("--no-home", arguments->no_home, "Do not send G28 first (the printer is homed)");
   command->add_option("--speedup", arguments->speedup, "Virtual printer: simulated seconds per real second");

@@ -119,7 +119,8 @@ Service::Impl::Impl(ServiceOptions service_options, ConfigNode printer_profile, 
     : options(std::move(service_options)),
       profile(std::move(printer_profile)),
       printer(std::move(access)),
-      bus(options.events) {}
+      bus(options.events),
+      calibration_file(options.calibration_file) {}
 
 Service::Impl::~Impl() {
   if (data_lock >= 0) ::close(data_lock);  // releases the flock, also when the constructor failed later
@@ -226,7 +227,7 @@ fs::path Service::Impl::resolve_model(const std::string& gcode_name, const std::
   return {};
 }
 
-bool Service::Impl::busy() const { return starting || (job && job->running); }
+bool Service::Impl::busy() const { return starting || calibrating || (job && job->running); }
 
 // A job's files, checked before anything is claimed.
 struct Service::Impl::StartFiles {
@@ -282,7 +283,12 @@ PrintJobSettings Service::Impl::job_settings(const StartRequest& request, const 
   PrintJobSettings settings = PrintJobSettings::from_config(profile);
   settings.gcode_file = files.gcode;
   settings.model_file = files.model;
-  if (!options.calibration_file.empty()) settings.use_calibration(options.calibration_file);
+  std::string calibration;
+  {
+    std::lock_guard lock(mutex);
+    calibration = calibration_file;
+  }
+  if (!calibration.empty()) settings.use_calibration(calibration);
   try {
     apply_scan_schedule(request.scan.empty() ? options.default_scan : request.scan, settings.injection.plan.schedule,
                         "scan");
@@ -743,7 +749,15 @@ nlohmann::json Service::Impl::history_json() const {
 }
 
 nlohmann::json Service::Impl::calibration_json() const {
-  const PrintJobSettings settings = PrintJobSettings::from_config(profile);
+  std::string active;
+  nlohmann::json last_z_steps;
+  {
+    std::lock_guard lock(mutex);
+    active = calibration_file;
+    last_z_steps = z_steps;
+  }
+  PrintJobSettings settings = PrintJobSettings::from_config(profile);
+  if (!active.empty()) settings.use_calibration(active);
   const inspect::ScannerProfile& scanner = settings.scanner;
   const gcode::ScanPlanOptions& plan = settings.injection.plan;
   return {
@@ -768,6 +782,8 @@ nlohmann::json Service::Impl::calibration_json() const {
         {"camera_above_nozzle_mm", plan.camera_above_nozzle_mm},
         {"clearance_mm", plan.clearance_mm}}},
       {"cell_mm", settings.cell_mm},
+      {"calibration_file", active.empty() ? nlohmann::json() : nlohmann::json(active)},
+      {"z_steps", last_z_steps},
   };
 }
 

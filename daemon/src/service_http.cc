@@ -350,6 +350,7 @@ void Service::Impl::add_layerscan_routes() {
             [this](const Request&, Response& response) { reply(response, 200, state_json()); });
   add_route("GET", "/api/layerscan/calibration",
             [this](const Request&, Response& response) { reply(response, 200, calibration_json()); });
+  add_route("POST", "/api/layerscan/calibration/z-steps", bind(&Impl::post_z_steps));
   add_route("GET", "/api/layerscan/jobs",
             [this](const Request&, Response& response) { reply(response, 200, history_json()); });
   add_route("POST", "/api/layerscan/jobs", bind(&Impl::post_layerscan_job));
@@ -663,6 +664,25 @@ void Service::Impl::post_layerscan_job(const Request& request, Response& respons
   const nlohmann::json job_state = start_job(start);
   response.set_header("Location", "/api/layerscan/jobs/" + job_state["id"].get<std::string>());
   reply(response, 201, job_state);
+}
+
+// {"from_mm", "to_mm", "levels", "positions", "at_mm": [x, y], "home"}, each optional (calibrate z-steps' defaults).
+void Service::Impl::post_z_steps(const Request& request, Response& response) {
+  const nlohmann::json body = request.body.empty() ? nlohmann::json::object() : json_body(request);
+  ZStepPlan plan;
+  if (body.contains("from_mm")) plan.from_mm = number_field(body, "from_mm");
+  if (body.contains("to_mm")) plan.to_mm = number_field(body, "to_mm");
+  if (body.contains("levels")) plan.levels = int_field(body, "levels");
+  if (body.contains("positions")) plan.positions = int_field(body, "positions");
+  if (body.contains("home")) plan.home = json_flag(body, "home");
+  if (body.contains("at_mm")) {
+    const nlohmann::json& at = body["at_mm"];
+    if (!at.is_array() || at.size() != 2 || !at[0].is_number() || !at[1].is_number()) {
+      throw HttpError(400, "\"at_mm\" must be [x, y] in mm");
+    }
+    plan.at_mm = Eigen::Vector2d(at[0].get<double>(), at[1].get<double>());
+  }
+  reply(response, 202, start_z_steps(plan));
 }
 
 void Service::Impl::get_layerscan_job(const Request& request, Response& response) {

@@ -8,6 +8,7 @@
 #include <thread>
 #include <type_traits>
 
+#include "layerscan/daemon/calibrate_z_steps.h"
 #include "layerscan/daemon/http_access.h"
 #include "layerscan/daemon/print_job.h"
 #include "layerscan/daemon/service.h"
@@ -87,6 +88,10 @@ struct Service::Impl {
   // A host-driven job: its rendezvous with the HTTP threads and its scan blocks.
   std::shared_ptr<HostChannel> host_channel;
   std::shared_ptr<const std::vector<HostScanBlock>> host_blocks;
+  // On-demand calibration (service_calibration.cc): a z-step run holds the printer like a job (busy()).
+  bool calibrating = false;
+  std::string calibration_file;      // every new job's triangulation: --calibration, then the latest z-step run
+  nlohmann::json z_steps = nullptr;  // the latest z-step run: state, file or message, levels, uncertainty
 
   Impl(ServiceOptions service_options, ConfigNode printer_profile, PrinterAccess access);
   ~Impl();
@@ -138,6 +143,10 @@ struct Service::Impl {
   nlohmann::json job_json_locked() const;
   nlohmann::json history_json() const;
   nlohmann::json calibration_json() const;
+  // service_calibration.cc: claims the printer and runs `calibrate z-steps` on the job thread; its file becomes
+  // every later job's calibration. HttpError 409 when busy or without a printer, 400 for a bad plan.
+  nlohmann::json start_z_steps(const ZStepPlan& plan);
+  void run_z_steps(ZStepPlan plan, std::filesystem::path file);
   nlohmann::json files_json(const std::string& base_url) const;
   nlohmann::json file_json(const std::string& name, const std::string& base_url) const;
   std::string octoprint_state_locked() const;  // "Operational", "Printing", "Pausing", "Paused", "Cancelling"
@@ -196,6 +205,7 @@ struct Service::Impl {
   void post_connection_command(const httplib::Request& request, httplib::Response& response);
   // layerscan's own API.
   void post_layerscan_job(const httplib::Request& request, httplib::Response& response);
+  void post_z_steps(const httplib::Request& request, httplib::Response& response);
   void get_layerscan_job(const httplib::Request& request, httplib::Response& response);
   void get_job_folder_file(const httplib::Request& request, httplib::Response& response);
   void get_events(const httplib::Request& request, httplib::Response& response);

@@ -5,15 +5,21 @@
 #include <algorithm>
 #include <nlohmann/json.hpp>
 
+#include <thread>
+
 #include "layerscan/common/atomic_file.h"
 #include "layerscan/common/config.h"
+#include "layerscan/daemon/service.h"
 #include "layerscan/gcode/scan_plan.h"
 #include "layerscan/inspect/calibration_file.h"
 #include "layerscan/inspect/in_situ.h"
 #include "layerscan/inspect/scanner_profile.h"
 #include "layerscan/sim/laser_scene.h"
+#include "layerscan/sim/virtual_rig.h"
 #include "layerscan/sim/virtual_scanner.h"
 #include "temp_folder.h"
+// After Eigen: <resolv.h>, which httplib includes, defines _res, an Eigen parameter name.
+#include <httplib.h>
 
 using layerscan::testing::run_command;
 using layerscan::testing::shell_quoted;
@@ -184,5 +190,119 @@ TEST_CASE("print and serve refuse a calibration file without a triangulation, na
                     output) != 0);
   CHECK_THAT(output, Catch::Contains("empty.json: neither laser_plane nor reverse_geometry"));
   CHECK(run_command(kLayerscan + " calibrate z-steps --virtual --from 5 --to 6", output) != 0);
-  CHECK_THAT(output, Catch::Contains("--to: the highest nozzle Z must be at least 2 mm above --from"));
+  CHECK_THAT(output, Catch::Contains("the highest nozzle Z must be at least 2 mm above"));
+}
+
+namespace {
+
+// The service on the mis-built virtual head: a fresh virtual printer for every session, as `serve --virtual`.
+class VirtualSession : public layerscan::daemon::PrinterSession {
+ public:
+  VirtualSession(const layerscan::ConfigNode& profile, const sim::VirtualRigOptions& options)
+      : rig_(profile, options) {}
+  layerscan::printer::SerialPort& port() override { return rig_.port(); }
+  layerscan::printer::Camera& camera() override { return rig_.camera(); }
+  std::string describe() const override { return rig_.describe(); }
+
+ private:
+  sim::VirtualRig rig_;
+};
+
+nlohmann::json get_json(httplib::Client& http, const std::string& path) {
+  const auto result = http.Get(path.c_str());
+  REQUIRE(result);
+  REQUIRE(result->status == 200);
+  return nlohmann::json::parse(result->body);
+}
+
+}  // namespace
+
+TEST_CASE("serve runs a z-step calibration on demand, and the next job measures with it", "[serve][zsteps][virtual]") {
+  using namespace layerscan::daemon;
+  TempFolder work;
+  const auto profile_path =
+      profile_with_head(work, {{"baseline_mm", 36.2}, {"laser_angle_deg", 64.2}, {"camera_above_nozzle_mm", 76.3}});
+  const layerscan::ConfigNode profile = layerscan::load_config(profile_path);
+  ServiceOptions options;
+  options.data_folder = work / "data";
+  options.http_port = 0;
+  options.api_key = "zsteps-test-key-01";
+  options.web_folder = std::filesystem::path(kSource) / "daemon/web";
+  PrinterAccess access;
+  access.open = [&profile]() -> std::unique_ptr<PrinterSession> {
+    sim::VirtualRigOptions rig;
+    rig.speedup = 400.0;
+    return std::make_unique<VirtualSession>(profile, rig);
+  };
+  access.description = "virtual printer (mis-built head)";
+  access.is_virtual = true;
+  access.long_link_timeouts = true;
+  Service service(options, profile, access);
+  std::atomic<bool> stop{false};
+  std::thread serving([&] { service.run(stop); });
+  struct Stop {
+    std::atomic<bool>& stop;
+    std::thread& serving;
+    ~Stop() {
+      stop = true;
+      serving.join();
+    }
+  } stopper{stop, serving};
+  httplib::Client http("127.0.0.1", service.port());
+  http.set_read_timeout(std::chrono::seconds(30));
+  const httplib::Headers key{{"X-Api-Key", options.api_key}};
+
+  // A plan the printer cannot run is refused before anything moves.
+  const auto bad =
+      http.Post("/api/layerscan/calibration/z-steps", key, R"({"from_mm": 5, "to_mm": 6})", "application/json");
+  REQUIRE(bad);
+  CHECK(bad->status == 400);
+  CHECK_THAT(bad->body, Catch::Contains("at least 2 mm above the lowest"));
+
+  const auto started = http.Post("/api/layerscan/calibration/z-steps", key,
+                                 R"({"from_mm": 2, "to_mm": 17, "levels": 6})", "application/json");
+  REQUIRE(started);
+  REQUIRE(started->status == 202);
+  nlohmann::json calibration;
+  for (int i = 0; i < 600; ++i) {
+    calibration = get_json(http, "/api/layerscan/calibration");
+    if (calibration["z_steps"]["state"] != "running") break;
+    std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  }
+  INFO(calibration.dump(1));
+  REQUIRE(calibration["z_steps"]["state"] == "done");
+  for (const auto& level : calibration["z_steps"]["levels"]) {
+    CHECK(level["fitted_height_mm"].get<double>() == Approx(level["known_height_mm"].get<double>()).margin(0.03));
+  }
+  const std::string file = calibration["z_steps"]["file"].get<std::string>();
+  CHECK(std::filesystem::is_regular_file(file));
+  CHECK(calibration["calibration_file"] == file);
+  CHECK(calibration["scan"]["camera_above_nozzle_mm"].get<double>() == Approx(76.3).margin(0.1));
+
+  // The next print uses it: on this head the profile's geometry reads the demo's layers millimetres off.
+  std::filesystem::create_directories(work / "data" / "uploads");
+  std::filesystem::copy_file(std::filesystem::path(kSource) / "daemon/demo/demo_step.gcode",
+                             work / "data" / "uploads" / "demo_step.gcode");
+  const auto job =
+      http.Post("/api/layerscan/jobs", key, R"({"file": "demo_step.gcode", "scan": "4"})", "application/json");
+  REQUIRE(job);
+  REQUIRE(job->status == 201);
+  const std::string id = nlohmann::json::parse(job->body)["id"].get<std::string>();
+  nlohmann::json report;
+  for (int i = 0; i < 1200; ++i) {
+    const auto result = http.Get(("/api/layerscan/jobs/" + id).c_str());
+    if (result && result->status == 200) {
+      report = nlohmann::json::parse(result->body);
+      const std::string state = report.value("state", "");
+      if (state == "finished" || state == "stopped" || state == "failed") break;
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  }
+  INFO(report.dump(1).substr(0, 3000));
+  REQUIRE(report.contains("layers_scanned"));
+  CHECK(report["state"] == "finished");
+  CHECK(report["defect_count"] == 0);
+  for (const auto& layer : report["layers"]) {
+    if (layer["scanned"].get<bool>()) CHECK(std::abs(layer["median_deviation_mm"].get<double>()) < 0.02);
+  }
 }
