@@ -72,6 +72,7 @@ function renderState(state) {
   $('pause').disabled = !(job && job.running);
   $('cancel').disabled = !(job && job.running);
   $('start').disabled = printer.busy;
+  $('calibrate').disabled = printer.busy;
   if (!job) return;
   $('job-file').textContent = job.file + (job.model ? ' (model ' + job.model + ')' : '');
   $('job-state').textContent = job.state;
@@ -220,6 +221,26 @@ async function loadFiles() {
   }
 }
 
+// The calibration in force and the latest z-step run (GET /api/layerscan/calibration, "calibration" events).
+function renderZSteps(run) {
+  if (!run) return;
+  $('calibration-state').textContent = run.state;
+  const running = run.state === 'running';
+  $('calibration-progress').hidden = !running;
+  if (running && run.frames_total) $('calibration-progress').value = (100 * run.frames) / run.frames_total;
+  if (!running) $('calibration-summary').textContent = run.summary || run.message || '';
+}
+
+async function loadCalibration() {
+  try {
+    const calibration = await api('GET', '/api/layerscan/calibration');
+    $('calibration-file').textContent = calibration.calibration_file || "the profile's geometry";
+    renderZSteps(calibration.z_steps);
+  } catch (error) {
+    showError('calibration: ' + error.message);
+  }
+}
+
 async function command(method, path, body) {
   showError('');
   try {
@@ -239,6 +260,12 @@ $('pause').addEventListener('click', () =>
 $('cancel').addEventListener('click', () => {
   if (window.confirm('Cancel the print? The head is parked safely and the results so far are kept.')) {
     command('POST', '/api/layerscan/job/cancel');
+  }
+});
+$('calibrate').addEventListener('click', () => {
+  if (window.confirm("Calibrate from the printer's own Z? It homes and steps the head through known heights over " +
+                     "the bed's centre: the bed there must be bare.")) {
+    command('POST', '/api/layerscan/calibration/z-steps', {});
   }
 });
 $('upload-form').addEventListener('submit', async (event) => {
@@ -277,6 +304,10 @@ function connect() {
     if (unscanned.job !== currentJob) return;
     $('job-unscanned').textContent = Number($('job-unscanned').textContent) + 1;
   });
+  events.addEventListener('calibration', (event) => {
+    const run = JSON.parse(event.data);
+    if (run.state === 'running') renderZSteps(run); else loadCalibration();
+  });
   events.addEventListener('alert', (event) => {
     const alert = JSON.parse(event.data);
     if (alert.job === currentJob) $('job-alerts').append(element('li', alert.alert));
@@ -286,5 +317,6 @@ function connect() {
 openSession().finally(() => {
   loadFiles();
   loadHistory();
+  loadCalibration();
   connect();
 });

@@ -247,7 +247,26 @@ def drive(browser, base, work, args):
     if not report.endswith(f"/api/layerscan/jobs/{job_id}/report.html") and "report.html" not in report:
         raise Failure(f"history report link {report}")
     print(f"history: {job_id} with report link {report}")
+
+    # The z-step calibration from the page: its button (the confirm dialog answered yes), progress and result.
+    browser.script("window.confirm = () => true;")
+    browser.click("#calibrate")
+    state_of = "return document.getElementById('calibration-state').textContent;"
+    wait_for("the page to show the z-step calibration done",
+             lambda: browser.script(state_of) == "done" or (browser.script(state_of) == "failed" and
+                                                            _fail(browser.script("return document.getElementById("
+                                                                                 "'calibration-summary').textContent;"))),
+             120)
+    summary = browser.script("return document.getElementById('calibration-summary').textContent;")
+    in_force = browser.script("return document.getElementById('calibration-file').textContent;")
+    if "mm above the nozzle" not in summary or not re.search(r"calibration/z-steps-\d{8}-\d{6}\.json$", in_force):
+        raise Failure(f"calibration panel: in force {in_force!r}, summary {summary!r}")
+    print(f"calibration from the page: {in_force}: {summary}")
     return 0
+
+
+def _fail(message):
+    raise Failure(f"the z-step calibration failed: {message}")
 
 
 def main():
