@@ -14,6 +14,7 @@ std::string VirtualScannerOptions::check() const {
   if (!(camera_above_nozzle_mm > 1.0 && camera_above_nozzle_mm < 1000.0))
     return "camera_above_nozzle_mm must be in (1, 1000)";
   if (!(vibration_jitter_mm >= 0.0 && vibration_jitter_mm <= 5.0)) return "vibration_jitter_mm must be in [0, 5]";
+  if (!(height_jitter_mm >= 0.0 && height_jitter_mm <= 1.0)) return "height_jitter_mm must be in [0, 1]";
   if (!(std::abs(camera_offset_mm[0]) <= 500.0 && std::abs(camera_offset_mm[1]) <= 500.0))
     return "camera_offset_mm must be within +-500";
   if (!(appearance.stripe_sigma_px > 0.0)) return "stripe_sigma_px must be > 0";
@@ -74,6 +75,7 @@ VirtualScannerOptions VirtualScannerOptions::from_config(const ConfigNode& root)
   appearance.speckle_length_px = looks.number_in_or("speckle_length_px", 0.1, 1000.0, appearance.speckle_length_px);
   appearance.blur_sigma_px = looks.number_in_or("blur_sigma_px", 0.0, 20.0, appearance.blur_sigma_px);
   options.vibration_jitter_mm = looks.number_in_or("vibration_jitter_mm", 0.0, 5.0, options.vibration_jitter_mm);
+  options.height_jitter_mm = looks.number_in_or("height_jitter_mm", 0.0, 1.0, options.height_jitter_mm);
   options.seed = static_cast<std::uint64_t>(
       looks.integer_in_or("seed", 0, std::numeric_limits<long long>::max(), static_cast<long long>(options.seed)));
   if (const std::string problem = options.check(); !problem.empty()) {
@@ -114,6 +116,10 @@ cv::Mat VirtualScanner::render_at(const AxesPosition& nozzle) {
       std::normal_distribution<double> jitter(0.0, options_.vibration_jitter_mm);
       pose.x_mm += jitter(jitter_random_);
       pose.y_mm += jitter(jitter_random_);
+    }
+    if (options_.height_jitter_mm > 0.0) {
+      std::normal_distribution<double> jitter(0.0, options_.height_jitter_mm);
+      pose.height_mm += jitter(jitter_random_);
     }
     frame_seed = static_cast<unsigned>((options_.seed * 1000003u + frames_) & 0xffffffffu);
   }

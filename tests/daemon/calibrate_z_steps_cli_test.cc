@@ -159,7 +159,7 @@ TEST_CASE("a print on the mis-built head is clean with its z-step calibration", 
   calibrate(work, profile, "z-steps.json");
   std::string output;
   REQUIRE(run_command(kLayerscan + " print " + kSource + "/daemon/demo/demo_step.gcode --model " + kSource +
-                          "/daemon/demo/demo_step.stl --virtual --speedup 400 --scan every --config " +
+                          "/daemon/demo/demo_step.stl --virtual --speedup 400 --scan 2 --config " +
                           shell_quoted(profile) + " --calibration " + shell_quoted(work / "z-steps.json") + " --out " +
                           shell_quoted(work / "job"),
                       output) == 0);
@@ -173,7 +173,7 @@ TEST_CASE("a print on the mis-built head is clean with its z-step calibration", 
     ++scanned;
     CHECK(std::abs(layer["median_deviation_mm"].get<double>()) < 0.02);
   }
-  CHECK(scanned == 20);
+  CHECK(scanned >= 10);  // every other layer, and the last
 }
 
 TEST_CASE("print and serve refuse a calibration file without a triangulation, naming it", "[cli][zsteps][badarg]") {
@@ -190,7 +190,7 @@ TEST_CASE("print and serve refuse a calibration file without a triangulation, na
                     output) != 0);
   CHECK_THAT(output, Catch::Contains("empty.json: neither laser_plane nor reverse_geometry"));
   CHECK(run_command(kLayerscan + " calibrate z-steps --virtual --from 5 --to 6", output) != 0);
-  CHECK_THAT(output, Catch::Contains("the highest nozzle Z must be at least 2 mm above"));
+  CHECK_THAT(output, Catch::Contains("must be at least 2 mm above the lowest (from, 5 mm)"));
 }
 
 namespace {

@@ -189,3 +189,34 @@ TEST_CASE("the virtual scanner's frames are served as HTTP snapshots an http cam
   }
   CHECK(compared > 40);
 }
+
+TEST_CASE("height jitter moves the bare bed's reading from frame to frame by about its spread", "[printer][scanner]") {
+  DepositionModel bed(DepositionOptions{});
+  VirtualScannerOptions options = VirtualScannerOptions::from_config(profile());
+  options.height_jitter_mm = 0.02;
+  VirtualScanner scanner(bed, options);
+  const AxesPosition nozzle{70.0, 110.0, 5.0, 0.0};
+  const double camera_height = nozzle.z_mm + 75.0;  // what the host believes
+  const inspect::ReverseGeometry geometry{80.0, 37.3, 850.2 / 80.0};
+  const LaserCamera& camera = options.camera;
+  const auto triangulator =
+      inspect::triangulator_from_reverse_geometry(geometry, 640, 480, camera.cx_px, camera.cy_px, camera.cx_px);
+  std::vector<double> frame_medians;
+  for (int frame = 0; frame < 40; ++frame) {
+    const auto line = inspect::extract_laser_line(scanner.render_at(nozzle), inspect::LineExtractionOptions{});
+    std::vector<double> heights;
+    for (int row = 0; row < 480; ++row) {
+      const auto& measured = line.rows[static_cast<std::size_t>(row)];
+      if (measured.valid) heights.push_back(*triangulator.height_mm(measured.column_px, row, camera_height));
+    }
+    REQUIRE(heights.size() > 400);
+    std::nth_element(heights.begin(), heights.begin() + heights.size() / 2, heights.end());
+    frame_medians.push_back(heights[heights.size() / 2]);
+  }
+  double mean = 0.0, squares = 0.0;
+  for (const double m : frame_medians) mean += m / frame_medians.size();
+  for (const double m : frame_medians) squares += (m - mean) * (m - mean) / (frame_medians.size() - 1);
+  // A frame whose camera stands higher sees the bed further away: lower.
+  CHECK(std::sqrt(squares) == Approx(0.02).margin(0.008));
+  CHECK(std::abs(mean) < 0.015);
+}

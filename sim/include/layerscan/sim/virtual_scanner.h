@@ -31,15 +31,19 @@ struct VirtualScannerOptions {
                                          0.0};  // camera axis relative to the nozzle ("scan_plan.camera_offset_mm")
   double camera_above_nozzle_mm = 75.0;         // "scan_plan.camera_above_nozzle_mm"
   double vibration_jitter_mm = 0.0;             // random head jitter per frame (std dev, X and Y)
+  // Random change of the camera's height per frame (std dev): the real staircase's level medians move by
+  // +-0.01-0.03 mm from one frame to the next (bench/README.md, fifteenth session).
+  double height_jitter_mm = 0.0;
   std::uint64_t seed = 1;
 
   std::string check() const;
   // camera.{width_px, height_px, focal_length_px, principal_point_px}, scanner.{baseline_mm, laser_angle_deg,
   // sheet_offset_mm}, scan_plan.{camera_offset_mm, camera_above_nozzle_mm}, virtual_printer.scanner.{
   // stripe_sigma_px, peak_intensity, part_albedo, background, ambient_other_channels, noise_sigma, jpeg_quality,
-  // speckle_contrast, speckle_length_px, blur_sigma_px, vibration_jitter_mm, seed, as_built}. "as_built":
-  // {baseline_mm, laser_angle_deg, camera_above_nozzle_mm} is the head as mounted, unknown to the measurement
-  // (which keeps the profile's nominal values): what `calibrate z-steps` has to find. Errors name file and field.
+  // speckle_contrast, speckle_length_px, blur_sigma_px, vibration_jitter_mm, height_jitter_mm, seed, as_built}.
+  // "as_built": {baseline_mm, laser_angle_deg, camera_above_nozzle_mm} is the head as mounted, unknown to the
+  // measurement (which keeps the profile's nominal values): what `calibrate z-steps` has to find. Errors name file and
+  // field.
   static VirtualScannerOptions from_config(const ConfigNode& root);
 };
 
