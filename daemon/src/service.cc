@@ -70,6 +70,10 @@ nlohmann::json host_block_to_json(const HostScanBlock& block) {
           {"before_line", block.before_line},
           {"z_mm", block.z_mm},
           {"tolerance_mm", PrintJobSettings{}.position_tolerance_mm},
+          // The file's G92 offsets where the block runs: a snapshot (logical, as M114 reports it) lies at this
+          // much further along each bed axis.
+          {"coordinate_offset_mm",
+           {block.coordinate_offset_mm.x(), block.coordinate_offset_mm.y(), block.coordinate_offset_mm.z()}},
           {"steps", steps},
           {"finish", block.finish}};
 }

@@ -116,10 +116,13 @@ def check_captures(executed_log, capture_log, blocks, tolerance_mm=0.01):
             frame = taken[0]
             frames.remove(frame)
             snapshot = step["snapshot"]
-            off = max(abs(frame[axis] - float(snapshot[axis])) for axis in "xyz")
+            # Snapshots are logical (M114) positions; the capture log has the head's bed position.
+            offset = dict(zip("xyz", block.get("coordinate_offset_mm", [0.0, 0.0, 0.0])))
+            off = max(abs(frame[axis] - float(snapshot[axis]) - float(offset[axis])) for axis in "xyz")
             if off > tolerance_mm:
-                problems.append("{} step {}: head at ({:.3f}, {:.3f}, {:.3f}), planned ({}, {}, {})".format(
-                    name, number, frame["x"], frame["y"], frame["z"], snapshot["x"], snapshot["y"], snapshot["z"]))
+                problems.append("{} step {}: head at ({:.3f}, {:.3f}, {:.3f}), planned ({}, {}, {}) + offset ({}, {}, {})"
+                                .format(name, number, frame["x"], frame["y"], frame["z"], snapshot["x"], snapshot["y"],
+                                        snapshot["z"], offset["x"], offset["y"], offset["z"]))
             if frame.get("moving"):
                 problems.append("{} step {}: the head was still moving".format(name, number))
     if frames:

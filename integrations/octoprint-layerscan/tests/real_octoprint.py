@@ -19,7 +19,8 @@ the G-code with print=true. Then:
   planned position (the virtual printer's capture log); the bed reference was taken;
 - the daemon's report has every planned layer scanned and no defect; octoprint.log has no error and the plugin
   no warning; the daemon's log no error.
-With --kill-mid-scan the daemon is killed (SIGKILL) in the middle of a block: the print must finish, whole and in
+By default the demo part is also printed with its origin moved by `G92 X.. Y..` at layer 7 (the host's positions
+are logical from there on; the capture log's are the bed's). With --kill-mid-scan the daemon is killed (SIGKILL) in the middle of a block: the print must finish, whole and in
 order, with the interrupted block's finish sent after its last step.
 """
 import argparse
@@ -352,6 +353,35 @@ class Run(object):
             getattr(self, "report", {}).get("defect_count", "?"), getattr(self, "print_s", float("nan")))
 
 
+def origin_moved(source, target, layer=7, by=(10.0, 5.0)):
+    """`source` with its coordinate origin moved mid-print: at the start of layer `layer` (its LAYER_CHANGE
+    comment) a `G92 X.. Y..` makes logical = machine - by, and every later move is written in the new coordinates,
+    so the part is printed exactly where it was. The daemon must plan its blocks in those coordinates."""
+    lines, out, changes, last = open(source).read().split("\n"), [], 0, {"X": 0.0, "Y": 0.0}
+
+    def shifted(line, axis, offset):
+        match = re.search(r" " + axis + r"(-?[\d.]+)", line)
+        if not match:
+            return line
+        last[axis] = float(match.group(1))
+        return line[:match.start(1)] + "{:.3f}".format(last[axis] - offset) + line[match.end(1):]
+
+    for line in lines:
+        if line == ";LAYER_CHANGE":
+            changes += 1
+            if changes == layer + 1:
+                out += [line, "G92 X{:.3f} Y{:.3f} ; the origin moves: logical = machine - ({}, {})".format(
+                    last["X"] - by[0], last["Y"] - by[1], by[0], by[1])]
+                continue
+        if line.startswith(("G0 ", "G1 ")):
+            moved = changes > layer
+            line = shifted(shifted(line, "X", by[0] if moved else 0.0), "Y", by[1] if moved else 0.0)
+        out.append(line)
+    with open(target, "w") as moved_file:
+        moved_file.write("\n".join(out))
+    return target
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--octoprint", help="an OctoPrint source tree (with src/octoprint)")
@@ -363,6 +393,8 @@ def main():
                         "shared hex nut)")
     parser.add_argument("--scan", default="every,5", help="comma-separated schedules, one run each")
     parser.add_argument("--kill-mid-scan", action="store_true", help="also a run whose daemon is killed mid-block")
+    parser.add_argument("--no-g92", action="store_true", help="leave out the run of the demo part whose origin "
+                        "moves with G92 X Y at layer 7")
     parser.add_argument("--kill-after-frames", type=int, default=40)
     parser.add_argument("--speedup", type=float, default=400)
     parser.add_argument("--startup-timeout", type=float, default=120)
@@ -388,6 +420,10 @@ def main():
             continue
         prints.append((os.path.abspath(gcode), os.path.abspath(model) if model else ""))
     runs = [(gcode, model, scan, False) for gcode, model in prints for scan in args.scan.split(",")]
+    if not args.gcode and not args.no_g92:  # the host's M114 is logical: blocks after a G92 X Y must follow it
+        moved_folder = tempfile.mkdtemp(prefix="layerscan-g92-")
+        runs.append((origin_moved(prints[0][0], os.path.join(moved_folder, "demo_step_g92.gcode")), "", "every",
+                     False))
     if args.kill_mid_scan and prints:
         runs.append((prints[0][0], prints[0][1], "every", True))
     if not runs:
