@@ -86,12 +86,8 @@ Rig open_rig(const ZStepArguments& arguments, const ConfigNode& profile, PrintJo
   const long long baud = arguments.baud > 0 ? arguments.baud : profile["serial"].integer_or("baud", 115200);
   rig.port = printer::open_serial_port(arguments.port, static_cast<int>(baud));
   settings.printer_name = arguments.port;
-  printer::CameraOptions camera_options = camera_options_from_profile(profile);
-  camera_options.width_px = settings.scanner.camera.width_px;
-  camera_options.height_px = settings.scanner.camera.height_px;
-  const std::string spec =
-      arguments.camera.empty() ? profile["camera"].string_or("source", "v4l2:/dev/video0") : arguments.camera;
-  rig.camera = printer::open_camera(spec, camera_options);
+  rig.camera = open_profile_camera(profile, arguments.camera, settings.scanner.camera.width_px,
+                                   settings.scanner.camera.height_px);
   return rig;
 }
 

@@ -78,6 +78,14 @@ printer::CameraOptions camera_options_from_profile(const ConfigNode& root) {
   return options;
 }
 
+std::unique_ptr<printer::Camera> open_profile_camera(const ConfigNode& root, const std::string& spec, int width_px,
+                                                     int height_px) {
+  printer::CameraOptions options = camera_options_from_profile(root);
+  options.width_px = width_px;
+  options.height_px = height_px;
+  return printer::open_camera(spec.empty() ? root["camera"].string_or("source", "v4l2:/dev/video0") : spec, options);
+}
+
 std::vector<std::string> check_profile(const ConfigNode& root) {
   root.mark_read("name");
   root.mark_read("description");

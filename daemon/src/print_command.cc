@@ -148,12 +148,8 @@ int run_print(const PrintArguments& arguments, bool demo) {
     const long long baud = arguments.baud > 0 ? arguments.baud : profile["serial"].integer_or("baud", 115200);
     port = printer::open_serial_port(arguments.port, static_cast<int>(baud));
     settings.printer_name = arguments.port;
-    printer::CameraOptions camera_options = camera_options_from_profile(profile);
-    camera_options.width_px = settings.scanner.camera.width_px;
-    camera_options.height_px = settings.scanner.camera.height_px;
-    const std::string spec =
-        arguments.camera.empty() ? profile["camera"].string_or("source", "v4l2:/dev/video0") : arguments.camera;
-    camera = printer::open_camera(spec, camera_options);
+    camera = open_profile_camera(profile, arguments.camera, settings.scanner.camera.width_px,
+                                 settings.scanner.camera.height_px);
   }
   printer::SerialPort& link = rig ? rig->port() : *port;
   printer::Camera& frames = rig ? rig->camera() : *camera;

@@ -91,6 +91,21 @@ Calibrated calibrate(const TempFolder& work, const std::filesystem::path& profil
   return {nlohmann::json::parse(layerscan::read_file(path)), inspect::load_calibration(path)};
 }
 
+// How far the 20 mm block reads from true with the profile's geometry and with the fitted one.
+struct BlockErrors {
+  double nominal_mm = 0.0;
+  double fitted_mm = 0.0;
+};
+
+BlockErrors block_errors(const std::filesystem::path& profile, const inspect::Calibration& calibration) {
+  const inspect::InSituScanner nominal = inspect::InSituScanner::from_profile(inspect::load_scanner_profile(profile));
+  inspect::InSituScanner calibrated = nominal;
+  calibrated.apply(calibration);
+  REQUIRE(calibration.camera_above_nozzle_mm);
+  return {std::abs(block_height(profile, nominal, 75.0) - 20.0),
+          std::abs(block_height(profile, calibrated, *calibration.camera_above_nozzle_mm) - 20.0)};
+}
+
 double stated_two_sigma(const nlohmann::json& file, double height_mm) {
   for (const auto& row : file["provenance"]["height_uncertainty"]) {
     if (row["height_mm"].get<double>() == height_mm) return row["two_sigma_mm"].get<double>();
@@ -122,12 +137,7 @@ TEST_CASE("calibrate z-steps finds a head built unlike its profile, and a 20 mm 
   CHECK(*fitted.calibration.camera_above_nozzle_mm == Approx(76.3).margin(0.1));
   REQUIRE(fitted.calibration.laser_plane);
 
-  inspect::InSituScanner nominal = inspect::InSituScanner::from_profile(inspect::load_scanner_profile(profile));
-  inspect::InSituScanner calibrated = nominal;
-  calibrated.apply(fitted.calibration);
-  const double nominal_error = std::abs(block_height(profile, nominal, 75.0) - 20.0);
-  const double fitted_error =
-      std::abs(block_height(profile, calibrated, *fitted.calibration.camera_above_nozzle_mm) - 20.0);
+  const auto [nominal_error, fitted_error] = block_errors(profile, fitted.calibration);
   const double two_sigma = stated_two_sigma(fitted.file, 20.0);
   INFO("20 mm block: nominal error " << nominal_error << " mm, calibrated " << fitted_error << " mm, stated 2 sigma "
                                      << two_sigma << " mm");
@@ -141,12 +151,7 @@ TEST_CASE("calibrate z-steps on a head built as its profile says leaves a 20 mm 
   TempFolder work;
   const auto profile = profile_with_head(work, nullptr);
   const Calibrated fitted = calibrate(work, profile, "z-steps.json");
-  inspect::InSituScanner nominal = inspect::InSituScanner::from_profile(inspect::load_scanner_profile(profile));
-  inspect::InSituScanner calibrated = nominal;
-  calibrated.apply(fitted.calibration);
-  const double nominal_error = std::abs(block_height(profile, nominal, 75.0) - 20.0);
-  const double fitted_error =
-      std::abs(block_height(profile, calibrated, *fitted.calibration.camera_above_nozzle_mm) - 20.0);
+  const auto [nominal_error, fitted_error] = block_errors(profile, fitted.calibration);
   INFO("nominal error " << nominal_error << " mm, calibrated " << fitted_error << " mm");
   CHECK(fitted_error <= nominal_error + 0.005);
   CHECK(fitted_error <= stated_two_sigma(fitted.file, 20.0));

@@ -2,6 +2,7 @@
 #pragma once
 
 #include <filesystem>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -34,6 +35,10 @@ std::string settle_scan_method(gcode::ScanPlanOptions& plan, const printer::Came
 // frame_rate_hz (0: measured), exposure_ms (0: unknown) and stream_latency_ms (HTTP streams; see CameraOptions).
 // Throws ConfigError naming the file, the field and its range.
 printer::CameraOptions camera_options_from_profile(const ConfigNode& root);
+// The camera of a real printer: `spec` (a command line's --camera) or the profile's camera.source (default
+// v4l2:/dev/video0), at the scanner's frame size. Throws CameraError/ConfigError naming the source or field.
+std::unique_ptr<printer::Camera> open_profile_camera(const ConfigNode& root, const std::string& spec, int width_px,
+                                                     int height_px);
 
 // Defect thresholds from a profile's "defects" section (or a --defects-config file): every DefectOptions field
 // is optional and range-checked; an unknown field is refused (a typo would silently keep the default).
