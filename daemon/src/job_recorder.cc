@@ -22,6 +22,9 @@ inspect::JobInfo job_info(const PrintJobSettings& settings, const JobRecorder::S
   info.model_rotation_deg = start.placement.z();
   info.placement_source = start.placement_source;
   info.profile = settings.profile_name;
+  if (!settings.calibration_file.empty()) {
+    info.profile += ", triangulation from calibration " + settings.calibration_file.string();
+  }
   info.camera = start.camera;
   info.printer = settings.printer_name;
   info.started_at = local_time();

@@ -172,6 +172,8 @@ TEST_CASE("a print on the mis-built head is clean with its z-step calibration", 
   CHECK_THAT(output, Catch::Contains("triangulation from calibration"));
   const auto report = nlohmann::json::parse(layerscan::read_file(work / "job" / "report.json"));
   CHECK(report["defect_count"] == 0);
+  CHECK_THAT(report["profile"].get<std::string>(),
+             Catch::Contains("triangulation from calibration") && Catch::Contains("z-steps.json"));
   int scanned = 0;
   for (const auto& layer : report["layers"]) {
     if (!layer["scanned"].get<bool>()) continue;
