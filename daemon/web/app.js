@@ -13,6 +13,8 @@ const shownDefects = new Set();  // the sightings shown (layer, place, type), ea
 // where that was last seen.
 const TRACK_RADIUS_MM = 3.0;
 let defectGroups = [];
+// Scan time of the shown job's scanned layers: what they took and what the plan estimated (seconds).
+const scanTime = { actual: 0, planned: 0 };
 
 function pad4(n) { return String(n).padStart(4, '0'); }
 function fixed(x, digits) { return typeof x === 'number' ? x.toFixed(digits) : '—'; }
@@ -104,6 +106,9 @@ async function showJob(job) {
   currentJob = job.id;
   shownLayers.clear();
   shownDefects.clear();
+  scanTime.actual = 0;
+  scanTime.planned = 0;
+  $('job-scan-time').textContent = '—';
   defectGroups = [];
   $('layers').replaceChildren();
   $('defects').replaceChildren();
@@ -146,7 +151,14 @@ function addLayer(layer) {
   row.append(element('td', layer.index, { class: 'num' }), element('td', fixed(layer.z_mm, 2), { class: 'num' }),
              element('td', layer.scanned ? fixed(100 * layer.coverage, 0) + ' %' : 'not scanned', { class: 'num' }),
              element('td', layer.scanned ? fixed(layer.median_deviation_mm, 3) : '—', { class: 'num' }),
-             element('td', layer.defects.length, { class: 'num' }));
+             element('td', layer.defects.length, { class: 'num' }),
+             element('td', layer.scanned ? `${fixed(layer.scan_seconds, 1)} (${fixed(layer.estimated_scan_seconds, 1)})`
+                                         : '—', { class: 'num scan-time' }));
+  if (layer.scanned && typeof layer.scan_seconds === 'number') {
+    scanTime.actual += layer.scan_seconds;
+    scanTime.planned += typeof layer.estimated_scan_seconds === 'number' ? layer.estimated_scan_seconds : 0;
+    $('job-scan-time').textContent = `${fixed(scanTime.actual, 1)} s (planned ${fixed(scanTime.planned, 1)} s)`;
+  }
   // Newest first.
   $('layers').prepend(row);
 }

@@ -217,6 +217,13 @@ def drive(browser, base, work, args):
         raise Failure(f"latest layer number is {page['latest_layer']!r}")
     if not all(n.isdigit() for n in page["layer_rows"]):
         raise Failure(f"layer rows {page['layer_rows']}")
+    # What each scanned layer's scan took against the plan's estimate, and the job's total.
+    scan_cells = browser.script("return [...document.querySelectorAll('#layers tr[data-scanned=\"1\"] td.scan-time')]"
+                                ".map((cell) => cell.textContent);")
+    total = browser.script("return document.getElementById('job-scan-time').textContent;")
+    if not scan_cells or not all(re.fullmatch(r"\d+\.\d \(\d+\.\d\)", cell) for cell in scan_cells) or \
+            not re.fullmatch(r"\d+\.\d s \(planned \d+\.\d s\)", total):
+        raise Failure(f"scan times: layers {scan_cells}, job {total!r}")
     if not re.search(r"/layers/\d{4}/deviation\.png", page["deviation_src"] or ""):
         raise Failure(f"deviation picture {page['deviation_src']}")
     if not all(re.match(r"layer \d+ \(z [\d.]+ mm\): missing material at \(", text) for text in page["defects"]):
