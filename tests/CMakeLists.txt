@@ -76,3 +76,17 @@ add_test(NAME "integrations: OctoPrint plugin in a real OctoPrint"
                  --octoprint "${LAYERSCAN_OCTOPRINT_TREE}" --pylib "${LAYERSCAN_OCTOPRINT_PYLIB}"
                  --layerscan $<TARGET_FILE:layerscan> --kill-mid-scan)
 set_tests_properties("integrations: OctoPrint plugin in a real OctoPrint" PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 900)
+
+# A real Klipper (its AVR firmware under simulavr) and a real Moonraker (issue 19), from trees fetched outside the
+# repository (integrations/klipper/README.md). Without them it says "skipped" (CI).
+set(LAYERSCAN_KLIPPER_TREES "" CACHE PATH "Folder with the fetched klipper, moonraker, simulavr, ... trees")
+if(LAYERSCAN_KLIPPER_TREES)
+  set(klipper_trees "${LAYERSCAN_KLIPPER_TREES}")
+else()
+  set(klipper_trees "${CMAKE_BINARY_DIR}/no-klipper-trees")
+endif()
+add_test(NAME "integrations: real Klipper and Moonraker (simulavr MCU)"
+         COMMAND ${CMAKE_COMMAND} -E env LS_KLIPPER_TREES=${klipper_trees}
+                 bash ${CMAKE_SOURCE_DIR}/integrations/klipper/setup_stack.sh --check --install-deps)
+set_tests_properties("integrations: real Klipper and Moonraker (simulavr MCU)" PROPERTIES SKIP_RETURN_CODE 77
+                     TIMEOUT 900)

@@ -18,9 +18,9 @@
 #                       when the check passed)
 #   --install-deps      apt-get install the Debian packages that are missing first
 # Env: LS_KLIPPER_VERSION, LS_MOONRAKER_VERSION (the versions the hosts report, when the trees are not git
-#      checkouts and carry no .version file), PYTHON (default /usr/bin/python3: Debian's, which sees the python3-* packages), LS_SIMULAVR_RATE (simulavr's
-#      real-time pacing rate, default 0 = as fast as it can), LS_READY_TIMEOUT (s, default 180), LS_PRINT_TIMEOUT
-#      (s, default 900).
+#      checkouts and carry no .version file); PYTHON (default /usr/bin/python3: Debian's, which sees the python3-*
+#      packages); LS_SIMULAVR_RATE (avrsim.py's real-time pacing rate, default 0 = as fast as it can);
+#      LS_READY_TIMEOUT (s, default 180); LS_PRINT_TIMEOUT (s, default 900).
 # Exit codes: 0 ok, 1 a check failed, 2 usage or missing packages, 77 skipped (source trees absent).
 set -euo pipefail
 
@@ -38,7 +38,7 @@ mode=start
 keep=0
 install_deps=0
 
-usage() { sed -n '2,25p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,24p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; }
 while [ $# -gt 0 ]; do
   case "$1" in
     --check) mode=check ;;
@@ -300,30 +300,35 @@ serial="$run_dir/run/pseudoserial"
 klippy_sock="$run_dir/run/klippy.sock"
 moonraker_sock="$data/comms/moonraker.sock"
 
-# printer.cfg: pins and kinematics from klipper's config/generic-simulavr.cfg. Under simulavr the endstop pins
-# (pulled up, nothing drives them) always read "triggered", so homing ends at once; homing_retract_dist: 0 skips the
-# "still triggered after retract" check (as pedrolamas/docker-klipper-simulavr's kinematics-cartesian.cfg does).
-# The thermistor ADCs read 0 and heat never arrives, so the heaters stay at 0 and the M104/M109/M140/M190 of a
-# slicer's file are answered, not obeyed (gcode_macro rename_existing: klipper docs/Config_Reference.md); extrusion is
-# allowed cold (min_extrude_temp: 0). [virtual_sdcard], [pause_resume], [display_status] are what Moonraker needs
-# of Klipper (moonraker docs/installation.md).
+# printer.cfg: pins and kinematics from klipper's config/generic-simulavr.cfg, microsteps and speeds lowered (below).
+# Under simulavr the endstop pins (pulled up, nothing drives them) always read "triggered", so homing ends at once;
+# homing_retract_dist: 0 skips the "still triggered after retract" check (as pedrolamas/docker-klipper-simulavr's
+# kinematics-cartesian.cfg does). The thermistor ADCs read 0 (0 degC) for the first seconds and then a constant
+# mid-scale value (about 103 degC with these sensors) whatever the heater does: SET_HEATER_TEMPERATURE with a target
+# below that is reached at once, and a higher one never is (TEMPERATURE_WAIT would wait for ever, verify_heater would
+# shut down). So the M104/M109/M140/M190 of a slicer's file are answered, not obeyed (gcode_macro rename_existing:
+# klipper docs/Config_Reference.md), and extrusion is allowed cold (min_extrude_temp: 0). [virtual_sdcard],
+# [pause_resume], [display_status] are what Moonraker needs of Klipper (moonraker docs/installation.md).
 cat >"$data/config/printer.cfg" <<EOF
 # Written by layerscan's integrations/klipper/setup_stack.sh for a simulavr MCU.
 [mcu]
 serial: $serial
 
+# The simulated MCU runs about 10 times slower than a real 20 MHz AVR, and so does its step rate: at 200 mm/s with
+# 16 microsteps (16000 steps/s) it shut down with "Timer too close". Hence 4 microsteps on X, Y, Z (20, 20, 100
+# steps/mm) and speed limits that keep every axis at or under 2000 steps/s (Klipper caps a G-code's F to these).
 [printer]
 kinematics: cartesian
-max_velocity: 500
+max_velocity: 100
 max_accel: 3000
-max_z_velocity: 250
-max_z_accel: 30
+max_z_velocity: 20
+max_z_accel: 100
 
 [stepper_x]
 step_pin: PA5
 dir_pin: PA4
 enable_pin: PA1
-microsteps: 16
+microsteps: 4
 rotation_distance: 40
 endstop_pin: ^PB0
 position_min: -0.25
@@ -335,7 +340,7 @@ homing_retract_dist: 0
 step_pin: PA3
 dir_pin: PA2
 enable_pin: PA1
-microsteps: 16
+microsteps: 4
 rotation_distance: 40
 endstop_pin: ^PB1
 position_min: -0.25
@@ -347,7 +352,7 @@ homing_retract_dist: 0
 step_pin: PC7
 dir_pin: PC6
 enable_pin: PA1
-microsteps: 16
+microsteps: 4
 rotation_distance: 8
 endstop_pin: ^PB2
 position_min: 0.1
@@ -583,12 +588,17 @@ async def position(mr, script):
     return reported, queried, spent
 
 
-CHECK_GCODE = """; layerscan integrations/klipper/setup_stack.sh --check: a 3-layer square, no heating
+CHECK_GCODE = """; layerscan integrations/klipper/setup_stack.sh --check: a 3-layer square
 SET_PRINT_STATS_INFO TOTAL_LAYER=3
+; a slicer's heating lines: answered by printer.cfg's sim macros, not obeyed
 M140 S60
 M104 S200
 M190 S60
 M109 S200
+; Klipper's own heater commands, with targets the simulated thermistors already read as reached
+SET_HEATER_TEMPERATURE HEATER=heater_bed TARGET=60
+SET_HEATER_TEMPERATURE HEATER=extruder TARGET=90
+TEMPERATURE_WAIT SENSOR=extruder MINIMUM=85
 G28
 G90
 M83
@@ -596,6 +606,7 @@ G92 E0
 {layers}
 G1 Z10 F600
 G1 X0 Y0 F6000
+TURN_OFF_HEATERS
 M84
 """
 LAYER = """;LAYER_CHANGE
@@ -685,9 +696,13 @@ async def check(print_timeout):
     up = http_json("/api/files/local", data=body, headers={"Content-Type": ctype})
     print("uploaded via /api/files/local: %s" % json.dumps(up)[:300])
     states = []
+    targets = set()
     state = None
     while time.monotonic() - t0 < print_timeout:
-        st = (await mr.call("printer.objects.query", {"objects": {"print_stats": None}}))["status"]["print_stats"]
+        q = (await mr.call("printer.objects.query", {"objects": {"print_stats": None, "extruder": ["target", "temperature"]}}))["status"]
+        st = q["print_stats"]
+        if state == "printing":
+            targets.add(q["extruder"]["target"])
         if st["state"] != state:
             state = st["state"]
             states.append((round(time.monotonic() - t0, 1), state))
@@ -705,6 +720,9 @@ async def check(print_timeout):
         failures.append("print_stats.info.current_layer = %s, not 3" % st.get("info", {}).get("current_layer"))
     if "paused" in [s for _, s in states]:
         failures.append("the print paused")
+    print("extruder targets seen while printing: %s" % sorted(targets))
+    if 90.0 not in targets:
+        failures.append("SET_HEATER_TEMPERATURE TARGET=90 not seen (targets %s)" % sorted(targets))
     layers = [c[1].get("layer") for c in mr.remote_calls]
     print("remote method layerscan_stack_check_layer called by Klipper for layers %s" % layers)
     if layers != [1, 2, 3]:
