@@ -86,7 +86,9 @@ else()
   set(klipper_trees "${CMAKE_BINARY_DIR}/no-klipper-trees")
 endif()
 add_test(NAME "integrations: real Klipper and Moonraker (simulavr MCU)"
-         COMMAND ${CMAKE_COMMAND} -E env LS_KLIPPER_TREES=${klipper_trees}
+         # Paced (avrsim's -r): unpaced, the simulated MCU's speed swings with the machine's load and it shuts down
+         # with "Timer too close" when the other tests run beside it.
+         COMMAND ${CMAKE_COMMAND} -E env LS_KLIPPER_TREES=${klipper_trees} LS_SIMULAVR_RATE=0.08
                  bash ${CMAKE_SOURCE_DIR}/integrations/klipper/setup_stack.sh --check --install-deps)
 set_tests_properties("integrations: real Klipper and Moonraker (simulavr MCU)" PROPERTIES SKIP_RETURN_CODE 77
-                     TIMEOUT 900)
+                     TIMEOUT 900 RUN_SERIAL TRUE)
