@@ -176,10 +176,7 @@ void print_result(const inspect::ZStepFit& fit, const nlohmann::json& stated) {
 
 void run_z_steps(const ZStepArguments& arguments) {
   check_arguments(arguments);
-  std::string config = arguments.config;
-  if (config.empty() && arguments.virtual_printer) config = shipped_profile_path();
-  if (config.empty()) throw ConfigError("calibrate z-steps: --config PROFILE is required with a real printer");
-  const ConfigNode profile = load_config(config);
+  const ConfigNode profile = load_command_profile("calibrate z-steps", arguments.config, arguments.virtual_printer);
   check_and_log_profile(profile);
   PrintJobSettings settings = PrintJobSettings::from_config(profile);
   ZStepPlan plan = arguments.plan;

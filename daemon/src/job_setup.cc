@@ -137,6 +137,13 @@ std::filesystem::path data_dir() {
 
 std::string shipped_profile_path() { return (data_dir() / "configs" / "ender3-virtual.json").string(); }
 
+ConfigNode load_command_profile(const std::string& command, const std::string& config, bool virtual_printer,
+                                const std::string& needed_when) {
+  if (!config.empty()) return load_config(config);
+  if (virtual_printer) return load_config(shipped_profile_path());
+  throw ConfigError(command + ": --config PROFILE is required " + needed_when);
+}
+
 void apply_scan_schedule(const std::string& spec, gcode::ScanSchedule& schedule, const std::string& option) {
   if (spec == "profile") return;
   gcode::ScanSchedule chosen;

@@ -107,10 +107,7 @@ int run_print(const PrintArguments& arguments, bool demo) {
   if (arguments.virtual_printer == !arguments.port.empty()) {
     throw ConfigError("print: give either --port DEVICE or --virtual");
   }
-  std::string config = arguments.config;
-  if (config.empty() && arguments.virtual_printer) config = shipped_profile_path();
-  if (config.empty()) throw ConfigError("print: --config PROFILE is required with a real printer");
-  const ConfigNode profile = load_config(config);
+  const ConfigNode profile = load_command_profile("print", arguments.config, arguments.virtual_printer);
   check_and_log_profile(profile);
   PrintJobSettings settings = PrintJobSettings::from_config(profile);
   settings.gcode_file = arguments.gcode;

@@ -41,10 +41,7 @@ int run_proxy(const ProxyArguments& arguments) {
   if (arguments.virtual_printer == !arguments.printer.empty()) {
     throw ConfigError("proxy: give either --printer DEVICE or --virtual");
   }
-  std::string config = arguments.config;
-  if (config.empty() && arguments.virtual_printer) config = shipped_profile_path();
-  if (config.empty()) throw ConfigError("proxy: --config PROFILE is required with a real printer");
-  const ConfigNode profile = load_config(config);
+  const ConfigNode profile = load_command_profile("proxy", arguments.config, arguments.virtual_printer);
   check_and_log_profile(profile);
 
   StopSignals signals;  // before any thread starts

@@ -130,10 +130,8 @@ void run_serve(const ServeArguments& arguments) {
   if (!(arguments.max_upload_mb >= 0.001 && arguments.max_upload_mb <= 1 << 20)) {
     throw ConfigError("serve: --max-upload-mb must be within 0.001..1048576");
   }
-  std::string config = arguments.config;
-  if (config.empty() && arguments.virtual_printer) config = shipped_profile_path();
-  if (config.empty()) throw ConfigError("serve: --config PROFILE is required with a real printer or a host");
-  const ConfigNode profile = load_config(config);
+  const ConfigNode profile =
+      load_command_profile("serve", arguments.config, arguments.virtual_printer, "with a real printer or a host");
 
   ServiceOptions options;
   options.data_folder = arguments.data;
@@ -166,7 +164,7 @@ void run_serve(const ServeArguments& arguments) {
                arguments.virtual_printer ? "virtual printer"
                : host_mode               ? "host mode: " + arguments.camera
                                          : arguments.port,
-               config);
+               profile.file());
   if (service.api_key_file().empty()) {
     spdlog::info("API key: the one given with --api-key");
   } else {

@@ -19,6 +19,10 @@ std::filesystem::path data_dir();
 // The shipped profile, configs/ender3-virtual.json under data_dir(): the virtual printer's, and what `inject` uses
 // when no profile is given.
 std::string shipped_profile_path();
+// The profile a command runs with, loaded: `config` (its --config), else with --virtual the shipped one. Throws
+// ConfigError "COMMAND: --config PROFILE is required NEEDED_WHEN" when there is neither.
+ConfigNode load_command_profile(const std::string& command, const std::string& config, bool virtual_printer,
+                                const std::string& needed_when = "with a real printer");
 
 // Which layers to scan: "every", "N" (every N layers), "Hmm" (every H mm of height), "0,5,9" (these layers), or
 // "profile" (leave the profile's schedule). Throws ConfigError naming `option` for anything else.
