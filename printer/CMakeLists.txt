@@ -6,6 +6,7 @@ add_library(layerscan_printer STATIC
   src/marlin_line.cc
   src/marlin_reply.cc
   src/mjpeg_stream_camera.cc
+  src/moonraker_client.cc
   src/serial_port.cc
   src/v4l2_camera.cc)
 add_library(layerscan::printer ALIAS layerscan_printer)
