@@ -1,5 +1,6 @@
 set(gcode_sources
   src/injector.cc
+  src/klipper_blocks.cc
   src/layers.cc
   src/machine_state.cc
   src/parser.cc

@@ -12,6 +12,7 @@
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/job_setup.h"
 #include "layerscan/gcode/injector.h"
+#include "layerscan/gcode/klipper_blocks.h"
 #include "layerscan/gcode/time_estimate.h"
 
 namespace layerscan::daemon {
@@ -24,6 +25,7 @@ struct InjectArguments {
   std::string scan = "profile";
   std::string method = "profile";
   bool estimate = false;
+  bool klipper = false;
 };
 
 void run(const InjectArguments& arguments) {
@@ -37,6 +39,11 @@ void run(const InjectArguments& arguments) {
   options.plan = gcode::ScanPlanOptions::from_config(root["scan_plan"]);
   apply_scan_schedule(arguments.scan, options.plan.schedule);
   apply_scan_method(arguments.method, options.plan);
+  if (arguments.klipper && options.plan.method != gcode::ScanMethod::kStepped) {
+    if (arguments.method != "profile") throw ConfigError("inject --klipper: the Moonraker agent runs stepped scans");
+    spdlog::info("inject --klipper: stepped scans (the Moonraker agent captures a frame per step)");
+    options.plan.method = gcode::ScanMethod::kStepped;
+  }
   const std::string text = read_file(arguments.input);
   gcode::InjectionResult result;
   try {
@@ -80,7 +87,9 @@ void run(const InjectArguments& arguments) {
     }
   }
   if (write) {
-    write_file_atomically(destination, result.output);
+    write_file_atomically(destination, arguments.klipper
+                                           ? gcode::klipper_injected(result.output, options.plan.snapshot_time_s)
+                                           : result.output);
     spdlog::info("{}: {}; neutral ({} blocks, {} snapshots, {} passes); wrote {}", arguments.input, result.summary(),
                  report.block_count, report.snapshot_count, report.pass_count, destination);
   }
@@ -108,6 +117,9 @@ void add_inject_command(CLI::App& app) {
                       "stepped (a snapshot per step), sweep (continuous passes, a streaming camera) or profile");
   command->add_flag("--estimate", arguments->estimate,
                     "Print layers, scans, print time, scan time and overhead; writes nothing unless -o is given");
+  command->add_flag("--klipper", arguments->klipper,
+                    "Blocks for Klipper's injected mode: markers as layerscan.cfg's macro calls, a dwell per frame "
+                    "(integrations/klipper/README.md); stepped scans");
   command->callback([arguments] { run(*arguments); });
 }
 

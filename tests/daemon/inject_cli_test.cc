@@ -48,3 +48,23 @@ TEST_CASE("inject without --config plans the shipped profile's sweeps within the
   CHECK_THAT(output, Catch::Contains("none.json"));
   CHECK(layerscan::read_file(file) == injected);
 }
+
+TEST_CASE("inject --klipper writes stepped blocks as layerscan.cfg's macro calls", "[cli][inject][klipper]") {
+  TempFolder work;
+  const auto file = work / "part.gcode";
+  layerscan::write_file_atomically(file, layerscan::read_file(kDemo));
+  std::string output;
+  // The shipped profile sweeps: Klipper's injected mode takes its stepped blocks instead, and says so.
+  REQUIRE(run_command(kLayerscan + " inject " + shell_quoted(file) + " --klipper --scan 0,10 2>&1", output) == 0);
+  CHECK_THAT(output, Catch::Contains("stepped scans"));
+  const std::string injected = layerscan::read_file(file);
+  CHECK(injected.find('@') == std::string::npos);
+  CHECK_THAT(injected, Catch::Contains("LAYERSCAN_BLOCK LAYER=-1\n") && Catch::Contains("LAYERSCAN_BLOCK LAYER=10\n") &&
+                           Catch::Contains("LAYERSCAN_BLOCK_DONE LAYER=0\n"));
+  CHECK_THAT(injected, Catch::Contains("M400\n_LAYERSCAN_SNAP LAYER=0 STEP=0\nG4 P300\n"));
+  // Sweeps asked for by name are refused rather than changed.
+  layerscan::write_file_atomically(file, layerscan::read_file(kDemo));
+  CHECK(run_command(kLayerscan + " inject " + shell_quoted(file) + " --klipper --method sweep 2>&1", output) != 0);
+  CHECK_THAT(output, Catch::Contains("stepped"));
+  CHECK(layerscan::read_file(file) == layerscan::read_file(kDemo));
+}
