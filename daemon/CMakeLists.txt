@@ -14,6 +14,7 @@ set(daemon_sources
   src/job_setup.cc
   src/job_state.cc
   src/model_placement.cc
+  src/moonraker_agent.cc
   src/print_command.cc
   src/print_job.cc
   src/print_job_host.cc
@@ -32,7 +33,8 @@ set(daemon_sources
   src/service_http.cc
   src/stop_signals.cc
   src/sweep_timing.cc
-  src/upload_receiver.cc)
+  src/upload_receiver.cc
+  src/virtual_camera_command.cc)
 add_library(layerscan_daemon STATIC ${daemon_sources})
 add_library(layerscan::daemon ALIAS layerscan_daemon)
 target_include_directories(layerscan_daemon PUBLIC include PRIVATE src)

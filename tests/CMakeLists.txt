@@ -92,3 +92,19 @@ add_test(NAME "integrations: real Klipper and Moonraker (simulavr MCU)"
                  bash ${CMAKE_SOURCE_DIR}/integrations/klipper/setup_stack.sh --check --install-deps)
 set_tests_properties("integrations: real Klipper and Moonraker (simulavr MCU)" PROPERTIES SKIP_RETURN_CODE 77
                      TIMEOUT 900 RUN_SERIAL TRUE)
+# layerscan as the Moonraker agent on that stack: the demo part's first layers printed with every scheduled hold
+# (a parking user PAUSE in place), the same file with its blocks injected (never paused), and with the daemon
+# killed mid-block (the watchdog). 15-25 minutes each under simulavr; skipped without the trees.
+foreach(mode hold injected kill)
+  if(mode STREQUAL "hold")
+    set(agent_args)
+  else()
+    set(agent_args --${mode})
+  endif()
+  add_test(NAME "integrations: layerscan as Moonraker agent on a real Klipper (${mode})"
+           COMMAND ${CMAKE_COMMAND} -E env LS_KLIPPER_TREES=${klipper_trees} LS_SIMULAVR_RATE=0.08
+                   /usr/bin/python3 ${CMAKE_SOURCE_DIR}/integrations/klipper/tests/real_klipper_agent.py
+                   --layerscan $<TARGET_FILE:layerscan> ${agent_args})
+  set_tests_properties("integrations: layerscan as Moonraker agent on a real Klipper (${mode})" PROPERTIES
+                       SKIP_RETURN_CODE 77 TIMEOUT 3600 RUN_SERIAL TRUE)
+endforeach()

@@ -32,6 +32,7 @@ int main(int argc, char** argv) {
   layerscan::daemon::add_print_commands(app);
   layerscan::daemon::add_proxy_command(app);
   layerscan::daemon::add_serve_command(app);
+  layerscan::daemon::add_virtual_camera_command(app);
 
   try {
     app.parse(argc, argv);

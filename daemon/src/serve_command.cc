@@ -4,14 +4,17 @@
 #include <spdlog/spdlog.h>
 
 #include <optional>
+#include <thread>
 
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/commands.h"
 #include "layerscan/daemon/job_setup.h"
+#include "layerscan/daemon/moonraker_agent.h"
 #include "layerscan/daemon/print_job.h"
 #include "layerscan/daemon/service.h"
 #include "layerscan/daemon/stop_signals.h"
+#include "layerscan/printer/moonraker_client.h"
 #include "layerscan/sim/virtual_rig.h"
 
 namespace layerscan::daemon {
@@ -33,6 +36,9 @@ struct ServeArguments {
   double heartbeat_s = 15.0;
   std::string scan = "profile";
   std::string calibration;
+  std::string moonraker;  // unix:PATH: a Klipper printer through Moonraker, layerscan as its agent
+  std::string on_defect;  // Moonraker prints: continue, pause or stop
+  std::string moonraker_calls = "auto";
   // Virtual printer only.
   std::optional<double> speedup;
   std::string virtual_defects;
@@ -115,7 +121,39 @@ PrinterAccess printer_access(const ServeArguments& arguments, const ConfigNode& 
   return access;
 }
 
+// The camera of a Klipper printer from Moonraker's webcam database (server.webcams.list): the first enabled one,
+// its snapshot URL, else its stream; a URL without a host is Moonraker's web server's (usually nginx on port 80 of
+// this machine).
+std::string moonraker_camera(const std::string& address) {
+  printer::MoonrakerClient client(address, {});
+  const nlohmann::json webcams = client.call("server.webcams.list").value("webcams", nlohmann::json::array());
+  for (const nlohmann::json& webcam : webcams) {
+    if (!webcam.value("enabled", true)) continue;
+    // The agent runs stepped scans (the bridge), a frame after each stop: a snapshot, where the webcam has one.
+    std::string url = webcam.value("snapshot_url", "");
+    if (url.empty()) url = webcam.value("stream_url", "");
+    if (url.empty()) continue;
+    if (url.front() == '/') url = "http://127.0.0.1" + url;
+    spdlog::info("camera: Moonraker's webcam \"{}\": {}", webcam.value("name", "?"), url);
+    return url;
+  }
+  throw ConfigError(
+      "serve --moonraker: Moonraker lists no enabled webcam with a stream or snapshot URL; give --camera");
+}
+
 void run_serve(const ServeArguments& arguments) {
+  if (!arguments.moonraker.empty() && (arguments.virtual_printer || !arguments.port.empty())) {
+    throw ConfigError("serve: --moonraker follows a Klipper printer; it takes neither --port nor --virtual");
+  }
+  if (arguments.moonraker.empty() && !arguments.on_defect.empty()) {
+    throw ConfigError("serve: --on-defect applies to --moonraker (other jobs say it when they start)");
+  }
+  if (!arguments.moonraker.empty() && arguments.camera.empty()) {
+    ServeArguments with_camera = arguments;
+    with_camera.camera = moonraker_camera(arguments.moonraker);
+    run_serve(with_camera);
+    return;
+  }
   if (arguments.virtual_printer && !arguments.port.empty())
     throw ConfigError("serve: give either --port DEVICE or --virtual");
   const bool host_mode = !arguments.virtual_printer && arguments.port.empty();
@@ -162,15 +200,34 @@ void run_serve(const ServeArguments& arguments) {
   }
   spdlog::info("layerscan serve: http://{}:{}/ ({}, profile {})", arguments.bind, service.port(),
                arguments.virtual_printer ? "virtual printer"
-               : host_mode               ? "host mode: " + arguments.camera
-                                         : arguments.port,
+               : !arguments.moonraker.empty()
+                   ? "Moonraker agent " + arguments.moonraker + ", camera " + arguments.camera
+               : host_mode ? "host mode: " + arguments.camera
+                           : arguments.port,
                profile.file());
   if (service.api_key_file().empty()) {
     spdlog::info("API key: the one given with --api-key");
   } else {
     spdlog::info("API key file: {}", service.api_key_file().string());
   }
+  std::optional<MoonrakerAgent> agent;
+  std::thread agent_thread;
+  if (!arguments.moonraker.empty()) {
+    MoonrakerAgentOptions agent_options;
+    agent_options.address = arguments.moonraker;
+    agent_options.service_url = "http://127.0.0.1:" + std::to_string(service.port());
+    agent_options.api_key = service.api_key();
+    agent_options.on_defect = arguments.on_defect;
+    agent_options.calls = arguments.moonraker_calls;
+    if (arguments.scan != "profile") agent_options.scan = arguments.scan;
+    agent.emplace(agent_options);
+    agent_thread = std::thread([&] { agent->run(signals.requested()); });
+  }
   service.run(signals.requested());
+  if (agent_thread.joinable()) {
+    agent->interrupt();
+    agent_thread.join();
+  }
   spdlog::info("layerscan serve: stopped");
 }
 
@@ -212,6 +269,17 @@ void add_serve_command(CLI::App& app) {
       ->capture_default_str();
   serve->add_option("--calibration", arguments->calibration,
                     "Triangulation from a calibration file (calibrate z-steps or phantom) for every job");
+  serve->add_option("--moonraker", arguments->moonraker,
+                    "Follow a Klipper printer as a Moonraker agent: unix:PATH of Moonraker's socket "
+                    "(e.g. unix:~/printer_data/comms/moonraker.sock); needs layerscan.cfg in Klipper");
+  serve
+      ->add_option("--moonraker-calls", arguments->moonraker_calls,
+                   "How layerscan.cfg's macros call the agent: remote (methods, Moonraker >= v0.9), respond (RESPOND "
+                   "lines, older Moonraker) or auto")
+      ->capture_default_str()
+      ->check(CLI::IsMember({"auto", "remote", "respond"}));
+  serve->add_option("--on-defect", arguments->on_defect, "With --moonraker: continue, pause or stop on a defect")
+      ->check(CLI::IsMember({"continue", "pause", "stop"}));
   serve->add_option("--speedup", arguments->speedup, "Virtual printer: simulated seconds per real second");
   serve->add_option("--virtual-defects", arguments->virtual_defects,
                     "Virtual printer: print defects to inject in every job, e.g. skip:z=4.2-4.8,box=121/100/125/104");

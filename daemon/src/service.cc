@@ -878,6 +878,8 @@ int Service::port() const { return impl_->port; }
 
 const fs::path& Service::api_key_file() const { return impl_->key_file; }
 
+const std::string& Service::api_key() const { return impl_->api_key; }
+
 const std::vector<HttpRoute>& Service::routes() const { return impl_->routes; }
 
 void Service::run(const std::atomic<bool>& stop) {

@@ -17,6 +17,7 @@
 #   --keep              with --check: leave the stack running afterwards (else it is stopped, and its folder removed
 #                       when the check passed)
 #   --install-deps      apt-get install the Debian packages that are missing first
+#   --include FILE      copy FILE (e.g. layerscan.cfg) beside printer.cfg and [include] it; repeatable
 # Env: LS_KLIPPER_VERSION, LS_MOONRAKER_VERSION (the versions the hosts report, when the trees are not git
 #      checkouts and carry no .version file); PYTHON (default /usr/bin/python3: Debian's, which sees the python3-*
 #      packages); LS_SIMULAVR_RATE (avrsim.py's real-time pacing rate, default 0 = as fast as it can);
@@ -37,6 +38,7 @@ run_dir=""
 mode=start
 keep=0
 install_deps=0
+includes=()
 
 usage() { sed -n '2,24p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; }
 while [ $# -gt 0 ]; do
@@ -45,6 +47,7 @@ while [ $# -gt 0 ]; do
     --stop) mode=stop; run_dir="${2:?--stop needs the run folder}"; shift ;;
     --keep) keep=1 ;;
     --install-deps) install_deps=1 ;;
+    --include) includes+=("$(realpath "${2:?--include needs a file}")"); shift ;;
     --klipper) klipper_src="$2"; shift ;;
     --moonraker) moonraker_src="$2"; shift ;;
     --simulavr) simulavr_src="$2"; shift ;;
@@ -425,6 +428,11 @@ gcode:
 gcode:
   {action_call_remote_method("layerscan_stack_check_layer", layer=params.LAYER|default(0)|int)}
 EOF
+
+for included in "${includes[@]}"; do
+  cp "$included" "$data/config/"
+  printf '\n[include %s]\n' "$(basename "$included")" >>"$data/config/printer.cfg"
+done
 
 # moonraker.conf: options from moonraker docs/configuration.md. provider: none (no systemd here), trusted loopback
 # clients (the octoprint_compat upload is plain HTTP), no announcements feed (it would go to the internet).

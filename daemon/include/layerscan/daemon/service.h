@@ -159,6 +159,7 @@ class Service {
 
   int port() const;
   const std::filesystem::path& api_key_file() const;  // empty when the key was given
+  const std::string& api_key() const;                 // what clients of its API (the Moonraker agent) present
   const std::vector<HttpRoute>& routes() const;       // every HTTP route, for tests of the access rule
   // Serves until `stop` is raised; then stops a running job safely (keeping its results) and returns.
   void run(const std::atomic<bool>& stop);
