@@ -7,6 +7,7 @@
 #include <unistd.h>
 
 #include <cerrno>
+#include <cstdlib>
 #include <cstring>
 
 namespace layerscan::printer {
@@ -16,14 +17,22 @@ constexpr char kEtx = '\x03';
 // Moonraker's own limit for a Unix-socket message (components/extensions.py UNIX_BUFFER_LIMIT, 20 MiB).
 constexpr std::size_t kMaxMessageBytes = std::size_t{20} << 20;
 
+// "unix:~/printer_data/comms/moonraker.sock" as Moonraker's docs write it: the shell leaves a "~" after "unix:"
+// alone, so it is expanded here.
+std::string expand_home(std::string path) {
+  const char* home = std::getenv("HOME");
+  if (path.rfind("~/", 0) == 0 && home && *home) path = std::string(home) + path.substr(1);
+  return path;
+}
+
 std::string socket_path(const std::string& address) {
-  if (address.rfind("unix:", 0) == 0) return address.substr(5);
+  if (address.rfind("unix:", 0) == 0) return expand_home(address.substr(5));
   if (address.rfind("ws://", 0) == 0 || address.rfind("wss://", 0) == 0 || address.rfind("http", 0) == 0) {
     throw MoonrakerError("moonraker " + address +
                          ": only Moonraker's Unix socket is supported (unix:PATH, e.g. "
                          "unix:~/printer_data/comms/moonraker.sock); it needs no API key");
   }
-  return address;
+  return expand_home(address);
 }
 
 }  // namespace
@@ -54,7 +63,7 @@ MoonrakerClient::MoonrakerClient(const std::string& address, NotificationHandler
     const std::string why = std::strerror(errno);
     ::close(socket_);
     socket_ = -1;
-    throw MoonrakerError("moonraker " + address + ": cannot connect: " + why +
+    throw MoonrakerError("moonraker " + address + ": cannot connect to " + path + ": " + why +
                          " (is Moonraker running, and is this its comms/moonraker.sock?)");
   }
   connected_ = true;

@@ -187,9 +187,18 @@ TEST_CASE("the Moonraker client names the socket it cannot reach and refuses oth
     MoonrakerClient client("unix:/nonexistent/moonraker.sock", {});
     FAIL("connected");
   } catch (const MoonrakerError& error) {
-    CHECK(std::string(error.what()).find("/nonexistent/moonraker.sock: cannot connect") != std::string::npos);
+    CHECK(std::string(error.what()).find("cannot connect to /nonexistent/moonraker.sock: ") != std::string::npos);
   }
   CHECK_THROWS_AS(MoonrakerClient("ws://printer.local:7125/websocket", {}), MoonrakerError);
+  // "~/" as Moonraker's docs write the socket's path: the shell does not expand it after "unix:".
+  try {
+    MoonrakerClient client("unix:~/no-such-folder/moonraker.sock", {});
+    FAIL("connected");
+  } catch (const MoonrakerError& error) {
+    CHECK(std::string(error.what())
+              .find("cannot connect to " + std::string(std::getenv("HOME")) + "/no-such-folder/moonraker.sock") !=
+          std::string::npos);
+  }
 }
 
 TEST_CASE("a macro's call written as a RESPOND line reads back as the remote call", "[moonraker]") {
@@ -214,5 +223,5 @@ TEST_CASE("serve --moonraker refuses what contradicts it and names the socket it
   CHECK_THAT(output, Catch::Contains("--on-defect applies to --moonraker"));
   // Without --camera the camera comes from Moonraker's webcam database: the socket is named when it is not there.
   CHECK(layerscan::testing::run_command(layerscan + " serve --moonraker unix:/nonexistent.sock 2>&1", output) != 0);
-  CHECK_THAT(output, Catch::Contains("/nonexistent.sock: cannot connect"));
+  CHECK_THAT(output, Catch::Contains("cannot connect to /nonexistent.sock"));
 }

@@ -235,6 +235,8 @@ class Run:
     def wait_print(self, timeout_s, kill_after_frames=None):
         started = time.time()
         self.states_seen = set()
+        self.killed_at = None
+        self.resumed_after_kill_s = None
         while time.time() - started < timeout_s:
             state = self.moonraker.query("print_stats")["print_stats"]["state"]
             self.states_seen.add(state)
@@ -243,6 +245,8 @@ class Run:
                 self.processes.pop("serve").send_signal(signal.SIGKILL)
                 self.killed_at = time.time()
                 kill_after_frames = None
+            if self.killed_at is not None and self.resumed_after_kill_s is None and state == "printing":
+                self.resumed_after_kill_s = time.time() - self.killed_at
             if state in ("complete", "cancelled", "error"):
                 log("print %s after %.0f s" % (state, time.time() - started))
                 return state
@@ -333,11 +337,16 @@ def main():
         positions = [(round(f["x"], 3), round(f["y"], 3), round(f["z"], 3)) for f in frames]
         expected = [(p[1], p[2], p[3]) for p in plan]
         if args.kill:
-            watchdog = [e["message"] for e in store if "watchdog" in e["message"]]
+            watchdog = [e["message"] for e in store if "the daemon did not release the scan hold" in e["message"]]
             if not watchdog:
                 run.fail("the watchdog did not resume the print")
             else:
                 log("watchdog: %s" % watchdog[0])
+            waited = run.resumed_after_kill_s
+            log("printing again %s s after the kill (watchdog %g s)" % (
+                "%.0f" % waited if waited is not None else "never", args.watchdog_s))
+            if waited is None or waited > args.watchdog_s + 60:
+                run.fail("the print did not resume within the watchdog's time-out")
             if positions != expected[:len(positions)]:
                 run.fail("frames before the kill are not the plan's positions")
         else:
