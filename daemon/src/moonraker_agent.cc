@@ -7,7 +7,6 @@
 #include <condition_variable>
 #include <deque>
 #include <filesystem>
-#include <fstream>
 #include <map>
 #include <mutex>
 #include <optional>
@@ -15,11 +14,12 @@
 #include <sstream>
 #include <thread>
 
+#include "layerscan/common/atomic_file.h"
 #include "layerscan/common/error.h"
 #include "layerscan/common/text.h"
 #include "layerscan/common/version.h"
 #include "layerscan/gcode/klipper_blocks.h"
-#include "layerscan/printer/marlin_line.h"
+#include "layerscan/gcode/parser.h"
 #include "layerscan/printer/moonraker_client.h"
 // After the layerscan headers (Eigen): <resolv.h>, which httplib includes, defines _res.
 #include <httplib.h>
@@ -39,18 +39,11 @@ std::vector<std::int64_t> line_offsets(const std::string& text) {
 namespace {
 
 // G0-G3 with an X or Y word and an E word: a move that lays plastic (the layer has begun).
-bool is_extruding_move(const std::string& line) {
-  static const std::regex move(R"(^\s*G[0-3](\s|$))", std::regex::icase);
-  const std::string command = printer::strip_gcode_comment(line);
-  if (!std::regex_search(command, move)) return false;
-  bool xy = false, e = false;
-  for (std::size_t i = 1; i < command.size(); ++i) {
-    const char c = static_cast<char>(std::toupper(static_cast<unsigned char>(command[i])));
-    if (command[i - 1] != ' ' && command[i - 1] != '\t') continue;
-    if (c == 'X' || c == 'Y') xy = true;
-    if (c == 'E') e = true;
-  }
-  return xy && e;
+bool is_extruding_move(const std::string& text) {
+  gcode::Line line;
+  gcode::parse_line(text, line);
+  const bool move = line.is('G', 0) || line.is('G', 1) || line.is('G', 2) || line.is('G', 3);
+  return move && (line.has('X') || line.has('Y')) && line.has('E');
 }
 
 // A path segment: everything but unreserved characters (RFC 3986) as %XX.
@@ -131,15 +124,13 @@ std::optional<std::pair<std::string, json>> parse_respond_call(const std::string
 
 std::vector<std::string> hold_step_commands(const std::vector<std::string>& commands) {
   std::vector<std::string> kept;
+  gcode::Line line;
   for (const std::string& command : commands) {
-    std::string upper(trim(printer::strip_gcode_comment(command)));
-    for (char& c : upper) c = static_cast<char>(std::toupper(static_cast<unsigned char>(c)));
-    if (upper.empty() || upper == "M82" || upper == "M83") continue;
-    const bool move = upper.rfind("G0 ", 0) == 0 || upper.rfind("G1 ", 0) == 0;
-    const bool extruder = upper.find(" E") != std::string::npos;
-    const bool axes = upper.find(" X") != std::string::npos || upper.find(" Y") != std::string::npos ||
-                      upper.find(" Z") != std::string::npos;
-    if (move && extruder && !axes) continue;  // the planner's retract or un-retract: the macros own those
+    gcode::parse_line(command, line);
+    if (line.kind == gcode::LineKind::kEmpty || line.is('M', 82) || line.is('M', 83)) continue;
+    const bool move = line.is('G', 0) || line.is('G', 1);
+    const bool axes = line.has('X') || line.has('Y') || line.has('Z');
+    if (move && line.has('E') && !axes) continue;  // the planner's retract or un-retract: the macros own those
     kept.push_back(command);
   }
   return kept;
@@ -286,7 +277,7 @@ struct MoonrakerAgent::Impl {
     if (running) {
       Print joined;
       joined.filename = status["print_stats"].value("filename", "");
-      joined.file_size = status["virtual_sdcard"].value("file_size", std::int64_t{-1});
+      joined.file_size = size;
       print = joined;
       spdlog::warn("moonraker: {} is already printing: it is not scanned (no reference scan); the next print is",
                    joined.filename);
@@ -319,7 +310,6 @@ struct MoonrakerAgent::Impl {
       throw Error(what + ": " + std::to_string(result->status) + " " + message);
     }
     if (body.is_discarded()) body = json::object();
-    body["_status"] = result->status;
     return body;
   }
 
@@ -340,14 +330,6 @@ struct MoonrakerAgent::Impl {
   }
 
   // --- prints ------------------------------------------------------------------------------------------------
-
-  static std::string read_file(const fs::path& path) {
-    std::ifstream in(path, std::ios::binary);
-    if (!in) throw FileError(path.string() + ": cannot read the file Klipper prints (is this daemon on its host?)");
-    std::ostringstream content;
-    content << in.rdbuf();
-    return content.str();
-  }
 
   void start_print() {
     const json& sd = status["virtual_sdcard"];

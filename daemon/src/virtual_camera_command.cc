@@ -8,11 +8,10 @@
 
 #include <CLI/CLI.hpp>
 #include <cstdio>
-#include <fstream>
 #include <mutex>
-#include <sstream>
 #include <thread>
 
+#include "layerscan/common/atomic_file.h"
 #include "layerscan/common/config.h"
 #include "layerscan/common/error.h"
 #include "layerscan/daemon/commands.h"
@@ -90,11 +89,7 @@ class FollowingHead {
                                                          sim::parse_print_defects(defects_));
     scanner_ = std::make_unique<sim::VirtualScanner>(*deposition_, sim::VirtualScannerOptions::from_config(profile_));
     if (path.empty()) return;
-    std::ifstream in(path, std::ios::binary);
-    if (!in) throw FileError(path + ": cannot read the file Klipper prints");
-    std::ostringstream content;
-    content << in.rdbuf();
-    text_ = content.str();
+    text_ = read_file(path);
     offsets_ = line_offsets(text_);
     spdlog::info("virtual camera: following {} ({} lines)", path, offsets_.size());
   }
